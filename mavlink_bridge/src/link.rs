@@ -1,0 +1,349 @@
+//! Links by URL: `udpin:HOST:PORT`, `udpout:HOST:PORT`, `serial:/dev/ttyX:BAUD`.
+//!
+//! A link is two tasks: a reader that decodes frames and broadcasts them, and a writer that
+//! owns the encoder, so the sequence number counts per link without a lock.
+
+use crate::codec::{decode_datagram, DecodeStats, Encoder, Frame, StreamDecoder};
+use mavlink::dialects::common::MavMessage;
+use std::net::SocketAddr;
+use std::sync::atomic::{AtomicU64, Ordering};
+use std::sync::Arc;
+use tokio::net::UdpSocket;
+use tokio::sync::{broadcast, mpsc, watch};
+
+/// A parsed connection URL.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub enum LinkUrl {
+    /// Listen on this address; send to whoever spoke first.
+    UdpIn(SocketAddr),
+    /// Send to this address from an ephemeral port.
+    UdpOut(SocketAddr),
+    /// A serial device at a baud rate.
+    Serial {
+        /// Device path.
+        path: String,
+        /// Baud rate.
+        baud: u32,
+    },
+}
+
+/// Why a URL or a link could not be opened.
+#[derive(Debug, thiserror::Error)]
+#[non_exhaustive]
+pub enum LinkError {
+    /// The URL does not have a supported form.
+    #[error("bad link URL `{url}`: {reason} (expected udpin:HOST:PORT, udpout:HOST:PORT or serial:/dev/PATH:BAUD)")]
+    BadUrl {
+        /// The URL given.
+        url: String,
+        /// What is wrong with it.
+        reason: &'static str,
+    },
+    /// The socket or device could not be opened.
+    #[error("cannot open {what}: {source}")]
+    Open {
+        /// What was being opened.
+        what: String,
+        /// Underlying error.
+        source: std::io::Error,
+    },
+    /// The link's tasks have stopped.
+    #[error("link closed")]
+    Closed,
+}
+
+impl LinkUrl {
+    /// Parses a URL (`udpin:`/`udpout:` accept an optional `//` after the colon, as MAVSDK's do).
+    ///
+    /// # Errors
+    /// [`LinkError::BadUrl`] naming what is wrong.
+    pub fn parse(url: &str) -> Result<Self, LinkError> {
+        let bad = |reason| LinkError::BadUrl {
+            url: url.to_string(),
+            reason,
+        };
+        let (scheme, rest) = url.split_once(':').ok_or_else(|| bad("missing scheme"))?;
+        let rest = rest.strip_prefix("//").unwrap_or(rest);
+        match scheme {
+            "udpin" | "udpout" => {
+                let addr: SocketAddr = rest
+                    .parse()
+                    .map_err(|_| bad("HOST:PORT is not an IP address and port"))?;
+                Ok(if scheme == "udpin" {
+                    LinkUrl::UdpIn(addr)
+                } else {
+                    LinkUrl::UdpOut(addr)
+                })
+            }
+            "serial" => {
+                let (path, baud) = rest.rsplit_once(':').ok_or_else(|| bad("missing :BAUD"))?;
+                let baud: u32 = baud.parse().map_err(|_| bad("BAUD is not a number"))?;
+                if path.is_empty() {
+                    return Err(bad("empty device path"));
+                }
+                if crate::serial::speed_constant(baud).is_none() {
+                    return Err(bad("unsupported baud rate"));
+                }
+                Ok(LinkUrl::Serial {
+                    path: path.to_string(),
+                    baud,
+                })
+            }
+            _ => Err(bad("unknown scheme")),
+        }
+    }
+}
+
+/// Counters shared by a link's tasks.
+#[derive(Debug, Default)]
+pub struct LinkCounters {
+    /// Frames decoded.
+    pub frames_in: AtomicU64,
+    /// Frames rejected by the decoder (bad CRC, truncated, unknown, malformed).
+    pub rejected_in: AtomicU64,
+    /// Frames sent.
+    pub frames_out: AtomicU64,
+    /// Frames dropped because no peer was known yet (udpin before the first packet).
+    pub dropped_no_peer: AtomicU64,
+}
+
+/// The running link: send messages in, receive decoded frames out.
+#[derive(Debug, Clone)]
+pub struct Link {
+    tx: mpsc::Sender<MavMessage>,
+    frames: broadcast::Sender<Frame>,
+    /// Counters of the link's traffic.
+    pub counters: Arc<LinkCounters>,
+}
+
+impl Link {
+    /// Queues a message for sending.
+    ///
+    /// # Errors
+    /// [`LinkError::Closed`] once the writer has stopped.
+    pub async fn send(&self, msg: MavMessage) -> Result<(), LinkError> {
+        self.tx.send(msg).await.map_err(|_| LinkError::Closed)
+    }
+
+    /// A receiver of every frame decoded from now on.
+    pub fn subscribe(&self) -> broadcast::Receiver<Frame> {
+        self.frames.subscribe()
+    }
+
+    /// Opens a link from a URL, sending as `system_id`/`component_id`.
+    ///
+    /// # Errors
+    /// [`LinkError`] when the URL is bad or the socket/device cannot be opened.
+    pub async fn open(url: &str, system_id: u8, component_id: u8) -> Result<Self, LinkError> {
+        let url = LinkUrl::parse(url)?;
+        let (tx, rx) = mpsc::channel(256);
+        let (frames, _) = broadcast::channel(1024);
+        let counters = Arc::new(LinkCounters::default());
+        let encoder = Encoder::new(system_id, component_id);
+        match url {
+            LinkUrl::UdpIn(addr) => {
+                let socket = UdpSocket::bind(addr)
+                    .await
+                    .map_err(|source| LinkError::Open {
+                        what: format!("udp {addr}"),
+                        source,
+                    })?;
+                spawn_udp(
+                    Arc::new(socket),
+                    None,
+                    encoder,
+                    rx,
+                    frames.clone(),
+                    counters.clone(),
+                );
+            }
+            LinkUrl::UdpOut(addr) => {
+                let local: SocketAddr = if addr.is_ipv4() {
+                    "0.0.0.0:0"
+                } else {
+                    "[::]:0"
+                }
+                .parse()
+                .map_err(|_| LinkError::Closed)?;
+                let bind_to = if addr.ip().is_loopback() {
+                    SocketAddr::new(addr.ip(), 0)
+                } else {
+                    local
+                };
+                let socket = UdpSocket::bind(bind_to)
+                    .await
+                    .map_err(|source| LinkError::Open {
+                        what: format!("udp {bind_to}"),
+                        source,
+                    })?;
+                spawn_udp(
+                    Arc::new(socket),
+                    Some(addr),
+                    encoder,
+                    rx,
+                    frames.clone(),
+                    counters.clone(),
+                );
+            }
+            LinkUrl::Serial { path, baud } => {
+                let port = crate::serial::open(&path, baud).map_err(|source| LinkError::Open {
+                    what: path.clone(),
+                    source,
+                })?;
+                spawn_serial(port, encoder, rx, frames.clone(), counters.clone())?;
+            }
+        }
+        Ok(Self {
+            tx,
+            frames,
+            counters,
+        })
+    }
+}
+
+fn count_rejected(counters: &LinkCounters, before: &DecodeStats, after: &DecodeStats) {
+    let n = after.rejected_frames() - before.rejected_frames();
+    if n > 0 {
+        counters.rejected_in.fetch_add(n, Ordering::Relaxed);
+    }
+}
+
+fn spawn_udp(
+    socket: Arc<UdpSocket>,
+    fixed_peer: Option<SocketAddr>,
+    mut encoder: Encoder,
+    mut rx: mpsc::Receiver<MavMessage>,
+    frames: broadcast::Sender<Frame>,
+    counters: Arc<LinkCounters>,
+) {
+    let (peer_tx, peer_rx) = watch::channel(fixed_peer);
+    let reader_socket = socket.clone();
+    let reader_counters = counters.clone();
+    tokio::spawn(async move {
+        let mut buf = vec![0u8; 2048];
+        let mut stats = DecodeStats::default();
+        loop {
+            let (n, from) = match reader_socket.recv_from(&mut buf).await {
+                Ok(x) => x,
+                Err(e) if e.kind() == std::io::ErrorKind::ConnectionRefused => continue,
+                Err(_) => return,
+            };
+            if fixed_peer.is_none() && peer_tx.borrow().is_none() {
+                let _ = peer_tx.send(Some(from));
+            }
+            let before = stats;
+            decode_datagram(&buf[..n], &mut stats, |f| {
+                reader_counters.frames_in.fetch_add(1, Ordering::Relaxed);
+                // No subscriber is fine: frames are then simply not needed.
+                let _ = frames.send(f);
+            });
+            count_rejected(&reader_counters, &before, &stats);
+        }
+    });
+    tokio::spawn(async move {
+        let mut out = Vec::with_capacity(300);
+        while let Some(msg) = rx.recv().await {
+            let peer = *peer_rx.borrow();
+            let Some(peer) = peer else {
+                counters.dropped_no_peer.fetch_add(1, Ordering::Relaxed);
+                continue;
+            };
+            out.clear();
+            encoder.encode(&msg, &mut out);
+            if socket.send_to(&out, peer).await.is_ok() {
+                counters.frames_out.fetch_add(1, Ordering::Relaxed);
+            }
+        }
+    });
+}
+
+fn spawn_serial(
+    port: std::fs::File,
+    mut encoder: Encoder,
+    mut rx: mpsc::Receiver<MavMessage>,
+    frames: broadcast::Sender<Frame>,
+    counters: Arc<LinkCounters>,
+) -> Result<(), LinkError> {
+    use std::io::{Read, Write};
+    let mut reader = port.try_clone().map_err(|source| LinkError::Open {
+        what: "serial port (clone)".into(),
+        source,
+    })?;
+    let mut writer = port;
+    let reader_counters = counters.clone();
+    // Blocking device I/O lives on its own threads, off the async runtime.
+    std::thread::spawn(move || {
+        let mut dec = StreamDecoder::new();
+        let mut buf = [0u8; 512];
+        loop {
+            match reader.read(&mut buf) {
+                Ok(0) => std::thread::sleep(std::time::Duration::from_millis(2)),
+                Ok(n) => {
+                    let before = dec.stats;
+                    dec.push(&buf[..n], |f| {
+                        reader_counters.frames_in.fetch_add(1, Ordering::Relaxed);
+                        let _ = frames.send(f);
+                    });
+                    let after = dec.stats;
+                    count_rejected(&reader_counters, &before, &after);
+                }
+                Err(e) if e.kind() == std::io::ErrorKind::Interrupted => {}
+                Err(_) => return,
+            }
+        }
+    });
+    tokio::spawn(async move {
+        let (wtx, wrx) = std::sync::mpsc::channel::<Vec<u8>>();
+        let wcounters = counters.clone();
+        std::thread::spawn(move || {
+            while let Ok(bytes) = wrx.recv() {
+                if writer.write_all(&bytes).is_err() {
+                    return;
+                }
+                wcounters.frames_out.fetch_add(1, Ordering::Relaxed);
+            }
+        });
+        while let Some(msg) = rx.recv().await {
+            let mut out = Vec::with_capacity(300);
+            encoder.encode(&msg, &mut out);
+            if wtx.send(out).is_err() {
+                return;
+            }
+        }
+    });
+    Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn parses_urls() {
+        assert_eq!(
+            LinkUrl::parse("udpin:127.0.0.1:14540").ok(),
+            Some(LinkUrl::UdpIn("127.0.0.1:14540".parse().expect("addr")))
+        );
+        assert_eq!(
+            LinkUrl::parse("udpout://127.0.0.1:14580").ok(),
+            Some(LinkUrl::UdpOut("127.0.0.1:14580".parse().expect("addr")))
+        );
+        assert_eq!(
+            LinkUrl::parse("serial:/dev/ttyTHS1:921600").ok(),
+            Some(LinkUrl::Serial {
+                path: "/dev/ttyTHS1".into(),
+                baud: 921_600
+            })
+        );
+        for bad in [
+            "",
+            "tcp:1.2.3.4:5",
+            "udpin:localhost",
+            "serial:/dev/x:fast",
+            "serial::57600",
+            "serial:/dev/x:12345",
+        ] {
+            assert!(LinkUrl::parse(bad).is_err(), "{bad}");
+        }
+    }
+}

@@ -1,0 +1,462 @@
+//! A connection to one PX4 vehicle: state from telemetry, commands with ACK, mode helpers.
+
+use crate::link::{Link, LinkError};
+use crate::px4::Px4Mode;
+use mavlink::dialects::common::*;
+use std::time::Duration;
+use tokio::sync::{broadcast, watch};
+use tokio::time::Instant;
+
+/// MAV_COMP_ID_ONBOARD_COMPUTER.
+pub const ONBOARD_COMPUTER_COMPONENT: u8 = 191;
+/// MAV_COMP_ID_AUTOPILOT1.
+const AUTOPILOT_COMPONENT: u8 = 1;
+
+/// How the bridge identifies itself and how patient it is.
+#[derive(Debug, Clone)]
+pub struct BridgeConfig {
+    /// Our MAVLink system id (a companion shares its vehicle's id on a real drone).
+    pub system_id: u8,
+    /// Our component id.
+    pub component_id: u8,
+    /// Time to wait for one COMMAND_ACK.
+    pub ack_timeout: Duration,
+    /// Sends of a command before giving up.
+    pub command_attempts: u32,
+    /// Without a HEARTBEAT for this long, the link counts as lost.
+    pub link_timeout: Duration,
+    /// Time for HEARTBEAT to confirm a mode change.
+    pub mode_confirm_timeout: Duration,
+}
+
+impl Default for BridgeConfig {
+    fn default() -> Self {
+        Self {
+            system_id: 1,
+            component_id: ONBOARD_COMPUTER_COMPONENT,
+            ack_timeout: Duration::from_millis(500),
+            command_attempts: 3,
+            link_timeout: Duration::from_secs(3),
+            mode_confirm_timeout: Duration::from_secs(3),
+        }
+    }
+}
+
+/// What the bridge knows about the vehicle, from its telemetry.
+#[derive(Debug, Clone, Default, PartialEq)]
+pub struct VehicleState {
+    /// A HEARTBEAT arrived within the link timeout.
+    pub link_alive: bool,
+    /// The vehicle's system id, from its first autopilot HEARTBEAT.
+    pub system_id: Option<u8>,
+    /// Armed, from HEARTBEAT base_mode.
+    pub armed: bool,
+    /// Flight mode from HEARTBEAT (None for modes PX4 does not define).
+    pub mode: Option<Px4Mode>,
+    /// Landed state from EXTENDED_SYS_STATE.
+    pub landed: Option<MavLandedState>,
+    /// Position, local NED, metres.
+    pub pos_ned_m: Option<[f32; 3]>,
+    /// Velocity, local NED, m/s.
+    pub vel_ned_m_s: Option<[f32; 3]>,
+    /// Roll, pitch, yaw, radians.
+    pub attitude_rad: Option<[f32; 3]>,
+    /// Home position, local NED, metres.
+    pub home_ned_m: Option<[f32; 3]>,
+    /// HEARTBEATs received.
+    pub heartbeats: u64,
+    /// The last STATUSTEXT received.
+    pub last_statustext: Option<String>,
+}
+
+/// Why a command did not succeed.
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+#[non_exhaustive]
+pub enum CommandError {
+    /// The vehicle answered with a result other than ACCEPTED.
+    #[error("{command:?} denied: {result:?}")]
+    Denied {
+        /// The command.
+        command: MavCmd,
+        /// The vehicle's answer.
+        result: MavResult,
+    },
+    /// No answer after every attempt.
+    #[error("{command:?} timed out after {attempts} attempts")]
+    TimedOut {
+        /// The command.
+        command: MavCmd,
+        /// Attempts made.
+        attempts: u32,
+    },
+    /// The link is down or closed.
+    #[error("link lost")]
+    LinkLost,
+    /// The vehicle accepted a mode change but HEARTBEAT never showed it.
+    #[error("mode {0} not confirmed by HEARTBEAT")]
+    ModeNotConfirmed(&'static str),
+    /// A condition waited for did not come in time.
+    #[error("timed out waiting for {0}")]
+    WaitTimedOut(&'static str),
+    /// A parameter write was not echoed back.
+    #[error("parameter {0} not confirmed")]
+    ParamNotConfirmed(String),
+}
+
+impl From<LinkError> for CommandError {
+    fn from(_: LinkError) -> Self {
+        CommandError::LinkLost
+    }
+}
+
+/// A connection to one vehicle.
+#[derive(Debug, Clone)]
+pub struct Vehicle {
+    link: Link,
+    config: BridgeConfig,
+    state: watch::Receiver<VehicleState>,
+}
+
+fn apply(state: &mut VehicleState, msg: &MavMessage, from_system: u8, from_component: u8) {
+    match msg {
+        MavMessage::HEARTBEAT(h) => {
+            if from_component != AUTOPILOT_COMPONENT
+                || h.autopilot == MavAutopilot::MAV_AUTOPILOT_INVALID
+            {
+                return;
+            }
+            state.system_id.get_or_insert(from_system);
+            state.link_alive = true;
+            state.heartbeats += 1;
+            state.armed = h
+                .base_mode
+                .contains(MavModeFlag::MAV_MODE_FLAG_SAFETY_ARMED);
+            state.mode = Px4Mode::from_custom_mode(h.custom_mode);
+        }
+        MavMessage::EXTENDED_SYS_STATE(e) => state.landed = Some(e.landed_state),
+        MavMessage::LOCAL_POSITION_NED(p) => {
+            state.pos_ned_m = Some([p.x, p.y, p.z]);
+            state.vel_ned_m_s = Some([p.vx, p.vy, p.vz]);
+        }
+        MavMessage::ATTITUDE(a) => state.attitude_rad = Some([a.roll, a.pitch, a.yaw]),
+        MavMessage::HOME_POSITION(h) => state.home_ned_m = Some([h.x, h.y, h.z]),
+        MavMessage::STATUSTEXT(s) => {
+            let bytes: &[u8] = &s.text[..];
+            let end = bytes.iter().position(|&b| b == 0).unwrap_or(bytes.len());
+            state.last_statustext = Some(String::from_utf8_lossy(&bytes[..end]).into_owned());
+        }
+        _ => {}
+    }
+}
+
+impl Vehicle {
+    /// Opens a link by URL, starts the 1 Hz HEARTBEAT and the state tracker.
+    ///
+    /// # Errors
+    /// [`LinkError`] when the URL is bad or the socket cannot be opened.
+    pub async fn connect(url: &str, config: BridgeConfig) -> Result<Self, LinkError> {
+        let link = Link::open(url, config.system_id, config.component_id).await?;
+        let (state_tx, state_rx) = watch::channel(VehicleState::default());
+        let mut frames = link.subscribe();
+        let timeout = config.link_timeout;
+        // State tracker: applies telemetry and ages the link.
+        tokio::spawn(async move {
+            let mut last_heartbeat: Option<Instant> = None;
+            let mut check = tokio::time::interval(Duration::from_millis(100));
+            loop {
+                tokio::select! {
+                    f = frames.recv() => match f {
+                        Ok(f) => {
+                            let sys = f.header.system_id as u8;
+                            let known = state_tx.borrow().system_id;
+                            if known.is_some_and(|k| k != sys) {
+                                continue;
+                            }
+                            if matches!(f.msg, MavMessage::HEARTBEAT(_)) && f.header.component_id == AUTOPILOT_COMPONENT {
+                                last_heartbeat = Some(Instant::now());
+                            }
+                            state_tx.send_modify(|s| apply(s, &f.msg, sys, f.header.component_id));
+                        }
+                        Err(broadcast::error::RecvError::Lagged(_)) => {}
+                        Err(broadcast::error::RecvError::Closed) => return,
+                    },
+                    _ = check.tick() => {
+                        let alive = last_heartbeat.is_some_and(|t| t.elapsed() < timeout);
+                        if state_tx.borrow().link_alive != alive {
+                            state_tx.send_modify(|s| s.link_alive = alive);
+                        }
+                    }
+                }
+            }
+        });
+        let hb_link = link.clone();
+        tokio::spawn(async move {
+            let mut tick = tokio::time::interval(Duration::from_secs(1));
+            loop {
+                tick.tick().await;
+                let hb = MavMessage::HEARTBEAT(HEARTBEAT_DATA {
+                    custom_mode: 0,
+                    mavtype: MavType::MAV_TYPE_ONBOARD_CONTROLLER,
+                    autopilot: MavAutopilot::MAV_AUTOPILOT_INVALID,
+                    base_mode: MavModeFlag::empty(),
+                    system_status: MavState::MAV_STATE_ACTIVE,
+                    mavlink_version: 3,
+                });
+                if hb_link.send(hb).await.is_err() {
+                    return;
+                }
+            }
+        });
+        Ok(Self {
+            link,
+            config,
+            state: state_rx,
+        })
+    }
+
+    /// The latest vehicle state.
+    pub fn state(&self) -> VehicleState {
+        self.state.borrow().clone()
+    }
+
+    /// A receiver that sees every state update.
+    pub fn watch_state(&self) -> watch::Receiver<VehicleState> {
+        self.state.clone()
+    }
+
+    /// The underlying link (for raw messages and counters).
+    pub fn link(&self) -> &Link {
+        &self.link
+    }
+
+    /// The vehicle's system id, or 0 (broadcast) before its first HEARTBEAT.
+    pub fn target_system(&self) -> u8 {
+        self.state.borrow().system_id.unwrap_or(0)
+    }
+
+    /// Waits until `pred` holds for the state, or `timeout` passes.
+    ///
+    /// # Errors
+    /// [`CommandError::WaitTimedOut`] with `what`.
+    pub async fn wait_for(
+        &self,
+        what: &'static str,
+        timeout: Duration,
+        mut pred: impl FnMut(&VehicleState) -> bool,
+    ) -> Result<VehicleState, CommandError> {
+        let mut rx = self.state.clone();
+        let fut = async {
+            loop {
+                {
+                    let s = rx.borrow_and_update();
+                    if pred(&s) {
+                        return Ok(s.clone());
+                    }
+                }
+                if rx.changed().await.is_err() {
+                    return Err(CommandError::LinkLost);
+                }
+            }
+        };
+        tokio::time::timeout(timeout, fut)
+            .await
+            .map_err(|_| CommandError::WaitTimedOut(what))?
+    }
+
+    /// Waits for the vehicle's first HEARTBEAT and its local position.
+    ///
+    /// # Errors
+    /// [`CommandError::WaitTimedOut`].
+    pub async fn wait_connected(&self, timeout: Duration) -> Result<VehicleState, CommandError> {
+        self.wait_for("connection", timeout, |s| {
+            s.link_alive && s.pos_ned_m.is_some()
+        })
+        .await
+    }
+
+    /// Sends COMMAND_LONG and waits for its COMMAND_ACK, retrying on silence.
+    ///
+    /// # Errors
+    /// [`CommandError::Denied`] with the vehicle's result, [`CommandError::TimedOut`] after
+    /// every attempt, [`CommandError::LinkLost`] when the link is closed.
+    pub async fn command(&self, command: MavCmd, params: [f32; 7]) -> Result<(), CommandError> {
+        let mut frames = self.link.subscribe();
+        let target = self.target_system();
+        for attempt in 0..self.config.command_attempts {
+            let msg = MavMessage::COMMAND_LONG(COMMAND_LONG_DATA {
+                param1: params[0],
+                param2: params[1],
+                param3: params[2],
+                param4: params[3],
+                param5: params[4],
+                param6: params[5],
+                param7: params[6],
+                command,
+                target_system: target,
+                target_component: AUTOPILOT_COMPONENT,
+                confirmation: attempt.min(255) as u8,
+            });
+            self.link.send(msg).await?;
+            let deadline = Instant::now() + self.config.ack_timeout;
+            loop {
+                let remaining = deadline.saturating_duration_since(Instant::now());
+                let got = tokio::time::timeout(remaining, frames.recv()).await;
+                let frame = match got {
+                    Err(_) => break, // this attempt timed out
+                    Ok(Err(broadcast::error::RecvError::Lagged(_))) => continue,
+                    Ok(Err(broadcast::error::RecvError::Closed)) => {
+                        return Err(CommandError::LinkLost)
+                    }
+                    Ok(Ok(f)) => f,
+                };
+                if let MavMessage::COMMAND_ACK(ack) = &frame.msg {
+                    if ack.command != command {
+                        continue;
+                    }
+                    match ack.result {
+                        MavResult::MAV_RESULT_ACCEPTED => return Ok(()),
+                        MavResult::MAV_RESULT_IN_PROGRESS => continue,
+                        result => return Err(CommandError::Denied { command, result }),
+                    }
+                }
+            }
+        }
+        Err(CommandError::TimedOut {
+            command,
+            attempts: self.config.command_attempts,
+        })
+    }
+
+    /// Arms.
+    ///
+    /// # Errors
+    /// As [`Vehicle::command`].
+    pub async fn arm(&self) -> Result<(), CommandError> {
+        self.command(
+            MavCmd::MAV_CMD_COMPONENT_ARM_DISARM,
+            [1.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0],
+        )
+        .await
+    }
+
+    /// Disarms (refused by PX4 in the air).
+    ///
+    /// # Errors
+    /// As [`Vehicle::command`].
+    pub async fn disarm(&self) -> Result<(), CommandError> {
+        self.command(MavCmd::MAV_CMD_COMPONENT_ARM_DISARM, [0.0; 7])
+            .await
+    }
+
+    /// Switches mode with MAV_CMD_DO_SET_MODE and waits until HEARTBEAT shows it.
+    ///
+    /// # Errors
+    /// As [`Vehicle::command`], or [`CommandError::ModeNotConfirmed`].
+    pub async fn set_mode(&self, mode: Px4Mode) -> Result<(), CommandError> {
+        let (main, sub) = mode.main_sub();
+        let mut base = MavModeFlag::MAV_MODE_FLAG_CUSTOM_MODE_ENABLED.bits();
+        if self.state().armed {
+            base |= MavModeFlag::MAV_MODE_FLAG_SAFETY_ARMED.bits();
+        }
+        self.command(
+            MavCmd::MAV_CMD_DO_SET_MODE,
+            [
+                f32::from(base),
+                f32::from(main),
+                f32::from(sub),
+                0.0,
+                0.0,
+                0.0,
+                0.0,
+            ],
+        )
+        .await?;
+        self.wait_for("mode", self.config.mode_confirm_timeout, |s| {
+            s.mode == Some(mode)
+        })
+        .await
+        .map(|_| ())
+        .map_err(|_| CommandError::ModeNotConfirmed(mode.name()))
+    }
+
+    /// Writes a REAL32 parameter and waits for PARAM_VALUE to echo it.
+    ///
+    /// # Errors
+    /// [`CommandError::ParamNotConfirmed`] when no matching echo arrives.
+    pub async fn set_param_f32(&self, name: &str, value: f32) -> Result<(), CommandError> {
+        let mut frames = self.link.subscribe();
+        let mut id = [0u8; 16];
+        let n = name.len().min(16);
+        id[..n].copy_from_slice(&name.as_bytes()[..n]);
+        for _ in 0..self.config.command_attempts {
+            self.link
+                .send(MavMessage::PARAM_SET(PARAM_SET_DATA {
+                    param_value: value,
+                    target_system: self.target_system(),
+                    target_component: AUTOPILOT_COMPONENT,
+                    param_id: id.into(),
+                    param_type: MavParamType::MAV_PARAM_TYPE_REAL32,
+                }))
+                .await?;
+            let deadline = Instant::now() + self.config.ack_timeout;
+            while let Ok(Ok(f)) = tokio::time::timeout(
+                deadline.saturating_duration_since(Instant::now()),
+                frames.recv(),
+            )
+            .await
+            {
+                if let MavMessage::PARAM_VALUE(p) = &f.msg {
+                    let echoed: &[u8] = &p.param_id[..];
+                    if echoed == id {
+                        if (p.param_value - value).abs() <= 1e-4 * value.abs().max(1.0) {
+                            return Ok(());
+                        }
+                        return Err(CommandError::ParamNotConfirmed(name.to_string()));
+                    }
+                }
+            }
+        }
+        Err(CommandError::ParamNotConfirmed(name.to_string()))
+    }
+
+    /// Takes off to `height_m` above home (via MIS_TAKEOFF_ALT, which works on real PX4 without
+    /// a global position) and waits until the vehicle holds there.
+    ///
+    /// # Errors
+    /// As [`Vehicle::command`], or [`CommandError::WaitTimedOut`] if it never gets there.
+    pub async fn takeoff(&self, height_m: f32) -> Result<(), CommandError> {
+        self.set_param_f32("MIS_TAKEOFF_ALT", height_m).await?;
+        let nan = f32::NAN;
+        self.command(
+            MavCmd::MAV_CMD_NAV_TAKEOFF,
+            [nan, 0.0, 0.0, nan, nan, nan, nan],
+        )
+        .await?;
+        let home_z = self.state().home_ned_m.map_or(0.0, |h| h[2]);
+        let timeout = Duration::from_secs_f32(5.0 + 2.0 * height_m);
+        self.wait_for("take-off height", timeout, |s| {
+            s.mode == Some(Px4Mode::Hold)
+                && s.pos_ned_m
+                    .is_some_and(|p| (p[2] - (home_z - height_m)).abs() < 0.2)
+        })
+        .await
+        .map(|_| ())
+    }
+
+    /// Lands and waits until the vehicle reports itself on the ground.
+    ///
+    /// # Errors
+    /// As [`Vehicle::command`], or [`CommandError::WaitTimedOut`].
+    pub async fn land(&self, timeout: Duration) -> Result<(), CommandError> {
+        self.command(
+            MavCmd::MAV_CMD_NAV_LAND,
+            [0.0, 0.0, 0.0, f32::NAN, f32::NAN, f32::NAN, f32::NAN],
+        )
+        .await?;
+        self.wait_for("touch-down", timeout, |s| {
+            s.landed == Some(MavLandedState::MAV_LANDED_STATE_ON_GROUND)
+        })
+        .await
+        .map(|_| ())
+    }
+}

@@ -1,0 +1,23 @@
+//! Kinematic multicopter stand-in that speaks MAVLink the way PX4 SITL does.
+//!
+//! - [`world`]: maps (floor, boxes, goals, start poses) from TOML, collision queries.
+//! - [`vehicle`]: the kinematic model (first-order velocity lag, acceleration limits, ground).
+//! - [`commander`]: PX4's arming, flight modes, offboard rules and failsafes.
+//! - [`sim`]: the lockstep simulation ([`sim::Sim::step`] advances the world; nothing else does).
+//! - [`endpoint`]: the MAVLink endpoint, free of sockets and clocks.
+//! - [`runner`]: the real-time runner on PX4 SITL's UDP ports.
+//!
+//! ```
+//! use sitl::{sim::{Sim, SimConfig}, world::World};
+//! let mut sim = Sim::new(World::default_arena(), SimConfig::default()).unwrap();
+//! sim.run_for(1.0);
+//! assert!((sim.now_s() - 1.0).abs() < 1e-9);
+//! ```
+
+pub mod commander;
+pub mod endpoint;
+pub mod params;
+pub mod runner;
+pub mod sim;
+pub mod vehicle;
+pub mod world;

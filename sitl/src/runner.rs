@@ -1,0 +1,292 @@
+//! Real-time runner: the lockstep simulation paced by the wall clock, its endpoint on UDP.
+//!
+//! One tokio task owns the simulation and both sockets, so nothing is shared or locked.
+
+use crate::commander::{FlightMode, LandedState};
+use crate::endpoint::{Endpoint, LinkKind, LinkStats};
+use crate::sim::{CrashRecord, Sim, SimConfig, SimError};
+use crate::world::World;
+use nalgebra::Vector3;
+use std::net::{IpAddr, Ipv4Addr, SocketAddr};
+use std::time::{Duration, Instant};
+use tokio::net::UdpSocket;
+use tokio::sync::{oneshot, watch};
+
+/// PX4 SITL's UDP ports for one instance (REFERENCE.md section 9).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct Ports {
+    /// Where the offboard/API link listens (14580 + i).
+    pub onboard_listen: u16,
+    /// Where the offboard/API link sends until it hears a peer (14540 + i).
+    pub onboard_remote: u16,
+    /// Where the ground-control link listens (18570 + i).
+    pub gcs_listen: u16,
+    /// Where the ground-control link sends until it hears a peer (14550 + i).
+    pub gcs_remote: u16,
+}
+
+impl Ports {
+    /// Ports of PX4 SITL instance `instance` (each port shifted by the instance number).
+    pub fn for_instance(instance: u8) -> Self {
+        let i = u16::from(instance);
+        Self {
+            onboard_listen: 14580 + i,
+            onboard_remote: 14540 + i,
+            gcs_listen: 18570 + i,
+            gcs_remote: 14550 + i,
+        }
+    }
+}
+
+/// How to run a stand-in vehicle.
+#[derive(Debug, Clone)]
+pub struct SitlOptions {
+    /// PX4 SITL instance number: shifts the ports by `instance`, system id `instance + 1`.
+    pub instance: u8,
+    /// Simulation configuration.
+    pub sim: SimConfig,
+    /// Address to bind and to send to; loopback unless a test sets up its own hosts.
+    pub host: IpAddr,
+    /// Simulated seconds per wall-clock second (1.0 = real time).
+    pub speed: f64,
+}
+
+impl Default for SitlOptions {
+    fn default() -> Self {
+        Self {
+            instance: 0,
+            sim: SimConfig::default(),
+            host: IpAddr::V4(Ipv4Addr::LOCALHOST),
+            speed: 1.0,
+        }
+    }
+}
+
+/// Why the stand-in could not start or stopped.
+#[derive(Debug, thiserror::Error)]
+#[non_exhaustive]
+pub enum SitlError {
+    /// The simulation could not be built.
+    #[error(transparent)]
+    Sim(#[from] SimError),
+    /// A socket could not be bound.
+    #[error("cannot bind UDP {addr}: {source}")]
+    Bind {
+        /// Address asked for.
+        addr: SocketAddr,
+        /// Underlying error.
+        source: std::io::Error,
+    },
+    /// The speed factor is not a positive finite number.
+    #[error("speed factor {0} must be a positive number")]
+    BadSpeed(f64),
+    /// Receiving from a socket failed.
+    #[error("UDP receive failed: {0}")]
+    Recv(std::io::Error),
+}
+
+/// Ground truth and link counters, published for tests and tools.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Truth {
+    /// Simulation time, seconds.
+    pub time_s: f64,
+    /// True position, local NED, metres.
+    pub pos_ned_m: Vector3<f64>,
+    /// True velocity, local NED, m/s.
+    pub vel_ned_m_s: Vector3<f64>,
+    /// True heading, radians.
+    pub yaw_rad: f64,
+    /// Armed.
+    pub armed: bool,
+    /// Flight mode.
+    pub mode: FlightMode,
+    /// Landed state.
+    pub landed: LandedState,
+    /// Crashes so far.
+    pub crashes: Vec<CrashRecord>,
+    /// Counters of the onboard link.
+    pub onboard_link: LinkStats,
+    /// Counters of the ground-control link.
+    pub gcs_link: LinkStats,
+}
+
+fn truth_of(sim: &Sim, endpoint: &Endpoint) -> Truth {
+    let v = &sim.vehicle.state;
+    Truth {
+        time_s: sim.now_s(),
+        pos_ned_m: v.pos_ned_m,
+        vel_ned_m_s: v.vel_ned_m_s,
+        yaw_rad: v.yaw_rad,
+        armed: sim.commander.armed(),
+        mode: sim.commander.mode(),
+        landed: sim.commander.landed_state(v),
+        crashes: sim.crashes().to_vec(),
+        onboard_link: endpoint.stats(0),
+        gcs_link: endpoint.stats(1),
+    }
+}
+
+/// A running stand-in vehicle.
+#[derive(Debug)]
+pub struct SitlHandle {
+    truth: watch::Receiver<Truth>,
+    stop: Option<oneshot::Sender<()>>,
+    task: tokio::task::JoinHandle<Result<(), SitlError>>,
+    /// The ports in use.
+    pub ports: Ports,
+    /// MAVLink system id of the vehicle.
+    pub system_id: u8,
+}
+
+impl SitlHandle {
+    /// The latest ground truth.
+    pub fn truth(&self) -> Truth {
+        self.truth.borrow().clone()
+    }
+
+    /// A receiver that sees every truth update.
+    pub fn watch(&self) -> watch::Receiver<Truth> {
+        self.truth.clone()
+    }
+
+    /// Stops the simulation and waits for its task.
+    ///
+    /// # Errors
+    /// The error that stopped the task, if it failed on its own.
+    pub async fn stop(mut self) -> Result<(), SitlError> {
+        if let Some(stop) = self.stop.take() {
+            let _ = stop.send(());
+        }
+        match self.task.await {
+            Ok(r) => r,
+            // The task never panics by design; a cancelled runtime is a clean stop.
+            Err(_) => Ok(()),
+        }
+    }
+}
+
+async fn bind(host: IpAddr, port: u16) -> Result<UdpSocket, SitlError> {
+    let addr = SocketAddr::new(host, port);
+    UdpSocket::bind(addr)
+        .await
+        .map_err(|source| SitlError::Bind { addr, source })
+}
+
+/// Binds the PX4 ports and starts the simulation in real time (scaled by `speed`).
+///
+/// # Errors
+/// [`SitlError`] when the simulation is misconfigured or a port is taken.
+pub async fn start(world: World, options: SitlOptions) -> Result<SitlHandle, SitlError> {
+    if !(options.speed.is_finite() && options.speed > 0.0) {
+        return Err(SitlError::BadSpeed(options.speed));
+    }
+    let sim = Sim::new(world, options.sim.clone())?;
+    let ports = Ports::for_instance(options.instance);
+    let system_id = options.instance.saturating_add(1);
+    let onboard = bind(options.host, ports.onboard_listen).await?;
+    let gcs = bind(options.host, ports.gcs_listen).await?;
+    let endpoint = Endpoint::new(
+        system_id,
+        &[LinkKind::Onboard, LinkKind::Gcs],
+        sim.commander.mode(),
+    );
+    let (truth_tx, truth_rx) = watch::channel(truth_of(&sim, &endpoint));
+    let (stop_tx, stop_rx) = oneshot::channel();
+    let peers = [
+        SocketAddr::new(options.host, ports.onboard_remote),
+        SocketAddr::new(options.host, ports.gcs_remote),
+    ];
+    let task = tokio::spawn(run_loop(
+        sim,
+        endpoint,
+        [onboard, gcs],
+        peers,
+        options.speed,
+        truth_tx,
+        stop_rx,
+    ));
+    Ok(SitlHandle {
+        truth: truth_rx,
+        stop: Some(stop_tx),
+        task,
+        ports,
+        system_id,
+    })
+}
+
+async fn flush(
+    endpoint: &mut Endpoint,
+    link: usize,
+    socket: &UdpSocket,
+    peer: SocketAddr,
+    buf: &mut Vec<u8>,
+) {
+    endpoint.take_outgoing(link, buf, |frame| {
+        // A missing listener on loopback (ECONNREFUSED) is normal; telemetry is best effort.
+        let _ = socket.try_send_to(frame, peer);
+    });
+}
+
+async fn run_loop(
+    mut sim: Sim,
+    mut endpoint: Endpoint,
+    sockets: [UdpSocket; 2],
+    mut peers: [SocketAddr; 2],
+    speed: f64,
+    truth_tx: watch::Sender<Truth>,
+    mut stop: oneshot::Receiver<()>,
+) -> Result<(), SitlError> {
+    let dt = sim.dt_s();
+    let mut locked = [false; 2];
+    let mut ticker = tokio::time::interval(Duration::from_secs_f64(dt / speed));
+    ticker.set_missed_tick_behavior(tokio::time::MissedTickBehavior::Delay);
+    let started = Instant::now();
+    let mut rx0 = vec![0u8; 2048];
+    let mut rx1 = vec![0u8; 2048];
+    let mut tx = Vec::with_capacity(300);
+    let mut last_truth_s = f64::NEG_INFINITY;
+    loop {
+        tokio::select! {
+            _ = &mut stop => return Ok(()),
+            r = sockets[0].recv_from(&mut rx0) => {
+                let (n, from) = match r {
+                    Ok(x) => x,
+                    // ICMP port-unreachable from an earlier send surfaces here on Linux.
+                    Err(e) if e.kind() == std::io::ErrorKind::ConnectionRefused => continue,
+                    Err(e) => return Err(SitlError::Recv(e)),
+                };
+                if !locked[0] { peers[0] = from; locked[0] = true; }
+                endpoint.receive(0, &rx0[..n], &mut sim);
+                flush(&mut endpoint, 0, &sockets[0], peers[0], &mut tx).await;
+                flush(&mut endpoint, 1, &sockets[1], peers[1], &mut tx).await;
+            }
+            r = sockets[1].recv_from(&mut rx1) => {
+                let (n, from) = match r {
+                    Ok(x) => x,
+                    Err(e) if e.kind() == std::io::ErrorKind::ConnectionRefused => continue,
+                    Err(e) => return Err(SitlError::Recv(e)),
+                };
+                if !locked[1] { peers[1] = from; locked[1] = true; }
+                endpoint.receive(1, &rx1[..n], &mut sim);
+                flush(&mut endpoint, 0, &sockets[0], peers[0], &mut tx).await;
+                flush(&mut endpoint, 1, &sockets[1], peers[1], &mut tx).await;
+            }
+            _ = ticker.tick() => {
+                let target_s = started.elapsed().as_secs_f64() * speed;
+                // Catch up after a stall, but never more than 0.25 s in one go.
+                let mut budget = (0.25 / dt) as u32;
+                while sim.now_s() + dt <= target_s && budget > 0 {
+                    sim.step();
+                    budget -= 1;
+                }
+                endpoint.tick(&mut sim);
+                flush(&mut endpoint, 0, &sockets[0], peers[0], &mut tx).await;
+                flush(&mut endpoint, 1, &sockets[1], peers[1], &mut tx).await;
+                if sim.now_s() - last_truth_s >= 0.02 {
+                    last_truth_s = sim.now_s();
+                    let _ = truth_tx.send(truth_of(&sim, &endpoint));
+                }
+            }
+        }
+    }
+}

@@ -1,0 +1,186 @@
+//! The lockstep simulation: world, vehicle and commander advanced together by fixed steps.
+//!
+//! Nothing here reads a clock: the world advances only when [`Sim::step`] is called, so tests
+//! and training run as fast as the CPU allows. The real-time runner calls the same `step`.
+
+use crate::commander::{Commander, CommanderEvent};
+use crate::params::Params;
+use crate::vehicle::{CrashCause, StepEvent, Vehicle, VehicleParams};
+use crate::world::World;
+
+/// Battery drain while armed, fraction of capacity per second (about 20 minutes of flight).
+const BATTERY_DRAIN_PER_S: f64 = 1.0 / 1200.0;
+
+/// Configuration of a simulation.
+#[derive(Debug, Clone)]
+pub struct SimConfig {
+    /// Vehicle model parameters.
+    pub vehicle: VehicleParams,
+    /// Initial PX4 parameters.
+    pub params: Params,
+    /// Physics step, seconds.
+    pub dt_s: f64,
+    /// Index of the map's start pose to begin at.
+    pub start_index: usize,
+}
+
+impl Default for SimConfig {
+    fn default() -> Self {
+        Self {
+            vehicle: VehicleParams::default(),
+            params: Params::default(),
+            dt_s: 0.004,
+            start_index: 0,
+        }
+    }
+}
+
+/// Why a simulation could not be built.
+#[derive(Debug, thiserror::Error)]
+#[non_exhaustive]
+pub enum SimError {
+    /// The start index names no start pose of the map.
+    #[error("start pose {index} does not exist (the map has {count})")]
+    NoSuchStart {
+        /// Index asked for.
+        index: usize,
+        /// Number of start poses in the map.
+        count: usize,
+    },
+    /// The physics step is not a positive finite number below 0.1 s.
+    #[error("physics step {0} s must be in (0, 0.1]")]
+    BadStep(f64),
+}
+
+/// A crash as recorded by the simulation.
+#[derive(Debug, Clone, PartialEq)]
+pub struct CrashRecord {
+    /// Simulation time of the crash, seconds.
+    pub time_s: f64,
+    /// What was hit.
+    pub cause: CrashCause,
+}
+
+/// World, vehicle and commander stepped in lockstep.
+#[derive(Debug, Clone)]
+pub struct Sim {
+    /// The map.
+    pub world: World,
+    /// The vehicle (true state).
+    pub vehicle: Vehicle,
+    /// PX4-like mode logic.
+    pub commander: Commander,
+    now_s: f64,
+    dt_s: f64,
+    battery: f64,
+    events: Vec<CommanderEvent>,
+    crashes: Vec<CrashRecord>,
+}
+
+impl Sim {
+    /// Builds a simulation with the vehicle on the ground at a start pose.
+    ///
+    /// # Errors
+    /// [`SimError`] for a start index the map lacks or a bad step.
+    pub fn new(world: World, config: SimConfig) -> Result<Self, SimError> {
+        if !(config.dt_s > 0.0 && config.dt_s <= 0.1) {
+            return Err(SimError::BadStep(config.dt_s));
+        }
+        let start = world
+            .starts
+            .get(config.start_index)
+            .ok_or(SimError::NoSuchStart {
+                index: config.start_index,
+                count: world.starts.len(),
+            })?
+            .clone();
+        let vehicle = Vehicle::on_ground(
+            config.vehicle,
+            &world,
+            start.north_m,
+            start.east_m,
+            start.yaw_rad,
+        );
+        let commander = Commander::new(config.params, &vehicle.state);
+        Ok(Self {
+            world,
+            vehicle,
+            commander,
+            now_s: 0.0,
+            dt_s: config.dt_s,
+            battery: 1.0,
+            events: Vec::with_capacity(16),
+            crashes: Vec::new(),
+        })
+    }
+
+    /// Simulation time, seconds since start.
+    pub fn now_s(&self) -> f64 {
+        self.now_s
+    }
+
+    /// Physics step, seconds.
+    pub fn dt_s(&self) -> f64 {
+        self.dt_s
+    }
+
+    /// Remaining battery, fraction 0..1.
+    pub fn battery(&self) -> f64 {
+        self.battery
+    }
+
+    /// Crashes so far (at most one per flight: a crashed vehicle stays down).
+    pub fn crashes(&self) -> &[CrashRecord] {
+        &self.crashes
+    }
+
+    /// Advances the world by one physics step.
+    pub fn step(&mut self) {
+        let actuation = self
+            .commander
+            .step(self.now_s, &self.vehicle.state, &mut self.events);
+        let event = self.vehicle.step(&self.world, actuation, self.dt_s);
+        self.now_s += self.dt_s;
+        if let StepEvent::Crashed(cause) = &event {
+            if self.commander.crashed().is_none() {
+                self.crashes.push(CrashRecord {
+                    time_s: self.now_s,
+                    cause: cause.clone(),
+                });
+            }
+        }
+        self.commander
+            .on_vehicle_event(self.now_s, &event, &mut self.events);
+        if self.commander.armed() {
+            self.battery = (self.battery - BATTERY_DRAIN_PER_S * self.dt_s).max(0.0);
+        }
+    }
+
+    /// Advances the world by whole steps covering `seconds`.
+    pub fn run_for(&mut self, seconds: f64) {
+        let steps = (seconds / self.dt_s).round().max(0.0) as u64;
+        for _ in 0..steps {
+            self.step();
+        }
+    }
+
+    /// Records an event raised outside `step` (by a command handler).
+    pub fn events_mut(&mut self) -> &mut Vec<CommanderEvent> {
+        &mut self.events
+    }
+
+    /// Moves the events raised since the last call into `out`.
+    pub fn drain_events(&mut self, out: &mut Vec<CommanderEvent>) {
+        out.append(&mut self.events);
+    }
+
+    /// Splits the simulation into the parts a command handler needs at once.
+    pub fn parts_mut(&mut self) -> (&mut Commander, &Vehicle, &mut Vec<CommanderEvent>, f64) {
+        (
+            &mut self.commander,
+            &self.vehicle,
+            &mut self.events,
+            self.battery,
+        )
+    }
+}

@@ -1,0 +1,389 @@
+//! The simulated world: a floor, axis-aligned boxes, goals and start poses, loaded from TOML.
+//!
+//! Map files use the map frame: `x` north, `y` east, heights up (metres). The simulator works
+//! in local NED, whose origin is the map origin; the only conversion is `z_ned = -height`.
+
+use nalgebra::Vector3;
+use serde::Deserialize;
+use std::path::Path;
+
+/// The default arena, modelled on the SAR paper's test structure (see `maps/README.md`).
+pub const DEFAULT_ARENA_TOML: &str = include_str!("../maps/sar_arena.toml");
+
+/// Why a map could not be loaded.
+#[derive(Debug, thiserror::Error)]
+#[non_exhaustive]
+pub enum MapError {
+    /// The file could not be read.
+    #[error("cannot read map file {path}: {source}")]
+    Io {
+        /// Path of the file.
+        path: String,
+        /// Underlying error.
+        source: std::io::Error,
+    },
+    /// The TOML did not parse or a field had the wrong type; the message names the field.
+    #[error("map file is not valid: {0}")]
+    Syntax(String),
+    /// A field parsed but its value is not acceptable.
+    #[error("map field `{field}`: {reason}")]
+    Invalid {
+        /// Dotted path of the offending field, e.g. `boxes[2].max_m`.
+        field: String,
+        /// What is wrong with it.
+        reason: String,
+    },
+}
+
+/// What a box stands for; only used for reporting and drawing.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum BoxKind {
+    /// A wall of the structure.
+    Wall,
+    /// A free-standing obstacle.
+    Obstacle,
+    /// A raised floor the vehicle may land or hover on.
+    Platform,
+}
+
+#[derive(Debug, Deserialize)]
+#[serde(deny_unknown_fields)]
+struct RawMap {
+    name: String,
+    floor_height_m: f64,
+    #[serde(default)]
+    boxes: Vec<RawBox>,
+    #[serde(default)]
+    goals: Vec<RawGoal>,
+    starts: Vec<RawStart>,
+}
+
+#[derive(Debug, Deserialize)]
+#[serde(deny_unknown_fields)]
+struct RawBox {
+    name: String,
+    kind: BoxKind,
+    min_m: [f64; 3],
+    max_m: [f64; 3],
+}
+
+#[derive(Debug, Deserialize)]
+#[serde(deny_unknown_fields)]
+struct RawGoal {
+    name: String,
+    pos_m: [f64; 3],
+}
+
+#[derive(Debug, Deserialize)]
+#[serde(deny_unknown_fields)]
+struct RawStart {
+    name: String,
+    pos_m: [f64; 2],
+    #[serde(default)]
+    yaw_deg: f64,
+}
+
+/// An axis-aligned box in the map frame (x north, y east, z up).
+#[derive(Debug, Clone, PartialEq)]
+pub struct MapBox {
+    /// Name from the map file.
+    pub name: String,
+    /// What the box represents.
+    pub kind: BoxKind,
+    /// Minimum corner, map frame (x north, y east, z up), metres.
+    pub min_m: [f64; 3],
+    /// Maximum corner, map frame (x north, y east, z up), metres.
+    pub max_m: [f64; 3],
+}
+
+/// A named point to fly to.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Goal {
+    /// Name from the map file.
+    pub name: String,
+    /// Position in local NED, metres (z negative above the floor).
+    pub pos_ned_m: Vector3<f64>,
+}
+
+/// A named take-off pose on the floor or a platform.
+#[derive(Debug, Clone, PartialEq)]
+pub struct StartPose {
+    /// Name from the map file.
+    pub name: String,
+    /// North, metres.
+    pub north_m: f64,
+    /// East, metres.
+    pub east_m: f64,
+    /// Heading, radians clockwise from north.
+    pub yaw_rad: f64,
+}
+
+/// A validated map.
+#[derive(Debug, Clone, PartialEq)]
+pub struct World {
+    /// Name of the map.
+    pub name: String,
+    /// Height of the floor, metres up.
+    pub floor_height_m: f64,
+    /// Walls, obstacles and platforms.
+    pub boxes: Vec<MapBox>,
+    /// Goals in mission order.
+    pub goals: Vec<Goal>,
+    /// Start poses; the first is the default.
+    pub starts: Vec<StartPose>,
+}
+
+/// Where the vehicle's collision sphere touches the world, if it does.
+#[derive(Debug, Clone, PartialEq)]
+pub enum Contact {
+    /// The sphere intersects the named box.
+    Box(String),
+}
+
+fn finite3(field: &str, v: &[f64]) -> Result<(), MapError> {
+    if v.iter().all(|x| x.is_finite()) {
+        Ok(())
+    } else {
+        Err(MapError::Invalid {
+            field: field.to_string(),
+            reason: "every coordinate must be a finite number".into(),
+        })
+    }
+}
+
+impl World {
+    /// Parses and validates a map from TOML text.
+    ///
+    /// # Errors
+    /// [`MapError::Syntax`] for TOML or type errors, [`MapError::Invalid`] naming the field
+    /// for values out of range (empty boxes, goals inside boxes, no start pose, ...).
+    pub fn from_toml(text: &str) -> Result<Self, MapError> {
+        let raw: RawMap = toml::from_str(text).map_err(|e| MapError::Syntax(e.to_string()))?;
+        Self::validate(raw)
+    }
+
+    /// Reads and validates a map file.
+    ///
+    /// # Errors
+    /// As [`World::from_toml`], plus [`MapError::Io`] when the file cannot be read.
+    pub fn from_file(path: &Path) -> Result<Self, MapError> {
+        let text = std::fs::read_to_string(path).map_err(|source| MapError::Io {
+            path: path.display().to_string(),
+            source,
+        })?;
+        Self::from_toml(&text)
+    }
+
+    /// The bundled default arena.
+    pub fn default_arena() -> Self {
+        // The bundled map is checked by a unit test, so this cannot fail at run time.
+        Self::from_toml(DEFAULT_ARENA_TOML).unwrap_or_else(|e| panic!("bundled arena: {e}"))
+    }
+
+    fn validate(raw: RawMap) -> Result<Self, MapError> {
+        if !raw.floor_height_m.is_finite() {
+            return Err(MapError::Invalid {
+                field: "floor_height_m".into(),
+                reason: "must be a finite number".into(),
+            });
+        }
+        let mut boxes = Vec::with_capacity(raw.boxes.len());
+        for (i, b) in raw.boxes.into_iter().enumerate() {
+            finite3(&format!("boxes[{i}].min_m"), &b.min_m)?;
+            finite3(&format!("boxes[{i}].max_m"), &b.max_m)?;
+            if (0..3).any(|k| b.max_m[k] <= b.min_m[k]) {
+                return Err(MapError::Invalid {
+                    field: format!("boxes[{i}].max_m"),
+                    reason: "must exceed min_m on every axis".into(),
+                });
+            }
+            boxes.push(MapBox {
+                name: b.name,
+                kind: b.kind,
+                min_m: b.min_m,
+                max_m: b.max_m,
+            });
+        }
+        if raw.starts.is_empty() {
+            return Err(MapError::Invalid {
+                field: "starts".into(),
+                reason: "at least one start pose is required".into(),
+            });
+        }
+        let mut world = World {
+            name: raw.name,
+            floor_height_m: raw.floor_height_m,
+            boxes,
+            goals: Vec::new(),
+            starts: Vec::new(),
+        };
+        for (i, s) in raw.starts.into_iter().enumerate() {
+            finite3(&format!("starts[{i}].pos_m"), &s.pos_m)?;
+            if !s.yaw_deg.is_finite() {
+                return Err(MapError::Invalid {
+                    field: format!("starts[{i}].yaw_deg"),
+                    reason: "must be a finite number".into(),
+                });
+            }
+            let ground = world.ground_height_m(s.pos_m[0], s.pos_m[1]);
+            let probe = Vector3::new(s.pos_m[0], s.pos_m[1], -ground);
+            if let Some(Contact::Box(name)) = world.sphere_contact(&probe, 0.05) {
+                return Err(MapError::Invalid {
+                    field: format!("starts[{i}].pos_m"),
+                    reason: format!("lies inside box `{name}`"),
+                });
+            }
+            world.starts.push(StartPose {
+                name: s.name,
+                north_m: s.pos_m[0],
+                east_m: s.pos_m[1],
+                yaw_rad: s.yaw_deg.to_radians(),
+            });
+        }
+        for (i, g) in raw.goals.into_iter().enumerate() {
+            finite3(&format!("goals[{i}].pos_m"), &g.pos_m)?;
+            let pos_ned_m = Vector3::new(g.pos_m[0], g.pos_m[1], -g.pos_m[2]);
+            if world.inside_any_box(&pos_ned_m).is_some() {
+                return Err(MapError::Invalid {
+                    field: format!("goals[{i}].pos_m"),
+                    reason: "lies inside a box".into(),
+                });
+            }
+            if g.pos_m[2] <= world.ground_height_m(g.pos_m[0], g.pos_m[1]) {
+                return Err(MapError::Invalid {
+                    field: format!("goals[{i}].pos_m"),
+                    reason: "must be above the floor under it".into(),
+                });
+            }
+            world.goals.push(Goal {
+                name: g.name,
+                pos_ned_m,
+            });
+        }
+        Ok(world)
+    }
+
+    /// Height (up, metres) of the surface under a point: the floor or the top of the highest
+    /// box whose footprint contains it.
+    pub fn ground_height_m(&self, north_m: f64, east_m: f64) -> f64 {
+        self.boxes
+            .iter()
+            .filter(|b| {
+                (b.min_m[0]..=b.max_m[0]).contains(&north_m)
+                    && (b.min_m[1]..=b.max_m[1]).contains(&east_m)
+            })
+            .map(|b| b.max_m[2])
+            .fold(self.floor_height_m, f64::max)
+    }
+
+    fn inside_any_box(&self, pos_ned_m: &Vector3<f64>) -> Option<&MapBox> {
+        let p = [pos_ned_m.x, pos_ned_m.y, -pos_ned_m.z];
+        self.boxes
+            .iter()
+            .find(|b| (0..3).all(|k| p[k] > b.min_m[k] && p[k] < b.max_m[k]))
+    }
+
+    /// Distance from a NED point to the surface of a box (0 inside it).
+    fn box_distance_m(b: &MapBox, pos_ned_m: &Vector3<f64>) -> f64 {
+        let p = [pos_ned_m.x, pos_ned_m.y, -pos_ned_m.z];
+        let mut d2 = 0.0;
+        for k in 0..3 {
+            let excess = (b.min_m[k] - p[k]).max(p[k] - b.max_m[k]).max(0.0);
+            d2 += excess * excess;
+        }
+        d2.sqrt()
+    }
+
+    /// The first box a sphere of `radius_m` centred at `centre_ned_m` intersects. Touching a
+    /// face (a vehicle resting on a platform) is not an intersection.
+    pub fn sphere_contact(&self, centre_ned_m: &Vector3<f64>, radius_m: f64) -> Option<Contact> {
+        // A small tolerance so a sphere resting exactly on a surface does not count.
+        const TOUCH_TOLERANCE_M: f64 = 1e-6;
+        self.boxes
+            .iter()
+            .find(|b| Self::box_distance_m(b, centre_ned_m) < radius_m - TOUCH_TOLERANCE_M)
+            .map(|b| Contact::Box(b.name.clone()))
+    }
+
+    /// Distance from a NED point to the nearest box surface, metres (infinite with no boxes).
+    pub fn clearance_m(&self, pos_ned_m: &Vector3<f64>) -> f64 {
+        self.boxes
+            .iter()
+            .map(|b| Self::box_distance_m(b, pos_ned_m))
+            .fold(f64::INFINITY, f64::min)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn default_arena_loads_with_paper_dimensions() {
+        let w = World::default_arena();
+        let (mut lo, mut hi) = ([f64::MAX; 3], [f64::MIN; 3]);
+        for b in &w.boxes {
+            for k in 0..3 {
+                lo[k] = lo[k].min(b.min_m[k]);
+                hi[k] = hi[k].max(b.max_m[k]);
+            }
+        }
+        assert!((hi[0] - lo[0] - 10.8).abs() < 1e-9, "north extent");
+        assert!((hi[1] - lo[1] - 6.0).abs() < 1e-9, "east extent");
+        assert!((hi[2] - 2.4).abs() < 1e-9, "wall height");
+        let platform = w
+            .boxes
+            .iter()
+            .find(|b| b.kind == BoxKind::Platform)
+            .expect("platform");
+        assert!((platform.max_m[2] - 1.0).abs() < 1e-9);
+        let dims = [
+            platform.max_m[0] - platform.min_m[0],
+            platform.max_m[1] - platform.min_m[1],
+        ];
+        assert!((dims[0] - 4.8).abs() < 1e-9 && (dims[1] - 3.6).abs() < 1e-9);
+        assert!(!w.goals.is_empty());
+        assert!((w.ground_height_m(2.0, 4.0) - 1.0).abs() < 1e-9);
+        assert!(w.ground_height_m(5.0, 1.0).abs() < 1e-9);
+    }
+
+    #[test]
+    fn bad_maps_name_the_field() {
+        let base = r#"
+name = "t"
+floor_height_m = 0.0
+[[starts]]
+name = "s"
+pos_m = [0.0, 0.0]
+"#;
+        assert!(World::from_toml(base).is_ok());
+        let err = World::from_toml(&format!(
+            "{base}\n[[boxes]]\nname = \"b\"\nkind = \"wall\"\nmin_m = [0.0, 2.0, 0.0]\nmax_m = [1.0, 1.0, 1.0]\n"
+        ))
+        .expect_err("inverted box");
+        assert!(err.to_string().contains("boxes[0].max_m"), "{err}");
+        let err =
+            World::from_toml(&base.replace("floor_height_m", "floor_hieght_m")).expect_err("typo");
+        assert!(err.to_string().contains("floor_hieght_m"), "{err}");
+        let err = World::from_toml(&format!(
+            "{base}\n[[goals]]\nname = \"g\"\npos_m = [1.0, 1.0, -1.0]\n"
+        ))
+        .expect_err("goal under floor");
+        assert!(err.to_string().contains("goals[0].pos_m"), "{err}");
+        let err = World::from_toml("name = \"t\"\nfloor_height_m = 0.0\nstarts = []\n")
+            .expect_err("no start");
+        assert!(err.to_string().contains("starts"), "{err}");
+    }
+
+    #[test]
+    fn sphere_contact_and_resting() {
+        let w = World::default_arena();
+        // Resting on the platform top: touching, not intersecting.
+        let on_platform = Vector3::new(2.5, 4.1, -1.0 - 0.4);
+        assert_eq!(w.sphere_contact(&on_platform, 0.4), None);
+        // Inside the outer west wall.
+        let in_wall = Vector3::new(5.0, 0.05, -1.5);
+        assert!(w.sphere_contact(&in_wall, 0.4).is_some());
+    }
+}
