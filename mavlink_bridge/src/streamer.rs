@@ -65,7 +65,7 @@ pub struct StreamerStatus {
 /// Handle to a running setpoint stream.
 #[derive(Debug)]
 pub struct SetpointStreamer {
-    command: watch::Sender<(Instant, VelocitySetpoint)>,
+    command: watch::Sender<Option<(Instant, VelocitySetpoint)>>,
     status: watch::Receiver<StreamerStatus>,
     task: tokio::task::JoinHandle<()>,
 }
@@ -79,7 +79,8 @@ impl SetpointStreamer {
         } else {
             50.0
         };
-        let (cmd_tx, cmd_rx) = watch::channel((Instant::now(), VelocitySetpoint::HOVER));
+        // No command yet means hover without a stall: the producer has not started.
+        let (cmd_tx, cmd_rx) = watch::channel(None);
         let (status_tx, status_rx) = watch::channel(StreamerStatus::default());
         let link = vehicle.link().clone();
         let vehicle = vehicle.clone();
@@ -89,9 +90,14 @@ impl SetpointStreamer {
             let started = Instant::now();
             loop {
                 let now = tick.tick().await;
-                let (at, sp) = *cmd_rx.borrow();
-                let stale = now.saturating_duration_since(at) > watchdog;
-                let sp = if stale { VelocitySetpoint::HOVER } else { sp };
+                let latest = *cmd_rx.borrow();
+                let (stale, sp) = match latest {
+                    None => (false, VelocitySetpoint::HOVER),
+                    Some((at, _)) if now.saturating_duration_since(at) > watchdog => {
+                        (true, VelocitySetpoint::HOVER)
+                    }
+                    Some((_, sp)) => (false, sp),
+                };
                 let frame = match sp.frame {
                     SetpointFrame::LocalNed => MavFrame::MAV_FRAME_LOCAL_NED,
                     #[allow(deprecated)] // PX4 accepts BODY_NED (8) for velocity setpoints.
@@ -141,7 +147,7 @@ impl SetpointStreamer {
         if !sp.is_finite() {
             return false;
         }
-        self.command.send_replace((Instant::now(), sp));
+        self.command.send_replace(Some((Instant::now(), sp)));
         true
     }
 

@@ -1,0 +1,329 @@
+//! The companion bridge against the stand-in vehicle, over real UDP on loopback.
+//!
+//! Each test uses its own PX4 instance number, so the suites can run in parallel.
+
+mod util;
+
+use mavlink::dialects::common::{MavLandedState, MavResult};
+use mavlink_bridge::{
+    CommandError, Px4Mode, SetpointFrame, SetpointStreamer, Vehicle, VelocitySetpoint,
+};
+use std::time::Duration;
+use tokio::time::Instant;
+use util::{connect, dist_xy, start_sitl, ONE_WALL, OPEN_FLOOR};
+
+const STREAM_HZ: f64 = 50.0;
+
+/// Flies to `target` (NED, metres) with a proportional velocity loop on telemetry.
+async fn fly_to(v: &Vehicle, streamer: &SetpointStreamer, target: [f32; 3], timeout: Duration) {
+    let deadline = Instant::now() + timeout;
+    let mut tick = tokio::time::interval(Duration::from_millis(20));
+    loop {
+        tick.tick().await;
+        let s = v.state();
+        let p = s.pos_ned_m.expect("position");
+        let e = [target[0] - p[0], target[1] - p[1], target[2] - p[2]];
+        let dist = (e[0] * e[0] + e[1] * e[1] + e[2] * e[2]).sqrt();
+        let speed = s
+            .vel_ned_m_s
+            .map_or(0.0, |u| (u[0] * u[0] + u[1] * u[1]).sqrt());
+        if dist < 0.1 && speed < 0.15 {
+            return;
+        }
+        assert!(
+            Instant::now() < deadline,
+            "did not reach {target:?}, at {p:?}"
+        );
+        let k = 1.0;
+        let mut vel = [k * e[0], k * e[1], k * e[2]];
+        let n = (vel[0] * vel[0] + vel[1] * vel[1]).sqrt();
+        if n > 1.0 {
+            vel[0] /= n;
+            vel[1] /= n;
+        }
+        vel[2] = vel[2].clamp(-0.5, 0.5);
+        streamer.set(VelocitySetpoint {
+            frame: SetpointFrame::LocalNed,
+            vel_m_s: vel,
+            yaw_rate_rad_s: 0.0,
+        });
+    }
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn bridge_flies_a_square_and_lands() {
+    let sitl = start_sitl(11, OPEN_FLOOR).await;
+    let v = connect(&sitl).await;
+    v.arm().await.expect("arm");
+    v.takeoff(1.5).await.expect("take off");
+    let p0 = v.state().pos_ned_m.expect("position");
+    assert!((p0[2] + 1.5).abs() < 0.2, "take-off height {p0:?}");
+
+    let streamer = SetpointStreamer::start(&v, STREAM_HZ, Duration::from_millis(200));
+    v.start_offboard(&streamer, Duration::from_millis(1200))
+        .await
+        .expect("offboard");
+    assert_eq!(v.state().mode, Some(Px4Mode::Offboard));
+
+    let corners = [
+        [p0[0] + 2.0, p0[1], -1.5],
+        [p0[0] + 2.0, p0[1] + 2.0, -1.5],
+        [p0[0], p0[1] + 2.0, -1.5],
+        [p0[0], p0[1], -1.5],
+    ];
+    for c in corners {
+        fly_to(&v, &streamer, c, Duration::from_secs(15)).await;
+        // The vehicle's own truth must agree with what telemetry told the bridge.
+        let t = sitl.truth();
+        let truth = [
+            t.pos_ned_m.x as f32,
+            t.pos_ned_m.y as f32,
+            t.pos_ned_m.z as f32,
+        ];
+        assert!(dist_xy(truth, c) < 0.25, "corner {c:?}: truth {truth:?}");
+        assert!((truth[2] - c[2]).abs() < 0.2, "height at {c:?}: {truth:?}");
+    }
+    assert_eq!(streamer.status().stalls, 0, "the producer never stalled");
+    assert!(streamer.status().sent > 100);
+
+    v.land(Duration::from_secs(10)).await.expect("land");
+    streamer.stop();
+    // Disarm right away (auto-disarm would also do it after COM_DISARM_LAND).
+    match v.disarm().await {
+        Ok(()) => {}
+        Err(e) => panic!("disarm: {e}"),
+    }
+    v.wait_for("disarmed", Duration::from_secs(3), |s| !s.armed)
+        .await
+        .expect("disarmed");
+    let t = sitl.truth();
+    assert!(t.crashes.is_empty(), "{:?}", t.crashes);
+    assert!(!t.armed);
+    assert!(t.pos_ned_m.z.abs() < 0.01, "on the floor");
+    assert!(dist_xy([t.pos_ned_m.x as f32, t.pos_ned_m.y as f32, 0.0], p0) < 0.3);
+    assert_eq!(t.onboard_link.decode.bad_crc, 0);
+    sitl.stop().await.expect("stop");
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn offboard_without_stream_is_temporarily_rejected() {
+    let sitl = start_sitl(12, OPEN_FLOOR).await;
+    let v = connect(&sitl).await;
+    v.arm().await.expect("arm");
+    let err = v.set_mode(Px4Mode::Offboard).await.expect_err("no stream");
+    assert_eq!(
+        err,
+        CommandError::Denied {
+            command: mavlink::dialects::common::MavCmd::MAV_CMD_DO_SET_MODE,
+            result: MavResult::MAV_RESULT_TEMPORARILY_REJECTED
+        }
+    );
+    assert_ne!(v.state().mode, Some(Px4Mode::Offboard));
+    // Unknown commands are UNSUPPORTED, as PX4 answers them.
+    let err = v
+        .command(
+            mavlink::dialects::common::MavCmd::MAV_CMD_DO_SET_ROI_NONE,
+            [0.0; 7],
+        )
+        .await
+        .expect_err("unsupported");
+    assert!(matches!(
+        err,
+        CommandError::Denied {
+            result: MavResult::MAV_RESULT_UNSUPPORTED,
+            ..
+        }
+    ));
+    sitl.stop().await.expect("stop");
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn stopping_the_stream_triggers_the_failsafe() {
+    let sitl = start_sitl(13, OPEN_FLOOR).await;
+    let v = connect(&sitl).await;
+    let loss_t = 0.5_f32;
+    v.set_param_f32("COM_OF_LOSS_T", loss_t)
+        .await
+        .expect("param");
+    v.set_param_f32("COM_FAIL_ACT_T", 1.0).await.expect("param");
+    v.arm().await.expect("arm");
+    v.takeoff(1.5).await.expect("take off");
+    let streamer = SetpointStreamer::start(&v, STREAM_HZ, Duration::from_millis(200));
+    v.start_offboard(&streamer, Duration::from_millis(1200))
+        .await
+        .expect("offboard");
+    tokio::time::sleep(Duration::from_millis(500)).await;
+    let period_s = 1.0 / STREAM_HZ as f32;
+    let mut truth_rx = sitl.watch();
+    streamer.stop();
+    let stopped = Instant::now();
+    // Ground truth flips mode as soon as PX4's rule fires.
+    let left = tokio::time::timeout(Duration::from_secs(5), async {
+        loop {
+            if truth_rx.borrow_and_update().mode != sitl::commander::FlightMode::Offboard {
+                return Instant::now();
+            }
+            truth_rx.changed().await.expect("sitl alive");
+        }
+    })
+    .await
+    .expect("left offboard");
+    let after_s = (left - stopped).as_secs_f32();
+    assert!(
+        after_s <= loss_t + period_s + 0.1,
+        "left offboard {after_s:.3} s after the stream stopped (COM_OF_LOSS_T {loss_t})"
+    );
+    assert!(after_s >= loss_t - 0.05, "left too early: {after_s:.3} s");
+    // The bridge sees it too, from HEARTBEAT (1 Hz) and STATUSTEXT.
+    v.wait_for("hold", Duration::from_secs(2), |s| {
+        s.mode == Some(Px4Mode::Hold)
+    })
+    .await
+    .expect("hold seen");
+    // Hold for COM_FAIL_ACT_T, then the COM_OBL_RC_ACT action (land) and auto-disarm.
+    v.wait_for("land", Duration::from_secs(3), |s| {
+        s.mode == Some(Px4Mode::Land)
+    })
+    .await
+    .expect("land");
+    v.wait_for("landed and disarmed", Duration::from_secs(10), |s| {
+        s.landed == Some(MavLandedState::MAV_LANDED_STATE_ON_GROUND) && !s.armed
+    })
+    .await
+    .expect("landed");
+    assert!(sitl.truth().crashes.is_empty());
+    sitl.stop().await.expect("stop");
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn flying_into_a_wall_is_a_crash_reported_on_mavlink() {
+    let sitl = start_sitl(14, ONE_WALL).await;
+    let v = connect(&sitl).await;
+    v.arm().await.expect("arm");
+    v.takeoff(1.5).await.expect("take off");
+    let streamer = SetpointStreamer::start(&v, STREAM_HZ, Duration::from_millis(200));
+    v.start_offboard(&streamer, Duration::from_millis(1200))
+        .await
+        .expect("offboard");
+    let mut frames = v.link().subscribe();
+    let east = VelocitySetpoint {
+        frame: SetpointFrame::BodyNed,
+        vel_m_s: [0.0, 1.0, 0.0],
+        yaw_rate_rad_s: 0.0,
+    };
+    streamer.set(east);
+    let crash_text = tokio::time::timeout(Duration::from_secs(10), async {
+        loop {
+            let f = frames.recv().await.expect("link open");
+            streamer.set(east);
+            if let mavlink::dialects::common::MavMessage::STATUSTEXT(t) = f.msg {
+                let bytes: &[u8] = &t.text[..];
+                let text = String::from_utf8_lossy(bytes)
+                    .trim_end_matches('\0')
+                    .to_string();
+                if text.starts_with("Crash") {
+                    return text;
+                }
+            }
+        }
+    })
+    .await
+    .expect("crash reported");
+    assert!(crash_text.contains("east_wall"), "{crash_text}");
+    let t = sitl.truth();
+    assert_eq!(t.crashes.len(), 1);
+    assert!(!t.armed, "a crash disarms");
+    // A crashed vehicle refuses to arm again.
+    streamer.stop();
+    v.wait_for("disarmed", Duration::from_secs(3), |s| !s.armed)
+        .await
+        .expect("disarmed seen");
+    let err = v.arm().await.expect_err("arming after crash");
+    assert!(matches!(err, CommandError::Denied { .. }), "{err}");
+    sitl.stop().await.expect("stop");
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn garbage_bad_crc_truncated_and_wrong_target_are_survived() {
+    use mavlink::dialects::common::*;
+    use mavlink_bridge::codec::Encoder;
+    let sitl = start_sitl(15, OPEN_FLOOR).await;
+    let sock = tokio::net::UdpSocket::bind("127.0.0.1:0")
+        .await
+        .expect("bind");
+    let to = format!("127.0.0.1:{}", sitl.ports.onboard_listen);
+    let mut enc = Encoder::new(200, 190);
+    let cmd = |target: u8| {
+        MavMessage::COMMAND_LONG(COMMAND_LONG_DATA {
+            command: MavCmd::MAV_CMD_REQUEST_MESSAGE,
+            param1: 148.0,
+            target_system: target,
+            target_component: 1,
+            ..Default::default()
+        })
+    };
+    // Pseudo-random garbage datagrams.
+    let mut x: u32 = 0x1234_5678;
+    for _ in 0..200 {
+        let len = 1 + (x % 300) as usize;
+        let d: Vec<u8> = (0..len)
+            .map(|_| {
+                x = x.wrapping_mul(1_664_525).wrapping_add(1_013_904_223);
+                (x >> 24) as u8
+            })
+            .collect();
+        sock.send_to(&d, &to).await.expect("send");
+    }
+    // Bad CRCs.
+    for _ in 0..20 {
+        let mut b = Vec::new();
+        enc.encode(&cmd(1), &mut b);
+        let n = b.len();
+        b[n - 2] ^= 0x5A;
+        sock.send_to(&b, &to).await.expect("send");
+    }
+    // Truncated frames.
+    for cut in [3usize, 10, 20] {
+        let mut b = Vec::new();
+        enc.encode(&cmd(1), &mut b);
+        sock.send_to(&b[..cut.min(b.len() - 1)], &to)
+            .await
+            .expect("send");
+    }
+    // Wrong target system: must be ignored, not answered.
+    let mut b = Vec::new();
+    enc.encode(&cmd(77), &mut b);
+    sock.send_to(&b, &to).await.expect("send");
+    // A valid request still gets its answer.
+    let mut b = Vec::new();
+    enc.encode(&cmd(sitl.system_id), &mut b);
+    sock.send_to(&b, &to).await.expect("send");
+    let mut buf = vec![0u8; 2048];
+    let got_ack = tokio::time::timeout(Duration::from_secs(3), async {
+        loop {
+            let (n, _) = sock.recv_from(&mut buf).await.expect("recv");
+            let mut stats = mavlink_bridge::codec::DecodeStats::default();
+            let mut ack = None;
+            mavlink_bridge::codec::decode_datagram(&buf[..n], &mut stats, |f| {
+                if let MavMessage::COMMAND_ACK(a) = f.msg {
+                    ack = Some(a);
+                }
+            });
+            if let Some(a) = ack {
+                return a;
+            }
+        }
+    })
+    .await
+    .expect("ack after garbage");
+    assert_eq!(got_ack.result, MavResult::MAV_RESULT_ACCEPTED);
+    assert_eq!(got_ack.target_system, 200);
+    tokio::time::sleep(Duration::from_millis(100)).await;
+    let s = sitl.truth().onboard_link;
+    assert!(s.decode.bad_crc >= 20, "{s:?}");
+    assert!(s.decode.truncated >= 3, "{s:?}");
+    assert!(s.decode.garbage_bytes > 1000, "{s:?}");
+    assert_eq!(s.wrong_target, 1, "{s:?}");
+    assert_eq!(s.commands, 1, "only the valid command was handled: {s:?}");
+    sitl.stop().await.expect("stop");
+}
