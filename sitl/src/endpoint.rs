@@ -284,16 +284,14 @@ impl Endpoint {
                     self.links[link].outbox.push(msg);
                 }
             }
-            MavMessage::PING(p) => {
-                // A request has target 0/0; answer it back to the sender.
-                if p.target_system == 0 && p.target_component == 0 {
-                    self.links[link].outbox.push(MavMessage::PING(PING_DATA {
-                        time_usec: p.time_usec,
-                        seq: p.seq,
-                        target_system: sender.0,
-                        target_component: sender.1,
-                    }));
-                }
+            // A request has target 0/0; answer it back to the sender.
+            MavMessage::PING(p) if p.target_system == 0 && p.target_component == 0 => {
+                self.links[link].outbox.push(MavMessage::PING(PING_DATA {
+                    time_usec: p.time_usec,
+                    seq: p.seq,
+                    target_system: sender.0,
+                    target_component: sender.1,
+                }));
             }
             _ => {}
         }
@@ -599,11 +597,9 @@ fn decode_setpoint(
 ) -> Result<Setpoint, &'static str> {
     let m = sp.type_mask.bits();
     let ignore = |bit: u16| m & bit != 0;
-    if !ignore(512) && !(ignore(64) && ignore(128) && ignore(256)) {
-        return Err("force setpoints are not supported");
-    }
+    // The FORCE bit (512) only changes how the acceleration fields are read.
     if !(ignore(64) && ignore(128) && ignore(256)) {
-        return Err("acceleration setpoints are not supported");
+        return Err("acceleration and force setpoints are not supported");
     }
     let body = match sp.coordinate_frame {
         MavFrame::MAV_FRAME_LOCAL_NED => false,

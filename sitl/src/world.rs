@@ -287,11 +287,12 @@ impl World {
     /// Distance from a NED point to the surface of a box (0 inside it).
     fn box_distance_m(b: &MapBox, pos_ned_m: &Vector3<f64>) -> f64 {
         let p = [pos_ned_m.x, pos_ned_m.y, -pos_ned_m.z];
-        let mut d2 = 0.0;
-        for k in 0..3 {
-            let excess = (b.min_m[k] - p[k]).max(p[k] - b.max_m[k]).max(0.0);
-            d2 += excess * excess;
-        }
+        let d2: f64 = (0..3)
+            .map(|k| {
+                let excess = (b.min_m[k] - p[k]).max(p[k] - b.max_m[k]).max(0.0);
+                excess * excess
+            })
+            .sum();
         d2.sqrt()
     }
 

@@ -1,0 +1,186 @@
+#!/usr/bin/env python3
+"""An independent MAVLink peer: drives the stand-in vehicle with pymavlink only.
+
+Behaves as a ground-control program would on PX4's GCS link: listens where the vehicle sends
+(udpin 14550+i), waits for HEARTBEAT, checks health and position, arms, takes off, flies an
+offboard velocity square of 2 m legs, lands and waits for the disarm. Exits 0 on success and
+prints one line per step; any failure exits 1 with the reason.
+"""
+
+import argparse
+import math
+import os
+import sys
+import time
+
+os.environ.setdefault("MAVLINK20", "1")
+from pymavlink import mavutil  # noqa: E402
+
+MAV = mavutil.mavlink
+PX4_OFFBOARD = 6
+PX4_AUTO = 4
+PX4_SUB_LOITER = 3
+VEL_YAWRATE_MASK = 0x05C7
+
+
+def fail(msg):
+    print(f"FAIL: {msg}", flush=True)
+    sys.exit(1)
+
+
+class Gcs:
+    def __init__(self, url):
+        self.m = mavutil.mavlink_connection(url, source_system=255, source_component=190)
+        self.pos = None
+        self.vel = None
+        self.landed = None
+        self.armed = False
+        self.custom_mode = None
+        self.sys_status = None
+        self.home = None
+        self.texts = []
+        self.params = {}
+
+    def pump(self, timeout=0.05):
+        """Reads every message available within `timeout`, updating the state."""
+        end = time.time() + timeout
+        got = []
+        while True:
+            msg = self.m.recv_match(blocking=True, timeout=max(0.0, end - time.time()))
+            if msg is None:
+                return got
+            got.append(msg)
+            t = msg.get_type()
+            if t == "HEARTBEAT" and msg.get_srcComponent() == 1:
+                self.armed = bool(msg.base_mode & MAV.MAV_MODE_FLAG_SAFETY_ARMED)
+                self.custom_mode = msg.custom_mode
+            elif t == "LOCAL_POSITION_NED":
+                self.pos = (msg.x, msg.y, msg.z)
+                self.vel = (msg.vx, msg.vy, msg.vz)
+            elif t == "EXTENDED_SYS_STATE":
+                self.landed = msg.landed_state
+            elif t == "SYS_STATUS":
+                self.sys_status = msg
+            elif t == "HOME_POSITION":
+                self.home = (msg.x, msg.y, msg.z)
+            elif t == "PARAM_VALUE":
+                self.params[msg.param_id] = msg.param_value
+            elif t == "STATUSTEXT":
+                self.texts.append(msg.text)
+
+    def wait(self, what, pred, timeout):
+        end = time.time() + timeout
+        while time.time() < end:
+            self.pump()
+            if pred():
+                return
+        fail(f"timed out waiting for {what}")
+
+    def command(self, cmd, params, expect=MAV.MAV_RESULT_ACCEPTED):
+        for attempt in range(3):
+            self.m.mav.command_long_send(
+                self.m.target_system, self.m.target_component, cmd, attempt, *params
+            )
+            end = time.time() + 1.0
+            while time.time() < end:
+                for msg in self.pump(0.05):
+                    if msg.get_type() == "COMMAND_ACK" and msg.command == cmd:
+                        if msg.result != expect:
+                            fail(f"command {cmd}: result {msg.result}, expected {expect}")
+                        return
+        fail(f"command {cmd}: no COMMAND_ACK")
+
+    def send_velocity(self, vx, vy, vz):
+        self.m.mav.set_position_target_local_ned_send(
+            0, self.m.target_system, self.m.target_component, MAV.MAV_FRAME_LOCAL_NED,
+            VEL_YAWRATE_MASK, 0, 0, 0, vx, vy, vz, 0, 0, 0, 0, 0,
+        )
+
+
+def main():
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--instance", type=int, default=0)
+    args = ap.parse_args()
+    gcs = Gcs(f"udpin:127.0.0.1:{14550 + args.instance}")
+    hb = gcs.m.wait_heartbeat(timeout=10)
+    if hb is None:
+        fail("no HEARTBEAT")
+    if hb.autopilot != MAV.MAV_AUTOPILOT_PX4 or hb.type != MAV.MAV_TYPE_QUADROTOR:
+        fail(f"not a PX4 quadrotor: autopilot {hb.autopilot} type {hb.type}")
+    if gcs.m.target_system != args.instance + 1:
+        fail(f"system id {gcs.m.target_system}, expected {args.instance + 1}")
+    print(f"heartbeat from system {gcs.m.target_system}", flush=True)
+
+    # What MAVSDK and QGC ask for at connect.
+    gcs.command(MAV.MAV_CMD_REQUEST_MESSAGE, [MAV.MAVLINK_MSG_ID_AUTOPILOT_VERSION, 0, 0, 0, 0, 0, 0])
+    gcs.command(MAV.MAV_CMD_REQUEST_MESSAGE, [MAV.MAVLINK_MSG_ID_HOME_POSITION, 0, 0, 0, 0, 0, 0])
+    gcs.command(MAV.MAV_CMD_SET_MESSAGE_INTERVAL, [MAV.MAVLINK_MSG_ID_LOCAL_POSITION_NED, 20000, 0, 0, 0, 0, 0])
+    gcs.wait("SYS_STATUS, position, landed state and home",
+             lambda: gcs.sys_status and gcs.pos and gcs.landed is not None and gcs.home, 5)
+    health = gcs.sys_status.onboard_control_sensors_health
+    for bit, name in [(1, "gyro"), (2, "accel"), (4, "mag"), (0x20, "gps/local position"),
+                      (0x10000000, "pre-arm")]:
+        if not health & bit:
+            fail(f"{name} not healthy in SYS_STATUS")
+    if gcs.landed != MAV.MAV_LANDED_STATE_ON_GROUND:
+        fail(f"landed state {gcs.landed} before take-off")
+    print("health ok, on ground", flush=True)
+
+    # Parameters: read one, write one, as PX4 clients do.
+    gcs.m.mav.param_set_send(gcs.m.target_system, 1, b"MIS_TAKEOFF_ALT", 1.5, MAV.MAV_PARAM_TYPE_REAL32)
+    gcs.wait("PARAM_VALUE echo", lambda: abs(gcs.params.get("MIS_TAKEOFF_ALT", 0.0) - 1.5) < 1e-4, 3)
+
+    gcs.command(MAV.MAV_CMD_COMPONENT_ARM_DISARM, [1, 0, 0, 0, 0, 0, 0])
+    gcs.wait("armed", lambda: gcs.armed, 3)
+    gcs.command(MAV.MAV_CMD_NAV_TAKEOFF, [math.nan, 0, 0, math.nan, math.nan, math.nan, math.nan])
+    gcs.wait("in air", lambda: gcs.landed == MAV.MAV_LANDED_STATE_IN_AIR
+             and gcs.custom_mode == (PX4_AUTO << 16 | PX4_SUB_LOITER << 24), 10)
+    gcs.wait("take-off height", lambda: abs(gcs.pos[2] + 1.5) < 0.15, 5)
+    start = gcs.pos
+    print(f"took off to {start[2]:.2f}", flush=True)
+
+    # PX4 wants a setpoint stream before the switch to OFFBOARD.
+    t0 = time.time()
+    while time.time() - t0 < 1.2:
+        gcs.send_velocity(0, 0, 0)
+        gcs.pump(0.02)
+    gcs.command(MAV.MAV_CMD_DO_SET_MODE, [MAV.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED | MAV.MAV_MODE_FLAG_SAFETY_ARMED,
+                                          PX4_OFFBOARD, 0, 0, 0, 0, 0])
+    gcs.wait("OFFBOARD in HEARTBEAT", lambda: (gcs.send_velocity(0, 0, 0) or True)
+             and gcs.custom_mode == PX4_OFFBOARD << 16, 3)
+    print("offboard", flush=True)
+
+    corners = [(2, 0), (2, 2), (0, 2), (0, 0)]
+    worst = 0.0
+    for dx, dy in corners:
+        tx, ty = start[0] + dx, start[1] + dy
+        end = time.time() + 15
+        while True:
+            gcs.pump(0.02)
+            ex, ey, ez = tx - gcs.pos[0], ty - gcs.pos[1], start[2] - gcs.pos[2]
+            speed = math.hypot(gcs.vel[0], gcs.vel[1])
+            if math.hypot(ex, ey) < 0.1 and speed < 0.15:
+                break
+            if time.time() > end:
+                fail(f"corner ({tx:.1f}, {ty:.1f}) not reached, at {gcs.pos}")
+            vx, vy = ex, ey
+            n = math.hypot(vx, vy)
+            if n > 1.0:
+                vx, vy = vx / n, vy / n
+            gcs.send_velocity(vx, vy, max(-0.5, min(0.5, ez)))
+        err = math.hypot(tx - gcs.pos[0], ty - gcs.pos[1])
+        worst = max(worst, err)
+        print(f"corner ({tx:.2f}, {ty:.2f}) reached, error {err:.3f} m", flush=True)
+
+    gcs.command(MAV.MAV_CMD_NAV_LAND, [0, 0, 0, math.nan, math.nan, math.nan, math.nan])
+    gcs.wait("on ground", lambda: gcs.landed == MAV.MAV_LANDED_STATE_ON_GROUND, 10)
+    gcs.wait("auto-disarm", lambda: not gcs.armed, 5)
+    crashes = [t for t in gcs.texts if t.startswith("Crash")]
+    if crashes:
+        fail(f"crash reported: {crashes}")
+    print(f"landed and disarmed; worst corner error {worst:.3f} m", flush=True)
+    print("OK", flush=True)
+
+
+if __name__ == "__main__":
+    main()
