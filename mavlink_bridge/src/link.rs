@@ -347,3 +347,77 @@ mod tests {
         }
     }
 }
+
+#[cfg(test)]
+mod serial_tests {
+    use super::*;
+    use mavlink::dialects::common::{MavAutopilot, MavModeFlag, MavState, MavType, HEARTBEAT_DATA};
+    use std::io::{Read, Write};
+    use std::os::fd::FromRawFd;
+    use std::time::Duration;
+
+    /// A pseudo-terminal pair: the master end plays the flight controller.
+    fn openpty() -> (std::fs::File, String) {
+        let mut master = 0;
+        let mut slave = 0;
+        let mut name = [0 as libc::c_char; 128];
+        // SAFETY: openpty writes two descriptors and a NUL-terminated name into our buffers.
+        let rc = unsafe {
+            libc::openpty(
+                &mut master,
+                &mut slave,
+                name.as_mut_ptr(),
+                std::ptr::null(),
+                std::ptr::null(),
+            )
+        };
+        assert_eq!(rc, 0, "openpty");
+        // SAFETY: `name` was NUL-terminated by openpty; the descriptors are ours to own.
+        let path = unsafe { std::ffi::CStr::from_ptr(name.as_ptr()) }
+            .to_string_lossy()
+            .into_owned();
+        // SAFETY: the slave stays open only until the link opens its own descriptor.
+        unsafe { libc::close(slave) };
+        // SAFETY: `master` is a fresh descriptor from openpty, owned by the File from here on.
+        (unsafe { std::fs::File::from_raw_fd(master) }, path)
+    }
+
+    #[tokio::test]
+    async fn serial_link_over_a_pty() {
+        let (mut master, path) = openpty();
+        let link = Link::open(&format!("serial:{path}:57600"), 1, 191)
+            .await
+            .expect("open pty");
+        let mut frames = link.subscribe();
+        let hb = MavMessage::HEARTBEAT(HEARTBEAT_DATA {
+            custom_mode: 0x0304_0000,
+            mavtype: MavType::MAV_TYPE_QUADROTOR,
+            autopilot: MavAutopilot::MAV_AUTOPILOT_PX4,
+            base_mode: MavModeFlag::MAV_MODE_FLAG_CUSTOM_MODE_ENABLED,
+            system_status: MavState::MAV_STATE_STANDBY,
+            mavlink_version: 3,
+        });
+        let mut bytes = vec![0x55, 0xAA]; // line noise before the frame
+        Encoder::new(1, 1).encode(&hb, &mut bytes);
+        // Split across writes, as a UART delivers it.
+        master.write_all(&bytes[..7]).expect("write");
+        master.flush().expect("flush");
+        tokio::time::sleep(Duration::from_millis(20)).await;
+        master.write_all(&bytes[7..]).expect("write");
+        let got = tokio::time::timeout(Duration::from_secs(2), frames.recv())
+            .await
+            .expect("frame in time")
+            .expect("frame");
+        assert_eq!(got.msg, hb);
+        // And the other way: what the link sends appears on the wire.
+        link.send(hb.clone()).await.expect("send");
+        let mut buf = [0u8; 64];
+        let n = tokio::task::spawn_blocking(move || master.read(&mut buf).map(|n| (n, buf)))
+            .await
+            .expect("join")
+            .expect("read");
+        let (n, buf) = n;
+        assert_eq!(buf[0], 0xFD, "MAVLink 2 frame");
+        assert!(n >= 12);
+    }
+}

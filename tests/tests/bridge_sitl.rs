@@ -327,3 +327,46 @@ async fn garbage_bad_crc_truncated_and_wrong_target_are_survived() {
     assert_eq!(s.commands, 1, "only the valid command was handled: {s:?}");
     sitl.stop().await.expect("stop");
 }
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_stalled_producer_gets_a_hover_not_silence() {
+    let sitl = start_sitl(19, OPEN_FLOOR).await;
+    let v = connect(&sitl).await;
+    v.arm().await.expect("arm");
+    v.takeoff(1.5).await.expect("take off");
+    let watchdog = Duration::from_millis(200);
+    let streamer = SetpointStreamer::start(&v, STREAM_HZ, watchdog);
+    v.start_offboard(&streamer, Duration::from_millis(1200))
+        .await
+        .expect("offboard");
+    // One command, then the producer goes quiet.
+    streamer.set(VelocitySetpoint {
+        frame: SetpointFrame::LocalNed,
+        vel_m_s: [1.0, 0.0, 0.0],
+        yaw_rate_rad_s: 0.0,
+    });
+    assert!(
+        !streamer.set(VelocitySetpoint {
+            frame: SetpointFrame::LocalNed,
+            vel_m_s: [f32::NAN, 0.0, 0.0],
+            yaw_rate_rad_s: 0.0,
+        }),
+        "a NaN command is refused"
+    );
+    tokio::time::sleep(Duration::from_millis(2500)).await;
+    let st = streamer.status();
+    assert!(st.stalled, "{st:?}");
+    assert_eq!(st.stalls, 1);
+    assert!(st.hovers > 50, "{st:?}");
+    let t = sitl.truth();
+    // Still in OFFBOARD (the stream never stopped), and the hover has stopped the vehicle.
+    assert_eq!(t.mode, sitl::commander::FlightMode::Offboard);
+    assert!(t.vel_ned_m_s.norm() < 0.1, "{:?}", t.vel_ned_m_s);
+    assert!(
+        t.pos_ned_m.x > 0.1 && t.pos_ned_m.x < 1.0,
+        "moved a little: {}",
+        t.pos_ned_m.x
+    );
+    streamer.stop();
+    sitl.stop().await.expect("stop");
+}
