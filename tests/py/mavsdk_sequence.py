@@ -1,0 +1,81 @@
+#!/usr/bin/env python3
+"""MAVSDK (the native `mavsdk` 4.x binding) flies the stand-in vehicle as it would fly PX4.
+
+Checks what MAVSDK derives from the vehicle's telemetry: a PX4 quadrotor autopilot, health all
+ok and armable, flight modes, landed and in-air state; then arms, takes off, flies offboard
+velocity commands, lands and waits for the disarm. Exits 0 and prints OK on success.
+"""
+
+import sys
+import time
+
+from mavsdk import ComponentType, Configuration, Mavsdk
+from mavsdk.plugins.action import Action
+from mavsdk.plugins.offboard import Offboard, VelocityBodyYawspeed
+from mavsdk.plugins.telemetry import Telemetry
+
+
+def fail(msg):
+    print(f"FAIL: {msg}", flush=True)
+    sys.exit(1)
+
+
+def wait(what, pred, timeout):
+    end = time.time() + timeout
+    while time.time() < end:
+        if pred():
+            return
+        time.sleep(0.05)
+    fail(f"timed out waiting for {what}")
+
+
+def main():
+    instance = int(sys.argv[1]) if len(sys.argv) > 1 else 0
+    m = Mavsdk(Configuration.create_with_component_type(ComponentType.COMPANION_COMPUTER))
+    m.add_any_connection(f"udpin://127.0.0.1:{14540 + instance}")
+    system = m.first_autopilot(10.0)
+    if system is None:
+        fail("no autopilot found")
+    if system.get_system_id() != instance + 1:
+        fail(f"system id {system.get_system_id()}")
+    print(f"autopilot {system.autopilot_type()!r}, vehicle {system.vehicle_type()!r}", flush=True)
+    if "PX4" not in repr(system.autopilot_type()).upper() and int(system.autopilot_type()) != 1:
+        fail(f"not seen as PX4: {system.autopilot_type()!r}")
+    t, a, o = Telemetry(system), Action(system), Offboard(system)
+    wait("health all ok", t.health_all_ok, 10)
+    h = t.health()
+    if not (h.is_local_position_ok and h.is_home_position_ok and h.is_armable):
+        fail(f"health {h}")
+    wait("on ground", lambda: not t.in_air() and int(t.landed_state()) == 1, 5)
+    print(f"health ok: {h}", flush=True)
+
+    a.set_takeoff_altitude(1.5)
+    a.arm()
+    wait("armed", t.armed, 3)
+    a.takeoff()
+    wait("in air at 1.5 m", lambda: t.in_air() and abs(t.position_velocity_ned().position.down_m + 1.5) < 0.15, 10)
+    print("took off", flush=True)
+
+    o.set_velocity_body(VelocityBodyYawspeed(0.0, 0.0, 0.0, 0.0))
+    time.sleep(1.2)  # PX4 wants a live setpoint stream before the switch
+    o.start()
+    wait("OFFBOARD", lambda: "OFFBOARD" in repr(t.flight_mode()).upper(), 3)
+    north0 = t.position_velocity_ned().position.north_m
+    o.set_velocity_body(VelocityBodyYawspeed(1.0, 0.0, 0.0, 0.0))
+    time.sleep(2.0)
+    o.set_velocity_body(VelocityBodyYawspeed(0.0, 0.0, 0.0, 0.0))
+    time.sleep(2.5)
+    moved = t.position_velocity_ned().position.north_m - north0
+    if abs(moved - 2.0) > 0.3:
+        fail(f"2 s at 1 m/s moved {moved:.2f} m")
+    print(f"offboard: moved {moved:.2f} m north", flush=True)
+    o.stop()
+    a.land()
+    wait("LAND", lambda: "LAND" in repr(t.flight_mode()).upper(), 3)
+    wait("on ground", lambda: not t.in_air(), 10)
+    wait("auto-disarm", lambda: not t.armed(), 5)
+    print("OK", flush=True)
+
+
+if __name__ == "__main__":
+    main()
