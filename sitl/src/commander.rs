@@ -189,6 +189,8 @@ pub struct Commander {
     hold_pos_ned_m: Vector3<f64>,
     hold_yaw_rad: f64,
     takeoff_target_z_ned_m: f64,
+    /// Height above home the next take-off climbs to (NAV_TAKEOFF param7 or MIS_TAKEOFF_ALT).
+    takeoff_height_m: f64,
     stream: Stream,
     /// Set while holding after offboard loss, with the time the hold started.
     failsafe_hold_since_s: Option<f64>,
@@ -203,6 +205,7 @@ fn wrap_pi(a: f64) -> f64 {
 impl Commander {
     /// A disarmed commander in hold (PX4's default mode), home at the vehicle's position.
     pub fn new(params: Params, vehicle: &VehicleState) -> Self {
+        let takeoff_height_m = f64::from(params.mis_takeoff_alt_m);
         Self {
             params,
             armed: false,
@@ -214,6 +217,7 @@ impl Commander {
             hold_pos_ned_m: vehicle.pos_ned_m,
             hold_yaw_rad: vehicle.yaw_rad,
             takeoff_target_z_ned_m: vehicle.pos_ned_m.z,
+            takeoff_height_m,
             stream: Stream::default(),
             failsafe_hold_since_s: None,
             home_ned_m: vehicle.pos_ned_m,
@@ -334,8 +338,8 @@ impl Commander {
         self.hold_pos_ned_m = vehicle.pos_ned_m;
         self.hold_yaw_rad = vehicle.yaw_rad;
         if self.mode == FlightMode::Takeoff {
-            self.takeoff_target_z_ned_m =
-                vehicle.pos_ned_m.z - f64::from(self.params.mis_takeoff_alt_m);
+            // A take-off asked for while disarmed starts now, from the new home.
+            self.takeoff_target_z_ned_m = vehicle.pos_ned_m.z - self.takeoff_height_m;
         }
         events.push(CommanderEvent::Armed);
         events.push(CommanderEvent::HomeSet);
@@ -395,8 +399,8 @@ impl Commander {
             ));
         }
         if mode == FlightMode::Takeoff {
-            self.takeoff_target_z_ned_m =
-                vehicle.pos_ned_m.z - f64::from(self.params.mis_takeoff_alt_m);
+            self.takeoff_height_m = f64::from(self.params.mis_takeoff_alt_m);
+            self.takeoff_target_z_ned_m = vehicle.pos_ned_m.z - self.takeoff_height_m;
         }
         self.failsafe_hold_since_s = None;
         self.enter(mode, vehicle, events);
@@ -428,6 +432,7 @@ impl Commander {
             ));
         }
         self.set_mode(FlightMode::Takeoff, now_s, vehicle, events)?;
+        self.takeoff_height_m = h;
         self.takeoff_target_z_ned_m = self.home_z_for_takeoff(vehicle) - h;
         Ok(())
     }
@@ -724,6 +729,17 @@ mod tests {
         assert_eq!(c.mode(), FlightMode::Hold);
         c.step(2.95 + 5.01, &v, &mut ev);
         assert_eq!(c.mode(), FlightMode::Land);
+    }
+
+    #[test]
+    fn takeoff_asked_before_arming_keeps_its_height() {
+        let v = ground_state();
+        let mut c = Commander::new(Params::default(), &v);
+        let mut ev = Vec::new();
+        c.takeoff(Some(1.2), 0.0, &v, &mut ev).expect("takeoff");
+        c.arm(0.1, &v, 1.0, &mut ev).expect("arm");
+        assert_eq!(c.mode(), FlightMode::Takeoff);
+        assert!((c.takeoff_target_z_ned_m + 1.2).abs() < 1e-9);
     }
 
     #[test]
