@@ -230,7 +230,19 @@ async fn flying_into_a_wall_is_a_crash_reported_on_mavlink() {
     .await
     .expect("crash reported");
     assert!(crash_text.contains("east_wall"), "{crash_text}");
-    let t = sitl.truth();
+    // Ground truth is published every 20 ms of simulated time: wait for the next one.
+    let mut truth_rx = sitl.watch();
+    let t = tokio::time::timeout(Duration::from_secs(2), async {
+        loop {
+            let t = truth_rx.borrow_and_update().clone();
+            if !t.crashes.is_empty() {
+                return t;
+            }
+            truth_rx.changed().await.expect("sitl alive");
+        }
+    })
+    .await
+    .expect("crash in ground truth");
     assert_eq!(t.crashes.len(), 1);
     assert!(!t.armed, "a crash disarms");
     // A crashed vehicle refuses to arm again.
