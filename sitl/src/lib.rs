@@ -16,8 +16,10 @@
 
 pub mod commander;
 pub mod endpoint;
+pub mod noise;
 pub mod params;
 pub mod runner;
+pub mod sensors;
 pub mod sim;
 pub mod vehicle;
 pub mod world;

@@ -29,7 +29,7 @@ impl Default for SimConfig {
         Self {
             vehicle: VehicleParams::default(),
             params: Params::default(),
-            dt_s: 0.004,
+            dt_s: 0.0025,
             start_index: 0,
         }
     }

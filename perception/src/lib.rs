@@ -1,0 +1,12 @@
+//! Sensor samples and their transport.
+//!
+//! - [`samples`]: `#[repr(C)]` IMU, planar LiDAR scan, depth image and SLAM pose samples, each
+//!   with a monotonic timestamp and a sequence number, and their validation.
+//! - [`transport`] (feature `iceoryx`): iceoryx2 publishers and subscribers that tell fresh,
+//!   stale and dead streams apart, and clean up after crashed processes.
+//! - [`time`]: the CLOCK_MONOTONIC time base.
+
+pub mod samples;
+pub mod time;
+#[cfg(feature = "iceoryx")]
+pub mod transport;

@@ -1,0 +1,340 @@
+//! iceoryx2 transport for sensor samples: publishers for drivers (and the SITL), subscribers
+//! that validate samples and tell fresh, stale and dead streams apart.
+//!
+//! Service names are `sar/v{system_id}/{stream}` with the streams of [`Stream`]; see
+//! `perception/LAYOUT.md` for the byte layout other languages must publish.
+
+use crate::samples::{DepthImage, ImuSample, LidarScan, SampleHeader, SlamPose, Validate};
+use iceoryx2::port::publisher::Publisher;
+use iceoryx2::port::subscriber::Subscriber;
+use iceoryx2::prelude::*;
+use iceoryx2::service::port_factory::publish_subscribe::PortFactory;
+use iceoryx2::service::port_factory::PortFactory as _;
+use std::fmt::Debug;
+use std::time::Duration;
+
+/// The sensor streams and their nominal periods.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Stream {
+    /// IMU, 200 Hz.
+    Imu,
+    /// Planar LiDAR scan, 10 Hz.
+    Scan,
+    /// Forward depth camera, 30 Hz.
+    DepthForward,
+    /// Downward depth camera, 30 Hz.
+    DepthDown,
+    /// SLAM pose, 30 Hz.
+    Pose,
+}
+
+impl Stream {
+    /// Last segment of the service name.
+    pub fn name(self) -> &'static str {
+        match self {
+            Stream::Imu => "imu",
+            Stream::Scan => "scan",
+            Stream::DepthForward => "depth_forward",
+            Stream::DepthDown => "depth_down",
+            Stream::Pose => "slam_pose",
+        }
+    }
+
+    /// Nominal sample period.
+    pub fn period(self) -> Duration {
+        match self {
+            Stream::Imu => Duration::from_millis(5),
+            Stream::Scan => Duration::from_millis(100),
+            Stream::DepthForward | Stream::DepthDown | Stream::Pose => {
+                Duration::from_micros(33_333)
+            }
+        }
+    }
+
+    /// Full service name for vehicle `system_id`.
+    pub fn service_name(self, system_id: u8) -> String {
+        format!("sar/v{system_id}/{}", self.name())
+    }
+}
+
+/// Errors of the transport.
+#[derive(Debug, thiserror::Error)]
+#[non_exhaustive]
+pub enum TransportError {
+    /// The iceoryx2 node could not be created.
+    #[error("iceoryx2 node: {0}")]
+    Node(String),
+    /// The service could not be opened or created (e.g. a layout mismatch).
+    #[error("iceoryx2 service {name}: {reason}")]
+    Service {
+        /// Service name.
+        name: String,
+        /// What iceoryx2 said.
+        reason: String,
+    },
+    /// A port could not be created.
+    #[error("iceoryx2 port on {name}: {reason}")]
+    Port {
+        /// Service name.
+        name: String,
+        /// What iceoryx2 said.
+        reason: String,
+    },
+    /// Sending failed.
+    #[error("iceoryx2 send: {0}")]
+    Send(String),
+}
+
+/// Payload types that can travel as sensor samples.
+pub trait SensorPayload: Debug + Copy + ZeroCopySend + Validate + 'static {
+    /// The header of the sample.
+    fn header(&self) -> &SampleHeader;
+    /// Mutable header (publishers stamp the sequence number).
+    fn header_mut(&mut self) -> &mut SampleHeader;
+}
+
+macro_rules! payload {
+    ($t:ty) => {
+        impl SensorPayload for $t {
+            fn header(&self) -> &SampleHeader {
+                &self.header
+            }
+            fn header_mut(&mut self) -> &mut SampleHeader {
+                &mut self.header
+            }
+        }
+    };
+}
+payload!(ImuSample);
+payload!(LidarScan);
+payload!(DepthImage);
+payload!(SlamPose);
+
+/// Removes shared-memory resources left behind by crashed processes; returns how many dead
+/// nodes were cleaned up.
+pub fn cleanup_dead_nodes() -> usize {
+    let mut cleaned = 0;
+    let _ = Node::<ipc::Service>::list(Config::global_config(), |state| {
+        if let NodeState::Dead(dead) = state {
+            if dead.try_remove_stale_resources().is_ok() {
+                cleaned += 1;
+            }
+        }
+        CallbackProgression::Continue
+    });
+    cleaned
+}
+
+/// An iceoryx2 node for one process, with signal handling left to the application.
+pub struct SensorNode {
+    node: Node<ipc::Service>,
+    system_id: u8,
+}
+
+impl Debug for SensorNode {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("SensorNode")
+            .field("system_id", &self.system_id)
+            .finish()
+    }
+}
+
+impl SensorNode {
+    /// Creates the node (after cleaning up dead nodes) for vehicle `system_id`.
+    ///
+    /// # Errors
+    /// [`TransportError::Node`].
+    pub fn new(name: &str, system_id: u8) -> Result<Self, TransportError> {
+        cleanup_dead_nodes();
+        let node_name = NodeName::new(name).map_err(|e| TransportError::Node(format!("{e:?}")))?;
+        let node = NodeBuilder::new()
+            .name(&node_name)
+            .signal_handling_mode(SignalHandlingMode::Disabled)
+            .create::<ipc::Service>()
+            .map_err(|e| TransportError::Node(format!("{e:?}")))?;
+        Ok(Self { node, system_id })
+    }
+
+    fn service<T: SensorPayload>(
+        &self,
+        stream: Stream,
+    ) -> Result<(String, PortFactory<ipc::Service, T, ()>), TransportError> {
+        let name = stream.service_name(self.system_id);
+        let err = |reason: String| TransportError::Service {
+            name: name.clone(),
+            reason,
+        };
+        let service_name: ServiceName = name
+            .as_str()
+            .try_into()
+            .map_err(|e| err(format!("{e:?}")))?;
+        let service = self
+            .node
+            .service_builder(&service_name)
+            .publish_subscribe::<T>()
+            .open_or_create()
+            .map_err(|e| err(format!("{e:?}")))?;
+        Ok((name, service))
+    }
+
+    /// A publisher for `stream`.
+    ///
+    /// # Errors
+    /// [`TransportError`] when the service or port cannot be made.
+    pub fn publisher<T: SensorPayload>(
+        &self,
+        stream: Stream,
+    ) -> Result<SensorPublisher<T>, TransportError> {
+        let (name, service) = self.service::<T>(stream)?;
+        let publisher = service
+            .publisher_builder()
+            .create()
+            .map_err(|e| TransportError::Port {
+                name: name.clone(),
+                reason: format!("{e:?}"),
+            })?;
+        Ok(SensorPublisher {
+            publisher,
+            _service: service,
+            seq: 0,
+        })
+    }
+
+    /// A subscriber for `stream`.
+    ///
+    /// # Errors
+    /// [`TransportError`] when the service or port cannot be made.
+    pub fn subscriber<T: SensorPayload>(
+        &self,
+        stream: Stream,
+    ) -> Result<SensorSubscriber<T>, TransportError> {
+        let (name, service) = self.service::<T>(stream)?;
+        let subscriber =
+            service
+                .subscriber_builder()
+                .create()
+                .map_err(|e| TransportError::Port {
+                    name: name.clone(),
+                    reason: format!("{e:?}"),
+                })?;
+        Ok(SensorSubscriber {
+            subscriber,
+            service,
+            period_ns: stream.period().as_nanos() as u64,
+            last: None,
+            last_arrival_ns: None,
+            stats: StreamStats::default(),
+        })
+    }
+}
+
+/// Publishes samples of one stream, numbering them.
+pub struct SensorPublisher<T: SensorPayload> {
+    publisher: Publisher<ipc::Service, T, ()>,
+    _service: PortFactory<ipc::Service, T, ()>,
+    seq: u64,
+}
+
+impl<T: SensorPayload> SensorPublisher<T> {
+    /// Sends a copy of `sample`, with the next sequence number written into its header.
+    ///
+    /// # Errors
+    /// [`TransportError::Send`] when no sample could be loaned or delivered.
+    pub fn publish(&mut self, sample: &T) -> Result<(), TransportError> {
+        let mut s = *sample;
+        s.header_mut().seq = self.seq;
+        self.seq += 1;
+        let loan = self
+            .publisher
+            .loan_uninit()
+            .map_err(|e| TransportError::Send(format!("{e:?}")))?;
+        loan.write_payload(s)
+            .send()
+            .map_err(|e| TransportError::Send(format!("{e:?}")))?;
+        Ok(())
+    }
+}
+
+/// How recent a stream's data is.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, PartialOrd, Ord)]
+pub enum Freshness {
+    /// The last sample arrived within three periods.
+    Fresh,
+    /// The last sample is older than three periods.
+    Stale,
+    /// No publisher is connected, or nothing arrived for twenty periods.
+    Dead,
+    /// Nothing has arrived yet.
+    NeverSeen,
+}
+
+/// Counters of a subscriber.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
+pub struct StreamStats {
+    /// Valid samples received.
+    pub received: u64,
+    /// Samples rejected by validation.
+    pub rejected: u64,
+    /// Gaps in the sequence numbers (samples lost or dropped).
+    pub gaps: u64,
+}
+
+/// Receives one stream, validates samples and keeps the newest valid one.
+pub struct SensorSubscriber<T: SensorPayload> {
+    subscriber: Subscriber<ipc::Service, T, ()>,
+    service: PortFactory<ipc::Service, T, ()>,
+    period_ns: u64,
+    last: Option<T>,
+    last_arrival_ns: Option<u64>,
+    stats: StreamStats,
+}
+
+impl<T: SensorPayload> SensorSubscriber<T> {
+    /// Drains the queue; returns the newest valid sample that arrived, if any. `now_ns` is the
+    /// arrival time on CLOCK_MONOTONIC. Invalid samples are counted and dropped.
+    pub fn poll(&mut self, now_ns: u64) -> Option<T> {
+        let mut newest = None;
+        while let Ok(Some(sample)) = self.subscriber.receive() {
+            let s: T = *sample;
+            if s.validate().is_err() {
+                self.stats.rejected += 1;
+                continue;
+            }
+            if let Some(prev) = &self.last {
+                if s.header().seq > prev.header().seq + 1 {
+                    self.stats.gaps += 1;
+                }
+            }
+            self.stats.received += 1;
+            self.last = Some(s);
+            self.last_arrival_ns = Some(now_ns);
+            newest = Some(s);
+        }
+        newest
+    }
+
+    /// The newest valid sample ever received.
+    pub fn latest(&self) -> Option<&T> {
+        self.last.as_ref()
+    }
+
+    /// Freshness at `now_ns` (CLOCK_MONOTONIC).
+    pub fn freshness(&self, now_ns: u64) -> Freshness {
+        let Some(at) = self.last_arrival_ns else {
+            return Freshness::NeverSeen;
+        };
+        let age = now_ns.saturating_sub(at);
+        if age > 20 * self.period_ns || self.service.dynamic_config().number_of_publishers() == 0 {
+            Freshness::Dead
+        } else if age > 3 * self.period_ns {
+            Freshness::Stale
+        } else {
+            Freshness::Fresh
+        }
+    }
+
+    /// Counters so far.
+    pub fn stats(&self) -> StreamStats {
+        self.stats
+    }
+}
