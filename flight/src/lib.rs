@@ -1,1 +1,20 @@
-//! placeholder
+//! The onboard flight process: reads sensors over iceoryx2, estimates the state, runs guidance
+//! (APF now, the learned policy later) under the safety layer, commands PX4 over MAVLink, and
+//! logs the flight to MCAP.
+//!
+//! - [`config`]: the TOML configuration, checked into typed values.
+//! - [`estimator`], [`safety`], [`mission`]: plain structs stepped by the loop.
+//! - [`control`]: the sample-driven control loop thread.
+//! - [`onboard`]: the supervisor that connects, arms, takes off, hands over to the loop, lands.
+//! - [`log`], [`summary`]: MCAP flight logs and their summary.
+//! - [`launch`]: the main job, starting the bundled SITL as a second process.
+
+pub mod config;
+pub mod control;
+pub mod estimator;
+pub mod launch;
+pub mod log;
+pub mod mission;
+pub mod onboard;
+pub mod safety;
+pub mod summary;

@@ -88,9 +88,21 @@ impl SetpointStreamer {
             let mut tick = tokio::time::interval(Duration::from_secs_f64(1.0 / rate_hz));
             tick.set_missed_tick_behavior(tokio::time::MissedTickBehavior::Skip);
             let started = Instant::now();
+            let mut cmd_rx = cmd_rx;
             loop {
-                let now = tick.tick().await;
-                let latest = *cmd_rx.borrow();
+                // Send at the fixed rate, and at once when a fresh command arrives, so the
+                // latency from decision to wire is not a tick period.
+                let now = tokio::select! {
+                    t = tick.tick() => t,
+                    changed = cmd_rx.changed() => {
+                        if changed.is_err() {
+                            return;
+                        }
+                        tick.reset();
+                        Instant::now()
+                    }
+                };
+                let latest = *cmd_rx.borrow_and_update();
                 let (stale, sp) = match latest {
                     None => (false, VelocitySetpoint::HOVER),
                     Some((at, _)) if now.saturating_duration_since(at) > watchdog => {

@@ -145,6 +145,9 @@ impl SensorNode {
     /// # Errors
     /// [`TransportError::Node`].
     pub fn new(name: &str, system_id: u8) -> Result<Self, TransportError> {
+        // iceoryx2 warns on stderr that it runs without a config file, which is what we want;
+        // keep its errors, drop the noise (IOX2_LOG_LEVEL still overrides).
+        set_log_level_from_env_or(LogLevel::Error);
         cleanup_dead_nodes();
         let node_name = NodeName::new(name).map_err(|e| TransportError::Node(format!("{e:?}")))?;
         let node = NodeBuilder::new()

@@ -14,6 +14,7 @@
 //! assert!((sim.now_s() - 1.0).abs() < 1e-9);
 //! ```
 
+pub mod cli;
 pub mod commander;
 pub mod endpoint;
 pub mod noise;

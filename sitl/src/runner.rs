@@ -4,9 +4,12 @@
 
 use crate::commander::{FlightMode, LandedState};
 use crate::endpoint::{Endpoint, LinkKind, LinkStats};
+use crate::sensors::{Camera, SensorConfig, SensorSink, SensorSuite};
 use crate::sim::{CrashRecord, Sim, SimConfig, SimError};
 use crate::world::World;
 use nalgebra::Vector3;
+use perception::samples::{DepthImage, ImuSample, LidarScan, SlamPose};
+use perception::transport::{SensorNode, SensorPublisher, Stream, TransportError};
 use std::net::{IpAddr, Ipv4Addr, SocketAddr};
 use std::time::{Duration, Instant};
 use tokio::net::UdpSocket;
@@ -49,6 +52,10 @@ pub struct SitlOptions {
     pub host: IpAddr,
     /// Simulated seconds per wall-clock second (1.0 = real time).
     pub speed: f64,
+    /// Simulated sensors published over iceoryx2 (`None`: MAVLink only).
+    pub sensors: Option<SensorConfig>,
+    /// Fault injection: the sensor publishers die at this simulation time, seconds.
+    pub kill_sensors_at_s: Option<f64>,
 }
 
 impl Default for SitlOptions {
@@ -58,6 +65,8 @@ impl Default for SitlOptions {
             sim: SimConfig::default(),
             host: IpAddr::V4(Ipv4Addr::LOCALHOST),
             speed: 1.0,
+            sensors: None,
+            kill_sensors_at_s: None,
         }
     }
 }
@@ -83,6 +92,12 @@ pub enum SitlError {
     /// Receiving from a socket failed.
     #[error("UDP receive failed: {0}")]
     Recv(std::io::Error),
+    /// The sensor transport could not be set up.
+    #[error(transparent)]
+    Transport(#[from] TransportError),
+    /// The simulation thread could not start.
+    #[error("cannot start the simulation thread: {0}")]
+    Thread(std::io::Error),
 }
 
 /// Ground truth and link counters, published for tests and tools.
@@ -131,7 +146,7 @@ fn truth_of(sim: &Sim, endpoint: &Endpoint) -> Truth {
 pub struct SitlHandle {
     truth: watch::Receiver<Truth>,
     stop: Option<oneshot::Sender<()>>,
-    task: tokio::task::JoinHandle<Result<(), SitlError>>,
+    thread: Option<std::thread::JoinHandle<Result<(), SitlError>>>,
     /// The ports in use.
     pub ports: Ports,
     /// MAVLink system id of the vehicle.
@@ -157,25 +172,86 @@ impl SitlHandle {
         if let Some(stop) = self.stop.take() {
             let _ = stop.send(());
         }
-        match self.task.await {
-            Ok(r) => r,
-            // The task never panics by design; a cancelled runtime is a clean stop.
-            Err(_) => Ok(()),
+        let Some(thread) = self.thread.take() else {
+            return Ok(());
+        };
+        match tokio::task::spawn_blocking(move || thread.join()).await {
+            Ok(Ok(r)) => r,
+            // The loop never panics by design; treat a lost thread as stopped.
+            _ => Ok(()),
         }
     }
 }
 
-async fn bind(host: IpAddr, port: u16) -> Result<UdpSocket, SitlError> {
-    let addr = SocketAddr::new(host, port);
-    UdpSocket::bind(addr)
-        .await
-        .map_err(|source| SitlError::Bind { addr, source })
+impl Drop for SitlHandle {
+    fn drop(&mut self) {
+        if let Some(stop) = self.stop.take() {
+            let _ = stop.send(());
+        }
+    }
 }
 
-/// Binds the PX4 ports and starts the simulation in real time (scaled by `speed`).
+/// Publishes simulated samples over iceoryx2.
+struct IceoryxSink {
+    _node: SensorNode,
+    imu: SensorPublisher<ImuSample>,
+    scan: SensorPublisher<LidarScan>,
+    fwd: SensorPublisher<DepthImage>,
+    down: SensorPublisher<DepthImage>,
+    pose: SensorPublisher<SlamPose>,
+    failures: u64,
+}
+
+impl IceoryxSink {
+    fn new(system_id: u8) -> Result<Self, TransportError> {
+        let node = SensorNode::new(&format!("sitl-v{system_id}"), system_id)?;
+        Ok(Self {
+            imu: node.publisher(Stream::Imu)?,
+            scan: node.publisher(Stream::Scan)?,
+            fwd: node.publisher(Stream::DepthForward)?,
+            down: node.publisher(Stream::DepthDown)?,
+            pose: node.publisher(Stream::Pose)?,
+            _node: node,
+            failures: 0,
+        })
+    }
+}
+
+impl SensorSink for IceoryxSink {
+    fn imu(&mut self, s: &ImuSample) {
+        self.failures += u64::from(self.imu.publish(s).is_err());
+    }
+    fn scan(&mut self, s: &LidarScan) {
+        self.failures += u64::from(self.scan.publish(s).is_err());
+    }
+    fn depth(&mut self, camera: Camera, s: &DepthImage) {
+        let p = match camera {
+            Camera::Forward => &mut self.fwd,
+            Camera::Down => &mut self.down,
+        };
+        self.failures += u64::from(p.publish(s).is_err());
+    }
+    fn pose(&mut self, s: &SlamPose) {
+        self.failures += u64::from(self.pose.publish(s).is_err());
+    }
+}
+
+fn bind(host: IpAddr, port: u16) -> Result<std::net::UdpSocket, SitlError> {
+    let addr = SocketAddr::new(host, port);
+    let socket =
+        std::net::UdpSocket::bind(addr).map_err(|source| SitlError::Bind { addr, source })?;
+    socket
+        .set_nonblocking(true)
+        .map_err(|source| SitlError::Bind { addr, source })?;
+    Ok(socket)
+}
+
+/// Binds the PX4 ports and starts the simulation in real time (scaled by `speed`) on its own
+/// thread, which owns the simulation, the sockets and the sensor publishers.
 ///
 /// # Errors
-/// [`SitlError`] when the simulation is misconfigured or a port is taken.
+/// [`SitlError`] when the simulation is misconfigured, a port is taken or the sensor
+/// transport cannot be opened.
 pub async fn start(world: World, options: SitlOptions) -> Result<SitlHandle, SitlError> {
     if !(options.speed.is_finite() && options.speed > 0.0) {
         return Err(SitlError::BadSpeed(options.speed));
@@ -183,8 +259,8 @@ pub async fn start(world: World, options: SitlOptions) -> Result<SitlHandle, Sit
     let sim = Sim::new(world, options.sim.clone())?;
     let ports = Ports::for_instance(options.instance);
     let system_id = options.instance.saturating_add(1);
-    let onboard = bind(options.host, ports.onboard_listen).await?;
-    let gcs = bind(options.host, ports.gcs_listen).await?;
+    let onboard = bind(options.host, ports.onboard_listen)?;
+    let gcs = bind(options.host, ports.gcs_listen)?;
     let endpoint = Endpoint::new(
         system_id,
         &[LinkKind::Onboard, LinkKind::Gcs],
@@ -192,23 +268,69 @@ pub async fn start(world: World, options: SitlOptions) -> Result<SitlHandle, Sit
     );
     let (truth_tx, truth_rx) = watch::channel(truth_of(&sim, &endpoint));
     let (stop_tx, stop_rx) = oneshot::channel();
+    let (ready_tx, ready_rx) = oneshot::channel();
     let peers = [
         SocketAddr::new(options.host, ports.onboard_remote),
         SocketAddr::new(options.host, ports.gcs_remote),
     ];
-    let task = tokio::spawn(run_loop(
-        sim,
-        endpoint,
-        [onboard, gcs],
-        peers,
-        options.speed,
-        truth_tx,
-        stop_rx,
-    ));
+    let thread = std::thread::Builder::new()
+        .name(format!("sitl-{system_id}"))
+        .spawn(move || -> Result<(), SitlError> {
+            let rt = tokio::runtime::Builder::new_current_thread()
+                .enable_all()
+                .build()
+                .map_err(SitlError::Thread)?;
+            rt.block_on(async move {
+                // Sensors live on this thread: iceoryx2 ports stay where they were made.
+                let sensors = match options.sensors {
+                    Some(cfg) => match IceoryxSink::new(system_id) {
+                        Ok(sink) => Some((
+                            SensorSuite::new(cfg, perception::time::monotonic_now_ns()),
+                            sink,
+                        )),
+                        Err(e) => {
+                            let _ = ready_tx.send(Err(SitlError::from(e)));
+                            return Ok(());
+                        }
+                    },
+                    None => None,
+                };
+                let sockets = [
+                    UdpSocket::from_std(onboard).map_err(SitlError::Recv)?,
+                    UdpSocket::from_std(gcs).map_err(SitlError::Recv)?,
+                ];
+                let _ = ready_tx.send(Ok(()));
+                run_loop(
+                    sim,
+                    endpoint,
+                    sockets,
+                    peers,
+                    options.speed,
+                    sensors,
+                    options.kill_sensors_at_s,
+                    truth_tx,
+                    stop_rx,
+                )
+                .await
+            })
+        })
+        .map_err(SitlError::Thread)?;
+    match ready_rx.await {
+        Ok(Ok(())) => {}
+        Ok(Err(e)) => return Err(e),
+        Err(_) => {
+            return match thread.join() {
+                Ok(Err(e)) => Err(e),
+                _ => Err(SitlError::Thread(std::io::Error::other(
+                    "simulation thread ended early",
+                ))),
+            }
+        }
+    }
     Ok(SitlHandle {
         truth: truth_rx,
         stop: Some(stop_tx),
-        task,
+        thread: Some(thread),
         ports,
         system_id,
     })
@@ -233,6 +355,8 @@ async fn run_loop(
     sockets: [UdpSocket; 2],
     mut peers: [SocketAddr; 2],
     speed: f64,
+    mut sensors: Option<(SensorSuite, IceoryxSink)>,
+    kill_sensors_at_s: Option<f64>,
     truth_tx: watch::Sender<Truth>,
     mut stop: oneshot::Receiver<()>,
 ) -> Result<(), SitlError> {
@@ -278,6 +402,13 @@ async fn run_loop(
                 while sim.now_s() + dt <= target_s && budget > 0 {
                     sim.step();
                     budget -= 1;
+                    if let Some((suite, sink)) = &mut sensors {
+                        suite.poll(&sim, sink);
+                    }
+                    if kill_sensors_at_s.is_some_and(|t| sim.now_s() >= t) && sensors.is_some() {
+                        // Dropping the publishers and the node is what a crashed driver does.
+                        sensors = None;
+                    }
                 }
                 endpoint.tick(&mut sim);
                 flush(&mut endpoint, 0, &sockets[0], peers[0], &mut tx).await;

@@ -1,0 +1,323 @@
+//! Configuration: TOML parsed into a raw struct, then checked into typed values.
+
+use serde::Deserialize;
+use std::path::{Path, PathBuf};
+
+/// The configuration bundled with the binary (`flight/config/default.toml`).
+pub const DEFAULT_CONFIG_TOML: &str = include_str!("../config/default.toml");
+
+/// Why a configuration was refused.
+#[derive(Debug, thiserror::Error)]
+#[non_exhaustive]
+pub enum ConfigError {
+    /// The file could not be read.
+    #[error("cannot read config {path}: {source}")]
+    Io {
+        /// Path of the file.
+        path: String,
+        /// Underlying error.
+        source: std::io::Error,
+    },
+    /// TOML syntax or types; the message names the field.
+    #[error("config is not valid: {0}")]
+    Syntax(String),
+    /// A value out of range.
+    #[error("config field `{field}`: {reason}")]
+    Invalid {
+        /// Dotted field name.
+        field: &'static str,
+        /// What is wrong.
+        reason: String,
+    },
+}
+
+#[derive(Debug, Clone, Deserialize)]
+#[serde(deny_unknown_fields)]
+struct Raw {
+    vehicle: RawVehicle,
+    limits: Limits,
+    guidance: RawGuidance,
+    safety: SafetyConfig,
+    mission: RawMission,
+    degraded: Degraded,
+    log: RawLog,
+}
+
+#[derive(Debug, Clone, Deserialize)]
+#[serde(deny_unknown_fields)]
+struct RawVehicle {
+    system_id: u8,
+    mavlink_url: String,
+}
+
+#[derive(Debug, Clone, Deserialize)]
+#[serde(deny_unknown_fields)]
+struct RawGuidance {
+    kind: String,
+    repulse_within_m: f32,
+}
+
+#[derive(Debug, Clone, Deserialize)]
+#[serde(deny_unknown_fields)]
+struct RawMission {
+    map: String,
+    takeoff_height_m: f32,
+    goal_tolerance_m: f32,
+    goal_height_tolerance_m: f32,
+    timeout_s: f32,
+}
+
+#[derive(Debug, Clone, Deserialize)]
+#[serde(deny_unknown_fields)]
+struct RawLog {
+    dir: String,
+}
+
+/// Speed limits the normalised action is scaled to.
+#[derive(Debug, Clone, Copy, PartialEq, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct Limits {
+    /// Forward speed at action 1, m/s.
+    pub max_forward_m_s: f32,
+    /// Yaw rate at action 1, rad/s.
+    pub max_yaw_rate_rad_s: f32,
+    /// Vertical speed at action 1, m/s (also the hard limit).
+    pub max_vertical_m_s: f32,
+}
+
+/// Safety-layer settings.
+#[derive(Debug, Clone, Copy, PartialEq, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct SafetyConfig {
+    /// Emergency override range, metres.
+    pub emergency_within_m: f32,
+    /// Escape speed, m/s.
+    pub emergency_speed_m_s: f32,
+    /// Slow-down range near the goal, metres.
+    pub goal_slowdown_within_m: f32,
+    /// Floor-depth spread that means a ledge under the vehicle, metres.
+    pub ledge_depth_spread_m: f32,
+}
+
+/// Degraded-operation settings.
+#[derive(Debug, Clone, Copy, PartialEq, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct Degraded {
+    /// Stale for this long means land, seconds.
+    pub land_after_stale_s: f32,
+}
+
+/// Which guidance flies.
+#[derive(Debug, Clone, PartialEq)]
+pub enum GuidanceKind {
+    /// The APF controller.
+    Apf {
+        /// Repulsive-mode range, metres.
+        repulse_within_m: f32,
+    },
+}
+
+/// Mission settings.
+#[derive(Debug, Clone, PartialEq)]
+pub struct MissionConfig {
+    /// Map file (None: bundled arena).
+    pub map: Option<PathBuf>,
+    /// Take-off height above home, metres.
+    pub takeoff_height_m: f32,
+    /// Horizontal goal tolerance, metres.
+    pub goal_tolerance_m: f32,
+    /// Vertical goal tolerance, metres.
+    pub goal_height_tolerance_m: f32,
+    /// Mission time limit, seconds.
+    pub timeout_s: f32,
+}
+
+/// The checked configuration.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Config {
+    /// MAVLink system id of the vehicle.
+    pub system_id: u8,
+    /// Link URL to PX4.
+    pub mavlink_url: String,
+    /// Speed limits.
+    pub limits: Limits,
+    /// Guidance selection.
+    pub guidance: GuidanceKind,
+    /// Safety layer.
+    pub safety: SafetyConfig,
+    /// Mission.
+    pub mission: MissionConfig,
+    /// Degraded operation.
+    pub degraded: Degraded,
+    /// Log directory.
+    pub log_dir: PathBuf,
+}
+
+fn positive(field: &'static str, v: f32, max: f32) -> Result<(), ConfigError> {
+    if v.is_finite() && v > 0.0 && v <= max {
+        Ok(())
+    } else {
+        Err(ConfigError::Invalid {
+            field,
+            reason: format!("{v} must be in (0, {max}]"),
+        })
+    }
+}
+
+impl Config {
+    /// Parses and checks a configuration.
+    ///
+    /// # Errors
+    /// [`ConfigError`] naming the offending field.
+    pub fn from_toml(text: &str) -> Result<Self, ConfigError> {
+        let raw: Raw = toml::from_str(text).map_err(|e| ConfigError::Syntax(e.to_string()))?;
+        if raw.vehicle.system_id == 0 {
+            return Err(ConfigError::Invalid {
+                field: "vehicle.system_id",
+                reason: "0 is the broadcast id".into(),
+            });
+        }
+        mavlink_bridge::LinkUrl::parse(&raw.vehicle.mavlink_url).map_err(|e| {
+            ConfigError::Invalid {
+                field: "vehicle.mavlink_url",
+                reason: e.to_string(),
+            }
+        })?;
+        positive("limits.max_forward_m_s", raw.limits.max_forward_m_s, 5.0)?;
+        positive(
+            "limits.max_yaw_rate_rad_s",
+            raw.limits.max_yaw_rate_rad_s,
+            3.0,
+        )?;
+        positive("limits.max_vertical_m_s", raw.limits.max_vertical_m_s, 0.3)?;
+        let guidance = match raw.guidance.kind.as_str() {
+            "apf" => {
+                positive(
+                    "guidance.repulse_within_m",
+                    raw.guidance.repulse_within_m,
+                    5.0,
+                )?;
+                GuidanceKind::Apf {
+                    repulse_within_m: raw.guidance.repulse_within_m,
+                }
+            }
+            other => {
+                return Err(ConfigError::Invalid {
+                    field: "guidance.kind",
+                    reason: format!("unknown guidance `{other}` (expected \"apf\")"),
+                })
+            }
+        };
+        positive(
+            "safety.emergency_within_m",
+            raw.safety.emergency_within_m,
+            3.0,
+        )?;
+        positive(
+            "safety.emergency_speed_m_s",
+            raw.safety.emergency_speed_m_s,
+            1.0,
+        )?;
+        positive(
+            "safety.goal_slowdown_within_m",
+            raw.safety.goal_slowdown_within_m,
+            10.0,
+        )?;
+        positive(
+            "safety.ledge_depth_spread_m",
+            raw.safety.ledge_depth_spread_m,
+            5.0,
+        )?;
+        positive(
+            "mission.takeoff_height_m",
+            raw.mission.takeoff_height_m,
+            10.0,
+        )?;
+        positive(
+            "mission.goal_tolerance_m",
+            raw.mission.goal_tolerance_m,
+            2.0,
+        )?;
+        positive(
+            "mission.goal_height_tolerance_m",
+            raw.mission.goal_height_tolerance_m,
+            2.0,
+        )?;
+        positive("mission.timeout_s", raw.mission.timeout_s, 3600.0)?;
+        positive(
+            "degraded.land_after_stale_s",
+            raw.degraded.land_after_stale_s,
+            60.0,
+        )?;
+        if raw.log.dir.is_empty() {
+            return Err(ConfigError::Invalid {
+                field: "log.dir",
+                reason: "must not be empty".into(),
+            });
+        }
+        Ok(Self {
+            system_id: raw.vehicle.system_id,
+            mavlink_url: raw.vehicle.mavlink_url,
+            limits: raw.limits,
+            guidance,
+            safety: raw.safety,
+            mission: MissionConfig {
+                map: (!raw.mission.map.is_empty()).then(|| PathBuf::from(raw.mission.map)),
+                takeoff_height_m: raw.mission.takeoff_height_m,
+                goal_tolerance_m: raw.mission.goal_tolerance_m,
+                goal_height_tolerance_m: raw.mission.goal_height_tolerance_m,
+                timeout_s: raw.mission.timeout_s,
+            },
+            degraded: raw.degraded,
+            log_dir: PathBuf::from(raw.log.dir),
+        })
+    }
+
+    /// Reads and checks a configuration file.
+    ///
+    /// # Errors
+    /// As [`Config::from_toml`], plus [`ConfigError::Io`].
+    pub fn from_file(path: &Path) -> Result<Self, ConfigError> {
+        let text = std::fs::read_to_string(path).map_err(|source| ConfigError::Io {
+            path: path.display().to_string(),
+            source,
+        })?;
+        Self::from_toml(&text)
+    }
+
+    /// The bundled default configuration.
+    ///
+    /// # Errors
+    /// Never in a released build (a unit test parses it).
+    pub fn bundled() -> Result<Self, ConfigError> {
+        Self::from_toml(DEFAULT_CONFIG_TOML)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn bundled_config_parses() {
+        let c = Config::bundled().expect("bundled");
+        assert_eq!(c.system_id, 1);
+        assert!(matches!(c.guidance, GuidanceKind::Apf { .. }));
+    }
+
+    #[test]
+    fn errors_name_the_field() {
+        let bad = DEFAULT_CONFIG_TOML.replace("max_vertical_m_s = 0.3", "max_vertical_m_s = 2.0");
+        let e = Config::from_toml(&bad).expect_err("too fast");
+        assert!(e.to_string().contains("limits.max_vertical_m_s"), "{e}");
+        let bad = DEFAULT_CONFIG_TOML.replace("kind = \"apf\"", "kind = \"magic\"");
+        let e = Config::from_toml(&bad).expect_err("kind");
+        assert!(e.to_string().contains("guidance.kind"), "{e}");
+        let bad = DEFAULT_CONFIG_TOML.replace("takeoff_height_m", "takeof_height_m");
+        let e = Config::from_toml(&bad).expect_err("typo");
+        assert!(e.to_string().contains("takeof_height_m"), "{e}");
+        let bad = DEFAULT_CONFIG_TOML.replace("udpin:127.0.0.1:14540", "carrier-pigeon");
+        let e = Config::from_toml(&bad).expect_err("url");
+        assert!(e.to_string().contains("vehicle.mavlink_url"), "{e}");
+    }
+}

@@ -1,0 +1,304 @@
+//! The control loop: one thread, driven by IMU samples; estimator, guidance, safety, setpoint.
+//!
+//! iceoryx2 publish-subscribe has no blocking receive without a separate event service (which a
+//! driver in another language would also have to signal), so the loop polls the IMU queue every
+//! half millisecond and decides on every fourth IMU sample (50 Hz at 200 Hz IMU). Other streams
+//! are drained at each decision and their newest valid sample is used.
+//!
+//! Nothing in the loop allocates or blocks: samples are copied into fixed buffers, records go to
+//! the logger through a bounded channel, the setpoint goes to the streamer's watch slot.
+
+use crate::config::Config;
+use crate::estimator::Estimator;
+use crate::log::{FlightLog, LogRecord};
+use crate::mission::Mission;
+use crate::safety::{floor_spread_m, SafetyLayer};
+use mavlink_bridge::{SetpointFrame, SetpointStreamer, VelocitySetpoint};
+use perception::samples::{DepthImage, ImuSample, LidarScan, SlamPose};
+use perception::time::monotonic_now_ns;
+use perception::transport::{Freshness, SensorNode, SensorSubscriber, Stream, TransportError};
+use policy::obs::{build, GuidanceRef, Observation};
+use policy::{Action, Guidance};
+use std::sync::atomic::{AtomicBool, AtomicU8, Ordering};
+use std::sync::mpsc::Sender;
+use std::sync::Arc;
+use std::time::Duration;
+
+/// Decide on every n-th IMU sample.
+const IMU_PER_DECISION: u64 = 4;
+/// Log depth images every n-th decision.
+const DEPTH_LOG_EVERY: u64 = 5;
+/// Log the estimate every n-th decision.
+const ESTIMATE_LOG_EVERY: u64 = 5;
+
+/// Phase the supervisor sets for the loop.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+#[repr(u8)]
+pub enum Phase {
+    /// Not in offboard yet: estimate and log only.
+    Standby = 0,
+    /// Guidance flies.
+    Guiding = 1,
+    /// The mission is over; the loop ends.
+    Finished = 2,
+}
+
+/// Shared phase cell (an atomic: the loop never locks).
+#[derive(Debug, Default)]
+pub struct PhaseCell(AtomicU8);
+
+impl PhaseCell {
+    /// Sets the phase.
+    pub fn set(&self, p: Phase) {
+        self.0.store(p as u8, Ordering::Release);
+    }
+    /// Reads the phase.
+    pub fn get(&self) -> Phase {
+        match self.0.load(Ordering::Acquire) {
+            1 => Phase::Guiding,
+            2 => Phase::Finished,
+            _ => Phase::Standby,
+        }
+    }
+}
+
+/// What the loop tells the supervisor.
+#[derive(Debug, Clone, PartialEq)]
+pub enum LoopEvent {
+    /// A map goal was reached.
+    GoalReached(String),
+    /// Every waypoint was reached: time to land.
+    MissionComplete,
+    /// Sensors went stale: hovering.
+    Degraded(&'static str),
+    /// Sensors are fresh again.
+    Recovered,
+    /// Sensors stayed stale: land now.
+    LandNow(&'static str),
+}
+
+/// Figures the loop gathered.
+#[derive(Debug, Clone, Default)]
+pub struct LoopStats {
+    /// Decisions made while guiding.
+    pub decisions: u64,
+    /// Goals reached.
+    pub goals_reached: usize,
+    /// Goals in the mission.
+    pub goal_count: usize,
+    /// Shortest scan return while guiding, metres (from the vehicle's centre).
+    pub min_clearance_m: f32,
+    /// Horizontal and vertical path length while guiding, metres.
+    pub path_length_m: f32,
+    /// Samples rejected by validation: imu, scan, forward depth, down depth, pose.
+    pub rejected: [u64; 5],
+    /// Samples received: same order.
+    pub received: [u64; 5],
+    /// Latency from IMU sample stamp to setpoint handed over, nanoseconds, per decision.
+    pub latencies_ns: Vec<u64>,
+    /// Decisions where the emergency override fired.
+    pub emergencies: u64,
+    /// Decisions spent hovering on stale sensors.
+    pub degraded_decisions: u64,
+}
+
+/// The sensor subscribers of one vehicle.
+pub struct Subscribers {
+    imu: SensorSubscriber<ImuSample>,
+    scan: SensorSubscriber<LidarScan>,
+    fwd: SensorSubscriber<DepthImage>,
+    down: SensorSubscriber<DepthImage>,
+    pose: SensorSubscriber<SlamPose>,
+}
+
+impl Subscribers {
+    /// Opens the five streams of vehicle `node`.
+    ///
+    /// # Errors
+    /// [`TransportError`] if a service cannot be opened.
+    pub fn open(node: &SensorNode) -> Result<Self, TransportError> {
+        Ok(Self {
+            imu: node.subscriber(Stream::Imu)?,
+            scan: node.subscriber(Stream::Scan)?,
+            fwd: node.subscriber(Stream::DepthForward)?,
+            down: node.subscriber(Stream::DepthDown)?,
+            pose: node.subscriber(Stream::Pose)?,
+        })
+    }
+}
+
+/// Everything the loop needs, built before it starts.
+pub struct ControlLoop {
+    /// Configuration.
+    pub config: Config,
+    /// Mission progress.
+    pub mission: Mission,
+    /// Guidance in use.
+    pub guidance: Box<dyn Guidance + Send>,
+    /// Setpoint output.
+    pub streamer: Arc<SetpointStreamer>,
+    /// Supervisor's phase.
+    pub phase: Arc<PhaseCell>,
+    /// Events to the supervisor.
+    pub events: Sender<LoopEvent>,
+    /// The flight log.
+    pub log: Arc<FlightLog>,
+    /// Set to stop the loop.
+    pub stop: Arc<AtomicBool>,
+}
+
+impl ControlLoop {
+    /// Runs until the phase is [`Phase::Finished`] or `stop` is set.
+    pub fn run(mut self, mut subs: Subscribers) -> LoopStats {
+        let mut est = Estimator::default();
+        let safety = SafetyLayer::new(self.config.limits, self.config.safety);
+        let mut stats = LoopStats {
+            min_clearance_m: f32::INFINITY,
+            goal_count: self.mission.goal_count(),
+            latencies_ns: Vec::with_capacity(100_000),
+            ..LoopStats::default()
+        };
+        let mut obs = Observation::default();
+        let mut prev = Action::default();
+        let mut imu_count = 0u64;
+        let mut stale_since: Option<u64> = None;
+        let mut land_sent = false;
+        let mut complete_sent = false;
+        let mut last_pos: Option<[f32; 3]> = None;
+        let land_after_ns = (self.config.degraded.land_after_stale_s * 1e9) as u64;
+        let mut decision_count = 0u64;
+        loop {
+            if self.stop.load(Ordering::Relaxed) || self.phase.get() == Phase::Finished {
+                break;
+            }
+            let now = monotonic_now_ns();
+            let Some(imu) = subs.imu.poll(now) else {
+                std::thread::sleep(Duration::from_micros(500));
+                continue;
+            };
+            est.on_imu(&imu);
+            imu_count += 1;
+            if imu_count % IMU_PER_DECISION != 0 {
+                continue;
+            }
+            self.log.log(LogRecord::Imu(imu));
+            if let Some(p) = subs.pose.poll(now) {
+                est.on_pose(&p);
+                self.log.log(LogRecord::Pose(p));
+            }
+            if let Some(s) = subs.scan.poll(now) {
+                self.log.log(LogRecord::Scan(s));
+            }
+            decision_count += 1;
+            // Depth images are the bulk of the log: keep 10 Hz of the 30 Hz streams.
+            let log_depth = decision_count % DEPTH_LOG_EVERY == 0;
+            if let Some(d) = subs.fwd.poll(now) {
+                if log_depth {
+                    self.log.log(LogRecord::DepthForward(d));
+                }
+            }
+            if let Some(d) = subs.down.poll(now) {
+                est.on_down_depth(&d);
+                if log_depth {
+                    self.log.log(LogRecord::DepthDown(d));
+                }
+            }
+            let state = est.state();
+            if decision_count % ESTIMATE_LOG_EVERY == 0 {
+                self.log.log(LogRecord::Estimate(now, state));
+            }
+            if self.phase.get() != Phase::Guiding {
+                continue;
+            }
+            // Degraded operation: stale pose or scan means hover; if it lasts, land.
+            let worst = subs.pose.freshness(now).max(subs.scan.freshness(now));
+            if worst != Freshness::Fresh || !est.ready() {
+                stats.degraded_decisions += 1;
+                self.streamer.set(VelocitySetpoint::HOVER);
+                let since = *stale_since.get_or_insert_with(|| {
+                    let _ = self.events.send(LoopEvent::Degraded("pose or scan stale"));
+                    now
+                });
+                if now.saturating_sub(since) > land_after_ns && !land_sent {
+                    land_sent = true;
+                    let _ = self.events.send(LoopEvent::LandNow("sensors stale"));
+                }
+                continue;
+            }
+            if stale_since.take().is_some() {
+                let _ = self.events.send(LoopEvent::Recovered);
+            }
+            if let Some(w) = self.mission.update(&state) {
+                if w.is_goal {
+                    stats.goals_reached += 1;
+                    let _ = self.events.send(LoopEvent::GoalReached(w.name.clone()));
+                }
+            }
+            let Some(target) = self.mission.target() else {
+                self.streamer.set(VelocitySetpoint::HOVER);
+                if !complete_sent {
+                    complete_sent = true;
+                    let _ = self.events.send(LoopEvent::MissionComplete);
+                }
+                continue;
+            };
+            let reference = GuidanceRef {
+                goal_ned_m: target.pos_ned_m,
+            };
+            let scan = subs.scan.latest();
+            let fwd = subs.fwd.latest();
+            build(&state, &reference, scan, fwd, prev, &mut obs);
+            let action = self.guidance.decide(&obs).clamped();
+            let spread = subs.down.latest().and_then(floor_spread_m);
+            let (sp, iv) = safety.apply(action, &obs, spread);
+            self.streamer.set(VelocitySetpoint {
+                frame: SetpointFrame::BodyNed,
+                vel_m_s: sp.vel_body_frd_m_s(),
+                yaw_rate_rad_s: sp.yaw_rate_rad_s(),
+            });
+            let done_ns = monotonic_now_ns();
+            if stats.latencies_ns.len() < stats.latencies_ns.capacity() {
+                stats
+                    .latencies_ns
+                    .push(done_ns.saturating_sub(imu.header.stamp_ns));
+            }
+            prev = action;
+            stats.decisions += 1;
+            stats.emergencies += u64::from(iv.emergency);
+            let (_, nearest) = obs.nearest();
+            stats.min_clearance_m = stats.min_clearance_m.min(nearest);
+            if let Some(lp) = last_pos {
+                let d: f32 = (0..3)
+                    .map(|k| (state.pos_ned_m[k] - lp[k]).powi(2))
+                    .sum::<f32>()
+                    .sqrt();
+                stats.path_length_m += d;
+            }
+            last_pos = Some(state.pos_ned_m);
+            self.log.log(LogRecord::Policy {
+                t_ns: done_ns,
+                state: obs.state,
+                nearest_m: nearest,
+                action,
+            });
+            self.log.log(LogRecord::Setpoint {
+                t_ns: done_ns,
+                vel_body_frd_m_s: sp.vel_body_frd_m_s(),
+                yaw_rate_rad_s: sp.yaw_rate_rad_s(),
+                interventions: [iv.emergency, iv.vz_limited, iv.ledge_hold, iv.slowed],
+            });
+        }
+        let all = [
+            subs.imu.stats(),
+            subs.scan.stats(),
+            subs.fwd.stats(),
+            subs.down.stats(),
+            subs.pose.stats(),
+        ];
+        for (i, s) in all.iter().enumerate() {
+            stats.rejected[i] = s.rejected;
+            stats.received[i] = s.received;
+        }
+        stats
+    }
+}

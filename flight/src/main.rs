@@ -1,0 +1,147 @@
+//! `flight`: the onboard flight process, the bundled SITL, and log tools in one binary.
+
+use anyhow::Context;
+use clap::{Parser, Subcommand};
+use flight::config::Config;
+use flight::launch::SitlProcess;
+use sitl::world::World;
+use std::path::PathBuf;
+use std::process::ExitCode;
+
+/// Onboard flight stack for PX4: iceoryx2 sensors in, guidance under safety layers, MAVLink out.
+#[derive(Debug, Parser)]
+#[command(version, about)]
+struct Cli {
+    #[command(subcommand)]
+    command: Option<Cmd>,
+}
+
+#[derive(Debug, Clone, clap::Args)]
+struct FlyArgs {
+    /// Configuration file (TOML); the bundled one when omitted.
+    #[arg(short, long)]
+    config: Option<PathBuf>,
+    /// Map with the mission's goals; overrides the config's `mission.map`.
+    #[arg(short, long)]
+    map: Option<PathBuf>,
+    /// Directory of the MCAP log; overrides the config's `log.dir`.
+    #[arg(long)]
+    log_dir: Option<PathBuf>,
+}
+
+#[derive(Debug, Subcommand)]
+enum Cmd {
+    /// Fly the default mission against the bundled SITL (started as a second process).
+    Mission {
+        #[command(flatten)]
+        fly: FlyArgs,
+        /// PX4 SITL instance (ports and system id shift with it).
+        #[arg(short, long, default_value_t = 0)]
+        instance: u8,
+        /// Fault injection: the SITL's sensor publishers die at this simulated time, seconds.
+        #[arg(long, value_name = "SECONDS")]
+        kill_sensors_at: Option<f64>,
+    },
+    /// Run only the onboard process, against a vehicle already running.
+    Run {
+        #[command(flatten)]
+        fly: FlyArgs,
+    },
+    /// Run the bundled SITL (stand-in vehicle and sensors) until interrupted.
+    Sitl {
+        #[command(flatten)]
+        args: sitl::cli::SitlArgs,
+    },
+    /// Summarise an MCAP flight log: channels, counts, duration, outcome.
+    LogSummary {
+        /// The log file.
+        file: PathBuf,
+    },
+}
+
+fn load(fly: &FlyArgs) -> anyhow::Result<(Config, World)> {
+    let mut config = match &fly.config {
+        Some(p) => Config::from_file(p)?,
+        None => Config::bundled()?,
+    };
+    if let Some(m) = &fly.map {
+        config.mission.map = Some(m.clone());
+    }
+    if let Some(d) = &fly.log_dir {
+        config.log_dir = d.clone();
+    }
+    let world = match &config.mission.map {
+        Some(p) => World::from_file(p)?,
+        None => World::default_arena(),
+    };
+    Ok((config, world))
+}
+
+fn fly(config: Config, world: World) -> anyhow::Result<bool> {
+    let rt = tokio::runtime::Builder::new_multi_thread()
+        .worker_threads(2)
+        .enable_all()
+        .build()
+        .context("async runtime")?;
+    let summary = rt.block_on(flight::onboard::fly(config, world, 0))?;
+    println!("{}", summary.render());
+    Ok(summary.success())
+}
+
+fn run(cli: Cli) -> anyhow::Result<bool> {
+    let cmd = cli.command.unwrap_or(Cmd::Mission {
+        fly: FlyArgs {
+            config: None,
+            map: None,
+            log_dir: None,
+        },
+        instance: 0,
+        kill_sensors_at: None,
+    });
+    match cmd {
+        Cmd::Mission {
+            fly: args,
+            instance,
+            kill_sensors_at,
+        } => {
+            let (mut config, world) = load(&args)?;
+            config.system_id = instance.saturating_add(1);
+            config.mavlink_url = format!("udpin:127.0.0.1:{}", 14540 + u16::from(instance));
+            let mut sitl_args = vec!["--instance".to_string(), instance.to_string()];
+            if let Some(m) = &config.mission.map {
+                sitl_args.push("--map".into());
+                sitl_args.push(m.display().to_string());
+            }
+            if let Some(t) = kill_sensors_at {
+                sitl_args.push("--kill-sensors-at".into());
+                sitl_args.push(t.to_string());
+            }
+            let sitl = SitlProcess::spawn(&sitl_args).context("starting the SITL process")?;
+            eprintln!("flight: SITL started as process {}", sitl.id());
+            let ok = fly(config, world);
+            drop(sitl);
+            ok
+        }
+        Cmd::Run { fly: args } => {
+            let (config, world) = load(&args)?;
+            fly(config, world)
+        }
+        Cmd::Sitl { args } => sitl::cli::run(args).map(|()| true),
+        Cmd::LogSummary { file } => {
+            let s = flight::summary::summarize(&file)?;
+            print!("{}", s.render());
+            Ok(true)
+        }
+    }
+}
+
+fn main() -> ExitCode {
+    match run(Cli::parse()) {
+        Ok(true) => ExitCode::SUCCESS,
+        Ok(false) => ExitCode::from(2),
+        Err(e) => {
+            eprintln!("flight: {e:#}");
+            ExitCode::FAILURE
+        }
+    }
+}

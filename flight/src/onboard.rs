@@ -1,0 +1,407 @@
+//! The onboard process: connects to PX4, starts the control loop thread, supervises the
+//! mission (arm, take off, offboard, land, disarm), logs telemetry, and reports the outcome.
+
+use crate::config::{Config, GuidanceKind};
+use crate::control::{ControlLoop, LoopEvent, LoopStats, Phase, PhaseCell, Subscribers};
+use crate::log::{FlightLog, LogRecord};
+use crate::mission::Mission;
+use anyhow::{bail, Context};
+use mavlink::dialects::common::{MavLandedState, MavMessage};
+use mavlink_bridge::{BridgeConfig, SetpointStreamer, Vehicle};
+use perception::time::monotonic_now_ns;
+use perception::transport::SensorNode;
+use policy::apf::{ApfGuidance, ApfParams};
+use policy::Guidance;
+use sitl::world::World;
+use std::path::PathBuf;
+use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
+use std::sync::mpsc;
+use std::sync::Arc;
+use std::time::{Duration, Instant};
+
+/// How a flight ended.
+#[derive(Debug, Clone)]
+pub struct FlightSummary {
+    /// Guidance that flew.
+    pub guidance: String,
+    /// Goals reached and goals in the mission.
+    pub goals: (usize, usize),
+    /// Crash reports seen on MAVLink.
+    pub collisions: u64,
+    /// Time from take-off command to disarm, seconds.
+    pub flight_time_s: f32,
+    /// Path length, metres.
+    pub path_length_m: f32,
+    /// Shortest scan return while guiding, metres.
+    pub min_clearance_m: f32,
+    /// Landed and disarmed at the end.
+    pub landed_disarmed: bool,
+    /// Why the mission ended early, if it did.
+    pub abort_reason: Option<String>,
+    /// The MCAP log.
+    pub log_path: PathBuf,
+    /// Figures of the control loop.
+    pub loop_stats: LoopStats,
+    /// Log records dropped because the logger fell behind.
+    pub log_dropped: u64,
+}
+
+impl FlightSummary {
+    /// True when every goal was reached without a collision and the vehicle is down.
+    pub fn success(&self) -> bool {
+        self.goals.0 == self.goals.1
+            && self.collisions == 0
+            && self.landed_disarmed
+            && self.abort_reason.is_none()
+    }
+
+    /// Human-readable summary.
+    pub fn render(&self) -> String {
+        let mut lat = self.loop_stats.latencies_ns.clone();
+        lat.sort_unstable();
+        let pct = |p: f64| {
+            lat.get(((lat.len() as f64 - 1.0) * p).round() as usize)
+                .copied()
+                .unwrap_or(0)
+        };
+        format!(
+            "outcome:        {}\nguidance:       {}\ngoals reached:  {} / {}\ncollisions:     {}\nflight time:    {:.1} s\npath length:    {:.1} m\nmin clearance:  {:.2} m (scan, from the vehicle centre)\nlanded+disarmed:{}\ndecisions:      {} (emergency overrides {}, degraded {})\nrejected samples (imu, scan, fwd, down, pose): {:?}\nsample-to-setpoint latency: median {:.1} us, p99 {:.1} us\nlog:            {} ({} records dropped)\n",
+            if self.success() { "SUCCESS" } else { "FAILURE" },
+            self.guidance,
+            self.goals.0,
+            self.goals.1,
+            self.collisions,
+            self.flight_time_s,
+            self.path_length_m,
+            self.min_clearance_m,
+            if self.landed_disarmed { " yes" } else { " no" },
+            self.loop_stats.decisions,
+            self.loop_stats.emergencies,
+            self.loop_stats.degraded_decisions,
+            self.loop_stats.rejected,
+            pct(0.5) as f64 / 1000.0,
+            pct(0.99) as f64 / 1000.0,
+            self.log_path.display(),
+            self.log_dropped,
+        ) + &self
+            .abort_reason
+            .as_ref()
+            .map(|r| format!("aborted:        {r}\n"))
+            .unwrap_or_default()
+    }
+}
+
+fn guidance_of(config: &Config) -> Box<dyn Guidance + Send> {
+    match config.guidance {
+        GuidanceKind::Apf { repulse_within_m } => Box::new(ApfGuidance {
+            params: ApfParams {
+                repulse_within_m,
+                ..ApfParams::default()
+            },
+        }),
+    }
+}
+
+fn landed_name(s: Option<MavLandedState>) -> &'static str {
+    match s {
+        Some(MavLandedState::MAV_LANDED_STATE_ON_GROUND) => "on_ground",
+        Some(MavLandedState::MAV_LANDED_STATE_IN_AIR) => "in_air",
+        Some(MavLandedState::MAV_LANDED_STATE_TAKEOFF) => "takeoff",
+        Some(MavLandedState::MAV_LANDED_STATE_LANDING) => "landing",
+        _ => "unknown",
+    }
+}
+
+/// Flies the mission of `world` with `config`; returns the summary (also on a failed mission).
+///
+/// # Errors
+/// Setup failures: no sensor transport, no log file, no vehicle on the link.
+pub async fn fly(
+    config: Config,
+    world: World,
+    start_index: usize,
+) -> anyhow::Result<FlightSummary> {
+    let log = Arc::new(
+        FlightLog::create(&config.log_dir, &world, monotonic_now_ns()).context("flight log")?,
+    );
+    let event = |log: &FlightLog, kind: &'static str, text: String| {
+        eprintln!("flight: {kind}: {text}");
+        log.log(LogRecord::Event {
+            t_ns: monotonic_now_ns(),
+            kind,
+            text,
+        });
+    };
+    let vehicle = Vehicle::connect(
+        &config.mavlink_url,
+        BridgeConfig {
+            system_id: config.system_id,
+            ..BridgeConfig::default()
+        },
+    )
+    .await
+    .context("MAVLink link")?;
+    vehicle
+        .wait_connected(Duration::from_secs(15))
+        .await
+        .context("no vehicle on the MAVLink link")?;
+    event(
+        &log,
+        "connected",
+        format!("vehicle {} on {}", config.system_id, config.mavlink_url),
+    );
+
+    // Crash reports and telemetry into the log.
+    let collisions = Arc::new(AtomicU64::new(0));
+    let statustext_task = {
+        let mut frames = vehicle.link().subscribe();
+        let log = log.clone();
+        let collisions = collisions.clone();
+        tokio::spawn(async move {
+            while let Ok(f) = frames.recv().await {
+                if let MavMessage::STATUSTEXT(t) = &f.msg {
+                    let bytes: &[u8] = &t.text[..];
+                    let text = String::from_utf8_lossy(bytes)
+                        .trim_end_matches('\0')
+                        .to_string();
+                    if text.starts_with("Crash") {
+                        collisions.fetch_add(1, Ordering::Relaxed);
+                    }
+                    log.log(LogRecord::Event {
+                        t_ns: monotonic_now_ns(),
+                        kind: "statustext",
+                        text,
+                    });
+                }
+            }
+        })
+    };
+    let telemetry_task = {
+        let vehicle = vehicle.clone();
+        let log = log.clone();
+        tokio::spawn(async move {
+            let mut tick = tokio::time::interval(Duration::from_millis(100));
+            let mut last_mode = None;
+            let mut was_alive = true;
+            loop {
+                tick.tick().await;
+                let s = vehicle.state();
+                if s.mode != last_mode {
+                    last_mode = s.mode;
+                    log.log(LogRecord::Event {
+                        t_ns: monotonic_now_ns(),
+                        kind: "mode",
+                        text: s.mode.map_or("unknown", |m| m.name()).to_string(),
+                    });
+                }
+                if s.link_alive != was_alive {
+                    was_alive = s.link_alive;
+                    let text = if s.link_alive {
+                        "MAVLink link back".to_string()
+                    } else {
+                        "MAVLink link lost: the vehicle's own failsafe takes over".to_string()
+                    };
+                    eprintln!("flight: link: {text}");
+                    log.log(LogRecord::Event {
+                        t_ns: monotonic_now_ns(),
+                        kind: "link",
+                        text,
+                    });
+                }
+                log.log(LogRecord::Telemetry {
+                    t_ns: monotonic_now_ns(),
+                    armed: s.armed,
+                    mode: s.mode.map_or("unknown", |m| m.name()),
+                    landed: landed_name(s.landed),
+                    pos_ned_m: s.pos_ned_m.unwrap_or_default(),
+                    link_alive: s.link_alive,
+                });
+            }
+        })
+    };
+
+    let mission = Mission::from_world(
+        &world,
+        start_index,
+        config.mission.takeoff_height_m,
+        config.mission.goal_tolerance_m,
+        config.mission.goal_height_tolerance_m,
+    );
+    let guidance = guidance_of(&config);
+    let guidance_name = guidance.name().to_string();
+    let streamer = Arc::new(SetpointStreamer::start(
+        &vehicle,
+        50.0,
+        Duration::from_millis(200),
+    ));
+    let phase = Arc::new(PhaseCell::default());
+    let stop = Arc::new(AtomicBool::new(false));
+    let (ev_tx, ev_rx) = mpsc::channel();
+    let control = ControlLoop {
+        config: config.clone(),
+        mission,
+        guidance,
+        streamer: streamer.clone(),
+        phase: phase.clone(),
+        events: ev_tx,
+        log: log.clone(),
+        stop: stop.clone(),
+    };
+    // iceoryx2 ports stay on the thread that made them, so the loop thread opens its own.
+    let (ready_tx, ready_rx) = std::sync::mpsc::sync_channel::<Result<(), String>>(1);
+    let system_id = config.system_id;
+    let loop_thread = std::thread::Builder::new()
+        .name("control".into())
+        .spawn(move || {
+            let opened = SensorNode::new(&format!("flight-v{system_id}"), system_id)
+                .and_then(|node| Subscribers::open(&node).map(|subs| (node, subs)));
+            match opened {
+                Ok((_node, subs)) => {
+                    let _ = ready_tx.send(Ok(()));
+                    control.run(subs)
+                }
+                Err(e) => {
+                    let _ = ready_tx.send(Err(e.to_string()));
+                    LoopStats::default()
+                }
+            }
+        })
+        .context("control thread")?;
+    match ready_rx.recv() {
+        Ok(Ok(())) => {}
+        Ok(Err(e)) => bail!("sensor transport: {e}"),
+        Err(_) => bail!("control thread ended before opening the sensors"),
+    }
+    // Events arrive on a std channel (the loop never touches async code); relay them.
+    let (async_tx, mut async_rx) = tokio::sync::mpsc::unbounded_channel();
+    std::thread::spawn(move || {
+        while let Ok(e) = ev_rx.recv() {
+            if async_tx.send(e).is_err() {
+                return;
+            }
+        }
+    });
+
+    let started = Instant::now();
+    let mut abort: Option<String> = None;
+    let result: anyhow::Result<()> = async {
+        vehicle.arm().await.context("arm")?;
+        event(&log, "armed", String::new());
+        vehicle
+            .takeoff(config.mission.takeoff_height_m)
+            .await
+            .context("take off")?;
+        event(
+            &log,
+            "took_off",
+            format!("{} m", config.mission.takeoff_height_m),
+        );
+        vehicle
+            .start_offboard(&streamer, Duration::from_millis(1200))
+            .await
+            .context("offboard")?;
+        event(&log, "offboard", guidance_name.clone());
+        phase.set(Phase::Guiding);
+        let deadline =
+            tokio::time::Instant::now() + Duration::from_secs_f32(config.mission.timeout_s);
+        loop {
+            let ev = tokio::select! {
+                e = async_rx.recv() => e,
+                _ = tokio::time::sleep_until(deadline) => {
+                    abort = Some(format!("mission timeout {} s", config.mission.timeout_s));
+                    break;
+                }
+            };
+            match ev {
+                Some(LoopEvent::GoalReached(name)) => event(&log, "goal_reached", name),
+                Some(LoopEvent::MissionComplete) => {
+                    event(&log, "mission_complete", String::new());
+                    break;
+                }
+                Some(LoopEvent::Degraded(why)) => {
+                    event(&log, "degraded", format!("hovering: {why}"))
+                }
+                Some(LoopEvent::Recovered) => event(&log, "recovered", String::new()),
+                Some(LoopEvent::LandNow(why)) => {
+                    abort = Some(format!("landed early: {why}"));
+                    break;
+                }
+                None => bail!("control loop ended"),
+            }
+            if collisions.load(Ordering::Relaxed) > 0 {
+                abort = Some("collision".into());
+                break;
+            }
+        }
+        Ok(())
+    }
+    .await;
+    if let Err(e) = &result {
+        abort.get_or_insert_with(|| format!("{e:#}"));
+    }
+    // Whatever happened: land, then disarm.
+    let landed_disarmed = land_and_disarm(&vehicle, &log).await;
+    phase.set(Phase::Finished);
+    stop.store(true, Ordering::Relaxed);
+    let loop_stats = loop_thread.join().unwrap_or_default();
+    let summary = FlightSummary {
+        guidance: guidance_name,
+        goals: (loop_stats.goals_reached, loop_stats.goal_count),
+        collisions: collisions.load(Ordering::Relaxed),
+        flight_time_s: started.elapsed().as_secs_f32(),
+        path_length_m: loop_stats.path_length_m,
+        min_clearance_m: loop_stats.min_clearance_m,
+        landed_disarmed,
+        abort_reason: abort,
+        log_path: log.path().to_path_buf(),
+        log_dropped: log.dropped(),
+        loop_stats,
+    };
+    log.log(LogRecord::Event {
+        t_ns: monotonic_now_ns(),
+        kind: "outcome",
+        text: format!(
+            "{}; goals {}/{}; collisions {}",
+            if summary.success() {
+                "success"
+            } else {
+                "failure"
+            },
+            summary.goals.0,
+            summary.goals.1,
+            summary.collisions
+        ),
+    });
+    drop(streamer);
+    // The logging tasks hold the last other references to the log: stop them, then close it.
+    statustext_task.abort();
+    telemetry_task.abort();
+    let _ = statustext_task.await;
+    let _ = telemetry_task.await;
+    if let Ok(log) = Arc::try_unwrap(log) {
+        log.finish().context("closing the log")?;
+    }
+    Ok(summary)
+}
+
+async fn land_and_disarm(vehicle: &Vehicle, log: &FlightLog) -> bool {
+    let s = vehicle.state();
+    if s.armed && s.landed != Some(MavLandedState::MAV_LANDED_STATE_ON_GROUND) {
+        if let Err(e) = vehicle.land(Duration::from_secs(30)).await {
+            log.log(LogRecord::Event {
+                t_ns: monotonic_now_ns(),
+                kind: "land_failed",
+                text: e.to_string(),
+            });
+        }
+    }
+    if vehicle.state().armed {
+        let _ = vehicle.disarm().await;
+    }
+    vehicle
+        .wait_for("landed and disarmed", Duration::from_secs(5), |s| {
+            !s.armed && s.landed == Some(MavLandedState::MAV_LANDED_STATE_ON_GROUND)
+        })
+        .await
+        .is_ok()
+}

@@ -1,0 +1,136 @@
+//! `flight log-summary`: channels, message counts, duration and outcome of a flight log.
+//!
+//! Reads the file linearly and stops at the first damaged record, so the log of a killed
+//! process is summarised up to its last finished chunk.
+
+use std::collections::BTreeMap;
+use std::path::Path;
+
+/// What a log holds.
+#[derive(Debug, Clone, Default, PartialEq)]
+pub struct LogSummary {
+    /// Messages per topic.
+    pub counts: BTreeMap<String, u64>,
+    /// Schema name per topic.
+    pub schemas: BTreeMap<String, String>,
+    /// Time from the first to the last message, seconds.
+    pub duration_s: f64,
+    /// The text of the last `outcome` event, if the flight got that far.
+    pub outcome: Option<String>,
+    /// Goals reached, from `goal_reached` events.
+    pub goals_reached: Vec<String>,
+    /// True if the file ended without its footer (the writer did not finish).
+    pub truncated: bool,
+}
+
+/// Why a log could not be summarised.
+#[derive(Debug, thiserror::Error)]
+#[non_exhaustive]
+pub enum SummaryError {
+    /// The file could not be read.
+    #[error("cannot read {path}: {source}")]
+    Io {
+        /// Path.
+        path: String,
+        /// Underlying error.
+        source: std::io::Error,
+    },
+    /// Not an MCAP file at all.
+    #[error("{0} is not an MCAP file")]
+    NotMcap(String),
+}
+
+/// Summarises the MCAP file at `path`.
+///
+/// # Errors
+/// [`SummaryError`] if the file cannot be read or is not MCAP.
+pub fn summarize(path: &Path) -> Result<LogSummary, SummaryError> {
+    let buf = std::fs::read(path).map_err(|source| SummaryError::Io {
+        path: path.display().to_string(),
+        source,
+    })?;
+    if buf.len() < 8 || &buf[..8] != b"\x89MCAP0\r\n" {
+        return Err(SummaryError::NotMcap(path.display().to_string()));
+    }
+    let mut s = LogSummary::default();
+    let (mut first, mut last) = (u64::MAX, 0u64);
+    let stream = match mcap::MessageStream::new_with_options(
+        &buf,
+        mcap::read::Options::IgnoreEndMagic.into(),
+    ) {
+        Ok(st) => st,
+        Err(_) => return Err(SummaryError::NotMcap(path.display().to_string())),
+    };
+    for m in stream {
+        let Ok(m) = m else {
+            s.truncated = true;
+            break;
+        };
+        *s.counts.entry(m.channel.topic.clone()).or_default() += 1;
+        if let Some(schema) = &m.channel.schema {
+            s.schemas
+                .entry(m.channel.topic.clone())
+                .or_insert_with(|| schema.name.clone());
+        }
+        first = first.min(m.log_time);
+        last = last.max(m.log_time);
+        if m.channel.topic == "/events" {
+            if let Ok(v) = serde_json::from_slice::<serde_json::Value>(&m.data) {
+                let kind = v.get("kind").and_then(|k| k.as_str()).unwrap_or("");
+                let text = v
+                    .get("text")
+                    .and_then(|k| k.as_str())
+                    .unwrap_or("")
+                    .to_string();
+                match kind {
+                    "outcome" => s.outcome = Some(text),
+                    "goal_reached" => s.goals_reached.push(text),
+                    _ => {}
+                }
+            }
+        }
+    }
+    if !buf.ends_with(b"\x89MCAP0\r\n") || buf.len() < 16 {
+        s.truncated = true;
+    }
+    if last >= first && first != u64::MAX {
+        s.duration_s = (last - first) as f64 * 1e-9;
+    }
+    Ok(s)
+}
+
+impl LogSummary {
+    /// Human-readable form.
+    pub fn render(&self) -> String {
+        let mut out = String::new();
+        out += &format!(
+            "duration: {:.1} s{}\n",
+            self.duration_s,
+            if self.truncated {
+                " (file not finished: read up to the last complete chunk)"
+            } else {
+                ""
+            }
+        );
+        out += &format!(
+            "outcome:  {}\n",
+            self.outcome.as_deref().unwrap_or("none recorded")
+        );
+        out += &format!(
+            "goals reached: {}\n",
+            if self.goals_reached.is_empty() {
+                "none".to_string()
+            } else {
+                self.goals_reached.join(", ")
+            }
+        );
+        out += "channels:\n";
+        for (topic, n) in &self.counts {
+            out += &format!(
+                "  {topic:<20} {:<22} {n}\n",
+                self.schemas.get(topic).map(String::as_str).unwrap_or("")
+            );
+        }
+        out
+    }
+}

@@ -1,0 +1,85 @@
+//! Command-line options of the stand-in, shared by the `sitl` binary and `flight sitl`.
+
+use crate::runner::{start, SitlOptions};
+use crate::sensors::SensorConfig;
+use crate::sim::SimConfig;
+use crate::world::World;
+use anyhow::Context;
+use std::path::PathBuf;
+
+/// Options of a stand-in vehicle run.
+#[derive(Debug, Clone, clap::Args)]
+pub struct SitlArgs {
+    /// PX4 SITL instance: ports shift by this number, system id is instance + 1.
+    #[arg(short, long, default_value_t = 0)]
+    pub instance: u8,
+    /// Map file (TOML); the bundled SAR arena when omitted.
+    #[arg(short, long)]
+    pub map: Option<PathBuf>,
+    /// Index of the map's start pose.
+    #[arg(long, default_value_t = 0)]
+    pub start: usize,
+    /// Simulated seconds per wall-clock second.
+    #[arg(long, default_value_t = 1.0)]
+    pub speed: f64,
+    /// Do not publish simulated sensors over iceoryx2.
+    #[arg(long)]
+    pub no_sensors: bool,
+    /// Seed of the sensor noise.
+    #[arg(long, default_value_t = 1)]
+    pub seed: u64,
+    /// Fault injection: the sensor publishers die at this simulated time, seconds.
+    #[arg(long, value_name = "SECONDS")]
+    pub kill_sensors_at: Option<f64>,
+}
+
+/// Runs the stand-in until Ctrl-C (SIGINT) or SIGTERM.
+///
+/// # Errors
+/// A bad map, a taken port, or a failed sensor transport.
+pub fn run(args: SitlArgs) -> anyhow::Result<()> {
+    let world = match &args.map {
+        Some(path) => World::from_file(path)?,
+        None => World::default_arena(),
+    };
+    let options = SitlOptions {
+        instance: args.instance,
+        sim: SimConfig {
+            start_index: args.start,
+            ..SimConfig::default()
+        },
+        speed: args.speed,
+        sensors: (!args.no_sensors).then(|| SensorConfig {
+            seed: args.seed,
+            ..SensorConfig::default()
+        }),
+        kill_sensors_at_s: args.kill_sensors_at,
+        ..SitlOptions::default()
+    };
+    let rt = tokio::runtime::Builder::new_current_thread()
+        .enable_all()
+        .build()
+        .context("cannot start the async runtime")?;
+    rt.block_on(async move {
+        let handle = start(world, options).await?;
+        let p = handle.ports;
+        eprintln!(
+            "sitl: system {} up; offboard link udp 127.0.0.1:{} -> :{}, GCS link :{} -> :{}; Ctrl-C stops",
+            handle.system_id, p.onboard_listen, p.onboard_remote, p.gcs_listen, p.gcs_remote
+        );
+        let mut term = tokio::signal::unix::signal(tokio::signal::unix::SignalKind::terminate())
+            .context("cannot listen for SIGTERM")?;
+        tokio::select! {
+            r = tokio::signal::ctrl_c() => r.context("cannot listen for Ctrl-C")?,
+            _ = term.recv() => {}
+        }
+        let truth = handle.truth();
+        handle.stop().await?;
+        eprintln!(
+            "sitl: stopped at t = {:.1} s, {} crash(es)",
+            truth.time_s,
+            truth.crashes.len()
+        );
+        Ok(())
+    })
+}
