@@ -26,6 +26,8 @@ use std::time::Duration;
 
 /// Decide on every n-th IMU sample.
 const IMU_PER_DECISION: u64 = 4;
+/// Without IMU samples for this long, the loop decides anyway (and finds the IMU stale), ns.
+const WATCHDOG_NS: u64 = 100_000_000;
 /// Log depth images every n-th decision.
 const DEPTH_LOG_EVERY: u64 = 5;
 /// Log the estimate every n-th decision.
@@ -167,21 +169,30 @@ impl ControlLoop {
         let mut last_pos: Option<[f32; 3]> = None;
         let land_after_ns = (self.config.degraded.land_after_stale_s * 1e9) as u64;
         let mut decision_count = 0u64;
+        let mut last_decision_ns = monotonic_now_ns();
         loop {
             if self.stop.load(Ordering::Relaxed) || self.phase.get() == Phase::Finished {
                 break;
             }
             let now = monotonic_now_ns();
-            let Some(imu) = subs.imu.poll(now) else {
-                std::thread::sleep(Duration::from_micros(500));
-                continue;
+            let imu = match subs.imu.poll(now) {
+                Some(imu) => {
+                    est.on_imu(&imu);
+                    imu_count += 1;
+                    if imu_count % IMU_PER_DECISION != 0 {
+                        continue;
+                    }
+                    self.log.log(LogRecord::Imu(imu));
+                    Some(imu)
+                }
+                // Without IMU samples the loop still wakes up, so a dead IMU is noticed.
+                None if now.saturating_sub(last_decision_ns) > WATCHDOG_NS => None,
+                None => {
+                    std::thread::sleep(Duration::from_micros(500));
+                    continue;
+                }
             };
-            est.on_imu(&imu);
-            imu_count += 1;
-            if imu_count % IMU_PER_DECISION != 0 {
-                continue;
-            }
-            self.log.log(LogRecord::Imu(imu));
+            last_decision_ns = now;
             if let Some(p) = subs.pose.poll(now) {
                 est.on_pose(&p);
                 self.log.log(LogRecord::Pose(p));
@@ -211,8 +222,12 @@ impl ControlLoop {
                 continue;
             }
             // Degraded operation: stale pose or scan means hover; if it lasts, land.
-            let worst = subs.pose.freshness(now).max(subs.scan.freshness(now));
-            if worst != Freshness::Fresh || !est.ready() {
+            let worst = subs
+                .pose
+                .freshness(now)
+                .max(subs.scan.freshness(now))
+                .max(subs.imu.freshness(now));
+            let Some(imu) = imu.filter(|_| worst == Freshness::Fresh && est.ready()) else {
                 stats.degraded_decisions += 1;
                 self.streamer.set(VelocitySetpoint::HOVER);
                 let since = *stale_since.get_or_insert_with(|| {
@@ -224,7 +239,7 @@ impl ControlLoop {
                     let _ = self.events.send(LoopEvent::LandNow("sensors stale"));
                 }
                 continue;
-            }
+            };
             if stale_since.take().is_some() {
                 let _ = self.events.send(LoopEvent::Recovered);
             }

@@ -15,12 +15,19 @@ impl SitlProcess {
     /// # Errors
     /// The OS error when the process cannot start.
     pub fn spawn(args: &[String]) -> std::io::Result<Self> {
+        use std::os::unix::process::CommandExt;
         let exe = std::env::current_exe()?;
-        let child = Command::new(exe)
-            .arg("sitl")
-            .args(args)
-            .stdin(Stdio::null())
-            .spawn()?;
+        let mut cmd = Command::new(exe);
+        cmd.arg("sitl").args(args).stdin(Stdio::null());
+        // SAFETY: prctl is async-signal-safe; it only asks the kernel to send SIGTERM to the
+        // child when this process dies, so a killed flight process never leaves a SITL behind.
+        unsafe {
+            cmd.pre_exec(|| {
+                libc::prctl(libc::PR_SET_PDEATHSIG, libc::SIGTERM);
+                Ok(())
+            });
+        }
+        let child = cmd.spawn()?;
         Ok(Self { child })
     }
 

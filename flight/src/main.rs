@@ -27,6 +27,12 @@ struct FlyArgs {
     /// Directory of the MCAP log; overrides the config's `log.dir`.
     #[arg(long)]
     log_dir: Option<PathBuf>,
+    /// Also write the flight summary as JSON to this file.
+    #[arg(long)]
+    summary_json: Option<PathBuf>,
+    /// Vehicle system id (PX4 instance + 1); overrides the config (and its default URL).
+    #[arg(long)]
+    system_id: Option<u8>,
 }
 
 #[derive(Debug, Subcommand)]
@@ -70,6 +76,11 @@ fn load(fly: &FlyArgs) -> anyhow::Result<(Config, World)> {
     if let Some(d) = &fly.log_dir {
         config.log_dir = d.clone();
     }
+    if let Some(id) = fly.system_id {
+        anyhow::ensure!(id > 0, "--system-id: 0 is the broadcast id");
+        config.system_id = id;
+        config.mavlink_url = format!("udpin:127.0.0.1:{}", 14540 + u16::from(id - 1));
+    }
     let world = match &config.mission.map {
         Some(p) => World::from_file(p)?,
         None => World::default_arena(),
@@ -77,7 +88,7 @@ fn load(fly: &FlyArgs) -> anyhow::Result<(Config, World)> {
     Ok((config, world))
 }
 
-fn fly(config: Config, world: World) -> anyhow::Result<bool> {
+fn fly(config: Config, world: World, summary_json: Option<&PathBuf>) -> anyhow::Result<bool> {
     let rt = tokio::runtime::Builder::new_multi_thread()
         .worker_threads(2)
         .enable_all()
@@ -85,6 +96,10 @@ fn fly(config: Config, world: World) -> anyhow::Result<bool> {
         .context("async runtime")?;
     let summary = rt.block_on(flight::onboard::fly(config, world, 0))?;
     println!("{}", summary.render());
+    if let Some(p) = summary_json {
+        std::fs::write(p, summary.to_json().to_string())
+            .with_context(|| format!("writing {}", p.display()))?;
+    }
     Ok(summary.success())
 }
 
@@ -94,6 +109,8 @@ fn run(cli: Cli) -> anyhow::Result<bool> {
             config: None,
             map: None,
             log_dir: None,
+            summary_json: None,
+            system_id: None,
         },
         instance: 0,
         kill_sensors_at: None,
@@ -118,13 +135,13 @@ fn run(cli: Cli) -> anyhow::Result<bool> {
             }
             let sitl = SitlProcess::spawn(&sitl_args).context("starting the SITL process")?;
             eprintln!("flight: SITL started as process {}", sitl.id());
-            let ok = fly(config, world);
+            let ok = fly(config, world, args.summary_json.as_ref());
             drop(sitl);
             ok
         }
         Cmd::Run { fly: args } => {
             let (config, world) = load(&args)?;
-            fly(config, world)
+            fly(config, world, args.summary_json.as_ref())
         }
         Cmd::Sitl { args } => sitl::cli::run(args).map(|()| true),
         Cmd::LogSummary { file } => {

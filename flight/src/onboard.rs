@@ -55,6 +55,38 @@ impl FlightSummary {
             && self.abort_reason.is_none()
     }
 
+    /// The summary as JSON (for tests and tools).
+    pub fn to_json(&self) -> serde_json::Value {
+        let mut lat = self.loop_stats.latencies_ns.clone();
+        lat.sort_unstable();
+        let pct = |p: f64| {
+            lat.get(((lat.len() as f64 - 1.0) * p).round() as usize)
+                .copied()
+                .unwrap_or(0)
+        };
+        serde_json::json!({
+            "success": self.success(),
+            "guidance": self.guidance,
+            "goals_reached": self.goals.0,
+            "goal_count": self.goals.1,
+            "collisions": self.collisions,
+            "flight_time_s": self.flight_time_s,
+            "path_length_m": self.path_length_m,
+            "min_clearance_m": if self.min_clearance_m.is_finite() { Some(self.min_clearance_m) } else { None },
+            "landed_disarmed": self.landed_disarmed,
+            "abort_reason": self.abort_reason,
+            "log_path": self.log_path.display().to_string(),
+            "log_dropped": self.log_dropped,
+            "decisions": self.loop_stats.decisions,
+            "emergencies": self.loop_stats.emergencies,
+            "degraded_decisions": self.loop_stats.degraded_decisions,
+            "rejected": self.loop_stats.rejected,
+            "received": self.loop_stats.received,
+            "latency_median_ns": pct(0.5),
+            "latency_p99_ns": pct(0.99),
+        })
+    }
+
     /// Human-readable summary.
     pub fn render(&self) -> String {
         let mut lat = self.loop_stats.latencies_ns.clone();
@@ -304,9 +336,19 @@ pub async fn fly(
         phase.set(Phase::Guiding);
         let deadline =
             tokio::time::Instant::now() + Duration::from_secs_f32(config.mission.timeout_s);
+        let mut term = tokio::signal::unix::signal(tokio::signal::unix::SignalKind::terminate())
+            .context("SIGTERM handler")?;
         loop {
             let ev = tokio::select! {
                 e = async_rx.recv() => e,
+                _ = tokio::signal::ctrl_c() => {
+                    abort = Some("interrupted (Ctrl-C)".into());
+                    break;
+                }
+                _ = term.recv() => {
+                    abort = Some("terminated (SIGTERM)".into());
+                    break;
+                }
                 _ = tokio::time::sleep_until(deadline) => {
                     abort = Some(format!("mission timeout {} s", config.mission.timeout_s));
                     break;

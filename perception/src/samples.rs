@@ -268,6 +268,9 @@ mod tests {
         assert_eq!(std::mem::size_of::<SlamPose>(), 16 + 12 + 16 + 4);
         assert_eq!(std::mem::offset_of!(LidarScan, ranges_m), 40);
         assert_eq!(std::mem::offset_of!(DepthImage, depth_mm), 40);
+        // perception/LAYOUT.md documents these sizes for drivers in other languages.
+        assert_eq!(std::mem::size_of::<LidarScan>(), 1480);
+        assert_eq!(std::mem::size_of::<DepthImage>(), 13864);
     }
 
     #[test]

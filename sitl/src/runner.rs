@@ -303,11 +303,9 @@ pub async fn start(world: World, options: SitlOptions) -> Result<SitlHandle, Sit
                 run_loop(
                     sim,
                     endpoint,
-                    sockets,
-                    peers,
+                    (sockets, peers),
                     options.speed,
-                    sensors,
-                    options.kill_sensors_at_s,
+                    (sensors, options.kill_sensors_at_s),
                     truth_tx,
                     stop_rx,
                 )
@@ -352,11 +350,9 @@ async fn flush(
 async fn run_loop(
     mut sim: Sim,
     mut endpoint: Endpoint,
-    sockets: [UdpSocket; 2],
-    mut peers: [SocketAddr; 2],
+    (sockets, mut peers): ([UdpSocket; 2], [SocketAddr; 2]),
     speed: f64,
-    mut sensors: Option<(SensorSuite, IceoryxSink)>,
-    kill_sensors_at_s: Option<f64>,
+    (mut sensors, kill_sensors_at_s): (Option<(SensorSuite, IceoryxSink)>, Option<f64>),
     truth_tx: watch::Sender<Truth>,
     mut stop: oneshot::Receiver<()>,
 ) -> Result<(), SitlError> {

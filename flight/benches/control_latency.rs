@@ -1,0 +1,203 @@
+//! Control-loop latency: from an IMU sample's publication on iceoryx2 to the setpoint datagram
+//! arriving at a UDP socket that stands in for PX4, through the real control loop, safety
+//! layer, setpoint streamer and MAVLink encoder. Also the compute-only cost of one decision.
+//!
+//! Run: `cargo bench -p flight --bench control_latency`. Results go in docs/benchmarks.md.
+
+use flight::config::Config;
+use flight::control::{ControlLoop, Phase, PhaseCell, Subscribers};
+use flight::log::FlightLog;
+use flight::mission::Mission;
+use flight::safety::SafetyLayer;
+use mavlink::dialects::common::MavMessage;
+use mavlink_bridge::codec::{decode_datagram, DecodeStats};
+use mavlink_bridge::{BridgeConfig, SetpointStreamer, Vehicle};
+use perception::samples::{ImuSample, LidarScan, SampleHeader, SlamPose};
+use perception::time::monotonic_now_ns;
+use perception::transport::{SensorNode, Stream};
+use policy::apf::ApfGuidance;
+use policy::obs::{build, EstState, GuidanceRef, Observation};
+use policy::{Action, Guidance};
+use sitl::world::World;
+use std::sync::atomic::AtomicBool;
+use std::sync::Arc;
+use std::time::{Duration, Instant};
+
+const SYSTEM_ID: u8 = 201;
+const SECONDS: u64 = 20;
+
+fn pct(v: &mut [u64], p: f64) -> f64 {
+    v.sort_unstable();
+    v[((v.len() as f64 - 1.0) * p).round() as usize] as f64 / 1000.0
+}
+
+fn scan() -> LidarScan {
+    let mut s = LidarScan {
+        angle_increment_rad: std::f32::consts::TAU / 72.0,
+        range_min_m: 0.1,
+        range_max_m: 12.0,
+        count: 72,
+        ..LidarScan::default()
+    };
+    s.ranges_m[..72].fill(5.0);
+    s
+}
+
+fn compute_only() {
+    let cfg = Config::bundled().expect("config");
+    let safety = SafetyLayer::new(cfg.limits, cfg.safety);
+    let mut g = ApfGuidance::default();
+    let mut obs = Observation::default();
+    let s = scan();
+    let est = EstState {
+        pos_ned_m: [1.0, 1.0, -1.5],
+        yaw_rad: 0.3,
+        ..EstState::default()
+    };
+    let r = GuidanceRef {
+        goal_ned_m: [5.0, 3.0, -1.5],
+    };
+    let mut times = Vec::with_capacity(200_000);
+    for i in 0..200_000u32 {
+        let t0 = Instant::now();
+        let mut e = est;
+        e.yaw_rad += (i % 100) as f32 * 1e-3;
+        build(&e, &r, Some(&s), None, Action::default(), &mut obs);
+        let a = g.decide(&obs);
+        let out = safety.apply(a, &obs, None);
+        std::hint::black_box(out);
+        times.push(t0.elapsed().as_nanos() as u64);
+    }
+    println!(
+        "decision compute (obs build + APF + safety), {} runs: median {:.3} us, p99 {:.3} us",
+        times.len(),
+        pct(&mut times, 0.5),
+        pct(&mut times, 0.99)
+    );
+}
+
+fn main() {
+    compute_only();
+    let rt = tokio::runtime::Builder::new_multi_thread()
+        .worker_threads(1)
+        .enable_all()
+        .build()
+        .expect("rt");
+    // The PX4 stand-in for this bench: a UDP socket that records when setpoints arrive.
+    let px4 = std::net::UdpSocket::bind("127.0.0.1:0").expect("bind");
+    px4.set_read_timeout(Some(Duration::from_millis(50)))
+        .expect("timeout");
+    let px4_addr = px4.local_addr().expect("addr");
+    let (vehicle, streamer) = rt.block_on(async {
+        let v = Vehicle::connect(
+            &format!("udpout:{px4_addr}"),
+            BridgeConfig {
+                system_id: SYSTEM_ID,
+                ..BridgeConfig::default()
+            },
+        )
+        .await
+        .expect("link");
+        let s = SetpointStreamer::start(&v, 50.0, Duration::from_millis(200));
+        (v, Arc::new(s))
+    });
+    let world = World::from_toml(
+        "name = \"b\"\nfloor_height_m = 0.0\n[[goals]]\nname = \"far\"\npos_m = [500.0, 0.0, 1.5]\n[[starts]]\nname = \"s\"\npos_m = [0.0, 0.0]\n",
+    )
+    .expect("map");
+    let cfg = Config::bundled().expect("config");
+    let dir = std::env::temp_dir().join("flight-bench-log");
+    let log = Arc::new(FlightLog::create(&dir, &world, monotonic_now_ns()).expect("log"));
+    let phase = Arc::new(PhaseCell::default());
+    phase.set(Phase::Guiding);
+    let stop = Arc::new(AtomicBool::new(false));
+    let (ev_tx, _ev_rx) = std::sync::mpsc::channel();
+    let control = ControlLoop {
+        mission: Mission::from_world(&world, 0, 1.5, 0.3, 0.25),
+        config: cfg,
+        guidance: Box::new(ApfGuidance::default()),
+        streamer: streamer.clone(),
+        phase: phase.clone(),
+        events: ev_tx,
+        log,
+        stop: stop.clone(),
+    };
+    let loop_thread = std::thread::spawn(move || {
+        let node = SensorNode::new("bench-flight", SYSTEM_ID).expect("node");
+        let subs = Subscribers::open(&node).expect("subs");
+        control.run(subs)
+    });
+    // The driver side, publishing as real sensor drivers would.
+    let node = SensorNode::new("bench-driver", SYSTEM_ID).expect("node");
+    let mut imu_pub = node.publisher::<ImuSample>(Stream::Imu).expect("imu");
+    let mut pose_pub = node.publisher::<SlamPose>(Stream::Pose).expect("pose");
+    let mut scan_pub = node.publisher::<LidarScan>(Stream::Scan).expect("scan");
+    std::thread::sleep(Duration::from_millis(300));
+    let mut latencies = Vec::new();
+    let mut buf = [0u8; 512];
+    let start = Instant::now();
+    let mut k = 0u64;
+    let s = scan();
+    // Drain what the streamer sent before the loop decided anything.
+    while px4.recv(&mut buf).is_ok() {}
+    while start.elapsed() < Duration::from_secs(SECONDS) {
+        let t = monotonic_now_ns();
+        let header = SampleHeader {
+            stamp_ns: t,
+            seq: 0,
+        };
+        if k % 7 == 0 {
+            let _ = pose_pub.publish(&SlamPose {
+                header,
+                pos_ned_m: [0.0, 0.0, -1.5],
+                q_ned_from_body: [1.0, 0.0, 0.0, 0.0],
+                quality: 1.0,
+            });
+        }
+        if k % 20 == 0 {
+            let _ = scan_pub.publish(&LidarScan { header, ..s });
+        }
+        let _ = imu_pub.publish(&ImuSample {
+            header,
+            accel_body_m_s2: [0.0, 0.0, -9.81],
+            gyro_body_rad_s: [0.0; 3],
+        });
+        k += 1;
+        // Every fourth IMU sample triggers a decision: time until its setpoint is on the wire.
+        if k % 4 == 0 && k > 40 {
+            let deadline = Instant::now() + Duration::from_millis(4);
+            while Instant::now() < deadline {
+                let Ok(n) = px4.recv(&mut buf) else { break };
+                let mut got = false;
+                decode_datagram(&buf[..n], &mut DecodeStats::default(), |f| {
+                    got |= matches!(f.msg, MavMessage::SET_POSITION_TARGET_LOCAL_NED(_));
+                });
+                if got {
+                    latencies.push(monotonic_now_ns().saturating_sub(t));
+                    break;
+                }
+            }
+        }
+        // 200 Hz IMU.
+        let next = t + 5_000_000;
+        while monotonic_now_ns() < next {
+            std::thread::sleep(Duration::from_micros(100));
+        }
+    }
+    stop.store(true, std::sync::atomic::Ordering::Relaxed);
+    let stats = loop_thread.join().expect("loop");
+    let mut inner = stats.latencies_ns.clone();
+    drop(vehicle);
+    println!(
+        "sample -> setpoint on the wire (iceoryx2 in, loop, streamer, UDP out), {} decisions: median {:.1} us, p99 {:.1} us",
+        latencies.len(),
+        pct(&mut latencies, 0.5),
+        pct(&mut latencies, 0.99)
+    );
+    println!(
+        "sample stamp -> setpoint handed to the streamer (inside the loop), {} decisions: median {:.1} us, p99 {:.1} us",
+        inner.len(),
+        pct(&mut inner, 0.5),
+        pct(&mut inner, 0.99)
+    );
+}

@@ -1,0 +1,374 @@
+//! End-to-end flights: the SITL and the flight process as two processes, talking only through
+//! iceoryx2 and MAVLink over loopback UDP; logs read back by the Python `mcap` package.
+//!
+//! Needs Python 3 with `mcap`, `iceoryx2` and `pymavlink` (`.ci/run` installs them). Each test
+//! has its own PX4 instance, so ports and iceoryx2 services never collide.
+
+use std::io::Write;
+use std::path::{Path, PathBuf};
+use std::process::{Child, Command, Output, Stdio};
+use std::time::{Duration, Instant};
+
+const FLIGHT: &str = env!("CARGO_BIN_EXE_flight");
+
+fn python() -> String {
+    std::env::var("PYTHON").unwrap_or_else(|_| "python3".into())
+}
+
+fn script(name: &str) -> PathBuf {
+    Path::new(env!("CARGO_MANIFEST_DIR"))
+        .join("../tests/py")
+        .join(name)
+}
+
+fn temp_dir(tag: &str) -> PathBuf {
+    let d = std::env::temp_dir().join(format!("flight-e2e-{tag}-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&d);
+    std::fs::create_dir_all(&d).expect("temp dir");
+    d
+}
+
+/// Waits for a child with a deadline; kills it if the deadline passes.
+fn wait_with_deadline(mut child: Child, limit: Duration) -> Output {
+    let start = Instant::now();
+    loop {
+        if child.try_wait().expect("wait").is_some() {
+            return child.wait_with_output().expect("output");
+        }
+        if start.elapsed() > limit {
+            let _ = child.kill();
+            let out = child.wait_with_output().expect("output");
+            panic!(
+                "process ran past {limit:?}:\n{}\n{}",
+                String::from_utf8_lossy(&out.stdout),
+                String::from_utf8_lossy(&out.stderr)
+            );
+        }
+        std::thread::sleep(Duration::from_millis(100));
+    }
+}
+
+fn summary(path: &Path) -> serde_json::Value {
+    let text = std::fs::read_to_string(path).expect("summary json written");
+    serde_json::from_str(&text).expect("summary json")
+}
+
+fn check_mcap(log: &str, extra: &[&str]) -> serde_json::Value {
+    let out = Command::new(python())
+        .arg(script("check_mcap.py"))
+        .arg(log)
+        .args(extra)
+        .output()
+        .expect("python3 runs");
+    let stdout = String::from_utf8_lossy(&out.stdout);
+    assert!(
+        out.status.success(),
+        "check_mcap failed:\n{stdout}\n{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let line = stdout
+        .lines()
+        .find(|l| l.starts_with('{'))
+        .expect("report line");
+    serde_json::from_str(line).expect("report json")
+}
+
+#[test]
+fn default_mission_two_processes_all_goals_no_collision() {
+    let dir = temp_dir("mission");
+    let sj = dir.join("summary.json");
+    let child = Command::new(FLIGHT)
+        .args(["mission", "--instance", "30", "--log-dir"])
+        .arg(&dir)
+        .arg("--summary-json")
+        .arg(&sj)
+        .stdout(Stdio::piped())
+        .stderr(Stdio::piped())
+        .spawn()
+        .expect("spawn flight");
+    let out = wait_with_deadline(child, Duration::from_secs(400));
+    let stdout = String::from_utf8_lossy(&out.stdout);
+    assert!(
+        out.status.success(),
+        "mission failed ({}):\n{stdout}\n{}",
+        out.status,
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let s = summary(&sj);
+    assert_eq!(s["goals_reached"], s["goal_count"], "{s}");
+    assert_eq!(s["goal_count"], 5);
+    assert_eq!(s["collisions"], 0);
+    assert_eq!(s["landed_disarmed"], true);
+    // The emergency override acts at 0.6 m; the collision sphere is 0.4 m.
+    let clearance = s["min_clearance_m"].as_f64().expect("clearance");
+    assert!(clearance > 0.5, "min clearance {clearance} m");
+    assert_eq!(s["rejected"], serde_json::json!([0, 0, 0, 0, 0]));
+    assert!(stdout.contains("guidance:       apf"), "{stdout}");
+    let log = s["log_path"].as_str().expect("log path");
+    let report = check_mcap(log, &["--min-duration", "30"]);
+    assert_eq!(report["complete"], true);
+    assert_eq!(report["goals"].as_array().map(Vec::len), Some(5));
+    assert!(report["outcome"]
+        .as_str()
+        .is_some_and(|o| o.starts_with("success")));
+    // Our own summary subcommand agrees with the independent reader.
+    let own = Command::new(FLIGHT)
+        .args(["log-summary", log])
+        .output()
+        .expect("log-summary");
+    let own = String::from_utf8_lossy(&own.stdout);
+    let scans = report["counts"]["/scan"].as_u64().expect("scan count");
+    assert!(
+        own.contains(&format!("foxglove.LaserScan     {scans}")),
+        "{own}"
+    );
+}
+
+#[test]
+fn sensor_publisher_killed_mid_flight_hovers_then_lands() {
+    let dir = temp_dir("sensors-killed");
+    let sj = dir.join("summary.json");
+    let child = Command::new(FLIGHT)
+        .args([
+            "mission",
+            "--instance",
+            "31",
+            "--kill-sensors-at",
+            "20",
+            "--log-dir",
+        ])
+        .arg(&dir)
+        .arg("--summary-json")
+        .arg(&sj)
+        .stdout(Stdio::piped())
+        .stderr(Stdio::piped())
+        .spawn()
+        .expect("spawn flight");
+    let out = wait_with_deadline(child, Duration::from_secs(200));
+    assert_eq!(
+        out.status.code(),
+        Some(2),
+        "a mission cut short is a failure"
+    );
+    let s = summary(&sj);
+    assert!(
+        s["abort_reason"]
+            .as_str()
+            .is_some_and(|r| r.contains("sensors stale")),
+        "{s}"
+    );
+    assert!(
+        s["degraded_decisions"].as_u64().is_some_and(|n| n > 50),
+        "hovered first: {s}"
+    );
+    assert_eq!(s["landed_disarmed"], true, "{s}");
+    assert_eq!(s["collisions"], 0);
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    assert!(stderr.contains("degraded: hovering"), "{stderr}");
+    let report = check_mcap(
+        s["log_path"].as_str().expect("log"),
+        &["--min-duration", "10"],
+    );
+    assert!(report["outcome"]
+        .as_str()
+        .is_some_and(|o| o.starts_with("failure")));
+}
+
+/// A map with one goal straight ahead, for short flights.
+const SHORT_MAP: &str = r#"
+name = "short"
+floor_height_m = 0.0
+[[goals]]
+name = "ahead"
+pos_m = [2.0, 0.0, 1.5]
+[[starts]]
+name = "s"
+pos_m = [0.0, 0.0]
+"#;
+
+#[test]
+fn flight_process_killed_the_sitl_failsafe_lands_and_the_log_is_readable() {
+    let dir = temp_dir("flight-killed");
+    let map = dir.join("short.toml");
+    std::fs::File::create(&map)
+        .and_then(|mut f| {
+            f.write_all(
+                SHORT_MAP
+                    .replace("2.0, 0.0, 1.5", "8.0, 0.0, 1.5")
+                    .as_bytes(),
+            )
+        })
+        .expect("map");
+    let instance = 32u8;
+    let sitl = Command::new(FLIGHT)
+        .args(["sitl", "--instance", &instance.to_string(), "--map"])
+        .arg(&map)
+        .stderr(Stdio::null())
+        .spawn()
+        .expect("spawn sitl");
+    let _sitl = KillOnDrop(sitl);
+    let flight = Command::new(FLIGHT)
+        .args(["run", "--system-id", &(instance + 1).to_string(), "--map"])
+        .arg(&map)
+        .arg("--log-dir")
+        .arg(&dir)
+        .stdout(Stdio::null())
+        .stderr(Stdio::piped())
+        .spawn()
+        .expect("spawn flight");
+    // A ground station on the GCS link watches the vehicle throughout.
+    let rt = tokio::runtime::Builder::new_current_thread()
+        .enable_all()
+        .build()
+        .expect("rt");
+    rt.block_on(async move {
+        use mavlink_bridge::{BridgeConfig, Px4Mode, Vehicle};
+        let gcs = Vehicle::connect(
+            &format!("udpin:127.0.0.1:{}", 14550 + u16::from(instance)),
+            BridgeConfig {
+                system_id: 250,
+                component_id: 190,
+                ..BridgeConfig::default()
+            },
+        )
+        .await
+        .expect("gcs link");
+        gcs.wait_for("offboard flight", Duration::from_secs(30), |s| {
+            s.mode == Some(Px4Mode::Offboard) && s.pos_ned_m.is_some_and(|p| p[0] > 1.0)
+        })
+        .await
+        .expect("flight under way");
+        let pid = i32::try_from(flight.id()).expect("pid");
+        // SAFETY: killing our own child process, as a crash would.
+        unsafe {
+            libc::kill(pid, libc::SIGKILL);
+        }
+        let _ = wait_with_deadline(flight, Duration::from_secs(5));
+        // PX4's rule: COM_OF_LOSS_T (1 s) to hold, COM_FAIL_ACT_T (5 s) in hold, then land.
+        gcs.wait_for("hold", Duration::from_secs(4), |s| {
+            s.mode == Some(Px4Mode::Hold)
+        })
+        .await
+        .expect("failsafe hold");
+        gcs.wait_for("land", Duration::from_secs(8), |s| {
+            s.mode == Some(Px4Mode::Land)
+        })
+        .await
+        .expect("failsafe land");
+        gcs.wait_for("landed and disarmed", Duration::from_secs(15), |s| {
+            !s.armed
+                && s.landed
+                    == Some(mavlink::dialects::common::MavLandedState::MAV_LANDED_STATE_ON_GROUND)
+        })
+        .await
+        .expect("landed");
+    });
+    let log = std::fs::read_dir(&dir)
+        .expect("dir")
+        .filter_map(Result::ok)
+        .map(|e| e.path())
+        .find(|p| p.extension().is_some_and(|x| x == "mcap"))
+        .expect("a log was written");
+    let report = check_mcap(
+        log.to_str().expect("utf8"),
+        &["--truncated-ok", "--min-duration", "2"],
+    );
+    assert_eq!(
+        report["complete"], false,
+        "the killed writer never finished"
+    );
+    assert!(
+        report["counts"]["/scan"].as_u64().is_some_and(|n| n > 10),
+        "{report}"
+    );
+    let own = Command::new(FLIGHT)
+        .arg("log-summary")
+        .arg(&log)
+        .output()
+        .expect("log-summary");
+    assert!(own.status.success());
+    assert!(String::from_utf8_lossy(&own.stdout).contains("file not finished"));
+}
+
+#[test]
+fn python_published_scans_are_consumed_and_malformed_ones_rejected() {
+    let dir = temp_dir("python-scan");
+    let map = dir.join("short.toml");
+    std::fs::write(&map, SHORT_MAP).expect("map");
+    let instance = 34u8;
+    let sj = dir.join("summary.json");
+    let sitl = Command::new(FLIGHT)
+        .args(["sitl", "--instance", &instance.to_string(), "--map"])
+        .arg(&map)
+        .stderr(Stdio::null())
+        .spawn()
+        .expect("spawn sitl");
+    let _sitl = KillOnDrop(sitl);
+    let flight = Command::new(FLIGHT)
+        .args(["run", "--system-id", &(instance + 1).to_string(), "--map"])
+        .arg(&map)
+        .arg("--log-dir")
+        .arg(&dir)
+        .arg("--summary-json")
+        .arg(&sj)
+        .stdout(Stdio::piped())
+        .stderr(Stdio::piped())
+        .spawn()
+        .expect("spawn flight");
+    // While the flight process starts up, a Python driver publishes on the same scan service.
+    let py = Command::new(python())
+        .arg(script("publish_scan.py"))
+        .args(["--system-id", &(instance + 1).to_string(), "--seconds", "4"])
+        .output()
+        .expect("python publisher");
+    let py_out = String::from_utf8_lossy(&py.stdout);
+    assert!(
+        py.status.success(),
+        "publisher failed:\n{py_out}\n{}",
+        String::from_utf8_lossy(&py.stderr)
+    );
+    let out = wait_with_deadline(flight, Duration::from_secs(120));
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let s = summary(&sj);
+    let malformed: u64 = py_out
+        .lines()
+        .find_map(|l| l.strip_prefix("malformed "))
+        .and_then(|n| n.trim().parse().ok())
+        .expect("publisher reports its malformed count");
+    assert!(malformed >= 10);
+    let rejected = s["rejected"][1].as_u64().expect("scan rejections");
+    assert!(
+        rejected >= malformed / 2,
+        "rejected {rejected} of {malformed} malformed scans: {s}"
+    );
+    // The marker scans (every range 7.25 m) made it into the log through the flight process.
+    let out = Command::new(python())
+        .arg(script("find_marker_scan.py"))
+        .arg(s["log_path"].as_str().expect("log"))
+        .output()
+        .expect("python3");
+    assert!(
+        out.status.success(),
+        "no marker scan in the log:\n{}{}",
+        String::from_utf8_lossy(&out.stdout),
+        String::from_utf8_lossy(&out.stderr)
+    );
+}
+
+struct KillOnDrop(Child);
+
+impl Drop for KillOnDrop {
+    fn drop(&mut self) {
+        if let Ok(pid) = i32::try_from(self.0.id()) {
+            // SAFETY: signalling our own child.
+            unsafe {
+                libc::kill(pid, libc::SIGTERM);
+            }
+        }
+        let _ = self.0.wait();
+    }
+}
