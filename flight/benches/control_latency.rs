@@ -98,7 +98,9 @@ fn main() {
         )
         .await
         .expect("link");
-        let s = SetpointStreamer::start(&v, 50.0, Duration::from_millis(200));
+        // 2 Hz: the periodic resend then never fires between decisions (every 20 ms, each
+        // restarting the period), so every setpoint on the wire is a decision's.
+        let s = SetpointStreamer::start(&v, 2.0, Duration::from_millis(200));
         (v, Arc::new(s))
     });
     let world = World::from_toml(
@@ -138,9 +140,25 @@ fn main() {
     let start = Instant::now();
     let mut k = 0u64;
     let s = scan();
-    // Drain what the streamer sent before the loop decided anything.
-    while px4.recv(&mut buf).is_ok() {}
+    // Drain what the streamer sent before the loop decided anything (it keeps sending at
+    // 50 Hz, so drain for a bounded time, not until silence).
+    px4.set_read_timeout(Some(Duration::from_millis(1)))
+        .expect("timeout");
+    let drain_until = Instant::now() + Duration::from_millis(100);
+    while Instant::now() < drain_until {
+        let _ = px4.recv(&mut buf);
+    }
     while start.elapsed() < Duration::from_secs(SECONDS) {
+        // Measure after every sample: only the loop knows which fourth sample it decides on.
+        let trigger = k > 40;
+        if trigger {
+            // Nothing stale in the socket: the next setpoint is this sample's decision.
+            px4.set_nonblocking(true).expect("nonblocking");
+            while px4.recv(&mut buf).is_ok() {}
+            px4.set_nonblocking(false).expect("blocking");
+            px4.set_read_timeout(Some(Duration::from_millis(4)))
+                .expect("timeout");
+        }
         let t = monotonic_now_ns();
         let header = SampleHeader {
             stamp_ns: t,
@@ -163,8 +181,8 @@ fn main() {
             gyro_body_rad_s: [0.0; 3],
         });
         k += 1;
-        // Every fourth IMU sample triggers a decision: time until its setpoint is on the wire.
-        if k % 4 == 0 && k > 40 {
+        // A sample that triggered a decision: time until its setpoint is on the wire.
+        if trigger {
             let deadline = Instant::now() + Duration::from_millis(4);
             while Instant::now() < deadline {
                 let Ok(n) = px4.recv(&mut buf) else { break };

@@ -2,7 +2,7 @@
 //!
 //! iceoryx2 publish-subscribe has no blocking receive without a separate event service (which a
 //! driver in another language would also have to signal), so the loop polls the IMU queue every
-//! half millisecond and decides on every fourth IMU sample (50 Hz at 200 Hz IMU). Other streams
+//! 100 microseconds and decides on every fourth IMU sample (50 Hz at 200 Hz IMU). Other streams
 //! are drained at each decision and their newest valid sample is used.
 //!
 //! Nothing in the loop allocates or blocks: samples are copied into fixed buffers, records go to
@@ -26,6 +26,9 @@ use std::time::Duration;
 
 /// Decide on every n-th IMU sample.
 const IMU_PER_DECISION: u64 = 4;
+/// Sleep between IMU polls: bounds the sample-to-decision latency (about half of it on
+/// average) at a few thousand wake-ups a second.
+const POLL_SLEEP: Duration = Duration::from_micros(100);
 /// Without IMU samples for this long, the loop decides anyway (and finds the IMU stale), ns.
 const WATCHDOG_NS: u64 = 100_000_000;
 /// Log depth images every n-th decision.
@@ -188,7 +191,7 @@ impl ControlLoop {
                 // Without IMU samples the loop still wakes up, so a dead IMU is noticed.
                 None if now.saturating_sub(last_decision_ns) > WATCHDOG_NS => None,
                 None => {
-                    std::thread::sleep(Duration::from_micros(500));
+                    std::thread::sleep(POLL_SLEEP);
                     continue;
                 }
             };

@@ -372,3 +372,48 @@ impl Drop for KillOnDrop {
         let _ = self.0.wait();
     }
 }
+
+#[test]
+fn shared_memory_of_a_killed_sitl_is_cleaned_up_at_start() {
+    let instance = "35";
+    let start = || {
+        Command::new(FLIGHT)
+            .args(["sitl", "--instance", instance])
+            .stderr(Stdio::piped())
+            .spawn()
+            .expect("spawn sitl")
+    };
+    let mut first = start();
+    // Give it time to create its node and publishers, then kill it as a crash would.
+    std::thread::sleep(Duration::from_millis(1500));
+    let pid = i32::try_from(first.id()).expect("pid");
+    // SAFETY: killing our own child.
+    unsafe {
+        libc::kill(pid, libc::SIGKILL);
+    }
+    let _ = first.wait();
+    let cleaned = perception::transport::cleanup_dead_nodes();
+    assert!(
+        cleaned >= 1,
+        "the killed SITL's node was found dead and removed"
+    );
+    // A new SITL on the same services starts and publishes.
+    let second = start();
+    let mut second = KillOnDrop(second);
+    std::thread::sleep(Duration::from_millis(1500));
+    assert!(
+        second.0.try_wait().expect("wait").is_none(),
+        "second SITL is running"
+    );
+    let node = perception::transport::SensorNode::new("cleanup-test", 36).expect("node");
+    let mut sub = node
+        .subscriber::<perception::samples::ImuSample>(perception::transport::Stream::Imu)
+        .expect("sub");
+    let deadline = Instant::now() + Duration::from_secs(2);
+    let mut got = None;
+    while got.is_none() && Instant::now() < deadline {
+        got = sub.poll(perception::time::monotonic_now_ns());
+        std::thread::sleep(Duration::from_millis(5));
+    }
+    assert!(got.is_some(), "IMU samples flow from the restarted SITL");
+}
