@@ -55,6 +55,8 @@ struct RawVehicle {
 struct RawGuidance {
     kind: String,
     repulse_within_m: f32,
+    #[serde(default)]
+    manifest: String,
 }
 
 #[derive(Debug, Clone, Deserialize)]
@@ -114,6 +116,11 @@ pub enum GuidanceKind {
     Apf {
         /// Repulsive-mode range, metres.
         repulse_within_m: f32,
+    },
+    /// A learned actor loaded from a manifest (and the safetensors file it names).
+    Policy {
+        /// Manifest path.
+        manifest: PathBuf,
     },
 }
 
@@ -201,10 +208,21 @@ impl Config {
                     repulse_within_m: raw.guidance.repulse_within_m,
                 }
             }
+            "policy" => {
+                if raw.guidance.manifest.is_empty() {
+                    return Err(ConfigError::Invalid {
+                        field: "guidance.manifest",
+                        reason: "required when guidance.kind = \"policy\"".into(),
+                    });
+                }
+                GuidanceKind::Policy {
+                    manifest: PathBuf::from(raw.guidance.manifest),
+                }
+            }
             other => {
                 return Err(ConfigError::Invalid {
                     field: "guidance.kind",
-                    reason: format!("unknown guidance `{other}` (expected \"apf\")"),
+                    reason: format!("unknown guidance `{other}` (expected \"apf\" or \"policy\")"),
                 })
             }
         };
@@ -313,6 +331,9 @@ mod tests {
         let bad = DEFAULT_CONFIG_TOML.replace("kind = \"apf\"", "kind = \"magic\"");
         let e = Config::from_toml(&bad).expect_err("kind");
         assert!(e.to_string().contains("guidance.kind"), "{e}");
+        let bad = DEFAULT_CONFIG_TOML.replace("kind = \"apf\"", "kind = \"policy\"");
+        let e = Config::from_toml(&bad).expect_err("no manifest");
+        assert!(e.to_string().contains("guidance.manifest"), "{e}");
         let bad = DEFAULT_CONFIG_TOML.replace("takeoff_height_m", "takeof_height_m");
         let e = Config::from_toml(&bad).expect_err("typo");
         assert!(e.to_string().contains("takeof_height_m"), "{e}");

@@ -33,6 +33,12 @@ struct FlyArgs {
     /// Vehicle system id (PX4 instance + 1); overrides the config (and its default URL).
     #[arg(long)]
     system_id: Option<u8>,
+    /// Guidance: `apf`, or `policy` (with --policy, or the config's `guidance.manifest`).
+    #[arg(long, value_parser = ["apf", "policy"])]
+    guidance: Option<String>,
+    /// Fly a learned policy from this manifest (implies --guidance policy).
+    #[arg(long, value_name = "MANIFEST")]
+    policy: Option<PathBuf>,
 }
 
 #[derive(Debug, Subcommand)]
@@ -76,6 +82,27 @@ fn load(fly: &FlyArgs) -> anyhow::Result<(Config, World)> {
     if let Some(d) = &fly.log_dir {
         config.log_dir = d.clone();
     }
+    match (fly.guidance.as_deref(), &fly.policy) {
+        (Some("apf"), Some(_)) => anyhow::bail!("--policy conflicts with --guidance apf"),
+        (Some("apf"), None) => {
+            config.guidance = flight::config::GuidanceKind::Apf {
+                repulse_within_m: match config.guidance {
+                    flight::config::GuidanceKind::Apf { repulse_within_m } => repulse_within_m,
+                    _ => 0.8,
+                },
+            }
+        }
+        (_, Some(p)) => {
+            config.guidance = flight::config::GuidanceKind::Policy {
+                manifest: p.clone(),
+            }
+        }
+        (Some(_), None) => anyhow::ensure!(
+            matches!(config.guidance, flight::config::GuidanceKind::Policy { .. }),
+            "--guidance policy needs --policy MANIFEST (or guidance.manifest in the config)"
+        ),
+        (None, None) => {}
+    }
     if let Some(id) = fly.system_id {
         anyhow::ensure!(id > 0, "--system-id: 0 is the broadcast id");
         config.system_id = id;
@@ -111,6 +138,8 @@ fn run(cli: Cli) -> anyhow::Result<bool> {
             log_dir: None,
             summary_json: None,
             system_id: None,
+            guidance: None,
+            policy: None,
         },
         instance: 0,
         kill_sensors_at: None,
@@ -122,6 +151,7 @@ fn run(cli: Cli) -> anyhow::Result<bool> {
             kill_sensors_at,
         } => {
             let (mut config, world) = load(&args)?;
+            flight::onboard::guidance_of(&config)?;
             config.system_id = instance.saturating_add(1);
             config.mavlink_url = format!("udpin:127.0.0.1:{}", 14540 + u16::from(instance));
             let mut sitl_args = vec!["--instance".to_string(), instance.to_string()];

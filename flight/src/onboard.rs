@@ -123,15 +123,27 @@ impl FlightSummary {
     }
 }
 
-fn guidance_of(config: &Config) -> Box<dyn Guidance + Send> {
-    match config.guidance {
+/// The configured guidance; a policy is loaded (and checked) here, before anything flies.
+///
+/// # Errors
+/// A policy manifest or weights file that does not load.
+pub fn guidance_of(config: &Config) -> anyhow::Result<Box<dyn Guidance + Send>> {
+    Ok(match &config.guidance {
         GuidanceKind::Apf { repulse_within_m } => Box::new(ApfGuidance {
             params: ApfParams {
-                repulse_within_m,
+                repulse_within_m: *repulse_within_m,
                 ..ApfParams::default()
             },
         }),
-    }
+        GuidanceKind::Policy { manifest } => {
+            let loaded = policy::net::load(manifest)
+                .with_context(|| format!("policy manifest {}", manifest.display()))?;
+            Box::new(
+                policy::net::PolicyGuidance::new(loaded)
+                    .with_context(|| format!("policy manifest {}", manifest.display()))?,
+            )
+        }
+    })
 }
 
 fn landed_name(s: Option<MavLandedState>) -> &'static str {
@@ -259,7 +271,7 @@ pub async fn fly(
         config.mission.goal_tolerance_m,
         config.mission.goal_height_tolerance_m,
     );
-    let guidance = guidance_of(&config);
+    let guidance = guidance_of(&config)?;
     let guidance_name = guidance.name().to_string();
     let streamer = Arc::new(SetpointStreamer::start(
         &vehicle,

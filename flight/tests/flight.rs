@@ -417,3 +417,94 @@ fn shared_memory_of_a_killed_sitl_is_cleaned_up_at_start() {
     }
     assert!(got.is_some(), "IMU samples flow from the restarted SITL");
 }
+
+fn write_policy(dir: &Path, drop_tensor: Option<&str>) -> PathBuf {
+    use policy::net::init::{manifest_for, random_tensors, to_safetensors, variant};
+    let arch = variant("default").expect("variant");
+    let tensors: Vec<_> = random_tensors(&arch, 3)
+        .into_iter()
+        .filter(|t| Some(t.0.as_str()) != drop_tensor)
+        .collect();
+    std::fs::write(
+        dir.join("w.safetensors"),
+        to_safetensors(&tensors).expect("ser"),
+    )
+    .expect("weights");
+    let manifest = manifest_for(arch, "w.safetensors", "random weights (test)");
+    let path = dir.join("manifest.json");
+    std::fs::write(
+        &path,
+        serde_json::to_string_pretty(&manifest).expect("json"),
+    )
+    .expect("manifest");
+    path
+}
+
+#[test]
+fn a_bad_policy_is_refused_before_anything_flies() {
+    let dir = temp_dir("bad-policy");
+    let manifest = write_policy(&dir, Some("lidar.fc0.weight"));
+    let start = Instant::now();
+    let out = Command::new(FLIGHT)
+        .args(["mission", "--instance", "37", "--policy"])
+        .arg(&manifest)
+        .output()
+        .expect("run");
+    assert_eq!(out.status.code(), Some(1));
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(err.contains("missing tensor `lidar.fc0.weight`"), "{err}");
+    assert!(
+        !err.contains("SITL started"),
+        "refused before starting the SITL: {err}"
+    );
+    assert!(start.elapsed() < Duration::from_secs(10));
+}
+
+#[test]
+fn a_learned_policy_flies_through_the_same_loop_and_safety_layer() {
+    let dir = temp_dir("policy-flight");
+    let manifest = write_policy(&dir, None);
+    let map = dir.join("short.toml");
+    std::fs::write(&map, SHORT_MAP).expect("map");
+    // Random weights will not find the goal: give the mission 10 s, then it lands.
+    let config = dir.join("config.toml");
+    std::fs::write(
+        &config,
+        flight::config::DEFAULT_CONFIG_TOML.replace("timeout_s = 300.0", "timeout_s = 10.0"),
+    )
+    .expect("config");
+    let sj = dir.join("summary.json");
+    let child = Command::new(FLIGHT)
+        .args(["mission", "--instance", "36", "--policy"])
+        .arg(&manifest)
+        .arg("--config")
+        .arg(&config)
+        .arg("--map")
+        .arg(&map)
+        .arg("--log-dir")
+        .arg(&dir)
+        .arg("--summary-json")
+        .arg(&sj)
+        .stdout(Stdio::piped())
+        .stderr(Stdio::piped())
+        .spawn()
+        .expect("spawn");
+    let out = wait_with_deadline(child, Duration::from_secs(120));
+    let s = summary(&sj);
+    assert_eq!(out.status.code(), Some(2), "{s}");
+    assert!(
+        s["guidance"]
+            .as_str()
+            .is_some_and(|g| g.starts_with("policy")),
+        "{s}"
+    );
+    assert!(s["decisions"].as_u64().is_some_and(|n| n > 100), "{s}");
+    assert!(
+        s["abort_reason"]
+            .as_str()
+            .is_some_and(|r| r.contains("timeout")),
+        "{s}"
+    );
+    assert_eq!(s["collisions"], 0);
+    assert_eq!(s["landed_disarmed"], true);
+}

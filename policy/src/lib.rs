@@ -4,9 +4,12 @@
 //!   into an [`obs::Observation`]; the flight loop, training and tests all call it.
 //! - [`apf`]: the artificial-potential-field controller of the SAR paper (REFERENCE.md section
 //!   3), the baseline any learned policy must beat and the reference of its reward.
+//! - [`net`]: embedded inference of the learned actor (and an MLP variant) from a manifest and
+//!   safetensors weights; no ONNX runtime, no framework in the hot path.
 //! - [`Action`]: `[vx, yaw_rate, vz]` in [-1, 1], scaled to the vehicle's limits by the caller.
 
 pub mod apf;
+pub mod net;
 pub mod obs;
 
 /// A normalised guidance action, each component in [-1, 1].

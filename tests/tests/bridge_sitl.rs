@@ -306,28 +306,36 @@ async fn garbage_bad_crc_truncated_and_wrong_target_are_survived() {
     let mut b = Vec::new();
     enc.encode(&cmd(77), &mut b);
     sock.send_to(&b, &to).await.expect("send");
-    // A valid request still gets its answer.
+    // A valid request still gets its answer. Telemetry has been filling our receive buffer
+    // meanwhile (a full buffer drops datagrams, ACKs included), so retry as a GCS would.
     let mut b = Vec::new();
     enc.encode(&cmd(sitl.system_id), &mut b);
-    sock.send_to(&b, &to).await.expect("send");
     let mut buf = vec![0u8; 2048];
-    let got_ack = tokio::time::timeout(Duration::from_secs(3), async {
-        loop {
-            let (n, _) = sock.recv_from(&mut buf).await.expect("recv");
-            let mut stats = mavlink_bridge::codec::DecodeStats::default();
-            let mut ack = None;
-            mavlink_bridge::codec::decode_datagram(&buf[..n], &mut stats, |f| {
-                if let MavMessage::COMMAND_ACK(a) = f.msg {
-                    ack = Some(a);
+    let mut got_ack = None;
+    for _ in 0..6 {
+        sock.send_to(&b, &to).await.expect("send");
+        got_ack = tokio::time::timeout(Duration::from_millis(500), async {
+            loop {
+                let (n, _) = sock.recv_from(&mut buf).await.expect("recv");
+                let mut stats = mavlink_bridge::codec::DecodeStats::default();
+                let mut ack = None;
+                mavlink_bridge::codec::decode_datagram(&buf[..n], &mut stats, |f| {
+                    if let MavMessage::COMMAND_ACK(a) = f.msg {
+                        ack = Some(a);
+                    }
+                });
+                if let Some(a) = ack {
+                    return a;
                 }
-            });
-            if let Some(a) = ack {
-                return a;
             }
+        })
+        .await
+        .ok();
+        if got_ack.is_some() {
+            break;
         }
-    })
-    .await
-    .expect("ack after garbage");
+    }
+    let got_ack = got_ack.expect("ack after garbage");
     assert_eq!(got_ack.result, MavResult::MAV_RESULT_ACCEPTED);
     assert_eq!(got_ack.target_system, 200);
     tokio::time::sleep(Duration::from_millis(100)).await;
@@ -336,7 +344,10 @@ async fn garbage_bad_crc_truncated_and_wrong_target_are_survived() {
     assert!(s.decode.truncated >= 3, "{s:?}");
     assert!(s.decode.garbage_bytes > 1000, "{s:?}");
     assert_eq!(s.wrong_target, 1, "{s:?}");
-    assert_eq!(s.commands, 1, "only the valid command was handled: {s:?}");
+    assert!(
+        (1..=6).contains(&s.commands),
+        "only the valid command (and its retries) was handled: {s:?}"
+    );
     sitl.stop().await.expect("stop");
 }
 

@@ -1,0 +1,2 @@
+//! Shared test helpers.
+pub mod candle_ref;
