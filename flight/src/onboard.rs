@@ -1,7 +1,7 @@
 //! The onboard process: connects to PX4, starts the control loop thread, supervises the
 //! mission (arm, take off, offboard, land, disarm), logs telemetry, and reports the outcome.
 
-use crate::config::{Config, GuidanceKind};
+use crate::config::{Config, GuidanceKind, Limits};
 use crate::control::{ControlLoop, LoopEvent, LoopStats, Phase, PhaseCell, Subscribers};
 use crate::log::{FlightLog, LogRecord};
 use crate::mission::Mission;
@@ -55,8 +55,8 @@ impl FlightSummary {
             && self.abort_reason.is_none()
     }
 
-    /// The summary as JSON (for tests and tools).
-    pub fn to_json(&self) -> serde_json::Value {
+    /// Median and 99th percentile of the sample-to-setpoint latency, nanoseconds.
+    pub fn latency_ns(&self) -> (u64, u64) {
         let mut lat = self.loop_stats.latencies_ns.clone();
         lat.sort_unstable();
         let pct = |p: f64| {
@@ -64,6 +64,12 @@ impl FlightSummary {
                 .copied()
                 .unwrap_or(0)
         };
+        (pct(0.5), pct(0.99))
+    }
+
+    /// The summary as JSON (for tests and tools).
+    pub fn to_json(&self) -> serde_json::Value {
+        let (p50, p99) = self.latency_ns();
         serde_json::json!({
             "success": self.success(),
             "guidance": self.guidance,
@@ -82,20 +88,14 @@ impl FlightSummary {
             "degraded_decisions": self.loop_stats.degraded_decisions,
             "rejected": self.loop_stats.rejected,
             "received": self.loop_stats.received,
-            "latency_median_ns": pct(0.5),
-            "latency_p99_ns": pct(0.99),
+            "latency_median_ns": p50,
+            "latency_p99_ns": p99,
         })
     }
 
     /// Human-readable summary.
     pub fn render(&self) -> String {
-        let mut lat = self.loop_stats.latencies_ns.clone();
-        lat.sort_unstable();
-        let pct = |p: f64| {
-            lat.get(((lat.len() as f64 - 1.0) * p).round() as usize)
-                .copied()
-                .unwrap_or(0)
-        };
+        let (p50, p99) = self.latency_ns();
         format!(
             "outcome:        {}\nguidance:       {}\ngoals reached:  {} / {}\ncollisions:     {}\nflight time:    {:.1} s\npath length:    {:.1} m\nmin clearance:  {:.2} m (scan, from the vehicle centre)\nlanded+disarmed:{}\ndecisions:      {} (emergency overrides {}, degraded {})\nrejected samples (imu, scan, fwd, down, pose): {:?}\nsample-to-setpoint latency: median {:.1} us, p99 {:.1} us\nlog:            {} ({} records dropped)\n",
             if self.success() { "SUCCESS" } else { "FAILURE" },
@@ -111,8 +111,8 @@ impl FlightSummary {
             self.loop_stats.emergencies,
             self.loop_stats.degraded_decisions,
             self.loop_stats.rejected,
-            pct(0.5) as f64 / 1000.0,
-            pct(0.99) as f64 / 1000.0,
+            p50 as f64 / 1000.0,
+            p99 as f64 / 1000.0,
             self.log_path.display(),
             self.log_dropped,
         ) + &self
@@ -123,25 +123,42 @@ impl FlightSummary {
     }
 }
 
-/// The configured guidance; a policy is loaded (and checked) here, before anything flies.
+/// The configured guidance, and the speed limits it flies under: a policy's manifest says what
+/// its action 1.0 means, capped by the configuration's limits. A policy is loaded (and
+/// checked) here, before anything flies.
 ///
 /// # Errors
 /// A policy manifest or weights file that does not load.
-pub fn guidance_of(config: &Config) -> anyhow::Result<Box<dyn Guidance + Send>> {
+pub fn guidance_of(config: &Config) -> anyhow::Result<(Box<dyn Guidance + Send>, Limits)> {
     Ok(match &config.guidance {
-        GuidanceKind::Apf { repulse_within_m } => Box::new(ApfGuidance {
-            params: ApfParams {
-                repulse_within_m: *repulse_within_m,
-                ..ApfParams::default()
-            },
-        }),
+        GuidanceKind::Apf { repulse_within_m } => (
+            Box::new(ApfGuidance {
+                params: ApfParams {
+                    repulse_within_m: *repulse_within_m,
+                    ..ApfParams::default()
+                },
+            }),
+            config.limits,
+        ),
         GuidanceKind::Policy { manifest } => {
             let loaded = policy::net::load(manifest)
                 .with_context(|| format!("policy manifest {}", manifest.display()))?;
-            Box::new(
-                policy::net::PolicyGuidance::new(loaded)
-                    .with_context(|| format!("policy manifest {}", manifest.display()))?,
-            )
+            let a = loaded.manifest.action_scale;
+            anyhow::ensure!(
+                [a.vx_m_s, a.yaw_rate_rad_s, a.vz_m_s]
+                    .iter()
+                    .all(|v| v.is_finite() && *v > 0.0),
+                "policy manifest {}: action_scale values must be positive",
+                manifest.display()
+            );
+            let limits = Limits {
+                max_forward_m_s: a.vx_m_s.min(config.limits.max_forward_m_s),
+                max_yaw_rate_rad_s: a.yaw_rate_rad_s.min(config.limits.max_yaw_rate_rad_s),
+                max_vertical_m_s: a.vz_m_s.min(config.limits.max_vertical_m_s),
+            };
+            let g = policy::net::PolicyGuidance::new(loaded)
+                .with_context(|| format!("policy manifest {}", manifest.display()))?;
+            (Box::new(g), limits)
         }
     })
 }
@@ -271,8 +288,9 @@ pub async fn fly(
         config.mission.goal_tolerance_m,
         config.mission.goal_height_tolerance_m,
     );
-    let guidance = guidance_of(&config)?;
+    let (guidance, limits) = guidance_of(&config)?;
     let guidance_name = guidance.name().to_string();
+    let config = Config { limits, ..config };
     let streamer = Arc::new(SetpointStreamer::start(
         &vehicle,
         50.0,

@@ -50,6 +50,17 @@ async fn fly_to(v: &Vehicle, streamer: &SetpointStreamer, target: [f32; 3], time
     }
 }
 
+/// Arms, takes off to 1.5 m and enters OFFBOARD with a 50 Hz stream (200 ms watchdog).
+async fn airborne_in_offboard(v: &Vehicle) -> SetpointStreamer {
+    v.arm().await.expect("arm");
+    v.takeoff(1.5).await.expect("take off");
+    let streamer = SetpointStreamer::start(v, STREAM_HZ, Duration::from_millis(200));
+    v.start_offboard(&streamer, Duration::from_millis(1200))
+        .await
+        .expect("offboard");
+    streamer
+}
+
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn bridge_flies_a_square_and_lands() {
     let sitl = start_sitl(11, OPEN_FLOOR).await;
@@ -146,12 +157,7 @@ async fn stopping_the_stream_triggers_the_failsafe() {
         .await
         .expect("param");
     v.set_param_f32("COM_FAIL_ACT_T", 1.0).await.expect("param");
-    v.arm().await.expect("arm");
-    v.takeoff(1.5).await.expect("take off");
-    let streamer = SetpointStreamer::start(&v, STREAM_HZ, Duration::from_millis(200));
-    v.start_offboard(&streamer, Duration::from_millis(1200))
-        .await
-        .expect("offboard");
+    let streamer = airborne_in_offboard(&v).await;
     tokio::time::sleep(Duration::from_millis(500)).await;
     let period_s = 1.0 / STREAM_HZ as f32;
     let mut truth_rx = sitl.watch();
@@ -199,12 +205,7 @@ async fn stopping_the_stream_triggers_the_failsafe() {
 async fn flying_into_a_wall_is_a_crash_reported_on_mavlink() {
     let sitl = start_sitl(14, ONE_WALL).await;
     let v = connect(&sitl).await;
-    v.arm().await.expect("arm");
-    v.takeoff(1.5).await.expect("take off");
-    let streamer = SetpointStreamer::start(&v, STREAM_HZ, Duration::from_millis(200));
-    v.start_offboard(&streamer, Duration::from_millis(1200))
-        .await
-        .expect("offboard");
+    let streamer = airborne_in_offboard(&v).await;
     let mut frames = v.link().subscribe();
     let east = VelocitySetpoint {
         frame: SetpointFrame::BodyNed,
@@ -355,13 +356,7 @@ async fn garbage_bad_crc_truncated_and_wrong_target_are_survived() {
 async fn a_stalled_producer_gets_a_hover_not_silence() {
     let sitl = start_sitl(19, OPEN_FLOOR).await;
     let v = connect(&sitl).await;
-    v.arm().await.expect("arm");
-    v.takeoff(1.5).await.expect("take off");
-    let watchdog = Duration::from_millis(200);
-    let streamer = SetpointStreamer::start(&v, STREAM_HZ, watchdog);
-    v.start_offboard(&streamer, Duration::from_millis(1200))
-        .await
-        .expect("offboard");
+    let streamer = airborne_in_offboard(&v).await;
     // One command, then the producer goes quiet.
     streamer.set(VelocitySetpoint {
         frame: SetpointFrame::LocalNed,
