@@ -286,6 +286,8 @@ async fn garbage_bad_crc_truncated_and_wrong_target_are_survived() {
             })
             .collect();
         sock.send_to(&d, &to).await.expect("send");
+        // Paced, so the SITL's socket buffer never overflows: we test parsing, not UDP loss.
+        tokio::time::sleep(Duration::from_micros(500)).await;
     }
     // Bad CRCs.
     for _ in 0..20 {
