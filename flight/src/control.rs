@@ -101,6 +101,8 @@ pub struct LoopStats {
     pub received: [u64; 5],
     /// Latency from IMU sample stamp to setpoint handed over, nanoseconds, per decision.
     pub latencies_ns: Vec<u64>,
+    /// Estimated positions while guiding (local NED, metres), every tenth decision.
+    pub track_ned_m: Vec<[f32; 3]>,
     /// Decisions where the emergency override fired.
     pub emergencies: u64,
     /// Decisions spent hovering on stale sensors.
@@ -161,6 +163,7 @@ impl ControlLoop {
             min_clearance_m: f32::INFINITY,
             goal_count: self.mission.goal_count(),
             latencies_ns: Vec::with_capacity(100_000),
+            track_ned_m: Vec::with_capacity(20_000),
             ..LoopStats::default()
         };
         let mut obs = Observation::default();
@@ -293,6 +296,9 @@ impl ControlLoop {
                 stats.path_length_m += d;
             }
             last_pos = Some(state.pos_ned_m);
+            if stats.decisions % 10 == 0 && stats.track_ned_m.len() < stats.track_ned_m.capacity() {
+                stats.track_ned_m.push(state.pos_ned_m);
+            }
             self.log.log(LogRecord::Policy {
                 t_ns: done_ns,
                 state: obs.state,

@@ -6,7 +6,7 @@
 //! - [`estimator`], [`safety`], [`mission`]: plain structs stepped by the loop.
 //! - [`control`]: the sample-driven control loop thread.
 //! - [`onboard`]: the supervisor that connects, arms, takes off, hands over to the loop, lands.
-//! - [`log`], [`summary`]: MCAP flight logs and their summary.
+//! - [`log`], [`summary`], [`plot`]: MCAP flight logs, their summary, a plan-view plot.
 //! - [`launch`]: the main job, starting the bundled SITL as a second process.
 
 pub mod config;
@@ -16,5 +16,6 @@ pub mod launch;
 pub mod log;
 pub mod mission;
 pub mod onboard;
+pub mod plot;
 pub mod safety;
 pub mod summary;

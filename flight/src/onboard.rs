@@ -44,6 +44,8 @@ pub struct FlightSummary {
     pub loop_stats: LoopStats,
     /// Log records dropped because the logger fell behind.
     pub log_dropped: u64,
+    /// The plan-view plot of the flight (SVG), if it could be written.
+    pub plot_path: Option<PathBuf>,
 }
 
 impl FlightSummary {
@@ -82,6 +84,7 @@ impl FlightSummary {
             "landed_disarmed": self.landed_disarmed,
             "abort_reason": self.abort_reason,
             "log_path": self.log_path.display().to_string(),
+            "plot_path": self.plot_path.as_ref().map(|p| p.display().to_string()),
             "log_dropped": self.log_dropped,
             "decisions": self.loop_stats.decisions,
             "emergencies": self.loop_stats.emergencies,
@@ -120,6 +123,11 @@ impl FlightSummary {
             .as_ref()
             .map(|r| format!("aborted:        {r}\n"))
             .unwrap_or_default()
+            + &self
+                .plot_path
+                .as_ref()
+                .map(|p| format!("plot:           {}\n", p.display()))
+                .unwrap_or_default()
     }
 }
 
@@ -416,6 +424,13 @@ pub async fn fly(
     phase.set(Phase::Finished);
     stop.store(true, Ordering::Relaxed);
     let loop_stats = loop_thread.join().unwrap_or_default();
+    let plot_path = log.path().with_extension("svg");
+    let svg = crate::plot::plan_view_svg(
+        &world,
+        &loop_stats.track_ned_m,
+        &format!("{} flight, {}", world.name, guidance_name),
+    );
+    let plot_path = std::fs::write(&plot_path, svg).ok().map(|()| plot_path);
     let summary = FlightSummary {
         guidance: guidance_name,
         goals: (loop_stats.goals_reached, loop_stats.goal_count),
@@ -427,6 +442,7 @@ pub async fn fly(
         abort_reason: abort,
         log_path: log.path().to_path_buf(),
         log_dropped: log.dropped(),
+        plot_path,
         loop_stats,
     };
     log.log(LogRecord::Event {

@@ -104,6 +104,11 @@ fn default_mission_two_processes_all_goals_no_collision() {
     assert!(clearance > 0.5, "min clearance {clearance} m");
     assert_eq!(s["rejected"], serde_json::json!([0, 0, 0, 0, 0]));
     assert!(stdout.contains("guidance:       apf"), "{stdout}");
+    let plot = std::fs::read_to_string(s["plot_path"].as_str().expect("plot path")).expect("plot");
+    assert!(
+        plot.contains("<polyline") && plot.contains("room_platform"),
+        "plan-view plot"
+    );
     let log = s["log_path"].as_str().expect("log path");
     let report = check_mcap(log, &["--min-duration", "30"]);
     assert_eq!(report["complete"], true);
