@@ -100,7 +100,7 @@ impl FlightSummary {
     pub fn render(&self) -> String {
         let (p50, p99) = self.latency_ns();
         format!(
-            "outcome:        {}\nguidance:       {}\ngoals reached:  {} / {}\ncollisions:     {}\nflight time:    {:.1} s\npath length:    {:.1} m\nmin clearance:  {:.2} m (scan, from the vehicle centre)\nlanded+disarmed:{}\ndecisions:      {} (emergency overrides {}, degraded {})\nrejected samples (imu, scan, fwd, down, pose): {:?}\nsample-to-setpoint latency: median {:.1} us, p99 {:.1} us\nlog:            {} ({} records dropped)\n",
+            "outcome:        {}\nguidance:       {}\ngoals reached:  {} / {}\ncollisions:     {}\nflight time:    {:.1} s\npath length:    {:.1} m\nmin clearance:  {:.2} m (scan, from the vehicle centre)\nlanded+disarmed:{}\ndecisions:      {} (emergency overrides {}, degraded {})\nrejected samples (imu, scan, fwd, down, pose): {:?}\nsample stamp to setpoint: median {:.1} us, p99 {:.1} us (with the SITL, stamps lag up to one 2.5 ms physics tick; see docs/benchmarks.md)\nlog:            {} ({} records dropped)\n",
             if self.success() { "SUCCESS" } else { "FAILURE" },
             self.guidance,
             self.goals.0,
