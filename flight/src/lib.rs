@@ -4,11 +4,13 @@
 //!
 //! - [`config`]: the TOML configuration, checked into typed values.
 //! - [`estimator`], [`safety`], [`mission`]: plain structs stepped by the loop.
+//! - [`altitude`]: depth + IMU altitude with floor-change detection (not wired in yet).
 //! - [`control`]: the sample-driven control loop thread.
 //! - [`onboard`]: the supervisor that connects, arms, takes off, hands over to the loop, lands.
 //! - [`log`], [`summary`], [`plot`]: MCAP flight logs, their summary, a plan-view plot.
 //! - [`launch`]: the main job, starting the bundled SITL as a second process.
 
+pub mod altitude;
 pub mod config;
 pub mod control;
 pub mod estimator;

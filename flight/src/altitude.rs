@@ -1,0 +1,278 @@
+//! Altitude that does not drift (REFERENCE.md section 6): downward-depth altimetry fused with
+//! IMU vertical acceleration, with floor-change detection.
+//!
+//! Building block for issue 6; the control loop does not use it yet (the SLAM z drift model in
+//! the SITL and the end-to-end evaluation come with it).
+//!
+//! - [`downward_altimetry`]: the median of five region medians (the centre and the centre of
+//!   each quadrant) of the downward depth image.
+//! - [`AltitudeFilter`]: a second-order complementary filter on height above the floor, driven
+//!   by the IMU between depth readings. When the rate implied by two consecutive depth readings
+//!   disagrees with the filter's vertical velocity by more than a threshold, the floor moved
+//!   (a step onto or off a platform): the floor offset takes the jump and the altitude stays
+//!   continuous. Altitude = floor offset + height above the floor.
+
+use perception::samples::DepthImage;
+
+/// Half-size of each altimetry region, pixels (regions are `(2r+1)^2`).
+const REGION_HALF: usize = 2;
+
+/// The height below the camera, metres: median of the five region medians; `None` when fewer
+/// than three regions have a valid pixel.
+pub fn downward_altimetry(d: &DepthImage) -> Option<f32> {
+    let (w, h) = (d.width as usize, d.height as usize);
+    let px = d.pixels();
+    if px.len() != w * h || w < 4 || h < 4 {
+        return None;
+    }
+    let centres = [
+        (w / 2, h / 2),
+        (w / 4, h / 4),
+        (3 * w / 4, h / 4),
+        (w / 4, 3 * h / 4),
+        (3 * w / 4, 3 * h / 4),
+    ];
+    let mut medians = [0u16; 5];
+    let mut n_med = 0;
+    for (cx, cy) in centres {
+        let mut vals = [0u16; (2 * REGION_HALF + 1) * (2 * REGION_HALF + 1)];
+        let mut n = 0;
+        for y in cy.saturating_sub(REGION_HALF)..(cy + REGION_HALF + 1).min(h) {
+            for x in cx.saturating_sub(REGION_HALF)..(cx + REGION_HALF + 1).min(w) {
+                let v = px[y * w + x];
+                if v > 0 {
+                    vals[n] = v;
+                    n += 1;
+                }
+            }
+        }
+        if n > 0 {
+            vals[..n].sort_unstable();
+            medians[n_med] = vals[n / 2];
+            n_med += 1;
+        }
+    }
+    if n_med < 3 {
+        return None;
+    }
+    medians[..n_med].sort_unstable();
+    Some(f32::from(medians[n_med / 2]) / 1000.0)
+}
+
+/// Gains and thresholds of the altitude filter.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct AltitudeConfig {
+    /// Height correction gain per depth reading (0..1).
+    pub k_height: f32,
+    /// Velocity correction gain per depth reading, applied to residual / dt (0..1).
+    pub k_velocity: f32,
+    /// Disagreement between depth rate and filter velocity that means a floor change, m/s.
+    pub floor_step_rate_m_s: f32,
+}
+
+impl Default for AltitudeConfig {
+    fn default() -> Self {
+        Self {
+            k_height: 0.3,
+            k_velocity: 0.1,
+            floor_step_rate_m_s: 2.0,
+        }
+    }
+}
+
+/// Height above the floor and floor offset, fused from depth and IMU.
+#[derive(Debug, Clone)]
+pub struct AltitudeFilter {
+    config: AltitudeConfig,
+    height_m: f32,
+    vel_up_m_s: f32,
+    floor_up_m: f32,
+    last_meas: Option<(u64, f32)>,
+    floor_changes: u32,
+}
+
+impl AltitudeFilter {
+    /// A filter whose floor starts at `floor_up_m` (the surface under the take-off point).
+    pub fn new(config: AltitudeConfig, floor_up_m: f32) -> Self {
+        Self {
+            config,
+            height_m: 0.0,
+            vel_up_m_s: 0.0,
+            floor_up_m,
+            last_meas: None,
+            floor_changes: 0,
+        }
+    }
+
+    /// Propagates with the IMU's vertical acceleration (up positive, gravity removed), `dt_s`
+    /// after the previous call.
+    pub fn on_imu(&mut self, accel_up_m_s2: f32, dt_s: f32) {
+        if !(dt_s > 0.0 && dt_s < 0.5) || !accel_up_m_s2.is_finite() {
+            return;
+        }
+        self.height_m += self.vel_up_m_s * dt_s + 0.5 * accel_up_m_s2 * dt_s * dt_s;
+        self.vel_up_m_s += accel_up_m_s2 * dt_s;
+    }
+
+    /// Takes a depth altimetry reading (height above the surface below) at `t_ns`.
+    pub fn on_height(&mut self, t_ns: u64, height_m: f32) {
+        if !height_m.is_finite() || height_m < 0.0 {
+            return;
+        }
+        let Some((t_prev, h_prev)) = self.last_meas else {
+            self.height_m = height_m;
+            self.last_meas = Some((t_ns, height_m));
+            return;
+        };
+        self.last_meas = Some((t_ns, height_m));
+        let dt = t_ns.saturating_sub(t_prev) as f32 * 1e-9;
+        if !(dt > 1e-4 && dt < 1.0) {
+            self.height_m = height_m;
+            return;
+        }
+        let depth_rate = (height_m - h_prev) / dt;
+        if (depth_rate - self.vel_up_m_s).abs() > self.config.floor_step_rate_m_s {
+            // The floor moved under us: what the vehicle's own motion does not explain is the
+            // floor's step. Keep the altitude, move the floor.
+            let expected = h_prev + self.vel_up_m_s * dt;
+            let floor_step = expected - height_m;
+            self.floor_up_m += floor_step;
+            self.height_m = height_m;
+            self.floor_changes += 1;
+            return;
+        }
+        let e = height_m - self.height_m;
+        self.height_m += self.config.k_height * e;
+        self.vel_up_m_s += self.config.k_velocity * e / dt;
+    }
+
+    /// Altitude above the map's zero, metres up.
+    pub fn altitude_up_m(&self) -> f32 {
+        self.floor_up_m + self.height_m
+    }
+
+    /// Height above the surface below, metres.
+    pub fn height_above_floor_m(&self) -> f32 {
+        self.height_m
+    }
+
+    /// Vertical velocity, m/s up.
+    pub fn vel_up_m_s(&self) -> f32 {
+        self.vel_up_m_s
+    }
+
+    /// Floor changes detected so far.
+    pub fn floor_changes(&self) -> u32 {
+        self.floor_changes
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// Deterministic noise in [-1, 1).
+    fn noise(i: u64) -> f32 {
+        let x = i
+            .wrapping_mul(6_364_136_223_846_793_005)
+            .wrapping_add(1_442_695_040_888_963_407);
+        ((x >> 40) as f32 / (1u64 << 24) as f32) * 2.0 - 1.0
+    }
+
+    fn image(height_m: f32, seed: u64) -> DepthImage {
+        let mut d = DepthImage {
+            width: 32,
+            height: 24,
+            fx: 27.0,
+            fy: 28.0,
+            cx: 15.5,
+            cy: 11.5,
+            ..DepthImage::default()
+        };
+        for i in 0..(32 * 24) {
+            let r = noise(seed * 1000 + i as u64);
+            d.depth_mm[i] = if r > 0.96 {
+                0 // invalid
+            } else if r < -0.98 {
+                200 // outlier
+            } else {
+                ((height_m + 0.01 * r) * 1000.0) as u16
+            };
+        }
+        d
+    }
+
+    #[test]
+    fn altimetry_is_robust_to_zeros_and_outliers() {
+        for seed in 0..20 {
+            let h = downward_altimetry(&image(1.5, seed)).expect("height");
+            assert!((h - 1.5).abs() < 0.02, "{h}");
+        }
+        let empty = DepthImage {
+            width: 32,
+            height: 24,
+            ..DepthImage::default()
+        };
+        assert_eq!(downward_altimetry(&empty), None);
+    }
+
+    /// Flies a synthetic profile: IMU at 200 Hz, depth at 30 Hz (or none while `dropout`).
+    fn fly(
+        f: &mut AltitudeFilter,
+        seconds: f32,
+        alt_up: impl Fn(f32) -> f32,
+        floor_up: impl Fn(f32) -> f32,
+        dropout: impl Fn(f32) -> bool,
+    ) -> f32 {
+        let dt = 0.005;
+        let steps = (seconds / dt) as u64;
+        let mut worst = 0.0f32;
+        for i in 0..steps {
+            let t = i as f32 * dt;
+            // Finite-difference acceleration of the true profile, plus bias and noise.
+            let a = (alt_up(t + dt) - 2.0 * alt_up(t) + alt_up(t - dt)) / (dt * dt);
+            f.on_imu(a + 0.03 + 0.05 * noise(i), dt);
+            if i % 7 == 0 && !dropout(t) {
+                let h = alt_up(t) - floor_up(t) + 0.005 * noise(i + 99);
+                f.on_height((t * 1e9) as u64, h);
+            }
+            if t > 1.0 {
+                worst = worst.max((f.altitude_up_m() - alt_up(t)).abs());
+            }
+        }
+        worst
+    }
+
+    #[test]
+    fn level_flight_over_a_floor_step_keeps_altitude() {
+        let mut f = AltitudeFilter::new(AltitudeConfig::default(), 0.0);
+        // Level at 1.9 m; a 1 m platform under the vehicle from 4 s to 8 s.
+        let floor = |t: f32| if (4.0..8.0).contains(&t) { 1.0 } else { 0.0 };
+        let worst = fly(&mut f, 12.0, |_| 1.9, floor, |_| false);
+        assert!(worst < 0.05, "max error {worst}");
+        assert_eq!(f.floor_changes(), 2, "onto and off the platform");
+    }
+
+    #[test]
+    fn climbing_and_descending_is_not_a_floor_change() {
+        let mut f = AltitudeFilter::new(AltitudeConfig::default(), 0.0);
+        let profile = |t: f32| 1.0 + 0.3 * (t * 0.8).sin() * 2.0;
+        let worst = fly(&mut f, 15.0, profile, |_| 0.0, |_| false);
+        assert!(worst < 0.05, "max error {worst}");
+        assert_eq!(f.floor_changes(), 0);
+    }
+
+    #[test]
+    fn depth_dropout_rides_on_the_imu() {
+        let mut f = AltitudeFilter::new(AltitudeConfig::default(), 0.0);
+        let worst = fly(
+            &mut f,
+            8.0,
+            |t| 1.5 + 0.1 * t,
+            |_| 0.0,
+            |t| (3.0..4.0).contains(&t),
+        );
+        assert!(worst < 0.1, "max error {worst}");
+        assert_eq!(f.floor_changes(), 0);
+    }
+}
