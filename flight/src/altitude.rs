@@ -107,7 +107,7 @@ impl AltitudeFilter {
     /// Propagates with the IMU's vertical acceleration (up positive, gravity removed), `dt_s`
     /// after the previous call.
     pub fn on_imu(&mut self, accel_up_m_s2: f32, dt_s: f32) {
-        if !(dt_s > 0.0 && dt_s < 0.5) || !accel_up_m_s2.is_finite() {
+        if !(dt_s > 0.0 && dt_s < 0.5 && accel_up_m_s2.is_finite()) {
             return;
         }
         self.height_m += self.vel_up_m_s * dt_s + 0.5 * accel_up_m_s2 * dt_s * dt_s;
