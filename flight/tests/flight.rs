@@ -205,22 +205,7 @@ fn flight_process_killed_the_sitl_failsafe_lands_and_the_log_is_readable() {
         })
         .expect("map");
     let instance = 32u8;
-    let sitl = Command::new(FLIGHT)
-        .args(["sitl", "--instance", &instance.to_string(), "--map"])
-        .arg(&map)
-        .stderr(Stdio::null())
-        .spawn()
-        .expect("spawn sitl");
-    let _sitl = KillOnDrop(sitl);
-    let flight = Command::new(FLIGHT)
-        .args(["run", "--system-id", &(instance + 1).to_string(), "--map"])
-        .arg(&map)
-        .arg("--log-dir")
-        .arg(&dir)
-        .stdout(Stdio::null())
-        .stderr(Stdio::piped())
-        .spawn()
-        .expect("spawn flight");
+    let (_sitl, flight) = sitl_and_flight(instance, &map, &dir, None);
     // A ground station on the GCS link watches the vehicle throughout.
     let rt = tokio::runtime::Builder::new_current_thread()
         .enable_all()
@@ -302,24 +287,7 @@ fn python_published_scans_are_consumed_and_malformed_ones_rejected() {
     std::fs::write(&map, SHORT_MAP).expect("map");
     let instance = 34u8;
     let sj = dir.join("summary.json");
-    let sitl = Command::new(FLIGHT)
-        .args(["sitl", "--instance", &instance.to_string(), "--map"])
-        .arg(&map)
-        .stderr(Stdio::null())
-        .spawn()
-        .expect("spawn sitl");
-    let _sitl = KillOnDrop(sitl);
-    let flight = Command::new(FLIGHT)
-        .args(["run", "--system-id", &(instance + 1).to_string(), "--map"])
-        .arg(&map)
-        .arg("--log-dir")
-        .arg(&dir)
-        .arg("--summary-json")
-        .arg(&sj)
-        .stdout(Stdio::piped())
-        .stderr(Stdio::piped())
-        .spawn()
-        .expect("spawn flight");
+    let (_sitl, flight) = sitl_and_flight(instance, &map, &dir, Some(&sj));
     // While the flight process starts up, a Python driver publishes on the same scan service.
     let py = Command::new(python())
         .arg(script("publish_scan.py"))
@@ -362,6 +330,32 @@ fn python_published_scans_are_consumed_and_malformed_ones_rejected() {
         String::from_utf8_lossy(&out.stdout),
         String::from_utf8_lossy(&out.stderr)
     );
+}
+
+/// `flight sitl` and `flight run` as two processes for PX4 instance `instance`.
+fn sitl_and_flight(
+    instance: u8,
+    map: &Path,
+    log_dir: &Path,
+    summary_json: Option<&Path>,
+) -> (KillOnDrop, Child) {
+    let sitl = Command::new(FLIGHT)
+        .args(["sitl", "--instance", &instance.to_string(), "--map"])
+        .arg(map)
+        .stderr(Stdio::null())
+        .spawn()
+        .expect("spawn sitl");
+    let mut run = Command::new(FLIGHT);
+    run.args(["run", "--system-id", &(instance + 1).to_string(), "--map"])
+        .arg(map)
+        .arg("--log-dir")
+        .arg(log_dir)
+        .stdout(Stdio::piped())
+        .stderr(Stdio::piped());
+    if let Some(p) = summary_json {
+        run.arg("--summary-json").arg(p);
+    }
+    (KillOnDrop(sitl), run.spawn().expect("spawn flight"))
 }
 
 struct KillOnDrop(Child);
