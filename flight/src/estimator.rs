@@ -38,27 +38,11 @@ impl Estimator {
         self.yaw_rate_rad_s = s.gyro_body_rad_s[2];
     }
 
-    /// Takes a downward depth image: height is the median valid depth of the centre region.
+    /// Takes a downward depth image: height below the camera by the five-region median
+    /// ([`crate::altitude::downward_altimetry`]); frames without enough valid pixels are skipped.
     pub fn on_down_depth(&mut self, d: &DepthImage) {
-        let (w, h) = (d.width as usize, d.height as usize);
-        let px = d.pixels();
-        if px.len() != w * h || w < 4 || h < 4 {
-            return;
-        }
-        let mut vals = [0u16; 64];
-        let mut n = 0;
-        for row in h / 2 - 2..h / 2 + 2 {
-            for col in w / 2 - 2..w / 2 + 2 {
-                let v = px[row * w + col];
-                if v > 0 && n < vals.len() {
-                    vals[n] = v;
-                    n += 1;
-                }
-            }
-        }
-        if n > 0 {
-            vals[..n].sort_unstable();
-            self.height_above_floor_m = Some(f32::from(vals[n / 2]) / 1000.0);
+        if let Some(h) = crate::altitude::downward_altimetry(d) {
+            self.height_above_floor_m = Some(h);
         }
     }
 

@@ -100,15 +100,15 @@ impl Mission {
     }
 
     /// Advances past the current waypoint when `est` is within tolerance; returns the one
-    /// reached.
-    pub fn update(&mut self, est: &EstState) -> Option<Waypoint> {
-        let t = self.target()?.clone();
+    /// reached. Called every decision, so it only reads (no clone) unless a waypoint is reached.
+    pub fn update(&mut self, est: &EstState) -> Option<&Waypoint> {
+        let t = self.target()?;
         let dn = t.pos_ned_m[0] - est.pos_ned_m[0];
         let de = t.pos_ned_m[1] - est.pos_ned_m[1];
         let dz = (t.pos_ned_m[2] - est.pos_ned_m[2]).abs();
         if (dn * dn + de * de).sqrt() < self.tolerance_m && dz < self.height_tolerance_m {
             self.current += 1;
-            Some(t)
+            self.waypoints.get(self.current - 1)
         } else {
             None
         }

@@ -229,10 +229,7 @@ pub async fn fly(
         tokio::spawn(async move {
             while let Ok(f) = frames.recv().await {
                 if let MavMessage::STATUSTEXT(t) = &f.msg {
-                    let bytes: &[u8] = &t.text[..];
-                    let text = String::from_utf8_lossy(bytes)
-                        .trim_end_matches('\0')
-                        .to_string();
+                    let text = mavlink_bridge::vehicle::statustext(t);
                     if text.starts_with("Crash") {
                         collisions.fetch_add(1, Ordering::Relaxed);
                     }

@@ -48,6 +48,26 @@ fn wait_with_deadline(mut child: Child, limit: Duration) -> Output {
     }
 }
 
+/// Runs `flight mission ARGS --log-dir DIR --summary-json SJ` to completion (or the deadline).
+fn run_mission(args: &[&str], dir: &Path, sj: &Path, limit: Duration) -> Output {
+    let child = Command::new(FLIGHT)
+        .arg("mission")
+        .args(args)
+        .arg("--log-dir")
+        .arg(dir)
+        .arg("--summary-json")
+        .arg(sj)
+        .stdout(Stdio::piped())
+        .stderr(Stdio::piped())
+        .spawn()
+        .expect("spawn flight");
+    wait_with_deadline(child, limit)
+}
+
+fn path_str(p: &Path) -> &str {
+    p.to_str().expect("temp paths are UTF-8")
+}
+
 fn summary(path: &Path) -> serde_json::Value {
     let text = std::fs::read_to_string(path).expect("summary json written");
     serde_json::from_str(&text).expect("summary json")
@@ -77,16 +97,7 @@ fn check_mcap(log: &str, extra: &[&str]) -> serde_json::Value {
 fn default_mission_two_processes_all_goals_no_collision() {
     let dir = temp_dir("mission");
     let sj = dir.join("summary.json");
-    let child = Command::new(FLIGHT)
-        .args(["mission", "--instance", "30", "--log-dir"])
-        .arg(&dir)
-        .arg("--summary-json")
-        .arg(&sj)
-        .stdout(Stdio::piped())
-        .stderr(Stdio::piped())
-        .spawn()
-        .expect("spawn flight");
-    let out = wait_with_deadline(child, Duration::from_secs(400));
+    let out = run_mission(&["--instance", "30"], &dir, &sj, Duration::from_secs(400));
     let stdout = String::from_utf8_lossy(&out.stdout);
     assert!(
         out.status.success(),
@@ -133,23 +144,12 @@ fn default_mission_two_processes_all_goals_no_collision() {
 fn sensor_publisher_killed_mid_flight_hovers_then_lands() {
     let dir = temp_dir("sensors-killed");
     let sj = dir.join("summary.json");
-    let child = Command::new(FLIGHT)
-        .args([
-            "mission",
-            "--instance",
-            "31",
-            "--kill-sensors-at",
-            "20",
-            "--log-dir",
-        ])
-        .arg(&dir)
-        .arg("--summary-json")
-        .arg(&sj)
-        .stdout(Stdio::piped())
-        .stderr(Stdio::piped())
-        .spawn()
-        .expect("spawn flight");
-    let out = wait_with_deadline(child, Duration::from_secs(200));
+    let out = run_mission(
+        &["--instance", "31", "--kill-sensors-at", "20"],
+        &dir,
+        &sj,
+        Duration::from_secs(200),
+    );
     assert_eq!(
         out.status.code(),
         Some(2),
@@ -473,22 +473,21 @@ fn a_learned_policy_flies_through_the_same_loop_and_safety_layer() {
     )
     .expect("config");
     let sj = dir.join("summary.json");
-    let child = Command::new(FLIGHT)
-        .args(["mission", "--instance", "36", "--policy"])
-        .arg(&manifest)
-        .arg("--config")
-        .arg(&config)
-        .arg("--map")
-        .arg(&map)
-        .arg("--log-dir")
-        .arg(&dir)
-        .arg("--summary-json")
-        .arg(&sj)
-        .stdout(Stdio::piped())
-        .stderr(Stdio::piped())
-        .spawn()
-        .expect("spawn");
-    let out = wait_with_deadline(child, Duration::from_secs(120));
+    let out = run_mission(
+        &[
+            "--instance",
+            "36",
+            "--policy",
+            path_str(&manifest),
+            "--config",
+            path_str(&config),
+            "--map",
+            path_str(&map),
+        ],
+        &dir,
+        &sj,
+        Duration::from_secs(120),
+    );
     let s = summary(&sj);
     assert_eq!(out.status.code(), Some(2), "{s}");
     assert!(

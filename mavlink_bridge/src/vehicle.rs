@@ -117,6 +117,13 @@ pub struct Vehicle {
     state: watch::Receiver<VehicleState>,
 }
 
+/// The text of a STATUSTEXT, up to its first NUL.
+pub fn statustext(s: &STATUSTEXT_DATA) -> String {
+    let bytes: &[u8] = &s.text[..];
+    let end = bytes.iter().position(|&b| b == 0).unwrap_or(bytes.len());
+    String::from_utf8_lossy(&bytes[..end]).into_owned()
+}
+
 fn apply(state: &mut VehicleState, msg: &MavMessage, from_system: u8, from_component: u8) {
     match msg {
         MavMessage::HEARTBEAT(h) => {
@@ -140,11 +147,7 @@ fn apply(state: &mut VehicleState, msg: &MavMessage, from_system: u8, from_compo
         }
         MavMessage::ATTITUDE(a) => state.attitude_rad = Some([a.roll, a.pitch, a.yaw]),
         MavMessage::HOME_POSITION(h) => state.home_ned_m = Some([h.x, h.y, h.z]),
-        MavMessage::STATUSTEXT(s) => {
-            let bytes: &[u8] = &s.text[..];
-            let end = bytes.iter().position(|&b| b == 0).unwrap_or(bytes.len());
-            state.last_statustext = Some(String::from_utf8_lossy(&bytes[..end]).into_owned());
-        }
+        MavMessage::STATUSTEXT(s) => state.last_statustext = Some(statustext(s)),
         _ => {}
     }
 }

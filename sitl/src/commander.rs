@@ -3,7 +3,7 @@
 //! A pure state machine: time comes in as an argument, events go out into a caller's buffer.
 
 use crate::params::{OffboardLossAction, Params};
-use crate::vehicle::{Actuation, CrashCause, StepEvent, VehicleState};
+use crate::vehicle::{wrap_pi, Actuation, CrashCause, StepEvent, VehicleState};
 use mavlink::dialects::common::MavResult;
 use mavlink_bridge::px4::Px4Mode;
 use nalgebra::Vector3;
@@ -196,10 +196,6 @@ pub struct Commander {
     failsafe_hold_since_s: Option<f64>,
     home_ned_m: Vector3<f64>,
     home_yaw_rad: f64,
-}
-
-fn wrap_pi(a: f64) -> f64 {
-    (a + std::f64::consts::PI).rem_euclid(std::f64::consts::TAU) - std::f64::consts::PI
 }
 
 impl Commander {

@@ -86,6 +86,8 @@ pub struct Endpoint {
     links: Vec<Link>,
     events: Vec<CommanderEvent>,
     last_mode: FlightMode,
+    /// Frames of the datagram being handled, kept to avoid an allocation per datagram.
+    frames: Vec<Frame>,
 }
 
 fn text50(s: &str) -> CharArray<50> {
@@ -165,6 +167,7 @@ impl Endpoint {
             links,
             events: Vec::with_capacity(16),
             last_mode: initial_mode,
+            frames: Vec::with_capacity(8),
         }
     }
 
@@ -178,11 +181,12 @@ impl Endpoint {
         let Some(l) = self.links.get_mut(link) else {
             return;
         };
-        let mut frames: Vec<Frame> = Vec::new();
+        let mut frames = std::mem::take(&mut self.frames);
         decode_datagram(datagram, &mut l.stats.decode, |f| frames.push(f));
-        for frame in frames {
+        for frame in frames.drain(..) {
             self.handle(link, &frame, sim);
         }
+        self.frames = frames;
     }
 
     fn targets_us(&self, system: u8, component: u8) -> bool {

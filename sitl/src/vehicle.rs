@@ -118,7 +118,8 @@ pub struct Vehicle {
     pub state: VehicleState,
 }
 
-fn wrap_pi(a: f64) -> f64 {
+/// Wraps an angle into (-pi, pi].
+pub(crate) fn wrap_pi(a: f64) -> f64 {
     let mut a = a % std::f64::consts::TAU;
     if a > std::f64::consts::PI {
         a -= std::f64::consts::TAU;

@@ -218,10 +218,7 @@ async fn flying_into_a_wall_is_a_crash_reported_on_mavlink() {
             let f = frames.recv().await.expect("link open");
             streamer.set(east);
             if let mavlink::dialects::common::MavMessage::STATUSTEXT(t) = f.msg {
-                let bytes: &[u8] = &t.text[..];
-                let text = String::from_utf8_lossy(bytes)
-                    .trim_end_matches('\0')
-                    .to_string();
+                let text = mavlink_bridge::vehicle::statustext(&t);
                 if text.starts_with("Crash") {
                     return text;
                 }
