@@ -371,12 +371,14 @@ pub async fn fly(
         phase.set(Phase::Guiding);
         let deadline =
             tokio::time::Instant::now() + Duration::from_secs_f32(config.mission.timeout_s);
-        let mut term = tokio::signal::unix::signal(tokio::signal::unix::SignalKind::terminate())
-            .context("SIGTERM handler")?;
+        // One stream each, made once: a signal between two iterations is kept, not lost.
+        use tokio::signal::unix::{signal, SignalKind};
+        let mut int = signal(SignalKind::interrupt()).context("Ctrl-C handler")?;
+        let mut term = signal(SignalKind::terminate()).context("SIGTERM handler")?;
         loop {
             let ev = tokio::select! {
                 e = async_rx.recv() => e,
-                _ = tokio::signal::ctrl_c() => {
+                _ = int.recv() => {
                     abort = Some("interrupted (Ctrl-C)".into());
                     break;
                 }

@@ -61,16 +61,18 @@ pub fn run(args: SitlArgs) -> anyhow::Result<()> {
         .build()
         .context("cannot start the async runtime")?;
     rt.block_on(async move {
+        // Handlers go in before the first packet leaves: a peer that hears us may signal at once.
+        use tokio::signal::unix::{signal, SignalKind};
+        let mut int = signal(SignalKind::interrupt()).context("cannot listen for Ctrl-C")?;
+        let mut term = signal(SignalKind::terminate()).context("cannot listen for SIGTERM")?;
         let handle = start(world, options).await?;
         let p = handle.ports;
         eprintln!(
             "sitl: system {} up; offboard link udp 127.0.0.1:{} -> :{}, GCS link :{} -> :{}; Ctrl-C stops",
             handle.system_id, p.onboard_listen, p.onboard_remote, p.gcs_listen, p.gcs_remote
         );
-        let mut term = tokio::signal::unix::signal(tokio::signal::unix::SignalKind::terminate())
-            .context("cannot listen for SIGTERM")?;
         tokio::select! {
-            r = tokio::signal::ctrl_c() => r.context("cannot listen for Ctrl-C")?,
+            _ = int.recv() => {}
             _ = term.recv() => {}
         }
         let truth = handle.truth();
