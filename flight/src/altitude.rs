@@ -1,73 +1,113 @@
 //! Altitude that does not drift (REFERENCE.md section 6): downward-depth altimetry fused with
 //! IMU vertical acceleration, with floor-change detection.
 //!
-//! Building block for issue 6; the control loop does not use it yet (the SLAM z drift model in
-//! the SITL and the end-to-end evaluation come with it).
-//!
 //! - [`downward_altimetry`]: the median of five region medians (the centre and the centre of
 //!   each quadrant) of the downward depth image.
 //! - [`AltitudeFilter`]: a second-order complementary filter on height above the floor, driven
 //!   by the IMU between depth readings. When the rate implied by two consecutive depth readings
-//!   disagrees with the filter's vertical velocity by more than a threshold, the floor moved
-//!   (a step onto or off a platform): the floor offset takes the jump and the altitude stays
-//!   continuous. Altitude = floor offset + height above the floor.
+//!   disagrees with the filter's vertical velocity by more than a threshold, the floor may have
+//!   moved (a step onto or off a platform). The next reading decides: if it stays at the new
+//!   level, the floor offset takes the jump and the altitude stays continuous; if it returns,
+//!   the reading was an outlier and is dropped. Altitude = floor offset + height above the
+//!   floor.
+//!
+//! Limits, on purpose: a floor that changes slowly (a ramp) is not a step; the filter follows
+//! it as a change of altitude.
 
 use perception::samples::DepthImage;
+use serde::Deserialize;
 
 /// Half-size of each altimetry region, pixels (regions are `(2r+1)^2`).
 const REGION_HALF: usize = 2;
 
+/// The medians of the five altimetry regions of a downward depth image, metres (the centre and
+/// the centre of each quadrant; regions without a valid pixel are left out).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct FloorRegions {
+    medians_m: [f32; 5],
+    count: usize,
+}
+
+impl FloorRegions {
+    /// Region medians of `d`; `None` when fewer than three regions have a valid pixel.
+    pub fn of(d: &DepthImage) -> Option<Self> {
+        let (w, h) = (d.width as usize, d.height as usize);
+        let px = d.pixels();
+        if px.len() != w * h || w < 4 || h < 4 {
+            return None;
+        }
+        let centres = [
+            (w / 2, h / 2),
+            (w / 4, h / 4),
+            (3 * w / 4, h / 4),
+            (w / 4, 3 * h / 4),
+            (3 * w / 4, 3 * h / 4),
+        ];
+        let mut medians = [0u16; 5];
+        let mut count = 0;
+        for (cx, cy) in centres {
+            let mut vals = [0u16; (2 * REGION_HALF + 1) * (2 * REGION_HALF + 1)];
+            let mut n = 0;
+            for y in cy.saturating_sub(REGION_HALF)..(cy + REGION_HALF + 1).min(h) {
+                for x in cx.saturating_sub(REGION_HALF)..(cx + REGION_HALF + 1).min(w) {
+                    let v = px[y * w + x];
+                    if v > 0 {
+                        vals[n] = v;
+                        n += 1;
+                    }
+                }
+            }
+            if n > 0 {
+                vals[..n].sort_unstable();
+                medians[count] = vals[n / 2];
+                count += 1;
+            }
+        }
+        if count < 3 {
+            return None;
+        }
+        medians[..count].sort_unstable();
+        let mut medians_m = [0.0; 5];
+        for (m, v) in medians_m.iter_mut().zip(&medians[..count]) {
+            *m = f32::from(*v) / 1000.0;
+        }
+        Some(Self { medians_m, count })
+    }
+
+    /// The median of the region medians: the height below the camera, metres.
+    pub fn height_m(&self) -> f32 {
+        self.medians_m[self.count / 2]
+    }
+
+    /// Largest minus smallest region median, metres: a ledge under the vehicle when large.
+    /// Single wild pixels and walls at the edge of the view do not reach it.
+    pub fn spread_m(&self) -> f32 {
+        self.medians_m[self.count - 1] - self.medians_m[0]
+    }
+}
+
 /// The height below the camera, metres: median of the five region medians; `None` when fewer
 /// than three regions have a valid pixel.
 pub fn downward_altimetry(d: &DepthImage) -> Option<f32> {
-    let (w, h) = (d.width as usize, d.height as usize);
-    let px = d.pixels();
-    if px.len() != w * h || w < 4 || h < 4 {
-        return None;
-    }
-    let centres = [
-        (w / 2, h / 2),
-        (w / 4, h / 4),
-        (3 * w / 4, h / 4),
-        (w / 4, 3 * h / 4),
-        (3 * w / 4, 3 * h / 4),
-    ];
-    let mut medians = [0u16; 5];
-    let mut n_med = 0;
-    for (cx, cy) in centres {
-        let mut vals = [0u16; (2 * REGION_HALF + 1) * (2 * REGION_HALF + 1)];
-        let mut n = 0;
-        for y in cy.saturating_sub(REGION_HALF)..(cy + REGION_HALF + 1).min(h) {
-            for x in cx.saturating_sub(REGION_HALF)..(cx + REGION_HALF + 1).min(w) {
-                let v = px[y * w + x];
-                if v > 0 {
-                    vals[n] = v;
-                    n += 1;
-                }
-            }
-        }
-        if n > 0 {
-            vals[..n].sort_unstable();
-            medians[n_med] = vals[n / 2];
-            n_med += 1;
-        }
-    }
-    if n_med < 3 {
-        return None;
-    }
-    medians[..n_med].sort_unstable();
-    Some(f32::from(medians[n_med / 2]) / 1000.0)
+    FloorRegions::of(d).map(|r| r.height_m())
 }
 
-/// Gains and thresholds of the altitude filter.
-#[derive(Debug, Clone, Copy, PartialEq)]
+/// Gains and thresholds of the altitude filter (the config file's `[altitude]`).
+#[derive(Debug, Clone, Copy, PartialEq, Deserialize)]
+#[serde(deny_unknown_fields)]
 pub struct AltitudeConfig {
-    /// Height correction gain per depth reading (0..1).
+    /// Height correction gain per depth reading (0..1].
     pub k_height: f32,
-    /// Velocity correction gain per depth reading, applied to residual / dt (0..1).
+    /// Velocity correction gain per depth reading, applied to residual / dt (0..1].
     pub k_velocity: f32,
     /// Disagreement between depth rate and filter velocity that means a floor change, m/s.
     pub floor_step_rate_m_s: f32,
+    /// A floor change is confirmed when the next reading is within this of the new level, m.
+    pub floor_confirm_m: f32,
+    /// Height of the downward camera above the body origin (the feet), metres.
+    pub camera_mount_up_m: f32,
+    /// Without a depth reading for this long the estimate falls back to SLAM z, seconds.
+    pub depth_timeout_s: f32,
 }
 
 impl Default for AltitudeConfig {
@@ -76,8 +116,18 @@ impl Default for AltitudeConfig {
             k_height: 0.3,
             k_velocity: 0.1,
             floor_step_rate_m_s: 2.0,
+            floor_confirm_m: 0.15,
+            camera_mount_up_m: 0.2,
+            depth_timeout_s: 0.5,
         }
     }
+}
+
+/// A suspected floor step, waiting for the next reading.
+#[derive(Debug, Clone, Copy)]
+struct Pending {
+    /// Size of the step, metres up (the floor rose by this much).
+    step_up_m: f32,
 }
 
 /// Height above the floor and floor offset, fused from depth and IMU.
@@ -88,6 +138,7 @@ pub struct AltitudeFilter {
     vel_up_m_s: f32,
     floor_up_m: f32,
     last_meas: Option<(u64, f32)>,
+    pending: Option<Pending>,
     floor_changes: u32,
 }
 
@@ -100,6 +151,7 @@ impl AltitudeFilter {
             vel_up_m_s: 0.0,
             floor_up_m,
             last_meas: None,
+            pending: None,
             floor_changes: 0,
         }
     }
@@ -127,23 +179,53 @@ impl AltitudeFilter {
         self.last_meas = Some((t_ns, height_m));
         let dt = t_ns.saturating_sub(t_prev) as f32 * 1e-9;
         if !(dt > 1e-4 && dt < 1.0) {
+            // After a long gap nothing links the readings: start again from this one.
             self.height_m = height_m;
+            self.pending = None;
             return;
         }
-        let depth_rate = (height_m - h_prev) / dt;
-        if (depth_rate - self.vel_up_m_s).abs() > self.config.floor_step_rate_m_s {
-            // The floor moved under us: what the vehicle's own motion does not explain is the
-            // floor's step. Keep the altitude, move the floor.
-            let expected = h_prev + self.vel_up_m_s * dt;
-            let floor_step = expected - height_m;
-            self.floor_up_m += floor_step;
-            self.height_m = height_m;
-            self.floor_changes += 1;
-            return;
+        if let Some(p) = self.pending.take() {
+            if (height_m - (self.height_m - p.step_up_m)).abs() < self.config.floor_confirm_m {
+                // Still at the new level: the floor did move. Keep the altitude, move the floor.
+                // The step is sized against the filter's prediction, which is smoother than the
+                // reading before the step.
+                let step = self.height_m - height_m;
+                self.floor_up_m += step;
+                self.height_m = height_m;
+                self.floor_changes += 1;
+                return;
+            }
+            // Otherwise the reading before was an outlier, dropped; this one is judged alone.
+        } else {
+            let depth_rate = (height_m - h_prev) / dt;
+            if (depth_rate - self.vel_up_m_s).abs() > self.config.floor_step_rate_m_s {
+                // What the vehicle's own motion does not explain is the floor's step.
+                let expected = h_prev + self.vel_up_m_s * dt;
+                self.pending = Some(Pending {
+                    step_up_m: expected - height_m,
+                });
+                return;
+            }
         }
         let e = height_m - self.height_m;
+        if e.abs()
+            > 2.0 * self.config.floor_confirm_m.max(0.05) + self.config.floor_step_rate_m_s * dt
+        {
+            // Far from the estimate but not a step between readings (e.g. the first reading
+            // after an outlier at the other level): start a new suspicion from here.
+            self.pending = Some(Pending { step_up_m: -e });
+            return;
+        }
         self.height_m += self.config.k_height * e;
         self.vel_up_m_s += self.config.k_velocity * e / dt;
+    }
+
+    /// Moves the floor offset, as long as no floor change has been detected: the seed from SLAM
+    /// z is refined while the vehicle still stands where it started.
+    pub fn reseed_floor(&mut self, floor_up_m: f32) {
+        if self.floor_changes == 0 && floor_up_m.is_finite() {
+            self.floor_up_m = floor_up_m;
+        }
     }
 
     /// Altitude above the map's zero, metres up.
@@ -274,5 +356,59 @@ mod tests {
         );
         assert!(worst < 0.1, "max error {worst}");
         assert_eq!(f.floor_changes(), 0);
+    }
+
+    #[test]
+    fn single_outlier_readings_are_dropped_not_floor_changes() {
+        let mut f = AltitudeFilter::new(AltitudeConfig::default(), 0.0);
+        let dt = 0.005;
+        let mut worst = 0.0f32;
+        for i in 0..2400u64 {
+            let t = i as f32 * dt;
+            f.on_imu(0.02 * noise(i), dt);
+            if i % 7 == 0 {
+                // Every 9th reading is wild: half of them short, half long.
+                let k = i / 7;
+                let h = match k % 9 {
+                    4 => 0.3,
+                    8 => 3.5,
+                    _ => 1.4 + 0.005 * noise(i + 7),
+                };
+                f.on_height((t * 1e9) as u64, h);
+            }
+            if t > 1.0 {
+                worst = worst.max((f.altitude_up_m() - 1.4).abs());
+            }
+        }
+        assert_eq!(f.floor_changes(), 0);
+        assert!(worst < 0.03, "max error {worst}");
+    }
+
+    #[test]
+    fn a_step_is_found_even_with_an_outlier_right_after_it() {
+        let mut f = AltitudeFilter::new(AltitudeConfig::default(), 0.0);
+        let dt = 0.005;
+        let mut readings = 0;
+        for i in 0..1600u64 {
+            let t = i as f32 * dt;
+            f.on_imu(0.0, dt);
+            if i % 7 == 0 {
+                readings += 1;
+                // Level at 1.9 m; a 1 m platform from reading 60; reading 61 is an outlier.
+                let h = match readings {
+                    61 => 0.2,
+                    r if r >= 60 => 0.9,
+                    _ => 1.9,
+                };
+                f.on_height((t * 1e9) as u64, h);
+            }
+        }
+        assert_eq!(f.floor_changes(), 1);
+        assert!(
+            (f.altitude_up_m() - 1.9).abs() < 0.03,
+            "{}",
+            f.altitude_up_m()
+        );
+        assert!((f.height_above_floor_m() - 0.9).abs() < 0.03);
     }
 }

@@ -1,5 +1,6 @@
 //! Configuration: TOML parsed into a raw struct, then checked into typed values.
 
+pub use crate::altitude::AltitudeConfig;
 use serde::Deserialize;
 use std::path::{Path, PathBuf};
 
@@ -40,6 +41,7 @@ struct Raw {
     safety: SafetyConfig,
     mission: RawMission,
     degraded: Degraded,
+    altitude: AltitudeConfig,
     log: RawLog,
 }
 
@@ -156,6 +158,8 @@ pub struct Config {
     pub mission: MissionConfig,
     /// Degraded operation.
     pub degraded: Degraded,
+    /// Altitude filter (downward depth + IMU).
+    pub altitude: AltitudeConfig,
     /// Log directory.
     pub log_dir: PathBuf,
 }
@@ -267,6 +271,18 @@ impl Config {
             raw.degraded.land_after_stale_s,
             60.0,
         )?;
+        let a = &raw.altitude;
+        positive("altitude.k_height", a.k_height, 1.0)?;
+        positive("altitude.k_velocity", a.k_velocity, 1.0)?;
+        positive("altitude.floor_step_rate_m_s", a.floor_step_rate_m_s, 50.0)?;
+        positive("altitude.floor_confirm_m", a.floor_confirm_m, 2.0)?;
+        positive("altitude.depth_timeout_s", a.depth_timeout_s, 5.0)?;
+        if !(a.camera_mount_up_m.is_finite() && (0.0..=2.0).contains(&a.camera_mount_up_m)) {
+            return Err(ConfigError::Invalid {
+                field: "altitude.camera_mount_up_m",
+                reason: format!("{} must be in [0, 2]", a.camera_mount_up_m),
+            });
+        }
         if raw.log.dir.is_empty() {
             return Err(ConfigError::Invalid {
                 field: "log.dir",
@@ -287,6 +303,7 @@ impl Config {
                 timeout_s: raw.mission.timeout_s,
             },
             degraded: raw.degraded,
+            altitude: raw.altitude,
             log_dir: PathBuf::from(raw.log.dir),
         })
     }

@@ -157,7 +157,7 @@ pub struct ControlLoop {
 impl ControlLoop {
     /// Runs until the phase is [`Phase::Finished`] or `stop` is set.
     pub fn run(mut self, mut subs: Subscribers) -> LoopStats {
-        let mut est = Estimator::default();
+        let mut est = Estimator::new(self.config.altitude);
         let safety = SafetyLayer::new(self.config.limits, self.config.safety);
         let mut stats = LoopStats {
             min_clearance_m: f32::INFINITY,
@@ -175,6 +175,7 @@ impl ControlLoop {
         let mut last_pos: Option<[f32; 3]> = None;
         let land_after_ns = (self.config.degraded.land_after_stale_s * 1e9) as u64;
         let mut decision_count = 0u64;
+        let mut floor_changes = 0u32;
         let mut last_decision_ns = monotonic_now_ns();
         loop {
             if self.stop.load(Ordering::Relaxed) || self.phase.get() == Phase::Finished {
@@ -223,6 +224,17 @@ impl ControlLoop {
             let state = est.state();
             if decision_count % ESTIMATE_LOG_EVERY == 0 {
                 self.log.log(LogRecord::Estimate(now, state));
+            }
+            // Every decision: the altitude evaluation compares this with the truth at 50 Hz.
+            let altitude = est.altitude();
+            self.log.log(LogRecord::Altitude(altitude));
+            if altitude.floor_changes > floor_changes {
+                floor_changes = altitude.floor_changes;
+                self.log.log(LogRecord::Event {
+                    t_ns: now,
+                    kind: "floor_change",
+                    text: format!("floor now {:.2} m up", altitude.floor_up_m),
+                });
             }
             if self.phase.get() != Phase::Guiding {
                 continue;

@@ -1,24 +1,95 @@
-//! State estimate from SLAM pose and IMU (the depth + IMU altitude fusion comes with issue 6).
+//! State estimate from SLAM pose, IMU and downward depth.
 //!
-//! Position and heading are the SLAM pose's; velocity is the pose's finite difference smoothed
-//! by a first-order filter; height above the floor comes from the downward depth image.
+//! Position x, y and heading are the SLAM pose's; horizontal velocity is the pose's finite
+//! difference smoothed by a first-order filter. Altitude is not SLAM's (it drifts in corridors,
+//! REFERENCE.md section 6): it is the [`AltitudeFilter`]'s floor offset plus height above the
+//! floor, from downward depth and IMU. SLAM z only seeds the floor offset at the first depth
+//! reading, and stands in while no depth reading is recent.
 
+use crate::altitude::{downward_altimetry, AltitudeConfig, AltitudeFilter};
 use perception::samples::{DepthImage, ImuSample, SlamPose};
 use policy::obs::EstState;
 
 /// Smoothing of the differentiated velocity (0..1, weight of the new value).
 const VEL_ALPHA: f32 = 0.3;
+/// Depth readings over which the floor offset's seed from SLAM z is averaged (1 s at 30 Hz).
+const SEED_READINGS: u32 = 30;
+/// Standard gravity, m/s^2.
+const GRAVITY_M_S2: f32 = 9.81;
+
+/// Where the altitude of the estimate comes from.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum AltitudeSource {
+    /// Downward depth fused with the IMU.
+    DepthImu,
+    /// The SLAM pose (no recent depth reading).
+    Slam,
+}
+
+impl AltitudeSource {
+    /// Name, for logs.
+    pub fn name(self) -> &'static str {
+        match self {
+            Self::DepthImu => "depth_imu",
+            Self::Slam => "slam",
+        }
+    }
+}
+
+/// The altitude part of the estimate, for the log and the evaluation.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct AltitudeEstimate {
+    /// Stamp of the latest IMU sample folded in, ns (the sensors' clock).
+    pub stamp_ns: u64,
+    /// Altitude used by the estimate, metres up.
+    pub altitude_up_m: f32,
+    /// SLAM's own altitude, metres up.
+    pub slam_up_m: f32,
+    /// Height of the body origin above the surface below, metres.
+    pub height_above_floor_m: f32,
+    /// Height of the surface below, metres up.
+    pub floor_up_m: f32,
+    /// Floor changes detected so far.
+    pub floor_changes: u32,
+    /// Where the altitude comes from.
+    pub source: AltitudeSource,
+}
 
 /// The estimator: a plain struct stepped with samples; no clock, no I/O.
-#[derive(Debug, Clone, Default)]
+#[derive(Debug, Clone)]
 pub struct Estimator {
+    config: AltitudeConfig,
     last_pose: Option<SlamPose>,
     vel_ned_m_s: [f32; 3],
     yaw_rate_rad_s: f32,
-    height_above_floor_m: Option<f32>,
+    altitude: Option<AltitudeFilter>,
+    last_imu_ns: Option<u64>,
+    last_depth_ns: u64,
+    /// Sum and count of `SLAM altitude - height above floor` over the first readings.
+    floor_seed: (f32, u32),
+}
+
+impl Default for Estimator {
+    fn default() -> Self {
+        Self::new(AltitudeConfig::default())
+    }
 }
 
 impl Estimator {
+    /// An estimator with these altitude gains.
+    pub fn new(config: AltitudeConfig) -> Self {
+        Self {
+            config,
+            last_pose: None,
+            vel_ned_m_s: [0.0; 3],
+            yaw_rate_rad_s: 0.0,
+            altitude: None,
+            last_imu_ns: None,
+            last_depth_ns: 0,
+            floor_seed: (0.0, 0),
+        }
+    }
+
     /// Takes a new SLAM pose.
     pub fn on_pose(&mut self, p: &SlamPose) {
         if let Some(prev) = &self.last_pose {
@@ -33,17 +104,43 @@ impl Estimator {
         self.last_pose = Some(*p);
     }
 
-    /// Takes a new IMU sample.
+    /// Takes a new IMU sample: yaw rate, and vertical acceleration for the altitude filter.
     pub fn on_imu(&mut self, s: &ImuSample) {
         self.yaw_rate_rad_s = s.gyro_body_rad_s[2];
+        let t = s.header.stamp_ns;
+        if let (Some(prev), Some(f)) = (self.last_imu_ns, self.altitude.as_mut()) {
+            // Level mount (the SITL's sensors are; a real airframe would rotate by attitude
+            // first): body z is down, and the accelerometer reads specific force.
+            let accel_up = -(s.accel_body_m_s2[2] + GRAVITY_M_S2);
+            f.on_imu(accel_up, t.saturating_sub(prev) as f32 * 1e-9);
+        }
+        self.last_imu_ns = Some(t);
     }
 
     /// Takes a downward depth image: height below the camera by the five-region median
-    /// ([`crate::altitude::downward_altimetry`]); frames without enough valid pixels are skipped.
+    /// ([`downward_altimetry`]), fused into the altitude; frames without enough valid pixels
+    /// are skipped. The floor offset is seeded from SLAM z, averaged over the first second of
+    /// readings (SLAM has not drifted yet where it started).
     pub fn on_down_depth(&mut self, d: &DepthImage) {
-        if let Some(h) = crate::altitude::downward_altimetry(d) {
-            self.height_above_floor_m = Some(h);
+        let Some(h_cam) = downward_altimetry(d) else {
+            return;
+        };
+        let h = (h_cam - self.config.camera_mount_up_m).max(0.0);
+        let t = d.header.stamp_ns;
+        let Some(p) = &self.last_pose else {
+            return;
+        };
+        let slam_up = -p.pos_ned_m[2];
+        let f = self
+            .altitude
+            .get_or_insert_with(|| AltitudeFilter::new(self.config, slam_up - h));
+        if self.floor_seed.1 < SEED_READINGS {
+            self.floor_seed.0 += slam_up - h;
+            self.floor_seed.1 += 1;
+            f.reseed_floor(self.floor_seed.0 / self.floor_seed.1 as f32);
         }
+        f.on_height(t, h);
+        self.last_depth_ns = t;
     }
 
     /// True once a pose has arrived.
@@ -56,18 +153,149 @@ impl Estimator {
         self.yaw_rate_rad_s
     }
 
+    /// The altitude filter, while its depth readings are recent.
+    fn fresh_altitude(&self) -> Option<&AltitudeFilter> {
+        let now = self.last_imu_ns.unwrap_or(0).max(self.last_depth_ns);
+        let age_s = now.saturating_sub(self.last_depth_ns) as f32 * 1e-9;
+        self.altitude
+            .as_ref()
+            .filter(|_| age_s <= self.config.depth_timeout_s)
+    }
+
+    /// The altitude part of the estimate.
+    pub fn altitude(&self) -> AltitudeEstimate {
+        let slam_up_m = self.last_pose.map_or(0.0, |p| -p.pos_ned_m[2]);
+        let floor_changes = self
+            .altitude
+            .as_ref()
+            .map_or(0, AltitudeFilter::floor_changes);
+        let stamp_ns = self.last_imu_ns.unwrap_or(0);
+        match self.fresh_altitude() {
+            Some(f) => AltitudeEstimate {
+                stamp_ns,
+                altitude_up_m: f.altitude_up_m(),
+                slam_up_m,
+                height_above_floor_m: f.height_above_floor_m(),
+                floor_up_m: f.altitude_up_m() - f.height_above_floor_m(),
+                floor_changes,
+                source: AltitudeSource::DepthImu,
+            },
+            None => {
+                let floor_up_m = self
+                    .altitude
+                    .as_ref()
+                    .map_or(0.0, |f| f.altitude_up_m() - f.height_above_floor_m());
+                AltitudeEstimate {
+                    stamp_ns,
+                    altitude_up_m: slam_up_m,
+                    slam_up_m,
+                    height_above_floor_m: slam_up_m - floor_up_m,
+                    floor_up_m,
+                    floor_changes,
+                    source: AltitudeSource::Slam,
+                }
+            }
+        }
+    }
+
     /// The current estimate.
     pub fn state(&self) -> EstState {
         let p = self.last_pose.unwrap_or_default();
+        let mut pos_ned_m = p.pos_ned_m;
+        let mut vel_ned_m_s = self.vel_ned_m_s;
+        let mut height_above_floor_m = None;
+        if let Some(f) = self.fresh_altitude() {
+            pos_ned_m[2] = -f.altitude_up_m();
+            vel_ned_m_s[2] = -f.vel_up_m_s();
+            height_above_floor_m = Some(f.height_above_floor_m());
+        }
         EstState {
-            pos_ned_m: p.pos_ned_m,
-            vel_ned_m_s: self.vel_ned_m_s,
+            pos_ned_m,
+            vel_ned_m_s,
             yaw_rad: if self.last_pose.is_some() {
                 p.yaw_rad()
             } else {
                 0.0
             },
-            height_above_floor_m: self.height_above_floor_m,
+            height_above_floor_m,
         }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use perception::samples::SampleHeader;
+
+    fn pose(t_ns: u64, down_m: f32) -> SlamPose {
+        SlamPose {
+            header: SampleHeader {
+                stamp_ns: t_ns,
+                seq: 0,
+            },
+            pos_ned_m: [1.0, 2.0, down_m],
+            q_ned_from_body: [1.0, 0.0, 0.0, 0.0],
+            quality: 1.0,
+        }
+    }
+
+    fn flat_image(t_ns: u64, depth_mm: u16) -> DepthImage {
+        let mut d = DepthImage {
+            header: SampleHeader {
+                stamp_ns: t_ns,
+                seq: 0,
+            },
+            width: 16,
+            height: 12,
+            fx: 10.0,
+            fy: 10.0,
+            cx: 7.5,
+            cy: 5.5,
+            ..DepthImage::default()
+        };
+        d.depth_mm[..16 * 12].fill(depth_mm);
+        d
+    }
+
+    fn imu(t_ns: u64) -> ImuSample {
+        ImuSample {
+            header: SampleHeader {
+                stamp_ns: t_ns,
+                seq: 0,
+            },
+            accel_body_m_s2: [0.0, 0.0, -GRAVITY_M_S2],
+            gyro_body_rad_s: [0.0; 3],
+        }
+    }
+
+    #[test]
+    fn depth_altitude_replaces_a_drifting_slam_z_and_falls_back_when_depth_stops() {
+        let mut e = Estimator::default();
+        // Hovering 1.5 m up (camera 1.7 m above the floor); after 40 readings SLAM z drifts
+        // down 1 cm per step.
+        let slam_down = |i: u64| -1.5 + 0.01 * i.saturating_sub(240) as f32;
+        for i in 0..400u64 {
+            let t = i * 5_000_000;
+            e.on_imu(&imu(t));
+            if i % 6 == 0 {
+                e.on_pose(&pose(t, slam_down(i)));
+                e.on_down_depth(&flat_image(t, 1700));
+            }
+        }
+        let s = e.state();
+        assert!((s.pos_ned_m[2] + 1.5).abs() < 0.02, "{:?}", s.pos_ned_m);
+        let a = e.altitude();
+        assert_eq!(a.source, AltitudeSource::DepthImu);
+        assert!((a.slam_up_m + slam_down(396)).abs() < 1e-3);
+        assert!(a.slam_up_m < 0.0, "SLAM drifted by more than the altitude");
+        // Depth stops: after the timeout the estimate is SLAM's again, and says so.
+        for i in 400..600u64 {
+            let t = i * 5_000_000;
+            e.on_imu(&imu(t));
+            e.on_pose(&pose(t, -1.4));
+        }
+        assert_eq!(e.altitude().source, AltitudeSource::Slam);
+        assert!((e.state().pos_ned_m[2] + 1.4).abs() < 1e-6);
+        assert_eq!(e.state().height_above_floor_m, None);
     }
 }

@@ -11,6 +11,7 @@
 //! - [`launch`]: the main job, starting the bundled SITL as a second process.
 
 pub mod altitude;
+pub mod altitude_eval;
 pub mod config;
 pub mod control;
 pub mod estimator;

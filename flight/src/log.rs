@@ -9,6 +9,7 @@
 //! Frames: `map` is north-west-up (x north, y west, z up), the right-handed z-up frame Foxglove
 //! expects; NED values are converted on the way out. `base_link` is forward-left-up.
 
+use crate::estimator::AltitudeEstimate;
 use perception::samples::{DepthImage, ImuSample, LidarScan, SlamPose};
 use policy::obs::EstState;
 use policy::Action;
@@ -38,6 +39,8 @@ pub enum LogRecord {
     Pose(SlamPose),
     /// The estimate, at `t_ns`.
     Estimate(u64, EstState),
+    /// The altitude estimate beside SLAM's own z, stamped on the sensors' clock.
+    Altitude(AltitudeEstimate),
     /// The policy's input state vector and its output action.
     Policy {
         /// Time, ns.
@@ -87,7 +90,7 @@ pub enum LogRecord {
 }
 
 /// Topics and their schema names.
-pub const TOPICS: [(&str, &str); 14] = [
+pub const TOPICS: [(&str, &str); 15] = [
     ("/imu", "sar.Imu"),
     ("/scan", "foxglove.LaserScan"),
     ("/depth/forward", "foxglove.RawImage"),
@@ -102,6 +105,7 @@ pub const TOPICS: [(&str, &str); 14] = [
     ("/events", "sar.Event"),
     ("/map", "foxglove.SceneUpdate"),
     ("/vehicle/pose", "foxglove.PoseInFrame"),
+    ("/estimate/altitude", "sar.Altitude"),
 ];
 
 fn schema_json(name: &str) -> Value {
@@ -134,6 +138,11 @@ fn schema_json(name: &str) -> Value {
                     "color": {"type": "object", "properties": {"r": {"type": "number"}, "g": {"type": "number"}, "b": {"type": "number"}, "a": {"type": "number"}}}
                 }}}
             }}}
+        }),
+        "sar.Altitude" => json!({
+            "timestamp": time, "altitude_up_m": {"type": "number"}, "slam_up_m": {"type": "number"},
+            "height_above_floor_m": {"type": "number"}, "floor_up_m": {"type": "number"},
+            "floor_changes": {"type": "integer"}, "source": {"type": "string"}
         }),
         _ => json!({"timestamp": time}),
     };
@@ -256,6 +265,16 @@ fn to_json(rec: &LogRecord) -> (usize, u64, Value) {
             json!({
                 "timestamp": stamp(*t), "pos_ned_m": e.pos_ned_m, "vel_ned_m_s": e.vel_ned_m_s,
                 "yaw_rad": e.yaw_rad, "height_above_floor_m": e.height_above_floor_m
+            }),
+        ),
+        LogRecord::Altitude(a) => (
+            14,
+            a.stamp_ns,
+            json!({
+                "timestamp": stamp(a.stamp_ns), "altitude_up_m": a.altitude_up_m,
+                "slam_up_m": a.slam_up_m, "height_above_floor_m": a.height_above_floor_m,
+                "floor_up_m": a.floor_up_m, "floor_changes": a.floor_changes,
+                "source": a.source.name()
             }),
         ),
         LogRecord::Policy {

@@ -2,10 +2,12 @@
 
 use anyhow::Context;
 use clap::{Parser, Subcommand};
+use flight::altitude_eval::AltitudeReport;
 use flight::config::Config;
 use flight::launch::SitlProcess;
+use flight::onboard::FlightSummary;
 use sitl::world::World;
-use std::path::PathBuf;
+use std::path::{Path, PathBuf};
 use std::process::ExitCode;
 
 /// Onboard flight stack for PX4: iceoryx2 sensors in, guidance under safety layers, MAVLink out.
@@ -69,6 +71,21 @@ enum Cmd {
         /// The log file.
         file: PathBuf,
     },
+    /// Compare a flight log's altitude with a SITL truth log (`sitl --truth-log`).
+    AltitudeReport {
+        /// The MCAP flight log.
+        #[arg(long)]
+        log: PathBuf,
+        /// The truth CSV.
+        #[arg(long)]
+        truth: PathBuf,
+        /// Also write the plot (SVG) here.
+        #[arg(long)]
+        plot: Option<PathBuf>,
+        /// Also write the figures as JSON here.
+        #[arg(long)]
+        json: Option<PathBuf>,
+    },
 }
 
 fn load(fly: &FlyArgs) -> anyhow::Result<(Config, World)> {
@@ -115,19 +132,53 @@ fn load(fly: &FlyArgs) -> anyhow::Result<(Config, World)> {
     Ok((config, world))
 }
 
-fn fly(config: Config, world: World, summary_json: Option<&PathBuf>) -> anyhow::Result<bool> {
+fn fly(config: Config, world: World) -> anyhow::Result<FlightSummary> {
     let rt = tokio::runtime::Builder::new_multi_thread()
         .worker_threads(2)
         .enable_all()
         .build()
         .context("async runtime")?;
-    let summary = rt.block_on(flight::onboard::fly(config, world, 0))?;
-    println!("{}", summary.render());
+    rt.block_on(flight::onboard::fly(config, world, 0))
+}
+
+/// Prints the summary (and the altitude figures, when there is a truth to compare with) and
+/// writes the JSON; true when the mission succeeded.
+fn report(
+    summary: &FlightSummary,
+    altitude: Option<(AltitudeReport, Option<PathBuf>)>,
+    summary_json: Option<&PathBuf>,
+) -> anyhow::Result<bool> {
+    print!("{}", summary.render());
+    let mut json = summary.to_json();
+    if let Some((a, plot)) = &altitude {
+        print!("{}", a.render());
+        if let Some(p) = plot {
+            println!("altitude plot:  {}", p.display());
+        }
+        json["altitude"] = a.to_json();
+        json["altitude_plot_path"] = plot.as_ref().map(|p| p.display().to_string()).into();
+    }
+    println!();
     if let Some(p) = summary_json {
-        std::fs::write(p, summary.to_json().to_string())
-            .with_context(|| format!("writing {}", p.display()))?;
+        std::fs::write(p, json.to_string()).with_context(|| format!("writing {}", p.display()))?;
     }
     Ok(summary.success())
+}
+
+/// Evaluates the altitude of a flight against the truth; the plot goes beside the log.
+fn evaluate_altitude(log: &Path, truth: &Path) -> Option<(AltitudeReport, Option<PathBuf>)> {
+    match flight::altitude_eval::evaluate(log, truth) {
+        Ok(r) => {
+            let plot = log.with_extension("altitude.svg");
+            let svg = r.svg("altitude: truth, SLAM z and the depth + IMU estimate");
+            let plot = std::fs::write(&plot, svg).ok().map(|()| plot);
+            Some((r, plot))
+        }
+        Err(e) => {
+            eprintln!("flight: no altitude evaluation: {e}");
+            None
+        }
+    }
 }
 
 fn run(cli: Cli) -> anyhow::Result<bool> {
@@ -163,15 +214,55 @@ fn run(cli: Cli) -> anyhow::Result<bool> {
                 sitl_args.push("--kill-sensors-at".into());
                 sitl_args.push(t.to_string());
             }
+            // The SITL's ground truth, for the altitude evaluation; renamed after the log.
+            std::fs::create_dir_all(&config.log_dir)
+                .with_context(|| format!("log directory {}", config.log_dir.display()))?;
+            let truth_tmp = config
+                .log_dir
+                .join(format!("truth-{}.csv", std::process::id()));
+            sitl_args.push("--truth-log".into());
+            sitl_args.push(truth_tmp.display().to_string());
             let sitl = SitlProcess::spawn(&sitl_args).context("starting the SITL process")?;
             eprintln!("flight: SITL started as process {}", sitl.id());
-            let ok = fly(config, world, args.summary_json.as_ref());
+            let summary = fly(config, world);
+            // Stopping the SITL closes its truth log.
             drop(sitl);
-            ok
+            let summary = summary?;
+            let truth = summary.log_path.with_extension("truth.csv");
+            let altitude = match std::fs::rename(&truth_tmp, &truth) {
+                Ok(()) => evaluate_altitude(&summary.log_path, &truth),
+                Err(e) => {
+                    eprintln!("flight: no truth log from the SITL: {e}");
+                    None
+                }
+            };
+            report(&summary, altitude, args.summary_json.as_ref())
         }
         Cmd::Run { fly: args } => {
             let (config, world) = load(&args)?;
-            fly(config, world, args.summary_json.as_ref())
+            let summary = fly(config, world)?;
+            report(&summary, None, args.summary_json.as_ref())
+        }
+        Cmd::AltitudeReport {
+            log,
+            truth,
+            plot,
+            json,
+        } => {
+            let r = flight::altitude_eval::evaluate(&log, &truth)?;
+            print!("{}", r.render());
+            if let Some(p) = plot {
+                std::fs::write(
+                    &p,
+                    r.svg("altitude: truth, SLAM z and the depth + IMU estimate"),
+                )
+                .with_context(|| format!("writing {}", p.display()))?;
+            }
+            if let Some(p) = json {
+                std::fs::write(&p, r.to_json().to_string())
+                    .with_context(|| format!("writing {}", p.display()))?;
+            }
+            Ok(true)
         }
         Cmd::Sitl { args } => sitl::cli::run(args).map(|()| true),
         Cmd::LogSummary { file } => {

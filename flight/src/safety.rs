@@ -1,6 +1,7 @@
 //! The safety layer (REFERENCE.md section 5): the last stage, and the only one that can build a
 //! [`SafeSetpoint`], the one type the setpoint output accepts.
 
+use crate::altitude::FloorRegions;
 use crate::config::{Limits, SafetyConfig};
 use perception::samples::DepthImage;
 use policy::apf::sector_angle;
@@ -45,16 +46,11 @@ pub struct Interventions {
     pub slowed: bool,
 }
 
-/// Floor-depth spread (max - min valid depth) in the downward image, metres.
+/// Floor-depth spread under the vehicle, metres: the spread of the five altimetry regions'
+/// medians ([`FloorRegions::spread_m`]), so depth outliers and walls at the edge of the view
+/// are not taken for a ledge.
 pub fn floor_spread_m(d: &DepthImage) -> Option<f32> {
-    let (mut lo, mut hi) = (u16::MAX, 0u16);
-    for &v in d.pixels() {
-        if v > 0 {
-            lo = lo.min(v);
-            hi = hi.max(v);
-        }
-    }
-    (hi >= lo).then(|| f32::from(hi - lo) / 1000.0)
+    FloorRegions::of(d).map(|r| r.spread_m())
 }
 
 /// The safety layer.
@@ -161,6 +157,31 @@ mod tests {
         assert!(iv.emergency);
         let v = sp.vel_body_frd_m_s();
         assert!(v[0].abs() < 1e-6 && (v[1] + 0.2).abs() < 1e-6, "{v:?}");
+    }
+
+    #[test]
+    fn ledge_spread_sees_a_step_but_not_outliers_or_a_wall_at_the_edge() {
+        let image = |f: &dyn Fn(usize, usize) -> u16| {
+            let mut d = DepthImage {
+                width: 32,
+                height: 24,
+                ..DepthImage::default()
+            };
+            for r in 0..24 {
+                for c in 0..32 {
+                    // Every 37th pixel is wild.
+                    let wild = (r * 32 + c) % 37 == 0;
+                    d.depth_mm[r * 32 + c] = if wild { 300 } else { f(r, c) };
+                }
+            }
+            d
+        };
+        // A wall across the outer columns, flat floor elsewhere.
+        let wall = image(&|_, c| if c >= 29 { 900 } else { 2000 });
+        assert!(floor_spread_m(&wall).expect("spread") < 0.05);
+        // A platform edge under the middle of the view.
+        let ledge = image(&|_, c| if c < 14 { 1000 } else { 2000 });
+        assert!((floor_spread_m(&ledge).expect("spread") - 1.0).abs() < 0.01);
     }
 
     #[test]

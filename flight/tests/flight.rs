@@ -115,6 +115,58 @@ fn default_mission_two_processes_all_goals_no_collision() {
     assert!(clearance > 0.5, "min clearance {clearance} m");
     assert_eq!(s["rejected"], serde_json::json!([0, 0, 0, 0, 0]));
     assert!(stdout.contains("guidance:       apf"), "{stdout}");
+    // Issue 6: the SITL's SLAM z drifts in the corridor; the depth + IMU estimate does not.
+    let a = &s["altitude"];
+    let num = |k: &str| a[k].as_f64().unwrap_or_else(|| panic!("{k} in {a}"));
+    assert!(
+        num("max_slam_drift_m") > 0.30,
+        "raw SLAM drift too small: {a}"
+    );
+    assert!(num("raw_max_m") > 0.30, "{a}");
+    assert!(num("corrected_rmse_m") <= 0.05, "{a}");
+    assert!(num("corrected_max_m") <= 0.15, "{a}");
+    let real = a["real_floor_changes"].as_array().map_or(0, Vec::len);
+    assert_eq!(real, 2, "onto and off the platform: {a}");
+    assert_eq!(a["matched"], real, "every floor change detected: {a}");
+    assert_eq!(a["invented"], 0, "none invented: {a}");
+    let alt_plot =
+        std::fs::read_to_string(s["altitude_plot_path"].as_str().expect("altitude plot"))
+            .expect("altitude plot");
+    assert_eq!(alt_plot.matches("<polyline").count(), 4, "four lines");
+    // The stand-alone report reads the same files and agrees.
+    let log_path = Path::new(s["log_path"].as_str().expect("log path"));
+    let truth = log_path.with_extension("truth.csv");
+    let again = Command::new(FLIGHT)
+        .args([
+            "altitude-report",
+            "--log",
+            path_str(log_path),
+            "--truth",
+            path_str(&truth),
+        ])
+        .output()
+        .expect("altitude-report");
+    let text = String::from_utf8_lossy(&again.stdout);
+    assert!(again.status.success(), "{text}");
+    assert!(
+        text.contains(&format!("RMSE {:.3} m", num("corrected_rmse_m"))),
+        "{text}"
+    );
+    // A damaged truth file is refused, naming the line.
+    let bad = dir.join("bad-truth.csv");
+    std::fs::write(&bad, "stamp_ns,time_s,north_m,east_m,down_m,ground_up_m,slam_z_error_m,armed\n1,0,0,0,0,0,0,2\n2,0,0,0,0,0,0,1\n").expect("write");
+    let refused = Command::new(FLIGHT)
+        .args([
+            "altitude-report",
+            "--log",
+            path_str(log_path),
+            "--truth",
+            path_str(&bad),
+        ])
+        .output()
+        .expect("altitude-report");
+    let err = String::from_utf8_lossy(&refused.stderr);
+    assert!(!refused.status.success() && err.contains("line 2"), "{err}");
     let plot = std::fs::read_to_string(s["plot_path"].as_str().expect("plot path")).expect("plot");
     assert!(
         plot.contains("<polyline") && plot.contains("room_platform"),

@@ -31,6 +31,10 @@ pub struct SitlArgs {
     /// Fault injection: the sensor publishers die at this simulated time, seconds.
     #[arg(long, value_name = "SECONDS")]
     pub kill_sensors_at: Option<f64>,
+    /// Write ground truth (position, surface height below, SLAM z error) to this CSV file,
+    /// stamped on the sensors' clock.
+    #[arg(long, value_name = "CSV")]
+    pub truth_log: Option<PathBuf>,
 }
 
 /// Runs the stand-in until Ctrl-C (SIGINT) or SIGTERM.
@@ -65,15 +69,35 @@ pub fn run(args: SitlArgs) -> anyhow::Result<()> {
         use tokio::signal::unix::{signal, SignalKind};
         let mut int = signal(SignalKind::interrupt()).context("cannot listen for Ctrl-C")?;
         let mut term = signal(SignalKind::terminate()).context("cannot listen for SIGTERM")?;
+        let mut csv = args
+            .truth_log
+            .as_deref()
+            .map(crate::truth_log::TruthCsv::create)
+            .transpose()?;
         let handle = start(world, options).await?;
         let p = handle.ports;
         eprintln!(
             "sitl: system {} up; offboard link udp 127.0.0.1:{} -> :{}, GCS link :{} -> :{}; Ctrl-C stops",
             handle.system_id, p.onboard_listen, p.onboard_remote, p.gcs_listen, p.gcs_remote
         );
-        tokio::select! {
-            _ = int.recv() => {}
-            _ = term.recv() => {}
+        let mut updates = handle.watch();
+        loop {
+            tokio::select! {
+                _ = int.recv() => break,
+                _ = term.recv() => break,
+                r = updates.changed(), if csv.is_some() => {
+                    if r.is_err() {
+                        break;
+                    }
+                    let t = updates.borrow_and_update().clone();
+                    if let Some(c) = &mut csv {
+                        c.write(&t)?;
+                    }
+                }
+            }
+        }
+        if let Some(c) = csv {
+            c.finish()?;
         }
         let truth = handle.truth();
         handle.stop().await?;

@@ -22,5 +22,7 @@ pub mod params;
 pub mod runner;
 pub mod sensors;
 pub mod sim;
+pub mod slam_drift;
+pub mod truth_log;
 pub mod vehicle;
 pub mod world;

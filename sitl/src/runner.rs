@@ -123,11 +123,20 @@ pub struct Truth {
     pub onboard_link: LinkStats,
     /// Counters of the ground-control link.
     pub gcs_link: LinkStats,
+    /// Height of the surface under the vehicle, metres up (the floor or a platform).
+    pub ground_up_m: f64,
+    /// The stamp a sensor sample taken now carries (CLOCK_MONOTONIC ns); None without sensors.
+    pub sensor_stamp_ns: Option<u64>,
+    /// The SLAM pose's z error, metres (NED); None without sensors.
+    pub slam_z_error_m: Option<f64>,
 }
 
-fn truth_of(sim: &Sim, endpoint: &Endpoint) -> Truth {
+fn truth_of(sim: &Sim, endpoint: &Endpoint, sensors: Option<&SensorSuite>) -> Truth {
     let v = &sim.vehicle.state;
     Truth {
+        ground_up_m: sim.world.ground_height_m(v.pos_ned_m.x, v.pos_ned_m.y),
+        sensor_stamp_ns: sensors.map(|s| s.stamp_ns(sim)),
+        slam_z_error_m: sensors.map(SensorSuite::slam_z_error_m),
         time_s: sim.now_s(),
         pos_ned_m: v.pos_ned_m,
         vel_ned_m_s: v.vel_ned_m_s,
@@ -266,7 +275,7 @@ pub async fn start(world: World, options: SitlOptions) -> Result<SitlHandle, Sit
         &[LinkKind::Onboard, LinkKind::Gcs],
         sim.commander.mode(),
     );
-    let (truth_tx, truth_rx) = watch::channel(truth_of(&sim, &endpoint));
+    let (truth_tx, truth_rx) = watch::channel(truth_of(&sim, &endpoint, None));
     let (stop_tx, stop_rx) = oneshot::channel();
     let (ready_tx, ready_rx) = oneshot::channel();
     let peers = [
@@ -411,7 +420,8 @@ async fn run_loop(
                 flush(&mut endpoint, 1, &sockets[1], peers[1], &mut tx).await;
                 if sim.now_s() - last_truth_s >= 0.02 {
                     last_truth_s = sim.now_s();
-                    let _ = truth_tx.send(truth_of(&sim, &endpoint));
+                    let suite = sensors.as_ref().map(|(suite, _)| suite);
+                    let _ = truth_tx.send(truth_of(&sim, &endpoint, suite));
                 }
             }
         }

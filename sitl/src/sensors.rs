@@ -10,13 +10,16 @@
 //! Noise models (all seeded by [`SensorConfig::seed`]):
 //! - scan: Gaussian range noise `scan_noise_m`; no return reads `range_max_m`;
 //! - depth: Gaussian noise of `depth_noise_per_m2 * d^2` metres, a fraction `depth_invalid`
-//!   of pixels read 0 (invalid);
+//!   of pixels read 0 (invalid), and a fraction `outlier_fraction` of each camera's pixels read
+//!   a range drawn uniformly between 0.1 m and the camera's longest range;
 //! - IMU: a constant bias per run (uniform within `accel_bias_m_s2` / `gyro_bias_rad_s`) plus
 //!   white noise `accel_noise_m_s2` / `gyro_noise_rad_s`;
-//! - SLAM: Gaussian position noise `slam_pos_noise_m` and heading noise `slam_yaw_noise_rad`.
+//! - SLAM: Gaussian position noise `slam_pos_noise_m` and heading noise `slam_yaw_noise_rad`,
+//!   plus a z drift where the geometry is corridor-like ([`crate::slam_drift`]).
 
 use crate::noise::Rng;
 use crate::sim::Sim;
+use crate::slam_drift::{SlamDrift, SlamDriftConfig};
 use crate::world::World;
 use nalgebra::Vector3;
 use perception::samples::{
@@ -45,6 +48,8 @@ pub struct CameraConfig {
     pub max_range_m: f64,
     /// Frame rate, Hz.
     pub rate_hz: f64,
+    /// Fraction of pixels that read a random range (speckle, reflections).
+    pub outlier_fraction: f64,
 }
 
 /// Sensor rates, geometry and noise.
@@ -86,6 +91,8 @@ pub struct SensorConfig {
     pub slam_pos_noise_m: f64,
     /// SLAM heading noise, radians (1 sigma).
     pub slam_yaw_noise_rad: f64,
+    /// SLAM z drift in corridor-like geometry.
+    pub slam_z_drift: SlamDriftConfig,
 }
 
 impl Default for SensorConfig {
@@ -109,6 +116,7 @@ impl Default for SensorConfig {
                 vfov_deg: 58.0,
                 max_range_m: 6.0,
                 rate_hz: 30.0,
+                outlier_fraction: 0.0,
             },
             depth_down: CameraConfig {
                 width: 32,
@@ -117,12 +125,14 @@ impl Default for SensorConfig {
                 vfov_deg: 45.0,
                 max_range_m: 6.0,
                 rate_hz: 30.0,
+                outlier_fraction: 0.02,
             },
             depth_noise_per_m2: 0.002,
             depth_invalid: 0.01,
             slam_rate_hz: 30.0,
             slam_pos_noise_m: 0.01,
             slam_yaw_noise_rad: 0.003,
+            slam_z_drift: SlamDriftConfig::default(),
         }
     }
 }
@@ -226,6 +236,7 @@ pub struct SensorSuite {
     fwd_s: Schedule,
     down_s: Schedule,
     slam_s: Schedule,
+    drift: SlamDrift,
     enabled: bool,
     // Samples are large; keep them here so `poll` never allocates.
     scan: Box<LidarScan>,
@@ -246,6 +257,7 @@ impl SensorSuite {
         };
         let accel_bias = bias(config.accel_bias_m_s2);
         let gyro_bias = bias(config.gyro_bias_rad_s);
+        let drift = SlamDrift::new(config.slam_z_drift, &mut rng);
         Self {
             imu_s: Schedule::new(config.imu_rate_hz),
             scan_s: Schedule::new(config.scan_rate_hz),
@@ -256,6 +268,7 @@ impl SensorSuite {
             epoch_ns,
             accel_bias,
             gyro_bias,
+            drift,
             config,
             enabled: true,
             scan: Box::new(LidarScan::default()),
@@ -273,6 +286,16 @@ impl SensorSuite {
         &self.config
     }
 
+    /// The stamp samples taken now carry, ns.
+    pub fn stamp_ns(&self, sim: &Sim) -> u64 {
+        self.epoch_ns + (sim.now_s() * 1e9) as u64
+    }
+
+    /// The SLAM pose's current z error, metres (NED: positive reads lower than the truth).
+    pub fn slam_z_error_m(&self) -> f64 {
+        self.drift.z_error_m()
+    }
+
     /// Emits every sample due at the simulation's current time.
     pub fn poll(&mut self, sim: &Sim, sink: &mut impl SensorSink) {
         if !self.enabled {
@@ -280,7 +303,7 @@ impl SensorSuite {
         }
         let now = sim.now_s();
         let header = SampleHeader {
-            stamp_ns: self.epoch_ns + (now * 1e9) as u64,
+            stamp_ns: self.stamp_ns(sim),
             seq: 0,
         };
         if self.imu_s.due(now) {
@@ -339,13 +362,14 @@ impl SensorSuite {
         let v = &sim.vehicle.state;
         let c = &self.config;
         let yaw = v.yaw_rad + self.rng.gauss(c.slam_yaw_noise_rad);
+        let z_error = self.drift.update(&sim.world, &v.pos_ned_m, &mut self.rng);
         let (sh, ch) = (yaw / 2.0).sin_cos();
         SlamPose {
             header,
             pos_ned_m: [
                 (v.pos_ned_m.x + self.rng.gauss(c.slam_pos_noise_m)) as f32,
                 (v.pos_ned_m.y + self.rng.gauss(c.slam_pos_noise_m)) as f32,
-                (v.pos_ned_m.z + self.rng.gauss(c.slam_pos_noise_m)) as f32,
+                (v.pos_ned_m.z + z_error + self.rng.gauss(c.slam_pos_noise_m)) as f32,
             ],
             q_ned_from_body: [ch as f32, 0.0, 0.0, sh as f32],
             quality: 1.0,
@@ -421,6 +445,11 @@ impl SensorSuite {
                     .filter(|d| *d * dir.norm() <= cam.max_range_m)
                     .map(|d| d + self.rng.gauss(self.config.depth_noise_per_m2 * d * d));
                 let invalid = self.rng.uniform(0.0, 1.0) < self.config.depth_invalid;
+                let noisy = if self.rng.uniform(0.0, 1.0) < cam.outlier_fraction {
+                    Some(self.rng.uniform(0.1, cam.max_range_m))
+                } else {
+                    noisy
+                };
                 let mm = match noisy {
                     Some(d) if !invalid && d > 0.0 => (d * 1000.0).round().min(65535.0) as u16,
                     _ => 0,

@@ -21,6 +21,7 @@ EXPECTED = {
     "/slam/pose": "foxglove.PoseInFrame",
     "/imu": "sar.Imu",
     "/estimate": "sar.Estimate",
+    "/estimate/altitude": "sar.Altitude",
     "/policy/input": "sar.PolicyInput",
     "/policy/output": "sar.Action",
     "/setpoint": "sar.Setpoint",
