@@ -1,0 +1,7 @@
+//! The team layer (REFERENCE.md section 7): a waypoint graph built from the map, task
+//! allocators behind one interface with an exact solver as the reference, and the metrics
+//! that compare them.
+
+pub mod alloc;
+pub mod compare;
+pub mod graph;

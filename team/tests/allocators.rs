@@ -1,0 +1,124 @@
+//! Allocators on small graphs against the exact solver, and the exact solver against brute
+//! force.
+
+use sitl::world::World;
+use std::path::Path;
+use team::alloc::{self, Allocator, Auction, Greedy, Matching, RunMetrics};
+use team::graph::{GraphConfig, WaypointGraph};
+
+fn layout(name: &str) -> WaypointGraph {
+    let p = Path::new(env!("CARGO_MANIFEST_DIR"))
+        .join("layouts")
+        .join(format!("{name}.toml"));
+    let w = World::from_file(&p).expect("layout");
+    WaypointGraph::from_world(&w, &GraphConfig::default(), 1.5).expect("graph")
+}
+
+fn allocators() -> [Box<dyn Allocator>; 3] {
+    [Box::new(Greedy), Box::new(Auction), Box::new(Matching)]
+}
+
+fn check_run(g: &WaypointGraph, starts: &[usize], tasks: &[usize], m: &RunMetrics) {
+    let mut done: Vec<usize> = m.routes.iter().flatten().copied().collect();
+    done.sort_unstable();
+    let mut want = tasks.to_vec();
+    want.sort_unstable();
+    assert_eq!(done, want, "every task exactly once");
+    let again = RunMetrics::of_routes(g, starts, m.routes.clone());
+    assert!((again.total_distance_m - m.total_distance_m).abs() < 1e-9);
+    assert!((again.makespan_m - m.makespan_m).abs() < 1e-9);
+}
+
+/// Every split of the tasks between two vehicles and every order: the true optimum.
+fn brute_force_two(g: &WaypointGraph, starts: &[usize], tasks: &[usize]) -> (f64, f64) {
+    let n = tasks.len();
+    let mut best = (f64::INFINITY, f64::INFINITY);
+    let mut perm: Vec<usize> = tasks.to_vec();
+    permutations(&mut perm, 0, &mut |p| {
+        for cut in 0..=n {
+            let m = RunMetrics::of_routes(g, starts, vec![p[..cut].to_vec(), p[cut..].to_vec()]);
+            let key = (m.makespan_m, m.total_distance_m);
+            if key.0 < best.0 - 1e-9 || ((key.0 - best.0).abs() <= 1e-9 && key.1 < best.1) {
+                best = key;
+            }
+        }
+    });
+    best
+}
+
+fn permutations(p: &mut Vec<usize>, k: usize, f: &mut dyn FnMut(&[usize])) {
+    if k == p.len() {
+        f(p);
+        return;
+    }
+    for i in k..p.len() {
+        p.swap(k, i);
+        permutations(p, k + 1, f);
+        p.swap(k, i);
+    }
+}
+
+#[test]
+fn no_allocator_beats_the_exact_makespan_and_each_finishes_every_task() {
+    for name in ["competition", "demonstration"] {
+        let g = layout(name);
+        let (starts, tasks) = (g.starts(), g.tasks());
+        let exact = alloc::exact(&g, &starts, &tasks).expect("small enough");
+        check_run(&g, &starts, &tasks, &exact);
+        for mut a in allocators() {
+            let m = alloc::run(&g, &starts, &tasks, a.as_mut());
+            check_run(&g, &starts, &tasks, &m);
+            assert!(
+                m.makespan_m >= exact.makespan_m - 1e-9,
+                "{name}: {} makespan {} under the exact {}",
+                a.name(),
+                m.makespan_m,
+                exact.makespan_m
+            );
+        }
+    }
+}
+
+#[test]
+fn on_the_competition_layout_every_allocator_is_optimal() {
+    let g = layout("competition");
+    let (starts, tasks) = (g.starts(), g.tasks());
+    let exact = alloc::exact(&g, &starts, &tasks).expect("small enough");
+    for mut a in allocators() {
+        let m = alloc::run(&g, &starts, &tasks, a.as_mut());
+        assert!(
+            (m.makespan_m - exact.makespan_m).abs() < 1e-6,
+            "{}",
+            a.name()
+        );
+        assert!((m.total_distance_m - exact.total_distance_m).abs() < 1e-6);
+    }
+}
+
+#[test]
+fn exact_solver_matches_brute_force_on_every_small_subset() {
+    let g = layout("demonstration");
+    let starts = g.starts();
+    let all = g.tasks();
+    // Every 5-task subset of the 7 tasks.
+    for skip_a in 0..all.len() {
+        for skip_b in skip_a + 1..all.len() {
+            let tasks: Vec<usize> = (0..all.len())
+                .filter(|&i| i != skip_a && i != skip_b)
+                .map(|i| all[i])
+                .collect();
+            let e = alloc::exact(&g, &starts, &tasks).expect("small");
+            let (mk, tot) = brute_force_two(&g, &starts, &tasks);
+            assert!((e.makespan_m - mk).abs() < 1e-9, "{} vs {mk}", e.makespan_m);
+            assert!((e.total_distance_m - tot).abs() < 1e-9);
+        }
+    }
+}
+
+#[test]
+fn the_exact_solver_declines_large_problems() {
+    let g = layout("demonstration");
+    let starts = vec![g.starts()[0]; 8];
+    let tasks: Vec<usize> = g.tasks().into_iter().cycle().take(12).collect();
+    assert!(alloc::exact(&g, &starts, &tasks).is_err());
+}
