@@ -283,8 +283,15 @@ impl AltitudeReport {
     /// The plot: true, SLAM and corrected altitude and the surface below over time, with the
     /// detected floor changes marked.
     pub fn svg(&self, title: &str) -> String {
-        let col =
-            |k: usize| -> Vec<(f64, f64)> { self.series.iter().map(|r| (r[0], r[k])).collect() };
+        // At most ~1500 points a line: enough for the eye, small enough to commit.
+        let every = self.series.len() / 1500 + 1;
+        let col = |k: usize| -> Vec<(f64, f64)> {
+            self.series
+                .iter()
+                .step_by(every)
+                .map(|r| (r[0], r[k]))
+                .collect()
+        };
         let markers: Vec<(f64, String)> = self
             .detected_changes
             .iter()
