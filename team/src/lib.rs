@@ -4,4 +4,5 @@
 
 pub mod alloc;
 pub mod compare;
+pub mod dispatch;
 pub mod graph;

@@ -1,0 +1,368 @@
+//! The allocation server's logic, without I/O: who holds which task, what each vehicle is told
+//! to fly next, and what happens when a vehicle fails. `server` puts it on MAVLink.
+//!
+//! - A vehicle asks for its next task; the dispatcher runs the allocator over every vehicle
+//!   waiting at that moment and answers with the path to the chosen task node (intermediate
+//!   waypoints included). With no task left, the answer is the path back to the vehicle's
+//!   start, ending in a landing.
+//! - Paths must not conflict: a path that passes within `separation_m` of another vehicle's
+//!   active path is not issued; the vehicle is told to wait and asks again.
+//! - Failure: the failed vehicle's task goes back to the pool. Tasks have priorities (map
+//!   order: earlier is more urgent); if the failed task outranks the lowest-priority task a
+//!   live vehicle is flying to, that vehicle is re-tasked to the failed one, and its own task
+//!   goes back to the pool. One re-tasking per failure, and only ever towards a more urgent
+//!   task, so it cannot oscillate.
+
+use crate::alloc::Allocator;
+use crate::graph::{Point, WaypointGraph};
+
+/// What a vehicle is told to fly.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Leg {
+    /// Task node flown to (`None` for the way home).
+    pub task: Option<usize>,
+    /// Waypoints after the vehicle's current position, the target last.
+    pub waypoints: Vec<Point>,
+    /// Height to fly at, metres up.
+    pub height_m: f64,
+    /// True when the leg ends with a landing (the way home).
+    pub land_at_end: bool,
+}
+
+/// The dispatcher's answer to a request.
+#[derive(Debug, Clone, PartialEq)]
+pub enum Answer {
+    /// Fly this leg.
+    Fly(Leg),
+    /// Nothing can be issued now (tasks all held, or the path would conflict); ask again.
+    Wait,
+    /// Done: already home.
+    Done,
+}
+
+#[derive(Debug, Clone, PartialEq)]
+enum VehicleState {
+    /// At a node, not flying a leg.
+    At(usize),
+    /// Flying to a task node from a node.
+    ToTask { from: usize, task: usize },
+    /// Flying home.
+    Home { from: usize },
+    /// Landed at its start after the last task.
+    Finished,
+    /// Crashed or silent.
+    Failed,
+}
+
+/// The dispatcher.
+pub struct Dispatcher {
+    graph: WaypointGraph,
+    alloc: Box<dyn Allocator + Send>,
+    starts: Vec<usize>,
+    state: Vec<VehicleState>,
+    open: Vec<usize>,
+    done: Vec<usize>,
+    separation_m: f64,
+    /// Re-taskings made after failures: (vehicle, from task, to task).
+    pub retasked: Vec<(usize, usize, usize)>,
+}
+
+impl std::fmt::Debug for Dispatcher {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("Dispatcher")
+            .field("state", &self.state)
+            .field("open", &self.open)
+            .field("done", &self.done)
+            .finish_non_exhaustive()
+    }
+}
+
+/// Smallest distance between segments a-b and c-d, metres.
+fn segment_distance(a: &Point, b: &Point, c: &Point, d: &Point) -> f64 {
+    let cross = |o: &Point, p: &Point, q: &Point| {
+        (p.north_m - o.north_m) * (q.east_m - o.east_m)
+            - (p.east_m - o.east_m) * (q.north_m - o.north_m)
+    };
+    let (d1, d2, d3, d4) = (
+        cross(c, d, a),
+        cross(c, d, b),
+        cross(a, b, c),
+        cross(a, b, d),
+    );
+    if ((d1 > 0.0) != (d2 > 0.0)) && ((d3 > 0.0) != (d4 > 0.0)) {
+        return 0.0;
+    }
+    let point_seg = |p: &Point, s: &Point, e: &Point| {
+        let (dx, dy) = (e.north_m - s.north_m, e.east_m - s.east_m);
+        let l2 = dx * dx + dy * dy;
+        let t = if l2 > 0.0 {
+            (((p.north_m - s.north_m) * dx + (p.east_m - s.east_m) * dy) / l2).clamp(0.0, 1.0)
+        } else {
+            0.0
+        };
+        p.dist(&Point::new(s.north_m + t * dx, s.east_m + t * dy))
+    };
+    point_seg(a, c, d)
+        .min(point_seg(b, c, d))
+        .min(point_seg(c, a, b))
+        .min(point_seg(d, a, b))
+}
+
+fn paths_distance(p: &[Point], q: &[Point]) -> f64 {
+    let mut best = f64::INFINITY;
+    for s in p.windows(2) {
+        for t in q.windows(2) {
+            best = best.min(segment_distance(&s[0], &s[1], &t[0], &t[1]));
+        }
+    }
+    best
+}
+
+impl Dispatcher {
+    /// A dispatcher for vehicles starting at `starts` (nodes of `graph`), one per vehicle
+    /// index; every task node of the graph is to be visited.
+    pub fn new(
+        graph: WaypointGraph,
+        starts: Vec<usize>,
+        alloc: Box<dyn Allocator + Send>,
+        separation_m: f64,
+    ) -> Self {
+        let open = graph.tasks();
+        Self {
+            state: starts.iter().map(|&s| VehicleState::At(s)).collect(),
+            graph,
+            alloc,
+            starts,
+            open,
+            done: Vec::new(),
+            separation_m,
+            retasked: Vec::new(),
+        }
+    }
+
+    /// The graph.
+    pub fn graph(&self) -> &WaypointGraph {
+        &self.graph
+    }
+
+    /// Tasks completed, in order.
+    pub fn done(&self) -> &[usize] {
+        &self.done
+    }
+
+    /// Tasks not yet held by anyone.
+    pub fn open(&self) -> &[usize] {
+        &self.open
+    }
+
+    /// The task vehicle `v` is flying to.
+    pub fn task_of(&self, v: usize) -> Option<usize> {
+        match self.state.get(v) {
+            Some(VehicleState::ToTask { task, .. }) => Some(*task),
+            _ => None,
+        }
+    }
+
+    /// True once every live vehicle has finished and every task is done.
+    pub fn finished(&self) -> bool {
+        self.open.is_empty()
+            && self
+                .state
+                .iter()
+                .all(|s| matches!(s, VehicleState::Finished | VehicleState::Failed))
+    }
+
+    fn active_path(&self, v: usize) -> Option<&[Point]> {
+        match self.state.get(v)? {
+            VehicleState::ToTask { from, task } => Some(self.graph.path(*from, *task)),
+            VehicleState::Home { from } => Some(self.graph.path(*from, self.starts[v])),
+            _ => None,
+        }
+    }
+
+    fn conflicts(&self, v: usize, path: &[Point]) -> bool {
+        (0..self.state.len())
+            .filter(|&w| w != v)
+            .filter_map(|w| self.active_path(w))
+            .any(|other| paths_distance(path, other) < self.separation_m)
+    }
+
+    fn leg(&self, from: usize, to: usize, task: Option<usize>, land: bool) -> Leg {
+        Leg {
+            task,
+            waypoints: self.graph.path(from, to)[1..].to_vec(),
+            height_m: self.graph.nodes()[to].height_m,
+            land_at_end: land,
+        }
+    }
+
+    /// Vehicle `v` asks for its next leg.
+    pub fn request(&mut self, v: usize) -> Answer {
+        let at = match self.state.get(v) {
+            Some(VehicleState::At(n)) => *n,
+            Some(VehicleState::Finished) => return Answer::Done,
+            // Asking again while flying a leg (a lost answer): repeat it.
+            Some(VehicleState::ToTask { from, task }) => {
+                return Answer::Fly(self.leg(*from, *task, Some(*task), false))
+            }
+            Some(VehicleState::Home { from }) => {
+                return Answer::Fly(self.leg(*from, self.starts[v], None, true))
+            }
+            Some(VehicleState::Failed) | None => return Answer::Wait,
+        };
+        if self.open.is_empty() {
+            let home = self.starts[v];
+            if self.conflicts(v, self.graph.path(at, home)) {
+                return Answer::Wait;
+            }
+            self.state[v] = VehicleState::Home { from: at };
+            return Answer::Fly(self.leg(at, home, None, true));
+        }
+        let decision = self.alloc.assign(&self.graph, &[(v, at)], &self.open);
+        let Some(task) = decision
+            .into_iter()
+            .find(|(w, _)| *w == v)
+            .and_then(|(_, t)| t)
+        else {
+            return Answer::Wait;
+        };
+        if !self.open.contains(&task) || self.conflicts(v, self.graph.path(at, task)) {
+            return Answer::Wait;
+        }
+        self.open.retain(|&t| t != task);
+        self.state[v] = VehicleState::ToTask { from: at, task };
+        Answer::Fly(self.leg(at, task, Some(task), false))
+    }
+
+    /// Vehicle `v` reached the end of its leg.
+    pub fn reached(&mut self, v: usize) {
+        match self.state.get(v).cloned() {
+            Some(VehicleState::ToTask { task, .. }) => {
+                self.done.push(task);
+                self.state[v] = VehicleState::At(task);
+            }
+            Some(VehicleState::Home { .. }) => self.state[v] = VehicleState::Finished,
+            _ => {}
+        }
+    }
+
+    /// Vehicle `v` crashed or went silent. Returns the re-tasked vehicle and its new leg, if the
+    /// failed task outranked a live vehicle's.
+    pub fn failed(&mut self, v: usize) -> Option<(usize, Leg)> {
+        let lost = self.task_of(v);
+        match self.state.get(v) {
+            None | Some(VehicleState::Failed) => return None,
+            _ => self.state[v] = VehicleState::Failed,
+        }
+        let lost = lost?;
+        // Priority: a task's place in the map's goal list, lower index more urgent.
+        let rank = |t: usize| t;
+        let holder = (0..self.state.len())
+            .filter_map(|w| self.task_of(w).map(|t| (w, t)))
+            .max_by_key(|&(_, t)| rank(t));
+        match holder {
+            Some((w, t)) if rank(lost) < rank(t) => {
+                let from = match self.state[w] {
+                    VehicleState::ToTask { from, .. } => from,
+                    _ => return None,
+                };
+                self.open.push(t);
+                self.state[w] = VehicleState::ToTask { from, task: lost };
+                self.retasked.push((w, t, lost));
+                // The new leg starts where the vehicle's current leg started; the vehicle flies
+                // it from wherever it is now (the path's first waypoint is the first turn).
+                Some((w, self.leg(from, lost, Some(lost), false)))
+            }
+            _ => {
+                self.open.push(lost);
+                None
+            }
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::alloc::Matching;
+    use crate::graph::GraphConfig;
+    use sitl::world::World;
+
+    fn dispatcher() -> Dispatcher {
+        let w = World::from_file(
+            &std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("layouts/demonstration.toml"),
+        )
+        .expect("layout");
+        let g = WaypointGraph::from_world(&w, &GraphConfig::default(), 1.5).expect("graph");
+        let starts = g.starts();
+        Dispatcher::new(g, starts, Box::new(Matching), 1.0)
+    }
+
+    #[test]
+    fn every_task_is_done_once_and_both_fly_home() {
+        let mut d = dispatcher();
+        let mut flown = 0;
+        for _ in 0..100 {
+            for v in 0..2 {
+                if let Answer::Fly(_) = d.request(v) {
+                    flown += 1;
+                    d.reached(v);
+                }
+            }
+            if d.finished() {
+                break;
+            }
+        }
+        assert!(d.finished(), "{d:?}");
+        let mut done = d.done().to_vec();
+        done.sort_unstable();
+        assert_eq!(done, d.graph().tasks());
+        assert_eq!(flown, 7 + 2, "seven tasks and two ways home");
+        assert_eq!(d.request(0), Answer::Done);
+    }
+
+    #[test]
+    fn a_failed_vehicles_urgent_task_is_taken_over_once() {
+        let mut d = dispatcher();
+        let (Answer::Fly(a), Answer::Fly(b)) = (d.request(0), d.request(1)) else {
+            panic!("both get a task: {d:?}");
+        };
+        let (ta, tb) = (a.task.expect("task"), b.task.expect("task"));
+        // The vehicle holding the more urgent task (lower index) fails.
+        let (failed, other) = if ta < tb { (0, 1) } else { (1, 0) };
+        let (urgent, lesser) = (ta.min(tb), ta.max(tb));
+        let (w, leg) = d.failed(failed).expect("re-tasked");
+        assert_eq!(w, other);
+        assert_eq!(leg.task, Some(urgent));
+        assert_eq!(d.task_of(other), Some(urgent));
+        assert!(
+            d.open().contains(&lesser),
+            "the lesser task is back in the pool"
+        );
+        // A second report of the same failure changes nothing.
+        assert_eq!(d.failed(failed), None);
+        assert_eq!(d.retasked.len(), 1);
+    }
+
+    #[test]
+    fn a_less_urgent_failed_task_just_returns_to_the_pool() {
+        let mut d = dispatcher();
+        let (Answer::Fly(a), Answer::Fly(b)) = (d.request(0), d.request(1)) else {
+            panic!("both get a task");
+        };
+        let (ta, tb) = (a.task.expect("task"), b.task.expect("task"));
+        let failed = if ta > tb { 0 } else { 1 };
+        assert_eq!(d.failed(failed), None);
+        assert!(d.open().contains(&ta.max(tb)));
+        assert!(d.retasked.is_empty());
+    }
+
+    #[test]
+    fn crossing_paths_are_not_issued_together() {
+        let a = [Point::new(0.0, 0.0), Point::new(4.0, 4.0)];
+        let b = [Point::new(0.0, 4.0), Point::new(4.0, 0.0)];
+        assert_eq!(paths_distance(&a, &b), 0.0);
+        let c = [Point::new(0.0, 6.0), Point::new(4.0, 6.0)];
+        assert!((paths_distance(&a, &c) - 2.0).abs() < 1e-9);
+    }
+}
