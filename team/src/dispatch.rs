@@ -163,6 +163,11 @@ impl Dispatcher {
         }
     }
 
+    /// True once vehicle `v` has been reported failed.
+    pub fn is_failed(&self, v: usize) -> bool {
+        matches!(self.state.get(v), Some(VehicleState::Failed))
+    }
+
     /// True once every live vehicle has finished and every task is done.
     pub fn finished(&self) -> bool {
         self.open.is_empty()

@@ -6,3 +6,4 @@ pub mod alloc;
 pub mod compare;
 pub mod dispatch;
 pub mod graph;
+pub mod server;

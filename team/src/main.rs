@@ -26,6 +26,25 @@ enum Cmd {
         #[arg(long, default_value_t = 1.5)]
         height: f64,
     },
+    /// Run the allocation server (MAVLink mission protocol over UDP; messages in docs/team.md)
+    /// until every task is done and every vehicle is home.
+    Server {
+        /// Layout (a map file); the bundled arena when omitted.
+        #[arg(long)]
+        map: Option<PathBuf>,
+        /// Address to listen on.
+        #[arg(long, default_value = "127.0.0.1:14700")]
+        listen: std::net::SocketAddr,
+        /// Vehicle system ids, one per start pose of the map, in order.
+        #[arg(long, value_delimiter = ',', default_value = "1,2")]
+        vehicles: Vec<u8>,
+        /// Allocator: greedy, auction or matching.
+        #[arg(long, default_value = "matching", value_parser = ["greedy", "auction", "matching"])]
+        allocator: String,
+        /// Seconds of silence after which a vehicle has failed.
+        #[arg(long, default_value_t = 3.0)]
+        silence_s: f64,
+    },
 }
 
 fn main() -> anyhow::Result<()> {
@@ -45,6 +64,54 @@ fn main() -> anyhow::Result<()> {
                 g.tasks().len()
             );
             print!("{}", team::compare::markdown(&g, &rows));
+        }
+        Cmd::Server {
+            map,
+            listen,
+            vehicles,
+            allocator,
+            silence_s,
+        } => {
+            let world = match &map {
+                Some(p) => World::from_file(p)?,
+                None => World::default_arena(),
+            };
+            let g = WaypointGraph::from_world(&world, &GraphConfig::default(), 1.5)
+                .with_context(|| format!("waypoint graph of `{}`", world.name))?;
+            let starts = g.starts();
+            anyhow::ensure!(
+                vehicles.len() <= starts.len() && !vehicles.is_empty(),
+                "--vehicles: {} given, the map has {} start poses",
+                vehicles.len(),
+                starts.len()
+            );
+            anyhow::ensure!(
+                silence_s.is_finite() && silence_s > 0.0,
+                "--silence-s must be positive"
+            );
+            let alloc: Box<dyn team::alloc::Allocator + Send> = match allocator.as_str() {
+                "greedy" => Box::new(team::alloc::Greedy),
+                "auction" => Box::new(team::alloc::Auction),
+                _ => Box::new(team::alloc::Matching),
+            };
+            let dispatcher =
+                team::dispatch::Dispatcher::new(g, starts[..vehicles.len()].to_vec(), alloc, 1.0);
+            let rt = tokio::runtime::Builder::new_current_thread()
+                .enable_all()
+                .build()
+                .context("async runtime")?;
+            rt.block_on(async {
+                let sock = tokio::net::UdpSocket::bind(listen)
+                    .await
+                    .with_context(|| format!("cannot listen on {listen}"))?;
+                eprintln!("team: allocation server on {listen}, vehicles {vehicles:?}");
+                let config = team::server::ServerConfig {
+                    vehicles,
+                    silence_timeout: std::time::Duration::from_secs_f64(silence_s),
+                };
+                team::server::serve(sock, dispatcher, config, |e| eprintln!("team: {e:?}")).await?;
+                anyhow::Ok(())
+            })?;
         }
     }
     Ok(())

@@ -122,3 +122,18 @@ fn the_exact_solver_declines_large_problems() {
     let tasks: Vec<usize> = g.tasks().into_iter().cycle().take(12).collect();
     assert!(alloc::exact(&g, &starts, &tasks).is_err());
 }
+
+#[test]
+fn the_cli_refuses_more_vehicles_than_start_poses() {
+    let out = std::process::Command::new(env!("CARGO_BIN_EXE_team"))
+        .args(["server", "--vehicles", "1,2,3", "--map"])
+        .arg(Path::new(env!("CARGO_MANIFEST_DIR")).join("layouts/demonstration.toml"))
+        .output()
+        .expect("run");
+    assert!(!out.status.success());
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(
+        err.contains("--vehicles: 3 given, the map has 2 start poses"),
+        "{err}"
+    );
+}
