@@ -11,7 +11,7 @@
 use crate::config::Config;
 use crate::estimator::Estimator;
 use crate::log::{FlightLog, LogRecord};
-use crate::mission::Mission;
+use crate::mission::{Mission, Waypoint};
 use crate::safety::{floor_spread_m, SafetyLayer};
 use mavlink_bridge::{SetpointFrame, SetpointStreamer, VelocitySetpoint};
 use perception::samples::{DepthImage, ImuSample, LidarScan, SlamPose};
@@ -152,6 +152,8 @@ pub struct ControlLoop {
     pub log: Arc<FlightLog>,
     /// Set to stop the loop.
     pub stop: Arc<AtomicBool>,
+    /// Team missions: legs from the allocation server, each replacing the mission's waypoints.
+    pub legs: Option<std::sync::mpsc::Receiver<Vec<Waypoint>>>,
 }
 
 impl ControlLoop {
@@ -171,7 +173,8 @@ impl ControlLoop {
         let mut imu_count = 0u64;
         let mut stale_since: Option<u64> = None;
         let mut land_sent = false;
-        let mut complete_sent = false;
+        // A team mission has nothing to complete until its first leg arrives.
+        let mut complete_sent = self.legs.is_some();
         let mut last_pos: Option<[f32; 3]> = None;
         let land_after_ns = (self.config.degraded.land_after_stale_s * 1e9) as u64;
         let mut decision_count = 0u64;
@@ -260,6 +263,11 @@ impl ControlLoop {
             };
             if stale_since.take().is_some() {
                 let _ = self.events.send(LoopEvent::Recovered);
+            }
+            if let Some(leg) = self.legs.as_ref().and_then(|rx| rx.try_recv().ok()) {
+                stats.goal_count += leg.iter().filter(|w| w.is_goal).count();
+                self.mission.set_leg(leg);
+                complete_sent = false;
             }
             if let Some(w) = self.mission.update(&state) {
                 if w.is_goal {

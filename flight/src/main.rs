@@ -41,6 +41,10 @@ struct FlyArgs {
     /// Fly a learned policy from this manifest (implies --guidance policy).
     #[arg(long, value_name = "MANIFEST")]
     policy: Option<PathBuf>,
+    /// Team mission: take legs from the allocation server at this address (`team server`)
+    /// instead of flying the map's goals.
+    #[arg(long, value_name = "ADDR")]
+    team_server: Option<std::net::SocketAddr>,
 }
 
 #[derive(Debug, Subcommand)]
@@ -132,13 +136,17 @@ fn load(fly: &FlyArgs) -> anyhow::Result<(Config, World)> {
     Ok((config, world))
 }
 
-fn fly(config: Config, world: World) -> anyhow::Result<FlightSummary> {
+fn fly(
+    config: Config,
+    world: World,
+    team_server: Option<std::net::SocketAddr>,
+) -> anyhow::Result<FlightSummary> {
     let rt = tokio::runtime::Builder::new_multi_thread()
         .worker_threads(2)
         .enable_all()
         .build()
         .context("async runtime")?;
-    rt.block_on(flight::onboard::fly(config, world, 0))
+    rt.block_on(flight::onboard::fly(config, world, 0, team_server))
 }
 
 /// Prints the summary (and the altitude figures, when there is a truth to compare with) and
@@ -191,6 +199,7 @@ fn run(cli: Cli) -> anyhow::Result<bool> {
             system_id: None,
             guidance: None,
             policy: None,
+            team_server: None,
         },
         instance: 0,
         kill_sensors_at: None,
@@ -224,7 +233,7 @@ fn run(cli: Cli) -> anyhow::Result<bool> {
             sitl_args.push(truth_tmp.display().to_string());
             let sitl = SitlProcess::spawn(&sitl_args).context("starting the SITL process")?;
             eprintln!("flight: SITL started as process {}", sitl.id());
-            let summary = fly(config, world);
+            let summary = fly(config, world, args.team_server);
             // Stopping the SITL closes its truth log.
             drop(sitl);
             let summary = summary?;
@@ -240,7 +249,7 @@ fn run(cli: Cli) -> anyhow::Result<bool> {
         }
         Cmd::Run { fly: args } => {
             let (config, world) = load(&args)?;
-            let summary = fly(config, world)?;
+            let summary = fly(config, world, args.team_server)?;
             report(&summary, None, args.summary_json.as_ref())
         }
         Cmd::AltitudeReport {

@@ -76,6 +76,23 @@ impl Mission {
         }
     }
 
+    /// A mission with no waypoints yet: a team mission, whose legs come from the allocation
+    /// server ([`Mission::set_leg`]).
+    pub fn empty(tolerance_m: f32, height_tolerance_m: f32) -> Self {
+        Self {
+            waypoints: Vec::new(),
+            current: 0,
+            tolerance_m,
+            height_tolerance_m,
+        }
+    }
+
+    /// Replaces what is left to fly with `waypoints` (a new leg, or a re-tasking).
+    pub fn set_leg(&mut self, waypoints: Vec<Waypoint>) {
+        self.waypoints = waypoints;
+        self.current = 0;
+    }
+
     /// The waypoint being flown to, or None when all are reached.
     pub fn target(&self) -> Option<&Waypoint> {
         self.waypoints.get(self.current)

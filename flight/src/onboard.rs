@@ -4,7 +4,7 @@
 use crate::config::{Config, GuidanceKind, Limits};
 use crate::control::{ControlLoop, LoopEvent, LoopStats, Phase, PhaseCell, Subscribers};
 use crate::log::{FlightLog, LogRecord};
-use crate::mission::Mission;
+use crate::mission::{Mission, Waypoint};
 use anyhow::{bail, Context};
 use mavlink::dialects::common::{MavLandedState, MavMessage};
 use mavlink_bridge::{BridgeConfig, SetpointStreamer, Vehicle};
@@ -189,6 +189,7 @@ pub async fn fly(
     config: Config,
     world: World,
     start_index: usize,
+    team_server: Option<std::net::SocketAddr>,
 ) -> anyhow::Result<FlightSummary> {
     let log = Arc::new(
         FlightLog::create(&config.log_dir, &world, monotonic_now_ns()).context("flight log")?,
@@ -286,13 +287,30 @@ pub async fn fly(
         })
     };
 
-    let mission = Mission::from_world(
-        &world,
-        start_index,
-        config.mission.takeoff_height_m,
-        config.mission.goal_tolerance_m,
-        config.mission.goal_height_tolerance_m,
-    );
+    // A team mission's legs come from the allocation server; otherwise the map's goals.
+    let mut team = match team_server {
+        Some(addr) => Some(
+            team::client::spawn(addr, config.system_id)
+                .await
+                .with_context(|| format!("team client for the allocation server {addr}"))?,
+        ),
+        None => None,
+    };
+    let (legs_tx, legs_rx) = mpsc::channel::<Vec<Waypoint>>();
+    let mission = if team.is_some() {
+        Mission::empty(
+            config.mission.goal_tolerance_m,
+            config.mission.goal_height_tolerance_m,
+        )
+    } else {
+        Mission::from_world(
+            &world,
+            start_index,
+            config.mission.takeoff_height_m,
+            config.mission.goal_tolerance_m,
+            config.mission.goal_height_tolerance_m,
+        )
+    };
     let (guidance, limits) = guidance_of(&config)?;
     let guidance_name = guidance.name().to_string();
     let config = Config { limits, ..config };
@@ -313,6 +331,7 @@ pub async fn fly(
         events: ev_tx,
         log: log.clone(),
         stop: stop.clone(),
+        legs: team.is_some().then_some(legs_rx),
     };
     // iceoryx2 ports stay on the thread that made them, so the loop thread opens its own.
     let (ready_tx, ready_rx) = std::sync::mpsc::sync_channel::<Result<(), String>>(1);
@@ -375,9 +394,53 @@ pub async fn fly(
         use tokio::signal::unix::{signal, SignalKind};
         let mut int = signal(SignalKind::interrupt()).context("Ctrl-C handler")?;
         let mut term = signal(SignalKind::terminate()).context("SIGTERM handler")?;
+        // Team missions: whether a leg is being flown, whether it ends with the landing.
+        let (mut flying_leg, mut final_leg, mut legs_seen) = (false, false, 0u32);
         loop {
+            let next_leg = async {
+                match team.as_mut() {
+                    Some(c) => c.legs.recv().await,
+                    None => std::future::pending().await,
+                }
+            };
             let ev = tokio::select! {
                 e = async_rx.recv() => e,
+                leg = next_leg => {
+                    let Some(leg) = leg else { bail!("team client stopped") };
+                    legs_seen += 1;
+                    let n = leg.waypoints_ned_m.len();
+                    let waypoints: Vec<Waypoint> = leg
+                        .waypoints_ned_m
+                        .iter()
+                        .enumerate()
+                        .map(|(i, p)| Waypoint {
+                            name: if i + 1 < n {
+                                format!("leg {legs_seen} waypoint {}", i + 1)
+                            } else if leg.land_at_end {
+                                "home".into()
+                            } else {
+                                format!("task {legs_seen}")
+                            },
+                            pos_ned_m: *p,
+                            is_goal: i + 1 == n && !leg.land_at_end,
+                        })
+                        .collect();
+                    event(
+                        &log,
+                        "leg",
+                        format!(
+                            "{} waypoint(s) to ({:.2}, {:.2}){}",
+                            n,
+                            leg.waypoints_ned_m.last().map_or(0.0, |p| p[0]),
+                            leg.waypoints_ned_m.last().map_or(0.0, |p| p[1]),
+                            if leg.land_at_end { ", then land" } else { "" }
+                        ),
+                    );
+                    flying_leg = true;
+                    final_leg = leg.land_at_end;
+                    let _ = legs_tx.send(waypoints);
+                    continue;
+                }
                 _ = int.recv() => {
                     abort = Some("interrupted (Ctrl-C)".into());
                     break;
@@ -394,6 +457,18 @@ pub async fn fly(
             match ev {
                 Some(LoopEvent::GoalReached(name)) => event(&log, "goal_reached", name),
                 Some(LoopEvent::MissionComplete) => {
+                    if let Some(c) = &team {
+                        if !flying_leg {
+                            continue;
+                        }
+                        flying_leg = false;
+                        if !final_leg {
+                            let _ = c.reached.send(());
+                            event(&log, "leg_done", String::new());
+                            continue;
+                        }
+                        let _ = c.reached.send(());
+                    }
                     event(&log, "mission_complete", String::new());
                     break;
                 }

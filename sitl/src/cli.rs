@@ -31,8 +31,12 @@ pub struct SitlArgs {
     /// Fault injection: the sensor publishers die at this simulated time, seconds.
     #[arg(long, value_name = "SECONDS")]
     pub kill_sensors_at: Option<f64>,
+    /// Vehicles in the world: instance i + k and start pose `start` + k for vehicle k, each
+    /// with its own ports, system id and sensor services; each sees the others.
+    #[arg(long, default_value_t = 1, value_parser = clap::value_parser!(u8).range(1..=8))]
+    pub vehicles: u8,
     /// Write ground truth (position, surface height below, SLAM z error) to this CSV file,
-    /// stamped on the sensors' clock.
+    /// stamped on the sensors' clock (the first vehicle's).
     #[arg(long, value_name = "CSV")]
     pub truth_log: Option<PathBuf>,
 }
@@ -46,20 +50,35 @@ pub fn run(args: SitlArgs) -> anyhow::Result<()> {
         Some(path) => World::from_file(path)?,
         None => World::default_arena(),
     };
-    let options = SitlOptions {
-        instance: args.instance,
-        sim: SimConfig {
-            start_index: args.start,
-            ..SimConfig::default()
-        },
-        speed: args.speed,
-        sensors: (!args.no_sensors).then(|| SensorConfig {
-            seed: args.seed,
-            ..SensorConfig::default()
-        }),
-        kill_sensors_at_s: args.kill_sensors_at,
-        ..SitlOptions::default()
-    };
+    let n = usize::from(args.vehicles);
+    if args.start + n > world.starts.len() {
+        anyhow::bail!(
+            "{} vehicle(s) from start pose {} need {} start poses; map `{}` has {}",
+            n,
+            args.start,
+            args.start + n,
+            world.name,
+            world.starts.len()
+        );
+    }
+    let positions = (n > 1).then(|| crate::runner::TeamPositions::new(n));
+    let options: Vec<SitlOptions> = (0..n)
+        .map(|k| SitlOptions {
+            instance: args.instance.saturating_add(k as u8),
+            sim: SimConfig {
+                start_index: args.start + k,
+                ..SimConfig::default()
+            },
+            speed: args.speed,
+            sensors: (!args.no_sensors).then(|| SensorConfig {
+                seed: args.seed + k as u64,
+                ..SensorConfig::default()
+            }),
+            kill_sensors_at_s: args.kill_sensors_at,
+            team: positions.clone().map(|p| (p, k)),
+            ..SitlOptions::default()
+        })
+        .collect();
     let rt = tokio::runtime::Builder::new_current_thread()
         .enable_all()
         .build()
@@ -74,12 +93,19 @@ pub fn run(args: SitlArgs) -> anyhow::Result<()> {
             .as_deref()
             .map(crate::truth_log::TruthCsv::create)
             .transpose()?;
-        let handle = start(world, options).await?;
-        let p = handle.ports;
-        eprintln!(
-            "sitl: system {} up; offboard link udp 127.0.0.1:{} -> :{}, GCS link :{} -> :{}; Ctrl-C stops",
-            handle.system_id, p.onboard_listen, p.onboard_remote, p.gcs_listen, p.gcs_remote
-        );
+        let mut handles = Vec::with_capacity(options.len());
+        for o in options {
+            let handle = start(world.clone(), o).await?;
+            let p = handle.ports;
+            eprintln!(
+                "sitl: system {} up; offboard link udp 127.0.0.1:{} -> :{}, GCS link :{} -> :{}; Ctrl-C stops",
+                handle.system_id, p.onboard_listen, p.onboard_remote, p.gcs_listen, p.gcs_remote
+            );
+            handles.push(handle);
+        }
+        let Some(handle) = handles.first() else {
+            anyhow::bail!("no vehicle to run");
+        };
         let mut updates = handle.watch();
         loop {
             tokio::select! {
@@ -99,13 +125,20 @@ pub fn run(args: SitlArgs) -> anyhow::Result<()> {
         if let Some(c) = csv {
             c.finish()?;
         }
-        let truth = handle.truth();
-        handle.stop().await?;
-        eprintln!(
-            "sitl: stopped at t = {:.1} s, {} crash(es)",
-            truth.time_s,
-            truth.crashes.len()
-        );
+        for handle in handles {
+            let truth = handle.truth();
+            let id = handle.system_id;
+            handle.stop().await?;
+            eprintln!(
+                "sitl: system {id} stopped at t = {:.1} s, {} crash(es){}",
+                truth.time_s,
+                truth.crashes.len(),
+                truth
+                    .min_teammate_distance_m
+                    .map(|d| format!(", closest team-mate {d:.2} m"))
+                    .unwrap_or_default()
+            );
+        }
         Ok(())
     })
 }

@@ -11,6 +11,8 @@ use nalgebra::Vector3;
 use perception::samples::{DepthImage, ImuSample, LidarScan, SlamPose};
 use perception::transport::{SensorNode, SensorPublisher, Stream, TransportError};
 use std::net::{IpAddr, Ipv4Addr, SocketAddr};
+use std::sync::atomic::{AtomicU64, Ordering};
+use std::sync::Arc;
 use std::time::{Duration, Instant};
 use tokio::net::UdpSocket;
 use tokio::sync::{oneshot, watch};
@@ -56,6 +58,50 @@ pub struct SitlOptions {
     pub sensors: Option<SensorConfig>,
     /// Fault injection: the sensor publishers die at this simulation time, seconds.
     pub kill_sensors_at_s: Option<f64>,
+    /// Several vehicles in one world: the shared positions and this vehicle's slot.
+    pub team: Option<(Arc<TeamPositions>, usize)>,
+}
+
+/// Where the vehicles of one world are, shared by their simulation threads so each sees the
+/// others (as boxes, [`World::set_movers`]). Lock-free: one writer per slot.
+#[derive(Debug)]
+pub struct TeamPositions {
+    slots: Vec<[AtomicU64; 3]>,
+}
+
+impl TeamPositions {
+    /// Slots for `n` vehicles, none placed yet.
+    pub fn new(n: usize) -> Arc<Self> {
+        let nan = f64::NAN.to_bits();
+        Arc::new(Self {
+            slots: (0..n)
+                .map(|_| [AtomicU64::new(nan), AtomicU64::new(nan), AtomicU64::new(nan)])
+                .collect(),
+        })
+    }
+
+    fn store(&self, i: usize, p: &Vector3<f64>) {
+        if let Some(s) = self.slots.get(i) {
+            for k in 0..3 {
+                s[k].store(p[k].to_bits(), Ordering::Relaxed);
+            }
+        }
+    }
+
+    /// Positions of every placed vehicle but `me`, into `out`.
+    fn others(&self, me: usize, out: &mut Vec<Vector3<f64>>) {
+        out.clear();
+        for (i, s) in self.slots.iter().enumerate() {
+            let p = Vector3::new(
+                f64::from_bits(s[0].load(Ordering::Relaxed)),
+                f64::from_bits(s[1].load(Ordering::Relaxed)),
+                f64::from_bits(s[2].load(Ordering::Relaxed)),
+            );
+            if i != me && p.iter().all(|v| v.is_finite()) {
+                out.push(p);
+            }
+        }
+    }
 }
 
 impl Default for SitlOptions {
@@ -67,6 +113,7 @@ impl Default for SitlOptions {
             speed: 1.0,
             sensors: None,
             kill_sensors_at_s: None,
+            team: None,
         }
     }
 }
@@ -129,6 +176,8 @@ pub struct Truth {
     pub sensor_stamp_ns: Option<u64>,
     /// The SLAM pose's z error, metres (NED); None without sensors.
     pub slam_z_error_m: Option<f64>,
+    /// Closest approach to a team-mate so far (centre to centre), metres; None alone.
+    pub min_teammate_distance_m: Option<f64>,
 }
 
 fn truth_of(sim: &Sim, endpoint: &Endpoint, sensors: Option<&SensorSuite>) -> Truth {
@@ -137,6 +186,7 @@ fn truth_of(sim: &Sim, endpoint: &Endpoint, sensors: Option<&SensorSuite>) -> Tr
         ground_up_m: sim.world.ground_height_m(v.pos_ned_m.x, v.pos_ned_m.y),
         sensor_stamp_ns: sensors.map(|s| s.stamp_ns(sim)),
         slam_z_error_m: sensors.map(SensorSuite::slam_z_error_m),
+        min_teammate_distance_m: None,
         time_s: sim.now_s(),
         pos_ned_m: v.pos_ned_m,
         vel_ned_m_s: v.vel_ned_m_s,
@@ -315,6 +365,7 @@ pub async fn start(world: World, options: SitlOptions) -> Result<SitlHandle, Sit
                     (sockets, peers),
                     options.speed,
                     (sensors, options.kill_sensors_at_s),
+                    options.team,
                     truth_tx,
                     stop_rx,
                 )
@@ -362,6 +413,7 @@ async fn run_loop(
     (sockets, mut peers): ([UdpSocket; 2], [SocketAddr; 2]),
     speed: f64,
     (mut sensors, kill_sensors_at_s): (Option<(SensorSuite, IceoryxSink)>, Option<f64>),
+    team: Option<(Arc<TeamPositions>, usize)>,
     truth_tx: watch::Sender<Truth>,
     mut stop: oneshot::Receiver<()>,
 ) -> Result<(), SitlError> {
@@ -374,6 +426,8 @@ async fn run_loop(
     let mut rx1 = vec![0u8; 2048];
     let mut tx = Vec::with_capacity(300);
     let mut last_truth_s = f64::NEG_INFINITY;
+    let mut mates: Vec<Vector3<f64>> = Vec::new();
+    let mut closest_mate_m: Option<f64> = None;
     loop {
         tokio::select! {
             _ = &mut stop => return Ok(()),
@@ -420,8 +474,23 @@ async fn run_loop(
                 flush(&mut endpoint, 1, &sockets[1], peers[1], &mut tx).await;
                 if sim.now_s() - last_truth_s >= 0.02 {
                     last_truth_s = sim.now_s();
+                    if let Some((positions, me)) = &team {
+                        // Team-mates move at 50 Hz in each other's worlds: enough for sensors
+                        // and contact at the speeds flown here.
+                        let own = sim.vehicle.state.pos_ned_m;
+                        positions.store(*me, &own);
+                        positions.others(*me, &mut mates);
+                        sim.world.set_movers(&mates);
+                        for m in &mates {
+                            // Centre to centre: the body origin is at the feet for both.
+                            let d = (m - own).norm();
+                            closest_mate_m = Some(closest_mate_m.map_or(d, |c: f64| c.min(d)));
+                        }
+                    }
                     let suite = sensors.as_ref().map(|(suite, _)| suite);
-                    let _ = truth_tx.send(truth_of(&sim, &endpoint, suite));
+                    let mut truth = truth_of(&sim, &endpoint, suite);
+                    truth.min_teammate_distance_m = closest_mate_m;
+                    let _ = truth_tx.send(truth);
                 }
             }
         }

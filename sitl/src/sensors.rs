@@ -170,7 +170,7 @@ pub fn raycast(world: &World, origin_ned: &Vector3<f64>, dir_ned: &Vector3<f64>)
             best = t;
         }
     }
-    for b in &world.boxes {
+    for b in world.solid_boxes() {
         let (mut t0, mut t1) = (0.0_f64, best);
         let mut hit = true;
         for k in 0..3 {

@@ -132,6 +132,10 @@ pub struct World {
     pub goals: Vec<Goal>,
     /// Start poses; the first is the default.
     pub starts: Vec<StartPose>,
+    /// Other vehicles of a team, as boxes around them: set by the runner while it flies
+    /// several vehicles in one world, never from a map file. Sensors see them and touching
+    /// one is a crash, like any box.
+    pub movers: Vec<MapBox>,
 }
 
 /// Where the vehicle's collision sphere touches the world, if it does.
@@ -217,6 +221,7 @@ impl World {
             boxes,
             goals: Vec::new(),
             starts: Vec::new(),
+            movers: Vec::new(),
         };
         for (i, s) in raw.starts.into_iter().enumerate() {
             finite3(&format!("starts[{i}].pos_m"), &s.pos_m)?;
@@ -264,6 +269,32 @@ impl World {
         Ok(world)
     }
 
+    /// The map's boxes and the team-mates' ([`World::movers`]).
+    pub fn solid_boxes(&self) -> impl Iterator<Item = &MapBox> {
+        self.boxes.iter().chain(self.movers.iter())
+    }
+
+    /// Places a box around each team-mate (positions local NED, body origin at the feet):
+    /// 0.6 m wide, from the feet to 0.5 m above. Reuses the boxes when the count is unchanged.
+    pub fn set_movers(&mut self, positions_ned_m: &[Vector3<f64>]) {
+        const HALF_WIDTH_M: f64 = 0.3;
+        const HEIGHT_M: f64 = 0.5;
+        if self.movers.len() != positions_ned_m.len() {
+            self.movers = (0..positions_ned_m.len())
+                .map(|i| MapBox {
+                    name: format!("team-mate {i}"),
+                    kind: BoxKind::Obstacle,
+                    min_m: [0.0; 3],
+                    max_m: [0.0; 3],
+                })
+                .collect();
+        }
+        for (b, p) in self.movers.iter_mut().zip(positions_ned_m) {
+            b.min_m = [p.x - HALF_WIDTH_M, p.y - HALF_WIDTH_M, -p.z];
+            b.max_m = [p.x + HALF_WIDTH_M, p.y + HALF_WIDTH_M, -p.z + HEIGHT_M];
+        }
+    }
+
     /// Height (up, metres) of the surface under a point: the floor or the top of the highest
     /// box whose footprint contains it.
     pub fn ground_height_m(&self, north_m: f64, east_m: f64) -> f64 {
@@ -279,8 +310,7 @@ impl World {
 
     fn inside_any_box(&self, pos_ned_m: &Vector3<f64>) -> Option<&MapBox> {
         let p = [pos_ned_m.x, pos_ned_m.y, -pos_ned_m.z];
-        self.boxes
-            .iter()
+        self.solid_boxes()
             .find(|b| (0..3).all(|k| p[k] > b.min_m[k] && p[k] < b.max_m[k]))
     }
 
@@ -301,16 +331,14 @@ impl World {
     pub fn sphere_contact(&self, centre_ned_m: &Vector3<f64>, radius_m: f64) -> Option<Contact> {
         // A small tolerance so a sphere resting exactly on a surface does not count.
         const TOUCH_TOLERANCE_M: f64 = 1e-6;
-        self.boxes
-            .iter()
+        self.solid_boxes()
             .find(|b| Self::box_distance_m(b, centre_ned_m) < radius_m - TOUCH_TOLERANCE_M)
             .map(|b| Contact::Box(b.name.clone()))
     }
 
     /// Distance from a NED point to the nearest box surface, metres (infinite with no boxes).
     pub fn clearance_m(&self, pos_ned_m: &Vector3<f64>) -> f64 {
-        self.boxes
-            .iter()
+        self.solid_boxes()
             .map(|b| Self::box_distance_m(b, pos_ned_m))
             .fold(f64::INFINITY, f64::min)
     }

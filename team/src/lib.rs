@@ -3,6 +3,7 @@
 //! that compare them.
 
 pub mod alloc;
+pub mod client;
 pub mod compare;
 pub mod dispatch;
 pub mod graph;
