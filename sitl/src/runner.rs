@@ -75,7 +75,13 @@ impl TeamPositions {
         let nan = f64::NAN.to_bits();
         Arc::new(Self {
             slots: (0..n)
-                .map(|_| [AtomicU64::new(nan), AtomicU64::new(nan), AtomicU64::new(nan)])
+                .map(|_| {
+                    [
+                        AtomicU64::new(nan),
+                        AtomicU64::new(nan),
+                        AtomicU64::new(nan),
+                    ]
+                })
                 .collect(),
         })
     }

@@ -19,6 +19,8 @@ pub trait Allocator {
     /// Assigns open tasks to idle vehicles. `idle` holds (vehicle, node it is at); every
     /// vehicle in `idle` appears once in the answer, and no task twice.
     fn assign(&mut self, g: &WaypointGraph, idle: &[(usize, usize)], open: &[usize]) -> Decision;
+    /// Vehicle `v` is gone (crashed or silent); allocators that plan ahead drop its plan.
+    fn vehicle_failed(&mut self, _v: usize) {}
 }
 
 /// Greedy: idle vehicles in index order each take the nearest open task.
@@ -89,6 +91,59 @@ impl Allocator for Matching {
         idle.iter()
             .zip(m)
             .map(|(&(v, _), col)| (v, col.map(|c| open[c])))
+            .collect()
+    }
+}
+
+/// The exact solver's plan, followed step by step: each idle vehicle takes the next task of
+/// its planned route that is still open. Once its route is used up it takes the nearest open
+/// task that no live vehicle's plan holds (tasks of a failed vehicle), or waits.
+#[derive(Debug, Clone)]
+pub struct Planned {
+    routes: Vec<Vec<usize>>,
+}
+
+impl Planned {
+    /// Plans with [`exact`] for vehicles at `starts` (their indices are the vehicles').
+    ///
+    /// # Errors
+    /// [`ExactError`] when the problem is too large to plan exactly.
+    pub fn new(g: &WaypointGraph, starts: &[usize], tasks: &[usize]) -> Result<Self, ExactError> {
+        Ok(Self {
+            routes: exact(g, starts, tasks)?.routes,
+        })
+    }
+}
+
+impl Allocator for Planned {
+    fn name(&self) -> &'static str {
+        "plan"
+    }
+    fn vehicle_failed(&mut self, v: usize) {
+        if let Some(r) = self.routes.get_mut(v) {
+            r.clear();
+        }
+    }
+    fn assign(&mut self, g: &WaypointGraph, idle: &[(usize, usize)], open: &[usize]) -> Decision {
+        let mut left: Vec<usize> = open.to_vec();
+        idle.iter()
+            .map(|&(v, at)| {
+                let planned = self
+                    .routes
+                    .get(v)
+                    .and_then(|r| r.iter().find(|t| left.contains(t)).copied());
+                let routes = &self.routes;
+                let pick = planned.or_else(|| {
+                    left.iter()
+                        .copied()
+                        .filter(|t| !routes.iter().any(|r| r.contains(t)))
+                        .min_by(|&a, &b| g.cost(at, a).total_cmp(&g.cost(at, b)))
+                });
+                if let Some(t) = pick {
+                    left.retain(|&o| o != t);
+                }
+                (v, pick)
+            })
             .collect()
     }
 }

@@ -50,9 +50,18 @@ pub enum ClientError {
 }
 
 enum Phase {
-    Asking { last: Option<Instant> },
-    Downloading { count: u16, items: Vec<MISSION_ITEM_INT_DATA>, last: Instant },
-    Flying { count: u16, land: bool },
+    Asking {
+        last: Option<Instant>,
+    },
+    Downloading {
+        count: u16,
+        items: Vec<MISSION_ITEM_INT_DATA>,
+        last: Instant,
+    },
+    Flying {
+        count: u16,
+        land: bool,
+    },
     Finished,
 }
 

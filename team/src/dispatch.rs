@@ -163,6 +163,11 @@ impl Dispatcher {
         }
     }
 
+    /// True once vehicle `v` is home and landed (its silence from then on is no failure).
+    pub fn is_finished(&self, v: usize) -> bool {
+        matches!(self.state.get(v), Some(VehicleState::Finished))
+    }
+
     /// True once vehicle `v` has been reported failed.
     pub fn is_failed(&self, v: usize) -> bool {
         matches!(self.state.get(v), Some(VehicleState::Failed))
@@ -259,6 +264,7 @@ impl Dispatcher {
             None | Some(VehicleState::Failed) => return None,
             _ => self.state[v] = VehicleState::Failed,
         }
+        self.alloc.vehicle_failed(v);
         let lost = lost?;
         // Priority: a task's place in the map's goal list, lower index more urgent.
         let rank = |t: usize| t;
@@ -360,6 +366,30 @@ mod tests {
         assert_eq!(d.failed(failed), None);
         assert!(d.open().contains(&ta.max(tb)));
         assert!(d.retasked.is_empty());
+    }
+
+    #[test]
+    fn following_the_plan_a_failed_vehicles_tasks_are_still_done() {
+        let w = World::from_file(
+            &std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("layouts/demonstration.toml"),
+        )
+        .expect("layout");
+        let g = WaypointGraph::from_world(&w, &GraphConfig::default(), 1.5).expect("graph");
+        let starts = g.starts();
+        let plan = crate::alloc::Planned::new(&g, &starts, &g.tasks()).expect("plan");
+        let mut d = Dispatcher::new(g, starts, Box::new(plan), 1.0);
+        assert!(matches!(d.request(0), Answer::Fly(_)));
+        assert!(matches!(d.request(1), Answer::Fly(_)));
+        d.failed(1);
+        for _ in 0..50 {
+            if let Answer::Fly(_) = d.request(0) {
+                d.reached(0);
+            }
+        }
+        assert!(d.finished(), "{d:?}");
+        let mut done = d.done().to_vec();
+        done.sort_unstable();
+        assert_eq!(done, d.graph().tasks());
     }
 
     #[test]

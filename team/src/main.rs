@@ -38,8 +38,8 @@ enum Cmd {
         /// Vehicle system ids, one per start pose of the map, in order.
         #[arg(long, value_delimiter = ',', default_value = "1,2")]
         vehicles: Vec<u8>,
-        /// Allocator: greedy, auction or matching.
-        #[arg(long, default_value = "matching", value_parser = ["greedy", "auction", "matching"])]
+        /// Allocator: greedy, auction, matching, or plan (the exact solver's plan, step by step).
+        #[arg(long, default_value = "plan", value_parser = ["greedy", "auction", "matching", "plan"])]
         allocator: String,
         /// Seconds of silence after which a vehicle has failed.
         #[arg(long, default_value_t = 3.0)]
@@ -89,10 +89,15 @@ fn main() -> anyhow::Result<()> {
                 silence_s.is_finite() && silence_s > 0.0,
                 "--silence-s must be positive"
             );
+            let starts = starts[..vehicles.len()].to_vec();
             let alloc: Box<dyn team::alloc::Allocator + Send> = match allocator.as_str() {
                 "greedy" => Box::new(team::alloc::Greedy),
                 "auction" => Box::new(team::alloc::Auction),
-                _ => Box::new(team::alloc::Matching),
+                "matching" => Box::new(team::alloc::Matching),
+                _ => Box::new(
+                    team::alloc::Planned::new(&g, &starts, &g.tasks())
+                        .context("--allocator plan (use greedy, auction or matching)")?,
+                ),
             };
             let dispatcher =
                 team::dispatch::Dispatcher::new(g, starts[..vehicles.len()].to_vec(), alloc, 1.0);

@@ -231,7 +231,7 @@ fn fail(
     mut send: impl FnMut(SocketAddr, MavMessage),
 ) {
     let sys = config.vehicles[v];
-    if dispatcher.is_failed(v) {
+    if dispatcher.is_failed(v) || dispatcher.is_finished(v) {
         return;
     }
     events(ServerEvent::Failed(sys, why));

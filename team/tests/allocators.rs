@@ -3,7 +3,7 @@
 
 use sitl::world::World;
 use std::path::Path;
-use team::alloc::{self, Allocator, Auction, Greedy, Matching, RunMetrics};
+use team::alloc::{self, Allocator, Auction, Greedy, Matching, Planned, RunMetrics};
 use team::graph::{GraphConfig, WaypointGraph};
 
 fn layout(name: &str) -> WaypointGraph {
@@ -136,4 +136,18 @@ fn the_cli_refuses_more_vehicles_than_start_poses() {
         err.contains("--vehicles: 3 given, the map has 2 start poses"),
         "{err}"
     );
+}
+
+#[test]
+fn following_the_plan_step_by_step_flies_the_exact_solution() {
+    for name in ["competition", "demonstration"] {
+        let g = layout(name);
+        let (starts, tasks) = (g.starts(), g.tasks());
+        let exact = alloc::exact(&g, &starts, &tasks).expect("small enough");
+        let mut plan = Planned::new(&g, &starts, &tasks).expect("plan");
+        let m = alloc::run(&g, &starts, &tasks, &mut plan);
+        assert!((m.makespan_m - exact.makespan_m).abs() < 1e-9, "{name}");
+        assert!((m.total_distance_m - exact.total_distance_m).abs() < 1e-9);
+        assert_eq!(m.routes, exact.routes);
+    }
 }
