@@ -46,6 +46,9 @@ pub struct FlightSummary {
     pub log_dropped: u64,
     /// The plan-view plot of the flight (SVG), if it could be written.
     pub plot_path: Option<PathBuf>,
+    /// When the vehicle touched down at the end (CLOCK_MONOTONIC, ns; comparable between
+    /// processes on one machine), if it landed under this process's command.
+    pub touchdown_ns: Option<u64>,
 }
 
 impl FlightSummary {
@@ -93,6 +96,7 @@ impl FlightSummary {
             "received": self.loop_stats.received,
             "latency_median_ns": p50,
             "latency_p99_ns": p99,
+            "touchdown_monotonic_ns": self.touchdown_ns,
         })
     }
 
@@ -395,20 +399,29 @@ pub async fn fly(
         let mut int = signal(SignalKind::interrupt()).context("Ctrl-C handler")?;
         let mut term = signal(SignalKind::terminate()).context("SIGTERM handler")?;
         // Team missions: whether a leg is being flown, whether it ends with the landing.
-        let (mut flying_leg, mut final_leg, mut legs_seen) = (false, false, 0u32);
+        let (mut flying_leg, mut final_leg, mut hold_leg, mut legs_seen) =
+            (false, false, false, 0u32);
         loop {
             let next_leg = async {
                 match team.as_mut() {
-                    Some(c) => c.legs.recv().await,
+                    Some(c) => c.instructions.recv().await,
                     None => std::future::pending().await,
                 }
             };
             let ev = tokio::select! {
                 e = async_rx.recv() => e,
-                leg = next_leg => {
-                    let Some(leg) = leg else { bail!("team client stopped") };
+                ins = next_leg => {
+                    let leg = match ins {
+                        None => bail!("team client stopped"),
+                        Some(team::client::Instruction::Land) => {
+                            event(&log, "land_commanded", "all vehicles ready".into());
+                            break;
+                        }
+                        Some(team::client::Instruction::Fly(leg)) => leg,
+                    };
                     legs_seen += 1;
                     let n = leg.waypoints_ned_m.len();
+                    let home = leg.land_at_end || leg.hold_at_end;
                     let waypoints: Vec<Waypoint> = leg
                         .waypoints_ned_m
                         .iter()
@@ -416,13 +429,13 @@ pub async fn fly(
                         .map(|(i, p)| Waypoint {
                             name: if i + 1 < n {
                                 format!("leg {legs_seen} waypoint {}", i + 1)
-                            } else if leg.land_at_end {
+                            } else if home {
                                 "home".into()
                             } else {
                                 format!("task {legs_seen}")
                             },
                             pos_ned_m: *p,
-                            is_goal: i + 1 == n && !leg.land_at_end,
+                            is_goal: i + 1 == n && !home,
                         })
                         .collect();
                     event(
@@ -433,9 +446,16 @@ pub async fn fly(
                             n,
                             leg.waypoints_ned_m.last().map_or(0.0, |p| p[0]),
                             leg.waypoints_ned_m.last().map_or(0.0, |p| p[1]),
-                            if leg.land_at_end { ", then land" } else { "" }
+                            if leg.land_at_end {
+                                ", then land"
+                            } else if leg.hold_at_end {
+                                ", then hold for the landing order"
+                            } else {
+                                ""
+                            }
                         ),
                     );
+                    hold_leg = leg.hold_at_end;
                     flying_leg = true;
                     final_leg = leg.land_at_end;
                     let _ = legs_tx.send(waypoints);
@@ -462,12 +482,15 @@ pub async fn fly(
                             continue;
                         }
                         flying_leg = false;
+                        let _ = c.reached.send(());
+                        if hold_leg {
+                            event(&log, "ready", "hovering for the landing order".into());
+                            continue;
+                        }
                         if !final_leg {
-                            let _ = c.reached.send(());
                             event(&log, "leg_done", String::new());
                             continue;
                         }
-                        let _ = c.reached.send(());
                     }
                     event(&log, "mission_complete", String::new());
                     break;
@@ -494,7 +517,7 @@ pub async fn fly(
         abort.get_or_insert_with(|| format!("{e:#}"));
     }
     // Whatever happened: land, then disarm.
-    let landed_disarmed = land_and_disarm(&vehicle, &log).await;
+    let (landed_disarmed, touchdown_ns) = land_and_disarm(&vehicle, &log).await;
     phase.set(Phase::Finished);
     stop.store(true, Ordering::Relaxed);
     let loop_stats = loop_thread.join().unwrap_or_default();
@@ -518,6 +541,7 @@ pub async fn fly(
         log_dropped: log.dropped(),
         plot_path,
         loop_stats,
+        touchdown_ns,
     };
     log.log(LogRecord::Event {
         t_ns: monotonic_now_ns(),
@@ -546,24 +570,29 @@ pub async fn fly(
     Ok(summary)
 }
 
-async fn land_and_disarm(vehicle: &Vehicle, log: &FlightLog) -> bool {
+/// Lands (unless down already) and disarms; true when the vehicle ended landed and disarmed,
+/// with the touch-down time when this call landed it.
+async fn land_and_disarm(vehicle: &Vehicle, log: &FlightLog) -> (bool, Option<u64>) {
     let s = vehicle.state();
+    let mut touchdown = None;
     if s.armed && s.landed != Some(MavLandedState::MAV_LANDED_STATE_ON_GROUND) {
-        if let Err(e) = vehicle.land(Duration::from_secs(30)).await {
-            log.log(LogRecord::Event {
+        match vehicle.land(Duration::from_secs(30)).await {
+            Ok(()) => touchdown = Some(monotonic_now_ns()),
+            Err(e) => log.log(LogRecord::Event {
                 t_ns: monotonic_now_ns(),
                 kind: "land_failed",
                 text: e.to_string(),
-            });
+            }),
         }
     }
     if vehicle.state().armed {
         let _ = vehicle.disarm().await;
     }
-    vehicle
+    let ok = vehicle
         .wait_for("landed and disarmed", Duration::from_secs(5), |s| {
             !s.armed && s.landed == Some(MavLandedState::MAV_LANDED_STATE_ON_GROUND)
         })
         .await
-        .is_ok()
+        .is_ok();
+    (ok, touchdown)
 }

@@ -4,8 +4,8 @@
 
 use crate::server::SERVER_SYSTEM_ID;
 use mavlink::dialects::common::{
-    MavAutopilot, MavCmd, MavMessage, MavMissionResult, MavMissionType, MavModeFlag, MavState,
-    MavType, HEARTBEAT_DATA, MISSION_ACK_DATA, MISSION_ITEM_INT_DATA, MISSION_ITEM_REACHED_DATA,
+    MavAutopilot, MavCmd, MavMessage, MavMissionResult, MavMissionType, MavModeFlag, MavResult,
+    MavState, MavType, COMMAND_ACK_DATA, HEARTBEAT_DATA, MISSION_ACK_DATA, MISSION_ITEM_INT_DATA, MISSION_ITEM_REACHED_DATA,
     MISSION_REQUEST_INT_DATA, MISSION_REQUEST_LIST_DATA,
 };
 use mavlink_bridge::codec::{decode_datagram, DecodeStats, Encoder};
@@ -21,14 +21,25 @@ pub struct ClientLeg {
     pub waypoints_ned_m: Vec<[f32; 3]>,
     /// The leg ends with a landing (the way home).
     pub land_at_end: bool,
+    /// The leg ends hovering until the server commands the landing (synchronised delivery).
+    pub hold_at_end: bool,
 }
 
-/// The running client: legs come out of `legs`; send `()` on `reached` when the current leg
-/// is flown.
+/// What the server tells the vehicle.
+#[derive(Debug, Clone, PartialEq)]
+pub enum Instruction {
+    /// Fly this leg (it replaces the one being flown).
+    Fly(ClientLeg),
+    /// Land now (synchronised delivery: every vehicle is at its delivery point).
+    Land,
+}
+
+/// The running client: instructions come out of `instructions`; send `()` on `reached` when
+/// the current leg is flown.
 #[derive(Debug)]
 pub struct TeamClient {
-    /// Legs from the server, in order; a later one replaces the one being flown.
-    pub legs: mpsc::UnboundedReceiver<ClientLeg>,
+    /// Legs and landing orders from the server, in order.
+    pub instructions: mpsc::UnboundedReceiver<Instruction>,
     /// Tell the client the current leg is done.
     pub reached: mpsc::UnboundedSender<()>,
     task: tokio::task::JoinHandle<()>,
@@ -61,7 +72,10 @@ enum Phase {
     Flying {
         count: u16,
         land: bool,
+        hold: bool,
     },
+    /// At the delivery point, waiting for the landing order.
+    Ready,
     Finished,
 }
 
@@ -82,11 +96,11 @@ pub async fn spawn(server: SocketAddr, system_id: u8) -> Result<TeamClient, Clie
         bind
     };
     let sock = UdpSocket::bind(bind).await?;
-    let (legs_tx, legs) = mpsc::unbounded_channel();
+    let (legs_tx, instructions) = mpsc::unbounded_channel();
     let (reached, reached_rx) = mpsc::unbounded_channel();
     let task = tokio::spawn(run(sock, server, system_id, legs_tx, reached_rx));
     Ok(TeamClient {
-        legs,
+        instructions,
         reached,
         task,
     })
@@ -96,7 +110,7 @@ async fn run(
     sock: UdpSocket,
     server: SocketAddr,
     sys: u8,
-    legs: mpsc::UnboundedSender<ClientLeg>,
+    legs: mpsc::UnboundedSender<Instruction>,
     mut reached: mpsc::UnboundedReceiver<()>,
 ) {
     let mut enc = Encoder::new(sys, 191); // MAV_COMP_ID_ONBOARD_COMPUTER
@@ -152,11 +166,15 @@ async fn run(
             }
             r = reached.recv() => {
                 let Some(()) = r else { return };
-                if let Phase::Flying { count, land } = phase {
+                if let Phase::Flying { count, land, hold } = phase {
                     send(&mut enc, MavMessage::MISSION_ITEM_REACHED(MISSION_ITEM_REACHED_DATA {
                         seq: count.saturating_sub(1),
                     }));
-                    phase = if land { Phase::Finished } else { Phase::Asking { last: None } };
+                    phase = match (land, hold) {
+                        (true, _) => Phase::Finished,
+                        (_, true) => Phase::Ready,
+                        _ => Phase::Asking { last: None },
+                    };
                 }
             }
             r = sock.recv_from(&mut buf) => {
@@ -197,18 +215,39 @@ async fn run(
                                 mission_type: MavMissionType::MAV_MISSION_TYPE_MISSION,
                                 opaque_id: 0,
                             }));
-                            let land = items.last().is_some_and(|i| i.command == MavCmd::MAV_CMD_NAV_LAND);
+                            let last = items.last().map(|i| i.command);
+                            let land = last == Some(MavCmd::MAV_CMD_NAV_LAND);
+                            let hold = last == Some(MavCmd::MAV_CMD_NAV_LOITER_UNLIM);
                             let leg = ClientLeg {
                                 waypoints_ned_m: items
                                     .iter()
                                     .map(|i| [i.x as f32 * 1e-4, i.y as f32 * 1e-4, i.z])
                                     .collect(),
                                 land_at_end: land,
+                                hold_at_end: hold,
                             };
                             let count = *count;
-                            phase = Phase::Flying { count, land };
-                            if legs.send(leg).is_err() {
+                            phase = Phase::Flying { count, land, hold };
+                            if legs.send(Instruction::Fly(leg)).is_err() {
                                 return;
+                            }
+                        }
+                        MavMessage::COMMAND_LONG(c)
+                            if c.target_system == sys && c.command == MavCmd::MAV_CMD_NAV_LAND =>
+                        {
+                            send(&mut enc, MavMessage::COMMAND_ACK(COMMAND_ACK_DATA {
+                                command: MavCmd::MAV_CMD_NAV_LAND,
+                                result: MavResult::MAV_RESULT_ACCEPTED,
+                                target_system: SERVER_SYSTEM_ID,
+                                target_component: 190,
+                                ..COMMAND_ACK_DATA::default()
+                            }));
+                            // Repeated orders (a lost ACK) are acknowledged, passed on once.
+                            if matches!(phase, Phase::Ready) {
+                                phase = Phase::Finished;
+                                if legs.send(Instruction::Land).is_err() {
+                                    return;
+                                }
                             }
                         }
                         _ => {}

@@ -27,6 +27,9 @@ pub struct Leg {
     pub height_m: f64,
     /// True when the leg ends with a landing (the way home).
     pub land_at_end: bool,
+    /// True when the leg ends hovering until the server commands the landing (synchronised
+    /// delivery).
+    pub hold_at_end: bool,
 }
 
 /// The dispatcher's answer to a request.
@@ -48,6 +51,8 @@ enum VehicleState {
     ToTask { from: usize, task: usize },
     /// Flying home.
     Home { from: usize },
+    /// Hovering at its delivery point, ready to land with the others.
+    Ready,
     /// Landed at its start after the last task.
     Finished,
     /// Crashed or silent.
@@ -63,6 +68,7 @@ pub struct Dispatcher {
     open: Vec<usize>,
     done: Vec<usize>,
     separation_m: f64,
+    sync_landing: bool,
     /// Re-taskings made after failures: (vehicle, from task, to task).
     pub retasked: Vec<(usize, usize, usize)>,
 }
@@ -136,8 +142,38 @@ impl Dispatcher {
             open,
             done: Vec::new(),
             separation_m,
+            sync_landing: false,
             retasked: Vec::new(),
         }
+    }
+
+    /// Synchronised delivery: the last leg ends hovering at the vehicle's start (its delivery
+    /// point); when every live vehicle is there, [`Dispatcher::landing_due`] lands them all.
+    pub fn with_sync_landing(mut self, on: bool) -> Self {
+        self.sync_landing = on;
+        self
+    }
+
+    /// The vehicles to command to land now: every live vehicle is ready (synchronised
+    /// delivery), so all of them, at once; they count as finished from here.
+    pub fn landing_due(&mut self) -> Vec<usize> {
+        let all_there = self.open.is_empty()
+            && self.state.iter().all(|s| {
+                matches!(
+                    s,
+                    VehicleState::Ready | VehicleState::Finished | VehicleState::Failed
+                )
+            });
+        if !all_there {
+            return Vec::new();
+        }
+        let ready: Vec<usize> = (0..self.state.len())
+            .filter(|&v| self.state[v] == VehicleState::Ready)
+            .collect();
+        for &v in &ready {
+            self.state[v] = VehicleState::Finished;
+        }
+        ready
     }
 
     /// The graph.
@@ -197,12 +233,13 @@ impl Dispatcher {
             .any(|other| paths_distance(path, other) < self.separation_m)
     }
 
-    fn leg(&self, from: usize, to: usize, task: Option<usize>, land: bool) -> Leg {
+    fn leg(&self, from: usize, to: usize, task: Option<usize>, home: bool) -> Leg {
         Leg {
             task,
             waypoints: self.graph.path(from, to)[1..].to_vec(),
             height_m: self.graph.nodes()[to].height_m,
-            land_at_end: land,
+            land_at_end: home && !self.sync_landing,
+            hold_at_end: home && self.sync_landing,
         }
     }
 
@@ -210,7 +247,7 @@ impl Dispatcher {
     pub fn request(&mut self, v: usize) -> Answer {
         let at = match self.state.get(v) {
             Some(VehicleState::At(n)) => *n,
-            Some(VehicleState::Finished) => return Answer::Done,
+            Some(VehicleState::Finished | VehicleState::Ready) => return Answer::Done,
             // Asking again while flying a leg (a lost answer): repeat it.
             Some(VehicleState::ToTask { from, task }) => {
                 return Answer::Fly(self.leg(*from, *task, Some(*task), false))
@@ -251,7 +288,13 @@ impl Dispatcher {
                 self.done.push(task);
                 self.state[v] = VehicleState::At(task);
             }
-            Some(VehicleState::Home { .. }) => self.state[v] = VehicleState::Finished,
+            Some(VehicleState::Home { .. }) => {
+                self.state[v] = if self.sync_landing {
+                    VehicleState::Ready
+                } else {
+                    VehicleState::Finished
+                }
+            }
             _ => {}
         }
     }
@@ -390,6 +433,32 @@ mod tests {
         let mut done = d.done().to_vec();
         done.sort_unstable();
         assert_eq!(done, d.graph().tasks());
+    }
+
+    #[test]
+    fn synchronised_delivery_lands_everyone_only_when_all_are_ready() {
+        let mut d = dispatcher().with_sync_landing(true);
+        let mut ready = [false; 2];
+        for _ in 0..100 {
+            for v in 0..2 {
+                if let Answer::Fly(leg) = d.request(v) {
+                    assert!(!leg.land_at_end, "nobody lands on its own");
+                    d.reached(v);
+                    if leg.hold_at_end {
+                        ready[v] = true;
+                        if !ready[1 - v] {
+                            assert!(d.landing_due().is_empty(), "the first one waits");
+                        }
+                    }
+                }
+            }
+            if ready == [true, true] {
+                break;
+            }
+        }
+        assert_eq!(d.landing_due(), vec![0, 1]);
+        assert!(d.finished());
+        assert!(d.landing_due().is_empty(), "commanded once");
     }
 
     #[test]

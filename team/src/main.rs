@@ -44,6 +44,10 @@ enum Cmd {
         /// Seconds of silence after which a vehicle has failed.
         #[arg(long, default_value_t = 3.0)]
         silence_s: f64,
+        /// Synchronised delivery: each vehicle ends hovering over its start pad (its delivery
+        /// point) and all land together when all are there.
+        #[arg(long)]
+        sync_landing: bool,
     },
 }
 
@@ -71,6 +75,7 @@ fn main() -> anyhow::Result<()> {
             vehicles,
             allocator,
             silence_s,
+            sync_landing,
         } => {
             let world = match &map {
                 Some(p) => World::from_file(p)?,
@@ -99,8 +104,8 @@ fn main() -> anyhow::Result<()> {
                         .context("--allocator plan (use greedy, auction or matching)")?,
                 ),
             };
-            let dispatcher =
-                team::dispatch::Dispatcher::new(g, starts[..vehicles.len()].to_vec(), alloc, 1.0);
+            let dispatcher = team::dispatch::Dispatcher::new(g, starts, alloc, 1.0)
+                .with_sync_landing(sync_landing);
             let rt = tokio::runtime::Builder::new_current_thread()
                 .enable_all()
                 .build()

@@ -39,6 +39,8 @@ pub enum ServerEvent {
     Failed(u8, &'static str),
     /// A vehicle was re-tasked after a failure (system id, new task).
     Retasked(u8, usize),
+    /// Synchronised delivery: every live vehicle is ready, this one is commanded to land.
+    Land(u8),
     /// Every task done and every live vehicle home.
     Finished,
 }
@@ -70,10 +72,10 @@ fn items_of(leg: &Leg, target: u8) -> Vec<MISSION_ITEM_INT_DATA> {
             y: (p.east_m * 1e4).round() as i32,
             z: -(leg.height_m as f32),
             seq: i as u16,
-            command: if leg.land_at_end && i + 1 == n {
-                MavCmd::MAV_CMD_NAV_LAND
-            } else {
-                MavCmd::MAV_CMD_NAV_WAYPOINT
+            command: match (i + 1 == n, leg.land_at_end, leg.hold_at_end) {
+                (true, true, _) => MavCmd::MAV_CMD_NAV_LAND,
+                (true, _, true) => MavCmd::MAV_CMD_NAV_LOITER_UNLIM,
+                _ => MavCmd::MAV_CMD_NAV_WAYPOINT,
             },
             target_system: target,
             target_component: 1,
@@ -105,6 +107,8 @@ pub async fn serve(
     let mut tick = tokio::time::interval(Duration::from_millis(200));
     let mut last_heartbeat = Instant::now() - Duration::from_secs(2);
     let index_of = |sys: u8| config.vehicles.iter().position(|&v| v == sys);
+    // Land commands not yet acknowledged, by system id.
+    let mut landing: HashMap<u8, Instant> = HashMap::new();
     let mut send = |socket: &UdpSocket, enc: &mut Encoder, msg: MavMessage, to: SocketAddr| {
         out.clear();
         enc.encode(&msg, &mut out);
@@ -180,17 +184,35 @@ pub async fn serve(
                                 events(ServerEvent::Reached(sys));
                             }
                         }
+                        MavMessage::COMMAND_ACK(a) if a.command == MavCmd::MAV_CMD_NAV_LAND => {
+                            landing.remove(&sys);
+                        }
                         _ => {}
                     }
                 }
             }
             _ = tick.tick() => {
+                for (&wsys, last) in landing.iter_mut() {
+                    if last.elapsed() < Duration::from_millis(300) {
+                        continue;
+                    }
+                    *last = Instant::now();
+                    if let Some(p) = peers.get(&wsys) {
+                        send(&socket, &mut enc, MavMessage::COMMAND_LONG(mavlink::dialects::common::COMMAND_LONG_DATA {
+                            target_system: wsys,
+                            target_component: 1,
+                            command: MavCmd::MAV_CMD_NAV_LAND,
+                            ..mavlink::dialects::common::COMMAND_LONG_DATA::default()
+                        }), p.addr);
+                    }
+                }
                 let silent: Vec<u8> = peers
                     .iter()
                     .filter(|(_, p)| p.last_seen.elapsed() > config.silence_timeout)
                     .map(|(&s, _)| s)
                     .collect();
                 for sys in silent {
+                    landing.remove(&sys);
                     if let Some(v) = index_of(sys) {
                         fail(&mut dispatcher, &config, v, "silent", &mut peers, &mut events, |to, m| send(&socket, &mut enc, m, to));
                     }
@@ -212,7 +234,14 @@ pub async fn serve(
                 }
             }
         }
-        if dispatcher.finished() {
+        // After a leg's end or a failure: land everyone together once all are ready.
+        for w in dispatcher.landing_due() {
+            let wsys = config.vehicles[w];
+            events(ServerEvent::Land(wsys));
+            // Sent on the next tick, and again until acknowledged.
+            landing.insert(wsys, Instant::now() - Duration::from_secs(1));
+        }
+        if dispatcher.finished() && landing.is_empty() {
             events(ServerEvent::Finished);
             return Ok(dispatcher);
         }
