@@ -5,8 +5,8 @@
 use crate::server::SERVER_SYSTEM_ID;
 use mavlink::dialects::common::{
     MavAutopilot, MavCmd, MavMessage, MavMissionResult, MavMissionType, MavModeFlag, MavResult,
-    MavState, MavType, COMMAND_ACK_DATA, HEARTBEAT_DATA, MISSION_ACK_DATA, MISSION_ITEM_INT_DATA, MISSION_ITEM_REACHED_DATA,
-    MISSION_REQUEST_INT_DATA, MISSION_REQUEST_LIST_DATA,
+    MavState, MavType, COMMAND_ACK_DATA, HEARTBEAT_DATA, MISSION_ACK_DATA, MISSION_ITEM_INT_DATA,
+    MISSION_ITEM_REACHED_DATA, MISSION_REQUEST_INT_DATA, MISSION_REQUEST_LIST_DATA,
 };
 use mavlink_bridge::codec::{decode_datagram, DecodeStats, Encoder};
 use std::net::SocketAddr;

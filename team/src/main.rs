@@ -119,7 +119,11 @@ fn main() -> anyhow::Result<()> {
                     vehicles,
                     silence_timeout: std::time::Duration::from_secs_f64(silence_s),
                 };
-                team::server::serve(sock, dispatcher, config, |e| eprintln!("team: {e:?}")).await?;
+                let t0 = std::time::Instant::now();
+                team::server::serve(sock, dispatcher, config, |e| {
+                    eprintln!("team: t={:.1} s {e:?}", t0.elapsed().as_secs_f64())
+                })
+                .await?;
                 anyhow::Ok(())
             })?;
         }
