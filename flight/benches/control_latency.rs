@@ -123,6 +123,7 @@ fn main() {
         events: ev_tx,
         log,
         stop: stop.clone(),
+        legs: None,
     };
     let loop_thread = std::thread::spawn(move || {
         let node = SensorNode::new("bench-flight", SYSTEM_ID).expect("node");

@@ -370,8 +370,7 @@ pub async fn start(world: World, options: SitlOptions) -> Result<SitlHandle, Sit
                     endpoint,
                     (sockets, peers),
                     options.speed,
-                    (sensors, options.kill_sensors_at_s),
-                    options.team,
+                    (sensors, options.kill_sensors_at_s, options.team),
                     truth_tx,
                     stop_rx,
                 )
@@ -418,8 +417,11 @@ async fn run_loop(
     mut endpoint: Endpoint,
     (sockets, mut peers): ([UdpSocket; 2], [SocketAddr; 2]),
     speed: f64,
-    (mut sensors, kill_sensors_at_s): (Option<(SensorSuite, IceoryxSink)>, Option<f64>),
-    team: Option<(Arc<TeamPositions>, usize)>,
+    (mut sensors, kill_sensors_at_s, team): (
+        Option<(SensorSuite, IceoryxSink)>,
+        Option<f64>,
+        Option<(Arc<TeamPositions>, usize)>,
+    ),
     truth_tx: watch::Sender<Truth>,
     mut stop: oneshot::Receiver<()>,
 ) -> Result<(), SitlError> {
