@@ -412,16 +412,19 @@ async fn flush(
     });
 }
 
+/// What a run may add to the bare vehicle: sensors (and when they die), a team slot.
+type Extras = (
+    Option<(SensorSuite, IceoryxSink)>,
+    Option<f64>,
+    Option<(Arc<TeamPositions>, usize)>,
+);
+
 async fn run_loop(
     mut sim: Sim,
     mut endpoint: Endpoint,
     (sockets, mut peers): ([UdpSocket; 2], [SocketAddr; 2]),
     speed: f64,
-    (mut sensors, kill_sensors_at_s, team): (
-        Option<(SensorSuite, IceoryxSink)>,
-        Option<f64>,
-        Option<(Arc<TeamPositions>, usize)>,
-    ),
+    (mut sensors, kill_sensors_at_s, team): Extras,
     truth_tx: watch::Sender<Truth>,
     mut stop: oneshot::Receiver<()>,
 ) -> Result<(), SitlError> {
