@@ -1,0 +1,31 @@
+#!/usr/bin/env bash
+# A team mission on the bundled team arena: N vehicles (1 or 2) in one SITL world, the
+# allocation server, one flight process per vehicle. Prints the server's timed events.
+# Usage: scripts/team_mission.sh N [team server options, e.g. --allocator matching]
+set -euo pipefail
+cd "$(dirname "$0")/.."
+N=${1:-2}; shift || true
+cargo build -q -p flight -p team
+B=target/debug
+M=sitl/maps/team_arena.toml
+OUT=$(mktemp -d)
+ids=$(seq -s, 51 $((50 + N)))
+$B/flight sitl --instance 50 --vehicles "$N" --map $M 2>"$OUT/sitl.err" &
+sitl=$!
+$B/team server --map $M --listen 127.0.0.1:14750 --vehicles "$ids" "$@" 2>"$OUT/server.err" &
+server=$!
+sleep 1
+flights=()
+for k in $(seq 1 "$N"); do
+  id=$((50 + k))
+  $B/flight run --system-id $id --map $M --team-server 127.0.0.1:14750 \
+    --log-dir "$OUT/v$id" --summary-json "$OUT/v$id.json" >"$OUT/v$id.out" 2>"$OUT/v$id.err" &
+  flights+=($!)
+done
+for p in "${flights[@]}"; do wait "$p" || echo "a flight process failed (see $OUT)"; done
+wait $server || true
+kill -TERM $sitl; wait $sitl || true
+grep "t=" "$OUT/server.err"
+grep stopped "$OUT/sitl.err"
+for k in $(seq 1 "$N"); do grep -E "outcome|goals reached" "$OUT/v$((50 + k)).out"; done
+echo "logs and summaries: $OUT"
