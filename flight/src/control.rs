@@ -74,6 +74,8 @@ pub enum LoopEvent {
     GoalReached(String),
     /// Every waypoint was reached: time to land.
     MissionComplete,
+    /// Team missions: every waypoint of leg `id` was reached.
+    LegComplete(u32),
     /// Sensors went stale: hovering.
     Degraded(&'static str),
     /// Sensors are fresh again.
@@ -153,7 +155,7 @@ pub struct ControlLoop {
     /// Set to stop the loop.
     pub stop: Arc<AtomicBool>,
     /// Team missions: legs from the allocation server, each replacing the mission's waypoints.
-    pub legs: Option<std::sync::mpsc::Receiver<Vec<Waypoint>>>,
+    pub legs: Option<std::sync::mpsc::Receiver<(u32, Vec<Waypoint>)>>,
 }
 
 impl ControlLoop {
@@ -175,6 +177,7 @@ impl ControlLoop {
         let mut land_sent = false;
         // A team mission has nothing to complete until its first leg arrives.
         let mut complete_sent = self.legs.is_some();
+        let mut leg_id = 0u32;
         let mut last_pos: Option<[f32; 3]> = None;
         let land_after_ns = (self.config.degraded.land_after_stale_s * 1e9) as u64;
         let mut decision_count = 0u64;
@@ -264,9 +267,12 @@ impl ControlLoop {
             if stale_since.take().is_some() {
                 let _ = self.events.send(LoopEvent::Recovered);
             }
-            if let Some(leg) = self.legs.as_ref().and_then(|rx| rx.try_recv().ok()) {
+            if let Some((id, leg)) = self.legs.as_ref().and_then(|rx| rx.try_recv().ok()) {
+                // A leg that replaces one in flight (a re-tasking) takes its goal with it.
+                stats.goal_count -= self.mission.goals_left().min(stats.goal_count);
                 stats.goal_count += leg.iter().filter(|w| w.is_goal).count();
                 self.mission.set_leg(leg);
+                leg_id = id;
                 complete_sent = false;
             }
             if let Some(w) = self.mission.update(&state) {
@@ -279,7 +285,11 @@ impl ControlLoop {
                 self.streamer.set(VelocitySetpoint::HOVER);
                 if !complete_sent {
                     complete_sent = true;
-                    let _ = self.events.send(LoopEvent::MissionComplete);
+                    let _ = self.events.send(if self.legs.is_some() {
+                        LoopEvent::LegComplete(leg_id)
+                    } else {
+                        LoopEvent::MissionComplete
+                    });
                 }
                 continue;
             };

@@ -111,6 +111,13 @@ impl Mission {
             .count()
     }
 
+    /// Goals not reached yet.
+    pub fn goals_left(&self) -> usize {
+        self.waypoints
+            .get(self.current..)
+            .map_or(0, |rest| rest.iter().filter(|w| w.is_goal).count())
+    }
+
     /// Number of goals in the mission.
     pub fn goal_count(&self) -> usize {
         self.waypoints.iter().filter(|w| w.is_goal).count()

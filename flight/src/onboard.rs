@@ -300,7 +300,7 @@ pub async fn fly(
         ),
         None => None,
     };
-    let (legs_tx, legs_rx) = mpsc::channel::<Vec<Waypoint>>();
+    let (legs_tx, legs_rx) = mpsc::channel::<(u32, Vec<Waypoint>)>();
     let mission = if team.is_some() {
         Mission::empty(
             config.mission.goal_tolerance_m,
@@ -401,6 +401,9 @@ pub async fn fly(
         // Team missions: whether a leg is being flown, whether it ends with the landing.
         let (mut flying_leg, mut final_leg, mut hold_leg, mut legs_seen) =
             (false, false, false, 0u32);
+        let mut current_leg = 0u32;
+        let mut position_tick = tokio::time::interval(Duration::from_millis(200));
+        let team_position = team.as_ref().map(|c| c.position.clone());
         loop {
             let next_leg = async {
                 match team.as_mut() {
@@ -410,6 +413,13 @@ pub async fn fly(
             };
             let ev = tokio::select! {
                 e = async_rx.recv() => e,
+                _ = position_tick.tick(), if team_position.is_some() => {
+                    // The server re-tasks from where the vehicle is.
+                    if let (Some(tx), Some(p)) = (&team_position, vehicle.state().pos_ned_m) {
+                        tx.send_replace(Some(p));
+                    }
+                    continue;
+                }
                 ins = next_leg => {
                     let leg = match ins {
                         None => bail!("team client stopped"),
@@ -456,9 +466,10 @@ pub async fn fly(
                         ),
                     );
                     hold_leg = leg.hold_at_end;
+                    current_leg = leg.id;
                     flying_leg = true;
                     final_leg = leg.land_at_end;
-                    let _ = legs_tx.send(waypoints);
+                    let _ = legs_tx.send((leg.id, waypoints));
                     continue;
                 }
                 _ = int.recv() => {
@@ -477,20 +488,24 @@ pub async fn fly(
             match ev {
                 Some(LoopEvent::GoalReached(name)) => event(&log, "goal_reached", name),
                 Some(LoopEvent::MissionComplete) => {
-                    if let Some(c) = &team {
-                        if !flying_leg {
-                            continue;
-                        }
-                        flying_leg = false;
-                        let _ = c.reached.send(());
-                        if hold_leg {
-                            event(&log, "ready", "hovering for the landing order".into());
-                            continue;
-                        }
-                        if !final_leg {
-                            event(&log, "leg_done", String::new());
-                            continue;
-                        }
+                    event(&log, "mission_complete", String::new());
+                    break;
+                }
+                Some(LoopEvent::LegComplete(id)) => {
+                    // Only the leg being flown counts: a replaced leg's completion may still
+                    // be on its way.
+                    let Some(c) = team.as_ref().filter(|_| flying_leg && id == current_leg) else {
+                        continue;
+                    };
+                    flying_leg = false;
+                    let _ = c.reached.send(());
+                    if hold_leg {
+                        event(&log, "ready", "hovering for the landing order".into());
+                        continue;
+                    }
+                    if !final_leg {
+                        event(&log, "leg_done", String::new());
+                        continue;
                     }
                     event(&log, "mission_complete", String::new());
                     break;

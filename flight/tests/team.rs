@@ -59,6 +59,7 @@ fn start_server(
             let config = ServerConfig {
                 vehicles: ids,
                 silence_timeout: Duration::from_secs(3),
+                startup_grace: Duration::from_secs(30),
             };
             let run = serve(sock, d, config, move |e| {
                 if let Ok(mut v) = ev.lock() {
@@ -166,7 +167,7 @@ fn two_vehicles_share_the_tasks_fly_home_and_land_together() {
     let mut done = d.done().to_vec();
     done.sort_unstable();
     assert_eq!(done, d.graph().tasks(), "every task once");
-    assert!(sitl_err.matches("0 crash(es)").count() == 2, "{sitl_err}");
+    assert!(sitl_err.matches(", 0 crash(es)").count() == 2, "{sitl_err}");
     let c = closest(&sitl_err);
     assert!(
         c.is_finite() && c > 1.0,
@@ -191,24 +192,26 @@ fn two_vehicles_share_the_tasks_fly_home_and_land_together() {
 #[test]
 fn a_vehicle_whose_flight_process_dies_leaves_its_task_to_the_other() {
     let dir = temp_dir("failure");
-    let (addr, events, server) = start_server(vec![71, 72], false);
-    let world = sitl(70);
+    // Instance 63, not 70: PX4's GCS port of instance i (14550 + i) is the offboard port of
+    // instance i + 10, so instances 10 apart running together would hear each other.
+    let (addr, events, server) = start_server(vec![64, 65], false);
+    let world = sitl(63);
     std::thread::sleep(Duration::from_millis(500));
-    let a = flight(71, addr, &dir);
-    let mut b = flight(72, addr, &dir);
-    // Kill vehicle 72's flight process 3 s into its first leg.
+    let a = flight(64, addr, &dir);
+    let mut b = flight(65, addr, &dir);
+    // Kill vehicle 65's flight process 3 s into its first leg.
     let start = Instant::now();
     let first_leg = loop {
         let ev = events.lock().map(|v| v.clone()).unwrap_or_default();
         if let Some((t, ServerEvent::Leg(_, Some(task), _))) = ev
             .iter()
-            .find(|(_, e)| matches!(e, ServerEvent::Leg(72, Some(_), _)))
+            .find(|(_, e)| matches!(e, ServerEvent::Leg(65, Some(_), _)))
         {
             break (*t, *task);
         }
         assert!(
             start.elapsed() < Duration::from_secs(60),
-            "no leg for 72: {ev:?}"
+            "no leg for 65: {ev:?}"
         );
         std::thread::sleep(Duration::from_millis(100));
     };
@@ -223,19 +226,19 @@ fn a_vehicle_whose_flight_process_dies_leaves_its_task_to_the_other() {
     let ev = events.lock().map(|v| v.clone()).unwrap_or_default();
     assert!(
         ev.iter()
-            .any(|(_, e)| *e == ServerEvent::Failed(72, "silent")),
+            .any(|(_, e)| *e == ServerEvent::Failed(65, "silent")),
         "{ev:?}"
     );
     let mut done = d.done().to_vec();
     done.sort_unstable();
     assert_eq!(done, d.graph().tasks(), "every task done, the lost one too");
-    // The task 72 held when it died was completed by 71 (it is in `done`, and 72 never
+    // The task 65 held when it died was completed by 64 (it is in `done`, and 65 never
     // reported it).
-    let reached_by_72 = ev
+    let reached_by_65 = ev
         .iter()
-        .filter(|(t, e)| *e == ServerEvent::Reached(72) && *t > first_leg.0)
+        .filter(|(t, e)| *e == ServerEvent::Reached(65) && *t > first_leg.0)
         .count();
-    assert_eq!(reached_by_72, 0, "{ev:?}");
+    assert_eq!(reached_by_65, 0, "{ev:?}");
     assert!(d.done().contains(&first_leg.1));
-    assert_eq!(sitl_err.matches(" 0 crash(es)").count(), 2, "{sitl_err}");
+    assert_eq!(sitl_err.matches(", 0 crash(es)").count(), 2, "{sitl_err}");
 }

@@ -5,8 +5,9 @@
 use crate::server::SERVER_SYSTEM_ID;
 use mavlink::dialects::common::{
     MavAutopilot, MavCmd, MavMessage, MavMissionResult, MavMissionType, MavModeFlag, MavResult,
-    MavState, MavType, COMMAND_ACK_DATA, HEARTBEAT_DATA, MISSION_ACK_DATA, MISSION_ITEM_INT_DATA,
-    MISSION_ITEM_REACHED_DATA, MISSION_REQUEST_INT_DATA, MISSION_REQUEST_LIST_DATA,
+    MavState, MavType, COMMAND_ACK_DATA, HEARTBEAT_DATA, LOCAL_POSITION_NED_DATA, MISSION_ACK_DATA,
+    MISSION_ITEM_INT_DATA, MISSION_ITEM_REACHED_DATA, MISSION_REQUEST_INT_DATA,
+    MISSION_REQUEST_LIST_DATA,
 };
 use mavlink_bridge::codec::{decode_datagram, DecodeStats, Encoder};
 use std::net::SocketAddr;
@@ -17,6 +18,8 @@ use tokio::sync::mpsc;
 /// A leg, as the vehicle flies it.
 #[derive(Debug, Clone, PartialEq)]
 pub struct ClientLeg {
+    /// The server's id of the leg (a replaced leg's completion must not count for this one).
+    pub id: u32,
     /// Waypoints, local NED, metres; the target last.
     pub waypoints_ned_m: Vec<[f32; 3]>,
     /// The leg ends with a landing (the way home).
@@ -35,13 +38,15 @@ pub enum Instruction {
 }
 
 /// The running client: instructions come out of `instructions`; send `()` on `reached` when
-/// the current leg is flown.
+/// the current leg is flown; keep `position` up to date (the server re-tasks from it).
 #[derive(Debug)]
 pub struct TeamClient {
     /// Legs and landing orders from the server, in order.
     pub instructions: mpsc::UnboundedReceiver<Instruction>,
     /// Tell the client the current leg is done.
     pub reached: mpsc::UnboundedSender<()>,
+    /// The vehicle's position, local NED, metres (shared: whoever knows it may set it).
+    pub position: std::sync::Arc<tokio::sync::watch::Sender<Option<[f32; 3]>>>,
     task: tokio::task::JoinHandle<()>,
 }
 
@@ -60,24 +65,39 @@ pub enum ClientError {
     Io(#[from] std::io::Error),
 }
 
+/// How a leg ends.
+#[derive(Debug, Clone, Copy, PartialEq)]
+struct LegEnd {
+    count: u16,
+    id: u32,
+    land: bool,
+    hold: bool,
+}
+
 enum Phase {
     Asking {
         last: Option<Instant>,
     },
     Downloading {
         count: u16,
+        id: u32,
         items: Vec<MISSION_ITEM_INT_DATA>,
         last: Instant,
+        retries: u32,
     },
-    Flying {
-        count: u16,
-        land: bool,
-        hold: bool,
+    Flying(LegEnd),
+    /// Reporting the leg done, until the server acknowledges it.
+    Reporting {
+        leg: LegEnd,
+        last: Option<Instant>,
     },
     /// At the delivery point, waiting for the landing order.
     Ready,
     Finished,
 }
+
+/// Item requests without an answer before the download starts over.
+const DOWNLOAD_RETRIES: u32 = 10;
 
 /// Starts the client of vehicle `system_id` for the server at `server` (binds an ephemeral
 /// UDP port on the matching local address).
@@ -85,23 +105,29 @@ enum Phase {
 /// # Errors
 /// [`ClientError`] when the socket cannot be bound.
 pub async fn spawn(server: SocketAddr, system_id: u8) -> Result<TeamClient, ClientError> {
-    let bind: SocketAddr = if server.is_ipv4() {
+    let bind = if server.ip().is_loopback() {
+        SocketAddr::new(server.ip(), 0)
+    } else if server.is_ipv4() {
         ([0, 0, 0, 0], 0).into()
     } else {
         (std::net::Ipv6Addr::UNSPECIFIED, 0).into()
     };
-    let bind = if server.ip().is_loopback() {
-        SocketAddr::new(server.ip(), 0)
-    } else {
-        bind
-    };
     let sock = UdpSocket::bind(bind).await?;
     let (legs_tx, instructions) = mpsc::unbounded_channel();
     let (reached, reached_rx) = mpsc::unbounded_channel();
-    let task = tokio::spawn(run(sock, server, system_id, legs_tx, reached_rx));
+    let (position, position_rx) = tokio::sync::watch::channel(None);
+    let task = tokio::spawn(run(
+        sock,
+        server,
+        system_id,
+        legs_tx,
+        reached_rx,
+        position_rx,
+    ));
     Ok(TeamClient {
         instructions,
         reached,
+        position: std::sync::Arc::new(position),
         task,
     })
 }
@@ -112,6 +138,7 @@ async fn run(
     sys: u8,
     legs: mpsc::UnboundedSender<Instruction>,
     mut reached: mpsc::UnboundedReceiver<()>,
+    position: tokio::sync::watch::Receiver<Option<[f32; 3]>>,
 ) {
     let mut enc = Encoder::new(sys, 191); // MAV_COMP_ID_ONBOARD_COMPUTER
     let mut stats = DecodeStats::default();
@@ -131,9 +158,11 @@ async fn run(
             mission_type: MavMissionType::MAV_MISSION_TYPE_MISSION,
         })
     };
+    let started = Instant::now();
     let mut phase = Phase::Asking { last: None };
     let mut tick = tokio::time::interval(Duration::from_millis(100));
     let mut last_heartbeat: Option<Instant> = None;
+    let mut last_position: Option<Instant> = None;
     loop {
         tokio::select! {
             _ = tick.tick() => {
@@ -148,6 +177,17 @@ async fn run(
                         mavlink_version: 3,
                     }));
                 }
+                let p = *position.borrow();
+                if let Some(p) = p.filter(|_| last_position.is_none_or(|t| t.elapsed() >= Duration::from_millis(500))) {
+                    last_position = Some(Instant::now());
+                    send(&mut enc, MavMessage::LOCAL_POSITION_NED(LOCAL_POSITION_NED_DATA {
+                        time_boot_ms: started.elapsed().as_millis() as u32,
+                        x: p[0],
+                        y: p[1],
+                        z: p[2],
+                        ..LOCAL_POSITION_NED_DATA::default()
+                    }));
+                }
                 match &mut phase {
                     Phase::Asking { last } if last.is_none_or(|t| t.elapsed() >= Duration::from_secs(1)) => {
                         *last = Some(Instant::now());
@@ -157,24 +197,28 @@ async fn run(
                             mission_type: MavMissionType::MAV_MISSION_TYPE_MISSION,
                         }));
                     }
-                    Phase::Downloading { items, last, .. } if last.elapsed() >= Duration::from_millis(500) => {
+                    Phase::Downloading { items, last, retries, .. } if last.elapsed() >= Duration::from_millis(500) => {
                         *last = Instant::now();
-                        send(&mut enc, request_item(items.len() as u16));
+                        *retries += 1;
+                        if *retries > DOWNLOAD_RETRIES {
+                            phase = Phase::Asking { last: None };
+                        } else {
+                            send(&mut enc, request_item(items.len() as u16));
+                        }
+                    }
+                    Phase::Reporting { leg, last } if last.is_none_or(|t| t.elapsed() >= Duration::from_millis(300)) => {
+                        *last = Some(Instant::now());
+                        send(&mut enc, MavMessage::MISSION_ITEM_REACHED(MISSION_ITEM_REACHED_DATA {
+                            seq: leg.count.saturating_sub(1),
+                        }));
                     }
                     _ => {}
                 }
             }
             r = reached.recv() => {
                 let Some(()) = r else { return };
-                if let Phase::Flying { count, land, hold } = phase {
-                    send(&mut enc, MavMessage::MISSION_ITEM_REACHED(MISSION_ITEM_REACHED_DATA {
-                        seq: count.saturating_sub(1),
-                    }));
-                    phase = match (land, hold) {
-                        (true, _) => Phase::Finished,
-                        (_, true) => Phase::Ready,
-                        _ => Phase::Asking { last: None },
-                    };
+                if let Phase::Flying(leg) = phase {
+                    phase = Phase::Reporting { leg, last: None };
                 }
             }
             r = sock.recv_from(&mut buf) => {
@@ -187,22 +231,51 @@ async fn run(
                 for msg in frames {
                     match msg {
                         MavMessage::MISSION_COUNT(c) if c.target_system == sys => {
-                            if c.count == 0 {
+                            if c.count == 0 || matches!(phase, Phase::Finished | Phase::Ready) {
                                 continue; // nothing now: the Asking timer asks again
                             }
-                            if matches!(phase, Phase::Finished) {
-                                continue;
+                            let same = match &phase {
+                                Phase::Downloading { id, .. } => *id == c.opaque_id,
+                                Phase::Flying(l) | Phase::Reporting { leg: l, .. } => l.id == c.opaque_id,
+                                _ => false,
+                            };
+                            if same {
+                                continue; // a repeat of what we have or are fetching
                             }
-                            phase = Phase::Downloading { count: c.count, items: Vec::new(), last: Instant::now() };
+                            phase = Phase::Downloading {
+                                count: c.count,
+                                id: c.opaque_id,
+                                items: Vec::new(),
+                                last: Instant::now(),
+                                retries: 0,
+                            };
                             send(&mut enc, request_item(0));
                         }
+                        MavMessage::MISSION_ACK(a) if a.target_system == sys => {
+                            match &phase {
+                                Phase::Reporting { leg, .. } if a.opaque_id == leg.id
+                                    && a.mavtype == MavMissionResult::MAV_MISSION_ACCEPTED => {
+                                    phase = match (leg.land, leg.hold) {
+                                        (true, _) => Phase::Finished,
+                                        (_, true) => Phase::Ready,
+                                        _ => Phase::Asking { last: None },
+                                    };
+                                }
+                                Phase::Downloading { .. } if a.mavtype != MavMissionResult::MAV_MISSION_ACCEPTED => {
+                                    // The server no longer has that leg: ask afresh.
+                                    phase = Phase::Asking { last: None };
+                                }
+                                _ => {}
+                            }
+                        }
                         MavMessage::MISSION_ITEM_INT(item) if item.target_system == sys => {
-                            let Phase::Downloading { count, items, last } = &mut phase else { continue };
+                            let Phase::Downloading { count, id, items, last, retries } = &mut phase else { continue };
                             if usize::from(item.seq) != items.len() {
                                 continue;
                             }
                             items.push(item);
                             *last = Instant::now();
+                            *retries = 0;
                             if items.len() < usize::from(*count) {
                                 let next = items.len() as u16;
                                 send(&mut enc, request_item(next));
@@ -213,12 +286,13 @@ async fn run(
                                 target_component: 190,
                                 mavtype: MavMissionResult::MAV_MISSION_ACCEPTED,
                                 mission_type: MavMissionType::MAV_MISSION_TYPE_MISSION,
-                                opaque_id: 0,
+                                opaque_id: *id,
                             }));
-                            let last = items.last().map(|i| i.command);
-                            let land = last == Some(MavCmd::MAV_CMD_NAV_LAND);
-                            let hold = last == Some(MavCmd::MAV_CMD_NAV_LOITER_UNLIM);
+                            let last_cmd = items.last().map(|i| i.command);
+                            let land = last_cmd == Some(MavCmd::MAV_CMD_NAV_LAND);
+                            let hold = last_cmd == Some(MavCmd::MAV_CMD_NAV_LOITER_UNLIM);
                             let leg = ClientLeg {
+                                id: *id,
                                 waypoints_ned_m: items
                                     .iter()
                                     .map(|i| [i.x as f32 * 1e-4, i.y as f32 * 1e-4, i.z])
@@ -226,8 +300,7 @@ async fn run(
                                 land_at_end: land,
                                 hold_at_end: hold,
                             };
-                            let count = *count;
-                            phase = Phase::Flying { count, land, hold };
+                            phase = Phase::Flying(LegEnd { count: *count, id: *id, land, hold });
                             if legs.send(Instruction::Fly(leg)).is_err() {
                                 return;
                             }

@@ -1,17 +1,19 @@
 //! The allocation server's logic, without I/O: who holds which task, what each vehicle is told
 //! to fly next, and what happens when a vehicle fails. `server` puts it on MAVLink.
 //!
-//! - A vehicle asks for its next task; the dispatcher runs the allocator over every vehicle
-//!   waiting at that moment and answers with the path to the chosen task node (intermediate
-//!   waypoints included). With no task left, the answer is the path back to the vehicle's
-//!   start, ending in a landing.
+//! - A vehicle asks for its next task; the allocator decides for that vehicle (each request
+//!   is one decision step) and the answer is the path to the chosen task node, intermediate
+//!   waypoints included. With no task left, the answer is the path back to the vehicle's
+//!   start, ending in a landing (or, for synchronised delivery, in a hover there).
 //! - Paths must not conflict: a path that passes within `separation_m` of another vehicle's
-//!   active path is not issued; the vehicle is told to wait and asks again.
+//!   active path, or of where another vehicle hovers, is not issued; the vehicle is told to
+//!   wait and asks again.
 //! - Failure: the failed vehicle's task goes back to the pool. Tasks have priorities (map
 //!   order: earlier is more urgent); if the failed task outranks the lowest-priority task a
-//!   live vehicle is flying to, that vehicle is re-tasked to the failed one, and its own task
-//!   goes back to the pool. One re-tasking per failure, and only ever towards a more urgent
-//!   task, so it cannot oscillate.
+//!   live vehicle is flying to, that vehicle is re-tasked to the failed one from where it is,
+//!   and its own task goes back to the pool. One re-tasking per failure, and only ever towards
+//!   a more urgent task, so it cannot oscillate. A task left in the pool when every live
+//!   vehicle is already on its way home (or hovering there) goes to the nearest of them.
 
 use crate::alloc::Allocator;
 use crate::graph::{Point, WaypointGraph};
@@ -47,10 +49,10 @@ pub enum Answer {
 enum VehicleState {
     /// At a node, not flying a leg.
     At(usize),
-    /// Flying to a task node from a node.
-    ToTask { from: usize, task: usize },
-    /// Flying home.
-    Home { from: usize },
+    /// Flying to a task node along `path` (its first point is where the leg started).
+    ToTask { task: usize, path: Vec<Point> },
+    /// Flying home along `path`.
+    Home { path: Vec<Point> },
     /// Hovering at its delivery point, ready to land with the others.
     Ready,
     /// Landed at its start after the last task.
@@ -65,12 +67,15 @@ pub struct Dispatcher {
     alloc: Box<dyn Allocator + Send>,
     starts: Vec<usize>,
     state: Vec<VehicleState>,
+    /// Last reported positions (plan view).
+    positions: Vec<Option<Point>>,
     open: Vec<usize>,
     done: Vec<usize>,
     separation_m: f64,
     sync_landing: bool,
-    /// Re-taskings made after failures: (vehicle, from task, to task).
-    pub retasked: Vec<(usize, usize, usize)>,
+    /// Re-taskings made after failures: (vehicle, from task or `None` when it was going home,
+    /// to task).
+    pub retasked: Vec<(usize, Option<usize>, usize)>,
 }
 
 impl std::fmt::Debug for Dispatcher {
@@ -114,11 +119,20 @@ fn segment_distance(a: &Point, b: &Point, c: &Point, d: &Point) -> f64 {
         .min(point_seg(d, a, b))
 }
 
+/// Smallest distance between two polylines (a single point counts as a zero-length one).
 fn paths_distance(p: &[Point], q: &[Point]) -> f64 {
+    let segs = |v: &[Point]| -> Vec<(Point, Point)> {
+        match v.len() {
+            0 => Vec::new(),
+            1 => vec![(v[0], v[0])],
+            _ => v.windows(2).map(|w| (w[0], w[1])).collect(),
+        }
+    };
+    let (a, b) = (segs(p), segs(q));
     let mut best = f64::INFINITY;
-    for s in p.windows(2) {
-        for t in q.windows(2) {
-            best = best.min(segment_distance(&s[0], &s[1], &t[0], &t[1]));
+    for s in &a {
+        for t in &b {
+            best = best.min(segment_distance(&s.0, &s.1, &t.0, &t.1));
         }
     }
     best
@@ -136,6 +150,7 @@ impl Dispatcher {
         let open = graph.tasks();
         Self {
             state: starts.iter().map(|&s| VehicleState::At(s)).collect(),
+            positions: vec![None; starts.len()],
             graph,
             alloc,
             starts,
@@ -152,6 +167,15 @@ impl Dispatcher {
     pub fn with_sync_landing(mut self, on: bool) -> Self {
         self.sync_landing = on;
         self
+    }
+
+    /// Vehicle `v` reports where it is (plan view); used to re-task it mid-leg.
+    pub fn position(&mut self, v: usize, p: Point) {
+        if let Some(slot) = self.positions.get_mut(v) {
+            if p.north_m.is_finite() && p.east_m.is_finite() {
+                *slot = Some(p);
+            }
+        }
     }
 
     /// The vehicles to command to land now: every live vehicle is ready (synchronised
@@ -218,25 +242,28 @@ impl Dispatcher {
                 .all(|s| matches!(s, VehicleState::Finished | VehicleState::Failed))
     }
 
-    fn active_path(&self, v: usize) -> Option<&[Point]> {
-        match self.state.get(v)? {
-            VehicleState::ToTask { from, task } => Some(self.graph.path(*from, *task)),
-            VehicleState::Home { from } => Some(self.graph.path(*from, self.starts[v])),
-            _ => None,
+    /// What vehicle `w` occupies: the path it flies, or the point where it waits or hovers.
+    fn occupied(&self, w: usize) -> Option<Vec<Point>> {
+        match self.state.get(w)? {
+            VehicleState::ToTask { path, .. } | VehicleState::Home { path } => Some(path.clone()),
+            VehicleState::At(n) => Some(vec![self.graph.nodes()[*n].pos]),
+            VehicleState::Ready => Some(vec![self.graph.nodes()[self.starts[w]].pos]),
+            VehicleState::Finished | VehicleState::Failed => None,
         }
     }
 
     fn conflicts(&self, v: usize, path: &[Point]) -> bool {
         (0..self.state.len())
             .filter(|&w| w != v)
-            .filter_map(|w| self.active_path(w))
-            .any(|other| paths_distance(path, other) < self.separation_m)
+            .filter_map(|w| self.occupied(w))
+            .any(|other| paths_distance(path, &other) < self.separation_m)
     }
 
-    fn leg(&self, from: usize, to: usize, task: Option<usize>, home: bool) -> Leg {
+    fn leg_of(&self, path: &[Point], to: usize, task: Option<usize>) -> Leg {
+        let home = task.is_none();
         Leg {
             task,
-            waypoints: self.graph.path(from, to)[1..].to_vec(),
+            waypoints: path.get(1..).unwrap_or_default().to_vec(),
             height_m: self.graph.nodes()[to].height_m,
             land_at_end: home && !self.sync_landing,
             hold_at_end: home && self.sync_landing,
@@ -249,21 +276,23 @@ impl Dispatcher {
             Some(VehicleState::At(n)) => *n,
             Some(VehicleState::Finished | VehicleState::Ready) => return Answer::Done,
             // Asking again while flying a leg (a lost answer): repeat it.
-            Some(VehicleState::ToTask { from, task }) => {
-                return Answer::Fly(self.leg(*from, *task, Some(*task), false))
+            Some(VehicleState::ToTask { task, path }) => {
+                return Answer::Fly(self.leg_of(path, *task, Some(*task)))
             }
-            Some(VehicleState::Home { from }) => {
-                return Answer::Fly(self.leg(*from, self.starts[v], None, true))
+            Some(VehicleState::Home { path }) => {
+                return Answer::Fly(self.leg_of(path, self.starts[v], None))
             }
             Some(VehicleState::Failed) | None => return Answer::Wait,
         };
         if self.open.is_empty() {
             let home = self.starts[v];
-            if self.conflicts(v, self.graph.path(at, home)) {
+            let path = self.graph.path(at, home).to_vec();
+            if self.conflicts(v, &path) {
                 return Answer::Wait;
             }
-            self.state[v] = VehicleState::Home { from: at };
-            return Answer::Fly(self.leg(at, home, None, true));
+            let leg = self.leg_of(&path, home, None);
+            self.state[v] = VehicleState::Home { path };
+            return Answer::Fly(leg);
         }
         let decision = self.alloc.assign(&self.graph, &[(v, at)], &self.open);
         let Some(task) = decision
@@ -273,12 +302,14 @@ impl Dispatcher {
         else {
             return Answer::Wait;
         };
-        if !self.open.contains(&task) || self.conflicts(v, self.graph.path(at, task)) {
+        let path = self.graph.path(at, task).to_vec();
+        if !self.open.contains(&task) || self.conflicts(v, &path) {
             return Answer::Wait;
         }
         self.open.retain(|&t| t != task);
-        self.state[v] = VehicleState::ToTask { from: at, task };
-        Answer::Fly(self.leg(at, task, Some(task), false))
+        let leg = self.leg_of(&path, task, Some(task));
+        self.state[v] = VehicleState::ToTask { task, path };
+        Answer::Fly(leg)
     }
 
     /// Vehicle `v` reached the end of its leg.
@@ -299,8 +330,22 @@ impl Dispatcher {
         }
     }
 
-    /// Vehicle `v` crashed or went silent. Returns the re-tasked vehicle and its new leg, if the
-    /// failed task outranked a live vehicle's.
+    /// Sends vehicle `w` from where it is to `task`; false when its position is unknown, no
+    /// clear route exists or the route conflicts.
+    fn retask(&mut self, w: usize, task: usize) -> Option<Leg> {
+        let from = self.positions.get(w).copied().flatten()?;
+        let path = self.graph.route_from(from, task)?;
+        if self.conflicts(w, &path) {
+            return None;
+        }
+        let leg = self.leg_of(&path, task, Some(task));
+        self.state[w] = VehicleState::ToTask { task, path };
+        Some(leg)
+    }
+
+    /// Vehicle `v` crashed or went silent. Returns the re-tasked vehicle and its new leg, if
+    /// the failure moved one (the failed task outranked a live vehicle's, or nobody else was
+    /// left to take it).
     pub fn failed(&mut self, v: usize) -> Option<(usize, Leg)> {
         let lost = self.task_of(v);
         match self.state.get(v) {
@@ -310,28 +355,47 @@ impl Dispatcher {
         self.alloc.vehicle_failed(v);
         let lost = lost?;
         // Priority: a task's place in the map's goal list, lower index more urgent.
-        let rank = |t: usize| t;
         let holder = (0..self.state.len())
             .filter_map(|w| self.task_of(w).map(|t| (w, t)))
-            .max_by_key(|&(_, t)| rank(t));
-        match holder {
-            Some((w, t)) if rank(lost) < rank(t) => {
-                let from = match self.state[w] {
-                    VehicleState::ToTask { from, .. } => from,
-                    _ => return None,
-                };
+            .max_by_key(|&(_, t)| t);
+        if let Some((w, t)) = holder.filter(|&(_, t)| lost < t) {
+            if let Some(leg) = self.retask(w, lost) {
                 self.open.push(t);
-                self.state[w] = VehicleState::ToTask { from, task: lost };
-                self.retasked.push((w, t, lost));
-                // The new leg starts where the vehicle's current leg started; the vehicle flies
-                // it from wherever it is now (the path's first waypoint is the first turn).
-                Some((w, self.leg(from, lost, Some(lost), false)))
-            }
-            _ => {
-                self.open.push(lost);
-                None
+                self.retasked.push((w, Some(t), lost));
+                return Some((w, leg));
             }
         }
+        self.open.push(lost);
+        // Someone still flies tasks or waits at one: they will ask for it.
+        let busy = self
+            .state
+            .iter()
+            .any(|s| matches!(s, VehicleState::At(_) | VehicleState::ToTask { .. }));
+        if busy {
+            return None;
+        }
+        // Everyone else is on the way home or hovering there: the nearest one goes back.
+        let target = self.graph.nodes()[lost].pos;
+        let mut candidates: Vec<(usize, f64)> = (0..self.state.len())
+            .filter(|&w| {
+                matches!(
+                    self.state[w],
+                    VehicleState::Home { .. } | VehicleState::Ready
+                )
+            })
+            .filter_map(|w| self.positions[w].map(|p| (w, p.dist(&target))))
+            .collect();
+        candidates.sort_by(|a, b| a.1.total_cmp(&b.1));
+        for (w, _) in candidates {
+            let previous = self.state[w].clone();
+            if let Some(leg) = self.retask(w, lost) {
+                self.open.retain(|&t| t != lost);
+                self.retasked.push((w, None, lost));
+                return Some((w, leg));
+            }
+            self.state[w] = previous;
+        }
+        None
     }
 }
 
@@ -385,9 +449,21 @@ mod tests {
         // The vehicle holding the more urgent task (lower index) fails.
         let (failed, other) = if ta < tb { (0, 1) } else { (1, 0) };
         let (urgent, lesser) = (ta.min(tb), ta.max(tb));
+        // The other vehicle is half-way along its first segment.
+        let own = if other == 0 { &a } else { &b };
+        let start = d.graph().nodes()[d.graph().starts()[other]].pos;
+        let first = own.waypoints[0];
+        let mid = Point::new(
+            (start.north_m + first.north_m) / 2.0,
+            (start.east_m + first.east_m) / 2.0,
+        );
+        d.position(other, mid);
         let (w, leg) = d.failed(failed).expect("re-tasked");
         assert_eq!(w, other);
         assert_eq!(leg.task, Some(urgent));
+        // The new leg starts from where the vehicle is, on a clear route.
+        let route = d.graph().route_from(mid, urgent).expect("route");
+        assert_eq!(leg.waypoints, route[1..].to_vec());
         assert_eq!(d.task_of(other), Some(urgent));
         assert!(
             d.open().contains(&lesser),
@@ -459,6 +535,33 @@ mod tests {
         assert_eq!(d.landing_due(), vec![0, 1]);
         assert!(d.finished());
         assert!(d.landing_due().is_empty(), "commanded once");
+    }
+
+    #[test]
+    fn a_task_freed_when_the_others_fly_home_is_taken_back() {
+        // No separation here: the test is about the pool, not about conflicts.
+        let g = dispatcher().graph().clone();
+        let starts = g.starts();
+        let mut d = Dispatcher::new(g, starts, Box::new(Matching), 0.0);
+        // Vehicle 1 takes a task; vehicle 0 does all the others and heads home.
+        let Answer::Fly(held) = d.request(1) else {
+            panic!("task for 1")
+        };
+        let held = held.task.expect("task");
+        loop {
+            match d.request(0) {
+                Answer::Fly(leg) if leg.task.is_some() => d.reached(0),
+                Answer::Fly(_) => break, // on the way home
+                other => panic!("{other:?}"),
+            }
+        }
+        d.position(0, d.graph().nodes()[d.done()[d.done().len() - 1]].pos);
+        let (w, leg) = d.failed(1).expect("someone goes back for it");
+        assert_eq!((w, leg.task), (0, Some(held)));
+        d.reached(0);
+        assert!(matches!(d.request(0), Answer::Fly(l) if l.task.is_none()));
+        d.reached(0);
+        assert!(d.finished());
     }
 
     #[test]

@@ -173,6 +173,8 @@ impl FreeSpace {
 /// The waypoint graph with all-pairs shortest paths.
 #[derive(Debug, Clone)]
 pub struct WaypointGraph {
+    free: FreeSpace,
+    grid: Grid,
     nodes: Vec<Node>,
     /// `cost[a][b]`: path length, metres.
     cost: Vec<Vec<f64>>,
@@ -265,7 +267,32 @@ impl WaypointGraph {
                 paths[a][b] = path;
             }
         }
-        Ok(Self { nodes, cost, paths })
+        Ok(Self {
+            free,
+            grid,
+            nodes,
+            cost,
+            paths,
+        })
+    }
+
+    /// A collision-free path from any free point `p` (a vehicle mid-leg) to node `to`: `p`,
+    /// the intermediate waypoints, the node. `None` when `p` is not free or nothing connects.
+    pub fn route_from(&self, p: Point, to: usize) -> Option<Vec<Point>> {
+        let target = self.nodes.get(to)?.pos;
+        if !self.free.is_free(&p) {
+            return None;
+        }
+        if self.free.visible(&p, &target) {
+            return Some(vec![p, target]);
+        }
+        let (dist, prev) = self.grid.dijkstra_from(&self.free, &p);
+        let raw = self.grid.route_to(&self.free, &dist, &prev, &target)?;
+        let mut full = Vec::with_capacity(raw.len() + 2);
+        full.push(p);
+        full.extend(raw);
+        full.push(target);
+        Some(shortcut(&self.free, &full))
     }
 
     /// The nodes: tasks first (in map order), then starts.
@@ -321,6 +348,7 @@ fn shortcut(free: &FreeSpace, path: &[Point]) -> Vec<Point> {
 }
 
 /// The grid roadmap: free cells, 8-connected where the straight step is clear.
+#[derive(Debug, Clone)]
 struct Grid {
     origin: Point,
     step_m: f64,
@@ -478,6 +506,23 @@ mod tests {
                 }
             }
         }
+    }
+
+    #[test]
+    fn a_route_from_a_point_mid_corridor_goes_round_the_divider() {
+        let w = World::default_arena();
+        let g = WaypointGraph::from_world(&w, &GraphConfig::default(), 1.5).expect("graph");
+        let free = FreeSpace::new(&w, GraphConfig::default().clearance_m);
+        let room = g.index_of("room_platform").expect("room");
+        let p = Point::new(5.0, 1.1);
+        let path = g.route_from(p, room).expect("route");
+        assert_eq!(path[0], p);
+        assert!(path.len() > 2);
+        for s in path.windows(2) {
+            assert!(free.visible(&s[0], &s[1]));
+        }
+        // Inside a wall: no route.
+        assert_eq!(g.route_from(Point::new(4.0, 2.2), room), None);
     }
 
     #[test]

@@ -118,6 +118,7 @@ fn main() -> anyhow::Result<()> {
                 let config = team::server::ServerConfig {
                     vehicles,
                     silence_timeout: std::time::Duration::from_secs_f64(silence_s),
+                    startup_grace: std::time::Duration::from_secs(30),
                 };
                 let t0 = std::time::Instant::now();
                 team::server::serve(sock, dispatcher, config, |e| {

@@ -6,9 +6,11 @@
 //! across machines: it answers whatever address a vehicle's datagrams come from.
 
 use crate::dispatch::{Answer, Dispatcher, Leg};
+use crate::graph::Point;
 use mavlink::dialects::common::{
     MavAutopilot, MavCmd, MavFrame, MavMessage, MavMissionResult, MavMissionType, MavModeFlag,
-    MavState, MavType, HEARTBEAT_DATA, MISSION_COUNT_DATA, MISSION_ITEM_INT_DATA,
+    MavState, MavType, COMMAND_LONG_DATA, HEARTBEAT_DATA, MISSION_ACK_DATA, MISSION_COUNT_DATA,
+    MISSION_ITEM_INT_DATA,
 };
 use mavlink_bridge::codec::{decode_datagram, DecodeStats, Encoder};
 use std::collections::HashMap;
@@ -19,6 +21,9 @@ use tokio::net::UdpSocket;
 /// MAVLink system id of the server (a ground station's range).
 pub const SERVER_SYSTEM_ID: u8 = 250;
 
+/// How long the server stays after the mission is finished, answering repeats.
+const LINGER: Duration = Duration::from_secs(2);
+
 /// Server settings.
 #[derive(Debug, Clone)]
 pub struct ServerConfig {
@@ -26,6 +31,8 @@ pub struct ServerConfig {
     pub vehicles: Vec<u8>,
     /// A vehicle silent this long has failed.
     pub silence_timeout: Duration,
+    /// A vehicle never heard within this long after the server started has failed.
+    pub startup_grace: Duration,
 }
 
 /// What happened, for logs and tests.
@@ -54,11 +61,19 @@ pub enum ServerError {
     Io(#[from] std::io::Error),
 }
 
+/// One vehicle as the server sees it.
 struct Peer {
-    addr: SocketAddr,
+    /// Where its datagrams come from (None until heard).
+    addr: Option<SocketAddr>,
     last_seen: Instant,
-    /// Items of the leg being handed over.
+    /// Items of its current leg.
     items: Vec<MISSION_ITEM_INT_DATA>,
+    /// Id of its current leg (`opaque_id` of MISSION_COUNT), 0 for none.
+    leg_id: u32,
+    /// The leg id it acknowledged downloading.
+    acked_leg: u32,
+    /// The last leg it completed (to answer a repeated report).
+    completed_leg: u32,
 }
 
 fn items_of(leg: &Leg, target: u8) -> Vec<MISSION_ITEM_INT_DATA> {
@@ -88,6 +103,26 @@ fn items_of(leg: &Leg, target: u8) -> Vec<MISSION_ITEM_INT_DATA> {
         .collect()
 }
 
+fn count_msg(sys: u8, count: u16, leg_id: u32) -> MavMessage {
+    MavMessage::MISSION_COUNT(MISSION_COUNT_DATA {
+        count,
+        target_system: sys,
+        target_component: 1,
+        mission_type: MavMissionType::MAV_MISSION_TYPE_MISSION,
+        opaque_id: leg_id,
+    })
+}
+
+fn ack_msg(sys: u8, result: MavMissionResult, leg_id: u32) -> MavMessage {
+    MavMessage::MISSION_ACK(MISSION_ACK_DATA {
+        target_system: sys,
+        target_component: 1,
+        mavtype: result,
+        mission_type: MavMissionType::MAV_MISSION_TYPE_MISSION,
+        opaque_id: leg_id,
+    })
+}
+
 /// Serves `dispatcher` on `socket` until every task is done and every live vehicle is home.
 /// `events` sees what happened.
 ///
@@ -101,7 +136,27 @@ pub async fn serve(
 ) -> Result<Dispatcher, ServerError> {
     let mut enc = Encoder::new(SERVER_SYSTEM_ID, 190); // MAV_COMP_ID_MISSIONPLANNER
     let mut stats = DecodeStats::default();
-    let mut peers: HashMap<u8, Peer> = HashMap::new();
+    let started = Instant::now();
+    // Every configured vehicle from the start: one that is never heard fails too.
+    let mut peers: HashMap<u8, Peer> = config
+        .vehicles
+        .iter()
+        .map(|&sys| {
+            (
+                sys,
+                Peer {
+                    addr: None,
+                    last_seen: started,
+                    items: Vec::new(),
+                    leg_id: 0,
+                    acked_leg: 0,
+                    completed_leg: 0,
+                },
+            )
+        })
+        .collect();
+    let mut next_leg_id = 1u32;
+    let mut finished_at: Option<Instant> = None;
     let mut buf = vec![0u8; 2048];
     let mut out = Vec::with_capacity(512);
     let mut tick = tokio::time::interval(Duration::from_millis(200));
@@ -112,7 +167,7 @@ pub async fn serve(
     let mut send = |socket: &UdpSocket, enc: &mut Encoder, msg: MavMessage, to: SocketAddr| {
         out.clear();
         enc.encode(&msg, &mut out);
-        // Best effort, as MAVLink over UDP is: a lost answer makes the vehicle ask again.
+        // Best effort, as MAVLink over UDP is: every exchange is repeated until answered.
         let _ = socket.try_send_to(&out, to);
     };
     loop {
@@ -128,60 +183,73 @@ pub async fn serve(
                 for f in frames {
                     let Ok(sys) = u8::try_from(f.header.system_id) else { continue };
                     let Some(v) = index_of(sys) else { continue };
-                    let peer = peers.entry(sys).or_insert_with(|| Peer {
-                        addr: from,
-                        last_seen: Instant::now(),
-                        items: Vec::new(),
-                    });
-                    peer.addr = from;
+                    if dispatcher.is_failed(v) {
+                        continue; // declared failed: it does not come back into the plan
+                    }
+                    let Some(peer) = peers.get_mut(&sys) else { continue };
+                    peer.addr = Some(from);
                     peer.last_seen = Instant::now();
                     match f.msg {
                         MavMessage::HEARTBEAT(h) => {
                             if matches!(h.system_status, MavState::MAV_STATE_EMERGENCY | MavState::MAV_STATE_FLIGHT_TERMINATION) {
-                                fail(&mut dispatcher, &config, v, "emergency", &mut peers, &mut events, |to, m| send(&socket, &mut enc, m, to));
+                                fail(&mut dispatcher, &config, v, "emergency", &mut peers, &mut next_leg_id, &mut events, |to, m| send(&socket, &mut enc, m, to));
                             }
+                        }
+                        MavMessage::LOCAL_POSITION_NED(p) => {
+                            dispatcher.position(v, Point::new(f64::from(p.x), f64::from(p.y)));
                         }
                         MavMessage::MISSION_REQUEST_LIST(r) if r.target_system == SERVER_SYSTEM_ID => {
-                            let items = match dispatcher.request(v) {
-                                Answer::Fly(leg) => {
-                                    events(ServerEvent::Leg(sys, leg.task, leg.waypoints.len()));
-                                    items_of(&leg, sys)
-                                }
-                                Answer::Wait | Answer::Done => Vec::new(),
+                            let (items, task) = match dispatcher.request(v) {
+                                Answer::Fly(leg) => (items_of(&leg, sys), Some(leg)),
+                                Answer::Wait | Answer::Done => (Vec::new(), None),
                             };
-                            let count = items.len() as u16;
-                            if let Some(p) = peers.get_mut(&sys) {
-                                p.items = items;
+                            // A repeated request while flying gets the same leg and id.
+                            let same = !peer.items.is_empty() && peer.items == items;
+                            if !same {
+                                if let Some(leg) = &task {
+                                    events(ServerEvent::Leg(sys, leg.task, leg.waypoints.len()));
+                                }
+                                peer.leg_id = if items.is_empty() { 0 } else { next_leg_id };
+                                if !items.is_empty() {
+                                    next_leg_id += 1;
+                                }
+                                peer.items = items;
                             }
-                            send(&socket, &mut enc, MavMessage::MISSION_COUNT(MISSION_COUNT_DATA {
-                                count,
-                                target_system: sys,
-                                target_component: 1,
-                                mission_type: MavMissionType::MAV_MISSION_TYPE_MISSION,
-                                ..MISSION_COUNT_DATA::default()
-                            }), from);
+                            let msg = count_msg(sys, peer.items.len() as u16, peer.leg_id);
+                            send(&socket, &mut enc, msg, from);
                         }
                         MavMessage::MISSION_REQUEST_INT(r) if r.target_system == SERVER_SYSTEM_ID => {
-                            if let Some(item) = peers.get(&sys).and_then(|p| p.items.get(usize::from(r.seq))) {
-                                send(&socket, &mut enc, MavMessage::MISSION_ITEM_INT(item.clone()), from);
-                            } else {
-                                send(&socket, &mut enc, MavMessage::MISSION_ACK(mavlink::dialects::common::MISSION_ACK_DATA {
-                                    target_system: sys,
-                                    target_component: 1,
-                                    mavtype: MavMissionResult::MAV_MISSION_INVALID_SEQUENCE,
-                                    mission_type: MavMissionType::MAV_MISSION_TYPE_MISSION,
-                                    ..mavlink::dialects::common::MISSION_ACK_DATA::default()
-                                }), from);
+                            let msg = match peer.items.get(usize::from(r.seq)) {
+                                Some(item) => MavMessage::MISSION_ITEM_INT(item.clone()),
+                                None => ack_msg(sys, MavMissionResult::MAV_MISSION_INVALID_SEQUENCE, peer.leg_id),
+                            };
+                            send(&socket, &mut enc, msg, from);
+                        }
+                        MavMessage::MISSION_ACK(a) if a.target_system == SERVER_SYSTEM_ID => {
+                            if a.mavtype == MavMissionResult::MAV_MISSION_ACCEPTED && a.opaque_id == peer.leg_id {
+                                peer.acked_leg = a.opaque_id;
                             }
                         }
                         MavMessage::MISSION_ITEM_REACHED(r) => {
-                            let last = peers.get(&sys).map_or(0, |p| p.items.len().saturating_sub(1));
-                            if usize::from(r.seq) == last && peers.get(&sys).is_some_and(|p| !p.items.is_empty()) {
+                            let last = peer.items.len().saturating_sub(1);
+                            let current = peer.leg_id != 0 && peer.acked_leg == peer.leg_id;
+                            if current && usize::from(r.seq) == last {
                                 dispatcher.reached(v);
-                                if let Some(p) = peers.get_mut(&sys) {
-                                    p.items.clear();
-                                }
+                                peer.completed_leg = peer.leg_id;
+                                peer.items.clear();
+                                peer.leg_id = 0;
                                 events(ServerEvent::Reached(sys));
+                            }
+                            if peer.completed_leg != 0 && (current || peer.leg_id == 0) {
+                                // Acknowledge the completed leg, also when the report repeats
+                                // (a lost acknowledgement).
+                                let msg = ack_msg(sys, MavMissionResult::MAV_MISSION_ACCEPTED, peer.completed_leg);
+                                send(&socket, &mut enc, msg, from);
+                            } else if peer.leg_id != 0 && peer.acked_leg != peer.leg_id {
+                                // A report for a leg that was replaced: the vehicle missed the
+                                // new one, so offer it again.
+                                let msg = count_msg(sys, peer.items.len() as u16, peer.leg_id);
+                                send(&socket, &mut enc, msg, from);
                             }
                         }
                         MavMessage::COMMAND_ACK(a) if a.command == MavCmd::MAV_CMD_NAV_LAND => {
@@ -197,30 +265,34 @@ pub async fn serve(
                         continue;
                     }
                     *last = Instant::now();
-                    if let Some(p) = peers.get(&wsys) {
-                        send(&socket, &mut enc, MavMessage::COMMAND_LONG(mavlink::dialects::common::COMMAND_LONG_DATA {
+                    if let Some(addr) = peers.get(&wsys).and_then(|p| p.addr) {
+                        send(&socket, &mut enc, MavMessage::COMMAND_LONG(COMMAND_LONG_DATA {
                             target_system: wsys,
                             target_component: 1,
                             command: MavCmd::MAV_CMD_NAV_LAND,
-                            ..mavlink::dialects::common::COMMAND_LONG_DATA::default()
-                        }), p.addr);
+                            ..COMMAND_LONG_DATA::default()
+                        }), addr);
                     }
                 }
                 let silent: Vec<u8> = peers
                     .iter()
-                    .filter(|(_, p)| p.last_seen.elapsed() > config.silence_timeout)
+                    .filter(|(_, p)| match p.addr {
+                        Some(_) => p.last_seen.elapsed() > config.silence_timeout,
+                        None => started.elapsed() > config.startup_grace,
+                    })
                     .map(|(&s, _)| s)
                     .collect();
                 for sys in silent {
                     landing.remove(&sys);
                     if let Some(v) = index_of(sys) {
-                        fail(&mut dispatcher, &config, v, "silent", &mut peers, &mut events, |to, m| send(&socket, &mut enc, m, to));
+                        let why = if peers.get(&sys).is_some_and(|p| p.addr.is_some()) { "silent" } else { "never heard" };
+                        fail(&mut dispatcher, &config, v, why, &mut peers, &mut next_leg_id, &mut events, |to, m| send(&socket, &mut enc, m, to));
                     }
                     peers.remove(&sys);
                 }
                 if last_heartbeat.elapsed() >= Duration::from_secs(1) {
                     last_heartbeat = Instant::now();
-                    let addrs: Vec<SocketAddr> = peers.values().map(|p| p.addr).collect();
+                    let addrs: Vec<SocketAddr> = peers.values().filter_map(|p| p.addr).collect();
                     for a in addrs {
                         send(&socket, &mut enc, MavMessage::HEARTBEAT(HEARTBEAT_DATA {
                             custom_mode: 0,
@@ -242,20 +314,29 @@ pub async fn serve(
             landing.insert(wsys, Instant::now() - Duration::from_secs(1));
         }
         if dispatcher.finished() && landing.is_empty() {
-            events(ServerEvent::Finished);
-            return Ok(dispatcher);
+            match finished_at {
+                None => {
+                    events(ServerEvent::Finished);
+                    finished_at = Some(Instant::now());
+                }
+                // Linger a moment to acknowledge repeated reports (a lost acknowledgement).
+                Some(t) if t.elapsed() >= LINGER => return Ok(dispatcher),
+                Some(_) => {}
+            }
         }
     }
 }
 
-/// Marks vehicle `v` failed; a re-tasked vehicle gets its new leg pushed (MISSION_COUNT, as
-/// a ground station starts a mission upload).
+/// Marks vehicle `v` failed; a re-tasked vehicle gets its new leg pushed (MISSION_COUNT with a
+/// new leg id, as a ground station starts a mission upload).
+#[allow(clippy::too_many_arguments)] // one call site pattern, all state of the serve loop
 fn fail(
     dispatcher: &mut Dispatcher,
     config: &ServerConfig,
     v: usize,
     why: &'static str,
     peers: &mut HashMap<u8, Peer>,
+    next_leg_id: &mut u32,
     events: &mut impl FnMut(ServerEvent),
     mut send: impl FnMut(SocketAddr, MavMessage),
 ) {
@@ -268,17 +349,12 @@ fn fail(
         let wsys = config.vehicles[w];
         if let (Some(task), Some(p)) = (leg.task, peers.get_mut(&wsys)) {
             p.items = items_of(&leg, wsys);
+            p.leg_id = *next_leg_id;
+            *next_leg_id += 1;
             events(ServerEvent::Retasked(wsys, task));
-            send(
-                p.addr,
-                MavMessage::MISSION_COUNT(MISSION_COUNT_DATA {
-                    count: p.items.len() as u16,
-                    target_system: wsys,
-                    target_component: 1,
-                    mission_type: MavMissionType::MAV_MISSION_TYPE_MISSION,
-                    ..MISSION_COUNT_DATA::default()
-                }),
-            );
+            if let Some(addr) = p.addr {
+                send(addr, count_msg(wsys, p.items.len() as u16, p.leg_id));
+            }
         }
     }
 }

@@ -89,8 +89,8 @@ impl Client {
         None
     }
 
-    /// Downloads a leg after a MISSION_COUNT of `count`: the items, in order.
-    fn download(&mut self, count: u16) -> Vec<MISSION_ITEM_INT_DATA> {
+    /// Downloads leg `id` after a MISSION_COUNT of `count`: the items, in order.
+    fn download(&mut self, count: u16, id: u32) -> Vec<MISSION_ITEM_INT_DATA> {
         let mut items = Vec::new();
         for seq in 0..count {
             self.send(MavMessage::MISSION_REQUEST_INT(MISSION_REQUEST_INT_DATA {
@@ -112,13 +112,13 @@ impl Client {
             target_component: 190,
             mavtype: MavMissionResult::MAV_MISSION_ACCEPTED,
             mission_type: MavMissionType::MAV_MISSION_TYPE_MISSION,
-            opaque_id: 0,
+            opaque_id: id,
         }));
         items
     }
 
-    /// Asks for the next leg: its items, or none (wait).
-    fn ask(&mut self) -> Vec<MISSION_ITEM_INT_DATA> {
+    /// Asks for the next leg: its id and items, or none (wait).
+    fn ask(&mut self) -> (u32, Vec<MISSION_ITEM_INT_DATA>) {
         self.send(MavMessage::MISSION_REQUEST_LIST(
             MISSION_REQUEST_LIST_DATA {
                 target_system: SERVER_SYSTEM_ID,
@@ -127,29 +127,49 @@ impl Client {
             },
         ));
         let sys = self.sys;
-        let count = self
+        let (count, id) = self
             .wait(Duration::from_secs(2), |m| match m {
-                MavMessage::MISSION_COUNT(c) if c.target_system == sys => Some(c.count),
+                MavMessage::MISSION_COUNT(c) if c.target_system == sys => {
+                    Some((c.count, c.opaque_id))
+                }
                 _ => None,
             })
             .expect("count");
-        self.download(count)
+        (id, self.download(count, id))
     }
 
-    fn reached(&mut self, seq: u16) {
-        self.send(MavMessage::MISSION_ITEM_REACHED(
-            MISSION_ITEM_REACHED_DATA { seq },
-        ));
+    /// Reports leg `id` done (last item `seq`) until the server acknowledges it.
+    fn reached(&mut self, seq: u16, id: u32) {
+        let sys = self.sys;
+        for _ in 0..10 {
+            self.send(MavMessage::MISSION_ITEM_REACHED(
+                MISSION_ITEM_REACHED_DATA { seq },
+            ));
+            let acked = self.wait(Duration::from_millis(300), |m| match m {
+                MavMessage::MISSION_ACK(a) if a.target_system == sys && a.opaque_id == id => {
+                    Some(())
+                }
+                _ => None,
+            });
+            if acked.is_some() {
+                return;
+            }
+        }
+        panic!("leg {id} done was never acknowledged");
     }
 }
 
 /// Flies legs until a leg ends in a landing; `stop_after` legs then goes silent, if given.
 /// Returns each leg's items.
-fn fly(mut c: Client, stop_after: Option<usize>) -> Vec<Vec<MISSION_ITEM_INT_DATA>> {
+fn fly(
+    mut c: Client,
+    stop_after: Option<usize>,
+    duplicate_reports: bool,
+) -> Vec<Vec<MISSION_ITEM_INT_DATA>> {
     let mut legs = Vec::new();
     let start = Instant::now();
     while start.elapsed() < Duration::from_secs(30) {
-        let items = c.ask();
+        let (id, items) = c.ask();
         if items.is_empty() {
             std::thread::sleep(Duration::from_millis(100));
             continue;
@@ -163,18 +183,24 @@ fn fly(mut c: Client, stop_after: Option<usize>) -> Vec<Vec<MISSION_ITEM_INT_DAT
         }
         // "Fly" the leg; a pushed re-tasking during the flight replaces it.
         let pushed = c.wait(Duration::from_millis(150), |m| match m {
-            MavMessage::MISSION_COUNT(n) if n.count > 0 => Some(n.count),
+            MavMessage::MISSION_COUNT(n) if n.count > 0 && n.opaque_id != id => {
+                Some((n.count, n.opaque_id))
+            }
             _ => None,
         });
-        let items = match pushed {
-            Some(n) => {
-                let new = c.download(n);
+        let (id, items) = match pushed {
+            Some((n, new_id)) => {
+                let new = c.download(n, new_id);
                 legs.push(new.clone());
-                new
+                (new_id, new)
             }
-            None => items,
+            None => (id, items),
         };
-        c.reached(items.len() as u16 - 1);
+        c.reached(items.len() as u16 - 1, id);
+        if duplicate_reports {
+            // A repeated report (as after a lost acknowledgement) must not count twice.
+            c.reached(items.len() as u16 - 1, id);
+        }
         if land && pushed.is_none() {
             return legs;
         }
@@ -229,9 +255,11 @@ fn two_vehicles_do_every_task_once_and_fly_home() {
     let (addr, server) = run_server(ServerConfig {
         vehicles: vec![1, 2],
         silence_timeout: Duration::from_secs(3),
+        startup_grace: Duration::from_secs(30),
     });
-    let a = std::thread::spawn(move || fly(Client::new(1, addr), None));
-    let b = std::thread::spawn(move || fly(Client::new(2, addr), None));
+    // Vehicle 2 reports every leg twice, as after a lost acknowledgement.
+    let a = std::thread::spawn(move || fly(Client::new(1, addr), None, false));
+    let b = std::thread::spawn(move || fly(Client::new(2, addr), None, true));
     let (la, lb) = (a.join().expect("a"), b.join().expect("b"));
     let (d, events) = server.join().expect("server");
     assert!(events.contains(&ServerEvent::Finished), "{events:?}");
@@ -253,6 +281,25 @@ fn two_vehicles_do_every_task_once_and_fly_home() {
         }
     }
     assert_eq!(la.len() + lb.len(), 7 + 2);
+    assert_eq!(d.done().len(), 7, "no task counted twice");
+}
+
+#[test]
+fn a_vehicle_never_heard_from_is_declared_failed_and_the_other_does_everything() {
+    let (addr, server) = run_server(ServerConfig {
+        vehicles: vec![1, 2],
+        silence_timeout: Duration::from_secs(1),
+        startup_grace: Duration::from_secs(2),
+    });
+    let a = std::thread::spawn(move || fly(Client::new(1, addr), None, false));
+    let la = a.join().expect("a");
+    let (d, events) = server.join().expect("server");
+    assert!(
+        events.contains(&ServerEvent::Failed(2, "never heard")),
+        "{events:?}"
+    );
+    assert_eq!(d.done().len(), 7);
+    assert_eq!(la.len(), 7 + 1);
 }
 
 #[test]
@@ -260,10 +307,11 @@ fn a_silent_vehicles_task_goes_to_the_other() {
     let (addr, server) = run_server(ServerConfig {
         vehicles: vec![1, 2],
         silence_timeout: Duration::from_secs(1),
+        startup_grace: Duration::from_secs(30),
     });
-    let b = std::thread::spawn(move || fly(Client::new(2, addr), Some(1)));
+    let b = std::thread::spawn(move || fly(Client::new(2, addr), Some(1), false));
     let lb = b.join().expect("b");
-    let a = std::thread::spawn(move || fly(Client::new(1, addr), None));
+    let a = std::thread::spawn(move || fly(Client::new(1, addr), None, false));
     let la = a.join().expect("a");
     let (d, events) = server.join().expect("server");
     assert!(
