@@ -225,10 +225,12 @@ pub async fn serve(
                             };
                             send(&socket, &mut enc, msg, from);
                         }
-                        MavMessage::MISSION_ACK(a) if a.target_system == SERVER_SYSTEM_ID => {
-                            if a.mavtype == MavMissionResult::MAV_MISSION_ACCEPTED && a.opaque_id == peer.leg_id {
-                                peer.acked_leg = a.opaque_id;
-                            }
+                        MavMessage::MISSION_ACK(a)
+                            if a.target_system == SERVER_SYSTEM_ID
+                                && a.mavtype == MavMissionResult::MAV_MISSION_ACCEPTED
+                                && a.opaque_id == peer.leg_id =>
+                        {
+                            peer.acked_leg = a.opaque_id;
                         }
                         MavMessage::MISSION_ITEM_REACHED(r) => {
                             let last = peer.items.len().saturating_sub(1);
