@@ -123,6 +123,11 @@ impl Default for AltitudeConfig {
     }
 }
 
+/// Longest reading interval the step test scales with, seconds.
+const STEP_WINDOW_S: f32 = 0.1;
+/// After a gap of a second or more, a height change larger than this is a floor change, m.
+const LONG_GAP_STEP_M: f32 = 0.3;
+
 /// A suspected floor step, waiting for the next reading.
 #[derive(Debug, Clone, Copy)]
 struct Pending {
@@ -176,10 +181,19 @@ impl AltitudeFilter {
             self.last_meas = Some((t_ns, height_m));
             return;
         };
-        self.last_meas = Some((t_ns, height_m));
         let dt = t_ns.saturating_sub(t_prev) as f32 * 1e-9;
-        if !(dt > 1e-4 && dt < 1.0) {
-            // After a long gap nothing links the readings: start again from this one.
+        if dt <= 1e-4 {
+            return; // a repeated or out-of-order stamp: nothing new
+        }
+        self.last_meas = Some((t_ns, height_m));
+        if dt >= 1.0 {
+            // After a long gap nothing links the readings. The IMU carried the altitude
+            // through it; a large difference is a floor crossed meanwhile, not a jump.
+            let step = self.height_m - height_m;
+            if step.abs() > LONG_GAP_STEP_M {
+                self.floor_up_m += step;
+                self.floor_changes += 1;
+            }
             self.height_m = height_m;
             self.pending = None;
             return;
@@ -197,8 +211,12 @@ impl AltitudeFilter {
             }
             // Otherwise the reading before was an outlier, dropped; this one is judged alone.
         } else {
+            // The rate test, on a window of at most 0.1 s: readings further apart (a short
+            // dropout) must not let a step pass as a fast climb.
             let depth_rate = (height_m - h_prev) / dt;
-            if (depth_rate - self.vel_up_m_s).abs() > self.config.floor_step_rate_m_s {
+            let window = dt.min(STEP_WINDOW_S);
+            if (depth_rate - self.vel_up_m_s).abs() * dt > self.config.floor_step_rate_m_s * window
+            {
                 // What the vehicle's own motion does not explain is the floor's step.
                 let expected = h_prev + self.vel_up_m_s * dt;
                 self.pending = Some(Pending {
@@ -341,6 +359,28 @@ mod tests {
         let profile = |t: f32| 1.0 + 0.3 * (t * 0.8).sin() * 2.0;
         let worst = fly(&mut f, 15.0, profile, |_| 0.0, |_| false);
         assert!(worst < 0.05, "max error {worst}");
+        assert_eq!(f.floor_changes(), 0);
+    }
+
+    #[test]
+    fn a_step_crossed_during_a_dropout_is_still_a_floor_change() {
+        let mut f = AltitudeFilter::new(AltitudeConfig::default(), 0.0);
+        // Level at 1.9 m; the platform from 4 s to 8 s. Depth drops out for 0.5 s over the
+        // first edge and for 1.5 s over the second.
+        let floor = |t: f32| if (4.0..8.0).contains(&t) { 1.0 } else { 0.0 };
+        let dropout = |t: f32| (3.8..4.3).contains(&t) || (7.3..8.8).contains(&t);
+        let worst = fly(&mut f, 12.0, |_| 1.9, floor, dropout);
+        assert!(worst < 0.1, "max error {worst}");
+        assert_eq!(f.floor_changes(), 2, "onto and off the platform");
+    }
+
+    #[test]
+    fn a_repeated_stamp_is_ignored() {
+        let mut f = AltitudeFilter::new(AltitudeConfig::default(), 0.0);
+        f.on_height(1_000_000_000, 1.5);
+        f.on_height(1_033_000_000, 1.5);
+        f.on_height(1_033_000_000, 0.2); // same stamp, wild value
+        assert!((f.altitude_up_m() - 1.5).abs() < 1e-3);
         assert_eq!(f.floor_changes(), 0);
     }
 
