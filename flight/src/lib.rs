@@ -22,3 +22,4 @@ pub mod onboard;
 pub mod plot;
 pub mod safety;
 pub mod summary;
+pub mod train;

@@ -31,6 +31,28 @@ pub struct VelocitySetpoint {
     pub yaw_rate_rad_s: f32,
 }
 
+/// The SET_POSITION_TARGET_LOCAL_NED that carries `sp` (velocity and yaw rate, positions
+/// ignored) to `target_system`; what the streamer sends, and what lockstep users send too.
+pub fn setpoint_message(sp: &VelocitySetpoint, target_system: u8, time_boot_ms: u32) -> MavMessage {
+    let frame = match sp.frame {
+        SetpointFrame::LocalNed => MavFrame::MAV_FRAME_LOCAL_NED,
+        #[allow(deprecated)] // PX4 accepts BODY_NED (8) for velocity setpoints.
+        SetpointFrame::BodyNed => MavFrame::MAV_FRAME_BODY_NED,
+    };
+    MavMessage::SET_POSITION_TARGET_LOCAL_NED(SET_POSITION_TARGET_LOCAL_NED_DATA {
+        time_boot_ms,
+        vx: sp.vel_m_s[0],
+        vy: sp.vel_m_s[1],
+        vz: sp.vel_m_s[2],
+        yaw_rate: sp.yaw_rate_rad_s,
+        type_mask: PositionTargetTypemask::from_bits_truncate(VELOCITY_YAW_RATE_MASK),
+        target_system,
+        target_component: 1,
+        coordinate_frame: frame,
+        ..Default::default()
+    })
+}
+
 impl VelocitySetpoint {
     /// Zero velocity and yaw rate: hover in place.
     pub const HOVER: Self = Self {
@@ -110,26 +132,11 @@ impl SetpointStreamer {
                     }
                     Some((_, sp)) => (false, sp),
                 };
-                let frame = match sp.frame {
-                    SetpointFrame::LocalNed => MavFrame::MAV_FRAME_LOCAL_NED,
-                    #[allow(deprecated)] // PX4 accepts BODY_NED (8) for velocity setpoints.
-                    SetpointFrame::BodyNed => MavFrame::MAV_FRAME_BODY_NED,
-                };
-                let msg =
-                    MavMessage::SET_POSITION_TARGET_LOCAL_NED(SET_POSITION_TARGET_LOCAL_NED_DATA {
-                        time_boot_ms: now.duration_since(started).as_millis() as u32,
-                        vx: sp.vel_m_s[0],
-                        vy: sp.vel_m_s[1],
-                        vz: sp.vel_m_s[2],
-                        yaw_rate: sp.yaw_rate_rad_s,
-                        type_mask: PositionTargetTypemask::from_bits_truncate(
-                            VELOCITY_YAW_RATE_MASK,
-                        ),
-                        target_system: vehicle.target_system(),
-                        target_component: 1,
-                        coordinate_frame: frame,
-                        ..Default::default()
-                    });
+                let msg = setpoint_message(
+                    &sp,
+                    vehicle.target_system(),
+                    now.duration_since(started).as_millis() as u32,
+                );
                 if link.send(msg).await.is_err() {
                     return;
                 }

@@ -1,0 +1,445 @@
+//! The training environment: the `sitl` simulation in lockstep, reached the way the flight
+//! process reaches PX4 (MAVLink frames through the SITL's endpoint, without sockets), with
+//! the flight process's own estimator, observation builder and safety layer in between.
+//!
+//! It lives in `flight` rather than `policy` because the estimator and the safety layer it
+//! must share with the flight binary live here.
+//!
+//! One [`TrainEnv`] is one vehicle in one world; step several in parallel threads for more
+//! experience (nothing is shared between them).
+
+use crate::config::{Limits, SafetyConfig};
+use crate::estimator::Estimator;
+use crate::safety::{floor_spread_m, SafetyLayer};
+use crate::train::reward::{reward, Outcome, RewardKind};
+use mavlink::dialects::common::{MavCmd, MavMessage, MavResult, COMMAND_LONG_DATA};
+use mavlink_bridge::codec::{decode_datagram, DecodeStats, Encoder};
+use mavlink_bridge::streamer::setpoint_message;
+use mavlink_bridge::{SetpointFrame, VelocitySetpoint};
+use perception::samples::{DepthImage, ImuSample, LidarScan, SlamPose};
+use policy::obs::{build, GuidanceRef, Observation};
+use policy::Action;
+use sitl::commander::FlightMode;
+use sitl::endpoint::{Endpoint, LinkKind};
+use sitl::sensors::{Camera, SensorConfig, SensorSink, SensorSuite};
+use sitl::sim::{Sim, SimConfig, SimError};
+use sitl::world::World;
+
+/// How an episode runs.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct EnvConfig {
+    /// Decisions per simulated second.
+    pub decision_hz: f64,
+    /// Decisions before the episode times out.
+    pub max_steps: u32,
+    /// Horizontal goal tolerance, metres.
+    pub goal_tolerance_m: f32,
+    /// Vertical goal tolerance, metres.
+    pub goal_height_tolerance_m: f32,
+    /// Take-off height, metres.
+    pub takeoff_height_m: f32,
+    /// Which reward.
+    pub reward: RewardKind,
+    /// Speed limits (action 1.0 means these).
+    pub limits: Limits,
+    /// Safety layer settings.
+    pub safety: SafetyConfig,
+}
+
+/// Why an environment could not be made or reset.
+#[derive(Debug, thiserror::Error)]
+#[non_exhaustive]
+pub enum EnvError {
+    /// The simulation refused the world or the start.
+    #[error(transparent)]
+    Sim(#[from] SimError),
+    /// The stand-in vehicle refused to arm, take off or enter offboard.
+    #[error("the SITL refused {what}: {result:?}")]
+    Refused {
+        /// Which command.
+        what: &'static str,
+        /// PX4's answer (None: no answer).
+        result: Option<MavResult>,
+    },
+}
+
+/// What a step returns.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Step {
+    /// The reward of the action taken.
+    pub reward: f32,
+    /// How the episode ended, if it did.
+    pub outcome: Option<Outcome>,
+}
+
+/// Sensor samples straight into the estimator, as the control loop does with its
+/// subscriptions; the latest scan and images kept for the observation.
+struct Feed {
+    est: Estimator,
+    scan: Option<Box<LidarScan>>,
+    fwd: Option<Box<DepthImage>>,
+    down: Option<Box<DepthImage>>,
+}
+
+impl SensorSink for Feed {
+    fn imu(&mut self, s: &ImuSample) {
+        self.est.on_imu(s);
+    }
+    fn scan(&mut self, s: &LidarScan) {
+        match &mut self.scan {
+            Some(b) => **b = *s,
+            None => self.scan = Some(Box::new(*s)),
+        }
+    }
+    fn depth(&mut self, camera: Camera, s: &DepthImage) {
+        let slot = match camera {
+            Camera::Forward => &mut self.fwd,
+            Camera::Down => {
+                self.est.on_down_depth(s);
+                &mut self.down
+            }
+        };
+        match slot {
+            Some(b) => **b = *s,
+            None => *slot = Some(Box::new(*s)),
+        }
+    }
+    fn pose(&mut self, s: &SlamPose) {
+        self.est.on_pose(s);
+    }
+}
+
+/// One vehicle, one world, one goal at a time.
+pub struct TrainEnv {
+    config: EnvConfig,
+    sim: Sim,
+    endpoint: Endpoint,
+    encoder: Encoder,
+    sensors: SensorSuite,
+    feed: Feed,
+    safety: SafetyLayer,
+    obs: Observation,
+    prev: Action,
+    goal_ned_m: [f32; 3],
+    steps: u32,
+    out: Vec<u8>,
+    stats: DecodeStats,
+}
+
+impl std::fmt::Debug for TrainEnv {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("TrainEnv")
+            .field("goal_ned_m", &self.goal_ned_m)
+            .field("steps", &self.steps)
+            .finish_non_exhaustive()
+    }
+}
+
+const SYSTEM_ID: u8 = 1;
+
+impl TrainEnv {
+    /// A vehicle on start pose `start` of `world`, armed, in the air at the take-off height
+    /// and in OFFBOARD (through the same commands the flight process sends), with sensors
+    /// seeded by `seed`.
+    ///
+    /// # Errors
+    /// [`EnvError`] when the simulation or the vehicle refuses.
+    pub fn new(world: World, start: usize, config: EnvConfig, seed: u64) -> Result<Self, EnvError> {
+        let sim = Sim::new(
+            world,
+            SimConfig {
+                start_index: start,
+                ..SimConfig::default()
+            },
+        )?;
+        let mut env = Self {
+            safety: SafetyLayer::new(config.limits, config.safety),
+            config,
+            sim,
+            endpoint: Endpoint::new(SYSTEM_ID, &[LinkKind::Onboard], FlightMode::Hold),
+            encoder: Encoder::new(255, 190),
+            sensors: SensorSuite::new(
+                SensorConfig {
+                    seed,
+                    ..SensorConfig::default()
+                },
+                0,
+            ),
+            feed: Feed {
+                est: Estimator::default(),
+                scan: None,
+                fwd: None,
+                down: None,
+            },
+            obs: Observation::default(),
+            prev: Action::default(),
+            goal_ned_m: [0.0; 3],
+            steps: 0,
+            out: Vec::with_capacity(512),
+            stats: DecodeStats::default(),
+        };
+        env.run_s(1.0, None);
+        let nan = f32::NAN;
+        env.command(
+            "arm",
+            MavCmd::MAV_CMD_COMPONENT_ARM_DISARM,
+            [1.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0],
+        )?;
+        let h = env.config.takeoff_height_m;
+        env.command(
+            "take-off",
+            MavCmd::MAV_CMD_NAV_TAKEOFF,
+            [nan, 0.0, 0.0, nan, nan, nan, h],
+        )?;
+        env.run_s(f64::from(h) / 0.5 + 3.0, None);
+        // PX4's rule: the setpoint stream runs for a second before OFFBOARD is accepted.
+        env.run_s(1.2, Some(VelocitySetpoint::HOVER));
+        env.command(
+            "offboard",
+            MavCmd::MAV_CMD_DO_SET_MODE,
+            [129.0, 6.0, 0.0, 0.0, 0.0, 0.0, 0.0],
+        )?;
+        Ok(env)
+    }
+
+    /// Starts an episode towards `goal_ned_m` from wherever the vehicle is.
+    pub fn set_goal(&mut self, goal_ned_m: [f32; 3]) -> &Observation {
+        self.goal_ned_m = goal_ned_m;
+        self.steps = 0;
+        self.prev = Action::default();
+        self.observe();
+        &self.obs
+    }
+
+    /// The current observation.
+    pub fn observation(&self) -> &Observation {
+        &self.obs
+    }
+
+    /// True position, local NED, metres (for evaluation only; the policy never sees it).
+    pub fn true_position_ned_m(&self) -> [f64; 3] {
+        let p = self.sim.vehicle.state.pos_ned_m;
+        [p.x, p.y, p.z]
+    }
+
+    /// The vehicle crashed (it stays crashed: make a new environment).
+    pub fn crashed(&self) -> bool {
+        !self.sim.crashes().is_empty()
+    }
+
+    /// Applies `action` through the safety layer for one decision period.
+    pub fn step(&mut self, action: Action) -> Step {
+        let before = self.obs.clone();
+        let spread = self.feed.down.as_deref().and_then(floor_spread_m);
+        let (sp, _) = self.safety.apply(action, &before, spread);
+        let sp = VelocitySetpoint {
+            frame: SetpointFrame::BodyNed,
+            vel_m_s: sp.vel_body_frd_m_s(),
+            yaw_rate_rad_s: sp.yaw_rate_rad_s(),
+        };
+        self.run_s(1.0 / self.config.decision_hz, Some(sp));
+        self.prev = action.clamped();
+        self.steps += 1;
+        self.observe();
+        let est = self.feed.est.state();
+        let dn = self.goal_ned_m[0] - est.pos_ned_m[0];
+        let de = self.goal_ned_m[1] - est.pos_ned_m[1];
+        let dz = (self.goal_ned_m[2] - est.pos_ned_m[2]).abs();
+        let outcome = if self.crashed() {
+            Some(Outcome::Collision)
+        } else if dn.hypot(de) < self.config.goal_tolerance_m
+            && dz < self.config.goal_height_tolerance_m
+        {
+            Some(Outcome::GoalReached)
+        } else if self.steps >= self.config.max_steps {
+            Some(Outcome::Timeout)
+        } else {
+            None
+        };
+        Step {
+            reward: reward(
+                &self.config.reward,
+                &before,
+                action,
+                self.obs.goal_range_m(),
+                outcome,
+            ),
+            outcome,
+        }
+    }
+
+    fn observe(&mut self) {
+        let est = self.feed.est.state();
+        let reference = GuidanceRef {
+            goal_ned_m: self.goal_ned_m,
+        };
+        build(
+            &est,
+            &reference,
+            self.feed.scan.as_deref(),
+            self.feed.fwd.as_deref(),
+            self.prev,
+            &mut self.obs,
+        );
+    }
+
+    /// Steps `seconds` of simulated time, streaming `sp` at 50 Hz if given.
+    fn run_s(&mut self, seconds: f64, sp: Option<VelocitySetpoint>) {
+        let dt = self.sim.dt_s();
+        let steps = (seconds / dt).round().max(1.0) as u64;
+        for i in 0..steps {
+            // 50 Hz, as the flight process's streamer.
+            if let Some(sp) = sp.filter(|_| i % 8 == 0) {
+                let msg = setpoint_message(&sp, SYSTEM_ID, (self.sim.now_s() * 1e3) as u32);
+                self.send(&msg);
+            }
+            self.sim.step();
+            self.sensors.poll(&self.sim, &mut self.feed);
+            self.endpoint.tick(&mut self.sim);
+            self.drain();
+        }
+    }
+
+    fn send(&mut self, msg: &MavMessage) {
+        self.out.clear();
+        self.encoder.encode(msg, &mut self.out);
+        self.endpoint.receive(0, &self.out, &mut self.sim);
+    }
+
+    /// Drops telemetry; returns the result of the last COMMAND_ACK, if any.
+    fn drain(&mut self) -> Option<MavResult> {
+        let mut ack = None;
+        let stats = &mut self.stats;
+        self.endpoint.take_outgoing(0, &mut self.out, |frame| {
+            decode_datagram(frame, stats, |f| {
+                if let MavMessage::COMMAND_ACK(a) = f.msg {
+                    ack = Some(a.result);
+                }
+            });
+        });
+        ack
+    }
+
+    fn command(
+        &mut self,
+        what: &'static str,
+        command: MavCmd,
+        p: [f32; 7],
+    ) -> Result<(), EnvError> {
+        self.drain();
+        self.send(&MavMessage::COMMAND_LONG(COMMAND_LONG_DATA {
+            command,
+            param1: p[0],
+            param2: p[1],
+            param3: p[2],
+            param4: p[3],
+            param5: p[4],
+            param6: p[5],
+            param7: p[6],
+            target_system: SYSTEM_ID,
+            target_component: 1,
+            ..COMMAND_LONG_DATA::default()
+        }));
+        match self.drain() {
+            Some(MavResult::MAV_RESULT_ACCEPTED) => Ok(()),
+            result => Err(EnvError::Refused { what, result }),
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use policy::apf::{ApfGuidance, ApfParams};
+    use policy::Guidance;
+
+    fn config(reward: RewardKind) -> EnvConfig {
+        let c = crate::config::Config::bundled().expect("config");
+        EnvConfig {
+            decision_hz: 10.0,
+            max_steps: 300,
+            goal_tolerance_m: 0.3,
+            goal_height_tolerance_m: 0.25,
+            takeoff_height_m: 1.5,
+            reward,
+            limits: c.limits,
+            safety: c.safety,
+        }
+    }
+
+    #[test]
+    fn the_apf_controller_flies_an_episode_and_earns_the_apf_reward() {
+        let kind = RewardKind::ApfReference(ApfParams::default());
+        let mut env = TrainEnv::new(World::default_arena(), 0, config(kind), 3).expect("env");
+        let p = env.true_position_ned_m();
+        assert!(
+            (p[2] + 1.5).abs() < 0.2,
+            "in the air at take-off height: {p:?}"
+        );
+        // 3 m up the west corridor.
+        env.set_goal([4.1, 1.1, -1.5]);
+        let mut apf = ApfGuidance {
+            params: ApfParams::default(),
+        };
+        let (mut total, mut steps) = (0.0, 0);
+        let outcome = loop {
+            let a = apf.decide(env.observation());
+            let s = env.step(a);
+            total += s.reward;
+            steps += 1;
+            if let Some(o) = s.outcome {
+                break o;
+            }
+        };
+        assert_eq!(outcome, Outcome::GoalReached, "after {steps} steps");
+        // The reference action earns about 1 a step (less only where the safety layer
+        // reshapes it), then the goal's +2.
+        assert!(
+            total / steps as f32 > 0.8,
+            "mean reward {}",
+            total / steps as f32
+        );
+        let p = env.true_position_ned_m();
+        assert!(
+            (p[0] - 4.1).abs() < 0.5 && (p[1] - 1.1).abs() < 0.5,
+            "{p:?}"
+        );
+    }
+
+    #[test]
+    fn the_safety_layer_keeps_a_wall_seeking_policy_off_the_wall() {
+        let mut env = TrainEnv::new(
+            World::default_arena(),
+            0,
+            config(RewardKind::Distance { per_metre: 1.0 }),
+            4,
+        )
+        .expect("env");
+        // Face west (the wall is 1 m away): turn for a while, then full speed ahead. The
+        // safety layer's emergency override stops it short of the wall.
+        env.set_goal([1.1, -3.0, -1.5]);
+        let mut last = None;
+        for i in 0..120 {
+            let a = if i < 20 {
+                Action {
+                    vx: 0.0,
+                    yaw_rate: -1.0,
+                    vz_up: 0.0,
+                }
+            } else {
+                Action {
+                    vx: 1.0,
+                    yaw_rate: 0.0,
+                    vz_up: 0.0,
+                }
+            };
+            let s = env.step(a);
+            last = s.outcome;
+            if last.is_some() {
+                break;
+            }
+        }
+        assert!(!env.crashed(), "the safety layer keeps it off the wall");
+        assert_ne!(last, Some(Outcome::GoalReached));
+    }
+}
