@@ -24,6 +24,7 @@ fn main() {
         reward: RewardKind::ApfReference(ApfParams::default()),
         limits: c.limits,
         safety: c.safety,
+        altitude: c.altitude,
     };
     let world = World::default_arena();
     let t = Instant::now();

@@ -498,7 +498,7 @@ pub async fn fly(
                         continue;
                     };
                     flying_leg = false;
-                    let _ = c.reached.send(());
+                    let _ = c.reached.send(id);
                     if hold_leg {
                         event(&log, "ready", "hovering for the landing order".into());
                         continue;

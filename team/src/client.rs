@@ -43,8 +43,8 @@ pub enum Instruction {
 pub struct TeamClient {
     /// Legs and landing orders from the server, in order.
     pub instructions: mpsc::UnboundedReceiver<Instruction>,
-    /// Tell the client the current leg is done.
-    pub reached: mpsc::UnboundedSender<()>,
+    /// Tell the client leg `id` is done (a replaced leg's completion is ignored).
+    pub reached: mpsc::UnboundedSender<u32>,
     /// The vehicle's position, local NED, metres (shared: whoever knows it may set it).
     pub position: std::sync::Arc<tokio::sync::watch::Sender<Option<[f32; 3]>>>,
     task: tokio::task::JoinHandle<()>,
@@ -137,7 +137,7 @@ async fn run(
     server: SocketAddr,
     sys: u8,
     legs: mpsc::UnboundedSender<Instruction>,
-    mut reached: mpsc::UnboundedReceiver<()>,
+    mut reached: mpsc::UnboundedReceiver<u32>,
     position: tokio::sync::watch::Receiver<Option<[f32; 3]>>,
 ) {
     let mut enc = Encoder::new(sys, 191); // MAV_COMP_ID_ONBOARD_COMPUTER
@@ -216,9 +216,11 @@ async fn run(
                 }
             }
             r = reached.recv() => {
-                let Some(()) = r else { return };
+                let Some(done) = r else { return };
                 if let Phase::Flying(leg) = phase {
-                    phase = Phase::Reporting { leg, last: None };
+                    if leg.id == done {
+                        phase = Phase::Reporting { leg, last: None };
+                    }
                 }
             }
             r = sock.recv_from(&mut buf) => {
@@ -231,16 +233,25 @@ async fn run(
                 for msg in frames {
                     match msg {
                         MavMessage::MISSION_COUNT(c) if c.target_system == sys => {
-                            if c.count == 0 || matches!(phase, Phase::Finished | Phase::Ready) {
-                                continue; // nothing now: the Asking timer asks again
+                            // Nothing now (the Asking timer asks again), or done for good. A
+                            // vehicle hovering ready still takes a re-tasking.
+                            if c.count == 0 || matches!(phase, Phase::Finished) {
+                                continue;
                             }
-                            let same = match &phase {
-                                Phase::Downloading { id, .. } => *id == c.opaque_id,
-                                Phase::Flying(l) | Phase::Reporting { leg: l, .. } => l.id == c.opaque_id,
-                                _ => false,
-                            };
-                            if same {
-                                continue; // a repeat of what we have or are fetching
+                            match &phase {
+                                Phase::Downloading { id, .. } if *id == c.opaque_id => continue,
+                                Phase::Flying(l) | Phase::Reporting { leg: l, .. } if l.id == c.opaque_id => {
+                                    // Offered again: our acknowledgement was lost.
+                                    send(&mut enc, MavMessage::MISSION_ACK(MISSION_ACK_DATA {
+                                        target_system: SERVER_SYSTEM_ID,
+                                        target_component: 190,
+                                        mavtype: MavMissionResult::MAV_MISSION_ACCEPTED,
+                                        mission_type: MavMissionType::MAV_MISSION_TYPE_MISSION,
+                                        opaque_id: l.id,
+                                    }));
+                                    continue;
+                                }
+                                _ => {}
                             }
                             phase = Phase::Downloading {
                                 count: c.count,
@@ -315,8 +326,12 @@ async fn run(
                                 target_component: 190,
                                 ..COMMAND_ACK_DATA::default()
                             }));
-                            // Repeated orders (a lost ACK) are acknowledged, passed on once.
-                            if matches!(phase, Phase::Ready) {
+                            // Repeated orders (a lost ACK) are acknowledged, passed on once;
+                            // an order that overtakes the acknowledgement of our hover report
+                            // is as good as that acknowledgement.
+                            let holding = matches!(phase, Phase::Ready)
+                                || matches!(phase, Phase::Reporting { leg, .. } if leg.hold);
+                            if holding {
                                 phase = Phase::Finished;
                                 if legs.send(Instruction::Land).is_err() {
                                     return;

@@ -181,13 +181,14 @@ impl Dispatcher {
     /// The vehicles to command to land now: every live vehicle is ready (synchronised
     /// delivery), so all of them, at once; they count as finished from here.
     pub fn landing_due(&mut self) -> Vec<usize> {
-        let all_there = self.open.is_empty()
-            && self.state.iter().all(|s| {
-                matches!(
-                    s,
-                    VehicleState::Ready | VehicleState::Finished | VehicleState::Failed
-                )
-            });
+        // Tasks still open here are ones no vehicle could be sent back for
+        // (`rescue_open_tasks` runs first): waiting would not help.
+        let all_there = self.state.iter().all(|s| {
+            matches!(
+                s,
+                VehicleState::Ready | VehicleState::Finished | VehicleState::Failed
+            )
+        });
         if !all_there {
             return Vec::new();
         }
@@ -233,22 +234,21 @@ impl Dispatcher {
         matches!(self.state.get(v), Some(VehicleState::Failed))
     }
 
-    /// True once every live vehicle has finished and every task is done.
+    /// True once every live vehicle has finished (every task done, or none left able to do
+    /// the rest: see [`Dispatcher::open`]).
     pub fn finished(&self) -> bool {
-        self.open.is_empty()
-            && self
-                .state
-                .iter()
-                .all(|s| matches!(s, VehicleState::Finished | VehicleState::Failed))
+        self.state
+            .iter()
+            .all(|s| matches!(s, VehicleState::Finished | VehicleState::Failed))
     }
 
-    /// What vehicle `w` occupies: the path it flies, or the point where it waits or hovers.
-    fn occupied(&self, w: usize) -> Option<Vec<Point>> {
+    /// The path vehicle `w` flies. Vehicles that wait or hover do not block others: two of
+    /// them could otherwise wait on each other for ever; flying past one is the onboard
+    /// safety layer's job (it sees team-mates like any obstacle).
+    fn occupied(&self, w: usize) -> Option<&[Point]> {
         match self.state.get(w)? {
-            VehicleState::ToTask { path, .. } | VehicleState::Home { path } => Some(path.clone()),
-            VehicleState::At(n) => Some(vec![self.graph.nodes()[*n].pos]),
-            VehicleState::Ready => Some(vec![self.graph.nodes()[self.starts[w]].pos]),
-            VehicleState::Finished | VehicleState::Failed => None,
+            VehicleState::ToTask { path, .. } | VehicleState::Home { path } => Some(path),
+            _ => None,
         }
     }
 
@@ -256,14 +256,20 @@ impl Dispatcher {
         (0..self.state.len())
             .filter(|&w| w != v)
             .filter_map(|w| self.occupied(w))
-            .any(|other| paths_distance(path, &other) < self.separation_m)
+            .any(|other| paths_distance(path, other) < self.separation_m)
     }
 
     fn leg_of(&self, path: &[Point], to: usize, task: Option<usize>) -> Leg {
         let home = task.is_none();
         Leg {
             task,
-            waypoints: path.get(1..).unwrap_or_default().to_vec(),
+            // A vehicle already at its target (home, never sent anywhere) still gets that one
+            // point, so the leg exists and ends as legs do.
+            waypoints: if path.len() > 1 {
+                path[1..].to_vec()
+            } else {
+                path.to_vec()
+            },
             height_m: self.graph.nodes()[to].height_m,
             land_at_end: home && !self.sync_landing,
             hold_at_end: home && self.sync_landing,
@@ -366,6 +372,15 @@ impl Dispatcher {
             }
         }
         self.open.push(lost);
+        self.rescue_open_tasks()
+    }
+
+    /// Tasks in the pool that nobody will ask for (every live vehicle is on its way home or
+    /// hovering there): the nearest such vehicle goes back for the first. Called after a
+    /// failure and periodically, since a refused re-tasking (no route, a conflict) may succeed
+    /// later.
+    pub fn rescue_open_tasks(&mut self) -> Option<(usize, Leg)> {
+        let lost = *self.open.first()?;
         // Someone still flies tasks or waits at one: they will ask for it.
         let busy = self
             .state
@@ -374,7 +389,6 @@ impl Dispatcher {
         if busy {
             return None;
         }
-        // Everyone else is on the way home or hovering there: the nearest one goes back.
         let target = self.graph.nodes()[lost].pos;
         let mut candidates: Vec<(usize, f64)> = (0..self.state.len())
             .filter(|&w| {

@@ -74,6 +74,26 @@ struct Peer {
     acked_leg: u32,
     /// The last leg it completed (to answer a repeated report).
     completed_leg: u32,
+    /// A pushed leg (re-tasking) not yet acknowledged: when it was last offered.
+    pushed_at: Option<Instant>,
+}
+
+/// Offers `leg` to vehicle `sys` unprompted (a re-tasking); offered again on the tick until
+/// the vehicle acknowledges it.
+fn push_leg(
+    peer: &mut Peer,
+    sys: u8,
+    leg: &Leg,
+    next_leg_id: &mut u32,
+    mut send: impl FnMut(SocketAddr, MavMessage),
+) {
+    peer.items = items_of(leg, sys);
+    peer.leg_id = *next_leg_id;
+    *next_leg_id += 1;
+    peer.pushed_at = Some(Instant::now());
+    if let Some(addr) = peer.addr {
+        send(addr, count_msg(sys, peer.items.len() as u16, peer.leg_id));
+    }
 }
 
 fn items_of(leg: &Leg, target: u8) -> Vec<MISSION_ITEM_INT_DATA> {
@@ -151,6 +171,7 @@ pub async fn serve(
                     leg_id: 0,
                     acked_leg: 0,
                     completed_leg: 0,
+                    pushed_at: None,
                 },
             )
         })
@@ -231,6 +252,7 @@ pub async fn serve(
                                 && a.opaque_id == peer.leg_id =>
                         {
                             peer.acked_leg = a.opaque_id;
+                            peer.pushed_at = None;
                         }
                         MavMessage::MISSION_ITEM_REACHED(r) => {
                             let last = peer.items.len().saturating_sub(1);
@@ -262,6 +284,23 @@ pub async fn serve(
                 }
             }
             _ = tick.tick() => {
+                // Re-taskings not yet taken up are offered again.
+                for (&wsys, p) in peers.iter_mut() {
+                    if let (Some(at), Some(addr)) = (p.pushed_at, p.addr) {
+                        if at.elapsed() >= Duration::from_secs(1) && p.acked_leg != p.leg_id {
+                            p.pushed_at = Some(Instant::now());
+                            send(&socket, &mut enc, count_msg(wsys, p.items.len() as u16, p.leg_id), addr);
+                        }
+                    }
+                }
+                // Tasks nobody will ask for go to a vehicle on its way home.
+                if let Some((w, leg)) = dispatcher.rescue_open_tasks() {
+                    let wsys = config.vehicles[w];
+                    if let (Some(task), Some(p)) = (leg.task, peers.get_mut(&wsys)) {
+                        events(ServerEvent::Retasked(wsys, task));
+                        push_leg(p, wsys, &leg, &mut next_leg_id, |to, m| send(&socket, &mut enc, m, to));
+                    }
+                }
                 for (&wsys, last) in landing.iter_mut() {
                     if last.elapsed() < Duration::from_millis(300) {
                         continue;
@@ -350,13 +389,8 @@ fn fail(
     if let Some((w, leg)) = dispatcher.failed(v) {
         let wsys = config.vehicles[w];
         if let (Some(task), Some(p)) = (leg.task, peers.get_mut(&wsys)) {
-            p.items = items_of(&leg, wsys);
-            p.leg_id = *next_leg_id;
-            *next_leg_id += 1;
             events(ServerEvent::Retasked(wsys, task));
-            if let Some(addr) = p.addr {
-                send(addr, count_msg(wsys, p.items.len() as u16, p.leg_id));
-            }
+            push_leg(p, wsys, &leg, next_leg_id, &mut send);
         }
     }
 }

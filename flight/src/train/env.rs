@@ -8,7 +8,7 @@
 //! One [`TrainEnv`] is one vehicle in one world; step several in parallel threads for more
 //! experience (nothing is shared between them).
 
-use crate::config::{Limits, SafetyConfig};
+use crate::config::{AltitudeConfig, Limits, SafetyConfig};
 use crate::estimator::Estimator;
 use crate::safety::{floor_spread_m, SafetyLayer};
 use crate::train::reward::{reward, Outcome, RewardKind};
@@ -44,6 +44,8 @@ pub struct EnvConfig {
     pub limits: Limits,
     /// Safety layer settings.
     pub safety: SafetyConfig,
+    /// Altitude filter settings of the estimator.
+    pub altitude: AltitudeConfig,
 }
 
 /// Why an environment could not be made or reset.
@@ -166,7 +168,7 @@ impl TrainEnv {
                 0,
             ),
             feed: Feed {
-                est: Estimator::default(),
+                est: Estimator::new(config.altitude),
                 scan: None,
                 fwd: None,
                 down: None,
@@ -287,9 +289,10 @@ impl TrainEnv {
     fn run_s(&mut self, seconds: f64, sp: Option<VelocitySetpoint>) {
         let dt = self.sim.dt_s();
         let steps = (seconds / dt).round().max(1.0) as u64;
+        // 50 Hz, as the flight process's streamer.
+        let every = ((0.02 / dt).round() as u64).max(1);
         for i in 0..steps {
-            // 50 Hz, as the flight process's streamer.
-            if let Some(sp) = sp.filter(|_| i % 8 == 0) {
+            if let Some(sp) = sp.filter(|_| i % every == 0) {
                 let msg = setpoint_message(&sp, SYSTEM_ID, (self.sim.now_s() * 1e3) as u32);
                 self.send(&msg);
             }
@@ -364,6 +367,7 @@ mod tests {
             reward,
             limits: c.limits,
             safety: c.safety,
+            altitude: c.altitude,
         }
     }
 

@@ -1,0 +1,128 @@
+//! The real team client (`team::client`) against the server over loopback UDP, through a
+//! relay that drops every fourth datagram each way: the protocol's repeats and
+//! acknowledgements must still get every task done once and both vehicles landed together.
+
+use std::net::SocketAddr;
+use std::path::Path;
+use std::sync::{Arc, Mutex};
+use std::time::Duration;
+use team::alloc::Planned;
+use team::client::{spawn, Instruction};
+use team::dispatch::Dispatcher;
+use team::graph::{GraphConfig, WaypointGraph};
+use team::server::{serve, ServerConfig, ServerEvent};
+use tokio::net::UdpSocket;
+
+/// Forwards between a client (on `front`) and the server, dropping every `drop_every`-th
+/// datagram in each direction.
+async fn lossy_relay(front: UdpSocket, server: SocketAddr, drop_every: u64) {
+    let Ok(back) = UdpSocket::bind("127.0.0.1:0").await else {
+        return;
+    };
+    let mut client: Option<SocketAddr> = None;
+    let (mut a, mut b) = (vec![0u8; 2048], vec![0u8; 2048]);
+    let (mut up, mut down) = (0u64, 0u64);
+    loop {
+        tokio::select! {
+            r = front.recv_from(&mut a) => {
+                let Ok((n, from)) = r else { continue };
+                client = Some(from);
+                up += 1;
+                if up % drop_every != 0 {
+                    let _ = back.send_to(&a[..n], server).await;
+                }
+            }
+            r = back.recv_from(&mut b) => {
+                let Ok((n, _)) = r else { continue };
+                down += 1;
+                if let (Some(c), true) = (client, down % drop_every != 0) {
+                    let _ = front.send_to(&b[..n], c).await;
+                }
+            }
+        }
+    }
+}
+
+/// A vehicle that flies every leg at once: reports it done 50 ms after it arrives.
+async fn vehicle(server: SocketAddr, sys: u8, landed: Arc<Mutex<Vec<u8>>>) {
+    let Ok(mut c) = spawn(server, sys).await else {
+        return;
+    };
+    while let Some(ins) = c.instructions.recv().await {
+        match ins {
+            Instruction::Fly(leg) => {
+                tokio::time::sleep(Duration::from_millis(50)).await;
+                if let Some(p) = leg.waypoints_ned_m.last() {
+                    c.position.send_replace(Some(*p));
+                }
+                let _ = c.reached.send(leg.id);
+            }
+            Instruction::Land => {
+                if let Ok(mut l) = landed.lock() {
+                    l.push(sys);
+                }
+                // Stay a little, as a landing vehicle keeps its link up.
+                tokio::time::sleep(Duration::from_secs(3)).await;
+                return;
+            }
+        }
+    }
+}
+
+#[test]
+fn the_real_client_completes_a_mission_through_a_lossy_link() {
+    let rt = tokio::runtime::Builder::new_multi_thread()
+        .worker_threads(2)
+        .enable_all()
+        .build()
+        .expect("runtime");
+    rt.block_on(async {
+        let w = sitl::world::World::from_file(
+            &Path::new(env!("CARGO_MANIFEST_DIR")).join("layouts/demonstration.toml"),
+        )
+        .expect("layout");
+        let g = WaypointGraph::from_world(&w, &GraphConfig::default(), 1.5).expect("graph");
+        let starts = g.starts();
+        let plan = Planned::new(&g, &starts, &g.tasks()).expect("plan");
+        let d = Dispatcher::new(g, starts, Box::new(plan), 1.0).with_sync_landing(true);
+        let server_sock = UdpSocket::bind("127.0.0.1:0").await.expect("bind");
+        let server_addr = server_sock.local_addr().expect("addr");
+        let events = Arc::new(Mutex::new(Vec::new()));
+        let ev = events.clone();
+        let server = tokio::spawn(serve(
+            server_sock,
+            d,
+            ServerConfig {
+                vehicles: vec![1, 2],
+                silence_timeout: Duration::from_secs(3),
+                startup_grace: Duration::from_secs(30),
+            },
+            move |e| {
+                if let Ok(mut v) = ev.lock() {
+                    v.push(e);
+                }
+            },
+        ));
+        let landed = Arc::new(Mutex::new(Vec::new()));
+        for sys in [1u8, 2] {
+            let front = UdpSocket::bind("127.0.0.1:0").await.expect("bind");
+            let relay = front.local_addr().expect("addr");
+            tokio::spawn(lossy_relay(front, server_addr, 4));
+            tokio::spawn(vehicle(relay, sys, landed.clone()));
+        }
+        let d = tokio::time::timeout(Duration::from_secs(60), server)
+            .await
+            .expect("the server finishes despite the losses")
+            .expect("server task")
+            .expect("server ok");
+        let mut done = d.done().to_vec();
+        done.sort_unstable();
+        assert_eq!(done, d.graph().tasks(), "every task once");
+        let ev = events.lock().map(|v| v.clone()).unwrap_or_default();
+        assert!(ev.contains(&ServerEvent::Land(1)) && ev.contains(&ServerEvent::Land(2)));
+        tokio::time::sleep(Duration::from_millis(500)).await;
+        let mut l = landed.lock().map(|v| v.clone()).unwrap_or_default();
+        l.sort_unstable();
+        assert_eq!(l, vec![1, 2], "both vehicles got the landing order");
+    });
+}
