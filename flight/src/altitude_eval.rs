@@ -27,13 +27,8 @@ pub enum EvalError {
     #[error(transparent)]
     Truth(#[from] truth_log::TruthLogError),
     /// The flight log could not be read.
-    #[error("cannot read flight log {path}: {reason}")]
-    Log {
-        /// Path.
-        path: String,
-        /// What went wrong.
-        reason: String,
-    },
+    #[error("flight log: {0}")]
+    Log(#[from] crate::summary::SummaryError),
     /// Nothing to compare.
     #[error("no altitude estimate in the flight log overlaps the truth log while airborne")]
     NoOverlap,
@@ -93,22 +88,14 @@ struct EstRow {
 }
 
 fn read_estimates(path: &Path) -> Result<Vec<EstRow>, EvalError> {
-    let bad = |reason: String| EvalError::Log {
-        path: path.display().to_string(),
-        reason,
-    };
-    let buf = std::fs::read(path).map_err(|e| bad(e.to_string()))?;
-    let stream =
-        mcap::MessageStream::new_with_options(&buf, mcap::read::Options::IgnoreEndMagic.into())
-            .map_err(|e| bad(e.to_string()))?;
     let mut rows = Vec::new();
     // A damaged tail (killed writer) ends the read; what came before still counts.
-    for m in stream.map_while(Result::ok) {
+    crate::summary::for_each_message(path, |m| {
         if m.channel.topic != "/estimate/altitude" {
-            continue;
+            return;
         }
         let Ok(v) = serde_json::from_slice::<serde_json::Value>(&m.data) else {
-            continue;
+            return;
         };
         let num = |k: &str| v.get(k).and_then(serde_json::Value::as_f64);
         if let (Some(a), Some(s), Some(f), Some(c)) = (
@@ -125,7 +112,7 @@ fn read_estimates(path: &Path) -> Result<Vec<EstRow>, EvalError> {
                 floor_changes: c,
             });
         }
-    }
+    })?;
     rows.sort_by_key(|r| r.stamp_ns);
     Ok(rows)
 }
@@ -282,7 +269,8 @@ impl AltitudeReport {
 
     /// The plot: true, SLAM and corrected altitude and the surface below over time, with the
     /// detected floor changes marked.
-    pub fn svg(&self, title: &str) -> String {
+    pub fn svg(&self) -> String {
+        let title = "altitude: truth, SLAM z and the depth + IMU estimate";
         // At most ~1500 points a line: enough for the eye, small enough to commit.
         let every = self.series.len() / 1500 + 1;
         let col = |k: usize| -> Vec<(f64, f64)> {

@@ -236,10 +236,9 @@ impl ControlLoop {
             self.log.log(LogRecord::Altitude(altitude));
             if altitude.floor_changes > floor_changes {
                 floor_changes = altitude.floor_changes;
-                self.log.log(LogRecord::Event {
+                self.log.log(LogRecord::FloorChange {
                     t_ns: now,
-                    kind: "floor_change",
-                    text: format!("floor now {:.2} m up", altitude.floor_up_m),
+                    floor_up_m: altitude.floor_up_m,
                 });
             }
             if self.phase.get() != Phase::Guiding {

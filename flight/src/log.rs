@@ -78,6 +78,14 @@ pub enum LogRecord {
         /// Link alive.
         link_alive: bool,
     },
+    /// The estimator found a floor change (an `/events` entry `floor_change`, formatted by the
+    /// logger thread so the control loop does not allocate).
+    FloorChange {
+        /// Time, ns.
+        t_ns: u64,
+        /// The floor's new height, metres up.
+        floor_up_m: f32,
+    },
     /// Something happened (mode change, goal reached, degraded, outcome...).
     Event {
         /// Time, ns.
@@ -319,6 +327,14 @@ fn to_json(rec: &LogRecord) -> (usize, u64, Value) {
             json!({
                 "timestamp": stamp(*t_ns), "armed": armed, "mode": mode, "landed": landed,
                 "pos_ned_m": pos_ned_m, "link_alive": link_alive
+            }),
+        ),
+        LogRecord::FloorChange { t_ns, floor_up_m } => (
+            11,
+            *t_ns,
+            json!({
+                "timestamp": stamp(*t_ns), "kind": "floor_change",
+                "text": format!("floor now {floor_up_m:.2} m up")
             }),
         ),
         LogRecord::Event { t_ns, kind, text } => (

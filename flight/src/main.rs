@@ -178,7 +178,7 @@ fn evaluate_altitude(log: &Path, truth: &Path) -> Option<(AltitudeReport, Option
     match flight::altitude_eval::evaluate(log, truth) {
         Ok(r) => {
             let plot = log.with_extension("altitude.svg");
-            let svg = r.svg("altitude: truth, SLAM z and the depth + IMU estimate");
+            let svg = r.svg();
             let plot = std::fs::write(&plot, svg).ok().map(|()| plot);
             Some((r, plot))
         }
@@ -261,11 +261,7 @@ fn run(cli: Cli) -> anyhow::Result<bool> {
             let r = flight::altitude_eval::evaluate(&log, &truth)?;
             print!("{}", r.render());
             if let Some(p) = plot {
-                std::fs::write(
-                    &p,
-                    r.svg("altitude: truth, SLAM z and the depth + IMU estimate"),
-                )
-                .with_context(|| format!("writing {}", p.display()))?;
+                std::fs::write(&p, r.svg()).with_context(|| format!("writing {}", p.display()))?;
             }
             if let Some(p) = json {
                 std::fs::write(&p, r.to_json().to_string())

@@ -40,32 +40,46 @@ pub enum SummaryError {
     NotMcap(String),
 }
 
+/// Calls `f` for every message of the MCAP log at `path`, in file order, stopping at the
+/// first damaged record (the log of a killed process is read up to its last finished chunk).
+/// Returns true when the file ended early: a damaged record or no footer.
+///
+/// # Errors
+/// [`SummaryError`] if the file cannot be read or is not MCAP.
+pub fn for_each_message(
+    path: &Path,
+    mut f: impl FnMut(&mcap::Message<'_>),
+) -> Result<bool, SummaryError> {
+    let buf = std::fs::read(path).map_err(|source| SummaryError::Io {
+        path: path.display().to_string(),
+        source,
+    })?;
+    const MAGIC: &[u8] = b"\x89MCAP0\r\n";
+    if buf.len() < 8 || &buf[..8] != MAGIC {
+        return Err(SummaryError::NotMcap(path.display().to_string()));
+    }
+    let stream =
+        mcap::MessageStream::new_with_options(&buf, mcap::read::Options::IgnoreEndMagic.into())
+            .map_err(|_| SummaryError::NotMcap(path.display().to_string()))?;
+    let mut truncated = false;
+    for m in stream {
+        let Ok(m) = m else {
+            truncated = true;
+            break;
+        };
+        f(&m);
+    }
+    Ok(truncated || !buf.ends_with(MAGIC) || buf.len() < 16)
+}
+
 /// Summarises the MCAP file at `path`.
 ///
 /// # Errors
 /// [`SummaryError`] if the file cannot be read or is not MCAP.
 pub fn summarize(path: &Path) -> Result<LogSummary, SummaryError> {
-    let buf = std::fs::read(path).map_err(|source| SummaryError::Io {
-        path: path.display().to_string(),
-        source,
-    })?;
-    if buf.len() < 8 || &buf[..8] != b"\x89MCAP0\r\n" {
-        return Err(SummaryError::NotMcap(path.display().to_string()));
-    }
     let mut s = LogSummary::default();
     let (mut first, mut last) = (u64::MAX, 0u64);
-    let stream = match mcap::MessageStream::new_with_options(
-        &buf,
-        mcap::read::Options::IgnoreEndMagic.into(),
-    ) {
-        Ok(st) => st,
-        Err(_) => return Err(SummaryError::NotMcap(path.display().to_string())),
-    };
-    for m in stream {
-        let Ok(m) = m else {
-            s.truncated = true;
-            break;
-        };
+    s.truncated = for_each_message(path, |m| {
         *s.counts.entry(m.channel.topic.clone()).or_default() += 1;
         if let Some(schema) = &m.channel.schema {
             s.schemas
@@ -89,10 +103,7 @@ pub fn summarize(path: &Path) -> Result<LogSummary, SummaryError> {
                 }
             }
         }
-    }
-    if !buf.ends_with(b"\x89MCAP0\r\n") || buf.len() < 16 {
-        s.truncated = true;
-    }
+    })?;
     if last >= first && first != u64::MAX {
         s.duration_s = (last - first) as f64 * 1e-9;
     }

@@ -158,6 +158,16 @@ async fn run(
             mission_type: MavMissionType::MAV_MISSION_TYPE_MISSION,
         })
     };
+    // "Leg `id` downloaded", to the server.
+    let accepted = |id: u32| {
+        MavMessage::MISSION_ACK(MISSION_ACK_DATA {
+            target_system: SERVER_SYSTEM_ID,
+            target_component: 190,
+            mavtype: MavMissionResult::MAV_MISSION_ACCEPTED,
+            mission_type: MavMissionType::MAV_MISSION_TYPE_MISSION,
+            opaque_id: id,
+        })
+    };
     let started = Instant::now();
     let mut phase = Phase::Asking { last: None };
     let mut tick = tokio::time::interval(Duration::from_millis(100));
@@ -242,13 +252,7 @@ async fn run(
                                 Phase::Downloading { id, .. } if *id == c.opaque_id => continue,
                                 Phase::Flying(l) | Phase::Reporting { leg: l, .. } if l.id == c.opaque_id => {
                                     // Offered again: our acknowledgement was lost.
-                                    send(&mut enc, MavMessage::MISSION_ACK(MISSION_ACK_DATA {
-                                        target_system: SERVER_SYSTEM_ID,
-                                        target_component: 190,
-                                        mavtype: MavMissionResult::MAV_MISSION_ACCEPTED,
-                                        mission_type: MavMissionType::MAV_MISSION_TYPE_MISSION,
-                                        opaque_id: l.id,
-                                    }));
+                                    send(&mut enc, accepted(l.id));
                                     continue;
                                 }
                                 _ => {}
@@ -292,13 +296,7 @@ async fn run(
                                 send(&mut enc, request_item(next));
                                 continue;
                             }
-                            send(&mut enc, MavMessage::MISSION_ACK(MISSION_ACK_DATA {
-                                target_system: SERVER_SYSTEM_ID,
-                                target_component: 190,
-                                mavtype: MavMissionResult::MAV_MISSION_ACCEPTED,
-                                mission_type: MavMissionType::MAV_MISSION_TYPE_MISSION,
-                                opaque_id: *id,
-                            }));
+                            send(&mut enc, accepted(*id));
                             let last_cmd = items.last().map(|i| i.command);
                             let land = last_cmd == Some(MavCmd::MAV_CMD_NAV_LAND);
                             let hold = last_cmd == Some(MavCmd::MAV_CMD_NAV_LOITER_UNLIM);

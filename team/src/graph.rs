@@ -252,16 +252,10 @@ impl WaypointGraph {
                 } else if free.visible(&nodes[a].pos, &nodes[b].pos) {
                     vec![nodes[a].pos, nodes[b].pos]
                 } else {
-                    let raw = grid
-                        .route_to(&free, &dist, &prev, &nodes[b].pos)
+                    grid.detour(&free, (&dist, &prev), &nodes[a].pos, &nodes[b].pos)
                         .ok_or_else(|| {
                             GraphError::Unreachable(nodes[a].name.clone(), nodes[b].name.clone())
-                        })?;
-                    let mut full = Vec::with_capacity(raw.len() + 2);
-                    full.push(nodes[a].pos);
-                    full.extend(raw);
-                    full.push(nodes[b].pos);
-                    shortcut(&free, &full)
+                        })?
                 };
                 cost[a][b] = path.windows(2).fold(0.0, |l, w| l + w[0].dist(&w[1]));
                 paths[a][b] = path;
@@ -287,12 +281,7 @@ impl WaypointGraph {
             return Some(vec![p, target]);
         }
         let (dist, prev) = self.grid.dijkstra_from(&self.free, &p);
-        let raw = self.grid.route_to(&self.free, &dist, &prev, &target)?;
-        let mut full = Vec::with_capacity(raw.len() + 2);
-        full.push(p);
-        full.extend(raw);
-        full.push(target);
-        Some(shortcut(&self.free, &full))
+        self.grid.detour(&self.free, (&dist, &prev), &p, &target)
     }
 
     /// The nodes: tasks first (in map order), then starts.
@@ -439,6 +428,23 @@ impl Grid {
             }
         }
         (dist, prev)
+    }
+
+    /// The path from `from` (the source of the search `dist`, `prev`) to `to` over the grid,
+    /// string-pulled: `from`, the waypoints a straight line cannot skip, `to`.
+    fn detour(
+        &self,
+        free: &FreeSpace,
+        (dist, prev): (&[f64], &[usize]),
+        from: &Point,
+        to: &Point,
+    ) -> Option<Vec<Point>> {
+        let raw = self.route_to(free, dist, prev, to)?;
+        let mut full = Vec::with_capacity(raw.len() + 2);
+        full.push(*from);
+        full.extend(raw);
+        full.push(*to);
+        Some(shortcut(free, &full))
     }
 
     /// Grid waypoints from the search's source to `target`, via the best attached cell.

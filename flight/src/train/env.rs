@@ -21,7 +21,7 @@ use policy::obs::{build, GuidanceRef, Observation};
 use policy::Action;
 use sitl::commander::FlightMode;
 use sitl::endpoint::{Endpoint, LinkKind};
-use sitl::sensors::{Camera, SensorConfig, SensorSink, SensorSuite};
+use sitl::sensors::{Camera, LatestSamples, SensorConfig, SensorSink, SensorSuite};
 use sitl::sim::{Sim, SimConfig, SimError};
 use sitl::world::World;
 
@@ -75,39 +75,29 @@ pub struct Step {
 }
 
 /// Sensor samples straight into the estimator, as the control loop does with its
-/// subscriptions; the latest scan and images kept for the observation.
+/// subscriptions; the latest of each kept for the observation.
 struct Feed {
     est: Estimator,
-    scan: Option<Box<LidarScan>>,
-    fwd: Option<Box<DepthImage>>,
-    down: Option<Box<DepthImage>>,
+    latest: LatestSamples,
 }
 
 impl SensorSink for Feed {
     fn imu(&mut self, s: &ImuSample) {
         self.est.on_imu(s);
+        self.latest.imu(s);
     }
     fn scan(&mut self, s: &LidarScan) {
-        match &mut self.scan {
-            Some(b) => **b = *s,
-            None => self.scan = Some(Box::new(*s)),
-        }
+        self.latest.scan(s);
     }
     fn depth(&mut self, camera: Camera, s: &DepthImage) {
-        let slot = match camera {
-            Camera::Forward => &mut self.fwd,
-            Camera::Down => {
-                self.est.on_down_depth(s);
-                &mut self.down
-            }
-        };
-        match slot {
-            Some(b) => **b = *s,
-            None => *slot = Some(Box::new(*s)),
+        if camera == Camera::Down {
+            self.est.on_down_depth(s);
         }
+        self.latest.depth(camera, s);
     }
     fn pose(&mut self, s: &SlamPose) {
         self.est.on_pose(s);
+        self.latest.pose(s);
     }
 }
 
@@ -169,9 +159,7 @@ impl TrainEnv {
             ),
             feed: Feed {
                 est: Estimator::new(config.altitude),
-                scan: None,
-                fwd: None,
-                down: None,
+                latest: LatestSamples::default(),
             },
             obs: Observation::default(),
             prev: Action::default(),
@@ -232,7 +220,12 @@ impl TrainEnv {
     /// Applies `action` through the safety layer for one decision period.
     pub fn step(&mut self, action: Action) -> Step {
         let before = self.obs.clone();
-        let spread = self.feed.down.as_deref().and_then(floor_spread_m);
+        let spread = self
+            .feed
+            .latest
+            .depth_down
+            .as_deref()
+            .and_then(floor_spread_m);
         let (sp, _) = self.safety.apply(action, &before, spread);
         let sp = VelocitySetpoint {
             frame: SetpointFrame::BodyNed,
@@ -278,8 +271,8 @@ impl TrainEnv {
         build(
             &est,
             &reference,
-            self.feed.scan.as_deref(),
-            self.feed.fwd.as_deref(),
+            self.feed.latest.scan.as_deref(),
+            self.feed.latest.depth_forward.as_deref(),
             self.prev,
             &mut self.obs,
         );
