@@ -287,6 +287,7 @@ impl AltitudeReport {
             .collect();
         time_series_svg(
             title,
+            "time, s",
             "metres up",
             &[
                 Series {

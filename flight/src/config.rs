@@ -124,6 +124,9 @@ pub enum GuidanceKind {
         /// Manifest path.
         manifest: PathBuf,
     },
+    /// The actor this project trained (`flight train`), compiled into the binary
+    /// (`policy/weights/td3_apf`).
+    Trained,
 }
 
 /// Mission settings.
@@ -152,6 +155,9 @@ pub struct Config {
     pub limits: Limits,
     /// Guidance selection.
     pub guidance: GuidanceKind,
+    /// The APF controller's repulsive range, metres (APF guidance, and the reference of the
+    /// training reward whatever flies).
+    pub apf_repulse_within_m: f32,
     /// Safety layer.
     pub safety: SafetyConfig,
     /// Mission.
@@ -201,17 +207,16 @@ impl Config {
             3.0,
         )?;
         positive("limits.max_vertical_m_s", raw.limits.max_vertical_m_s, 0.3)?;
+        positive(
+            "guidance.repulse_within_m",
+            raw.guidance.repulse_within_m,
+            5.0,
+        )?;
         let guidance = match raw.guidance.kind.as_str() {
-            "apf" => {
-                positive(
-                    "guidance.repulse_within_m",
-                    raw.guidance.repulse_within_m,
-                    5.0,
-                )?;
-                GuidanceKind::Apf {
-                    repulse_within_m: raw.guidance.repulse_within_m,
-                }
-            }
+            "trained" => GuidanceKind::Trained,
+            "apf" => GuidanceKind::Apf {
+                repulse_within_m: raw.guidance.repulse_within_m,
+            },
             "policy" => {
                 if raw.guidance.manifest.is_empty() {
                     return Err(ConfigError::Invalid {
@@ -226,7 +231,9 @@ impl Config {
             other => {
                 return Err(ConfigError::Invalid {
                     field: "guidance.kind",
-                    reason: format!("unknown guidance `{other}` (expected \"apf\" or \"policy\")"),
+                    reason: format!(
+                        "unknown guidance `{other}` (expected \"trained\", \"apf\" or \"policy\")"
+                    ),
                 })
             }
         };
@@ -294,6 +301,7 @@ impl Config {
             mavlink_url: raw.vehicle.mavlink_url,
             limits: raw.limits,
             guidance,
+            apf_repulse_within_m: raw.guidance.repulse_within_m,
             safety: raw.safety,
             mission: MissionConfig {
                 map: (!raw.mission.map.is_empty()).then(|| PathBuf::from(raw.mission.map)),

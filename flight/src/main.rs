@@ -35,8 +35,9 @@ struct FlyArgs {
     /// Vehicle system id (PX4 instance + 1); overrides the config (and its default URL).
     #[arg(long)]
     system_id: Option<u8>,
-    /// Guidance: `apf`, or `policy` (with --policy, or the config's `guidance.manifest`).
-    #[arg(long, value_parser = ["apf", "policy"])]
+    /// Guidance: `trained` (the bundled trained actor), `apf`, or `policy` (with --policy, or
+    /// the config's `guidance.manifest`).
+    #[arg(long, value_parser = ["trained", "apf", "policy"])]
     guidance: Option<String>,
     /// Fly a learned policy from this manifest (implies --guidance policy).
     #[arg(long, value_name = "MANIFEST")]
@@ -75,6 +76,43 @@ enum Cmd {
         /// The log file.
         file: PathBuf,
     },
+    /// Train the guidance policy with TD3 against the lockstep SITL (progress bar, CSV and PNG
+    /// learning curve, checkpoints, the best validated actor in OUT/best).
+    Train {
+        /// Training configuration (TOML).
+        #[arg(long, default_value = "flight/config/train.toml")]
+        config: PathBuf,
+        /// Output directory.
+        #[arg(long, default_value = "runs/td3_apf")]
+        out: PathBuf,
+        /// Continue from OUT/checkpoint.*.
+        #[arg(long)]
+        resume: bool,
+        /// Override the config's reward: `apf` or `distance`.
+        #[arg(long, value_parser = ["apf", "distance"])]
+        reward: Option<String>,
+        /// Override the config's seed.
+        #[arg(long)]
+        seed: Option<u64>,
+        /// Override the config's state budget.
+        #[arg(long)]
+        states: Option<u64>,
+    },
+    /// Score a guidance on the validation protocol (runs x the validation arena's goals).
+    Validate {
+        /// Training configuration (its validation arena, episode settings and run count).
+        #[arg(long, default_value = "flight/config/train.toml")]
+        config: PathBuf,
+        /// `apf`, or a policy manifest path.
+        #[arg(long, default_value = "apf")]
+        guidance: String,
+        /// Override the number of runs.
+        #[arg(long)]
+        runs: Option<u32>,
+        /// Also write the score as JSON here.
+        #[arg(long)]
+        json: Option<PathBuf>,
+    },
     /// Compare a flight log's altitude with a SITL truth log (`sitl --truth-log`).
     AltitudeReport {
         /// The MCAP flight log.
@@ -105,14 +143,13 @@ fn load(fly: &FlyArgs) -> anyhow::Result<(Config, World)> {
     }
     match (fly.guidance.as_deref(), &fly.policy) {
         (Some("apf"), Some(_)) => anyhow::bail!("--policy conflicts with --guidance apf"),
+        (Some("trained"), Some(_)) => anyhow::bail!("--policy conflicts with --guidance trained"),
         (Some("apf"), None) => {
             config.guidance = flight::config::GuidanceKind::Apf {
-                repulse_within_m: match config.guidance {
-                    flight::config::GuidanceKind::Apf { repulse_within_m } => repulse_within_m,
-                    _ => 0.8,
-                },
+                repulse_within_m: config.apf_repulse_within_m,
             }
         }
+        (Some("trained"), None) => config.guidance = flight::config::GuidanceKind::Trained,
         (_, Some(p)) => {
             config.guidance = flight::config::GuidanceKind::Policy {
                 manifest: p.clone(),
@@ -269,6 +306,104 @@ fn run(cli: Cli) -> anyhow::Result<bool> {
             }
             Ok(true)
         }
+        Cmd::Train {
+            config,
+            out,
+            resume,
+            reward,
+            seed,
+            states,
+        } => {
+            let mut tc = flight::train::trainer::TrainConfig::from_file(&config)?;
+            if let Some(r) = reward {
+                tc.run.reward = r;
+            }
+            if let Some(s) = seed {
+                tc.run.seed = s;
+            }
+            if let Some(s) = states {
+                tc.run.states = s;
+            }
+            tc.check()?;
+            let flight_config = Config::bundled()?;
+            let opts = flight::train::trainer::RunOptions {
+                out: out.clone(),
+                resume,
+                progress: true,
+                max_states: None,
+                threads: 2,
+            };
+            let r = flight::train::trainer::train(&tc, &flight_config, &opts)?;
+            println!(
+                "trained {} states ({} episodes, {} updates) in {:.0} s; last losses critic {:.4} actor {:.4}",
+                r.states, r.episodes, r.updates, r.wall_s, r.last_losses.0, r.last_losses.1
+            );
+            for (s, v) in &r.validations {
+                println!("validation at {s:>7} states: {v}");
+            }
+            match r.best {
+                Some((s, v)) => println!(
+                    "best: {v} at {s} states -> {}",
+                    out.join("best/manifest.json").display()
+                ),
+                None => println!("no validation ran"),
+            }
+            println!(
+                "learning curve: {}",
+                out.join("learning_curve.png").display()
+            );
+            Ok(true)
+        }
+        Cmd::Validate {
+            config,
+            guidance,
+            runs,
+            json,
+        } => {
+            let tc = flight::train::trainer::TrainConfig::from_file(&config)?;
+            let flight_config = Config::bundled()?;
+            let world = flight::train::trainer::load_map(&tc.run.validation_arena)?;
+            let env = flight::train::env::EnvConfig {
+                reward: flight::train::reward::RewardKind::Distance { per_metre: 0.0 },
+                ..tc.env_config(&flight_config)
+            };
+            let runs = runs.unwrap_or(tc.run.validation_runs);
+            let score = if guidance == "apf" {
+                let params = flight::train::trainer::apf_params(&flight_config);
+                flight::train::validate::protocol(&world, env, runs, 2, || {
+                    policy::apf::ApfGuidance { params }
+                })?
+            } else {
+                let loaded = policy::net::load(Path::new(&guidance))
+                    .with_context(|| format!("policy manifest {guidance}"))?;
+                let g = policy::net::PolicyGuidance::new(loaded)
+                    .with_context(|| format!("policy manifest {guidance}"))?;
+                flight::train::validate::protocol(&world, env, runs, 2, || g.clone())?
+            };
+            println!("{guidance} on {} ({runs} runs): {score}", world.name);
+            let mut by_goal: std::collections::BTreeMap<(String, String), Vec<u64>> =
+                Default::default();
+            for (seed, goal, outcome) in &score.failures {
+                by_goal
+                    .entry((goal.clone(), format!("{outcome:?}")))
+                    .or_default()
+                    .push(*seed);
+            }
+            for ((goal, outcome), seeds) in by_goal {
+                println!("  {outcome:<9} at {goal:<20} runs {seeds:?}");
+            }
+            if let Some(p) = json {
+                let v = serde_json::json!({
+                    "guidance": guidance, "arena": world.name, "runs": runs,
+                    "attempts": score.attempts, "goals": score.goals,
+                    "collisions": score.collisions, "timeouts": score.timeouts,
+                    "mean_goal_time_s": score.mean_goal_time_s,
+                });
+                std::fs::write(&p, v.to_string())
+                    .with_context(|| format!("writing {}", p.display()))?;
+            }
+            Ok(true)
+        }
         Cmd::Sitl { args } => sitl::cli::run(args).map(|()| true),
         Cmd::LogSummary { file } => {
             let s = flight::summary::summarize(&file)?;
@@ -279,7 +414,13 @@ fn run(cli: Cli) -> anyhow::Result<bool> {
 }
 
 fn main() -> ExitCode {
-    match run(Cli::parse()) {
+    let cli = Cli::parse();
+    if matches!(cli.command, Some(Cmd::Train { .. })) {
+        // candle's matrix products on small batches run faster on one thread, and the other
+        // core steps the environments. Set before any thread starts.
+        std::env::set_var("RAYON_NUM_THREADS", "1");
+    }
+    match run(cli) {
         Ok(true) => ExitCode::SUCCESS,
         Ok(false) => ExitCode::from(2),
         Err(e) => {

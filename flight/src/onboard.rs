@@ -155,24 +155,36 @@ pub fn guidance_of(config: &Config) -> anyhow::Result<(Box<dyn Guidance + Send>,
         GuidanceKind::Policy { manifest } => {
             let loaded = policy::net::load(manifest)
                 .with_context(|| format!("policy manifest {}", manifest.display()))?;
-            let a = loaded.manifest.action_scale;
-            anyhow::ensure!(
-                [a.vx_m_s, a.yaw_rate_rad_s, a.vz_m_s]
-                    .iter()
-                    .all(|v| v.is_finite() && *v > 0.0),
-                "policy manifest {}: action_scale values must be positive",
-                manifest.display()
-            );
-            let limits = Limits {
-                max_forward_m_s: a.vx_m_s.min(config.limits.max_forward_m_s),
-                max_yaw_rate_rad_s: a.yaw_rate_rad_s.min(config.limits.max_yaw_rate_rad_s),
-                max_vertical_m_s: a.vz_m_s.min(config.limits.max_vertical_m_s),
-            };
-            let g = policy::net::PolicyGuidance::new(loaded)
-                .with_context(|| format!("policy manifest {}", manifest.display()))?;
-            (Box::new(g), limits)
+            learned(loaded, config, &manifest.display().to_string())?
+        }
+        GuidanceKind::Trained => {
+            let loaded = policy::net::bundled().context("the bundled trained policy")?;
+            learned(loaded, config, "bundled (policy/weights/td3_apf)")?
         }
     })
+}
+
+/// A learned actor and its limits: the manifest's action scale capped by the configuration's.
+fn learned(
+    loaded: policy::net::LoadedPolicy,
+    config: &Config,
+    what: &str,
+) -> anyhow::Result<(Box<dyn Guidance + Send>, Limits)> {
+    let a = loaded.manifest.action_scale;
+    anyhow::ensure!(
+        [a.vx_m_s, a.yaw_rate_rad_s, a.vz_m_s]
+            .iter()
+            .all(|v| v.is_finite() && *v > 0.0),
+        "policy manifest {what}: action_scale values must be positive"
+    );
+    let limits = Limits {
+        max_forward_m_s: a.vx_m_s.min(config.limits.max_forward_m_s),
+        max_yaw_rate_rad_s: a.yaw_rate_rad_s.min(config.limits.max_yaw_rate_rad_s),
+        max_vertical_m_s: a.vz_m_s.min(config.limits.max_vertical_m_s),
+    };
+    let g = policy::net::PolicyGuidance::new(loaded)
+        .with_context(|| format!("policy manifest {what}"))?;
+    Ok((Box::new(g), limits))
 }
 
 fn landed_name(s: Option<MavLandedState>) -> &'static str {

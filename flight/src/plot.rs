@@ -102,9 +102,11 @@ pub struct Series<'a> {
     pub points: &'a [(f64, f64)],
 }
 
-/// Renders lines over time, with labelled vertical markers (e.g. detected events).
+/// Renders lines over time (or any x: `x_label` names it), with labelled vertical markers
+/// (e.g. detected events).
 pub fn time_series_svg(
     title: &str,
+    x_label: &str,
     y_label: &str,
     series: &[Series<'_>],
     markers: &[(f64, String)],
@@ -161,7 +163,7 @@ pub fn time_series_svg(
     }
     let _ = writeln!(
         s,
-        r#"<text x="{:.1}" y="{:.1}" font-family="sans-serif" font-size="11" text-anchor="middle">time, s</text><text x="14" y="{:.1}" font-family="sans-serif" font-size="11" transform="rotate(-90 14 {:.1})" text-anchor="middle">{y_label}</text>"#,
+        r#"<text x="{:.1}" y="{:.1}" font-family="sans-serif" font-size="11" text-anchor="middle">{x_label}</text><text x="14" y="{:.1}" font-family="sans-serif" font-size="11" transform="rotate(-90 14 {:.1})" text-anchor="middle">{y_label}</text>"#,
         left + (w - left - right) / 2.0,
         h - 6.0,
         top + (h - top - bottom) / 2.0,
@@ -226,6 +228,7 @@ mod tests {
         let b = [(0.0, 0.5), (2.0, 0.5)];
         let svg = time_series_svg(
             "t",
+            "time, s",
             "m",
             &[
                 Series {

@@ -27,7 +27,7 @@ fn load(name: &str, seed: u64) -> (policy::net::LoadedPolicy, CandleNet) {
 
 #[test]
 fn every_variant_matches_candle_to_1e5() {
-    for name in ["default", "paper", "mlp37"] {
+    for name in ["default", "paper", "dense", "mlp37"] {
         for seed in 1..4u64 {
             let (loaded, reference) = load(name, seed);
             match loaded.network {
@@ -135,4 +135,22 @@ fn loader_refuses_bad_weights_with_clear_errors() {
     // Not safetensors at all.
     let e = from_parts(manifest, b"garbage", path).expect_err("garbage");
     assert!(matches!(e, LoadError::Weights(_)), "{e}");
+}
+
+#[test]
+fn the_bundled_trained_policy_loads_and_decides() {
+    let loaded = policy::net::bundled().expect("committed weights load");
+    assert!(
+        loaded.manifest.provenance.trained_by.contains("TD3"),
+        "{:?}",
+        loaded.manifest.provenance
+    );
+    assert!(loaded.manifest.provenance.validation.contains("/320 goals"));
+    let mut g = policy::net::PolicyGuidance::new(loaded).expect("fits the observation");
+    let mut obs = policy::obs::Observation::default();
+    obs.state[0] = 4.0;
+    let a = policy::Guidance::decide(&mut g, &obs);
+    assert!(a.to_array().iter().all(|v| v.is_finite() && v.abs() <= 1.0));
+    // Goal ahead in open space: it flies forward.
+    assert!(a.vx > 0.3, "{a:?}");
 }

@@ -1,5 +1,12 @@
-//! Training the guidance policy (issue 5, in progress): the lockstep environment and the
-//! rewards. The TD3 trainer that uses them is not written yet.
+//! Training the guidance policy with TD3 (issue 5): the lockstep environment ([`env`]), the
+//! rewards ([`reward`]), the candle networks ([`nets`]), TD3 ([`td3`]), the training loop
+//! ([`trainer`]), the validation protocol ([`validate`]) and the learning-curve plots
+//! ([`plot`]).
 
 pub mod env;
+pub mod nets;
+pub mod plot;
 pub mod reward;
+pub mod td3;
+pub mod trainer;
+pub mod validate;

@@ -11,9 +11,13 @@ use crate::obs::{
 use safetensors::{Dtype, View};
 use std::borrow::Cow;
 
+/// A tensor by name: `(name, shape, values)`, as weight files are written.
+pub type NamedTensor = (String, Vec<usize>, Vec<f32>);
+
 /// The named variants: `default` (sized for a Jetson-class CPU and the observation builder's
-/// 16 x 12 depth), `paper` (the SAR paper's layer counts at a 64 x 48 depth image), `mlp37`
-/// (the swarm paper's 37-d observation).
+/// 16 x 12 depth), `paper` (the SAR paper's layer counts at a 64 x 48 depth image), `dense`
+/// (the same three branches without convolutions: what the trainer trains on a 2-core CPU),
+/// `mlp37` (the swarm paper's 37-d observation).
 pub fn variant(name: &str) -> Option<Architecture> {
     Some(match name {
         // Two conv blocks (2 x 8, 2 x 16 channels) over 16 x 12, three over the 72-sector scan:
@@ -69,6 +73,33 @@ pub fn variant(name: &str) -> Option<Architecture> {
                 fc: vec![128],
             },
             fusion: vec![256, 256, 128, 128, 64],
+        },
+        // No convolution blocks: each branch is dense from its flattened input, so training
+        // needs only dense backward passes (about 20 k weights).
+        "dense" => Architecture::SarActor {
+            leaky_relu_slope: 0.01,
+            batch_norm: false,
+            bn_eps: 1e-5,
+            depth: ConvBranch2d {
+                channels: 1,
+                height: DEPTH_H,
+                width: DEPTH_W,
+                blocks: Vec::new(),
+                kernel: 3,
+                fc: vec![32],
+            },
+            lidar: ConvBranch1d {
+                channels: 1,
+                length: SCAN_SECTORS,
+                blocks: Vec::new(),
+                kernel: 3,
+                fc: vec![32],
+            },
+            state: DenseBranch {
+                size: STATE_LEN,
+                fc: vec![32],
+            },
+            fusion: vec![64, 64],
         },
         "mlp37" => Architecture::Mlp {
             input: 37,

@@ -657,6 +657,23 @@ pub fn load(manifest_path: &Path) -> Result<LoadedPolicy, LoadError> {
     from_parts(manifest, &bytes, manifest_path)
 }
 
+/// Manifest of the actor this project trained (`flight train`), compiled in.
+const BUNDLED_MANIFEST: &str = include_str!("../../weights/td3_apf/manifest.json");
+/// Its weights.
+const BUNDLED_WEIGHTS: &[u8] = include_bytes!("../../weights/td3_apf/actor.safetensors");
+
+/// The actor this project trained and validated (`policy/weights/td3_apf`), compiled into the
+/// binary so that the default guidance needs no files at run time.
+///
+/// # Errors
+/// [`LoadError`] if the committed files are inconsistent (a test loads them).
+pub fn bundled() -> Result<LoadedPolicy, LoadError> {
+    let path = Path::new("policy/weights/td3_apf/manifest.json");
+    let manifest: Manifest =
+        serde_json::from_str(BUNDLED_MANIFEST).map_err(|e| manifest_err(path, e.to_string()))?;
+    from_parts(manifest, BUNDLED_WEIGHTS, path)
+}
+
 /// A learned actor flying through the shared observation builder.
 #[derive(Debug, Clone)]
 pub struct PolicyGuidance {
@@ -705,17 +722,50 @@ impl PolicyGuidance {
     }
 }
 
+/// Length of a whole network input: pooled depth, scan, state, in that order.
+pub const INPUT_LEN: usize = DEPTH_W * DEPTH_H + SCAN_SECTORS + STATE_LEN;
+
+/// Writes the network inputs for `obs` into `depth`, `lidar` and `state` (each at least as
+/// long as the observation's part), normalised as `norm` says. The one place observations
+/// become network inputs: flight guidance and the trainer both call it.
+pub fn normalise(
+    norm: &manifest::Normalisation,
+    obs: &Observation,
+    depth: &mut [f32],
+    lidar: &mut [f32],
+    state: &mut [f32],
+) {
+    for (d, s) in depth.iter_mut().zip(&obs.depth_m) {
+        *d = s * norm.depth_scale;
+    }
+    for (d, s) in lidar.iter_mut().zip(&obs.scan_m) {
+        *d = s * norm.lidar_scale;
+    }
+    for (i, d) in state.iter_mut().take(STATE_LEN).enumerate() {
+        let (m, sd) = (
+            norm.state_mean.get(i).copied().unwrap_or(0.0),
+            norm.state_std.get(i).copied().unwrap_or(1.0),
+        );
+        *d = (obs.state[i] - m) / sd;
+    }
+}
+
+/// [`normalise`] into one row of [`INPUT_LEN`] values.
+pub fn normalise_row(norm: &manifest::Normalisation, obs: &Observation, row: &mut [f32]) {
+    let (depth, rest) = row.split_at_mut(DEPTH_W * DEPTH_H);
+    let (lidar, state) = rest.split_at_mut(SCAN_SECTORS);
+    normalise(norm, obs, depth, lidar, state);
+}
+
 impl Guidance for PolicyGuidance {
     fn decide(&mut self, obs: &Observation) -> Action {
-        for (d, s) in self.depth_in.iter_mut().zip(&obs.depth_m) {
-            *d = s * self.norm.depth_scale;
-        }
-        for (d, s) in self.lidar_in.iter_mut().zip(&obs.scan_m) {
-            *d = s * self.norm.lidar_scale;
-        }
-        for (i, d) in self.state_in.iter_mut().enumerate() {
-            *d = (obs.state[i] - self.norm.state_mean[i]) / self.norm.state_std[i];
-        }
+        normalise(
+            &self.norm,
+            obs,
+            &mut self.depth_in,
+            &mut self.lidar_in,
+            &mut self.state_in,
+        );
         let [vx, yaw_rate, vz_up] =
             self.net
                 .forward(&self.depth_in, &self.lidar_in, &self.state_in);

@@ -1,0 +1,871 @@
+//! The training loop: several [`TrainEnv`]s collect experience in parallel threads with a
+//! frozen copy of the actor (run by the embedded inference, from the weights as exported),
+//! while the learner thread runs TD3 updates on what earlier chunks collected. Chunks are
+//! joined in a fixed order, so a seeded run repeats.
+//!
+//! Episodes: each training arena's goals are a route flown from its first start in map order
+//! or in reverse; arenas and directions alternate. One goal is one
+//! episode; a reached goal hands over to the next from where the vehicle is, a collision or
+//! a timeout restarts the route.
+
+use crate::config::Config;
+use crate::train::env::{EnvConfig, EnvError, TrainEnv};
+use crate::train::nets::NetError;
+use crate::train::plot;
+use crate::train::reward::{Outcome, RewardKind};
+use crate::train::td3::{Replay, Td3, Td3Params, Transition};
+use crate::train::validate::{self, Score};
+use policy::apf::ApfParams;
+use policy::net::manifest::{Manifest, Normalisation};
+use policy::net::{init, normalise_row, Architecture, PolicyGuidance, INPUT_LEN};
+use policy::{Action, Guidance};
+use serde::{Deserialize, Serialize};
+use sitl::noise::Rng;
+use sitl::world::World;
+use std::path::{Path, PathBuf};
+use std::time::Instant;
+
+/// The training configuration file (`flight/config/train.toml`).
+#[derive(Debug, Clone, PartialEq, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct TrainConfig {
+    /// The run.
+    pub run: RunConfig,
+    /// Episodes.
+    pub env: EnvSection,
+    /// TD3.
+    pub td3: Td3Params,
+}
+
+/// The `[run]` table.
+#[derive(Debug, Clone, PartialEq, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct RunConfig {
+    /// Seed of everything random (networks, noise, sampling, sensors).
+    pub seed: u64,
+    /// States (decisions) to collect in all.
+    pub states: u64,
+    /// Environments stepped in parallel.
+    pub envs: usize,
+    /// Decisions each environment collects between learner phases.
+    pub chunk: usize,
+    /// Uniformly random actions for this many states before the actor acts.
+    pub warmup_states: u64,
+    /// TD3 updates per collected state.
+    pub updates_per_state: f64,
+    /// Run the validation protocol every this many states (and at the end).
+    pub validate_every: u64,
+    /// Validation runs (the protocol's 20; 0 skips validation, checkpoints are still written).
+    pub validation_runs: u32,
+    /// "apf" (APF-referenced) or "distance".
+    pub reward: String,
+    /// Reward per metre of progress of the distance reward.
+    pub distance_per_metre: f32,
+    /// Network variant (`policy::net::init::variant`).
+    pub arch: String,
+    /// Feed the previous command (the last three state entries) to the networks; when false
+    /// the normalisation scales them to zero.
+    pub use_previous_action: bool,
+    /// Training arena maps, relative to the configuration file.
+    pub arenas: Vec<PathBuf>,
+    /// The validation arena, relative to the configuration file; training never sees it.
+    pub validation_arena: PathBuf,
+}
+
+/// The `[env]` table.
+#[derive(Debug, Clone, Copy, PartialEq, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct EnvSection {
+    /// Decisions per simulated second.
+    pub decision_hz: f64,
+    /// Decisions before a goal attempt times out.
+    pub max_steps: u32,
+}
+
+/// Why training could not run.
+#[derive(Debug, thiserror::Error)]
+#[non_exhaustive]
+pub enum TrainError {
+    /// A file could not be read or written.
+    #[error("{path}: {source}")]
+    Io {
+        /// Path.
+        path: PathBuf,
+        /// Underlying error.
+        source: std::io::Error,
+    },
+    /// The configuration is wrong; the message names the field.
+    #[error("training config: {0}")]
+    Config(String),
+    /// A map did not load.
+    #[error("map {path}: {source}")]
+    Map {
+        /// Path.
+        path: PathBuf,
+        /// Underlying error.
+        source: sitl::world::MapError,
+    },
+    /// The environment refused.
+    #[error(transparent)]
+    Env(#[from] EnvError),
+    /// The networks.
+    #[error(transparent)]
+    Net(#[from] NetError),
+    /// Exported weights that the embedded inference refuses (a bug, reported, not hidden).
+    #[error("exported weights: {0}")]
+    Export(String),
+    /// A checkpoint that does not fit this configuration.
+    #[error("checkpoint {path}: {reason}")]
+    Checkpoint {
+        /// Path.
+        path: PathBuf,
+        /// What is wrong.
+        reason: String,
+    },
+}
+
+impl From<candle_core::Error> for TrainError {
+    fn from(e: candle_core::Error) -> Self {
+        TrainError::Net(NetError::Candle(e))
+    }
+}
+
+fn io(path: &Path) -> impl FnOnce(std::io::Error) -> TrainError + '_ {
+    move |source| TrainError::Io {
+        path: path.to_path_buf(),
+        source,
+    }
+}
+
+impl TrainConfig {
+    /// Reads and checks a configuration; map paths become relative to the working directory.
+    ///
+    /// # Errors
+    /// [`TrainError::Io`] or [`TrainError::Config`] naming the field.
+    pub fn from_file(path: &Path) -> Result<Self, TrainError> {
+        let text = std::fs::read_to_string(path).map_err(io(path))?;
+        let mut c: TrainConfig =
+            toml::from_str(&text).map_err(|e| TrainError::Config(e.to_string()))?;
+        let base = path.parent().unwrap_or(Path::new("."));
+        for a in &mut c.run.arenas {
+            *a = base.join(&*a);
+        }
+        c.run.validation_arena = base.join(&c.run.validation_arena);
+        c.check()?;
+        Ok(c)
+    }
+
+    /// Checks ranges.
+    ///
+    /// # Errors
+    /// [`TrainError::Config`] naming the field.
+    pub fn check(&self) -> Result<(), TrainError> {
+        let bad = |f: &str, why: &str| Err(TrainError::Config(format!("{f}: {why}")));
+        let r = &self.run;
+        let t = &self.td3;
+        if r.envs == 0 || r.envs > 64 {
+            return bad("run.envs", "must be 1..=64");
+        }
+        if r.chunk == 0 {
+            return bad("run.chunk", "must be at least 1");
+        }
+        if !(r.updates_per_state.is_finite() && (0.0..=16.0).contains(&r.updates_per_state)) {
+            return bad("run.updates_per_state", "must be in [0, 16]");
+        }
+        if r.reward != "apf" && r.reward != "distance" {
+            return bad("run.reward", "must be \"apf\" or \"distance\"");
+        }
+        if !r.distance_per_metre.is_finite() {
+            return bad("run.distance_per_metre", "must be finite");
+        }
+        if init::variant(&r.arch).is_none() {
+            return bad("run.arch", "unknown network variant");
+        }
+        if r.arenas.is_empty() {
+            return bad("run.arenas", "needs at least one training arena");
+        }
+        if r.arenas.contains(&r.validation_arena) {
+            return bad("run.validation_arena", "must not be a training arena");
+        }
+        if !(self.env.decision_hz.is_finite() && (1.0..=100.0).contains(&self.env.decision_hz)) {
+            return bad("env.decision_hz", "must be in [1, 100]");
+        }
+        if self.env.max_steps == 0 {
+            return bad("env.max_steps", "must be at least 1");
+        }
+        let unit = |v: f64| v.is_finite() && v > 0.0 && v <= 1.0;
+        if !(unit(t.gamma) && unit(t.tau)) {
+            return bad("td3.gamma/tau", "must be in (0, 1]");
+        }
+        if !(t.actor_lr.is_finite()
+            && t.actor_lr > 0.0
+            && t.critic_lr.is_finite()
+            && t.critic_lr > 0.0)
+        {
+            return bad("td3.actor_lr/critic_lr", "must be positive");
+        }
+        if t.batch == 0 || t.buffer < t.batch {
+            return bad("td3.batch/buffer", "batch must be >= 1 and buffer >= batch");
+        }
+        if t.buffer > 2_000_000 {
+            return bad("td3.buffer", "at most 2000000 transitions");
+        }
+        for (f, v) in [
+            ("td3.target_noise", t.target_noise),
+            ("td3.noise_clip", t.noise_clip),
+            ("td3.exploration_noise", t.exploration_noise),
+        ] {
+            if !(v.is_finite() && v >= 0.0) {
+                return bad(f, "must be finite and >= 0");
+            }
+        }
+        Ok(())
+    }
+
+    /// The reward this configuration trains on, with the flight configuration's APF.
+    pub fn reward_kind(&self, flight: &Config) -> RewardKind {
+        if self.run.reward == "distance" {
+            RewardKind::Distance {
+                per_metre: self.run.distance_per_metre,
+            }
+        } else {
+            RewardKind::ApfReference(apf_params(flight))
+        }
+    }
+
+    /// The environment settings: episodes from this file, limits, safety layer and altitude
+    /// filter from the flight configuration (the ones the flight binary flies with).
+    pub fn env_config(&self, flight: &Config) -> EnvConfig {
+        EnvConfig {
+            decision_hz: self.env.decision_hz,
+            max_steps: self.env.max_steps,
+            goal_tolerance_m: flight.mission.goal_tolerance_m,
+            goal_height_tolerance_m: flight.mission.goal_height_tolerance_m,
+            takeoff_height_m: flight.mission.takeoff_height_m,
+            reward: self.reward_kind(flight),
+            limits: flight.limits,
+            safety: flight.safety,
+            altitude: flight.altitude,
+        }
+    }
+}
+
+/// The APF controller as the flight configuration sets it up.
+pub fn apf_params(flight: &Config) -> ApfParams {
+    ApfParams {
+        repulse_within_m: flight.apf_repulse_within_m,
+        ..ApfParams::default()
+    }
+}
+
+/// Loads a map.
+///
+/// # Errors
+/// [`TrainError::Map`].
+pub fn load_map(path: &Path) -> Result<World, TrainError> {
+    World::from_file(path).map_err(|source| TrainError::Map {
+        path: path.to_path_buf(),
+        source,
+    })
+}
+
+/// Input normalisation of trained policies: depth and scan to [0, 1], the state roughly to
+/// unit scale (goal range and height are metres, the bearing radians). Without the previous
+/// action its three entries are divided by 1e9, which makes them zero to f32 precision.
+pub fn normalisation(use_previous_action: bool) -> Normalisation {
+    let p = if use_previous_action { 1.0 } else { 1e9 };
+    Normalisation {
+        depth_scale: 1.0 / policy::obs::DEPTH_CLIP_M,
+        lidar_scale: 1.0 / policy::obs::SCAN_CLIP_M,
+        state_mean: vec![3.0, 0.0, 0.0, 1.5, 0.0, 0.0, 0.0],
+        state_std: vec![3.0, 1.5, 1.0, 1.0, p, p, p],
+    }
+}
+
+/// The actor as a manifest and safetensors bytes: what gets committed and what flies.
+///
+/// # Errors
+/// A candle or serialisation error.
+pub fn export_actor(
+    td3: &Td3,
+    arch: &Architecture,
+    norm: &Normalisation,
+    trained_by: &str,
+) -> Result<(Manifest, Vec<u8>), TrainError> {
+    let tensors = td3.actor.export()?;
+    let bytes = init::to_safetensors(&tensors).map_err(TrainError::Export)?;
+    let mut m = init::manifest_for(arch.clone(), "actor.safetensors", trained_by);
+    m.normalisation = norm.clone();
+    Ok((m, bytes))
+}
+
+/// Flight guidance from exported weights, through the embedded inference's loader.
+///
+/// # Errors
+/// [`TrainError::Export`] when the loader refuses them.
+pub fn guidance_from(manifest: &Manifest, bytes: &[u8]) -> Result<PolicyGuidance, TrainError> {
+    let loaded = policy::net::from_parts(manifest.clone(), bytes, Path::new("(exported)"))
+        .map_err(|e| TrainError::Export(e.to_string()))?;
+    PolicyGuidance::new(loaded).map_err(|e| TrainError::Export(e.to_string()))
+}
+
+/// How one episode (one goal attempt) ended.
+#[derive(Debug, Clone, Copy)]
+struct EpisodeEnd {
+    ret: f32,
+    outcome: Outcome,
+}
+
+/// Transitions of one chunk, flat.
+#[derive(Debug, Default)]
+struct ChunkBuf {
+    obs: Vec<f32>,
+    next: Vec<f32>,
+    action: Vec<[f32; 3]>,
+    reward: Vec<f32>,
+    terminal: Vec<bool>,
+    episodes: Vec<EpisodeEnd>,
+}
+
+impl ChunkBuf {
+    fn clear(&mut self) {
+        self.obs.clear();
+        self.next.clear();
+        self.action.clear();
+        self.reward.clear();
+        self.terminal.clear();
+        self.episodes.clear();
+    }
+}
+
+/// One environment and the route it is flying.
+struct Worker {
+    id: usize,
+    worlds: Vec<World>,
+    config: EnvConfig,
+    env: Option<TrainEnv>,
+    route: Vec<[f32; 3]>,
+    next_goal: usize,
+    routes_started: u64,
+    rng: Rng,
+    seed: u64,
+    ret: f32,
+    row: Vec<f32>,
+    norm: Normalisation,
+}
+
+impl Worker {
+    fn start_route(&mut self) -> Result<(), TrainError> {
+        let k = self.routes_started;
+        self.routes_started += 1;
+        let world = &self.worlds[(k / 2) as usize % self.worlds.len()];
+        let reverse = k % 2 == 1;
+        let route = validate::route(world, reverse)
+            .into_iter()
+            .map(|(_, g)| g)
+            .collect();
+        let seed = self.seed ^ ((self.id as u64) << 48) ^ (k << 8);
+        self.env = Some(TrainEnv::new(world.clone(), 0, self.config, seed)?);
+        self.route = route;
+        self.next_goal = 0;
+        self.begin_goal();
+        Ok(())
+    }
+
+    fn begin_goal(&mut self) {
+        if let Some(env) = &mut self.env {
+            let g = self.route[self.next_goal];
+            let obs = env.set_goal(g);
+            normalise_row(&self.norm, obs, &mut self.row);
+        }
+        self.ret = 0.0;
+    }
+
+    /// Collects `n` decisions with `actor` (random actions while `None`) plus Gaussian noise.
+    fn collect(
+        &mut self,
+        n: usize,
+        mut actor: Option<PolicyGuidance>,
+        noise: f64,
+        buf: &mut ChunkBuf,
+    ) -> Result<(), TrainError> {
+        buf.clear();
+        let mut next_row = vec![0.0f32; INPUT_LEN];
+        for _ in 0..n {
+            if self.env.is_none() || self.route.is_empty() {
+                self.start_route()?;
+            }
+            let Some(env) = self.env.as_mut() else {
+                continue;
+            };
+            let action = match actor.as_mut() {
+                Some(a) => {
+                    let d = a.decide(env.observation()).to_array();
+                    d.map(|x| (x + self.rng.gauss(noise) as f32).clamp(-1.0, 1.0))
+                }
+                None => [0; 3].map(|_| self.rng.uniform(-1.0, 1.0) as f32),
+            };
+            let step = env.step(Action {
+                vx: action[0],
+                yaw_rate: action[1],
+                vz_up: action[2],
+            });
+            normalise_row(&self.norm, env.observation(), &mut next_row);
+            buf.obs.extend_from_slice(&self.row);
+            buf.next.extend_from_slice(&next_row);
+            buf.action.push(action);
+            buf.reward.push(step.reward);
+            let terminal = matches!(
+                step.outcome,
+                Some(Outcome::GoalReached | Outcome::Collision)
+            );
+            buf.terminal.push(terminal);
+            self.ret += step.reward;
+            std::mem::swap(&mut self.row, &mut next_row);
+            if let Some(outcome) = step.outcome {
+                buf.episodes.push(EpisodeEnd {
+                    ret: self.ret,
+                    outcome,
+                });
+                if outcome == Outcome::GoalReached && self.next_goal + 1 < self.route.len() {
+                    self.next_goal += 1;
+                    self.begin_goal();
+                } else {
+                    self.env = None;
+                }
+            }
+        }
+        Ok(())
+    }
+}
+
+/// What a training run did.
+#[derive(Debug, Clone)]
+pub struct TrainReport {
+    /// States collected (including those before a resume).
+    pub states: u64,
+    /// Episodes (goal attempts).
+    pub episodes: u64,
+    /// TD3 updates.
+    pub updates: u64,
+    /// Wall-clock seconds of this invocation.
+    pub wall_s: f64,
+    /// Validation scores: (states, score).
+    pub validations: Vec<(u64, Score)>,
+    /// The best validation, if any ran.
+    pub best: Option<(u64, Score)>,
+    /// Last losses (critic, actor); finite in a healthy run.
+    pub last_losses: (f32, f32),
+    /// Transitions in the replay buffer at the end.
+    pub replay_len: usize,
+}
+
+/// The checkpoint's bookkeeping, beside its tensors.
+#[derive(Debug, Clone, Serialize, Deserialize)]
+struct CheckpointMeta {
+    states: u64,
+    episodes: u64,
+    updates: u64,
+    seed: u64,
+    reward: String,
+    arch: String,
+    best: Option<(u64, u32, u32, f64)>,
+    wall_s: f64,
+}
+
+/// Options of one invocation.
+#[derive(Debug, Clone, Default)]
+pub struct RunOptions {
+    /// Output directory (curves, plots, checkpoints, the best policy).
+    pub out: PathBuf,
+    /// Continue from `out/checkpoint.*`.
+    pub resume: bool,
+    /// Draw the progress bar.
+    pub progress: bool,
+    /// Stop after this many states even if the config asks for more (the smoke test).
+    pub max_states: Option<u64>,
+    /// Validation threads.
+    pub threads: usize,
+}
+
+/// Trains as `cfg` says; writes `learning_curve.csv`, `validation.csv`, `learning_curve.png`
+/// and `.svg`, `checkpoint.safetensors` + `.json` and `best/` (manifest and weights of the
+/// best validated actor) into `opts.out`.
+///
+/// # Errors
+/// [`TrainError`] for files, maps, the environment or the networks.
+pub fn train(
+    cfg: &TrainConfig,
+    flight: &Config,
+    opts: &RunOptions,
+) -> Result<TrainReport, TrainError> {
+    let t0 = Instant::now();
+    std::fs::create_dir_all(&opts.out).map_err(io(&opts.out))?;
+    let arch = init::variant(&cfg.run.arch)
+        .ok_or_else(|| TrainError::Config("run.arch: unknown variant".into()))?;
+    let worlds = cfg
+        .run
+        .arenas
+        .iter()
+        .map(|p| load_map(p))
+        .collect::<Result<Vec<_>, _>>()?;
+    let validation_world = load_map(&cfg.run.validation_arena)?;
+    let env_config = cfg.env_config(flight);
+    let norm = normalisation(cfg.run.use_previous_action);
+    let val_config = EnvConfig {
+        reward: RewardKind::Distance { per_metre: 0.0 },
+        ..env_config
+    };
+    let mut rng = Rng::new(cfg.run.seed);
+    let mut td3 = Td3::new(&arch, cfg.td3, &mut rng)?;
+    let trained_by = format!(
+        "flight train (TD3, {} reward, seed {})",
+        cfg.run.reward, cfg.run.seed
+    );
+    let ckpt_t = opts.out.join("checkpoint.safetensors");
+    let ckpt_j = opts.out.join("checkpoint.json");
+    let (mut states, mut episodes, mut best, mut wall_before) = (0u64, 0u64, None, 0.0);
+    if opts.resume {
+        let meta: CheckpointMeta = serde_json::from_str(
+            &std::fs::read_to_string(&ckpt_j).map_err(io(&ckpt_j))?,
+        )
+        .map_err(|e| TrainError::Checkpoint {
+            path: ckpt_j.clone(),
+            reason: e.to_string(),
+        })?;
+        if meta.reward != cfg.run.reward || meta.arch != cfg.run.arch {
+            return Err(TrainError::Checkpoint {
+                path: ckpt_j,
+                reason: format!(
+                    "made with reward {} / arch {}, the config says {} / {}",
+                    meta.reward, meta.arch, cfg.run.reward, cfg.run.arch
+                ),
+            });
+        }
+        let bytes = std::fs::read(&ckpt_t).map_err(io(&ckpt_t))?;
+        let st =
+            safetensors::SafeTensors::deserialize(&bytes).map_err(|e| TrainError::Checkpoint {
+                path: ckpt_t.clone(),
+                reason: e.to_string(),
+            })?;
+        let get = |name: &str| -> Option<Vec<f32>> {
+            let t = st.tensor(name).ok()?;
+            (t.dtype() == safetensors::Dtype::F32).then(|| {
+                t.data()
+                    .chunks_exact(4)
+                    .map(|b| f32::from_le_bytes([b[0], b[1], b[2], b[3]]))
+                    .collect()
+            })
+        };
+        td3.restore(meta.updates, &get)?;
+        states = meta.states;
+        episodes = meta.episodes;
+        wall_before = meta.wall_s;
+        best = meta.best.map(|(s, g, c, t)| {
+            (
+                s,
+                Score {
+                    goals: g,
+                    collisions: c,
+                    mean_goal_time_s: t,
+                    ..Score::default()
+                },
+            )
+        });
+        // Fresh noise streams after a resume, still determined by the seed and the count.
+        rng = Rng::new(cfg.run.seed ^ states.wrapping_mul(0x9E37_79B9));
+    }
+    let target_states = opts
+        .max_states
+        .map_or(cfg.run.states, |m| m.min(cfg.run.states));
+    let mut replay = Replay::new(cfg.td3.buffer);
+    let mut workers: Vec<Worker> = (0..cfg.run.envs)
+        .map(|id| Worker {
+            id,
+            worlds: worlds.clone(),
+            config: env_config,
+            env: None,
+            route: Vec::new(),
+            next_goal: 0,
+            routes_started: (id as u64) + states / 100,
+            rng: Rng::new(cfg.run.seed ^ (0xA5A5 + id as u64) ^ states),
+            seed: cfg.run.seed ^ states,
+            ret: 0.0,
+            row: vec![0.0; INPUT_LEN],
+            norm: norm.clone(),
+        })
+        .collect();
+    let mut bufs: Vec<ChunkBuf> = (0..cfg.run.envs).map(|_| ChunkBuf::default()).collect();
+    let bar = if opts.progress {
+        indicatif::ProgressBar::new(target_states)
+    } else {
+        indicatif::ProgressBar::hidden()
+    };
+    bar.set_style(
+        indicatif::ProgressStyle::with_template(
+            "{elapsed_precise} [{bar:30}] {pos}/{len} states (eta {eta}) {msg}",
+        )
+        .unwrap_or_else(|_| indicatif::ProgressStyle::default_bar())
+        .progress_chars("=> "),
+    );
+    bar.set_position(states);
+    let curve_path = opts.out.join("learning_curve.csv");
+    let val_path = opts.out.join("validation.csv");
+    let mut curve = if opts.resume {
+        std::fs::read_to_string(&curve_path).unwrap_or_default()
+    } else {
+        "states,episodes,wall_s,mean_return_50,success_50,collisions_50,critic_loss,actor_loss\n"
+            .to_string()
+    };
+    let mut val_csv = if opts.resume {
+        std::fs::read_to_string(&val_path).unwrap_or_default()
+    } else {
+        "states,goals,attempts,collisions,timeouts,mean_goal_time_s\n".to_string()
+    };
+    let mut recent: std::collections::VecDeque<EpisodeEnd> = Default::default();
+    let mut pending_updates = 0.0f64;
+    let mut validations = Vec::new();
+    let mut last_losses = (f32::NAN, f32::NAN);
+    let mut next_validation =
+        (states / cfg.run.validate_every.max(1) + 1) * cfg.run.validate_every.max(1);
+    let learn_from = cfg.run.warmup_states.max(cfg.td3.batch as u64) as usize;
+    while states < target_states {
+        let random = states < cfg.run.warmup_states && !opts.resume;
+        let snapshot = if random {
+            None
+        } else {
+            let (m, b) = export_actor(&td3, &arch, &norm, &trained_by)?;
+            Some(guidance_from(&m, &b)?)
+        };
+        let chunk = cfg.run.chunk.min(
+            usize::try_from((target_states - states).div_ceil(cfg.run.envs as u64))
+                .unwrap_or(usize::MAX),
+        );
+        let n_updates = if replay.len() >= learn_from {
+            let n = pending_updates.floor();
+            pending_updates -= n;
+            n as u64
+        } else {
+            pending_updates = 0.0;
+            0
+        };
+        let noise = cfg.td3.exploration_noise;
+        let (results, losses) = std::thread::scope(|s| {
+            let handles: Vec<_> = workers
+                .iter_mut()
+                .zip(bufs.iter_mut())
+                .map(|(w, b)| {
+                    let snap = snapshot.clone();
+                    s.spawn(move || w.collect(chunk, snap, noise, b))
+                })
+                .collect();
+            let mut losses = Vec::with_capacity(n_updates as usize);
+            for _ in 0..n_updates {
+                losses.push(td3.update(&replay, &mut rng));
+            }
+            let results: Vec<Result<(), TrainError>> = handles
+                .into_iter()
+                .map(|h| h.join().unwrap_or_else(|e| std::panic::resume_unwind(e)))
+                .collect();
+            (results, losses)
+        });
+        for r in results {
+            r?;
+        }
+        let (mut cl, mut al, mut na) = (0.0f64, 0.0f64, 0u32);
+        let n_losses = losses.len();
+        for l in losses {
+            let l = l?;
+            cl += f64::from(l.critic);
+            if let Some(a) = l.actor {
+                al += f64::from(a);
+                na += 1;
+            }
+        }
+        if n_losses > 0 {
+            last_losses = (
+                (cl / n_losses as f64) as f32,
+                if na > 0 {
+                    (al / f64::from(na)) as f32
+                } else {
+                    f32::NAN
+                },
+            );
+        }
+        let mut collected = 0u64;
+        for b in &bufs {
+            for i in 0..b.reward.len() {
+                replay.push(&Transition {
+                    obs: &b.obs[i * INPUT_LEN..(i + 1) * INPUT_LEN],
+                    action: b.action[i],
+                    reward: b.reward[i],
+                    next_obs: &b.next[i * INPUT_LEN..(i + 1) * INPUT_LEN],
+                    terminal: b.terminal[i],
+                });
+            }
+            collected += b.reward.len() as u64;
+            for e in &b.episodes {
+                recent.push_back(*e);
+                if recent.len() > 50 {
+                    recent.pop_front();
+                }
+                episodes += 1;
+            }
+        }
+        states += collected;
+        pending_updates += collected as f64 * cfg.run.updates_per_state;
+        let n = recent.len().max(1) as f32;
+        let mean_ret = recent.iter().map(|e| e.ret).sum::<f32>() / n;
+        let success = recent
+            .iter()
+            .filter(|e| e.outcome == Outcome::GoalReached)
+            .count() as f32
+            / n;
+        let coll = recent
+            .iter()
+            .filter(|e| e.outcome == Outcome::Collision)
+            .count() as f32
+            / n;
+        let wall = wall_before + t0.elapsed().as_secs_f64();
+        curve.push_str(&format!(
+            "{states},{episodes},{wall:.1},{mean_ret:.3},{success:.3},{coll:.3},{:.5},{:.5}\n",
+            last_losses.0, last_losses.1
+        ));
+        bar.set_position(states);
+        bar.set_message(format!(
+            "ep return {mean_ret:.1} | success {:.0}% | best val {}",
+            success * 100.0,
+            best.as_ref().map_or("-".to_string(), |(_, s)| format!(
+                "{}/{}",
+                s.goals,
+                cfg.run.validation_runs * validation_world.goals.len() as u32
+            ))
+        ));
+        if states >= next_validation || states >= target_states {
+            next_validation += cfg.run.validate_every.max(1);
+            let (m, b) = export_actor(&td3, &arch, &norm, &trained_by)?;
+            if cfg.run.validation_runs > 0 {
+                let g = guidance_from(&m, &b)?;
+                let score = validate::protocol(
+                    &validation_world,
+                    val_config,
+                    cfg.run.validation_runs,
+                    opts.threads.max(1),
+                    || g.clone(),
+                )?;
+                val_csv.push_str(&format!(
+                    "{states},{},{},{},{},{:.2}\n",
+                    score.goals,
+                    score.attempts,
+                    score.collisions,
+                    score.timeouts,
+                    score.mean_goal_time_s
+                ));
+                bar.suspend(|| eprintln!("validation at {states} states: {score}"));
+                validations.push((states, score.clone()));
+                // Every validated actor is kept (78 kB each), for selection and inspection.
+                let dir = opts.out.join("checkpoints").join(states.to_string());
+                std::fs::create_dir_all(&dir).map_err(io(&dir))?;
+                let mut mc = m.clone();
+                mc.provenance.validation = format!("{score}, after {states} states");
+                write_policy(&dir, &mc, &b)?;
+                if best.as_ref().is_none_or(|(_, b)| score.better_than(b)) {
+                    best = Some((states, score.clone()));
+                    let dir = opts.out.join("best");
+                    std::fs::create_dir_all(&dir).map_err(io(&dir))?;
+                    let mut m = m;
+                    m.provenance.arenas = cfg
+                        .run
+                        .arenas
+                        .iter()
+                        .map(|p| {
+                            p.file_name().map_or_else(
+                                || p.display().to_string(),
+                                |f| f.to_string_lossy().into_owned(),
+                            )
+                        })
+                        .collect();
+                    m.provenance.validation = format!(
+                        "{score} on {} ({} runs), after {states} states",
+                        validation_world.name, cfg.run.validation_runs
+                    );
+                    m.provenance.date = date_now();
+                    write_policy(&dir, &m, &b)?;
+                }
+            }
+            // Checkpoint with each validation, and write the curves so far.
+            let st = td3.state()?;
+            let bytes = init::to_safetensors(&st).map_err(TrainError::Export)?;
+            std::fs::write(&ckpt_t, bytes).map_err(io(&ckpt_t))?;
+            let meta = CheckpointMeta {
+                states,
+                episodes,
+                updates: td3.updates,
+                seed: cfg.run.seed,
+                reward: cfg.run.reward.clone(),
+                arch: cfg.run.arch.clone(),
+                best: best
+                    .as_ref()
+                    .map(|(s, b)| (*s, b.goals, b.collisions, b.mean_goal_time_s)),
+                wall_s: wall,
+            };
+            let text = serde_json::to_string_pretty(&meta)
+                .map_err(|e| TrainError::Export(e.to_string()))?;
+            std::fs::write(&ckpt_j, text).map_err(io(&ckpt_j))?;
+            write_outputs(&opts.out, &curve, &val_csv)?;
+        }
+    }
+    write_outputs(&opts.out, &curve, &val_csv)?;
+    bar.finish_and_clear();
+    Ok(TrainReport {
+        states,
+        episodes,
+        updates: td3.updates,
+        wall_s: t0.elapsed().as_secs_f64(),
+        validations,
+        best,
+        last_losses,
+        replay_len: replay.len(),
+    })
+}
+
+/// Writes `manifest.json` and the weights it names into `dir`.
+fn write_policy(dir: &Path, m: &Manifest, weights: &[u8]) -> Result<(), TrainError> {
+    let mp = dir.join("manifest.json");
+    let text = serde_json::to_string_pretty(m).map_err(|e| TrainError::Export(e.to_string()))?;
+    std::fs::write(&mp, text).map_err(io(&mp))?;
+    let wp = dir.join(&m.weights);
+    std::fs::write(&wp, weights).map_err(io(&wp))
+}
+
+fn write_outputs(out: &Path, curve: &str, val: &str) -> Result<(), TrainError> {
+    let cp = out.join("learning_curve.csv");
+    std::fs::write(&cp, curve).map_err(io(&cp))?;
+    let vp = out.join("validation.csv");
+    std::fs::write(&vp, val).map_err(io(&vp))?;
+    let (png, svg) = plot::learning_curve(curve, val);
+    let pp = out.join("learning_curve.png");
+    std::fs::write(&pp, png).map_err(io(&pp))?;
+    let sp = out.join("learning_curve.svg");
+    std::fs::write(&sp, svg).map_err(io(&sp))?;
+    Ok(())
+}
+
+/// Today's date (UTC, ISO 8601) from the system clock.
+fn date_now() -> String {
+    let secs = std::time::SystemTime::now()
+        .duration_since(std::time::UNIX_EPOCH)
+        .map_or(0, |d| d.as_secs());
+    let days = (secs / 86_400) as i64;
+    // Civil from days (Howard Hinnant's algorithm).
+    let z = days + 719_468;
+    let era = z.div_euclid(146_097);
+    let doe = z - era * 146_097;
+    let yoe = (doe - doe / 1460 + doe / 36_524 - doe / 146_096) / 365;
+    let doy = doe - (365 * yoe + yoe / 4 - yoe / 100);
+    let mp = (5 * doy + 2) / 153;
+    let d = doy - (153 * mp + 2) / 5 + 1;
+    let m = if mp < 10 { mp + 3 } else { mp - 9 };
+    let y = yoe + era * 400 + i64::from(m <= 2);
+    format!("{y:04}-{m:02}-{d:02}")
+}

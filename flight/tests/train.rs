@@ -1,0 +1,187 @@
+//! The trainer end to end, small: a few hundred TD3 steps against the lockstep SITL (losses
+//! finite, buffer filled, curves, plot and checkpoint written, a resume that carries on), and
+//! parity of the exported actor with the embedded inference that flies it.
+
+use flight::config::Config;
+use flight::train::env::TrainEnv;
+use flight::train::td3::{Td3, Td3Params};
+use flight::train::trainer::{
+    export_actor, guidance_from, load_map, normalisation, train, EnvSection, RunConfig, RunOptions,
+    TrainConfig,
+};
+use policy::net::init::variant;
+use policy::net::{normalise_row, INPUT_LEN};
+use policy::{Action, Guidance};
+use sitl::noise::Rng;
+use std::path::PathBuf;
+
+fn maps(name: &str) -> PathBuf {
+    PathBuf::from(env!("CARGO_MANIFEST_DIR"))
+        .join("../sitl/maps")
+        .join(name)
+}
+
+fn params() -> Td3Params {
+    Td3Params {
+        gamma: 0.95,
+        tau: 0.005,
+        actor_lr: 1e-3,
+        critic_lr: 1e-3,
+        batch: 32,
+        buffer: 2000,
+        policy_delay: 2,
+        target_noise: 0.2,
+        noise_clip: 0.5,
+        exploration_noise: 0.2,
+    }
+}
+
+fn smoke_config() -> TrainConfig {
+    TrainConfig {
+        run: RunConfig {
+            seed: 7,
+            states: 400,
+            envs: 2,
+            chunk: 50,
+            warmup_states: 100,
+            updates_per_state: 1.0,
+            validate_every: 200,
+            validation_runs: 0,
+            reward: "apf".into(),
+            distance_per_metre: 2.0,
+            arch: "dense".into(),
+            use_previous_action: true,
+            arenas: vec![maps("train_corridors.toml"), maps("train_platforms.toml")],
+            validation_arena: maps("validation_arena.toml"),
+        },
+        env: EnvSection {
+            decision_hz: 10.0,
+            max_steps: 100,
+        },
+        td3: params(),
+    }
+}
+
+#[test]
+fn a_short_run_fills_the_buffer_with_finite_losses_and_resumes() {
+    let cfg = smoke_config();
+    cfg.check().expect("valid config");
+    let flight = Config::bundled().expect("config");
+    let out = std::env::temp_dir().join(format!("flight-train-smoke-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&out);
+    let opts = RunOptions {
+        out: out.clone(),
+        resume: false,
+        progress: false,
+        max_states: None,
+        threads: 1,
+    };
+    let r = train(&cfg, &flight, &opts).expect("training runs");
+    assert_eq!(r.states, 400);
+    assert_eq!(r.replay_len, 400, "every state is in the buffer");
+    assert!(r.updates > 100, "updates ran: {}", r.updates);
+    assert!(
+        r.last_losses.0.is_finite() && r.last_losses.1.is_finite(),
+        "losses {:?}",
+        r.last_losses
+    );
+    assert!(r.episodes > 0);
+    let curve = std::fs::read_to_string(out.join("learning_curve.csv")).expect("curve");
+    assert!(curve.lines().count() > 2, "{curve}");
+    let png = std::fs::read(out.join("learning_curve.png")).expect("png");
+    assert_eq!(&png[1..4], b"PNG");
+    assert!(out.join("checkpoint.safetensors").exists());
+
+    // Resume: carries on from 400 states with the saved networks and counters.
+    let mut more = cfg.clone();
+    more.run.states = 600;
+    let r2 = train(
+        &more,
+        &flight,
+        &RunOptions {
+            resume: true,
+            ..opts.clone()
+        },
+    )
+    .expect("resumes");
+    assert_eq!(r2.states, 600);
+    assert!(r2.updates > r.updates, "{} then {}", r.updates, r2.updates);
+    assert!(r2.last_losses.0.is_finite());
+    let _ = std::fs::remove_dir_all(&out);
+}
+
+#[test]
+fn a_resume_refuses_a_checkpoint_of_another_reward() {
+    let cfg = smoke_config();
+    let flight = Config::bundled().expect("config");
+    let out = std::env::temp_dir().join(format!("flight-train-mismatch-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&out);
+    std::fs::create_dir_all(&out).expect("dir");
+    std::fs::write(
+        out.join("checkpoint.json"),
+        r#"{"states":10,"episodes":1,"updates":1,"seed":1,"reward":"distance","arch":"dense","best":null,"wall_s":1.0}"#,
+    )
+    .expect("write");
+    let e = train(
+        &cfg,
+        &flight,
+        &RunOptions {
+            out: out.clone(),
+            resume: true,
+            progress: false,
+            max_states: None,
+            threads: 1,
+        },
+    )
+    .expect_err("mismatch");
+    assert!(e.to_string().contains("distance"), "{e}");
+    let _ = std::fs::remove_dir_all(&out);
+}
+
+#[test]
+fn exported_actor_matches_the_embedded_inference() {
+    let arch = variant("dense").expect("variant");
+    let mut rng = Rng::new(3);
+    let td3 = Td3::new(&arch, params(), &mut rng).expect("td3");
+    let norm = normalisation(true);
+    let (manifest, bytes) = export_actor(&td3, &arch, &norm, "parity test").expect("export");
+    let mut flying = guidance_from(&manifest, &bytes).expect("the loader takes it");
+    // Real observations from the lockstep SITL.
+    let flight = Config::bundled().expect("config");
+    let cfg = smoke_config();
+    let world = load_map(&cfg.run.validation_arena).expect("map");
+    let mut env = TrainEnv::new(world, 0, cfg.env_config(&flight), 5).expect("env");
+    env.set_goal([9.0, 1.0, -1.5]);
+    let mut rows = Vec::new();
+    let mut ours = Vec::new();
+    for i in 0..24 {
+        let obs = env.observation().clone();
+        let mut row = vec![0.0; INPUT_LEN];
+        normalise_row(&norm, &obs, &mut row);
+        rows.extend_from_slice(&row);
+        ours.push(flying.decide(&obs).to_array());
+        let turn = if i % 2 == 0 { 0.5 } else { -0.3 };
+        env.step(Action {
+            vx: 0.6,
+            yaw_rate: turn,
+            vz_up: 0.1,
+        });
+    }
+    let x = candle_core::Tensor::from_vec(rows, (24, INPUT_LEN), &candle_core::Device::Cpu)
+        .expect("tensor");
+    let theirs = td3
+        .actor
+        .forward(&x, None)
+        .expect("forward")
+        .to_vec2::<f32>()
+        .expect("values");
+    let mut worst = 0.0f32;
+    for (a, b) in ours.iter().zip(&theirs) {
+        for k in 0..3 {
+            worst = worst.max((a[k] - b[k]).abs());
+        }
+    }
+    assert!(worst < 1e-5, "largest difference {worst}");
+    // Not a degenerate comparison: the outputs vary with the observation.
+    assert!(ours.iter().any(|a| (a[0] - ours[0][0]).abs() > 1e-4));
+}
