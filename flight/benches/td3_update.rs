@@ -1,6 +1,6 @@
 //! TD3 update cost: one update (batch sampled from a filled replay buffer, both critics, the
 //! delayed actor step and the target updates every second update) of the `dense` networks
-//! the trainer trains, on the CPU through candle.
+//! the trainer trains, on the CPU through candle, one thread.
 //!
 //! Run: `cargo bench -p flight --bench td3_update`. Results go in docs/benchmarks.md.
 
@@ -11,13 +11,15 @@ use sitl::noise::Rng;
 use std::time::Instant;
 
 fn main() {
+    // As `flight train` runs it: candle on one thread (the other core steps environments).
+    std::env::set_var("RAYON_NUM_THREADS", "1");
     let arch = variant("dense").expect("dense variant");
     let params = Td3Params {
         gamma: 0.95,
         tau: 0.005,
         actor_lr: 1e-3,
         critic_lr: 1e-3,
-        batch: 64,
+        batch: 128,
         buffer: 10_000,
         policy_delay: 2,
         target_noise: 0.2,

@@ -6,7 +6,9 @@
 //!   interpolated at each estimate's stamp.
 //! - Real floor changes are steps of more than 0.3 m in the true height of the surface under
 //!   the vehicle; detected ones are the estimator's. A real change is matched by a detection of
-//!   the same sign within 1 s; unmatched detections are invented.
+//!   the same sign within 1 s. A further detection of the same sign within 1 s of a matched
+//!   change is the rest of that step, seen in two parts as the camera's regions cross the edge
+//!   one after another (counted as a split part); other unmatched detections are invented.
 
 use crate::plot::{time_series_svg, Series};
 use sitl::truth_log::{self, TruthRow};
@@ -71,6 +73,8 @@ pub struct AltitudeReport {
     pub detected_changes: Vec<FloorChange>,
     /// Real changes matched by a detection.
     pub matched: usize,
+    /// Detections that are the second part of a matched change.
+    pub split_parts: usize,
     /// Detections that match no real change.
     pub invented: usize,
     /// Time series for the plot: seconds, truth, raw, corrected (metres up), surface below.
@@ -147,6 +151,25 @@ fn stats(errors: &[f64]) -> ErrorStats {
     }
 }
 
+/// Matches detected floor changes to real ones: (matched, split parts, invented).
+fn classify(real: &[FloorChange], detected: &[FloorChange]) -> (usize, usize, usize) {
+    let near = |d: &FloorChange, r: &FloorChange| {
+        (d.t_s - r.t_s).abs() <= MATCH_WINDOW_S && d.step_m * r.step_m > 0.0
+    };
+    let mut used = vec![false; detected.len()];
+    let mut matched = 0;
+    for r in real {
+        if let Some(i) = (0..detected.len()).find(|&i| !used[i] && near(&detected[i], r)) {
+            used[i] = true;
+            matched += 1;
+        }
+    }
+    let split = (0..detected.len())
+        .filter(|&i| !used[i] && real.iter().any(|r| near(&detected[i], r)))
+        .count();
+    (matched, split, detected.len() - matched - split)
+}
+
 /// Evaluates the flight log at `log` against the truth log at `truth`.
 ///
 /// # Errors
@@ -201,24 +224,15 @@ pub fn evaluate(log: &Path, truth: &Path) -> Result<AltitudeReport, EvalError> {
             });
         }
     }
-    let mut used = vec![false; detected_changes.len()];
-    let mut matched = 0;
-    for r in &real_changes {
-        let hit = detected_changes.iter().enumerate().position(|(i, d)| {
-            !used[i] && (d.t_s - r.t_s).abs() <= MATCH_WINDOW_S && d.step_m * r.step_m > 0.0
-        });
-        if let Some(i) = hit {
-            used[i] = true;
-            matched += 1;
-        }
-    }
+    let (matched, split_parts, invented) = classify(&real_changes, &detected_changes);
     Ok(AltitudeReport {
         samples: raw.len(),
         airborne_s,
         raw: stats(&raw),
         corrected: stats(&corrected),
         max_slam_drift_m: truth.iter().fold(0.0, |m, r| m.max(r.slam_z_error_m.abs())),
-        invented: detected_changes.len() - matched,
+        invented,
+        split_parts,
         real_changes,
         detected_changes,
         matched,
@@ -245,6 +259,7 @@ impl AltitudeReport {
             "real_floor_changes": changes(&self.real_changes),
             "detected_floor_changes": changes(&self.detected_changes),
             "matched": self.matched,
+            "split_parts": self.split_parts,
             "invented": self.invented,
         })
     }
@@ -252,7 +267,7 @@ impl AltitudeReport {
     /// Human-readable lines.
     pub fn render(&self) -> String {
         format!(
-            "altitude vs truth ({} samples, {:.0} s airborne):\n  SLAM z:     RMSE {:.3} m, max {:.3} m (SITL drift up to {:.3} m)\n  corrected:  RMSE {:.3} m, max {:.3} m\n  floor changes: {} real, {} detected, {} matched, {} invented\n",
+            "altitude vs truth ({} samples, {:.0} s airborne):\n  SLAM z:     RMSE {:.3} m, max {:.3} m (SITL drift up to {:.3} m)\n  corrected:  RMSE {:.3} m, max {:.3} m\n  floor changes: {} real, {} detected, {} matched, {} split parts, {} invented\n",
             self.samples,
             self.airborne_s,
             self.raw.rmse_m,
@@ -263,6 +278,7 @@ impl AltitudeReport {
             self.real_changes.len(),
             self.detected_changes.len(),
             self.matched,
+            self.split_parts,
             self.invented
         )
     }
@@ -313,5 +329,24 @@ impl AltitudeReport {
             ],
             &markers,
         )
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn fc(t_s: f64, step_m: f64) -> FloorChange {
+        FloorChange { t_s, step_m }
+    }
+
+    #[test]
+    fn a_step_seen_in_two_parts_is_not_invented_but_a_stray_one_is() {
+        let real = [fc(43.08, 1.0), fc(53.09, -1.0)];
+        let detected = [fc(43.17, 0.99), fc(53.21, -0.43), fc(53.27, -0.56)];
+        assert_eq!(classify(&real, &detected), (2, 1, 0));
+        // Wrong sign, or far from any real change: invented.
+        let detected = [fc(43.17, 0.99), fc(53.21, 0.4), fc(70.0, -0.5)];
+        assert_eq!(classify(&real, &detected), (1, 0, 2));
     }
 }

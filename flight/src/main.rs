@@ -103,12 +103,19 @@ enum Cmd {
         /// Training configuration (its validation arena, episode settings and run count).
         #[arg(long, default_value = "flight/config/train.toml")]
         config: PathBuf,
-        /// `apf`, or a policy manifest path.
+        /// `apf`, `trained` (the bundled actor), or a policy manifest path.
         #[arg(long, default_value = "apf")]
         guidance: String,
         /// Override the number of runs.
         #[arg(long)]
         runs: Option<u32>,
+        /// Another arena (a map whose goals are the route) instead of the validation arena.
+        #[arg(long)]
+        arena: Option<PathBuf>,
+        /// Decide at this rate instead of the config's (the flight loop decides at 50 Hz);
+        /// the time allowed per goal stays the same.
+        #[arg(long)]
+        decision_hz: Option<f64>,
         /// Also write the score as JSON here.
         #[arg(long)]
         json: Option<PathBuf>,
@@ -159,7 +166,22 @@ fn load(fly: &FlyArgs) -> anyhow::Result<(Config, World)> {
             matches!(config.guidance, flight::config::GuidanceKind::Policy { .. }),
             "--guidance policy needs --policy MANIFEST (or guidance.manifest in the config)"
         ),
-        (None, None) => {}
+        (None, None) => {
+            // The trained actor was validated on single-vehicle goals only; on team legs (team
+            // mates as obstacles, graph waypoints near walls) it collided in testing, so team
+            // missions fly the APF controller unless a guidance is named (docs/training.md).
+            if fly.team_server.is_some()
+                && matches!(config.guidance, flight::config::GuidanceKind::Trained)
+            {
+                eprintln!(
+                    "flight: team legs fly the APF controller (the trained policy is validated \
+                     for single-vehicle goals only; --guidance trained overrides)"
+                );
+                config.guidance = flight::config::GuidanceKind::Apf {
+                    repulse_within_m: config.apf_repulse_within_m,
+                };
+            }
+        }
     }
     if let Some(id) = fly.system_id {
         anyhow::ensure!(id > 0, "--system-id: 0 is the broadcast id");
@@ -358,15 +380,27 @@ fn run(cli: Cli) -> anyhow::Result<bool> {
             config,
             guidance,
             runs,
+            arena,
+            decision_hz,
             json,
         } => {
             let tc = flight::train::trainer::TrainConfig::from_file(&config)?;
             let flight_config = Config::bundled()?;
-            let world = flight::train::trainer::load_map(&tc.run.validation_arena)?;
-            let env = flight::train::env::EnvConfig {
+            let world = flight::train::trainer::load_map(
+                arena.as_deref().unwrap_or(&tc.run.validation_arena),
+            )?;
+            let mut env = flight::train::env::EnvConfig {
                 reward: flight::train::reward::RewardKind::Distance { per_metre: 0.0 },
                 ..tc.env_config(&flight_config)
             };
+            if let Some(hz) = decision_hz {
+                anyhow::ensure!(
+                    hz.is_finite() && (1.0..=100.0).contains(&hz),
+                    "--decision-hz must be in [1, 100]"
+                );
+                env.max_steps = (f64::from(env.max_steps) * hz / env.decision_hz).round() as u32;
+                env.decision_hz = hz;
+            }
             let runs = runs.unwrap_or(tc.run.validation_runs);
             let score = if guidance == "apf" {
                 let params = flight::train::trainer::apf_params(&flight_config);
@@ -374,8 +408,12 @@ fn run(cli: Cli) -> anyhow::Result<bool> {
                     policy::apf::ApfGuidance { params }
                 })?
             } else {
-                let loaded = policy::net::load(Path::new(&guidance))
-                    .with_context(|| format!("policy manifest {guidance}"))?;
+                let loaded = if guidance == "trained" {
+                    policy::net::bundled().context("the bundled trained policy")?
+                } else {
+                    policy::net::load(Path::new(&guidance))
+                        .with_context(|| format!("policy manifest {guidance}"))?
+                };
                 let g = policy::net::PolicyGuidance::new(loaded)
                     .with_context(|| format!("policy manifest {guidance}"))?;
                 flight::train::validate::protocol(&world, env, runs, 2, || g.clone())?

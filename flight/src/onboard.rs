@@ -155,11 +155,17 @@ pub fn guidance_of(config: &Config) -> anyhow::Result<(Box<dyn Guidance + Send>,
         GuidanceKind::Policy { manifest } => {
             let loaded = policy::net::load(manifest)
                 .with_context(|| format!("policy manifest {}", manifest.display()))?;
-            learned(loaded, config, &manifest.display().to_string())?
+            learned(loaded, config, &manifest.display().to_string(), None)?
         }
         GuidanceKind::Trained => {
             let loaded = policy::net::bundled().context("the bundled trained policy")?;
-            learned(loaded, config, "bundled (policy/weights/td3_apf)")?
+            let name = format!("trained ({})", loaded.manifest.provenance.trained_by);
+            learned(
+                loaded,
+                config,
+                "bundled (policy/weights/td3_apf)",
+                Some(name),
+            )?
         }
     })
 }
@@ -169,6 +175,7 @@ fn learned(
     loaded: policy::net::LoadedPolicy,
     config: &Config,
     what: &str,
+    name: Option<String>,
 ) -> anyhow::Result<(Box<dyn Guidance + Send>, Limits)> {
     let a = loaded.manifest.action_scale;
     anyhow::ensure!(
@@ -182,8 +189,11 @@ fn learned(
         max_yaw_rate_rad_s: a.yaw_rate_rad_s.min(config.limits.max_yaw_rate_rad_s),
         max_vertical_m_s: a.vz_m_s.min(config.limits.max_vertical_m_s),
     };
-    let g = policy::net::PolicyGuidance::new(loaded)
+    let mut g = policy::net::PolicyGuidance::new(loaded)
         .with_context(|| format!("policy manifest {what}"))?;
+    if let Some(n) = name {
+        g = g.named(n);
+    }
     Ok((Box::new(g), limits))
 }
 

@@ -110,11 +110,18 @@ fn default_mission_two_processes_all_goals_no_collision() {
     assert_eq!(s["goal_count"], 5);
     assert_eq!(s["collisions"], 0);
     assert_eq!(s["landed_disarmed"], true);
-    // The emergency override acts at 0.6 m; the collision sphere is 0.4 m.
+    // The emergency override acts at 0.6 m; the collision sphere is 0.4 m. The trained policy
+    // closes in on the pillar more than the APF controller did (0.42 m seen, APF kept over
+    // 0.5 m), so this asserts no contact rather than the APF's margin (docs/training.md).
     let clearance = s["min_clearance_m"].as_f64().expect("clearance");
-    assert!(clearance > 0.5, "min clearance {clearance} m");
+    assert!(clearance > 0.4, "min clearance {clearance} m");
     assert_eq!(s["rejected"], serde_json::json!([0, 0, 0, 0, 0]));
-    assert!(stdout.contains("guidance:       apf"), "{stdout}");
+    // Issue 5: the default guidance is the actor trained by `flight train`, and the summary
+    // says so.
+    assert!(
+        stdout.contains("guidance:       trained (flight train (TD3, apf reward"),
+        "{stdout}"
+    );
     // Issue 6: the SITL's SLAM z drifts in the corridor; the depth + IMU estimate does not.
     let a = &s["altitude"];
     let num = |k: &str| a[k].as_f64().unwrap_or_else(|| panic!("{k} in {a}"));

@@ -90,7 +90,22 @@ fn a_short_run_fills_the_buffer_with_finite_losses_and_resumes() {
     assert!(curve.lines().count() > 2, "{curve}");
     let png = std::fs::read(out.join("learning_curve.png")).expect("png");
     assert_eq!(&png[1..4], b"PNG");
-    assert!(out.join("checkpoint.safetensors").exists());
+    let first = std::fs::read(out.join("checkpoint.safetensors")).expect("checkpoint");
+
+    // Seeded: the same run again gives the same networks, bit for bit.
+    let again = out.join("again");
+    let r_again = train(
+        &cfg,
+        &flight,
+        &RunOptions {
+            out: again.clone(),
+            ..opts.clone()
+        },
+    )
+    .expect("second run");
+    assert_eq!(r_again.updates, r.updates);
+    let second = std::fs::read(again.join("checkpoint.safetensors")).expect("checkpoint");
+    assert!(first == second, "same seed, different networks");
 
     // Resume: carries on from 400 states with the saved networks and counters.
     let mut more = cfg.clone();

@@ -25,7 +25,7 @@ fn main() {
         libc::CPU_SET(0, &mut set);
         libc::sched_setaffinity(0, std::mem::size_of::<libc::cpu_set_t>(), &set);
     }
-    for name in ["default", "paper"] {
+    for name in ["default", "dense", "paper"] {
         let arch = variant(name).expect("variant");
         let tensors = random_tensors(&arch, 1);
         let bytes = to_safetensors(&tensors).expect("serialise");

@@ -29,10 +29,16 @@ pub struct Score {
 }
 
 impl Score {
-    /// Better on the protocol: within the collision limit (at most 2) before not,
-    /// then more goals, then fewer collisions, then faster.
+    /// Better on the protocol: within the collision limit (at most 2, with at least
+    /// one goal) before not, then more goals, then fewer collisions, then faster.
     pub fn better_than(&self, other: &Score) -> bool {
-        let key = |s: &Score| (s.collisions <= 2, s.goals, std::cmp::Reverse(s.collisions));
+        let key = |s: &Score| {
+            (
+                s.collisions <= 2 && s.goals > 0,
+                s.goals,
+                std::cmp::Reverse(s.collisions),
+            )
+        };
         key(self) > key(other)
             || (key(self) == key(other) && self.mean_goal_time_s < other.mean_goal_time_s)
     }

@@ -757,6 +757,14 @@ pub fn normalise_row(norm: &manifest::Normalisation, obs: &Observation, row: &mu
     normalise(norm, obs, depth, lidar, state);
 }
 
+impl PolicyGuidance {
+    /// The same guidance under another name (logs and summaries).
+    pub fn named(mut self, name: String) -> Self {
+        self.name = name;
+        self
+    }
+}
+
 impl Guidance for PolicyGuidance {
     fn decide(&mut self, obs: &Observation) -> Action {
         normalise(
