@@ -35,7 +35,7 @@ struct FlyArgs {
     /// Vehicle system id (PX4 instance + 1); overrides the config (and its default URL).
     #[arg(long)]
     system_id: Option<u8>,
-    /// Guidance: `trained` (the bundled trained actor), `apf`, or `policy` (with --policy, or
+    /// Guidance: `apf`, `trained` (the bundled trained actor), or `policy` (with --policy, or
     /// the config's `guidance.manifest`).
     #[arg(long, value_parser = ["trained", "apf", "policy"])]
     guidance: Option<String>,
@@ -166,22 +166,7 @@ fn load(fly: &FlyArgs) -> anyhow::Result<(Config, World)> {
             matches!(config.guidance, flight::config::GuidanceKind::Policy { .. }),
             "--guidance policy needs --policy MANIFEST (or guidance.manifest in the config)"
         ),
-        (None, None) => {
-            // The trained actor was validated on single-vehicle goals only; on team legs (team
-            // mates as obstacles, graph waypoints near walls) it collided in testing, so team
-            // missions fly the APF controller unless a guidance is named (docs/training.md).
-            if fly.team_server.is_some()
-                && matches!(config.guidance, flight::config::GuidanceKind::Trained)
-            {
-                eprintln!(
-                    "flight: team legs fly the APF controller (the trained policy is validated \
-                     for single-vehicle goals only; --guidance trained overrides)"
-                );
-                config.guidance = flight::config::GuidanceKind::Apf {
-                    repulse_within_m: config.apf_repulse_within_m,
-                };
-            }
-        }
+        (None, None) => {}
     }
     if let Some(id) = fly.system_id {
         anyhow::ensure!(id > 0, "--system-id: 0 is the broadcast id");

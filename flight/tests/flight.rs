@@ -110,18 +110,11 @@ fn default_mission_two_processes_all_goals_no_collision() {
     assert_eq!(s["goal_count"], 5);
     assert_eq!(s["collisions"], 0);
     assert_eq!(s["landed_disarmed"], true);
-    // The emergency override acts at 0.6 m; the collision sphere is 0.4 m. The trained policy
-    // closes in on the pillar more than the APF controller did (0.42 m seen, APF kept over
-    // 0.5 m), so this asserts no contact rather than the APF's margin (docs/training.md).
+    // The emergency override acts at 0.6 m; the collision sphere is 0.4 m.
     let clearance = s["min_clearance_m"].as_f64().expect("clearance");
-    assert!(clearance > 0.4, "min clearance {clearance} m");
+    assert!(clearance > 0.5, "min clearance {clearance} m");
     assert_eq!(s["rejected"], serde_json::json!([0, 0, 0, 0, 0]));
-    // Issue 5: the default guidance is the actor trained by `flight train`, and the summary
-    // says so.
-    assert!(
-        stdout.contains("guidance:       trained (flight train (TD3, apf reward"),
-        "{stdout}"
-    );
+    assert!(stdout.contains("guidance:       apf"), "{stdout}");
     // Issue 6: the SITL's SLAM z drifts in the corridor; the depth + IMU estimate does not.
     let a = &s["altitude"];
     let num = |k: &str| a[k].as_f64().unwrap_or_else(|| panic!("{k} in {a}"));
@@ -136,6 +129,7 @@ fn default_mission_two_processes_all_goals_no_collision() {
     assert_eq!(real, 2, "onto and off the platform: {a}");
     assert_eq!(a["matched"], real, "every floor change detected: {a}");
     assert_eq!(a["invented"], 0, "none invented: {a}");
+    assert_eq!(a["split_parts"], 0, "each step detected once: {a}");
     let alt_plot =
         std::fs::read_to_string(s["altitude_plot_path"].as_str().expect("altitude plot"))
             .expect("altitude plot");

@@ -200,3 +200,17 @@ fn exported_actor_matches_the_embedded_inference() {
     // Not a degenerate comparison: the outputs vary with the observation.
     assert!(ours.iter().any(|a| (a[0] - ours[0][0]).abs() > 1e-4));
 }
+
+#[test]
+fn the_bundled_policy_flies_the_default_arena_route_in_lockstep() {
+    let flight = Config::bundled().expect("config");
+    let cfg = smoke_config();
+    let mut env = cfg.env_config(&flight);
+    env.max_steps = 400;
+    let loaded = policy::net::bundled().expect("bundled");
+    let mut g = policy::net::PolicyGuidance::new(loaded).expect("guidance");
+    let world = sitl::world::World::default_arena();
+    let score = flight::train::validate::run_once(&world, env, &mut g, 1, false).expect("run");
+    assert_eq!(score.goals, 5, "{score}: {:?}", score.failures);
+    assert_eq!(score.collisions, 0, "{score}");
+}
