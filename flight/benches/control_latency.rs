@@ -119,6 +119,7 @@ fn main() {
         config: cfg,
         guidance: Box::new(ApfGuidance::default()),
         streamer: streamer.clone(),
+        odometry: None,
         phase: phase.clone(),
         events: ev_tx,
         log,

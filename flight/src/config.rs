@@ -42,6 +42,7 @@ struct Raw {
     mission: RawMission,
     degraded: Degraded,
     altitude: AltitudeConfig,
+    vision: VisionConfig,
     log: RawLog,
 }
 
@@ -111,6 +112,18 @@ pub struct Degraded {
     pub land_after_stale_s: f32,
 }
 
+/// The pose estimate sent to PX4 as ODOMETRY (external vision for EKF2).
+#[derive(Debug, Clone, Copy, PartialEq, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct VisionConfig {
+    /// Send ODOMETRY at the SLAM rate.
+    pub send_odometry: bool,
+    /// Position standard deviation reported, metres.
+    pub pos_sigma_m: f32,
+    /// Heading standard deviation reported, radians.
+    pub yaw_sigma_rad: f32,
+}
+
 /// Which guidance flies.
 #[derive(Debug, Clone, PartialEq)]
 pub enum GuidanceKind {
@@ -166,6 +179,8 @@ pub struct Config {
     pub degraded: Degraded,
     /// Altitude filter (downward depth + IMU).
     pub altitude: AltitudeConfig,
+    /// Vision pose to PX4.
+    pub vision: VisionConfig,
     /// Log directory.
     pub log_dir: PathBuf,
 }
@@ -290,6 +305,8 @@ impl Config {
                 reason: format!("{} must be in [0, 2]", a.camera_mount_up_m),
             });
         }
+        positive("vision.pos_sigma_m", raw.vision.pos_sigma_m, 10.0)?;
+        positive("vision.yaw_sigma_rad", raw.vision.yaw_sigma_rad, 3.2)?;
         if raw.log.dir.is_empty() {
             return Err(ConfigError::Invalid {
                 field: "log.dir",
@@ -312,6 +329,7 @@ impl Config {
             },
             degraded: raw.degraded,
             altitude: raw.altitude,
+            vision: raw.vision,
             log_dir: PathBuf::from(raw.log.dir),
         })
     }

@@ -146,6 +146,8 @@ pub struct ControlLoop {
     pub guidance: Box<dyn Guidance + Send>,
     /// Setpoint output.
     pub streamer: Arc<SetpointStreamer>,
+    /// Vision pose to the autopilot, sent on each new SLAM pose (None: not sent).
+    pub odometry: Option<Arc<mavlink_bridge::OdometrySender>>,
     /// Supervisor's phase.
     pub phase: Arc<PhaseCell>,
     /// Events to the supervisor.
@@ -209,6 +211,19 @@ impl ControlLoop {
             if let Some(p) = subs.pose.poll(now) {
                 est.on_pose(&p);
                 self.log.log(LogRecord::Pose(p));
+                if let Some(odometry) = &self.odometry {
+                    let s = est.state();
+                    let v = &self.config.vision;
+                    odometry.set(mavlink_bridge::VisionPose {
+                        stamp_us: p.header.stamp_ns / 1000,
+                        pos_m: s.pos_ned_m,
+                        yaw_rad: s.yaw_rad,
+                        vel_m_s: Some(s.vel_ned_m_s),
+                        pos_sigma_m: v.pos_sigma_m,
+                        yaw_sigma_rad: v.yaw_sigma_rad,
+                        quality_pct: (p.quality.clamp(0.0, 1.0) * 100.0) as u8,
+                    });
+                }
             }
             if let Some(s) = subs.scan.poll(now) {
                 self.log.log(LogRecord::Scan(s));

@@ -60,6 +60,13 @@ enum Cmd {
         /// Fault injection: the SITL's sensor publishers die at this simulated time, seconds.
         #[arg(long, value_name = "SECONDS")]
         kill_sensors_at: Option<f64>,
+        /// Fly an autopilot that is already running (PX4 SIH: `scripts/px4_sih.sh`) instead
+        /// of the bundled vehicle. The SITL child then only renders the sensors from the
+        /// autopilot's ground truth on this link (`udpin:127.0.0.1:19410` for PX4 instance 0)
+        /// and force-disarms it on contact; the flight process flies the autopilot on its
+        /// offboard link (UDP 14540 + instance).
+        #[arg(long, value_name = "URL")]
+        follow: Option<String>,
     },
     /// Run only the onboard process, against a vehicle already running.
     Run {
@@ -247,12 +254,14 @@ fn run(cli: Cli) -> anyhow::Result<bool> {
         },
         instance: 0,
         kill_sensors_at: None,
+        follow: None,
     });
     match cmd {
         Cmd::Mission {
             fly: args,
             instance,
             kill_sensors_at,
+            follow,
         } => {
             let (mut config, world) = load(&args)?;
             flight::onboard::guidance_of(&config)?;
@@ -267,6 +276,10 @@ fn run(cli: Cli) -> anyhow::Result<bool> {
                 sitl_args.push("--kill-sensors-at".into());
                 sitl_args.push(t.to_string());
             }
+            if let Some(url) = &follow {
+                sitl_args.push("--follow".into());
+                sitl_args.push(url.clone());
+            }
             // The SITL's ground truth, for the altitude evaluation; renamed after the log.
             std::fs::create_dir_all(&config.log_dir)
                 .with_context(|| format!("log directory {}", config.log_dir.display()))?;
@@ -280,10 +293,20 @@ fn run(cli: Cli) -> anyhow::Result<bool> {
             let summary = fly(config, world, args.team_server);
             // Stopping the SITL closes its truth log.
             drop(sitl);
-            let summary = summary?;
+            let mut summary = summary?;
             let truth = summary.log_path.with_extension("truth.csv");
             let altitude = match std::fs::rename(&truth_tmp, &truth) {
-                Ok(()) => evaluate_altitude(&summary.log_path, &truth),
+                Ok(()) => {
+                    // An autopilot other than ours does not say "Crash" on MAVLink: the
+                    // SITL's contact count is the truth.
+                    if let Some(last) = sitl::truth_log::read(&truth)
+                        .ok()
+                        .and_then(|r| r.last().copied())
+                    {
+                        summary.collisions = summary.collisions.max(u64::from(last.crashes));
+                    }
+                    evaluate_altitude(&summary.log_path, &truth)
+                }
                 Err(e) => {
                     eprintln!("flight: no truth log from the SITL: {e}");
                     None

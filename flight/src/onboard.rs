@@ -353,6 +353,10 @@ pub async fn fly(
         mission,
         guidance,
         streamer: streamer.clone(),
+        odometry: config
+            .vision
+            .send_odometry
+            .then(|| Arc::new(mavlink_bridge::OdometrySender::start(&vehicle))),
         phase: phase.clone(),
         events: ev_tx,
         log: log.clone(),
@@ -397,6 +401,11 @@ pub async fn fly(
     let started = Instant::now();
     let mut abort: Option<String> = None;
     let result: anyhow::Result<()> = async {
+        // PX4 fails its pre-arm checks for a few seconds after boot.
+        vehicle
+            .wait_armable(Duration::from_secs(30))
+            .await
+            .context("pre-arm checks")?;
         vehicle.arm().await.context("arm")?;
         event(&log, "armed", String::new());
         vehicle

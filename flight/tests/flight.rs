@@ -155,7 +155,7 @@ fn default_mission_two_processes_all_goals_no_collision() {
     );
     // A damaged truth file is refused, naming the line.
     let bad = dir.join("bad-truth.csv");
-    std::fs::write(&bad, "stamp_ns,time_s,north_m,east_m,down_m,ground_up_m,slam_z_error_m,armed\n1,0,0,0,0,0,0,2\n2,0,0,0,0,0,0,1\n").expect("write");
+    std::fs::write(&bad, "stamp_ns,time_s,north_m,east_m,down_m,ground_up_m,slam_z_error_m,armed,crashes\n1,0,0,0,0,0,0,2,0\n2,0,0,0,0,0,0,1,0\n").expect("write");
     let refused = Command::new(FLIGHT)
         .args([
             "altitude-report",

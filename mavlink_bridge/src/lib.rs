@@ -3,12 +3,14 @@
 
 pub mod codec;
 pub mod link;
+pub mod odometry;
 pub mod px4;
 pub mod serial;
 pub mod streamer;
 pub mod vehicle;
 
 pub use link::{Link, LinkError, LinkUrl};
+pub use odometry::{OdometrySender, VisionPose};
 pub use px4::Px4Mode;
 pub use streamer::{SetpointFrame, SetpointStreamer, StreamerStatus, VelocitySetpoint};
 pub use vehicle::{BridgeConfig, CommandError, Vehicle, VehicleState};

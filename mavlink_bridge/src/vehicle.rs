@@ -63,6 +63,8 @@ pub struct VehicleState {
     pub attitude_rad: Option<[f32; 3]>,
     /// Home position, local NED, metres.
     pub home_ned_m: Option<[f32; 3]>,
+    /// SYS_STATUS says the pre-arm checks pass (PX4 takes a few seconds after boot).
+    pub armable: bool,
     /// HEARTBEATs received.
     pub heartbeats: u64,
     /// The last STATUSTEXT received.
@@ -141,6 +143,11 @@ fn apply(state: &mut VehicleState, msg: &MavMessage, from_system: u8, from_compo
             state.mode = Px4Mode::from_custom_mode(h.custom_mode);
         }
         MavMessage::EXTENDED_SYS_STATE(e) => state.landed = Some(e.landed_state),
+        MavMessage::SYS_STATUS(s) if from_component == AUTOPILOT_COMPONENT => {
+            state.armable = s
+                .onboard_control_sensors_health
+                .contains(MavSysStatusSensor::MAV_SYS_STATUS_PREARM_CHECK);
+        }
         MavMessage::LOCAL_POSITION_NED(p) => {
             state.pos_ned_m = Some([p.x, p.y, p.z]);
             state.vel_ned_m_s = Some([p.vx, p.vy, p.vz]);
@@ -277,6 +284,18 @@ impl Vehicle {
         .await
     }
 
+    /// Waits until connected and the pre-arm checks pass: PX4 reports them failing for a few
+    /// seconds after boot and refuses to arm meanwhile.
+    ///
+    /// # Errors
+    /// [`CommandError::WaitTimedOut`].
+    pub async fn wait_armable(&self, timeout: Duration) -> Result<VehicleState, CommandError> {
+        self.wait_for("pre-arm checks", timeout, |s| {
+            s.link_alive && s.pos_ned_m.is_some() && s.armable
+        })
+        .await
+    }
+
     /// Sends COMMAND_LONG and waits for its COMMAND_ACK, retrying on silence.
     ///
     /// # Errors
@@ -361,6 +380,10 @@ impl Vehicle {
         if self.state().armed {
             base |= MavModeFlag::MAV_MODE_FLAG_SAFETY_ARMED.bits();
         }
+        // PX4 v1.16 answers DO_SET_MODE twice: ACCEPTED at once, then the commander's own
+        // result, which may refuse (measured: OFFBOARD without setpoints gives ACCEPTED, then
+        // TEMPORARILY_REJECTED). Listen from before the send so the second one is not missed.
+        let mut frames = self.link.subscribe();
         self.command(
             MavCmd::MAV_CMD_DO_SET_MODE,
             [
@@ -374,12 +397,40 @@ impl Vehicle {
             ],
         )
         .await?;
-        self.wait_for("mode", self.config.mode_confirm_timeout, |s| {
+        let refused = async {
+            loop {
+                match frames.recv().await {
+                    Ok(f) => {
+                        if let MavMessage::COMMAND_ACK(a) = &f.msg {
+                            if a.command == MavCmd::MAV_CMD_DO_SET_MODE
+                                && !matches!(
+                                    a.result,
+                                    MavResult::MAV_RESULT_ACCEPTED
+                                        | MavResult::MAV_RESULT_IN_PROGRESS
+                                )
+                            {
+                                return a.result;
+                            }
+                        }
+                    }
+                    Err(broadcast::error::RecvError::Lagged(_)) => continue,
+                    // The link closed: let the mode wait report it.
+                    Err(broadcast::error::RecvError::Closed) => std::future::pending().await,
+                }
+            }
+        };
+        let confirmed = self.wait_for("mode", self.config.mode_confirm_timeout, |s| {
             s.mode == Some(mode)
-        })
-        .await
-        .map(|_| ())
-        .map_err(|_| CommandError::ModeNotConfirmed(mode.name()))
+        });
+        tokio::select! {
+            r = confirmed => r
+                .map(|_| ())
+                .map_err(|_| CommandError::ModeNotConfirmed(mode.name())),
+            result = refused => Err(CommandError::Denied {
+                command: MavCmd::MAV_CMD_DO_SET_MODE,
+                result,
+            }),
+        }
     }
 
     /// Writes a REAL32 parameter and waits for PARAM_VALUE to echo it.
@@ -423,7 +474,11 @@ impl Vehicle {
     }
 
     /// Takes off to `height_m` above home (via MIS_TAKEOFF_ALT, which works on real PX4 without
-    /// a global position) and waits until the vehicle holds there.
+    /// a global position) and waits until the autopilot says the take-off is done.
+    ///
+    /// Done is PX4's own word: it leaves AUTO.TAKEOFF for HOLD in the air. The height is only
+    /// checked loosely (at least half the target) because PX4 SIH settles 0.05-0.3 m short of
+    /// it by its own estimate and wanders; a stand-in that holds height exactly hid this.
     ///
     /// # Errors
     /// As [`Vehicle::command`], or [`CommandError::WaitTimedOut`] if it never gets there.
@@ -437,10 +492,17 @@ impl Vehicle {
         .await?;
         let home_z = self.state().home_ned_m.map_or(0.0, |h| h[2]);
         let timeout = Duration::from_secs_f32(5.0 + 2.0 * height_m);
+        // HOLD before the switch to AUTO.TAKEOFF shows must not count: wait to leave the ground.
+        self.wait_for("lift-off", timeout, |s| {
+            s.mode == Some(Px4Mode::Takeoff)
+                || s.landed
+                    .is_some_and(|l| l != MavLandedState::MAV_LANDED_STATE_ON_GROUND)
+        })
+        .await?;
         self.wait_for("take-off height", timeout, |s| {
             s.mode == Some(Px4Mode::Hold)
-                && s.pos_ned_m
-                    .is_some_and(|p| (p[2] - (home_z - height_m)).abs() < 0.2)
+                && s.landed == Some(MavLandedState::MAV_LANDED_STATE_IN_AIR)
+                && s.pos_ned_m.is_some_and(|p| home_z - p[2] >= 0.5 * height_m)
         })
         .await
         .map(|_| ())

@@ -39,6 +39,13 @@ pub struct SitlArgs {
     /// stamped on the sensors' clock (the first vehicle's).
     #[arg(long, value_name = "CSV")]
     pub truth_log: Option<PathBuf>,
+    /// Follow an autopilot instead of flying the built-in model: its ground truth
+    /// (HIL_STATE_QUATERNION, as PX4 SIH sends on its display link) arrives on this link
+    /// (`udpin:127.0.0.1:19410` for PX4 SIH instance 0, or `serial:/dev/ttyACM0:921600`),
+    /// and every sensor is rendered from it; contact with the arena force-disarms the
+    /// autopilot. No PX4 ports are bound: the autopilot has them. Start it before take-off.
+    #[arg(long, value_name = "URL")]
+    pub follow: Option<String>,
 }
 
 /// Runs the stand-in until Ctrl-C (SIGINT) or SIGTERM.
@@ -50,6 +57,17 @@ pub fn run(args: SitlArgs) -> anyhow::Result<()> {
         Some(path) => World::from_file(path)?,
         None => World::default_arena(),
     };
+    if let Some(url) = &args.follow {
+        anyhow::ensure!(
+            args.vehicles == 1,
+            "--follow follows one autopilot; start one follower per vehicle"
+        );
+        anyhow::ensure!(
+            args.kill_sensors_at.is_none() && (args.speed - 1.0).abs() < 1e-9,
+            "--follow runs at the autopilot's pace: --speed and --kill-sensors-at do not apply"
+        );
+        return run_follow(world, url, &args);
+    }
     let n = usize::from(args.vehicles);
     if args.start + n > world.starts.len() {
         anyhow::bail!(
@@ -129,14 +147,105 @@ pub fn run(args: SitlArgs) -> anyhow::Result<()> {
             let truth = handle.truth();
             let id = handle.system_id;
             handle.stop().await?;
+            let vision = truth.vision_pos_m.map(|p| {
+                let e = ((f64::from(p[0]) - truth.pos_ned_m.x).powi(2)
+                    + (f64::from(p[1]) - truth.pos_ned_m.y).powi(2)
+                    + (f64::from(p[2]) - truth.pos_ned_m.z).powi(2))
+                .sqrt();
+                format!(
+                    ", {} vision pose(s) (ODOMETRY) received, the last {e:.2} m from the truth",
+                    truth.onboard_link.odometry
+                )
+            });
             eprintln!(
-                "sitl: system {id} stopped at t = {:.1} s, {} crash(es){}",
+                "sitl: system {id} stopped at t = {:.1} s, {} crash(es){}{}",
                 truth.time_s,
                 truth.crashes.len(),
                 truth
                     .min_teammate_distance_m
                     .map(|d| format!(", closest team-mate {d:.2} m"))
-                    .unwrap_or_default()
+                    .unwrap_or_default(),
+                vision.unwrap_or_default()
+            );
+        }
+        Ok(())
+    })
+}
+
+/// Follow mode: see [`SitlArgs::follow`].
+fn run_follow(world: World, url: &str, args: &SitlArgs) -> anyhow::Result<()> {
+    use crate::follow::{FollowConfig, FollowOptions, Follower};
+    let follower = Follower::new(
+        world,
+        FollowConfig {
+            start_index: args.start,
+            ..FollowConfig::default()
+        },
+    )?;
+    let system_id = args.instance.saturating_add(1);
+    let options = FollowOptions {
+        url: url.to_string(),
+        system_id,
+        sensors: (!args.no_sensors).then(|| SensorConfig {
+            seed: args.seed,
+            ..SensorConfig::default()
+        }),
+        dt_s: SimConfig::default().dt_s,
+    };
+    let (truth_tx, mut updates) =
+        tokio::sync::watch::channel(crate::follow::truth_of(&follower, 0.0, None, 0));
+    let rt = tokio::runtime::Builder::new_current_thread()
+        .enable_all()
+        .build()
+        .context("cannot start the async runtime")?;
+    rt.block_on(async move {
+        use tokio::signal::unix::{signal, SignalKind};
+        let mut int = signal(SignalKind::interrupt()).context("cannot listen for Ctrl-C")?;
+        let mut term = signal(SignalKind::terminate()).context("cannot listen for SIGTERM")?;
+        let mut csv = args
+            .truth_log
+            .as_deref()
+            .map(crate::truth_log::TruthCsv::create)
+            .transpose()?;
+        eprintln!(
+            "sitl: following the autopilot on {url} as system {system_id}{}; Ctrl-C stops",
+            if args.no_sensors {
+                ""
+            } else {
+                ", sensors on iceoryx2"
+            }
+        );
+        let follow = crate::follow::run(follower, options, truth_tx);
+        tokio::pin!(follow);
+        let mut last = None;
+        loop {
+            tokio::select! {
+                _ = int.recv() => break,
+                _ = term.recv() => break,
+                r = &mut follow => {
+                    r.context("follow mode")?;
+                    break;
+                }
+                r = updates.changed() => {
+                    if r.is_err() {
+                        break;
+                    }
+                    let t = updates.borrow_and_update().clone();
+                    if let Some(c) = &mut csv {
+                        c.write(&t)?;
+                    }
+                    last = Some(t);
+                }
+            }
+        }
+        if let Some(c) = csv {
+            c.finish()?;
+        }
+        if let Some(t) = last {
+            eprintln!(
+                "sitl: system {system_id} (followed) stopped at t = {:.1} s, {} crash(es)",
+                t.time_s,
+                t.crashes.len()
             );
         }
         Ok(())

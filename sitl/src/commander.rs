@@ -16,10 +16,6 @@ const POS_GAIN_Z: f64 = 1.5;
 const YAW_GAIN: f64 = 2.0;
 /// Yaw-rate limit of the position controller, rad/s.
 const MAX_YAW_RATE_RAD_S: f64 = 1.5;
-/// A setpoint stream slower than this period does not count as live (PX4 wants >= 2 Hz).
-const STREAM_MAX_GAP_S: f64 = 0.5;
-/// How long a stream must have been live before OFFBOARD is accepted.
-const STREAM_MIN_DURATION_S: f64 = 1.0;
 /// Take-off is complete within this distance of the target height.
 const TAKEOFF_DONE_TOL_M: f64 = 0.1;
 /// Battery level below which arming is refused, fraction.
@@ -141,22 +137,16 @@ pub enum CommanderEvent {
     HomeSet,
 }
 
-/// Offboard stream bookkeeping.
+/// Offboard stream bookkeeping: PX4 v1.16 counts the stream as live while the last setpoint is
+/// younger than `COM_OF_LOSS_T` (measured: MAVSDK's one setpoint and `offboard.start()` half a
+/// second later is accepted).
 #[derive(Debug, Clone, Default)]
 struct Stream {
     last: Option<(f64, Setpoint)>,
-    live_since_s: Option<f64>,
 }
 
 impl Stream {
     fn push(&mut self, now_s: f64, sp: Setpoint) {
-        let continuous = self
-            .last
-            .as_ref()
-            .is_some_and(|(t, _)| now_s - t <= STREAM_MAX_GAP_S);
-        if !continuous {
-            self.live_since_s = Some(now_s);
-        }
         self.last = Some((now_s, sp));
     }
 
@@ -164,14 +154,9 @@ impl Stream {
         self.last.as_ref().map(|(t, _)| now_s - t)
     }
 
-    /// Live for at least the required duration at the required rate.
-    fn ready(&self, now_s: f64) -> bool {
-        match (self.age_s(now_s), self.live_since_s) {
-            (Some(age), Some(since)) => {
-                age <= STREAM_MAX_GAP_S && now_s - since >= STREAM_MIN_DURATION_S
-            }
-            _ => false,
-        }
+    /// A setpoint arrived within `timeout_s`.
+    fn live(&self, now_s: f64, timeout_s: f64) -> bool {
+        self.age_s(now_s).is_some_and(|age| age <= timeout_s)
     }
 }
 
@@ -196,6 +181,8 @@ pub struct Commander {
     failsafe_hold_since_s: Option<f64>,
     home_ned_m: Vector3<f64>,
     home_yaw_rad: f64,
+    /// Pre-arm checks pass from this time on (PX4's estimator settles after boot).
+    ready_at_s: f64,
 }
 
 impl Commander {
@@ -218,7 +205,21 @@ impl Commander {
             failsafe_hold_since_s: None,
             home_ned_m: vehicle.pos_ned_m,
             home_yaw_rad: vehicle.yaw_rad,
+            ready_at_s: 0.0,
         }
+    }
+
+    /// The same commander whose pre-arm checks pass only from `ready_at_s` on: PX4 SIH
+    /// reports the pre-arm and position bits healthy about 4 s after boot, and refuses to arm
+    /// before (TEMPORARILY_REJECTED).
+    pub fn ready_from(mut self, ready_at_s: f64) -> Self {
+        self.ready_at_s = ready_at_s;
+        self
+    }
+
+    /// True once the boot-time checks pass.
+    pub fn booted(&self, now_s: f64) -> bool {
+        now_s >= self.ready_at_s
     }
 
     /// True while armed.
@@ -241,9 +242,10 @@ impl Commander {
         (self.home_ned_m, self.home_yaw_rad)
     }
 
-    /// True while an offboard stream has been live long enough to enter OFFBOARD.
+    /// True while a setpoint has arrived within `COM_OF_LOSS_T`, as OFFBOARD entry needs.
     pub fn offboard_stream_ready(&self, now_s: f64) -> bool {
-        self.stream.ready(now_s)
+        self.stream
+            .live(now_s, f64::from(self.params.com_of_loss_t_s))
     }
 
     /// The latest offboard setpoint, if one was received.
@@ -313,13 +315,19 @@ impl Commander {
                 "Arming denied: not landed",
             ));
         }
+        if !self.booted(now_s) {
+            return Err(refuse(
+                MavResult::MAV_RESULT_TEMPORARILY_REJECTED,
+                "Arming denied: system not ready, estimator settling",
+            ));
+        }
         if battery < MIN_ARMING_BATTERY {
             return Err(refuse(
                 MavResult::MAV_RESULT_DENIED,
                 "Arming denied: low battery",
             ));
         }
-        if self.mode == FlightMode::Offboard && !self.stream.ready(now_s) {
+        if self.mode == FlightMode::Offboard && !self.offboard_stream_ready(now_s) {
             return Err(refuse(
                 MavResult::MAV_RESULT_TEMPORARILY_REJECTED,
                 "Arming denied: no offboard signal",
@@ -388,7 +396,7 @@ impl Commander {
                 "Mode change denied: crashed",
             ));
         }
-        if mode == FlightMode::Offboard && self.armed && !self.stream.ready(now_s) {
+        if mode == FlightMode::Offboard && self.armed && !self.offboard_stream_ready(now_s) {
             return Err(refuse(
                 MavResult::MAV_RESULT_TEMPORARILY_REJECTED,
                 "Switching to Offboard is currently not available",
@@ -677,7 +685,7 @@ mod tests {
     }
 
     #[test]
-    fn offboard_needs_a_second_of_stream_when_armed() {
+    fn offboard_needs_a_setpoint_within_com_of_loss_t_when_armed() {
         let v = ground_state();
         let mut c = Commander::new(Params::default(), &v);
         let mut ev = Vec::new();
@@ -687,17 +695,14 @@ mod tests {
             r.expect_err("no stream").result,
             MavResult::MAV_RESULT_TEMPORARILY_REJECTED
         );
-        let mut t = 0.2;
-        while t < 0.9 {
-            c.offboard_setpoint(t, Setpoint::default());
-            t += 0.1;
-        }
-        assert!(c.set_mode(FlightMode::Offboard, t, &v, &mut ev).is_err());
-        while t < 1.4 {
-            c.offboard_setpoint(t, Setpoint::default());
-            t += 0.1;
-        }
-        assert!(c.set_mode(FlightMode::Offboard, t, &v, &mut ev).is_ok());
+        // One setpoint, and the switch half a second later: MAVSDK's sequence, accepted by PX4.
+        c.offboard_setpoint(0.2, Setpoint::default());
+        assert!(c.set_mode(FlightMode::Offboard, 0.7, &v, &mut ev).is_ok());
+        c.set_mode(FlightMode::Hold, 0.8, &v, &mut ev)
+            .expect("hold");
+        // Older than COM_OF_LOSS_T (1 s): refused again.
+        let r = c.set_mode(FlightMode::Offboard, 1.3, &v, &mut ev);
+        assert!(r.is_err());
     }
 
     #[test]

@@ -32,6 +32,9 @@ pub enum LinkKind {
     Onboard,
     /// The ground-control link (PX4 "normal" mode, port 18570 in, 14550 out).
     Gcs,
+    /// PX4 SIH's display link (port 19450 in, 19410 out): HEARTBEAT and the ground truth as
+    /// HIL_STATE_QUATERNION, which a follower ([`crate::follow`]) renders sensors from.
+    Display,
 }
 
 /// Counters a link keeps about what it received.
@@ -47,25 +50,34 @@ pub struct LinkStats {
     pub setpoints: u64,
     /// Commands answered.
     pub commands: u64,
+    /// ODOMETRY messages (vision pose) taken.
+    pub odometry: u64,
 }
 
-/// Telemetry streams, with PX4-like default intervals per link kind (seconds).
-const STREAMS: [(u32, f64, f64); 8] = [
-    // (message id, onboard interval, gcs interval)
-    (HEARTBEAT_DATA::ID, 1.0, 1.0),
-    (SYS_STATUS_DATA::ID, 0.2, 1.0),
-    (EXTENDED_SYS_STATE_DATA::ID, 0.2, 1.0),
-    (ATTITUDE_DATA::ID, 0.01, 1.0 / 15.0),
-    (ATTITUDE_QUATERNION_DATA::ID, 0.02, 0.1),
-    (LOCAL_POSITION_NED_DATA::ID, 1.0 / 30.0, 0.2),
-    (HOME_POSITION_DATA::ID, 2.0, 2.0),
-    (BATTERY_STATUS_DATA::ID, 2.0, 2.0),
+/// Telemetry streams, with PX4-like default intervals per link kind (seconds; `None`: off
+/// until SET_MESSAGE_INTERVAL asks for it).
+const STREAMS: [(u32, [Option<f64>; 3]); 9] = [
+    // (message id, [onboard, gcs, display])
+    (HEARTBEAT_DATA::ID, [Some(1.0), Some(1.0), Some(1.0)]),
+    (SYS_STATUS_DATA::ID, [Some(0.2), Some(1.0), None]),
+    (EXTENDED_SYS_STATE_DATA::ID, [Some(0.2), Some(1.0), None]),
+    (ATTITUDE_DATA::ID, [Some(0.01), Some(1.0 / 15.0), None]),
+    (ATTITUDE_QUATERNION_DATA::ID, [Some(0.02), Some(0.1), None]),
+    (
+        LOCAL_POSITION_NED_DATA::ID,
+        [Some(1.0 / 30.0), Some(0.2), None],
+    ),
+    (HOME_POSITION_DATA::ID, [Some(2.0), Some(2.0), None]),
+    (BATTERY_STATUS_DATA::ID, [Some(2.0), Some(2.0), None]),
+    // PX4 SIH: 25 Hz on the display link (`px4-mavlink stream` raises it).
+    (HIL_STATE_QUATERNION_DATA::ID, [None, None, Some(0.04)]),
 ];
 
 #[derive(Debug, Clone)]
 struct Stream {
     msgid: u32,
-    default_interval_s: f64,
+    /// What an interval of 0 (default) restores; `None`: off by default.
+    default_interval_s: Option<f64>,
     /// `None` when disabled.
     interval_s: Option<f64>,
     next_due_s: f64,
@@ -88,6 +100,8 @@ pub struct Endpoint {
     last_mode: FlightMode,
     /// Frames of the datagram being handled, kept to avoid an allocation per datagram.
     frames: Vec<Frame>,
+    /// The last vision pose received (ODOMETRY x, y, z), as PX4's EKF2 would take it.
+    last_odometry: Option<[f32; 3]>,
 }
 
 fn text50(s: &str) -> CharArray<50> {
@@ -144,16 +158,16 @@ impl Endpoint {
                 encoder: Encoder::new(system_id, AUTOPILOT_COMPONENT),
                 streams: STREAMS
                     .iter()
-                    .map(|&(msgid, onboard, gcs)| {
-                        let d = if *kind == LinkKind::Onboard {
-                            onboard
-                        } else {
-                            gcs
+                    .map(|&(msgid, intervals)| {
+                        let d = match kind {
+                            LinkKind::Onboard => intervals[0],
+                            LinkKind::Gcs => intervals[1],
+                            LinkKind::Display => intervals[2],
                         };
                         Stream {
                             msgid,
                             default_interval_s: d,
-                            interval_s: Some(d),
+                            interval_s: d,
                             next_due_s: 0.0,
                         }
                     })
@@ -168,7 +182,13 @@ impl Endpoint {
             events: Vec::with_capacity(16),
             last_mode: initial_mode,
             frames: Vec::with_capacity(8),
+            last_odometry: None,
         }
+    }
+
+    /// The position of the last ODOMETRY received, in the sender's frame.
+    pub fn last_odometry(&self) -> Option<[f32; 3]> {
+        self.last_odometry
     }
 
     /// Counters of link `link`.
@@ -288,6 +308,15 @@ impl Endpoint {
                     self.links[link].outbox.push(msg);
                 }
             }
+            // External vision, as PX4's EKF2 takes it when EKF2_EV_CTRL is set: counted and
+            // kept for the report; the stand-in's own state does not depend on it.
+            MavMessage::ODOMETRY(o) => {
+                let p = [o.x, o.y, o.z];
+                if p.iter().all(|v| v.is_finite()) {
+                    self.links[link].stats.odometry += 1;
+                    self.last_odometry = Some(p);
+                }
+            }
             // A request has target 0/0; answer it back to the sender.
             MavMessage::PING(p) if p.target_system == 0 && p.target_component == 0 => {
                 self.links[link].outbox.push(MavMessage::PING(PING_DATA {
@@ -381,16 +410,25 @@ impl Endpoint {
                 r.result
             }
         };
-        self.links[link]
-            .outbox
-            .push(MavMessage::COMMAND_ACK(COMMAND_ACK_DATA {
-                command,
-                result: mav_result,
-                progress: 0,
-                result_param2: 0,
-                target_system: sender.0,
-                target_component: sender.1,
-            }));
+        let ack = MavMessage::COMMAND_ACK(COMMAND_ACK_DATA {
+            command,
+            result: mav_result,
+            progress: 0,
+            result_param2: 0,
+            target_system: sender.0,
+            target_component: sender.1,
+        });
+        if command == MavCmd::MAV_CMD_DO_SET_MODE {
+            // PX4 v1.16 answers DO_SET_MODE twice: ACCEPTED at once, then the commander's own
+            // result (measured: [ACCEPTED, ACCEPTED] and, for OFFBOARD without setpoints,
+            // [ACCEPTED, TEMPORARILY_REJECTED]). Clients must wait for the second.
+            let mut first = ack.clone();
+            if let MavMessage::COMMAND_ACK(a) = &mut first {
+                a.result = MavResult::MAV_RESULT_ACCEPTED;
+            }
+            self.links[link].outbox.push(first);
+        }
+        self.links[link].outbox.push(ack);
     }
 
     fn set_interval(&mut self, link: usize, p: [f32; 7], now_s: f64) -> Result<(), Refusal> {
@@ -409,7 +447,7 @@ impl Endpoint {
         stream.interval_s = if interval_us < 0.0 {
             None
         } else if interval_us == 0.0 {
-            Some(stream.default_interval_s)
+            stream.default_interval_s
         } else {
             // PX4 caps rates at the link's capacity; 1 kHz is plenty here.
             Some((f64::from(interval_us) * 1e-6).max(0.001))
@@ -699,6 +737,14 @@ fn build_stream_message(msgid: u32, sim: &Sim) -> Option<MavMessage> {
             if cmd.crashed().is_some() || sim.battery() < 0.15 {
                 health.remove(MavSysStatusSensor::MAV_SYS_STATUS_PREARM_CHECK);
             }
+            if !cmd.booted(sim.now_s()) {
+                // As PX4 SIH right after boot: no position yet, pre-arm checks failing.
+                health.remove(
+                    MavSysStatusSensor::MAV_SYS_STATUS_PREARM_CHECK
+                        | MavSysStatusSensor::MAV_SYS_STATUS_SENSOR_GPS
+                        | MavSysStatusSensor::MAV_SYS_STATUS_SENSOR_VISION_POSITION,
+                );
+            }
             MavMessage::SYS_STATUS(SYS_STATUS_DATA {
                 onboard_control_sensors_present: sensors,
                 onboard_control_sensors_enabled: sensors,
@@ -763,6 +809,7 @@ fn build_stream_message(msgid: u32, sim: &Sim) -> Option<MavMessage> {
                 ..Default::default()
             })
         }
+        HIL_STATE_QUATERNION_DATA::ID => hil_state_quaternion(sim),
         BATTERY_STATUS_DATA::ID => {
             let mut voltages = [u16::MAX; 10];
             let cell_mv = (battery_voltage(sim.battery()) / 4.0 * 1000.0) as u16;
@@ -781,6 +828,38 @@ fn build_stream_message(msgid: u32, sim: &Sim) -> Option<MavMessage> {
             })
         }
         _ => return None,
+    })
+}
+
+/// The ground truth as PX4 SIH sends it on its display link: attitude, body rates, geodetic
+/// position about PX4 SIH's default home (the map origin there), NED velocity in cm/s. The
+/// acceleration fields carry m/s^2 truncated to integers, as PX4 v1.16 fills them (the
+/// MAVLink spec says mG); followers must not rely on them.
+fn hil_state_quaternion(sim: &Sim) -> MavMessage {
+    let v = &sim.vehicle.state;
+    let (roll, pitch) = sim.vehicle.tilt_rad();
+    let (lat, lon, alt) = crate::geo::Geodetic::PX4_SIH_HOME
+        .offset(&v.pos_ned_m)
+        .to_hil();
+    let cm = |x: f64| (x * 100.0).round().clamp(-32767.0, 32767.0) as i16;
+    let ms2 = |x: f64| x.trunc().clamp(-32767.0, 32767.0) as i16;
+    MavMessage::HIL_STATE_QUATERNION(HIL_STATE_QUATERNION_DATA {
+        time_usec: (sim.now_s() * 1e6) as u64,
+        attitude_quaternion: quaternion_from_euler(roll, pitch, v.yaw_rad),
+        rollspeed: 0.0,
+        pitchspeed: 0.0,
+        yawspeed: v.yaw_rate_rad_s as f32,
+        lat,
+        lon,
+        alt,
+        vx: cm(v.vel_ned_m_s.x),
+        vy: cm(v.vel_ned_m_s.y),
+        vz: cm(v.vel_ned_m_s.z),
+        ind_airspeed: 0,
+        true_airspeed: 0,
+        xacc: ms2(v.accel_ned_m_s2.x),
+        yacc: ms2(v.accel_ned_m_s2.y),
+        zacc: ms2(v.accel_ned_m_s2.z),
     })
 }
 

@@ -6,6 +6,7 @@
 //! - [`sim`]: the lockstep simulation ([`sim::Sim::step`] advances the world; nothing else does).
 //! - [`endpoint`]: the MAVLink endpoint, free of sockets and clocks.
 //! - [`runner`]: the real-time runner on PX4 SITL's UDP ports.
+//! - [`follow`]: follow mode, the sensors rendered from an autopilot's ground truth (PX4 SIH).
 //!
 //! ```
 //! use sitl::{sim::{Sim, SimConfig}, world::World};
@@ -17,6 +18,8 @@
 pub mod cli;
 pub mod commander;
 pub mod endpoint;
+pub mod follow;
+pub mod geo;
 pub mod noise;
 pub mod params;
 pub mod runner;

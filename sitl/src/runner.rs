@@ -28,6 +28,10 @@ pub struct Ports {
     pub gcs_listen: u16,
     /// Where the ground-control link sends until it hears a peer (14550 + i).
     pub gcs_remote: u16,
+    /// Where PX4 SIH's display link listens (19450 + i).
+    pub display_listen: u16,
+    /// Where the display link sends the ground truth (19410 + i).
+    pub display_remote: u16,
 }
 
 impl Ports {
@@ -39,6 +43,8 @@ impl Ports {
             onboard_remote: 14540 + i,
             gcs_listen: 18570 + i,
             gcs_remote: 14550 + i,
+            display_listen: 19450 + i,
+            display_remote: 19410 + i,
         }
     }
 }
@@ -184,15 +190,18 @@ pub struct Truth {
     pub slam_z_error_m: Option<f64>,
     /// Closest approach to a team-mate so far (centre to centre), metres; None alone.
     pub min_teammate_distance_m: Option<f64>,
+    /// The last vision pose received (ODOMETRY), in the sender's frame; None before any.
+    pub vision_pos_m: Option<[f32; 3]>,
 }
 
 fn truth_of(sim: &Sim, endpoint: &Endpoint, sensors: Option<&SensorSuite>) -> Truth {
     let v = &sim.vehicle.state;
     Truth {
         ground_up_m: sim.world.ground_height_m(v.pos_ned_m.x, v.pos_ned_m.y),
-        sensor_stamp_ns: sensors.map(|s| s.stamp_ns(sim)),
+        sensor_stamp_ns: sensors.map(|s| s.stamp_ns(sim.now_s())),
         slam_z_error_m: sensors.map(SensorSuite::slam_z_error_m),
         min_teammate_distance_m: None,
+        vision_pos_m: endpoint.last_odometry(),
         time_s: sim.now_s(),
         pos_ned_m: v.pos_ned_m,
         vel_ned_m_s: v.vel_ned_m_s,
@@ -257,7 +266,7 @@ impl Drop for SitlHandle {
 }
 
 /// Publishes simulated samples over iceoryx2.
-struct IceoryxSink {
+pub(crate) struct IceoryxSink {
     _node: SensorNode,
     imu: SensorPublisher<ImuSample>,
     scan: SensorPublisher<LidarScan>,
@@ -268,7 +277,7 @@ struct IceoryxSink {
 }
 
 impl IceoryxSink {
-    fn new(system_id: u8) -> Result<Self, TransportError> {
+    pub(crate) fn new(system_id: u8) -> Result<Self, TransportError> {
         let node = SensorNode::new(&format!("sitl-v{system_id}"), system_id)?;
         Ok(Self {
             imu: node.publisher(Stream::Imu)?,
@@ -326,9 +335,10 @@ pub async fn start(world: World, options: SitlOptions) -> Result<SitlHandle, Sit
     let system_id = options.instance.saturating_add(1);
     let onboard = bind(options.host, ports.onboard_listen)?;
     let gcs = bind(options.host, ports.gcs_listen)?;
+    let display = bind(options.host, ports.display_listen)?;
     let endpoint = Endpoint::new(
         system_id,
-        &[LinkKind::Onboard, LinkKind::Gcs],
+        &[LinkKind::Onboard, LinkKind::Gcs, LinkKind::Display],
         sim.commander.mode(),
     );
     let (truth_tx, truth_rx) = watch::channel(truth_of(&sim, &endpoint, None));
@@ -337,6 +347,7 @@ pub async fn start(world: World, options: SitlOptions) -> Result<SitlHandle, Sit
     let peers = [
         SocketAddr::new(options.host, ports.onboard_remote),
         SocketAddr::new(options.host, ports.gcs_remote),
+        SocketAddr::new(options.host, ports.display_remote),
     ];
     let thread = std::thread::Builder::new()
         .name(format!("sitl-{system_id}"))
@@ -363,6 +374,7 @@ pub async fn start(world: World, options: SitlOptions) -> Result<SitlHandle, Sit
                 let sockets = [
                     UdpSocket::from_std(onboard).map_err(SitlError::Recv)?,
                     UdpSocket::from_std(gcs).map_err(SitlError::Recv)?,
+                    UdpSocket::from_std(display).map_err(SitlError::Recv)?,
                 ];
                 let _ = ready_tx.send(Ok(()));
                 run_loop(
@@ -399,17 +411,35 @@ pub async fn start(world: World, options: SitlOptions) -> Result<SitlHandle, Sit
     })
 }
 
-async fn flush(
+/// Sends what the endpoint queued on every link.
+fn flush(
     endpoint: &mut Endpoint,
-    link: usize,
-    socket: &UdpSocket,
-    peer: SocketAddr,
+    sockets: &[UdpSocket; LINKS],
+    peers: &[SocketAddr; LINKS],
     buf: &mut Vec<u8>,
 ) {
-    endpoint.take_outgoing(link, buf, |frame| {
-        // A missing listener on loopback (ECONNREFUSED) is normal; telemetry is best effort.
-        let _ = socket.try_send_to(frame, peer);
-    });
+    for (link, (socket, peer)) in sockets.iter().zip(peers).enumerate() {
+        endpoint.take_outgoing(link, buf, |frame| {
+            // A missing listener on loopback (ECONNREFUSED) is normal; telemetry is best effort.
+            let _ = socket.try_send_to(frame, *peer);
+        });
+    }
+}
+
+/// Onboard, GCS and display links, in the endpoint's link order.
+const LINKS: usize = 3;
+
+/// The first datagram to arrive on any link, with the link's index.
+async fn recv_any(
+    sockets: &[UdpSocket; LINKS],
+    bufs: &mut [Vec<u8>; LINKS],
+) -> (usize, std::io::Result<(usize, SocketAddr)>) {
+    let [b0, b1, b2] = bufs;
+    tokio::select! {
+        r = sockets[0].recv_from(b0) => (0, r),
+        r = sockets[1].recv_from(b1) => (1, r),
+        r = sockets[2].recv_from(b2) => (2, r),
+    }
 }
 
 /// What a run may add to the bare vehicle: sensors (and when they die), a team slot.
@@ -422,19 +452,18 @@ type Extras = (
 async fn run_loop(
     mut sim: Sim,
     mut endpoint: Endpoint,
-    (sockets, mut peers): ([UdpSocket; 2], [SocketAddr; 2]),
+    (sockets, mut peers): ([UdpSocket; LINKS], [SocketAddr; LINKS]),
     speed: f64,
     (mut sensors, kill_sensors_at_s, team): Extras,
     truth_tx: watch::Sender<Truth>,
     mut stop: oneshot::Receiver<()>,
 ) -> Result<(), SitlError> {
     let dt = sim.dt_s();
-    let mut locked = [false; 2];
+    let mut locked = [false; LINKS];
     let mut ticker = tokio::time::interval(Duration::from_secs_f64(dt / speed));
     ticker.set_missed_tick_behavior(tokio::time::MissedTickBehavior::Delay);
     let started = Instant::now();
-    let mut rx0 = vec![0u8; 2048];
-    let mut rx1 = vec![0u8; 2048];
+    let mut rx = [vec![0u8; 2048], vec![0u8; 2048], vec![0u8; 2048]];
     let mut tx = Vec::with_capacity(300);
     let mut last_truth_s = f64::NEG_INFINITY;
     let mut mates: Vec<Vector3<f64>> = Vec::new();
@@ -442,28 +471,16 @@ async fn run_loop(
     loop {
         tokio::select! {
             _ = &mut stop => return Ok(()),
-            r = sockets[0].recv_from(&mut rx0) => {
+            (link, r) = recv_any(&sockets, &mut rx) => {
                 let (n, from) = match r {
                     Ok(x) => x,
                     // ICMP port-unreachable from an earlier send surfaces here on Linux.
                     Err(e) if e.kind() == std::io::ErrorKind::ConnectionRefused => continue,
                     Err(e) => return Err(SitlError::Recv(e)),
                 };
-                if !locked[0] { peers[0] = from; locked[0] = true; }
-                endpoint.receive(0, &rx0[..n], &mut sim);
-                flush(&mut endpoint, 0, &sockets[0], peers[0], &mut tx).await;
-                flush(&mut endpoint, 1, &sockets[1], peers[1], &mut tx).await;
-            }
-            r = sockets[1].recv_from(&mut rx1) => {
-                let (n, from) = match r {
-                    Ok(x) => x,
-                    Err(e) if e.kind() == std::io::ErrorKind::ConnectionRefused => continue,
-                    Err(e) => return Err(SitlError::Recv(e)),
-                };
-                if !locked[1] { peers[1] = from; locked[1] = true; }
-                endpoint.receive(1, &rx1[..n], &mut sim);
-                flush(&mut endpoint, 0, &sockets[0], peers[0], &mut tx).await;
-                flush(&mut endpoint, 1, &sockets[1], peers[1], &mut tx).await;
+                if !locked[link] { peers[link] = from; locked[link] = true; }
+                endpoint.receive(link, &rx[link][..n], &mut sim);
+                flush(&mut endpoint, &sockets, &peers, &mut tx);
             }
             _ = ticker.tick() => {
                 let target_s = started.elapsed().as_secs_f64() * speed;
@@ -473,7 +490,7 @@ async fn run_loop(
                     sim.step();
                     budget -= 1;
                     if let Some((suite, sink)) = &mut sensors {
-                        suite.poll(&sim, sink);
+                        suite.poll(&sim.scene(), sink);
                     }
                     if kill_sensors_at_s.is_some_and(|t| sim.now_s() >= t) && sensors.is_some() {
                         // Dropping the publishers and the node is what a crashed driver does.
@@ -481,8 +498,7 @@ async fn run_loop(
                     }
                 }
                 endpoint.tick(&mut sim);
-                flush(&mut endpoint, 0, &sockets[0], peers[0], &mut tx).await;
-                flush(&mut endpoint, 1, &sockets[1], peers[1], &mut tx).await;
+                flush(&mut endpoint, &sockets, &peers, &mut tx);
                 if sim.now_s() - last_truth_s >= 0.02 {
                     last_truth_s = sim.now_s();
                     if let Some((positions, me)) = &team {

@@ -18,8 +18,8 @@
 //!   plus a z drift where the geometry is corridor-like ([`crate::slam_drift`]).
 
 use crate::noise::Rng;
-use crate::sim::Sim;
 use crate::slam_drift::{SlamDrift, SlamDriftConfig};
+use crate::vehicle::VehicleState;
 use crate::world::World;
 use nalgebra::Vector3;
 use perception::samples::{
@@ -144,6 +144,21 @@ pub enum Camera {
     Forward,
     /// Looking straight down.
     Down,
+}
+
+/// What the sensors see at one instant: the world and the vehicle's true state, whether it
+/// comes from the built-in model ([`crate::sim::Sim::scene`]) or from an autopilot's ground
+/// truth ([`crate::follow`]).
+#[derive(Debug, Clone, Copy)]
+pub struct Scene<'a> {
+    /// The map.
+    pub world: &'a World,
+    /// True state of the vehicle.
+    pub vehicle: &'a VehicleState,
+    /// Time since the start, seconds (the samples' clock).
+    pub now_s: f64,
+    /// Motors running (at rest and disarmed the IMU feels exactly gravity).
+    pub armed: bool,
 }
 
 /// Where simulated samples go: shared memory in real time, a buffer in lockstep.
@@ -286,9 +301,9 @@ impl SensorSuite {
         &self.config
     }
 
-    /// The stamp samples taken now carry, ns.
-    pub fn stamp_ns(&self, sim: &Sim) -> u64 {
-        self.epoch_ns + (sim.now_s() * 1e9) as u64
+    /// The stamp a sample taken at `now_s` (scene time) carries, ns.
+    pub fn stamp_ns(&self, now_s: f64) -> u64 {
+        self.epoch_ns + (now_s.max(0.0) * 1e9) as u64
     }
 
     /// The SLAM pose's current z error, metres (NED: positive reads lower than the truth).
@@ -297,13 +312,13 @@ impl SensorSuite {
     }
 
     /// Emits every sample due at the simulation's current time.
-    pub fn poll(&mut self, sim: &Sim, sink: &mut impl SensorSink) {
+    pub fn poll(&mut self, sim: &Scene<'_>, sink: &mut impl SensorSink) {
         if !self.enabled {
             return;
         }
-        let now = sim.now_s();
+        let now = sim.now_s;
         let header = SampleHeader {
-            stamp_ns: self.stamp_ns(sim),
+            stamp_ns: self.stamp_ns(now),
             seq: 0,
         };
         if self.imu_s.due(now) {
@@ -328,12 +343,12 @@ impl SensorSuite {
         }
     }
 
-    fn imu(&mut self, sim: &Sim, header: SampleHeader) -> ImuSample {
-        let v = &sim.vehicle.state;
+    fn imu(&mut self, sim: &Scene<'_>, header: SampleHeader) -> ImuSample {
+        let v = sim.vehicle;
         let c = &self.config;
         // Specific force: what the accelerometer feels (reaction to gravity when at rest).
         let f_ned = v.accel_ned_m_s2 - Vector3::new(0.0, 0.0, GRAVITY_M_S2);
-        let f_ned = if v.on_ground && !sim.commander.armed() {
+        let f_ned = if v.on_ground && !sim.armed {
             -Vector3::new(0.0, 0.0, GRAVITY_M_S2)
         } else {
             f_ned
@@ -358,11 +373,11 @@ impl SensorSuite {
         out
     }
 
-    fn slam(&mut self, sim: &Sim, header: SampleHeader) -> SlamPose {
-        let v = &sim.vehicle.state;
+    fn slam(&mut self, sim: &Scene<'_>, header: SampleHeader) -> SlamPose {
+        let v = sim.vehicle;
         let c = &self.config;
         let yaw = v.yaw_rad + self.rng.gauss(c.slam_yaw_noise_rad);
-        let z_error = self.drift.update(&sim.world, &v.pos_ned_m, &mut self.rng);
+        let z_error = self.drift.update(sim.world, &v.pos_ned_m, &mut self.rng);
         let (sh, ch) = (yaw / 2.0).sin_cos();
         SlamPose {
             header,
@@ -376,8 +391,8 @@ impl SensorSuite {
         }
     }
 
-    fn fill_scan(&mut self, sim: &Sim, header: SampleHeader) {
-        let v = &sim.vehicle.state;
+    fn fill_scan(&mut self, sim: &Scene<'_>, header: SampleHeader) {
+        let v = sim.vehicle;
         let c = &self.config;
         let n = c.scan_sectors.clamp(1, SCAN_MAX_SECTORS);
         let inc = std::f64::consts::TAU / n as f64;
@@ -394,7 +409,7 @@ impl SensorSuite {
             // Sector i points at angle i * inc clockwise from the heading (NED: +yaw).
             let a = v.yaw_rad + i as f64 * inc;
             let dir = Vector3::new(a.cos(), a.sin(), 0.0);
-            let r = raycast(&sim.world, &origin, &dir)
+            let r = raycast(sim.world, &origin, &dir)
                 .map(|r| r + self.rng.gauss(c.scan_noise_m))
                 .unwrap_or(c.scan_range_max_m)
                 .clamp(c.scan_range_min_m, c.scan_range_max_m);
@@ -402,8 +417,8 @@ impl SensorSuite {
         }
     }
 
-    fn fill_image(&mut self, sim: &Sim, header: SampleHeader, camera: Camera) {
-        let v = &sim.vehicle.state;
+    fn fill_image(&mut self, sim: &Scene<'_>, header: SampleHeader, camera: Camera) {
+        let v = sim.vehicle;
         let cam = match camera {
             Camera::Forward => self.config.depth_forward.clone(),
             Camera::Down => self.config.depth_down.clone(),
@@ -440,7 +455,7 @@ impl SensorSuite {
                     // Looking down: image right is body right, image down is body backward.
                     Camera::Down => down + right * xc - fwd * yc,
                 };
-                let depth = raycast(&sim.world, &origin, &dir);
+                let depth = raycast(sim.world, &origin, &dir);
                 let noisy = depth
                     .filter(|d| *d * dir.norm() <= cam.max_range_m)
                     .map(|d| d + self.rng.gauss(self.config.depth_noise_per_m2 * d * d));
@@ -509,7 +524,7 @@ impl SensorSink for LatestSamples {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::sim::SimConfig;
+    use crate::sim::{Sim, SimConfig};
     use perception::samples::Validate;
 
     #[test]
@@ -537,7 +552,7 @@ mod tests {
         let mut sink = LatestSamples::default();
         for _ in 0..(2.0 / sim.dt_s()).round() as usize {
             sim.step();
-            suite.poll(&sim, &mut sink);
+            suite.poll(&sim.scene(), &mut sink);
         }
         let [imu, scan, fwd, down, pose] = sink.counts;
         assert!((395..=405).contains(&imu), "imu {imu}");
@@ -580,7 +595,7 @@ mod tests {
             let mut sink = LatestSamples::default();
             for _ in 0..100 {
                 sim.step();
-                suite.poll(&sim, &mut sink);
+                suite.poll(&sim.scene(), &mut sink);
             }
             (sink.imu, sink.pose)
         };

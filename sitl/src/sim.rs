@@ -22,6 +22,8 @@ pub struct SimConfig {
     pub dt_s: f64,
     /// Index of the map's start pose to begin at.
     pub start_index: usize,
+    /// Seconds after start before the pre-arm checks pass (PX4 SIH: about 4 s).
+    pub health_after_s: f64,
 }
 
 impl Default for SimConfig {
@@ -31,6 +33,7 @@ impl Default for SimConfig {
             params: Params::default(),
             dt_s: 0.0025,
             start_index: 0,
+            health_after_s: 4.0,
         }
     }
 }
@@ -101,7 +104,8 @@ impl Sim {
             start.east_m,
             start.yaw_rad,
         );
-        let commander = Commander::new(config.params, &vehicle.state);
+        let commander =
+            Commander::new(config.params, &vehicle.state).ready_from(config.health_after_s);
         Ok(Self {
             world,
             vehicle,
@@ -132,6 +136,16 @@ impl Sim {
     /// Crashes so far (at most one per flight: a crashed vehicle stays down).
     pub fn crashes(&self) -> &[CrashRecord] {
         &self.crashes
+    }
+
+    /// What the sensors see now.
+    pub fn scene(&self) -> crate::sensors::Scene<'_> {
+        crate::sensors::Scene {
+            world: &self.world,
+            vehicle: &self.vehicle.state,
+            now_s: self.now_s,
+            armed: self.commander.armed(),
+        }
     }
 
     /// Advances the world by one physics step.

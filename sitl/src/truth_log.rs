@@ -5,8 +5,10 @@
 //! with the clock the sensor samples carry so rows join with a flight log by stamp:
 //!
 //! ```text
-//! stamp_ns,time_s,north_m,east_m,down_m,ground_up_m,slam_z_error_m,armed
+//! stamp_ns,time_s,north_m,east_m,down_m,ground_up_m,slam_z_error_m,armed,crashes
 //! ```
+//!
+//! `crashes` counts the crashes so far (the built-in model's, or a follower's contacts).
 
 use crate::runner::Truth;
 use std::fs::File;
@@ -14,7 +16,8 @@ use std::io::{BufRead, BufReader, BufWriter, Write};
 use std::path::{Path, PathBuf};
 
 /// The header line.
-pub const HEADER: &str = "stamp_ns,time_s,north_m,east_m,down_m,ground_up_m,slam_z_error_m,armed";
+pub const HEADER: &str =
+    "stamp_ns,time_s,north_m,east_m,down_m,ground_up_m,slam_z_error_m,armed,crashes";
 
 /// Why a truth log could not be written or read.
 #[derive(Debug, thiserror::Error)]
@@ -55,6 +58,8 @@ pub struct TruthRow {
     pub slam_z_error_m: f64,
     /// Armed.
     pub armed: bool,
+    /// Crashes so far.
+    pub crashes: u32,
 }
 
 /// A truth log being written.
@@ -96,14 +101,15 @@ impl TruthCsv {
         let p = t.pos_ned_m;
         writeln!(
             self.out,
-            "{stamp},{:.4},{:.4},{:.4},{:.4},{:.4},{:.4},{}",
+            "{stamp},{:.4},{:.4},{:.4},{:.4},{:.4},{:.4},{},{}",
             t.time_s,
             p.x,
             p.y,
             p.z,
             t.ground_up_m,
             t.slam_z_error_m.unwrap_or(0.0),
-            u8::from(t.armed)
+            u8::from(t.armed),
+            t.crashes.len()
         )
         .map_err(|source| TruthLogError::Io {
             path: self.path.clone(),
@@ -163,8 +169,8 @@ pub fn read(path: &Path) -> Result<Vec<TruthRow>, TruthLogError> {
 
 fn parse_row(line: &str) -> Result<TruthRow, String> {
     let f: Vec<&str> = line.trim().split(',').collect();
-    if f.len() != 8 {
-        return Err(format!("{} fields, expected 8", f.len()));
+    if f.len() != 9 {
+        return Err(format!("{} fields, expected 9", f.len()));
     }
     let num = |k: usize| -> Result<f64, String> {
         f[k].parse::<f64>()
@@ -185,6 +191,9 @@ fn parse_row(line: &str) -> Result<TruthRow, String> {
             "0" => false,
             other => return Err(format!("armed `{other}` is not 0 or 1")),
         },
+        crashes: f[8]
+            .parse()
+            .map_err(|_| format!("crashes `{}` is not a count", f[8]))?,
     })
 }
 
@@ -199,16 +208,17 @@ mod tests {
         let path = dir.join("t.csv");
         std::fs::write(
             &path,
-            format!("{HEADER}\n5,0.1,1,2,-1.5,0,0.02,1\n6,0.2,1,2,-1.5,1,0.03,0\n7,0.3,1"),
+            format!("{HEADER}\n5,0.1,1,2,-1.5,0,0.02,1,0\n6,0.2,1,2,-1.5,1,0.03,0,1\n7,0.3,1"),
         )
         .expect("write");
         let rows = read(&path).expect("read");
         assert_eq!(rows.len(), 2, "the truncated last line is dropped");
         assert_eq!(rows[1].ground_up_m, 1.0);
         assert!(rows[0].armed && !rows[1].armed);
+        assert_eq!((rows[0].crashes, rows[1].crashes), (0, 1));
         std::fs::write(
             &path,
-            format!("{HEADER}\n5,0.1,1,x,-1.5,0,0,1\n6,0.2,1,2,-1.5,1,0,0\n"),
+            format!("{HEADER}\n5,0.1,1,x,-1.5,0,0,1,0\n6,0.2,1,2,-1.5,1,0,0,0\n"),
         )
         .expect("write");
         let e = read(&path).expect_err("bad field").to_string();

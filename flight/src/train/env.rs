@@ -141,6 +141,9 @@ impl TrainEnv {
             world,
             SimConfig {
                 start_index: start,
+                // A booted vehicle: the boot-time health wait (PX4 SIH's 4 s) teaches nothing
+                // and would cost every restart 200 decisions of waiting.
+                health_after_s: 0.0,
                 ..SimConfig::default()
             },
         )?;
@@ -182,7 +185,7 @@ impl TrainEnv {
             [nan, 0.0, 0.0, nan, nan, nan, h],
         )?;
         env.run_s(f64::from(h) / 0.5 + 3.0, None);
-        // PX4's rule: the setpoint stream runs for a second before OFFBOARD is accepted.
+        // The stream runs before the switch, as the flight process does it.
         env.run_s(1.2, Some(VelocitySetpoint::HOVER));
         env.command(
             "offboard",
@@ -290,7 +293,7 @@ impl TrainEnv {
                 self.send(&msg);
             }
             self.sim.step();
-            self.sensors.poll(&self.sim, &mut self.feed);
+            self.sensors.poll(&self.sim.scene(), &mut self.feed);
             self.endpoint.tick(&mut self.sim);
             self.drain();
         }

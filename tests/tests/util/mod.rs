@@ -59,6 +59,10 @@ pub async fn connect(sitl: &SitlHandle) -> Vehicle {
     v.wait_connected(Duration::from_secs(5))
         .await
         .expect("vehicle seen");
+    // The stand-in, as PX4, fails its pre-arm checks for a few seconds after boot.
+    v.wait_armable(Duration::from_secs(10))
+        .await
+        .expect("pre-arm checks pass");
     v
 }
 
