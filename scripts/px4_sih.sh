@@ -70,8 +70,8 @@ if [ "$vision" = 1 ]; then
   # EKF2 on external vision: position, velocity and yaw from ODOMETRY (EKF2_EV_CTRL bits
   # 0 horizontal, 1 vertical, 2 velocity, 3 yaw = 15); GPS off; height from vision
   # (EKF2_HGT_REF 3); no magnetometer heading (EKF2_MAG_TYPE 5, none); EV delay 10 ms.
-  params+=(PX4_PARAM_EKF2_EV_CTRL=15 PX4_PARAM_EKF2_GPS_CTRL=0 PX4_PARAM_EKF2_HGT_REF=3
-           PX4_PARAM_EKF2_MAG_TYPE=5 PX4_PARAM_EKF2_EV_DELAY=10 PX4_PARAM_EKF2_BARO_CTRL=0)
+  params+=(PX4_PARAM_EKF2_EV_CTRL=${PX4_EV_CTRL:-15} PX4_PARAM_EKF2_GPS_CTRL=0 PX4_PARAM_EKF2_HGT_REF=3
+           PX4_PARAM_EKF2_EV_DELAY=10)
 fi
 
 cd "$run_dir"

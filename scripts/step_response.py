@@ -4,8 +4,11 @@
 Works the same against PX4 SIH and the stand-in (only MAVLink): arms, takes off to 1.5 m,
 enters OFFBOARD and flies body-frame steps: forward 1 m/s for 4 s then 0 for 4 s, and a
 yaw rate of 0.6 rad/s for 3 s then 0 for 3 s. Writes one CSV row per telemetry message
-(t_s, phase, cmd_vx, cmd_yaw_rate, vx_fwd, yaw_rate, x, y, z) and prints rise time (10-90 %),
-overshoot and the hold error while the command is zero.
+(t_s, phase, cmd_vx, cmd_yaw_rate, vx_fwd, yaw_rate, x, y, z, source) and prints rise time
+(10-90 %), overshoot and the hold error while the command is zero. `source` is `estimate`
+(LOCAL_POSITION_NED and ATTITUDE, what the autopilot believes) or `truth` (HIL_STATE_QUATERNION
+from the display link, 19410 + I, which PX4 SIH and the stand-in both send); the figures are
+computed from the truth when it is there.
 
     scripts/step_response.py [--instance I] [--out steps.csv]
 """
@@ -32,6 +35,8 @@ def main():
     args = ap.parse_args()
     m = mavutil.mavlink_connection(f"udpin:127.0.0.1:{14540 + args.instance}",
                                    source_system=255, source_component=191)
+    truth = mavutil.mavlink_connection(f"udpin:127.0.0.1:{19410 + args.instance}",
+                                       source_system=255, source_component=200)
     if m.wait_heartbeat(timeout=10) is None:
         sys.exit("no HEARTBEAT")
     st = {"pos": None, "vel": None, "yaw": 0.0, "yawspeed": 0.0, "mode": None, "armed": False,
@@ -44,6 +49,22 @@ def main():
     def pump(timeout=0.01):
         end = time.time() + timeout
         while True:
+            tm = truth.recv_match(type="HIL_STATE_QUATERNION", blocking=False)
+            while tm is not None:
+                if phase[0] != "idle":
+                    w, x, y, z = tm.attitude_quaternion
+                    yaw = math.atan2(2 * (w * z + x * y), 1 - 2 * (y * y + z * z))
+                    c, s = math.cos(yaw), math.sin(yaw)
+                    # Position relative to the first fix, metres (equirectangular).
+                    if "geo0" not in st:
+                        st["geo0"] = (tm.lat, tm.lon, tm.alt)
+                    la0, lo0, al0 = st["geo0"]
+                    n = (tm.lat - la0) * 1e-7 * math.pi / 180 * 6371000
+                    e = (tm.lon - lo0) * 1e-7 * math.pi / 180 * 6371000 * math.cos(la0 * 1e-7 * math.pi / 180)
+                    d = -(tm.alt - al0) * 1e-3
+                    rows.append([time.time() - t0, phase[0], cmd[0], cmd[1],
+                                 (c * tm.vx + s * tm.vy) * 0.01, tm.yawspeed, n, e, d, "truth"])
+                tm = truth.recv_match(type="HIL_STATE_QUATERNION", blocking=False)
             msg = m.recv_match(blocking=True, timeout=max(0.0, end - time.time()))
             if msg is None:
                 return
@@ -54,7 +75,8 @@ def main():
                 if phase[0] != "idle":
                     c, s = math.cos(st["yaw"]), math.sin(st["yaw"])
                     rows.append([time.time() - t0, phase[0], cmd[0], cmd[1],
-                                 c * msg.vx + s * msg.vy, st["yawspeed"], msg.x, msg.y, msg.z])
+                                 c * msg.vx + s * msg.vy, st["yawspeed"], msg.x, msg.y, msg.z,
+                                 "estimate"])
             elif t == "ATTITUDE":
                 st["yaw"], st["yawspeed"] = msg.yaw, msg.yawspeed
             elif t == "HEARTBEAT" and msg.get_srcComponent() == 1:
@@ -117,7 +139,8 @@ def main():
     wait("landed", lambda: st["landed"] == 1, 20)
     with open(args.out, "w", newline="") as f:
         w = csv.writer(f)
-        w.writerow(["t_s", "phase", "cmd_vx", "cmd_yaw_rate", "vx_fwd", "yaw_rate", "x", "y", "z"])
+        w.writerow(["t_s", "phase", "cmd_vx", "cmd_yaw_rate", "vx_fwd", "yaw_rate", "x", "y", "z",
+                    "source"])
         w.writerows(rows)
     report(rows)
 
@@ -136,6 +159,9 @@ def step_figures(rows, phase, col, target):
 
 
 def report(rows):
+    truth = [r for r in rows if r[9] == "truth"]
+    print(f"figures from the {'truth' if truth else 'estimate'}")
+    rows = truth or rows
     vx = step_figures(rows, "vx_step", 4, 1.0)
     yr = step_figures(rows, "yaw_step", 5, 0.6)
     stop = [r for r in rows if r[1] == "vx_stop"]

@@ -42,8 +42,19 @@ struct Raw {
     mission: RawMission,
     degraded: Degraded,
     altitude: AltitudeConfig,
-    vision: VisionConfig,
+    vision: RawVision,
     log: RawLog,
+}
+
+#[derive(Debug, Clone, Deserialize)]
+#[serde(deny_unknown_fields)]
+struct RawVision {
+    send_odometry: bool,
+    frame: String,
+    pos_sigma_m: f32,
+    vel_sigma_m_s: f32,
+    yaw_sigma_rad: f32,
+    global_origin: Vec<f64>,
 }
 
 #[derive(Debug, Clone, Deserialize)]
@@ -67,6 +78,7 @@ struct RawGuidance {
 struct RawMission {
     map: String,
     takeoff_height_m: f32,
+    takeoff: String,
     goal_tolerance_m: f32,
     goal_height_tolerance_m: f32,
     timeout_s: f32,
@@ -102,6 +114,9 @@ pub struct SafetyConfig {
     pub goal_slowdown_within_m: f32,
     /// Floor-depth spread that means a ledge under the vehicle, metres.
     pub ledge_depth_spread_m: f32,
+    /// Ranges are shortened by the speed towards them times this, seconds, before the
+    /// emergency check: the autopilot's velocity lag.
+    pub braking_time_s: f32,
 }
 
 /// Degraded-operation settings.
@@ -113,15 +128,30 @@ pub struct Degraded {
 }
 
 /// The pose estimate sent to PX4 as ODOMETRY (external vision for EKF2).
-#[derive(Debug, Clone, Copy, PartialEq, Deserialize)]
-#[serde(deny_unknown_fields)]
+#[derive(Debug, Clone, Copy, PartialEq)]
 pub struct VisionConfig {
     /// Send ODOMETRY at the SLAM rate.
     pub send_odometry: bool,
+    /// The frame the pose is declared in.
+    pub frame: mavlink_bridge::VisionFrame,
+    /// Estimator origin to set at connect (latitude, longitude degrees; altitude metres).
+    pub global_origin: Option<[f64; 3]>,
     /// Position standard deviation reported, metres.
     pub pos_sigma_m: f32,
+    /// Velocity standard deviation reported, m/s.
+    pub vel_sigma_m_s: f32,
     /// Heading standard deviation reported, radians.
     pub yaw_sigma_rad: f32,
+}
+
+/// Who flies the take-off.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum TakeoffKind {
+    /// The autopilot's own (MAV_CMD_NAV_TAKEOFF, AUTO.TAKEOFF), then OFFBOARD in the air.
+    Autopilot,
+    /// OFFBOARD on the ground, and the loop climbs holding the start point by its own
+    /// estimate: for tight spaces, where PX4 SIH's AUTO.TAKEOFF drift (0.4-0.6 m) touches walls.
+    Offboard,
 }
 
 /// Which guidance flies.
@@ -149,6 +179,8 @@ pub struct MissionConfig {
     pub map: Option<PathBuf>,
     /// Take-off height above home, metres.
     pub takeoff_height_m: f32,
+    /// Who flies the take-off.
+    pub takeoff: TakeoffKind,
     /// Horizontal goal tolerance, metres.
     pub goal_tolerance_m: f32,
     /// Vertical goal tolerance, metres.
@@ -288,6 +320,16 @@ impl Config {
             2.0,
         )?;
         positive("mission.timeout_s", raw.mission.timeout_s, 3600.0)?;
+        let takeoff = match raw.mission.takeoff.as_str() {
+            "autopilot" => TakeoffKind::Autopilot,
+            "offboard" => TakeoffKind::Offboard,
+            other => {
+                return Err(ConfigError::Invalid {
+                    field: "mission.takeoff",
+                    reason: format!("`{other}` is not \"autopilot\" or \"offboard\""),
+                })
+            }
+        };
         positive(
             "degraded.land_after_stale_s",
             raw.degraded.land_after_stale_s,
@@ -305,8 +347,43 @@ impl Config {
                 reason: format!("{} must be in [0, 2]", a.camera_mount_up_m),
             });
         }
-        positive("vision.pos_sigma_m", raw.vision.pos_sigma_m, 10.0)?;
-        positive("vision.yaw_sigma_rad", raw.vision.yaw_sigma_rad, 3.2)?;
+        let rv = &raw.vision;
+        positive("vision.pos_sigma_m", rv.pos_sigma_m, 10.0)?;
+        positive("vision.yaw_sigma_rad", rv.yaw_sigma_rad, 3.2)?;
+        positive("vision.vel_sigma_m_s", rv.vel_sigma_m_s, 10.0)?;
+        let frame = match rv.frame.as_str() {
+            "ned" => mavlink_bridge::VisionFrame::LocalNed,
+            "frd" => mavlink_bridge::VisionFrame::LocalFrd,
+            other => {
+                return Err(ConfigError::Invalid {
+                    field: "vision.frame",
+                    reason: format!("`{other}` is not \"ned\" or \"frd\""),
+                })
+            }
+        };
+        let global_origin = match rv.global_origin.as_slice() {
+            [] => None,
+            &[lat, lon, alt]
+                if lat.abs() < 89.0 && lon.abs() <= 180.0 && alt.is_finite() && alt.abs() < 1e4 =>
+            {
+                Some([lat, lon, alt])
+            }
+            _ => {
+                return Err(ConfigError::Invalid {
+                    field: "vision.global_origin",
+                    reason: "must be [] or [latitude deg, longitude deg, altitude m] in range"
+                        .into(),
+                })
+            }
+        };
+        let vision = VisionConfig {
+            send_odometry: rv.send_odometry,
+            frame,
+            global_origin,
+            pos_sigma_m: rv.pos_sigma_m,
+            vel_sigma_m_s: rv.vel_sigma_m_s,
+            yaw_sigma_rad: rv.yaw_sigma_rad,
+        };
         if raw.log.dir.is_empty() {
             return Err(ConfigError::Invalid {
                 field: "log.dir",
@@ -323,13 +400,14 @@ impl Config {
             mission: MissionConfig {
                 map: (!raw.mission.map.is_empty()).then(|| PathBuf::from(raw.mission.map)),
                 takeoff_height_m: raw.mission.takeoff_height_m,
+                takeoff,
                 goal_tolerance_m: raw.mission.goal_tolerance_m,
                 goal_height_tolerance_m: raw.mission.goal_height_tolerance_m,
                 timeout_s: raw.mission.timeout_s,
             },
             degraded: raw.degraded,
             altitude: raw.altitude,
-            vision: raw.vision,
+            vision,
             log_dir: PathBuf::from(raw.log.dir),
         })
     }

@@ -12,7 +12,7 @@ use crate::config::Config;
 use crate::estimator::Estimator;
 use crate::log::{FlightLog, LogRecord};
 use crate::mission::{Mission, Waypoint};
-use crate::safety::{floor_spread_m, SafetyLayer};
+use crate::safety::{body_velocity, floor_spread_m, SafetyLayer};
 use mavlink_bridge::{SetpointFrame, SetpointStreamer, VelocitySetpoint};
 use perception::samples::{DepthImage, ImuSample, LidarScan, SlamPose};
 use perception::time::monotonic_now_ns;
@@ -46,6 +46,9 @@ pub enum Phase {
     Guiding = 1,
     /// The mission is over; the loop ends.
     Finished = 2,
+    /// Offboard take-off: climb to the take-off height over the start point, holding it by
+    /// the loop's own estimate (the autopilot's AUTO.TAKEOFF drifts 0.4-0.6 m on PX4 SIH).
+    Climbing = 3,
 }
 
 /// Shared phase cell (an atomic: the loop never locks).
@@ -62,6 +65,7 @@ impl PhaseCell {
         match self.0.load(Ordering::Acquire) {
             1 => Phase::Guiding,
             2 => Phase::Finished,
+            3 => Phase::Climbing,
             _ => Phase::Standby,
         }
     }
@@ -82,6 +86,8 @@ pub enum LoopEvent {
     Recovered,
     /// Sensors stayed stale: land now.
     LandNow(&'static str),
+    /// The offboard climb reached the take-off height.
+    ClimbDone,
 }
 
 /// Figures the loop gathered.
@@ -185,6 +191,10 @@ impl ControlLoop {
         let mut decision_count = 0u64;
         let mut floor_changes = 0u32;
         let mut last_decision_ns = monotonic_now_ns();
+        // Offboard climb: hold the point where it started, up to the take-off height.
+        let mut climb_from: Option<[f32; 2]> = None;
+        let mut climb_done_sent = false;
+        let climb_up_m = self.config.mission.takeoff_height_m;
         loop {
             if self.stop.load(Ordering::Relaxed) || self.phase.get() == Phase::Finished {
                 break;
@@ -220,6 +230,7 @@ impl ControlLoop {
                         yaw_rad: s.yaw_rad,
                         vel_m_s: Some(s.vel_ned_m_s),
                         pos_sigma_m: v.pos_sigma_m,
+                        vel_sigma_m_s: v.vel_sigma_m_s,
                         yaw_sigma_rad: v.yaw_sigma_rad,
                         quality_pct: (p.quality.clamp(0.0, 1.0) * 100.0) as u8,
                     });
@@ -255,6 +266,28 @@ impl ControlLoop {
                     t_ns: now,
                     floor_up_m: altitude.floor_up_m,
                 });
+            }
+            if self.phase.get() == Phase::Climbing {
+                let hold = *climb_from.get_or_insert([state.pos_ned_m[0], state.pos_ned_m[1]]);
+                let fresh = subs.pose.freshness(now) == Freshness::Fresh && est.ready();
+                let (sp, done) = if fresh {
+                    let scan = subs.scan.latest();
+                    let fwd = subs.fwd.latest();
+                    build(&state, &GuidanceRef::default(), scan, fwd, prev, &mut obs);
+                    safety.climb(&state, hold, climb_up_m, &obs)
+                } else {
+                    (crate::safety::SafeSetpoint::HOVER, false)
+                };
+                self.streamer.set(VelocitySetpoint {
+                    frame: SetpointFrame::BodyNed,
+                    vel_m_s: sp.vel_body_frd_m_s(),
+                    yaw_rate_rad_s: sp.yaw_rate_rad_s(),
+                });
+                if done && !climb_done_sent {
+                    climb_done_sent = true;
+                    let _ = self.events.send(LoopEvent::ClimbDone);
+                }
+                continue;
             }
             if self.phase.get() != Phase::Guiding {
                 continue;
@@ -315,7 +348,7 @@ impl ControlLoop {
             build(&state, &reference, scan, fwd, prev, &mut obs);
             let action = self.guidance.decide(&obs).clamped();
             let spread = subs.down.latest().and_then(floor_spread_m);
-            let (sp, iv) = safety.apply(action, &obs, spread);
+            let (sp, iv) = safety.apply(action, &obs, spread, body_velocity(&state));
             self.streamer.set(VelocitySetpoint {
                 frame: SetpointFrame::BodyNed,
                 vel_m_s: sp.vel_body_frd_m_s(),

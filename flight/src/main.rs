@@ -46,6 +46,30 @@ struct FlyArgs {
     /// instead of flying the map's goals.
     #[arg(long, value_name = "ADDR")]
     team_server: Option<std::net::SocketAddr>,
+    /// Set the autopilot's estimator origin at connect (`LAT,LON,ALT`, degrees and metres);
+    /// overrides the config's `vision.global_origin`. EKF2 on vision alone needs one
+    /// (PX4 SIH's home: 47.397742,8.545594,489.4).
+    #[arg(long, value_name = "LAT,LON,ALT", value_parser = parse_origin)]
+    global_origin: Option<[f64; 3]>,
+    /// Who flies the take-off: `autopilot` (AUTO.TAKEOFF) or `offboard` (the loop climbs
+    /// holding the start point); overrides the config's `mission.takeoff`.
+    #[arg(long, value_parser = ["autopilot", "offboard"])]
+    takeoff: Option<String>,
+}
+
+fn parse_origin(s: &str) -> Result<[f64; 3], String> {
+    let v: Vec<f64> = s
+        .split(',')
+        .map(|x| x.trim().parse::<f64>().map_err(|e| format!("`{x}`: {e}")))
+        .collect::<Result<_, _>>()?;
+    match v.as_slice() {
+        &[lat, lon, alt]
+            if lat.abs() < 89.0 && lon.abs() <= 180.0 && alt.is_finite() && alt.abs() < 1e4 =>
+        {
+            Ok([lat, lon, alt])
+        }
+        _ => Err("expected LAT,LON,ALT in range (degrees, degrees, metres)".into()),
+    }
 }
 
 #[derive(Debug, Subcommand)]
@@ -175,6 +199,14 @@ fn load(fly: &FlyArgs) -> anyhow::Result<(Config, World)> {
         ),
         (None, None) => {}
     }
+    match fly.takeoff.as_deref() {
+        Some("offboard") => config.mission.takeoff = flight::config::TakeoffKind::Offboard,
+        Some(_) => config.mission.takeoff = flight::config::TakeoffKind::Autopilot,
+        None => {}
+    }
+    if let Some(o) = fly.global_origin {
+        config.vision.global_origin = Some(o);
+    }
     if let Some(id) = fly.system_id {
         anyhow::ensure!(id > 0, "--system-id: 0 is the broadcast id");
         config.system_id = id;
@@ -251,6 +283,8 @@ fn run(cli: Cli) -> anyhow::Result<bool> {
             guidance: None,
             policy: None,
             team_server: None,
+            global_origin: None,
+            takeoff: None,
         },
         instance: 0,
         kill_sensors_at: None,

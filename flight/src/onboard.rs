@@ -1,7 +1,7 @@
 //! The onboard process: connects to PX4, starts the control loop thread, supervises the
 //! mission (arm, take off, offboard, land, disarm), logs telemetry, and reports the outcome.
 
-use crate::config::{Config, GuidanceKind, Limits};
+use crate::config::{Config, GuidanceKind, Limits, TakeoffKind};
 use crate::control::{ControlLoop, LoopEvent, LoopStats, Phase, PhaseCell, Subscribers};
 use crate::log::{FlightLog, LogRecord};
 use crate::mission::{Mission, Waypoint};
@@ -353,10 +353,12 @@ pub async fn fly(
         mission,
         guidance,
         streamer: streamer.clone(),
-        odometry: config
-            .vision
-            .send_odometry
-            .then(|| Arc::new(mavlink_bridge::OdometrySender::start(&vehicle))),
+        odometry: config.vision.send_odometry.then(|| {
+            Arc::new(mavlink_bridge::OdometrySender::start(
+                &vehicle,
+                config.vision.frame,
+            ))
+        }),
         phase: phase.clone(),
         events: ev_tx,
         log: log.clone(),
@@ -401,6 +403,13 @@ pub async fn fly(
     let started = Instant::now();
     let mut abort: Option<String> = None;
     let result: anyhow::Result<()> = async {
+        if let Some([lat, lon, alt]) = config.vision.global_origin {
+            vehicle
+                .set_global_origin(lat, lon, alt)
+                .await
+                .context("estimator origin")?;
+            event(&log, "origin", format!("{lat:.7}, {lon:.7}, {alt:.1} m"));
+        }
         // PX4 fails its pre-arm checks for a few seconds after boot.
         vehicle
             .wait_armable(Duration::from_secs(30))
@@ -408,19 +417,55 @@ pub async fn fly(
             .context("pre-arm checks")?;
         vehicle.arm().await.context("arm")?;
         event(&log, "armed", String::new());
-        vehicle
-            .takeoff(config.mission.takeoff_height_m)
-            .await
-            .context("take off")?;
-        event(
-            &log,
-            "took_off",
-            format!("{} m", config.mission.takeoff_height_m),
-        );
-        vehicle
-            .start_offboard(&streamer, Duration::from_millis(1200))
-            .await
-            .context("offboard")?;
+        let h = config.mission.takeoff_height_m;
+        match config.mission.takeoff {
+            TakeoffKind::Autopilot => {
+                vehicle.takeoff(h).await.context("take off")?;
+                event(&log, "took_off", format!("{h} m"));
+                vehicle
+                    .start_offboard(&streamer, Duration::from_millis(1200))
+                    .await
+                    .context("offboard")?;
+            }
+            TakeoffKind::Offboard => {
+                // PX4 refuses OFFBOARD (TEMPORARILY_REJECTED) while its estimate settles
+                // right after arming; ask again for a few seconds.
+                let mut tries = 0;
+                loop {
+                    match vehicle
+                        .start_offboard(&streamer, Duration::from_millis(500))
+                        .await
+                    {
+                        Ok(()) => break,
+                        Err(mavlink_bridge::CommandError::Denied {
+                            result: mavlink::dialects::common::MavResult::MAV_RESULT_TEMPORARILY_REJECTED,
+                            ..
+                        }) if tries < 5 => {
+                            tries += 1;
+                            tokio::time::sleep(Duration::from_secs(1)).await;
+                        }
+                        Err(e) => return Err(e).context("offboard on the ground"),
+                    }
+                }
+                phase.set(Phase::Climbing);
+                let climbed = tokio::time::timeout(Duration::from_secs_f32(10.0 + 4.0 * h), async {
+                    loop {
+                        match async_rx.recv().await {
+                            Some(LoopEvent::ClimbDone) => return Ok(()),
+                            Some(LoopEvent::LandNow(why)) => bail!("during the climb: {why}"),
+                            Some(_) => continue,
+                            None => bail!("control loop ended during the climb"),
+                        }
+                    }
+                })
+                .await;
+                match climbed {
+                    Ok(r) => r?,
+                    Err(_) => bail!("offboard climb to {h} m timed out"),
+                }
+                event(&log, "took_off", format!("{h} m, offboard climb"));
+            }
+        }
         event(&log, "offboard", guidance_name.clone());
         phase.set(Phase::Guiding);
         let deadline =
@@ -435,6 +480,10 @@ pub async fn fly(
         let mut current_leg = 0u32;
         let mut position_tick = tokio::time::interval(Duration::from_millis(200));
         let team_position = team.as_ref().map(|c| c.position.clone());
+        // An autopilot other than ours says nothing on MAVLink when a simulator force-disarms
+        // it after contact (or its own failsafe does): disarmed in flight ends the mission.
+        let disarmed = vehicle.wait_for("disarm", Duration::from_secs(86_400), |s| !s.armed);
+        tokio::pin!(disarmed);
         loop {
             let next_leg = async {
                 match team.as_mut() {
@@ -503,6 +552,10 @@ pub async fn fly(
                     let _ = legs_tx.send((leg.id, waypoints));
                     continue;
                 }
+                _ = &mut disarmed => {
+                    abort = Some("the vehicle disarmed in flight".into());
+                    break;
+                }
                 _ = int.recv() => {
                     abort = Some("interrupted (Ctrl-C)".into());
                     break;
@@ -545,6 +598,8 @@ pub async fn fly(
                     event(&log, "degraded", format!("hovering: {why}"))
                 }
                 Some(LoopEvent::Recovered) => event(&log, "recovered", String::new()),
+                // Only sent while climbing, before this loop runs.
+                Some(LoopEvent::ClimbDone) => {}
                 Some(LoopEvent::LandNow(why)) => {
                     abort = Some(format!("landed early: {why}"));
                     break;

@@ -53,6 +53,14 @@ pub fn floor_spread_m(d: &DepthImage) -> Option<f32> {
     FloorRegions::of(d).map(|r| r.spread_m())
 }
 
+/// Horizontal velocity of an estimate in the heading-aligned body frame (forward, right), m/s,
+/// as [`SafetyLayer::apply`] takes it.
+pub fn body_velocity(state: &policy::obs::EstState) -> [f32; 2] {
+    let (s, c) = state.yaw_rad.sin_cos();
+    let [n, e, _] = state.vel_ned_m_s;
+    [c * n + s * e, -s * n + c * e]
+}
+
 /// The safety layer.
 #[derive(Debug, Clone)]
 pub struct SafetyLayer {
@@ -67,12 +75,13 @@ impl SafetyLayer {
     }
 
     /// Scales `action` to the limits and applies every rule; `floor_spread_m` is from the
-    /// downward camera.
+    /// downward camera, `vel_body_m_s` the estimated horizontal velocity (forward, right).
     pub fn apply(
         &self,
         action: Action,
         obs: &Observation,
         floor_spread_m: Option<f32>,
+        vel_body_m_s: [f32; 2],
     ) -> (SafeSetpoint, Interventions) {
         let a = action.clamped();
         let mut iv = Interventions::default();
@@ -86,7 +95,7 @@ impl SafetyLayer {
             fwd *= (range / self.config.goal_slowdown_within_m).max(0.25);
             iv.slowed = true;
         }
-        let (sector, nearest) = obs.nearest();
+        let (sector, nearest) = self.nearest_after_braking(obs, vel_body_m_s);
         if nearest < self.config.emergency_within_m {
             // Move straight away from the nearest return, lateral component included.
             let th = sector_angle(sector);
@@ -115,6 +124,82 @@ impl SafetyLayer {
     }
 }
 
+impl SafetyLayer {
+    /// The offboard climb: up at the vertical limit to `target_up_m` above the floor below,
+    /// holding `hold_ned_m` (north, east) by the estimate (gain 1/s, at most 0.3 m/s), with
+    /// the emergency override as in flight. Returns the setpoint and whether the height is
+    /// reached (within 0.1 m).
+    pub fn climb(
+        &self,
+        state: &policy::obs::EstState,
+        hold_ned_m: [f32; 2],
+        target_up_m: f32,
+        obs: &Observation,
+    ) -> (SafeSetpoint, bool) {
+        const HOLD_GAIN_PER_S: f32 = 1.0;
+        const HOLD_MAX_M_S: f32 = 0.3;
+        let up = state.height_above_floor_m.unwrap_or(-state.pos_ned_m[2]);
+        let done = up >= target_up_m - 0.1;
+        let en = [
+            (hold_ned_m[0] - state.pos_ned_m[0]) * HOLD_GAIN_PER_S,
+            (hold_ned_m[1] - state.pos_ned_m[1]) * HOLD_GAIN_PER_S,
+        ];
+        let n = (en[0] * en[0] + en[1] * en[1]).sqrt();
+        let k = if n > HOLD_MAX_M_S {
+            HOLD_MAX_M_S / n
+        } else {
+            1.0
+        };
+        let (s, c) = state.yaw_rad.sin_cos();
+        let mut fwd = k * (c * en[0] + s * en[1]);
+        let mut right = k * (-s * en[0] + c * en[1]);
+        let (sector, nearest) = self.nearest_after_braking(obs, body_velocity(state));
+        if nearest < self.config.emergency_within_m {
+            let th = sector_angle(sector);
+            let v = self.config.emergency_speed_m_s;
+            fwd = -v * th.cos();
+            right = -v * th.sin();
+        }
+        let vz_up = if done {
+            0.0
+        } else {
+            self.limits
+                .max_vertical_m_s
+                .min((target_up_m - up).max(0.0) + 0.1)
+        };
+        (
+            SafeSetpoint {
+                vel_body_frd_m_s: [fwd, right, -vz_up],
+                yaw_rate_rad_s: 0.0,
+            },
+            done,
+        )
+    }
+
+    /// The scan sector closest once the vehicle has braked: each range shortened by the speed
+    /// towards it times `braking_time_s`. A vehicle sliding sideways into a wall (PX4 SIH lags
+    /// its velocity command by about half a second) is caught before the wall is within reach,
+    /// not after; one at rest sees the plain nearest range.
+    fn nearest_after_braking(&self, obs: &Observation, vel_body_m_s: [f32; 2]) -> (usize, f32) {
+        let [vf, vr] = vel_body_m_s;
+        let vel_ok = vf.is_finite() && vr.is_finite();
+        let t = self.config.braking_time_s;
+        obs.scan_m
+            .iter()
+            .enumerate()
+            .map(|(i, &r)| {
+                let th = sector_angle(i);
+                let towards = if vel_ok {
+                    (vf * th.cos() + vr * th.sin()).max(0.0)
+                } else {
+                    0.0
+                };
+                (i, r - towards * t)
+            })
+            .fold((0, f32::INFINITY), |a, b| if b.1 < a.1 { b } else { a })
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -131,6 +216,7 @@ mod tests {
                 emergency_speed_m_s: 0.2,
                 goal_slowdown_within_m: 1.5,
                 ledge_depth_spread_m: 0.3,
+                braking_time_s: 0.5,
             },
         )
     }
@@ -153,10 +239,58 @@ mod tests {
             },
             &o,
             None,
+            [0.0, 0.0],
         );
         assert!(iv.emergency);
         let v = sp.vel_body_frd_m_s();
         assert!(v[0].abs() < 1e-6 && (v[1] + 0.2).abs() < 1e-6, "{v:?}");
+    }
+
+    #[test]
+    fn sliding_towards_a_wall_triggers_the_override_before_the_wall_is_near() {
+        let mut o = far_goal();
+        o.scan_m[18] = 0.9; // a wall 0.9 m to the right
+        let cmd = Action {
+            vx: 1.0,
+            yaw_rate: 0.0,
+            vz_up: 0.0,
+        };
+        let (_, at_rest) = layer().apply(cmd, &o, None, [0.0, 0.0]);
+        assert!(!at_rest.emergency, "0.9 m away and still: no override");
+        let (_, along) = layer().apply(cmd, &o, None, [1.0, 0.0]);
+        assert!(!along.emergency, "flying along the wall: no override");
+        // Sliding right at 0.8 m/s: 0.9 - 0.4 = 0.5 m after braking, inside 0.6 m.
+        let (sp, sliding) = layer().apply(cmd, &o, None, [0.0, 0.8]);
+        assert!(sliding.emergency);
+        assert!(sp.vel_body_frd_m_s()[1] < -0.19, "escape to the left");
+        let (_, bad) = layer().apply(cmd, &o, None, [f32::NAN, 0.8]);
+        assert!(
+            !bad.emergency,
+            "an unknown velocity falls back to the plain range"
+        );
+    }
+
+    #[test]
+    fn climb_holds_the_start_point_and_stops_at_the_height() {
+        let o = far_goal();
+        let state = policy::obs::EstState {
+            pos_ned_m: [1.0, 1.2, -0.5],
+            yaw_rad: std::f32::consts::FRAC_PI_2, // facing east
+            height_above_floor_m: Some(0.5),
+            ..Default::default()
+        };
+        let (sp, done) = layer().climb(&state, [1.0, 1.0], 1.5, &o);
+        assert!(!done);
+        let v = sp.vel_body_frd_m_s();
+        // 0.2 m east of the hold point, facing east: back up at 0.2 m/s; climb at the limit.
+        assert!((v[0] + 0.2).abs() < 1e-5 && v[1].abs() < 1e-5, "{v:?}");
+        assert!((v[2] + 0.3).abs() < 1e-6, "{v:?}");
+        let high = policy::obs::EstState {
+            height_above_floor_m: Some(1.45),
+            ..state
+        };
+        let (sp, done) = layer().climb(&high, [1.0, 1.2], 1.5, &o);
+        assert!(done && sp.vel_body_frd_m_s()[2] == 0.0);
     }
 
     #[test]
@@ -195,6 +329,7 @@ mod tests {
             },
             &o,
             Some(1.0),
+            [0.0, 0.0],
         );
         assert!(iv.ledge_hold);
         assert_eq!(sp.vel_body_frd_m_s()[2], 0.0);
@@ -206,6 +341,7 @@ mod tests {
             },
             &o,
             None,
+            [0.0, 0.0],
         );
         assert!((sp.vel_body_frd_m_s()[2] + 0.3).abs() < 1e-6);
         let (sp, _) = layer().apply(
@@ -216,6 +352,7 @@ mod tests {
             },
             &o,
             None,
+            [0.0, 0.0],
         );
         assert_eq!(sp, SafeSetpoint::HOVER);
     }
@@ -232,6 +369,7 @@ mod tests {
             },
             &o,
             None,
+            [0.0, 0.0],
         );
         assert!(iv.slowed && (sp.vel_body_frd_m_s()[0] - 0.5).abs() < 1e-6);
     }

@@ -10,7 +10,7 @@ pub mod streamer;
 pub mod vehicle;
 
 pub use link::{Link, LinkError, LinkUrl};
-pub use odometry::{OdometrySender, VisionPose};
+pub use odometry::{OdometrySender, VisionFrame, VisionPose};
 pub use px4::Px4Mode;
 pub use streamer::{SetpointFrame, SetpointStreamer, StreamerStatus, VelocitySetpoint};
 pub use vehicle::{BridgeConfig, CommandError, Vehicle, VehicleState};

@@ -1,14 +1,35 @@
 //! Vision pose into PX4: ODOMETRY from the companion's state estimate, which is how an indoor
 //! vehicle without GNSS feeds PX4's EKF2 (`EKF2_EV_CTRL`).
 //!
-//! The pose goes in MAV_FRAME_LOCAL_FRD: our map frame is fixed to the arena, not to north, and
-//! PX4 treats an FRD local frame as an external-vision frame whose heading it aligns itself.
-//! Velocity goes in the same frame. The producer (the control loop) only writes a watch slot;
-//! a task sends each new pose once.
+//! The frame is the caller's choice ([`VisionFrame`]), because it decides what PX4 can do:
+//! measured on PX4 v1.16 SIH with GNSS off, a pose in MAV_FRAME_LOCAL_FRD is fused (position,
+//! height, velocity, yaw) but EKF2 never counts its heading as aligned, so there is no global
+//! position and no AUTO mode (take-off, hold, land) can arm; in MAV_FRAME_LOCAL_NED, with an
+//! origin set (SET_GPS_GLOBAL_ORIGIN, [`crate::Vehicle::set_global_origin`]), it is aligned and
+//! the whole mission flies. Velocity goes in the same frame as the pose. The producer (the
+//! control loop) only writes a watch slot; a task sends each new pose once.
 
 use crate::vehicle::Vehicle;
 use mavlink::dialects::common::*;
 use tokio::sync::watch;
+
+/// The frame an ODOMETRY pose is declared in.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum VisionFrame {
+    /// MAV_FRAME_LOCAL_NED: the map's x axis is taken as north (the usual indoor setup).
+    LocalNed,
+    /// MAV_FRAME_LOCAL_FRD: an arena-fixed frame of unknown heading.
+    LocalFrd,
+}
+
+impl VisionFrame {
+    fn mav(self) -> MavFrame {
+        match self {
+            VisionFrame::LocalNed => MavFrame::MAV_FRAME_LOCAL_NED,
+            VisionFrame::LocalFrd => MavFrame::MAV_FRAME_LOCAL_FRD,
+        }
+    }
+}
 
 /// A pose estimate for the autopilot, in the map frame (x forward along the map's north axis,
 /// y right, z down).
@@ -24,6 +45,8 @@ pub struct VisionPose {
     pub vel_m_s: Option<[f32; 3]>,
     /// Position standard deviation, metres (each axis).
     pub pos_sigma_m: f32,
+    /// Velocity standard deviation, m/s (each axis).
+    pub vel_sigma_m_s: f32,
     /// Heading standard deviation, radians.
     pub yaw_sigma_rad: f32,
     /// Quality, 0 (failed) to 100 (best); MAVLink's -1 (unknown) is not used.
@@ -36,13 +59,14 @@ impl VisionPose {
             && self.yaw_rad.is_finite()
             && self.vel_m_s.is_none_or(|v| v.iter().all(|x| x.is_finite()))
             && self.pos_sigma_m.is_finite()
+            && self.vel_sigma_m_s.is_finite()
             && self.yaw_sigma_rad.is_finite()
     }
 }
 
 /// The ODOMETRY message that carries `p`; `reset_counter` counts discontinuities (a SLAM
 /// relocalisation) so PX4 resets its vision states instead of fusing a jump.
-pub fn odometry_message(p: &VisionPose, reset_counter: u8) -> MavMessage {
+pub fn odometry_message(p: &VisionPose, frame: VisionFrame, reset_counter: u8) -> MavMessage {
     let (s, c) = (p.yaw_rad * 0.5).sin_cos();
     let nan = f32::NAN;
     let pv = p.pos_sigma_m * p.pos_sigma_m;
@@ -61,9 +85,7 @@ pub fn odometry_message(p: &VisionPose, reset_counter: u8) -> MavMessage {
     let [vx, vy, vz] = match p.vel_m_s {
         Some(v) => {
             velocity_covariance = [0.0; 21];
-            // Differentiated SLAM positions: about sqrt(2) sigma over one 1/30 s interval,
-            // bounded below so PX4 never takes it as exact.
-            let vv = (pv * 2.0 * 30.0 * 30.0).clamp(0.01, 1.0);
+            let vv = p.vel_sigma_m_s * p.vel_sigma_m_s;
             velocity_covariance[0] = vv;
             velocity_covariance[6] = vv;
             velocity_covariance[11] = vv;
@@ -85,8 +107,8 @@ pub fn odometry_message(p: &VisionPose, reset_counter: u8) -> MavMessage {
         yawspeed: nan,
         pose_covariance,
         velocity_covariance,
-        frame_id: MavFrame::MAV_FRAME_LOCAL_FRD,
-        child_frame_id: MavFrame::MAV_FRAME_LOCAL_FRD,
+        frame_id: frame.mav(),
+        child_frame_id: frame.mav(),
         reset_counter,
         estimator_type: MavEstimatorType::MAV_ESTIMATOR_TYPE_VIO,
         quality: p.quality_pct.min(100) as i8,
@@ -102,8 +124,8 @@ pub struct OdometrySender {
 }
 
 impl OdometrySender {
-    /// Starts the sending task on the vehicle's link.
-    pub fn start(vehicle: &Vehicle) -> Self {
+    /// Starts the sending task on the vehicle's link; poses go out declared in `frame`.
+    pub fn start(vehicle: &Vehicle, frame: VisionFrame) -> Self {
         let (pose_tx, mut pose_rx) = watch::channel(None::<VisionPose>);
         let (sent_tx, sent_rx) = watch::channel(0u64);
         let link = vehicle.link().clone();
@@ -116,7 +138,7 @@ impl OdometrySender {
                 if !p.is_finite() {
                     continue;
                 }
-                if link.send(odometry_message(&p, 0)).await.is_err() {
+                if link.send(odometry_message(&p, frame, 0)).await.is_err() {
                     return;
                 }
                 sent += 1;
@@ -159,10 +181,11 @@ mod tests {
             yaw_rad: std::f32::consts::FRAC_PI_2,
             vel_m_s: None,
             pos_sigma_m: 0.1,
+            vel_sigma_m_s: 0.2,
             yaw_sigma_rad: 0.01,
             quality_pct: 90,
         };
-        let MavMessage::ODOMETRY(m) = odometry_message(&p, 0) else {
+        let MavMessage::ODOMETRY(m) = odometry_message(&p, VisionFrame::LocalFrd, 0) else {
             panic!("not ODOMETRY");
         };
         assert_eq!(m.frame_id, MavFrame::MAV_FRAME_LOCAL_FRD);

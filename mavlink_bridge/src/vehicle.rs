@@ -473,6 +473,56 @@ impl Vehicle {
         Err(CommandError::ParamNotConfirmed(name.to_string()))
     }
 
+    /// Sets the estimator's origin (SET_GPS_GLOBAL_ORIGIN) and waits for PX4 to echo it in
+    /// GPS_GLOBAL_ORIGIN: without GNSS, EKF2 has no global position, and PX4's AUTO modes
+    /// (take-off, hold, land) refuse to run, until it has one.
+    ///
+    /// # Errors
+    /// [`CommandError::WaitTimedOut`] when no echo comes after every attempt;
+    /// [`CommandError::Denied`]-free: PX4 does not acknowledge this message otherwise.
+    // PX4 v1.16 takes SET_GPS_GLOBAL_ORIGIN (measured); MAVLink marks it superseded by
+    // MAV_CMD_DO_SET_GLOBAL_ORIGIN, which that release does not handle.
+    #[allow(deprecated)]
+    pub async fn set_global_origin(
+        &self,
+        lat_deg: f64,
+        lon_deg: f64,
+        alt_m: f64,
+    ) -> Result<(), CommandError> {
+        let mut frames = self.link.subscribe();
+        let lat = (lat_deg * 1e7).round() as i32;
+        let lon = (lon_deg * 1e7).round() as i32;
+        let alt = (alt_m * 1e3).round() as i32;
+        for _ in 0..self.config.command_attempts {
+            self.link
+                .send(MavMessage::SET_GPS_GLOBAL_ORIGIN(
+                    SET_GPS_GLOBAL_ORIGIN_DATA {
+                        latitude: lat,
+                        longitude: lon,
+                        altitude: alt,
+                        target_system: self.target_system(),
+                        time_usec: 0,
+                    },
+                ))
+                .await?;
+            let deadline = Instant::now() + self.config.ack_timeout;
+            while let Ok(Ok(f)) = tokio::time::timeout(
+                deadline.saturating_duration_since(Instant::now()),
+                frames.recv(),
+            )
+            .await
+            {
+                if let MavMessage::GPS_GLOBAL_ORIGIN(o) = &f.msg {
+                    // 1e-7 degrees of rounding on the way back.
+                    if (o.latitude - lat).abs() <= 1 && (o.longitude - lon).abs() <= 1 {
+                        return Ok(());
+                    }
+                }
+            }
+        }
+        Err(CommandError::WaitTimedOut("GPS_GLOBAL_ORIGIN echo"))
+    }
+
     /// Takes off to `height_m` above home (via MIS_TAKEOFF_ALT, which works on real PX4 without
     /// a global position) and waits until the autopilot says the take-off is done.
     ///

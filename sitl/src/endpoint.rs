@@ -308,6 +308,19 @@ impl Endpoint {
                     self.links[link].outbox.push(msg);
                 }
             }
+            // The estimator origin: the stand-in needs none, but echoes it as PX4 does.
+            MavMessage::SET_GPS_GLOBAL_ORIGIN(o) => {
+                if o.target_system != 0 && o.target_system != self.system_id {
+                    self.links[link].stats.wrong_target += 1;
+                    return;
+                }
+                self.broadcast(MavMessage::GPS_GLOBAL_ORIGIN(GPS_GLOBAL_ORIGIN_DATA {
+                    latitude: o.latitude,
+                    longitude: o.longitude,
+                    altitude: o.altitude,
+                    time_usec: (sim.now_s() * 1e6) as u64,
+                }));
+            }
             // External vision, as PX4's EKF2 takes it when EKF2_EV_CTRL is set: counted and
             // kept for the report; the stand-in's own state does not depend on it.
             MavMessage::ODOMETRY(o) => {

@@ -314,13 +314,14 @@ impl Follower {
             return None;
         };
         let dt = (now_s - fix.at_s).clamp(0.0, MAX_EXTRAPOLATION_S);
-        let mut pos = fix.pos_ned_m + fix.vel_ned_m_s * dt;
-        let ground_ned_z = -self.world.ground_height_m(pos.x, pos.y);
+        let raw = fix.pos_ned_m + fix.vel_ned_m_s * dt;
+        let ground_ned_z = -self.world.ground_height_m(raw.x, raw.y);
         let s = &mut self.state;
-        // The autopilot's ground may lie below this map's surface (a platform): never render
-        // from inside the surface; contact below says what happened.
-        let below_surface = pos.z > ground_ned_z + ON_GROUND_TOLERANCE_M;
         let impact_m_s = fix.vel_ned_m_s.z;
+        // Render from on the surface, never inside it: PX4 SIH's ground contact lets the
+        // vehicle sink a few centimetres at touch-down. Contact is checked at the unclamped
+        // position, so flying down through a platform (PX4's ground is flat) is a crash.
+        let mut pos = raw;
         if pos.z > ground_ned_z {
             pos.z = ground_ned_z;
         }
@@ -338,7 +339,7 @@ impl Follower {
         if self.crash.is_some() {
             return None;
         }
-        let centre = pos - Vector3::new(0.0, 0.0, self.config.radius_m);
+        let centre = raw - Vector3::new(0.0, 0.0, self.config.radius_m);
         let cause = if let Some(Contact::Box(name)) =
             self.world.sphere_contact(&centre, self.config.radius_m)
         {
@@ -349,10 +350,6 @@ impl Follower {
             Some(CrashCause::Ground {
                 speed_m_s: impact_m_s,
             })
-        } else if below_surface {
-            Some(CrashCause::Box(
-                "a surface the autopilot flew through".into(),
-            ))
         } else {
             None
         };
@@ -455,14 +452,18 @@ pub async fn run(
     }
     let link = mavlink_bridge::link::Link::open(&options.url, 255, FOLLOWER_COMPONENT).await?;
     let mut frames = link.subscribe();
-    let mut sensors = match options.sensors {
-        Some(cfg) => Some((
-            SensorSuite::new(cfg, perception::time::monotonic_now_ns()),
-            IceoryxSink::new(options.system_id)?,
-        )),
+    let sink = match options.sensors {
+        Some(_) => Some(IceoryxSink::new(options.system_id)?),
         None => None,
     };
+    // The samples' clock and the scene's time start together, so a sample is stamped when it
+    // is rendered.
     let started = Instant::now();
+    let epoch_ns = perception::time::monotonic_now_ns();
+    let mut sensors = options
+        .sensors
+        .zip(sink)
+        .map(|(cfg, sink)| (SensorSuite::new(cfg, epoch_ns), sink));
     let mut ticker = tokio::time::interval(Duration::from_secs_f64(options.dt_s));
     ticker.set_missed_tick_behavior(tokio::time::MissedTickBehavior::Delay);
     let mut autopilot: Option<u8> = None;
@@ -608,6 +609,25 @@ mod tests {
             Err(FixError::Stale)
         );
         assert_eq!(f.counts(), (2, 4));
+    }
+
+    #[test]
+    fn sinking_a_little_at_touch_down_is_not_a_crash() {
+        let mut f = Follower::new(World::default_arena(), FollowConfig::default()).expect("f");
+        f.on_fix(0.0, &fix_at(0.0, Vector3::zeros(), Vector3::zeros(), 0.0))
+            .expect("fix");
+        f.on_fix(
+            1.0,
+            &fix_at(
+                1.0,
+                Vector3::new(0.0, 0.0, 0.06),
+                Vector3::new(0.0, 0.0, 0.2),
+                0.0,
+            ),
+        )
+        .expect("fix");
+        assert!(f.advance(1.0).is_none(), "{:?}", f.crash());
+        assert!(f.state().on_ground && f.state().pos_ned_m.z.abs() < 1e-9);
     }
 
     #[test]

@@ -98,11 +98,15 @@ fn lockstep_flight_advances_only_when_stepped() {
         acks: Vec::new(),
     };
     let wall = std::time::Instant::now();
+    let arm = [1.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0];
+    // As PX4 SIH: pre-arm checks fail for the first seconds after boot.
     assert_eq!(
-        h.command(
-            MavCmd::MAV_CMD_COMPONENT_ARM_DISARM,
-            [1.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0]
-        ),
+        h.command(MavCmd::MAV_CMD_COMPONENT_ARM_DISARM, arm),
+        MavResult::MAV_RESULT_TEMPORARILY_REJECTED
+    );
+    h.run(4.5, None);
+    assert_eq!(
+        h.command(MavCmd::MAV_CMD_COMPONENT_ARM_DISARM, arm),
         MavResult::MAV_RESULT_ACCEPTED
     );
     let nan = f32::NAN;
@@ -121,12 +125,23 @@ fn lockstep_flight_advances_only_when_stepped() {
     std::thread::sleep(std::time::Duration::from_millis(50));
     assert_eq!(h.sim.vehicle.state, frozen);
 
-    h.run(1.2, Some([0.0, 0.0, 0.0]));
+    // DO_SET_MODE is answered twice, as PX4 v1.16 does: ACCEPTED, then the real result.
+    let offboard = [129.0, 6.0, 0.0, 0.0, 0.0, 0.0, 0.0];
+    h.acks.clear();
     assert_eq!(
-        h.command(
-            MavCmd::MAV_CMD_DO_SET_MODE,
-            [129.0, 6.0, 0.0, 0.0, 0.0, 0.0, 0.0]
-        ),
+        h.command(MavCmd::MAV_CMD_DO_SET_MODE, offboard),
+        MavResult::MAV_RESULT_TEMPORARILY_REJECTED,
+        "no setpoint yet"
+    );
+    assert_eq!(
+        h.acks.iter().map(|a| a.result).collect::<Vec<_>>(),
+        vec![MavResult::MAV_RESULT_ACCEPTED]
+    );
+    // MAVSDK's sequence: one setpoint, the switch half a second later.
+    h.velocity(0.0, 0.0, 0.0);
+    h.run(0.5, None);
+    assert_eq!(
+        h.command(MavCmd::MAV_CMD_DO_SET_MODE, offboard),
         MavResult::MAV_RESULT_ACCEPTED
     );
     assert_eq!(h.sim.commander.mode(), FlightMode::Offboard);
@@ -143,7 +158,7 @@ fn lockstep_flight_advances_only_when_stepped() {
     h.run(60.0, None);
     assert!(!h.sim.commander.armed(), "auto-disarmed after landing");
     assert!(h.sim.crashes().is_empty());
-    assert!(h.sim.now_s() > 74.0);
+    assert!(h.sim.now_s() > 77.0);
     // Reported for information only; the machine is noisy, so no bound is asserted.
     eprintln!(
         "lockstep: {:.0} simulated s in {:.2} wall s",

@@ -10,7 +10,7 @@
 
 use crate::config::{AltitudeConfig, Limits, SafetyConfig};
 use crate::estimator::Estimator;
-use crate::safety::{floor_spread_m, SafetyLayer};
+use crate::safety::{body_velocity, floor_spread_m, SafetyLayer};
 use crate::train::reward::{reward, Outcome, RewardKind};
 use mavlink::dialects::common::{MavCmd, MavMessage, MavResult, COMMAND_LONG_DATA};
 use mavlink_bridge::codec::{decode_datagram, DecodeStats, Encoder};
@@ -229,7 +229,8 @@ impl TrainEnv {
             .depth_down
             .as_deref()
             .and_then(floor_spread_m);
-        let (sp, _) = self.safety.apply(action, &before, spread);
+        let vel = body_velocity(&self.feed.est.state());
+        let (sp, _) = self.safety.apply(action, &before, spread, vel);
         let sp = VelocitySetpoint {
             frame: SetpointFrame::BodyNed,
             vel_m_s: sp.vel_body_frd_m_s(),

@@ -1,0 +1,227 @@
+//! Follow mode end to end, with no PX4: the stand-in plays the autopilot (its own model flies
+//! and it sends HIL_STATE_QUATERNION on PX4 SIH's display link, sensors off), and a second
+//! SITL process in follow mode renders every sensor from that ground truth, as it does for PX4
+//! SIH. The flight process flies the autopilot and feeds it ODOMETRY.
+//!
+//! Each test has its own PX4 instance, so ports and iceoryx2 services never collide.
+
+use mavlink_bridge::{BridgeConfig, Vehicle};
+use std::io::Read;
+use std::path::{Path, PathBuf};
+use std::process::{Child, Command, Stdio};
+use std::time::{Duration, Instant};
+
+const FLIGHT: &str = env!("CARGO_BIN_EXE_flight");
+
+fn temp_dir(tag: &str) -> PathBuf {
+    let d = std::env::temp_dir().join(format!("flight-follow-{tag}-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&d);
+    std::fs::create_dir_all(&d).expect("temp dir");
+    d
+}
+
+/// A child process stopped with SIGTERM when dropped; `finish` stops it and returns stderr.
+struct Proc(Option<Child>);
+
+impl Proc {
+    fn spawn(args: &[&str]) -> Self {
+        let child = Command::new(FLIGHT)
+            .args(args)
+            .stdin(Stdio::null())
+            .stdout(Stdio::null())
+            .stderr(Stdio::piped())
+            .spawn()
+            .expect("spawn flight");
+        Self(Some(child))
+    }
+
+    fn finish(mut self) -> String {
+        let Some(mut child) = self.0.take() else {
+            return String::new();
+        };
+        if let Ok(pid) = i32::try_from(child.id()) {
+            // SAFETY: signalling our own child.
+            unsafe {
+                libc::kill(pid, libc::SIGTERM);
+            }
+        }
+        let _ = child.wait();
+        let mut err = String::new();
+        if let Some(mut e) = child.stderr.take() {
+            let _ = e.read_to_string(&mut err);
+        }
+        err
+    }
+}
+
+impl Drop for Proc {
+    fn drop(&mut self) {
+        if let Some(mut child) = self.0.take() {
+            let _ = child.kill();
+            let _ = child.wait();
+        }
+    }
+}
+
+fn wait_output(mut child: Child, limit: Duration) -> std::process::Output {
+    let start = Instant::now();
+    while child.try_wait().expect("wait").is_none() {
+        if start.elapsed() > limit {
+            let _ = child.kill();
+            let out = child.wait_with_output().expect("output");
+            panic!(
+                "process ran past {limit:?}:\n{}\n{}",
+                String::from_utf8_lossy(&out.stdout),
+                String::from_utf8_lossy(&out.stderr)
+            );
+        }
+        std::thread::sleep(Duration::from_millis(100));
+    }
+    child.wait_with_output().expect("output")
+}
+
+#[test]
+fn default_mission_flies_an_autopilot_whose_sensors_a_follower_renders() {
+    let dir = temp_dir("mission");
+    let sj = dir.join("summary.json");
+    // The autopilot: the stand-in's own model, no sensors of its own (the follower has them).
+    let autopilot = Proc::spawn(&["sitl", "--instance", "40", "--no-sensors"]);
+    let mission = Command::new(FLIGHT)
+        .args([
+            "mission",
+            "--instance",
+            "40",
+            "--follow",
+            "udpin:127.0.0.1:19450",
+            "--global-origin",
+            "47.397742,8.545594,489.4",
+            "--log-dir",
+        ])
+        .arg(&dir)
+        .arg("--summary-json")
+        .arg(&sj)
+        .stdout(Stdio::piped())
+        .stderr(Stdio::piped())
+        .spawn()
+        .expect("spawn mission");
+    let out = wait_output(mission, Duration::from_secs(400));
+    let autopilot_err = autopilot.finish();
+    let stdout = String::from_utf8_lossy(&out.stdout);
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    assert!(
+        out.status.success(),
+        "mission failed ({}):\n{stdout}\n{stderr}\nautopilot:\n{autopilot_err}",
+        out.status
+    );
+    assert!(
+        stderr.contains("following the autopilot on udpin:127.0.0.1:19450"),
+        "{stderr}"
+    );
+    let s: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(&sj).expect("summary")).expect("json");
+    assert_eq!(s["goal_count"], 5, "{s}");
+    assert_eq!(s["goals_reached"], 5, "{s}");
+    assert_eq!(s["collisions"], 0, "{s}");
+    assert_eq!(s["landed_disarmed"], true, "{s}");
+    let clearance = s["min_clearance_m"].as_f64().expect("clearance");
+    assert!(clearance > 0.5, "min clearance {clearance} m");
+    // The follower's truth log follows the autopilot all the way (armed, airborne, back).
+    let log = PathBuf::from(s["log_path"].as_str().expect("log path"));
+    let truth = sitl::truth_log::read(&log.with_extension("truth.csv")).expect("truth log");
+    assert!(truth.iter().any(|r| r.armed), "armed rows");
+    let top = truth.iter().map(|r| -r.pos_ned_m[2]).fold(0.0, f64::max);
+    assert!(top > 1.3, "the follower saw the climb: {top} m");
+    assert!(truth.iter().all(|r| r.crashes == 0), "no contact");
+    // The autopilot got the flight process's vision pose, close to its own truth.
+    let line = autopilot_err
+        .lines()
+        .find(|l| l.contains("vision pose(s) (ODOMETRY) received"))
+        .unwrap_or_else(|| panic!("no ODOMETRY report:\n{autopilot_err}"));
+    let count: u64 = line
+        .split(", ")
+        .find_map(|p| p.strip_suffix(" vision pose(s) (ODOMETRY) received"))
+        .and_then(|n| n.trim().parse().ok())
+        .unwrap_or_else(|| panic!("count in `{line}`"));
+    assert!(
+        count > 1000,
+        "ODOMETRY at the SLAM rate over the flight: {line}"
+    );
+    let err_m: f64 = line
+        .rsplit("the last ")
+        .next()
+        .and_then(|t| t.split(" m").next())
+        .and_then(|n| n.parse().ok())
+        .unwrap_or_else(|| panic!("error in `{line}`"));
+    assert!(err_m < 0.2, "vision pose off the autopilot's truth: {line}");
+}
+
+/// A map like the default arena's pad corner, but with a ceiling 1 m above the pad: the
+/// autopilot's world has none, so its take-off to 1.5 m is contact in the follower's.
+fn low_ceiling_map(dir: &Path) -> PathBuf {
+    let p = dir.join("low_ceiling.toml");
+    std::fs::write(
+        &p,
+        "name = \"low_ceiling\"\nfloor_height_m = 0.0\n\
+         [[boxes]]\nname = \"ceiling\"\nkind = \"obstacle\"\nmin_m = [0.0, 0.0, 1.2]\nmax_m = [3.0, 3.0, 1.4]\n\
+         [[starts]]\nname = \"pad\"\npos_m = [1.1, 1.1]\nyaw_deg = 0.0\n",
+    )
+    .expect("map");
+    p
+}
+
+#[test]
+fn contact_in_the_followers_world_force_disarms_the_autopilot() {
+    let dir = temp_dir("contact");
+    let map = low_ceiling_map(&dir);
+    let autopilot = Proc::spawn(&["sitl", "--instance", "41", "--no-sensors"]);
+    let follower = Proc::spawn(&[
+        "sitl",
+        "--instance",
+        "41",
+        "--follow",
+        "udpin:127.0.0.1:19451",
+        "--map",
+        map.to_str().expect("utf-8"),
+    ]);
+    let rt = tokio::runtime::Builder::new_current_thread()
+        .enable_all()
+        .build()
+        .expect("runtime");
+    let disarmed_in_air = rt.block_on(async {
+        let v = Vehicle::connect(
+            "udpin:127.0.0.1:14581",
+            BridgeConfig {
+                system_id: 42,
+                ..BridgeConfig::default()
+            },
+        )
+        .await
+        .expect("bridge");
+        v.wait_armable(Duration::from_secs(15))
+            .await
+            .expect("armable");
+        v.arm().await.expect("arm");
+        // The take-off to 1.5 m does not complete: the follower force-disarms on contact.
+        let _ = v.takeoff(1.5).await;
+        let s = v
+            .wait_for("disarmed", Duration::from_secs(10), |s| !s.armed)
+            .await
+            .expect("the autopilot was disarmed");
+        s.pos_ned_m.map(|p| -p[2])
+    });
+    let follower_err = follower.finish();
+    drop(autopilot);
+    assert!(
+        follower_err.contains("Crash detected: collision with ceiling"),
+        "{follower_err}"
+    );
+    assert!(
+        follower_err.contains("1 crash(es)"),
+        "reported at stop: {follower_err}"
+    );
+    let height = disarmed_in_air.expect("position known");
+    assert!(
+        height > 0.3,
+        "disarmed in the air, at {height:.2} m, not after landing"
+    );
+}
