@@ -5,7 +5,7 @@
 //!
 //! Each test has its own PX4 instance, so ports and iceoryx2 services never collide.
 
-use mavlink_bridge::{BridgeConfig, Vehicle};
+use mavlink_bridge::{BridgeConfig, SetpointFrame, SetpointStreamer, Vehicle, VelocitySetpoint};
 use std::io::Read;
 use std::path::{Path, PathBuf};
 use std::process::{Child, Command, Stdio};
@@ -85,14 +85,14 @@ fn default_mission_flies_an_autopilot_whose_sensors_a_follower_renders() {
     let dir = temp_dir("mission");
     let sj = dir.join("summary.json");
     // The autopilot: the stand-in's own model, no sensors of its own (the follower has them).
-    let autopilot = Proc::spawn(&["sitl", "--instance", "40", "--no-sensors"]);
+    let autopilot = Proc::spawn(&["sitl", "--instance", "80", "--no-sensors"]);
     let mission = Command::new(FLIGHT)
         .args([
             "mission",
             "--instance",
-            "40",
+            "80",
             "--follow",
-            "udpin:127.0.0.1:19450",
+            "udpin:127.0.0.1:19490",
             "--global-origin",
             "47.397742,8.545594,489.4",
             "--log-dir",
@@ -114,7 +114,7 @@ fn default_mission_flies_an_autopilot_whose_sensors_a_follower_renders() {
         out.status
     );
     assert!(
-        stderr.contains("following the autopilot on udpin:127.0.0.1:19450"),
+        stderr.contains("following the autopilot on udpin:127.0.0.1:19490"),
         "{stderr}"
     );
     let s: serde_json::Value =
@@ -138,8 +138,9 @@ fn default_mission_flies_an_autopilot_whose_sensors_a_follower_renders() {
         .find(|l| l.contains("vision pose(s) (ODOMETRY) received"))
         .unwrap_or_else(|| panic!("no ODOMETRY report:\n{autopilot_err}"));
     let count: u64 = line
-        .split(", ")
-        .find_map(|p| p.strip_suffix(" vision pose(s) (ODOMETRY) received"))
+        .split(": ")
+        .nth(2)
+        .and_then(|p| p.split(" vision pose(s)").next())
         .and_then(|n| n.trim().parse().ok())
         .unwrap_or_else(|| panic!("count in `{line}`"));
     assert!(
@@ -155,33 +156,48 @@ fn default_mission_flies_an_autopilot_whose_sensors_a_follower_renders() {
     assert!(err_m < 0.2, "vision pose off the autopilot's truth: {line}");
 }
 
-/// A map like the default arena's pad corner, but with a ceiling 1 m above the pad: the
-/// autopilot's world has none, so its take-off to 1.5 m is contact in the follower's.
-fn low_ceiling_map(dir: &Path) -> PathBuf {
-    let p = dir.join("low_ceiling.toml");
+/// Two maps: an open floor where the autopilot flies, and the same floor with a wall 1.5 m
+/// north of the pad, which only the follower knows.
+fn maps(dir: &Path) -> (PathBuf, PathBuf) {
+    let open = dir.join("open.toml");
+    let pad = "[[starts]]\nname = \"pad\"\npos_m = [1.1, 1.1]\nyaw_deg = 0.0\n";
     std::fs::write(
-        &p,
-        "name = \"low_ceiling\"\nfloor_height_m = 0.0\n\
-         [[boxes]]\nname = \"ceiling\"\nkind = \"obstacle\"\nmin_m = [0.0, 0.0, 1.2]\nmax_m = [3.0, 3.0, 1.4]\n\
-         [[starts]]\nname = \"pad\"\npos_m = [1.1, 1.1]\nyaw_deg = 0.0\n",
+        &open,
+        format!("name = \"open\"\nfloor_height_m = 0.0\n{pad}"),
     )
     .expect("map");
-    p
+    let wall = dir.join("wall.toml");
+    std::fs::write(
+        &wall,
+        format!(
+            "name = \"wall\"\nfloor_height_m = 0.0\n\
+             [[boxes]]\nname = \"north_wall\"\nkind = \"wall\"\nmin_m = [2.6, -3.0, 0.0]\nmax_m = [2.8, 5.0, 2.4]\n{pad}"
+        ),
+    )
+    .expect("map");
+    (open, wall)
 }
 
 #[test]
 fn contact_in_the_followers_world_force_disarms_the_autopilot() {
     let dir = temp_dir("contact");
-    let map = low_ceiling_map(&dir);
-    let autopilot = Proc::spawn(&["sitl", "--instance", "41", "--no-sensors"]);
+    let (open, wall) = maps(&dir);
+    let autopilot = Proc::spawn(&[
+        "sitl",
+        "--instance",
+        "81",
+        "--no-sensors",
+        "--map",
+        open.to_str().expect("utf-8"),
+    ]);
     let follower = Proc::spawn(&[
         "sitl",
         "--instance",
-        "41",
+        "81",
         "--follow",
-        "udpin:127.0.0.1:19451",
+        "udpin:127.0.0.1:19491",
         "--map",
-        map.to_str().expect("utf-8"),
+        wall.to_str().expect("utf-8"),
     ]);
     let rt = tokio::runtime::Builder::new_current_thread()
         .enable_all()
@@ -189,9 +205,9 @@ fn contact_in_the_followers_world_force_disarms_the_autopilot() {
         .expect("runtime");
     let disarmed_in_air = rt.block_on(async {
         let v = Vehicle::connect(
-            "udpin:127.0.0.1:14581",
+            "udpin:127.0.0.1:14621",
             BridgeConfig {
-                system_id: 42,
+                system_id: 82,
                 ..BridgeConfig::default()
             },
         )
@@ -201,27 +217,39 @@ fn contact_in_the_followers_world_force_disarms_the_autopilot() {
             .await
             .expect("armable");
         v.arm().await.expect("arm");
-        // The take-off to 1.5 m does not complete: the follower force-disarms on contact.
-        let _ = v.takeoff(1.5).await;
-        let s = v
-            .wait_for("disarmed", Duration::from_secs(10), |s| !s.armed)
+        v.takeoff(1.5).await.expect("take-off in the open");
+        let streamer = SetpointStreamer::start(&v, 20.0, Duration::from_millis(300));
+        v.start_offboard(&streamer, Duration::from_millis(500))
             .await
-            .expect("the autopilot was disarmed");
-        s.pos_ned_m.map(|p| -p[2])
+            .expect("offboard");
+        // North at 0.5 m/s: free in the autopilot's world, a wall in the follower's.
+        let north = VelocitySetpoint {
+            frame: SetpointFrame::LocalNed,
+            vel_m_s: [0.5, 0.0, 0.0],
+            yaw_rate_rad_s: 0.0,
+        };
+        let deadline = Instant::now() + Duration::from_secs(10);
+        while v.state().armed && Instant::now() < deadline {
+            streamer.set(north);
+            tokio::time::sleep(Duration::from_millis(50)).await;
+        }
+        let s = v.state();
+        assert!(!s.armed, "the autopilot was disarmed");
+        s.pos_ned_m
     });
     let follower_err = follower.finish();
     drop(autopilot);
     assert!(
-        follower_err.contains("Crash detected: collision with ceiling"),
+        follower_err.contains("Crash detected: collision with north_wall"),
         "{follower_err}"
     );
     assert!(
         follower_err.contains("1 crash(es)"),
         "reported at stop: {follower_err}"
     );
-    let height = disarmed_in_air.expect("position known");
+    let p = disarmed_in_air.expect("position known");
     assert!(
-        height > 0.3,
-        "disarmed in the air, at {height:.2} m, not after landing"
+        (1.6..2.6).contains(&p[0]) && -p[2] > 0.5,
+        "disarmed in the air at the wall, at {p:?}"
     );
 }

@@ -46,6 +46,11 @@ pub struct SitlArgs {
     /// autopilot. No PX4 ports are bound: the autopilot has them. Start it before take-off.
     #[arg(long, value_name = "URL")]
     pub follow: Option<String>,
+    /// Velocity-tracking error of the built-in model, m/s (1 sigma, correlated over 5 s):
+    /// 0.25 reproduces PX4 SIH's corner errors on a closed-loop square (docs/px4.md); 0 (the
+    /// default) tracks ideally.
+    #[arg(long, value_name = "M_S", default_value_t = 0.0)]
+    pub hold_noise: f64,
 }
 
 /// Runs the stand-in until Ctrl-C (SIGINT) or SIGTERM.
@@ -57,6 +62,10 @@ pub fn run(args: SitlArgs) -> anyhow::Result<()> {
         Some(path) => World::from_file(path)?,
         None => World::default_arena(),
     };
+    anyhow::ensure!(
+        args.hold_noise.is_finite() && (0.0..=2.0).contains(&args.hold_noise),
+        "--hold-noise must be in [0, 2] m/s"
+    );
     if let Some(url) = &args.follow {
         anyhow::ensure!(
             args.vehicles == 1,
@@ -85,6 +94,11 @@ pub fn run(args: SitlArgs) -> anyhow::Result<()> {
             instance: args.instance.saturating_add(k as u8),
             sim: SimConfig {
                 start_index: args.start + k,
+                vehicle: crate::vehicle::VehicleParams {
+                    hold_noise_m_s: args.hold_noise,
+                    hold_noise_seed: args.seed + 1000 + k as u64,
+                    ..Default::default()
+                },
                 ..SimConfig::default()
             },
             speed: args.speed,
@@ -147,26 +161,25 @@ pub fn run(args: SitlArgs) -> anyhow::Result<()> {
             let truth = handle.truth();
             let id = handle.system_id;
             handle.stop().await?;
-            let vision = truth.vision_pos_m.map(|p| {
-                let e = ((f64::from(p[0]) - truth.pos_ned_m.x).powi(2)
-                    + (f64::from(p[1]) - truth.pos_ned_m.y).powi(2)
-                    + (f64::from(p[2]) - truth.pos_ned_m.z).powi(2))
-                .sqrt();
-                format!(
-                    ", {} vision pose(s) (ODOMETRY) received, the last {e:.2} m from the truth",
-                    truth.onboard_link.odometry
-                )
-            });
             eprintln!(
-                "sitl: system {id} stopped at t = {:.1} s, {} crash(es){}{}",
+                "sitl: system {id} stopped at t = {:.1} s, {} crash(es){}",
                 truth.time_s,
                 truth.crashes.len(),
                 truth
                     .min_teammate_distance_m
                     .map(|d| format!(", closest team-mate {d:.2} m"))
-                    .unwrap_or_default(),
-                vision.unwrap_or_default()
+                    .unwrap_or_default()
             );
+            if let Some(p) = truth.vision_pos_m {
+                let e = ((f64::from(p[0]) - truth.pos_ned_m.x).powi(2)
+                    + (f64::from(p[1]) - truth.pos_ned_m.y).powi(2)
+                    + (f64::from(p[2]) - truth.pos_ned_m.z).powi(2))
+                .sqrt();
+                eprintln!(
+                    "sitl: system {id}: {} vision pose(s) (ODOMETRY) received, the last {e:.2} m from the truth",
+                    truth.onboard_link.odometry
+                );
+            }
         }
         Ok(())
     })

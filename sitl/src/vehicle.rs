@@ -28,6 +28,15 @@ pub struct VehicleParams {
     pub radius_m: f64,
     /// Touch-down speed above which ground contact is a crash, m/s.
     pub crash_speed_m_s: f64,
+    /// Horizontal velocity-tracking error, m/s (1 sigma of a first-order Gauss-Markov
+    /// process added to the demand; 0: ideal tracking). PX4 SIH tracks its velocity command
+    /// on an estimate that is off by 0.2-0.4 m/s, so a client closing a position loop around
+    /// it is left 0.2-0.4 m short (docs/px4.md); 0.25 reproduces that.
+    pub hold_noise_m_s: f64,
+    /// Correlation time of that error, seconds.
+    pub hold_noise_tau_s: f64,
+    /// Seed of that error.
+    pub hold_noise_seed: u64,
 }
 
 impl Default for VehicleParams {
@@ -40,6 +49,9 @@ impl Default for VehicleParams {
             max_yaw_accel_rad_s2: 6.0,
             radius_m: 0.4,
             crash_speed_m_s: 2.0,
+            hold_noise_m_s: 0.0,
+            hold_noise_tau_s: 5.0,
+            hold_noise_seed: 1,
         }
     }
 }
@@ -116,6 +128,9 @@ pub struct Vehicle {
     pub params: VehicleParams,
     /// Current true state.
     pub state: VehicleState,
+    /// The velocity-tracking error now, north and east, m/s.
+    tracking_error_m_s: [f64; 2],
+    rng: crate::noise::Rng,
 }
 
 /// Wraps an angle into (-pi, pi].
@@ -139,7 +154,10 @@ impl Vehicle {
         yaw_rad: f64,
     ) -> Self {
         let ground = world.ground_height_m(north_m, east_m);
+        let rng = crate::noise::Rng::new(params.hold_noise_seed);
         Self {
+            tracking_error_m_s: [0.0; 2],
+            rng,
             params,
             state: VehicleState {
                 pos_ned_m: Vector3::new(north_m, east_m, -ground),
@@ -174,7 +192,18 @@ impl Vehicle {
                 vel_ned_m_s,
                 yaw_rate_rad_s,
             } => {
-                let mut a = (vel_ned_m_s - s.vel_ned_m_s) / p.velocity_tau_s;
+                let mut demand = vel_ned_m_s;
+                if p.hold_noise_m_s > 0.0 && !s.on_ground {
+                    // Exact discretisation of an Ornstein-Uhlenbeck process.
+                    let k = (-dt_s / p.hold_noise_tau_s.max(1e-3)).exp();
+                    let q = p.hold_noise_m_s * (1.0 - k * k).sqrt();
+                    for e in &mut self.tracking_error_m_s {
+                        *e = *e * k + self.rng.gauss(q);
+                    }
+                    demand.x += self.tracking_error_m_s[0];
+                    demand.y += self.tracking_error_m_s[1];
+                }
+                let mut a = (demand - s.vel_ned_m_s) / p.velocity_tau_s;
                 let axy = (a.x * a.x + a.y * a.y).sqrt();
                 if axy > p.max_accel_xy_m_s2 {
                     let k = p.max_accel_xy_m_s2 / axy;

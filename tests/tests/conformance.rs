@@ -1,0 +1,258 @@
+//! One conformance suite, two backends: the same client sequences, with the same tolerances,
+//! fly our stand-in (always) and PX4 v1.16 SIH (when `PX4_SIH` names a PX4 build directory,
+//! `../shared/px4/README.md`; started by `scripts/px4_sih.sh`). Without `PX4_SIH` every PX4
+//! case prints a loud SKIPPED line and passes: CI cannot build PX4.
+//!
+//! The sequences are what clients ship: MAVSDK's standard offboard sequence
+//! (`tests/py/mavsdk_sequence.py`), a pymavlink ground station (`tests/py/gcs_sequence.py`), and
+//! our bridge's own helpers with the PX4 rules a client meets on the way (arming refused
+//! during boot, OFFBOARD refused without a setpoint, offboard loss, landing and auto-disarm).
+//!
+//! Needs Python 3 with pymavlink and mavsdk (`.ci/run` installs both).
+
+mod util;
+
+use mavlink::dialects::common::MavResult;
+use mavlink_bridge::{
+    BridgeConfig, CommandError, Px4Mode, SetpointFrame, SetpointStreamer, Vehicle, VelocitySetpoint,
+};
+use std::path::PathBuf;
+use std::sync::Mutex;
+use std::time::{Duration, Instant};
+use util::{start_sitl, OPEN_FLOOR};
+
+/// PX4 cases share PX4's instance and ports: one at a time.
+static PX4_LOCK: Mutex<()> = Mutex::new(());
+
+/// A running PX4 SIH, stopped when dropped.
+struct Px4 {
+    script: PathBuf,
+    instance: u8,
+}
+
+impl Px4 {
+    /// Starts PX4 SIH from `PX4_SIH`, or says loudly why not and returns None.
+    fn start(case: &str, instance: u8) -> Option<Self> {
+        let Some(build) = std::env::var_os("PX4_SIH") else {
+            eprintln!(
+                "SKIPPED (loudly): conformance case `{case}` against PX4 needs PX4_SIH=<PX4 v1.16 \
+                 build/px4_sitl_default>; see ../shared/px4/README.md. It ran against the stand-in only."
+            );
+            return None;
+        };
+        let script = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../scripts/px4_sih.sh");
+        let run_dir = std::env::temp_dir().join(format!("px4-conformance-{}", std::process::id()));
+        let out = std::process::Command::new("bash")
+            .arg(&script)
+            .args(["start", "--fresh", "-i", &instance.to_string()])
+            .env("PX4_SIH", build)
+            .env("PX4_RUN_DIR", &run_dir)
+            .output()
+            .expect("bash runs");
+        assert!(
+            out.status.success(),
+            "PX4 did not start:\n{}{}",
+            String::from_utf8_lossy(&out.stdout),
+            String::from_utf8_lossy(&out.stderr)
+        );
+        std::env::set_var("PX4_RUN_DIR", &run_dir);
+        Some(Self { script, instance })
+    }
+}
+
+impl Drop for Px4 {
+    fn drop(&mut self) {
+        let _ = std::process::Command::new("bash")
+            .arg(&self.script)
+            .args(["stop", "-i", &self.instance.to_string()])
+            .output();
+    }
+}
+
+/// Runs a script from `tests/py` and returns its stdout; panics with its output on failure.
+async fn run_script(name: &str, args: &[String]) -> String {
+    let script = format!("{}/py/{name}", env!("CARGO_MANIFEST_DIR"));
+    let python = std::env::var("PYTHON").unwrap_or_else(|_| "python3".into());
+    let args = args.to_vec();
+    let out = tokio::task::spawn_blocking(move || {
+        std::process::Command::new(python)
+            .arg(script)
+            .args(args)
+            .output()
+    })
+    .await
+    .expect("join")
+    .expect("python3 runs");
+    let stdout = String::from_utf8_lossy(&out.stdout).into_owned();
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    assert!(
+        out.status.success() && stdout.lines().any(|l| l == "OK"),
+        "{name} failed ({}):\n{stdout}\n{stderr}",
+        out.status
+    );
+    stdout
+}
+
+/// The pymavlink ground station: health after boot, parameters, arm, take-off, an offboard
+/// square by closed-loop velocity, land, auto-disarm. Returns the corner errors, metres.
+async fn gcs_sequence(instance: u8) -> Vec<f64> {
+    let stdout = run_script(
+        "gcs_sequence.py",
+        &["--instance".into(), instance.to_string()],
+    )
+    .await;
+    let corners: Vec<f64> = stdout
+        .lines()
+        .find_map(|l| l.strip_prefix("CORNERS "))
+        .expect("corner errors printed")
+        .split_whitespace()
+        .map(|x| x.parse().expect("number"))
+        .collect();
+    assert_eq!(corners.len(), 4, "{stdout}");
+    corners
+}
+
+/// MAVSDK's standard sequence, as it ships: one setpoint, then `offboard.start()`.
+async fn mavsdk_sequence(instance: u8) {
+    let stdout = run_script("mavsdk_sequence.py", &[instance.to_string()]).await;
+    assert!(stdout.contains("Autopilot.PX4"), "{stdout}");
+    assert!(stdout.contains("is_armable=True"), "{stdout}");
+}
+
+/// The bridge's helpers and the rules a client meets; returns a line of figures.
+async fn bridge_sequence(instance: u8) -> String {
+    let v = Vehicle::connect(
+        &format!("udpin:127.0.0.1:{}", 14540 + u16::from(instance)),
+        BridgeConfig {
+            system_id: instance + 1,
+            ..BridgeConfig::default()
+        },
+    )
+    .await
+    .expect("bridge");
+    v.wait_connected(Duration::from_secs(15))
+        .await
+        .expect("connected");
+    // Boot: the pre-arm checks fail for a few seconds, and arming is refused meanwhile.
+    if !v.state().armable {
+        assert_eq!(
+            v.arm().await,
+            Err(CommandError::Denied {
+                command: mavlink::dialects::common::MavCmd::MAV_CMD_COMPONENT_ARM_DISARM,
+                result: MavResult::MAV_RESULT_TEMPORARILY_REJECTED
+            }),
+            "arming during boot"
+        );
+    }
+    v.wait_armable(Duration::from_secs(30))
+        .await
+        .expect("pre-arm checks pass");
+    v.set_param_f32("COM_OF_LOSS_T", 1.0).await.expect("param");
+    v.arm().await.expect("arm");
+    let home_z = v.state().home_ned_m.map_or(0.0, |h| h[2]);
+    v.takeoff(1.5)
+        .await
+        .expect("take-off done on the autopilot's word");
+    let up = home_z - v.state().pos_ned_m.expect("position")[2];
+    assert!(
+        (1.0..=2.0).contains(&up),
+        "took off to {up:.2} m above home"
+    );
+    // OFFBOARD without a setpoint: the second DO_SET_MODE ACK refuses it.
+    match v.set_mode(Px4Mode::Offboard).await {
+        Err(CommandError::Denied { result, .. }) => {
+            assert_eq!(result, MavResult::MAV_RESULT_TEMPORARILY_REJECTED)
+        }
+        other => panic!("OFFBOARD without setpoints: {other:?}"),
+    }
+    // MAVSDK's timing: half a second of stream, then the switch.
+    let streamer = SetpointStreamer::start(&v, 20.0, Duration::from_millis(300));
+    v.start_offboard(&streamer, Duration::from_millis(500))
+        .await
+        .expect("offboard");
+    let x0 = v.state().pos_ned_m.expect("position");
+    let fwd = VelocitySetpoint {
+        frame: SetpointFrame::LocalNed,
+        vel_m_s: [1.0, 0.0, 0.0],
+        yaw_rate_rad_s: 0.0,
+    };
+    let t = Instant::now();
+    while t.elapsed() < Duration::from_secs(2) {
+        streamer.set(fwd);
+        tokio::time::sleep(Duration::from_millis(50)).await;
+    }
+    let t = Instant::now();
+    while t.elapsed() < Duration::from_secs(2) {
+        streamer.set(VelocitySetpoint::HOVER);
+        tokio::time::sleep(Duration::from_millis(50)).await;
+    }
+    let x1 = v.state().pos_ned_m.expect("position");
+    let moved = x1[0] - x0[0];
+    assert!(
+        (1.0..2.5).contains(&moved),
+        "2 s at 1 m/s north moved {moved:.2} m"
+    );
+    // Offboard loss: the stream stops; the autopilot leaves OFFBOARD after COM_OF_LOSS_T.
+    streamer.stop();
+    let stopped = Instant::now();
+    v.wait_for("leave OFFBOARD", Duration::from_secs(4), |s| {
+        s.mode.is_some() && s.mode != Some(Px4Mode::Offboard)
+    })
+    .await
+    .expect("failsafe left OFFBOARD");
+    let loss_s = stopped.elapsed().as_secs_f32();
+    // HEARTBEAT comes at 1 Hz: the mode shows up to a second late.
+    assert!(
+        (0.9..=3.2).contains(&loss_s),
+        "left OFFBOARD {loss_s:.2} s after the stream stopped"
+    );
+    v.land(Duration::from_secs(25)).await.expect("landed");
+    v.wait_for("auto-disarm", Duration::from_secs(8), |s| !s.armed)
+        .await
+        .expect("auto-disarm after landing");
+    format!("took off to {up:.2} m, moved {moved:.2} m in 2 s at 1 m/s, offboard lost after {loss_s:.2} s")
+}
+
+macro_rules! both_backends {
+    ($sitl:ident, $px4:ident, $instance:expr, $body:expr) => {
+        #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+        async fn $sitl() {
+            let sitl = start_sitl($instance, OPEN_FLOOR).await;
+            let r = $body($instance).await;
+            eprintln!("{} against the stand-in: {r:?}", stringify!($sitl));
+            let t = sitl.truth();
+            assert!(t.crashes.is_empty(), "{:?}", t.crashes);
+            sitl.stop().await.expect("stop");
+        }
+
+        #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+        async fn $px4() {
+            let _one = PX4_LOCK.lock().unwrap_or_else(|e| e.into_inner());
+            let Some(px4) = Px4::start(stringify!($px4), 0) else {
+                return;
+            };
+            let r = $body(0).await;
+            eprintln!("{} against PX4 SIH: {r:?}", stringify!($px4));
+            drop(px4);
+        }
+    };
+}
+
+both_backends!(
+    gcs_sequence_on_the_stand_in,
+    gcs_sequence_on_px4,
+    16,
+    gcs_sequence
+);
+both_backends!(
+    mavsdk_sequence_on_the_stand_in,
+    mavsdk_sequence_on_px4,
+    21,
+    mavsdk_sequence
+);
+both_backends!(
+    bridge_sequence_on_the_stand_in,
+    bridge_sequence_on_px4,
+    22,
+    bridge_sequence
+);
