@@ -415,7 +415,9 @@ pub async fn fly(
             .wait_armable(Duration::from_secs(30))
             .await
             .context("pre-arm checks")?;
-        vehicle.arm().await.context("arm")?;
+        retry_temporarily_rejected(|| vehicle.arm())
+            .await
+            .context("arm")?;
         event(&log, "armed", String::new());
         let h = config.mission.takeoff_height_m;
         match config.mission.takeoff {
@@ -428,37 +430,24 @@ pub async fn fly(
                     .context("offboard")?;
             }
             TakeoffKind::Offboard => {
-                // PX4 refuses OFFBOARD (TEMPORARILY_REJECTED) while its estimate settles
-                // right after arming; ask again for a few seconds.
-                let mut tries = 0;
-                loop {
-                    match vehicle
-                        .start_offboard(&streamer, Duration::from_millis(500))
-                        .await
-                    {
-                        Ok(()) => break,
-                        Err(mavlink_bridge::CommandError::Denied {
-                            result: mavlink::dialects::common::MavResult::MAV_RESULT_TEMPORARILY_REJECTED,
-                            ..
-                        }) if tries < 5 => {
-                            tries += 1;
-                            tokio::time::sleep(Duration::from_secs(1)).await;
-                        }
-                        Err(e) => return Err(e).context("offboard on the ground"),
-                    }
-                }
-                phase.set(Phase::Climbing);
-                let climbed = tokio::time::timeout(Duration::from_secs_f32(10.0 + 4.0 * h), async {
-                    loop {
-                        match async_rx.recv().await {
-                            Some(LoopEvent::ClimbDone) => return Ok(()),
-                            Some(LoopEvent::LandNow(why)) => bail!("during the climb: {why}"),
-                            Some(_) => continue,
-                            None => bail!("control loop ended during the climb"),
-                        }
-                    }
+                retry_temporarily_rejected(|| {
+                    vehicle.start_offboard(&streamer, Duration::from_millis(500))
                 })
-                .await;
+                .await
+                .context("offboard on the ground")?;
+                phase.set(Phase::Climbing);
+                let climbed =
+                    tokio::time::timeout(Duration::from_secs_f32(10.0 + 4.0 * h), async {
+                        loop {
+                            match async_rx.recv().await {
+                                Some(LoopEvent::ClimbDone) => return Ok(()),
+                                Some(LoopEvent::LandNow(why)) => bail!("during the climb: {why}"),
+                                Some(_) => continue,
+                                None => bail!("control loop ended during the climb"),
+                            }
+                        }
+                    })
+                    .await;
                 match climbed {
                     Ok(r) => r?,
                     Err(_) => bail!("offboard climb to {h} m timed out"),
@@ -696,4 +685,27 @@ async fn land_and_disarm(vehicle: &Vehicle, log: &FlightLog) -> (bool, Option<u6
         .await
         .is_ok();
     (ok, touchdown)
+}
+
+/// Runs `op` again, once a second and five times at most, while PX4 answers
+/// TEMPORARILY_REJECTED: measured on PX4 SIH with EKF2 on vision, arming and OFFBOARD on the
+/// ground are now and then refused for a second or two after the pre-arm checks pass.
+async fn retry_temporarily_rejected<F, Fut>(mut op: F) -> Result<(), mavlink_bridge::CommandError>
+where
+    F: FnMut() -> Fut,
+    Fut: std::future::Future<Output = Result<(), mavlink_bridge::CommandError>>,
+{
+    let mut tries = 0;
+    loop {
+        match op().await {
+            Err(mavlink_bridge::CommandError::Denied {
+                result: mavlink::dialects::common::MavResult::MAV_RESULT_TEMPORARILY_REJECTED,
+                ..
+            }) if tries < 5 => {
+                tries += 1;
+                tokio::time::sleep(Duration::from_secs(1)).await;
+            }
+            r => return r,
+        }
+    }
 }

@@ -438,20 +438,40 @@ impl Vehicle {
     /// # Errors
     /// [`CommandError::ParamNotConfirmed`] when no matching echo arrives.
     pub async fn set_param_f32(&self, name: &str, value: f32) -> Result<(), CommandError> {
-        let mut frames = self.link.subscribe();
         let mut id = [0u8; 16];
         let n = name.len().min(16);
         id[..n].copy_from_slice(&name.as_bytes()[..n]);
+        let msg = MavMessage::PARAM_SET(PARAM_SET_DATA {
+            param_value: value,
+            target_system: self.target_system(),
+            target_component: AUTOPILOT_COMPONENT,
+            param_id: id.into(),
+            param_type: MavParamType::MAV_PARAM_TYPE_REAL32,
+        });
+        let echo = self
+            .send_until_echo(msg, |m| match m {
+                MavMessage::PARAM_VALUE(p) if p.param_id[..] == id[..] => {
+                    Some((p.param_value - value).abs() <= 1e-4 * value.abs().max(1.0))
+                }
+                _ => None,
+            })
+            .await?;
+        match echo {
+            Some(true) => Ok(()),
+            _ => Err(CommandError::ParamNotConfirmed(name.to_string())),
+        }
+    }
+
+    /// Sends `msg` up to `command_attempts` times, each time waiting `ack_timeout` for a
+    /// message that `echo` recognises (`Some(matches)`); `None` when none came.
+    async fn send_until_echo(
+        &self,
+        msg: MavMessage,
+        mut echo: impl FnMut(&MavMessage) -> Option<bool>,
+    ) -> Result<Option<bool>, CommandError> {
+        let mut frames = self.link.subscribe();
         for _ in 0..self.config.command_attempts {
-            self.link
-                .send(MavMessage::PARAM_SET(PARAM_SET_DATA {
-                    param_value: value,
-                    target_system: self.target_system(),
-                    target_component: AUTOPILOT_COMPONENT,
-                    param_id: id.into(),
-                    param_type: MavParamType::MAV_PARAM_TYPE_REAL32,
-                }))
-                .await?;
+            self.link.send(msg.clone()).await?;
             let deadline = Instant::now() + self.config.ack_timeout;
             while let Ok(Ok(f)) = tokio::time::timeout(
                 deadline.saturating_duration_since(Instant::now()),
@@ -459,18 +479,12 @@ impl Vehicle {
             )
             .await
             {
-                if let MavMessage::PARAM_VALUE(p) = &f.msg {
-                    let echoed: &[u8] = &p.param_id[..];
-                    if echoed == id {
-                        if (p.param_value - value).abs() <= 1e-4 * value.abs().max(1.0) {
-                            return Ok(());
-                        }
-                        return Err(CommandError::ParamNotConfirmed(name.to_string()));
-                    }
+                if let Some(matches) = echo(&f.msg) {
+                    return Ok(Some(matches));
                 }
             }
         }
-        Err(CommandError::ParamNotConfirmed(name.to_string()))
+        Ok(None)
     }
 
     /// Sets the estimator's origin (SET_GPS_GLOBAL_ORIGIN) and waits for PX4 to echo it in
@@ -478,10 +492,9 @@ impl Vehicle {
     /// (take-off, hold, land) refuse to run, until it has one.
     ///
     /// # Errors
-    /// [`CommandError::WaitTimedOut`] when no echo comes after every attempt;
-    /// [`CommandError::Denied`]-free: PX4 does not acknowledge this message otherwise.
+    /// [`CommandError::WaitTimedOut`] when no matching echo comes after every attempt.
     // PX4 v1.16 takes SET_GPS_GLOBAL_ORIGIN (measured); MAVLink marks it superseded by
-    // MAV_CMD_DO_SET_GLOBAL_ORIGIN, which that release does not handle.
+    // MAV_CMD_DO_SET_GLOBAL_ORIGIN, which was not tried against that release.
     #[allow(deprecated)]
     pub async fn set_global_origin(
         &self,
@@ -489,38 +502,29 @@ impl Vehicle {
         lon_deg: f64,
         alt_m: f64,
     ) -> Result<(), CommandError> {
-        let mut frames = self.link.subscribe();
         let lat = (lat_deg * 1e7).round() as i32;
         let lon = (lon_deg * 1e7).round() as i32;
         let alt = (alt_m * 1e3).round() as i32;
-        for _ in 0..self.config.command_attempts {
-            self.link
-                .send(MavMessage::SET_GPS_GLOBAL_ORIGIN(
-                    SET_GPS_GLOBAL_ORIGIN_DATA {
-                        latitude: lat,
-                        longitude: lon,
-                        altitude: alt,
-                        target_system: self.target_system(),
-                        time_usec: 0,
-                    },
-                ))
-                .await?;
-            let deadline = Instant::now() + self.config.ack_timeout;
-            while let Ok(Ok(f)) = tokio::time::timeout(
-                deadline.saturating_duration_since(Instant::now()),
-                frames.recv(),
-            )
-            .await
-            {
-                if let MavMessage::GPS_GLOBAL_ORIGIN(o) = &f.msg {
-                    // 1e-7 degrees of rounding on the way back.
-                    if (o.latitude - lat).abs() <= 1 && (o.longitude - lon).abs() <= 1 {
-                        return Ok(());
-                    }
+        let msg = MavMessage::SET_GPS_GLOBAL_ORIGIN(SET_GPS_GLOBAL_ORIGIN_DATA {
+            latitude: lat,
+            longitude: lon,
+            altitude: alt,
+            target_system: self.target_system(),
+            time_usec: 0,
+        });
+        let echo = self
+            .send_until_echo(msg, |m| match m {
+                // 1e-7 degrees of rounding on the way back.
+                MavMessage::GPS_GLOBAL_ORIGIN(o) => {
+                    Some((o.latitude - lat).abs() <= 1 && (o.longitude - lon).abs() <= 1)
                 }
-            }
+                _ => None,
+            })
+            .await?;
+        match echo {
+            Some(true) => Ok(()),
+            _ => Err(CommandError::WaitTimedOut("GPS_GLOBAL_ORIGIN echo")),
         }
-        Err(CommandError::WaitTimedOut("GPS_GLOBAL_ORIGIN echo"))
     }
 
     /// Takes off to `height_m` above home (via MIS_TAKEOFF_ALT, which works on real PX4 without

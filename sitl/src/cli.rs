@@ -138,22 +138,14 @@ pub fn run(args: SitlArgs) -> anyhow::Result<()> {
         let Some(handle) = handles.first() else {
             anyhow::bail!("no vehicle to run");
         };
-        let mut updates = handle.watch();
-        loop {
+        let signals = async {
             tokio::select! {
-                _ = int.recv() => break,
-                _ = term.recv() => break,
-                r = updates.changed(), if csv.is_some() => {
-                    if r.is_err() {
-                        break;
-                    }
-                    let t = updates.borrow_and_update().clone();
-                    if let Some(c) = &mut csv {
-                        c.write(&t)?;
-                    }
-                }
+                _ = int.recv() => {}
+                _ = term.recv() => {}
             }
-        }
+            Ok(())
+        };
+        record_truth(handle.watch(), csv.as_mut(), signals).await?;
         if let Some(c) = csv {
             c.finish()?;
         }
@@ -205,7 +197,7 @@ fn run_follow(world: World, url: &str, args: &SitlArgs) -> anyhow::Result<()> {
         }),
         dt_s: SimConfig::default().dt_s,
     };
-    let (truth_tx, mut updates) =
+    let (truth_tx, updates) =
         tokio::sync::watch::channel(crate::follow::truth_of(&follower, 0.0, None, 0));
     let rt = tokio::runtime::Builder::new_current_thread()
         .enable_all()
@@ -229,28 +221,14 @@ fn run_follow(world: World, url: &str, args: &SitlArgs) -> anyhow::Result<()> {
             }
         );
         let follow = crate::follow::run(follower, options, truth_tx);
-        tokio::pin!(follow);
-        let mut last = None;
-        loop {
+        let until = async {
             tokio::select! {
-                _ = int.recv() => break,
-                _ = term.recv() => break,
-                r = &mut follow => {
-                    r.context("follow mode")?;
-                    break;
-                }
-                r = updates.changed() => {
-                    if r.is_err() {
-                        break;
-                    }
-                    let t = updates.borrow_and_update().clone();
-                    if let Some(c) = &mut csv {
-                        c.write(&t)?;
-                    }
-                    last = Some(t);
-                }
+                _ = int.recv() => Ok(()),
+                _ = term.recv() => Ok(()),
+                r = follow => r.context("follow mode"),
             }
-        }
+        };
+        let last = record_truth(updates, csv.as_mut(), until).await?;
         if let Some(c) = csv {
             c.finish()?;
         }
@@ -263,4 +241,33 @@ fn run_follow(world: World, url: &str, args: &SitlArgs) -> anyhow::Result<()> {
         }
         Ok(())
     })
+}
+
+/// Writes every truth update to `csv` until `until` completes (a signal, or the run ending) or
+/// the truth channel closes; returns the last truth seen.
+async fn record_truth(
+    mut updates: tokio::sync::watch::Receiver<crate::runner::Truth>,
+    mut csv: Option<&mut crate::truth_log::TruthCsv>,
+    until: impl std::future::Future<Output = anyhow::Result<()>>,
+) -> anyhow::Result<Option<crate::runner::Truth>> {
+    tokio::pin!(until);
+    let mut last = None;
+    loop {
+        tokio::select! {
+            r = &mut until => {
+                r?;
+                return Ok(last);
+            }
+            r = updates.changed() => {
+                if r.is_err() {
+                    return Ok(last);
+                }
+                let t = updates.borrow_and_update().clone();
+                if let Some(c) = csv.as_deref_mut() {
+                    c.write(&t)?;
+                }
+                last = Some(t);
+            }
+        }
+    }
 }

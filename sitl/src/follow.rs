@@ -310,9 +310,7 @@ impl Follower {
     /// Moves the state to `now_s` (dead-reckoning from the last fix) and checks contact;
     /// returns the crash when this step made one.
     pub fn advance(&mut self, now_s: f64) -> Option<CrashRecord> {
-        let Some(fix) = self.fix else {
-            return None;
-        };
+        let fix = self.fix?;
         let dt = (now_s - fix.at_s).clamp(0.0, MAX_EXTRAPOLATION_S);
         let raw = fix.pos_ned_m + fix.vel_ned_m_s * dt;
         let ground_ned_z = -self.world.ground_height_m(raw.x, raw.y);
