@@ -12,6 +12,7 @@
 #   --fresh       wipe parameters and dataman first, so every start is the same
 #   --vision      EKF2 on external vision (the flight process's ODOMETRY) instead of GPS
 #   --truth-hz    rate of the ground truth on the display link (default 100; PX4's own: 25)
+# PX4_EV_CTRL overrides EKF2_EV_CTRL under --vision (default 15; 11 leaves velocity out).
 # `start` returns once PX4 is ready for a client (its startup script finished and the
 # display link streams). Run dir: $PX4_RUN_DIR (default ./px4-run), pid and console log there.
 set -euo pipefail
@@ -69,7 +70,8 @@ params=(PX4_PARAM_COM_RC_IN_MODE=4 PX4_PARAM_NAV_DLL_ACT=0 PX4_PARAM_COM_RCL_EXC
 if [ "$vision" = 1 ]; then
   # EKF2 on external vision: position, velocity and yaw from ODOMETRY (EKF2_EV_CTRL bits
   # 0 horizontal, 1 vertical, 2 velocity, 3 yaw = 15); GPS off; height from vision
-  # (EKF2_HGT_REF 3); no magnetometer heading (EKF2_MAG_TYPE 5, none); EV delay 10 ms.
+  # (EKF2_HGT_REF 3); EV delay 10 ms. The flight process must send the pose in LOCAL_NED
+  # and set an origin (docs/px4.md).
   params+=(PX4_PARAM_EKF2_EV_CTRL=${PX4_EV_CTRL:-15} PX4_PARAM_EKF2_GPS_CTRL=0 PX4_PARAM_EKF2_HGT_REF=3
            PX4_PARAM_EKF2_EV_DELAY=10)
 fi
