@@ -253,3 +253,70 @@ fn contact_in_the_followers_world_force_disarms_the_autopilot() {
         "disarmed in the air at the wall, at {p:?}"
     );
 }
+
+#[test]
+fn one_follower_renders_two_autopilots_that_see_each_other() {
+    // Two stand-in autopilots in one world (systems 91 and 92), followed by one process.
+    let map = Path::new(env!("CARGO_MANIFEST_DIR")).join("../sitl/maps/team_arena.toml");
+    let map = map.to_str().expect("utf-8");
+    let autopilots = Proc::spawn(&[
+        "sitl",
+        "--instance",
+        "90",
+        "--vehicles",
+        "2",
+        "--no-sensors",
+        "--map",
+        map,
+    ]);
+    let follower = Proc::spawn(&[
+        "sitl",
+        "--instance",
+        "90",
+        "--follow",
+        "udpin:127.0.0.1:19500,udpin:127.0.0.1:19501",
+        "--map",
+        map,
+    ]);
+    let mut subs = [91u8, 92].map(|id| {
+        let n =
+            perception::transport::SensorNode::new(&format!("follow-two-{id}"), id).expect("node");
+        let s = n
+            .subscriber::<perception::samples::SlamPose>(perception::transport::Stream::Pose)
+            .expect("pose subscriber");
+        (n, s)
+    });
+    let mut seen = [None, None];
+    let deadline = Instant::now() + Duration::from_secs(10);
+    while seen.iter().any(Option::is_none) && Instant::now() < deadline {
+        for (k, (_, s)) in subs.iter_mut().enumerate() {
+            if let Some(p) = s.poll(perception::time::monotonic_now_ns()) {
+                seen[k] = Some(p.pos_ned_m);
+            }
+        }
+        std::thread::sleep(Duration::from_millis(10));
+    }
+    std::thread::sleep(Duration::from_millis(500));
+    let err = follower.finish();
+    drop(autopilots);
+    let [Some(a), Some(b)] = seen else {
+        panic!("SLAM poses from both followed vehicles: {seen:?}\n{err}");
+    };
+    // Each on its own start pose of the map.
+    let world = sitl::world::World::from_file(Path::new(map)).expect("map");
+    for (p, s) in [(a, &world.starts[0]), (b, &world.starts[1])] {
+        let d =
+            ((f64::from(p[0]) - s.north_m).powi(2) + (f64::from(p[1]) - s.east_m).powi(2)).sqrt();
+        assert!(d < 0.1, "pose {p:?} is not on start {}", s.name);
+    }
+    for id in [91, 92] {
+        assert!(
+            err.contains(&format!("system {id} (followed) stopped"))
+                && err
+                    .lines()
+                    .any(|l| l.contains(&format!("system {id} (followed)"))
+                        && l.contains("closest team-mate")),
+            "each follower sees the other: {err}"
+        );
+    }
+}

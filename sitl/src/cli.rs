@@ -44,6 +44,8 @@ pub struct SitlArgs {
     /// (`udpin:127.0.0.1:19410` for PX4 SIH instance 0, or `serial:/dev/ttyACM0:921600`),
     /// and every sensor is rendered from it; contact with the arena force-disarms the
     /// autopilot. No PX4 ports are bound: the autopilot has them. Start it before take-off.
+    /// Several URLs, comma-separated, follow several autopilots in one world (vehicle k is
+    /// instance + k, start pose start + k), each seeing the others.
     #[arg(long, value_name = "URL")]
     pub follow: Option<String>,
     /// Velocity-tracking error of the built-in model, m/s (1 sigma, correlated over 5 s):
@@ -67,10 +69,6 @@ pub fn run(args: SitlArgs) -> anyhow::Result<()> {
         "--hold-noise must be in [0, 2] m/s"
     );
     if let Some(url) = &args.follow {
-        anyhow::ensure!(
-            args.vehicles == 1,
-            "--follow follows one autopilot; start one follower per vehicle"
-        );
         anyhow::ensure!(
             args.kill_sensors_at.is_none() && (args.speed - 1.0).abs() < 1e-9,
             "--follow runs at the autopilot's pace: --speed and --kill-sensors-at do not apply"
@@ -178,27 +176,75 @@ pub fn run(args: SitlArgs) -> anyhow::Result<()> {
 }
 
 /// Follow mode: see [`SitlArgs::follow`].
-fn run_follow(world: World, url: &str, args: &SitlArgs) -> anyhow::Result<()> {
+fn run_follow(world: World, urls: &str, args: &SitlArgs) -> anyhow::Result<()> {
     use crate::follow::{FollowConfig, FollowOptions, Follower};
-    let follower = Follower::new(
-        world,
-        FollowConfig {
-            start_index: args.start,
-            ..FollowConfig::default()
-        },
-    )?;
-    let system_id = args.instance.saturating_add(1);
-    let options = FollowOptions {
-        url: url.to_string(),
-        system_id,
-        sensors: (!args.no_sensors).then(|| SensorConfig {
-            seed: args.seed,
-            ..SensorConfig::default()
-        }),
-        dt_s: SimConfig::default().dt_s,
+    let urls: Vec<&str> = urls.split(',').map(str::trim).collect();
+    let n = urls.len();
+    anyhow::ensure!(
+        args.vehicles == 1 || usize::from(args.vehicles) == n,
+        "--vehicles {} with {n} --follow URL(s): give one URL per vehicle",
+        args.vehicles
+    );
+    let positions = (n > 1).then(|| crate::runner::TeamPositions::new(n));
+    // Vehicle k: instance + k (system id and sensor services), start pose start + k.
+    let mut parts = Vec::with_capacity(n);
+    for (k, url) in urls.iter().enumerate() {
+        let follower = Follower::new(
+            world.clone(),
+            FollowConfig {
+                start_index: args.start + k,
+                ..FollowConfig::default()
+            },
+        )?;
+        let system_id = args.instance.saturating_add(1 + k as u8);
+        let options = FollowOptions {
+            url: url.to_string(),
+            system_id,
+            sensors: (!args.no_sensors).then(|| SensorConfig {
+                seed: args.seed + k as u64,
+                ..SensorConfig::default()
+            }),
+            dt_s: SimConfig::default().dt_s,
+            team: positions.clone().map(|p| (p, k)),
+        };
+        let (truth_tx, updates) =
+            tokio::sync::watch::channel(crate::follow::truth_of(&follower, 0.0, None, 0));
+        eprintln!(
+            "sitl: following the autopilot on {url} as system {system_id}{}; Ctrl-C stops",
+            if args.no_sensors {
+                ""
+            } else {
+                ", sensors on iceoryx2"
+            }
+        );
+        parts.push((follower, options, truth_tx, updates));
+    }
+    let mut parts = parts.into_iter();
+    let Some((follower, options, truth_tx, updates)) = parts.next() else {
+        anyhow::bail!("--follow needs a URL");
     };
-    let (truth_tx, updates) =
-        tokio::sync::watch::channel(crate::follow::truth_of(&follower, 0.0, None, 0));
+    // The others each on their own thread: iceoryx2 ports stay on the thread that made them.
+    let mut others = Vec::new();
+    for (f, o, tx, rx) in parts {
+        let id = o.system_id;
+        std::thread::Builder::new()
+            .name(format!("follow-{id}"))
+            .spawn(move || {
+                let rt = match tokio::runtime::Builder::new_current_thread()
+                    .enable_all()
+                    .build()
+                {
+                    Ok(rt) => rt,
+                    Err(e) => return eprintln!("sitl: follower {id}: no runtime: {e}"),
+                };
+                if let Err(e) = rt.block_on(crate::follow::run(f, o, tx)) {
+                    eprintln!("sitl: follower {id} stopped: {e}");
+                }
+            })
+            .context("cannot start a follower thread")?;
+        others.push((id, rx));
+    }
+    let system_id = options.system_id;
     let rt = tokio::runtime::Builder::new_current_thread()
         .enable_all()
         .build()
@@ -212,14 +258,6 @@ fn run_follow(world: World, url: &str, args: &SitlArgs) -> anyhow::Result<()> {
             .as_deref()
             .map(crate::truth_log::TruthCsv::create)
             .transpose()?;
-        eprintln!(
-            "sitl: following the autopilot on {url} as system {system_id}{}; Ctrl-C stops",
-            if args.no_sensors {
-                ""
-            } else {
-                ", sensors on iceoryx2"
-            }
-        );
         let follow = crate::follow::run(follower, options, truth_tx);
         let until = async {
             tokio::select! {
@@ -232,12 +270,21 @@ fn run_follow(world: World, url: &str, args: &SitlArgs) -> anyhow::Result<()> {
         if let Some(c) = csv {
             c.finish()?;
         }
-        if let Some(t) = last {
+        let report = |id: u8, t: &crate::runner::Truth| {
             eprintln!(
-                "sitl: system {system_id} (followed) stopped at t = {:.1} s, {} crash(es)",
+                "sitl: system {id} (followed) stopped at t = {:.1} s, {} crash(es){}",
                 t.time_s,
-                t.crashes.len()
+                t.crashes.len(),
+                t.min_teammate_distance_m
+                    .map(|d| format!(", closest team-mate {d:.2} m"))
+                    .unwrap_or_default()
             );
+        };
+        if let Some(t) = last {
+            report(system_id, &t);
+        }
+        for (id, rx) in &others {
+            report(*id, &rx.borrow());
         }
         Ok(())
     })

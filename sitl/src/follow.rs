@@ -190,6 +190,11 @@ impl Follower {
         &self.world
     }
 
+    /// The map, to place team-mates in ([`World::set_movers`]).
+    pub fn world_mut(&mut self) -> &mut World {
+        &mut self.world
+    }
+
     /// The vehicle's state at the last [`Follower::advance`].
     pub fn state(&self) -> &VehicleState {
         &self.state
@@ -371,6 +376,9 @@ pub struct FollowOptions {
     pub sensors: Option<SensorConfig>,
     /// Sensor and truth step, seconds.
     pub dt_s: f64,
+    /// Several autopilots in one world: the shared positions and this vehicle's slot; each
+    /// follower then sees the others as boxes, as `sitl --vehicles N` does.
+    pub team: Option<(std::sync::Arc<crate::runner::TeamPositions>, usize)>,
 }
 
 /// Why following stopped or could not start.
@@ -465,6 +473,8 @@ pub async fn run(
     let mut ticker = tokio::time::interval(Duration::from_secs_f64(options.dt_s));
     ticker.set_missed_tick_behavior(tokio::time::MissedTickBehavior::Delay);
     let mut autopilot: Option<u8> = None;
+    let mut mates: Vec<Vector3<f64>> = Vec::new();
+    let mut closest_mate_m: Option<f64> = None;
     let mut mode = 0u32;
     let mut last_truth_s = f64::NEG_INFINITY;
     let mut last_disarm_s = f64::NEG_INFINITY;
@@ -518,8 +528,24 @@ pub async fn run(
                 }
                 if now_s - last_truth_s >= 0.02 {
                     last_truth_s = now_s;
+                    if let Some((positions, me)) = &options.team {
+                        // As the runner does for its own team: 50 Hz is enough for contact
+                        // and sensors at these speeds.
+                        let own = follower.state().pos_ned_m;
+                        if follower.placed() {
+                            positions.store(*me, &own);
+                        }
+                        positions.others(*me, &mut mates);
+                        follower.world_mut().set_movers(&mates);
+                        for m in &mates {
+                            let d = (m - own).norm();
+                            closest_mate_m = Some(closest_mate_m.map_or(d, |c: f64| c.min(d)));
+                        }
+                    }
                     let suite = sensors.as_ref().map(|(s, _)| s);
-                    let _ = truth_tx.send(truth_of(&follower, now_s, suite, mode));
+                    let mut truth = truth_of(&follower, now_s, suite, mode);
+                    truth.min_teammate_distance_m = closest_mate_m;
+                    let _ = truth_tx.send(truth);
                 }
             }
         }

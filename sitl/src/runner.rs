@@ -92,7 +92,7 @@ impl TeamPositions {
         })
     }
 
-    fn store(&self, i: usize, p: &Vector3<f64>) {
+    pub(crate) fn store(&self, i: usize, p: &Vector3<f64>) {
         if let Some(s) = self.slots.get(i) {
             for k in 0..3 {
                 s[k].store(p[k].to_bits(), Ordering::Relaxed);
@@ -101,7 +101,7 @@ impl TeamPositions {
     }
 
     /// Positions of every placed vehicle but `me`, into `out`.
-    fn others(&self, me: usize, out: &mut Vec<Vector3<f64>>) {
+    pub(crate) fn others(&self, me: usize, out: &mut Vec<Vector3<f64>>) {
         out.clear();
         for (i, s) in self.slots.iter().enumerate() {
             let p = Vector3::new(
