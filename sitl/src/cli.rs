@@ -115,14 +115,8 @@ pub fn run(args: SitlArgs) -> anyhow::Result<()> {
         .context("cannot start the async runtime")?;
     rt.block_on(async move {
         // Handlers go in before the first packet leaves: a peer that hears us may signal at once.
-        use tokio::signal::unix::{signal, SignalKind};
-        let mut int = signal(SignalKind::interrupt()).context("cannot listen for Ctrl-C")?;
-        let mut term = signal(SignalKind::terminate()).context("cannot listen for SIGTERM")?;
-        let mut csv = args
-            .truth_log
-            .as_deref()
-            .map(crate::truth_log::TruthCsv::create)
-            .transpose()?;
+        let stop = stop_signal()?;
+        let mut csv = truth_csv(&args)?;
         let mut handles = Vec::with_capacity(options.len());
         for o in options {
             let handle = start(world.clone(), o).await?;
@@ -137,10 +131,7 @@ pub fn run(args: SitlArgs) -> anyhow::Result<()> {
             anyhow::bail!("no vehicle to run");
         };
         let signals = async {
-            tokio::select! {
-                _ = int.recv() => {}
-                _ = term.recv() => {}
-            }
+            stop.await;
             Ok(())
         };
         record_truth(handle.watch(), csv.as_mut(), signals).await?;
@@ -250,19 +241,12 @@ fn run_follow(world: World, urls: &str, args: &SitlArgs) -> anyhow::Result<()> {
         .build()
         .context("cannot start the async runtime")?;
     rt.block_on(async move {
-        use tokio::signal::unix::{signal, SignalKind};
-        let mut int = signal(SignalKind::interrupt()).context("cannot listen for Ctrl-C")?;
-        let mut term = signal(SignalKind::terminate()).context("cannot listen for SIGTERM")?;
-        let mut csv = args
-            .truth_log
-            .as_deref()
-            .map(crate::truth_log::TruthCsv::create)
-            .transpose()?;
+        let stop = stop_signal()?;
+        let mut csv = truth_csv(args)?;
         let follow = crate::follow::run(follower, options, truth_tx);
         let until = async {
             tokio::select! {
-                _ = int.recv() => Ok(()),
-                _ = term.recv() => Ok(()),
+                _ = stop => Ok(()),
                 r = follow => r.context("follow mode"),
             }
         };
@@ -288,6 +272,28 @@ fn run_follow(world: World, urls: &str, args: &SitlArgs) -> anyhow::Result<()> {
         }
         Ok(())
     })
+}
+
+/// Resolves on Ctrl-C (SIGINT) or SIGTERM; the handlers are in place once this returns.
+fn stop_signal() -> anyhow::Result<impl std::future::Future<Output = ()>> {
+    use tokio::signal::unix::{signal, SignalKind};
+    let mut int = signal(SignalKind::interrupt()).context("cannot listen for Ctrl-C")?;
+    let mut term = signal(SignalKind::terminate()).context("cannot listen for SIGTERM")?;
+    Ok(async move {
+        tokio::select! {
+            _ = int.recv() => {}
+            _ = term.recv() => {}
+        }
+    })
+}
+
+/// The truth log `--truth-log` asks for, created.
+fn truth_csv(args: &SitlArgs) -> anyhow::Result<Option<crate::truth_log::TruthCsv>> {
+    Ok(args
+        .truth_log
+        .as_deref()
+        .map(crate::truth_log::TruthCsv::create)
+        .transpose()?)
 }
 
 /// Writes every truth update to `csv` until `until` completes (a signal, or the run ending) or
