@@ -267,32 +267,12 @@ impl ControlLoop {
                     floor_up_m: altitude.floor_up_m,
                 });
             }
-            if self.phase.get() == Phase::Climbing {
-                let hold = *climb_from.get_or_insert([state.pos_ned_m[0], state.pos_ned_m[1]]);
-                let fresh = subs.pose.freshness(now) == Freshness::Fresh && est.ready();
-                let (sp, done) = if fresh {
-                    let scan = subs.scan.latest();
-                    let fwd = subs.fwd.latest();
-                    build(&state, &GuidanceRef::default(), scan, fwd, prev, &mut obs);
-                    safety.climb(&state, hold, climb_up_m, &obs)
-                } else {
-                    (crate::safety::SafeSetpoint::HOVER, false)
-                };
-                self.streamer.set(VelocitySetpoint {
-                    frame: SetpointFrame::BodyNed,
-                    vel_m_s: sp.vel_body_frd_m_s(),
-                    yaw_rate_rad_s: sp.yaw_rate_rad_s(),
-                });
-                if done && !climb_done_sent {
-                    climb_done_sent = true;
-                    let _ = self.events.send(LoopEvent::ClimbDone);
-                }
+            let phase = self.phase.get();
+            if !matches!(phase, Phase::Guiding | Phase::Climbing) {
                 continue;
             }
-            if self.phase.get() != Phase::Guiding {
-                continue;
-            }
-            // Degraded operation: stale pose or scan means hover; if it lasts, land.
+            // Degraded operation (climbing too): stale pose or scan means hover; if it lasts,
+            // land.
             let worst = subs
                 .pose
                 .freshness(now)
@@ -313,6 +293,23 @@ impl ControlLoop {
             };
             if stale_since.take().is_some() {
                 let _ = self.events.send(LoopEvent::Recovered);
+            }
+            if phase == Phase::Climbing {
+                let hold = *climb_from.get_or_insert([state.pos_ned_m[0], state.pos_ned_m[1]]);
+                let scan = subs.scan.latest();
+                let fwd = subs.fwd.latest();
+                build(&state, &GuidanceRef::default(), scan, fwd, prev, &mut obs);
+                let (sp, done) = safety.climb(&state, hold, climb_up_m, &obs);
+                self.streamer.set(VelocitySetpoint {
+                    frame: SetpointFrame::BodyNed,
+                    vel_m_s: sp.vel_body_frd_m_s(),
+                    yaw_rate_rad_s: sp.yaw_rate_rad_s(),
+                });
+                if done && !climb_done_sent {
+                    climb_done_sent = true;
+                    let _ = self.events.send(LoopEvent::ClimbDone);
+                }
+                continue;
             }
             if let Some((id, leg)) = self.legs.as_ref().and_then(|rx| rx.try_recv().ok()) {
                 // A leg that replaces one in flight (a re-tasking) takes its goal with it.

@@ -442,7 +442,14 @@ pub async fn fly(
                             match async_rx.recv().await {
                                 Some(LoopEvent::ClimbDone) => return Ok(()),
                                 Some(LoopEvent::LandNow(why)) => bail!("during the climb: {why}"),
-                                Some(_) => continue,
+                                Some(LoopEvent::Degraded(why)) => {
+                                    event(&log, "degraded", format!("hovering in the climb: {why}"))
+                                }
+                                Some(LoopEvent::Recovered) => {
+                                    event(&log, "recovered", String::new())
+                                }
+                                // Goals and legs only come while guiding.
+                                Some(_) => {}
                                 None => bail!("control loop ended during the climb"),
                             }
                         }

@@ -95,6 +95,10 @@ fn default_mission_flies_an_autopilot_whose_sensors_a_follower_renders() {
             "udpin:127.0.0.1:19490",
             "--global-origin",
             "47.397742,8.545594,489.4",
+            // The take-off the PX4 runs use (docs/px4.md): OFFBOARD on the ground, then the
+            // loop climbs holding the pad.
+            "--takeoff",
+            "offboard",
             "--log-dir",
         ])
         .arg(&dir)
@@ -116,6 +120,10 @@ fn default_mission_flies_an_autopilot_whose_sensors_a_follower_renders() {
     assert!(
         stderr.contains("following the autopilot on udpin:127.0.0.1:19490"),
         "{stderr}"
+    );
+    assert!(
+        stderr.contains("took_off: 1.5 m, offboard climb"),
+        "the loop flew the climb: {stderr}"
     );
     let s: serde_json::Value =
         serde_json::from_str(&std::fs::read_to_string(&sj).expect("summary")).expect("json");
