@@ -11,14 +11,11 @@ use std::path::{Path, PathBuf};
 use std::process::{Child, Command, Stdio};
 use std::time::{Duration, Instant};
 
-const FLIGHT: &str = env!("CARGO_BIN_EXE_flight");
+mod common;
 
-fn temp_dir(tag: &str) -> PathBuf {
-    let d = std::env::temp_dir().join(format!("flight-follow-{tag}-{}", std::process::id()));
-    let _ = std::fs::remove_dir_all(&d);
-    std::fs::create_dir_all(&d).expect("temp dir");
-    d
-}
+use common::{temp_dir, wait_with_deadline};
+
+const FLIGHT: &str = env!("CARGO_BIN_EXE_flight");
 
 /// A child process stopped with SIGTERM when dropped; `finish` stops it and returns stderr.
 struct Proc(Option<Child>);
@@ -63,26 +60,9 @@ impl Drop for Proc {
     }
 }
 
-fn wait_output(mut child: Child, limit: Duration) -> std::process::Output {
-    let start = Instant::now();
-    while child.try_wait().expect("wait").is_none() {
-        if start.elapsed() > limit {
-            let _ = child.kill();
-            let out = child.wait_with_output().expect("output");
-            panic!(
-                "process ran past {limit:?}:\n{}\n{}",
-                String::from_utf8_lossy(&out.stdout),
-                String::from_utf8_lossy(&out.stderr)
-            );
-        }
-        std::thread::sleep(Duration::from_millis(100));
-    }
-    child.wait_with_output().expect("output")
-}
-
 #[test]
 fn default_mission_flies_an_autopilot_whose_sensors_a_follower_renders() {
-    let dir = temp_dir("mission");
+    let dir = temp_dir("follow-mission");
     let sj = dir.join("summary.json");
     // The autopilot: the stand-in's own model, no sensors of its own (the follower has them).
     let autopilot = Proc::spawn(&["sitl", "--instance", "80", "--no-sensors"]);
@@ -108,7 +88,7 @@ fn default_mission_flies_an_autopilot_whose_sensors_a_follower_renders() {
         .stderr(Stdio::piped())
         .spawn()
         .expect("spawn mission");
-    let out = wait_output(mission, Duration::from_secs(400));
+    let out = wait_with_deadline(mission, Duration::from_secs(400));
     let autopilot_err = autopilot.finish();
     let stdout = String::from_utf8_lossy(&out.stdout);
     let stderr = String::from_utf8_lossy(&out.stderr);
@@ -188,7 +168,7 @@ fn maps(dir: &Path) -> (PathBuf, PathBuf) {
 
 #[test]
 fn contact_in_the_followers_world_force_disarms_the_autopilot() {
-    let dir = temp_dir("contact");
+    let dir = temp_dir("follow-contact");
     let (open, wall) = maps(&dir);
     let autopilot = Proc::spawn(&[
         "sitl",
