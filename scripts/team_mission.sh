@@ -5,12 +5,12 @@
 set -euo pipefail
 cd "$(dirname "$0")/.."
 N=${1:-2}; shift || true
-cargo build -q -p flight -p team
+cargo build -q -p launcher -p flight -p team
 B=target/debug
-M=sitl/maps/team_arena.toml
+M=world/maps/team_arena.toml
 OUT=$(mktemp -d)
 ids=$(seq -s, 51 $((50 + N)))
-$B/flight sitl --instance 50 --vehicles "$N" --map $M 2>"$OUT/sitl.err" &
+$B/sar sitl --instance 50 --vehicles "$N" --map $M 2>"$OUT/sitl.err" &
 sitl=$!
 $B/team server --map $M --listen 127.0.0.1:14750 --vehicles "$ids" "$@" 2>"$OUT/server.err" &
 server=$!

@@ -18,10 +18,10 @@ use perception::transport::{SensorNode, Stream};
 use policy::apf::ApfGuidance;
 use policy::obs::{build, EstState, GuidanceRef, Observation};
 use policy::{Action, Guidance};
-use sitl::world::World;
 use std::sync::atomic::AtomicBool;
 use std::sync::Arc;
 use std::time::{Duration, Instant};
+use world::World;
 
 const SYSTEM_ID: u8 = 201;
 const SECONDS: u64 = 20;

@@ -62,6 +62,8 @@ struct RawVision {
 struct RawVehicle {
     system_id: u8,
     mavlink_url: String,
+    #[serde(default)]
+    realtime_priority: u8,
 }
 
 #[derive(Debug, Clone, Deserialize)]
@@ -88,6 +90,8 @@ struct RawMission {
 #[serde(deny_unknown_fields)]
 struct RawLog {
     dir: String,
+    #[serde(default)]
+    keep: u32,
 }
 
 /// Speed limits the normalised action is scaled to.
@@ -167,7 +171,7 @@ pub enum GuidanceKind {
         /// Manifest path.
         manifest: PathBuf,
     },
-    /// The actor this project trained (`flight train`), compiled into the binary
+    /// The actor this project trained (`sar train`), compiled into the binary
     /// (`policy/weights/td3_apf`).
     Trained,
 }
@@ -196,6 +200,8 @@ pub struct Config {
     pub system_id: u8,
     /// Link URL to PX4.
     pub mavlink_url: String,
+    /// SCHED_FIFO priority of the control thread (1-99); 0 keeps normal scheduling.
+    pub realtime_priority: u8,
     /// Speed limits.
     pub limits: Limits,
     /// Guidance selection.
@@ -215,6 +221,8 @@ pub struct Config {
     pub vision: VisionConfig,
     /// Log directory.
     pub log_dir: PathBuf,
+    /// Flights whose logs are kept in `log_dir` (the oldest go first); 0 keeps all.
+    pub log_keep: u32,
 }
 
 fn positive(field: &'static str, v: f32, max: f32) -> Result<(), ConfigError> {
@@ -239,6 +247,12 @@ impl Config {
             return Err(ConfigError::Invalid {
                 field: "vehicle.system_id",
                 reason: "0 is the broadcast id".into(),
+            });
+        }
+        if raw.vehicle.realtime_priority > 99 {
+            return Err(ConfigError::Invalid {
+                field: "vehicle.realtime_priority",
+                reason: "SCHED_FIFO priorities are 1-99 (0: normal scheduling)".into(),
             });
         }
         mavlink_bridge::LinkUrl::parse(&raw.vehicle.mavlink_url).map_err(|e| {
@@ -393,6 +407,7 @@ impl Config {
         Ok(Self {
             system_id: raw.vehicle.system_id,
             mavlink_url: raw.vehicle.mavlink_url,
+            realtime_priority: raw.vehicle.realtime_priority,
             limits: raw.limits,
             guidance,
             apf_repulse_within_m: raw.guidance.repulse_within_m,
@@ -409,6 +424,7 @@ impl Config {
             altitude: raw.altitude,
             vision,
             log_dir: PathBuf::from(raw.log.dir),
+            log_keep: raw.log.keep,
         })
     }
 
@@ -443,6 +459,24 @@ mod tests {
         assert_eq!(c.system_id, 1);
         assert!(matches!(c.guidance, GuidanceKind::Apf { .. }));
         assert_eq!(c.apf_repulse_within_m, 0.8);
+        assert_eq!((c.realtime_priority, c.log_keep), (0, 0));
+    }
+
+    #[test]
+    fn the_vehicle_example_config_parses() {
+        let path = Path::new(env!("CARGO_MANIFEST_DIR")).join("../deploy/jetson.toml");
+        let c = Config::from_file(&path).expect("deploy/jetson.toml");
+        assert_eq!(c.mavlink_url, "serial:/dev/ttyTHS1:921600");
+        assert_eq!(c.realtime_priority, 50);
+        assert_eq!(c.log_keep, 200);
+        assert_eq!(c.log_dir, Path::new("/var/log/flight"));
+        assert_eq!(c.mission.takeoff, TakeoffKind::Offboard);
+        // An out-of-range priority is refused by name.
+        let text = std::fs::read_to_string(&path)
+            .expect("read")
+            .replace("realtime_priority = 50", "realtime_priority = 120");
+        let e = Config::from_toml(&text).expect_err("refused");
+        assert!(e.to_string().contains("vehicle.realtime_priority"), "{e}");
     }
 
     #[test]

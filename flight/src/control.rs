@@ -1,9 +1,10 @@
 //! The control loop: one thread, driven by IMU samples; estimator, guidance, safety, setpoint.
 //!
-//! iceoryx2 publish-subscribe has no blocking receive without a separate event service (which a
-//! driver in another language would also have to signal), so the loop polls the IMU queue every
-//! 100 microseconds and decides on every fourth IMU sample (50 Hz at 200 Hz IMU). Other streams
-//! are drained at each decision and their newest valid sample is used.
+//! The loop sleeps on the IMU stream's iceoryx2 event, which the driver signals after each
+//! sample, and decides on every fourth IMU sample (50 Hz at 200 Hz IMU). Other streams are
+//! drained at each decision and their newest valid sample is used. An IMU driver that does not
+//! signal still works: when a timed-out wait finds a sample anyway, the loop polls every
+//! millisecond until signals come.
 //!
 //! Nothing in the loop allocates or blocks: samples are copied into fixed buffers, records go to
 //! the logger through a bounded channel, the setpoint goes to the streamer's watch slot.
@@ -16,7 +17,9 @@ use crate::safety::{body_velocity, floor_spread_m, SafetyLayer};
 use mavlink_bridge::{SetpointFrame, SetpointStreamer, VelocitySetpoint};
 use perception::samples::{DepthImage, ImuSample, LidarScan, SlamPose};
 use perception::time::monotonic_now_ns;
-use perception::transport::{Freshness, SensorNode, SensorSubscriber, Stream, TransportError};
+use perception::transport::{
+    Freshness, SensorNode, SensorSubscriber, Stream, TransportError, WakeListener,
+};
 use policy::obs::{build, GuidanceRef, Observation};
 use policy::{Action, Guidance};
 use std::sync::atomic::{AtomicBool, AtomicU8, Ordering};
@@ -26,9 +29,11 @@ use std::time::Duration;
 
 /// Decide on every n-th IMU sample.
 const IMU_PER_DECISION: u64 = 4;
-/// Sleep between IMU polls: bounds the sample-to-decision latency (about half of it on
-/// average) at a few thousand wake-ups a second.
-const POLL_SLEEP: Duration = Duration::from_micros(100);
+/// Longest sleep on the IMU's event while the driver signals: the loop still looks at its stop
+/// flag and the watchdog this often.
+const EVENT_TIMEOUT: Duration = Duration::from_millis(20);
+/// Poll period for an IMU driver that does not signal (a slow poll: 1 kHz, not 10 kHz).
+const FALLBACK_POLL: Duration = Duration::from_millis(1);
 /// Without IMU samples for this long, the loop decides anyway (and finds the IMU stale), ns.
 const WATCHDOG_NS: u64 = 100_000_000;
 /// Log depth images every n-th decision.
@@ -109,6 +114,8 @@ pub struct LoopStats {
     pub received: [u64; 5],
     /// Latency from IMU sample stamp to setpoint handed over, nanoseconds, per decision.
     pub latencies_ns: Vec<u64>,
+    /// Compute time of each decision (observation, guidance, safety layer), nanoseconds.
+    pub compute_ns: Vec<u64>,
     /// Estimated positions while guiding (local NED, metres), every tenth decision.
     pub track_ned_m: Vec<[f32; 3]>,
     /// Decisions where the emergency override fired.
@@ -124,10 +131,11 @@ pub struct Subscribers {
     fwd: SensorSubscriber<DepthImage>,
     down: SensorSubscriber<DepthImage>,
     pose: SensorSubscriber<SlamPose>,
+    imu_wake: WakeListener,
 }
 
 impl Subscribers {
-    /// Opens the five streams of vehicle `node`.
+    /// Opens the five streams of vehicle `node`, and the IMU's wake-up event.
     ///
     /// # Errors
     /// [`TransportError`] if a service cannot be opened.
@@ -138,7 +146,48 @@ impl Subscribers {
             fwd: node.subscriber(Stream::DepthForward)?,
             down: node.subscriber(Stream::DepthDown)?,
             pose: node.subscriber(Stream::Pose)?,
+            imu_wake: node.wake_listener(Stream::Imu)?,
         })
+    }
+}
+
+/// How the loop waits for the next IMU sample: on the driver's signal, or by a slow poll for a
+/// driver that does not signal.
+#[derive(Debug)]
+struct Waiter {
+    /// The last timed-out wait found a sample: the driver publishes without signalling.
+    polling: bool,
+    /// The last wait timed out.
+    timed_out: bool,
+}
+
+impl Waiter {
+    /// Sleeps until the IMU's signal or the timeout of the current mode.
+    fn wait(&mut self, wake: &WakeListener) {
+        let timeout = if self.polling {
+            FALLBACK_POLL
+        } else {
+            EVENT_TIMEOUT
+        };
+        match wake.wait(timeout) {
+            Ok(0) => self.timed_out = true,
+            Ok(_) => {
+                self.timed_out = false;
+                self.polling = false;
+            }
+            // Never spin on a broken wait: sleep as a poll would.
+            Err(_) => {
+                self.timed_out = true;
+                std::thread::sleep(FALLBACK_POLL);
+            }
+        }
+    }
+
+    /// An IMU sample arrived; if no signal woke us, the driver does not signal.
+    fn on_sample(&mut self) {
+        if self.timed_out {
+            self.polling = true;
+        }
     }
 }
 
@@ -175,6 +224,7 @@ impl ControlLoop {
             min_clearance_m: f32::INFINITY,
             goal_count: self.mission.goal_count(),
             latencies_ns: Vec::with_capacity(100_000),
+            compute_ns: Vec::with_capacity(100_000),
             track_ned_m: Vec::with_capacity(20_000),
             ..LoopStats::default()
         };
@@ -195,6 +245,10 @@ impl ControlLoop {
         let mut climb_from: Option<[f32; 2]> = None;
         let mut climb_done_sent = false;
         let climb_up_m = self.config.mission.takeoff_height_m;
+        let mut waiter = Waiter {
+            polling: false,
+            timed_out: false,
+        };
         loop {
             if self.stop.load(Ordering::Relaxed) || self.phase.get() == Phase::Finished {
                 break;
@@ -202,6 +256,7 @@ impl ControlLoop {
             let now = monotonic_now_ns();
             let imu = match subs.imu.poll(now) {
                 Some(imu) => {
+                    waiter.on_sample();
                     est.on_imu(&imu);
                     imu_count += 1;
                     if imu_count % IMU_PER_DECISION != 0 {
@@ -213,7 +268,7 @@ impl ControlLoop {
                 // Without IMU samples the loop still wakes up, so a dead IMU is noticed.
                 None if now.saturating_sub(last_decision_ns) > WATCHDOG_NS => None,
                 None => {
-                    std::thread::sleep(POLL_SLEEP);
+                    waiter.wait(&subs.imu_wake);
                     continue;
                 }
             };
@@ -342,6 +397,7 @@ impl ControlLoop {
             };
             let scan = subs.scan.latest();
             let fwd = subs.fwd.latest();
+            let compute_from = monotonic_now_ns();
             build(&state, &reference, scan, fwd, prev, &mut obs);
             let action = self.guidance.decide(&obs).clamped();
             let spread = subs.down.latest().and_then(floor_spread_m);
@@ -356,6 +412,9 @@ impl ControlLoop {
                 stats
                     .latencies_ns
                     .push(done_ns.saturating_sub(imu.header.stamp_ns));
+            }
+            if stats.compute_ns.len() < stats.compute_ns.capacity() {
+                stats.compute_ns.push(done_ns.saturating_sub(compute_from));
             }
             prev = action;
             stats.decisions += 1;

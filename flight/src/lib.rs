@@ -1,25 +1,26 @@
 //! The onboard flight process: reads sensors over iceoryx2, estimates the state, runs guidance
-//! (APF now, the learned policy later) under the safety layer, commands PX4 over MAVLink, and
-//! logs the flight to MCAP.
+//! (APF or a learned policy) under the safety layer, commands PX4 over MAVLink, and logs the
+//! flight to MCAP. Nothing here links the simulator or the trainer.
 //!
 //! - [`config`]: the TOML configuration, checked into typed values.
 //! - [`estimator`], [`safety`], [`mission`]: plain structs stepped by the loop.
-//! - [`altitude`]: depth + IMU altitude with floor-change detection (not wired in yet).
+//! - [`altitude`]: depth + IMU altitude with floor-change detection.
 //! - [`control`]: the sample-driven control loop thread.
 //! - [`onboard`]: the supervisor that connects, arms, takes off, hands over to the loop, lands.
-//! - [`log`], [`summary`], [`plot`]: MCAP flight logs, their summary, a plan-view plot.
-//! - [`launch`]: the main job, starting the bundled SITL as a second process.
+//! - [`log`], [`summary`], [`plot`]: MCAP flight logs, their summary, plan-view and time-series
+//!   plots (hand-written SVG).
+//! - [`doctor`]: pre-flight checks of the link, the sensors and the log directory.
 
 pub mod altitude;
-pub mod altitude_eval;
+pub mod cli;
 pub mod config;
 pub mod control;
+pub mod doctor;
 pub mod estimator;
-pub mod launch;
 pub mod log;
 pub mod mission;
 pub mod onboard;
 pub mod plot;
+pub mod realtime;
 pub mod safety;
 pub mod summary;
-pub mod train;

@@ -14,7 +14,6 @@ use perception::samples::{DepthImage, ImuSample, LidarScan, SlamPose};
 use policy::obs::EstState;
 use policy::Action;
 use serde_json::{json, Value};
-use sitl::world::{BoxKind, World};
 use std::collections::BTreeMap;
 use std::fs::File;
 use std::io::BufWriter;
@@ -23,6 +22,7 @@ use std::sync::atomic::{AtomicU64, Ordering};
 use std::sync::mpsc::{sync_channel, Receiver, SyncSender, TrySendError};
 use std::sync::Arc;
 use std::time::{Duration, Instant};
+use world::{BoxKind, World};
 
 /// Records the loop hands to the logger.
 #[derive(Debug, Clone)]
@@ -380,6 +380,41 @@ impl std::fmt::Debug for FlightLog {
     }
 }
 
+/// Log rotation: makes room for one more flight in `dir` so that at most `keep` flights'
+/// logs remain (0: keep all). The oldest flights go first, each with the files beside its log
+/// (plan view, truth, altitude plot: the same stem). Returns how many flights were removed.
+///
+/// # Errors
+/// The directory cannot be read, or a file cannot be removed.
+pub fn rotate(dir: &Path, keep: u32) -> std::io::Result<usize> {
+    if keep == 0 || !dir.is_dir() {
+        return Ok(0);
+    }
+    let mut logs: Vec<(std::time::SystemTime, String)> = Vec::new();
+    let mut names: Vec<String> = Vec::new();
+    for entry in std::fs::read_dir(dir)? {
+        let entry = entry?;
+        let name = entry.file_name().to_string_lossy().into_owned();
+        if name.starts_with("flight-") && name.ends_with(".mcap") {
+            let modified = entry
+                .metadata()
+                .and_then(|m| m.modified())
+                .unwrap_or(std::time::UNIX_EPOCH);
+            logs.push((modified, name.trim_end_matches(".mcap").to_string()));
+        }
+        names.push(name);
+    }
+    logs.sort();
+    let excess = (logs.len() + 1).saturating_sub(keep as usize);
+    for (_, stem) in logs.iter().take(excess) {
+        let prefix = format!("{stem}.");
+        for name in names.iter().filter(|n| n.starts_with(&prefix)) {
+            std::fs::remove_file(dir.join(name))?;
+        }
+    }
+    Ok(excess)
+}
+
 impl FlightLog {
     /// Creates `dir/flight-<stamp>.mcap` and starts the logger thread; the map is written first.
     ///
@@ -546,4 +581,48 @@ fn write_loop(
     }
     writer.finish()?;
     Ok(written)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn rotation_keeps_the_newest_flights_with_their_side_files() {
+        let dir = std::env::temp_dir().join(format!("flight-rotate-{}", std::process::id()));
+        let _ = std::fs::remove_dir_all(&dir);
+        std::fs::create_dir_all(&dir).expect("dir");
+        for i in 0..4u64 {
+            let stem = format!("flight-{}-1", 1000 + i);
+            std::fs::write(dir.join(format!("{stem}.mcap")), b"x").expect("log");
+            std::fs::write(dir.join(format!("{stem}.svg")), b"x").expect("plot");
+            // Distinct modification times, oldest first.
+            let t = std::time::UNIX_EPOCH + std::time::Duration::from_secs(1_000_000 + i);
+            let f = File::options()
+                .write(true)
+                .open(dir.join(format!("{stem}.mcap")))
+                .expect("open");
+            f.set_modified(t).expect("mtime");
+        }
+        std::fs::write(dir.join("notes.txt"), b"mine").expect("other file");
+        // Room for one more with keep = 3: the two oldest go.
+        assert_eq!(rotate(&dir, 3).expect("rotate"), 2);
+        let mut left: Vec<String> = std::fs::read_dir(&dir)
+            .expect("read")
+            .map(|e| e.expect("entry").file_name().to_string_lossy().into_owned())
+            .collect();
+        left.sort();
+        assert_eq!(
+            left,
+            [
+                "flight-1002-1.mcap",
+                "flight-1002-1.svg",
+                "flight-1003-1.mcap",
+                "flight-1003-1.svg",
+                "notes.txt"
+            ]
+        );
+        assert_eq!(rotate(&dir, 0).expect("keep all"), 0);
+        let _ = std::fs::remove_dir_all(&dir);
+    }
 }

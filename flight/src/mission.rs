@@ -1,7 +1,7 @@
 //! The mission: take off, visit the map's goals in order, come back the same way, land.
 
 use policy::obs::EstState;
-use sitl::world::World;
+use world::World;
 
 /// One waypoint of the mission.
 #[derive(Debug, Clone, PartialEq)]

@@ -12,12 +12,12 @@ use perception::time::monotonic_now_ns;
 use perception::transport::SensorNode;
 use policy::apf::{ApfGuidance, ApfParams};
 use policy::Guidance;
-use sitl::world::World;
 use std::path::PathBuf;
 use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
 use std::sync::mpsc;
 use std::sync::Arc;
 use std::time::{Duration, Instant};
+use world::World;
 
 /// How a flight ended.
 #[derive(Debug, Clone)]
@@ -62,14 +62,13 @@ impl FlightSummary {
 
     /// Median and 99th percentile of the sample-to-setpoint latency, nanoseconds.
     pub fn latency_ns(&self) -> (u64, u64) {
-        let mut lat = self.loop_stats.latencies_ns.clone();
-        lat.sort_unstable();
-        let pct = |p: f64| {
-            lat.get(((lat.len() as f64 - 1.0) * p).round() as usize)
-                .copied()
-                .unwrap_or(0)
-        };
-        (pct(0.5), pct(0.99))
+        median_p99(&self.loop_stats.latencies_ns)
+    }
+
+    /// Median and 99th percentile of the decision's compute time (observation, guidance,
+    /// safety layer), nanoseconds.
+    pub fn compute_ns(&self) -> (u64, u64) {
+        median_p99(&self.loop_stats.compute_ns)
     }
 
     /// The summary as JSON (for tests and tools).
@@ -96,6 +95,8 @@ impl FlightSummary {
             "received": self.loop_stats.received,
             "latency_median_ns": p50,
             "latency_p99_ns": p99,
+            "compute_median_ns": self.compute_ns().0,
+            "compute_p99_ns": self.compute_ns().1,
             "touchdown_monotonic_ns": self.touchdown_ns,
         })
     }
@@ -104,7 +105,7 @@ impl FlightSummary {
     pub fn render(&self) -> String {
         let (p50, p99) = self.latency_ns();
         format!(
-            "outcome:        {}\nguidance:       {}\ngoals reached:  {} / {}\ncollisions:     {}\nflight time:    {:.1} s\npath length:    {:.1} m\nmin clearance:  {:.2} m (scan, from the vehicle centre)\nlanded+disarmed:{}\ndecisions:      {} (emergency overrides {}, degraded {})\nrejected samples (imu, scan, fwd, down, pose): {:?}\nsample stamp to setpoint: median {:.1} us, p99 {:.1} us (with the SITL, stamps lag up to one 2.5 ms physics tick; see docs/benchmarks.md)\nlog:            {} ({} records dropped)\n",
+            "outcome:        {}\nguidance:       {}\ngoals reached:  {} / {}\ncollisions:     {}\nflight time:    {:.1} s\npath length:    {:.1} m\nmin clearance:  {:.2} m (scan, from the vehicle centre)\nlanded+disarmed:{}\ndecisions:      {} (emergency overrides {}, degraded {})\nrejected samples (imu, scan, fwd, down, pose): {:?}\nsample stamp to setpoint: median {:.1} us, p99 {:.1} us (with the SITL, stamps lag up to one 2.5 ms physics tick; see docs/benchmarks.md)\ndecision compute: median {:.1} us, p99 {:.1} us\nlog:            {} ({} records dropped)\n",
             if self.success() { "SUCCESS" } else { "FAILURE" },
             self.guidance,
             self.goals.0,
@@ -120,6 +121,8 @@ impl FlightSummary {
             self.loop_stats.rejected,
             p50 as f64 / 1000.0,
             p99 as f64 / 1000.0,
+            self.compute_ns().0 as f64 / 1000.0,
+            self.compute_ns().1 as f64 / 1000.0,
             self.log_path.display(),
             self.log_dropped,
         ) + &self
@@ -133,6 +136,17 @@ impl FlightSummary {
                 .map(|p| format!("plot:           {}\n", p.display()))
                 .unwrap_or_default()
     }
+}
+
+fn median_p99(v: &[u64]) -> (u64, u64) {
+    let mut v = v.to_vec();
+    v.sort_unstable();
+    let pct = |p: f64| {
+        v.get(((v.len() as f64 - 1.0) * p).round() as usize)
+            .copied()
+            .unwrap_or(0)
+    };
+    (pct(0.5), pct(0.99))
 }
 
 /// The configured guidance, and the speed limits it flies under: a policy's manifest says what
@@ -217,6 +231,8 @@ pub async fn fly(
     start_index: usize,
     team_server: Option<std::net::SocketAddr>,
 ) -> anyhow::Result<FlightSummary> {
+    // Room for this flight first; a directory that cannot be tidied still takes the log.
+    let rotated = crate::log::rotate(&config.log_dir, config.log_keep);
     let log = Arc::new(
         FlightLog::create(&config.log_dir, &world, monotonic_now_ns()).context("flight log")?,
     );
@@ -228,6 +244,15 @@ pub async fn fly(
             text,
         });
     };
+    match rotated {
+        Ok(0) => {}
+        Ok(n) => event(
+            &log,
+            "log",
+            format!("removed the logs of {n} old flight(s)"),
+        ),
+        Err(e) => event(&log, "log", format!("old logs not rotated: {e}")),
+    }
     let vehicle = Vehicle::connect(
         &config.mavlink_url,
         BridgeConfig {
@@ -368,9 +393,14 @@ pub async fn fly(
     // iceoryx2 ports stay on the thread that made them, so the loop thread opens its own.
     let (ready_tx, ready_rx) = std::sync::mpsc::sync_channel::<Result<(), String>>(1);
     let system_id = config.system_id;
+    let priority = config.realtime_priority;
+    let (prio_tx, prio_rx) = std::sync::mpsc::sync_channel::<Result<(), String>>(1);
     let loop_thread = std::thread::Builder::new()
         .name("control".into())
         .spawn(move || {
+            if priority > 0 {
+                let _ = prio_tx.send(crate::realtime::make_current_thread_fifo(priority));
+            }
             let opened = SensorNode::new(&format!("flight-v{system_id}"), system_id)
                 .and_then(|node| Subscribers::open(&node).map(|subs| (node, subs)));
             match opened {
@@ -385,6 +415,19 @@ pub async fn fly(
             }
         })
         .context("control thread")?;
+    match prio_rx.try_recv().ok() {
+        Some(Ok(())) => event(
+            &log,
+            "realtime",
+            format!("control thread at SCHED_FIFO priority {priority}"),
+        ),
+        Some(Err(e)) => event(
+            &log,
+            "realtime",
+            format!("control thread stays at normal priority: {e}"),
+        ),
+        None => {}
+    }
     match ready_rx.recv() {
         Ok(Ok(())) => {}
         Ok(Err(e)) => bail!("sensor transport: {e}"),

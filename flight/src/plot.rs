@@ -4,8 +4,8 @@
 //! Hand-written SVG keeps the dependency list short; any browser or Foxglove-free viewer
 //! shows it.
 
-use sitl::world::{BoxKind, World};
 use std::fmt::Write;
+use world::{BoxKind, World};
 
 /// Pixels per metre.
 const SCALE: f64 = 60.0;

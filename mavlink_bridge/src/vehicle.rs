@@ -71,6 +71,19 @@ pub struct VehicleState {
     pub last_statustext: Option<String>,
 }
 
+/// A PARAM_VALUE's value by its declared type: integers travel byte-wise in the float.
+pub fn decode_param(value: f32, ty: MavParamType) -> f64 {
+    match ty {
+        MavParamType::MAV_PARAM_TYPE_INT32
+        | MavParamType::MAV_PARAM_TYPE_UINT32
+        | MavParamType::MAV_PARAM_TYPE_INT16
+        | MavParamType::MAV_PARAM_TYPE_UINT16
+        | MavParamType::MAV_PARAM_TYPE_INT8
+        | MavParamType::MAV_PARAM_TYPE_UINT8 => f64::from(i32::from_le_bytes(value.to_le_bytes())),
+        _ => f64::from(value),
+    }
+}
+
 /// Why a command did not succeed.
 #[derive(Debug, Clone, PartialEq, thiserror::Error)]
 #[non_exhaustive]
@@ -460,6 +473,34 @@ impl Vehicle {
             Some(true) => Ok(()),
             _ => Err(CommandError::ParamNotConfirmed(name.to_string())),
         }
+    }
+
+    /// Reads a parameter (PARAM_REQUEST_READ by name); `None` when the autopilot does not
+    /// answer for it (PX4 stays silent for names it does not have). Integer parameters are
+    /// decoded byte-wise, as PX4 sends them.
+    ///
+    /// # Errors
+    /// [`CommandError`] when the request cannot be sent.
+    pub async fn read_param(&self, name: &str) -> Result<Option<f64>, CommandError> {
+        let mut id = [0u8; 16];
+        let n = name.len().min(16);
+        id[..n].copy_from_slice(&name.as_bytes()[..n]);
+        let msg = MavMessage::PARAM_REQUEST_READ(PARAM_REQUEST_READ_DATA {
+            param_index: -1,
+            target_system: self.target_system(),
+            target_component: AUTOPILOT_COMPONENT,
+            param_id: id.into(),
+        });
+        let mut value = None;
+        self.send_until_echo(msg, |m| match m {
+            MavMessage::PARAM_VALUE(p) if p.param_id[..] == id[..] => {
+                value = Some(decode_param(p.param_value, p.param_type));
+                Some(true)
+            }
+            _ => None,
+        })
+        .await?;
+        Ok(value)
     }
 
     /// Sends `msg` up to `command_attempts` times, each time waiting `ack_timeout` for a

@@ -3,11 +3,19 @@
 //!
 //! Service names are `sar/v{system_id}/{stream}` with the streams of [`Stream`]; see
 //! `perception/LAYOUT.md` for the byte layout other languages must publish.
+//!
+//! Each stream also has an iceoryx2 event service of the same name. A publisher signals it
+//! after every sample ([`SensorPublisher::publish`] does), so a consumer can sleep until a
+//! sample is there ([`WakeListener`]) instead of polling. Publishers that do not signal still
+//! work: the consumer's wait times out and it polls.
 
 use crate::samples::{DepthImage, ImuSample, LidarScan, SampleHeader, SlamPose, Validate};
+use iceoryx2::port::listener::Listener;
+use iceoryx2::port::notifier::Notifier;
 use iceoryx2::port::publisher::Publisher;
 use iceoryx2::port::subscriber::Subscriber;
 use iceoryx2::prelude::*;
+use iceoryx2::service::port_factory::event::PortFactory as EventFactory;
 use iceoryx2::service::port_factory::publish_subscribe::PortFactory;
 use iceoryx2::service::port_factory::PortFactory as _;
 use std::fmt::Debug;
@@ -83,6 +91,9 @@ pub enum TransportError {
     /// Sending failed.
     #[error("iceoryx2 send: {0}")]
     Send(String),
+    /// Waiting for a wake-up event failed.
+    #[error("iceoryx2 wait: {0}")]
+    Wait(String),
 }
 
 /// Payload types that can travel as sensor samples.
@@ -158,29 +169,60 @@ impl SensorNode {
         Ok(Self { node, system_id })
     }
 
+    /// The vehicle whose services this node opens.
+    pub fn system_id(&self) -> u8 {
+        self.system_id
+    }
+
+    /// The iceoryx2 name of `stream`, shared by its samples' and its event's services.
+    fn name_of(&self, stream: Stream) -> Result<(String, ServiceName), TransportError> {
+        let name = stream.service_name(self.system_id);
+        let service_name = name
+            .as_str()
+            .try_into()
+            .map_err(|e| TransportError::Service {
+                name: name.clone(),
+                reason: format!("{e:?}"),
+            })?;
+        Ok((name, service_name))
+    }
+
     fn service<T: SensorPayload>(
         &self,
         stream: Stream,
     ) -> Result<(String, PortFactory<ipc::Service, T, ()>), TransportError> {
-        let name = stream.service_name(self.system_id);
-        let err = |reason: String| TransportError::Service {
-            name: name.clone(),
-            reason,
-        };
-        let service_name: ServiceName = name
-            .as_str()
-            .try_into()
-            .map_err(|e| err(format!("{e:?}")))?;
+        let (name, service_name) = self.name_of(stream)?;
         let service = self
             .node
             .service_builder(&service_name)
             .publish_subscribe::<T>()
             .open_or_create()
-            .map_err(|e| err(format!("{e:?}")))?;
+            .map_err(|e| TransportError::Service {
+                name: name.clone(),
+                reason: format!("{e:?}"),
+            })?;
         Ok((name, service))
     }
 
-    /// A publisher for `stream`.
+    /// The wake-up event service of `stream` (same name as its samples' service).
+    fn event(
+        &self,
+        stream: Stream,
+    ) -> Result<(String, EventFactory<ipc::Service>), TransportError> {
+        let (name, service_name) = self.name_of(stream)?;
+        let service = self
+            .node
+            .service_builder(&service_name)
+            .event()
+            .open_or_create()
+            .map_err(|e| TransportError::Service {
+                name: format!("{name} (event)"),
+                reason: format!("{e:?}"),
+            })?;
+        Ok((name, service))
+    }
+
+    /// A publisher for `stream` that signals the stream's event after each sample.
     ///
     /// # Errors
     /// [`TransportError`] when the service or port cannot be made.
@@ -196,10 +238,39 @@ impl SensorNode {
                 name: name.clone(),
                 reason: format!("{e:?}"),
             })?;
+        let (_, event) = self.event(stream)?;
+        let notifier = event
+            .notifier_builder()
+            .create()
+            .map_err(|e| TransportError::Port {
+                name: format!("{name} (event)"),
+                reason: format!("{e:?}"),
+            })?;
         Ok(SensorPublisher {
             publisher,
             _service: service,
+            notifier,
+            _event: event,
             seq: 0,
+        })
+    }
+
+    /// A listener on `stream`'s wake-up event.
+    ///
+    /// # Errors
+    /// [`TransportError`] when the event service or port cannot be made.
+    pub fn wake_listener(&self, stream: Stream) -> Result<WakeListener, TransportError> {
+        let (name, event) = self.event(stream)?;
+        let listener = event
+            .listener_builder()
+            .create()
+            .map_err(|e| TransportError::Port {
+                name: format!("{name} (event)"),
+                reason: format!("{e:?}"),
+            })?;
+        Ok(WakeListener {
+            listener,
+            _event: event,
         })
     }
 
@@ -231,10 +302,12 @@ impl SensorNode {
     }
 }
 
-/// Publishes samples of one stream, numbering them.
+/// Publishes samples of one stream, numbering them, and signals the stream's event.
 pub struct SensorPublisher<T: SensorPayload> {
     publisher: Publisher<ipc::Service, T, ()>,
     _service: PortFactory<ipc::Service, T, ()>,
+    notifier: Notifier<ipc::Service>,
+    _event: EventFactory<ipc::Service>,
     seq: u64,
 }
 
@@ -254,7 +327,46 @@ impl<T: SensorPayload> SensorPublisher<T> {
         loan.write_payload(s)
             .send()
             .map_err(|e| TransportError::Send(format!("{e:?}")))?;
+        // After the sample is in the queue, so a woken listener finds it. A lost signal costs
+        // a listener one timeout, not the sample, so it does not fail the publish.
+        let _ = self.notifier.notify();
         Ok(())
+    }
+}
+
+/// Sleeps until a stream's publisher signals a sample, or a timeout passes.
+pub struct WakeListener {
+    listener: Listener<ipc::Service>,
+    _event: EventFactory<ipc::Service>,
+}
+
+impl Debug for WakeListener {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("WakeListener").finish_non_exhaustive()
+    }
+}
+
+impl WakeListener {
+    /// Blocks until at least one signal arrives or `timeout` passes; returns how many signals
+    /// were pending (0: timed out). Takes every pending signal, so a listener that fell behind
+    /// wakes once, not once per sample.
+    ///
+    /// # Errors
+    /// [`TransportError::Wait`] when the underlying wait fails (not on timeout or EINTR).
+    pub fn wait(&self, timeout: Duration) -> Result<u64, TransportError> {
+        self.listener
+            .timed_wait(|_| {}, timeout)
+            .map_err(|e| TransportError::Wait(format!("{e:?}")))
+    }
+
+    /// Takes the pending signals without blocking; returns how many there were.
+    ///
+    /// # Errors
+    /// [`TransportError::Wait`] when the underlying call fails.
+    pub fn take(&self) -> Result<u64, TransportError> {
+        self.listener
+            .try_wait(|_| {})
+            .map_err(|e| TransportError::Wait(format!("{e:?}")))
     }
 }
 

@@ -3,9 +3,9 @@
 use crate::runner::{start, SitlOptions};
 use crate::sensors::SensorConfig;
 use crate::sim::SimConfig;
-use crate::world::World;
 use anyhow::Context;
 use std::path::PathBuf;
+use world::World;
 
 /// Options of a stand-in vehicle run.
 #[derive(Debug, Clone, clap::Args)]

@@ -124,19 +124,6 @@ fn param_name(id: &CharArray<16>) -> String {
     String::from_utf8_lossy(&bytes[..end]).into_owned()
 }
 
-/// Decodes a PARAM_SET value by its declared type (INT32 byte-wise, as PX4 expects).
-fn decode_param_value(value: f32, ty: MavParamType) -> f64 {
-    match ty {
-        MavParamType::MAV_PARAM_TYPE_INT32
-        | MavParamType::MAV_PARAM_TYPE_UINT32
-        | MavParamType::MAV_PARAM_TYPE_INT16
-        | MavParamType::MAV_PARAM_TYPE_UINT16
-        | MavParamType::MAV_PARAM_TYPE_INT8
-        | MavParamType::MAV_PARAM_TYPE_UINT8 => f64::from(i32::from_le_bytes(value.to_le_bytes())),
-        _ => f64::from(value),
-    }
-}
-
 fn quaternion_from_euler(roll: f64, pitch: f64, yaw: f64) -> [f32; 4] {
     let (sr, cr) = (roll * 0.5).sin_cos();
     let (sp, cp) = (pitch * 0.5).sin_cos();
@@ -264,7 +251,7 @@ impl Endpoint {
                     return;
                 }
                 let name = param_name(&p.param_id);
-                let value = decode_param_value(p.param_value, p.param_type);
+                let value = mavlink_bridge::vehicle::decode_param(p.param_value, p.param_type);
                 match sim.commander.params.set(&name, value) {
                     Ok(index) => {
                         let msg = param_value_msg(&sim.commander.params, index);

@@ -18,13 +18,13 @@ use crate::runner::{IceoryxSink, Truth};
 use crate::sensors::{Scene, SensorConfig, SensorSuite};
 use crate::sim::CrashRecord;
 use crate::vehicle::{wrap_pi, CrashCause, VehicleState};
-use crate::world::{Contact, World};
 use mavlink::dialects::common::{
     MavCmd, MavMessage, MavModeFlag, COMMAND_LONG_DATA, HIL_STATE_QUATERNION_DATA,
 };
 use nalgebra::Vector3;
 use std::time::{Duration, Instant};
 use tokio::sync::watch;
+use world::{Contact, World};
 
 /// Magic param2 of MAV_CMD_COMPONENT_ARM_DISARM that forces a disarm in the air.
 const FORCE_DISARM_MAGIC: f32 = 21196.0;

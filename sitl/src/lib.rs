@@ -1,6 +1,6 @@
-//! Kinematic multicopter stand-in that speaks MAVLink the way PX4 SITL does.
+//! Kinematic multicopter stand-in that speaks MAVLink the way PX4 SITL does. Its world (maps,
+//! boxes, ray casts) is the `world` crate's.
 //!
-//! - [`world`]: maps (floor, boxes, goals, start poses) from TOML, collision queries.
 //! - [`vehicle`]: the kinematic model (first-order velocity lag, acceleration limits, ground).
 //! - [`commander`]: PX4's arming, flight modes, offboard rules and failsafes.
 //! - [`sim`]: the lockstep simulation ([`sim::Sim::step`] advances the world; nothing else does).
@@ -9,7 +9,8 @@
 //! - [`follow`]: follow mode, the sensors rendered from an autopilot's ground truth (PX4 SIH).
 //!
 //! ```
-//! use sitl::{sim::{Sim, SimConfig}, world::World};
+//! use sitl::sim::{Sim, SimConfig};
+//! use world::World;
 //! let mut sim = Sim::new(World::default_arena(), SimConfig::default()).unwrap();
 //! sim.run_for(1.0);
 //! assert!((sim.now_s() - 1.0).abs() < 1e-9);
@@ -20,7 +21,6 @@ pub mod commander;
 pub mod endpoint;
 pub mod follow;
 pub mod geo;
-pub mod noise;
 pub mod params;
 pub mod runner;
 pub mod sensors;
@@ -28,4 +28,3 @@ pub mod sim;
 pub mod slam_drift;
 pub mod truth_log;
 pub mod vehicle;
-pub mod world;

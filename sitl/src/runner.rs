@@ -6,7 +6,6 @@ use crate::commander::{FlightMode, LandedState};
 use crate::endpoint::{Endpoint, LinkKind, LinkStats};
 use crate::sensors::{Camera, SensorConfig, SensorSink, SensorSuite};
 use crate::sim::{CrashRecord, Sim, SimConfig, SimError};
-use crate::world::World;
 use nalgebra::Vector3;
 use perception::samples::{DepthImage, ImuSample, LidarScan, SlamPose};
 use perception::transport::{SensorNode, SensorPublisher, Stream, TransportError};
@@ -16,6 +15,7 @@ use std::sync::Arc;
 use std::time::{Duration, Instant};
 use tokio::net::UdpSocket;
 use tokio::sync::{oneshot, watch};
+use world::World;
 
 /// PX4 SITL's UDP ports for one instance (REFERENCE.md section 9).
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]

@@ -6,7 +6,7 @@
 use crate::commander::{Commander, CommanderEvent};
 use crate::params::Params;
 use crate::vehicle::{CrashCause, StepEvent, Vehicle, VehicleParams};
-use crate::world::World;
+use world::World;
 
 /// Battery drain while armed, fraction of capacity per second (about 20 minutes of flight).
 const BATTERY_DRAIN_PER_S: f64 = 1.0 / 1200.0;

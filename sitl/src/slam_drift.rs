@@ -15,10 +15,10 @@
 //! over a flight that keeps returning to corridors. Drift follows distance, not time: a vehicle
 //! hovering in place does not drift.
 
-use crate::noise::Rng;
-use crate::sensors::raycast;
-use crate::world::World;
 use nalgebra::Vector3;
+use world::raycast;
+use world::rng::Rng;
+use world::World;
 
 /// Parameters of the z drift.
 #[derive(Debug, Clone, Copy, PartialEq)]

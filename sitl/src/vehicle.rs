@@ -5,8 +5,8 @@
 //! as PX4's local position reads about 0 on the pad); the collision sphere sits one radius
 //! above it.
 
-use crate::world::{Contact, World};
 use nalgebra::Vector3;
+use world::{Contact, World};
 
 /// Standard gravity, m/s^2.
 const GRAVITY_M_S2: f64 = 9.81;
@@ -130,7 +130,7 @@ pub struct Vehicle {
     pub state: VehicleState,
     /// The velocity-tracking error now, north and east, m/s.
     tracking_error_m_s: [f64; 2],
-    rng: crate::noise::Rng,
+    rng: world::rng::Rng,
 }
 
 /// Wraps an angle into (-pi, pi].
@@ -154,7 +154,7 @@ impl Vehicle {
         yaw_rad: f64,
     ) -> Self {
         let ground = world.ground_height_m(north_m, east_m);
-        let rng = crate::noise::Rng::new(params.hold_noise_seed);
+        let rng = world::rng::Rng::new(params.hold_noise_seed);
         Self {
             tracking_error_m_s: [0.0; 2],
             rng,

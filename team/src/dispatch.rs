@@ -418,7 +418,7 @@ mod tests {
     use super::*;
     use crate::alloc::Matching;
     use crate::graph::GraphConfig;
-    use sitl::world::World;
+    use world::World;
 
     fn dispatcher() -> Dispatcher {
         let w = World::from_file(

@@ -6,9 +6,9 @@
 //! corner that a straight line clears. What is left are the intermediate waypoints a vehicle
 //! needs where direct flight is blocked.
 
-use sitl::world::{BoxKind, World};
 use std::cmp::Ordering;
 use std::collections::BinaryHeap;
+use world::{BoxKind, World};
 
 /// A point of the map's plan, metres (x north, y east).
 #[derive(Debug, Clone, Copy, PartialEq)]

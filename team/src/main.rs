@@ -2,9 +2,9 @@
 
 use anyhow::Context;
 use clap::{Parser, Subcommand};
-use sitl::world::World;
 use std::path::PathBuf;
 use team::graph::{GraphConfig, WaypointGraph};
+use world::World;
 
 /// The team layer: waypoint graphs, task allocation.
 #[derive(Debug, Parser)]

@@ -1,10 +1,10 @@
 //! Allocators on small graphs against the exact solver, and the exact solver against brute
 //! force.
 
-use sitl::world::World;
 use std::path::Path;
 use team::alloc::{self, Allocator, Auction, Greedy, Matching, Planned, RunMetrics};
 use team::graph::{GraphConfig, WaypointGraph};
+use world::World;
 
 fn layout(name: &str) -> WaypointGraph {
     let p = Path::new(env!("CARGO_MANIFEST_DIR"))

@@ -77,7 +77,7 @@ fn the_real_client_completes_a_mission_through_a_lossy_link() {
         .build()
         .expect("runtime");
     rt.block_on(async {
-        let w = sitl::world::World::from_file(
+        let w = world::World::from_file(
             &Path::new(env!("CARGO_MANIFEST_DIR")).join("layouts/demonstration.toml"),
         )
         .expect("layout");

@@ -14,7 +14,7 @@ use team::graph::{GraphConfig, WaypointGraph};
 use team::server::{serve, ServerConfig, ServerEvent, SERVER_SYSTEM_ID};
 
 fn dispatcher() -> Dispatcher {
-    let w = sitl::world::World::from_file(
+    let w = world::World::from_file(
         &Path::new(env!("CARGO_MANIFEST_DIR")).join("layouts/demonstration.toml"),
     )
     .expect("layout");

@@ -47,6 +47,10 @@ def main():
     name = iox2.ServiceName.new(f"sar/v{args.system_id}/scan")
     service = node.service_builder(name).publish_subscribe(LidarScan).open_or_create()
     publisher = service.publisher_builder().create()
+    # The stream's wake-up event (same name): signalled after each sample, as drivers should,
+    # so a consumer sleeps until data is there instead of polling (perception/LAYOUT.md).
+    event = node.service_builder(name).event().open_or_create()
+    notifier = event.notifier_builder().create()
     good = bad = 0
     seq = 1_000_000
     end = time.monotonic() + args.seconds
@@ -73,6 +77,7 @@ def main():
         sample = publisher.loan_uninit()
         sample = sample.write_payload(scan)
         sample.send()
+        notifier.notify()
         time.sleep(0.05)
     print(f"good {good}")
     print(f"malformed {bad}")

@@ -5,7 +5,7 @@ use mavlink_bridge::codec::{decode_datagram, DecodeStats, Encoder};
 use sitl::commander::FlightMode;
 use sitl::endpoint::{Endpoint, LinkKind};
 use sitl::sim::{Sim, SimConfig};
-use sitl::world::World;
+use world::World;
 
 struct Harness {
     sim: Sim,

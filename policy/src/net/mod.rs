@@ -657,7 +657,7 @@ pub fn load(manifest_path: &Path) -> Result<LoadedPolicy, LoadError> {
     from_parts(manifest, &bytes, manifest_path)
 }
 
-/// Manifest of the actor this project trained (`flight train`), compiled in.
+/// Manifest of the actor this project trained (`sar train`), compiled in.
 const BUNDLED_MANIFEST: &str = include_str!("../../weights/td3_apf/manifest.json");
 /// Its weights.
 const BUNDLED_WEIGHTS: &[u8] = include_bytes!("../../weights/td3_apf/actor.safetensors");

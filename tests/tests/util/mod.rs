@@ -4,8 +4,8 @@
 
 use mavlink_bridge::{BridgeConfig, Vehicle};
 use sitl::runner::{start, SitlHandle, SitlOptions};
-use sitl::world::World;
 use std::time::Duration;
+use world::World;
 
 /// An open 30 m x 30 m floor with the start in the middle, for manoeuvres away from walls.
 pub const OPEN_FLOOR: &str = r#"

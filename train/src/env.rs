@@ -8,10 +8,10 @@
 //! One [`TrainEnv`] is one vehicle in one world; step several in parallel threads for more
 //! experience (nothing is shared between them).
 
-use crate::config::{AltitudeConfig, Limits, SafetyConfig};
-use crate::estimator::Estimator;
-use crate::safety::{body_velocity, floor_spread_m, SafetyLayer};
-use crate::train::reward::{reward, Outcome, RewardKind};
+use crate::reward::{reward, Outcome, RewardKind};
+use flight::config::{AltitudeConfig, Limits, SafetyConfig};
+use flight::estimator::Estimator;
+use flight::safety::{body_velocity, floor_spread_m, SafetyLayer};
 use mavlink::dialects::common::{MavCmd, MavMessage, MavResult, COMMAND_LONG_DATA};
 use mavlink_bridge::codec::{decode_datagram, DecodeStats, Encoder};
 use mavlink_bridge::streamer::setpoint_message;
@@ -23,7 +23,7 @@ use sitl::commander::FlightMode;
 use sitl::endpoint::{Endpoint, LinkKind};
 use sitl::sensors::{Camera, LatestSamples, SensorConfig, SensorSink, SensorSuite};
 use sitl::sim::{Sim, SimConfig, SimError};
-use sitl::world::World;
+use world::World;
 
 /// How an episode runs.
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -354,7 +354,7 @@ mod tests {
     use policy::Guidance;
 
     fn config(reward: RewardKind) -> EnvConfig {
-        let c = crate::config::Config::bundled().expect("config");
+        let c = flight::config::Config::bundled().expect("config");
         EnvConfig {
             decision_hz: 10.0,
             max_steps: 300,

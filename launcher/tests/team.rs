@@ -3,6 +3,9 @@
 //! UDP. The server runs in this test process (the `team` library, the same code as
 //! `team server`).
 
+mod common;
+
+use common::{flight_bin, SAR};
 use std::io::Read;
 use std::net::SocketAddr;
 use std::path::{Path, PathBuf};
@@ -14,10 +17,8 @@ use team::dispatch::Dispatcher;
 use team::graph::{GraphConfig, WaypointGraph};
 use team::server::{serve, ServerConfig, ServerEvent};
 
-const FLIGHT: &str = env!("CARGO_BIN_EXE_flight");
-
 fn map() -> PathBuf {
-    Path::new(env!("CARGO_MANIFEST_DIR")).join("../sitl/maps/team_arena.toml")
+    Path::new(env!("CARGO_MANIFEST_DIR")).join("../world/maps/team_arena.toml")
 }
 
 fn temp_dir(tag: &str) -> PathBuf {
@@ -38,7 +39,7 @@ fn start_server(
     Events,
     std::thread::JoinHandle<Option<Dispatcher>>,
 ) {
-    let world = sitl::world::World::from_file(&map()).expect("map");
+    let world = world::World::from_file(&map()).expect("map");
     let g = WaypointGraph::from_world(&world, &GraphConfig::default(), 1.5).expect("graph");
     let starts = g.starts();
     let plan = Planned::new(&g, &starts, &g.tasks()).expect("plan");
@@ -76,7 +77,7 @@ fn start_server(
 }
 
 fn sitl(instance: u8) -> Child {
-    Command::new(FLIGHT)
+    Command::new(SAR)
         .args([
             "sitl",
             "--instance",
@@ -92,7 +93,7 @@ fn sitl(instance: u8) -> Child {
 }
 
 fn flight(id: u8, server: SocketAddr, dir: &Path) -> Child {
-    Command::new(FLIGHT)
+    Command::new(flight_bin())
         .args(["run", "--system-id", &id.to_string(), "--map"])
         .arg(map())
         .args(["--team-server", &server.to_string(), "--log-dir"])

@@ -1,4 +1,4 @@
-//! Helpers shared by the flight e2e tests.
+//! Helpers shared by the launcher's e2e tests.
 
 #![allow(dead_code)]
 
@@ -33,4 +33,26 @@ pub fn wait_with_deadline(mut child: Child, limit: Duration) -> Output {
         }
         std::thread::sleep(Duration::from_millis(100));
     }
+}
+
+/// The launcher (`sar mission`, `sar sitl`, `sar altitude-report`).
+pub const SAR: &str = env!("CARGO_BIN_EXE_sar");
+
+/// The onboard binary (`flight run`, `flight log-summary`), built beside the launcher by
+/// `cargo test --workspace` (the flight package's own tests need it). Another package's binary
+/// has no `CARGO_BIN_EXE_*`, so it is found in the same target directory as this test.
+pub fn flight_bin() -> PathBuf {
+    let exe = std::env::current_exe().expect("test executable");
+    // target/<profile>/deps/<test> -> target/<profile>/flight
+    let dir = exe
+        .parent()
+        .and_then(|d| d.parent())
+        .expect("target directory");
+    let bin = dir.join("flight");
+    assert!(
+        bin.is_file(),
+        "{} is missing: build it with `cargo build -p flight` (cargo test --workspace does)",
+        bin.display()
+    );
+    bin
 }

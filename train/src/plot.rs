@@ -6,7 +6,7 @@
 //! validation's fraction of goals reached (black squares). x is states; tick labels are
 //! drawn with a small built-in digit font.
 
-use crate::plot::{time_series_svg, Series};
+use flight::plot::{time_series_svg, Series};
 
 /// Parses a CSV's numeric columns (header skipped).
 fn columns(csv: &str) -> Vec<Vec<f64>> {

@@ -3,13 +3,13 @@
 //!
 //! Noise comes from the caller's seeded generator (not candle's), so a seeded run repeats.
 
-use crate::train::nets::{BranchNet, NetError, Role};
+use crate::nets::{BranchNet, NetError, Role};
 use candle_core::backprop::GradStore;
 use candle_core::{Device, Result, Tensor, Var};
 use policy::net::init::NamedTensor;
 use policy::net::{Architecture, INPUT_LEN};
 use serde::Deserialize;
-use sitl::noise::Rng;
+use world::rng::Rng;
 
 /// TD3's hyper-parameters (the `[td3]` table of the training config).
 #[derive(Debug, Clone, Copy, PartialEq, Deserialize)]

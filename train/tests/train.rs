@@ -3,21 +3,21 @@
 //! parity of the exported actor with the embedded inference that flies it.
 
 use flight::config::Config;
-use flight::train::env::TrainEnv;
-use flight::train::td3::{Td3, Td3Params};
-use flight::train::trainer::{
-    export_actor, guidance_from, load_map, normalisation, train, EnvSection, RunConfig, RunOptions,
-    TrainConfig,
-};
 use policy::net::init::variant;
 use policy::net::{normalise_row, INPUT_LEN};
 use policy::{Action, Guidance};
-use sitl::noise::Rng;
 use std::path::PathBuf;
+use train::env::TrainEnv;
+use train::td3::{Td3, Td3Params};
+use train::trainer::{
+    export_actor, guidance_from, load_map, normalisation, train, EnvSection, RunConfig, RunOptions,
+    TrainConfig,
+};
+use world::rng::Rng;
 
 fn maps(name: &str) -> PathBuf {
     PathBuf::from(env!("CARGO_MANIFEST_DIR"))
-        .join("../sitl/maps")
+        .join("../world/maps")
         .join(name)
 }
 
@@ -209,8 +209,8 @@ fn the_bundled_policy_flies_the_default_arena_route_in_lockstep() {
     env.max_steps = 400;
     let loaded = policy::net::bundled().expect("bundled");
     let mut g = policy::net::PolicyGuidance::new(loaded).expect("guidance");
-    let world = sitl::world::World::default_arena();
-    let score = flight::train::validate::run_once(&world, env, &mut g, 1, false).expect("run");
+    let world = world::World::default_arena();
+    let score = train::validate::run_once(&world, env, &mut g, 1, false).expect("run");
     assert_eq!(score.goals, 5, "{score}: {:?}", score.failures);
     assert_eq!(score.collisions, 0, "{score}");
 }

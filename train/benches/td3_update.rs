@@ -2,16 +2,16 @@
 //! delayed actor step and the target updates every second update) of the `dense` networks
 //! the trainer trains, on the CPU through candle, one thread.
 //!
-//! Run: `cargo bench -p flight --bench td3_update`. Results go in docs/benchmarks.md.
+//! Run: `cargo bench -p train --bench td3_update`. Results go in docs/benchmarks.md.
 
-use flight::train::td3::{Replay, Td3, Td3Params, Transition};
 use policy::net::init::variant;
 use policy::net::INPUT_LEN;
-use sitl::noise::Rng;
 use std::time::Instant;
+use train::td3::{Replay, Td3, Td3Params, Transition};
+use world::rng::Rng;
 
 fn main() {
-    // As `flight train` runs it: candle on one thread (the other core steps environments).
+    // As `sar train` runs it: candle on one thread (the other core steps environments).
     std::env::set_var("RAYON_NUM_THREADS", "1");
     let arch = variant("dense").expect("dense variant");
     let params = Td3Params {

@@ -8,24 +8,24 @@
 //! episode; a reached goal hands over to the next from where the vehicle is, a collision or
 //! a timeout restarts the route.
 
-use crate::config::Config;
-use crate::train::env::{EnvConfig, EnvError, TrainEnv};
-use crate::train::nets::NetError;
-use crate::train::plot;
-use crate::train::reward::{Outcome, RewardKind};
-use crate::train::td3::{Replay, Td3, Td3Params, Transition};
-use crate::train::validate::{self, Score};
+use crate::env::{EnvConfig, EnvError, TrainEnv};
+use crate::nets::NetError;
+use crate::plot;
+use crate::reward::{Outcome, RewardKind};
+use crate::td3::{Replay, Td3, Td3Params, Transition};
+use crate::validate::{self, Score};
+use flight::config::Config;
 use policy::apf::ApfParams;
 use policy::net::manifest::{Manifest, Normalisation};
 use policy::net::{init, normalise_row, Architecture, PolicyGuidance, INPUT_LEN};
 use policy::{Action, Guidance};
 use serde::{Deserialize, Serialize};
-use sitl::noise::Rng;
-use sitl::world::World;
 use std::path::{Path, PathBuf};
 use std::time::Instant;
+use world::rng::Rng;
+use world::World;
 
-/// The training configuration file (`flight/config/train.toml`).
+/// The training configuration file (`train/config/train.toml`).
 #[derive(Debug, Clone, PartialEq, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct TrainConfig {
@@ -103,7 +103,7 @@ pub enum TrainError {
         /// Path.
         path: PathBuf,
         /// Underlying error.
-        source: sitl::world::MapError,
+        source: world::MapError,
     },
     /// The environment refused.
     #[error(transparent)]
@@ -519,7 +519,7 @@ pub fn train(
     let mut rng = Rng::new(cfg.run.seed);
     let mut td3 = Td3::new(&arch, cfg.td3, &mut rng)?;
     let trained_by = format!(
-        "flight train (TD3, {} reward, seed {})",
+        "sar train (TD3, {} reward, seed {})",
         cfg.run.reward, cfg.run.seed
     );
     let ckpt_t = opts.out.join("checkpoint.safetensors");

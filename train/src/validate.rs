@@ -6,10 +6,10 @@
 //! After a collision or a timeout the run goes on from the map's start nearest the failed goal
 //! (a fresh take-off), so one failure costs one goal, not the rest of the run.
 
-use crate::train::env::{EnvConfig, EnvError, TrainEnv};
-use crate::train::reward::Outcome;
+use crate::env::{EnvConfig, EnvError, TrainEnv};
+use crate::reward::Outcome;
 use policy::Guidance;
-use sitl::world::World;
+use world::World;
 
 /// The score of one guidance on the protocol.
 #[derive(Debug, Clone, Default, PartialEq)]

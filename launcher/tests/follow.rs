@@ -13,16 +13,14 @@ use std::time::{Duration, Instant};
 
 mod common;
 
-use common::{temp_dir, wait_with_deadline};
-
-const FLIGHT: &str = env!("CARGO_BIN_EXE_flight");
+use common::{temp_dir, wait_with_deadline, SAR};
 
 /// A child process stopped with SIGTERM when dropped; `finish` stops it and returns stderr.
 struct Proc(Option<Child>);
 
 impl Proc {
     fn spawn(args: &[&str]) -> Self {
-        let child = Command::new(FLIGHT)
+        let child = Command::new(SAR)
             .args(args)
             .stdin(Stdio::null())
             .stdout(Stdio::null())
@@ -66,7 +64,7 @@ fn default_mission_flies_an_autopilot_whose_sensors_a_follower_renders() {
     let sj = dir.join("summary.json");
     // The autopilot: the stand-in's own model, no sensors of its own (the follower has them).
     let autopilot = Proc::spawn(&["sitl", "--instance", "80", "--no-sensors"]);
-    let mission = Command::new(FLIGHT)
+    let mission = Command::new(SAR)
         .args([
             "mission",
             "--instance",
@@ -245,7 +243,7 @@ fn contact_in_the_followers_world_force_disarms_the_autopilot() {
 #[test]
 fn one_follower_renders_two_autopilots_that_see_each_other() {
     // Two stand-in autopilots in one world (systems 91 and 92), followed by one process.
-    let map = Path::new(env!("CARGO_MANIFEST_DIR")).join("../sitl/maps/team_arena.toml");
+    let map = Path::new(env!("CARGO_MANIFEST_DIR")).join("../world/maps/team_arena.toml");
     let map = map.to_str().expect("utf-8");
     let autopilots = Proc::spawn(&[
         "sitl",
@@ -291,7 +289,7 @@ fn one_follower_renders_two_autopilots_that_see_each_other() {
         panic!("SLAM poses from both followed vehicles: {seen:?}\n{err}");
     };
     // Each on its own start pose of the map.
-    let world = sitl::world::World::from_file(Path::new(map)).expect("map");
+    let world = world::World::from_file(Path::new(map)).expect("map");
     for (p, s) in [(a, &world.starts[0]), (b, &world.starts[1])] {
         let d =
             ((f64::from(p[0]) - s.north_m).powi(2) + (f64::from(p[1]) - s.east_m).powi(2)).sqrt();

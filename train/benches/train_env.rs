@@ -1,17 +1,17 @@
-//! Training environment throughput: decisions per second of `flight::train::env::TrainEnv`
+//! Training environment throughput: decisions per second of `train::env::TrainEnv`
 //! (10 Hz decisions, so each is 0.1 s of simulated flight: 40 physics steps, the sensors due
 //! in them, the estimator, the observation builder and the safety layer), with the APF
 //! controller choosing the actions. One environment on one core.
 //!
-//! Run: `cargo bench -p flight --bench train_env`. Results go in docs/benchmarks.md.
+//! Run: `cargo bench -p train --bench train_env`. Results go in docs/benchmarks.md.
 
 use flight::config::Config;
-use flight::train::env::{EnvConfig, TrainEnv};
-use flight::train::reward::RewardKind;
 use policy::apf::{ApfGuidance, ApfParams};
 use policy::Guidance;
-use sitl::world::World;
 use std::time::Instant;
+use train::env::{EnvConfig, TrainEnv};
+use train::reward::RewardKind;
+use world::World;
 
 fn main() {
     let c = Config::bundled().expect("bundled config");

@@ -344,6 +344,48 @@ impl World {
     }
 }
 
+/// Distance along `dir` (in units of `|dir|`) to the first surface hit from `origin`, NED.
+pub fn raycast(world: &World, origin_ned: &Vector3<f64>, dir_ned: &Vector3<f64>) -> Option<f64> {
+    // Map frame: x north, y east, z up.
+    let o = [origin_ned.x, origin_ned.y, -origin_ned.z];
+    let d = [dir_ned.x, dir_ned.y, -dir_ned.z];
+    let mut best = f64::INFINITY;
+    if d[2] < 0.0 {
+        let t = (world.floor_height_m - o[2]) / d[2];
+        if t > 0.0 {
+            best = t;
+        }
+    }
+    for b in world.solid_boxes() {
+        let (mut t0, mut t1) = (0.0_f64, best);
+        let mut hit = true;
+        for k in 0..3 {
+            if d[k].abs() < 1e-12 {
+                if o[k] < b.min_m[k] || o[k] > b.max_m[k] {
+                    hit = false;
+                    break;
+                }
+            } else {
+                let inv = 1.0 / d[k];
+                let (mut a, mut c) = ((b.min_m[k] - o[k]) * inv, (b.max_m[k] - o[k]) * inv);
+                if a > c {
+                    std::mem::swap(&mut a, &mut c);
+                }
+                t0 = t0.max(a);
+                t1 = t1.min(c);
+                if t0 > t1 {
+                    hit = false;
+                    break;
+                }
+            }
+        }
+        if hit && t0 < best {
+            best = t0;
+        }
+    }
+    best.is_finite().then_some(best)
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -414,5 +456,23 @@ pos_m = [0.0, 0.0]
         // Inside the outer west wall.
         let in_wall = Vector3::new(5.0, 0.05, -1.5);
         assert!(w.sphere_contact(&in_wall, 0.4).is_some());
+    }
+
+    #[test]
+    fn raycast_hits_walls_and_floor() {
+        let w = World::default_arena();
+        // From the pad looking west: the outer wall's inner face is at y = 0.1.
+        let o = Vector3::new(1.1, 1.1, -1.0);
+        let d = raycast(&w, &o, &Vector3::new(0.0, -1.0, 0.0)).expect("hit");
+        assert!((d - 1.0).abs() < 1e-9, "{d}");
+        let down = raycast(&w, &o, &Vector3::new(0.0, 0.0, 1.0)).expect("floor");
+        assert!((down - 1.0).abs() < 1e-9);
+        // Over the raised floor the ground is 1 m closer.
+        let over = raycast(
+            &w,
+            &Vector3::new(2.5, 4.1, -2.0),
+            &Vector3::new(0.0, 0.0, 1.0),
+        );
+        assert!((over.expect("platform") - 1.0).abs() < 1e-9);
     }
 }

@@ -10,7 +10,7 @@
 //!   change is the rest of that step, seen in two parts as the camera's regions cross the edge
 //!   one after another (counted as a split part); other unmatched detections are invented.
 
-use crate::plot::{time_series_svg, Series};
+use flight::plot::{time_series_svg, Series};
 use sitl::truth_log::{self, TruthRow};
 use std::path::Path;
 
@@ -30,7 +30,7 @@ pub enum EvalError {
     Truth(#[from] truth_log::TruthLogError),
     /// The flight log could not be read.
     #[error("flight log: {0}")]
-    Log(#[from] crate::summary::SummaryError),
+    Log(#[from] flight::summary::SummaryError),
     /// Nothing to compare.
     #[error("no altitude estimate in the flight log overlaps the truth log while airborne")]
     NoOverlap,
@@ -94,7 +94,7 @@ struct EstRow {
 fn read_estimates(path: &Path) -> Result<Vec<EstRow>, EvalError> {
     let mut rows = Vec::new();
     // A damaged tail (killed writer) ends the read; what came before still counts.
-    crate::summary::for_each_message(path, |m| {
+    flight::summary::for_each_message(path, |m| {
         if m.channel.topic != "/estimate/altitude" {
             return;
         }

@@ -11,9 +11,7 @@ use std::time::{Duration, Instant};
 
 mod common;
 
-use common::{temp_dir, wait_with_deadline};
-
-const FLIGHT: &str = env!("CARGO_BIN_EXE_flight");
+use common::{flight_bin, temp_dir, wait_with_deadline, SAR};
 
 fn python() -> String {
     std::env::var("PYTHON").unwrap_or_else(|_| "python3".into())
@@ -27,7 +25,7 @@ fn script(name: &str) -> PathBuf {
 
 /// Runs `flight mission ARGS --log-dir DIR --summary-json SJ` to completion (or the deadline).
 fn run_mission(args: &[&str], dir: &Path, sj: &Path, limit: Duration) -> Output {
-    let child = Command::new(FLIGHT)
+    let child = Command::new(SAR)
         .arg("mission")
         .args(args)
         .arg("--log-dir")
@@ -114,7 +112,7 @@ fn default_mission_two_processes_all_goals_no_collision() {
     // The stand-alone report reads the same files and agrees.
     let log_path = Path::new(s["log_path"].as_str().expect("log path"));
     let truth = log_path.with_extension("truth.csv");
-    let again = Command::new(FLIGHT)
+    let again = Command::new(SAR)
         .args([
             "altitude-report",
             "--log",
@@ -133,7 +131,7 @@ fn default_mission_two_processes_all_goals_no_collision() {
     // A damaged truth file is refused, naming the line.
     let bad = dir.join("bad-truth.csv");
     std::fs::write(&bad, "stamp_ns,time_s,north_m,east_m,down_m,ground_up_m,slam_z_error_m,armed,crashes\n1,0,0,0,0,0,0,2,0\n2,0,0,0,0,0,0,1,0\n").expect("write");
-    let refused = Command::new(FLIGHT)
+    let refused = Command::new(SAR)
         .args([
             "altitude-report",
             "--log",
@@ -158,7 +156,7 @@ fn default_mission_two_processes_all_goals_no_collision() {
         .as_str()
         .is_some_and(|o| o.starts_with("success")));
     // Our own summary subcommand agrees with the independent reader.
-    let own = Command::new(FLIGHT)
+    let own = Command::new(flight_bin())
         .args(["log-summary", log])
         .output()
         .expect("log-summary");
@@ -301,7 +299,7 @@ fn flight_process_killed_the_sitl_failsafe_lands_and_the_log_is_readable() {
         report["counts"]["/scan"].as_u64().is_some_and(|n| n > 10),
         "{report}"
     );
-    let own = Command::new(FLIGHT)
+    let own = Command::new(flight_bin())
         .arg("log-summary")
         .arg(&log)
         .output()
@@ -369,13 +367,13 @@ fn sitl_and_flight(
     log_dir: &Path,
     summary_json: Option<&Path>,
 ) -> (KillOnDrop, Child) {
-    let sitl = Command::new(FLIGHT)
+    let sitl = Command::new(SAR)
         .args(["sitl", "--instance", &instance.to_string(), "--map"])
         .arg(map)
         .stderr(Stdio::null())
         .spawn()
         .expect("spawn sitl");
-    let mut run = Command::new(FLIGHT);
+    let mut run = Command::new(flight_bin());
     run.args(["run", "--system-id", &(instance + 1).to_string(), "--map"])
         .arg(map)
         .arg("--log-dir")
@@ -406,7 +404,7 @@ impl Drop for KillOnDrop {
 fn shared_memory_of_a_killed_sitl_is_cleaned_up_at_start() {
     let instance = "35";
     let start = || {
-        Command::new(FLIGHT)
+        Command::new(SAR)
             .args(["sitl", "--instance", instance])
             .stderr(Stdio::piped())
             .spawn()
@@ -474,7 +472,7 @@ fn a_bad_policy_is_refused_before_anything_flies() {
     let dir = temp_dir("bad-policy");
     let manifest = write_policy(&dir, Some("lidar.fc0.weight"));
     let start = Instant::now();
-    let out = Command::new(FLIGHT)
+    let out = Command::new(SAR)
         .args(["mission", "--instance", "37", "--policy"])
         .arg(&manifest)
         .output()

@@ -7,7 +7,7 @@ use candle_core::{Device, Result, Tensor, Var};
 use policy::net::init::NamedTensor;
 use policy::net::Architecture;
 use policy::obs::{DEPTH_H, DEPTH_W, SCAN_SECTORS, STATE_LEN};
-use sitl::noise::Rng;
+use world::rng::Rng;
 
 /// Where each branch's input sits in a row of `policy::net::INPUT_LEN` values.
 const DEPTH_LEN: usize = DEPTH_W * DEPTH_H;

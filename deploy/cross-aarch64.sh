@@ -1,0 +1,30 @@
+#!/usr/bin/env bash
+# Builds the onboard binary for aarch64-unknown-linux-gnu (Jetson-class boards) with Debian's
+# cross toolchain, into target/cross/aarch64-unknown-linux-gnu/release/flight (stripped).
+#
+# One-time setup (Debian 12, as root):
+#   dpkg --add-architecture arm64 && apt-get update
+#   apt-get install rustc-web cargo-web libstd-rust-web-dev:arm64 gcc-aarch64-linux-gnu \
+#                   libc6-dev-arm64-cross qemu-user-static
+# Run the result here:  qemu-aarch64-static -L /usr/aarch64-linux-gnu <binary> --version
+set -euo pipefail
+cd "$(dirname "$0")/.."
+TARGET=aarch64-unknown-linux-gnu
+# Debian's rustc-web carries the arm64 standard library (libstd-rust-web-dev:arm64); the
+# rustup toolchain on PATH does not, so name Debian's compiler and cargo explicitly.
+RUSTC_BIN=${RUSTC_CROSS:-/usr/bin/rustc}
+CARGO_BIN=${CARGO_CROSS:-/usr/bin/cargo}
+for t in "$RUSTC_BIN" "$CARGO_BIN" aarch64-linux-gnu-gcc; do
+  command -v "$t" >/dev/null || { echo "cross-aarch64.sh: $t missing (see the setup above)" >&2; exit 1; }
+done
+export RUSTC="$RUSTC_BIN"
+export CARGO_TARGET_AARCH64_UNKNOWN_LINUX_GNU_LINKER=aarch64-linux-gnu-gcc
+# zstd-sys compiles C.
+export CC_aarch64_unknown_linux_gnu=aarch64-linux-gnu-gcc
+export AR_aarch64_unknown_linux_gnu=aarch64-linux-gnu-ar
+export CARGO_TARGET_DIR=target/cross
+"$CARGO_BIN" build --release --locked --target "$TARGET" -p flight --bin flight "$@"
+out="$CARGO_TARGET_DIR/$TARGET/release/flight"
+aarch64-linux-gnu-strip -o "$out.stripped" "$out"
+file "$out.stripped" 2>/dev/null || true
+ls -l "$out.stripped" | awk '{printf "%s: %.1f MB stripped\n", $9, $5 / 1e6}'

@@ -1,0 +1,52 @@
+#!/usr/bin/env bash
+# Builds the onboard binary and installs it as a systemd service on this machine (the
+# companion computer), or installs a binary built elsewhere (deploy/cross-aarch64.sh).
+#
+#   sudo deploy/install.sh                      build here (release) and install
+#   sudo deploy/install.sh --binary PATH        install PATH instead of building
+#   sudo deploy/install.sh --prefix DIR         install under DIR (default /; for packaging)
+#
+# Installs /usr/local/bin/flight, /etc/systemd/system/flight.service and, when absent,
+# /etc/flight/flight.toml (from deploy/jetson.toml; an existing config is never overwritten).
+# Creates the service user `flight`. Does not start anything: run `flight doctor` first.
+set -euo pipefail
+cd "$(dirname "$0")/.."
+
+prefix=""
+binary=""
+while [ $# -gt 0 ]; do
+  case "$1" in
+    --binary) binary="$2"; shift 2 ;;
+    --prefix) prefix="${2%/}"; shift 2 ;;
+    -h|--help) sed -n '2,12p' "$0"; exit 0 ;;
+    *) echo "install.sh: unknown option $1" >&2; exit 1 ;;
+  esac
+done
+
+if [ -z "$binary" ]; then
+  cargo build --release -p flight --bin flight
+  binary=target/release/flight
+fi
+[ -x "$binary" ] || { echo "install.sh: $binary is not an executable" >&2; exit 1; }
+"$binary" --version >/dev/null 2>&1 || echo "install.sh: note: $binary does not run here (another architecture?)"
+
+install -d "$prefix/usr/local/bin" "$prefix/etc/systemd/system" "$prefix/etc/flight"
+install -m 0755 "$binary" "$prefix/usr/local/bin/flight"
+install -m 0644 deploy/flight.service "$prefix/etc/systemd/system/flight.service"
+if [ -e "$prefix/etc/flight/flight.toml" ]; then
+  echo "install.sh: keeping the existing $prefix/etc/flight/flight.toml"
+else
+  install -m 0644 deploy/jetson.toml "$prefix/etc/flight/flight.toml"
+fi
+
+if [ -z "$prefix" ]; then
+  if ! id flight >/dev/null 2>&1; then
+    useradd --system --no-create-home --shell /usr/sbin/nologin --groups dialout flight
+  fi
+  if command -v systemctl >/dev/null 2>&1 && [ -d /run/systemd/system ]; then
+    systemctl daemon-reload
+  fi
+fi
+echo "installed: $prefix/usr/local/bin/flight, $prefix/etc/systemd/system/flight.service, $prefix/etc/flight/flight.toml"
+echo "next: edit /etc/flight/flight.toml, run 'flight doctor --config /etc/flight/flight.toml',"
+echo "      then 'systemctl enable --now flight' (journalctl -u flight -f to watch)"

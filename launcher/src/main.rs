@@ -1,0 +1,352 @@
+//! `sar`: the stack on one machine. With no command it is the main job: it flies the default
+//! mission with the onboard process in this process and the bundled SITL as a second one.
+//! Training, validation and the SITL on its own live here too; the onboard binary is `flight`.
+
+use anyhow::Context;
+use clap::{Parser, Subcommand};
+use flight::cli::FlyArgs;
+use flight::config::Config;
+use launcher::altitude_eval::AltitudeReport;
+use launcher::launch::SitlProcess;
+use std::path::{Path, PathBuf};
+use std::process::ExitCode;
+
+/// The flight stack on one machine: the default mission against the bundled SITL, the SITL,
+/// training and validation of the policy, post-flight reports.
+#[derive(Debug, Parser)]
+#[command(version, about)]
+struct Cli {
+    #[command(subcommand)]
+    command: Option<Cmd>,
+}
+
+#[derive(Debug, Subcommand)]
+enum Cmd {
+    /// Fly the default mission against the bundled SITL (started as a second process).
+    Mission {
+        #[command(flatten)]
+        fly: FlyArgs,
+        /// PX4 SITL instance (ports and system id shift with it).
+        #[arg(short, long, default_value_t = 0)]
+        instance: u8,
+        /// Fault injection: the SITL's sensor publishers die at this simulated time, seconds.
+        #[arg(long, value_name = "SECONDS")]
+        kill_sensors_at: Option<f64>,
+        /// Fly an autopilot that is already running (PX4 SIH: `scripts/px4_sih.sh`) instead
+        /// of the bundled vehicle. The SITL child then only renders the sensors from the
+        /// autopilot's ground truth on this link (`udpin:127.0.0.1:19410` for PX4 instance 0)
+        /// and force-disarms it on contact; the flight process flies the autopilot on its
+        /// offboard link (UDP 14540 + instance).
+        #[arg(long, value_name = "URL")]
+        follow: Option<String>,
+    },
+    /// Run the bundled SITL (stand-in vehicle and sensors) until interrupted.
+    Sitl {
+        #[command(flatten)]
+        args: sitl::cli::SitlArgs,
+    },
+    /// Train the guidance policy with TD3 against the lockstep SITL (progress bar, CSV and PNG
+    /// learning curve, checkpoints, the best validated actor in OUT/best).
+    Train {
+        /// Training configuration (TOML).
+        #[arg(long, default_value = "flight/config/train.toml")]
+        config: PathBuf,
+        /// Output directory.
+        #[arg(long, default_value = "runs/td3_apf")]
+        out: PathBuf,
+        /// Continue from OUT/checkpoint.*.
+        #[arg(long)]
+        resume: bool,
+        /// Override the config's reward: `apf` or `distance`.
+        #[arg(long, value_parser = ["apf", "distance"])]
+        reward: Option<String>,
+        /// Override the config's seed.
+        #[arg(long)]
+        seed: Option<u64>,
+        /// Override the config's state budget.
+        #[arg(long)]
+        states: Option<u64>,
+    },
+    /// Score a guidance on the validation protocol (runs x the validation arena's goals).
+    Validate {
+        /// Training configuration (its validation arena, episode settings and run count).
+        #[arg(long, default_value = "flight/config/train.toml")]
+        config: PathBuf,
+        /// `apf`, `trained` (the bundled actor), or a policy manifest path.
+        #[arg(long, default_value = "apf")]
+        guidance: String,
+        /// Override the number of runs.
+        #[arg(long)]
+        runs: Option<u32>,
+        /// Another arena (a map whose goals are the route) instead of the validation arena.
+        #[arg(long)]
+        arena: Option<PathBuf>,
+        /// Decide at this rate instead of the config's (the flight loop decides at 50 Hz);
+        /// the time allowed per goal stays the same.
+        #[arg(long)]
+        decision_hz: Option<f64>,
+        /// Also write the score as JSON here.
+        #[arg(long)]
+        json: Option<PathBuf>,
+    },
+    /// Compare a flight log's altitude with a SITL truth log (`sitl --truth-log`).
+    AltitudeReport {
+        /// The MCAP flight log.
+        #[arg(long)]
+        log: PathBuf,
+        /// The truth CSV.
+        #[arg(long)]
+        truth: PathBuf,
+        /// Also write the plot (SVG) here.
+        #[arg(long)]
+        plot: Option<PathBuf>,
+        /// Also write the figures as JSON here.
+        #[arg(long)]
+        json: Option<PathBuf>,
+    },
+}
+
+/// Evaluates the altitude of a flight against the truth; the plot goes beside the log.
+fn evaluate_altitude(log: &Path, truth: &Path) -> Option<(AltitudeReport, Option<PathBuf>)> {
+    match launcher::altitude_eval::evaluate(log, truth) {
+        Ok(r) => {
+            let plot = log.with_extension("altitude.svg");
+            let svg = r.svg();
+            let plot = std::fs::write(&plot, svg).ok().map(|()| plot);
+            Some((r, plot))
+        }
+        Err(e) => {
+            eprintln!("sar: no altitude evaluation: {e}");
+            None
+        }
+    }
+}
+
+fn run(cli: Cli) -> anyhow::Result<bool> {
+    let cmd = cli.command.unwrap_or(Cmd::Mission {
+        fly: FlyArgs::default(),
+        instance: 0,
+        kill_sensors_at: None,
+        follow: None,
+    });
+    match cmd {
+        Cmd::Mission {
+            fly: args,
+            instance,
+            kill_sensors_at,
+            follow,
+        } => {
+            let (mut config, world) = flight::cli::load(&args)?;
+            flight::onboard::guidance_of(&config)?;
+            config.system_id = instance.saturating_add(1);
+            config.mavlink_url = format!("udpin:127.0.0.1:{}", 14540 + u16::from(instance));
+            let mut sitl_args = vec!["--instance".to_string(), instance.to_string()];
+            if let Some(m) = &config.mission.map {
+                sitl_args.push("--map".into());
+                sitl_args.push(m.display().to_string());
+            }
+            if let Some(t) = kill_sensors_at {
+                sitl_args.push("--kill-sensors-at".into());
+                sitl_args.push(t.to_string());
+            }
+            if let Some(url) = &follow {
+                sitl_args.push("--follow".into());
+                sitl_args.push(url.clone());
+            }
+            // The SITL's ground truth, for the altitude evaluation; renamed after the log.
+            std::fs::create_dir_all(&config.log_dir)
+                .with_context(|| format!("log directory {}", config.log_dir.display()))?;
+            let truth_tmp = config
+                .log_dir
+                .join(format!("truth-{}.csv", std::process::id()));
+            sitl_args.push("--truth-log".into());
+            sitl_args.push(truth_tmp.display().to_string());
+            let sitl = SitlProcess::spawn(&sitl_args).context("starting the SITL process")?;
+            eprintln!("sar: SITL started as process {}", sitl.id());
+            let summary = flight::cli::fly(config, world, args.team_server);
+            // Stopping the SITL closes its truth log.
+            drop(sitl);
+            let mut summary = summary?;
+            let truth = summary.log_path.with_extension("truth.csv");
+            let altitude = match std::fs::rename(&truth_tmp, &truth) {
+                Ok(()) => {
+                    // An autopilot other than ours does not say "Crash" on MAVLink: the
+                    // SITL's contact count is the truth.
+                    if let Some(last) = sitl::truth_log::read(&truth)
+                        .ok()
+                        .and_then(|r| r.last().copied())
+                    {
+                        summary.collisions = summary.collisions.max(u64::from(last.crashes));
+                    }
+                    evaluate_altitude(&summary.log_path, &truth)
+                }
+                Err(e) => {
+                    eprintln!("sar: no truth log from the SITL: {e}");
+                    None
+                }
+            };
+            let mut text = String::new();
+            let mut json = serde_json::Map::new();
+            if let Some((a, plot)) = &altitude {
+                text.push_str(&a.render());
+                if let Some(p) = plot {
+                    text.push_str(&format!("altitude plot:  {}\n", p.display()));
+                }
+                json.insert("altitude".into(), a.to_json());
+                json.insert(
+                    "altitude_plot_path".into(),
+                    plot.as_ref().map(|p| p.display().to_string()).into(),
+                );
+            }
+            flight::cli::report(&summary, &text, json, args.summary_json.as_deref())
+        }
+        Cmd::AltitudeReport {
+            log,
+            truth,
+            plot,
+            json,
+        } => {
+            let r = launcher::altitude_eval::evaluate(&log, &truth)?;
+            print!("{}", r.render());
+            if let Some(p) = plot {
+                std::fs::write(&p, r.svg()).with_context(|| format!("writing {}", p.display()))?;
+            }
+            if let Some(p) = json {
+                std::fs::write(&p, r.to_json().to_string())
+                    .with_context(|| format!("writing {}", p.display()))?;
+            }
+            Ok(true)
+        }
+        Cmd::Train {
+            config,
+            out,
+            resume,
+            reward,
+            seed,
+            states,
+        } => {
+            let mut tc = train::trainer::TrainConfig::from_file(&config)?;
+            if let Some(r) = reward {
+                tc.run.reward = r;
+            }
+            if let Some(s) = seed {
+                tc.run.seed = s;
+            }
+            if let Some(s) = states {
+                tc.run.states = s;
+            }
+            tc.check()?;
+            let flight_config = Config::bundled()?;
+            let opts = train::trainer::RunOptions {
+                out: out.clone(),
+                resume,
+                progress: true,
+                max_states: None,
+                threads: 2,
+            };
+            let r = train::trainer::train(&tc, &flight_config, &opts)?;
+            println!(
+                "trained {} states ({} episodes, {} updates) in {:.0} s; last losses critic {:.4} actor {:.4}",
+                r.states, r.episodes, r.updates, r.wall_s, r.last_losses.0, r.last_losses.1
+            );
+            for (s, v) in &r.validations {
+                println!("validation at {s:>7} states: {v}");
+            }
+            match r.best {
+                Some((s, v)) => println!(
+                    "best: {v} at {s} states -> {}",
+                    out.join("best/manifest.json").display()
+                ),
+                None => println!("no validation ran"),
+            }
+            println!(
+                "learning curve: {}",
+                out.join("learning_curve.png").display()
+            );
+            Ok(true)
+        }
+        Cmd::Validate {
+            config,
+            guidance,
+            runs,
+            arena,
+            decision_hz,
+            json,
+        } => {
+            let tc = train::trainer::TrainConfig::from_file(&config)?;
+            let flight_config = Config::bundled()?;
+            let world =
+                train::trainer::load_map(arena.as_deref().unwrap_or(&tc.run.validation_arena))?;
+            let mut env = train::env::EnvConfig {
+                reward: train::reward::RewardKind::Distance { per_metre: 0.0 },
+                ..tc.env_config(&flight_config)
+            };
+            if let Some(hz) = decision_hz {
+                anyhow::ensure!(
+                    hz.is_finite() && (1.0..=100.0).contains(&hz),
+                    "--decision-hz must be in [1, 100]"
+                );
+                env.max_steps = (f64::from(env.max_steps) * hz / env.decision_hz).round() as u32;
+                env.decision_hz = hz;
+            }
+            let runs = runs.unwrap_or(tc.run.validation_runs);
+            let score = if guidance == "apf" {
+                let params = train::trainer::apf_params(&flight_config);
+                train::validate::protocol(&world, env, runs, 2, || policy::apf::ApfGuidance {
+                    params,
+                })?
+            } else {
+                let loaded = if guidance == "trained" {
+                    policy::net::bundled().context("the bundled trained policy")?
+                } else {
+                    policy::net::load(Path::new(&guidance))
+                        .with_context(|| format!("policy manifest {guidance}"))?
+                };
+                let g = policy::net::PolicyGuidance::new(loaded)
+                    .with_context(|| format!("policy manifest {guidance}"))?;
+                train::validate::protocol(&world, env, runs, 2, || g.clone())?
+            };
+            println!("{guidance} on {} ({runs} runs): {score}", world.name);
+            let mut by_goal: std::collections::BTreeMap<(String, String), Vec<u64>> =
+                Default::default();
+            for (seed, goal, outcome) in &score.failures {
+                by_goal
+                    .entry((goal.clone(), format!("{outcome:?}")))
+                    .or_default()
+                    .push(*seed);
+            }
+            for ((goal, outcome), seeds) in by_goal {
+                println!("  {outcome:<9} at {goal:<20} runs {seeds:?}");
+            }
+            if let Some(p) = json {
+                let v = serde_json::json!({
+                    "guidance": guidance, "arena": world.name, "runs": runs,
+                    "attempts": score.attempts, "goals": score.goals,
+                    "collisions": score.collisions, "timeouts": score.timeouts,
+                    "mean_goal_time_s": score.mean_goal_time_s,
+                });
+                std::fs::write(&p, v.to_string())
+                    .with_context(|| format!("writing {}", p.display()))?;
+            }
+            Ok(true)
+        }
+        Cmd::Sitl { args } => sitl::cli::run(args).map(|()| true),
+    }
+}
+
+fn main() -> ExitCode {
+    let cli = Cli::parse();
+    if matches!(cli.command, Some(Cmd::Train { .. })) {
+        // candle's matrix products on small batches run faster on one thread, and the other
+        // core steps the environments. Set before any thread starts.
+        std::env::set_var("RAYON_NUM_THREADS", "1");
+    }
+    match run(cli) {
+        Ok(true) => ExitCode::SUCCESS,
+        Ok(false) => ExitCode::from(2),
+        Err(e) => {
+            eprintln!("sar: {e:#}");
+            ExitCode::FAILURE
+        }
+    }
+}
