@@ -1,12 +1,21 @@
 #!/usr/bin/env bash
 # Builds the onboard binary for aarch64-unknown-linux-gnu (Jetson-class boards) with Debian's
-# cross toolchain, into target/cross/aarch64-unknown-linux-gnu/release/flight (stripped).
+# cross toolchain, into target/cross/aarch64-unknown-linux-gnu/onboard/flight (the `onboard`
+# profile: release with LTO, stripped). `--profile release` instead builds faster, unstripped.
 #
 # One-time setup (Debian 12, as root):
 #   dpkg --add-architecture arm64 && apt-get update
 #   apt-get install rustc-web cargo-web libstd-rust-web-dev:arm64 gcc-aarch64-linux-gnu \
 #                   libc6-dev-arm64-cross qemu-user-static
-# Run the result here:  qemu-aarch64-static -L /usr/aarch64-linux-gnu <binary> --version
+# Run the result here:  qemu-aarch64-static -L / <binary> --version
+#
+# `-L /`, not `-L /usr/aarch64-linux-gnu`: libstd-rust-web-dev:arm64 pulls in Debian's arm64
+# libc (libc6:arm64, /lib/aarch64-linux-gnu), and with `-L /usr/aarch64-linux-gnu` qemu takes
+# the cross package's loader (libc6-arm64-cross, another glibc build) but finds libc.so.6 in
+# /lib/aarch64-linux-gnu through the host's ld.so.cache. The two disagree on glibc's private
+# loader data, and the first pthread_create walks a corrupt stack-cache list forever: a
+# process that starts threads hangs right after installing its SIGSETXID (33) handler, while
+# `--version` and `log-summary`, which start none, run. `-L /` loads the matching pair.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 TARGET=aarch64-unknown-linux-gnu
@@ -23,8 +32,9 @@ export CARGO_TARGET_AARCH64_UNKNOWN_LINUX_GNU_LINKER=aarch64-linux-gnu-gcc
 export CC_aarch64_unknown_linux_gnu=aarch64-linux-gnu-gcc
 export AR_aarch64_unknown_linux_gnu=aarch64-linux-gnu-ar
 export CARGO_TARGET_DIR=target/cross
-"$CARGO_BIN" build --release --locked --target "$TARGET" -p flight --bin flight "$@"
-out="$CARGO_TARGET_DIR/$TARGET/release/flight"
+PROFILE=${PROFILE:-onboard}
+"$CARGO_BIN" build --profile "$PROFILE" --locked --target "$TARGET" -p flight --bin flight
+out="$CARGO_TARGET_DIR/$TARGET/$PROFILE/flight"
 aarch64-linux-gnu-strip -o "$out.stripped" "$out"
 file "$out.stripped" 2>/dev/null || true
-ls -l "$out.stripped" | awk '{printf "%s: %.1f MB stripped\n", $9, $5 / 1e6}'
+ls -l "$out.stripped" | awk '{printf "%s: %.2f MB (%d bytes) stripped\n", $9, $5 / 1e6, $5}'

@@ -24,8 +24,8 @@ while [ $# -gt 0 ]; do
 done
 
 if [ -z "$binary" ]; then
-  cargo build --release -p flight --bin flight
-  binary=target/release/flight
+  cargo build --profile onboard -p flight --bin flight
+  binary=target/onboard/flight
 fi
 [ -x "$binary" ] || { echo "install.sh: $binary is not an executable" >&2; exit 1; }
 "$binary" --version >/dev/null 2>&1 || echo "install.sh: note: $binary does not run here (another architecture?)"

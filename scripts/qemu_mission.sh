@@ -20,7 +20,7 @@ while [ $# -gt 0 ]; do
     *) echo "qemu_mission.sh: unknown option $1" >&2; exit 1 ;;
   esac
 done
-ARM=target/cross/aarch64-unknown-linux-gnu/release/flight
+ARM=target/cross/aarch64-unknown-linux-gnu/onboard/flight
 SAR=target/release/sar
 [ -x "$ARM" ] || { echo "build it first: deploy/cross-aarch64.sh" >&2; exit 1; }
 [ -x "$SAR" ] || { echo "build it first: cargo build --release -p launcher" >&2; exit 1; }
@@ -45,7 +45,8 @@ fly() { # $1: label, rest: the onboard command
 }
 
 status=0
-fly aarch64-qemu qemu-aarch64-static -L /usr/aarch64-linux-gnu "$ARM" || status=$?
+# -L /: the loader and libc of the same glibc build (libc6:arm64); see deploy/cross-aarch64.sh.
+fly aarch64-qemu qemu-aarch64-static -L / "$ARM" || status=$?
 if [ "$native" = 1 ]; then
   cargo build --release -q -p flight
   fly native target/release/flight || status=$?

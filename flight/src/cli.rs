@@ -132,8 +132,9 @@ pub fn fly(
     world: World,
     team_server: Option<std::net::SocketAddr>,
 ) -> anyhow::Result<FlightSummary> {
-    let rt = tokio::runtime::Builder::new_multi_thread()
-        .worker_threads(2)
+    // One thread for all MAVLink tasks and the supervisor: they wait on sockets and timers,
+    // and a second worker only adds cross-thread wake-ups (CPU on a Jetson for nothing).
+    let rt = tokio::runtime::Builder::new_current_thread()
         .enable_all()
         .build()
         .context("async runtime")?;

@@ -162,13 +162,15 @@ struct Waiter {
 }
 
 impl Waiter {
-    /// Sleeps until the IMU's signal or the timeout of the current mode.
-    fn wait(&mut self, wake: &WakeListener) {
+    /// Sleeps until the IMU's signal, the timeout of the current mode, or `at_most`
+    /// (the watchdog's deadline), whichever comes first.
+    fn wait(&mut self, wake: &WakeListener, at_most: Duration) {
         let timeout = if self.polling {
             FALLBACK_POLL
         } else {
             EVENT_TIMEOUT
-        };
+        }
+        .min(at_most);
         match wake.wait(timeout) {
             Ok(0) => self.timed_out = true,
             Ok(_) => {
@@ -260,6 +262,8 @@ impl ControlLoop {
                     est.on_imu(&imu);
                     imu_count += 1;
                     if imu_count % IMU_PER_DECISION != 0 {
+                        // The queue is drained: sleep now rather than poll it empty first.
+                        waiter.wait(&subs.imu_wake, EVENT_TIMEOUT);
                         continue;
                     }
                     self.log.log(LogRecord::Imu(imu));
@@ -268,7 +272,9 @@ impl ControlLoop {
                 // Without IMU samples the loop still wakes up, so a dead IMU is noticed.
                 None if now.saturating_sub(last_decision_ns) > WATCHDOG_NS => None,
                 None => {
-                    waiter.wait(&subs.imu_wake);
+                    // Wake for the watchdog on time, so a dead IMU still gets its 10 Hz.
+                    let left_ns = WATCHDOG_NS.saturating_sub(now.saturating_sub(last_decision_ns));
+                    waiter.wait(&subs.imu_wake, Duration::from_nanos(left_ns + 1));
                     continue;
                 }
             };
@@ -402,6 +408,7 @@ impl ControlLoop {
             let action = self.guidance.decide(&obs).clamped();
             let spread = subs.down.latest().and_then(floor_spread_m);
             let (sp, iv) = safety.apply(action, &obs, spread, body_velocity(&state));
+            let computed_ns = monotonic_now_ns();
             self.streamer.set(VelocitySetpoint {
                 frame: SetpointFrame::BodyNed,
                 vel_m_s: sp.vel_body_frd_m_s(),
@@ -414,7 +421,9 @@ impl ControlLoop {
                     .push(done_ns.saturating_sub(imu.header.stamp_ns));
             }
             if stats.compute_ns.len() < stats.compute_ns.capacity() {
-                stats.compute_ns.push(done_ns.saturating_sub(compute_from));
+                stats
+                    .compute_ns
+                    .push(computed_ns.saturating_sub(compute_from));
             }
             prev = action;
             stats.decisions += 1;

@@ -436,6 +436,9 @@ impl FlightLog {
         })?;
         let mut writer = mcap::WriteOptions::new()
             .compression(Some(mcap::Compression::Zstd))
+            // In the logger thread: zstd's worker threads (one per CPU by default) only add
+            // wake-ups and memory for 256 KiB chunks.
+            .compression_threads(0)
             .chunk_size(Some(256 * 1024))
             .profile("")
             .create(BufWriter::new(file))?;
@@ -513,6 +516,9 @@ impl Drop for FlightLog {
     }
 }
 
+/// How often the logger thread drains the channel.
+const DRAIN_PERIOD: Duration = Duration::from_millis(50);
+
 fn write_loop(
     mut writer: mcap::Writer<BufWriter<File>>,
     ids: Vec<u16>,
@@ -539,9 +545,20 @@ fn write_loop(
         )?;
         Ok(())
     };
-    loop {
-        match rx.recv_timeout(Duration::from_millis(200)) {
-            Ok(rec) => {
+    // Drain, then sleep: a blocking receive would make every send in the control thread a
+    // futex wake of this thread, several per decision. 50 ms of records fit the channel.
+    let mut open = true;
+    while open {
+        let rec = match rx.try_recv() {
+            Ok(rec) => Some(rec),
+            Err(std::sync::mpsc::TryRecvError::Empty) => None,
+            Err(std::sync::mpsc::TryRecvError::Disconnected) => {
+                open = false;
+                None
+            }
+        };
+        match rec {
+            Some(rec) => {
                 let (idx, t, v) = to_json(&rec);
                 write(&mut writer, idx, t, &v)?;
                 written += 1;
@@ -570,8 +587,8 @@ fn write_loop(
                     _ => {}
                 }
             }
-            Err(std::sync::mpsc::RecvTimeoutError::Timeout) => {}
-            Err(std::sync::mpsc::RecvTimeoutError::Disconnected) => break,
+            None if open => std::thread::sleep(DRAIN_PERIOD),
+            None => {}
         }
         if last_flush.elapsed() >= Duration::from_secs(1) {
             // Close the chunk so a killed process leaves at most a second unreadable.

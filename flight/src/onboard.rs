@@ -6,7 +6,11 @@ use crate::control::{ControlLoop, LoopEvent, LoopStats, Phase, PhaseCell, Subscr
 use crate::log::{FlightLog, LogRecord};
 use crate::mission::{Mission, Waypoint};
 use anyhow::{bail, Context};
-use mavlink::dialects::common::{MavLandedState, MavMessage};
+use mavlink::dialects::common::{
+    MavLandedState, MavMessage, ATTITUDE_DATA, ATTITUDE_QUATERNION_DATA, LOCAL_POSITION_NED_DATA,
+    SYS_STATUS_DATA,
+};
+use mavlink::MessageData;
 use mavlink_bridge::{BridgeConfig, SetpointStreamer, Vehicle};
 use perception::time::monotonic_now_ns;
 use perception::transport::SensorNode;
@@ -135,6 +139,37 @@ impl FlightSummary {
                 .as_ref()
                 .map(|p| format!("plot:           {}\n", p.display()))
                 .unwrap_or_default()
+    }
+}
+
+/// Telemetry the flight process uses, at the rates it needs: PX4's onboard link streams
+/// attitude at 50-100 Hz by default, which costs a companion computer CPU (and a serial link
+/// bandwidth) for messages nobody reads. The loop flies on its own estimate; these feed the
+/// supervisor and the log.
+const TELEMETRY: [(u32, Option<Duration>); 4] = [
+    (ATTITUDE_DATA::ID, Some(Duration::from_millis(200))),
+    (ATTITUDE_QUATERNION_DATA::ID, None),
+    (
+        LOCAL_POSITION_NED_DATA::ID,
+        Some(Duration::from_millis(100)),
+    ),
+    (SYS_STATUS_DATA::ID, Some(Duration::from_millis(500))),
+];
+
+/// Sets the autopilot's telemetry rates; an autopilot that refuses keeps its own (logged).
+async fn request_telemetry(
+    vehicle: &Vehicle,
+    log: &FlightLog,
+    event: &impl Fn(&FlightLog, &'static str, String),
+) {
+    for (id, interval) in TELEMETRY {
+        if let Err(e) = vehicle.set_message_interval(id, interval).await {
+            event(
+                log,
+                "telemetry",
+                format!("rate of message {id} unchanged: {e}"),
+            );
+        }
     }
 }
 
@@ -271,6 +306,7 @@ pub async fn fly(
         "connected",
         format!("vehicle {} on {}", config.system_id, config.mavlink_url),
     );
+    request_telemetry(&vehicle, &log, &event).await;
 
     // Crash reports and telemetry into the log.
     let collisions = Arc::new(AtomicU64::new(0));
@@ -415,6 +451,12 @@ pub async fn fly(
             }
         })
         .context("control thread")?;
+    match ready_rx.recv() {
+        Ok(Ok(())) => {}
+        Ok(Err(e)) => bail!("sensor transport: {e}"),
+        Err(_) => bail!("control thread ended before opening the sensors"),
+    }
+    // Set before the sensors were opened, so it is known once they are.
     match prio_rx.try_recv().ok() {
         Some(Ok(())) => event(
             &log,
@@ -427,11 +469,6 @@ pub async fn fly(
             format!("control thread stays at normal priority: {e}"),
         ),
         None => {}
-    }
-    match ready_rx.recv() {
-        Ok(Ok(())) => {}
-        Ok(Err(e)) => bail!("sensor transport: {e}"),
-        Err(_) => bail!("control thread ended before opening the sensors"),
     }
     // Events arrive on a std channel (the loop never touches async code); relay them.
     let (async_tx, mut async_rx) = tokio::sync::mpsc::unbounded_channel();

@@ -309,6 +309,24 @@ impl Vehicle {
         .await
     }
 
+    /// Asks for message `msg_id` every `interval` on this link (MAV_CMD_SET_MESSAGE_INTERVAL);
+    /// `None` stops it.
+    ///
+    /// # Errors
+    /// As [`Vehicle::command`].
+    pub async fn set_message_interval(
+        &self,
+        msg_id: u32,
+        interval: Option<Duration>,
+    ) -> Result<(), CommandError> {
+        let us = interval.map_or(-1.0, |d| d.as_micros() as f32);
+        self.command(
+            MavCmd::MAV_CMD_SET_MESSAGE_INTERVAL,
+            [msg_id as f32, us, 0.0, 0.0, 0.0, 0.0, 0.0],
+        )
+        .await
+    }
+
     /// Sends COMMAND_LONG and waits for its COMMAND_ACK, retrying on silence.
     ///
     /// # Errors
