@@ -39,7 +39,7 @@ fly() { # $1: label, rest: the onboard command
   kill -TERM "$sitl" 2>/dev/null || true
   wait "$sitl" 2>/dev/null || true
   echo "== $label (exit $rc)"
-  grep -E "outcome|goals reached|collisions|closest|decision|latency" "$OUT/$label.out" || cat "$OUT/$label.err"
+  grep -E "outcome|goals reached|collisions|flight time|min clearance|decision|stamp to" "$OUT/$label.out" || cat "$OUT/$label.err"
   grep -E "crash|stopped" "$OUT/$label.sitl.err" | tail -2 || true
   return $rc
 }

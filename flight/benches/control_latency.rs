@@ -2,6 +2,9 @@
 //! arriving at a UDP socket that stands in for PX4, through the real control loop, safety
 //! layer, setpoint streamer and MAVLink encoder. Also the compute-only cost of one decision.
 //!
+//! The end-to-end pass runs twice: at normal scheduling, then with the control thread in
+//! SCHED_FIFO 50 as `deploy/jetson.toml` deploys it (needs the permission to).
+//!
 //! Run: `cargo bench -p flight --bench control_latency`. Results go in docs/benchmarks.md.
 
 use flight::config::Config;
@@ -78,6 +81,20 @@ fn compute_only() {
 
 fn main() {
     compute_only();
+    end_to_end(SYSTEM_ID, 0);
+    // As deployed (deploy/jetson.toml): the control thread in SCHED_FIFO, so the runtime
+    // thread it wakes cannot preempt it. Needs root, RLIMIT_RTPRIO or CAP_SYS_NICE.
+    end_to_end(SYSTEM_ID + 1, 50);
+}
+
+/// One pass of the end-to-end measurement; `priority` > 0 puts the control thread in
+/// SCHED_FIFO at that priority.
+fn end_to_end(system_id: u8, priority: u8) {
+    let label = if priority > 0 {
+        format!("control thread SCHED_FIFO {priority}")
+    } else {
+        "normal scheduling".to_string()
+    };
     let rt = tokio::runtime::Builder::new_multi_thread()
         .worker_threads(1)
         .enable_all()
@@ -92,7 +109,7 @@ fn main() {
         let v = Vehicle::connect(
             &format!("udpout:{px4_addr}"),
             BridgeConfig {
-                system_id: SYSTEM_ID,
+                system_id,
                 ..BridgeConfig::default()
             },
         )
@@ -127,12 +144,17 @@ fn main() {
         legs: None,
     };
     let loop_thread = std::thread::spawn(move || {
-        let node = SensorNode::new("bench-flight", SYSTEM_ID).expect("node");
+        if priority > 0 {
+            if let Err(e) = flight::realtime::make_current_thread_fifo(priority) {
+                println!("{e}: this pass runs at normal priority");
+            }
+        }
+        let node = SensorNode::new("bench-flight", system_id).expect("node");
         let subs = Subscribers::open(&node).expect("subs");
         control.run(subs)
     });
     // The driver side, publishing as real sensor drivers would.
-    let node = SensorNode::new("bench-driver", SYSTEM_ID).expect("node");
+    let node = SensorNode::new("bench-driver", system_id).expect("node");
     let mut imu_pub = node.publisher::<ImuSample>(Stream::Imu).expect("imu");
     let mut pose_pub = node.publisher::<SlamPose>(Stream::Pose).expect("pose");
     let mut scan_pub = node.publisher::<LidarScan>(Stream::Scan).expect("scan");
@@ -209,13 +231,13 @@ fn main() {
     let mut inner = stats.latencies_ns.clone();
     drop(vehicle);
     println!(
-        "sample -> setpoint on the wire (iceoryx2 in, loop, streamer, UDP out), {} decisions: median {:.1} us, p99 {:.1} us",
+        "[{label}] sample -> setpoint on the wire (iceoryx2 in, loop, streamer, UDP out), {} decisions: median {:.1} us, p99 {:.1} us",
         latencies.len(),
         pct(&mut latencies, 0.5),
         pct(&mut latencies, 0.99)
     );
     println!(
-        "sample stamp -> setpoint handed to the streamer (inside the loop), {} decisions: median {:.1} us, p99 {:.1} us",
+        "[{label}] sample stamp -> setpoint handed to the streamer (inside the loop), {} decisions: median {:.1} us, p99 {:.1} us",
         inner.len(),
         pct(&mut inner, 0.5),
         pct(&mut inner, 0.99)

@@ -49,7 +49,7 @@ enum Cmd {
     /// learning curve, checkpoints, the best validated actor in OUT/best).
     Train {
         /// Training configuration (TOML).
-        #[arg(long, default_value = "flight/config/train.toml")]
+        #[arg(long, default_value = "train/config/train.toml")]
         config: PathBuf,
         /// Output directory.
         #[arg(long, default_value = "runs/td3_apf")]
@@ -70,7 +70,7 @@ enum Cmd {
     /// Score a guidance on the validation protocol (runs x the validation arena's goals).
     Validate {
         /// Training configuration (its validation arena, episode settings and run count).
-        #[arg(long, default_value = "flight/config/train.toml")]
+        #[arg(long, default_value = "train/config/train.toml")]
         config: PathBuf,
         /// `apf`, `trained` (the bundled actor), or a policy manifest path.
         #[arg(long, default_value = "apf")]
@@ -79,8 +79,17 @@ enum Cmd {
         #[arg(long)]
         runs: Option<u32>,
         /// Another arena (a map whose goals are the route) instead of the validation arena.
-        #[arg(long)]
+        #[arg(long, conflicts_with = "generated")]
         arena: Option<PathBuf>,
+        /// Score on N generated arenas (`world::arena`, seeds SEED..SEED+N) instead.
+        #[arg(long, value_name = "N", value_parser = clap::value_parser!(u32).range(1..=1000))]
+        generated: Option<u32>,
+        /// First seed of the generated arenas.
+        #[arg(long, default_value_t = 1_000_000, requires = "generated")]
+        seed: u64,
+        /// Also write each generated arena as a map file into this directory.
+        #[arg(long, value_name = "DIR", requires = "generated")]
+        save_arenas: Option<PathBuf>,
         /// Decide at this rate instead of the config's (the flight loop decides at 50 Hz);
         /// the time allowed per goal stays the same.
         #[arg(long)]
@@ -270,68 +279,136 @@ fn run(cli: Cli) -> anyhow::Result<bool> {
             guidance,
             runs,
             arena,
+            generated,
+            seed,
+            save_arenas,
             decision_hz,
             json,
         } => {
             let tc = train::trainer::TrainConfig::from_file(&config)?;
-            let flight_config = Config::bundled()?;
-            let world =
-                train::trainer::load_map(arena.as_deref().unwrap_or(&tc.run.validation_arena))?;
-            let mut env = train::env::EnvConfig {
-                reward: train::reward::RewardKind::Distance { per_metre: 0.0 },
-                ..tc.env_config(&flight_config)
+            let arenas = match generated {
+                Some(n) => {
+                    let arenas: Vec<world::World> = (0..u64::from(n))
+                        .map(|k| {
+                            world::arena::generate(
+                                seed.wrapping_add(k),
+                                &world::arena::ArenaConfig::default(),
+                            )
+                        })
+                        .collect();
+                    if let Some(dir) = &save_arenas {
+                        std::fs::create_dir_all(dir)
+                            .with_context(|| format!("creating {}", dir.display()))?;
+                        for w in &arenas {
+                            let p = dir.join(format!("{}.toml", w.name));
+                            std::fs::write(&p, w.to_toml())
+                                .with_context(|| format!("writing {}", p.display()))?;
+                        }
+                    }
+                    arenas
+                }
+                None => vec![train::trainer::load_map(
+                    arena.as_deref().unwrap_or(&tc.run.validation_arena),
+                )?],
             };
-            if let Some(hz) = decision_hz {
-                anyhow::ensure!(
-                    hz.is_finite() && (1.0..=100.0).contains(&hz),
-                    "--decision-hz must be in [1, 100]"
-                );
-                env.max_steps = (f64::from(env.max_steps) * hz / env.decision_hz).round() as u32;
-                env.decision_hz = hz;
-            }
-            let runs = runs.unwrap_or(tc.run.validation_runs);
-            let score = if guidance == "apf" {
-                let params = train::trainer::apf_params(&flight_config);
-                train::validate::protocol(&world, env, runs, 2, || policy::apf::ApfGuidance {
-                    params,
-                })?
-            } else {
-                let loaded = if guidance == "trained" {
-                    policy::net::bundled().context("the bundled trained policy")?
-                } else {
-                    policy::net::load(Path::new(&guidance))
-                        .with_context(|| format!("policy manifest {guidance}"))?
-                };
-                let g = policy::net::PolicyGuidance::new(loaded)
-                    .with_context(|| format!("policy manifest {guidance}"))?;
-                train::validate::protocol(&world, env, runs, 2, || g.clone())?
-            };
-            println!("{guidance} on {} ({runs} runs): {score}", world.name);
-            let mut by_goal: std::collections::BTreeMap<(String, String), Vec<u64>> =
-                Default::default();
-            for (seed, goal, outcome) in &score.failures {
-                by_goal
-                    .entry((goal.clone(), format!("{outcome:?}")))
-                    .or_default()
-                    .push(*seed);
-            }
-            for ((goal, outcome), seeds) in by_goal {
-                println!("  {outcome:<9} at {goal:<20} runs {seeds:?}");
-            }
-            if let Some(p) = json {
-                let v = serde_json::json!({
-                    "guidance": guidance, "arena": world.name, "runs": runs,
-                    "attempts": score.attempts, "goals": score.goals,
-                    "collisions": score.collisions, "timeouts": score.timeouts,
-                    "mean_goal_time_s": score.mean_goal_time_s,
-                });
-                std::fs::write(&p, v.to_string())
-                    .with_context(|| format!("writing {}", p.display()))?;
-            }
-            Ok(true)
+            validate(&tc, &guidance, runs, decision_hz, &arenas, json.as_deref())
         }
         Cmd::Sitl { args } => sitl::cli::run(args).map(|()| true),
     }
+}
+
+/// Scores `guidance` on the protocol over `arenas`; prints each arena's score, the failures
+/// by goal, and for generated arenas the failures by feature; writes the JSON.
+fn validate(
+    tc: &train::trainer::TrainConfig,
+    guidance: &str,
+    runs: Option<u32>,
+    decision_hz: Option<f64>,
+    arenas: &[world::World],
+    json: Option<&Path>,
+) -> anyhow::Result<bool> {
+    let flight_config = Config::bundled()?;
+    let mut env = train::env::EnvConfig {
+        reward: train::reward::RewardKind::Distance { per_metre: 0.0 },
+        ..tc.env_config(&flight_config)
+    };
+    if let Some(hz) = decision_hz {
+        anyhow::ensure!(
+            hz.is_finite() && (1.0..=100.0).contains(&hz),
+            "--decision-hz must be in [1, 100]"
+        );
+        env.max_steps = (f64::from(env.max_steps) * hz / env.decision_hz).round() as u32;
+        env.decision_hz = hz;
+    }
+    let runs = runs.unwrap_or(tc.run.validation_runs);
+    let policy = if guidance == "apf" {
+        None
+    } else {
+        let loaded = if guidance == "trained" {
+            policy::net::bundled().context("the bundled trained policy")?
+        } else {
+            policy::net::load(Path::new(guidance))
+                .with_context(|| format!("policy manifest {guidance}"))?
+        };
+        Some(
+            policy::net::PolicyGuidance::new(loaded)
+                .with_context(|| format!("policy manifest {guidance}"))?,
+        )
+    };
+    let params = train::trainer::apf_params(&flight_config);
+    let mut per_arena = Vec::with_capacity(arenas.len());
+    let mut total = train::validate::Score::default();
+    let mut by_feature: std::collections::BTreeMap<String, u32> = Default::default();
+    for w in arenas {
+        let score = match &policy {
+            None => {
+                train::validate::protocol(w, env, runs, 2, || policy::apf::ApfGuidance { params })?
+            }
+            Some(g) => train::validate::protocol(w, env, runs, 2, || g.clone())?,
+        };
+        println!("{guidance} on {} ({runs} runs): {score}", w.name);
+        let mut by_goal: std::collections::BTreeMap<(String, String), Vec<u64>> =
+            Default::default();
+        for (run, goal, outcome) in &score.failures {
+            by_goal
+                .entry((goal.clone(), format!("{outcome:?}")))
+                .or_default()
+                .push(*run);
+            if let Some(f) = world::arena::Feature::of_goal(goal) {
+                *by_feature.entry(f.name().to_string()).or_default() += 1;
+            }
+        }
+        for ((goal, outcome), seeds) in by_goal {
+            println!("  {outcome:<9} at {goal:<20} runs {seeds:?}");
+        }
+        per_arena.push(serde_json::json!({
+            "arena": w.name, "attempts": score.attempts, "goals": score.goals,
+            "collisions": score.collisions, "timeouts": score.timeouts,
+            "mean_goal_time_s": score.mean_goal_time_s,
+        }));
+        total.merge(&score);
+    }
+    if arenas.len() > 1 {
+        println!(
+            "{guidance} on {} arenas ({runs} runs each): {total}",
+            arenas.len()
+        );
+        if !by_feature.is_empty() {
+            println!("  failures by feature: {by_feature:?}");
+        }
+    }
+    if let Some(p) = json {
+        let names: Vec<&str> = arenas.iter().map(|w| w.name.as_str()).collect();
+        let v = serde_json::json!({
+            "guidance": guidance, "arena": names.join(","), "runs": runs,
+            "attempts": total.attempts, "goals": total.goals,
+            "collisions": total.collisions, "timeouts": total.timeouts,
+            "mean_goal_time_s": total.mean_goal_time_s,
+            "arenas": per_arena, "failures_by_feature": by_feature,
+        });
+        std::fs::write(p, v.to_string()).with_context(|| format!("writing {}", p.display()))?;
+    }
+    Ok(true)
 }
 
 fn main() -> ExitCode {

@@ -23,7 +23,7 @@ fn script(name: &str) -> PathBuf {
         .join(name)
 }
 
-/// Runs `flight mission ARGS --log-dir DIR --summary-json SJ` to completion (or the deadline).
+/// Runs `sar mission ARGS --log-dir DIR --summary-json SJ` to completion (or the deadline).
 fn run_mission(args: &[&str], dir: &Path, sj: &Path, limit: Duration) -> Output {
     let child = Command::new(SAR)
         .arg("mission")
@@ -360,7 +360,7 @@ fn python_published_scans_are_consumed_and_malformed_ones_rejected() {
     );
 }
 
-/// `flight sitl` and `flight run` as two processes for PX4 instance `instance`.
+/// `sar sitl` and `flight run` as two processes for PX4 instance `instance`.
 fn sitl_and_flight(
     instance: u8,
     map: &Path,

@@ -1,4 +1,4 @@
-//! Command-line options of the stand-in, shared by the `sitl` binary and `flight sitl`.
+//! Command-line options of the stand-in, shared by the `sitl` binary and `sar sitl`.
 
 use crate::runner::{start, SitlOptions};
 use crate::sensors::SensorConfig;

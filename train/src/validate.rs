@@ -43,7 +43,8 @@ impl Score {
             || (key(self) == key(other) && self.mean_goal_time_s < other.mean_goal_time_s)
     }
 
-    fn add(&mut self, o: &Score) {
+    /// Adds `o`'s attempts, outcomes and failures to this score.
+    pub fn merge(&mut self, o: &Score) {
         let total_t =
             self.mean_goal_time_s * f64::from(self.goals) + o.mean_goal_time_s * f64::from(o.goals);
         self.attempts += o.attempts;
@@ -178,7 +179,7 @@ where
                     let mut total = Score::default();
                     for run in (1..=runs).filter(|r| (*r as usize) % threads == t) {
                         let sc = run_once(world, config, &mut g, u64::from(run), run % 2 == 0)?;
-                        total.add(&sc);
+                        total.merge(&sc);
                     }
                     Ok(total)
                 })
@@ -191,7 +192,7 @@ where
     });
     let mut total = Score::default();
     for r in results {
-        total.add(&r?);
+        total.merge(&r?);
     }
     Ok(total)
 }

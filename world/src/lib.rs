@@ -5,6 +5,8 @@
 //! - [`map`]: maps (floor, boxes, goals, start poses) from TOML, collision queries, ground
 //!   height, ray casts.
 //! - [`rng`]: a small seeded random source (sensor noise, training, arena generation).
+//! - [`arena`]: seeded arenas of corridors, offset walls, pillars, barriers, platforms and
+//!   crates, for training and for validation on maps nobody picked.
 //!
 //! ```
 //! use nalgebra::Vector3;
@@ -13,6 +15,7 @@
 //! assert!((down.unwrap() - 1.0).abs() < 1e-9);
 //! ```
 
+pub mod arena;
 pub mod map;
 pub mod rng;
 

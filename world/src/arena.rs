@@ -1,0 +1,449 @@
+//! Seeded arenas of the obstacle kinds a policy must handle (issue 12): corridors 1.5-2.5 m
+//! wide, offset walls with gaps at opposite ends, pillars (some on the line between goals),
+//! barriers to fly over, platforms to climb onto and off, and crates. Each arena is an
+//! ordinary map ([`World`]); [`World::to_toml`] writes it in the map format, so validation and
+//! tests load generated arenas like any other map file.
+//!
+//! The route runs north through a row of cells, one feature and one goal per cell. Every
+//! feature kind appears once in each run of six cells, in an order drawn from the seed. Goals
+//! stay at least 0.7 m from every box in plan (platforms excepted: goals hover over them),
+//! and every obstacle a vehicle cannot fly over leaves a way around it, which
+//! `team/tests/arenas.rs` checks with the waypoint graph.
+
+use crate::map::{BoxKind, Goal, MapBox, StartPose, World};
+use crate::rng::Rng;
+use nalgebra::Vector3;
+use std::fmt::Write;
+
+/// Height of the walls (and of pillars), metres.
+pub const WALL_HEIGHT_M: f64 = 2.4;
+/// Height above the ground at which goals are flown, metres.
+pub const FLIGHT_HEIGHT_M: f64 = 1.5;
+/// The tallest barrier or crate; at [`FLIGHT_HEIGHT_M`] the vehicle passes 0.5 m above it.
+pub const LOW_OBSTACLE_MAX_M: f64 = 1.0;
+const THICK_M: f64 = 0.1;
+
+/// The obstacle kind of one cell.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Feature {
+    /// Two walls along the route, 1.5-2.5 m apart; the goal is inside.
+    Corridor,
+    /// Two walls across the arena, each with a gap at the opposite end to the other's.
+    OffsetWalls,
+    /// A pillar, on the line between the previous goal and this one in two cases of three.
+    Pillar,
+    /// A low wall across the whole arena, flown over.
+    Barrier,
+    /// A raised floor with the goal above it: climb onto it, and off it towards the next.
+    Platform,
+    /// A crate beside the route, before a goal lower than the flight height (a descent).
+    Crate,
+}
+
+/// Every feature, in a fixed order (the generator shuffles it per seed).
+pub const FEATURES: [Feature; 6] = [
+    Feature::Corridor,
+    Feature::OffsetWalls,
+    Feature::Pillar,
+    Feature::Barrier,
+    Feature::Platform,
+    Feature::Crate,
+];
+
+impl Feature {
+    /// Name used in box and goal names, and in per-feature failure counts.
+    pub fn name(self) -> &'static str {
+        match self {
+            Feature::Corridor => "corridor",
+            Feature::OffsetWalls => "gap",
+            Feature::Pillar => "pillar",
+            Feature::Barrier => "barrier",
+            Feature::Platform => "platform",
+            Feature::Crate => "crate",
+        }
+    }
+
+    /// The feature a generated goal belongs to, from its name (`g3_pillar` -> Pillar).
+    pub fn of_goal(goal_name: &str) -> Option<Feature> {
+        let tail = goal_name.rsplit('_').next()?;
+        FEATURES.into_iter().find(|f| f.name() == tail)
+    }
+}
+
+/// The shape of generated arenas.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct ArenaConfig {
+    /// Cells (and goals) along the route; at least 1.
+    pub cells: usize,
+}
+
+impl Default for ArenaConfig {
+    fn default() -> Self {
+        Self { cells: 6 }
+    }
+}
+
+/// Builds one cell's boxes and goal.
+struct Builder {
+    rng: Rng,
+    width_m: f64,
+    boxes: Vec<MapBox>,
+    goals: Vec<Goal>,
+    /// The previous goal in plan (north, east): the start for the first cell.
+    prev: [f64; 2],
+}
+
+impl Builder {
+    fn add(&mut self, name: String, kind: BoxKind, min_m: [f64; 3], max_m: [f64; 3]) {
+        self.boxes.push(MapBox {
+            name,
+            kind,
+            min_m,
+            max_m,
+        });
+    }
+
+    fn goal(&mut self, i: usize, f: Feature, north_m: f64, east_m: f64, up_m: f64) {
+        self.goals.push(Goal {
+            name: format!("g{i}_{}", f.name()),
+            pos_ned_m: Vector3::new(north_m, east_m, -up_m),
+        });
+        self.prev = [north_m, east_m];
+    }
+
+    /// An east coordinate at least `margin_m` from both outer walls.
+    fn lane(&mut self, margin_m: f64) -> f64 {
+        self.rng.uniform(margin_m, self.width_m - margin_m)
+    }
+
+    /// Fills the cell from `x0` of length `len`; `i` numbers the cell.
+    fn cell(&mut self, i: usize, f: Feature, x0: f64, len: f64, gap_west: bool) {
+        let w = self.width_m;
+        let name = |s: &str| format!("c{i}_{s}");
+        let x_goal = x0 + len - 0.7;
+        match f {
+            Feature::Corridor => {
+                let cw = self.rng.uniform(1.5, 2.5);
+                let c = self.lane(cw / 2.0 + 0.9);
+                let (x_a, x_b) = (x0 + 0.3, x0 + len - 0.3);
+                for (s, y) in [("west", c - cw / 2.0 - THICK_M), ("east", c + cw / 2.0)] {
+                    self.add(
+                        name(&format!("corridor_{s}")),
+                        BoxKind::Wall,
+                        [x_a, y, 0.0],
+                        [x_b, y + THICK_M, WALL_HEIGHT_M],
+                    );
+                }
+                self.goal(i, f, x0 + len / 2.0, c, FLIGHT_HEIGHT_M);
+            }
+            Feature::OffsetWalls => {
+                let mut west = gap_west;
+                for (k, frac) in [0.25, 0.55].into_iter().enumerate() {
+                    let gap = self.rng.uniform(1.5, 2.5);
+                    let x = x0 + len * frac;
+                    let (y_a, y_b) = if west {
+                        (THICK_M + gap, w - THICK_M)
+                    } else {
+                        (THICK_M, w - THICK_M - gap)
+                    };
+                    self.add(
+                        name(&format!("wall{k}")),
+                        BoxKind::Wall,
+                        [x - 0.1, y_a, 0.0],
+                        [x + 0.1, y_b, WALL_HEIGHT_M],
+                    );
+                    west = !west;
+                }
+                // Beyond the second wall, on the side away from its gap.
+                let y = if west { 1.3 } else { w - 1.3 };
+                self.goal(i, f, x_goal, y, FLIGHT_HEIGHT_M);
+            }
+            Feature::Pillar => {
+                let side = self.rng.uniform(0.45, 0.65);
+                let y_goal = self.lane(1.3);
+                let on_line = self.rng.uniform(0.0, 1.0) < 2.0 / 3.0;
+                // The midpoint of the leg, or beside it (never closer than 0.7 m to a goal).
+                let (mx, my) = ((self.prev[0] + x_goal) / 2.0, (self.prev[1] + y_goal) / 2.0);
+                let my = if on_line {
+                    my
+                } else if my > w / 2.0 {
+                    my - 1.2
+                } else {
+                    my + 1.2
+                };
+                let my = my.clamp(1.2, w - 1.2);
+                let mx = mx.clamp(x0 + 0.4, x_goal - 0.7 - side);
+                let label = if on_line { "pillar_on_line" } else { "pillar" };
+                self.add(
+                    name(label),
+                    BoxKind::Obstacle,
+                    [mx - side / 2.0, my - side / 2.0, 0.0],
+                    [mx + side / 2.0, my + side / 2.0, WALL_HEIGHT_M],
+                );
+                self.goal(i, f, x_goal, y_goal, FLIGHT_HEIGHT_M);
+            }
+            Feature::Barrier => {
+                let h = self.rng.uniform(0.7, 0.9);
+                let x = x0 + len / 2.0;
+                self.add(
+                    name("barrier"),
+                    BoxKind::Wall,
+                    [x - 0.1, THICK_M, 0.0],
+                    [x + 0.1, w - THICK_M, h],
+                );
+                let y = self.lane(1.3);
+                self.goal(i, f, x_goal, y, FLIGHT_HEIGHT_M);
+            }
+            Feature::Platform => {
+                let h = self.rng.uniform(0.5, 0.8);
+                let half = self.rng.uniform(1.0, 1.4);
+                let c = self.lane(half + 0.1);
+                let (x_a, x_b) = (x0 + 0.8, x0 + len - 0.2);
+                self.add(
+                    name("platform"),
+                    BoxKind::Platform,
+                    [x_a, c - half, 0.0],
+                    [x_b, c + half, h],
+                );
+                // Over the platform, at the flight height above its top (under the walls).
+                let up = (h + FLIGHT_HEIGHT_M).min(WALL_HEIGHT_M - 0.3);
+                self.goal(i, f, (x_a + x_b) / 2.0, c, up);
+            }
+            Feature::Crate => {
+                let size = self.rng.uniform(0.6, 0.9);
+                let h = self.rng.uniform(0.6, LOW_OBSTACLE_MAX_M);
+                let y_goal = self.lane(1.3);
+                // Beside the leg, 0.9-1.2 m off its line, half-way along.
+                let off = self.rng.uniform(0.9, 1.2);
+                let my = (self.prev[1] + y_goal) / 2.0;
+                let my = if my + off + size < w - 0.3 {
+                    my + off
+                } else {
+                    my - off
+                };
+                let my = my.clamp(0.2 + size / 2.0, w - 0.2 - size / 2.0);
+                let mx = (x0 + 0.4 + size / 2.0).max((self.prev[0] + x_goal) / 2.0);
+                let mx = mx.min(x_goal - 0.7 - size / 2.0);
+                self.add(
+                    name("crate"),
+                    BoxKind::Obstacle,
+                    [mx - size / 2.0, my - size / 2.0, 0.0],
+                    [mx + size / 2.0, my + size / 2.0, h],
+                );
+                // A descent: the goal is lower than the flight height.
+                let up = self.rng.uniform(1.0, 1.3);
+                self.goal(i, f, x_goal, y_goal, up);
+            }
+        }
+    }
+}
+
+/// Generates the arena of `seed`.
+pub fn generate(seed: u64, config: &ArenaConfig) -> World {
+    let mut rng = Rng::new(seed ^ 0xA2E4_A000);
+    let width_m = rng.uniform(6.0, 8.0);
+    let cells = config.cells.max(1);
+    // The feature order: a shuffle of the six per block of six cells.
+    let mut order = Vec::with_capacity(cells);
+    while order.len() < cells {
+        let mut block = FEATURES;
+        for k in (1..block.len()).rev() {
+            let j = (rng.next_u64() % (k as u64 + 1)) as usize;
+            block.swap(k, j);
+        }
+        order.extend(block);
+    }
+    order.truncate(cells);
+    let start = [0.8, width_m / 2.0];
+    let mut b = Builder {
+        rng,
+        width_m,
+        boxes: Vec::new(),
+        goals: Vec::new(),
+        prev: start,
+    };
+    let mut x0 = 1.5;
+    let mut gap_west = b.rng.uniform(0.0, 1.0) < 0.5;
+    for (i, f) in order.into_iter().enumerate() {
+        let len = match f {
+            Feature::OffsetWalls => b.rng.uniform(4.0, 4.8),
+            Feature::Platform => b.rng.uniform(3.2, 4.0),
+            _ => b.rng.uniform(3.0, 4.0),
+        };
+        b.cell(i, f, x0, len, gap_west);
+        if f == Feature::OffsetWalls {
+            gap_west = !gap_west;
+        }
+        x0 += len;
+    }
+    let length_m = x0 + 0.5;
+    let mut boxes = vec![
+        wall("wall_south", [0.0, 0.0], [THICK_M, width_m]),
+        wall("wall_north", [length_m - THICK_M, 0.0], [length_m, width_m]),
+        wall("wall_west", [THICK_M, 0.0], [length_m - THICK_M, THICK_M]),
+        wall(
+            "wall_east",
+            [THICK_M, width_m - THICK_M],
+            [length_m - THICK_M, width_m],
+        ),
+    ];
+    boxes.extend(b.boxes);
+    let mut world = World {
+        name: format!("generated_{seed}"),
+        floor_height_m: 0.0,
+        boxes,
+        goals: b.goals,
+        starts: Vec::new(),
+        movers: Vec::new(),
+    };
+    // The take-off pose, then one under each goal for restarts after a failure.
+    let yaw_rad = world_yaw(&mut b.rng);
+    world.starts.push(StartPose {
+        name: "start".into(),
+        north_m: start[0],
+        east_m: start[1],
+        yaw_rad,
+    });
+    // Not over a platform: a take-off from its top would start inside it.
+    let unders: Vec<StartPose> = world
+        .goals
+        .iter()
+        .filter(|g| world.ground_height_m(g.pos_ned_m.x, g.pos_ned_m.y) <= world.floor_height_m)
+        .map(|g| StartPose {
+            name: format!("under_{}", g.name),
+            north_m: g.pos_ned_m.x,
+            east_m: g.pos_ned_m.y,
+            yaw_rad: 0.0,
+        })
+        .collect();
+    world.starts.extend(unders);
+    world
+}
+
+/// A heading within 30 degrees of north, clockwise positive.
+fn world_yaw(rng: &mut Rng) -> f64 {
+    rng.uniform(-30.0, 30.0).to_radians()
+}
+
+fn wall(name: &str, min: [f64; 2], max: [f64; 2]) -> MapBox {
+    MapBox {
+        name: name.into(),
+        kind: BoxKind::Wall,
+        min_m: [min[0], min[1], 0.0],
+        max_m: [max[0], max[1], WALL_HEIGHT_M],
+    }
+}
+
+impl World {
+    /// The map in the map-file format (`world/maps/README.md`); `World::from_toml` reads it
+    /// back to an equal map, up to the millimetre the numbers are written with.
+    pub fn to_toml(&self) -> String {
+        let mut s = String::new();
+        let _ = writeln!(s, "name = {:?}", self.name);
+        let _ = writeln!(s, "floor_height_m = {:.3}", self.floor_height_m);
+        let v = |a: &[f64; 3]| format!("[{:.3}, {:.3}, {:.3}]", a[0], a[1], a[2]);
+        for b in &self.boxes {
+            let kind = match b.kind {
+                BoxKind::Wall => "wall",
+                BoxKind::Obstacle => "obstacle",
+                BoxKind::Platform => "platform",
+            };
+            let _ = write!(
+                s,
+                "\n[[boxes]]\nname = {:?}\nkind = \"{kind}\"\nmin_m = {}\nmax_m = {}\n",
+                b.name,
+                v(&b.min_m),
+                v(&b.max_m)
+            );
+        }
+        for g in &self.goals {
+            let p = [g.pos_ned_m.x, g.pos_ned_m.y, -g.pos_ned_m.z];
+            let _ = write!(s, "\n[[goals]]\nname = {:?}\npos_m = {}\n", g.name, v(&p));
+        }
+        for st in &self.starts {
+            let _ = write!(
+                s,
+                "\n[[starts]]\nname = {:?}\npos_m = [{:.3}, {:.3}]\nyaw_deg = {:.3}\n",
+                st.name,
+                st.north_m,
+                st.east_m,
+                st.yaw_rad.to_degrees()
+            );
+        }
+        s
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn arenas_load_back_have_every_feature_and_differ_by_seed() {
+        for seed in 0..50 {
+            let w = generate(seed, &ArenaConfig::default());
+            let back = World::from_toml(&w.to_toml())
+                .unwrap_or_else(|e| panic!("seed {seed}: {e}\n{}", w.to_toml()));
+            assert_eq!(back.boxes.len(), w.boxes.len());
+            assert_eq!(back.goals.len(), 6);
+            for f in FEATURES {
+                assert!(
+                    w.goals.iter().any(|g| Feature::of_goal(&g.name) == Some(f)),
+                    "seed {seed} lacks {f:?}"
+                );
+            }
+            // Goals keep 0.7 m in plan from every box but platforms.
+            for g in &w.goals {
+                for b in w.boxes.iter().filter(|b| b.kind != BoxKind::Platform) {
+                    let d = (0..2)
+                        .map(|k| {
+                            let p = g.pos_ned_m[k];
+                            (b.min_m[k] - p).max(p - b.max_m[k]).max(0.0).powi(2)
+                        })
+                        .sum::<f64>()
+                        .sqrt();
+                    assert!(
+                        d >= 0.69,
+                        "seed {seed}: {} is {d:.2} m from {}",
+                        g.name,
+                        b.name
+                    );
+                }
+            }
+        }
+        assert_ne!(
+            generate(1, &ArenaConfig::default()),
+            generate(2, &ArenaConfig::default())
+        );
+        assert_eq!(
+            generate(7, &ArenaConfig::default()),
+            generate(7, &ArenaConfig::default())
+        );
+    }
+
+    #[test]
+    fn corridors_gaps_and_low_obstacles_are_in_range() {
+        for seed in 0..50 {
+            let w = generate(seed, &ArenaConfig { cells: 12 });
+            let walls: Vec<&MapBox> = w
+                .boxes
+                .iter()
+                .filter(|b| b.name.contains("corridor_"))
+                .collect();
+            for pair in walls.chunks(2) {
+                let width = pair[1].min_m[1] - pair[0].max_m[1];
+                assert!(
+                    (1.5..=2.5).contains(&width),
+                    "seed {seed}: corridor {width}"
+                );
+            }
+            for b in w
+                .boxes
+                .iter()
+                .filter(|b| b.name.ends_with("barrier") || b.name.ends_with("crate"))
+            {
+                assert!(b.max_m[2] <= LOW_OBSTACLE_MAX_M, "{}", b.name);
+            }
+        }
+    }
+}
