@@ -4,8 +4,10 @@
 //! ordinary map ([`World`]); [`World::to_toml`] writes it in the map format, so validation and
 //! tests load generated arenas like any other map file.
 //!
-//! The route runs north through a row of cells, one feature and one goal per cell. Every
-//! feature kind appears once in each run of six cells, in an order drawn from the seed. Goals
+//! The route is a loop of cells, one feature and one goal per cell: north along the west lane,
+//! round the end of a divider, south along the east lane, so both ends of the route are near
+//! the start. Every feature kind appears once in each run of six cells, in an order drawn
+//! from the seed. Goals
 //! stay at least 0.7 m from every box in plan (platforms excepted: goals hover over them),
 //! and every obstacle a vehicle cannot fly over leaves a way around it, which
 //! `team/tests/arenas.rs` checks with the waypoint graph.
@@ -22,6 +24,12 @@ pub const FLIGHT_HEIGHT_M: f64 = 1.5;
 /// The tallest barrier or crate; at [`FLIGHT_HEIGHT_M`] the vehicle passes 0.5 m above it.
 pub const LOW_OBSTACLE_MAX_M: f64 = 1.0;
 const THICK_M: f64 = 0.1;
+/// Thickness of the wall between the two lanes, metres.
+const DIVIDER_M: f64 = 0.2;
+/// Open floor at the south end (the start, and where the lanes meet), metres.
+const SOUTH_M: f64 = 1.5;
+/// Open floor north of the cells, metres.
+const TURN_M: f64 = 0.6;
 
 /// The obstacle kind of one cell.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -83,69 +91,104 @@ impl Default for ArenaConfig {
     }
 }
 
+/// A lane of the loop in plan: `u` along the direction of flight, `v` across, from the lane's
+/// west face (`v` = 0) to its east face (`v` = width).
+#[derive(Debug, Clone, Copy)]
+struct Lane {
+    /// North of `u` = 0, metres.
+    x_origin_m: f64,
+    /// +1 northbound, -1 southbound.
+    dir: f64,
+    /// East of `v` = 0, metres.
+    y_lo_m: f64,
+    /// Width, metres.
+    width_m: f64,
+}
+
+impl Lane {
+    fn to_map(self, u: f64, v: f64) -> [f64; 2] {
+        [self.x_origin_m + self.dir * u, self.y_lo_m + v]
+    }
+
+    fn to_lane(self, p: [f64; 2]) -> [f64; 2] {
+        [(p[0] - self.x_origin_m) * self.dir, p[1] - self.y_lo_m]
+    }
+}
+
 /// Builds one cell's boxes and goal.
 struct Builder {
     rng: Rng,
-    width_m: f64,
+    lane: Lane,
     boxes: Vec<MapBox>,
     goals: Vec<Goal>,
-    /// The previous goal in plan (north, east): the start for the first cell.
+    /// The previous goal in plan, map frame (north, east): the start for the first cell.
     prev: [f64; 2],
 }
 
 impl Builder {
-    fn add(&mut self, name: String, kind: BoxKind, min_m: [f64; 3], max_m: [f64; 3]) {
+    /// A box given in lane coordinates (`[u, v, up]` corners, in any order along `u`).
+    fn add(&mut self, name: String, kind: BoxKind, a: [f64; 3], b: [f64; 3]) {
+        let (pa, pb) = (self.lane.to_map(a[0], a[1]), self.lane.to_map(b[0], b[1]));
         self.boxes.push(MapBox {
             name,
             kind,
-            min_m,
-            max_m,
+            min_m: [pa[0].min(pb[0]), pa[1].min(pb[1]), a[2].min(b[2])],
+            max_m: [pa[0].max(pb[0]), pa[1].max(pb[1]), a[2].max(b[2])],
         });
     }
 
-    fn goal(&mut self, i: usize, f: Feature, north_m: f64, east_m: f64, up_m: f64) {
+    /// A goal at lane coordinates (`u`, `v`), `up_m` above the floor.
+    fn goal(&mut self, i: usize, f: Feature, u: f64, v: f64, up_m: f64) {
+        let p = self.lane.to_map(u, v);
         self.goals.push(Goal {
             name: format!("g{i}_{}", f.name()),
-            pos_ned_m: Vector3::new(north_m, east_m, -up_m),
+            pos_ned_m: Vector3::new(p[0], p[1], -up_m),
         });
-        self.prev = [north_m, east_m];
+        self.prev = p;
     }
 
-    /// An east coordinate at least `margin_m` from both outer walls.
-    fn lane(&mut self, margin_m: f64) -> f64 {
-        self.rng.uniform(margin_m, self.width_m - margin_m)
+    /// The previous goal in lane coordinates.
+    fn prev_local(&self) -> [f64; 2] {
+        self.lane.to_lane(self.prev)
     }
 
-    /// Fills the cell from `x0` of length `len`; `i` numbers the cell.
+    /// A `v` at least `margin_m` from both faces of the lane.
+    fn across(&mut self, margin_m: f64) -> f64 {
+        self.rng.uniform(margin_m, self.lane.width_m - margin_m)
+    }
+
+    /// Fills the cell from `x0` of length `len` along the lane (lane coordinates: `x` is `u`,
+    /// `y` is `v`); `i` numbers the cell.
     fn cell(&mut self, i: usize, f: Feature, x0: f64, len: f64, gap_west: bool) {
-        let w = self.width_m;
+        let w = self.lane.width_m;
         let name = |s: &str| format!("c{i}_{s}");
         let x_goal = x0 + len - 0.7;
         match f {
             Feature::Corridor => {
+                // Between the outer wall and a wall along the lane, 1.5-2.5 m from it (the
+                // divider may not run beside this cell).
                 let cw = self.rng.uniform(1.5, 2.5);
-                let c = self.lane(cw / 2.0 + 0.9);
+                let west = self.lane.dir > 0.0;
                 let (x_a, x_b) = (x0 + 0.3, x0 + len - 0.3);
-                for (s, y) in [("west", c - cw / 2.0 - THICK_M), ("east", c + cw / 2.0)] {
-                    self.add(
-                        name(&format!("corridor_{s}")),
-                        BoxKind::Wall,
-                        [x_a, y, 0.0],
-                        [x_b, y + THICK_M, WALL_HEIGHT_M],
-                    );
-                }
+                let (y, c) = if west {
+                    (cw, cw / 2.0)
+                } else {
+                    (w - cw - THICK_M, w - cw / 2.0)
+                };
+                self.add(
+                    name("corridor_wall"),
+                    BoxKind::Wall,
+                    [x_a, y, 0.0],
+                    [x_b, y + THICK_M, WALL_HEIGHT_M],
+                );
                 self.goal(i, f, x0 + len / 2.0, c, FLIGHT_HEIGHT_M);
             }
             Feature::OffsetWalls => {
                 let mut west = gap_west;
                 for (k, frac) in [0.25, 0.55].into_iter().enumerate() {
-                    let gap = self.rng.uniform(1.5, 2.5);
+                    let gap = self.rng.uniform(1.5, 2.5f64.min(w - 1.2));
                     let x = x0 + len * frac;
-                    let (y_a, y_b) = if west {
-                        (THICK_M + gap, w - THICK_M)
-                    } else {
-                        (THICK_M, w - THICK_M - gap)
-                    };
+                    let (y_a, y_b) = if west { (gap, w) } else { (0.0, w - gap) };
                     self.add(
                         name(&format!("wall{k}")),
                         BoxKind::Wall,
@@ -160,10 +203,11 @@ impl Builder {
             }
             Feature::Pillar => {
                 let side = self.rng.uniform(0.45, 0.65);
-                let y_goal = self.lane(1.3);
+                let y_goal = self.across(1.3);
                 let on_line = self.rng.uniform(0.0, 1.0) < 2.0 / 3.0;
+                let prev = self.prev_local();
                 // The midpoint of the leg, or beside it (never closer than 0.7 m to a goal).
-                let (mx, my) = ((self.prev[0] + x_goal) / 2.0, (self.prev[1] + y_goal) / 2.0);
+                let (mx, my) = ((prev[0] + x_goal) / 2.0, (prev[1] + y_goal) / 2.0);
                 let my = if on_line {
                     my
                 } else if my > w / 2.0 {
@@ -188,16 +232,17 @@ impl Builder {
                 self.add(
                     name("barrier"),
                     BoxKind::Wall,
-                    [x - 0.1, THICK_M, 0.0],
-                    [x + 0.1, w - THICK_M, h],
+                    [x - 0.1, 0.0, 0.0],
+                    [x + 0.1, w, h],
                 );
-                let y = self.lane(1.3);
+                let y = self.across(1.3);
                 self.goal(i, f, x_goal, y, FLIGHT_HEIGHT_M);
             }
             Feature::Platform => {
                 let h = self.rng.uniform(0.5, 0.8);
                 let half = self.rng.uniform(1.0, 1.4);
-                let c = self.lane(half + 0.1);
+                let half = half.min(w / 2.0 - 0.2);
+                let c = self.across(half + 0.1);
                 let (x_a, x_b) = (x0 + 0.8, x0 + len - 0.2);
                 self.add(
                     name("platform"),
@@ -212,17 +257,18 @@ impl Builder {
             Feature::Crate => {
                 let size = self.rng.uniform(0.6, 0.9);
                 let h = self.rng.uniform(0.6, LOW_OBSTACLE_MAX_M);
-                let y_goal = self.lane(1.3);
+                let y_goal = self.across(1.3);
+                let prev = self.prev_local();
                 // Beside the leg, 0.9-1.2 m off its line, half-way along.
                 let off = self.rng.uniform(0.9, 1.2);
-                let my = (self.prev[1] + y_goal) / 2.0;
+                let my = (prev[1] + y_goal) / 2.0;
                 let my = if my + off + size < w - 0.3 {
                     my + off
                 } else {
                     my - off
                 };
                 let my = my.clamp(0.2 + size / 2.0, w - 0.2 - size / 2.0);
-                let mx = (x0 + 0.4 + size / 2.0).max((self.prev[0] + x_goal) / 2.0);
+                let mx = (x0 + 0.4 + size / 2.0).max((prev[0] + x_goal) / 2.0);
                 let mx = mx.min(x_goal - 0.7 - size / 2.0);
                 self.add(
                     name("crate"),
@@ -241,7 +287,7 @@ impl Builder {
 /// Generates the arena of `seed`.
 pub fn generate(seed: u64, config: &ArenaConfig) -> World {
     let mut rng = Rng::new(seed ^ 0xA2E4_A000);
-    let width_m = rng.uniform(6.0, 8.0);
+    let width_m = rng.uniform(7.0, 8.5);
     let cells = config.cells.max(1);
     // The feature order: a shuffle of the six per block of six cells.
     let mut order = Vec::with_capacity(cells);
@@ -254,29 +300,64 @@ pub fn generate(seed: u64, config: &ArenaConfig) -> World {
         order.extend(block);
     }
     order.truncate(cells);
-    let start = [0.8, width_m / 2.0];
+    // Two lanes, west northbound and east southbound: both ends of the route are near the
+    // start, so a route flown in reverse starts with a short leg too.
+    let lane_w = (width_m - 2.0 * THICK_M - DIVIDER_M) / 2.0;
+    let (west_cells, east_cells) = (cells.div_ceil(2), cells / 2);
+    let lens: Vec<f64> = order
+        .iter()
+        .map(|f| match f {
+            Feature::OffsetWalls => rng.uniform(4.0, 4.8),
+            Feature::Platform => rng.uniform(3.2, 4.0),
+            _ => rng.uniform(3.0, 4.0),
+        })
+        .collect();
+    let west_len: f64 = lens[..west_cells].iter().sum();
+    let east_len: f64 = lens[west_cells..].iter().sum();
+    let x_top = SOUTH_M + west_len.max(east_len);
+    let length_m = x_top + TURN_M + THICK_M;
+    // The divider runs only beside the middle cells: the lanes' first and last cells share
+    // open floor, so no leg (the turn, or the start to the route's last goal) has a wall
+    // straight across it with its goal behind, a trap for any potential-field controller.
+    let divider = (east_cells > 0).then(|| {
+        let west_mid = (SOUTH_M + lens[0], SOUTH_M + west_len - lens[west_cells - 1]);
+        let east_mid = (x_top - east_len + lens[cells - 1], x_top - lens[west_cells]);
+        (west_mid.0.max(east_mid.0), west_mid.1.min(east_mid.1))
+    });
+    let west = Lane {
+        x_origin_m: SOUTH_M,
+        dir: 1.0,
+        y_lo_m: THICK_M,
+        width_m: lane_w,
+    };
+    let east = Lane {
+        x_origin_m: x_top,
+        dir: -1.0,
+        y_lo_m: THICK_M + lane_w + DIVIDER_M,
+        width_m: lane_w,
+    };
+    let start = [0.8, THICK_M + lane_w / 2.0];
     let mut b = Builder {
         rng,
-        width_m,
+        lane: west,
         boxes: Vec::new(),
         goals: Vec::new(),
         prev: start,
     };
-    let mut x0 = 1.5;
     let mut gap_west = b.rng.uniform(0.0, 1.0) < 0.5;
+    let mut u0 = 0.0;
     for (i, f) in order.into_iter().enumerate() {
-        let len = match f {
-            Feature::OffsetWalls => b.rng.uniform(4.0, 4.8),
-            Feature::Platform => b.rng.uniform(3.2, 4.0),
-            _ => b.rng.uniform(3.0, 4.0),
-        };
-        b.cell(i, f, x0, len, gap_west);
+        if i == west_cells {
+            b.lane = east;
+            u0 = 0.0;
+        }
+        let len = lens[i];
+        b.cell(i, f, u0, len, gap_west);
         if f == Feature::OffsetWalls {
             gap_west = !gap_west;
         }
-        x0 += len;
+        u0 += len;
     }
-    let length_m = x0 + 0.5;
     let mut boxes = vec![
         wall("wall_south", [0.0, 0.0], [THICK_M, width_m]),
         wall("wall_north", [length_m - THICK_M, 0.0], [length_m, width_m]),
@@ -287,6 +368,10 @@ pub fn generate(seed: u64, config: &ArenaConfig) -> World {
             [length_m - THICK_M, width_m],
         ),
     ];
+    if let Some((from, to)) = divider.filter(|(from, to)| to - from > 0.5) {
+        let y = THICK_M + lane_w;
+        boxes.push(wall("divider", [from, y], [to, y + DIVIDER_M]));
+    }
     boxes.extend(b.boxes);
     let mut world = World {
         name: format!("generated_{seed}"),
@@ -425,13 +510,17 @@ mod tests {
     fn corridors_gaps_and_low_obstacles_are_in_range() {
         for seed in 0..50 {
             let w = generate(seed, &ArenaConfig { cells: 12 });
-            let walls: Vec<&MapBox> = w
-                .boxes
+            // Across a corridor goal, the walls on either side are 1.5-2.5 m apart.
+            for g in w
+                .goals
                 .iter()
-                .filter(|b| b.name.contains("corridor_"))
-                .collect();
-            for pair in walls.chunks(2) {
-                let width = pair[1].min_m[1] - pair[0].max_m[1];
+                .filter(|g| Feature::of_goal(&g.name) == Some(Feature::Corridor))
+            {
+                let across = |dir: f64| {
+                    crate::map::raycast(&w, &g.pos_ned_m, &Vector3::new(0.0, dir, 0.0))
+                        .expect("a wall")
+                };
+                let width = across(1.0) + across(-1.0);
                 assert!(
                     (1.5..=2.5).contains(&width),
                     "seed {seed}: corridor {width}"
