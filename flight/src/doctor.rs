@@ -325,6 +325,14 @@ async fn link(config: &Config, options: DoctorOptions, report: &mut Report) {
     }
 }
 
+/// A stream under watch, whatever its sample type.
+trait Watch {
+    /// Takes what arrived since the last call.
+    fn poll(&mut self, now_ns: u64);
+    /// Adds the finding about the stream.
+    fn judge(&self, system_id: u8, watched: Duration, report: &mut Report);
+}
+
 /// One stream under watch.
 struct Watched<T: SensorPayload> {
     stream: Stream,
@@ -334,14 +342,14 @@ struct Watched<T: SensorPayload> {
 }
 
 impl<T: SensorPayload> Watched<T> {
-    fn open(node: &SensorNode, stream: Stream, report: &mut Report) -> Option<Self> {
+    fn open(node: &SensorNode, stream: Stream, report: &mut Report) -> Option<Box<dyn Watch>> {
         match node.subscriber::<T>(stream) {
-            Ok(sub) => Some(Self {
+            Ok(sub) => Some(Box::new(Self {
                 stream,
                 sub,
                 wake: node.wake_listener(stream).ok(),
                 signals: 0,
-            }),
+            })),
             Err(e) => {
                 report.add(
                     stream.name(),
@@ -355,7 +363,9 @@ impl<T: SensorPayload> Watched<T> {
             }
         }
     }
+}
 
+impl<T: SensorPayload> Watch for Watched<T> {
     fn poll(&mut self, now_ns: u64) {
         self.sub.poll(now_ns);
         if let Some(w) = &self.wake {
@@ -395,7 +405,9 @@ impl<T: SensorPayload> Watched<T> {
         if stats.rejected > 0 {
             problems.push(format!("{} samples rejected by validation", stats.rejected));
         }
-        if self.signals == 0 {
+        if self.wake.is_none() {
+            problems.push("its wake-up event could not be opened".into());
+        } else if self.signals == 0 {
             problems.push(
                 "publishes without signalling its event: the loop falls back to polling (perception/LAYOUT.md)".into(),
             );
@@ -433,47 +445,28 @@ pub fn sensors(system_id: u8, watch: Duration) -> Report {
             return report;
         }
     };
-    let mut imu = Watched::<ImuSample>::open(&node, Stream::Imu, &mut report);
-    let mut scan = Watched::<LidarScan>::open(&node, Stream::Scan, &mut report);
-    let mut fwd = Watched::<DepthImage>::open(&node, Stream::DepthForward, &mut report);
-    let mut down = Watched::<DepthImage>::open(&node, Stream::DepthDown, &mut report);
-    let mut pose = Watched::<SlamPose>::open(&node, Stream::Pose, &mut report);
+    let mut watched: Vec<Box<dyn Watch>> = [
+        Watched::<ImuSample>::open(&node, Stream::Imu, &mut report),
+        Watched::<LidarScan>::open(&node, Stream::Scan, &mut report),
+        Watched::<DepthImage>::open(&node, Stream::DepthForward, &mut report),
+        Watched::<DepthImage>::open(&node, Stream::DepthDown, &mut report),
+        Watched::<SlamPose>::open(&node, Stream::Pose, &mut report),
+    ]
+    .into_iter()
+    .flatten()
+    .collect();
     let start = Instant::now();
     while start.elapsed() < watch {
         let now = monotonic_now_ns();
         // Queues hold a few samples: 1 ms keeps up with the 200 Hz IMU.
-        if let Some(w) = &mut imu {
-            w.poll(now);
-        }
-        if let Some(w) = &mut scan {
-            w.poll(now);
-        }
-        if let Some(w) = &mut fwd {
-            w.poll(now);
-        }
-        if let Some(w) = &mut down {
-            w.poll(now);
-        }
-        if let Some(w) = &mut pose {
+        for w in &mut watched {
             w.poll(now);
         }
         std::thread::sleep(Duration::from_millis(1));
     }
-    let watched = start.elapsed();
-    if let Some(w) = &imu {
-        w.judge(system_id, watched, &mut report);
-    }
-    if let Some(w) = &scan {
-        w.judge(system_id, watched, &mut report);
-    }
-    if let Some(w) = &fwd {
-        w.judge(system_id, watched, &mut report);
-    }
-    if let Some(w) = &down {
-        w.judge(system_id, watched, &mut report);
-    }
-    if let Some(w) = &pose {
-        w.judge(system_id, watched, &mut report);
+    let elapsed = start.elapsed();
+    for w in &watched {
+        w.judge(system_id, elapsed, &mut report);
     }
     report
 }

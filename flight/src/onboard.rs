@@ -78,6 +78,7 @@ impl FlightSummary {
     /// The summary as JSON (for tests and tools).
     pub fn to_json(&self) -> serde_json::Value {
         let (p50, p99) = self.latency_ns();
+        let (c50, c99) = self.compute_ns();
         serde_json::json!({
             "success": self.success(),
             "guidance": self.guidance,
@@ -99,8 +100,8 @@ impl FlightSummary {
             "received": self.loop_stats.received,
             "latency_median_ns": p50,
             "latency_p99_ns": p99,
-            "compute_median_ns": self.compute_ns().0,
-            "compute_p99_ns": self.compute_ns().1,
+            "compute_median_ns": c50,
+            "compute_p99_ns": c99,
             "touchdown_monotonic_ns": self.touchdown_ns,
         })
     }
@@ -108,6 +109,7 @@ impl FlightSummary {
     /// Human-readable summary.
     pub fn render(&self) -> String {
         let (p50, p99) = self.latency_ns();
+        let (c50, c99) = self.compute_ns();
         format!(
             "outcome:        {}\nguidance:       {}\ngoals reached:  {} / {}\ncollisions:     {}\nflight time:    {:.1} s\npath length:    {:.1} m\nmin clearance:  {:.2} m (scan, from the vehicle centre)\nlanded+disarmed:{}\ndecisions:      {} (emergency overrides {}, degraded {})\nrejected samples (imu, scan, fwd, down, pose): {:?}\nsample stamp to setpoint: median {:.1} us, p99 {:.1} us (with the SITL, stamps lag up to one 2.5 ms physics tick; see docs/benchmarks.md)\ndecision compute: median {:.1} us, p99 {:.1} us\nlog:            {} ({} records dropped)\n",
             if self.success() { "SUCCESS" } else { "FAILURE" },
@@ -125,8 +127,8 @@ impl FlightSummary {
             self.loop_stats.rejected,
             p50 as f64 / 1000.0,
             p99 as f64 / 1000.0,
-            self.compute_ns().0 as f64 / 1000.0,
-            self.compute_ns().1 as f64 / 1000.0,
+            c50 as f64 / 1000.0,
+            c99 as f64 / 1000.0,
             self.log_path.display(),
             self.log_dropped,
         ) + &self
@@ -426,38 +428,35 @@ pub async fn fly(
         stop: stop.clone(),
         legs: team.is_some().then_some(legs_rx),
     };
-    // iceoryx2 ports stay on the thread that made them, so the loop thread opens its own.
-    let (ready_tx, ready_rx) = std::sync::mpsc::sync_channel::<Result<(), String>>(1);
+    // iceoryx2 ports stay on the thread that made them, so the loop thread opens its own. It
+    // answers once: how its scheduling went (when asked for real time), then the sensors.
+    type Ready = (Option<Result<(), String>>, Result<(), String>);
+    let (ready_tx, ready_rx) = std::sync::mpsc::sync_channel::<Ready>(1);
     let system_id = config.system_id;
     let priority = config.realtime_priority;
-    let (prio_tx, prio_rx) = std::sync::mpsc::sync_channel::<Result<(), String>>(1);
     let loop_thread = std::thread::Builder::new()
         .name("control".into())
         .spawn(move || {
-            if priority > 0 {
-                let _ = prio_tx.send(crate::realtime::make_current_thread_fifo(priority));
-            }
+            let scheduled =
+                (priority > 0).then(|| crate::realtime::make_current_thread_fifo(priority));
             let opened = SensorNode::new(&format!("flight-v{system_id}"), system_id)
                 .and_then(|node| Subscribers::open(&node).map(|subs| (node, subs)));
             match opened {
                 Ok((_node, subs)) => {
-                    let _ = ready_tx.send(Ok(()));
+                    let _ = ready_tx.send((scheduled, Ok(())));
                     control.run(subs)
                 }
                 Err(e) => {
-                    let _ = ready_tx.send(Err(e.to_string()));
+                    let _ = ready_tx.send((scheduled, Err(e.to_string())));
                     LoopStats::default()
                 }
             }
         })
         .context("control thread")?;
-    match ready_rx.recv() {
-        Ok(Ok(())) => {}
-        Ok(Err(e)) => bail!("sensor transport: {e}"),
-        Err(_) => bail!("control thread ended before opening the sensors"),
-    }
-    // Set before the sensors were opened, so it is known once they are.
-    match prio_rx.try_recv().ok() {
+    let Ok((scheduled, opened)) = ready_rx.recv() else {
+        bail!("control thread ended before opening the sensors");
+    };
+    match scheduled {
         Some(Ok(())) => event(
             &log,
             "realtime",
@@ -469,6 +468,9 @@ pub async fn fly(
             format!("control thread stays at normal priority: {e}"),
         ),
         None => {}
+    }
+    if let Err(e) = opened {
+        bail!("sensor transport: {e}");
     }
     // Events arrive on a std channel (the loop never touches async code); relay them.
     let (async_tx, mut async_rx) = tokio::sync::mpsc::unbounded_channel();

@@ -71,6 +71,14 @@ pub struct VehicleState {
     pub last_statustext: Option<String>,
 }
 
+/// A parameter name as MAVLink's 16-byte, NUL-padded `param_id` (longer names are cut).
+fn param_id(name: &str) -> [u8; 16] {
+    let mut id = [0u8; 16];
+    let n = name.len().min(16);
+    id[..n].copy_from_slice(&name.as_bytes()[..n]);
+    id
+}
+
 /// A PARAM_VALUE's value by its declared type: integers travel byte-wise in the float.
 pub fn decode_param(value: f32, ty: MavParamType) -> f64 {
     match ty {
@@ -469,9 +477,7 @@ impl Vehicle {
     /// # Errors
     /// [`CommandError::ParamNotConfirmed`] when no matching echo arrives.
     pub async fn set_param_f32(&self, name: &str, value: f32) -> Result<(), CommandError> {
-        let mut id = [0u8; 16];
-        let n = name.len().min(16);
-        id[..n].copy_from_slice(&name.as_bytes()[..n]);
+        let id = param_id(name);
         let msg = MavMessage::PARAM_SET(PARAM_SET_DATA {
             param_value: value,
             target_system: self.target_system(),
@@ -500,9 +506,7 @@ impl Vehicle {
     /// # Errors
     /// [`CommandError`] when the request cannot be sent.
     pub async fn read_param(&self, name: &str) -> Result<Option<f64>, CommandError> {
-        let mut id = [0u8; 16];
-        let n = name.len().min(16);
-        id[..n].copy_from_slice(&name.as_bytes()[..n]);
+        let id = param_id(name);
         let msg = MavMessage::PARAM_REQUEST_READ(PARAM_REQUEST_READ_DATA {
             param_index: -1,
             target_system: self.target_system(),

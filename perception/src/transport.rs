@@ -96,6 +96,14 @@ pub enum TransportError {
     Wait(String),
 }
 
+/// The error for a port of service `name` that could not be made.
+fn port_error<E: Debug>(name: &str) -> impl FnOnce(E) -> TransportError + '_ {
+    move |e| TransportError::Port {
+        name: name.to_string(),
+        reason: format!("{e:?}"),
+    }
+}
+
 /// Payload types that can travel as sensor samples.
 pub trait SensorPayload: Debug + Copy + ZeroCopySend + Validate + 'static {
     /// The header of the sample.
@@ -234,18 +242,12 @@ impl SensorNode {
         let publisher = service
             .publisher_builder()
             .create()
-            .map_err(|e| TransportError::Port {
-                name: name.clone(),
-                reason: format!("{e:?}"),
-            })?;
+            .map_err(port_error(&name))?;
         let (_, event) = self.event(stream)?;
         let notifier = event
             .notifier_builder()
             .create()
-            .map_err(|e| TransportError::Port {
-                name: format!("{name} (event)"),
-                reason: format!("{e:?}"),
-            })?;
+            .map_err(port_error(&format!("{name} (event)")))?;
         Ok(SensorPublisher {
             publisher,
             _service: service,
@@ -264,10 +266,7 @@ impl SensorNode {
         let listener = event
             .listener_builder()
             .create()
-            .map_err(|e| TransportError::Port {
-                name: format!("{name} (event)"),
-                reason: format!("{e:?}"),
-            })?;
+            .map_err(port_error(&format!("{name} (event)")))?;
         Ok(WakeListener {
             listener,
             _event: event,
@@ -283,14 +282,10 @@ impl SensorNode {
         stream: Stream,
     ) -> Result<SensorSubscriber<T>, TransportError> {
         let (name, service) = self.service::<T>(stream)?;
-        let subscriber =
-            service
-                .subscriber_builder()
-                .create()
-                .map_err(|e| TransportError::Port {
-                    name: name.clone(),
-                    reason: format!("{e:?}"),
-                })?;
+        let subscriber = service
+            .subscriber_builder()
+            .create()
+            .map_err(port_error(&name))?;
         Ok(SensorSubscriber {
             subscriber,
             service,
