@@ -251,7 +251,13 @@ impl ControlLoop {
             polling: false,
             timed_out: false,
         };
+        // The vision pose for the autopilot waits until the setpoint is out: handing it to the
+        // runtime thread wakes that thread, which would otherwise delay the setpoint.
+        let mut vision: Option<mavlink_bridge::VisionPose> = None;
         loop {
+            if let (Some(v), Some(odometry)) = (vision.take(), &self.odometry) {
+                odometry.set(v);
+            }
             if self.stop.load(Ordering::Relaxed) || self.phase.get() == Phase::Finished {
                 break;
             }
@@ -282,10 +288,10 @@ impl ControlLoop {
             if let Some(p) = subs.pose.poll(now) {
                 est.on_pose(&p);
                 self.log.log(LogRecord::Pose(p));
-                if let Some(odometry) = &self.odometry {
+                if self.odometry.is_some() {
                     let s = est.state();
                     let v = &self.config.vision;
-                    odometry.set(mavlink_bridge::VisionPose {
+                    vision = Some(mavlink_bridge::VisionPose {
                         stamp_us: p.header.stamp_ns / 1000,
                         pos_m: s.pos_ned_m,
                         yaw_rad: s.yaw_rad,

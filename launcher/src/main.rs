@@ -413,11 +413,6 @@ fn validate(
 
 fn main() -> ExitCode {
     let cli = Cli::parse();
-    if matches!(cli.command, Some(Cmd::Train { .. })) {
-        // candle's matrix products on small batches run faster on one thread, and the other
-        // core steps the environments. Set before any thread starts.
-        std::env::set_var("RAYON_NUM_THREADS", "1");
-    }
     match run(cli) {
         Ok(true) => ExitCode::SUCCESS,
         Ok(false) => ExitCode::from(2),

@@ -5,6 +5,8 @@
 
 use mavlink::dialects::common::MavMessage;
 use mavlink::{MavHeader, MavlinkVersion, Message};
+use std::sync::atomic::{AtomicU8, Ordering};
+use std::sync::Arc;
 
 const STX_V1: u8 = 0xFE;
 const STX_V2: u8 = 0xFD;
@@ -274,11 +276,12 @@ impl StreamDecoder {
 }
 
 /// Serialises messages as MAVLink 2 with one sender identity and a per-link sequence number.
-#[derive(Debug, Clone)]
+#[derive(Debug)]
 pub struct Encoder {
     system_id: u8,
     component_id: u8,
-    sequence: u8,
+    /// Shared with the encoders made by [`Encoder::share`]: one sequence per link.
+    sequence: Arc<AtomicU8>,
 }
 
 impl Encoder {
@@ -287,25 +290,46 @@ impl Encoder {
         Self {
             system_id,
             component_id,
-            sequence: 0,
+            sequence: Arc::new(AtomicU8::new(0)),
+        }
+    }
+
+    /// An encoder for the same link that counts the same sequence (lock-free), so frames
+    /// sent from two threads still number one after the other.
+    pub fn share(&self) -> Self {
+        Self {
+            system_id: self.system_id,
+            component_id: self.component_id,
+            sequence: self.sequence.clone(),
+        }
+    }
+
+    fn next_header(&self) -> MavHeader {
+        MavHeader {
+            system_id: u32::from(self.system_id),
+            component_id: self.component_id,
+            sequence: self.sequence.fetch_add(1, Ordering::Relaxed),
         }
     }
 
     /// Appends one MAVLink 2 frame for `msg` to `out` and advances the sequence number.
     pub fn encode(&mut self, msg: &MavMessage, out: &mut Vec<u8>) {
-        let header = MavHeader {
-            system_id: u32::from(self.system_id),
-            component_id: self.component_id,
-            sequence: self.sequence,
-        };
-        self.sequence = self.sequence.wrapping_add(1);
         // Writing into a Vec cannot fail.
-        let _ = mavlink::write_v2_msg(out, header, msg);
+        let _ = mavlink::write_v2_msg(out, self.next_header(), msg);
+    }
+
+    /// Writes one MAVLink 2 frame for `msg` into `buf` without allocating; returns its length,
+    /// or None (and the sequence still advances) if `buf` is too short. 280 bytes always do.
+    pub fn encode_into(&self, msg: &MavMessage, buf: &mut [u8]) -> Option<usize> {
+        let mut w: &mut [u8] = buf;
+        let room = w.len();
+        mavlink::write_v2_msg(&mut w, self.next_header(), msg).ok()?;
+        Some(room - w.len())
     }
 
     /// Sequence number the next frame will carry.
     pub fn next_sequence(&self) -> u8 {
-        self.sequence
+        self.sequence.load(Ordering::Relaxed)
     }
 }
 

@@ -7,9 +7,9 @@ use crate::codec::{decode_datagram, DecodeStats, Encoder, Frame, StreamDecoder};
 use mavlink::dialects::common::MavMessage;
 use std::net::SocketAddr;
 use std::sync::atomic::{AtomicU64, Ordering};
-use std::sync::Arc;
+use std::sync::{Arc, OnceLock};
 use tokio::net::UdpSocket;
-use tokio::sync::{broadcast, mpsc, watch};
+use tokio::sync::{broadcast, mpsc};
 
 /// A parsed connection URL.
 #[derive(Debug, Clone, PartialEq, Eq)]
@@ -112,8 +112,45 @@ pub struct LinkCounters {
 pub struct Link {
     tx: mpsc::Sender<MavMessage>,
     frames: broadcast::Sender<Frame>,
+    direct: Option<Arc<DirectSender>>,
     /// Counters of the link's traffic.
     pub counters: Arc<LinkCounters>,
+}
+
+/// Sends frames of a UDP link from the caller's thread, without waking the link's tasks.
+///
+/// The control loop's setpoint takes this path: handing it to the writer task means waking the
+/// runtime thread, which costs more than everything else between sample and datagram (see
+/// docs/benchmarks.md). A non-blocking `sendto` on loopback never waits. It shares the link's
+/// socket, peer and sequence numbers.
+#[derive(Debug)]
+pub struct DirectSender {
+    socket: std::net::UdpSocket,
+    peer: Arc<OnceLock<SocketAddr>>,
+    encoder: Encoder,
+    counters: Arc<LinkCounters>,
+}
+
+impl DirectSender {
+    /// Encodes `msg` on the stack and sends it now; false if no peer is known yet or the
+    /// socket refused (a full send buffer: the streamer's next tick sends again).
+    pub fn send(&self, msg: &MavMessage) -> bool {
+        let Some(peer) = self.peer.get() else {
+            self.counters
+                .dropped_no_peer
+                .fetch_add(1, Ordering::Relaxed);
+            return false;
+        };
+        let mut buf = [0u8; 280];
+        let Some(n) = self.encoder.encode_into(msg, &mut buf) else {
+            return false;
+        };
+        let sent = self.socket.send_to(&buf[..n], peer).is_ok();
+        if sent {
+            self.counters.frames_out.fetch_add(1, Ordering::Relaxed);
+        }
+        sent
+    }
 }
 
 impl Link {
@@ -123,6 +160,12 @@ impl Link {
     /// [`LinkError::Closed`] once the writer has stopped.
     pub async fn send(&self, msg: MavMessage) -> Result<(), LinkError> {
         self.tx.send(msg).await.map_err(|_| LinkError::Closed)
+    }
+
+    /// The link's sender for the caller's own thread (UDP links; None for serial links, whose
+    /// writes may block).
+    pub fn direct(&self) -> Option<Arc<DirectSender>> {
+        self.direct.clone()
     }
 
     /// A receiver of every frame decoded from now on.
@@ -140,22 +183,18 @@ impl Link {
         let (frames, _) = broadcast::channel(1024);
         let counters = Arc::new(LinkCounters::default());
         let encoder = Encoder::new(system_id, component_id);
-        match url {
+        let direct = match url {
             LinkUrl::UdpIn(addr) => {
-                let socket = UdpSocket::bind(addr)
-                    .await
-                    .map_err(|source| LinkError::Open {
-                        what: format!("udp {addr}"),
-                        source,
-                    })?;
+                let (socket, direct) = udp_pair(addr, None, &encoder, &counters)?;
                 spawn_udp(
-                    Arc::new(socket),
-                    None,
+                    socket,
+                    direct.peer.clone(),
                     encoder,
                     rx,
                     frames.clone(),
                     counters.clone(),
                 );
+                Some(direct)
             }
             LinkUrl::UdpOut(addr) => {
                 let local: SocketAddr = if addr.is_ipv4() {
@@ -170,20 +209,16 @@ impl Link {
                 } else {
                     local
                 };
-                let socket = UdpSocket::bind(bind_to)
-                    .await
-                    .map_err(|source| LinkError::Open {
-                        what: format!("udp {bind_to}"),
-                        source,
-                    })?;
+                let (socket, direct) = udp_pair(bind_to, Some(addr), &encoder, &counters)?;
                 spawn_udp(
-                    Arc::new(socket),
-                    Some(addr),
+                    socket,
+                    direct.peer.clone(),
                     encoder,
                     rx,
                     frames.clone(),
                     counters.clone(),
                 );
+                Some(direct)
             }
             LinkUrl::Serial { path, baud } => {
                 let port = crate::serial::open(&path, baud).map_err(|source| LinkError::Open {
@@ -191,11 +226,13 @@ impl Link {
                     source,
                 })?;
                 spawn_serial(port, encoder, rx, frames.clone(), counters.clone())?;
+                None
             }
-        }
+        };
         Ok(Self {
             tx,
             frames,
+            direct: direct.map(Arc::new),
             counters,
         })
     }
@@ -208,16 +245,46 @@ fn count_rejected(counters: &LinkCounters, before: &DecodeStats, after: &DecodeS
     }
 }
 
+/// Binds `addr` and returns the socket for the link's tasks and a [`DirectSender`] on a
+/// duplicate of the same descriptor (`fixed_peer` for udpout; udpin learns its peer).
+fn udp_pair(
+    addr: SocketAddr,
+    fixed_peer: Option<SocketAddr>,
+    encoder: &Encoder,
+    counters: &Arc<LinkCounters>,
+) -> Result<(Arc<UdpSocket>, DirectSender), LinkError> {
+    let open = |source| LinkError::Open {
+        what: format!("udp {addr}"),
+        source,
+    };
+    let socket = std::net::UdpSocket::bind(addr).map_err(open)?;
+    // Non-blocking for tokio; the duplicate shares the flag, so a direct send never waits.
+    socket.set_nonblocking(true).map_err(open)?;
+    let dup = socket.try_clone().map_err(open)?;
+    let socket = UdpSocket::from_std(socket).map_err(open)?;
+    let peer = Arc::new(OnceLock::new());
+    if let Some(p) = fixed_peer {
+        let _ = peer.set(p);
+    }
+    let direct = DirectSender {
+        socket: dup,
+        peer,
+        encoder: encoder.share(),
+        counters: counters.clone(),
+    };
+    Ok((Arc::new(socket), direct))
+}
+
 fn spawn_udp(
     socket: Arc<UdpSocket>,
-    fixed_peer: Option<SocketAddr>,
+    peer: Arc<OnceLock<SocketAddr>>,
     mut encoder: Encoder,
     mut rx: mpsc::Receiver<MavMessage>,
     frames: broadcast::Sender<Frame>,
     counters: Arc<LinkCounters>,
 ) {
-    let (peer_tx, peer_rx) = watch::channel(fixed_peer);
     let reader_socket = socket.clone();
+    let reader_peer = peer.clone();
     let reader_counters = counters.clone();
     tokio::spawn(async move {
         let mut buf = vec![0u8; 2048];
@@ -228,9 +295,8 @@ fn spawn_udp(
                 Err(e) if e.kind() == std::io::ErrorKind::ConnectionRefused => continue,
                 Err(_) => return,
             };
-            if fixed_peer.is_none() && peer_tx.borrow().is_none() {
-                let _ = peer_tx.send(Some(from));
-            }
+            // The first to speak is the peer (udpin); a fixed peer is already set.
+            let _ = reader_peer.set(from);
             let before = stats;
             decode_datagram(&buf[..n], &mut stats, |f| {
                 reader_counters.frames_in.fetch_add(1, Ordering::Relaxed);
@@ -243,8 +309,7 @@ fn spawn_udp(
     tokio::spawn(async move {
         let mut out = Vec::with_capacity(300);
         while let Some(msg) = rx.recv().await {
-            let peer = *peer_rx.borrow();
-            let Some(peer) = peer else {
+            let Some(&peer) = peer.get() else {
                 counters.dropped_no_peer.fetch_add(1, Ordering::Relaxed);
                 continue;
             };

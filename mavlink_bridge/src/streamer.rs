@@ -4,11 +4,14 @@
 //! the stream. If no fresh command arrives within the watchdog period, the streamer sends a
 //! hover (zero velocity, zero yaw rate) and reports the stall.
 
+use crate::link::DirectSender;
 use crate::px4::Px4Mode;
 use crate::vehicle::{CommandError, Vehicle};
 use mavlink::dialects::common::*;
+use std::sync::atomic::{AtomicBool, AtomicU32, AtomicU64, AtomicU8, Ordering};
+use std::sync::{Arc, OnceLock};
 use std::time::Duration;
-use tokio::sync::watch;
+use tokio::sync::Notify;
 use tokio::time::Instant;
 
 /// Frame of a velocity setpoint.
@@ -84,11 +87,142 @@ pub struct StreamerStatus {
     pub since: Option<Instant>,
 }
 
+/// The latest command, written by the producer and read by the streaming task without a lock:
+/// a sequence lock over atomics (odd sequence while a write is under way).
+#[derive(Debug, Default)]
+struct CommandSlot {
+    seq: AtomicU32,
+    /// 0: no command yet; 1: local NED; 2: body.
+    frame: AtomicU8,
+    vel_m_s: [AtomicU32; 3],
+    yaw_rate_rad_s: AtomicU32,
+    /// When the command was set, ns since the streamer started.
+    at_ns: AtomicU64,
+}
+
+impl CommandSlot {
+    fn write(&self, sp: &VelocitySetpoint, at_ns: u64) {
+        // Writers take the odd sequence in turn (only one producer in practice).
+        let mut s = self.seq.load(Ordering::Relaxed);
+        loop {
+            if s % 2 == 0 {
+                match self.seq.compare_exchange_weak(
+                    s,
+                    s.wrapping_add(1),
+                    Ordering::Acquire,
+                    Ordering::Relaxed,
+                ) {
+                    Ok(_) => break,
+                    Err(now) => s = now,
+                }
+            } else {
+                std::hint::spin_loop();
+                s = self.seq.load(Ordering::Relaxed);
+            }
+        }
+        let frame = match sp.frame {
+            SetpointFrame::LocalNed => 1,
+            SetpointFrame::BodyNed => 2,
+        };
+        self.frame.store(frame, Ordering::Relaxed);
+        for (a, v) in self.vel_m_s.iter().zip(sp.vel_m_s) {
+            a.store(v.to_bits(), Ordering::Relaxed);
+        }
+        self.yaw_rate_rad_s
+            .store(sp.yaw_rate_rad_s.to_bits(), Ordering::Relaxed);
+        self.at_ns.store(at_ns, Ordering::Relaxed);
+        self.seq.store(s.wrapping_add(2), Ordering::Release);
+    }
+
+    fn read(&self) -> Option<(u64, VelocitySetpoint)> {
+        loop {
+            let s = self.seq.load(Ordering::Acquire);
+            if s % 2 == 1 {
+                std::hint::spin_loop();
+                continue;
+            }
+            let frame = self.frame.load(Ordering::Relaxed);
+            let vel = self
+                .vel_m_s
+                .each_ref()
+                .map(|a| f32::from_bits(a.load(Ordering::Relaxed)));
+            let yaw = f32::from_bits(self.yaw_rate_rad_s.load(Ordering::Relaxed));
+            let at = self.at_ns.load(Ordering::Relaxed);
+            std::sync::atomic::fence(Ordering::Acquire);
+            if self.seq.load(Ordering::Relaxed) != s {
+                continue;
+            }
+            let frame = match frame {
+                1 => SetpointFrame::LocalNed,
+                2 => SetpointFrame::BodyNed,
+                _ => return None,
+            };
+            return Some((
+                at,
+                VelocitySetpoint {
+                    frame,
+                    vel_m_s: vel,
+                    yaw_rate_rad_s: yaw,
+                },
+            ));
+        }
+    }
+}
+
+/// State shared by the producer's [`SetpointStreamer::set`] and the streaming task.
+#[derive(Debug)]
+struct Shared {
+    command: CommandSlot,
+    started: std::time::Instant,
+    /// The vehicle's system id as the task last read it (0 before its first HEARTBEAT).
+    target_system: AtomicU8,
+    /// When the last setpoint went out, ns since start (u64::MAX: never).
+    last_sent_ns: AtomicU64,
+    sent: AtomicU64,
+    hovers: AtomicU64,
+    stalls: AtomicU64,
+    stalled: AtomicBool,
+    since: OnceLock<Instant>,
+}
+
+impl Shared {
+    fn now_ns(&self) -> u64 {
+        self.started.elapsed().as_nanos() as u64
+    }
+
+    fn message(&self, sp: &VelocitySetpoint, now_ns: u64) -> MavMessage {
+        setpoint_message(
+            sp,
+            self.target_system.load(Ordering::Relaxed),
+            (now_ns / 1_000_000) as u32,
+        )
+    }
+
+    fn count_sent(&self, now_ns: u64, stale: bool) {
+        self.last_sent_ns.store(now_ns, Ordering::Relaxed);
+        self.sent.fetch_add(1, Ordering::Relaxed);
+        self.since.get_or_init(Instant::now);
+        if stale {
+            self.hovers.fetch_add(1, Ordering::Relaxed);
+            if !self.stalled.swap(true, Ordering::Relaxed) {
+                self.stalls.fetch_add(1, Ordering::Relaxed);
+            }
+        } else {
+            self.stalled.store(false, Ordering::Relaxed);
+        }
+    }
+}
+
 /// Handle to a running setpoint stream.
+///
+/// On a UDP link, [`SetpointStreamer::set`] sends the new setpoint from the caller's thread at
+/// once, and the task only fills the gaps at the fixed rate (and sends hovers when the
+/// producer stalls). On a serial link, `set` wakes the task, which sends.
 #[derive(Debug)]
 pub struct SetpointStreamer {
-    command: watch::Sender<Option<(Instant, VelocitySetpoint)>>,
-    status: watch::Receiver<StreamerStatus>,
+    shared: Arc<Shared>,
+    direct: Option<Arc<DirectSender>>,
+    wake: Arc<Notify>,
     task: tokio::task::JoinHandle<()>,
 }
 
@@ -101,78 +235,99 @@ impl SetpointStreamer {
         } else {
             50.0
         };
-        // No command yet means hover without a stall: the producer has not started.
-        let (cmd_tx, cmd_rx) = watch::channel(None);
-        let (status_tx, status_rx) = watch::channel(StreamerStatus::default());
+        let period = Duration::from_secs_f64(1.0 / rate_hz);
+        let shared = Arc::new(Shared {
+            command: CommandSlot::default(),
+            started: std::time::Instant::now(),
+            target_system: AtomicU8::new(vehicle.target_system()),
+            last_sent_ns: AtomicU64::new(u64::MAX),
+            sent: AtomicU64::new(0),
+            hovers: AtomicU64::new(0),
+            stalls: AtomicU64::new(0),
+            stalled: AtomicBool::new(false),
+            since: OnceLock::new(),
+        });
+        let direct = vehicle.link().direct();
+        let wake = Arc::new(Notify::new());
         let link = vehicle.link().clone();
         let vehicle = vehicle.clone();
+        let task_shared = shared.clone();
+        let task_wake = wake.clone();
         let task = tokio::spawn(async move {
-            let mut tick = tokio::time::interval(Duration::from_secs_f64(1.0 / rate_hz));
+            let shared = task_shared;
+            let mut tick = tokio::time::interval(period);
             tick.set_missed_tick_behavior(tokio::time::MissedTickBehavior::Skip);
-            let started = Instant::now();
-            let mut cmd_rx = cmd_rx;
+            let period_ns = period.as_nanos() as u64;
+            let watchdog_ns = watchdog.as_nanos() as u64;
             loop {
-                // Send at the fixed rate, and at once when a fresh command arrives, so the
-                // latency from decision to wire is not a tick period.
-                let now = tokio::select! {
-                    t = tick.tick() => t,
-                    changed = cmd_rx.changed() => {
-                        if changed.is_err() {
-                            return;
-                        }
-                        tick.reset();
-                        Instant::now()
-                    }
-                };
-                let latest = *cmd_rx.borrow_and_update();
-                let (stale, sp) = match latest {
+                // Send at the fixed rate, and at once when woken for a fresh command (serial
+                // links), so the latency from decision to wire is not a tick period.
+                tokio::select! {
+                    _ = tick.tick() => {}
+                    _ = task_wake.notified() => tick.reset(),
+                }
+                shared
+                    .target_system
+                    .store(vehicle.target_system(), Ordering::Relaxed);
+                let now_ns = shared.now_ns();
+                // A setpoint sent within the period (directly, by the producer) stands for
+                // this tick: the stream keeps its rate rather than doubling it.
+                let last = shared.last_sent_ns.load(Ordering::Relaxed);
+                if last != u64::MAX && now_ns.saturating_sub(last) < period_ns * 9 / 10 {
+                    continue;
+                }
+                let (stale, sp) = match shared.command.read() {
                     None => (false, VelocitySetpoint::HOVER),
-                    Some((at, _)) if now.saturating_duration_since(at) > watchdog => {
+                    Some((at, _)) if now_ns.saturating_sub(at) > watchdog_ns => {
                         (true, VelocitySetpoint::HOVER)
                     }
                     Some((_, sp)) => (false, sp),
                 };
-                let msg = setpoint_message(
-                    &sp,
-                    vehicle.target_system(),
-                    now.duration_since(started).as_millis() as u32,
-                );
-                if link.send(msg).await.is_err() {
+                if link.send(shared.message(&sp, now_ns)).await.is_err() {
                     return;
                 }
-                status_tx.send_modify(|s| {
-                    s.sent += 1;
-                    s.since.get_or_insert(started);
-                    if stale {
-                        s.hovers += 1;
-                        if !s.stalled {
-                            s.stalls += 1;
-                        }
-                    }
-                    s.stalled = stale;
-                });
+                shared.count_sent(now_ns, stale);
             }
         });
         Self {
-            command: cmd_tx,
-            status: status_rx,
+            shared,
+            direct,
+            wake,
             task,
         }
     }
 
-    /// Replaces the command being streamed; returns false and keeps the old one for a
-    /// non-finite command (which keeps ageing, so the watchdog still takes over).
+    /// Replaces the command being streamed and sends it now; returns false and keeps the old
+    /// one for a non-finite command (which keeps ageing, so the watchdog still takes over).
     pub fn set(&self, sp: VelocitySetpoint) -> bool {
         if !sp.is_finite() {
             return false;
         }
-        self.command.send_replace(Some((Instant::now(), sp)));
+        let now_ns = self.shared.now_ns();
+        self.shared.command.write(&sp, now_ns);
+        match &self.direct {
+            Some(direct) => {
+                // Nothing to send to yet (no first datagram from a udpin peer): the task's
+                // ticks keep trying.
+                if direct.send(&self.shared.message(&sp, now_ns)) {
+                    self.shared.count_sent(now_ns, false);
+                }
+            }
+            None => self.wake.notify_one(),
+        }
         true
     }
 
     /// What the streamer has done so far.
     pub fn status(&self) -> StreamerStatus {
-        *self.status.borrow()
+        let s = &self.shared;
+        StreamerStatus {
+            sent: s.sent.load(Ordering::Relaxed),
+            hovers: s.hovers.load(Ordering::Relaxed),
+            stalled: s.stalled.load(Ordering::Relaxed),
+            stalls: s.stalls.load(Ordering::Relaxed),
+            since: s.since.get().copied(),
+        }
     }
 
     /// Stops streaming (PX4 will take its offboard-loss failsafe).
@@ -201,5 +356,96 @@ impl Vehicle {
         let ready_at = since + pre_stream;
         tokio::time::sleep_until(ready_at).await;
         self.set_mode(Px4Mode::Offboard).await
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::codec::{decode_datagram, DecodeStats};
+    use crate::BridgeConfig;
+
+    /// Receives datagrams until one carries a setpoint; returns its sequence and velocity.
+    fn recv_setpoint(px4: &std::net::UdpSocket) -> Option<(u8, [f32; 3])> {
+        let mut buf = [0u8; 512];
+        loop {
+            let n = px4.recv(&mut buf).ok()?;
+            let mut got = None;
+            decode_datagram(&buf[..n], &mut DecodeStats::default(), |f| {
+                if let MavMessage::SET_POSITION_TARGET_LOCAL_NED(d) = &f.msg {
+                    got = Some((f.header.sequence, [d.vx, d.vy, d.vz]));
+                }
+            });
+            if got.is_some() {
+                return got;
+            }
+        }
+    }
+
+    #[tokio::test(flavor = "current_thread")]
+    async fn set_sends_from_the_callers_thread_and_shares_the_sequence() {
+        let px4 = std::net::UdpSocket::bind("127.0.0.1:0").expect("bind");
+        px4.set_read_timeout(Some(Duration::from_secs(2)))
+            .expect("timeout");
+        let addr = px4.local_addr().expect("addr");
+        let v = Vehicle::connect(&format!("udpout:{addr}"), BridgeConfig::default())
+            .await
+            .expect("link");
+        let s = SetpointStreamer::start(&v, 50.0, Duration::from_millis(500));
+        // Let the task stream a few hovers.
+        tokio::time::sleep(Duration::from_millis(100)).await;
+        px4.set_nonblocking(true).expect("nb");
+        let mut last_seq = None;
+        while let Some((seq, _)) = recv_setpoint(&px4) {
+            last_seq = Some(seq);
+        }
+        let last_seq = last_seq.expect("the task streamed hovers");
+        px4.set_nonblocking(false).expect("blocking");
+        // No await between set and recv: on a current-thread runtime the task cannot run, so
+        // the datagram can only have come from set() itself.
+        assert!(s.set(VelocitySetpoint {
+            frame: SetpointFrame::BodyNed,
+            vel_m_s: [1.5, -0.5, 0.25],
+            yaw_rate_rad_s: 0.1,
+        }));
+        let (seq, vel) = recv_setpoint(&px4).expect("direct setpoint");
+        assert_eq!(vel, [1.5, -0.5, 0.25]);
+        assert_eq!(
+            seq,
+            last_seq.wrapping_add(1),
+            "one sequence for task and direct sends"
+        );
+        // A non-finite command is refused and nothing is sent for it.
+        assert!(!s.set(VelocitySetpoint {
+            vel_m_s: [f32::NAN, 0.0, 0.0],
+            ..VelocitySetpoint::HOVER
+        }));
+        // The task keeps streaming the last good command, then hovers once it is stale.
+        tokio::time::sleep(Duration::from_millis(100)).await;
+        px4.set_nonblocking(true).expect("nb");
+        let (_, vel) = recv_setpoint(&px4).expect("resend");
+        assert_eq!(vel, [1.5, -0.5, 0.25]);
+        tokio::time::sleep(Duration::from_millis(700)).await;
+        let mut newest = None;
+        while let Some((_, vel)) = recv_setpoint(&px4) {
+            newest = Some(vel);
+        }
+        assert_eq!(newest, Some([0.0; 3]), "stale command replaced by a hover");
+        let st = s.status();
+        assert!(st.stalled && st.stalls == 1 && st.hovers > 0, "{st:?}");
+        s.stop();
+    }
+
+    #[test]
+    fn command_slot_reads_what_was_written() {
+        let slot = CommandSlot::default();
+        assert!(slot.read().is_none(), "no command yet");
+        let sp = VelocitySetpoint {
+            frame: SetpointFrame::LocalNed,
+            vel_m_s: [0.5, 2.0, -1.0],
+            yaw_rate_rad_s: -0.3,
+        };
+        slot.write(&sp, 42);
+        assert_eq!(slot.read(), Some((42, sp)));
     }
 }

@@ -1,11 +1,14 @@
 //! TD3 (Fujimoto et al. 2018; REFERENCE.md section 4): twin critics with clipped double-Q
 //! targets, delayed actor updates, target-policy smoothing; Adam; a uniform replay buffer.
 //!
-//! Noise comes from the caller's seeded generator (not candle's), so a seeded run repeats.
+//! The networks are `policy::net::batch` networks: flat parameters, batched forward and
+//! backward passes over `matrixmultiply`, no allocation after the first update. An earlier
+//! version ran on candle; `train/tests/reference/candle_td3.rs` keeps it as the independent
+//! implementation that the parity test and the benchmark compare against.
+//!
+//! Noise comes from the caller's seeded generator, so a seeded run repeats.
 
-use crate::nets::{BranchNet, NetError, Role};
-use candle_core::backprop::GradStore;
-use candle_core::{Device, Result, Tensor, Var};
+use policy::net::batch::{Adam, BatchError, BatchNet, Role, Tape, ACTION_LEN};
 use policy::net::init::NamedTensor;
 use policy::net::{Architecture, INPUT_LEN};
 use serde::Deserialize;
@@ -35,86 +38,6 @@ pub struct Td3Params {
     pub noise_clip: f64,
     /// Exploration noise on the acting policy, standard deviation.
     pub exploration_noise: f64,
-}
-
-/// Adam over a list of variables.
-#[derive(Debug)]
-struct Adam {
-    vars: Vec<Var>,
-    m: Vec<Tensor>,
-    v: Vec<Tensor>,
-    lr: f64,
-    t: i32,
-}
-
-impl Adam {
-    const B1: f64 = 0.9;
-    const B2: f64 = 0.999;
-    const EPS: f64 = 1e-8;
-
-    fn new(vars: Vec<Var>, lr: f64) -> Result<Self> {
-        let m = vars
-            .iter()
-            .map(|v| v.as_tensor().zeros_like())
-            .collect::<Result<Vec<_>>>()?;
-        let v = m.clone();
-        Ok(Self {
-            vars,
-            m,
-            v,
-            lr,
-            t: 0,
-        })
-    }
-
-    fn step(&mut self, grads: &GradStore) -> Result<()> {
-        self.t += 1;
-        let c1 = 1.0 - Self::B1.powi(self.t);
-        let c2 = 1.0 - Self::B2.powi(self.t);
-        for ((var, m), v) in self.vars.iter().zip(&mut self.m).zip(&mut self.v) {
-            let Some(g) = grads.get(var.as_tensor()) else {
-                continue;
-            };
-            *m = (m.affine(Self::B1, 0.0)? + g.affine(1.0 - Self::B1, 0.0)?)?;
-            *v = (v.affine(Self::B2, 0.0)? + g.sqr()?.affine(1.0 - Self::B2, 0.0)?)?;
-            let step =
-                (m.affine(1.0 / c1, 0.0)? / (v.affine(1.0 / c2, 0.0)?.sqrt()? + Self::EPS)?)?;
-            var.set(&(var.as_tensor() - step.affine(self.lr, 0.0)?)?)?;
-        }
-        Ok(())
-    }
-
-    /// Moments as named tensors (checkpoints).
-    fn state(&self, prefix: &str) -> Vec<(String, &Tensor)> {
-        let mut out = Vec::new();
-        for (i, (m, v)) in self.m.iter().zip(&self.v).enumerate() {
-            out.push((format!("{prefix}.m{i}"), m));
-            out.push((format!("{prefix}.v{i}"), v));
-        }
-        out
-    }
-
-    fn restore(
-        &mut self,
-        prefix: &str,
-        t: i32,
-        get: &dyn Fn(&str) -> Option<Vec<f32>>,
-    ) -> std::result::Result<(), NetError> {
-        for (i, (m, v)) in self.m.iter_mut().zip(&mut self.v).enumerate() {
-            for (key, slot) in [
-                (format!("{prefix}.m{i}"), &mut *m),
-                (format!("{prefix}.v{i}"), v),
-            ] {
-                let data = get(&key).ok_or_else(|| NetError::Checkpoint(key.clone()))?;
-                if data.len() != slot.elem_count() {
-                    return Err(NetError::Checkpoint(key));
-                }
-                *slot = Tensor::from_vec(data, slot.dims(), slot.device())?;
-            }
-        }
-        self.t = t;
-        Ok(())
-    }
 }
 
 /// Transitions, kept flat; the oldest are overwritten once full.
@@ -184,34 +107,40 @@ impl Replay {
         self.len = (self.len + 1).min(self.cap);
     }
 
-    fn sample(&self, n: usize, rng: &mut Rng, dev: &Device) -> Result<Batch> {
-        let (mut o, mut no) = (Vec::with_capacity(n * INPUT_LEN), Vec::new());
-        no.reserve(n * INPUT_LEN);
-        let (mut a, mut r, mut nd) = (Vec::with_capacity(n * 3), Vec::new(), Vec::new());
+    /// Draws `n` transitions uniformly (with replacement) into `out`, consuming one `u64` of
+    /// `rng` per transition.
+    pub fn sample_into(&self, n: usize, rng: &mut Rng, out: &mut Batch) {
+        out.obs.clear();
+        out.next_obs.clear();
+        out.action.clear();
+        out.reward.clear();
+        out.not_done.clear();
         for _ in 0..n {
             let i = (rng.next_u64() % self.len.max(1) as u64) as usize;
-            o.extend_from_slice(&self.obs[i * INPUT_LEN..(i + 1) * INPUT_LEN]);
-            no.extend_from_slice(&self.next_obs[i * INPUT_LEN..(i + 1) * INPUT_LEN]);
-            a.extend_from_slice(&self.action[i * 3..i * 3 + 3]);
-            r.push(self.reward[i]);
-            nd.push(self.not_done[i]);
+            out.obs
+                .extend_from_slice(&self.obs[i * INPUT_LEN..(i + 1) * INPUT_LEN]);
+            out.next_obs
+                .extend_from_slice(&self.next_obs[i * INPUT_LEN..(i + 1) * INPUT_LEN]);
+            out.action.extend_from_slice(&self.action[i * 3..i * 3 + 3]);
+            out.reward.push(self.reward[i]);
+            out.not_done.push(self.not_done[i]);
         }
-        Ok(Batch {
-            obs: Tensor::from_vec(o, (n, INPUT_LEN), dev)?,
-            next_obs: Tensor::from_vec(no, (n, INPUT_LEN), dev)?,
-            action: Tensor::from_vec(a, (n, 3), dev)?,
-            reward: Tensor::from_vec(r, (n, 1), dev)?,
-            not_done: Tensor::from_vec(nd, (n, 1), dev)?,
-        })
     }
 }
 
-struct Batch {
-    obs: Tensor,
-    next_obs: Tensor,
-    action: Tensor,
-    reward: Tensor,
-    not_done: Tensor,
+/// A sampled batch, row-major.
+#[derive(Debug, Default, Clone)]
+pub struct Batch {
+    /// Observation rows, `[n][INPUT_LEN]`.
+    pub obs: Vec<f32>,
+    /// Next observation rows.
+    pub next_obs: Vec<f32>,
+    /// Actions, `[n][3]`.
+    pub action: Vec<f32>,
+    /// Rewards.
+    pub reward: Vec<f32>,
+    /// 0 after a terminal transition, else 1.
+    pub not_done: Vec<f32>,
 }
 
 /// Losses of one update (the actor's only on delayed steps).
@@ -223,148 +152,233 @@ pub struct Losses {
     pub actor: Option<f32>,
 }
 
+/// Why an agent cannot be built or restored.
+#[derive(Debug, thiserror::Error)]
+#[non_exhaustive]
+pub enum Td3Error {
+    /// The architecture has no batched passes.
+    #[error(transparent)]
+    Net(#[from] BatchError),
+    /// A tensor in a checkpoint is missing or has the wrong size.
+    #[error("checkpoint tensor `{0}` is missing or has the wrong shape")]
+    Checkpoint(String),
+}
+
+/// Buffers reused by every update.
+#[derive(Debug, Default)]
+struct Scratch {
+    batch: Batch,
+    noise: Vec<f32>,
+    next_a: Vec<f32>,
+    target: Vec<f32>,
+    d_q: Vec<f32>,
+    d_a: Vec<f32>,
+    g_actor: Vec<f32>,
+    g_q1: Vec<f32>,
+    g_q2: Vec<f32>,
+    t_actor: Tape,
+    t_actor_t: Tape,
+    t_q1: Tape,
+    t_q2: Tape,
+    t_q1_t: Tape,
+    t_q2_t: Tape,
+}
+
 /// The agent: actor, twin critics, their targets and optimisers.
 #[derive(Debug)]
 pub struct Td3 {
     /// The policy being trained.
-    pub actor: BranchNet,
-    actor_t: BranchNet,
-    q1: BranchNet,
-    q2: BranchNet,
-    q1_t: BranchNet,
-    q2_t: BranchNet,
+    pub actor: BatchNet,
+    actor_t: BatchNet,
+    q1: BatchNet,
+    q2: BatchNet,
+    q1_t: BatchNet,
+    q2_t: BatchNet,
     opt_actor: Adam,
-    opt_critic: Adam,
+    opt_q1: Adam,
+    opt_q2: Adam,
     params: Td3Params,
     /// Updates done.
     pub updates: u64,
-    dev: Device,
+    scratch: Scratch,
 }
 
 impl Td3 {
-    /// Fresh networks of `arch`'s widths, initialised from `rng`.
+    /// Fresh networks of `arch`'s widths, initialised from `rng` (actor, two critics, then
+    /// the targets, which are set to copies).
     ///
     /// # Errors
-    /// [`NetError`] for an architecture the trainer cannot train.
-    pub fn new(
-        arch: &Architecture,
-        params: Td3Params,
-        rng: &mut Rng,
-    ) -> std::result::Result<Self, NetError> {
-        let actor = BranchNet::new(arch, Role::Actor, rng)?;
-        let q1 = BranchNet::new(arch, Role::Critic, rng)?;
-        let q2 = BranchNet::new(arch, Role::Critic, rng)?;
-        let actor_t = BranchNet::new(arch, Role::Actor, rng)?;
-        let q1_t = BranchNet::new(arch, Role::Critic, rng)?;
-        let q2_t = BranchNet::new(arch, Role::Critic, rng)?;
-        actor_t.copy_from(&actor)?;
-        q1_t.copy_from(&q1)?;
-        q2_t.copy_from(&q2)?;
-        let opt_actor = Adam::new(actor.vars(), params.actor_lr)?;
-        let mut cv = q1.vars();
-        cv.extend(q2.vars());
-        let opt_critic = Adam::new(cv, params.critic_lr)?;
+    /// [`Td3Error::Net`] for an architecture that has no batched passes.
+    pub fn new(arch: &Architecture, params: Td3Params, rng: &mut Rng) -> Result<Self, Td3Error> {
+        let mut uniform = |lo: f64, hi: f64| rng.uniform(lo, hi);
+        let actor = BatchNet::new(arch, Role::Actor, &mut uniform)?;
+        let q1 = BatchNet::new(arch, Role::Critic, &mut uniform)?;
+        let q2 = BatchNet::new(arch, Role::Critic, &mut uniform)?;
+        // The targets' own draws are overwritten, but still taken, so a seed gives the same
+        // networks as it always did.
+        let _ = BatchNet::new(arch, Role::Actor, &mut uniform)?;
+        let _ = BatchNet::new(arch, Role::Critic, &mut uniform)?;
+        let _ = BatchNet::new(arch, Role::Critic, &mut uniform)?;
+        let scratch = Scratch {
+            g_actor: vec![0.0; actor.params.len()],
+            g_q1: vec![0.0; q1.params.len()],
+            g_q2: vec![0.0; q2.params.len()],
+            ..Scratch::default()
+        };
         Ok(Self {
+            opt_actor: Adam::new(actor.params.len(), params.actor_lr),
+            opt_q1: Adam::new(q1.params.len(), params.critic_lr),
+            opt_q2: Adam::new(q2.params.len(), params.critic_lr),
+            actor_t: actor.clone(),
+            q1_t: q1.clone(),
+            q2_t: q2.clone(),
             actor,
-            actor_t,
             q1,
             q2,
-            q1_t,
-            q2_t,
-            opt_actor,
-            opt_critic,
             params,
             updates: 0,
-            dev: Device::Cpu,
+            scratch,
         })
     }
 
     /// One TD3 update from a batch sampled out of `replay`.
-    ///
-    /// # Errors
-    /// A candle error.
-    pub fn update(&mut self, replay: &Replay, rng: &mut Rng) -> Result<Losses> {
+    pub fn update(&mut self, replay: &Replay, rng: &mut Rng) -> Losses {
         let p = self.params;
-        let b = replay.sample(p.batch, rng, &self.dev)?;
-        // Target: r + gamma * not_done * min(Q1', Q2')(s', clip(pi'(s') + clip(noise))).
-        let noise: Vec<f32> = (0..p.batch * 3)
-            .map(|_| rng.gauss(p.target_noise).clamp(-p.noise_clip, p.noise_clip) as f32)
-            .collect();
-        let noise = Tensor::from_vec(noise, (p.batch, 3), &self.dev)?;
-        let next_a = (self.actor_t.forward(&b.next_obs, None)? + noise)?.clamp(-1f32, 1f32)?;
-        let tq1 = self.q1_t.forward(&b.next_obs, Some(&next_a))?;
-        let tq2 = self.q2_t.forward(&b.next_obs, Some(&next_a))?;
-        let target =
-            (b.reward + (tq1.minimum(&tq2)? * b.not_done)?.affine(p.gamma, 0.0)?)?.detach();
-        let q1 = self.q1.forward(&b.obs, Some(&b.action))?;
-        let q2 = self.q2.forward(&b.obs, Some(&b.action))?;
-        let critic_loss =
-            ((q1 - &target)?.sqr()?.mean_all()? + (q2 - &target)?.sqr()?.mean_all()?)?;
-        let grads = critic_loss.backward()?;
-        self.opt_critic.step(&grads)?;
+        let n = p.batch;
+        let sc = &mut self.scratch;
+        replay.sample_into(n, rng, &mut sc.batch);
+        // Target: r + gamma * not_done * min(Q1', Q2')(s', clip(pi'(s') + clip(noise), -1, 1)).
+        sc.noise.clear();
+        sc.noise.extend(
+            (0..n * ACTION_LEN)
+                .map(|_| rng.gauss(p.target_noise).clamp(-p.noise_clip, p.noise_clip) as f32),
+        );
+        let b = &sc.batch;
+        let a_t = self.actor_t.forward(&b.next_obs, None, &mut sc.t_actor_t);
+        sc.next_a.clear();
+        sc.next_a.extend(
+            a_t.iter()
+                .zip(&sc.noise)
+                .map(|(a, e)| (a + e).clamp(-1.0, 1.0)),
+        );
+        let tq1 = self
+            .q1_t
+            .forward(&b.next_obs, Some(&sc.next_a), &mut sc.t_q1_t);
+        let tq2 = self
+            .q2_t
+            .forward(&b.next_obs, Some(&sc.next_a), &mut sc.t_q2_t);
+        let gamma = p.gamma as f32;
+        sc.target.clear();
+        sc.target
+            .extend((0..n).map(|i| b.reward[i] + gamma * b.not_done[i] * tq1[i].min(tq2[i])));
+        // Critics: loss = mean (Q1 - y)^2 + mean (Q2 - y)^2.
+        let mut critic = 0.0f32;
+        for (net, tape, grads, opt) in [
+            (&mut self.q1, &mut sc.t_q1, &mut sc.g_q1, &mut self.opt_q1),
+            (&mut self.q2, &mut sc.t_q2, &mut sc.g_q2, &mut self.opt_q2),
+        ] {
+            let q = net.forward(&b.obs, Some(&b.action), tape);
+            sc.d_q.clear();
+            let mut sq = 0.0f32;
+            for (q, y) in q.iter().zip(&sc.target) {
+                let e = q - y;
+                sq += e * e;
+                sc.d_q.push(2.0 * e / n as f32);
+            }
+            critic += sq / n as f32;
+            net.backward(&b.obs, tape, &sc.d_q, Some(grads), None);
+            opt.step(&mut net.params, grads);
+        }
         self.updates += 1;
         let mut losses = Losses {
-            critic: critic_loss.to_scalar::<f32>()?,
+            critic,
             actor: None,
         };
         if self.updates % u64::from(p.policy_delay.max(1)) == 0 {
-            let a = self.actor.forward(&b.obs, None)?;
-            let actor_loss = self.q1.forward(&b.obs, Some(&a))?.mean_all()?.neg()?;
-            // The gradient reaches the critic's weights too; only the actor's are applied.
-            let grads = actor_loss.backward()?;
-            self.opt_actor.step(&grads)?;
-            losses.actor = Some(actor_loss.to_scalar::<f32>()?);
-            self.actor_t.soft_update(&self.actor, p.tau)?;
-            self.q1_t.soft_update(&self.q1, p.tau)?;
-            self.q2_t.soft_update(&self.q2, p.tau)?;
+            // Actor: loss = -mean Q1(s, pi(s)); the gradient flows through Q1 to the action.
+            let a = self.actor.forward(&b.obs, None, &mut sc.t_actor);
+            sc.next_a.clear();
+            sc.next_a.extend_from_slice(a);
+            let q = self.q1.forward(&b.obs, Some(&sc.next_a), &mut sc.t_q1);
+            losses.actor = Some(-q.iter().sum::<f32>() / n as f32);
+            sc.d_q.clear();
+            sc.d_q.resize(n, -1.0 / n as f32);
+            sc.d_a.resize(n * ACTION_LEN, 0.0);
+            self.q1
+                .backward(&b.obs, &mut sc.t_q1, &sc.d_q, None, Some(&mut sc.d_a));
+            self.actor.backward(
+                &b.obs,
+                &mut sc.t_actor,
+                &sc.d_a,
+                Some(&mut sc.g_actor),
+                None,
+            );
+            self.opt_actor.step(&mut self.actor.params, &sc.g_actor);
+            let tau = p.tau as f32;
+            self.actor_t.soft_update(&self.actor, tau);
+            self.q1_t.soft_update(&self.q1, tau);
+            self.q2_t.soft_update(&self.q2, tau);
         }
-        Ok(losses)
+        losses
     }
 
-    /// Every tensor of the agent by name (networks, targets, optimiser moments): a checkpoint.
-    ///
-    /// # Errors
-    /// A candle error.
-    pub fn state(&self) -> Result<Vec<NamedTensor>> {
+    /// Every tensor of the agent by name (networks, targets, optimiser moments per tensor): a
+    /// checkpoint.
+    pub fn state(&self) -> Vec<NamedTensor> {
         let mut out = Vec::new();
         for (prefix, net) in self.nets() {
-            for (n, shape, data) in net.export()? {
+            for (n, shape, data) in net.export() {
                 out.push((format!("{prefix}.{n}"), shape, data));
             }
         }
-        for (n, t) in self
-            .opt_actor
-            .state("adam_actor")
-            .into_iter()
-            .chain(self.opt_critic.state("adam_critic"))
-        {
-            out.push((n, t.dims().to_vec(), t.flatten_all()?.to_vec1::<f32>()?));
+        let mut i = 0;
+        push_moments(&mut out, "adam_actor", &mut i, &self.actor, &self.opt_actor);
+        let mut i = 0;
+        for (net, opt) in [(&self.q1, &self.opt_q1), (&self.q2, &self.opt_q2)] {
+            push_moments(&mut out, "adam_critic", &mut i, net, opt);
         }
-        Ok(out)
+        out
     }
 
     /// Restores [`Td3::state`] output (looked up by name) and the update count.
     ///
     /// # Errors
-    /// [`NetError::Checkpoint`] for a missing or mis-sized tensor.
+    /// [`Td3Error::Checkpoint`] for a missing or mis-sized tensor.
     pub fn restore(
         &mut self,
         updates: u64,
         get: &dyn Fn(&str) -> Option<Vec<f32>>,
-    ) -> std::result::Result<(), NetError> {
-        for (prefix, net) in self.nets() {
-            net.import(&format!("{prefix}."), get)?;
+    ) -> Result<(), Td3Error> {
+        for (prefix, net) in [
+            ("actor", &mut self.actor),
+            ("actor_target", &mut self.actor_t),
+            ("q1", &mut self.q1),
+            ("q2", &mut self.q2),
+            ("q1_target", &mut self.q1_t),
+            ("q2_target", &mut self.q2_t),
+        ] {
+            net.import(&format!("{prefix}."), get)
+                .map_err(|e| match e {
+                    BatchError::Tensor(k) => Td3Error::Checkpoint(k),
+                    other => Td3Error::Net(other),
+                })?;
         }
         let t = i32::try_from(updates).unwrap_or(i32::MAX);
         let actor_t =
             i32::try_from(updates / u64::from(self.params.policy_delay.max(1))).unwrap_or(i32::MAX);
-        self.opt_actor.restore("adam_actor", actor_t, get)?;
-        self.opt_critic.restore("adam_critic", t, get)?;
+        let mut i = 0;
+        restore_moments(get, "adam_actor", &mut i, &self.actor, &mut self.opt_actor)?;
+        let mut i = 0;
+        restore_moments(get, "adam_critic", &mut i, &self.q1, &mut self.opt_q1)?;
+        restore_moments(get, "adam_critic", &mut i, &self.q2, &mut self.opt_q2)?;
+        self.opt_actor.t = actor_t;
+        self.opt_q1.t = t;
+        self.opt_q2.t = t;
         self.updates = updates;
         Ok(())
     }
 
-    fn nets(&self) -> [(&'static str, &BranchNet); 6] {
+    fn nets(&self) -> [(&'static str, &BatchNet); 6] {
         [
             ("actor", &self.actor),
             ("actor_target", &self.actor_t),
@@ -374,4 +388,56 @@ impl Td3 {
             ("q2_target", &self.q2_t),
         ]
     }
+}
+
+/// Adam's moments, one pair of tensors per parameter tensor (`{prefix}.m{i}`, `.v{i}`), `i`
+/// counting on across the networks that share an optimiser.
+fn push_moments(
+    out: &mut Vec<NamedTensor>,
+    prefix: &str,
+    i: &mut usize,
+    net: &BatchNet,
+    opt: &Adam,
+) {
+    let mut off = 0;
+    for (_, shape) in net.names() {
+        let len: usize = shape.iter().product();
+        out.push((
+            format!("{prefix}.m{i}"),
+            shape.to_vec(),
+            opt.m[off..off + len].to_vec(),
+        ));
+        out.push((
+            format!("{prefix}.v{i}"),
+            shape.to_vec(),
+            opt.v[off..off + len].to_vec(),
+        ));
+        off += len;
+        *i += 1;
+    }
+}
+
+fn restore_moments(
+    get: &dyn Fn(&str) -> Option<Vec<f32>>,
+    prefix: &str,
+    i: &mut usize,
+    net: &BatchNet,
+    opt: &mut Adam,
+) -> Result<(), Td3Error> {
+    let mut off = 0;
+    for (_, shape) in net.names() {
+        let len: usize = shape.iter().product();
+        for (key, slot) in [
+            (format!("{prefix}.m{i}"), &mut opt.m),
+            (format!("{prefix}.v{i}"), &mut opt.v),
+        ] {
+            match get(&key) {
+                Some(v) if v.len() == len => slot[off..off + len].copy_from_slice(&v),
+                _ => return Err(Td3Error::Checkpoint(key)),
+            }
+        }
+        off += len;
+        *i += 1;
+    }
+    Ok(())
 }

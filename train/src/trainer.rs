@@ -9,7 +9,6 @@
 //! a timeout restarts the route.
 
 use crate::env::{EnvConfig, EnvError, TrainEnv};
-use crate::nets::NetError;
 use crate::plot;
 use crate::reward::{Outcome, RewardKind};
 use crate::td3::{Replay, Td3, Td3Params, Transition};
@@ -110,7 +109,7 @@ pub enum TrainError {
     Env(#[from] EnvError),
     /// The networks.
     #[error(transparent)]
-    Net(#[from] NetError),
+    Net(#[from] crate::td3::Td3Error),
     /// Exported weights that the embedded inference refuses (a bug, reported, not hidden).
     #[error("exported weights: {0}")]
     Export(String),
@@ -122,12 +121,6 @@ pub enum TrainError {
         /// What is wrong.
         reason: String,
     },
-}
-
-impl From<candle_core::Error> for TrainError {
-    fn from(e: candle_core::Error) -> Self {
-        TrainError::Net(NetError::Candle(e))
-    }
 }
 
 fn io(path: &Path) -> impl FnOnce(std::io::Error) -> TrainError + '_ {
@@ -285,14 +278,14 @@ pub fn normalisation(use_previous_action: bool) -> Normalisation {
 /// The actor as a manifest and safetensors bytes: what gets committed and what flies.
 ///
 /// # Errors
-/// A candle or serialisation error.
+/// A serialisation error.
 pub fn export_actor(
     td3: &Td3,
     arch: &Architecture,
     norm: &Normalisation,
     trained_by: &str,
 ) -> Result<(Manifest, Vec<u8>), TrainError> {
-    let tensors = td3.actor.export()?;
+    let tensors = td3.actor.export();
     let bytes = init::to_safetensors(&tensors).map_err(TrainError::Export)?;
     let mut m = init::manifest_for(arch.clone(), "actor.safetensors", trained_by);
     m.normalisation = norm.clone();
@@ -675,7 +668,6 @@ pub fn train(
         let (mut cl, mut al, mut na) = (0.0f64, 0.0f64, 0u32);
         let n_losses = losses.len();
         for l in losses {
-            let l = l?;
             cl += f64::from(l.critic);
             if let Some(a) = l.actor {
                 al += f64::from(a);
@@ -794,7 +786,7 @@ pub fn train(
                 }
             }
             // Checkpoint with each validation, and write the curves so far.
-            let st = td3.state()?;
+            let st = td3.state();
             let bytes = init::to_safetensors(&st).map_err(TrainError::Export)?;
             std::fs::write(&ckpt_t, bytes).map_err(io(&ckpt_t))?;
             let meta = CheckpointMeta {

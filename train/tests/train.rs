@@ -1,19 +1,25 @@
 //! The trainer end to end, small: a few hundred TD3 steps against the lockstep SITL (losses
 //! finite, buffer filled, curves, plot and checkpoint written, a resume that carries on), and
-//! parity of the exported actor with the embedded inference that flies it.
+//! parity of the exported actor with the embedded inference that flies it, and of the batched
+//! TD3 with the candle implementation it replaced.
 
 use flight::config::Config;
+use policy::net::batch::Tape;
 use policy::net::init::variant;
 use policy::net::{normalise_row, INPUT_LEN};
 use policy::{Action, Guidance};
+use reference::candle_td3::CandleTd3;
 use std::path::PathBuf;
 use train::env::TrainEnv;
-use train::td3::{Td3, Td3Params};
+use train::td3::{Replay, Td3, Td3Params, Transition};
 use train::trainer::{
     export_actor, guidance_from, load_map, normalisation, train, EnvSection, RunConfig, RunOptions,
     TrainConfig,
 };
 use world::rng::Rng;
+
+#[path = "reference/mod.rs"]
+mod reference;
 
 fn maps(name: &str) -> PathBuf {
     PathBuf::from(env!("CARGO_MANIFEST_DIR"))
@@ -182,14 +188,13 @@ fn exported_actor_matches_the_embedded_inference() {
             vz_up: 0.1,
         });
     }
-    let x = candle_core::Tensor::from_vec(rows, (24, INPUT_LEN), &candle_core::Device::Cpu)
-        .expect("tensor");
-    let theirs = td3
+    // The batched forward pass that trains against the single-sample one that flies.
+    let mut tape = Tape::default();
+    let theirs: Vec<&[f32]> = td3
         .actor
-        .forward(&x, None)
-        .expect("forward")
-        .to_vec2::<f32>()
-        .expect("values");
+        .forward(&rows, None, &mut tape)
+        .chunks_exact(3)
+        .collect();
     let mut worst = 0.0f32;
     for (a, b) in ours.iter().zip(&theirs) {
         for k in 0..3 {
@@ -213,4 +218,71 @@ fn the_bundled_policy_flies_the_default_arena_route_in_lockstep() {
     let score = train::validate::run_once(&world, env, &mut g, 1, false).expect("run");
     assert_eq!(score.goals, 5, "{score}: {:?}", score.failures);
     assert_eq!(score.collisions, 0, "{score}");
+}
+
+#[test]
+fn batched_td3_follows_candle_td3_update_for_update() {
+    let arch = variant("dense").expect("variant");
+    let p = Td3Params {
+        batch: 64,
+        ..params()
+    };
+    // A seed gives both the same networks.
+    let mut ours = Td3::new(&arch, p, &mut Rng::new(11)).expect("td3");
+    let mut theirs = CandleTd3::new(&arch, p, &mut Rng::new(11)).expect("candle");
+    let mut replay = Replay::new(500);
+    let mut fill = Rng::new(5);
+    for i in 0..500 {
+        let obs: Vec<f32> = (0..INPUT_LEN)
+            .map(|_| fill.uniform(-1.0, 1.0) as f32)
+            .collect();
+        let next: Vec<f32> = obs.iter().map(|v| v * 0.9 + 0.05).collect();
+        replay.push(&Transition {
+            obs: &obs,
+            action: [
+                fill.uniform(-1.0, 1.0) as f32,
+                fill.uniform(-1.0, 1.0) as f32,
+                fill.uniform(-1.0, 1.0) as f32,
+            ],
+            reward: fill.uniform(-2.0, 1.0) as f32,
+            next_obs: &next,
+            terminal: i % 40 == 0,
+        });
+    }
+    let (mut ra, mut rb) = (Rng::new(3), Rng::new(3));
+    let mut actor_losses = 0;
+    for step in 0..12 {
+        let a = ours.update(&replay, &mut ra);
+        let b = theirs.update(&replay, &mut rb).expect("candle update");
+        let close = |x: f32, y: f32| (x - y).abs() <= 1e-3 * (1.0 + y.abs());
+        assert!(
+            close(a.critic, b.critic),
+            "step {step}: critic loss {} vs {}",
+            a.critic,
+            b.critic
+        );
+        assert_eq!(a.actor.is_some(), b.actor.is_some(), "same delayed steps");
+        if let (Some(x), Some(y)) = (a.actor, b.actor) {
+            assert!(close(x, y), "step {step}: actor loss {x} vs {y}");
+            actor_losses += 1;
+        }
+    }
+    assert_eq!(actor_losses, 6);
+    // After the updates the actors still agree, and both have moved from where they started.
+    let start = Td3::new(&arch, p, &mut Rng::new(11)).expect("td3");
+    let theirs_w = theirs.actor.export().expect("export");
+    let mut worst = 0.0f32;
+    let mut moved = 0.0f32;
+    for ((name, _, w), (_, _, w0)) in ours.actor.export().iter().zip(start.actor.export()) {
+        let (_, _, c) = theirs_w
+            .iter()
+            .find(|(n, _, _)| n == name)
+            .expect("same tensor names");
+        for ((x, y), z) in w.iter().zip(c).zip(&w0) {
+            worst = worst.max((x - y).abs());
+            moved = moved.max((x - z).abs());
+        }
+    }
+    assert!(moved > 1e-3, "the actor learned nothing: {moved}");
+    assert!(worst < 1e-4, "actors differ by {worst} after 12 updates");
 }

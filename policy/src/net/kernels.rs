@@ -135,11 +135,63 @@ pub fn leaky_relu(x: &mut [f32], slope: f32) {
     }
 }
 
-/// In-place tanh.
+/// In-place tanh ([`tanh_f32`]); 8 lanes at a time where the CPU has AVX2.
 pub fn tanh(x: &mut [f32]) {
-    for v in x {
-        *v = v.tanh();
+    #[cfg(target_arch = "x86_64")]
+    if std::is_x86_feature_detected!("avx2") && std::is_x86_feature_detected!("fma") {
+        // SAFETY: the CPU has the features `tanh_avx2` is compiled for (checked just above).
+        unsafe { tanh_avx2(x) };
+        return;
     }
+    tanh_portable(x);
+}
+
+#[inline(always)]
+fn tanh_portable(x: &mut [f32]) {
+    for v in x {
+        *v = tanh_f32(*v);
+    }
+}
+
+/// The same loop, compiled for AVX2 (the baseline x86-64 target has only 4-lane SSE2).
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2,fma")]
+unsafe fn tanh_avx2(x: &mut [f32]) {
+    tanh_portable(x);
+}
+
+/// tanh as a rational function of odd degree 13 over even degree 6, within a few f32 ulps
+/// of `f32::tanh` (checked by a test). Written without branches or calls so loops over it
+/// vectorise: `f32::tanh` calls libm per element, which made tanh the largest cost of a
+/// training update. The flying and the training forward passes both use it.
+#[inline]
+pub fn tanh_f32(x: f32) -> f32 {
+    // Beyond this, tanh rounds to +-1 in f32.
+    const CLAMP: f32 = 7.905_311;
+    const A: [f32; 7] = [
+        4.893_524_6e-3,
+        6.372_619_3e-4,
+        1.485_722_4e-5,
+        5.122_297e-8,
+        -8.604_672e-11,
+        2.000_188e-13,
+        -2.760_768_5e-16,
+    ];
+    const B: [f32; 4] = [4.893_525e-3, 2.268_434_7e-3, 1.185_347_1e-4, 1.198_258_4e-6];
+    let x = x.clamp(-CLAMP, CLAMP);
+    let x2 = x * x;
+    let p = A[6];
+    let p = p * x2 + A[5];
+    let p = p * x2 + A[4];
+    let p = p * x2 + A[3];
+    let p = p * x2 + A[2];
+    let p = p * x2 + A[1];
+    let p = p * x2 + A[0];
+    let q = B[3];
+    let q = q * x2 + B[2];
+    let q = q * x2 + B[1];
+    let q = q * x2 + B[0];
+    x * p / q
 }
 
 #[cfg(test)]
@@ -163,6 +215,20 @@ mod tests {
         conv2d_same(&w, &[0.0], &input, 1, 3, 4, 3, &mut out);
         assert_eq!(out[0], 0.0);
         assert_eq!(out[5], input[0]);
+    }
+
+    #[test]
+    fn tanh_is_within_a_few_ulps() {
+        let mut worst = 0.0f32;
+        for i in -200_000..=200_000 {
+            let x = i as f32 * 1e-4;
+            worst = worst.max((tanh_f32(x) - x.tanh()).abs());
+        }
+        for x in [-1e30f32, -20.0, 20.0, 1e30, 1e-30, -1e-30, 0.0] {
+            assert!((tanh_f32(x) - x.tanh()).abs() < 1e-6, "{x}");
+        }
+        assert!(worst < 5e-7, "largest difference {worst}");
+        assert!(tanh_f32(f32::NAN).is_nan());
     }
 
     #[test]

@@ -9,6 +9,7 @@
 //! `.bn.{weight,bias,running_mean,running_var}`, `{branch}.fc{j}.{weight,bias}` for branches
 //! `depth`, `lidar`, `state`, then `fusion.fc{j}` and `head`; an MLP has `mlp.fc{j}` and `head`.
 
+pub mod batch;
 pub mod init;
 pub mod kernels;
 pub mod manifest;

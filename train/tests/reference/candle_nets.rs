@@ -1,7 +1,9 @@
-//! The trainer's networks, in candle (autodiff on the CPU): the actor in the layout of a
+//! The trainer's former networks, in candle (autodiff on the CPU): the actor in the layout of a
 //! dense-branch `sar_actor` (so its tensors are what the embedded inference loads), and TD3's
 //! critics of the same branch design with the action joined at the fusion stage
 //! (REFERENCE.md section 2).
+
+#![allow(dead_code)]
 
 use candle_core::{Device, Result, Tensor, Var};
 use policy::net::init::NamedTensor;

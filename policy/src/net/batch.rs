@@ -1,0 +1,727 @@
+//! Batched forward and backward passes of dense-branch `sar_actor` networks: the actor that
+//! flies, and TD3's critics (the same branches, with the action joined at the fusion stage).
+//!
+//! What the trainer learns with. Parameters live in one flat vector, in the tensor order and
+//! PyTorch layout (`[out][in]`) of the safetensors that [`super::load`] reads, so an optimiser
+//! step or a target-network update is one loop, and export is a copy. The matrix products go
+//! through `matrixmultiply` (already linked through nalgebra), whose strides express every
+//! transpose of the backward pass without copying. A [`Tape`] holds every activation and
+//! gradient buffer for one batch size; after the first call nothing allocates.
+//!
+//! The single-sample forward in [`super::SarActor`] is what flies; a test checks that both give
+//! the same actions for the same weights.
+
+use super::init::NamedTensor;
+use super::manifest::Architecture;
+use super::INPUT_LEN;
+use crate::obs::{DEPTH_H, DEPTH_W, SCAN_SECTORS, STATE_LEN};
+
+/// Width of the action the critic takes at its fusion stage.
+pub const ACTION_LEN: usize = 3;
+
+/// Which network a [`BatchNet`] is.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Role {
+    /// Observation to action (tanh head, 3 outputs).
+    Actor,
+    /// Observation and action to Q (linear head, 1 output).
+    Critic,
+}
+
+/// Why a network cannot be built as a [`BatchNet`].
+#[derive(Debug, thiserror::Error, PartialEq, Eq)]
+#[non_exhaustive]
+pub enum BatchError {
+    /// Only dense-branch `sar_actor` networks have batched passes (no convolutions, no batch
+    /// norm, the observation's input sizes).
+    #[error("batched training needs a sar_actor without convolutions or batch norm whose inputs match the observation (variant \"dense\"); {0}")]
+    Unsupported(&'static str),
+    /// A tensor given to [`BatchNet::import`] is missing or has the wrong size.
+    #[error("tensor `{0}` is missing or has the wrong size")]
+    Tensor(String),
+}
+
+#[derive(Debug, Clone, Copy, PartialEq)]
+enum Act {
+    Tanh,
+    Leaky(f32),
+    Linear,
+}
+
+/// One dense layer: offsets of its weights `[n_out][n_in]` and bias in the flat parameters.
+#[derive(Debug, Clone, Copy)]
+struct Layer {
+    n_in: usize,
+    n_out: usize,
+    w: usize,
+    b: usize,
+    act: Act,
+}
+
+/// A dense-branch network with flat parameters.
+#[derive(Debug, Clone)]
+pub struct BatchNet {
+    role: Role,
+    /// Depth, LiDAR and state branches (tanh), then fusion (LeakyReLU) and the head.
+    branches: [Vec<Layer>; 3],
+    fusion: Vec<Layer>,
+    /// Every parameter, in [`BatchNet::names`] order.
+    pub params: Vec<f32>,
+    names: Vec<(String, Vec<usize>, usize)>,
+}
+
+/// Where each branch reads its input in a row of [`INPUT_LEN`] values.
+const BRANCH_INPUT: [(usize, usize); 3] = [
+    (0, DEPTH_W * DEPTH_H),
+    (DEPTH_W * DEPTH_H, SCAN_SECTORS),
+    (DEPTH_W * DEPTH_H + SCAN_SECTORS, STATE_LEN),
+];
+const BRANCH_NAMES: [&str; 3] = ["depth", "lidar", "state"];
+
+impl BatchNet {
+    /// A network of `arch`'s widths, initialised as PyTorch does (uniform in `+-1/sqrt(n_in)`,
+    /// weights then bias, layer by layer) from `uniform(lo, hi)`.
+    ///
+    /// # Errors
+    /// [`BatchError::Unsupported`] for convolutions, batch norm, an MLP or mismatched inputs.
+    pub fn new(
+        arch: &Architecture,
+        role: Role,
+        uniform: &mut dyn FnMut(f64, f64) -> f64,
+    ) -> Result<Self, BatchError> {
+        let Architecture::SarActor {
+            leaky_relu_slope,
+            batch_norm,
+            depth,
+            lidar,
+            state,
+            fusion,
+            ..
+        } = arch
+        else {
+            return Err(BatchError::Unsupported("got an mlp"));
+        };
+        if *batch_norm || !depth.blocks.is_empty() || !lidar.blocks.is_empty() {
+            return Err(BatchError::Unsupported(
+                "this one has convolution blocks or batch norm",
+            ));
+        }
+        if depth.channels * depth.height * depth.width != BRANCH_INPUT[0].1
+            || lidar.channels * lidar.length != BRANCH_INPUT[1].1
+            || state.size != BRANCH_INPUT[2].1
+        {
+            return Err(BatchError::Unsupported(
+                "its inputs do not match the observation",
+            ));
+        }
+        let mut params = Vec::new();
+        let mut names = Vec::new();
+        let mut layer = |name: String, n_in: usize, n_out: usize, act: Act| {
+            let k = 1.0 / (n_in as f64).sqrt();
+            let w = params.len();
+            params.extend((0..n_in * n_out).map(|_| uniform(-k, k) as f32));
+            let b = params.len();
+            params.extend((0..n_out).map(|_| uniform(-k, k) as f32));
+            names.push((format!("{name}.weight"), vec![n_out, n_in], w));
+            names.push((format!("{name}.bias"), vec![n_out], b));
+            Layer {
+                n_in,
+                n_out,
+                w,
+                b,
+                act,
+            }
+        };
+        let widths = [&depth.fc, &lidar.fc, &state.fc];
+        let mut branches: [Vec<Layer>; 3] = Default::default();
+        let mut fusion_in = if role == Role::Critic { ACTION_LEN } else { 0 };
+        for (i, fc) in widths.iter().enumerate() {
+            let mut n_in = BRANCH_INPUT[i].1;
+            for (j, &o) in fc.iter().enumerate() {
+                branches[i].push(layer(
+                    format!("{}.fc{j}", BRANCH_NAMES[i]),
+                    n_in,
+                    o,
+                    Act::Tanh,
+                ));
+                n_in = o;
+            }
+            fusion_in += n_in;
+        }
+        let mut fusion_layers = Vec::new();
+        let mut n_in = fusion_in;
+        for (j, &o) in fusion.iter().enumerate() {
+            let act = Act::Leaky(*leaky_relu_slope);
+            fusion_layers.push(layer(format!("fusion.fc{j}"), n_in, o, act));
+            n_in = o;
+        }
+        let (out, act) = match role {
+            Role::Actor => (3, Act::Tanh),
+            Role::Critic => (1, Act::Linear),
+        };
+        fusion_layers.push(layer("head".into(), n_in, out, act));
+        Ok(Self {
+            role,
+            branches,
+            fusion: fusion_layers,
+            params,
+            names,
+        })
+    }
+
+    /// Actor or critic.
+    pub fn role(&self) -> Role {
+        self.role
+    }
+
+    /// Outputs per row: 3 for the actor, 1 for a critic.
+    pub fn out_len(&self) -> usize {
+        self.fusion.last().map_or(0, |l| l.n_out)
+    }
+
+    /// Tensor names with their shapes, in parameter order.
+    pub fn names(&self) -> impl Iterator<Item = (&str, &[usize])> {
+        self.names
+            .iter()
+            .map(|(n, s, _)| (n.as_str(), s.as_slice()))
+    }
+
+    /// The parameters as named tensors (PyTorch layout), ready for `init::to_safetensors`.
+    pub fn export(&self) -> Vec<NamedTensor> {
+        self.names
+            .iter()
+            .map(|(n, shape, off)| {
+                let len: usize = shape.iter().product();
+                (
+                    n.clone(),
+                    shape.clone(),
+                    self.params[*off..off + len].to_vec(),
+                )
+            })
+            .collect()
+    }
+
+    /// Sets every parameter from `get(prefix + name)`.
+    ///
+    /// # Errors
+    /// [`BatchError::Tensor`] naming the first missing or mis-sized tensor (nothing is changed
+    /// then).
+    pub fn import(
+        &mut self,
+        prefix: &str,
+        get: &dyn Fn(&str) -> Option<Vec<f32>>,
+    ) -> Result<(), BatchError> {
+        let mut staged = self.params.clone();
+        for (n, shape, off) in &self.names {
+            let key = format!("{prefix}{n}");
+            let len: usize = shape.iter().product();
+            match get(&key) {
+                Some(v) if v.len() == len => staged[*off..off + len].copy_from_slice(&v),
+                _ => return Err(BatchError::Tensor(key)),
+            }
+        }
+        self.params = staged;
+        Ok(())
+    }
+
+    /// Polyak averaging: `self = (1 - tau) self + tau other` (same layout).
+    pub fn soft_update(&mut self, other: &BatchNet, tau: f32) {
+        for (a, b) in self.params.iter_mut().zip(&other.params) {
+            *a += tau * (b - *a);
+        }
+    }
+
+    /// Runs a batch: `x` holds rows of [`INPUT_LEN`] normalised inputs, `action` (critics
+    /// only) rows of [`ACTION_LEN`]. Returns the outputs, `[rows][out_len]`, which stay in
+    /// `tape` for [`BatchNet::backward`].
+    ///
+    /// # Panics
+    /// If `x` is not a whole number of rows, or a critic gets no action of as many rows; both
+    /// are programming errors of the trainer, never input.
+    pub fn forward<'t>(&self, x: &[f32], action: Option<&[f32]>, tape: &'t mut Tape) -> &'t [f32] {
+        assert!(x.len() % INPUT_LEN == 0, "whole rows");
+        let rows = x.len() / INPUT_LEN;
+        tape.fit(self, rows);
+        let fusion_in = self.fusion[0].n_in;
+        let mut col = 0;
+        for (i, layers) in self.branches.iter().enumerate() {
+            let (start, _) = BRANCH_INPUT[i];
+            for (j, l) in layers.iter().enumerate() {
+                let (prev, rest) = tape.branch_out[i].split_at_mut(j);
+                let out = &mut rest[0];
+                match prev.last() {
+                    None => self.layer_forward(l, &x[start..], INPUT_LEN, rows, out),
+                    Some(h) => self.layer_forward(l, h, l.n_in, rows, out),
+                }
+            }
+            let (emb, h) = match layers.last() {
+                Some(l) => (l.n_out, &tape.branch_out[i][layers.len() - 1][..]),
+                None => (BRANCH_INPUT[i].1, &x[start..]),
+            };
+            let stride = if layers.is_empty() { INPUT_LEN } else { emb };
+            for r in 0..rows {
+                tape.concat[r * fusion_in + col..r * fusion_in + col + emb]
+                    .copy_from_slice(&h[r * stride..r * stride + emb]);
+            }
+            col += emb;
+        }
+        if self.role == Role::Critic {
+            let a = action.expect("a critic needs the action");
+            assert_eq!(a.len(), rows * ACTION_LEN, "one action per row");
+            for r in 0..rows {
+                tape.concat[r * fusion_in + col..r * fusion_in + col + ACTION_LEN]
+                    .copy_from_slice(&a[r * ACTION_LEN..(r + 1) * ACTION_LEN]);
+            }
+        }
+        for (j, l) in self.fusion.iter().enumerate() {
+            let (prev, rest) = tape.fusion_out.split_at_mut(j);
+            let input = prev.last().map_or(&tape.concat[..], |h| &h[..]);
+            self.layer_forward(l, input, l.n_in, rows, &mut rest[0]);
+        }
+        let last = tape.fusion_out.len() - 1;
+        &tape.fusion_out[last][..rows * self.out_len()]
+    }
+
+    /// Back-propagates `d_out` (the loss gradient of the outputs of the last
+    /// [`BatchNet::forward`] on `x`, `[rows][out_len]`). Writes the parameter gradients to
+    /// `grads` (same layout as `params`) when given, and a critic's action gradient,
+    /// `[rows][3]`, to `d_action` when given. Without `grads`, the branches are skipped.
+    pub fn backward(
+        &self,
+        x: &[f32],
+        tape: &mut Tape,
+        d_out: &[f32],
+        mut grads: Option<&mut [f32]>,
+        d_action: Option<&mut [f32]>,
+    ) {
+        let rows = tape.rows;
+        let n = self.fusion.len();
+        tape.d_fusion[n - 1][..d_out.len()].copy_from_slice(d_out);
+        for j in (0..n).rev() {
+            let l = &self.fusion[j];
+            let (d_prev, d_rest) = tape.d_fusion.split_at_mut(j);
+            let d_in = match d_prev.last_mut() {
+                Some(d) => &mut d[..],
+                None => &mut tape.d_concat[..],
+            };
+            let input = if j == 0 {
+                &tape.concat[..]
+            } else {
+                &tape.fusion_out[j - 1][..]
+            };
+            self.layer_backward(
+                l,
+                input,
+                l.n_in,
+                rows,
+                &tape.fusion_out[j],
+                &mut d_rest[0],
+                grads.as_deref_mut(),
+                Some(d_in),
+            );
+        }
+        let fusion_in = self.fusion[0].n_in;
+        if let Some(da) = d_action {
+            let col = fusion_in - ACTION_LEN;
+            for r in 0..rows {
+                da[r * ACTION_LEN..(r + 1) * ACTION_LEN]
+                    .copy_from_slice(&tape.d_concat[r * fusion_in + col..r * fusion_in + col + 3]);
+            }
+        }
+        let Some(grads) = grads else { return };
+        let mut col = 0;
+        for (i, layers) in self.branches.iter().enumerate() {
+            let Some(last) = layers.last() else {
+                col += BRANCH_INPUT[i].1;
+                continue;
+            };
+            let emb = last.n_out;
+            let d_last = &mut tape.d_branch[i][layers.len() - 1];
+            for r in 0..rows {
+                d_last[r * emb..(r + 1) * emb].copy_from_slice(
+                    &tape.d_concat[r * fusion_in + col..r * fusion_in + col + emb],
+                );
+            }
+            col += emb;
+            for j in (0..layers.len()).rev() {
+                let l = &layers[j];
+                let (d_prev, d_rest) = tape.d_branch[i].split_at_mut(j);
+                let (input, ld): (&[f32], usize) = if j == 0 {
+                    (&x[BRANCH_INPUT[i].0..], INPUT_LEN)
+                } else {
+                    (&tape.branch_out[i][j - 1], l.n_in)
+                };
+                // The observation needs no gradient.
+                let d_in = d_prev.last_mut().map(|d| &mut d[..]);
+                self.layer_backward(
+                    l,
+                    input,
+                    ld,
+                    rows,
+                    &tape.branch_out[i][j],
+                    &mut d_rest[0],
+                    Some(&mut *grads),
+                    d_in,
+                );
+            }
+        }
+    }
+
+    /// `out = act(x W^T + b)` for `rows` rows of `x` (row stride `ld`).
+    fn layer_forward(&self, l: &Layer, x: &[f32], ld: usize, rows: usize, out: &mut [f32]) {
+        let b = &self.params[l.b..l.b + l.n_out];
+        for r in 0..rows {
+            out[r * l.n_out..(r + 1) * l.n_out].copy_from_slice(b);
+        }
+        let w = &self.params[l.w..l.w + l.n_in * l.n_out];
+        // B[i][o] = W[o][i]: the transpose, by strides.
+        gemm(
+            rows,
+            l.n_in,
+            l.n_out,
+            Mat::new(x, ld, 1),
+            Mat::new(w, 1, l.n_in),
+            1.0,
+            MatMut::new(out, l.n_out, 1),
+        );
+        let out = &mut out[..rows * l.n_out];
+        match l.act {
+            Act::Tanh => super::kernels::tanh(out),
+            Act::Leaky(s) => super::kernels::leaky_relu(out, s),
+            Act::Linear => {}
+        }
+    }
+
+    /// Given `d_y` (gradient of the layer's output `y`), turns it into the pre-activation
+    /// gradient in place, writes the weight and bias gradients to `grads` and the input
+    /// gradient to `d_x` (each only when given).
+    #[allow(clippy::too_many_arguments)]
+    fn layer_backward(
+        &self,
+        l: &Layer,
+        x: &[f32],
+        ld: usize,
+        rows: usize,
+        y: &[f32],
+        d_y: &mut [f32],
+        grads: Option<&mut [f32]>,
+        d_x: Option<&mut [f32]>,
+    ) {
+        let len = rows * l.n_out;
+        let d_z = &mut d_y[..len];
+        match l.act {
+            Act::Tanh => d_z
+                .iter_mut()
+                .zip(&y[..len])
+                .for_each(|(d, y)| *d *= 1.0 - y * y),
+            // The sign of the output is the sign of the input (slope > 0).
+            // A select, not a conditional store, so that the loop vectorises.
+            Act::Leaky(s) => d_z
+                .iter_mut()
+                .zip(&y[..len])
+                .for_each(|(d, y)| *d = if *y < 0.0 { *d * s } else { *d }),
+            Act::Linear => {}
+        }
+        let d_z = &d_y[..len];
+        if let Some(g) = grads {
+            // dW[o][i] = sum_r dZ[r][o] x[r][i]
+            gemm(
+                l.n_out,
+                rows,
+                l.n_in,
+                Mat::new(d_z, 1, l.n_out),
+                Mat::new(x, ld, 1),
+                0.0,
+                MatMut::new(&mut g[l.w..l.w + l.n_in * l.n_out], l.n_in, 1),
+            );
+            let gb = &mut g[l.b..l.b + l.n_out];
+            gb.fill(0.0);
+            for r in d_z.chunks_exact(l.n_out) {
+                gb.iter_mut().zip(r).for_each(|(g, d)| *g += d);
+            }
+        }
+        if let Some(d_x) = d_x {
+            // dX[r][i] = sum_o dZ[r][o] W[o][i]
+            gemm(
+                rows,
+                l.n_out,
+                l.n_in,
+                Mat::new(d_z, l.n_out, 1),
+                Mat::new(&self.params[l.w..l.w + l.n_in * l.n_out], l.n_in, 1),
+                0.0,
+                MatMut::new(d_x, l.n_in, 1),
+            );
+        }
+    }
+}
+
+/// Activations and gradient buffers of one network for one batch size.
+#[derive(Debug, Default)]
+pub struct Tape {
+    rows: usize,
+    branch_out: [Vec<Vec<f32>>; 3],
+    d_branch: [Vec<Vec<f32>>; 3],
+    concat: Vec<f32>,
+    d_concat: Vec<f32>,
+    fusion_out: Vec<Vec<f32>>,
+    d_fusion: Vec<Vec<f32>>,
+}
+
+impl Tape {
+    /// Sizes the buffers for `rows` rows of `net` (allocates only when they grow).
+    fn fit(&mut self, net: &BatchNet, rows: usize) {
+        self.rows = rows;
+        let size = |bufs: &mut Vec<Vec<f32>>, layers: &[Layer]| {
+            bufs.resize_with(layers.len(), Vec::new);
+            for (b, l) in bufs.iter_mut().zip(layers) {
+                if b.len() < rows * l.n_out {
+                    b.resize(rows * l.n_out, 0.0);
+                }
+            }
+        };
+        for i in 0..3 {
+            size(&mut self.branch_out[i], &net.branches[i]);
+            size(&mut self.d_branch[i], &net.branches[i]);
+        }
+        size(&mut self.fusion_out, &net.fusion);
+        size(&mut self.d_fusion, &net.fusion);
+        let fusion_in = net.fusion[0].n_in;
+        for b in [&mut self.concat, &mut self.d_concat] {
+            if b.len() < rows * fusion_in {
+                b.resize(rows * fusion_in, 0.0);
+            }
+        }
+    }
+}
+
+/// A read-only strided matrix view.
+struct Mat<'a> {
+    data: &'a [f32],
+    rs: usize,
+    cs: usize,
+}
+
+impl<'a> Mat<'a> {
+    fn new(data: &'a [f32], rs: usize, cs: usize) -> Self {
+        Self { data, rs, cs }
+    }
+}
+
+/// A writable strided matrix view.
+struct MatMut<'a> {
+    data: &'a mut [f32],
+    rs: usize,
+    cs: usize,
+}
+
+impl<'a> MatMut<'a> {
+    fn new(data: &'a mut [f32], rs: usize, cs: usize) -> Self {
+        Self { data, rs, cs }
+    }
+}
+
+/// Highest index + 1 that an `r x c` view with strides `rs`, `cs` touches.
+fn extent(r: usize, c: usize, rs: usize, cs: usize) -> usize {
+    if r == 0 || c == 0 {
+        0
+    } else {
+        (r - 1) * rs + (c - 1) * cs + 1
+    }
+}
+
+/// `C (m x n) = A (m x k) B (k x n) + beta C`.
+fn gemm(m: usize, k: usize, n: usize, a: Mat, b: Mat, beta: f32, c: MatMut) {
+    // The bounds that make the raw-pointer call below sound.
+    assert!(extent(m, k, a.rs, a.cs) <= a.data.len(), "A out of bounds");
+    assert!(extent(k, n, b.rs, b.cs) <= b.data.len(), "B out of bounds");
+    assert!(extent(m, n, c.rs, c.cs) <= c.data.len(), "C out of bounds");
+    if m == 0 || n == 0 {
+        return;
+    }
+    // SAFETY: every element the product reads or writes lies inside the slices (checked
+    // above); `c` is borrowed mutably, so it aliases neither `a` nor `b`.
+    unsafe {
+        matrixmultiply::sgemm(
+            m,
+            k,
+            n,
+            1.0,
+            a.data.as_ptr(),
+            a.rs as isize,
+            a.cs as isize,
+            b.data.as_ptr(),
+            b.rs as isize,
+            b.cs as isize,
+            beta,
+            c.data.as_mut_ptr(),
+            c.rs as isize,
+            c.cs as isize,
+        );
+    }
+}
+
+/// Adam over one flat parameter vector (PyTorch's defaults: betas 0.9, 0.999, eps 1e-8).
+#[derive(Debug, Clone)]
+pub struct Adam {
+    /// First moments.
+    pub m: Vec<f32>,
+    /// Second moments.
+    pub v: Vec<f32>,
+    /// Steps taken.
+    pub t: i32,
+    /// Learning rate.
+    pub lr: f64,
+}
+
+impl Adam {
+    const B1: f64 = 0.9;
+    const B2: f64 = 0.999;
+    const EPS: f64 = 1e-8;
+
+    /// Zero moments for `n` parameters.
+    pub fn new(n: usize, lr: f64) -> Self {
+        Self {
+            m: vec![0.0; n],
+            v: vec![0.0; n],
+            t: 0,
+            lr,
+        }
+    }
+
+    /// One step of `params` down `grads`.
+    pub fn step(&mut self, params: &mut [f32], grads: &[f32]) {
+        self.t += 1;
+        let c1 = (1.0 - Self::B1.powi(self.t)) as f32;
+        let c2 = (1.0 - Self::B2.powi(self.t)) as f32;
+        let (b1, b2) = (Self::B1 as f32, Self::B2 as f32);
+        let (lr, eps) = (self.lr as f32, Self::EPS as f32);
+        for (((p, g), m), v) in params
+            .iter_mut()
+            .zip(grads)
+            .zip(&mut self.m)
+            .zip(&mut self.v)
+        {
+            *m = b1 * *m + (1.0 - b1) * g;
+            *v = b2 * *v + (1.0 - b2) * g * g;
+            *p -= lr * (*m / c1) / ((*v / c2).sqrt() + eps);
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::net::init::variant;
+
+    fn lcg(seed: u64) -> impl FnMut(f64, f64) -> f64 {
+        let mut s = seed;
+        move |lo, hi| {
+            s = s
+                .wrapping_mul(6_364_136_223_846_793_005)
+                .wrapping_add(1_442_695_040_888_963_407);
+            lo + (hi - lo) * ((s >> 11) as f64 / (1u64 << 53) as f64)
+        }
+    }
+
+    fn rows(n: usize) -> Vec<f32> {
+        (0..n * INPUT_LEN)
+            .map(|i| ((i * 37 % 101) as f32 / 50.0 - 1.0) * 0.8)
+            .collect()
+    }
+
+    /// Loss = sum of outputs times fixed weights; its gradient checked by central differences.
+    #[test]
+    fn gradients_match_finite_differences() {
+        let arch = variant("dense").expect("dense");
+        for role in [Role::Actor, Role::Critic] {
+            let mut net = BatchNet::new(&arch, role, &mut lcg(7)).expect("net");
+            let n = 3;
+            let x = rows(n);
+            let a: Vec<f32> = (0..n * 3).map(|i| (i as f32 * 0.3).sin() * 0.9).collect();
+            let act = (role == Role::Critic).then_some(&a[..]);
+            let mut tape = Tape::default();
+            let out_len = net.out_len();
+            let wts: Vec<f32> = (0..n * out_len).map(|i| 1.0 + i as f32 * 0.1).collect();
+            let loss = |net: &BatchNet, tape: &mut Tape, a: Option<&[f32]>| -> f64 {
+                let y = net.forward(&x, a, tape);
+                y.iter().zip(&wts).map(|(y, w)| f64::from(y * w)).sum()
+            };
+            let _ = loss(&net, &mut tape, act);
+            let mut grads = vec![0.0; net.params.len()];
+            let mut d_a = vec![0.0; n * 3];
+            net.backward(
+                &x,
+                &mut tape,
+                &wts,
+                Some(&mut grads),
+                (role == Role::Critic).then_some(&mut d_a[..]),
+            );
+            // A spread of parameters over every layer.
+            let eps = 1e-3f32;
+            for p in (0..net.params.len()).step_by(net.params.len() / 97) {
+                let orig = net.params[p];
+                net.params[p] = orig + eps;
+                let up = loss(&net, &mut tape, act);
+                net.params[p] = orig - eps;
+                let down = loss(&net, &mut tape, act);
+                net.params[p] = orig;
+                let numeric = (up - down) / (2.0 * f64::from(eps));
+                let err = (numeric - f64::from(grads[p])).abs();
+                assert!(
+                    err < 2e-3 * (1.0 + numeric.abs()),
+                    "{role:?} param {p}: numeric {numeric}, analytic {}",
+                    grads[p]
+                );
+            }
+            if role == Role::Critic {
+                for k in 0..n * 3 {
+                    let mut ap = a.clone();
+                    ap[k] += eps;
+                    let up = loss(&net, &mut tape, Some(&ap));
+                    ap[k] -= 2.0 * eps;
+                    let down = loss(&net, &mut tape, Some(&ap));
+                    let numeric = (up - down) / (2.0 * f64::from(eps));
+                    assert!(
+                        (numeric - f64::from(d_a[k])).abs() < 2e-3 * (1.0 + numeric.abs()),
+                        "action {k}: numeric {numeric}, analytic {}",
+                        d_a[k]
+                    );
+                }
+            }
+        }
+    }
+
+    #[test]
+    fn refuses_what_it_cannot_train() {
+        let conv = variant("default").expect("default");
+        assert!(BatchNet::new(&conv, Role::Actor, &mut lcg(1)).is_err());
+        let mlp = variant("mlp37").expect("mlp37");
+        assert!(BatchNet::new(&mlp, Role::Actor, &mut lcg(1)).is_err());
+    }
+
+    #[test]
+    fn import_checks_every_tensor() {
+        let arch = variant("dense").expect("dense");
+        let a = BatchNet::new(&arch, Role::Actor, &mut lcg(1)).expect("net");
+        let mut b = BatchNet::new(&arch, Role::Actor, &mut lcg(2)).expect("net");
+        let tensors = a.export();
+        let get = |k: &str| {
+            tensors
+                .iter()
+                .find(|(n, _, _)| format!("x.{n}") == k)
+                .map(|t| t.2.clone())
+        };
+        b.import("x.", &get).expect("import");
+        assert_eq!(a.params, b.params);
+        let short = |k: &str| {
+            get(k).map(|mut v| {
+                v.pop();
+                v
+            })
+        };
+        let before = b.params.clone();
+        let e = b.import("x.", &short).expect_err("short tensor");
+        assert!(e.to_string().contains("x.depth.fc0.weight"), "{e}");
+        assert_eq!(b.params, before, "nothing changed");
+    }
+}
