@@ -36,6 +36,8 @@ const EVENT_TIMEOUT: Duration = Duration::from_millis(20);
 const FALLBACK_POLL: Duration = Duration::from_millis(1);
 /// Without IMU samples for this long, the loop decides anyway (and finds the IMU stale), ns.
 const WATCHDOG_NS: u64 = 100_000_000;
+/// Slack on a held policy's period, ns (a quarter of the 20 ms decision period).
+const POLICY_SLACK_NS: u64 = 5_000_000;
 /// Log depth images every n-th decision.
 const DEPTH_LOG_EVERY: u64 = 5;
 /// Log the estimate every n-th decision.
@@ -254,6 +256,14 @@ impl ControlLoop {
         // The vision pose for the autopilot waits until the setpoint is out: handing it to the
         // runtime thread wakes that thread, which would otherwise delay the setpoint.
         let mut vision: Option<mavlink_bridge::VisionPose> = None;
+        // A policy trained at a lower decision rate gets a new observation that often and its
+        // action is held in between, as in training; the safety layer still runs on every
+        // decision. A quarter of the 50 Hz period of slack keeps 10 Hz from slipping to 8.3.
+        let policy_period_ns = self
+            .guidance
+            .decision_hz()
+            .map(|hz| (1e9 / f64::from(hz)) as u64);
+        let mut last_policy_ns: Option<u64> = None;
         loop {
             if let (Some(v), Some(odometry)) = (vision.take(), &self.odometry) {
                 odometry.set(v);
@@ -411,7 +421,16 @@ impl ControlLoop {
             let fwd = subs.fwd.latest();
             let compute_from = monotonic_now_ns();
             build(&state, &reference, scan, fwd, prev, &mut obs);
-            let action = self.guidance.decide(&obs).clamped();
+            let due = match (policy_period_ns, last_policy_ns) {
+                (Some(period), Some(last)) => now.saturating_sub(last) + POLICY_SLACK_NS >= period,
+                _ => true,
+            };
+            let action = if due {
+                last_policy_ns = Some(now);
+                self.guidance.decide(&obs).clamped()
+            } else {
+                prev
+            };
             let spread = subs.down.latest().and_then(floor_spread_m);
             let (sp, iv) = safety.apply(action, &obs, spread, body_velocity(&state));
             let computed_ns = monotonic_now_ns();

@@ -46,4 +46,9 @@ pub trait Guidance {
     fn decide(&mut self, obs: &obs::Observation) -> Action;
     /// A short name for logs and summaries.
     fn name(&self) -> &str;
+    /// The rate at which it wants to decide (a learned policy: the rate it was trained at);
+    /// None: on every control decision.
+    fn decision_hz(&self) -> Option<f32> {
+        None
+    }
 }

@@ -283,12 +283,14 @@ pub fn export_actor(
     td3: &Td3,
     arch: &Architecture,
     norm: &Normalisation,
+    decision_hz: f64,
     trained_by: &str,
 ) -> Result<(Manifest, Vec<u8>), TrainError> {
     let tensors = td3.actor.export();
     let bytes = init::to_safetensors(&tensors).map_err(TrainError::Export)?;
     let mut m = init::manifest_for(arch.clone(), "actor.safetensors", trained_by);
     m.normalisation = norm.clone();
+    m.decision_hz = Some(decision_hz as f32);
     Ok((m, bytes))
 }
 
@@ -627,7 +629,7 @@ pub fn train(
         let snapshot = if random {
             None
         } else {
-            let (m, b) = export_actor(&td3, &arch, &norm, &trained_by)?;
+            let (m, b) = export_actor(&td3, &arch, &norm, cfg.env.decision_hz, &trained_by)?;
             Some(guidance_from(&m, &b)?)
         };
         let chunk = cfg.run.chunk.min(
@@ -735,7 +737,7 @@ pub fn train(
         ));
         if states >= next_validation || states >= target_states {
             next_validation += cfg.run.validate_every.max(1);
-            let (m, b) = export_actor(&td3, &arch, &norm, &trained_by)?;
+            let (m, b) = export_actor(&td3, &arch, &norm, cfg.env.decision_hz, &trained_by)?;
             if cfg.run.validation_runs > 0 {
                 let g = guidance_from(&m, &b)?;
                 let score = validate::protocol(

@@ -165,7 +165,7 @@ fn exported_actor_matches_the_embedded_inference() {
     let mut rng = Rng::new(3);
     let td3 = Td3::new(&arch, params(), &mut rng).expect("td3");
     let norm = normalisation(true);
-    let (manifest, bytes) = export_actor(&td3, &arch, &norm, "parity test").expect("export");
+    let (manifest, bytes) = export_actor(&td3, &arch, &norm, 10.0, "parity test").expect("export");
     let mut flying = guidance_from(&manifest, &bytes).expect("the loader takes it");
     // Real observations from the lockstep SITL.
     let flight = Config::bundled().expect("config");

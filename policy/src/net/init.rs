@@ -302,6 +302,7 @@ pub fn manifest_for(arch: Architecture, weights: &str, trained_by: &str) -> Mani
             yaw_rate_rad_s: 1.0,
             vz_m_s: 0.3,
         },
+        decision_hz: None,
         provenance: Provenance {
             trained_by: trained_by.into(),
             date: String::new(),

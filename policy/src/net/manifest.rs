@@ -24,6 +24,11 @@ pub struct Manifest {
     pub normalisation: Normalisation,
     /// What action 1.0 means in physical units.
     pub action_scale: ActionScale,
+    /// Decisions per second the policy was trained at. The flight loop asks it for a new
+    /// action this often and holds the action in between (its safety layer still runs on
+    /// every control decision). Absent: a new action on every control decision.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub decision_hz: Option<f32>,
     /// Where the weights come from.
     pub provenance: Provenance,
 }

@@ -597,6 +597,15 @@ pub fn from_parts(
             "normalisation values must be finite, state_std > 0",
         ));
     }
+    if manifest
+        .decision_hz
+        .is_some_and(|hz| !(hz.is_finite() && hz > 0.0 && hz <= 1000.0))
+    {
+        return Err(manifest_err(
+            path,
+            "decision_hz must be a rate in (0, 1000] decisions per second",
+        ));
+    }
     let st = SafeTensors::deserialize(weights).map_err(|e| LoadError::Weights(e.to_string()))?;
     let t = Tensors { st };
     let network = match &manifest.architecture {
@@ -684,6 +693,7 @@ pub struct PolicyGuidance {
     lidar_in: Vec<f32>,
     state_in: Vec<f32>,
     name: String,
+    decision_hz: Option<f32>,
 }
 
 impl PolicyGuidance {
@@ -719,6 +729,7 @@ impl PolicyGuidance {
             state_in: vec![0.0; expect[2]],
             net: *net,
             name,
+            decision_hz: policy.manifest.decision_hz,
         })
     }
 }
@@ -787,5 +798,9 @@ impl Guidance for PolicyGuidance {
 
     fn name(&self) -> &str {
         &self.name
+    }
+
+    fn decision_hz(&self) -> Option<f32> {
+        self.decision_hz
     }
 }
