@@ -258,6 +258,12 @@ fn run(cli: Cli) -> anyhow::Result<bool> {
                 "trained {} states ({} episodes, {} updates) in {:.0} s; last losses critic {:.4} actor {:.4}",
                 r.states, r.episodes, r.updates, r.wall_s, r.last_losses.0, r.last_losses.1
             );
+            if r.failed_starts > 0 {
+                println!(
+                    "{} drawn vehicles crashed or were refused before their route and were drawn again",
+                    r.failed_starts
+                );
+            }
             for (s, v) in &r.validations {
                 println!("validation at {s:>7} states: {v}");
             }
@@ -359,6 +365,7 @@ fn validate(
     let mut per_arena = Vec::with_capacity(arenas.len());
     let mut total = train::validate::Score::default();
     let mut by_feature: std::collections::BTreeMap<String, u32> = Default::default();
+    let mut clearance_by_feature: std::collections::BTreeMap<String, f32> = Default::default();
     for w in arenas {
         let score = match &policy {
             None => {
@@ -381,10 +388,23 @@ fn validate(
         for ((goal, outcome), seeds) in by_goal {
             println!("  {outcome:<9} at {goal:<20} runs {seeds:?}");
         }
+        for (goal, c) in &score.clearance_by_goal_m {
+            if let Some(f) = world::arena::Feature::of_goal(goal) {
+                let e = clearance_by_feature
+                    .entry(f.name().to_string())
+                    .or_insert(f32::INFINITY);
+                *e = e.min(*c);
+            }
+        }
+        let finite = |v: f32| v.is_finite().then_some(v);
         per_arena.push(serde_json::json!({
             "arena": w.name, "attempts": score.attempts, "goals": score.goals,
             "collisions": score.collisions, "timeouts": score.timeouts,
             "mean_goal_time_s": score.mean_goal_time_s,
+            "min_clearance_m": finite(score.min_clearance_m),
+            "clearance_by_goal_m": score.clearance_by_goal_m.iter()
+                .map(|(g, c)| (g.clone(), serde_json::json!(finite(*c))))
+                .collect::<serde_json::Map<_, _>>(),
         }));
         total.merge(&score);
     }
@@ -396,6 +416,13 @@ fn validate(
         if !by_feature.is_empty() {
             println!("  failures by feature: {by_feature:?}");
         }
+        if !clearance_by_feature.is_empty() {
+            let c: Vec<String> = clearance_by_feature
+                .iter()
+                .map(|(f, c)| format!("{f} {c:.2} m"))
+                .collect();
+            println!("  min clearance by feature: {}", c.join(", "));
+        }
     }
     if let Some(p) = json {
         let names: Vec<&str> = arenas.iter().map(|w| w.name.as_str()).collect();
@@ -404,7 +431,9 @@ fn validate(
             "attempts": total.attempts, "goals": total.goals,
             "collisions": total.collisions, "timeouts": total.timeouts,
             "mean_goal_time_s": total.mean_goal_time_s,
+            "min_clearance_m": total.min_clearance_m.is_finite().then_some(total.min_clearance_m),
             "arenas": per_arena, "failures_by_feature": by_feature,
+            "min_clearance_by_feature_m": clearance_by_feature,
         });
         std::fs::write(p, v.to_string()).with_context(|| format!("writing {}", p.display()))?;
     }

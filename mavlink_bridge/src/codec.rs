@@ -8,6 +8,8 @@ use mavlink::{MavHeader, MavlinkVersion, Message};
 use std::sync::atomic::{AtomicU8, Ordering};
 use std::sync::Arc;
 
+use crate::signing::{Refusal, Signer, Verifier};
+
 const STX_V1: u8 = 0xFE;
 const STX_V2: u8 = 0xFD;
 const V1_HEADER_LEN: usize = 6;
@@ -15,6 +17,9 @@ const V2_HEADER_LEN: usize = 10;
 const CHECKSUM_LEN: usize = 2;
 const SIGNATURE_LEN: usize = 13;
 const INCOMPAT_SIGNED: u8 = 0x01;
+/// The longest MAVLink 2 frame: header, 255 bytes of payload, CRC, signature (a stream buffer
+/// holding more than this without a frame is noise).
+pub const MAX_FRAME_LEN: usize = V2_HEADER_LEN + 255 + CHECKSUM_LEN + SIGNATURE_LEN;
 
 /// A decoded, CRC-checked MAVLink message with its header.
 #[derive(Debug, Clone, PartialEq)]
@@ -200,6 +205,31 @@ fn crc_matches_any_extra(crc_span: &[u8], crc: u16) -> bool {
 /// Decodes every frame in one UDP datagram; a frame cut off by the datagram's end is counted
 /// as truncated. Never panics, whatever the bytes.
 pub fn decode_datagram(buf: &[u8], stats: &mut DecodeStats, mut on_frame: impl FnMut(Frame)) {
+    decode_datagram_raw(buf, stats, |f, _| on_frame(f));
+}
+
+/// As [`decode_datagram`], passing only the frames that `verifier` accepts (signed with its
+/// key, not replayed; unsigned ones if it allows them) and each refusal with the frame's
+/// header to `on_refused`.
+pub fn decode_datagram_verified(
+    buf: &[u8],
+    stats: &mut DecodeStats,
+    verifier: &mut Verifier,
+    mut on_frame: impl FnMut(Frame),
+    mut on_refused: impl FnMut(&Frame, Refusal),
+) {
+    decode_datagram_raw(buf, stats, |f, raw| match verifier.check(raw) {
+        Ok(()) => on_frame(f),
+        Err(r) => on_refused(&f, r),
+    });
+}
+
+/// As [`decode_datagram`], with each frame's bytes as they came (for signature checks).
+pub fn decode_datagram_raw(
+    buf: &[u8],
+    stats: &mut DecodeStats,
+    mut on_frame: impl FnMut(Frame, &[u8]),
+) {
     let mut at = 0;
     // A frame start whose claimed length runs past the datagram is either a truncated frame
     // or a 0xFD/0xFE inside noise; keep scanning and call it truncated only if nothing follows.
@@ -208,7 +238,7 @@ pub fn decode_datagram(buf: &[u8], stats: &mut DecodeStats, mut on_frame: impl F
         match try_frame(&buf[at..], stats) {
             Attempt::Frame(frame, used) => {
                 pending_truncated = false;
-                on_frame(*frame);
+                on_frame(*frame, &buf[at..at + used]);
                 at += used;
             }
             Attempt::Rejected(skip) => {
@@ -238,9 +268,6 @@ pub struct StreamDecoder {
     /// Counters of accepted and rejected frames.
     pub stats: DecodeStats,
 }
-
-/// Longest possible MAVLink 2 frame; a buffer holding more than this without a frame is noise.
-const MAX_FRAME_LEN: usize = V2_HEADER_LEN + 255 + CHECKSUM_LEN + SIGNATURE_LEN;
 
 impl StreamDecoder {
     /// Creates an empty decoder.
@@ -282,6 +309,8 @@ pub struct Encoder {
     component_id: u8,
     /// Shared with the encoders made by [`Encoder::share`]: one sequence per link.
     sequence: Arc<AtomicU8>,
+    /// Signs every frame when set (shared likewise: one timestamp per link).
+    signer: Option<Arc<Signer>>,
 }
 
 impl Encoder {
@@ -291,7 +320,14 @@ impl Encoder {
             system_id,
             component_id,
             sequence: Arc::new(AtomicU8::new(0)),
+            signer: None,
         }
+    }
+
+    /// The same encoder, signing every frame with `signer`.
+    pub fn signed(mut self, signer: Arc<Signer>) -> Self {
+        self.signer = Some(signer);
+        self
     }
 
     /// An encoder for the same link that counts the same sequence (lock-free), so frames
@@ -301,6 +337,7 @@ impl Encoder {
             system_id: self.system_id,
             component_id: self.component_id,
             sequence: self.sequence.clone(),
+            signer: self.signer.clone(),
         }
     }
 
@@ -314,17 +351,24 @@ impl Encoder {
 
     /// Appends one MAVLink 2 frame for `msg` to `out` and advances the sequence number.
     pub fn encode(&mut self, msg: &MavMessage, out: &mut Vec<u8>) {
-        // Writing into a Vec cannot fail.
-        let _ = mavlink::write_v2_msg(out, self.next_header(), msg);
+        let mut buf = [0u8; MAX_FRAME_LEN];
+        if let Some(n) = self.encode_into(msg, &mut buf) {
+            out.extend_from_slice(&buf[..n]);
+        }
     }
 
-    /// Writes one MAVLink 2 frame for `msg` into `buf` without allocating; returns its length,
-    /// or None (and the sequence still advances) if `buf` is too short. 280 bytes always do.
+    /// Writes one MAVLink 2 frame for `msg` into `buf` without allocating (signed when the
+    /// encoder signs); returns its length, or None (and the sequence still advances) if `buf`
+    /// is too short. [`MAX_FRAME_LEN`] bytes always do.
     pub fn encode_into(&self, msg: &MavMessage, buf: &mut [u8]) -> Option<usize> {
         let mut w: &mut [u8] = buf;
         let room = w.len();
         mavlink::write_v2_msg(&mut w, self.next_header(), msg).ok()?;
-        Some(room - w.len())
+        let n = room - w.len();
+        match &self.signer {
+            None => Some(n),
+            Some(s) => s.sign_in_place(buf, n, MavMessage::extra_crc(msg.message_id())),
+        }
     }
 
     /// Sequence number the next frame will carry.

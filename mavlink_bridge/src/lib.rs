@@ -6,6 +6,7 @@ pub mod link;
 pub mod odometry;
 pub mod px4;
 pub mod serial;
+pub mod signing;
 pub mod streamer;
 pub mod vehicle;
 

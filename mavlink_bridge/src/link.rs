@@ -141,7 +141,7 @@ impl DirectSender {
                 .fetch_add(1, Ordering::Relaxed);
             return false;
         };
-        let mut buf = [0u8; 280];
+        let mut buf = [0u8; crate::codec::MAX_FRAME_LEN];
         let Some(n) = self.encoder.encode_into(msg, &mut buf) else {
             return false;
         };

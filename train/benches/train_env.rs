@@ -25,6 +25,7 @@ fn main() {
         limits: c.limits,
         safety: c.safety,
         altitude: c.altitude,
+        shaping: train::reward::Shaping::default(),
     };
     let world = World::default_arena();
     let t = Instant::now();

@@ -8,7 +8,7 @@
 //! One [`TrainEnv`] is one vehicle in one world; step several in parallel threads for more
 //! experience (nothing is shared between them).
 
-use crate::reward::{reward, Outcome, RewardKind};
+use crate::reward::{reward, Outcome, RewardKind, Shaping};
 use flight::config::{AltitudeConfig, Limits, SafetyConfig};
 use flight::estimator::Estimator;
 use flight::safety::{body_velocity, floor_spread_m, SafetyLayer};
@@ -23,7 +23,56 @@ use sitl::commander::FlightMode;
 use sitl::endpoint::{Endpoint, LinkKind};
 use sitl::sensors::{Camera, LatestSamples, SensorConfig, SensorSink, SensorSuite};
 use sitl::sim::{Sim, SimConfig, SimError};
+use sitl::vehicle::VehicleParams;
+use world::rng::Rng;
 use world::World;
+
+/// The vehicle an environment simulates: the stand-in's nominal model, or a draw from ranges
+/// that cover PX4's measured response (docs/px4.md), for training.
+#[derive(Debug, Clone)]
+pub struct Variation {
+    /// Dynamics.
+    pub vehicle: VehicleParams,
+    /// Sensors (and their seed).
+    pub sensors: SensorConfig,
+}
+
+impl Variation {
+    /// The stand-in as it flies the default mission, sensors seeded by `seed`.
+    pub fn nominal(seed: u64) -> Self {
+        Self {
+            vehicle: VehicleParams::default(),
+            sensors: SensorConfig {
+                seed,
+                ..SensorConfig::default()
+            },
+        }
+    }
+
+    /// A draw from `rng`: velocity lag 0.3-1.0 s (PX4 SIH: about 1 s to the same half-rise
+    /// time), yaw-rate lag 0.15-0.5 s (PX4: about 0.5 s), acceleration limits 1.5-3.5 m/s^2
+    /// horizontal and 1.5-3 m/s^2 vertical, a velocity-tracking error of 0-0.35 m/s (PX4:
+    /// 0.2-0.4 m/s), and sensor noise from half to twice nominal.
+    pub fn draw(rng: &mut Rng, seed: u64) -> Self {
+        let mut v = Self::nominal(seed);
+        let p = &mut v.vehicle;
+        p.velocity_tau_s = rng.uniform(0.3, 1.0);
+        p.yaw_rate_tau_s = rng.uniform(0.15, 0.5);
+        p.max_accel_xy_m_s2 = rng.uniform(1.5, 3.5);
+        p.max_accel_z_m_s2 = rng.uniform(1.5, 3.0);
+        p.hold_noise_m_s = rng.uniform(0.0, 0.35);
+        p.hold_noise_seed = seed ^ 0x5EED;
+        let k = rng.uniform(0.5, 2.0);
+        let s = &mut v.sensors;
+        s.scan_noise_m *= k;
+        s.slam_pos_noise_m *= k;
+        s.slam_yaw_noise_rad *= k;
+        s.depth_noise_per_m2 *= k;
+        s.accel_noise_m_s2 *= k;
+        s.gyro_noise_rad_s *= k;
+        v
+    }
+}
 
 /// How an episode runs.
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -46,6 +95,8 @@ pub struct EnvConfig {
     pub safety: SafetyConfig,
     /// Altitude filter settings of the estimator.
     pub altitude: AltitudeConfig,
+    /// Clearance shaping added to the reward (zero weights: none).
+    pub shaping: Shaping,
 }
 
 /// Why an environment could not be made or reset.
@@ -137,6 +188,19 @@ impl TrainEnv {
     /// # Errors
     /// [`EnvError`] when the simulation or the vehicle refuses.
     pub fn new(world: World, start: usize, config: EnvConfig, seed: u64) -> Result<Self, EnvError> {
+        Self::with_vehicle(world, start, config, &Variation::nominal(seed))
+    }
+
+    /// As [`TrainEnv::new`], with the vehicle's dynamics and sensor noise as `v` says.
+    ///
+    /// # Errors
+    /// [`EnvError`] when the simulation or the vehicle refuses.
+    pub fn with_vehicle(
+        world: World,
+        start: usize,
+        config: EnvConfig,
+        v: &Variation,
+    ) -> Result<Self, EnvError> {
         let sim = Sim::new(
             world,
             SimConfig {
@@ -144,6 +208,7 @@ impl TrainEnv {
                 // A booted vehicle: the boot-time health wait (PX4 SIH's 4 s) teaches nothing
                 // and would cost every restart 200 decisions of waiting.
                 health_after_s: 0.0,
+                vehicle: v.vehicle.clone(),
                 ..SimConfig::default()
             },
         )?;
@@ -153,13 +218,7 @@ impl TrainEnv {
             sim,
             endpoint: Endpoint::new(SYSTEM_ID, &[LinkKind::Onboard], FlightMode::Hold),
             encoder: Encoder::new(255, 190),
-            sensors: SensorSuite::new(
-                SensorConfig {
-                    seed,
-                    ..SensorConfig::default()
-                },
-                0,
-            ),
+            sensors: SensorSuite::new(v.sensors.clone(), 0),
             feed: Feed {
                 est: Estimator::new(config.altitude),
                 latest: LatestSamples::default(),
@@ -187,11 +246,24 @@ impl TrainEnv {
         env.run_s(f64::from(h) / 0.5 + 3.0, None);
         // The stream runs before the switch, as the flight process does it.
         env.run_s(1.2, Some(VelocitySetpoint::HOVER));
-        env.command(
-            "offboard",
-            MavCmd::MAV_CMD_DO_SET_MODE,
-            [129.0, 6.0, 0.0, 0.0, 0.0, 0.0, 0.0],
-        )?;
+        // A slow vehicle (a drawn Variation) may still be climbing: OFFBOARD is refused
+        // until the take-off is done. Ask again each second, five times, as the flight
+        // process does with PX4.
+        let mut tries = 0;
+        loop {
+            match env.command(
+                "offboard",
+                MavCmd::MAV_CMD_DO_SET_MODE,
+                [129.0, 6.0, 0.0, 0.0, 0.0, 0.0, 0.0],
+            ) {
+                Ok(()) => break,
+                Err(e) if tries >= 5 => return Err(e),
+                Err(_) => {
+                    tries += 1;
+                    env.run_s(1.0, Some(VelocitySetpoint::HOVER));
+                }
+            }
+        }
         Ok(env)
     }
 
@@ -230,7 +302,7 @@ impl TrainEnv {
             .as_deref()
             .and_then(floor_spread_m);
         let vel = body_velocity(&self.feed.est.state());
-        let (sp, _) = self.safety.apply(action, &before, spread, vel);
+        let (sp, iv) = self.safety.apply(action, &before, spread, vel);
         let sp = VelocitySetpoint {
             frame: SetpointFrame::BodyNed,
             vel_m_s: sp.vel_body_frd_m_s(),
@@ -255,14 +327,24 @@ impl TrainEnv {
         } else {
             None
         };
+        let base = reward(
+            &self.config.reward,
+            &before,
+            action,
+            self.obs.goal_range_m(),
+            outcome,
+        );
+        let shaped = if matches!(outcome, Some(Outcome::GoalReached | Outcome::Collision)) {
+            0.0
+        } else {
+            self.config.shaping.penalty(
+                self.obs.nearest().1,
+                iv.emergency,
+                before.goal_range_m() - self.obs.goal_range_m(),
+            )
+        };
         Step {
-            reward: reward(
-                &self.config.reward,
-                &before,
-                action,
-                self.obs.goal_range_m(),
-                outcome,
-            ),
+            reward: base - shaped,
             outcome,
         }
     }
@@ -365,7 +447,32 @@ mod tests {
             limits: c.limits,
             safety: c.safety,
             altitude: c.altitude,
+            shaping: crate::reward::Shaping::default(),
         }
+    }
+
+    #[test]
+    fn drawn_vehicles_stay_in_their_ranges_and_repeat_per_seed() {
+        let mut rng = Rng::new(4);
+        let mut slow = 0;
+        for k in 0..200 {
+            let v = Variation::draw(&mut rng, k);
+            let p = &v.vehicle;
+            assert!((0.3..=1.0).contains(&p.velocity_tau_s));
+            assert!((0.15..=0.5).contains(&p.yaw_rate_tau_s));
+            assert!((1.5..=3.5).contains(&p.max_accel_xy_m_s2));
+            assert!((1.5..=3.0).contains(&p.max_accel_z_m_s2));
+            assert!((0.0..=0.35).contains(&p.hold_noise_m_s));
+            let k_noise = v.sensors.scan_noise_m / SensorConfig::default().scan_noise_m;
+            assert!((0.5..=2.0).contains(&k_noise));
+            assert_eq!(v.sensors.seed, k);
+            slow += usize::from(p.velocity_tau_s > 0.8);
+        }
+        // PX4 SIH's response (about 1 s) is inside the range and drawn.
+        assert!(slow > 10, "{slow} slow vehicles in 200");
+        let a = Variation::draw(&mut Rng::new(9), 1);
+        let b = Variation::draw(&mut Rng::new(9), 1);
+        assert_eq!(a.vehicle.velocity_tau_s, b.vehicle.velocity_tau_s);
     }
 
     #[test]

@@ -38,6 +38,36 @@ pub enum Outcome {
     Timeout,
 }
 
+/// Clearance shaping: the policy is paid to keep its distance, not only stopped by the safety
+/// layer (issue 12). Subtracted from the reward of every non-terminal step.
+#[derive(Debug, Clone, Copy, PartialEq, Default)]
+pub struct Shaping {
+    /// Inside this range of the nearest scan return the penalty grows linearly, metres.
+    pub clearance_m: f32,
+    /// Penalty at zero range (the scale of the linear term).
+    pub clearance_weight: f32,
+    /// Penalty of a step on which the safety layer's emergency override fired.
+    pub emergency_penalty: f32,
+    /// Reward per metre of progress towards the goal, added to the base reward (0: none).
+    pub progress_per_metre: f32,
+}
+
+impl Shaping {
+    /// The penalty for a step that left the nearest return at `nearest_m` (vehicle centre),
+    /// with the emergency override fired or not, and brought the goal `progress_m` closer
+    /// (a negative penalty pays for progress).
+    pub fn penalty(&self, nearest_m: f32, emergency: bool, progress_m: f32) -> f32 {
+        let mut p = -self.progress_per_metre * progress_m.clamp(-0.5, 0.5);
+        if self.clearance_m > 0.0 && nearest_m.is_finite() && nearest_m < self.clearance_m {
+            p += self.clearance_weight * (self.clearance_m - nearest_m) / self.clearance_m;
+        }
+        if emergency {
+            p += self.emergency_penalty;
+        }
+        p
+    }
+}
+
 /// The reward of taking `action` in `obs` (the observation the action was decided on), with
 /// the goal range before and after the step, and how the step ended.
 pub fn reward(
@@ -106,6 +136,41 @@ mod tests {
             2.0
         );
         assert_eq!(reward(&kind, &o, best, 4.0, Some(Outcome::Collision)), -2.0);
+    }
+
+    #[test]
+    fn shaping_grows_inside_the_clearance_and_on_emergencies() {
+        let s = Shaping {
+            clearance_m: 0.8,
+            clearance_weight: 1.0,
+            emergency_penalty: 0.5,
+            progress_per_metre: 0.0,
+        };
+        assert_eq!(s.penalty(2.0, false, 0.1), 0.0);
+        assert!((s.penalty(0.4, false, 0.0) - 0.5).abs() < 1e-6);
+        assert!((s.penalty(0.4, true, 0.0) - 1.0).abs() < 1e-6);
+        assert_eq!(
+            s.penalty(f32::INFINITY, false, 0.0),
+            0.0,
+            "nothing in range"
+        );
+        assert_eq!(
+            Shaping::default().penalty(0.1, true, 0.3),
+            0.0,
+            "off by default"
+        );
+        let p = Shaping {
+            progress_per_metre: 2.0,
+            ..Shaping::default()
+        };
+        assert!(
+            (p.penalty(5.0, false, 0.1) + 0.2).abs() < 1e-6,
+            "progress pays"
+        );
+        assert!(
+            (p.penalty(5.0, false, -0.1) - 0.2).abs() < 1e-6,
+            "retreat costs"
+        );
     }
 
     #[test]

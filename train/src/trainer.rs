@@ -34,6 +34,32 @@ pub struct TrainConfig {
     pub env: EnvSection,
     /// TD3.
     pub td3: Td3Params,
+    /// The set that chooses the checkpoint (absent: the validation arena does, and is then
+    /// not a test arena).
+    #[serde(default)]
+    pub selection: Option<SelectionSection>,
+}
+
+/// First seed of the generated test arenas (`sar validate --generated 20` by default): they are
+/// only reported, so training and selection must never draw them.
+pub const TEST_SEED: u64 = 1_000_000;
+/// Seeds reserved for test arenas, from [`TEST_SEED`].
+pub const TEST_SEEDS: u64 = 1000;
+/// Generated training arenas have seeds at or above this, far from the test and selection
+/// seeds.
+pub const TRAIN_SEED_FLOOR: u64 = 1 << 40;
+
+/// The `[selection]` table: generated arenas from seeds that neither training nor the test set
+/// uses, on which the validation protocol picks the checkpoint.
+#[derive(Debug, Clone, Copy, PartialEq, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct SelectionSection {
+    /// Arenas, seeds `seed..seed + generated`.
+    pub generated: u32,
+    /// First seed.
+    pub seed: u64,
+    /// Protocol runs on each arena.
+    pub runs: u32,
 }
 
 /// The `[run]` table.
@@ -67,8 +93,17 @@ pub struct RunConfig {
     pub use_previous_action: bool,
     /// Training arena maps, relative to the configuration file.
     pub arenas: Vec<PathBuf>,
-    /// The validation arena, relative to the configuration file; training never sees it.
+    /// The validation arena, relative to the configuration file; training never sees it. With
+    /// a `[selection]` table it is part of the test set, reported by `sar validate` only.
     pub validation_arena: PathBuf,
+    /// Every second route flies a freshly generated arena (`world::arena`, seeds from
+    /// [`TRAIN_SEED_FLOOR`] up), the others the `arenas` maps (all routes when there are none).
+    #[serde(default)]
+    pub generated_arenas: bool,
+    /// Each route draws its vehicle (`env::Variation::draw`: lags, acceleration limits,
+    /// tracking error, sensor noise) and its start heading.
+    #[serde(default)]
+    pub randomise: bool,
 }
 
 /// The `[env]` table.
@@ -79,6 +114,20 @@ pub struct EnvSection {
     pub decision_hz: f64,
     /// Decisions before a goal attempt times out.
     pub max_steps: u32,
+    /// Clearance shaping (`reward::Shaping`): the range inside which a step is penalised,
+    /// metres (0: off).
+    #[serde(default)]
+    pub clearance_m: f32,
+    /// Penalty per step at zero clearance, falling linearly to 0 at `clearance_m`.
+    #[serde(default)]
+    pub clearance_weight: f32,
+    /// Penalty of a step on which the safety layer's emergency override fired.
+    #[serde(default)]
+    pub emergency_penalty: f32,
+    /// Reward per metre of progress towards the goal, on top of the base reward (with `apf`:
+    /// paid for leaving APF's local minima, not only for agreeing with it).
+    #[serde(default)]
+    pub progress_per_metre: f32,
 }
 
 /// Why training could not run.
@@ -174,8 +223,41 @@ impl TrainConfig {
         if init::variant(&r.arch).is_none() {
             return bad("run.arch", "unknown network variant");
         }
-        if r.arenas.is_empty() {
-            return bad("run.arenas", "needs at least one training arena");
+        if r.arenas.is_empty() && !r.generated_arenas {
+            return bad(
+                "run.arenas",
+                "needs at least one training arena (or run.generated_arenas)",
+            );
+        }
+        if let Some(sel) = &self.selection {
+            if sel.generated == 0 || sel.runs == 0 {
+                return bad("selection", "needs at least one arena and one run");
+            }
+            let end = sel.seed.saturating_add(u64::from(sel.generated));
+            if sel.seed < TEST_SEED + TEST_SEEDS && end > TEST_SEED {
+                return bad(
+                    "selection.seed",
+                    "overlaps the test arenas' seeds (1000000..1001000)",
+                );
+            }
+            if end > TRAIN_SEED_FLOOR {
+                return bad("selection.seed", "overlaps the training arenas' seeds");
+            }
+        }
+        let e = &self.env;
+        if ![
+            e.clearance_m,
+            e.clearance_weight,
+            e.emergency_penalty,
+            e.progress_per_metre,
+        ]
+        .iter()
+        .all(|v| v.is_finite() && (0.0..=10.0).contains(v))
+        {
+            return bad(
+                "env.clearance_m/clearance_weight/emergency_penalty/progress_per_metre",
+                "must be in [0, 10]",
+            );
         }
         if r.arenas.contains(&r.validation_arena) {
             return bad("run.validation_arena", "must not be a training arena");
@@ -239,6 +321,12 @@ impl TrainConfig {
             limits: flight.limits,
             safety: flight.safety,
             altitude: flight.altitude,
+            shaping: crate::reward::Shaping {
+                clearance_m: self.env.clearance_m,
+                clearance_weight: self.env.clearance_weight,
+                emergency_penalty: self.env.emergency_penalty,
+                progress_per_metre: self.env.progress_per_metre,
+            },
         }
     }
 }
@@ -347,20 +435,57 @@ struct Worker {
     ret: f32,
     row: Vec<f32>,
     norm: Normalisation,
+    generated: bool,
+    randomise: bool,
+    /// Drawn vehicles that crashed or were refused before their route began.
+    failed_starts: u64,
 }
 
 impl Worker {
     fn start_route(&mut self) -> Result<(), TrainError> {
         let k = self.routes_started;
         self.routes_started += 1;
-        let world = &self.worlds[(k / 2) as usize % self.worlds.len()];
+        let seed = self.seed ^ ((self.id as u64) << 48) ^ (k << 8);
+        let pair = k / 2;
+        let world = if self.generated && (self.worlds.is_empty() || pair % 2 == 0) {
+            // A fresh arena for each pair of routes (there and back), from seeds far from the
+            // selection and test sets'.
+            let pair_seed = self.seed ^ ((self.id as u64) << 48) ^ (pair << 8) ^ 0xA7E4A;
+            let s = TRAIN_SEED_FLOOR | (Rng::new(pair_seed).next_u64() >> 24);
+            world::arena::generate(s, &world::arena::ArenaConfig::default())
+        } else {
+            self.worlds[(pair / if self.generated { 2 } else { 1 }) as usize % self.worlds.len()]
+                .clone()
+        };
         let reverse = k % 2 == 1;
-        let route = validate::route(world, reverse)
+        let route = validate::route(&world, reverse)
             .into_iter()
             .map(|(_, g)| g)
             .collect();
-        let seed = self.seed ^ ((self.id as u64) << 48) ^ (k << 8);
-        self.env = Some(TrainEnv::new(world.clone(), 0, self.config, seed)?);
+        let mut env = None;
+        if self.randomise {
+            // A drawn vehicle can drift into a wall while it takes off (PX4 does too, by up to
+            // 0.6 m): draw again, a few times, before falling back to the nominal vehicle.
+            for _ in 0..4 {
+                let mut w = world.clone();
+                if let Some(start) = w.starts.first_mut() {
+                    start.yaw_rad = self
+                        .rng
+                        .uniform(-std::f64::consts::PI, std::f64::consts::PI);
+                }
+                let v = crate::env::Variation::draw(&mut self.rng, seed);
+                if let Ok(e) = TrainEnv::with_vehicle(w, 0, self.config, &v) {
+                    env = Some(e);
+                    break;
+                }
+                self.failed_starts += 1;
+            }
+        }
+        let env = match env {
+            Some(e) => e,
+            None => TrainEnv::new(world, 0, self.config, seed)?,
+        };
+        self.env = Some(env);
         self.route = route;
         self.next_goal = 0;
         self.begin_goal();
@@ -453,6 +578,8 @@ pub struct TrainReport {
     pub last_losses: (f32, f32),
     /// Transitions in the replay buffer at the end.
     pub replay_len: usize,
+    /// Drawn vehicles that crashed or were refused before their route began (drawn again).
+    pub failed_starts: u64,
 }
 
 /// The checkpoint's bookkeeping, beside its tensors.
@@ -504,7 +631,35 @@ pub fn train(
         .iter()
         .map(|p| load_map(p))
         .collect::<Result<Vec<_>, _>>()?;
-    let validation_world = load_map(&cfg.run.validation_arena)?;
+    // What chooses the checkpoint: the selection set when there is one, else the validation
+    // arena (which is then not a test arena).
+    let (selection_worlds, selection_runs) = match &cfg.selection {
+        Some(sel) => (
+            (0..u64::from(sel.generated))
+                .map(|k| {
+                    world::arena::generate(sel.seed + k, &world::arena::ArenaConfig::default())
+                })
+                .collect::<Vec<_>>(),
+            sel.runs,
+        ),
+        None => (
+            vec![load_map(&cfg.run.validation_arena)?],
+            cfg.run.validation_runs,
+        ),
+    };
+    let selection_name = match &cfg.selection {
+        Some(sel) => format!(
+            "the selection set ({} generated arenas, seeds {}..{})",
+            sel.generated,
+            sel.seed,
+            sel.seed + u64::from(sel.generated)
+        ),
+        None => selection_worlds[0].name.clone(),
+    };
+    let selection_attempts: u32 = selection_worlds
+        .iter()
+        .map(|w| w.goals.len() as u32 * selection_runs)
+        .sum();
     let env_config = cfg.env_config(flight);
     let norm = normalisation(cfg.run.use_previous_action);
     let val_config = EnvConfig {
@@ -588,6 +743,9 @@ pub fn train(
             ret: 0.0,
             row: vec![0.0; INPUT_LEN],
             norm: norm.clone(),
+            generated: cfg.run.generated_arenas,
+            randomise: cfg.run.randomise,
+            failed_starts: 0,
         })
         .collect();
     let mut bufs: Vec<ChunkBuf> = (0..cfg.run.envs).map(|_| ChunkBuf::default()).collect();
@@ -731,22 +889,24 @@ pub fn train(
             success * 100.0,
             best.as_ref().map_or("-".to_string(), |(_, s)| format!(
                 "{}/{}",
-                s.goals,
-                cfg.run.validation_runs * validation_world.goals.len() as u32
+                s.goals, selection_attempts
             ))
         ));
         if states >= next_validation || states >= target_states {
             next_validation += cfg.run.validate_every.max(1);
             let (m, b) = export_actor(&td3, &arch, &norm, cfg.env.decision_hz, &trained_by)?;
-            if cfg.run.validation_runs > 0 {
+            if selection_runs > 0 {
                 let g = guidance_from(&m, &b)?;
-                let score = validate::protocol(
-                    &validation_world,
-                    val_config,
-                    cfg.run.validation_runs,
-                    opts.threads.max(1),
-                    || g.clone(),
-                )?;
+                let mut score = Score::default();
+                for w in &selection_worlds {
+                    score.merge(&validate::protocol(
+                        w,
+                        val_config,
+                        selection_runs,
+                        opts.threads.max(1),
+                        || g.clone(),
+                    )?);
+                }
                 val_csv.push_str(&format!(
                     "{states},{},{},{},{},{:.2}\n",
                     score.goals,
@@ -779,9 +939,13 @@ pub fn train(
                             )
                         })
                         .collect();
+                    if cfg.run.generated_arenas {
+                        m.provenance
+                            .arenas
+                            .push("generated arenas (world::arena, seeds >= 2^40)".into());
+                    }
                     m.provenance.validation = format!(
-                        "{score} on {} ({} runs), after {states} states",
-                        validation_world.name, cfg.run.validation_runs
+                        "{score} on {selection_name} ({selection_runs} runs), after {states} states"
                     );
                     m.provenance.date = date_now();
                     write_policy(&dir, &m, &b)?;
@@ -820,6 +984,7 @@ pub fn train(
         best,
         last_losses,
         replay_len: replay.len(),
+        failed_starts: workers.iter().map(|w| w.failed_starts).sum(),
     })
 }
 

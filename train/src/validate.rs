@@ -12,7 +12,7 @@ use policy::Guidance;
 use world::World;
 
 /// The score of one guidance on the protocol.
-#[derive(Debug, Clone, Default, PartialEq)]
+#[derive(Debug, Clone, PartialEq)]
 pub struct Score {
     /// Goal attempts.
     pub attempts: u32,
@@ -26,6 +26,26 @@ pub struct Score {
     pub mean_goal_time_s: f64,
     /// Failed attempts: (run seed, goal name, outcome).
     pub failures: Vec<(u64, String, Outcome)>,
+    /// Shortest scan return from the vehicle's centre over every attempt, metres (the flight
+    /// summary's minimum clearance; infinite before any attempt).
+    pub min_clearance_m: f32,
+    /// The same per goal (over its attempts in every run), by goal name.
+    pub clearance_by_goal_m: std::collections::BTreeMap<String, f32>,
+}
+
+impl Default for Score {
+    fn default() -> Self {
+        Self {
+            attempts: 0,
+            goals: 0,
+            collisions: 0,
+            timeouts: 0,
+            mean_goal_time_s: 0.0,
+            failures: Vec::new(),
+            min_clearance_m: f32::INFINITY,
+            clearance_by_goal_m: Default::default(),
+        }
+    }
 }
 
 impl Score {
@@ -52,6 +72,14 @@ impl Score {
         self.collisions += o.collisions;
         self.timeouts += o.timeouts;
         self.failures.extend(o.failures.iter().cloned());
+        self.min_clearance_m = self.min_clearance_m.min(o.min_clearance_m);
+        for (goal, c) in &o.clearance_by_goal_m {
+            let e = self
+                .clearance_by_goal_m
+                .entry(goal.clone())
+                .or_insert(f32::INFINITY);
+            *e = e.min(*c);
+        }
         self.mean_goal_time_s = if self.goals > 0 {
             total_t / f64::from(self.goals)
         } else {
@@ -64,8 +92,13 @@ impl std::fmt::Display for Score {
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
         write!(
             f,
-            "{}/{} goals, {} collisions, {} timeouts, {:.1} s mean per goal",
-            self.goals, self.attempts, self.collisions, self.timeouts, self.mean_goal_time_s
+            "{}/{} goals, {} collisions, {} timeouts, {:.1} s mean per goal, min clearance {:.2} m",
+            self.goals,
+            self.attempts,
+            self.collisions,
+            self.timeouts,
+            self.mean_goal_time_s,
+            self.min_clearance_m
         )
     }
 }
@@ -120,13 +153,22 @@ pub fn run_once(
         score.attempts += 1;
         env.set_goal(goal);
         let mut steps = 0u32;
+        let mut clearance = env.observation().nearest().1;
         let outcome = loop {
             let a = guidance.decide(env.observation());
             steps += 1;
-            if let Some(o) = env.step(a).outcome {
+            let out = env.step(a).outcome;
+            clearance = clearance.min(env.observation().nearest().1);
+            if let Some(o) = out {
                 break o;
             }
         };
+        score.min_clearance_m = score.min_clearance_m.min(clearance);
+        let e = score
+            .clearance_by_goal_m
+            .entry(name.to_string())
+            .or_insert(f32::INFINITY);
+        *e = e.min(clearance);
         match outcome {
             Outcome::GoalReached => {
                 score.goals += 1;

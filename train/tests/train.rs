@@ -59,12 +59,38 @@ fn smoke_config() -> TrainConfig {
             use_previous_action: true,
             arenas: vec![maps("train_corridors.toml"), maps("train_platforms.toml")],
             validation_arena: maps("validation_arena.toml"),
+            // Both on, so the smoke run flies generated arenas with drawn vehicles too.
+            generated_arenas: true,
+            randomise: true,
         },
         env: EnvSection {
             decision_hz: 10.0,
             max_steps: 100,
+            clearance_m: 0.8,
+            clearance_weight: 1.0,
+            emergency_penalty: 0.5,
+            progress_per_metre: 1.0,
         },
         td3: params(),
+        selection: None,
+    }
+}
+
+#[test]
+fn the_selection_set_may_not_draw_test_or_training_seeds() {
+    let mut c = smoke_config();
+    for (seed, ok) in [
+        (2_000_000, true),
+        (999_995, false),
+        (1_000_500, false),
+        (train::trainer::TRAIN_SEED_FLOOR - 3, false),
+    ] {
+        c.selection = Some(train::trainer::SelectionSection {
+            generated: 10,
+            seed,
+            runs: 1,
+        });
+        assert_eq!(c.check().is_ok(), ok, "selection seed {seed}");
     }
 }
 
