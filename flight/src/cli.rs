@@ -36,6 +36,10 @@ pub struct FlyArgs {
     /// instead of flying the map's goals.
     #[arg(long, value_name = "ADDR")]
     pub team_server: Option<std::net::SocketAddr>,
+    /// MAVLink 2 signing key file for the team link (64 hex digits, mode 600); overrides the
+    /// config's `team.key_file` (README "Signing").
+    #[arg(long, value_name = "FILE")]
+    pub team_key: Option<PathBuf>,
     /// Set the autopilot's estimator origin at connect (`LAT,LON,ALT`, degrees and metres);
     /// overrides the config's `vision.global_origin`. EKF2 on vision alone needs one
     /// (PX4 SIH's home: 47.397742,8.545594,489.4).
@@ -109,6 +113,9 @@ pub fn load(fly: &FlyArgs) -> anyhow::Result<(Config, World)> {
     }
     if let Some(o) = fly.global_origin {
         config.vision.global_origin = Some(o);
+    }
+    if let Some(k) = &fly.team_key {
+        config.team_key_file = Some(k.clone());
     }
     if let Some(id) = fly.system_id {
         anyhow::ensure!(id > 0, "--system-id: 0 is the broadcast id");

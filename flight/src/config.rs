@@ -44,6 +44,14 @@ struct Raw {
     altitude: AltitudeConfig,
     vision: RawVision,
     log: RawLog,
+    #[serde(default)]
+    team: RawTeam,
+}
+
+#[derive(Debug, Clone, Default, Deserialize)]
+#[serde(deny_unknown_fields)]
+struct RawTeam {
+    key_file: Option<String>,
 }
 
 #[derive(Debug, Clone, Deserialize)]
@@ -223,6 +231,9 @@ pub struct Config {
     pub log_dir: PathBuf,
     /// Flights whose logs are kept in `log_dir` (the oldest go first); 0 keeps all.
     pub log_keep: u32,
+    /// MAVLink 2 signing key file for the team link (`[team] key_file`, or `--team-key`):
+    /// the client signs what it sends and refuses unsigned, wrongly signed and replayed frames.
+    pub team_key_file: Option<PathBuf>,
 }
 
 fn positive(field: &'static str, v: f32, max: f32) -> Result<(), ConfigError> {
@@ -425,6 +436,7 @@ impl Config {
             vision,
             log_dir: PathBuf::from(raw.log.dir),
             log_keep: raw.log.keep,
+            team_key_file: raw.team.key_file.map(PathBuf::from),
         })
     }
 

@@ -378,11 +378,19 @@ pub async fn fly(
 
     // A team mission's legs come from the allocation server; otherwise the map's goals.
     let mut team = match team_server {
-        Some(addr) => Some(
-            team::client::spawn(addr, config.system_id)
-                .await
-                .with_context(|| format!("team client for the allocation server {addr}"))?,
-        ),
+        Some(addr) => {
+            // A key that cannot be read, or that others may read, stops the flight here.
+            let key = config
+                .team_key_file
+                .as_deref()
+                .map(mavlink_bridge::signing::SigningKey::from_file)
+                .transpose()?;
+            Some(
+                team::client::spawn_signed(addr, config.system_id, key)
+                    .await
+                    .with_context(|| format!("team client for the allocation server {addr}"))?,
+            )
+        }
         None => None,
     };
     let (legs_tx, legs_rx) = mpsc::channel::<(u32, Vec<Waypoint>)>();

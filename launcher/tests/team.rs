@@ -61,6 +61,7 @@ fn start_server(
                 vehicles: ids,
                 silence_timeout: Duration::from_secs(3),
                 startup_grace: Duration::from_secs(30),
+                signing: None,
             };
             let run = serve(sock, d, config, move |e| {
                 if let Ok(mut v) = ev.lock() {

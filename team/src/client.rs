@@ -9,8 +9,11 @@ use mavlink::dialects::common::{
     MISSION_ITEM_INT_DATA, MISSION_ITEM_REACHED_DATA, MISSION_REQUEST_INT_DATA,
     MISSION_REQUEST_LIST_DATA,
 };
-use mavlink_bridge::codec::{decode_datagram, DecodeStats, Encoder};
+use mavlink_bridge::codec::{decode_datagram_verified, DecodeStats, Encoder};
+use mavlink_bridge::signing::{Refusal, Signer, SigningKey, Verifier};
 use std::net::SocketAddr;
+use std::sync::atomic::{AtomicU64, Ordering};
+use std::sync::Arc;
 use std::time::{Duration, Instant};
 use tokio::net::UdpSocket;
 use tokio::sync::mpsc;
@@ -47,7 +50,41 @@ pub struct TeamClient {
     pub reached: mpsc::UnboundedSender<u32>,
     /// The vehicle's position, local NED, metres (shared: whoever knows it may set it).
     pub position: std::sync::Arc<tokio::sync::watch::Sender<Option<[f32; 3]>>>,
+    /// Frames from the server's address that were refused (signed links only).
+    pub refused: Arc<RefusedCounts>,
     task: tokio::task::JoinHandle<()>,
+}
+
+/// Frames a signed link refused, by reason.
+#[derive(Debug, Default)]
+pub struct RefusedCounts {
+    /// Unsigned frames.
+    pub unsigned: AtomicU64,
+    /// Frames whose signature did not match the key.
+    pub bad_signature: AtomicU64,
+    /// Replayed or stale frames.
+    pub replayed: AtomicU64,
+}
+
+impl RefusedCounts {
+    /// Counts one refusal.
+    pub fn count(&self, r: Refusal) {
+        let c = match r {
+            Refusal::Unsigned => &self.unsigned,
+            Refusal::BadSignature => &self.bad_signature,
+            Refusal::Replayed => &self.replayed,
+        };
+        c.fetch_add(1, Ordering::Relaxed);
+    }
+
+    /// (unsigned, bad signature, replayed).
+    pub fn get(&self) -> (u64, u64, u64) {
+        (
+            self.unsigned.load(Ordering::Relaxed),
+            self.bad_signature.load(Ordering::Relaxed),
+            self.replayed.load(Ordering::Relaxed),
+        )
+    }
 }
 
 impl Drop for TeamClient {
@@ -105,6 +142,20 @@ const DOWNLOAD_RETRIES: u32 = 10;
 /// # Errors
 /// [`ClientError`] when the socket cannot be bound.
 pub async fn spawn(server: SocketAddr, system_id: u8) -> Result<TeamClient, ClientError> {
+    spawn_signed(server, system_id, None).await
+}
+
+/// As [`spawn`]; with a key, every frame the client sends is signed (link id = its system
+/// id) and every frame it takes from the server must be signed with that key and not replayed.
+/// Refusals are counted ([`TeamClient::refused`]) and logged to stderr.
+///
+/// # Errors
+/// [`ClientError`] when the socket cannot be bound.
+pub async fn spawn_signed(
+    server: SocketAddr,
+    system_id: u8,
+    key: Option<SigningKey>,
+) -> Result<TeamClient, ClientError> {
     let bind = if server.ip().is_loopback() {
         SocketAddr::new(server.ip(), 0)
     } else if server.is_ipv4() {
@@ -116,31 +167,54 @@ pub async fn spawn(server: SocketAddr, system_id: u8) -> Result<TeamClient, Clie
     let (legs_tx, instructions) = mpsc::unbounded_channel();
     let (reached, reached_rx) = mpsc::unbounded_channel();
     let (position, position_rx) = tokio::sync::watch::channel(None);
+    let refused = Arc::new(RefusedCounts::default());
     let task = tokio::spawn(run(
         sock,
         server,
         system_id,
-        legs_tx,
-        reached_rx,
-        position_rx,
+        Link {
+            legs: legs_tx,
+            reached: reached_rx,
+            position: position_rx,
+            key,
+            refused: refused.clone(),
+        },
     ));
     Ok(TeamClient {
         instructions,
         reached,
         position: std::sync::Arc::new(position),
+        refused,
         task,
     })
 }
 
-async fn run(
-    sock: UdpSocket,
-    server: SocketAddr,
-    sys: u8,
+/// The client task's ends of its channels, and its signing.
+struct Link {
     legs: mpsc::UnboundedSender<Instruction>,
-    mut reached: mpsc::UnboundedReceiver<u32>,
+    reached: mpsc::UnboundedReceiver<u32>,
     position: tokio::sync::watch::Receiver<Option<[f32; 3]>>,
-) {
+    key: Option<SigningKey>,
+    refused: Arc<RefusedCounts>,
+}
+
+async fn run(sock: UdpSocket, server: SocketAddr, sys: u8, link: Link) {
+    let Link {
+        legs,
+        mut reached,
+        position,
+        key,
+        refused,
+    } = link;
     let mut enc = Encoder::new(sys, 191); // MAV_COMP_ID_ONBOARD_COMPUTER
+                                          // Without a key, everything is accepted as before (the verifier lets unsigned through).
+    let mut verifier = match key {
+        Some(k) => {
+            enc = enc.signed(Arc::new(Signer::new(k.clone(), sys)));
+            Verifier::new(k, false)
+        }
+        None => Verifier::new(SigningKey::from_bytes([0; 32]), true),
+    };
     let mut stats = DecodeStats::default();
     let mut out = Vec::with_capacity(300);
     let mut buf = vec![0u8; 2048];
@@ -239,7 +313,18 @@ async fn run(
                     continue;
                 }
                 let mut frames = Vec::new();
-                decode_datagram(&buf[..n], &mut stats, |f| frames.push(f.msg));
+                decode_datagram_verified(&buf[..n], &mut stats, &mut verifier, |f| frames.push(f.msg), |f, r| {
+                    refused.count(r);
+                    let (u, b, p) = refused.get();
+                    // Every refusal is counted; the first ten and then every hundredth logged.
+                    let total = u + b + p;
+                    if total <= 10 || total % 100 == 0 {
+                        eprintln!(
+                            "team client {sys}: refused {} from system {} ({r:?}; so far {u} unsigned, {b} bad signature, {p} replayed)",
+                            mavlink::Message::message_name(&f.msg), f.header.system_id
+                        );
+                    }
+                });
                 for msg in frames {
                     match msg {
                         MavMessage::MISSION_COUNT(c) if c.target_system == sys => {

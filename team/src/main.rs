@@ -48,6 +48,10 @@ enum Cmd {
         /// point) and all land together when all are there.
         #[arg(long)]
         sync_landing: bool,
+        /// MAVLink 2 signing key file (64 hex digits, mode 600): sign everything sent, refuse
+        /// unsigned, wrongly signed and replayed frames (README "Signing").
+        #[arg(long, value_name = "FILE")]
+        key: Option<PathBuf>,
     },
 }
 
@@ -76,7 +80,13 @@ fn main() -> anyhow::Result<()> {
             allocator,
             silence_s,
             sync_landing,
+            key,
         } => {
+            // Refused before anything starts: a key others can read is no secret.
+            let signing = key
+                .as_deref()
+                .map(mavlink_bridge::signing::SigningKey::from_file)
+                .transpose()?;
             let world = match &map {
                 Some(p) => World::from_file(p)?,
                 None => World::default_arena(),
@@ -119,6 +129,7 @@ fn main() -> anyhow::Result<()> {
                     vehicles,
                     silence_timeout: std::time::Duration::from_secs_f64(silence_s),
                     startup_grace: std::time::Duration::from_secs(30),
+                    signing,
                 };
                 let t0 = std::time::Instant::now();
                 team::server::serve(sock, dispatcher, config, |e| {

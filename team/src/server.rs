@@ -12,7 +12,8 @@ use mavlink::dialects::common::{
     MavState, MavType, COMMAND_LONG_DATA, HEARTBEAT_DATA, MISSION_ACK_DATA, MISSION_COUNT_DATA,
     MISSION_ITEM_INT_DATA,
 };
-use mavlink_bridge::codec::{decode_datagram, DecodeStats, Encoder};
+use mavlink_bridge::codec::{decode_datagram_verified, DecodeStats, Encoder};
+use mavlink_bridge::signing::{Refusal, Signer, SigningKey, Verifier};
 use std::collections::HashMap;
 use std::net::SocketAddr;
 use std::time::{Duration, Instant};
@@ -33,6 +34,9 @@ pub struct ServerConfig {
     pub silence_timeout: Duration,
     /// A vehicle never heard within this long after the server started has failed.
     pub startup_grace: Duration,
+    /// With a key, the server signs what it sends and refuses every frame that is unsigned,
+    /// signed with another key, or replayed ([`ServerEvent::Refused`]).
+    pub signing: Option<SigningKey>,
 }
 
 /// What happened, for logs and tests.
@@ -50,6 +54,8 @@ pub enum ServerEvent {
     Land(u8),
     /// Every task done and every live vehicle home.
     Finished,
+    /// A frame was refused on a signed link (claimed system id, why).
+    Refused(u32, Refusal),
 }
 
 /// Why the server stopped.
@@ -155,6 +161,14 @@ pub async fn serve(
     mut events: impl FnMut(ServerEvent),
 ) -> Result<Dispatcher, ServerError> {
     let mut enc = Encoder::new(SERVER_SYSTEM_ID, 190); // MAV_COMP_ID_MISSIONPLANNER
+                                                       // Without a key, unsigned frames pass as before.
+    let mut verifier = match &config.signing {
+        Some(k) => {
+            enc = enc.signed(std::sync::Arc::new(Signer::new(k.clone(), 0)));
+            Verifier::new(k.clone(), false)
+        }
+        None => Verifier::new(SigningKey::from_bytes([0; 32]), true),
+    };
     let mut stats = DecodeStats::default();
     let started = Instant::now();
     // Every configured vehicle from the start: one that is never heard fails too.
@@ -200,7 +214,9 @@ pub async fn serve(
                     Err(e) => return Err(e.into()),
                 };
                 let mut frames = Vec::new();
-                decode_datagram(&buf[..n], &mut stats, |f| frames.push(f));
+                decode_datagram_verified(&buf[..n], &mut stats, &mut verifier, |f| frames.push(f), |f, r| {
+                    events(ServerEvent::Refused(f.header.system_id, r));
+                });
                 for f in frames {
                     let Ok(sys) = u8::try_from(f.header.system_id) else { continue };
                     let Some(v) = index_of(sys) else { continue };

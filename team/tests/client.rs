@@ -96,6 +96,7 @@ fn the_real_client_completes_a_mission_through_a_lossy_link() {
                 vehicles: vec![1, 2],
                 silence_timeout: Duration::from_secs(3),
                 startup_grace: Duration::from_secs(30),
+                signing: None,
             },
             move |e| {
                 if let Ok(mut v) = ev.lock() {

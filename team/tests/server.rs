@@ -256,6 +256,7 @@ fn two_vehicles_do_every_task_once_and_fly_home() {
         vehicles: vec![1, 2],
         silence_timeout: Duration::from_secs(3),
         startup_grace: Duration::from_secs(30),
+        signing: None,
     });
     // Vehicle 2 reports every leg twice, as after a lost acknowledgement.
     let a = std::thread::spawn(move || fly(Client::new(1, addr), None, false));
@@ -290,6 +291,7 @@ fn a_vehicle_never_heard_from_is_declared_failed_and_the_other_does_everything()
         vehicles: vec![1, 2],
         silence_timeout: Duration::from_secs(1),
         startup_grace: Duration::from_secs(2),
+        signing: None,
     });
     let a = std::thread::spawn(move || fly(Client::new(1, addr), None, false));
     let la = a.join().expect("a");
@@ -308,6 +310,7 @@ fn a_silent_vehicles_task_goes_to_the_other() {
         vehicles: vec![1, 2],
         silence_timeout: Duration::from_secs(1),
         startup_grace: Duration::from_secs(30),
+        signing: None,
     });
     let b = std::thread::spawn(move || fly(Client::new(2, addr), Some(1), false));
     let lb = b.join().expect("b");
