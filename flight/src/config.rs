@@ -72,6 +72,8 @@ struct RawVehicle {
     mavlink_url: String,
     #[serde(default)]
     realtime_priority: u8,
+    #[serde(default)]
+    signing_key_file: Option<String>,
 }
 
 #[derive(Debug, Clone, Deserialize)]
@@ -210,6 +212,9 @@ pub struct Config {
     pub mavlink_url: String,
     /// SCHED_FIFO priority of the control thread (1-99); 0 keeps normal scheduling.
     pub realtime_priority: u8,
+    /// MAVLink 2 signing key file for the link to the autopilot (`vehicle.signing_key_file`):
+    /// sign what is sent, refuse what is not signed with it.
+    pub signing_key_file: Option<PathBuf>,
     /// Speed limits.
     pub limits: Limits,
     /// Guidance selection.
@@ -234,6 +239,20 @@ pub struct Config {
     /// MAVLink 2 signing key file for the team link (`[team] key_file`, or `--team-key`):
     /// the client signs what it sends and refuses unsigned, wrongly signed and replayed frames.
     pub team_key_file: Option<PathBuf>,
+}
+
+/// The autopilot link's signing key, read from `config.signing_key_file` (none: unsigned).
+///
+/// # Errors
+/// The key file cannot be read, is not private, or is not a key.
+pub fn signing_key(
+    config: &Config,
+) -> Result<Option<mavlink_bridge::signing::SigningKey>, mavlink_bridge::signing::KeyError> {
+    config
+        .signing_key_file
+        .as_deref()
+        .map(mavlink_bridge::signing::SigningKey::from_file)
+        .transpose()
 }
 
 fn positive(field: &'static str, v: f32, max: f32) -> Result<(), ConfigError> {
@@ -419,6 +438,7 @@ impl Config {
             system_id: raw.vehicle.system_id,
             mavlink_url: raw.vehicle.mavlink_url,
             realtime_priority: raw.vehicle.realtime_priority,
+            signing_key_file: raw.vehicle.signing_key_file.map(PathBuf::from),
             limits: raw.limits,
             guidance,
             apf_repulse_within_m: raw.guidance.repulse_within_m,

@@ -231,10 +231,18 @@ const VISION_PARAMS: [ParamRule; 1] = [ParamRule {
 
 async fn link(config: &Config, options: DoctorOptions, report: &mut Report) {
     let url = &config.mavlink_url;
+    let key = match crate::config::signing_key(config) {
+        Ok(k) => k,
+        Err(e) => {
+            report.add("link", Verdict::Fail, format!("{e}"));
+            return;
+        }
+    };
     let vehicle = match Vehicle::connect(
         url,
         BridgeConfig {
             system_id: config.system_id,
+            signing_key: key,
             ..BridgeConfig::default()
         },
     )

@@ -1,7 +1,7 @@
 //! The onboard process: connects to PX4, starts the control loop thread, supervises the
 //! mission (arm, take off, offboard, land, disarm), logs telemetry, and reports the outcome.
 
-use crate::config::{Config, GuidanceKind, Limits, TakeoffKind};
+use crate::config::{signing_key, Config, GuidanceKind, Limits, TakeoffKind};
 use crate::control::{ControlLoop, LoopEvent, LoopStats, Phase, PhaseCell, Subscribers};
 use crate::log::{FlightLog, LogRecord};
 use crate::mission::{Mission, Waypoint};
@@ -294,6 +294,7 @@ pub async fn fly(
         &config.mavlink_url,
         BridgeConfig {
             system_id: config.system_id,
+            signing_key: signing_key(&config).context("the autopilot link's signing key")?,
             ..BridgeConfig::default()
         },
     )

@@ -277,12 +277,17 @@ impl StreamDecoder {
 
     /// Appends bytes and calls `on_frame` for every frame completed by them.
     pub fn push(&mut self, bytes: &[u8], mut on_frame: impl FnMut(Frame)) {
+        self.push_raw(bytes, |f, _| on_frame(f));
+    }
+
+    /// As [`StreamDecoder::push`], with each frame's bytes as they came (for signatures).
+    pub fn push_raw(&mut self, bytes: &[u8], mut on_frame: impl FnMut(Frame, &[u8])) {
         self.buf.extend_from_slice(bytes);
         let mut at = 0;
         while at < self.buf.len() {
             match try_frame(&self.buf[at..], &mut self.stats) {
                 Attempt::Frame(frame, used) => {
-                    on_frame(*frame);
+                    on_frame(*frame, &self.buf[at..at + used]);
                     at += used;
                 }
                 Attempt::Rejected(skip) => at += skip,

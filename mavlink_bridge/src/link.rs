@@ -3,7 +3,8 @@
 //! A link is two tasks: a reader that decodes frames and broadcasts them, and a writer that
 //! owns the encoder, so the sequence number counts per link without a lock.
 
-use crate::codec::{decode_datagram, DecodeStats, Encoder, Frame, StreamDecoder};
+use crate::codec::{decode_datagram_raw, DecodeStats, Encoder, Frame, StreamDecoder};
+use crate::signing::{Signer, SigningKey, Verifier};
 use mavlink::dialects::common::MavMessage;
 use std::net::SocketAddr;
 use std::sync::atomic::{AtomicU64, Ordering};
@@ -105,6 +106,8 @@ pub struct LinkCounters {
     pub frames_out: AtomicU64,
     /// Frames dropped because no peer was known yet (udpin before the first packet).
     pub dropped_no_peer: AtomicU64,
+    /// Frames refused on a signed link (unsigned, wrongly signed or replayed).
+    pub refused_in: AtomicU64,
 }
 
 /// The running link: send messages in, receive decoded frames out.
@@ -178,11 +181,31 @@ impl Link {
     /// # Errors
     /// [`LinkError`] when the URL is bad or the socket/device cannot be opened.
     pub async fn open(url: &str, system_id: u8, component_id: u8) -> Result<Self, LinkError> {
+        Self::open_signed(url, system_id, component_id, None).await
+    }
+
+    /// As [`Link::open`]; with a key, every frame sent is signed (MAVLink 2 signing, link id
+    /// 0) and every frame received must be signed with it and not replayed (refusals in
+    /// [`LinkCounters::refused_in`]).
+    ///
+    /// # Errors
+    /// As [`Link::open`].
+    pub async fn open_signed(
+        url: &str,
+        system_id: u8,
+        component_id: u8,
+        key: Option<SigningKey>,
+    ) -> Result<Self, LinkError> {
         let url = LinkUrl::parse(url)?;
         let (tx, rx) = mpsc::channel(256);
         let (frames, _) = broadcast::channel(1024);
         let counters = Arc::new(LinkCounters::default());
-        let encoder = Encoder::new(system_id, component_id);
+        let mut encoder = Encoder::new(system_id, component_id);
+        let verifier = key.map(|k| {
+            encoder =
+                Encoder::new(system_id, component_id).signed(Arc::new(Signer::new(k.clone(), 0)));
+            Verifier::new(k, false)
+        });
         let direct = match url {
             LinkUrl::UdpIn(addr) => {
                 let (socket, direct) = udp_pair(addr, None, &encoder, &counters)?;
@@ -190,6 +213,7 @@ impl Link {
                     socket,
                     direct.peer.clone(),
                     encoder,
+                    verifier,
                     rx,
                     frames.clone(),
                     counters.clone(),
@@ -214,6 +238,7 @@ impl Link {
                     socket,
                     direct.peer.clone(),
                     encoder,
+                    verifier,
                     rx,
                     frames.clone(),
                     counters.clone(),
@@ -225,7 +250,14 @@ impl Link {
                     what: path.clone(),
                     source,
                 })?;
-                spawn_serial(port, encoder, rx, frames.clone(), counters.clone())?;
+                spawn_serial(
+                    port,
+                    encoder,
+                    verifier,
+                    rx,
+                    frames.clone(),
+                    counters.clone(),
+                )?;
                 None
             }
         };
@@ -275,10 +307,22 @@ fn udp_pair(
     Ok((Arc::new(socket), direct))
 }
 
+/// True unless a signed link refuses the frame `raw` (counted).
+fn accept(verifier: &mut Option<Verifier>, counters: &LinkCounters, raw: &[u8]) -> bool {
+    let Some(v) = verifier else { return true };
+    let ok = v.check(raw).is_ok();
+    if !ok {
+        counters.refused_in.fetch_add(1, Ordering::Relaxed);
+    }
+    ok
+}
+
+#[allow(clippy::too_many_arguments)]
 fn spawn_udp(
     socket: Arc<UdpSocket>,
     peer: Arc<OnceLock<SocketAddr>>,
     mut encoder: Encoder,
+    mut verifier: Option<Verifier>,
     mut rx: mpsc::Receiver<MavMessage>,
     frames: broadcast::Sender<Frame>,
     counters: Arc<LinkCounters>,
@@ -298,7 +342,10 @@ fn spawn_udp(
             // The first to speak is the peer (udpin); a fixed peer is already set.
             let _ = reader_peer.set(from);
             let before = stats;
-            decode_datagram(&buf[..n], &mut stats, |f| {
+            decode_datagram_raw(&buf[..n], &mut stats, |f, raw| {
+                if !accept(&mut verifier, &reader_counters, raw) {
+                    return;
+                }
                 reader_counters.frames_in.fetch_add(1, Ordering::Relaxed);
                 // No subscriber is fine: frames are then simply not needed.
                 let _ = frames.send(f);
@@ -325,6 +372,7 @@ fn spawn_udp(
 fn spawn_serial(
     port: std::fs::File,
     mut encoder: Encoder,
+    mut verifier: Option<Verifier>,
     mut rx: mpsc::Receiver<MavMessage>,
     frames: broadcast::Sender<Frame>,
     counters: Arc<LinkCounters>,
@@ -345,7 +393,10 @@ fn spawn_serial(
                 Ok(0) => std::thread::sleep(std::time::Duration::from_millis(2)),
                 Ok(n) => {
                     let before = dec.stats;
-                    dec.push(&buf[..n], |f| {
+                    dec.push_raw(&buf[..n], |f, raw| {
+                        if !accept(&mut verifier, &reader_counters, raw) {
+                            return;
+                        }
                         reader_counters.frames_in.fetch_add(1, Ordering::Relaxed);
                         let _ = frames.send(f);
                     });

@@ -27,6 +27,9 @@ pub struct BridgeConfig {
     pub link_timeout: Duration,
     /// Time for HEARTBEAT to confirm a mode change.
     pub mode_confirm_timeout: Duration,
+    /// MAVLink 2 signing of the link to the autopilot (README "Signing"): sign what is sent,
+    /// refuse what is not signed with this key. None: unsigned, everything accepted.
+    pub signing_key: Option<crate::signing::SigningKey>,
 }
 
 impl Default for BridgeConfig {
@@ -38,6 +41,7 @@ impl Default for BridgeConfig {
             command_attempts: 3,
             link_timeout: Duration::from_secs(3),
             mode_confirm_timeout: Duration::from_secs(3),
+            signing_key: None,
         }
     }
 }
@@ -186,7 +190,13 @@ impl Vehicle {
     /// # Errors
     /// [`LinkError`] when the URL is bad or the socket cannot be opened.
     pub async fn connect(url: &str, config: BridgeConfig) -> Result<Self, LinkError> {
-        let link = Link::open(url, config.system_id, config.component_id).await?;
+        let link = Link::open_signed(
+            url,
+            config.system_id,
+            config.component_id,
+            config.signing_key.clone(),
+        )
+        .await?;
         let (state_tx, state_rx) = watch::channel(VehicleState::default());
         let mut frames = link.subscribe();
         let timeout = config.link_timeout;

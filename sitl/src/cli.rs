@@ -53,6 +53,11 @@ pub struct SitlArgs {
     /// default) tracks ideally.
     #[arg(long, value_name = "M_S", default_value_t = 0.0)]
     pub hold_noise: f64,
+    /// Require MAVLink 2 signing with the key in this file (64 hex digits, mode 600) on every
+    /// link, as PX4 does once a key is provisioned; without it unsigned frames are accepted
+    /// (a SETUP_SIGNING message can still set one).
+    #[arg(long, value_name = "FILE")]
+    pub signing_key: Option<PathBuf>,
 }
 
 /// Runs the stand-in until Ctrl-C (SIGINT) or SIGTERM.
@@ -87,6 +92,11 @@ pub fn run(args: SitlArgs) -> anyhow::Result<()> {
         );
     }
     let positions = (n > 1).then(|| crate::runner::TeamPositions::new(n));
+    let signing_key = args
+        .signing_key
+        .as_deref()
+        .map(mavlink_bridge::signing::SigningKey::from_file)
+        .transpose()?;
     let options: Vec<SitlOptions> = (0..n)
         .map(|k| SitlOptions {
             instance: args.instance.saturating_add(k as u8),
@@ -106,6 +116,7 @@ pub fn run(args: SitlArgs) -> anyhow::Result<()> {
             }),
             kill_sensors_at_s: args.kill_sensors_at,
             team: positions.clone().map(|p| (p, k)),
+            signing_key: signing_key.clone(),
             ..SitlOptions::default()
         })
         .collect();

@@ -15,8 +15,11 @@ use crate::sim::Sim;
 use mavlink::dialects::common::*;
 use mavlink::types::CharArray;
 use mavlink::MessageData;
-use mavlink_bridge::codec::{decode_datagram, DecodeStats, Encoder, Frame};
+use mavlink_bridge::codec::{
+    decode_datagram, decode_datagram_verified, DecodeStats, Encoder, Frame,
+};
 use mavlink_bridge::px4::Px4Mode;
+use mavlink_bridge::signing::{Signer, SigningKey, Verifier, VerifyStats};
 
 /// MAV_COMP_ID_AUTOPILOT1.
 const AUTOPILOT_COMPONENT: u8 = 1;
@@ -52,6 +55,8 @@ pub struct LinkStats {
     pub commands: u64,
     /// ODOMETRY messages (vision pose) taken.
     pub odometry: u64,
+    /// Signature checks, once a signing key is set.
+    pub signing: VerifyStats,
 }
 
 /// Telemetry streams, with PX4-like default intervals per link kind (seconds; `None`: off
@@ -89,6 +94,8 @@ struct Link {
     streams: Vec<Stream>,
     outbox: Vec<MavMessage>,
     stats: LinkStats,
+    /// Set with a signing key: frames must be signed with it.
+    verifier: Option<Verifier>,
 }
 
 /// The vehicle side of every MAVLink link of one simulated PX4.
@@ -161,6 +168,7 @@ impl Endpoint {
                     .collect(),
                 outbox: Vec::with_capacity(64),
                 stats: LinkStats::default(),
+                verifier: None,
             })
             .collect();
         Self {
@@ -180,7 +188,28 @@ impl Endpoint {
 
     /// Counters of link `link`.
     pub fn stats(&self, link: usize) -> LinkStats {
-        self.links.get(link).map(|l| l.stats).unwrap_or_default()
+        self.links
+            .get(link)
+            .map(|l| LinkStats {
+                signing: l.verifier.as_ref().map(|v| v.stats).unwrap_or_default(),
+                ..l.stats
+            })
+            .unwrap_or_default()
+    }
+
+    /// Requires MAVLink 2 signing with `key` on every link, as PX4 does once a key is
+    /// provisioned: what the vehicle sends is signed (link id = the link's index), and frames
+    /// that are unsigned, wrongly signed or replayed are dropped and counted. `None` goes back
+    /// to unsigned links that accept everything. SETUP_SIGNING sets it too.
+    pub fn set_signing_key(&mut self, key: Option<SigningKey>) {
+        for (i, l) in self.links.iter_mut().enumerate() {
+            let enc = Encoder::new(self.system_id, AUTOPILOT_COMPONENT);
+            l.encoder = match &key {
+                Some(k) => enc.signed(std::sync::Arc::new(Signer::new(k.clone(), i as u8))),
+                None => enc,
+            };
+            l.verifier = key.clone().map(|k| Verifier::new(k, false));
+        }
     }
 
     /// Handles one datagram received on `link`. Never panics on any input.
@@ -189,7 +218,16 @@ impl Endpoint {
             return;
         };
         let mut frames = std::mem::take(&mut self.frames);
-        decode_datagram(datagram, &mut l.stats.decode, |f| frames.push(f));
+        match &mut l.verifier {
+            Some(v) => decode_datagram_verified(
+                datagram,
+                &mut l.stats.decode,
+                v,
+                |f| frames.push(f),
+                |_, _| {},
+            ),
+            None => decode_datagram(datagram, &mut l.stats.decode, |f| frames.push(f)),
+        }
         for frame in frames.drain(..) {
             self.handle(link, &frame, sim);
         }
@@ -205,6 +243,15 @@ impl Endpoint {
         // Decoded from one byte, so the cast is lossless.
         let sender = (frame.header.system_id as u8, frame.header.component_id);
         match &frame.msg {
+            MavMessage::SETUP_SIGNING(d) if d.target_system == self.system_id => {
+                // With signing on, this frame passed the signature check: only a holder of the
+                // key can change or clear it (PX4's rule).
+                if d.secret_key.iter().all(|&b| b == 0) && d.initial_timestamp == 0 {
+                    self.set_signing_key(None);
+                } else {
+                    self.set_signing_key(Some(SigningKey::from_bytes(d.secret_key)));
+                }
+            }
             MavMessage::COMMAND_LONG(c) => {
                 if !self.targets_us(c.target_system, c.target_component) {
                     self.links[link].stats.wrong_target += 1;

@@ -66,6 +66,9 @@ pub struct SitlOptions {
     pub kill_sensors_at_s: Option<f64>,
     /// Several vehicles in one world: the shared positions and this vehicle's slot.
     pub team: Option<(Arc<TeamPositions>, usize)>,
+    /// Require MAVLink 2 signing with this key on every link, as PX4 does once a key is
+    /// provisioned (`Endpoint::set_signing_key`); None accepts unsigned frames.
+    pub signing_key: Option<mavlink_bridge::signing::SigningKey>,
 }
 
 /// Where the vehicles of one world are, shared by their simulation threads so each sees the
@@ -126,6 +129,7 @@ impl Default for SitlOptions {
             sensors: None,
             kill_sensors_at_s: None,
             team: None,
+            signing_key: None,
         }
     }
 }
@@ -336,11 +340,12 @@ pub async fn start(world: World, options: SitlOptions) -> Result<SitlHandle, Sit
     let onboard = bind(options.host, ports.onboard_listen)?;
     let gcs = bind(options.host, ports.gcs_listen)?;
     let display = bind(options.host, ports.display_listen)?;
-    let endpoint = Endpoint::new(
+    let mut endpoint = Endpoint::new(
         system_id,
         &[LinkKind::Onboard, LinkKind::Gcs, LinkKind::Display],
         sim.commander.mode(),
     );
+    endpoint.set_signing_key(options.signing_key.clone());
     let (truth_tx, truth_rx) = watch::channel(truth_of(&sim, &endpoint, None));
     let (stop_tx, stop_rx) = oneshot::channel();
     let (ready_tx, ready_rx) = oneshot::channel();

@@ -6,7 +6,7 @@ mod util;
 
 use mavlink::dialects::common::{MavLandedState, MavResult};
 use mavlink_bridge::{
-    CommandError, Px4Mode, SetpointFrame, SetpointStreamer, Vehicle, VelocitySetpoint,
+    BridgeConfig, CommandError, Px4Mode, SetpointFrame, SetpointStreamer, Vehicle, VelocitySetpoint,
 };
 use std::time::Duration;
 use tokio::time::Instant;
@@ -386,4 +386,88 @@ async fn a_stalled_producer_gets_a_hover_not_silence() {
     );
     streamer.stop();
     sitl.stop().await.expect("stop");
+}
+
+/// A stand-in that requires signing, as PX4 does once a key is provisioned: a bridge with the
+/// key arms and takes off; a bridge without it hears the vehicle (its telemetry is signed, and
+/// an unsigned bridge accepts anything) but every command it sends is refused.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_signing_stand_in_flies_a_signed_bridge_and_refuses_an_unsigned_one() {
+    use mavlink_bridge::signing::SigningKey;
+    let key = SigningKey::from_bytes(core::array::from_fn(|i| 0xA0 ^ i as u8));
+    let signing_sitl = |instance| {
+        let key = key.clone();
+        async move {
+            sitl::runner::start(
+                world::World::from_toml(OPEN_FLOOR).expect("map"),
+                sitl::runner::SitlOptions {
+                    instance,
+                    signing_key: Some(key),
+                    ..sitl::runner::SitlOptions::default()
+                },
+            )
+            .await
+            .expect("sitl starts")
+        }
+    };
+    {
+        let sitl = signing_sitl(16).await;
+        let url = format!("udpin:127.0.0.1:{}", sitl.ports.onboard_remote);
+        let unsigned = Vehicle::connect(
+            &url,
+            BridgeConfig {
+                system_id: sitl.system_id,
+                ack_timeout: Duration::from_millis(300),
+                ..BridgeConfig::default()
+            },
+        )
+        .await
+        .expect("link");
+        unsigned
+            .wait_connected(Duration::from_secs(5))
+            .await
+            .expect("the signed heartbeat is heard");
+        tokio::time::sleep(Duration::from_secs(4)).await; // past the boot-time checks
+        assert!(
+            unsigned.arm().await.is_err(),
+            "an unsigned ARM must be refused"
+        );
+        assert!(!sitl.truth().armed);
+        let refused = sitl.truth().onboard_link.signing.unsigned;
+        assert!(refused > 0, "the stand-in counted the unsigned frames");
+    }
+    let sitl = signing_sitl(17).await;
+    let signed = Vehicle::connect(
+        &format!("udpin:127.0.0.1:{}", sitl.ports.onboard_remote),
+        BridgeConfig {
+            system_id: sitl.system_id,
+            signing_key: Some(key),
+            ..BridgeConfig::default()
+        },
+    )
+    .await
+    .expect("signed link");
+    signed
+        .wait_connected(Duration::from_secs(5))
+        .await
+        .expect("vehicle seen");
+    signed
+        .wait_armable(Duration::from_secs(10))
+        .await
+        .expect("armable");
+    signed.arm().await.expect("a signed ARM is taken");
+    signed.takeoff(1.5).await.expect("take off");
+    assert!(sitl.truth().armed);
+    let s = sitl.truth().onboard_link.signing;
+    assert!(s.accepted > 3 && s.refused() == 0, "{s:?}");
+    assert_eq!(
+        signed
+            .link()
+            .counters
+            .refused_in
+            .load(std::sync::atomic::Ordering::Relaxed),
+        0,
+        "the vehicle's signed telemetry passes the bridge's check"
+    );
+    signed.land(Duration::from_secs(10)).await.expect("land");
 }
