@@ -224,6 +224,21 @@ pub fn decode_datagram_verified(
     });
 }
 
+/// [`decode_datagram_verified`] with a verifier, [`decode_datagram`] without one (an unsigned
+/// link checks nothing, and takes signed frames too).
+pub fn decode_checked(
+    buf: &[u8],
+    stats: &mut DecodeStats,
+    verifier: Option<&mut Verifier>,
+    on_frame: impl FnMut(Frame),
+    on_refused: impl FnMut(&Frame, Refusal),
+) {
+    match verifier {
+        Some(v) => decode_datagram_verified(buf, stats, v, on_frame, on_refused),
+        None => decode_datagram(buf, stats, on_frame),
+    }
+}
+
 /// As [`decode_datagram`], with each frame's bytes as they came (for signature checks).
 pub fn decode_datagram_raw(
     buf: &[u8],
@@ -333,6 +348,16 @@ impl Encoder {
     pub fn signed(mut self, signer: Arc<Signer>) -> Self {
         self.signer = Some(signer);
         self
+    }
+
+    /// As [`Encoder::share`], signing with `signer` instead (a second sender on one link needs
+    /// its own signing stream, a link id of its own: two senders drawing timestamps from one
+    /// signer can put frames on the wire out of timestamp order, which a receiver refuses).
+    pub fn share_signed_by(&self, signer: Option<Arc<Signer>>) -> Self {
+        Self {
+            signer,
+            ..self.share()
+        }
     }
 
     /// An encoder for the same link that counts the same sequence (lock-free), so frames

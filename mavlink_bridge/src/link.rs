@@ -201,14 +201,18 @@ impl Link {
         let (frames, _) = broadcast::channel(1024);
         let counters = Arc::new(LinkCounters::default());
         let mut encoder = Encoder::new(system_id, component_id);
+        // Link id 0 for the writer task, 1 for direct sends: two signing streams.
+        let mut direct_signer = None;
         let verifier = key.map(|k| {
             encoder =
                 Encoder::new(system_id, component_id).signed(Arc::new(Signer::new(k.clone(), 0)));
+            direct_signer = Some(Arc::new(Signer::new(k.clone(), 1)));
             Verifier::new(k, false)
         });
         let direct = match url {
             LinkUrl::UdpIn(addr) => {
-                let (socket, direct) = udp_pair(addr, None, &encoder, &counters)?;
+                let (socket, direct) =
+                    udp_pair(addr, None, &encoder, direct_signer.clone(), &counters)?;
                 spawn_udp(
                     socket,
                     direct.peer.clone(),
@@ -233,7 +237,13 @@ impl Link {
                 } else {
                     local
                 };
-                let (socket, direct) = udp_pair(bind_to, Some(addr), &encoder, &counters)?;
+                let (socket, direct) = udp_pair(
+                    bind_to,
+                    Some(addr),
+                    &encoder,
+                    direct_signer.clone(),
+                    &counters,
+                )?;
                 spawn_udp(
                     socket,
                     direct.peer.clone(),
@@ -283,6 +293,7 @@ fn udp_pair(
     addr: SocketAddr,
     fixed_peer: Option<SocketAddr>,
     encoder: &Encoder,
+    direct_signer: Option<Arc<Signer>>,
     counters: &Arc<LinkCounters>,
 ) -> Result<(Arc<UdpSocket>, DirectSender), LinkError> {
     let open = |source| LinkError::Open {
@@ -301,7 +312,7 @@ fn udp_pair(
     let direct = DirectSender {
         socket: dup,
         peer,
-        encoder: encoder.share(),
+        encoder: encoder.share_signed_by(direct_signer),
         counters: counters.clone(),
     };
     Ok((Arc::new(socket), direct))
@@ -339,17 +350,23 @@ fn spawn_udp(
                 Err(e) if e.kind() == std::io::ErrorKind::ConnectionRefused => continue,
                 Err(_) => return,
             };
-            // The first to speak is the peer (udpin); a fixed peer is already set.
-            let _ = reader_peer.set(from);
             let before = stats;
+            let mut accepted = false;
             decode_datagram_raw(&buf[..n], &mut stats, |f, raw| {
                 if !accept(&mut verifier, &reader_counters, raw) {
                     return;
                 }
+                accepted = true;
                 reader_counters.frames_in.fetch_add(1, Ordering::Relaxed);
                 // No subscriber is fine: frames are then simply not needed.
                 let _ = frames.send(f);
             });
+            // The peer (udpin) is the first to send a frame this link accepts (on a signed
+            // link, one signed with the key): noise or a forged frame cannot claim it. A
+            // fixed peer (udpout) is already set.
+            if accepted {
+                let _ = reader_peer.set(from);
+            }
             count_rejected(&reader_counters, &before, &stats);
         }
     });

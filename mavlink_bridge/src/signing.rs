@@ -90,6 +90,9 @@ impl SigningKey {
         if t.len() != 64 {
             return Err("wrong length");
         }
+        if !t.bytes().all(|b| b.is_ascii_hexdigit()) {
+            return Err("not hexadecimal");
+        }
         let mut out = [0u8; 32];
         for (i, o) in out.iter_mut().enumerate() {
             *o = u8::from_str_radix(t.get(2 * i..2 * i + 2).ok_or("not ASCII")?, 16)
@@ -176,7 +179,11 @@ impl Signer {
     /// the new length, or None if `frame` is not an unsigned v2 frame of that length or has
     /// no room.
     pub fn sign_in_place(&self, frame: &mut [u8], len: usize, crc_extra: u8) -> Option<usize> {
-        if len < HEADER_LEN + 2 || frame.first() != Some(&STX_V2) || frame[2] != 0 {
+        if len < HEADER_LEN + 2
+            || frame.len() < len
+            || frame.first() != Some(&STX_V2)
+            || frame[2] != 0
+        {
             return None;
         }
         let payload_len = usize::from(frame[1]);

@@ -112,7 +112,11 @@ impl CommandSlot {
                     Ordering::Acquire,
                     Ordering::Relaxed,
                 ) {
-                    Ok(_) => break,
+                    // The odd sequence must be visible before any of the data stores.
+                    Ok(_) => {
+                        std::sync::atomic::fence(Ordering::Release);
+                        break;
+                    }
                     Err(now) => s = now,
                 }
             } else {
@@ -332,6 +336,14 @@ impl SetpointStreamer {
 
     /// Stops streaming (PX4 will take its offboard-loss failsafe).
     pub fn stop(self) {
+        drop(self);
+    }
+}
+
+impl Drop for SetpointStreamer {
+    /// The stream ends with its handle, so that a producer that goes away leaves PX4 to its
+    /// offboard-loss failsafe instead of hovering it for ever.
+    fn drop(&mut self) {
         self.task.abort();
     }
 }

@@ -9,7 +9,7 @@ use mavlink::dialects::common::{
     MISSION_ITEM_INT_DATA, MISSION_ITEM_REACHED_DATA, MISSION_REQUEST_INT_DATA,
     MISSION_REQUEST_LIST_DATA,
 };
-use mavlink_bridge::codec::{decode_datagram_verified, DecodeStats, Encoder};
+use mavlink_bridge::codec::{decode_checked, DecodeStats, Encoder};
 use mavlink_bridge::signing::{Refusal, Signer, SigningKey, Verifier};
 use std::net::SocketAddr;
 use std::sync::atomic::{AtomicU64, Ordering};
@@ -207,14 +207,12 @@ async fn run(sock: UdpSocket, server: SocketAddr, sys: u8, link: Link) {
         refused,
     } = link;
     let mut enc = Encoder::new(sys, 191); // MAV_COMP_ID_ONBOARD_COMPUTER
-                                          // Without a key, everything is accepted as before (the verifier lets unsigned through).
-    let mut verifier = match key {
-        Some(k) => {
-            enc = enc.signed(Arc::new(Signer::new(k.clone(), sys)));
-            Verifier::new(k, false)
-        }
-        None => Verifier::new(SigningKey::from_bytes([0; 32]), true),
-    };
+                                          // Without a key nothing is checked, signed frames included (as a receiver without
+                                          // signing should).
+    let mut verifier = key.map(|k| {
+        enc = enc.share_signed_by(Some(Arc::new(Signer::new(k.clone(), sys))));
+        Verifier::new(k, false)
+    });
     let mut stats = DecodeStats::default();
     let mut out = Vec::with_capacity(300);
     let mut buf = vec![0u8; 2048];
@@ -313,7 +311,7 @@ async fn run(sock: UdpSocket, server: SocketAddr, sys: u8, link: Link) {
                     continue;
                 }
                 let mut frames = Vec::new();
-                decode_datagram_verified(&buf[..n], &mut stats, &mut verifier, |f| frames.push(f.msg), |f, r| {
+                decode_checked(&buf[..n], &mut stats, verifier.as_mut(), |f| frames.push(f.msg), |f, r| {
                     refused.count(r);
                     let (u, b, p) = refused.get();
                     // Every refusal is counted; the first ten and then every hundredth logged.

@@ -132,7 +132,16 @@ fn main() -> anyhow::Result<()> {
                     signing,
                 };
                 let t0 = std::time::Instant::now();
+                let mut refused = 0u64;
                 team::server::serve(sock, dispatcher, config, |e| {
+                    // A flood of forged frames must not flood the log: the first ten refusals
+                    // and every hundredth after them.
+                    if matches!(e, team::server::ServerEvent::Refused(..)) {
+                        refused += 1;
+                        if refused > 10 && refused % 100 != 0 {
+                            return;
+                        }
+                    }
                     eprintln!("team: t={:.1} s {e:?}", t0.elapsed().as_secs_f64())
                 })
                 .await?;

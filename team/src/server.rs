@@ -12,7 +12,7 @@ use mavlink::dialects::common::{
     MavState, MavType, COMMAND_LONG_DATA, HEARTBEAT_DATA, MISSION_ACK_DATA, MISSION_COUNT_DATA,
     MISSION_ITEM_INT_DATA,
 };
-use mavlink_bridge::codec::{decode_datagram_verified, DecodeStats, Encoder};
+use mavlink_bridge::codec::{decode_checked, DecodeStats, Encoder};
 use mavlink_bridge::signing::{Refusal, Signer, SigningKey, Verifier};
 use std::collections::HashMap;
 use std::net::SocketAddr;
@@ -161,14 +161,11 @@ pub async fn serve(
     mut events: impl FnMut(ServerEvent),
 ) -> Result<Dispatcher, ServerError> {
     let mut enc = Encoder::new(SERVER_SYSTEM_ID, 190); // MAV_COMP_ID_MISSIONPLANNER
-                                                       // Without a key, unsigned frames pass as before.
-    let mut verifier = match &config.signing {
-        Some(k) => {
-            enc = enc.signed(std::sync::Arc::new(Signer::new(k.clone(), 0)));
-            Verifier::new(k.clone(), false)
-        }
-        None => Verifier::new(SigningKey::from_bytes([0; 32]), true),
-    };
+                                                       // Without a key nothing is checked, signed frames included.
+    let mut verifier = config.signing.as_ref().map(|k| {
+        enc = enc.share_signed_by(Some(std::sync::Arc::new(Signer::new(k.clone(), 0))));
+        Verifier::new(k.clone(), false)
+    });
     let mut stats = DecodeStats::default();
     let started = Instant::now();
     // Every configured vehicle from the start: one that is never heard fails too.
@@ -214,7 +211,7 @@ pub async fn serve(
                     Err(e) => return Err(e.into()),
                 };
                 let mut frames = Vec::new();
-                decode_datagram_verified(&buf[..n], &mut stats, &mut verifier, |f| frames.push(f), |f, r| {
+                decode_checked(&buf[..n], &mut stats, verifier.as_mut(), |f| frames.push(f), |f, r| {
                     events(ServerEvent::Refused(f.header.system_id, r));
                 });
                 for f in frames {

@@ -101,6 +101,12 @@ impl BatchNet {
         else {
             return Err(BatchError::Unsupported("got an mlp"));
         };
+        // The backward pass reads the LeakyReLU's derivative from the sign of its output.
+        if !(*leaky_relu_slope > 0.0 && *leaky_relu_slope <= 1.0) {
+            return Err(BatchError::Unsupported(
+                "leaky_relu_slope must be in (0, 1]",
+            ));
+        }
         if *batch_norm || !depth.blocks.is_empty() || !lidar.blocks.is_empty() {
             return Err(BatchError::Unsupported(
                 "this one has convolution blocks or batch norm",
