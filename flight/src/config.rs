@@ -241,17 +241,15 @@ pub struct Config {
     pub team_key_file: Option<PathBuf>,
 }
 
-/// The autopilot link's signing key, read from `config.signing_key_file` (none: unsigned).
+/// A signing key from a configured key file (`vehicle.signing_key_file`, `team.key_file`);
+/// none configured: the link is unsigned.
 ///
 /// # Errors
 /// The key file cannot be read, is not private, or is not a key.
 pub fn signing_key(
-    config: &Config,
+    file: Option<&Path>,
 ) -> Result<Option<mavlink_bridge::signing::SigningKey>, mavlink_bridge::signing::KeyError> {
-    config
-        .signing_key_file
-        .as_deref()
-        .map(mavlink_bridge::signing::SigningKey::from_file)
+    file.map(mavlink_bridge::signing::SigningKey::from_file)
         .transpose()
 }
 

@@ -231,7 +231,7 @@ const VISION_PARAMS: [ParamRule; 1] = [ParamRule {
 
 async fn link(config: &Config, options: DoctorOptions, report: &mut Report) {
     let url = &config.mavlink_url;
-    let key = match crate::config::signing_key(config) {
+    let key = match crate::config::signing_key(config.signing_key_file.as_deref()) {
         Ok(k) => k,
         Err(e) => {
             report.add("link", Verdict::Fail, format!("{e}"));

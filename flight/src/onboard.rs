@@ -294,7 +294,8 @@ pub async fn fly(
         &config.mavlink_url,
         BridgeConfig {
             system_id: config.system_id,
-            signing_key: signing_key(&config).context("the autopilot link's signing key")?,
+            signing_key: signing_key(config.signing_key_file.as_deref())
+                .context("the autopilot link's signing key")?,
             ..BridgeConfig::default()
         },
     )
@@ -381,11 +382,7 @@ pub async fn fly(
     let mut team = match team_server {
         Some(addr) => {
             // A key that cannot be read, or that others may read, stops the flight here.
-            let key = config
-                .team_key_file
-                .as_deref()
-                .map(mavlink_bridge::signing::SigningKey::from_file)
-                .transpose()?;
+            let key = signing_key(config.team_key_file.as_deref())?;
             Some(
                 team::client::spawn_signed(addr, config.system_id, key)
                     .await

@@ -27,8 +27,8 @@ fn known_ids() -> Vec<u32> {
 }
 
 /// Valid frames: two of every message of the dialect with random payloads (re-encoded, so
-/// the CRC is right), from random senders.
-fn frame_corpus(rng: &mut Rng) -> Vec<Vec<u8>> {
+/// the CRC is right), each from one of `senders` (system, component).
+fn frame_corpus(rng: &mut Rng, senders: &[(u8, u8)]) -> Vec<Vec<u8>> {
     let mut out = Vec::new();
     for id in known_ids() {
         for _ in 0..2 {
@@ -37,13 +37,17 @@ fn frame_corpus(rng: &mut Rng) -> Vec<Vec<u8>> {
                 continue;
             };
             let mut f = Vec::new();
-            let sys = [1u8, 2, 0, 250, 255][(rng.next_u64() % 5) as usize];
-            Encoder::new(sys, 1).encode(&msg, &mut f);
+            let (sys, comp) = senders[(rng.next_u64() % senders.len() as u64) as usize];
+            Encoder::new(sys, comp).encode(&msg, &mut f);
             out.push(f);
         }
     }
     out
 }
+
+/// Senders for the corpora of the vehicle-side targets: vehicles, broadcast, a ground
+/// station and the allocation server.
+const ANY_SENDER: &[(u8, u8)] = &[(1, 1), (2, 1), (0, 1), (250, 190), (255, 190)];
 
 /// The bridge's decoders: one datagram, and the same bytes as a byte stream split in two.
 pub struct Decoder;
@@ -53,7 +57,7 @@ impl Target for Decoder {
         "decoder"
     }
     fn corpus(&mut self, rng: &mut Rng) -> Vec<Vec<u8>> {
-        frame_corpus(rng)
+        frame_corpus(rng, ANY_SENDER)
     }
     fn run(&mut self, input: &[u8]) {
         let mut stats = DecodeStats::default();
@@ -112,7 +116,7 @@ impl Target for SitlEndpoint {
         "sitl-endpoint"
     }
     fn corpus(&mut self, rng: &mut Rng) -> Vec<Vec<u8>> {
-        frame_corpus(rng)
+        frame_corpus(rng, ANY_SENDER)
     }
     fn run(&mut self, input: &[u8]) {
         self.endpoint.receive(0, input, &mut self.sim);
@@ -206,18 +210,8 @@ impl Target for TeamServer {
         "team-server"
     }
     fn corpus(&mut self, rng: &mut Rng) -> Vec<Vec<u8>> {
-        // Every message of the dialect, re-encoded as sent by one of the server's vehicles.
-        let mut c = Vec::new();
-        for f in frame_corpus(rng) {
-            let mut msg = None;
-            decode_datagram(&f, &mut DecodeStats::default(), |fr| msg = Some(fr.msg));
-            if let Some(m) = msg {
-                let mut out = Vec::new();
-                Encoder::new(1 + (rng.next_u64() % 2) as u8, 191).encode(&m, &mut out);
-                c.push(out);
-            }
-        }
-        c
+        // Every message of the dialect, as sent by one of the server's vehicles.
+        frame_corpus(rng, &[(1, 191), (2, 191)])
     }
     fn run(&mut self, input: &[u8]) {
         let _ = self.socket.send_to(input, self.server);

@@ -15,9 +15,7 @@ use crate::sim::Sim;
 use mavlink::dialects::common::*;
 use mavlink::types::CharArray;
 use mavlink::MessageData;
-use mavlink_bridge::codec::{
-    decode_datagram, decode_datagram_verified, DecodeStats, Encoder, Frame,
-};
+use mavlink_bridge::codec::{decode_checked, DecodeStats, Encoder, Frame};
 use mavlink_bridge::px4::Px4Mode;
 use mavlink_bridge::signing::{Signer, SigningKey, Verifier, VerifyStats};
 
@@ -218,16 +216,14 @@ impl Endpoint {
             return;
         };
         let mut frames = std::mem::take(&mut self.frames);
-        match &mut l.verifier {
-            Some(v) => decode_datagram_verified(
-                datagram,
-                &mut l.stats.decode,
-                v,
-                |f| frames.push(f),
-                |_, _| {},
-            ),
-            None => decode_datagram(datagram, &mut l.stats.decode, |f| frames.push(f)),
-        }
+        // Refusals are counted by the verifier (LinkStats::signing).
+        decode_checked(
+            datagram,
+            &mut l.stats.decode,
+            l.verifier.as_mut(),
+            |f| frames.push(f),
+            |_, _| {},
+        );
         for frame in frames.drain(..) {
             self.handle(link, &frame, sim);
         }

@@ -2,15 +2,13 @@
 //! relay that drops every fourth datagram each way: the protocol's repeats and
 //! acknowledgements must still get every task done once and both vehicles landed together.
 
+mod common;
+
 use std::net::SocketAddr;
-use std::path::Path;
 use std::sync::{Arc, Mutex};
 use std::time::Duration;
-use team::alloc::Planned;
 use team::client::{spawn, Instruction};
-use team::dispatch::Dispatcher;
-use team::graph::{GraphConfig, WaypointGraph};
-use team::server::{serve, ServerConfig, ServerEvent};
+use team::server::ServerEvent;
 use tokio::net::UdpSocket;
 
 /// Forwards between a client (on `front`) and the server, dropping every `drop_every`-th
@@ -77,33 +75,7 @@ fn the_real_client_completes_a_mission_through_a_lossy_link() {
         .build()
         .expect("runtime");
     rt.block_on(async {
-        let w = world::World::from_file(
-            &Path::new(env!("CARGO_MANIFEST_DIR")).join("layouts/demonstration.toml"),
-        )
-        .expect("layout");
-        let g = WaypointGraph::from_world(&w, &GraphConfig::default(), 1.5).expect("graph");
-        let starts = g.starts();
-        let plan = Planned::new(&g, &starts, &g.tasks()).expect("plan");
-        let d = Dispatcher::new(g, starts, Box::new(plan), 1.0).with_sync_landing(true);
-        let server_sock = UdpSocket::bind("127.0.0.1:0").await.expect("bind");
-        let server_addr = server_sock.local_addr().expect("addr");
-        let events = Arc::new(Mutex::new(Vec::new()));
-        let ev = events.clone();
-        let server = tokio::spawn(serve(
-            server_sock,
-            d,
-            ServerConfig {
-                vehicles: vec![1, 2],
-                silence_timeout: Duration::from_secs(3),
-                startup_grace: Duration::from_secs(30),
-                signing: None,
-            },
-            move |e| {
-                if let Ok(mut v) = ev.lock() {
-                    v.push(e);
-                }
-            },
-        ));
+        let (server_addr, events, server) = common::demonstration_server(None).await;
         let landed = Arc::new(Mutex::new(Vec::new()));
         for sys in [1u8, 2] {
             let front = UdpSocket::bind("127.0.0.1:0").await.expect("bind");

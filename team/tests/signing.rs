@@ -10,6 +10,8 @@
 //! be refused and counted, and the mission must carry on to every task done once and both
 //! vehicles landed together.
 
+mod common;
+
 use mavlink::dialects::common::{
     MavCmd, MavFrame, MavMessage, MavMissionType, COMMAND_LONG_DATA, MISSION_COUNT_DATA,
     MISSION_ITEM_INT_DATA, MISSION_ITEM_REACHED_DATA,
@@ -17,15 +19,11 @@ use mavlink::dialects::common::{
 use mavlink_bridge::codec::Encoder;
 use mavlink_bridge::signing::{Refusal, Signer, SigningKey};
 use std::net::SocketAddr;
-use std::path::Path;
 use std::sync::atomic::{AtomicU64, Ordering};
 use std::sync::{Arc, Mutex};
 use std::time::Duration;
-use team::alloc::Planned;
 use team::client::{spawn_signed, Instruction};
-use team::dispatch::Dispatcher;
-use team::graph::{GraphConfig, WaypointGraph};
-use team::server::{serve, ServerConfig, ServerEvent, SERVER_SYSTEM_ID};
+use team::server::{ServerEvent, SERVER_SYSTEM_ID};
 use tokio::net::UdpSocket;
 
 const FORGED_LEG: u32 = 0xBAD;
@@ -170,33 +168,7 @@ fn forged_unsigned_and_replayed_commands_are_refused_and_the_mission_carries_on(
         .build()
         .expect("runtime");
     rt.block_on(async {
-        let w = world::World::from_file(
-            &Path::new(env!("CARGO_MANIFEST_DIR")).join("layouts/demonstration.toml"),
-        )
-        .expect("layout");
-        let g = WaypointGraph::from_world(&w, &GraphConfig::default(), 1.5).expect("graph");
-        let starts = g.starts();
-        let plan = Planned::new(&g, &starts, &g.tasks()).expect("plan");
-        let d = Dispatcher::new(g, starts, Box::new(plan), 1.0).with_sync_landing(true);
-        let server_sock = UdpSocket::bind("127.0.0.1:0").await.expect("bind");
-        let server_addr = server_sock.local_addr().expect("addr");
-        let events = Arc::new(Mutex::new(Vec::new()));
-        let ev = events.clone();
-        let server = tokio::spawn(serve(
-            server_sock,
-            d,
-            ServerConfig {
-                vehicles: vec![1, 2],
-                silence_timeout: Duration::from_secs(3),
-                startup_grace: Duration::from_secs(30),
-                signing: Some(key()),
-            },
-            move |e| {
-                if let Ok(mut v) = ev.lock() {
-                    v.push(e);
-                }
-            },
-        ));
+        let (server_addr, events, server) = common::demonstration_server(Some(key())).await;
         let log = Arc::new(Mutex::new(Vec::new()));
         let refused = Arc::new(Mutex::new(Vec::new()));
         let injected = Arc::new(AtomicU64::new(0));
