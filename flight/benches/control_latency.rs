@@ -126,13 +126,15 @@ fn end_to_end(system_id: u8, priority: u8) {
     .expect("map");
     let cfg = Config::bundled().expect("config");
     let dir = std::env::temp_dir().join("flight-bench-log");
-    let log = Arc::new(FlightLog::create(&dir, &world, monotonic_now_ns()).expect("log"));
+    let mission = Mission::from_world(&world, 0, 1.5, 0.3, 0.25);
+    let setup = flight::replay::Setup::of(&cfg, &mission, false, "apf");
+    let log = Arc::new(FlightLog::create(&dir, &world, monotonic_now_ns(), &setup).expect("log"));
     let phase = Arc::new(PhaseCell::default());
     phase.set(Phase::Guiding);
     let stop = Arc::new(AtomicBool::new(false));
     let (ev_tx, _ev_rx) = std::sync::mpsc::channel();
     let control = ControlLoop {
-        mission: Mission::from_world(&world, 0, 1.5, 0.3, 0.25),
+        mission,
         config: cfg,
         guidance: Box::new(ApfGuidance::default()),
         streamer: streamer.clone(),

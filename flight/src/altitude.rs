@@ -93,7 +93,7 @@ pub fn downward_altimetry(d: &DepthImage) -> Option<f32> {
 }
 
 /// Gains and thresholds of the altitude filter (the config file's `[altitude]`).
-#[derive(Debug, Clone, Copy, PartialEq, Deserialize)]
+#[derive(Debug, Clone, Copy, PartialEq, serde::Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct AltitudeConfig {
     /// Height correction gain per depth reading (0..1].

@@ -49,6 +49,10 @@ pub struct FlyArgs {
     /// holding the start point); overrides the config's `mission.takeoff`.
     #[arg(long, value_parser = ["autopilot", "offboard"])]
     pub takeoff: Option<String>,
+    /// Also serve the flight live over the Foxglove WebSocket protocol (Foxglove: Open
+    /// connection, `ws://ADDR`), on loopback unless told otherwise.
+    #[arg(long, value_name = "ADDR", num_args = 0..=1, default_missing_value = "127.0.0.1:8765")]
+    pub live: Option<std::net::SocketAddr>,
 }
 
 /// Parses `LAT,LON,ALT` (degrees, degrees, metres), in range.
@@ -114,6 +118,7 @@ pub fn load(fly: &FlyArgs) -> anyhow::Result<(Config, World)> {
     if let Some(o) = fly.global_origin {
         config.vision.global_origin = Some(o);
     }
+    config.live = fly.live;
     if let Some(k) = &fly.team_key {
         config.team_key_file = Some(k.clone());
     }

@@ -1,7 +1,7 @@
 //! Configuration: TOML parsed into a raw struct, then checked into typed values.
 
 pub use crate::altitude::AltitudeConfig;
-use serde::Deserialize;
+use serde::{Deserialize, Serialize};
 use std::path::{Path, PathBuf};
 
 /// The configuration bundled with the binary (`flight/config/default.toml`).
@@ -105,7 +105,7 @@ struct RawLog {
 }
 
 /// Speed limits the normalised action is scaled to.
-#[derive(Debug, Clone, Copy, PartialEq, Deserialize)]
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct Limits {
     /// Forward speed at action 1, m/s.
@@ -117,7 +117,7 @@ pub struct Limits {
 }
 
 /// Safety-layer settings.
-#[derive(Debug, Clone, Copy, PartialEq, Deserialize)]
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct SafetyConfig {
     /// Emergency override range, metres.
@@ -134,7 +134,7 @@ pub struct SafetyConfig {
 }
 
 /// Degraded-operation settings.
-#[derive(Debug, Clone, Copy, PartialEq, Deserialize)]
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct Degraded {
     /// Stale for this long means land, seconds.
@@ -239,6 +239,9 @@ pub struct Config {
     /// MAVLink 2 signing key file for the team link (`[team] key_file`, or `--team-key`):
     /// the client signs what it sends and refuses unsigned, wrongly signed and replayed frames.
     pub team_key_file: Option<PathBuf>,
+    /// Serve the flight's log channels live over the Foxglove WebSocket protocol on this
+    /// address (`--live`); not a config file setting.
+    pub live: Option<std::net::SocketAddr>,
 }
 
 /// A signing key from a configured key file (`vehicle.signing_key_file`, `team.key_file`);
@@ -455,6 +458,7 @@ impl Config {
             log_dir: PathBuf::from(raw.log.dir),
             log_keep: raw.log.keep,
             team_key_file: raw.team.key_file.map(PathBuf::from),
+            live: None,
         })
     }
 

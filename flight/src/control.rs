@@ -1,4 +1,5 @@
-//! The control loop: one thread, driven by IMU samples; estimator, guidance, safety, setpoint.
+//! The control loop: one thread, driven by IMU samples; it receives samples, logs them and
+//! hands them to the [`Decider`] (estimator, guidance, safety), whose setpoint it sends.
 //!
 //! The loop sleeps on the IMU stream's iceoryx2 event, which the driver signals after each
 //! sample, and decides on every fourth IMU sample (50 Hz at 200 Hz IMU). Other streams are
@@ -7,28 +8,25 @@
 //! millisecond until signals come.
 //!
 //! Nothing in the loop allocates or blocks: samples are copied into fixed buffers, records go to
-//! the logger through a bounded channel, the setpoint goes to the streamer's watch slot.
+//! the logger through a bounded channel, the setpoint goes to the streamer's watch slot. Every
+//! sample the decider takes is logged with its arrival time, with one `Tick` record per
+//! decision, so `flight replay` can run the same decisions again.
 
-use crate::config::Config;
-use crate::estimator::Estimator;
-use crate::log::{FlightLog, LogRecord};
+use crate::config::{Config, VisionConfig};
+use crate::decision::{Arrived, Connected, Decider, Outputs, SetpointSource, Tick};
+use crate::log::{FlightLog, LogRecord, SetpointRecord};
 use crate::mission::{Mission, Waypoint};
-use crate::safety::{body_velocity, floor_spread_m, SafetyLayer};
+use crate::safety::{Interventions, SafeSetpoint};
 use mavlink_bridge::{SetpointFrame, SetpointStreamer, VelocitySetpoint};
 use perception::samples::{DepthImage, ImuSample, LidarScan, SlamPose};
 use perception::time::monotonic_now_ns;
-use perception::transport::{
-    Freshness, SensorNode, SensorSubscriber, Stream, TransportError, WakeListener,
-};
-use policy::obs::{build, GuidanceRef, Observation};
-use policy::{Action, Guidance};
+use perception::transport::{SensorNode, SensorSubscriber, Stream, TransportError, WakeListener};
+use policy::Guidance;
 use std::sync::atomic::{AtomicBool, AtomicU8, Ordering};
 use std::sync::mpsc::Sender;
 use std::sync::Arc;
 use std::time::Duration;
 
-/// Decide on every n-th IMU sample.
-const IMU_PER_DECISION: u64 = 4;
 /// Longest sleep on the IMU's event while the driver signals: the loop still looks at its stop
 /// flag and the watchdog this often.
 const EVENT_TIMEOUT: Duration = Duration::from_millis(20);
@@ -36,12 +34,6 @@ const EVENT_TIMEOUT: Duration = Duration::from_millis(20);
 const FALLBACK_POLL: Duration = Duration::from_millis(1);
 /// Without IMU samples for this long, the loop decides anyway (and finds the IMU stale), ns.
 const WATCHDOG_NS: u64 = 100_000_000;
-/// Slack on a held policy's period, ns (a quarter of the 20 ms decision period).
-const POLICY_SLACK_NS: u64 = 5_000_000;
-/// Log depth images every n-th decision.
-const DEPTH_LOG_EVERY: u64 = 5;
-/// Log the estimate every n-th decision.
-const ESTIMATE_LOG_EVERY: u64 = 5;
 
 /// Phase the supervisor sets for the loop.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -58,6 +50,18 @@ pub enum Phase {
     Climbing = 3,
 }
 
+impl Phase {
+    /// From its number (`as u8`); unknown numbers are [`Phase::Standby`].
+    pub fn from_u8(v: u8) -> Self {
+        match v {
+            1 => Self::Guiding,
+            2 => Self::Finished,
+            3 => Self::Climbing,
+            _ => Self::Standby,
+        }
+    }
+}
+
 /// Shared phase cell (an atomic: the loop never locks).
 #[derive(Debug, Default)]
 pub struct PhaseCell(AtomicU8);
@@ -69,12 +73,7 @@ impl PhaseCell {
     }
     /// Reads the phase.
     pub fn get(&self) -> Phase {
-        match self.0.load(Ordering::Acquire) {
-            1 => Phase::Guiding,
-            2 => Phase::Finished,
-            3 => Phase::Climbing,
-            _ => Phase::Standby,
-        }
+        Phase::from_u8(self.0.load(Ordering::Acquire))
     }
 }
 
@@ -219,70 +218,118 @@ pub struct ControlLoop {
     pub legs: Option<std::sync::mpsc::Receiver<(u32, Vec<Waypoint>)>>,
 }
 
+/// The real-time loop's outputs: the streamer, the supervisor's channel, the flight log.
+struct Live<'a> {
+    streamer: &'a SetpointStreamer,
+    events: &'a Sender<LoopEvent>,
+    log: &'a FlightLog,
+    legs: Option<&'a std::sync::mpsc::Receiver<(u32, Vec<Waypoint>)>>,
+    vision: Option<&'a VisionConfig>,
+    /// The vision pose waits until the setpoint is out: handing it to the runtime thread
+    /// wakes that thread, which would otherwise delay the setpoint.
+    pending_vision: Option<mavlink_bridge::VisionPose>,
+}
+
+impl Outputs for Live<'_> {
+    fn setpoint(
+        &mut self,
+        now_ns: u64,
+        sp: SafeSetpoint,
+        source: SetpointSource,
+        iv: Interventions,
+    ) -> u64 {
+        self.streamer.set(VelocitySetpoint {
+            frame: SetpointFrame::BodyNed,
+            vel_m_s: sp.vel_body_frd_m_s(),
+            yaw_rate_rad_s: sp.yaw_rate_rad_s(),
+        });
+        let done_ns = monotonic_now_ns();
+        self.log.log(LogRecord::Setpoint(SetpointRecord {
+            t_ns: now_ns,
+            source,
+            vel_body_frd_m_s: sp.vel_body_frd_m_s(),
+            yaw_rate_rad_s: sp.yaw_rate_rad_s(),
+            interventions: [iv.emergency, iv.vz_limited, iv.ledge_hold, iv.slowed],
+        }));
+        done_ns
+    }
+
+    fn event(&mut self, e: LoopEvent) {
+        let _ = self.events.send(e);
+    }
+
+    fn log(&mut self, rec: LogRecord) {
+        self.log.log(rec);
+    }
+
+    fn pose_estimate(&mut self, p: &SlamPose, s: &policy::obs::EstState) {
+        if let Some(v) = self.vision {
+            self.pending_vision = Some(mavlink_bridge::VisionPose {
+                stamp_us: p.header.stamp_ns / 1000,
+                pos_m: s.pos_ned_m,
+                yaw_rad: s.yaw_rad,
+                vel_m_s: Some(s.vel_ned_m_s),
+                pos_sigma_m: v.pos_sigma_m,
+                vel_sigma_m_s: v.vel_sigma_m_s,
+                yaw_sigma_rad: v.yaw_sigma_rad,
+                quality_pct: (p.quality.clamp(0.0, 1.0) * 100.0) as u8,
+            });
+        }
+    }
+
+    fn take_leg(&mut self, tick: u64) -> Option<(u32, Vec<Waypoint>)> {
+        let (id, leg) = self.legs?.try_recv().ok()?;
+        // Replay needs the leg and the decision it was taken at.
+        self.log.log(LogRecord::Leg {
+            tick,
+            id,
+            waypoints: leg.clone(),
+        });
+        Some((id, leg))
+    }
+}
+
 impl ControlLoop {
     /// Runs until the phase is [`Phase::Finished`] or `stop` is set.
-    pub fn run(mut self, mut subs: Subscribers) -> LoopStats {
-        let mut est = Estimator::new(self.config.altitude);
-        let safety = SafetyLayer::new(self.config.limits, self.config.safety);
-        let mut stats = LoopStats {
-            min_clearance_m: f32::INFINITY,
-            goal_count: self.mission.goal_count(),
-            latencies_ns: Vec::with_capacity(100_000),
-            compute_ns: Vec::with_capacity(100_000),
-            track_ned_m: Vec::with_capacity(20_000),
-            ..LoopStats::default()
+    pub fn run(self, mut subs: Subscribers) -> LoopStats {
+        let mut decider = Decider::new(
+            &self.config,
+            self.mission,
+            self.guidance,
+            self.legs.is_some(),
+        );
+        let mut out = Live {
+            streamer: &self.streamer,
+            events: &self.events,
+            log: &self.log,
+            legs: self.legs.as_ref(),
+            vision: self.odometry.is_some().then_some(&self.config.vision),
+            pending_vision: None,
         };
-        let mut obs = Observation::default();
-        let mut prev = Action::default();
-        let mut imu_count = 0u64;
-        let mut stale_since: Option<u64> = None;
-        let mut land_sent = false;
-        // A team mission has nothing to complete until its first leg arrives.
-        let mut complete_sent = self.legs.is_some();
-        let mut leg_id = 0u32;
-        let mut last_pos: Option<[f32; 3]> = None;
-        let land_after_ns = (self.config.degraded.land_after_stale_s * 1e9) as u64;
-        let mut decision_count = 0u64;
-        let mut floor_changes = 0u32;
         let mut last_decision_ns = monotonic_now_ns();
-        // Offboard climb: hold the point where it started, up to the take-off height.
-        let mut climb_from: Option<[f32; 2]> = None;
-        let mut climb_done_sent = false;
-        let climb_up_m = self.config.mission.takeoff_height_m;
+        let mut tick_n = 0u64;
         let mut waiter = Waiter {
             polling: false,
             timed_out: false,
         };
-        // The vision pose for the autopilot waits until the setpoint is out: handing it to the
-        // runtime thread wakes that thread, which would otherwise delay the setpoint.
-        let mut vision: Option<mavlink_bridge::VisionPose> = None;
-        // A policy trained at a lower decision rate gets a new observation that often and its
-        // action is held in between, as in training; the safety layer still runs on every
-        // decision. A quarter of the 50 Hz period of slack keeps 10 Hz from slipping to 8.3.
-        let policy_period_ns = self
-            .guidance
-            .decision_hz()
-            .map(|hz| (1e9 / f64::from(hz)) as u64);
-        let mut last_policy_ns: Option<u64> = None;
         loop {
-            if let (Some(v), Some(odometry)) = (vision.take(), &self.odometry) {
+            if let (Some(v), Some(odometry)) = (out.pending_vision.take(), &self.odometry) {
                 odometry.set(v);
             }
             if self.stop.load(Ordering::Relaxed) || self.phase.get() == Phase::Finished {
                 break;
             }
             let now = monotonic_now_ns();
-            let imu = match subs.imu.poll(now) {
+            let imu = match subs.imu.receive() {
                 Some(imu) => {
                     waiter.on_sample();
-                    est.on_imu(&imu);
-                    imu_count += 1;
-                    if imu_count % IMU_PER_DECISION != 0 {
+                    // Every sample the decider takes is logged, so that a replay takes the same.
+                    self.log.log(LogRecord::Imu(now, imu));
+                    if !decider.on_imu(&imu, now) {
                         // The queue is drained: sleep now rather than poll it empty first.
                         waiter.wait(&subs.imu_wake, EVENT_TIMEOUT);
                         continue;
                     }
-                    self.log.log(LogRecord::Imu(imu));
                     Some(imu)
                 }
                 // Without IMU samples the loop still wakes up, so a dead IMU is noticed.
@@ -295,190 +342,51 @@ impl ControlLoop {
                 }
             };
             last_decision_ns = now;
-            if let Some(p) = subs.pose.poll(now) {
-                est.on_pose(&p);
-                self.log.log(LogRecord::Pose(p));
-                if self.odometry.is_some() {
-                    let s = est.state();
-                    let v = &self.config.vision;
-                    vision = Some(mavlink_bridge::VisionPose {
-                        stamp_us: p.header.stamp_ns / 1000,
-                        pos_m: s.pos_ned_m,
-                        yaw_rad: s.yaw_rad,
-                        vel_m_s: Some(s.vel_ned_m_s),
-                        pos_sigma_m: v.pos_sigma_m,
-                        vel_sigma_m_s: v.vel_sigma_m_s,
-                        yaw_sigma_rad: v.yaw_sigma_rad,
-                        quality_pct: (p.quality.clamp(0.0, 1.0) * 100.0) as u8,
-                    });
-                }
-            }
-            if let Some(s) = subs.scan.poll(now) {
-                self.log.log(LogRecord::Scan(s));
-            }
-            decision_count += 1;
-            // Depth images are the bulk of the log: keep 10 Hz of the 30 Hz streams.
-            let log_depth = decision_count % DEPTH_LOG_EVERY == 0;
-            if let Some(d) = subs.fwd.poll(now) {
-                if log_depth {
-                    self.log.log(LogRecord::DepthForward(d));
-                }
-            }
-            if let Some(d) = subs.down.poll(now) {
-                est.on_down_depth(&d);
-                if log_depth {
-                    self.log.log(LogRecord::DepthDown(d));
-                }
-            }
-            let state = est.state();
-            if decision_count % ESTIMATE_LOG_EVERY == 0 {
-                self.log.log(LogRecord::Estimate(now, state));
-            }
-            // Every decision: the altitude evaluation compares this with the truth at 50 Hz.
-            let altitude = est.altitude();
-            self.log.log(LogRecord::Altitude(altitude));
-            if altitude.floor_changes > floor_changes {
-                floor_changes = altitude.floor_changes;
-                self.log.log(LogRecord::FloorChange {
-                    t_ns: now,
-                    floor_up_m: altitude.floor_up_m,
-                });
-            }
-            let phase = self.phase.get();
-            if !matches!(phase, Phase::Guiding | Phase::Climbing) {
-                continue;
-            }
-            // Degraded operation (climbing too): stale pose or scan means hover; if it lasts,
-            // land.
-            let worst = subs
-                .pose
-                .freshness(now)
-                .max(subs.scan.freshness(now))
-                .max(subs.imu.freshness(now));
-            let Some(imu) = imu.filter(|_| worst == Freshness::Fresh && est.ready()) else {
-                stats.degraded_decisions += 1;
-                self.streamer.set(VelocitySetpoint::HOVER);
-                let since = *stale_since.get_or_insert_with(|| {
-                    let _ = self.events.send(LoopEvent::Degraded("pose or scan stale"));
-                    now
-                });
-                if now.saturating_sub(since) > land_after_ns && !land_sent {
-                    land_sent = true;
-                    let _ = self.events.send(LoopEvent::LandNow("sensors stale"));
-                }
-                continue;
+            tick_n += 1;
+            let pose = subs.pose.receive();
+            let scan = subs.scan.receive();
+            let fwd = subs.fwd.receive();
+            let down = subs.down.receive();
+            let tick = Tick {
+                n: tick_n,
+                now_ns: now,
+                phase: self.phase.get(),
+                imu,
+                connected: Connected {
+                    imu: subs.imu.publisher_connected(),
+                    scan: subs.scan.publisher_connected(),
+                    pose: subs.pose.publisher_connected(),
+                },
             };
-            if stale_since.take().is_some() {
-                let _ = self.events.send(LoopEvent::Recovered);
+            // The samples first, then the tick that takes them (the replay's grouping).
+            if let Some(p) = pose {
+                self.log.log(LogRecord::Pose(now, p));
             }
-            if phase == Phase::Climbing {
-                let hold = *climb_from.get_or_insert([state.pos_ned_m[0], state.pos_ned_m[1]]);
-                let scan = subs.scan.latest();
-                let fwd = subs.fwd.latest();
-                build(&state, &GuidanceRef::default(), scan, fwd, prev, &mut obs);
-                let (sp, done) = safety.climb(&state, hold, climb_up_m, &obs);
-                self.streamer.set(VelocitySetpoint {
-                    frame: SetpointFrame::BodyNed,
-                    vel_m_s: sp.vel_body_frd_m_s(),
-                    yaw_rate_rad_s: sp.yaw_rate_rad_s(),
-                });
-                if done && !climb_done_sent {
-                    climb_done_sent = true;
-                    let _ = self.events.send(LoopEvent::ClimbDone);
-                }
-                continue;
+            if let Some(s) = scan {
+                self.log.log(LogRecord::Scan(now, s));
             }
-            if let Some((id, leg)) = self.legs.as_ref().and_then(|rx| rx.try_recv().ok()) {
-                // A leg that replaces one in flight (a re-tasking) takes its goal with it.
-                stats.goal_count -= self.mission.goals_left().min(stats.goal_count);
-                stats.goal_count += leg.iter().filter(|w| w.is_goal).count();
-                self.mission.set_leg(leg);
-                leg_id = id;
-                complete_sent = false;
+            if let Some(d) = fwd {
+                self.log.log(LogRecord::DepthForward(now, d));
             }
-            if let Some(w) = self.mission.update(&state) {
-                if w.is_goal {
-                    stats.goals_reached += 1;
-                    let _ = self.events.send(LoopEvent::GoalReached(w.name.clone()));
-                }
+            if let Some(d) = down {
+                self.log.log(LogRecord::DepthDown(now, d));
             }
-            let Some(target) = self.mission.target() else {
-                self.streamer.set(VelocitySetpoint::HOVER);
-                if !complete_sent {
-                    complete_sent = true;
-                    let _ = self.events.send(if self.legs.is_some() {
-                        LoopEvent::LegComplete(leg_id)
-                    } else {
-                        LoopEvent::MissionComplete
-                    });
-                }
-                continue;
-            };
-            let reference = GuidanceRef {
-                goal_ned_m: target.pos_ned_m,
-            };
-            let scan = subs.scan.latest();
-            let fwd = subs.fwd.latest();
-            let compute_from = monotonic_now_ns();
-            build(&state, &reference, scan, fwd, prev, &mut obs);
-            let due = match (policy_period_ns, last_policy_ns) {
-                (Some(period), Some(last)) => now.saturating_sub(last) + POLICY_SLACK_NS >= period,
-                _ => true,
-            };
-            let action = if due {
-                last_policy_ns = Some(now);
-                self.guidance.decide(&obs).clamped()
-            } else {
-                prev
-            };
-            let spread = subs.down.latest().and_then(floor_spread_m);
-            let (sp, iv) = safety.apply(action, &obs, spread, body_velocity(&state));
-            let computed_ns = monotonic_now_ns();
-            self.streamer.set(VelocitySetpoint {
-                frame: SetpointFrame::BodyNed,
-                vel_m_s: sp.vel_body_frd_m_s(),
-                yaw_rate_rad_s: sp.yaw_rate_rad_s(),
+            self.log.log(LogRecord::Tick {
+                n: tick.n,
+                t_ns: now,
+                phase: tick.phase,
+                imu: imu.is_some(),
+                connected: tick.connected,
             });
-            let done_ns = monotonic_now_ns();
-            if stats.latencies_ns.len() < stats.latencies_ns.capacity() {
-                stats
-                    .latencies_ns
-                    .push(done_ns.saturating_sub(imu.header.stamp_ns));
-            }
-            if stats.compute_ns.len() < stats.compute_ns.capacity() {
-                stats
-                    .compute_ns
-                    .push(computed_ns.saturating_sub(compute_from));
-            }
-            prev = action;
-            stats.decisions += 1;
-            stats.emergencies += u64::from(iv.emergency);
-            let (_, nearest) = obs.nearest();
-            stats.min_clearance_m = stats.min_clearance_m.min(nearest);
-            if let Some(lp) = last_pos {
-                let d: f32 = (0..3)
-                    .map(|k| (state.pos_ned_m[k] - lp[k]).powi(2))
-                    .sum::<f32>()
-                    .sqrt();
-                stats.path_length_m += d;
-            }
-            last_pos = Some(state.pos_ned_m);
-            if stats.decisions % 10 == 0 && stats.track_ned_m.len() < stats.track_ned_m.capacity() {
-                stats.track_ned_m.push(state.pos_ned_m);
-            }
-            self.log.log(LogRecord::Policy {
-                t_ns: done_ns,
-                state: obs.state,
-                nearest_m: nearest,
-                action,
-            });
-            self.log.log(LogRecord::Setpoint {
-                t_ns: done_ns,
-                vel_body_frd_m_s: sp.vel_body_frd_m_s(),
-                yaw_rate_rad_s: sp.yaw_rate_rad_s(),
-                interventions: [iv.emergency, iv.vz_limited, iv.ledge_hold, iv.slowed],
-            });
+            let arrived = Arrived {
+                pose: pose.as_ref(),
+                scan: scan.as_ref(),
+                fwd: fwd.as_ref(),
+                down: down.as_ref(),
+            };
+            decider.decide(&tick, arrived, &mut out);
         }
+        let mut stats = decider.stats;
         let all = [
             subs.imu.stats(),
             subs.scan.stats(),

@@ -7,20 +7,21 @@
 //! - [`altitude`]: depth + IMU altitude with floor-change detection.
 //! - [`control`]: the sample-driven control loop thread.
 //! - [`onboard`]: the supervisor that connects, arms, takes off, hands over to the loop, lands.
-//! - [`log`], [`summary`], [`plot`]: MCAP flight logs, their summary, plan-view and time-series
-//!   plots (hand-written SVG).
+//! - [`log`], [`summary`]: MCAP flight logs and their summary. The flight draws nothing: the
+//!   desk side (`sar`, crate `plots`) plots the track it records (`LoopStats::track_ned_m`).
 //! - [`doctor`]: pre-flight checks of the link, the sensors and the log directory.
 
 pub mod altitude;
 pub mod cli;
 pub mod config;
 pub mod control;
+pub mod decision;
 pub mod doctor;
 pub mod estimator;
 pub mod log;
 pub mod mission;
 pub mod onboard;
-pub mod plot;
 pub mod realtime;
+pub mod replay;
 pub mod safety;
 pub mod summary;

@@ -44,6 +44,27 @@ enum Cmd {
         /// The log file.
         file: PathBuf,
     },
+    /// Run a logged flight again through the estimator, guidance and safety layer (no SITL,
+    /// no MAVLink). With the logged settings every setpoint must come out bit for bit (exit 2
+    /// if not); with another policy or config, a new log holds both, and the differences are
+    /// printed.
+    Replay {
+        /// The log file.
+        file: PathBuf,
+        /// Fly this policy manifest instead of the logged guidance.
+        #[arg(long, value_name = "MANIFEST", conflicts_with = "guidance")]
+        policy: Option<PathBuf>,
+        /// Fly this guidance instead of the logged one.
+        #[arg(long, value_parser = ["apf", "trained"])]
+        guidance: Option<String>,
+        /// Decide with this configuration file instead of the logged settings.
+        #[arg(short, long)]
+        config: Option<PathBuf>,
+        /// Write the replayed flight as a new log in this directory (the default with another
+        /// policy or config: `replay/` beside the log).
+        #[arg(long)]
+        out_dir: Option<PathBuf>,
+    },
 }
 
 fn run(cli: Cli) -> anyhow::Result<bool> {
@@ -93,6 +114,40 @@ fn run(cli: Cli) -> anyhow::Result<bool> {
             let report = rt.block_on(flight::doctor::run(&config, options));
             print!("{}", report.render());
             Ok(report.worst() != flight::doctor::Verdict::Fail)
+        }
+        Cmd::Replay {
+            file,
+            policy,
+            guidance,
+            config,
+            out_dir,
+        } => {
+            let config = config
+                .map(|p| flight::config::Config::from_file(&p))
+                .transpose()?;
+            let apf_range = config.as_ref().map_or(
+                flight::config::Config::bundled()?.apf_repulse_within_m,
+                |c| c.apf_repulse_within_m,
+            );
+            let guidance = match (guidance.as_deref(), policy) {
+                (_, Some(manifest)) => Some(flight::config::GuidanceKind::Policy { manifest }),
+                (Some("apf"), None) => Some(flight::config::GuidanceKind::Apf {
+                    repulse_within_m: apf_range,
+                }),
+                (Some(_), None) => Some(flight::config::GuidanceKind::Trained),
+                (None, None) => None,
+            };
+            let counterfactual = guidance.is_some() || config.is_some();
+            let report = flight::replay::replay(
+                &file,
+                &flight::replay::ReplayOptions {
+                    guidance,
+                    config,
+                    out_dir,
+                },
+            )?;
+            print!("{}", report.render());
+            Ok(counterfactual || report.exact())
         }
         Cmd::LogSummary { file } => {
             let s = flight::summary::summarize(&file)?;

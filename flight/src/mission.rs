@@ -4,7 +4,7 @@ use policy::obs::EstState;
 use world::World;
 
 /// One waypoint of the mission.
-#[derive(Debug, Clone, PartialEq)]
+#[derive(Debug, Clone, PartialEq, serde::Serialize, serde::Deserialize)]
 pub struct Waypoint {
     /// Name (a goal's name, or "home").
     pub name: String,
@@ -85,6 +85,11 @@ impl Mission {
             tolerance_m,
             height_tolerance_m,
         }
+    }
+
+    /// The horizontal and vertical goal tolerances, metres.
+    pub fn tolerances_m(&self) -> (f32, f32) {
+        (self.tolerance_m, self.height_tolerance_m)
     }
 
     /// Replaces what is left to fly with `waypoints` (a new leg, or a re-tasking).

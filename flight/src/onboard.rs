@@ -48,7 +48,8 @@ pub struct FlightSummary {
     pub loop_stats: LoopStats,
     /// Log records dropped because the logger fell behind.
     pub log_dropped: u64,
-    /// The plan-view plot of the flight (SVG), if it could be written.
+    /// The plan-view plot of the flight (SVG, with a PNG beside it), if one was drawn: the
+    /// flight process draws none; `sar mission` draws it from `loop_stats.track_ned_m`.
     pub plot_path: Option<PathBuf>,
     /// When the vehicle touched down at the end (CLOCK_MONOTONIC, ns; comparable between
     /// processes on one machine), if it landed under this process's command.
@@ -270,9 +271,46 @@ pub async fn fly(
 ) -> anyhow::Result<FlightSummary> {
     // Room for this flight first; a directory that cannot be tidied still takes the log.
     let rotated = crate::log::rotate(&config.log_dir, config.log_keep);
+    // The guidance and the mission before anything else: a policy that does not load stops
+    // the flight here, and the log's setup record names both.
+    let mission = if team_server.is_some() {
+        Mission::empty(
+            config.mission.goal_tolerance_m,
+            config.mission.goal_height_tolerance_m,
+        )
+    } else {
+        Mission::from_world(
+            &world,
+            start_index,
+            config.mission.takeoff_height_m,
+            config.mission.goal_tolerance_m,
+            config.mission.goal_height_tolerance_m,
+        )
+    };
+    let (guidance, limits) = guidance_of(&config)?;
+    let guidance_name = guidance.name().to_string();
+    let config = Config { limits, ..config };
+    let setup = crate::replay::Setup::of(&config, &mission, team_server.is_some(), &guidance_name);
     let log = Arc::new(
-        FlightLog::create(&config.log_dir, &world, monotonic_now_ns()).context("flight log")?,
+        FlightLog::create(&config.log_dir, &world, monotonic_now_ns(), &setup)
+            .context("flight log")?,
     );
+    // The live view lasts as long as this handle: the whole flight.
+    let _live = match config.live {
+        Some(addr) => {
+            let server = log
+                .serve_live(addr)
+                .await
+                .with_context(|| format!("live view on {addr}"))?;
+            eprintln!(
+                "flight: live: Foxglove WebSocket on ws://{}:{} (Foxglove: Open connection)",
+                addr.ip(),
+                server.port()
+            );
+            Some(server)
+        }
+        None => None,
+    };
     let event = |log: &FlightLog, kind: &'static str, text: String| {
         eprintln!("flight: {kind}: {text}");
         log.log(LogRecord::Event {
@@ -392,23 +430,6 @@ pub async fn fly(
         None => None,
     };
     let (legs_tx, legs_rx) = mpsc::channel::<(u32, Vec<Waypoint>)>();
-    let mission = if team.is_some() {
-        Mission::empty(
-            config.mission.goal_tolerance_m,
-            config.mission.goal_height_tolerance_m,
-        )
-    } else {
-        Mission::from_world(
-            &world,
-            start_index,
-            config.mission.takeoff_height_m,
-            config.mission.goal_tolerance_m,
-            config.mission.goal_height_tolerance_m,
-        )
-    };
-    let (guidance, limits) = guidance_of(&config)?;
-    let guidance_name = guidance.name().to_string();
-    let config = Config { limits, ..config };
     let streamer = Arc::new(SetpointStreamer::start(
         &vehicle,
         50.0,
@@ -706,13 +727,6 @@ pub async fn fly(
     phase.set(Phase::Finished);
     stop.store(true, Ordering::Relaxed);
     let loop_stats = loop_thread.join().unwrap_or_default();
-    let plot_path = log.path().with_extension("svg");
-    let svg = crate::plot::plan_view_svg(
-        &world,
-        &loop_stats.track_ned_m,
-        &format!("{} flight, {}", world.name, guidance_name),
-    );
-    let plot_path = std::fs::write(&plot_path, svg).ok().map(|()| plot_path);
     let summary = FlightSummary {
         guidance: guidance_name,
         goals: (loop_stats.goals_reached, loop_stats.goal_count),
@@ -724,7 +738,7 @@ pub async fn fly(
         abort_reason: abort,
         log_path: log.path().to_path_buf(),
         log_dropped: log.dropped(),
-        plot_path,
+        plot_path: None,
         loop_stats,
         touchdown_ns,
     };

@@ -23,59 +23,26 @@ pub struct LogSummary {
     pub truncated: bool,
 }
 
-/// Why a log could not be summarised.
-#[derive(Debug, thiserror::Error)]
-#[non_exhaustive]
-pub enum SummaryError {
-    /// The file could not be read.
-    #[error("cannot read {path}: {source}")]
-    Io {
-        /// Path.
-        path: String,
-        /// Underlying error.
-        source: std::io::Error,
-    },
-    /// Not an MCAP file at all.
-    #[error("{0} is not an MCAP file")]
-    NotMcap(String),
-}
+pub use crate::log::read::ReadError as SummaryError;
 
 /// Calls `f` for every message of the MCAP log at `path`, in file order, stopping at the
 /// first damaged record (the log of a killed process is read up to its last finished chunk).
 /// Returns true when the file ended early: a damaged record or no footer.
 ///
 /// # Errors
-/// [`SummaryError`] if the file cannot be read or is not MCAP.
+/// [`SummaryError`] if the file cannot be read, is not MCAP or is of the older JSON format.
 pub fn for_each_message(
     path: &Path,
-    mut f: impl FnMut(&mcap::Message<'_>),
+    f: impl FnMut(&mcap::Message<'_>),
 ) -> Result<bool, SummaryError> {
-    let buf = std::fs::read(path).map_err(|source| SummaryError::Io {
-        path: path.display().to_string(),
-        source,
-    })?;
-    const MAGIC: &[u8] = b"\x89MCAP0\r\n";
-    if buf.len() < 8 || &buf[..8] != MAGIC {
-        return Err(SummaryError::NotMcap(path.display().to_string()));
-    }
-    let stream =
-        mcap::MessageStream::new_with_options(&buf, mcap::read::Options::IgnoreEndMagic.into())
-            .map_err(|_| SummaryError::NotMcap(path.display().to_string()))?;
-    let mut truncated = false;
-    for m in stream {
-        let Ok(m) = m else {
-            truncated = true;
-            break;
-        };
-        f(&m);
-    }
-    Ok(truncated || !buf.ends_with(MAGIC) || buf.len() < 16)
+    let buf = crate::log::read::load(path)?;
+    crate::log::read::for_each_message(&buf, f)
 }
 
 /// Summarises the MCAP file at `path`.
 ///
 /// # Errors
-/// [`SummaryError`] if the file cannot be read or is not MCAP.
+/// [`SummaryError`] if the file cannot be read, is not MCAP or is of the older JSON format.
 pub fn summarize(path: &Path) -> Result<LogSummary, SummaryError> {
     let mut s = LogSummary::default();
     let (mut first, mut last) = (u64::MAX, 0u64);
@@ -89,16 +56,10 @@ pub fn summarize(path: &Path) -> Result<LogSummary, SummaryError> {
         first = first.min(m.log_time);
         last = last.max(m.log_time);
         if m.channel.topic == "/events" {
-            if let Ok(v) = serde_json::from_slice::<serde_json::Value>(&m.data) {
-                let kind = v.get("kind").and_then(|k| k.as_str()).unwrap_or("");
-                let text = v
-                    .get("text")
-                    .and_then(|k| k.as_str())
-                    .unwrap_or("")
-                    .to_string();
-                match kind {
-                    "outcome" => s.outcome = Some(text),
-                    "goal_reached" => s.goals_reached.push(text),
+            if let Some(e) = crate::log::read::decode::<foxglove::schemas::Log>(m) {
+                match e.name.as_str() {
+                    "outcome" => s.outcome = Some(e.message),
+                    "goal_reached" => s.goals_reached.push(e.message),
                     _ => {}
                 }
             }

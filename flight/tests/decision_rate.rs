@@ -66,15 +66,18 @@ fn fly(system_id: u8, hz: Option<f32>, seconds: f64) -> (u64, u64) {
     )
     .expect("map");
     let dir = std::env::temp_dir().join(format!("flight-rate-{system_id}-{}", std::process::id()));
-    let log = Arc::new(FlightLog::create(&dir, &world, monotonic_now_ns()).expect("log"));
+    let config = Config::bundled().expect("config");
+    let mission = Mission::from_world(&world, 0, 1.5, 0.3, 0.25);
+    let setup = flight::replay::Setup::of(&config, &mission, false, "counting");
+    let log = Arc::new(FlightLog::create(&dir, &world, monotonic_now_ns(), &setup).expect("log"));
     let phase = Arc::new(PhaseCell::default());
     phase.set(Phase::Guiding);
     let stop = Arc::new(AtomicBool::new(false));
     let calls = Arc::new(AtomicU64::new(0));
     let (ev_tx, _ev_rx) = std::sync::mpsc::channel();
     let control = ControlLoop {
-        mission: Mission::from_world(&world, 0, 1.5, 0.3, 0.25),
-        config: Config::bundled().expect("config"),
+        mission,
+        config,
         guidance: Box::new(Counting {
             hz,
             calls: calls.clone(),

@@ -45,8 +45,9 @@ fn the_onboard_binary_links_no_simulator_trainer_or_plotting_crate() {
     let banned = |n: &str| {
         matches!(
             n,
-            "sitl" | "train" | "launcher" | "png" | "indicatif" | "tokenizers" | "plotters"
+            "sitl" | "train" | "launcher" | "png" | "indicatif" | "tokenizers" | "plots"
         ) || n.starts_with("candle")
+            || n.starts_with("plotters")
     };
     let found: Vec<&String> = names.iter().filter(|n| banned(n)).collect();
     assert!(found.is_empty(), "the onboard binary links {found:?}");

@@ -10,7 +10,7 @@
 //!   change is the rest of that step, seen in two parts as the camera's regions cross the edge
 //!   one after another (counted as a split part); other unmatched detections are invented.
 
-use flight::plot::{time_series_svg, Series};
+use plots::{Figure, PlotError, Series};
 use sitl::truth_log::{self, TruthRow};
 use std::path::Path;
 
@@ -98,24 +98,16 @@ fn read_estimates(path: &Path) -> Result<Vec<EstRow>, EvalError> {
         if m.channel.topic != "/estimate/altitude" {
             return;
         }
-        let Ok(v) = serde_json::from_slice::<serde_json::Value>(&m.data) else {
+        let Some(a) = flight::log::read::decode::<flight::log::schema::Altitude>(m) else {
             return;
         };
-        let num = |k: &str| v.get(k).and_then(serde_json::Value::as_f64);
-        if let (Some(a), Some(s), Some(f), Some(c)) = (
-            num("altitude_up_m"),
-            num("slam_up_m"),
-            num("floor_up_m"),
-            v.get("floor_changes").and_then(serde_json::Value::as_u64),
-        ) {
-            rows.push(EstRow {
-                stamp_ns: m.log_time,
-                altitude_up_m: a,
-                slam_up_m: s,
-                floor_up_m: f,
-                floor_changes: c,
-            });
-        }
+        rows.push(EstRow {
+            stamp_ns: m.log_time,
+            altitude_up_m: f64::from(a.altitude_up_m),
+            slam_up_m: f64::from(a.slam_up_m),
+            floor_up_m: f64::from(a.floor_up_m),
+            floor_changes: u64::from(a.floor_changes),
+        });
     })?;
     rows.sort_by_key(|r| r.stamp_ns);
     Ok(rows)
@@ -283,9 +275,12 @@ impl AltitudeReport {
         )
     }
 
-    /// The plot: true, SLAM and corrected altitude and the surface below over time, with the
-    /// detected floor changes marked.
-    pub fn svg(&self) -> String {
+    /// The plot (PNG and SVG): true, SLAM and corrected altitude and the surface below over
+    /// time, with the detected floor changes marked.
+    ///
+    /// # Errors
+    /// Drawing or encoding fails.
+    pub fn plot(&self) -> Result<Figure, PlotError> {
         let title = "altitude: truth, SLAM z and the depth + IMU estimate";
         // At most ~1500 points a line: enough for the eye, small enough to commit.
         let every = self.series.len() / 1500 + 1;
@@ -301,29 +296,29 @@ impl AltitudeReport {
             .iter()
             .map(|c| (c.t_s, format!("floor {:+.2} m", c.step_m)))
             .collect();
-        time_series_svg(
+        plots::time_series(
             title,
             "time, s",
-            "metres up",
+            "altitude, m (up)",
             &[
                 Series {
                     name: "truth",
-                    color: "#2c3e50",
+                    colour: [0x2c, 0x3e, 0x50],
                     points: &col(1),
                 },
                 Series {
                     name: "SLAM z",
-                    color: "#c0392b",
+                    colour: [0xc0, 0x39, 0x2b],
                     points: &col(2),
                 },
                 Series {
                     name: "corrected",
-                    color: "#27ae60",
+                    colour: [0x27, 0xae, 0x60],
                     points: &col(3),
                 },
                 Series {
                     name: "surface below (truth)",
-                    color: "#9cc3e6",
+                    colour: [0x9c, 0xc3, 0xe6],
                     points: &col(4),
                 },
             ],

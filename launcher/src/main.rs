@@ -6,6 +6,7 @@ use anyhow::Context;
 use clap::{Parser, Subcommand};
 use flight::cli::FlyArgs;
 use flight::config::Config;
+use flight::onboard::FlightSummary;
 use launcher::altitude_eval::AltitudeReport;
 use launcher::launch::SitlProcess;
 use std::path::{Path, PathBuf};
@@ -45,8 +46,8 @@ enum Cmd {
         #[command(flatten)]
         args: sitl::cli::SitlArgs,
     },
-    /// Train the guidance policy with TD3 against the lockstep SITL (progress bar, CSV and PNG
-    /// learning curve, checkpoints, the best validated actor in OUT/best).
+    /// Train the guidance policy with TD3 against the lockstep SITL (progress bar, CSV, and the
+    /// learning curve as PNG and SVG, checkpoints, the best validated actor in OUT/best).
     Train {
         /// Training configuration (TOML).
         #[arg(long, default_value = "train/config/train.toml")]
@@ -106,7 +107,8 @@ enum Cmd {
         /// The truth CSV.
         #[arg(long)]
         truth: PathBuf,
-        /// Also write the plot (SVG) here.
+        /// Also write the plot here, as PNG and SVG (PLOT's extension, if any, is replaced:
+        /// `--plot a.svg` writes `a.png` and `a.svg`).
         #[arg(long)]
         plot: Option<PathBuf>,
         /// Also write the figures as JSON here.
@@ -115,13 +117,20 @@ enum Cmd {
     },
 }
 
-/// Evaluates the altitude of a flight against the truth; the plot goes beside the log.
-fn evaluate_altitude(log: &Path, truth: &Path) -> Option<(AltitudeReport, Option<PathBuf>)> {
+/// The paths of a plot's two files, PNG and SVG.
+type PlotPaths = (PathBuf, PathBuf);
+
+/// Evaluates the altitude of a flight against the truth; the plot (PNG and SVG) goes beside
+/// the log.
+fn evaluate_altitude(log: &Path, truth: &Path) -> Option<(AltitudeReport, Option<PlotPaths>)> {
     match launcher::altitude_eval::evaluate(log, truth) {
         Ok(r) => {
-            let plot = log.with_extension("altitude.svg");
-            let svg = r.svg();
-            let plot = std::fs::write(&plot, svg).ok().map(|()| plot);
+            let plot = r
+                .plot()
+                .and_then(|f| f.write(&log.with_extension("altitude")));
+            let plot = plot
+                .map_err(|e| eprintln!("sar: no altitude plot: {e}"))
+                .ok();
             Some((r, plot))
         }
         Err(e) => {
@@ -129,6 +138,16 @@ fn evaluate_altitude(log: &Path, truth: &Path) -> Option<(AltitudeReport, Option
             None
         }
     }
+}
+
+/// Draws the plan view of a flight (the map, the goals, the estimated track) beside its log,
+/// PNG and SVG.
+fn plan_view(world: &world::World, summary: &FlightSummary) -> Option<PlotPaths> {
+    let title = format!("{} flight, {}", world.name, summary.guidance);
+    plots::plan_view(world, &summary.loop_stats.track_ned_m, &title)
+        .and_then(|f| f.write(&summary.log_path.with_extension("")))
+        .map_err(|e| eprintln!("sar: no plan view: {e}"))
+        .ok()
 }
 
 fn run(cli: Cli) -> anyhow::Result<bool> {
@@ -172,10 +191,13 @@ fn run(cli: Cli) -> anyhow::Result<bool> {
             sitl_args.push(truth_tmp.display().to_string());
             let sitl = SitlProcess::spawn(&sitl_args).context("starting the SITL process")?;
             eprintln!("sar: SITL started as process {}", sitl.id());
-            let summary = flight::cli::fly(config, world, args.team_server);
+            let summary = flight::cli::fly(config, world.clone(), args.team_server);
             // Stopping the SITL closes its truth log.
             drop(sitl);
             let mut summary = summary?;
+            // The flight process draws nothing; the plan view is drawn here, on the desk.
+            let plan = plan_view(&world, &summary);
+            summary.plot_path = plan.as_ref().map(|(_, svg)| svg.clone());
             let truth = summary.log_path.with_extension("truth.csv");
             let altitude = match std::fs::rename(&truth_tmp, &truth) {
                 Ok(()) => {
@@ -196,15 +218,30 @@ fn run(cli: Cli) -> anyhow::Result<bool> {
             };
             let mut text = String::new();
             let mut json = serde_json::Map::new();
+            if let Some((png, _)) = &plan {
+                text.push_str(&format!("plot (PNG):     {}\n", png.display()));
+            }
+            json.insert(
+                "plot_png_path".into(),
+                plan.as_ref().map(|(p, _)| p.display().to_string()).into(),
+            );
             if let Some((a, plot)) = &altitude {
                 text.push_str(&a.render());
-                if let Some(p) = plot {
-                    text.push_str(&format!("altitude plot:  {}\n", p.display()));
+                if let Some((png, svg)) = plot {
+                    text.push_str(&format!(
+                        "altitude plot:  {} and {}\n",
+                        png.display(),
+                        svg.display()
+                    ));
                 }
                 json.insert("altitude".into(), a.to_json());
                 json.insert(
                     "altitude_plot_path".into(),
-                    plot.as_ref().map(|p| p.display().to_string()).into(),
+                    plot.as_ref().map(|(_, p)| p.display().to_string()).into(),
+                );
+                json.insert(
+                    "altitude_plot_png_path".into(),
+                    plot.as_ref().map(|(p, _)| p.display().to_string()).into(),
                 );
             }
             flight::cli::report(&summary, &text, json, args.summary_json.as_deref())
@@ -218,7 +255,8 @@ fn run(cli: Cli) -> anyhow::Result<bool> {
             let r = launcher::altitude_eval::evaluate(&log, &truth)?;
             print!("{}", r.render());
             if let Some(p) = plot {
-                std::fs::write(&p, r.svg()).with_context(|| format!("writing {}", p.display()))?;
+                let (png, svg) = r.plot()?.write(&p.with_extension(""))?;
+                println!("plot: {} and {}", png.display(), svg.display());
             }
             if let Some(p) = json {
                 std::fs::write(&p, r.to_json().to_string())
@@ -275,8 +313,9 @@ fn run(cli: Cli) -> anyhow::Result<bool> {
                 None => println!("no validation ran"),
             }
             println!(
-                "learning curve: {}",
-                out.join("learning_curve.png").display()
+                "learning curve: {} and {}",
+                out.join("learning_curve.png").display(),
+                out.join("learning_curve.svg").display()
             );
             Ok(true)
         }

@@ -108,7 +108,15 @@ fn default_mission_two_processes_all_goals_no_collision() {
     let alt_plot =
         std::fs::read_to_string(s["altitude_plot_path"].as_str().expect("altitude plot"))
             .expect("altitude plot");
-    assert_eq!(alt_plot.matches("<polyline").count(), 4, "four lines");
+    for line in ["truth", "SLAM z", "corrected", "surface below (truth)"] {
+        assert!(
+            alt_plot.contains(line),
+            "{line} in the altitude plot's legend"
+        );
+    }
+    let alt_png = std::fs::read(s["altitude_plot_png_path"].as_str().expect("altitude png"))
+        .expect("altitude png");
+    assert_eq!(&alt_png[1..4], b"PNG");
     // The stand-alone report reads the same files and agrees.
     let log_path = Path::new(s["log_path"].as_str().expect("log path"));
     let truth = log_path.with_extension("truth.csv");
@@ -145,9 +153,11 @@ fn default_mission_two_processes_all_goals_no_collision() {
     assert!(!refused.status.success() && err.contains("line 2"), "{err}");
     let plot = std::fs::read_to_string(s["plot_path"].as_str().expect("plot path")).expect("plot");
     assert!(
-        plot.contains("<polyline") && plot.contains("room_platform"),
+        plot.contains("<polyline") && plot.contains("room_platform") && plot.contains("east, m"),
         "plan-view plot"
     );
+    let plot_png = std::fs::read(s["plot_png_path"].as_str().expect("plot png")).expect("png");
+    assert_eq!(&plot_png[1..4], b"PNG");
     let log = s["log_path"].as_str().expect("log path");
     let report = check_mcap(log, &["--min-duration", "30"]);
     assert_eq!(report["complete"], true);

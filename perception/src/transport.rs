@@ -10,6 +10,7 @@
 //! work: the consumer's wait times out and it polls.
 
 use crate::samples::{DepthImage, ImuSample, LidarScan, SampleHeader, SlamPose, Validate};
+use crate::stream::{Stamped, StreamState};
 use iceoryx2::port::listener::Listener;
 use iceoryx2::port::notifier::Notifier;
 use iceoryx2::port::publisher::Publisher;
@@ -105,9 +106,7 @@ fn port_error<E: Debug>(name: &str) -> impl FnOnce(E) -> TransportError + '_ {
 }
 
 /// Payload types that can travel as sensor samples.
-pub trait SensorPayload: Debug + Copy + ZeroCopySend + Validate + 'static {
-    /// The header of the sample.
-    fn header(&self) -> &SampleHeader;
+pub trait SensorPayload: Debug + Copy + ZeroCopySend + Validate + Stamped + 'static {
     /// Mutable header (publishers stamp the sequence number).
     fn header_mut(&mut self) -> &mut SampleHeader;
 }
@@ -115,9 +114,6 @@ pub trait SensorPayload: Debug + Copy + ZeroCopySend + Validate + 'static {
 macro_rules! payload {
     ($t:ty) => {
         impl SensorPayload for $t {
-            fn header(&self) -> &SampleHeader {
-                &self.header
-            }
             fn header_mut(&mut self) -> &mut SampleHeader {
                 &mut self.header
             }
@@ -289,9 +285,8 @@ impl SensorNode {
         Ok(SensorSubscriber {
             subscriber,
             service,
-            period_ns: stream.period().as_nanos() as u64,
-            last: None,
-            last_arrival_ns: None,
+            state: StreamState::new(stream.period().as_nanos() as u64),
+            last_seq: None,
             stats: StreamStats::default(),
         })
     }
@@ -365,37 +360,14 @@ impl WakeListener {
     }
 }
 
-/// How recent a stream's data is.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, PartialOrd, Ord)]
-pub enum Freshness {
-    /// The last sample arrived within three periods.
-    Fresh,
-    /// The last sample is older than three periods.
-    Stale,
-    /// No publisher is connected, or nothing arrived for twenty periods.
-    Dead,
-    /// Nothing has arrived yet.
-    NeverSeen,
-}
-
-/// Counters of a subscriber.
-#[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
-pub struct StreamStats {
-    /// Valid samples received.
-    pub received: u64,
-    /// Samples rejected by validation.
-    pub rejected: u64,
-    /// Gaps in the sequence numbers (samples lost or dropped).
-    pub gaps: u64,
-}
+pub use crate::stream::{Freshness, StreamStats};
 
 /// Receives one stream, validates samples and keeps the newest valid one.
 pub struct SensorSubscriber<T: SensorPayload> {
     subscriber: Subscriber<ipc::Service, T, ()>,
     service: PortFactory<ipc::Service, T, ()>,
-    period_ns: u64,
-    last: Option<T>,
-    last_arrival_ns: Option<u64>,
+    state: StreamState<T>,
+    last_seq: Option<u64>,
     stats: StreamStats,
 }
 
@@ -403,6 +375,14 @@ impl<T: SensorPayload> SensorSubscriber<T> {
     /// Drains the queue; returns the newest valid sample that arrived, if any. `now_ns` is the
     /// arrival time on CLOCK_MONOTONIC. Invalid samples are counted and dropped.
     pub fn poll(&mut self, now_ns: u64) -> Option<T> {
+        let newest = self.receive()?;
+        self.state.accept(&newest, now_ns);
+        Some(newest)
+    }
+
+    /// Drains the queue like [`Self::poll`] and counts, but keeps no state: for a consumer
+    /// that keeps its own [`StreamState`] (the flight loop, so that its replay is the same).
+    pub fn receive(&mut self) -> Option<T> {
         let mut newest = None;
         while let Ok(Some(sample)) = self.subscriber.receive() {
             let s: T = *sample;
@@ -410,37 +390,30 @@ impl<T: SensorPayload> SensorSubscriber<T> {
                 self.stats.rejected += 1;
                 continue;
             }
-            if let Some(prev) = &self.last {
-                if s.header().seq > prev.header().seq + 1 {
-                    self.stats.gaps += 1;
-                }
+            let seq = s.header().seq;
+            if self.last_seq.is_some_and(|prev| seq > prev + 1) {
+                self.stats.gaps += 1;
             }
+            self.last_seq = Some(seq);
             self.stats.received += 1;
-            self.last = Some(s);
-            self.last_arrival_ns = Some(now_ns);
             newest = Some(s);
         }
         newest
     }
 
-    /// The newest valid sample ever received.
+    /// The newest valid sample [`Self::poll`] took.
     pub fn latest(&self) -> Option<&T> {
-        self.last.as_ref()
+        self.state.latest()
     }
 
-    /// Freshness at `now_ns` (CLOCK_MONOTONIC).
+    /// Whether any publisher is connected to the stream.
+    pub fn publisher_connected(&self) -> bool {
+        self.service.dynamic_config().number_of_publishers() > 0
+    }
+
+    /// Freshness at `now_ns` (CLOCK_MONOTONIC) of what [`Self::poll`] took.
     pub fn freshness(&self, now_ns: u64) -> Freshness {
-        let Some(at) = self.last_arrival_ns else {
-            return Freshness::NeverSeen;
-        };
-        let age = now_ns.saturating_sub(at);
-        if age > 20 * self.period_ns || self.service.dynamic_config().number_of_publishers() == 0 {
-            Freshness::Dead
-        } else if age > 3 * self.period_ns {
-            Freshness::Stale
-        } else {
-            Freshness::Fresh
-        }
+        self.state.freshness(now_ns, self.publisher_connected())
     }
 
     /// Counters so far.

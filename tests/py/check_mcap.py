@@ -3,7 +3,9 @@
 
 Usage: check_mcap.py FILE [--truncated-ok] [--min-duration S]
 Prints one JSON object (topics, schemas, counts, duration, outcome) and exits 0 when the
-expected channels are there with Foxglove schemas and plausible counts; 1 otherwise.
+expected channels are there with Foxglove schemas in protobuf, every message of every channel
+decodes with `mcap-protobuf-support` (from the descriptors in the file), and counts are
+plausible; 1 otherwise.
 """
 
 import argparse
@@ -13,27 +15,35 @@ import sys
 from mcap.reader import make_reader
 from mcap.records import Channel, Message, Schema
 from mcap.stream_reader import StreamReader
+from mcap_protobuf.decoder import DecoderFactory
 
 EXPECTED = {
     "/scan": "foxglove.LaserScan",
     "/depth/forward": "foxglove.RawImage",
+    "/depth/forward/calibration": "foxglove.CameraCalibration",
     "/depth/down": "foxglove.RawImage",
     "/slam/pose": "foxglove.PoseInFrame",
-    "/imu": "sar.Imu",
-    "/estimate": "sar.Estimate",
-    "/estimate/altitude": "sar.Altitude",
-    "/policy/input": "sar.PolicyInput",
-    "/policy/output": "sar.Action",
-    "/setpoint": "sar.Setpoint",
-    "/vehicle/telemetry": "sar.Telemetry",
-    "/events": "sar.Event",
+    "/tf": "foxglove.FrameTransform",
+    "/imu": "imu.Imu",
+    "/sensors/scan": "scansample.ScanSample",
+    "/sensors/pose": "posesample.PoseSample",
+    "/estimate": "estimate.Estimate",
+    "/estimate/altitude": "altitude.Altitude",
+    "/policy/input": "policyinput.PolicyInput",
+    "/policy/output": "action.Action",
+    "/setpoint": "setpoint.Setpoint",
+    "/vehicle/telemetry": "telemetry.Telemetry",
+    "/loop/tick": "tick.Tick",
+    "/events": "foxglove.Log",
     "/map": "foxglove.SceneUpdate",
+    "/mission/plan": "foxglove.SceneUpdate",
 }
 
 
 def read_stream(path):
     """Reads records in file order, stopping at the first damaged one (an unfinished chunk)."""
     schemas, channels, counts, times, events = {}, {}, {}, [], []
+    decoders, factory = {}, DecoderFactory()
     complete = True
     with open(path, "rb") as f:
         try:
@@ -42,14 +52,15 @@ def read_stream(path):
                     schemas[r.id] = r
                 elif isinstance(r, Channel):
                     channels[r.id] = r
+                    decoders[r.id] = factory.decoder_for(r.message_encoding, schemas.get(r.schema_id))
                 elif isinstance(r, Message):
                     ch = channels[r.channel_id]
                     counts[ch.topic] = counts.get(ch.topic, 0) + 1
                     times.append(r.log_time)
+                    # Every message of every channel must decode with the file's descriptors.
+                    msg = decoders[r.channel_id](r.data)
                     if ch.topic == "/events":
-                        events.append(json.loads(r.data))
-                    elif counts[ch.topic] == 1:
-                        json.loads(r.data)  # every first message must be valid JSON
+                        events.append({"kind": msg.name, "text": msg.message})
         except Exception as e:  # noqa: BLE001 - the reader raises various errors on truncation
             complete = False
             print(f"stream ended early: {type(e).__name__}: {e}", file=sys.stderr)
@@ -88,7 +99,7 @@ def main():
         if topics.get(topic) != schema:
             print(f"FAIL: {topic} has schema {topics.get(topic)}, expected {schema}")
             return 1
-        if encodings[topic] != ("json", "jsonschema"):
+        if encodings[topic] != ("protobuf", "protobuf"):
             print(f"FAIL: {topic} encodings {encodings[topic]}")
             return 1
     if duration < args.min_duration:

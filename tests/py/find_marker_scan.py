@@ -1,16 +1,17 @@
 #!/usr/bin/env python3
 """Exits 0 if the flight log holds a /scan message whose ranges are all 7.25 m (the marker
-scans published by publish_scan.py), read with the Python `mcap` package."""
+scans published by publish_scan.py), read with the Python `mcap` package and `mcap-protobuf-support`."""
 
-import json
 import sys
 
 from mcap.reader import make_reader
+from mcap_protobuf.decoder import DecoderFactory
 
 with open(sys.argv[1], "rb") as f:
     found = 0
-    for _schema, channel, message in make_reader(f).iter_messages(topics=["/scan"]):
-        ranges = json.loads(message.data)["ranges"]
+    reader = make_reader(f, decoder_factories=[DecoderFactory()])
+    for _schema, _channel, _message, scan in reader.iter_decoded_messages(topics=["/scan"]):
+        ranges = list(scan.ranges)
         if len(ranges) == 72 and all(abs(r - 7.25) < 1e-4 for r in ranges):
             found += 1
 print(f"marker scans in the log: {found}")

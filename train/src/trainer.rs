@@ -9,7 +9,6 @@
 //! a timeout restarts the route.
 
 use crate::env::{EnvConfig, EnvError, TrainEnv};
-use crate::plot;
 use crate::reward::{Outcome, RewardKind};
 use crate::td3::{Replay, Td3, Td3Params, Transition};
 use crate::validate::{self, Score};
@@ -162,6 +161,9 @@ pub enum TrainError {
     /// Exported weights that the embedded inference refuses (a bug, reported, not hidden).
     #[error("exported weights: {0}")]
     Export(String),
+    /// The learning curve could not be drawn.
+    #[error("learning-curve plot: {0}")]
+    Plot(#[from] plots::PlotError),
     /// A checkpoint that does not fit this configuration.
     #[error("checkpoint {path}: {reason}")]
     Checkpoint {
@@ -1002,11 +1004,11 @@ fn write_outputs(out: &Path, curve: &str, val: &str) -> Result<(), TrainError> {
     std::fs::write(&cp, curve).map_err(io(&cp))?;
     let vp = out.join("validation.csv");
     std::fs::write(&vp, val).map_err(io(&vp))?;
-    let (png, svg) = plot::learning_curve(curve, val);
+    let fig = plots::learning_curve(curve, val)?;
     let pp = out.join("learning_curve.png");
-    std::fs::write(&pp, png).map_err(io(&pp))?;
+    std::fs::write(&pp, &fig.png).map_err(io(&pp))?;
     let sp = out.join("learning_curve.svg");
-    std::fs::write(&sp, svg).map_err(io(&sp))?;
+    std::fs::write(&sp, &fig.svg).map_err(io(&sp))?;
     Ok(())
 }
 

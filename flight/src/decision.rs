@@ -1,0 +1,426 @@
+//! One decision of the control loop, without transport or clock: the estimator, the mission,
+//! the observation builder, the guidance and the safety layer, fed the samples that arrived
+//! and the time they arrived at. The real-time loop ([`crate::control`]) and the replay of a
+//! log (`flight replay`, [`crate::replay`]) drive the same [`Decider`], so a replay with the
+//! logged inputs makes the logged setpoints bit for bit.
+//!
+//! What leaves a decision goes through [`Outputs`]: setpoints, events for the supervisor,
+//! log records, the vision pose, and (team missions) the next leg.
+
+use crate::config::Config;
+use crate::control::{LoopEvent, LoopStats, Phase};
+use crate::estimator::Estimator;
+use crate::log::LogRecord;
+use crate::mission::{Mission, Waypoint};
+use crate::safety::{body_velocity, floor_spread_m, Interventions, SafeSetpoint, SafetyLayer};
+use perception::samples::{DepthImage, ImuSample, LidarScan, SlamPose};
+use perception::stream::{Freshness, StreamState};
+use perception::time::monotonic_now_ns;
+use policy::obs::{build, GuidanceRef, Observation};
+use policy::{Action, Guidance};
+
+/// Decide on every n-th IMU sample.
+pub const IMU_PER_DECISION: u64 = 4;
+/// Slack on a held policy's period, ns (a quarter of the 20 ms decision period).
+const POLICY_SLACK_NS: u64 = 5_000_000;
+/// Log the estimate every n-th decision.
+const ESTIMATE_LOG_EVERY: u64 = 5;
+
+/// Nominal stream periods, ns (as `perception::transport::Stream::period`).
+const IMU_PERIOD_NS: u64 = 5_000_000;
+const SCAN_PERIOD_NS: u64 = 100_000_000;
+const DEPTH_PERIOD_NS: u64 = 33_333_333;
+const POSE_PERIOD_NS: u64 = 33_333_333;
+
+/// Why a setpoint was sent.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum SetpointSource {
+    /// Guidance, through the safety layer.
+    Guided,
+    /// The offboard climb.
+    Climb,
+    /// Hovering: sensors stale or the estimate not ready.
+    Degraded,
+    /// Hovering: no waypoint left (mission or leg complete).
+    Idle,
+}
+
+impl SetpointSource {
+    /// Name in logs.
+    pub fn name(self) -> &'static str {
+        match self {
+            Self::Guided => "guided",
+            Self::Climb => "climb",
+            Self::Degraded => "degraded",
+            Self::Idle => "idle",
+        }
+    }
+
+    /// From a logged name.
+    pub fn from_name(s: &str) -> Option<Self> {
+        [Self::Guided, Self::Climb, Self::Degraded, Self::Idle]
+            .into_iter()
+            .find(|v| v.name() == s)
+    }
+}
+
+/// Whether each stream the loop checks for freshness still has a publisher.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct Connected {
+    /// IMU.
+    pub imu: bool,
+    /// Scan.
+    pub scan: bool,
+    /// SLAM pose.
+    pub pose: bool,
+}
+
+impl Connected {
+    /// As bits: imu 1, scan 2, pose 4 (the log's form).
+    pub fn bits(self) -> u8 {
+        u8::from(self.imu) | (u8::from(self.scan) << 1) | (u8::from(self.pose) << 2)
+    }
+
+    /// From [`Self::bits`].
+    pub fn from_bits(b: u8) -> Self {
+        Self {
+            imu: b & 1 != 0,
+            scan: b & 2 != 0,
+            pose: b & 4 != 0,
+        }
+    }
+}
+
+/// What starts a decision: when, in which phase, on which IMU sample (None: the watchdog).
+#[derive(Debug, Clone, Copy)]
+pub struct Tick {
+    /// Number of the decision, from 1.
+    pub n: u64,
+    /// Time, CLOCK_MONOTONIC ns: the arrival time of the samples below.
+    pub now_ns: u64,
+    /// The supervisor's phase.
+    pub phase: Phase,
+    /// The IMU sample that triggered it (already given to [`Decider::on_imu`]).
+    pub imu: Option<ImuSample>,
+    /// Publishers connected.
+    pub connected: Connected,
+}
+
+/// The newest valid samples of the other streams that arrived for this decision.
+#[derive(Debug, Clone, Copy, Default)]
+pub struct Arrived<'a> {
+    /// SLAM pose.
+    pub pose: Option<&'a SlamPose>,
+    /// Scan.
+    pub scan: Option<&'a LidarScan>,
+    /// Forward depth image.
+    pub fwd: Option<&'a DepthImage>,
+    /// Downward depth image.
+    pub down: Option<&'a DepthImage>,
+}
+
+/// Where a decision's results go.
+pub trait Outputs {
+    /// Sends the setpoint of the decision at `now_ns`; returns the time it was handed over
+    /// (CLOCK_MONOTONIC ns).
+    fn setpoint(
+        &mut self,
+        now_ns: u64,
+        sp: SafeSetpoint,
+        source: SetpointSource,
+        iv: Interventions,
+    ) -> u64;
+    /// Tells the supervisor.
+    fn event(&mut self, e: LoopEvent);
+    /// Logs a record.
+    fn log(&mut self, rec: LogRecord);
+    /// A new SLAM pose arrived with this estimate (the vision pose for the autopilot).
+    fn pose_estimate(&mut self, pose: &SlamPose, state: &policy::obs::EstState);
+    /// Team missions: the next leg, if one arrived (called while guiding).
+    fn take_leg(&mut self, tick: u64) -> Option<(u32, Vec<Waypoint>)>;
+}
+
+/// The decision state of one flight.
+pub struct Decider {
+    est: Estimator,
+    safety: SafetyLayer,
+    mission: Mission,
+    guidance: Box<dyn Guidance + Send>,
+    imu: StreamState<ImuSample>,
+    scan: StreamState<LidarScan>,
+    fwd: StreamState<DepthImage>,
+    down: StreamState<DepthImage>,
+    pose: StreamState<SlamPose>,
+    obs: Observation,
+    prev: Action,
+    imu_count: u64,
+    stale_since: Option<u64>,
+    land_sent: bool,
+    /// A team mission has nothing to complete until its first leg arrives.
+    complete_sent: bool,
+    team: bool,
+    leg_id: u32,
+    last_pos: Option<[f32; 3]>,
+    land_after_ns: u64,
+    decision_count: u64,
+    floor_changes: u32,
+    climb_from: Option<[f32; 2]>,
+    climb_done_sent: bool,
+    climb_up_m: f32,
+    policy_period_ns: Option<u64>,
+    last_policy_ns: Option<u64>,
+    /// Figures gathered.
+    pub stats: LoopStats,
+}
+
+impl Decider {
+    /// A decider for `mission` flown by `guidance` under `config`; `team`: legs come from an
+    /// allocation server.
+    pub fn new(
+        config: &Config,
+        mission: Mission,
+        guidance: Box<dyn Guidance + Send>,
+        team: bool,
+    ) -> Self {
+        // A policy trained at a lower decision rate gets a new observation that often and its
+        // action is held in between, as in training; the safety layer still runs on every
+        // decision. A quarter of the 50 Hz period of slack keeps 10 Hz from slipping to 8.3.
+        let policy_period_ns = guidance
+            .decision_hz()
+            .map(|hz| (1e9 / f64::from(hz)) as u64);
+        let stats = LoopStats {
+            min_clearance_m: f32::INFINITY,
+            goal_count: mission.goal_count(),
+            latencies_ns: Vec::with_capacity(100_000),
+            compute_ns: Vec::with_capacity(100_000),
+            track_ned_m: Vec::with_capacity(20_000),
+            ..LoopStats::default()
+        };
+        Self {
+            est: Estimator::new(config.altitude),
+            safety: SafetyLayer::new(config.limits, config.safety),
+            mission,
+            guidance,
+            imu: StreamState::new(IMU_PERIOD_NS),
+            scan: StreamState::new(SCAN_PERIOD_NS),
+            fwd: StreamState::new(DEPTH_PERIOD_NS),
+            down: StreamState::new(DEPTH_PERIOD_NS),
+            pose: StreamState::new(POSE_PERIOD_NS),
+            obs: Observation::default(),
+            prev: Action::default(),
+            imu_count: 0,
+            stale_since: None,
+            land_sent: false,
+            complete_sent: team,
+            team,
+            leg_id: 0,
+            last_pos: None,
+            land_after_ns: (config.degraded.land_after_stale_s * 1e9) as u64,
+            decision_count: 0,
+            floor_changes: 0,
+            climb_from: None,
+            climb_done_sent: false,
+            climb_up_m: config.mission.takeoff_height_m,
+            policy_period_ns,
+            last_policy_ns: None,
+            stats,
+        }
+    }
+
+    /// A valid IMU sample arrived at `now_ns`; returns true when it is time to decide.
+    pub fn on_imu(&mut self, imu: &ImuSample, now_ns: u64) -> bool {
+        self.est.on_imu(imu);
+        self.imu.accept(imu, now_ns);
+        self.imu_count += 1;
+        self.imu_count % IMU_PER_DECISION == 0
+    }
+
+    /// The guidance's name.
+    pub fn guidance_name(&self) -> &str {
+        self.guidance.name()
+    }
+
+    /// One decision.
+    pub fn decide(&mut self, tick: &Tick, arrived: Arrived<'_>, out: &mut impl Outputs) {
+        let now = tick.now_ns;
+        if let Some(p) = arrived.pose {
+            self.est.on_pose(p);
+            self.pose.accept(p, now);
+            out.pose_estimate(p, &self.est.state());
+        }
+        if let Some(s) = arrived.scan {
+            self.scan.accept(s, now);
+        }
+        self.decision_count += 1;
+        if let Some(d) = arrived.fwd {
+            self.fwd.accept(d, now);
+        }
+        if let Some(d) = arrived.down {
+            self.est.on_down_depth(d);
+            self.down.accept(d, now);
+        }
+        let state = self.est.state();
+        if self.decision_count % ESTIMATE_LOG_EVERY == 0 {
+            out.log(LogRecord::Estimate(now, state));
+        }
+        // Every decision: the altitude evaluation compares this with the truth at 50 Hz.
+        let altitude = self.est.altitude();
+        out.log(LogRecord::Altitude(altitude));
+        if altitude.floor_changes > self.floor_changes {
+            self.floor_changes = altitude.floor_changes;
+            out.log(LogRecord::FloorChange {
+                t_ns: now,
+                floor_up_m: altitude.floor_up_m,
+            });
+        }
+        let phase = tick.phase;
+        if !matches!(phase, Phase::Guiding | Phase::Climbing) {
+            return;
+        }
+        // Degraded operation (climbing too): stale pose or scan means hover; if it lasts,
+        // land.
+        let c = tick.connected;
+        let worst = self
+            .pose
+            .freshness(now, c.pose)
+            .max(self.scan.freshness(now, c.scan))
+            .max(self.imu.freshness(now, c.imu));
+        let Some(imu) = tick
+            .imu
+            .filter(|_| worst == Freshness::Fresh && self.est.ready())
+        else {
+            self.stats.degraded_decisions += 1;
+            out.setpoint(
+                now,
+                SafeSetpoint::HOVER,
+                SetpointSource::Degraded,
+                Interventions::default(),
+            );
+            let since = *self.stale_since.get_or_insert_with(|| {
+                out.event(LoopEvent::Degraded("pose or scan stale"));
+                now
+            });
+            if now.saturating_sub(since) > self.land_after_ns && !self.land_sent {
+                self.land_sent = true;
+                out.event(LoopEvent::LandNow("sensors stale"));
+            }
+            return;
+        };
+        if self.stale_since.take().is_some() {
+            out.event(LoopEvent::Recovered);
+        }
+        if phase == Phase::Climbing {
+            let hold = *self
+                .climb_from
+                .get_or_insert([state.pos_ned_m[0], state.pos_ned_m[1]]);
+            build(
+                &state,
+                &GuidanceRef::default(),
+                self.scan.latest(),
+                self.fwd.latest(),
+                self.prev,
+                &mut self.obs,
+            );
+            let (sp, done) = self.safety.climb(&state, hold, self.climb_up_m, &self.obs);
+            out.setpoint(now, sp, SetpointSource::Climb, Interventions::default());
+            if done && !self.climb_done_sent {
+                self.climb_done_sent = true;
+                out.event(LoopEvent::ClimbDone);
+            }
+            return;
+        }
+        if let Some((id, leg)) = out.take_leg(tick.n) {
+            // A leg that replaces one in flight (a re-tasking) takes its goal with it.
+            let stats = &mut self.stats;
+            stats.goal_count -= self.mission.goals_left().min(stats.goal_count);
+            stats.goal_count += leg.iter().filter(|w| w.is_goal).count();
+            self.mission.set_leg(leg);
+            self.leg_id = id;
+            self.complete_sent = false;
+        }
+        if let Some(w) = self.mission.update(&state) {
+            if w.is_goal {
+                self.stats.goals_reached += 1;
+                out.event(LoopEvent::GoalReached(w.name.clone()));
+            }
+        }
+        let Some(target) = self.mission.target() else {
+            out.setpoint(
+                now,
+                SafeSetpoint::HOVER,
+                SetpointSource::Idle,
+                Interventions::default(),
+            );
+            if !self.complete_sent {
+                self.complete_sent = true;
+                out.event(if self.team {
+                    LoopEvent::LegComplete(self.leg_id)
+                } else {
+                    LoopEvent::MissionComplete
+                });
+            }
+            return;
+        };
+        let reference = GuidanceRef {
+            goal_ned_m: target.pos_ned_m,
+        };
+        let compute_from = monotonic_now_ns();
+        build(
+            &state,
+            &reference,
+            self.scan.latest(),
+            self.fwd.latest(),
+            self.prev,
+            &mut self.obs,
+        );
+        let due = match (self.policy_period_ns, self.last_policy_ns) {
+            (Some(period), Some(last)) => now.saturating_sub(last) + POLICY_SLACK_NS >= period,
+            _ => true,
+        };
+        let action = if due {
+            self.last_policy_ns = Some(now);
+            self.guidance.decide(&self.obs).clamped()
+        } else {
+            self.prev
+        };
+        let spread = self.down.latest().and_then(floor_spread_m);
+        let (sp, iv) = self
+            .safety
+            .apply(action, &self.obs, spread, body_velocity(&state));
+        let computed_ns = monotonic_now_ns();
+        let done_ns = out.setpoint(now, sp, SetpointSource::Guided, iv);
+        let (_, nearest) = self.obs.nearest();
+        out.log(LogRecord::Policy {
+            t_ns: now,
+            state: self.obs.state,
+            nearest_m: nearest,
+            action,
+        });
+        let stats = &mut self.stats;
+        if stats.latencies_ns.len() < stats.latencies_ns.capacity() {
+            stats
+                .latencies_ns
+                .push(done_ns.saturating_sub(imu.header.stamp_ns));
+        }
+        if stats.compute_ns.len() < stats.compute_ns.capacity() {
+            stats
+                .compute_ns
+                .push(computed_ns.saturating_sub(compute_from));
+        }
+        self.prev = action;
+        stats.decisions += 1;
+        stats.emergencies += u64::from(iv.emergency);
+        stats.min_clearance_m = stats.min_clearance_m.min(nearest);
+        if let Some(lp) = self.last_pos {
+            let d: f32 = (0..3)
+                .map(|k| (state.pos_ned_m[k] - lp[k]).powi(2))
+                .sum::<f32>()
+                .sqrt();
+            stats.path_length_m += d;
+        }
+        self.last_pos = Some(state.pos_ned_m);
+        if stats.decisions % 10 == 0 && stats.track_ned_m.len() < stats.track_ned_m.capacity() {
+            stats.track_ned_m.push(state.pos_ned_m);
+        }
+    }
+}

@@ -1,0 +1,107 @@
+//! Reading flight logs back: records in file order up to the first damaged one (the log of a
+//! killed process reads up to its last finished chunk), the setup record, and the protobuf
+//! messages decoded. Logs of older versions, whose messages were JSON, are refused with a
+//! message that says so.
+
+use super::SETUP_METADATA;
+use crate::replay::Setup;
+use std::path::Path;
+
+const MAGIC: &[u8] = b"\x89MCAP0\r\n";
+
+/// Why a log could not be read.
+#[derive(Debug, thiserror::Error)]
+#[non_exhaustive]
+pub enum ReadError {
+    /// The file could not be read.
+    #[error("cannot read {path}: {source}")]
+    Io {
+        /// Path.
+        path: String,
+        /// Underlying error.
+        source: std::io::Error,
+    },
+    /// Not an MCAP file at all.
+    #[error("{0} is not an MCAP file")]
+    NotMcap(String),
+    /// A log of an older version, with JSON messages.
+    #[error(
+        "this log's messages are JSON (channel {0}): it was written by a flight stack older than \
+         the protobuf logs; read it with that version's `flight log-summary`, or with any MCAP \
+         reader (Foxglove, the Python `mcap` package)"
+    )]
+    JsonLog(String),
+    /// The setup record is there but does not parse.
+    #[error("the log's flight_setup record does not parse: {0}")]
+    BadSetup(String),
+}
+
+/// Reads the whole file, checking that it is MCAP.
+///
+/// # Errors
+/// [`ReadError::Io`] or [`ReadError::NotMcap`].
+pub fn load(path: &Path) -> Result<Vec<u8>, ReadError> {
+    let buf = std::fs::read(path).map_err(|source| ReadError::Io {
+        path: path.display().to_string(),
+        source,
+    })?;
+    if buf.len() < 8 || &buf[..8] != MAGIC {
+        return Err(ReadError::NotMcap(path.display().to_string()));
+    }
+    Ok(buf)
+}
+
+/// Calls `f` for every message of the MCAP log in `buf`, in file order, stopping at the first
+/// damaged record. Returns true when the file ended early: a damaged record or no footer.
+///
+/// # Errors
+/// [`ReadError::NotMcap`], or [`ReadError::JsonLog`] for a log of the older JSON format.
+pub fn for_each_message(
+    buf: &[u8],
+    mut f: impl FnMut(&mcap::Message<'_>),
+) -> Result<bool, ReadError> {
+    let stream =
+        mcap::MessageStream::new_with_options(buf, mcap::read::Options::IgnoreEndMagic.into())
+            .map_err(|_| ReadError::NotMcap("the buffer".into()))?;
+    let mut truncated = false;
+    for m in stream {
+        let Ok(m) = m else {
+            truncated = true;
+            break;
+        };
+        if m.channel.message_encoding == "json" {
+            return Err(ReadError::JsonLog(m.channel.topic.clone()));
+        }
+        f(&m);
+    }
+    Ok(truncated || !buf.ends_with(MAGIC) || buf.len() < 16)
+}
+
+/// The flight's setup, from its metadata record; None for a log without one.
+///
+/// # Errors
+/// [`ReadError::BadSetup`] when the record is there but does not parse.
+pub fn setup(buf: &[u8]) -> Result<Option<Setup>, ReadError> {
+    let Ok(reader) =
+        mcap::read::LinearReader::new_with_options(buf, mcap::read::Options::IgnoreEndMagic.into())
+    else {
+        return Ok(None);
+    };
+    for record in reader {
+        let Ok(record) = record else { break };
+        if let mcap::records::Record::Metadata(m) = record {
+            if m.name == SETUP_METADATA {
+                let json = m.metadata.get("json").map(String::as_str).unwrap_or("");
+                return serde_json::from_str(json)
+                    .map(Some)
+                    .map_err(|e| ReadError::BadSetup(e.to_string()));
+            }
+        }
+    }
+    Ok(None)
+}
+
+/// The message decoded as `T`; None when it is not one.
+pub fn decode<T: prost::Message + Default>(m: &mcap::Message<'_>) -> Option<T> {
+    T::decode(m.data.as_ref()).ok()
+}

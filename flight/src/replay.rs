@@ -1,0 +1,662 @@
+//! `flight replay`: a logged flight run again through the estimator, the observation builder,
+//! the guidance and the safety layer (the same [`Decider`] the control loop drives), with no
+//! SITL and no MAVLink.
+//!
+//! The log holds every sample the loop took, at its arrival time, one `/loop/tick` per
+//! decision (time, phase, which publishers were connected), the legs a team mission took and,
+//! in its `flight_setup` metadata, the settings that shape a decision ([`Setup`]). With those
+//! and the logged guidance, every setpoint comes out bit for bit as it was sent. With another
+//! policy or configuration, the replay writes a new log with its setpoints on `/setpoint` and
+//! the recorded ones on `/setpoint/recorded`, and reports where and how much they differ.
+
+use crate::config::{AltitudeConfig, Config, GuidanceKind, Limits, SafetyConfig};
+use crate::control::{LoopEvent, Phase};
+use crate::decision::{Arrived, Connected, Decider, Outputs, SetpointSource, Tick};
+use crate::log::read::{self, ReadError};
+use crate::log::{schema, FlightLog, LogError, LogRecord, SetpointRecord as LoggedSetpoint};
+use crate::mission::{Mission, Waypoint};
+use crate::safety::{Interventions, SafeSetpoint};
+use perception::samples::{DepthImage, ImuSample, LidarScan, SampleHeader, SlamPose};
+use perception::samples::{DEPTH_MAX_PIXELS, SCAN_MAX_SECTORS};
+use serde::{Deserialize, Serialize};
+use std::collections::BTreeMap;
+use std::path::{Path, PathBuf};
+
+/// The guidance a flight flew, as its log records it.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(tag = "kind", rename_all = "snake_case")]
+pub enum LoggedGuidance {
+    /// APF with its repulsive range, metres.
+    Apf {
+        /// Repulsive-mode range, metres.
+        repulse_within_m: f32,
+    },
+    /// The bundled trained actor.
+    Trained,
+    /// A policy from a manifest file.
+    Policy {
+        /// Manifest path, as given to the flight.
+        manifest: PathBuf,
+    },
+}
+
+impl From<&GuidanceKind> for LoggedGuidance {
+    fn from(g: &GuidanceKind) -> Self {
+        match g {
+            GuidanceKind::Apf { repulse_within_m } => Self::Apf {
+                repulse_within_m: *repulse_within_m,
+            },
+            GuidanceKind::Trained => Self::Trained,
+            GuidanceKind::Policy { manifest } => Self::Policy {
+                manifest: manifest.clone(),
+            },
+        }
+    }
+}
+
+impl LoggedGuidance {
+    /// As the configuration's guidance.
+    pub fn kind(&self) -> GuidanceKind {
+        match self {
+            Self::Apf { repulse_within_m } => GuidanceKind::Apf {
+                repulse_within_m: *repulse_within_m,
+            },
+            Self::Trained => GuidanceKind::Trained,
+            Self::Policy { manifest } => GuidanceKind::Policy {
+                manifest: manifest.clone(),
+            },
+        }
+    }
+}
+
+/// What shapes a flight's decisions besides its samples: written at the start of each log.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct Setup {
+    /// The guidance flown.
+    pub guidance: LoggedGuidance,
+    /// Its name, as summaries print it.
+    pub guidance_name: String,
+    /// Speed limits in force (after a policy manifest's own).
+    pub limits: Limits,
+    /// Safety layer.
+    pub safety: SafetyConfig,
+    /// Altitude filter.
+    pub altitude: AltitudeConfig,
+    /// Stale sensors for this long mean land, seconds.
+    pub land_after_stale_s: f32,
+    /// Take-off height, metres (the offboard climb's).
+    pub takeoff_height_m: f32,
+    /// Horizontal goal tolerance, metres.
+    pub goal_tolerance_m: f32,
+    /// Vertical goal tolerance, metres.
+    pub goal_height_tolerance_m: f32,
+    /// Legs come from an allocation server (logged on `/mission/leg`).
+    pub team: bool,
+    /// The mission's waypoints at the start (none for a team mission).
+    pub waypoints: Vec<Waypoint>,
+}
+
+impl Setup {
+    /// The setup of a flight of `mission` under `config` (its limits already the flown ones).
+    pub fn of(config: &Config, mission: &Mission, team: bool, guidance_name: &str) -> Self {
+        let (tol, htol) = mission.tolerances_m();
+        Self {
+            guidance: LoggedGuidance::from(&config.guidance),
+            guidance_name: guidance_name.to_string(),
+            limits: config.limits,
+            safety: config.safety,
+            altitude: config.altitude,
+            land_after_stale_s: config.degraded.land_after_stale_s,
+            takeoff_height_m: config.mission.takeoff_height_m,
+            goal_tolerance_m: tol,
+            goal_height_tolerance_m: htol,
+            team,
+            waypoints: mission.waypoints().to_vec(),
+        }
+    }
+
+    /// The mission's waypoints at the start.
+    pub fn waypoints(&self) -> Vec<Waypoint> {
+        self.waypoints.clone()
+    }
+
+    /// `base` with this setup's decision settings.
+    pub fn apply_to(&self, mut base: Config) -> Config {
+        base.guidance = self.guidance.kind();
+        base.limits = self.limits;
+        base.safety = self.safety;
+        base.altitude = self.altitude;
+        base.degraded.land_after_stale_s = self.land_after_stale_s;
+        base.mission.takeoff_height_m = self.takeoff_height_m;
+        base.mission.goal_tolerance_m = self.goal_tolerance_m;
+        base.mission.goal_height_tolerance_m = self.goal_height_tolerance_m;
+        base
+    }
+}
+
+/// Why a replay could not run.
+#[derive(Debug, thiserror::Error)]
+#[non_exhaustive]
+pub enum ReplayError {
+    /// The log could not be read.
+    #[error(transparent)]
+    Read(#[from] ReadError),
+    /// The log has no setup record.
+    #[error("{0}: no `flight_setup` metadata; the log was written before replay existed")]
+    NoSetup(String),
+    /// The guidance could not be loaded.
+    #[error("guidance: {0:#}")]
+    Guidance(anyhow::Error),
+    /// The counterfactual log could not be written.
+    #[error("new log: {0}")]
+    Log(#[from] LogError),
+}
+
+/// What to replay with.
+#[derive(Debug, Clone, Default)]
+pub struct ReplayOptions {
+    /// Guidance instead of the logged one.
+    pub guidance: Option<GuidanceKind>,
+    /// Configuration instead of the logged settings (its guidance too, unless `guidance`).
+    pub config: Option<Config>,
+    /// Write the replayed flight as a new log in this directory (always written when the
+    /// guidance or configuration differ from the logged ones).
+    pub out_dir: Option<PathBuf>,
+}
+
+/// One setpoint of the replay beside the one recorded at the same decision.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Difference {
+    /// Decision time, ns.
+    pub t_ns: u64,
+    /// Largest velocity component difference, m/s.
+    pub vel_m_s: f32,
+    /// Yaw-rate difference, rad/s.
+    pub yaw_rate_rad_s: f32,
+}
+
+/// The outcome of a replay.
+#[derive(Debug, Clone, Default)]
+pub struct ReplayReport {
+    /// Guidance replayed.
+    pub guidance: String,
+    /// Decisions (ticks) replayed.
+    pub ticks: u64,
+    /// Tick numbers missing from the log (records dropped): the replay is not exact then.
+    pub missing_ticks: u64,
+    /// Setpoints recorded.
+    pub recorded: usize,
+    /// Setpoints the replay made.
+    pub replayed: usize,
+    /// Pairs equal bit for bit (time, source, velocity, yaw rate, interventions).
+    pub identical: usize,
+    /// The first pair that differs.
+    pub first_difference: Option<Difference>,
+    /// The largest differences, one per second of flight where any differs.
+    pub differences: Vec<Difference>,
+    /// Largest velocity difference, m/s.
+    pub max_vel_diff_m_s: f32,
+    /// Decisions where the replay's emergency override fired, and where the recorded did.
+    pub emergencies: (usize, usize),
+    /// Goals the replay reached.
+    pub goals_reached: Vec<String>,
+    /// The new log, if one was written.
+    pub log_path: Option<PathBuf>,
+    /// The log is truncated (the flight process was killed): replayed up to its end.
+    pub truncated: bool,
+}
+
+impl ReplayReport {
+    /// True when every recorded setpoint came out again, bit for bit.
+    pub fn exact(&self) -> bool {
+        self.recorded == self.replayed && self.identical == self.recorded
+    }
+
+    /// Human-readable form.
+    pub fn render(&self) -> String {
+        let mut out = format!(
+            "guidance:    {}\ndecisions:   {} ({} missing from the log)\nsetpoints:   {} recorded, {} replayed, {} identical bit for bit\n",
+            self.guidance, self.ticks, self.missing_ticks, self.recorded, self.replayed, self.identical
+        );
+        out += &format!(
+            "emergency overrides: {} replayed, {} recorded\ngoals reached: {}\n",
+            self.emergencies.0,
+            self.emergencies.1,
+            if self.goals_reached.is_empty() {
+                "none".to_string()
+            } else {
+                self.goals_reached.join(", ")
+            }
+        );
+        if self.exact() {
+            out += "result:      every setpoint equals the recorded one\n";
+        } else {
+            out += &format!(
+                "result:      differs; largest velocity difference {:.3} m/s\n",
+                self.max_vel_diff_m_s
+            );
+            if let Some(d) = self.first_difference {
+                out += &format!(
+                    "first difference at t = {:.3} s: velocity {:.3} m/s, yaw rate {:.3} rad/s\n",
+                    d.t_ns as f64 * 1e-9,
+                    d.vel_m_s,
+                    d.yaw_rate_rad_s
+                );
+            }
+            if !self.differences.is_empty() {
+                out += "largest difference per second (t s: velocity m/s, yaw rate rad/s):\n";
+                for d in self.differences.iter().take(40) {
+                    out += &format!(
+                        "  {:8.2}: {:.3}, {:.3}\n",
+                        d.t_ns as f64 * 1e-9,
+                        d.vel_m_s,
+                        d.yaw_rate_rad_s
+                    );
+                }
+            }
+        }
+        if self.truncated {
+            out += "note:        the log ends early (writer killed); replayed to its end\n";
+        }
+        if let Some(p) = &self.log_path {
+            out += &format!("new log:     {}\n", p.display());
+        }
+        out
+    }
+}
+
+/// The replay's outputs: what the decider made, and optionally a new log.
+struct Collect<'a> {
+    setpoints: Vec<LoggedSetpoint>,
+    goals: Vec<String>,
+    legs: &'a BTreeMap<u64, (u32, Vec<Waypoint>)>,
+    log: Option<&'a FlightLog>,
+}
+
+impl Outputs for Collect<'_> {
+    fn setpoint(
+        &mut self,
+        now_ns: u64,
+        sp: SafeSetpoint,
+        source: SetpointSource,
+        iv: Interventions,
+    ) -> u64 {
+        let s = LoggedSetpoint {
+            t_ns: now_ns,
+            source,
+            vel_body_frd_m_s: sp.vel_body_frd_m_s(),
+            yaw_rate_rad_s: sp.yaw_rate_rad_s(),
+            interventions: [iv.emergency, iv.vz_limited, iv.ledge_hold, iv.slowed],
+        };
+        self.log(LogRecord::Setpoint(s));
+        self.setpoints.push(s);
+        now_ns
+    }
+
+    fn event(&mut self, e: LoopEvent) {
+        if let LoopEvent::GoalReached(g) = e {
+            self.goals.push(g);
+        }
+    }
+
+    fn log(&mut self, rec: LogRecord) {
+        if let Some(log) = self.log {
+            log.log_blocking(rec);
+        }
+    }
+
+    fn pose_estimate(&mut self, _: &SlamPose, _: &policy::obs::EstState) {}
+
+    fn take_leg(&mut self, tick: u64) -> Option<(u32, Vec<Waypoint>)> {
+        let leg = self.legs.get(&tick).cloned()?;
+        self.log(LogRecord::Leg {
+            tick,
+            id: leg.0,
+            waypoints: leg.1.clone(),
+        });
+        Some(leg)
+    }
+}
+
+/// A depth image whose pixels came before its calibration.
+#[derive(Default)]
+struct PendingDepth {
+    image: Option<DepthImage>,
+}
+
+fn depth_from(img: &foxglove::schemas::RawImage) -> Option<DepthImage> {
+    let n = (img.width as usize).checked_mul(img.height as usize)?;
+    if img.encoding != "16UC1" || n == 0 || n > DEPTH_MAX_PIXELS || img.data.len() < n * 2 {
+        return None;
+    }
+    let mut d = DepthImage {
+        header: SampleHeader {
+            stamp_ns: img.timestamp.map_or(0, |t| t.total_nanos()),
+            seq: 0,
+        },
+        width: img.width,
+        height: img.height,
+        ..DepthImage::default()
+    };
+    for (px, b) in d.depth_mm.iter_mut().zip(img.data.chunks_exact(2)).take(n) {
+        *px = u16::from_le_bytes([b[0], b[1]]);
+    }
+    Some(d)
+}
+
+fn calibrate(d: &mut DepthImage, cal: &foxglove::schemas::CameraCalibration) -> bool {
+    if cal.k.len() < 6 {
+        return false;
+    }
+    d.fx = cal.k[0] as f32;
+    d.cx = cal.k[2] as f32;
+    d.fy = cal.k[4] as f32;
+    d.cy = cal.k[5] as f32;
+    true
+}
+
+fn f32x<const N: usize>(v: &[f32]) -> Option<[f32; N]> {
+    v.try_into().ok()
+}
+
+fn imu_from(m: &schema::Imu) -> Option<ImuSample> {
+    Some(ImuSample {
+        header: SampleHeader {
+            stamp_ns: m.stamp_ns,
+            seq: m.seq,
+        },
+        accel_body_m_s2: f32x(&m.accel_body_m_s2)?,
+        gyro_body_rad_s: f32x(&m.gyro_body_rad_s)?,
+    })
+}
+
+fn scan_from(m: &schema::ScanSample) -> Option<LidarScan> {
+    if m.ranges_m.is_empty() || m.ranges_m.len() > SCAN_MAX_SECTORS {
+        return None;
+    }
+    let mut s = LidarScan {
+        header: SampleHeader {
+            stamp_ns: m.stamp_ns,
+            seq: m.seq,
+        },
+        angle_min_rad: m.angle_min_rad,
+        angle_increment_rad: m.angle_increment_rad,
+        range_min_m: m.range_min_m,
+        range_max_m: m.range_max_m,
+        count: m.ranges_m.len() as u32,
+        ..LidarScan::default()
+    };
+    s.ranges_m[..m.ranges_m.len()].copy_from_slice(&m.ranges_m);
+    Some(s)
+}
+
+fn pose_from(m: &schema::PoseSample) -> Option<SlamPose> {
+    Some(SlamPose {
+        header: SampleHeader {
+            stamp_ns: m.stamp_ns,
+            seq: m.seq,
+        },
+        pos_ned_m: f32x(&m.pos_ned_m)?,
+        q_ned_from_body: f32x(&m.q_ned_from_body)?,
+        quality: m.quality,
+    })
+}
+
+fn leg_from(m: &schema::Leg) -> Option<(u32, Vec<Waypoint>)> {
+    let n = m.names.len();
+    if m.pos_ned_m.len() != 3 * n || m.is_goal.len() != n {
+        return None;
+    }
+    let w = (0..n)
+        .map(|i| Waypoint {
+            name: m.names[i].clone(),
+            pos_ned_m: [
+                m.pos_ned_m[3 * i],
+                m.pos_ned_m[3 * i + 1],
+                m.pos_ned_m[3 * i + 2],
+            ],
+            is_goal: m.is_goal[i],
+        })
+        .collect();
+    Some((m.id, w))
+}
+
+fn same(a: &LoggedSetpoint, b: &LoggedSetpoint) -> bool {
+    a.t_ns == b.t_ns
+        && a.source == b.source
+        && a.interventions == b.interventions
+        && a.yaw_rate_rad_s.to_bits() == b.yaw_rate_rad_s.to_bits()
+        && a.vel_body_frd_m_s
+            .iter()
+            .zip(&b.vel_body_frd_m_s)
+            .all(|(x, y)| x.to_bits() == y.to_bits())
+}
+
+/// Replays the log at `path`.
+///
+/// # Errors
+/// [`ReplayError`]: the log cannot be read or has no setup, the guidance does not load, or
+/// the new log cannot be written.
+pub fn replay(path: &Path, options: &ReplayOptions) -> Result<ReplayReport, ReplayError> {
+    let buf = read::load(path)?;
+    let setup =
+        read::setup(&buf)?.ok_or_else(|| ReplayError::NoSetup(path.display().to_string()))?;
+    let bundled = Config::bundled().map_err(|e| ReplayError::Guidance(e.into()))?;
+    let logged_config = setup.apply_to(bundled);
+    let mut config = options
+        .config
+        .clone()
+        .unwrap_or_else(|| logged_config.clone());
+    if let Some(g) = &options.guidance {
+        config.guidance = g.clone();
+    }
+    let (guidance, limits) = crate::onboard::guidance_of(&config).map_err(ReplayError::Guidance)?;
+    config.limits = limits;
+    let counterfactual = config != logged_config;
+    let mut mission = Mission::empty(
+        config.mission.goal_tolerance_m,
+        config.mission.goal_height_tolerance_m,
+    );
+    if !setup.team {
+        mission.set_leg(setup.waypoints());
+    }
+    let guidance_name = guidance.name().to_string();
+    let mut decider = Decider::new(&config, mission, guidance, setup.team);
+
+    // The legs by the decision that took them, and the recorded setpoints, first.
+    let mut legs = BTreeMap::new();
+    let mut recorded = Vec::new();
+    let truncated = read::for_each_message(&buf, |m| match m.channel.topic.as_str() {
+        "/mission/leg" => {
+            if let Some(l) = read::decode::<schema::Leg>(m) {
+                if let Some(leg) = leg_from(&l) {
+                    legs.insert(l.tick, leg);
+                }
+            }
+        }
+        "/setpoint" => {
+            if let Some(s) =
+                read::decode::<schema::Setpoint>(m).and_then(|s| LoggedSetpoint::from_message(&s))
+            {
+                recorded.push(s);
+            }
+        }
+        _ => {}
+    })?;
+
+    let out_dir = options
+        .out_dir
+        .clone()
+        .or_else(|| counterfactual.then(|| path.parent().unwrap_or(Path::new(".")).join("replay")));
+    let new_setup = Setup {
+        guidance: LoggedGuidance::from(&config.guidance),
+        guidance_name: guidance_name.clone(),
+        limits: config.limits,
+        safety: config.safety,
+        altitude: config.altitude,
+        land_after_stale_s: config.degraded.land_after_stale_s,
+        takeoff_height_m: config.mission.takeoff_height_m,
+        ..setup.clone()
+    };
+    let log = match &out_dir {
+        Some(dir) => Some(FlightLog::create_batch(dir, None, 0, &new_setup)?),
+        None => None,
+    };
+    let mut out = Collect {
+        setpoints: Vec::with_capacity(recorded.len()),
+        goals: Vec::new(),
+        legs: &legs,
+        log: log.as_ref(),
+    };
+    let mut report = ReplayReport {
+        guidance: guidance_name,
+        truncated,
+        ..ReplayReport::default()
+    };
+    let mut last_imu: Option<ImuSample> = None;
+    let mut pose = None;
+    let mut scan = None;
+    let mut fwd = PendingDepth::default();
+    let mut down = PendingDepth::default();
+    let (mut fwd_ready, mut down_ready): (Option<DepthImage>, Option<DepthImage>) = (None, None);
+    let mut last_tick = 0u64;
+    read::for_each_message(&buf, |m| {
+        let t = m.log_time;
+        match m.channel.topic.as_str() {
+            "/imu" => {
+                if let Some(imu) = read::decode::<schema::Imu>(m).as_ref().and_then(imu_from) {
+                    out.log(LogRecord::Imu(t, imu));
+                    decider.on_imu(&imu, t);
+                    last_imu = Some(imu);
+                }
+            }
+            "/sensors/pose" => {
+                pose = read::decode::<schema::PoseSample>(m)
+                    .as_ref()
+                    .and_then(pose_from)
+            }
+            "/sensors/scan" => {
+                scan = read::decode::<schema::ScanSample>(m)
+                    .as_ref()
+                    .and_then(scan_from)
+            }
+            "/depth/forward" => {
+                fwd.image = read::decode::<foxglove::schemas::RawImage>(m)
+                    .as_ref()
+                    .and_then(depth_from);
+            }
+            "/depth/down" => {
+                down.image = read::decode::<foxglove::schemas::RawImage>(m)
+                    .as_ref()
+                    .and_then(depth_from);
+            }
+            "/depth/forward/calibration" | "/depth/down/calibration" => {
+                let (pending, ready) = if m.channel.topic.starts_with("/depth/forward") {
+                    (&mut fwd, &mut fwd_ready)
+                } else {
+                    (&mut down, &mut down_ready)
+                };
+                if let (Some(mut d), Some(cal)) = (
+                    pending.image.take(),
+                    read::decode::<foxglove::schemas::CameraCalibration>(m),
+                ) {
+                    if calibrate(&mut d, &cal) {
+                        *ready = Some(d);
+                    }
+                }
+            }
+            "/loop/tick" => {
+                let Some(k) = read::decode::<schema::Tick>(m) else {
+                    return;
+                };
+                report.missing_ticks += k.n.saturating_sub(last_tick + 1);
+                last_tick = k.n;
+                report.ticks += 1;
+                let tick = Tick {
+                    n: k.n,
+                    now_ns: k.t_ns,
+                    phase: Phase::from_u8(k.phase as u8),
+                    imu: if k.imu { last_imu } else { None },
+                    connected: Connected::from_bits(k.connected as u8),
+                };
+                let (p, s, f, d) = (
+                    pose.take(),
+                    scan.take(),
+                    fwd_ready.take(),
+                    down_ready.take(),
+                );
+                // Logged as the loop logs them, so the new log replays too.
+                if let Some(p) = p {
+                    out.log(LogRecord::Pose(k.t_ns, p));
+                }
+                if let Some(s) = s {
+                    out.log(LogRecord::Scan(k.t_ns, s));
+                }
+                if let Some(d) = f {
+                    out.log(LogRecord::DepthForward(k.t_ns, d));
+                }
+                if let Some(d) = d {
+                    out.log(LogRecord::DepthDown(k.t_ns, d));
+                }
+                out.log(LogRecord::Tick {
+                    n: tick.n,
+                    t_ns: tick.now_ns,
+                    phase: tick.phase,
+                    imu: tick.imu.is_some(),
+                    connected: tick.connected,
+                });
+                let arrived = Arrived {
+                    pose: p.as_ref(),
+                    scan: s.as_ref(),
+                    fwd: f.as_ref(),
+                    down: d.as_ref(),
+                };
+                decider.decide(&tick, arrived, &mut out);
+            }
+            _ => {}
+        }
+    })?;
+    // The recorded setpoints beside the replayed ones, in the new log.
+    for s in &recorded {
+        out.log(LogRecord::RecordedSetpoint(*s));
+    }
+    let replayed = std::mem::take(&mut out.setpoints);
+    report.goals_reached = std::mem::take(&mut out.goals);
+    drop(out);
+    report.recorded = recorded.len();
+    report.replayed = replayed.len();
+    report.emergencies = (
+        replayed.iter().filter(|s| s.interventions[0]).count(),
+        recorded.iter().filter(|s| s.interventions[0]).count(),
+    );
+    let mut per_second: BTreeMap<u64, Difference> = BTreeMap::new();
+    for (a, b) in replayed.iter().zip(&recorded) {
+        if same(a, b) {
+            report.identical += 1;
+            continue;
+        }
+        let dv = a
+            .vel_body_frd_m_s
+            .iter()
+            .zip(&b.vel_body_frd_m_s)
+            .map(|(x, y)| (x - y).abs())
+            .fold(0.0f32, f32::max);
+        let d = Difference {
+            t_ns: b.t_ns,
+            vel_m_s: dv,
+            yaw_rate_rad_s: (a.yaw_rate_rad_s - b.yaw_rate_rad_s).abs(),
+        };
+        report.first_difference.get_or_insert(d);
+        report.max_vel_diff_m_s = report.max_vel_diff_m_s.max(dv);
+        let e = per_second.entry(b.t_ns / 1_000_000_000).or_insert(d);
+        if dv > e.vel_m_s {
+            *e = d;
+        }
+    }
+    report.differences = per_second.into_values().collect();
+    if let Some(log) = log {
+        report.log_path = Some(log.path().to_path_buf());
+        log.finish()?;
+    }
+    Ok(report)
+}
