@@ -102,6 +102,19 @@ struct RawLog {
     dir: String,
     #[serde(default)]
     keep: u32,
+    #[serde(default)]
+    inputs: Option<String>,
+}
+
+/// Which of the samples the loop takes go into the log.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+pub enum LogInputs {
+    /// Every one, so `flight replay` can make the same decisions (the default).
+    #[default]
+    All,
+    /// What a person looks at: the IMU at the 50 Hz decision rate and the depth images at
+    /// 10 Hz; about a third of the size, and not replayable bit for bit.
+    Display,
 }
 
 /// Speed limits the normalised action is scaled to.
@@ -236,6 +249,8 @@ pub struct Config {
     pub log_dir: PathBuf,
     /// Flights whose logs are kept in `log_dir` (the oldest go first); 0 keeps all.
     pub log_keep: u32,
+    /// Which samples are logged (`log.inputs`: `all` or `display`).
+    pub log_inputs: LogInputs,
     /// MAVLink 2 signing key file for the team link (`[team] key_file`, or `--team-key`):
     /// the client signs what it sends and refuses unsigned, wrongly signed and replayed frames.
     pub team_key_file: Option<PathBuf>,
@@ -457,6 +472,16 @@ impl Config {
             vision,
             log_dir: PathBuf::from(raw.log.dir),
             log_keep: raw.log.keep,
+            log_inputs: match raw.log.inputs.as_deref() {
+                None | Some("all") => LogInputs::All,
+                Some("display") => LogInputs::Display,
+                Some(other) => {
+                    return Err(ConfigError::Invalid {
+                        field: "log.inputs",
+                        reason: format!("must be \"all\" or \"display\", not {other:?}"),
+                    })
+                }
+            },
             team_key_file: raw.team.key_file.map(PathBuf::from),
             live: None,
         })

@@ -12,8 +12,10 @@
 //! sample the decider takes is logged with its arrival time, with one `Tick` record per
 //! decision, so `flight replay` can run the same decisions again.
 
-use crate::config::{Config, VisionConfig};
-use crate::decision::{Arrived, Connected, Decider, Outputs, SetpointSource, Tick};
+use crate::config::{Config, LogInputs, VisionConfig};
+use crate::decision::{
+    Arrived, Connected, Decider, Outputs, SetpointSource, Tick, IMU_PER_DECISION,
+};
 use crate::log::{FlightLog, LogRecord, SetpointRecord};
 use crate::mission::{Mission, Waypoint};
 use crate::safety::{Interventions, SafeSetpoint};
@@ -27,6 +29,8 @@ use std::sync::mpsc::Sender;
 use std::sync::Arc;
 use std::time::Duration;
 
+/// `log.inputs = "display"`: depth images on every n-th decision.
+const DEPTH_DISPLAY_EVERY: u64 = 5;
 /// Longest sleep on the IMU's event while the driver signals: the loop still looks at its stop
 /// flag and the watchdog this often.
 const EVENT_TIMEOUT: Duration = Duration::from_millis(20);
@@ -308,6 +312,8 @@ impl ControlLoop {
         };
         let mut last_decision_ns = monotonic_now_ns();
         let mut tick_n = 0u64;
+        let all_inputs = self.config.log_inputs == LogInputs::All;
+        let mut imu_n = 0u64;
         let mut waiter = Waiter {
             polling: false,
             timed_out: false,
@@ -323,8 +329,12 @@ impl ControlLoop {
             let imu = match subs.imu.receive() {
                 Some(imu) => {
                     waiter.on_sample();
-                    // Every sample the decider takes is logged, so that a replay takes the same.
-                    self.log.log(LogRecord::Imu(now, imu));
+                    // Every sample the decider takes is logged, so that a replay takes the same
+                    // (`log.inputs = "display"`: only those that start a decision).
+                    imu_n += 1;
+                    if all_inputs || imu_n % IMU_PER_DECISION == 0 {
+                        self.log.log(LogRecord::Imu(now, imu));
+                    }
                     if !decider.on_imu(&imu, now) {
                         // The queue is drained: sleep now rather than poll it empty first.
                         waiter.wait(&subs.imu_wake, EVENT_TIMEOUT);
@@ -365,10 +375,12 @@ impl ControlLoop {
             if let Some(s) = scan {
                 self.log.log(LogRecord::Scan(now, s));
             }
-            if let Some(d) = fwd {
+            // Depth images are the bulk of the log: "display" keeps 10 Hz of the 30 Hz streams.
+            let log_depth = all_inputs || tick_n % DEPTH_DISPLAY_EVERY == 0;
+            if let (Some(d), true) = (fwd, log_depth) {
                 self.log.log(LogRecord::DepthForward(now, d));
             }
-            if let Some(d) = down {
+            if let (Some(d), true) = (down, log_depth) {
                 self.log.log(LogRecord::DepthDown(now, d));
             }
             self.log.log(LogRecord::Tick {

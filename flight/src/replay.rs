@@ -94,6 +94,8 @@ pub struct Setup {
     pub team: bool,
     /// The mission's waypoints at the start (none for a team mission).
     pub waypoints: Vec<Waypoint>,
+    /// Every sample the loop took is in the log (`log.inputs = "all"`).
+    pub all_inputs: bool,
 }
 
 impl Setup {
@@ -112,6 +114,7 @@ impl Setup {
             goal_height_tolerance_m: htol,
             team,
             waypoints: mission.waypoints().to_vec(),
+            all_inputs: config.log_inputs == crate::config::LogInputs::All,
         }
     }
 
@@ -204,6 +207,8 @@ pub struct ReplayReport {
     pub log_path: Option<PathBuf>,
     /// The log is truncated (the flight process was killed): replayed up to its end.
     pub truncated: bool,
+    /// The log holds only some of the samples (`log.inputs = "display"`).
+    pub partial_inputs: bool,
 }
 
 impl ReplayReport {
@@ -254,6 +259,9 @@ impl ReplayReport {
                     );
                 }
             }
+        }
+        if self.partial_inputs {
+            out += "note:        the flight logged only some samples (log.inputs = \"display\"): no exact replay\n";
         }
         if self.truncated {
             out += "note:        the log ends early (writer killed); replayed to its end\n";
@@ -511,6 +519,7 @@ pub fn replay(path: &Path, options: &ReplayOptions) -> Result<ReplayReport, Repl
     let mut report = ReplayReport {
         guidance: guidance_name,
         truncated,
+        partial_inputs: !setup.all_inputs,
         ..ReplayReport::default()
     };
     let mut last_imu: Option<ImuSample> = None;

@@ -72,7 +72,31 @@ fn check_mcap(log: &str, extra: &[&str]) -> serde_json::Value {
 fn default_mission_two_processes_all_goals_no_collision() {
     let dir = temp_dir("mission");
     let sj = dir.join("summary.json");
-    let out = run_mission(&["--instance", "30"], &dir, &sj, Duration::from_secs(400));
+    // A Foxglove WebSocket client watches the flight live while it flies (issue 15).
+    let live = Command::new(python())
+        .arg(script("live_client.py"))
+        .args(["ws://127.0.0.1:8830", "--count", "30", "--timeout", "300"])
+        .stdout(Stdio::piped())
+        .stderr(Stdio::piped())
+        .spawn()
+        .expect("live client");
+    let out = run_mission(
+        &["--instance", "30", "--live", "127.0.0.1:8830"],
+        &dir,
+        &sj,
+        Duration::from_secs(400),
+    );
+    let live = wait_with_deadline(live, Duration::from_secs(30));
+    let live_out = String::from_utf8_lossy(&live.stdout);
+    assert!(
+        live.status.success(),
+        "live client: {live_out}\n{}",
+        String::from_utf8_lossy(&live.stderr)
+    );
+    assert!(
+        live_out.contains("\"/scan\": ") && live_out.contains("ranges"),
+        "{live_out}"
+    );
     let stdout = String::from_utf8_lossy(&out.stdout);
     assert!(
         out.status.success(),
@@ -174,6 +198,53 @@ fn default_mission_two_processes_all_goals_no_collision() {
     let scans = report["counts"]["/scan"].as_u64().expect("scan count");
     assert!(
         own.contains(&format!("foxglove.LaserScan     {scans}")),
+        "{own}"
+    );
+    // Replay with the logged setup: every setpoint again, bit for bit.
+    let replay = Command::new(flight_bin())
+        .args(["replay", log])
+        .output()
+        .expect("replay");
+    let text = String::from_utf8_lossy(&replay.stdout);
+    assert!(
+        replay.status.success() && text.contains("every setpoint equals the recorded one"),
+        "{text}\n{}",
+        String::from_utf8_lossy(&replay.stderr)
+    );
+    let setpoints = report["counts"]["/setpoint"].as_u64().expect("setpoints");
+    assert!(
+        text.contains(&format!(
+            "{setpoints} recorded, {setpoints} replayed, {setpoints} identical"
+        )),
+        "{text}"
+    );
+    // Another guidance on the same inputs: a new log with both, and the differences.
+    let out_dir = dir.join("replay");
+    let cf = Command::new(flight_bin())
+        .args(["replay", log, "--guidance", "trained", "--out-dir"])
+        .arg(&out_dir)
+        .output()
+        .expect("counterfactual replay");
+    let text = String::from_utf8_lossy(&cf.stdout);
+    assert!(cf.status.success(), "{text}");
+    assert!(text.contains("guidance:    trained"), "{text}");
+    assert!(text.contains("result:      differs"), "{text}");
+    let new_log = std::fs::read_dir(&out_dir)
+        .expect("replay dir")
+        .filter_map(Result::ok)
+        .map(|e| e.path())
+        .find(|p| p.extension().is_some_and(|x| x == "mcap"))
+        .expect("new log");
+    let own = Command::new(flight_bin())
+        .arg("log-summary")
+        .arg(&new_log)
+        .output()
+        .expect("log-summary");
+    let own = String::from_utf8_lossy(&own.stdout);
+    assert!(
+        own.contains(&format!(
+            "/setpoint/recorded   setpoint.Setpoint      {setpoints}"
+        )),
         "{own}"
     );
 }

@@ -1010,6 +1010,41 @@ fn write_loop(
 mod tests {
     use super::*;
 
+    /// Every topic the Foxglove layout in `docs/` shows is one the log writes.
+    #[test]
+    fn the_foxglove_layout_names_only_logged_topics() {
+        fn walk(v: &serde_json::Value, found: &mut Vec<String>) {
+            match v {
+                serde_json::Value::Object(m) => {
+                    for (k, v) in m {
+                        if k.starts_with('/') {
+                            found.push(k.clone());
+                        }
+                        walk(v, found);
+                    }
+                }
+                serde_json::Value::Array(a) => a.iter().for_each(|v| walk(v, found)),
+                serde_json::Value::String(s) if s.starts_with('/') => {
+                    // A message path: the topic is what comes before the first field.
+                    found.push(s.split('.').next().unwrap_or(s).to_string());
+                }
+                _ => {}
+            }
+        }
+        let layout: serde_json::Value =
+            serde_json::from_str(include_str!("../../../docs/foxglove_layout.json"))
+                .expect("layout is JSON");
+        let mut found = Vec::new();
+        walk(&layout["configById"], &mut found);
+        assert!(found.len() >= 10, "{found:?}");
+        for topic in &found {
+            assert!(
+                TOPICS.iter().any(|(t, _)| t == topic),
+                "layout topic {topic} is not logged"
+            );
+        }
+    }
+
     #[test]
     fn rotation_keeps_the_newest_flights_with_their_side_files() {
         let dir = std::env::temp_dir().join(format!("flight-rotate-{}", std::process::id()));
