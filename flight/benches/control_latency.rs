@@ -190,7 +190,7 @@ fn end_to_end(system_id: u8, priority: u8) {
             stamp_ns: t,
             seq: 0,
         };
-        if k % 7 == 0 {
+        if k.is_multiple_of(7) {
             let _ = pose_pub.publish(&SlamPose {
                 header,
                 pos_ned_m: [0.0, 0.0, -1.5],
@@ -198,7 +198,7 @@ fn end_to_end(system_id: u8, priority: u8) {
                 quality: 1.0,
             });
         }
-        if k % 20 == 0 {
+        if k.is_multiple_of(20) {
             let _ = scan_pub.publish(&LidarScan { header, ..s });
         }
         let _ = imu_pub.publish(&ImuSample {

@@ -332,7 +332,7 @@ impl ControlLoop {
                     // Every sample the decider takes is logged, so that a replay takes the same
                     // (`log.inputs = "display"`: only those that start a decision).
                     imu_n += 1;
-                    if all_inputs || imu_n % IMU_PER_DECISION == 0 {
+                    if all_inputs || imu_n.is_multiple_of(IMU_PER_DECISION) {
                         self.log.log(LogRecord::Imu(now, imu));
                     }
                     if !decider.on_imu(&imu, now) {
@@ -376,7 +376,7 @@ impl ControlLoop {
                 self.log.log(LogRecord::Scan(now, s));
             }
             // Depth images are the bulk of the log: "display" keeps 10 Hz of the 30 Hz streams.
-            let log_depth = all_inputs || tick_n % DEPTH_DISPLAY_EVERY == 0;
+            let log_depth = all_inputs || tick_n.is_multiple_of(DEPTH_DISPLAY_EVERY);
             if let (Some(d), true) = (fwd, log_depth) {
                 self.log.log(LogRecord::DepthForward(now, d));
             }

@@ -232,7 +232,7 @@ impl Decider {
         self.est.on_imu(imu);
         self.imu.accept(imu, now_ns);
         self.imu_count += 1;
-        self.imu_count % IMU_PER_DECISION == 0
+        self.imu_count.is_multiple_of(IMU_PER_DECISION)
     }
 
     /// The guidance's name.
@@ -260,7 +260,7 @@ impl Decider {
             self.down.accept(d, now);
         }
         let state = self.est.state();
-        if self.decision_count % ESTIMATE_LOG_EVERY == 0 {
+        if self.decision_count.is_multiple_of(ESTIMATE_LOG_EVERY) {
             out.log(LogRecord::Estimate(now, state));
         }
         // Every decision: the altitude evaluation compares this with the truth at 50 Hz.
@@ -419,7 +419,9 @@ impl Decider {
             stats.path_length_m += d;
         }
         self.last_pos = Some(state.pos_ned_m);
-        if stats.decisions % 10 == 0 && stats.track_ned_m.len() < stats.track_ned_m.capacity() {
+        if stats.decisions.is_multiple_of(10)
+            && stats.track_ned_m.len() < stats.track_ned_m.capacity()
+        {
             stats.track_ned_m.push(state.pos_ned_m);
         }
     }

@@ -121,7 +121,7 @@ impl Target for SitlEndpoint {
     fn run(&mut self, input: &[u8]) {
         self.endpoint.receive(0, input, &mut self.sim);
         self.n += 1;
-        if self.n % 64 == 0 {
+        if self.n.is_multiple_of(64) {
             for _ in 0..4 {
                 self.sim.step();
             }
@@ -217,7 +217,7 @@ impl Target for TeamServer {
         let _ = self.socket.send_to(input, self.server);
         self.sent += 1;
         // Pace the sender so the server's socket buffer does not overflow and drop inputs.
-        if self.sent % 64 == 0 {
+        if self.sent.is_multiple_of(64) {
             std::thread::sleep(std::time::Duration::from_micros(500));
         }
     }

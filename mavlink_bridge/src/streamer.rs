@@ -105,7 +105,7 @@ impl CommandSlot {
         // Writers take the odd sequence in turn (only one producer in practice).
         let mut s = self.seq.load(Ordering::Relaxed);
         loop {
-            if s % 2 == 0 {
+            if s.is_multiple_of(2) {
                 match self.seq.compare_exchange_weak(
                     s,
                     s.wrapping_add(1),

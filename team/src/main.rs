@@ -138,7 +138,7 @@ fn main() -> anyhow::Result<()> {
                     // and every hundredth after them.
                     if matches!(e, team::server::ServerEvent::Refused(..)) {
                         refused += 1;
-                        if refused > 10 && refused % 100 != 0 {
+                        if refused > 10 && !refused.is_multiple_of(100) {
                             return;
                         }
                     }

@@ -294,7 +294,10 @@ impl Td3 {
             critic,
             actor: None,
         };
-        if self.updates % u64::from(p.policy_delay.max(1)) == 0 {
+        if self
+            .updates
+            .is_multiple_of(u64::from(p.policy_delay.max(1)))
+        {
             // Actor: loss = -mean Q1(s, pi(s)); the gradient flows through Q1 to the action.
             let a = self.actor.forward(&b.obs, None, &mut sc.t_actor);
             sc.next_a.clear();

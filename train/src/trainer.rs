@@ -449,7 +449,7 @@ impl Worker {
         self.routes_started += 1;
         let seed = self.seed ^ ((self.id as u64) << 48) ^ (k << 8);
         let pair = k / 2;
-        let world = if self.generated && (self.worlds.is_empty() || pair % 2 == 0) {
+        let world = if self.generated && (self.worlds.is_empty() || pair.is_multiple_of(2)) {
             // A fresh arena for each pair of routes (there and back), from seeds far from the
             // selection and test sets'.
             let pair_seed = self.seed ^ ((self.id as u64) << 48) ^ (pair << 8) ^ 0xA7E4A;

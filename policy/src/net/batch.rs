@@ -245,7 +245,7 @@ impl BatchNet {
     /// If `x` is not a whole number of rows, or a critic gets no action of as many rows; both
     /// are programming errors of the trainer, never input.
     pub fn forward<'t>(&self, x: &[f32], action: Option<&[f32]>, tape: &'t mut Tape) -> &'t [f32] {
-        assert!(x.len() % INPUT_LEN == 0, "whole rows");
+        assert!(x.len().is_multiple_of(INPUT_LEN), "whole rows");
         let rows = x.len() / INPUT_LEN;
         tape.fit(self, rows);
         let fusion_in = self.fusion[0].n_in;

@@ -234,7 +234,7 @@ pub struct Mlp {
 }
 
 fn check_odd(k: usize, what: &str) -> Result<(), LoadError> {
-    if k == 0 || k % 2 == 0 {
+    if k == 0 || k.is_multiple_of(2) {
         return Err(LoadError::Architecture(format!(
             "{what} kernel {k} must be odd"
         )));

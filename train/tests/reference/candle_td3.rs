@@ -161,7 +161,10 @@ impl CandleTd3 {
             critic: critic_loss.to_scalar::<f32>()?,
             actor: None,
         };
-        if self.updates % u64::from(p.policy_delay.max(1)) == 0 {
+        if self
+            .updates
+            .is_multiple_of(u64::from(p.policy_delay.max(1)))
+        {
             let a = self.actor.forward(&b.obs, None)?;
             let actor_loss = self.q1.forward(&b.obs, Some(&a))?.mean_all()?.neg()?;
             // The gradient reaches the critic's weights too; only the actor's are applied.
