@@ -16,7 +16,7 @@ use crate::config::{Config, LogInputs, VisionConfig};
 use crate::decision::{
     Arrived, Connected, Decider, Outputs, SetpointSource, Tick, IMU_PER_DECISION,
 };
-use crate::log::{FlightLog, LogRecord, SetpointRecord};
+use crate::log::{FlightLog, LogRecord, SampleRecord, SetpointRecord};
 use crate::mission::{Mission, Waypoint};
 use crate::safety::{Interventions, SafeSetpoint};
 use mavlink_bridge::{SetpointFrame, SetpointStreamer, VelocitySetpoint};
@@ -29,8 +29,9 @@ use std::sync::mpsc::Sender;
 use std::sync::Arc;
 use std::time::Duration;
 
-/// `log.inputs = "display"`: depth images on every n-th decision.
-const DEPTH_DISPLAY_EVERY: u64 = 5;
+/// `log.inputs = "display"`: a depth image when the last logged one is this old (every third
+/// image of a 30 Hz stream, 10 Hz), ns.
+const DEPTH_DISPLAY_PERIOD_NS: u64 = 90_000_000;
 /// Longest sleep on the IMU's event while the driver signals: the loop still looks at its stop
 /// flag and the watchdog this often.
 const EVENT_TIMEOUT: Duration = Duration::from_millis(20);
@@ -314,6 +315,7 @@ impl ControlLoop {
         let mut tick_n = 0u64;
         let all_inputs = self.config.log_inputs == LogInputs::All;
         let mut imu_n = 0u64;
+        let (mut fwd_logged_ns, mut down_logged_ns) = (0u64, 0u64);
         let mut waiter = Waiter {
             polling: false,
             timed_out: false,
@@ -373,15 +375,20 @@ impl ControlLoop {
                 self.log.log(LogRecord::Pose(now, p));
             }
             if let Some(s) = scan {
-                self.log.log(LogRecord::Scan(now, s));
+                self.log.log_sample(SampleRecord::Scan(now, s));
             }
             // Depth images are the bulk of the log: "display" keeps 10 Hz of the 30 Hz streams.
-            let log_depth = all_inputs || tick_n.is_multiple_of(DEPTH_DISPLAY_EVERY);
-            if let (Some(d), true) = (fwd, log_depth) {
-                self.log.log(LogRecord::DepthForward(now, d));
+            if let Some(d) = fwd {
+                if all_inputs || now.saturating_sub(fwd_logged_ns) >= DEPTH_DISPLAY_PERIOD_NS {
+                    fwd_logged_ns = now;
+                    self.log.log_sample(SampleRecord::DepthForward(now, d));
+                }
             }
-            if let (Some(d), true) = (down, log_depth) {
-                self.log.log(LogRecord::DepthDown(now, d));
+            if let Some(d) = down {
+                if all_inputs || now.saturating_sub(down_logged_ns) >= DEPTH_DISPLAY_PERIOD_NS {
+                    down_logged_ns = now;
+                    self.log.log_sample(SampleRecord::DepthDown(now, d));
+                }
             }
             self.log.log(LogRecord::Tick {
                 n: tick.n,

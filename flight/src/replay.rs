@@ -13,7 +13,9 @@ use crate::config::{AltitudeConfig, Config, GuidanceKind, Limits, SafetyConfig};
 use crate::control::{LoopEvent, Phase};
 use crate::decision::{Arrived, Connected, Decider, Outputs, SetpointSource, Tick};
 use crate::log::read::{self, ReadError};
-use crate::log::{schema, FlightLog, LogError, LogRecord, SetpointRecord as LoggedSetpoint};
+use crate::log::{
+    schema, FlightLog, LogError, LogRecord, SampleRecord, SetpointRecord as LoggedSetpoint,
+};
 use crate::mission::{Mission, Waypoint};
 use crate::safety::{Interventions, SafeSetpoint};
 use perception::samples::{DepthImage, ImuSample, LidarScan, SampleHeader, SlamPose};
@@ -326,12 +328,6 @@ impl Outputs for Collect<'_> {
     }
 }
 
-/// A depth image whose pixels came before its calibration.
-#[derive(Default)]
-struct PendingDepth {
-    image: Option<DepthImage>,
-}
-
 fn depth_from(img: &foxglove::schemas::RawImage) -> Option<DepthImage> {
     let n = (img.width as usize).checked_mul(img.height as usize)?;
     if img.encoding != "16UC1" || n == 0 || n > DEPTH_MAX_PIXELS || img.data.len() < n * 2 {
@@ -352,15 +348,14 @@ fn depth_from(img: &foxglove::schemas::RawImage) -> Option<DepthImage> {
     Some(d)
 }
 
-fn calibrate(d: &mut DepthImage, cal: &foxglove::schemas::CameraCalibration) -> bool {
-    if cal.k.len() < 6 {
-        return false;
-    }
-    d.fx = cal.k[0] as f32;
-    d.cx = cal.k[2] as f32;
-    d.fy = cal.k[4] as f32;
-    d.cy = cal.k[5] as f32;
-    true
+/// The image with the intrinsics of its calibration; None when the calibration has no K.
+fn calibrate(mut d: DepthImage, cal: &foxglove::schemas::CameraCalibration) -> Option<DepthImage> {
+    let k = cal.k.get(..6)?;
+    d.fx = k[0] as f32;
+    d.cx = k[2] as f32;
+    d.fy = k[4] as f32;
+    d.cy = k[5] as f32;
+    Some(d)
 }
 
 fn f32x<const N: usize>(v: &[f32]) -> Option<[f32; N]> {
@@ -427,6 +422,88 @@ fn leg_from(m: &schema::Leg) -> Option<(u32, Vec<Waypoint>)> {
         })
         .collect();
     Some((m.id, w))
+}
+
+/// One input of the decider, as logged.
+enum Input {
+    Imu(ImuSample),
+    Pose(SlamPose),
+    Scan(LidarScan),
+    // Boxed: depth images are 14 KiB, the other inputs a few dozen bytes.
+    Fwd(Box<DepthImage>),
+    Down(Box<DepthImage>),
+    Tick(schema::Tick),
+}
+
+impl Input {
+    /// Order among inputs that arrived at the same time: the IMU sample that starts a
+    /// decision, then the samples it takes, then the decision.
+    fn rank(&self) -> u8 {
+        match self {
+            Self::Imu(_) => 0,
+            Self::Tick(_) => 2,
+            _ => 1,
+        }
+    }
+}
+
+/// The samples that arrived for the next decision.
+#[derive(Default)]
+struct Pending {
+    pose: Option<SlamPose>,
+    scan: Option<LidarScan>,
+    fwd: Option<Box<DepthImage>>,
+    down: Option<Box<DepthImage>>,
+}
+
+/// The decider's inputs in the order the loop took them: by arrival time (the messages' log
+/// time), then [`Input::rank`]. The logger writes from two queues, so file order is not it.
+fn collect_inputs(buf: &[u8]) -> Result<Vec<(u64, Input)>, ReadError> {
+    let mut inputs: Vec<(u64, Input)> = Vec::new();
+    // The newest calibration of each camera: it holds for every image after it.
+    let mut fwd_cal: Option<foxglove::schemas::CameraCalibration> = None;
+    let mut down_cal: Option<foxglove::schemas::CameraCalibration> = None;
+    read::for_each_message(buf, |m| {
+        let t = m.log_time;
+        let image = |cal: &Option<foxglove::schemas::CameraCalibration>| {
+            let d = read::decode::<foxglove::schemas::RawImage>(m)
+                .as_ref()
+                .and_then(depth_from)?;
+            calibrate(d, cal.as_ref()?).map(Box::new)
+        };
+        let input = match m.channel.topic.as_str() {
+            "/imu" => read::decode::<schema::Imu>(m)
+                .as_ref()
+                .and_then(imu_from)
+                .map(Input::Imu),
+            "/sensors/pose" => read::decode::<schema::PoseSample>(m)
+                .as_ref()
+                .and_then(pose_from)
+                .map(Input::Pose),
+            "/sensors/scan" => read::decode::<schema::ScanSample>(m)
+                .as_ref()
+                .and_then(scan_from)
+                .map(Input::Scan),
+            "/loop/tick" => read::decode::<schema::Tick>(m).map(Input::Tick),
+            "/depth/forward" => image(&fwd_cal).map(Input::Fwd),
+            "/depth/down" => image(&down_cal).map(Input::Down),
+            "/depth/forward/calibration" => {
+                fwd_cal = read::decode(m);
+                None
+            }
+            "/depth/down/calibration" => {
+                down_cal = read::decode(m);
+                None
+            }
+            _ => None,
+        };
+        if let Some(i) = input {
+            inputs.push((t, i));
+        }
+    })?;
+    // Stable: samples of one kind keep their file order.
+    inputs.sort_by_key(|(t, i)| (*t, i.rank()));
+    Ok(inputs)
 }
 
 fn same(a: &LoggedSetpoint, b: &LoggedSetpoint) -> bool {
@@ -522,62 +599,23 @@ pub fn replay(path: &Path, options: &ReplayOptions) -> Result<ReplayReport, Repl
         partial_inputs: !setup.all_inputs,
         ..ReplayReport::default()
     };
+    let inputs = collect_inputs(&buf)?;
     let mut last_imu: Option<ImuSample> = None;
-    let mut pose = None;
-    let mut scan = None;
-    let mut fwd = PendingDepth::default();
-    let mut down = PendingDepth::default();
-    let (mut fwd_ready, mut down_ready): (Option<DepthImage>, Option<DepthImage>) = (None, None);
+    let mut arrived = Pending::default();
     let mut last_tick = 0u64;
-    read::for_each_message(&buf, |m| {
-        let t = m.log_time;
-        match m.channel.topic.as_str() {
-            "/imu" => {
-                if let Some(imu) = read::decode::<schema::Imu>(m).as_ref().and_then(imu_from) {
-                    out.log(LogRecord::Imu(t, imu));
-                    decider.on_imu(&imu, t);
-                    last_imu = Some(imu);
-                }
+    for (t, input) in &inputs {
+        let t = *t;
+        match input {
+            Input::Imu(imu) => {
+                out.log(LogRecord::Imu(t, *imu));
+                decider.on_imu(imu, t);
+                last_imu = Some(*imu);
             }
-            "/sensors/pose" => {
-                pose = read::decode::<schema::PoseSample>(m)
-                    .as_ref()
-                    .and_then(pose_from)
-            }
-            "/sensors/scan" => {
-                scan = read::decode::<schema::ScanSample>(m)
-                    .as_ref()
-                    .and_then(scan_from)
-            }
-            "/depth/forward" => {
-                fwd.image = read::decode::<foxglove::schemas::RawImage>(m)
-                    .as_ref()
-                    .and_then(depth_from);
-            }
-            "/depth/down" => {
-                down.image = read::decode::<foxglove::schemas::RawImage>(m)
-                    .as_ref()
-                    .and_then(depth_from);
-            }
-            "/depth/forward/calibration" | "/depth/down/calibration" => {
-                let (pending, ready) = if m.channel.topic.starts_with("/depth/forward") {
-                    (&mut fwd, &mut fwd_ready)
-                } else {
-                    (&mut down, &mut down_ready)
-                };
-                if let (Some(mut d), Some(cal)) = (
-                    pending.image.take(),
-                    read::decode::<foxglove::schemas::CameraCalibration>(m),
-                ) {
-                    if calibrate(&mut d, &cal) {
-                        *ready = Some(d);
-                    }
-                }
-            }
-            "/loop/tick" => {
-                let Some(k) = read::decode::<schema::Tick>(m) else {
-                    return;
-                };
+            Input::Pose(p) => arrived.pose = Some(*p),
+            Input::Scan(s) => arrived.scan = Some(*s),
+            Input::Fwd(d) => arrived.fwd = Some(d.clone()),
+            Input::Down(d) => arrived.down = Some(d.clone()),
+            Input::Tick(k) => {
                 report.missing_ticks += k.n.saturating_sub(last_tick + 1);
                 last_tick = k.n;
                 report.ticks += 1;
@@ -588,24 +626,19 @@ pub fn replay(path: &Path, options: &ReplayOptions) -> Result<ReplayReport, Repl
                     imu: if k.imu { last_imu } else { None },
                     connected: Connected::from_bits(k.connected as u8),
                 };
-                let (p, s, f, d) = (
-                    pose.take(),
-                    scan.take(),
-                    fwd_ready.take(),
-                    down_ready.take(),
-                );
+                let a = std::mem::take(&mut arrived);
                 // Logged as the loop logs them, so the new log replays too.
-                if let Some(p) = p {
-                    out.log(LogRecord::Pose(k.t_ns, p));
+                if let Some(p) = a.pose {
+                    out.log(LogRecord::Pose(t, p));
                 }
-                if let Some(s) = s {
-                    out.log(LogRecord::Scan(k.t_ns, s));
+                if let (Some(s), Some(log)) = (a.scan, out.log) {
+                    log.log_sample(SampleRecord::Scan(t, s));
                 }
-                if let Some(d) = f {
-                    out.log(LogRecord::DepthForward(k.t_ns, d));
+                if let (Some(d), Some(log)) = (&a.fwd, out.log) {
+                    log.log_sample(SampleRecord::DepthForward(t, **d));
                 }
-                if let Some(d) = d {
-                    out.log(LogRecord::DepthDown(k.t_ns, d));
+                if let (Some(d), Some(log)) = (&a.down, out.log) {
+                    log.log_sample(SampleRecord::DepthDown(t, **d));
                 }
                 out.log(LogRecord::Tick {
                     n: tick.n,
@@ -614,17 +647,16 @@ pub fn replay(path: &Path, options: &ReplayOptions) -> Result<ReplayReport, Repl
                     imu: tick.imu.is_some(),
                     connected: tick.connected,
                 });
-                let arrived = Arrived {
-                    pose: p.as_ref(),
-                    scan: s.as_ref(),
-                    fwd: f.as_ref(),
-                    down: d.as_ref(),
+                let view = Arrived {
+                    pose: a.pose.as_ref(),
+                    scan: a.scan.as_ref(),
+                    fwd: a.fwd.as_deref(),
+                    down: a.down.as_deref(),
                 };
-                decider.decide(&tick, arrived, &mut out);
+                decider.decide(&tick, view, &mut out);
             }
-            _ => {}
         }
-    })?;
+    }
     // The recorded setpoints beside the replayed ones, in the new log.
     for s in &recorded {
         out.log(LogRecord::RecordedSetpoint(*s));

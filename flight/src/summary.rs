@@ -106,3 +106,46 @@ impl LogSummary {
         out
     }
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// A log of the older JSON format is refused with a message that says what it is.
+    #[test]
+    fn a_json_log_is_refused_clearly() {
+        let path = std::env::temp_dir().join(format!("json-log-{}.mcap", std::process::id()));
+        {
+            let file = std::fs::File::create(&path).expect("file");
+            let mut w = mcap::WriteOptions::new()
+                .create(std::io::BufWriter::new(file))
+                .expect("writer");
+            let sid = w
+                .add_schema("sar.Event", "jsonschema", b"{}")
+                .expect("schema");
+            let ch = w
+                .add_channel(sid, "/events", "json", &std::collections::BTreeMap::new())
+                .expect("channel");
+            w.write_to_known_channel(
+                &mcap::records::MessageHeader {
+                    channel_id: ch,
+                    sequence: 1,
+                    log_time: 1,
+                    publish_time: 1,
+                },
+                br#"{"kind":"outcome","text":"success"}"#,
+            )
+            .expect("message");
+            w.finish().expect("finish");
+        }
+        let err = summarize(&path).expect_err("refused");
+        assert!(matches!(err, SummaryError::JsonLog(_)), "{err}");
+        assert!(err.to_string().contains("JSON"), "{err}");
+        let _ = std::fs::remove_file(&path);
+        // Not MCAP at all is its own error.
+        let junk = std::env::temp_dir().join(format!("junk-log-{}.mcap", std::process::id()));
+        std::fs::write(&junk, b"not an mcap file").expect("junk");
+        assert!(matches!(summarize(&junk), Err(SummaryError::NotMcap(_))));
+        let _ = std::fs::remove_file(&junk);
+    }
+}

@@ -93,9 +93,23 @@ fn default_mission_two_processes_all_goals_no_collision() {
         "live client: {live_out}\n{}",
         String::from_utf8_lossy(&live.stderr)
     );
+    let live_report: serde_json::Value = serde_json::from_str(
+        live_out
+            .lines()
+            .find(|l| l.starts_with('{'))
+            .expect("live report"),
+    )
+    .expect("live json");
+    assert_eq!(live_report["first"]["/scan"]["type"], "foxglove.LaserScan");
     assert!(
-        live_out.contains("\"/scan\": ") && live_out.contains("ranges"),
+        live_report["first"]["/scan"]["ranges"]
+            .as_u64()
+            .is_some_and(|n| n > 0),
         "{live_out}"
+    );
+    assert_eq!(
+        live_report["first"]["/slam/pose"]["type"],
+        "foxglove.PoseInFrame"
     );
     let stdout = String::from_utf8_lossy(&out.stdout);
     assert!(

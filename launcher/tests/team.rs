@@ -189,6 +189,24 @@ fn two_vehicles_share_the_tasks_fly_home_and_land_together() {
     let ev = events.lock().map(|v| v.clone()).unwrap_or_default();
     assert!(ev.iter().any(|(_, e)| *e == ServerEvent::Land(61)));
     assert!(ev.iter().any(|(_, e)| *e == ServerEvent::Land(62)));
+    // Each vehicle's log replays with the legs it took, bit for bit (issue 15).
+    for s in [&sa, &sb] {
+        let log = s["log_path"].as_str().expect("log path");
+        let out = Command::new(flight_bin())
+            .args(["replay", log])
+            .output()
+            .expect("replay");
+        let text = String::from_utf8_lossy(&out.stdout);
+        assert!(
+            out.status.success() && text.contains("every setpoint equals the recorded one"),
+            "{text}{}",
+            String::from_utf8_lossy(&out.stderr)
+        );
+        assert!(
+            !text.contains("goals reached: none"),
+            "legs replayed: {text}"
+        );
+    }
 }
 
 #[test]

@@ -31,7 +31,7 @@ async def watch(url, topics, count, deadline):
             if time.monotonic() > deadline:
                 return None, "never connected"
             await asyncio.sleep(0.2)
-    counts, decoded, subs = {t: 0 for t in topics}, {}, {}
+    counts, decoded, subs, first = {t: 0 for t in topics}, {}, {}, {}
     factory = DecoderFactory()
     async with ws:
         while time.monotonic() < deadline and min(counts.values()) < count:
@@ -49,7 +49,7 @@ async def watch(url, topics, count, deadline):
                 for ch in msg["channels"]:
                     if ch["topic"] in topics and ch["topic"] not in subs.values():
                         sub_id = len(subs) + 1
-                        schema = Schema(id=0, name=ch["schemaName"], encoding="protobuf",
+                        schema = Schema(id=ch["id"] + 1, name=ch["schemaName"], encoding="protobuf",
                                         data=base64.b64decode(ch["schema"]))
                         subs[sub_id] = ch["topic"]
                         decoded[ch["topic"]] = factory.decoder_for(ch["encoding"], schema)
@@ -65,8 +65,19 @@ async def watch(url, topics, count, deadline):
                 # Every message must decode with the advertised schema.
                 decoded_msg = decoded[topic](frame[13:])
                 if counts[topic] == 1:
-                    decoded[topic + "#first"] = str(decoded_msg)[:200]
-    return counts, {k: v for k, v in decoded.items() if k.endswith("#first")}
+                    first[topic] = summarise(decoded_msg)
+    return counts, first
+
+
+def summarise(msg):
+    """A few fields of a decoded message, for the report."""
+    out = {"type": msg.DESCRIPTOR.full_name}
+    if hasattr(msg, "ranges"):
+        out["ranges"] = len(msg.ranges)
+    if hasattr(msg, "pose") and msg.HasField("pose"):
+        p = msg.pose.position
+        out["position"] = [p.x, p.y, p.z]
+    return out
 
 
 def main():

@@ -48,12 +48,6 @@ use world::{BoxKind, World};
 pub enum LogRecord {
     /// An IMU sample the decider took, with its arrival time (ns).
     Imu(u64, ImuSample),
-    /// A scan, with its arrival time.
-    Scan(u64, LidarScan),
-    /// A forward depth image, with its arrival time.
-    DepthForward(u64, DepthImage),
-    /// A downward depth image, with its arrival time.
-    DepthDown(u64, DepthImage),
     /// A SLAM pose, with its arrival time.
     Pose(u64, SlamPose),
     /// One decision: it takes the samples logged since the previous one.
@@ -129,6 +123,19 @@ pub enum LogRecord {
         /// Details.
         text: String,
     },
+}
+
+/// The large samples, on a queue of their own: a record is as large as the largest kind it
+/// can be, and copying 14 KiB depth images' worth for every IMU sample would cost more than
+/// the logging itself.
+#[derive(Debug, Clone)]
+pub enum SampleRecord {
+    /// A scan, with its arrival time.
+    Scan(u64, LidarScan),
+    /// A forward depth image, with its arrival time.
+    DepthForward(u64, DepthImage),
+    /// A downward depth image, with its arrival time.
+    DepthDown(u64, DepthImage),
 }
 
 /// A setpoint the loop sent and why.
@@ -426,8 +433,10 @@ struct Channels {
     scan_raw: Channel<schema::ScanSample>,
     fwd: Channel<RawImage>,
     fwd_cal: Channel<CameraCalibration>,
+    fwd_cal_last: Option<Vec<f64>>,
     down: Channel<RawImage>,
     down_cal: Channel<CameraCalibration>,
+    down_cal_last: Option<Vec<f64>>,
     pose: Channel<PoseInFrame>,
     pose_raw: Channel<schema::PoseSample>,
     estimate: Channel<schema::Estimate>,
@@ -458,8 +467,10 @@ impl Channels {
             scan_raw: ch(ctx, "/sensors/scan"),
             fwd: ch(ctx, "/depth/forward"),
             fwd_cal: ch(ctx, "/depth/forward/calibration"),
+            fwd_cal_last: None,
             down: ch(ctx, "/depth/down"),
             down_cal: ch(ctx, "/depth/down/calibration"),
+            down_cal_last: None,
             pose: ch(ctx, "/slam/pose"),
             pose_raw: ch(ctx, "/sensors/pose"),
             estimate: ch(ctx, "/estimate"),
@@ -480,20 +491,10 @@ impl Channels {
         }
     }
 
-    /// Encodes and writes one record (and its Foxglove views).
-    fn write(&self, rec: &LogRecord) {
-        use foxglove::schemas::log::Level;
+    /// Encodes and writes one large sample (and its Foxglove view).
+    fn write_sample(&mut self, rec: &SampleRecord) {
         match rec {
-            LogRecord::Imu(t, s) => self.imu.log_with_time(
-                &schema::Imu {
-                    stamp_ns: s.header.stamp_ns,
-                    seq: s.header.seq,
-                    accel_body_m_s2: s.accel_body_m_s2.to_vec(),
-                    gyro_body_rad_s: s.gyro_body_rad_s.to_vec(),
-                },
-                *t,
-            ),
-            LogRecord::Scan(t, s) => {
+            SampleRecord::Scan(t, s) => {
                 let n = (s.count as usize).min(s.ranges_m.len());
                 let ranges = &s.ranges_m[..n];
                 // Our sectors run clockwise (FRD); Foxglove's angles run anticlockwise (FLU).
@@ -529,16 +530,40 @@ impl Channels {
                     *t,
                 );
             }
-            LogRecord::DepthForward(t, d) => {
+            // The calibration goes first, and only when it changes (the first image, a new
+            // camera mode): a reader takes it for every image after it.
+            SampleRecord::DepthForward(t, d) => {
                 let (img, cal) = depth_image(d, "camera_forward");
+                if self.fwd_cal_last.as_ref() != Some(&cal.k) {
+                    self.fwd_cal.log_with_time(&cal, *t);
+                    self.fwd_cal_last = Some(cal.k);
+                }
                 self.fwd.log_with_time(&img, *t);
-                self.fwd_cal.log_with_time(&cal, *t);
             }
-            LogRecord::DepthDown(t, d) => {
+            SampleRecord::DepthDown(t, d) => {
                 let (img, cal) = depth_image(d, "camera_down");
+                if self.down_cal_last.as_ref() != Some(&cal.k) {
+                    self.down_cal.log_with_time(&cal, *t);
+                    self.down_cal_last = Some(cal.k);
+                }
                 self.down.log_with_time(&img, *t);
-                self.down_cal.log_with_time(&cal, *t);
             }
+        }
+    }
+
+    /// Encodes and writes one record (and its Foxglove views).
+    fn write(&self, rec: &LogRecord) {
+        use foxglove::schemas::log::Level;
+        match rec {
+            LogRecord::Imu(t, s) => self.imu.log_with_time(
+                &schema::Imu {
+                    stamp_ns: s.header.stamp_ns,
+                    seq: s.header.seq,
+                    accel_body_m_s2: s.accel_body_m_s2.to_vec(),
+                    gyro_body_rad_s: s.gyro_body_rad_s.to_vec(),
+                },
+                *t,
+            ),
             LogRecord::Pose(t, p) => {
                 self.pose.log_with_time(
                     &PoseInFrame {
@@ -736,6 +761,7 @@ pub struct FlightLog {
     /// Batch logs (a replay) wait for room instead of dropping.
     batch: bool,
     tx: Option<SyncSender<LogRecord>>,
+    tx_samples: Option<SyncSender<SampleRecord>>,
     thread: Option<std::thread::JoinHandle<Result<u64, LogError>>>,
     dropped: Arc<AtomicU64>,
     path: PathBuf,
@@ -861,10 +887,11 @@ impl FlightLog {
             .plan
             .log_with_time(&plan_scene(&setup.waypoints(), t_ns), t_ns);
         let (tx, rx) = sync_channel(LOG_QUEUE);
+        let (tx_samples, rx_samples) = sync_channel(SAMPLE_QUEUE);
         let dropped = Arc::new(AtomicU64::new(0));
         let thread = std::thread::Builder::new()
             .name("mcap-log".into())
-            .spawn(move || write_loop(mcap, channels, rx, batch))
+            .spawn(move || write_loop(mcap, channels, rx, rx_samples, batch))
             .map_err(|source| LogError::Io {
                 path: "logger thread".into(),
                 source,
@@ -872,6 +899,7 @@ impl FlightLog {
         Ok(Self {
             batch,
             tx: Some(tx),
+            tx_samples: Some(tx_samples),
             thread: Some(thread),
             dropped,
             path,
@@ -915,6 +943,20 @@ impl FlightLog {
         }
     }
 
+    /// Queues a large sample; never blocks (a batch log waits for room). Samples that do not
+    /// fit are counted as dropped.
+    pub fn log_sample(&self, rec: SampleRecord) {
+        let Some(tx) = &self.tx_samples else { return };
+        let lost = if self.batch {
+            tx.send(rec).is_err()
+        } else {
+            tx.try_send(rec).is_err()
+        };
+        if lost {
+            self.dropped.fetch_add(1, Ordering::Relaxed);
+        }
+    }
+
     /// Queues a record, waiting for room.
     pub fn log_blocking(&self, rec: LogRecord) {
         if let Some(tx) = &self.tx {
@@ -935,6 +977,7 @@ impl FlightLog {
     /// [`LogError`] from the writer.
     pub fn finish(mut self) -> Result<u64, LogError> {
         self.tx = None;
+        self.tx_samples = None;
         match self.thread.take().map(|t| t.join()) {
             Some(Ok(r)) => r,
             _ => Ok(0),
@@ -945,6 +988,7 @@ impl FlightLog {
 impl Drop for FlightLog {
     fn drop(&mut self) {
         self.tx = None;
+        self.tx_samples = None;
         if let Some(t) = self.thread.take() {
             let _ = t.join();
         }
@@ -954,41 +998,53 @@ impl Drop for FlightLog {
 /// Records the channel holds: 50 ms of a flight's records (about 30) many times over; a record
 /// can be 14 KiB (a depth image), so not more.
 const LOG_QUEUE: usize = 256;
+/// Large samples the second queue holds: 50 ms of them (about 4) many times over.
+const SAMPLE_QUEUE: usize = 64;
 /// How often the logger thread drains the channel.
 const DRAIN_PERIOD: Duration = Duration::from_millis(50);
 
 fn write_loop(
     mcap: McapWriterHandle<BufWriter<File>>,
-    channels: Channels,
+    mut channels: Channels,
     rx: Receiver<LogRecord>,
+    rx_samples: Receiver<SampleRecord>,
     batch: bool,
 ) -> Result<u64, LogError> {
+    use std::sync::mpsc::TryRecvError;
     let mut written = 0u64;
     let mut last_flush = Instant::now();
     let mut failed: Option<LogError> = None;
     // Drain, then sleep: a blocking receive would make every send in the control thread a
-    // futex wake of this thread, several per decision. 50 ms of records fit the channel.
-    let mut open = true;
-    while open {
-        let rec = if batch {
-            rx.recv().map_err(|_| open = false).ok()
-        } else {
-            match rx.try_recv() {
-                Ok(rec) => Some(rec),
-                Err(std::sync::mpsc::TryRecvError::Empty) => None,
-                Err(std::sync::mpsc::TryRecvError::Disconnected) => {
-                    open = false;
-                    None
-                }
-            }
-        };
-        match rec {
-            Some(rec) => {
+    // futex wake of this thread, several per decision. 50 ms of records fit the queues. The
+    // two queues are not in step; `flight replay` orders by arrival time, not file order.
+    let (mut open, mut samples_open) = (true, true);
+    while open || samples_open {
+        let mut idle = true;
+        match rx.try_recv() {
+            Ok(rec) => {
                 channels.write(&rec);
                 written += 1;
+                idle = false;
             }
-            None if open => std::thread::sleep(DRAIN_PERIOD),
-            None => {}
+            Err(TryRecvError::Empty) => {}
+            Err(TryRecvError::Disconnected) => open = false,
+        }
+        match rx_samples.try_recv() {
+            Ok(rec) => {
+                channels.write_sample(&rec);
+                written += 1;
+                idle = false;
+            }
+            Err(TryRecvError::Empty) => {}
+            Err(TryRecvError::Disconnected) => samples_open = false,
+        }
+        if idle && (open || samples_open) {
+            if batch {
+                // A replay: as fast as records come.
+                std::thread::yield_now();
+            } else {
+                std::thread::sleep(DRAIN_PERIOD);
+            }
         }
         if last_flush.elapsed() >= Duration::from_secs(1) {
             // Close the chunk so a killed process leaves at most a second unreadable. A write
@@ -1009,6 +1065,15 @@ fn write_loop(
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    /// The control loop copies a record into the queue for every IMU sample: large samples
+    /// go on their own queue so that a record stays small.
+    #[test]
+    fn a_log_record_is_small() {
+        let size = std::mem::size_of::<LogRecord>();
+        assert!(size <= 96, "LogRecord is {size} bytes");
+        assert!(std::mem::size_of::<SampleRecord>() > 10_000);
+    }
 
     /// Every topic the Foxglove layout in `docs/` shows is one the log writes.
     #[test]
