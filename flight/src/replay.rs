@@ -428,8 +428,8 @@ fn leg_from(m: &schema::Leg) -> Option<(u32, Vec<Waypoint>)> {
 enum Input {
     Imu(ImuSample),
     Pose(SlamPose),
-    Scan(LidarScan),
-    // Boxed: depth images are 14 KiB, the other inputs a few dozen bytes.
+    // Boxed: scans are 1.5 KiB and depth images 14 KiB, the other inputs a few dozen bytes.
+    Scan(Box<LidarScan>),
     Fwd(Box<DepthImage>),
     Down(Box<DepthImage>),
     Tick(schema::Tick),
@@ -483,7 +483,7 @@ fn collect_inputs(buf: &[u8]) -> Result<Vec<(u64, Input)>, ReadError> {
             "/sensors/scan" => read::decode::<schema::ScanSample>(m)
                 .as_ref()
                 .and_then(scan_from)
-                .map(Input::Scan),
+                .map(|s| Input::Scan(Box::new(s))),
             "/loop/tick" => read::decode::<schema::Tick>(m).map(Input::Tick),
             "/depth/forward" => image(&fwd_cal).map(Input::Fwd),
             "/depth/down" => image(&down_cal).map(Input::Down),
@@ -612,7 +612,7 @@ pub fn replay(path: &Path, options: &ReplayOptions) -> Result<ReplayReport, Repl
                 last_imu = Some(*imu);
             }
             Input::Pose(p) => arrived.pose = Some(*p),
-            Input::Scan(s) => arrived.scan = Some(*s),
+            Input::Scan(s) => arrived.scan = Some(**s),
             Input::Fwd(d) => arrived.fwd = Some(d.clone()),
             Input::Down(d) => arrived.down = Some(d.clone()),
             Input::Tick(k) => {
