@@ -48,6 +48,8 @@ pub struct FlightSummary {
     pub loop_stats: LoopStats,
     /// Log records dropped because the logger fell behind.
     pub log_dropped: u64,
+    /// Why the log could not be written to its end (a full disk), if it could not.
+    pub log_error: Option<String>,
     /// The plan-view plot of the flight (SVG, with a PNG beside it), if one was drawn: the
     /// flight process draws none; `sar mission` draws it from `loop_stats.track_ned_m`.
     pub plot_path: Option<PathBuf>,
@@ -94,6 +96,7 @@ impl FlightSummary {
             "log_path": self.log_path.display().to_string(),
             "plot_path": self.plot_path.as_ref().map(|p| p.display().to_string()),
             "log_dropped": self.log_dropped,
+            "log_error": self.log_error,
             "decisions": self.loop_stats.decisions,
             "emergencies": self.loop_stats.emergencies,
             "degraded_decisions": self.loop_stats.degraded_decisions,
@@ -141,6 +144,11 @@ impl FlightSummary {
                 .plot_path
                 .as_ref()
                 .map(|p| format!("plot:           {}\n", p.display()))
+                .unwrap_or_default()
+            + &self
+                .log_error
+                .as_ref()
+                .map(|e| format!("log error:      {e}\n"))
                 .unwrap_or_default()
     }
 }
@@ -738,6 +746,7 @@ pub async fn fly(
         abort_reason: abort,
         log_path: log.path().to_path_buf(),
         log_dropped: log.dropped(),
+        log_error: None,
         plot_path: None,
         loop_stats,
         touchdown_ns,
@@ -763,8 +772,14 @@ pub async fn fly(
     telemetry_task.abort();
     let _ = statustext_task.await;
     let _ = telemetry_task.await;
+    // A log that could not be written (a full disk) does not lose the flight's summary: the
+    // vehicle is down either way.
+    let mut summary = summary;
     if let Ok(log) = Arc::try_unwrap(log) {
-        log.finish().context("closing the log")?;
+        if let Err(e) = log.finish() {
+            eprintln!("flight: log: {e} (the log ends at its last complete chunk)");
+            summary.log_error = Some(e.to_string());
+        }
     }
     Ok(summary)
 }
