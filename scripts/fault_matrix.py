@@ -128,7 +128,12 @@ def bad_scans(system_id, seconds):
     iox2.set_log_level_from_env_or(iox2.LogLevel.Error)
     node = iox2.NodeBuilder.new().create(iox2.ServiceType.Ipc)
     name = iox2.ServiceName.new(f"sar/v{system_id}/scan")
-    pub = node.service_builder(name).publish_subscribe(Scan).open_or_create().publisher_builder().create()
+    # Keep the service handles for as long as the publisher publishes, and signal the stream's
+    # event after each sample, as a driver does (perception/LAYOUT.md).
+    service = node.service_builder(name).publish_subscribe(Scan).open_or_create()
+    pub = service.publisher_builder().create()
+    event = node.service_builder(name).event().open_or_create()
+    notifier = event.notifier_builder().create()
     end, k = time.monotonic() + seconds, 0
     while time.monotonic() < end:
         s = Scan()
@@ -142,6 +147,7 @@ def bad_scans(system_id, seconds):
         sample = pub.loan_uninit()
         sample = sample.write_payload(s)
         sample.send()
+        notifier.notify()
         k += 1
         time.sleep(0.05)
     return k
