@@ -13,9 +13,7 @@
 //! decision, so `flight replay` can run the same decisions again.
 
 use crate::config::{Config, LogInputs, VisionConfig};
-use crate::decision::{
-    Arrived, Connected, Decider, Outputs, SetpointSource, Tick, IMU_PER_DECISION,
-};
+use crate::decision::{Arrived, Connected, Decider, Outputs, SetpointSource, Tick};
 use crate::log::{FlightLog, LogRecord, SampleRecord, SetpointRecord};
 use crate::mission::{Mission, Waypoint};
 use crate::safety::{Interventions, SafeSetpoint};
@@ -249,13 +247,9 @@ impl Outputs for Live<'_> {
             yaw_rate_rad_s: sp.yaw_rate_rad_s(),
         });
         let done_ns = monotonic_now_ns();
-        self.log.log(LogRecord::Setpoint(SetpointRecord {
-            t_ns: now_ns,
-            source,
-            vel_body_frd_m_s: sp.vel_body_frd_m_s(),
-            yaw_rate_rad_s: sp.yaw_rate_rad_s(),
-            interventions: [iv.emergency, iv.vz_limited, iv.ledge_hold, iv.slowed],
-        }));
+        self.log.log(LogRecord::Setpoint(SetpointRecord::new(
+            now_ns, &sp, source, iv,
+        )));
         done_ns
     }
 
@@ -314,7 +308,6 @@ impl ControlLoop {
         let mut last_decision_ns = monotonic_now_ns();
         let mut tick_n = 0u64;
         let all_inputs = self.config.log_inputs == LogInputs::All;
-        let mut imu_n = 0u64;
         let (mut fwd_logged_ns, mut down_logged_ns) = (0u64, 0u64);
         let mut waiter = Waiter {
             polling: false,
@@ -331,13 +324,13 @@ impl ControlLoop {
             let imu = match subs.imu.receive() {
                 Some(imu) => {
                     waiter.on_sample();
+                    let due = decider.on_imu(&imu, now);
                     // Every sample the decider takes is logged, so that a replay takes the same
                     // (`log.inputs = "display"`: only those that start a decision).
-                    imu_n += 1;
-                    if all_inputs || imu_n.is_multiple_of(IMU_PER_DECISION) {
+                    if all_inputs || due {
                         self.log.log(LogRecord::Imu(now, imu));
                     }
-                    if !decider.on_imu(&imu, now) {
+                    if !due {
                         // The queue is drained: sleep now rather than poll it empty first.
                         waiter.wait(&subs.imu_wake, EVENT_TIMEOUT);
                         continue;
@@ -370,7 +363,15 @@ impl ControlLoop {
                     pose: subs.pose.publisher_connected(),
                 },
             };
-            // The samples first, then the tick that takes them (the replay's grouping).
+            let arrived = Arrived {
+                pose: pose.as_ref(),
+                scan: scan.as_ref(),
+                fwd: fwd.as_ref(),
+                down: down.as_ref(),
+            };
+            decider.decide(&tick, arrived, &mut out);
+            // Logged after the setpoint is out: `flight replay` orders by arrival time, not by
+            // the order records reach the file.
             if let Some(p) = pose {
                 self.log.log(LogRecord::Pose(now, p));
             }
@@ -397,13 +398,6 @@ impl ControlLoop {
                 imu: imu.is_some(),
                 connected: tick.connected,
             });
-            let arrived = Arrived {
-                pose: pose.as_ref(),
-                scan: scan.as_ref(),
-                fwd: fwd.as_ref(),
-                down: down.as_ref(),
-            };
-            decider.decide(&tick, arrived, &mut out);
         }
         let mut stats = decider.stats;
         let all = [

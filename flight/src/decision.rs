@@ -14,23 +14,17 @@ use crate::log::LogRecord;
 use crate::mission::{Mission, Waypoint};
 use crate::safety::{body_velocity, floor_spread_m, Interventions, SafeSetpoint, SafetyLayer};
 use perception::samples::{DepthImage, ImuSample, LidarScan, SlamPose};
-use perception::stream::{Freshness, StreamState};
+use perception::stream::{Freshness, Stream, StreamState};
 use perception::time::monotonic_now_ns;
 use policy::obs::{build, GuidanceRef, Observation};
 use policy::{Action, Guidance};
 
 /// Decide on every n-th IMU sample.
-pub const IMU_PER_DECISION: u64 = 4;
+const IMU_PER_DECISION: u64 = 4;
 /// Slack on a held policy's period, ns (a quarter of the 20 ms decision period).
 const POLICY_SLACK_NS: u64 = 5_000_000;
 /// Log the estimate every n-th decision.
 const ESTIMATE_LOG_EVERY: u64 = 5;
-
-/// Nominal stream periods, ns (as `perception::transport::Stream::period`).
-const IMU_PERIOD_NS: u64 = 5_000_000;
-const SCAN_PERIOD_NS: u64 = 100_000_000;
-const DEPTH_PERIOD_NS: u64 = 33_333_333;
-const POSE_PERIOD_NS: u64 = 33_333_333;
 
 /// Why a setpoint was sent.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -201,11 +195,11 @@ impl Decider {
             safety: SafetyLayer::new(config.limits, config.safety),
             mission,
             guidance,
-            imu: StreamState::new(IMU_PERIOD_NS),
-            scan: StreamState::new(SCAN_PERIOD_NS),
-            fwd: StreamState::new(DEPTH_PERIOD_NS),
-            down: StreamState::new(DEPTH_PERIOD_NS),
-            pose: StreamState::new(POSE_PERIOD_NS),
+            imu: StreamState::new(Stream::Imu),
+            scan: StreamState::new(Stream::Scan),
+            fwd: StreamState::new(Stream::DepthForward),
+            down: StreamState::new(Stream::DepthDown),
+            pose: StreamState::new(Stream::Pose),
             obs: Observation::default(),
             prev: Action::default(),
             imu_count: 0,

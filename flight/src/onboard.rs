@@ -735,7 +735,7 @@ pub async fn fly(
     phase.set(Phase::Finished);
     stop.store(true, Ordering::Relaxed);
     let loop_stats = loop_thread.join().unwrap_or_default();
-    let summary = FlightSummary {
+    let mut summary = FlightSummary {
         guidance: guidance_name,
         goals: (loop_stats.goals_reached, loop_stats.goal_count),
         collisions: collisions.load(Ordering::Relaxed),
@@ -774,7 +774,6 @@ pub async fn fly(
     let _ = telemetry_task.await;
     // A log that could not be written (a full disk) does not lose the flight's summary: the
     // vehicle is down either way.
-    let mut summary = summary;
     if let Ok(log) = Arc::try_unwrap(log) {
         if let Err(e) = log.finish() {
             eprintln!("flight: log: {e} (the log ends at its last complete chunk)");

@@ -283,6 +283,15 @@ struct Collect<'a> {
     log: Option<&'a FlightLog>,
 }
 
+impl Collect<'_> {
+    /// Logs a large sample in the new log, if there is one.
+    fn sample(&self, rec: SampleRecord) {
+        if let Some(log) = self.log {
+            log.log_sample(rec);
+        }
+    }
+}
+
 impl Outputs for Collect<'_> {
     fn setpoint(
         &mut self,
@@ -291,13 +300,7 @@ impl Outputs for Collect<'_> {
         source: SetpointSource,
         iv: Interventions,
     ) -> u64 {
-        let s = LoggedSetpoint {
-            t_ns: now_ns,
-            source,
-            vel_body_frd_m_s: sp.vel_body_frd_m_s(),
-            yaw_rate_rad_s: sp.yaw_rate_rad_s(),
-            interventions: [iv.emergency, iv.vz_limited, iv.ledge_hold, iv.slowed],
-        };
+        let s = LoggedSetpoint::new(now_ns, &sp, source, iv);
         self.log(LogRecord::Setpoint(s));
         self.setpoints.push(s);
         now_ns
@@ -456,14 +459,28 @@ struct Pending {
     down: Option<Box<DepthImage>>,
 }
 
-/// The decider's inputs in the order the loop took them: by arrival time (the messages' log
-/// time), then [`Input::rank`]. The logger writes from two queues, so file order is not it.
-fn collect_inputs(buf: &[u8]) -> Result<Vec<(u64, Input)>, ReadError> {
+/// What a replay reads from a log, in one pass.
+struct Logged {
+    /// The decider's inputs in the order the loop took them: by arrival time (the messages'
+    /// log time), then [`Input::rank`]. The logger writes from two queues, so file order is
+    /// not it.
+    inputs: Vec<(u64, Input)>,
+    /// The legs a team mission took, by the decision that took them.
+    legs: BTreeMap<u64, (u32, Vec<Waypoint>)>,
+    /// The setpoints sent, in order.
+    recorded: Vec<LoggedSetpoint>,
+    /// The file ends early (the writer was killed).
+    truncated: bool,
+}
+
+fn read_logged(buf: &[u8]) -> Result<Logged, ReadError> {
     let mut inputs: Vec<(u64, Input)> = Vec::new();
+    let mut legs = BTreeMap::new();
+    let mut recorded = Vec::new();
     // The newest calibration of each camera: it holds for every image after it.
     let mut fwd_cal: Option<foxglove::schemas::CameraCalibration> = None;
     let mut down_cal: Option<foxglove::schemas::CameraCalibration> = None;
-    read::for_each_message(buf, |m| {
+    let truncated = read::for_each_message(buf, |m| {
         let t = m.log_time;
         let image = |cal: &Option<foxglove::schemas::CameraCalibration>| {
             let d = read::decode::<foxglove::schemas::RawImage>(m)
@@ -495,6 +512,22 @@ fn collect_inputs(buf: &[u8]) -> Result<Vec<(u64, Input)>, ReadError> {
                 down_cal = read::decode(m);
                 None
             }
+            "/mission/leg" => {
+                if let Some((tick, leg)) = read::decode::<schema::Leg>(m)
+                    .and_then(|l| leg_from(&l).map(|leg| (l.tick, leg)))
+                {
+                    legs.insert(tick, leg);
+                }
+                None
+            }
+            "/setpoint" => {
+                if let Some(s) = read::decode::<schema::Setpoint>(m)
+                    .and_then(|s| LoggedSetpoint::from_message(&s))
+                {
+                    recorded.push(s);
+                }
+                None
+            }
             _ => None,
         };
         if let Some(i) = input {
@@ -503,7 +536,12 @@ fn collect_inputs(buf: &[u8]) -> Result<Vec<(u64, Input)>, ReadError> {
     })?;
     // Stable: samples of one kind keep their file order.
     inputs.sort_by_key(|(t, i)| (*t, i.rank()));
-    Ok(inputs)
+    Ok(Logged {
+        inputs,
+        legs,
+        recorded,
+        truncated,
+    })
 }
 
 fn same(a: &LoggedSetpoint, b: &LoggedSetpoint) -> bool {
@@ -546,43 +584,22 @@ pub fn replay(path: &Path, options: &ReplayOptions) -> Result<ReplayReport, Repl
         mission.set_leg(setup.waypoints());
     }
     let guidance_name = guidance.name().to_string();
+    // The new log holds every input this one had.
+    let new_setup = Setup {
+        all_inputs: setup.all_inputs,
+        ..Setup::of(&config, &mission, setup.team, &guidance_name)
+    };
     let mut decider = Decider::new(&config, mission, guidance, setup.team);
-
-    // The legs by the decision that took them, and the recorded setpoints, first.
-    let mut legs = BTreeMap::new();
-    let mut recorded = Vec::new();
-    let truncated = read::for_each_message(&buf, |m| match m.channel.topic.as_str() {
-        "/mission/leg" => {
-            if let Some(l) = read::decode::<schema::Leg>(m) {
-                if let Some(leg) = leg_from(&l) {
-                    legs.insert(l.tick, leg);
-                }
-            }
-        }
-        "/setpoint" => {
-            if let Some(s) =
-                read::decode::<schema::Setpoint>(m).and_then(|s| LoggedSetpoint::from_message(&s))
-            {
-                recorded.push(s);
-            }
-        }
-        _ => {}
-    })?;
-
+    let Logged {
+        inputs,
+        legs,
+        recorded,
+        truncated,
+    } = read_logged(&buf)?;
     let out_dir = options
         .out_dir
         .clone()
         .or_else(|| counterfactual.then(|| path.parent().unwrap_or(Path::new(".")).join("replay")));
-    let new_setup = Setup {
-        guidance: LoggedGuidance::from(&config.guidance),
-        guidance_name: guidance_name.clone(),
-        limits: config.limits,
-        safety: config.safety,
-        altitude: config.altitude,
-        land_after_stale_s: config.degraded.land_after_stale_s,
-        takeoff_height_m: config.mission.takeoff_height_m,
-        ..setup.clone()
-    };
     let log = match &out_dir {
         Some(dir) => Some(FlightLog::create_batch(dir, None, 0, &new_setup)?),
         None => None,
@@ -599,7 +616,6 @@ pub fn replay(path: &Path, options: &ReplayOptions) -> Result<ReplayReport, Repl
         partial_inputs: !setup.all_inputs,
         ..ReplayReport::default()
     };
-    let inputs = collect_inputs(&buf)?;
     let mut last_imu: Option<ImuSample> = None;
     let mut arrived = Pending::default();
     let mut last_tick = 0u64;
@@ -631,14 +647,14 @@ pub fn replay(path: &Path, options: &ReplayOptions) -> Result<ReplayReport, Repl
                 if let Some(p) = a.pose {
                     out.log(LogRecord::Pose(t, p));
                 }
-                if let (Some(s), Some(log)) = (a.scan, out.log) {
-                    log.log_sample(SampleRecord::Scan(t, s));
+                if let Some(s) = a.scan {
+                    out.sample(SampleRecord::Scan(t, s));
                 }
-                if let (Some(d), Some(log)) = (&a.fwd, out.log) {
-                    log.log_sample(SampleRecord::DepthForward(t, **d));
+                if let Some(d) = &a.fwd {
+                    out.sample(SampleRecord::DepthForward(t, **d));
                 }
-                if let (Some(d), Some(log)) = (&a.down, out.log) {
-                    log.log_sample(SampleRecord::DepthDown(t, **d));
+                if let Some(d) = &a.down {
+                    out.sample(SampleRecord::DepthDown(t, **d));
                 }
                 out.log(LogRecord::Tick {
                     n: tick.n,

@@ -3,6 +3,51 @@
 //! (`flight replay`, which feeds logged samples) keep this state the same way.
 
 use crate::samples::{DepthImage, ImuSample, LidarScan, SampleHeader, SlamPose};
+use std::time::Duration;
+
+/// The sensor streams and their nominal periods.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Stream {
+    /// IMU, 200 Hz.
+    Imu,
+    /// Planar LiDAR scan, 10 Hz.
+    Scan,
+    /// Forward depth camera, 30 Hz.
+    DepthForward,
+    /// Downward depth camera, 30 Hz.
+    DepthDown,
+    /// SLAM pose, 30 Hz.
+    Pose,
+}
+
+impl Stream {
+    /// Last segment of the service name.
+    pub fn name(self) -> &'static str {
+        match self {
+            Stream::Imu => "imu",
+            Stream::Scan => "scan",
+            Stream::DepthForward => "depth_forward",
+            Stream::DepthDown => "depth_down",
+            Stream::Pose => "slam_pose",
+        }
+    }
+
+    /// Nominal sample period.
+    pub fn period(self) -> Duration {
+        match self {
+            Stream::Imu => Duration::from_millis(5),
+            Stream::Scan => Duration::from_millis(100),
+            Stream::DepthForward | Stream::DepthDown | Stream::Pose => {
+                Duration::from_micros(33_333)
+            }
+        }
+    }
+
+    /// Full service name for vehicle `system_id`.
+    pub fn service_name(self, system_id: u8) -> String {
+        format!("sar/v{system_id}/{}", self.name())
+    }
+}
 
 /// How recent a stream's data is.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, PartialOrd, Ord)]
@@ -57,10 +102,10 @@ pub struct StreamState<T> {
 }
 
 impl<T: Stamped + Copy> StreamState<T> {
-    /// A stream with nominal period `period_ns` that has seen nothing yet.
-    pub fn new(period_ns: u64) -> Self {
+    /// The state of `stream` (its nominal period sets the freshness limits), nothing seen yet.
+    pub fn new(stream: Stream) -> Self {
         Self {
-            period_ns,
+            period_ns: stream.period().as_nanos() as u64,
             last: None,
             last_arrival_ns: None,
         }
@@ -105,7 +150,7 @@ mod tests {
 
     #[test]
     fn freshness_ages_and_a_lost_publisher_is_dead() {
-        let mut s = StreamState::<ImuSample>::new(5_000_000);
+        let mut s = StreamState::<ImuSample>::new(Stream::Imu);
         assert_eq!(s.freshness(0, true), Freshness::NeverSeen);
         let mut imu = ImuSample::default();
         assert!(!s.accept(&imu, 1_000_000));

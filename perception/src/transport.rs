@@ -22,50 +22,6 @@ use iceoryx2::service::port_factory::PortFactory as _;
 use std::fmt::Debug;
 use std::time::Duration;
 
-/// The sensor streams and their nominal periods.
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
-pub enum Stream {
-    /// IMU, 200 Hz.
-    Imu,
-    /// Planar LiDAR scan, 10 Hz.
-    Scan,
-    /// Forward depth camera, 30 Hz.
-    DepthForward,
-    /// Downward depth camera, 30 Hz.
-    DepthDown,
-    /// SLAM pose, 30 Hz.
-    Pose,
-}
-
-impl Stream {
-    /// Last segment of the service name.
-    pub fn name(self) -> &'static str {
-        match self {
-            Stream::Imu => "imu",
-            Stream::Scan => "scan",
-            Stream::DepthForward => "depth_forward",
-            Stream::DepthDown => "depth_down",
-            Stream::Pose => "slam_pose",
-        }
-    }
-
-    /// Nominal sample period.
-    pub fn period(self) -> Duration {
-        match self {
-            Stream::Imu => Duration::from_millis(5),
-            Stream::Scan => Duration::from_millis(100),
-            Stream::DepthForward | Stream::DepthDown | Stream::Pose => {
-                Duration::from_micros(33_333)
-            }
-        }
-    }
-
-    /// Full service name for vehicle `system_id`.
-    pub fn service_name(self, system_id: u8) -> String {
-        format!("sar/v{system_id}/{}", self.name())
-    }
-}
-
 /// Errors of the transport.
 #[derive(Debug, thiserror::Error)]
 #[non_exhaustive]
@@ -285,7 +241,7 @@ impl SensorNode {
         Ok(SensorSubscriber {
             subscriber,
             service,
-            state: StreamState::new(stream.period().as_nanos() as u64),
+            state: StreamState::new(stream),
             last_seq: None,
             stats: StreamStats::default(),
         })
@@ -360,7 +316,7 @@ impl WakeListener {
     }
 }
 
-pub use crate::stream::{Freshness, StreamStats};
+pub use crate::stream::{Freshness, Stream, StreamStats};
 
 /// Receives one stream, validates samples and keeps the newest valid one.
 pub struct SensorSubscriber<T: SensorPayload> {

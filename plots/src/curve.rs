@@ -3,8 +3,8 @@
 //! `validation.csv`: states, goals, attempts, ...).
 
 use crate::{
-    finite, label_style, legend, render, span, tick_style, title_style, with_legend_strip, Draw,
-    Figure, Mark, PlotError,
+    finite, label_style, legend, mesh, render, span, title_style, with_legend_strip, Draw, Figure,
+    Mark, PlotError,
 };
 use plotters::coord::Shift;
 use plotters::prelude::*;
@@ -97,15 +97,8 @@ impl Draw for Curve {
                 .x_label_area_size(45)
                 .y_label_area_size(70)
                 .build_cartesian_2d(x0..x1, y0..y1)?;
-            chart
-                .configure_mesh()
-                .x_desc(X_DESC)
-                .y_desc("return (sum of rewards)")
+            mesh(&mut chart, X_DESC, "return (sum of rewards)")
                 .x_label_formatter(&states)
-                .axis_desc_style(label_style())
-                .label_style(tick_style())
-                .bold_line_style(RGBColor(225, 225, 225))
-                .light_line_style(WHITE)
                 .draw()?;
             chart.draw_series(LineSeries::new(
                 self.ret.iter().copied(),
@@ -125,15 +118,8 @@ impl Draw for Curve {
                 .x_label_area_size(45)
                 .y_label_area_size(70)
                 .build_cartesian_2d(x0..x1, -0.02..1.05)?;
-            chart
-                .configure_mesh()
-                .x_desc(X_DESC)
-                .y_desc("fraction (0 to 1)")
+            mesh(&mut chart, X_DESC, "fraction (0 to 1)")
                 .x_label_formatter(&states)
-                .axis_desc_style(label_style())
-                .label_style(tick_style())
-                .bold_line_style(RGBColor(225, 225, 225))
-                .light_line_style(WHITE)
                 .draw()?;
             chart.draw_series(LineSeries::new(
                 self.success.iter().copied(),

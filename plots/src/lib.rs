@@ -176,6 +176,27 @@ fn tick_style() -> TextStyle<'static> {
     (FAMILY, TICK_PX).into_font().color(&BLACK)
 }
 
+/// A chart's grid and axes in the house style, with their descriptions (units in them).
+fn mesh<'a, 'b, X, Y, DB>(
+    chart: &'b mut ChartContext<'a, DB, Cartesian2d<X, Y>>,
+    x_desc: &str,
+    y_desc: &str,
+) -> plotters::chart::MeshStyle<'a, 'b, X, Y, DB>
+where
+    DB: DrawingBackend,
+    X: Ranged + plotters::coord::ranged1d::ValueFormatter<X::ValueType>,
+    Y: Ranged + plotters::coord::ranged1d::ValueFormatter<Y::ValueType>,
+{
+    let mut m = chart.configure_mesh();
+    m.x_desc(x_desc)
+        .y_desc(y_desc)
+        .axis_desc_style(label_style())
+        .label_style(tick_style())
+        .bold_line_style(RGBColor(225, 225, 225))
+        .light_line_style(WHITE);
+    m
+}
+
 /// Pixels right of the plotting area kept for the legend.
 const LEGEND_W: u32 = 290;
 

@@ -1,8 +1,8 @@
 //! The plan view of a flight: the map from above with the estimated track.
 
 use crate::{
-    box_colour, extent, label_style, legend, render, tick_style, title_style, with_legend_strip,
-    Draw, Figure, Mark, PlotError, LEGEND_W,
+    box_colour, extent, legend, mesh, render, tick_style, title_style, with_legend_strip, Draw,
+    Figure, Mark, PlotError, LEGEND_W,
 };
 use plotters::coord::Shift;
 use plotters::prelude::*;
@@ -81,15 +81,7 @@ impl Draw for Plan<'_> {
         let (east, north) = self.ranges(probe.plotting_area().dim_in_pixel());
         drop(probe);
         let mut chart = builder().build_cartesian_2d(east.0..east.1, north.0..north.1)?;
-        chart
-            .configure_mesh()
-            .x_desc("east, m")
-            .y_desc("north, m")
-            .axis_desc_style(label_style())
-            .label_style(tick_style())
-            .bold_line_style(RGBColor(225, 225, 225))
-            .light_line_style(WHITE)
-            .draw()?;
+        mesh(&mut chart, "east, m", "north, m").draw()?;
         let mut entries = Vec::new();
         // Platforms first: walls and obstacles standing on them stay visible.
         for (kind, name) in [

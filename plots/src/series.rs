@@ -1,8 +1,8 @@
 //! Lines over time (or any x) with labelled vertical markers.
 
 use crate::{
-    finite, label_style, legend, render, span, tick_style, title_style, with_legend_strip, Draw,
-    Figure, Mark, PlotError,
+    finite, legend, mesh, render, span, tick_style, title_style, with_legend_strip, Draw, Figure,
+    Mark, PlotError,
 };
 use plotters::coord::Shift;
 use plotters::prelude::*;
@@ -69,15 +69,7 @@ impl Draw for TimeSeries<'_> {
             .x_label_area_size(45)
             .y_label_area_size(70)
             .build_cartesian_2d(x0..x1, y0..y1)?;
-        chart
-            .configure_mesh()
-            .x_desc(self.x_label)
-            .y_desc(self.y_label)
-            .axis_desc_style(label_style())
-            .label_style(tick_style())
-            .bold_line_style(RGBColor(225, 225, 225))
-            .light_line_style(WHITE)
-            .draw()?;
+        mesh(&mut chart, self.x_label, self.y_label).draw()?;
         let marker = RGBColor(0x8e, 0x44, 0xad);
         for (t, label) in self.markers.iter().filter(|m| m.0.is_finite()) {
             chart.draw_series(DashedLineSeries::new(

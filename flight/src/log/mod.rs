@@ -154,6 +154,22 @@ pub struct SetpointRecord {
 }
 
 impl SetpointRecord {
+    /// The record of setpoint `sp`, sent at the decision at `now_ns` for `source`.
+    pub fn new(
+        now_ns: u64,
+        sp: &crate::safety::SafeSetpoint,
+        source: SetpointSource,
+        iv: crate::safety::Interventions,
+    ) -> Self {
+        Self {
+            t_ns: now_ns,
+            source,
+            vel_body_frd_m_s: sp.vel_body_frd_m_s(),
+            yaw_rate_rad_s: sp.yaw_rate_rad_s(),
+            interventions: [iv.emergency, iv.vz_limited, iv.ledge_hold, iv.slowed],
+        }
+    }
+
     /// As its log message.
     pub fn message(&self) -> schema::Setpoint {
         schema::Setpoint {
@@ -1003,6 +1019,18 @@ const SAMPLE_QUEUE: usize = 64;
 /// How often the logger thread drains the channel.
 const DRAIN_PERIOD: Duration = Duration::from_millis(50);
 
+/// The next record of a queue, if one is there; clears `open` when the queue is closed.
+fn take<T>(rx: &Receiver<T>, open: &mut bool) -> Option<T> {
+    match rx.try_recv() {
+        Ok(rec) => Some(rec),
+        Err(std::sync::mpsc::TryRecvError::Empty) => None,
+        Err(std::sync::mpsc::TryRecvError::Disconnected) => {
+            *open = false;
+            None
+        }
+    }
+}
+
 fn write_loop(
     mcap: McapWriterHandle<BufWriter<File>>,
     mut channels: Channels,
@@ -1010,7 +1038,6 @@ fn write_loop(
     rx_samples: Receiver<SampleRecord>,
     batch: bool,
 ) -> Result<u64, LogError> {
-    use std::sync::mpsc::TryRecvError;
     let mut written = 0u64;
     let mut last_flush = Instant::now();
     let mut failed: Option<LogError> = None;
@@ -1020,23 +1047,15 @@ fn write_loop(
     let (mut open, mut samples_open) = (true, true);
     while open || samples_open {
         let mut idle = true;
-        match rx.try_recv() {
-            Ok(rec) => {
-                channels.write(&rec);
-                written += 1;
-                idle = false;
-            }
-            Err(TryRecvError::Empty) => {}
-            Err(TryRecvError::Disconnected) => open = false,
+        if let Some(rec) = take(&rx, &mut open) {
+            channels.write(&rec);
+            written += 1;
+            idle = false;
         }
-        match rx_samples.try_recv() {
-            Ok(rec) => {
-                channels.write_sample(&rec);
-                written += 1;
-                idle = false;
-            }
-            Err(TryRecvError::Empty) => {}
-            Err(TryRecvError::Disconnected) => samples_open = false,
+        if let Some(rec) = take(&rx_samples, &mut samples_open) {
+            channels.write_sample(&rec);
+            written += 1;
+            idle = false;
         }
         if idle && (open || samples_open) {
             if batch {
