@@ -144,6 +144,7 @@ fn end_to_end(system_id: u8, priority: u8) {
         log,
         stop: stop.clone(),
         legs: None,
+        decisions: Default::default(),
     };
     let loop_thread = std::thread::spawn(move || {
         if priority > 0 {

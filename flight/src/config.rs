@@ -144,6 +144,29 @@ pub struct SafetyConfig {
     /// Ranges are shortened by the speed towards them times this, seconds, before the
     /// emergency check: the autopilot's velocity lag.
     pub braking_time_s: f32,
+    /// How long the autopilot may fly the last setpoint after the link drops, seconds: its
+    /// offboard-loss timeout, the time its failsafe takes to act, and its velocity lag. The
+    /// flight process raises it at connect when the autopilot's COM_OF_LOSS_T says more.
+    #[serde(default = "default_link_loss_coast_s")]
+    pub link_loss_coast_s: f32,
+    /// The coasting vehicle's centre must stay this far from every scan return, metres.
+    #[serde(default = "default_link_loss_clearance_m")]
+    pub link_loss_clearance_m: f32,
+    /// Deceleration of the autopilot's failsafe stop, m/s^2.
+    #[serde(default = "default_failsafe_decel_m_s2")]
+    pub failsafe_decel_m_s2: f32,
+}
+
+fn default_link_loss_coast_s() -> f32 {
+    1.5
+}
+
+fn default_link_loss_clearance_m() -> f32 {
+    0.5
+}
+
+fn default_failsafe_decel_m_s2() -> f32 {
+    2.0
 }
 
 /// Degraded-operation settings.
@@ -363,6 +386,21 @@ impl Config {
             "safety.ledge_depth_spread_m",
             raw.safety.ledge_depth_spread_m,
             5.0,
+        )?;
+        positive(
+            "safety.link_loss_coast_s",
+            raw.safety.link_loss_coast_s,
+            10.0,
+        )?;
+        positive(
+            "safety.link_loss_clearance_m",
+            raw.safety.link_loss_clearance_m,
+            3.0,
+        )?;
+        positive(
+            "safety.failsafe_decel_m_s2",
+            raw.safety.failsafe_decel_m_s2,
+            20.0,
         )?;
         positive(
             "mission.takeoff_height_m",

@@ -22,7 +22,7 @@ use perception::samples::{DepthImage, ImuSample, LidarScan, SlamPose};
 use perception::time::monotonic_now_ns;
 use perception::transport::{SensorNode, SensorSubscriber, Stream, TransportError, WakeListener};
 use policy::Guidance;
-use std::sync::atomic::{AtomicBool, AtomicU8, Ordering};
+use std::sync::atomic::{AtomicBool, AtomicU64, AtomicU8, Ordering};
 use std::sync::mpsc::Sender;
 use std::sync::Arc;
 use std::time::Duration;
@@ -219,6 +219,8 @@ pub struct ControlLoop {
     pub stop: Arc<AtomicBool>,
     /// Team missions: legs from the allocation server, each replacing the mission's waypoints.
     pub legs: Option<std::sync::mpsc::Receiver<(u32, Vec<Waypoint>)>>,
+    /// Decisions made so far: the supervisor's sign that the loop lives.
+    pub decisions: Arc<AtomicU64>,
 }
 
 /// The real-time loop's outputs: the streamer, the supervisor's channel, the flight log.
@@ -348,6 +350,7 @@ impl ControlLoop {
             };
             last_decision_ns = now;
             tick_n += 1;
+            self.decisions.store(tick_n, Ordering::Relaxed);
             let pose = subs.pose.receive();
             let scan = subs.scan.receive();
             let fwd = subs.fwd.receive();

@@ -11,7 +11,7 @@ use mavlink::dialects::common::{
     SYS_STATUS_DATA,
 };
 use mavlink::MessageData;
-use mavlink_bridge::{BridgeConfig, SetpointStreamer, Vehicle};
+use mavlink_bridge::{BridgeConfig, Px4Mode, SetpointStreamer, Vehicle};
 use perception::time::monotonic_now_ns;
 use perception::transport::SensorNode;
 use policy::apf::{ApfGuidance, ApfParams};
@@ -357,6 +357,7 @@ pub async fn fly(
         format!("vehicle {} on {}", config.system_id, config.mavlink_url),
     );
     request_telemetry(&vehicle, &log, &event).await;
+    let config = with_autopilot_coast(config, &vehicle, &log, &event).await;
 
     // Crash reports and telemetry into the log.
     let collisions = Arc::new(AtomicU64::new(0));
@@ -445,6 +446,7 @@ pub async fn fly(
     ));
     let phase = Arc::new(PhaseCell::default());
     let stop = Arc::new(AtomicBool::new(false));
+    let decisions = Arc::new(AtomicU64::new(0));
     let (ev_tx, ev_rx) = mpsc::channel();
     let control = ControlLoop {
         config: config.clone(),
@@ -462,21 +464,25 @@ pub async fn fly(
         log: log.clone(),
         stop: stop.clone(),
         legs: team.is_some().then_some(legs_rx),
+        decisions: decisions.clone(),
     };
     // iceoryx2 ports stay on the thread that made them, so the loop thread opens its own. It
     // answers once: how its scheduling went (when asked for real time), then the sensors.
     type Ready = (Option<Result<(), String>>, Result<(), String>);
     let (ready_tx, ready_rx) = std::sync::mpsc::sync_channel::<Ready>(1);
+    // The loop's figures come back on a channel, not through `join`: a loop stuck in a call
+    // must not keep the vehicle from landing.
+    let (stats_tx, stats_rx) = tokio::sync::oneshot::channel::<LoopStats>();
     let system_id = config.system_id;
     let priority = config.realtime_priority;
-    let loop_thread = std::thread::Builder::new()
+    std::thread::Builder::new()
         .name("control".into())
         .spawn(move || {
             let scheduled =
                 (priority > 0).then(|| crate::realtime::make_current_thread_fifo(priority));
             let opened = SensorNode::new(&format!("flight-v{system_id}"), system_id)
                 .and_then(|node| Subscribers::open(&node).map(|subs| (node, subs)));
-            match opened {
+            let stats = match opened {
                 Ok((_node, subs)) => {
                     let _ = ready_tx.send((scheduled, Ok(())));
                     control.run(subs)
@@ -485,7 +491,8 @@ pub async fn fly(
                     let _ = ready_tx.send((scheduled, Err(e.to_string())));
                     LoopStats::default()
                 }
-            }
+            };
+            let _ = stats_tx.send(stats);
         })
         .context("control thread")?;
     let Ok((scheduled, opened)) = ready_rx.recv() else {
@@ -519,6 +526,7 @@ pub async fn fly(
 
     let started = Instant::now();
     let mut abort: Option<String> = None;
+    let mut handed_over = false;
     let result: anyhow::Result<()> = async {
         if let Some([lat, lon, alt]) = config.vision.global_origin {
             vehicle
@@ -527,18 +535,29 @@ pub async fn fly(
                 .context("estimator origin")?;
             event(&log, "origin", format!("{lat:.7}, {lon:.7}, {alt:.1} m"));
         }
-        // PX4 fails its pre-arm checks for a few seconds after boot.
-        vehicle
-            .wait_armable(Duration::from_secs(30))
-            .await
-            .context("pre-arm checks")?;
-        retry_temporarily_rejected(|| vehicle.arm())
-            .await
-            .context("arm")?;
-        event(&log, "armed", String::new());
         let h = config.mission.takeoff_height_m;
+        let flying = airborne_at_start(&vehicle).await;
+        if let Some(mode) = flying {
+            // A restarted flight process (or a second one) finds the vehicle in the air: take
+            // it over where it is, rather than arm and take off again.
+            event(
+                &log,
+                "takeover",
+                format!("the vehicle is armed and in the air ({mode}): taking it over"),
+            );
+            retry_temporarily_rejected(|| {
+                vehicle.start_offboard(&streamer, Duration::from_millis(500))
+            })
+            .await
+            .context("offboard, taking over a flying vehicle")?;
+            phase.set(Phase::Climbing);
+            climb(&mut async_rx, &log, &event, h).await?;
+            event(&log, "took_over", format!("holding {h} m or higher"));
+        }
         match config.mission.takeoff {
+            _ if flying.is_some() => {}
             TakeoffKind::Autopilot => {
+                arm(&vehicle, &log, &event).await?;
                 vehicle.takeoff(h).await.context("take off")?;
                 event(&log, "took_off", format!("{h} m"));
                 vehicle
@@ -547,35 +566,14 @@ pub async fn fly(
                     .context("offboard")?;
             }
             TakeoffKind::Offboard => {
+                arm(&vehicle, &log, &event).await?;
                 retry_temporarily_rejected(|| {
                     vehicle.start_offboard(&streamer, Duration::from_millis(500))
                 })
                 .await
                 .context("offboard on the ground")?;
                 phase.set(Phase::Climbing);
-                let climbed =
-                    tokio::time::timeout(Duration::from_secs_f32(10.0 + 4.0 * h), async {
-                        loop {
-                            match async_rx.recv().await {
-                                Some(LoopEvent::ClimbDone) => return Ok(()),
-                                Some(LoopEvent::LandNow(why)) => bail!("during the climb: {why}"),
-                                Some(LoopEvent::Degraded(why)) => {
-                                    event(&log, "degraded", format!("hovering in the climb: {why}"))
-                                }
-                                Some(LoopEvent::Recovered) => {
-                                    event(&log, "recovered", String::new())
-                                }
-                                // Goals and legs only come while guiding.
-                                Some(_) => {}
-                                None => bail!("control loop ended during the climb"),
-                            }
-                        }
-                    })
-                    .await;
-                match climbed {
-                    Ok(r) => r?,
-                    Err(_) => bail!("offboard climb to {h} m timed out"),
-                }
+                climb(&mut async_rx, &log, &event, h).await?;
                 event(&log, "took_off", format!("{h} m, offboard climb"));
             }
         }
@@ -597,6 +595,16 @@ pub async fn fly(
         // it after contact (or its own failsafe does): disarmed in flight ends the mission.
         let disarmed = vehicle.wait_for("disarm", Duration::from_secs(86_400), |s| !s.armed);
         tokio::pin!(disarmed);
+        // The autopilot leaving OFFBOARD while the link is up: a pilot, a GCS or its own
+        // failsafe has the vehicle now.
+        let left_offboard = vehicle.wait_for("OFFBOARD left", Duration::from_secs(86_400), |s| {
+            s.armed && s.link_alive && s.mode.is_some_and(|m| m != Px4Mode::Offboard)
+        });
+        tokio::pin!(left_offboard);
+        // The loop's pulse: no decision for LOOP_STALL means it is stuck (the streamer hovers
+        // the vehicle meanwhile); land.
+        let mut pulse = tokio::time::interval(Duration::from_millis(250));
+        let (mut last_decisions, mut last_pulse) = (decisions.load(Ordering::Relaxed), Instant::now());
         loop {
             let next_leg = async {
                 match team.as_mut() {
@@ -618,6 +626,13 @@ pub async fn fly(
                         None => bail!("team client stopped"),
                         Some(team::client::Instruction::Land) => {
                             event(&log, "land_commanded", "all vehicles ready".into());
+                            break;
+                        }
+                        Some(team::client::Instruction::ServerLost) => {
+                            abort = Some(format!(
+                                "the allocation server has been silent for {} s: landing",
+                                team::client::SERVER_SILENT.as_secs()
+                            ));
                             break;
                         }
                         Some(team::client::Instruction::Fly(leg)) => leg,
@@ -668,6 +683,31 @@ pub async fn fly(
                 _ = &mut disarmed => {
                     abort = Some("the vehicle disarmed in flight".into());
                     break;
+                }
+                s = &mut left_offboard => {
+                    let mode = s.ok().and_then(|s| s.mode);
+                    let name = mode.map_or("an unknown mode", |m| m.name());
+                    if mode.is_some_and(Px4Mode::is_piloted) {
+                        // Someone flies it by hand: do not fight them for it.
+                        handed_over = true;
+                        abort = Some(format!("the autopilot left OFFBOARD for {name}: handed over"));
+                    } else {
+                        abort = Some(format!("the autopilot left OFFBOARD for {name}: landing"));
+                    }
+                    break;
+                }
+                _ = pulse.tick() => {
+                    let n = decisions.load(Ordering::Relaxed);
+                    if n != last_decisions {
+                        (last_decisions, last_pulse) = (n, Instant::now());
+                    } else if last_pulse.elapsed() >= LOOP_STALL {
+                        abort = Some(format!(
+                            "the control loop stalled: no decision for {} ms",
+                            last_pulse.elapsed().as_millis()
+                        ));
+                        break;
+                    }
+                    continue;
                 }
                 _ = int.recv() => {
                     abort = Some("interrupted (Ctrl-C)".into());
@@ -730,11 +770,30 @@ pub async fn fly(
     if let Err(e) = &result {
         abort.get_or_insert_with(|| format!("{e:#}"));
     }
-    // Whatever happened: land, then disarm.
-    let (landed_disarmed, touchdown_ns) = land_and_disarm(&vehicle, &log).await;
+    // Whatever happened: land, then disarm; unless someone else flies it now.
+    let (landed_disarmed, touchdown_ns) = if handed_over {
+        event(
+            &log,
+            "handed_over",
+            "no more commands: the vehicle is the pilot's".into(),
+        );
+        (false, None)
+    } else {
+        land_and_disarm(&vehicle, &log).await
+    };
     phase.set(Phase::Finished);
     stop.store(true, Ordering::Relaxed);
-    let loop_stats = loop_thread.join().unwrap_or_default();
+    let loop_stats = match tokio::time::timeout(Duration::from_secs(3), stats_rx).await {
+        Ok(Ok(stats)) => stats,
+        _ => {
+            event(
+                &log,
+                "control",
+                "the control loop did not stop; its figures are lost".into(),
+            );
+            LoopStats::default()
+        }
+    };
     let mut summary = FlightSummary {
         guidance: guidance_name,
         goals: (loop_stats.goals_reached, loop_stats.goal_count),
@@ -781,6 +840,115 @@ pub async fn fly(
         }
     }
     Ok(summary)
+}
+
+/// No decision for this long while guiding: the control loop is stuck.
+const LOOP_STALL: Duration = Duration::from_secs(1);
+
+/// What the autopilot's failsafe adds to COM_OF_LOSS_T before it acts, seconds (PX4 SIH:
+/// 0.1-1.1 s, docs/px4.md), for the coast the safety layer plans for.
+const FAILSAFE_REACTION_S: f32 = 0.5;
+
+/// The configuration with `safety.link_loss_coast_s` raised to what the autopilot's
+/// COM_OF_LOSS_T says, when it says more.
+async fn with_autopilot_coast(
+    mut config: Config,
+    vehicle: &Vehicle,
+    log: &FlightLog,
+    event: &impl Fn(&FlightLog, &'static str, String),
+) -> Config {
+    let configured = config.safety.link_loss_coast_s;
+    match vehicle.read_param("COM_OF_LOSS_T").await {
+        Ok(Some(t)) if t.is_finite() && t >= 0.0 => {
+            let needed = t as f32 + FAILSAFE_REACTION_S;
+            if needed > configured {
+                config.safety.link_loss_coast_s = needed.min(10.0);
+                event(
+                    log,
+                    "safety",
+                    format!(
+                        "COM_OF_LOSS_T is {t:.1} s: planning for {:.1} s of coasting after a link loss (configured {configured:.1} s)",
+                        config.safety.link_loss_coast_s
+                    ),
+                );
+            }
+        }
+        other => event(
+            log,
+            "safety",
+            format!(
+                "COM_OF_LOSS_T not read ({}): planning for the configured {configured:.1} s of coasting",
+                match other {
+                    Ok(_) => "no usable value".to_string(),
+                    Err(e) => e.to_string(),
+                }
+            ),
+        ),
+    }
+    config
+}
+
+/// The vehicle's mode when it is already armed and off the ground (a landed state not yet
+/// reported counts as in the air: arming and taking off again would be worse).
+async fn airborne_at_start(vehicle: &Vehicle) -> Option<&'static str> {
+    if !vehicle.state().armed {
+        return None;
+    }
+    let s = vehicle
+        .wait_for("landed state", Duration::from_secs(2), |s| {
+            s.landed.is_some()
+        })
+        .await
+        .unwrap_or_else(|_| vehicle.state());
+    (s.armed && s.landed != Some(MavLandedState::MAV_LANDED_STATE_ON_GROUND))
+        .then(|| s.mode.map_or("unknown mode", |m| m.name()))
+}
+
+/// Waits for the pre-arm checks, then arms.
+async fn arm(
+    vehicle: &Vehicle,
+    log: &FlightLog,
+    event: &impl Fn(&FlightLog, &'static str, String),
+) -> anyhow::Result<()> {
+    // PX4 fails its pre-arm checks for a few seconds after boot.
+    vehicle
+        .wait_armable(Duration::from_secs(30))
+        .await
+        .context("pre-arm checks")?;
+    retry_temporarily_rejected(|| vehicle.arm())
+        .await
+        .context("arm")?;
+    event(log, "armed", String::new());
+    Ok(())
+}
+
+/// Waits for the control loop's offboard climb to `h` metres.
+async fn climb(
+    events: &mut tokio::sync::mpsc::UnboundedReceiver<LoopEvent>,
+    log: &FlightLog,
+    event: &impl Fn(&FlightLog, &'static str, String),
+    h: f32,
+) -> anyhow::Result<()> {
+    let climbed = tokio::time::timeout(Duration::from_secs_f32(10.0 + 4.0 * h), async {
+        loop {
+            match events.recv().await {
+                Some(LoopEvent::ClimbDone) => return Ok(()),
+                Some(LoopEvent::LandNow(why)) => bail!("during the climb: {why}"),
+                Some(LoopEvent::Degraded(why)) => {
+                    event(log, "degraded", format!("hovering in the climb: {why}"))
+                }
+                Some(LoopEvent::Recovered) => event(log, "recovered", String::new()),
+                // Goals and legs only come while guiding.
+                Some(_) => {}
+                None => bail!("control loop ended during the climb"),
+            }
+        }
+    })
+    .await;
+    match climbed {
+        Ok(r) => r,
+        Err(_) => bail!("offboard climb to {h} m timed out"),
+    }
 }
 
 /// Lands (unless down already) and disarms; true when the vehicle ended landed and disarmed,

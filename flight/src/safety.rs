@@ -44,6 +44,8 @@ pub struct Interventions {
     pub ledge_hold: bool,
     /// Forward speed was reduced near the goal.
     pub slowed: bool,
+    /// Slowed so that the command, flown on after a link loss, stops clear of the scan.
+    pub link_loss_limited: bool,
 }
 
 /// Floor-depth spread under the vehicle, metres: the spread of the five altimetry regions'
@@ -104,6 +106,19 @@ impl SafetyLayer {
             right = -v * th.sin();
             yaw_rate = 0.0;
             iv.emergency = true;
+        } else {
+            // The autopilot flies the last command on for `link_loss_coast_s` when the link
+            // drops (PX4: COM_OF_LOSS_T, then its failsafe), then brakes: keep every command
+            // one it can coast on and stop from clear of the scan. It rotates into the local
+            // frame when received, so the coast is a straight line even while yawing.
+            let speed = (fwd * fwd + right * right).sqrt();
+            let allowed = self.coast_speed_m_s(obs, [fwd, right]);
+            if speed > allowed {
+                let k = allowed / speed;
+                fwd *= k;
+                right *= k;
+                iv.link_loss_limited = true;
+            }
         }
         if floor_spread_m.is_some_and(|s| s > self.config.ledge_depth_spread_m) && vz_up < 0.0 {
             vz_up = 0.0;
@@ -180,6 +195,38 @@ impl SafetyLayer {
     /// towards it times `braking_time_s`. A vehicle sliding sideways into a wall (PX4 SIH lags
     /// its velocity command by about half a second) is caught before the wall is within reach,
     /// not after; one at rest sees the plain nearest range.
+    /// The fastest horizontal speed along `dir_body` (forward, right; any length) from which a
+    /// coast of `link_loss_coast_s` and a failsafe stop end with the centre still
+    /// `link_loss_clearance_m` from every scan return, m/s.
+    fn coast_speed_m_s(&self, obs: &Observation, dir_body: [f32; 2]) -> f32 {
+        let n = (dir_body[0] * dir_body[0] + dir_body[1] * dir_body[1]).sqrt();
+        if !(n.is_finite() && n > 1e-6) {
+            return f32::INFINITY;
+        }
+        let u = [dir_body[0] / n, dir_body[1] / n];
+        let r_stop = self.config.link_loss_clearance_m;
+        // Free path: how far the centre moves along `u` before it comes within r_stop of a
+        // return (each sector's return is a point at the sector's centre angle).
+        let free_m = obs
+            .scan_m
+            .iter()
+            .enumerate()
+            .filter_map(|(i, &r)| {
+                let th = sector_angle(i);
+                let (qf, qr) = (r * th.cos(), r * th.sin());
+                let along = qf * u[0] + qr * u[1];
+                let lateral = (qf * u[1] - qr * u[0]).abs();
+                (along > 0.0 && lateral < r_stop)
+                    .then(|| along - (r_stop * r_stop - lateral * lateral).sqrt())
+            })
+            .fold(f32::INFINITY, f32::min)
+            .max(0.0);
+        // v t + v^2 / (2 a) = free: the speed that just stops in time.
+        let t = self.config.link_loss_coast_s;
+        let a = self.config.failsafe_decel_m_s2;
+        a * ((t * t + 2.0 * free_m / a).sqrt() - t)
+    }
+
     fn nearest_after_braking(&self, obs: &Observation, vel_body_m_s: [f32; 2]) -> (usize, f32) {
         let [vf, vr] = vel_body_m_s;
         let vel_ok = vf.is_finite() && vr.is_finite();
@@ -217,6 +264,9 @@ mod tests {
                 goal_slowdown_within_m: 1.5,
                 ledge_depth_spread_m: 0.3,
                 braking_time_s: 0.5,
+                link_loss_coast_s: 1.5,
+                link_loss_clearance_m: 0.5,
+                failsafe_decel_m_s2: 2.0,
             },
         )
     }
@@ -372,5 +422,29 @@ mod tests {
             [0.0, 0.0],
         );
         assert!(iv.slowed && (sp.vel_body_frd_m_s()[0] - 0.5).abs() < 1e-6);
+    }
+
+    #[test]
+    fn a_command_that_could_not_stop_after_a_link_loss_is_slowed() {
+        let cmd = Action {
+            vx: 1.0,
+            yaw_rate: 0.0,
+            vz_up: 0.0,
+        };
+        // A wall 1.5 m ahead: 1.0 m of free path at 0.5 m clearance; 1.5 s coast at 2 m/s^2
+        // allows 2 * (sqrt(2.25 + 1) - 1.5) = 0.606 m/s.
+        let mut o = far_goal();
+        o.scan_m[0] = 1.5;
+        let (sp, iv) = layer().apply(cmd, &o, None, [0.0, 0.0]);
+        assert!(iv.link_loss_limited && !iv.emergency, "{iv:?}");
+        let v = sp.vel_body_frd_m_s()[0];
+        assert!((v - 0.606).abs() < 0.01, "{v}");
+        // The same wall beside the path (a corridor 1.2 m wide) does not slow the command.
+        let mut o = far_goal();
+        o.scan_m[18] = 0.6;
+        o.scan_m[54] = 0.6;
+        let (sp, iv) = layer().apply(cmd, &o, None, [0.0, 0.0]);
+        assert!(!iv.link_loss_limited, "{iv:?}");
+        assert!((sp.vel_body_frd_m_s()[0] - 1.0).abs() < 1e-6);
     }
 }

@@ -79,6 +79,19 @@ impl Px4Mode {
         Self::from_main_sub((custom_mode >> 16) as u8, (custom_mode >> 24) as u8)
     }
 
+    /// A mode a pilot flies with sticks (or a GCS's virtual ones), not one of the autopilot's
+    /// own (hold, land, return, mission, offboard).
+    pub fn is_piloted(self) -> bool {
+        matches!(
+            self,
+            Px4Mode::Manual
+                | Px4Mode::Altitude
+                | Px4Mode::Position
+                | Px4Mode::Acro
+                | Px4Mode::Stabilized
+        )
+    }
+
     /// PX4's name for the mode, as ground stations show it.
     pub fn name(self) -> &'static str {
         match self {

@@ -230,9 +230,16 @@ impl Validate for DepthImage {
     }
 }
 
+/// Largest SLAM position accepted, metres from the map origin on any axis.
+pub const POSE_MAX_M: f32 = 10_000.0;
+
 impl Validate for SlamPose {
     fn validate(&self) -> Result<(), SampleError> {
         finite(&self.pos_ned_m, "pose.pos_ned_m")?;
+        // Past any map a SAR vehicle flies in: a SLAM that reports this has lost itself.
+        if self.pos_ned_m.iter().any(|p| p.abs() > POSE_MAX_M) {
+            return Err(SampleError::OutOfRange("pose.pos_ned_m"));
+        }
         finite(&self.q_ned_from_body, "pose.q_ned_from_body")?;
         let n2: f32 = self.q_ned_from_body.iter().map(|q| q * q).sum();
         if (n2 - 1.0).abs() > 0.01 {
@@ -294,6 +301,16 @@ mod tests {
             ..SlamPose::default()
         };
         assert!(p.validate().is_err());
+        let far = SlamPose {
+            pos_ned_m: [0.0, 2.0e4, 0.0],
+            q_ned_from_body: [1.0, 0.0, 0.0, 0.0],
+            quality: 1.0,
+            ..SlamPose::default()
+        };
+        assert_eq!(
+            far.validate(),
+            Err(SampleError::OutOfRange("pose.pos_ned_m"))
+        );
         let d = DepthImage {
             width: 500,
             height: 500,

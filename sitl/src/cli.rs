@@ -31,6 +31,13 @@ pub struct SitlArgs {
     /// Fault injection: the sensor publishers die at this simulated time, seconds.
     #[arg(long, value_name = "SECONDS")]
     pub kill_sensors_at: Option<f64>,
+    /// Fault injection: the killed sensor publishers come back this long after, seconds.
+    #[arg(long, value_name = "SECONDS", requires = "kill_sensors_at")]
+    pub restart_sensors_after: Option<f64>,
+    /// Fault injection: STREAM publishes nothing from FROM_S for FOR_S simulated seconds
+    /// (`scan:25:0.5`; streams: imu, scan, depth_forward, depth_down, slam_pose). Repeatable.
+    #[arg(long, value_name = "STREAM:FROM_S:FOR_S")]
+    pub stall: Vec<crate::faults::Stall>,
     /// Vehicles in the world: instance i + k and start pose `start` + k for vehicle k, each
     /// with its own ports, system id and sensor services; each sees the others.
     #[arg(long, default_value_t = 1, value_parser = clap::value_parser!(u8).range(1..=8))]
@@ -75,8 +82,8 @@ pub fn run(args: SitlArgs) -> anyhow::Result<()> {
     );
     if let Some(url) = &args.follow {
         anyhow::ensure!(
-            args.kill_sensors_at.is_none() && (args.speed - 1.0).abs() < 1e-9,
-            "--follow runs at the autopilot's pace: --speed and --kill-sensors-at do not apply"
+            args.kill_sensors_at.is_none() && args.stall.is_empty() && (args.speed - 1.0).abs() < 1e-9,
+            "--follow runs at the autopilot's pace: --speed, --kill-sensors-at and --stall do not apply"
         );
         return run_follow(world, url, &args);
     }
@@ -114,7 +121,11 @@ pub fn run(args: SitlArgs) -> anyhow::Result<()> {
                 seed: args.seed + k as u64,
                 ..SensorConfig::default()
             }),
-            kill_sensors_at_s: args.kill_sensors_at,
+            sensor_faults: crate::faults::SensorFaults {
+                kill_at_s: args.kill_sensors_at,
+                restart_after_s: args.restart_sensors_after,
+                stalls: args.stall.clone(),
+            },
             team: positions.clone().map(|p| (p, k)),
             signing_key: signing_key.clone(),
             ..SitlOptions::default()

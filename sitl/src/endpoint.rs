@@ -179,6 +179,11 @@ impl Endpoint {
         }
     }
 
+    /// The system id it sends as.
+    pub fn system_id(&self) -> u8 {
+        self.system_id
+    }
+
     /// The position of the last ODOMETRY received, in the sender's frame.
     pub fn last_odometry(&self) -> Option<[f32; 3]> {
         self.last_odometry

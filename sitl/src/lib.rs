@@ -6,6 +6,7 @@
 //! - [`sim`]: the lockstep simulation ([`sim::Sim::step`] advances the world; nothing else does).
 //! - [`endpoint`]: the MAVLink endpoint, free of sockets and clocks.
 //! - [`runner`]: the real-time runner on PX4 SITL's UDP ports.
+//! - [`faults`]: sensor faults injected on purpose (killed, restarted, stalled publishers).
 //! - [`follow`]: follow mode, the sensors rendered from an autopilot's ground truth (PX4 SIH).
 //!
 //! ```
@@ -19,6 +20,7 @@
 pub mod cli;
 pub mod commander;
 pub mod endpoint;
+pub mod faults;
 pub mod follow;
 pub mod geo;
 pub mod params;

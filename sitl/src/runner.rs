@@ -4,6 +4,7 @@
 
 use crate::commander::{FlightMode, LandedState};
 use crate::endpoint::{Endpoint, LinkKind, LinkStats};
+use crate::faults::Gate;
 use crate::sensors::{Camera, SensorConfig, SensorSink, SensorSuite};
 use crate::sim::{CrashRecord, Sim, SimConfig, SimError};
 use nalgebra::Vector3;
@@ -62,8 +63,8 @@ pub struct SitlOptions {
     pub speed: f64,
     /// Simulated sensors published over iceoryx2 (`None`: MAVLink only).
     pub sensors: Option<SensorConfig>,
-    /// Fault injection: the sensor publishers die at this simulation time, seconds.
-    pub kill_sensors_at_s: Option<f64>,
+    /// Fault injection: sensor publishers killed (and restarted), streams stalled.
+    pub sensor_faults: crate::faults::SensorFaults,
     /// Several vehicles in one world: the shared positions and this vehicle's slot.
     pub team: Option<(Arc<TeamPositions>, usize)>,
     /// Require MAVLink 2 signing with this key on every link, as PX4 does once a key is
@@ -127,7 +128,7 @@ impl Default for SitlOptions {
             host: IpAddr::V4(Ipv4Addr::LOCALHOST),
             speed: 1.0,
             sensors: None,
-            kill_sensors_at_s: None,
+            sensor_faults: Default::default(),
             team: None,
             signing_key: None,
         }
@@ -367,7 +368,7 @@ pub async fn start(world: World, options: SitlOptions) -> Result<SitlHandle, Sit
                     Some(cfg) => match IceoryxSink::new(system_id) {
                         Ok(sink) => Some((
                             SensorSuite::new(cfg, perception::time::monotonic_now_ns()),
-                            sink,
+                            Some(sink),
                         )),
                         Err(e) => {
                             let _ = ready_tx.send(Err(SitlError::from(e)));
@@ -387,7 +388,7 @@ pub async fn start(world: World, options: SitlOptions) -> Result<SitlHandle, Sit
                     endpoint,
                     (sockets, peers),
                     options.speed,
-                    (sensors, options.kill_sensors_at_s, options.team),
+                    (sensors, options.sensor_faults, options.team),
                     truth_tx,
                     stop_rx,
                 )
@@ -447,10 +448,11 @@ async fn recv_any(
     }
 }
 
-/// What a run may add to the bare vehicle: sensors (and when they die), a team slot.
+/// What a run may add to the bare vehicle: sensors (the publishers None while killed), their
+/// faults, a team slot.
 type Extras = (
-    Option<(SensorSuite, IceoryxSink)>,
-    Option<f64>,
+    Option<(SensorSuite, Option<IceoryxSink>)>,
+    crate::faults::SensorFaults,
     Option<(Arc<TeamPositions>, usize)>,
 );
 
@@ -459,7 +461,7 @@ async fn run_loop(
     mut endpoint: Endpoint,
     (sockets, mut peers): ([UdpSocket; LINKS], [SocketAddr; LINKS]),
     speed: f64,
-    (mut sensors, kill_sensors_at_s, team): Extras,
+    (mut sensors, faults, team): Extras,
     truth_tx: watch::Sender<Truth>,
     mut stop: oneshot::Receiver<()>,
 ) -> Result<(), SitlError> {
@@ -473,6 +475,7 @@ async fn run_loop(
     let mut last_truth_s = f64::NEG_INFINITY;
     let mut mates: Vec<Vector3<f64>> = Vec::new();
     let mut closest_mate_m: Option<f64> = None;
+    let mut next_restart_s = f64::NEG_INFINITY;
     loop {
         tokio::select! {
             _ = &mut stop => return Ok(()),
@@ -495,11 +498,23 @@ async fn run_loop(
                     sim.step();
                     budget -= 1;
                     if let Some((suite, sink)) = &mut sensors {
-                        suite.poll(&sim.scene(), sink);
-                    }
-                    if kill_sensors_at_s.is_some_and(|t| sim.now_s() >= t) && sensors.is_some() {
-                        // Dropping the publishers and the node is what a crashed driver does.
-                        sensors = None;
+                        let now_s = sim.now_s();
+                        if !faults.publishers_alive(now_s) {
+                            // Dropping the publishers and the node is what a crashed driver
+                            // does; the suite runs on, so a restarted one carries on in time.
+                            *sink = None;
+                        } else if sink.is_none() && now_s >= next_restart_s {
+                            match IceoryxSink::new(endpoint.system_id()) {
+                                Ok(s) => *sink = Some(s),
+                                // Try again in a second, as a supervised driver would.
+                                Err(_) => next_restart_s = now_s + 1.0,
+                            }
+                        }
+                        let mut gate = Gate {
+                            inner: sink.as_mut(),
+                            blocked: faults.stalled(now_s),
+                        };
+                        suite.poll(&sim.scene(), &mut gate);
                     }
                 }
                 endpoint.tick(&mut sim);

@@ -38,7 +38,14 @@ pub enum Instruction {
     Fly(ClientLeg),
     /// Land now (synchronised delivery: every vehicle is at its delivery point).
     Land,
+    /// The server has been silent for [`SERVER_SILENT`] with no leg left to fly: land where
+    /// you are.
+    ServerLost,
 }
+
+/// Silence from the server (no frame that verifies) after which a vehicle with nothing to fly
+/// gives up on it. The server sends a HEARTBEAT every second.
+pub const SERVER_SILENT: Duration = Duration::from_secs(5);
 
 /// The running client: instructions come out of `instructions`; send `()` on `reached` when
 /// the current leg is flown; keep `position` up to date (the server re-tasks from it).
@@ -245,9 +252,17 @@ async fn run(sock: UdpSocket, server: SocketAddr, sys: u8, link: Link) {
     let mut tick = tokio::time::interval(Duration::from_millis(100));
     let mut last_heartbeat: Option<Instant> = None;
     let mut last_position: Option<Instant> = None;
+    let mut last_heard = Instant::now();
     loop {
         tokio::select! {
             _ = tick.tick() => {
+                let idle = !matches!(phase, Phase::Flying(_) | Phase::Finished);
+                if idle && last_heard.elapsed() >= SERVER_SILENT {
+                    phase = Phase::Finished;
+                    if legs.send(Instruction::ServerLost).is_err() {
+                        return;
+                    }
+                }
                 if last_heartbeat.is_none_or(|t| t.elapsed() >= Duration::from_secs(1)) {
                     last_heartbeat = Some(Instant::now());
                     send(&mut enc, MavMessage::HEARTBEAT(HEARTBEAT_DATA {
@@ -323,6 +338,9 @@ async fn run(sock: UdpSocket, server: SocketAddr, sys: u8, link: Link) {
                         );
                     }
                 });
+                if !frames.is_empty() {
+                    last_heard = Instant::now();
+                }
                 for msg in frames {
                     match msg {
                         MavMessage::MISSION_COUNT(c) if c.target_system == sys => {

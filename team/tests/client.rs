@@ -63,6 +63,7 @@ async fn vehicle(server: SocketAddr, sys: u8, landed: Arc<Mutex<Vec<u8>>>) {
                 tokio::time::sleep(Duration::from_secs(3)).await;
                 return;
             }
+            Instruction::ServerLost => return,
         }
     }
 }
@@ -97,5 +98,29 @@ fn the_real_client_completes_a_mission_through_a_lossy_link() {
         let mut l = landed.lock().map(|v| v.clone()).unwrap_or_default();
         l.sort_unstable();
         assert_eq!(l, vec![1, 2], "both vehicles got the landing order");
+    });
+}
+
+#[test]
+fn a_silent_server_is_given_up_on_after_five_seconds() {
+    let rt = tokio::runtime::Builder::new_current_thread()
+        .enable_all()
+        .build()
+        .expect("runtime");
+    rt.block_on(async {
+        // A socket that takes the client's requests and never answers: a killed server.
+        let dead = UdpSocket::bind("127.0.0.1:0").await.expect("bind");
+        let addr = dead.local_addr().expect("addr");
+        let mut c = spawn(addr, 7).await.expect("client");
+        let started = std::time::Instant::now();
+        let first = tokio::time::timeout(Duration::from_secs(10), c.instructions.recv())
+            .await
+            .expect("an instruction within 10 s");
+        assert_eq!(first, Some(Instruction::ServerLost));
+        let waited = started.elapsed();
+        assert!(
+            waited >= team::client::SERVER_SILENT,
+            "given up after {waited:?}, before the silence limit"
+        );
     });
 }

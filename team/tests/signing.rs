@@ -153,6 +153,7 @@ async fn vehicle(
                 tokio::time::sleep(Duration::from_secs(2)).await;
                 break;
             }
+            Instruction::ServerLost => break,
         }
     }
     if let Ok(mut r) = refused.lock() {

@@ -149,8 +149,9 @@ pub struct SetpointRecord {
     pub vel_body_frd_m_s: [f32; 3],
     /// Yaw rate, rad/s.
     pub yaw_rate_rad_s: f32,
-    /// Safety interventions, as flags: emergency, vz limited, ledge hold, slowed.
-    pub interventions: [bool; 4],
+    /// Safety interventions, as flags: emergency, vz limited, ledge hold, slowed, link-loss
+    /// limited.
+    pub interventions: [bool; 5],
 }
 
 impl SetpointRecord {
@@ -166,7 +167,13 @@ impl SetpointRecord {
             source,
             vel_body_frd_m_s: sp.vel_body_frd_m_s(),
             yaw_rate_rad_s: sp.yaw_rate_rad_s(),
-            interventions: [iv.emergency, iv.vz_limited, iv.ledge_hold, iv.slowed],
+            interventions: [
+                iv.emergency,
+                iv.vz_limited,
+                iv.ledge_hold,
+                iv.slowed,
+                iv.link_loss_limited,
+            ],
         }
     }
 
@@ -181,6 +188,7 @@ impl SetpointRecord {
             vz_limited: self.interventions[1],
             ledge_hold: self.interventions[2],
             slowed: self.interventions[3],
+            link_loss_limited: self.interventions[4],
         }
     }
 
@@ -191,7 +199,13 @@ impl SetpointRecord {
             source: SetpointSource::from_name(&m.source)?,
             vel_body_frd_m_s: m.vel_body_frd_m_s.as_slice().try_into().ok()?,
             yaw_rate_rad_s: m.yaw_rate_rad_s,
-            interventions: [m.emergency, m.vz_limited, m.ledge_hold, m.slowed],
+            interventions: [
+                m.emergency,
+                m.vz_limited,
+                m.ledge_hold,
+                m.slowed,
+                m.link_loss_limited,
+            ],
         })
     }
 }

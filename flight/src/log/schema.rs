@@ -188,6 +188,9 @@ pub struct Setpoint {
     /// Slowed near the goal.
     #[prost(bool, tag = "8")]
     pub slowed: bool,
+    /// Slowed so that the command could be flown on after a link loss.
+    #[prost(bool, tag = "9")]
+    pub link_loss_limited: bool,
 }
 
 /// Vehicle telemetry from MAVLink.
@@ -276,6 +279,7 @@ mod tests {
             vz_limited: false,
             ledge_hold: true,
             slowed: true,
+            link_loss_limited: true,
         };
         assert!(round_trip(&s) == s);
         let e = Estimate {
