@@ -278,11 +278,12 @@ impl Outputs for Live<'_> {
         }
     }
 
-    fn take_leg(&mut self, tick: u64) -> Option<(u32, Vec<Waypoint>)> {
+    fn take_leg(&mut self, tick: u64, now_ns: u64) -> Option<(u32, Vec<Waypoint>)> {
         let (id, leg) = self.legs?.try_recv().ok()?;
         // Replay needs the leg and the decision it was taken at.
         self.log.log(LogRecord::Leg {
             tick,
+            t_ns: now_ns,
             id,
             waypoints: leg.clone(),
         });

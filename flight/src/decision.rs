@@ -130,8 +130,9 @@ pub trait Outputs {
     fn log(&mut self, rec: LogRecord);
     /// A new SLAM pose arrived with this estimate (the vision pose for the autopilot).
     fn pose_estimate(&mut self, pose: &SlamPose, state: &policy::obs::EstState);
-    /// Team missions: the next leg, if one arrived (called while guiding).
-    fn take_leg(&mut self, tick: u64) -> Option<(u32, Vec<Waypoint>)>;
+    /// Team missions: the next leg, if one arrived (called while guiding at decision `tick`,
+    /// time `now_ns`).
+    fn take_leg(&mut self, tick: u64, now_ns: u64) -> Option<(u32, Vec<Waypoint>)>;
 }
 
 /// The decision state of one flight.
@@ -323,7 +324,7 @@ impl Decider {
             }
             return;
         }
-        if let Some((id, leg)) = out.take_leg(tick.n) {
+        if let Some((id, leg)) = out.take_leg(tick.n, tick.now_ns) {
             // A leg that replaces one in flight (a re-tasking) takes its goal with it.
             let stats = &mut self.stats;
             stats.goal_count -= self.mission.goals_left().min(stats.goal_count);

@@ -347,10 +347,16 @@ pub async fn fly(
     )
     .await
     .context("MAVLink link")?;
-    vehicle
-        .wait_connected(Duration::from_secs(15))
-        .await
-        .context("no vehicle on the MAVLink link")?;
+    if let Err(e) = vehicle.wait_connected(Duration::from_secs(15)).await {
+        let refused = vehicle.link().counters.refused_in.load(Ordering::Relaxed);
+        if refused > 0 {
+            // Measured: PX4 v1.16 neither signs nor checks signatures (README, Signing).
+            bail!(
+                "no vehicle on the MAVLink link: {refused} frame(s) came unsigned or wrongly                  signed and were refused. An autopilot that does not sign (PX4 v1.16) cannot be                  flown with vehicle.signing_key_file set; provision the key to it, or leave the                  key out on a link that no one else can reach"
+            );
+        }
+        return Err(anyhow::Error::new(e).context("no vehicle on the MAVLink link"));
+    }
     event(
         &log,
         "connected",
@@ -358,6 +364,13 @@ pub async fn fly(
     );
     request_telemetry(&vehicle, &log, &event).await;
     let config = with_autopilot_coast(config, &vehicle, &log, &event).await;
+    if config.safety != setup.safety {
+        // Replay must decide with the raised setting too.
+        log.log(LogRecord::Setup(Box::new(crate::replay::Setup {
+            safety: config.safety,
+            ..setup
+        })));
+    }
 
     // Crash reports and telemetry into the log.
     let collisions = Arc::new(AtomicU64::new(0));

@@ -320,10 +320,11 @@ impl Outputs for Collect<'_> {
 
     fn pose_estimate(&mut self, _: &SlamPose, _: &policy::obs::EstState) {}
 
-    fn take_leg(&mut self, tick: u64) -> Option<(u32, Vec<Waypoint>)> {
+    fn take_leg(&mut self, tick: u64, now_ns: u64) -> Option<(u32, Vec<Waypoint>)> {
         let leg = self.legs.get(&tick).cloned()?;
         self.log(LogRecord::Leg {
             tick,
+            t_ns: now_ns,
             id: leg.0,
             waypoints: leg.1.clone(),
         });

@@ -11,17 +11,7 @@ use std::time::{Duration, Instant};
 
 mod common;
 
-use common::{flight_bin, temp_dir, wait_with_deadline, SAR};
-
-fn python() -> String {
-    std::env::var("PYTHON").unwrap_or_else(|_| "python3".into())
-}
-
-fn script(name: &str) -> PathBuf {
-    Path::new(env!("CARGO_MANIFEST_DIR"))
-        .join("../tests/py")
-        .join(name)
-}
+use common::{check_mcap, flight_bin, python, script, temp_dir, wait_with_deadline, SAR};
 
 /// Runs `sar mission ARGS --log-dir DIR --summary-json SJ` to completion (or the deadline).
 fn run_mission(args: &[&str], dir: &Path, sj: &Path, limit: Duration) -> Output {
@@ -46,26 +36,6 @@ fn path_str(p: &Path) -> &str {
 fn summary(path: &Path) -> serde_json::Value {
     let text = std::fs::read_to_string(path).expect("summary json written");
     serde_json::from_str(&text).expect("summary json")
-}
-
-fn check_mcap(log: &str, extra: &[&str]) -> serde_json::Value {
-    let out = Command::new(python())
-        .arg(script("check_mcap.py"))
-        .arg(log)
-        .args(extra)
-        .output()
-        .expect("python3 runs");
-    let stdout = String::from_utf8_lossy(&out.stdout);
-    assert!(
-        out.status.success(),
-        "check_mcap failed:\n{stdout}\n{}",
-        String::from_utf8_lossy(&out.stderr)
-    );
-    let line = stdout
-        .lines()
-        .find(|l| l.starts_with('{'))
-        .expect("report line");
-    serde_json::from_str(line).expect("report json")
 }
 
 #[test]

@@ -5,7 +5,7 @@
 
 mod common;
 
-use common::{flight_bin, SAR};
+use common::{check_mcap, flight_bin, SAR};
 use std::io::Read;
 use std::net::SocketAddr;
 use std::path::{Path, PathBuf};
@@ -189,9 +189,13 @@ fn two_vehicles_share_the_tasks_fly_home_and_land_together() {
     let ev = events.lock().map(|v| v.clone()).unwrap_or_default();
     assert!(ev.iter().any(|(_, e)| *e == ServerEvent::Land(61)));
     assert!(ev.iter().any(|(_, e)| *e == ServerEvent::Land(62)));
-    // Each vehicle's log replays with the legs it took, bit for bit (issue 15).
+    // Each vehicle's log replays with the legs it took, bit for bit (issue 15), and reads in
+    // the independent reader on one clock (a leg once came stamped by the wall clock).
     for s in [&sa, &sb] {
         let log = s["log_path"].as_str().expect("log path");
+        let report = check_mcap(log, &["--min-duration", "10"]);
+        let duration_s = report["duration_s"].as_f64().expect("duration");
+        assert!(duration_s < 300.0, "log spans {duration_s} s");
         let out = Command::new(flight_bin())
             .args(["replay", log])
             .output()

@@ -61,8 +61,8 @@ pub struct SitlArgs {
     #[arg(long, value_name = "M_S", default_value_t = 0.0)]
     pub hold_noise: f64,
     /// Require MAVLink 2 signing with the key in this file (64 hex digits, mode 600) on every
-    /// link, as PX4 does once a key is provisioned; without it unsigned frames are accepted
-    /// (a SETUP_SIGNING message can still set one).
+    /// link, as an autopilot that enforces signing does. Without it everything is accepted and
+    /// SETUP_SIGNING is ignored, as PX4 v1.16 does (`scripts/signing_probe.py`).
     #[arg(long, value_name = "FILE")]
     pub signing_key: Option<PathBuf>,
 }

@@ -402,6 +402,14 @@ impl Commander {
                 "Switching to Offboard is currently not available",
             ));
         }
+        if mode == FlightMode::Position && self.params.com_rc_in_mode == 4 {
+            // PX4 v1.16 SIH with COM_RC_IN_MODE = 4, measured: POSCTL from a GCS is ACCEPTED,
+            // then TEMPORARILY_REJECTED, and the vehicle stays in its mode.
+            return Err(refuse(
+                MavResult::MAV_RESULT_TEMPORARILY_REJECTED,
+                "Switching to Position is currently not available: no manual control",
+            ));
+        }
         if mode == FlightMode::Takeoff {
             self.takeoff_height_m = f64::from(self.params.mis_takeoff_alt_m);
             self.takeoff_target_z_ned_m = vehicle.pos_ned_m.z - self.takeoff_height_m;
@@ -682,6 +690,22 @@ mod tests {
         ] {
             assert_eq!(FlightMode::from_custom_mode(m.custom_mode()), Some(m));
         }
+    }
+
+    #[test]
+    fn position_mode_needs_stick_input() {
+        let v = ground_state();
+        let mut c = Commander::new(Params::default(), &v);
+        let mut ev = Vec::new();
+        let r = c.set_mode(FlightMode::Position, 0.0, &v, &mut ev);
+        assert_eq!(
+            r.expect_err("COM_RC_IN_MODE = 4").result,
+            MavResult::MAV_RESULT_TEMPORARILY_REJECTED
+        );
+        let mut p = Params::default();
+        p.set("COM_RC_IN_MODE", 0.0).expect("set");
+        let mut c = Commander::new(p, &v);
+        assert!(c.set_mode(FlightMode::Position, 0.0, &v, &mut ev).is_ok());
     }
 
     #[test]

@@ -200,10 +200,11 @@ impl Endpoint {
             .unwrap_or_default()
     }
 
-    /// Requires MAVLink 2 signing with `key` on every link, as PX4 does once a key is
-    /// provisioned: what the vehicle sends is signed (link id = the link's index), and frames
-    /// that are unsigned, wrongly signed or replayed are dropped and counted. `None` goes back
-    /// to unsigned links that accept everything. SETUP_SIGNING sets it too.
+    /// Requires MAVLink 2 signing with `key` on every link, as an autopilot that enforces
+    /// signing does (ArduPilot; PX4 v1.16 does not: `scripts/signing_probe.py`): what the
+    /// vehicle sends is signed (link id = the link's index), and frames that are unsigned,
+    /// wrongly signed or replayed are dropped and counted. `None` goes back to unsigned links
+    /// that accept everything. Once signing is on, a signed SETUP_SIGNING changes the key.
     pub fn set_signing_key(&mut self, key: Option<SigningKey>) {
         for (i, l) in self.links.iter_mut().enumerate() {
             let enc = Encoder::new(self.system_id, AUTOPILOT_COMPONENT);
@@ -245,8 +246,13 @@ impl Endpoint {
         let sender = (frame.header.system_id as u8, frame.header.component_id);
         match &frame.msg {
             MavMessage::SETUP_SIGNING(d) if d.target_system == self.system_id => {
-                // With signing on, this frame passed the signature check: only a holder of the
-                // key can change or clear it (PX4's rule).
+                // Without a key this is PX4 v1.16, which ignores SETUP_SIGNING (measured on
+                // SIH: unsigned, wrongly signed and replayed frames are all still answered).
+                // With signing on, this frame passed the signature check: only a holder of
+                // the key can change or clear it.
+                if self.links.iter().all(|l| l.verifier.is_none()) {
+                    return;
+                }
                 if d.secret_key.iter().all(|&b| b == 0) && d.initial_timestamp == 0 {
                     self.set_signing_key(None);
                 } else {

@@ -68,6 +68,10 @@ pub struct Params {
     pub mpc_z_vel_max_up_m_s: f32,
     /// MPC_Z_VEL_MAX_DN: descent speed limit, m/s.
     pub mpc_z_vel_max_dn_m_s: f32,
+    /// COM_RC_IN_MODE: 4 = no stick input (as the SIH setup here sets it): the piloted modes
+    /// are refused. Any other value stands for a pilot's sticks being present (the stand-in
+    /// has none: POSCTL then holds position).
+    pub com_rc_in_mode: i32,
 }
 
 impl Default for Params {
@@ -86,12 +90,13 @@ impl Default for Params {
             mpc_xy_vel_max_m_s: 3.0,
             mpc_z_vel_max_up_m_s: 1.5,
             mpc_z_vel_max_dn_m_s: 1.0,
+            com_rc_in_mode: 4,
         }
     }
 }
 
 /// Parameter names in index order (PARAM_VALUE.param_index).
-pub const PARAM_NAMES: [&str; 11] = [
+pub const PARAM_NAMES: [&str; 12] = [
     "COM_OF_LOSS_T",
     "COM_OBL_RC_ACT",
     "COM_FAIL_ACT_T",
@@ -103,6 +108,7 @@ pub const PARAM_NAMES: [&str; 11] = [
     "MPC_XY_VEL_MAX",
     "MPC_Z_VEL_MAX_UP",
     "MPC_Z_VEL_MAX_DN",
+    "COM_RC_IN_MODE",
 ];
 
 impl Params {
@@ -135,6 +141,7 @@ impl Params {
             8 => ParamValue::Real(self.mpc_xy_vel_max_m_s),
             9 => ParamValue::Real(self.mpc_z_vel_max_up_m_s),
             10 => ParamValue::Real(self.mpc_z_vel_max_dn_m_s),
+            11 => ParamValue::Int(self.com_rc_in_mode),
             _ => return None,
         })
     }
@@ -156,6 +163,7 @@ impl Params {
             7 => (0.2, 3.0),
             8 => (0.5, 12.0),
             9 | 10 => (0.3, 5.0),
+            11 => (0.0, 4.0),
             _ => unreachable!("index comes from PARAM_NAMES"),
         };
         if !value.is_finite() || value < min || value > max {
@@ -178,7 +186,8 @@ impl Params {
             7 => self.mpc_land_speed_m_s = v,
             8 => self.mpc_xy_vel_max_m_s = v,
             9 => self.mpc_z_vel_max_up_m_s = v,
-            _ => self.mpc_z_vel_max_dn_m_s = v,
+            10 => self.mpc_z_vel_max_dn_m_s = v,
+            _ => self.com_rc_in_mode = value.round() as i32,
         }
         Ok(index)
     }

@@ -67,8 +67,8 @@ pub struct SitlOptions {
     pub sensor_faults: crate::faults::SensorFaults,
     /// Several vehicles in one world: the shared positions and this vehicle's slot.
     pub team: Option<(Arc<TeamPositions>, usize)>,
-    /// Require MAVLink 2 signing with this key on every link, as PX4 does once a key is
-    /// provisioned (`Endpoint::set_signing_key`); None accepts unsigned frames.
+    /// Require MAVLink 2 signing with this key on every link, as an autopilot that enforces
+    /// signing does (`Endpoint::set_signing_key`); None accepts everything, as PX4 v1.16.
     pub signing_key: Option<mavlink_bridge::signing::SigningKey>,
 }
 

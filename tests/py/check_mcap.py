@@ -1,7 +1,9 @@
 #!/usr/bin/env python3
 """Reads a flight log with the independent Python `mcap` package and checks what it holds.
 
-Usage: check_mcap.py FILE [--truncated-ok] [--min-duration S]
+Usage: check_mcap.py FILE [--truncated-ok] [--faulted] [--min-duration S]
+(--faulted: a flight under a fault may lack topics (it ended before guiding) and stream rates
+(a sensor stalled); every message there is must still decode, with the expected schema)
 Prints one JSON object (topics, schemas, counts, duration, outcome) and exits 0 when the
 expected channels are there with Foxglove schemas in protobuf, every message of every channel
 decodes with `mcap-protobuf-support` (from the descriptors in the file), and counts are
@@ -74,6 +76,7 @@ def main():
     ap = argparse.ArgumentParser()
     ap.add_argument("file")
     ap.add_argument("--truncated-ok", action="store_true")
+    ap.add_argument("--faulted", action="store_true")
     ap.add_argument("--min-duration", type=float, default=5.0)
     args = ap.parse_args()
     topics, encodings, counts, times, events, complete = read_stream(args.file)
@@ -96,6 +99,8 @@ def main():
         print("FAIL: file is not finished")
         return 1
     for topic, schema in EXPECTED.items():
+        if topics.get(topic) is None and args.faulted:
+            continue
         if topics.get(topic) != schema:
             print(f"FAIL: {topic} has schema {topics.get(topic)}, expected {schema}")
             return 1
@@ -107,10 +112,12 @@ def main():
         return 1
     # Plausible counts for the duration: scan ~10 Hz, pose ~30 Hz, setpoints up to 50 Hz.
     rate = lambda t: counts.get(t, 0) / max(duration, 1e-9)  # noqa: E731
-    if not (5 <= rate("/scan") <= 12):
+    if args.faulted:
+        pass
+    elif not (5 <= rate("/scan") <= 12):
         print(f"FAIL: scan rate {rate('/scan'):.1f} Hz")
         return 1
-    if not (15 <= rate("/slam/pose") <= 35):
+    elif not (15 <= rate("/slam/pose") <= 35):
         print(f"FAIL: pose rate {rate('/slam/pose'):.1f} Hz")
         return 1
     if counts.get("/map", 0) != 1:

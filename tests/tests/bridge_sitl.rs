@@ -388,7 +388,7 @@ async fn a_stalled_producer_gets_a_hover_not_silence() {
     sitl.stop().await.expect("stop");
 }
 
-/// A stand-in that requires signing, as PX4 does once a key is provisioned: a bridge with the
+/// A stand-in that requires signing, as an autopilot that enforces it does: a bridge with the
 /// key arms and takes off; a bridge without it hears the vehicle (its telemetry is signed, and
 /// an unsigned bridge accepts anything) but every command it sends is refused.
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]

@@ -166,3 +166,30 @@ fn lockstep_flight_advances_only_when_stepped() {
         wall.elapsed().as_secs_f64()
     );
 }
+
+/// PX4 v1.16 has no MAVLink signing: after a SETUP_SIGNING it still answers unsigned commands
+/// (measured on SIH with `scripts/signing_probe.py`). The stand-in without a key does the same.
+#[test]
+fn without_a_key_setup_signing_is_ignored_as_px4_v1_16_does() {
+    let sim = Sim::new(World::default_arena(), SimConfig::default()).expect("sim");
+    let ep = Endpoint::new(1, &[LinkKind::Onboard], FlightMode::Hold);
+    let mut h = Harness {
+        sim,
+        ep,
+        enc: Encoder::new(255, 190),
+        acks: Vec::new(),
+    };
+    h.send(MavMessage::SETUP_SIGNING(SETUP_SIGNING_DATA {
+        initial_timestamp: 1,
+        target_system: 1,
+        target_component: 1,
+        secret_key: [7; 32],
+    }));
+    // An unsigned command is still answered.
+    let disarm = [0.0; 7];
+    assert_eq!(
+        h.command(MavCmd::MAV_CMD_COMPONENT_ARM_DISARM, disarm),
+        MavResult::MAV_RESULT_ACCEPTED
+    );
+    assert_eq!(h.ep.stats(0).signing, Default::default());
+}

@@ -67,6 +67,8 @@ pub enum LogRecord {
     Leg {
         /// Decision number.
         tick: u64,
+        /// The decision's time, ns.
+        t_ns: u64,
         /// Leg id.
         id: u32,
         /// Its waypoints.
@@ -123,6 +125,9 @@ pub enum LogRecord {
         /// Details.
         text: String,
     },
+    /// The setup changed after the log was opened (a setting raised at connect): written as
+    /// another `flight_setup` metadata record; readers take the last one.
+    Setup(Box<crate::replay::Setup>),
 }
 
 /// The large samples, on a queue of their own: a record is as large as the largest kind it
@@ -632,17 +637,24 @@ impl Channels {
             ),
             LogRecord::Leg {
                 tick,
+                t_ns,
                 id,
                 waypoints,
             } => {
-                self.leg.log(&schema::Leg {
-                    tick: *tick,
-                    id: *id,
-                    names: waypoints.iter().map(|w| w.name.clone()).collect(),
-                    pos_ned_m: waypoints.iter().flat_map(|w| w.pos_ned_m).collect(),
-                    is_goal: waypoints.iter().map(|w| w.is_goal).collect(),
-                });
-                self.plan.log(&plan_scene(waypoints, 0));
+                // On the loop's clock, as every other record (the SDK's default is the wall
+                // clock).
+                self.leg.log_with_time(
+                    &schema::Leg {
+                        tick: *tick,
+                        id: *id,
+                        names: waypoints.iter().map(|w| w.name.clone()).collect(),
+                        pos_ned_m: waypoints.iter().flat_map(|w| w.pos_ned_m).collect(),
+                        is_goal: waypoints.iter().map(|w| w.is_goal).collect(),
+                    },
+                    *t_ns,
+                );
+                self.plan
+                    .log_with_time(&plan_scene(waypoints, *t_ns), *t_ns);
             }
             LogRecord::Estimate(t, e) => {
                 self.estimate.log_with_time(
@@ -765,6 +777,8 @@ impl Channels {
                 self.events
                     .log_with_time(&foxglove_log(*t_ns, level, kind, text.clone()), *t_ns);
             }
+            // Metadata, not a message: the writer loop takes it.
+            LogRecord::Setup(_) => {}
         }
     }
 }
@@ -903,12 +917,7 @@ impl FlightLog {
             .context(&context)
             .create(BufWriter::new(file))
             .map_err(LogError::Sdk)?;
-        let setup_json = serde_json::to_string(setup).unwrap_or_default();
-        mcap.write_metadata(
-            SETUP_METADATA,
-            BTreeMap::from([("json".to_string(), setup_json)]),
-        )
-        .map_err(LogError::Sdk)?;
+        write_setup(&mcap, setup)?;
         let channels = Channels::new(&context);
         if let Some(world) = world {
             channels.map.log_with_time(&map_scene(world, t_ns), t_ns);
@@ -1045,6 +1054,16 @@ fn take<T>(rx: &Receiver<T>, open: &mut bool) -> Option<T> {
     }
 }
 
+/// Writes `setup` as a `flight_setup` metadata record.
+fn write_setup(
+    mcap: &McapWriterHandle<BufWriter<File>>,
+    setup: &crate::replay::Setup,
+) -> Result<(), LogError> {
+    let json = serde_json::to_string(setup).unwrap_or_default();
+    mcap.write_metadata(SETUP_METADATA, BTreeMap::from([("json".to_string(), json)]))
+        .map_err(LogError::Sdk)
+}
+
 fn write_loop(
     mcap: McapWriterHandle<BufWriter<File>>,
     mut channels: Channels,
@@ -1062,6 +1081,11 @@ fn write_loop(
     while open || samples_open {
         let mut idle = true;
         if let Some(rec) = take(&rx, &mut open) {
+            if let LogRecord::Setup(setup) = &rec {
+                if let Err(e) = write_setup(&mcap, setup) {
+                    failed.get_or_insert(e);
+                }
+            }
             channels.write(&rec);
             written += 1;
             idle = false;

@@ -77,7 +77,8 @@ pub fn for_each_message(
     Ok(truncated || !buf.ends_with(MAGIC) || buf.len() < 16)
 }
 
-/// The flight's setup, from its metadata record; None for a log without one.
+/// The flight's setup, from its last metadata record (a setting raised at connect writes a
+/// second one); None for a log without one.
 ///
 /// # Errors
 /// [`ReadError::BadSetup`] when the record is there but does not parse.
@@ -87,18 +88,19 @@ pub fn setup(buf: &[u8]) -> Result<Option<Setup>, ReadError> {
     else {
         return Ok(None);
     };
+    let mut last = None;
     for record in reader {
         let Ok(record) = record else { break };
         if let mcap::records::Record::Metadata(m) = record {
             if m.name == SETUP_METADATA {
                 let json = m.metadata.get("json").map(String::as_str).unwrap_or("");
-                return serde_json::from_str(json)
-                    .map(Some)
-                    .map_err(|e| ReadError::BadSetup(e.to_string()));
+                last = Some(
+                    serde_json::from_str(json).map_err(|e| ReadError::BadSetup(e.to_string()))?,
+                );
             }
         }
     }
-    Ok(None)
+    Ok(last)
 }
 
 /// The message decoded as `T`; None when it is not one.

@@ -2,8 +2,8 @@
 
 #![allow(dead_code)]
 
-use std::path::PathBuf;
-use std::process::{Child, Output};
+use std::path::{Path, PathBuf};
+use std::process::{Child, Command, Output};
 use std::time::{Duration, Instant};
 
 /// A fresh temporary directory for test `tag` of this process.
@@ -55,4 +55,38 @@ pub fn flight_bin() -> PathBuf {
         bin.display()
     );
     bin
+}
+
+/// The Python the tests run (`PYTHON`, else python3).
+pub fn python() -> String {
+    std::env::var("PYTHON").unwrap_or_else(|_| "python3".into())
+}
+
+/// A script of `tests/py`.
+pub fn script(name: &str) -> PathBuf {
+    Path::new(env!("CARGO_MANIFEST_DIR"))
+        .join("../tests/py")
+        .join(name)
+}
+
+/// Reads `log` with the independent reader (`tests/py/check_mcap.py`, Python `mcap` with
+/// `mcap-protobuf-support`) and returns its report; panics with its output when it fails.
+pub fn check_mcap(log: &str, extra: &[&str]) -> serde_json::Value {
+    let out = Command::new(python())
+        .arg(script("check_mcap.py"))
+        .arg(log)
+        .args(extra)
+        .output()
+        .expect("python3 runs");
+    let stdout = String::from_utf8_lossy(&out.stdout);
+    assert!(
+        out.status.success(),
+        "check_mcap failed:\n{stdout}\n{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let line = stdout
+        .lines()
+        .find(|l| l.starts_with('{'))
+        .expect("report line");
+    serde_json::from_str(line).expect("report json")
 }
