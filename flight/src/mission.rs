@@ -1,7 +1,17 @@
 //! The mission: take off, visit the map's goals in order, come back the same way, land.
+//!
+//! Between two waypoints that cannot see each other the mission routes through the map's
+//! waypoint graph (`team::graph`, the roadmap the team layer plans on): the corners of the
+//! collision-free path become pass-through waypoints ("via"), accepted within
+//! [`VIA_PASS_M`]. Guidance then only ever flies towards a point it can see.
 
 use policy::obs::EstState;
+use team::graph::{GraphConfig, WaypointGraph};
 use world::World;
+
+/// A pass-through waypoint counts as reached this close (horizontally), metres: the graph's
+/// corners sit at its clearance from an obstacle, nearer than guidance may fly.
+pub const VIA_PASS_M: f32 = 0.8;
 
 /// One waypoint of the mission.
 #[derive(Debug, Clone, PartialEq, serde::Serialize, serde::Deserialize)]
@@ -12,6 +22,41 @@ pub struct Waypoint {
     pub pos_ned_m: [f32; 3],
     /// True for the map's goals (the way back is not counted as goals).
     pub is_goal: bool,
+    /// A corner of a planned path, passed within [`VIA_PASS_M`] rather than reached.
+    #[serde(default)]
+    pub via: bool,
+}
+
+/// Clearances the mission's roadmap is tried at, widest first, metres. A passage narrower
+/// than twice the safety layer's emergency range (0.6 m) makes the override fire from both
+/// walls, so routes keep 0.7 m where the map allows it; the team layer's 0.5 m is the last
+/// resort.
+const ROUTE_CLEARANCES_M: [f64; 3] = [0.7, 0.6, 0.5];
+
+/// The map's waypoint graph, as missions route on it: at the widest clearance at which every
+/// node reaches every other (None when none does; missions then fly direct).
+pub fn graph_of(world: &World, takeoff_height_m: f32) -> Option<WaypointGraph> {
+    ROUTE_CLEARANCES_M.iter().find_map(|&c| {
+        let config = GraphConfig {
+            clearance_m: c,
+            ..GraphConfig::default()
+        };
+        WaypointGraph::from_world(world, &config, f64::from(takeoff_height_m)).ok()
+    })
+}
+
+/// The corners of the graph's path from node `from` to node `to`, at height `down_m` (NED),
+/// without the two ends; empty when the two see each other or either is unknown.
+pub fn vias(graph: &WaypointGraph, from: usize, to: usize, down_m: f32) -> Vec<[f32; 3]> {
+    if from >= graph.nodes().len() || to >= graph.nodes().len() {
+        return Vec::new();
+    }
+    let path = graph.path(from, to);
+    path.get(1..path.len().saturating_sub(1))
+        .unwrap_or(&[])
+        .iter()
+        .map(|p| [p.north_m as f32, p.east_m as f32, down_m])
+        .collect()
 }
 
 /// Progress through the waypoints.
@@ -24,7 +69,8 @@ pub struct Mission {
 }
 
 impl Mission {
-    /// The goals of `world` in order, then back through them to above the start.
+    /// The goals of `world` in order, then back through them to above the start, routed
+    /// through the map's waypoint graph where two waypoints cannot see each other.
     pub fn from_world(
         world: &World,
         start_index: usize,
@@ -32,33 +78,48 @@ impl Mission {
         tolerance_m: f32,
         height_tolerance_m: f32,
     ) -> Self {
-        let mut waypoints: Vec<Waypoint> = world
+        let start_index = if start_index < world.starts.len() {
+            start_index
+        } else {
+            0
+        };
+        let goal_count = world.goals.len();
+        // (waypoint, its graph node): the goals, the way back, home.
+        let mut stops: Vec<(Waypoint, usize)> = world
             .goals
             .iter()
-            .map(|g| Waypoint {
-                name: g.name.clone(),
-                pos_ned_m: [
-                    g.pos_ned_m.x as f32,
-                    g.pos_ned_m.y as f32,
-                    g.pos_ned_m.z as f32,
-                ],
-                is_goal: true,
+            .enumerate()
+            .map(|(i, g)| {
+                let w = Waypoint {
+                    name: g.name.clone(),
+                    pos_ned_m: [
+                        g.pos_ned_m.x as f32,
+                        g.pos_ned_m.y as f32,
+                        g.pos_ned_m.z as f32,
+                    ],
+                    is_goal: true,
+                    via: false,
+                };
+                (w, i)
             })
             .collect();
-        let back: Vec<Waypoint> = waypoints
+        let back: Vec<(Waypoint, usize)> = stops
             .iter()
             .rev()
             .skip(1)
-            .map(|w| Waypoint {
-                name: format!("back:{}", w.name),
-                is_goal: false,
-                ..w.clone()
+            .map(|(w, i)| {
+                let w = Waypoint {
+                    name: format!("back:{}", w.name),
+                    is_goal: false,
+                    ..w.clone()
+                };
+                (w, *i)
             })
             .collect();
-        waypoints.extend(back);
-        if let Some(s) = world.starts.get(start_index).or(world.starts.first()) {
+        stops.extend(back);
+        if let Some(s) = world.starts.get(start_index) {
             let ground = world.ground_height_m(s.north_m, s.east_m) as f32;
-            waypoints.push(Waypoint {
+            let w = Waypoint {
                 name: "home".into(),
                 pos_ned_m: [
                     s.north_m as f32,
@@ -66,7 +127,27 @@ impl Mission {
                     -(ground + takeoff_height_m),
                 ],
                 is_goal: false,
-            });
+                via: false,
+            };
+            stops.push((w, goal_count + start_index));
+        }
+        // Graph nodes: the goals in map order, then the starts.
+        let graph = graph_of(world, takeoff_height_m);
+        let mut from = goal_count + start_index;
+        let mut waypoints = Vec::new();
+        for (w, node) in stops {
+            if let Some(g) = &graph {
+                for (k, p) in vias(g, from, node, w.pos_ned_m[2]).into_iter().enumerate() {
+                    waypoints.push(Waypoint {
+                        name: format!("via {} to {}", k + 1, w.name),
+                        pos_ned_m: p,
+                        is_goal: false,
+                        via: true,
+                    });
+                }
+            }
+            from = node;
+            waypoints.push(w);
         }
         Self {
             waypoints,
@@ -135,7 +216,12 @@ impl Mission {
         let dn = t.pos_ned_m[0] - est.pos_ned_m[0];
         let de = t.pos_ned_m[1] - est.pos_ned_m[1];
         let dz = (t.pos_ned_m[2] - est.pos_ned_m[2]).abs();
-        if (dn * dn + de * de).sqrt() < self.tolerance_m && dz < self.height_tolerance_m {
+        let tolerance = if t.via {
+            VIA_PASS_M.max(self.tolerance_m)
+        } else {
+            self.tolerance_m
+        };
+        if (dn * dn + de * de).sqrt() < tolerance && dz < self.height_tolerance_m {
             self.current += 1;
             self.waypoints.get(self.current - 1)
         } else {
@@ -146,5 +232,79 @@ impl Mission {
     /// True when every waypoint has been reached.
     pub fn done(&self) -> bool {
         self.current >= self.waypoints.len()
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// A room with a wall between the start and the goal: the mission goes round it.
+    const WALLED: &str = r#"
+name = "walled"
+floor_height_m = 0.0
+[[boxes]]
+name = "south"
+kind = "wall"
+min_m = [-2.0, -4.0, 0.0]
+max_m = [-1.9, 4.0, 2.4]
+[[boxes]]
+name = "north"
+kind = "wall"
+min_m = [6.0, -4.0, 0.0]
+max_m = [6.1, 4.0, 2.4]
+[[boxes]]
+name = "west"
+kind = "wall"
+min_m = [-2.0, -4.0, 0.0]
+max_m = [6.1, -3.9, 2.4]
+[[boxes]]
+name = "east"
+kind = "wall"
+min_m = [-2.0, 3.9, 0.0]
+max_m = [6.1, 4.0, 2.4]
+[[boxes]]
+name = "wall"
+kind = "wall"
+min_m = [2.0, -3.9, 0.0]
+max_m = [2.2, 1.0, 2.4]
+[[goals]]
+name = "behind"
+pos_m = [4.0, 0.0, 1.5]
+[[starts]]
+name = "s"
+pos_m = [0.0, 0.0]
+"#;
+
+    #[test]
+    fn a_goal_behind_a_wall_is_reached_through_pass_through_corners() {
+        let world = World::from_toml(WALLED).expect("map");
+        let mut m = Mission::from_world(&world, 0, 1.5, 0.3, 0.25);
+        let w = m.waypoints().to_vec();
+        let names: Vec<&str> = w.iter().map(|w| w.name.as_str()).collect();
+        let goal = names.iter().position(|n| *n == "behind").expect("goal");
+        assert!(goal >= 1 && w[..goal].iter().all(|w| w.via), "{names:?}");
+        // The corners clear the wall's east end (east 1.0) by the graph's clearance.
+        assert!(w[..goal].iter().all(|v| v.pos_ned_m[1] >= 1.4), "{w:?}");
+        assert_eq!(m.goal_count(), 1);
+        assert_eq!(names.last(), Some(&"home"));
+        // A via counts within VIA_PASS_M; the goal only within its own tolerance.
+        let near = |p: [f32; 3], off: f32| EstState {
+            pos_ned_m: [p[0] - off, p[1], p[2]],
+            ..Default::default()
+        };
+        let first = w[0].pos_ned_m;
+        assert!(m.update(&near(first, 0.7)).is_some_and(|r| r.via));
+        let mut m2 = Mission::from_world(&world, 0, 1.5, 0.3, 0.25);
+        while m2.target().is_some_and(|t| t.via) {
+            let p = m2.target().map(|t| t.pos_ned_m).unwrap_or_default();
+            m2.update(&near(p, 0.0));
+        }
+        let g = m2.target().map(|t| t.pos_ned_m).unwrap_or_default();
+        assert!(
+            m2.update(&near(g, 0.7)).is_none(),
+            "0.7 m is not at the goal"
+        );
+        assert!(m2.update(&near(g, 0.1)).is_some_and(|r| r.is_goal));
     }
 }

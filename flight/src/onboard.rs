@@ -667,6 +667,8 @@ pub async fn fly(
                             },
                             pos_ned_m: *p,
                             is_goal: i + 1 == n && !home,
+                            // The server's corners, passed as the mission's own are.
+                            via: i + 1 < n,
                         })
                         .collect();
                     event(

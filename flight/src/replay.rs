@@ -423,6 +423,8 @@ fn leg_from(m: &schema::Leg) -> Option<(u32, Vec<Waypoint>)> {
                 m.pos_ned_m[3 * i + 2],
             ],
             is_goal: m.is_goal[i],
+            // Logs from before pass-through corners have none.
+            via: m.via.get(i).copied().unwrap_or(false),
         })
         .collect();
     Some((m.id, w))

@@ -60,6 +60,9 @@ pub struct GraphConfig {
     pub clearance_m: f64,
     /// Grid spacing of the roadmap, metres.
     pub grid_m: f64,
+    /// A box whose top is at least this far below the lowest node's flight height is flown
+    /// over (a barrier, a crate), so it does not block, metres.
+    pub fly_over_m: f64,
 }
 
 impl Default for GraphConfig {
@@ -67,6 +70,7 @@ impl Default for GraphConfig {
         Self {
             clearance_m: 0.5,
             grid_m: 0.25,
+            fly_over_m: 0.3,
         }
     }
 }
@@ -137,8 +141,9 @@ pub struct FreeSpace {
 }
 
 impl FreeSpace {
-    /// Walls and obstacles of `world`, inflated by `clearance_m`.
-    pub fn new(world: &World, clearance_m: f64) -> Self {
+    /// Walls and obstacles of `world` that reach above `over_m` (metres up; platforms never
+    /// block), inflated by `clearance_m`.
+    pub fn new(world: &World, clearance_m: f64, over_m: f64) -> Self {
         let mut bounds = Rect {
             min: [f64::MAX; 2],
             max: [f64::MIN; 2],
@@ -149,7 +154,7 @@ impl FreeSpace {
                 bounds.min[k] = bounds.min[k].min(b.min_m[k]);
                 bounds.max[k] = bounds.max[k].max(b.max_m[k]);
             }
-            if b.kind != BoxKind::Platform {
+            if b.kind != BoxKind::Platform && b.max_m[2] > over_m {
                 rects.push(Rect {
                     min: [b.min_m[0] - clearance_m, b.min_m[1] - clearance_m],
                     max: [b.max_m[0] + clearance_m, b.max_m[1] + clearance_m],
@@ -220,6 +225,12 @@ impl WaypointGraph {
                 config.clearance_m
             )));
         }
+        if !(config.fly_over_m.is_finite() && config.fly_over_m >= 0.0) {
+            return Err(GraphError::Config(format!(
+                "fly_over_m {} must be a non-negative number",
+                config.fly_over_m
+            )));
+        }
         let mut nodes: Vec<Node> = world
             .goals
             .iter()
@@ -236,7 +247,17 @@ impl WaypointGraph {
             pos: Point::new(s.north_m, s.east_m),
             height_m: world.ground_height_m(s.north_m, s.east_m) + flight_height_m,
         }));
-        let free = FreeSpace::new(world, config.clearance_m);
+        // Flown over: boxes whose top is `fly_over_m` below the lowest flight height.
+        let lowest_m = nodes
+            .iter()
+            .map(|n| n.height_m)
+            .fold(f64::INFINITY, f64::min);
+        let over_m = if lowest_m.is_finite() {
+            lowest_m - config.fly_over_m
+        } else {
+            f64::NEG_INFINITY
+        };
+        let free = FreeSpace::new(world, config.clearance_m, over_m);
         if let Some(n) = nodes.iter().find(|n| !free.is_free(&n.pos)) {
             return Err(GraphError::Blocked(n.name.clone()));
         }
@@ -483,10 +504,30 @@ mod tests {
     use super::*;
 
     #[test]
+    fn a_barrier_below_the_flight_height_is_flown_over_and_a_wall_is_not() {
+        let map = |top: f64| {
+            World::from_toml(&format!(
+                "name = \"b\"\nfloor_height_m = 0.0\n\
+                 [[boxes]]\nname = \"room\"\nkind = \"wall\"\nmin_m = [-1.0, -4.0, 0.0]\nmax_m = [-0.9, 4.0, 2.4]\n\
+                 [[boxes]]\nname = \"far\"\nkind = \"wall\"\nmin_m = [6.0, -4.0, 0.0]\nmax_m = [6.1, 4.0, 2.4]\n\
+                 [[boxes]]\nname = \"across\"\nkind = \"wall\"\nmin_m = [2.0, -2.0, 0.0]\nmax_m = [2.2, 2.0, {top}]\n\
+                 [[goals]]\nname = \"g\"\npos_m = [4.0, 0.0, 1.5]\n\
+                 [[starts]]\nname = \"s\"\npos_m = [0.0, 0.0]\n"
+            ))
+            .expect("map")
+        };
+        let g = WaypointGraph::from_world(&map(0.9), &GraphConfig::default(), 1.5).expect("graph");
+        let (goal, start) = (g.index_of("g").expect("g"), g.index_of("s").expect("s"));
+        assert_eq!(g.path(start, goal).len(), 2, "0.6 m under the flight height: over it");
+        let g = WaypointGraph::from_world(&map(1.4), &GraphConfig::default(), 1.5).expect("graph");
+        assert!(g.path(start, goal).len() > 2, "0.1 m under it: round it");
+    }
+
+    #[test]
     fn paths_go_round_walls_and_are_near_the_true_shortest() {
         let w = World::default_arena();
         let g = WaypointGraph::from_world(&w, &GraphConfig::default(), 1.5).expect("graph");
-        let free = FreeSpace::new(&w, GraphConfig::default().clearance_m);
+        let free = FreeSpace::new(&w, GraphConfig::default().clearance_m, f64::NEG_INFINITY);
         let pad = g.index_of("pad").expect("pad");
         let room = g.index_of("room_platform").expect("room");
         let path = g.path(pad, room);
@@ -518,7 +559,7 @@ mod tests {
     fn a_route_from_a_point_mid_corridor_goes_round_the_divider() {
         let w = World::default_arena();
         let g = WaypointGraph::from_world(&w, &GraphConfig::default(), 1.5).expect("graph");
-        let free = FreeSpace::new(&w, GraphConfig::default().clearance_m);
+        let free = FreeSpace::new(&w, GraphConfig::default().clearance_m, f64::NEG_INFINITY);
         let room = g.index_of("room_platform").expect("room");
         let p = Point::new(5.0, 1.1);
         let path = g.route_from(p, room).expect("route");

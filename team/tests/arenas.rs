@@ -17,6 +17,7 @@ fn every_leg_of_a_generated_arena_is_connected() {
             &GraphConfig {
                 clearance_m: 0.4,
                 grid_m: 0.2,
+                fly_over_m: 0.3,
             },
             FLIGHT_HEIGHT_M,
         )

@@ -5,6 +5,11 @@
 //!
 //! After a collision or a timeout the run goes on from the map's start nearest the failed goal
 //! (a fresh take-off), so one failure costs one goal, not the rest of the run.
+//!
+//! Each goal is flown as the flight process's mission flies it (`flight::mission`): where the
+//! previous goal (or the start) cannot see it, through the corners of the map's waypoint
+//! graph, each passed within [`flight::mission::VIA_PASS_M`]. Every corner gets the
+//! environment's step budget; the attempt counts once, at the goal.
 
 use crate::env::{EnvConfig, EnvError, TrainEnv};
 use crate::reward::Outcome;
@@ -149,9 +154,20 @@ pub fn run_once(
     let mut total_t = 0.0;
     let mut env = TrainEnv::new(world.clone(), 0, config, seed)?;
     let mut restarts = 0u64;
+    let graph = flight::mission::graph_of(world, config.takeoff_height_m);
+    // Graph nodes: the goals in map order, then the starts.
+    let goal_node = |name: &str| world.goals.iter().position(|g| g.name == name);
+    let mut from = Some(world.goals.len());
     for (name, goal) in goals {
         score.attempts += 1;
-        env.set_goal(goal);
+        let vias = match (&graph, from, goal_node(name)) {
+            (Some(g), Some(a), Some(b)) => flight::mission::vias(g, a, b, goal[2]),
+            _ => Vec::new(),
+        };
+        let mut legs = vias.iter().copied().chain(std::iter::once(goal));
+        let mut target = legs.next().unwrap_or(goal);
+        let mut is_via = !vias.is_empty();
+        env.set_goal(target);
         let mut steps = 0u32;
         let mut clearance = env.observation().nearest().1;
         let outcome = loop {
@@ -159,6 +175,17 @@ pub fn run_once(
             steps += 1;
             let out = env.step(a).outcome;
             clearance = clearance.min(env.observation().nearest().1);
+            let passed = is_via
+                && (out == Some(Outcome::GoalReached)
+                    || env.observation().goal_range_m() < flight::mission::VIA_PASS_M);
+            if passed && out != Some(Outcome::Collision) {
+                if let Some(next) = legs.next() {
+                    target = next;
+                    is_via = target != goal;
+                    env.set_goal(target);
+                    continue;
+                }
+            }
             if let Some(o) = out {
                 break o;
             }
@@ -173,6 +200,7 @@ pub fn run_once(
             Outcome::GoalReached => {
                 score.goals += 1;
                 total_t += f64::from(steps) / config.decision_hz;
+                from = goal_node(name);
             }
             Outcome::Collision | Outcome::Timeout => {
                 if outcome == Outcome::Collision {
@@ -184,6 +212,7 @@ pub fn run_once(
                 restarts += 1;
                 let s = nearest_start(world, f64::from(goal[0]), f64::from(goal[1]));
                 env = TrainEnv::new(world.clone(), s, config, seed ^ (restarts << 32))?;
+                from = Some(world.goals.len() + s);
             }
         }
     }

@@ -650,6 +650,7 @@ impl Channels {
                         names: waypoints.iter().map(|w| w.name.clone()).collect(),
                         pos_ned_m: waypoints.iter().flat_map(|w| w.pos_ned_m).collect(),
                         is_goal: waypoints.iter().map(|w| w.is_goal).collect(),
+                        via: waypoints.iter().map(|w| w.via).collect(),
                     },
                     *t_ns,
                 );

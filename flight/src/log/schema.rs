@@ -255,6 +255,9 @@ pub struct Leg {
     /// Which waypoints are goals.
     #[prost(bool, repeated, tag = "5")]
     pub is_goal: Vec<bool>,
+    /// Which waypoints are pass-through corners.
+    #[prost(bool, repeated, tag = "6")]
+    pub via: Vec<bool>,
 }
 
 #[cfg(test)]
@@ -301,6 +304,7 @@ mod tests {
             names: vec!["a".into(), "home".into()],
             pos_ned_m: vec![1.0, 2.0, 3.0, 4.0, 5.0, 6.0],
             is_goal: vec![true, false],
+            via: vec![false, false],
         };
         assert!(round_trip(&l) == l);
         let t = Tick {
