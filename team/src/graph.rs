@@ -518,7 +518,11 @@ mod tests {
         };
         let g = WaypointGraph::from_world(&map(0.9), &GraphConfig::default(), 1.5).expect("graph");
         let (goal, start) = (g.index_of("g").expect("g"), g.index_of("s").expect("s"));
-        assert_eq!(g.path(start, goal).len(), 2, "0.6 m under the flight height: over it");
+        assert_eq!(
+            g.path(start, goal).len(),
+            2,
+            "0.6 m under the flight height: over it"
+        );
         let g = WaypointGraph::from_world(&map(1.4), &GraphConfig::default(), 1.5).expect("graph");
         assert!(g.path(start, goal).len() > 2, "0.1 m under it: round it");
     }
