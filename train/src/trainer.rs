@@ -460,10 +460,8 @@ impl Worker {
                 .clone()
         };
         let reverse = k % 2 == 1;
-        let route = validate::route(&world, reverse)
-            .into_iter()
-            .map(|(_, g)| g)
-            .collect();
+        // The legs a routed mission flies: the roadmap's corners are goals of their own here.
+        let route = validate::routed(&world, reverse, self.config.takeoff_height_m);
         let mut env = None;
         if self.randomise {
             // A drawn vehicle can drift into a wall while it takes off (PX4 does too, by up to

@@ -124,6 +124,25 @@ pub fn route(world: &World, reverse: bool) -> Vec<(&str, [f32; 3])> {
     goals
 }
 
+/// A route's goals, each preceded by the corners of the map's roadmap that a routed mission
+/// passes on its way there (as [`run_once`] flies them; none where the map has no graph):
+/// training on these flies the legs that a mission flies.
+pub fn routed(world: &World, reverse: bool, takeoff_height_m: f32) -> Vec<[f32; 3]> {
+    let graph = flight::mission::graph_of(world, takeoff_height_m);
+    // Graph nodes: the goals in map order, then the starts; every route starts at start 0.
+    let mut from = Some(world.goals.len());
+    let mut out = Vec::new();
+    for (name, goal) in route(world, reverse) {
+        let to = world.goals.iter().position(|g| g.name == name);
+        if let (Some(g), Some(a), Some(b)) = (&graph, from, to) {
+            out.extend(flight::mission::vias(g, a, b, goal[2]));
+        }
+        out.push(goal);
+        from = to;
+    }
+    out
+}
+
 /// Index of the start pose nearest `goal` (north, east).
 fn nearest_start(world: &World, n: f64, e: f64) -> usize {
     world
