@@ -45,6 +45,12 @@ pub fn graph_of(world: &World, takeoff_height_m: f32) -> Option<WaypointGraph> {
     })
 }
 
+/// The graph node of the map's start pose `start` (the graph numbers the goals in map order,
+/// then the starts; a goal's node is its index).
+pub fn start_node(world: &World, start: usize) -> usize {
+    world.goals.len() + start
+}
+
 /// The corners of the graph's path from node `from` to node `to`, at height `down_m` (NED),
 /// without the two ends; empty when the two see each other or either is unknown.
 pub fn vias(graph: &WaypointGraph, from: usize, to: usize, down_m: f32) -> Vec<[f32; 3]> {
@@ -57,6 +63,24 @@ pub fn vias(graph: &WaypointGraph, from: usize, to: usize, down_m: f32) -> Vec<[
         .iter()
         .map(|p| [p.north_m as f32, p.east_m as f32, down_m])
         .collect()
+}
+
+/// The corners on the way from graph node `from` to the map's goal called `name` (flown at
+/// `down_m`), and that goal's node; no corners without a graph or a known `from`.
+pub fn vias_to_goal(
+    graph: Option<&WaypointGraph>,
+    world: &World,
+    from: Option<usize>,
+    name: &str,
+    down_m: f32,
+) -> (Vec<[f32; 3]>, Option<usize>) {
+    // A goal's graph node is its index in the map.
+    let node = world.goals.iter().position(|g| g.name == name);
+    let corners = match (graph, from, node) {
+        (Some(g), Some(a), Some(b)) => vias(g, a, b, down_m),
+        _ => Vec::new(),
+    };
+    (corners, node)
 }
 
 /// Progress through the waypoints.
@@ -83,7 +107,6 @@ impl Mission {
         } else {
             0
         };
-        let goal_count = world.goals.len();
         // (waypoint, its graph node): the goals, the way back, home.
         let mut stops: Vec<(Waypoint, usize)> = world
             .goals
@@ -129,11 +152,10 @@ impl Mission {
                 is_goal: false,
                 via: false,
             };
-            stops.push((w, goal_count + start_index));
+            stops.push((w, start_node(world, start_index)));
         }
-        // Graph nodes: the goals in map order, then the starts.
         let graph = graph_of(world, takeoff_height_m);
-        let mut from = goal_count + start_index;
+        let mut from = start_node(world, start_index);
         let mut waypoints = Vec::new();
         for (w, node) in stops {
             if let Some(g) = &graph {

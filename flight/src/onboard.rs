@@ -352,7 +352,10 @@ pub async fn fly(
         if refused > 0 {
             // Measured: PX4 v1.16 neither signs nor checks signatures (README, Signing).
             bail!(
-                "no vehicle on the MAVLink link: {refused} frame(s) came unsigned or wrongly                  signed and were refused. An autopilot that does not sign (PX4 v1.16) cannot be                  flown with vehicle.signing_key_file set; provision the key to it, or leave the                  key out on a link that no one else can reach"
+                "no vehicle on the MAVLink link: {refused} frame(s) came unsigned or wrongly \
+                 signed and were refused. An autopilot that does not sign (PX4 v1.16) cannot be \
+                 flown with vehicle.signing_key_file set; provision the key to it, or leave the \
+                 key out on a link that no one else can reach"
             );
         }
         return Err(anyhow::Error::new(e).context("no vehicle on the MAVLink link"));

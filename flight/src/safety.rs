@@ -191,10 +191,6 @@ impl SafetyLayer {
         )
     }
 
-    /// The scan sector closest once the vehicle has braked: each range shortened by the speed
-    /// towards it times `braking_time_s`. A vehicle sliding sideways into a wall (PX4 SIH lags
-    /// its velocity command by about half a second) is caught before the wall is within reach,
-    /// not after; one at rest sees the plain nearest range.
     /// The fastest horizontal speed along `dir_body` (forward, right; any length) from which a
     /// coast of `link_loss_coast_s` and a failsafe stop end with the centre still
     /// `link_loss_clearance_m` from every scan return, m/s.
@@ -227,6 +223,10 @@ impl SafetyLayer {
         a * ((t * t + 2.0 * free_m / a).sqrt() - t)
     }
 
+    /// The scan sector closest once the vehicle has braked: each range shortened by the speed
+    /// towards it times `braking_time_s`. A vehicle sliding sideways into a wall (PX4 SIH lags
+    /// its velocity command by about half a second) is caught before the wall is within reach,
+    /// not after; one at rest sees the plain nearest range.
     fn nearest_after_braking(&self, obs: &Observation, vel_body_m_s: [f32; 2]) -> (usize, f32) {
         let [vf, vr] = vel_body_m_s;
         let vel_ok = vf.is_finite() && vr.is_finite();

@@ -15,6 +15,16 @@ struct Harness {
 }
 
 impl Harness {
+    /// A disarmed vehicle in `world`, one onboard link, a ground station as system 255.
+    fn new(world: World) -> Self {
+        Self {
+            sim: Sim::new(world, SimConfig::default()).expect("sim"),
+            ep: Endpoint::new(1, &[LinkKind::Onboard], FlightMode::Hold),
+            enc: Encoder::new(255, 190),
+            acks: Vec::new(),
+        }
+    }
+
     fn send(&mut self, msg: MavMessage) {
         let mut buf = Vec::new();
         self.enc.encode(&msg, &mut buf);
@@ -89,14 +99,7 @@ fn lockstep_flight_advances_only_when_stepped() {
         "name = \"open\"\nfloor_height_m = 0.0\n[[starts]]\nname = \"s\"\npos_m = [0.0, 0.0]\n",
     )
     .expect("map");
-    let sim = Sim::new(world, SimConfig::default()).expect("sim");
-    let ep = Endpoint::new(1, &[LinkKind::Onboard], FlightMode::Hold);
-    let mut h = Harness {
-        sim,
-        ep,
-        enc: Encoder::new(255, 190),
-        acks: Vec::new(),
-    };
+    let mut h = Harness::new(world);
     let wall = std::time::Instant::now();
     let arm = [1.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0];
     // As PX4 SIH: pre-arm checks fail for the first seconds after boot.
@@ -171,14 +174,7 @@ fn lockstep_flight_advances_only_when_stepped() {
 /// (measured on SIH with `scripts/signing_probe.py`). The stand-in without a key does the same.
 #[test]
 fn without_a_key_setup_signing_is_ignored_as_px4_v1_16_does() {
-    let sim = Sim::new(World::default_arena(), SimConfig::default()).expect("sim");
-    let ep = Endpoint::new(1, &[LinkKind::Onboard], FlightMode::Hold);
-    let mut h = Harness {
-        sim,
-        ep,
-        enc: Encoder::new(255, 190),
-        acks: Vec::new(),
-    };
+    let mut h = Harness::new(World::default_arena());
     h.send(MavMessage::SETUP_SIGNING(SETUP_SIGNING_DATA {
         initial_timestamp: 1,
         target_system: 1,

@@ -129,16 +129,15 @@ pub fn route(world: &World, reverse: bool) -> Vec<(&str, [f32; 3])> {
 /// training on these flies the legs that a mission flies.
 pub fn routed(world: &World, reverse: bool, takeoff_height_m: f32) -> Vec<[f32; 3]> {
     let graph = flight::mission::graph_of(world, takeoff_height_m);
-    // Graph nodes: the goals in map order, then the starts; every route starts at start 0.
-    let mut from = Some(world.goals.len());
+    // Every route takes off from start 0.
+    let mut from = Some(flight::mission::start_node(world, 0));
     let mut out = Vec::new();
     for (name, goal) in route(world, reverse) {
-        let to = world.goals.iter().position(|g| g.name == name);
-        if let (Some(g), Some(a), Some(b)) = (&graph, from, to) {
-            out.extend(flight::mission::vias(g, a, b, goal[2]));
-        }
+        let (corners, node) =
+            flight::mission::vias_to_goal(graph.as_ref(), world, from, name, goal[2]);
+        out.extend(corners);
         out.push(goal);
-        from = to;
+        from = node;
     }
     out
 }
@@ -174,15 +173,11 @@ pub fn run_once(
     let mut env = TrainEnv::new(world.clone(), 0, config, seed)?;
     let mut restarts = 0u64;
     let graph = flight::mission::graph_of(world, config.takeoff_height_m);
-    // Graph nodes: the goals in map order, then the starts.
-    let goal_node = |name: &str| world.goals.iter().position(|g| g.name == name);
-    let mut from = Some(world.goals.len());
+    let mut from = Some(flight::mission::start_node(world, 0));
     for (name, goal) in goals {
         score.attempts += 1;
-        let vias = match (&graph, from, goal_node(name)) {
-            (Some(g), Some(a), Some(b)) => flight::mission::vias(g, a, b, goal[2]),
-            _ => Vec::new(),
-        };
+        let (vias, node) =
+            flight::mission::vias_to_goal(graph.as_ref(), world, from, name, goal[2]);
         let mut legs = vias.iter().copied().chain(std::iter::once(goal));
         let mut target = legs.next().unwrap_or(goal);
         let mut is_via = !vias.is_empty();
@@ -219,7 +214,7 @@ pub fn run_once(
             Outcome::GoalReached => {
                 score.goals += 1;
                 total_t += f64::from(steps) / config.decision_hz;
-                from = goal_node(name);
+                from = node;
             }
             Outcome::Collision | Outcome::Timeout => {
                 if outcome == Outcome::Collision {
@@ -231,7 +226,7 @@ pub fn run_once(
                 restarts += 1;
                 let s = nearest_start(world, f64::from(goal[0]), f64::from(goal[1]));
                 env = TrainEnv::new(world.clone(), s, config, seed ^ (restarts << 32))?;
-                from = Some(world.goals.len() + s);
+                from = Some(flight::mission::start_node(world, s));
             }
         }
     }
