@@ -2,11 +2,18 @@
 # A team mission on the bundled team arena: N vehicles (1 or 2) in one SITL world, the
 # allocation server, one flight process per vehicle. Prints the server's timed events.
 # Usage: scripts/team_mission.sh N [team server options, e.g. --allocator matching]
+# Environment: PROFILE=release builds and runs the release binaries; FLIGHT_ARGS are passed
+# to every flight process (e.g. FLIGHT_ARGS="--policy runs/c1/best/manifest.json").
 set -euo pipefail
 cd "$(dirname "$0")/.."
 N=${1:-2}; shift || true
-cargo build -q -p launcher -p flight -p team
-B=target/debug
+PROFILE=${PROFILE:-debug}
+if [ "$PROFILE" = release ]; then
+  cargo build -q --release -p launcher -p flight -p team
+else
+  cargo build -q -p launcher -p flight -p team
+fi
+B=target/$PROFILE
 M=world/maps/team_arena.toml
 OUT=$(mktemp -d)
 ids=$(seq -s, 51 $((50 + N)))
@@ -19,7 +26,8 @@ flights=()
 for k in $(seq 1 "$N"); do
   id=$((50 + k))
   $B/flight run --system-id $id --map $M --team-server 127.0.0.1:14750 \
-    --log-dir "$OUT/v$id" --summary-json "$OUT/v$id.json" >"$OUT/v$id.out" 2>"$OUT/v$id.err" &
+    --log-dir "$OUT/v$id" --summary-json "$OUT/v$id.json" ${FLIGHT_ARGS:-} \
+    >"$OUT/v$id.out" 2>"$OUT/v$id.err" &
   flights+=($!)
 done
 for p in "${flights[@]}"; do wait "$p" || echo "a flight process failed (see $OUT)"; done

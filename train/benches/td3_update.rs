@@ -1,7 +1,8 @@
 //! TD3 update cost: one update (batch 128 sampled from a filled replay buffer, both critics,
 //! the delayed actor step and the target updates every second update) of the `dense` networks,
 //! on one core: the trainer's batched learner (`train::td3`, over `policy::net::batch`) and the
-//! candle implementation it replaced (`tests/reference`), in the same process, alternating.
+//! candle implementation it replaced (`tests/reference`), in the same process, alternating;
+//! then the batched update with the convolution actor (`default` variant).
 //!
 //! Run: `cargo bench -p train --bench td3_update`. Results go in docs/benchmarks.md.
 
@@ -92,4 +93,23 @@ fn main() {
         1e6 / b
     );
     println!("  candle / batched: {:.1}x", b / a);
+    // The convolution actor (`default` variant, dense critics), ours only: candle's TD3 here
+    // is the dense one.
+    let conv = variant("default").expect("default variant");
+    let mut c = Td3::new(&conv, params, &mut Rng::new(1)).expect("conv td3");
+    for _ in 0..10 {
+        c.update(&replay, &mut rng_a);
+    }
+    let mut c_us = Vec::new();
+    for _ in 0..ROUNDS * PER_ROUND / 4 {
+        let t = Instant::now();
+        c.update(&replay, &mut rng_a);
+        c_us.push(t.elapsed().as_secs_f64() * 1e6);
+    }
+    let cm = median(&mut c_us);
+    println!(
+        "  batched, convolution actor (default variant, dense critics): median {cm:.0} us, p90 {:.0} us, {:.1}x the dense update",
+        c_us[c_us.len() * 9 / 10],
+        cm / a
+    );
 }

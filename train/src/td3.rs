@@ -9,7 +9,7 @@
 //! Noise comes from the caller's seeded generator, so a seeded run repeats.
 
 use policy::net::batch::{Adam, BatchError, BatchNet, Role, Tape, ACTION_LEN};
-use policy::net::init::NamedTensor;
+use policy::net::init::{self, NamedTensor};
 use policy::net::{Architecture, INPUT_LEN};
 use serde::Deserialize;
 use world::rng::Rng;
@@ -212,13 +212,23 @@ impl Td3 {
     pub fn new(arch: &Architecture, params: Td3Params, rng: &mut Rng) -> Result<Self, Td3Error> {
         let mut uniform = |lo: f64, hi: f64| rng.uniform(lo, hi);
         let actor = BatchNet::new(arch, Role::Actor, &mut uniform)?;
-        let q1 = BatchNet::new(arch, Role::Critic, &mut uniform)?;
-        let q2 = BatchNet::new(arch, Role::Critic, &mut uniform)?;
+        // The critics never fly. For an actor with convolutions they are the dense variant:
+        // convolution critics would run four of the five networks of an update through the
+        // stems (about 15 times the dense cost per update), for a value estimate only.
+        let critic_arch = if actor.has_convolutions() {
+            init::variant("dense").ok_or(Td3Error::Net(BatchError::Unsupported(
+                "no dense variant for the critics",
+            )))?
+        } else {
+            arch.clone()
+        };
+        let q1 = BatchNet::new(&critic_arch, Role::Critic, &mut uniform)?;
+        let q2 = BatchNet::new(&critic_arch, Role::Critic, &mut uniform)?;
         // The targets' own draws are overwritten, but still taken, so a seed gives the same
         // networks as it always did.
         let _ = BatchNet::new(arch, Role::Actor, &mut uniform)?;
-        let _ = BatchNet::new(arch, Role::Critic, &mut uniform)?;
-        let _ = BatchNet::new(arch, Role::Critic, &mut uniform)?;
+        let _ = BatchNet::new(&critic_arch, Role::Critic, &mut uniform)?;
+        let _ = BatchNet::new(&critic_arch, Role::Critic, &mut uniform)?;
         let scratch = Scratch {
             g_actor: vec![0.0; actor.params.len()],
             g_q1: vec![0.0; q1.params.len()],

@@ -187,7 +187,13 @@ fn a_resume_refuses_a_checkpoint_of_another_reward() {
 
 #[test]
 fn exported_actor_matches_the_embedded_inference() {
-    let arch = variant("dense").expect("variant");
+    for name in ["dense", "default"] {
+        exported_actor_matches(name);
+    }
+}
+
+fn exported_actor_matches(name: &str) {
+    let arch = variant(name).expect("variant");
     let mut rng = Rng::new(3);
     let td3 = Td3::new(&arch, params(), &mut rng).expect("td3");
     let norm = normalisation(true);
@@ -227,7 +233,7 @@ fn exported_actor_matches_the_embedded_inference() {
             worst = worst.max((a[k] - b[k]).abs());
         }
     }
-    assert!(worst < 1e-5, "largest difference {worst}");
+    assert!(worst < 1e-5, "{name}: largest difference {worst}");
     // Not a degenerate comparison: the outputs vary with the observation.
     assert!(ours.iter().any(|a| (a[0] - ours[0][0]).abs() > 1e-4));
 }

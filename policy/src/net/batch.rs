@@ -1,5 +1,14 @@
-//! Batched forward and backward passes of dense-branch `sar_actor` networks: the actor that
-//! flies, and TD3's critics (the same branches, with the action joined at the fusion stage).
+//! Batched forward and backward passes of `sar_actor` networks: the actor that flies, and
+//! TD3's critics (the same branches, with the action joined at the fusion stage).
+//!
+//! Convolution blocks ("same" convolutions, stride 1, LeakyReLU, a max-pool by 2 per block)
+//! run as im2col patches through the same dense layer code, activations laid out
+//! `[row][position][channel]`; the last block's output is flattened channel-major, as the
+//! single-sample forward flattens it. Batch norm is held at the identity while training (its
+//! exported statistics are mean 0, variance `1 - eps`, scale 1, shift 0, so folding leaves
+//! the convolution as trained): TD3's batches come from a replay buffer of old states, whose
+//! statistics are not those the actor sees in flight, and the shift and scale a trained batch
+//! norm would learn are the convolution's own bias and weights again.
 //!
 //! What the trainer learns with. Parameters live in one flat vector, in the tensor order and
 //! PyTorch layout (`[out][in]`) of the safetensors that [`super::load`] reads, so an optimiser
@@ -32,9 +41,9 @@ pub enum Role {
 #[derive(Debug, thiserror::Error, PartialEq, Eq)]
 #[non_exhaustive]
 pub enum BatchError {
-    /// Only dense-branch `sar_actor` networks have batched passes (no convolutions, no batch
-    /// norm, the observation's input sizes).
-    #[error("batched training needs a sar_actor without convolutions or batch norm whose inputs match the observation (variant \"dense\"); {0}")]
+    /// Only `sar_actor` networks whose inputs match the observation, with one input channel
+    /// per image, have batched passes.
+    #[error("batched training needs a sar_actor whose inputs match the observation (variants \"dense\", \"default\"); {0}")]
     Unsupported(&'static str),
     /// A tensor given to [`BatchNet::import`] is missing or has the wrong size.
     #[error("tensor `{0}` is missing or has the wrong size")]
@@ -58,16 +67,62 @@ struct Layer {
     act: Act,
 }
 
-/// A dense-branch network with flat parameters.
+/// One stage of a convolution stem; activations are `[row][position][channel]` over an
+/// `h x w` grid (`h = 1` for the LiDAR's 1-D signal).
+#[derive(Debug, Clone, Copy)]
+enum Stage {
+    /// "Same" convolution, stride 1, kernel `kh x kw`: a dense layer (`n_in = c_in kh kw`,
+    /// LeakyReLU) over each position's patch.
+    Conv {
+        layer: Layer,
+        c_in: usize,
+        h: usize,
+        w: usize,
+        kh: usize,
+        kw: usize,
+    },
+    /// Max-pool by `ph x 2`, stride the same (odd edges dropped).
+    Pool {
+        c: usize,
+        h: usize,
+        w: usize,
+        ph: usize,
+    },
+}
+
+impl Stage {
+    /// Values per row going in.
+    fn in_len(&self) -> usize {
+        match *self {
+            Stage::Conv { c_in, h, w, .. } => c_in * h * w,
+            Stage::Pool { c, h, w, .. } => c * h * w,
+        }
+    }
+
+    /// Positions and channels per row coming out.
+    fn out_dims(&self) -> (usize, usize) {
+        match *self {
+            Stage::Conv { layer, h, w, .. } => (h * w, layer.n_out),
+            Stage::Pool { c, h, w, ph } => ((h / ph) * (w / 2), c),
+        }
+    }
+}
+
+/// A `sar_actor`-family network with flat parameters.
 #[derive(Debug, Clone)]
 pub struct BatchNet {
     role: Role,
+    /// Convolution stems of the depth and LiDAR branches (empty: the branch is dense from its
+    /// input; the state branch never has one).
+    stems: [Vec<Stage>; 3],
     /// Depth, LiDAR and state branches (tanh), then fusion (LeakyReLU) and the head.
     branches: [Vec<Layer>; 3],
     fusion: Vec<Layer>,
     /// Every parameter, in [`BatchNet::names`] order.
     pub params: Vec<f32>,
     names: Vec<(String, Vec<usize>, usize)>,
+    /// Batch-norm tensors held at the identity: exported, never trained.
+    fixed: Vec<NamedTensor>,
 }
 
 /// Where each branch reads its input in a row of [`INPUT_LEN`] values.
@@ -92,6 +147,7 @@ impl BatchNet {
         let Architecture::SarActor {
             leaky_relu_slope,
             batch_norm,
+            bn_eps,
             depth,
             lidar,
             state,
@@ -107,9 +163,14 @@ impl BatchNet {
                 "leaky_relu_slope must be in (0, 1]",
             ));
         }
-        if *batch_norm || !depth.blocks.is_empty() || !lidar.blocks.is_empty() {
+        if depth.channels != 1 || lidar.channels != 1 {
+            return Err(BatchError::Unsupported("images must have one channel"));
+        }
+        if (!depth.blocks.is_empty() && depth.fc.is_empty())
+            || (!lidar.blocks.is_empty() && lidar.fc.is_empty())
+        {
             return Err(BatchError::Unsupported(
-                "this one has convolution blocks or batch norm",
+                "a branch with convolutions needs a dense layer after them",
             ));
         }
         if depth.channels * depth.height * depth.width != BRANCH_INPUT[0].1
@@ -122,13 +183,16 @@ impl BatchNet {
         }
         let mut params = Vec::new();
         let mut names = Vec::new();
-        let mut layer = |name: String, n_in: usize, n_out: usize, act: Act| {
+        let mut fixed = Vec::new();
+        // PyTorch's default initialisation of a convolution is the same bound over its fan-in.
+        let mut layer = |name: String, shape: Vec<usize>, act: Act| {
+            let (n_out, n_in) = (shape[0], shape[1..].iter().product::<usize>());
             let k = 1.0 / (n_in as f64).sqrt();
             let w = params.len();
             params.extend((0..n_in * n_out).map(|_| uniform(-k, k) as f32));
             let b = params.len();
             params.extend((0..n_out).map(|_| uniform(-k, k) as f32));
-            names.push((format!("{name}.weight"), vec![n_out, n_in], w));
+            names.push((format!("{name}.weight"), shape, w));
             names.push((format!("{name}.bias"), vec![n_out], b));
             Layer {
                 n_in,
@@ -138,16 +202,75 @@ impl BatchNet {
                 act,
             }
         };
+        let leaky = Act::Leaky(*leaky_relu_slope);
+        let mut stems: [Vec<Stage>; 3] = Default::default();
+        // (blocks, 2-D, kernel height, kernel width, grid height, grid width)
+        let grids = [
+            (
+                &depth.blocks,
+                true,
+                depth.kernel,
+                depth.kernel,
+                depth.height,
+                depth.width,
+            ),
+            (&lidar.blocks, false, 1, lidar.kernel, 1, lidar.length),
+        ];
+        let mut flat_len = [BRANCH_INPUT[0].1, BRANCH_INPUT[1].1, BRANCH_INPUT[2].1];
+        for (i, &(blocks, two_d, kh, kw, mut h, mut w)) in grids.iter().enumerate() {
+            if kh % 2 == 0 || kw % 2 == 0 {
+                return Err(BatchError::Unsupported("kernels must be odd"));
+            }
+            let ph = if two_d { 2 } else { 1 };
+            let mut c = 1;
+            for (bi, block) in blocks.iter().enumerate() {
+                for (ci, &co) in block.iter().enumerate() {
+                    let name = format!("{}.block{bi}.conv{ci}", BRANCH_NAMES[i]);
+                    // PyTorch's weight shapes: [out][in][kh][kw], [out][in][k] in 1-D.
+                    let shape = if two_d {
+                        vec![co, c, kh, kw]
+                    } else {
+                        vec![co, c, kw]
+                    };
+                    let l = layer(name.clone(), shape, leaky);
+                    if *batch_norm {
+                        for (s, v) in [
+                            ("weight", 1.0),
+                            ("bias", 0.0),
+                            ("running_mean", 0.0),
+                            ("running_var", 1.0 - *bn_eps),
+                        ] {
+                            fixed.push((format!("{name}.bn.{s}"), vec![co], vec![v; co]));
+                        }
+                    }
+                    stems[i].push(Stage::Conv {
+                        layer: l,
+                        c_in: c,
+                        h,
+                        w,
+                        kh,
+                        kw,
+                    });
+                    c = co;
+                }
+                stems[i].push(Stage::Pool { c, h, w, ph });
+                h /= ph;
+                w /= 2;
+                if h == 0 || w == 0 {
+                    return Err(BatchError::Unsupported("an input pooled to nothing"));
+                }
+            }
+            flat_len[i] = c * h * w;
+        }
         let widths = [&depth.fc, &lidar.fc, &state.fc];
         let mut branches: [Vec<Layer>; 3] = Default::default();
         let mut fusion_in = if role == Role::Critic { ACTION_LEN } else { 0 };
         for (i, fc) in widths.iter().enumerate() {
-            let mut n_in = BRANCH_INPUT[i].1;
+            let mut n_in = flat_len[i];
             for (j, &o) in fc.iter().enumerate() {
                 branches[i].push(layer(
                     format!("{}.fc{j}", BRANCH_NAMES[i]),
-                    n_in,
-                    o,
+                    vec![o, n_in],
                     Act::Tanh,
                 ));
                 n_in = o;
@@ -158,20 +281,22 @@ impl BatchNet {
         let mut n_in = fusion_in;
         for (j, &o) in fusion.iter().enumerate() {
             let act = Act::Leaky(*leaky_relu_slope);
-            fusion_layers.push(layer(format!("fusion.fc{j}"), n_in, o, act));
+            fusion_layers.push(layer(format!("fusion.fc{j}"), vec![o, n_in], act));
             n_in = o;
         }
         let (out, act) = match role {
             Role::Actor => (3, Act::Tanh),
             Role::Critic => (1, Act::Linear),
         };
-        fusion_layers.push(layer("head".into(), n_in, out, act));
+        fusion_layers.push(layer("head".into(), vec![out, n_in], act));
         Ok(Self {
             role,
+            stems,
             branches,
             fusion: fusion_layers,
             params,
             names,
+            fixed,
         })
     }
 
@@ -192,9 +317,16 @@ impl BatchNet {
             .map(|(n, s, _)| (n.as_str(), s.as_slice()))
     }
 
-    /// The parameters as named tensors (PyTorch layout), ready for `init::to_safetensors`.
+    /// Whether a branch has convolutions.
+    pub fn has_convolutions(&self) -> bool {
+        self.stems.iter().any(|s| !s.is_empty())
+    }
+
+    /// The parameters as named tensors (PyTorch layout), with the identity batch norms, ready
+    /// for `init::to_safetensors`.
     pub fn export(&self) -> Vec<NamedTensor> {
-        self.names
+        let mut v: Vec<NamedTensor> = self
+            .names
             .iter()
             .map(|(n, shape, off)| {
                 let len: usize = shape.iter().product();
@@ -204,7 +336,9 @@ impl BatchNet {
                     self.params[*off..off + len].to_vec(),
                 )
             })
-            .collect()
+            .collect();
+        v.extend(self.fixed.iter().cloned());
+        v
     }
 
     /// Sets every parameter from `get(prefix + name)`.
@@ -252,10 +386,15 @@ impl BatchNet {
         let mut col = 0;
         for (i, layers) in self.branches.iter().enumerate() {
             let (start, _) = BRANCH_INPUT[i];
+            let stem = !self.stems[i].is_empty();
+            if stem {
+                self.stem_forward(i, &x[start..], rows, tape);
+            }
             for (j, l) in layers.iter().enumerate() {
                 let (prev, rest) = tape.branch_out[i].split_at_mut(j);
                 let out = &mut rest[0];
                 match prev.last() {
+                    None if stem => self.layer_forward(l, &tape.flat[i], l.n_in, rows, out),
                     None => self.layer_forward(l, &x[start..], INPUT_LEN, rows, out),
                     Some(h) => self.layer_forward(l, h, l.n_in, rows, out),
                 }
@@ -349,16 +488,21 @@ impl BatchNet {
                 );
             }
             col += emb;
+            let stem = !self.stems[i].is_empty();
             for j in (0..layers.len()).rev() {
                 let l = &layers[j];
                 let (d_prev, d_rest) = tape.d_branch[i].split_at_mut(j);
-                let (input, ld): (&[f32], usize) = if j == 0 {
-                    (&x[BRANCH_INPUT[i].0..], INPUT_LEN)
-                } else {
-                    (&tape.branch_out[i][j - 1], l.n_in)
+                let (input, ld): (&[f32], usize) = match j {
+                    0 if stem => (&tape.flat[i], l.n_in),
+                    0 => (&x[BRANCH_INPUT[i].0..], INPUT_LEN),
+                    _ => (&tape.branch_out[i][j - 1], l.n_in),
                 };
-                // The observation needs no gradient.
-                let d_in = d_prev.last_mut().map(|d| &mut d[..]);
+                // The observation needs no gradient; a convolution stem's output does.
+                let d_in = match d_prev.last_mut() {
+                    Some(d) => Some(&mut d[..]),
+                    None if stem => Some(&mut tape.d_flat[i][..]),
+                    None => None,
+                };
                 self.layer_backward(
                     l,
                     input,
@@ -369,6 +513,122 @@ impl BatchNet {
                     Some(&mut *grads),
                     d_in,
                 );
+            }
+            if stem {
+                self.stem_backward(i, rows, tape, grads);
+            }
+        }
+    }
+
+    /// Runs branch `i`'s convolution stem on its input `x` (row stride [`INPUT_LEN`], one
+    /// channel) and leaves the result flattened channel-major in `tape.flat[i]`.
+    fn stem_forward(&self, i: usize, x: &[f32], rows: usize, tape: &mut Tape) {
+        let stages = &self.stems[i];
+        let bufs = &mut tape.stem[i];
+        for (s, stage) in stages.iter().enumerate() {
+            let (prev, rest) = bufs.split_at_mut(s);
+            let cur = &mut rest[0];
+            let (src, stride): (&[f32], usize) = match prev.last() {
+                Some(p) => (&p.out, stage.in_len()),
+                None => (x, INPUT_LEN),
+            };
+            match *stage {
+                Stage::Conv {
+                    layer,
+                    c_in,
+                    h,
+                    w,
+                    kh,
+                    kw,
+                } => {
+                    im2col(src, stride, rows, c_in, (h, w), (kh, kw), &mut cur.col);
+                    self.layer_forward(&layer, &cur.col, layer.n_in, rows * h * w, &mut cur.out);
+                }
+                Stage::Pool { c, h, w, ph } => {
+                    maxpool(src, stride, rows, c, (h, w), ph, &mut cur.out, &mut cur.arg);
+                }
+            }
+        }
+        let Some((last, out)) = stages.last().zip(bufs.last()) else {
+            return;
+        };
+        let (p, c) = last.out_dims();
+        let flat = &mut tape.flat[i];
+        for r in 0..rows {
+            let (src, dst) = (&out.out[r * p * c..], &mut flat[r * p * c..]);
+            for pos in 0..p {
+                for ch in 0..c {
+                    dst[ch * p + pos] = src[pos * c + ch];
+                }
+            }
+        }
+    }
+
+    /// Back-propagates `tape.d_flat[i]` through branch `i`'s stem, adding nothing to the
+    /// input (the observation needs no gradient).
+    fn stem_backward(&self, i: usize, rows: usize, tape: &mut Tape, grads: &mut [f32]) {
+        let stages = &self.stems[i];
+        let bufs = &mut tape.stem[i];
+        let (Some(last), Some(out)) = (stages.last(), bufs.last_mut()) else {
+            return;
+        };
+        let (p, c) = last.out_dims();
+        let d_flat = &tape.d_flat[i];
+        for r in 0..rows {
+            let (src, dst) = (&d_flat[r * p * c..], &mut out.d_out[r * p * c..]);
+            for pos in 0..p {
+                for ch in 0..c {
+                    dst[pos * c + ch] = src[ch * p + pos];
+                }
+            }
+        }
+        for (s, stage) in stages.iter().enumerate().rev() {
+            let (prev, rest) = bufs.split_at_mut(s);
+            let StageBuf {
+                col,
+                out,
+                d_out,
+                d_col,
+                arg,
+            } = &mut rest[0];
+            match *stage {
+                Stage::Conv {
+                    layer,
+                    c_in,
+                    h,
+                    w,
+                    kh,
+                    kw,
+                } => {
+                    let d_x = prev.last_mut();
+                    let n = rows * h * w;
+                    self.layer_backward(
+                        &layer,
+                        col,
+                        layer.n_in,
+                        n,
+                        out,
+                        d_out,
+                        Some(&mut *grads),
+                        d_x.is_some().then_some(&mut d_col[..]),
+                    );
+                    if let Some(d_x) = d_x {
+                        col2im(d_col, rows, c_in, (h, w), (kh, kw), &mut d_x.d_out);
+                    }
+                }
+                Stage::Pool { .. } => {
+                    // A pool always follows a convolution.
+                    let Some(d_x) = prev.last_mut() else { continue };
+                    let in_len = stage.in_len();
+                    let (po, c) = stage.out_dims();
+                    d_x.d_out[..rows * in_len].fill(0.0);
+                    for r in 0..rows {
+                        let base = r * po * c;
+                        for k in base..base + po * c {
+                            d_x.d_out[r * in_len + arg[k] as usize] += d_out[k];
+                        }
+                    }
+                }
             }
         }
     }
@@ -461,10 +721,28 @@ impl BatchNet {
     }
 }
 
+/// Buffers of one convolution-stem stage.
+#[derive(Debug, Default)]
+struct StageBuf {
+    /// A convolution's im2col patches, `[row][position][patch]`.
+    col: Vec<f32>,
+    /// Output, `[row][position][channel]`.
+    out: Vec<f32>,
+    /// Gradient of the output (pre-activation after the backward pass).
+    d_out: Vec<f32>,
+    /// Gradient of the patches.
+    d_col: Vec<f32>,
+    /// A pool's chosen input, as an index into its row.
+    arg: Vec<u32>,
+}
+
 /// Activations and gradient buffers of one network for one batch size.
 #[derive(Debug, Default)]
 pub struct Tape {
     rows: usize,
+    stem: [Vec<StageBuf>; 3],
+    flat: [Vec<f32>; 3],
+    d_flat: [Vec<f32>; 3],
     branch_out: [Vec<Vec<f32>>; 3],
     d_branch: [Vec<Vec<f32>>; 3],
     concat: Vec<f32>,
@@ -488,6 +766,30 @@ impl Tape {
         for i in 0..3 {
             size(&mut self.branch_out[i], &net.branches[i]);
             size(&mut self.d_branch[i], &net.branches[i]);
+            let stages = &net.stems[i];
+            self.stem[i].resize_with(stages.len(), StageBuf::default);
+            for (b, st) in self.stem[i].iter_mut().zip(stages) {
+                let (p, c) = st.out_dims();
+                grow(&mut b.out, rows * p * c);
+                grow(&mut b.d_out, rows * p * c);
+                match *st {
+                    Stage::Conv { layer, .. } => {
+                        grow(&mut b.col, rows * p * layer.n_in);
+                        grow(&mut b.d_col, rows * p * layer.n_in);
+                    }
+                    Stage::Pool { .. } => {
+                        if b.arg.len() < rows * p * c {
+                            b.arg.resize(rows * p * c, 0);
+                        }
+                    }
+                }
+            }
+            let flat = stages.last().map_or(0, |st| {
+                let (p, c) = st.out_dims();
+                p * c
+            });
+            grow(&mut self.flat[i], rows * flat);
+            grow(&mut self.d_flat[i], rows * flat);
         }
         size(&mut self.fusion_out, &net.fusion);
         size(&mut self.d_fusion, &net.fusion);
@@ -495,6 +797,120 @@ impl Tape {
         for b in [&mut self.concat, &mut self.d_concat] {
             if b.len() < rows * fusion_in {
                 b.resize(rows * fusion_in, 0.0);
+            }
+        }
+    }
+}
+
+/// Grows `v` to at least `n` zeros (never shrinks, so a tape allocates only once).
+fn grow(v: &mut Vec<f32>, n: usize) {
+    if v.len() < n {
+        v.resize(n, 0.0);
+    }
+}
+
+/// Patches of a "same" convolution: `src` rows (stride `stride`) of `[position][channel]`
+/// over an `h x w` grid, to `col` rows of `[position][c_in][kh][kw]`, zero outside the grid.
+fn im2col(
+    src: &[f32],
+    stride: usize,
+    rows: usize,
+    c_in: usize,
+    (h, w): (usize, usize),
+    (kh, kw): (usize, usize),
+    col: &mut [f32],
+) {
+    let k = c_in * kh * kw;
+    let (py, px) = (kh / 2, kw / 2);
+    for r in 0..rows {
+        let s = &src[r * stride..];
+        for y in 0..h {
+            for x in 0..w {
+                let patch = &mut col[((r * h + y) * w + x) * k..][..k];
+                for ci in 0..c_in {
+                    for ky in 0..kh {
+                        for kx in 0..kw {
+                            let (iy, ix) = ((y + ky).wrapping_sub(py), (x + kx).wrapping_sub(px));
+                            patch[(ci * kh + ky) * kw + kx] = if iy < h && ix < w {
+                                s[(iy * w + ix) * c_in + ci]
+                            } else {
+                                0.0
+                            };
+                        }
+                    }
+                }
+            }
+        }
+    }
+}
+
+/// The adjoint of [`im2col`]: sums patch gradients back onto `dst` rows of
+/// `[position][channel]` (contiguous), which it overwrites.
+fn col2im(
+    d_col: &[f32],
+    rows: usize,
+    c_in: usize,
+    (h, w): (usize, usize),
+    (kh, kw): (usize, usize),
+    dst: &mut [f32],
+) {
+    let k = c_in * kh * kw;
+    let (py, px) = (kh / 2, kw / 2);
+    let len = h * w * c_in;
+    dst[..rows * len].fill(0.0);
+    for r in 0..rows {
+        let d = &mut dst[r * len..(r + 1) * len];
+        for y in 0..h {
+            for x in 0..w {
+                let patch = &d_col[((r * h + y) * w + x) * k..][..k];
+                for ci in 0..c_in {
+                    for ky in 0..kh {
+                        for kx in 0..kw {
+                            let (iy, ix) = ((y + ky).wrapping_sub(py), (x + kx).wrapping_sub(px));
+                            if iy < h && ix < w {
+                                d[(iy * w + ix) * c_in + ci] += patch[(ci * kh + ky) * kw + kx];
+                            }
+                        }
+                    }
+                }
+            }
+        }
+    }
+}
+
+/// Max-pool by `ph x 2` of `src` rows (stride `stride`) of `[position][channel]`; `arg`
+/// keeps each output's input index within its row (the first of equal maxima, as
+/// `kernels::maxpool2d` keeps the value).
+#[allow(clippy::too_many_arguments)]
+fn maxpool(
+    src: &[f32],
+    stride: usize,
+    rows: usize,
+    c: usize,
+    (h, w): (usize, usize),
+    ph: usize,
+    out: &mut [f32],
+    arg: &mut [u32],
+) {
+    let (oh, ow) = (h / ph, w / 2);
+    for r in 0..rows {
+        let s = &src[r * stride..];
+        for y in 0..oh {
+            for x in 0..ow {
+                for ch in 0..c {
+                    let mut best = (f32::NEG_INFINITY, 0usize);
+                    for dy in 0..ph {
+                        for dx in 0..2 {
+                            let idx = ((ph * y + dy) * w + 2 * x + dx) * c + ch;
+                            if s[idx] > best.0 || idx == ((ph * y) * w + 2 * x) * c + ch {
+                                best = (s[idx], idx);
+                            }
+                        }
+                    }
+                    let o = ((r * oh + y) * ow + x) * c + ch;
+                    out[o] = best.0;
+                    arg[o] = best.1 as u32;
+                }
             }
         }
     }
@@ -638,8 +1054,13 @@ mod tests {
     /// Loss = sum of outputs times fixed weights; its gradient checked by central differences.
     #[test]
     fn gradients_match_finite_differences() {
-        let arch = variant("dense").expect("dense");
-        for role in [Role::Actor, Role::Critic] {
+        for (name, role) in [
+            ("dense", Role::Actor),
+            ("dense", Role::Critic),
+            ("default", Role::Actor),
+            ("default", Role::Critic),
+        ] {
+            let arch = variant(name).expect("variant");
             let mut net = BatchNet::new(&arch, role, &mut lcg(7)).expect("net");
             let n = 3;
             let x = rows(n);
@@ -662,9 +1083,14 @@ mod tests {
                 Some(&mut grads),
                 (role == Role::Critic).then_some(&mut d_a[..]),
             );
-            // A spread of parameters over every layer.
             let eps = 1e-3f32;
-            for p in (0..net.params.len()).step_by(net.params.len() / 97) {
+            // A spread over every layer, and the first weights of every tensor (the smaller
+            // convolutions would otherwise fall between the steps).
+            let mut probe: Vec<usize> = (0..net.params.len())
+                .step_by(net.params.len() / 97)
+                .collect();
+            probe.extend(net.names.iter().map(|(_, _, off)| *off));
+            for p in probe {
                 let orig = net.params[p];
                 net.params[p] = orig + eps;
                 let up = loss(&net, &mut tape, act);
@@ -675,7 +1101,7 @@ mod tests {
                 let err = (numeric - f64::from(grads[p])).abs();
                 assert!(
                     err < 2e-3 * (1.0 + numeric.abs()),
-                    "{role:?} param {p}: numeric {numeric}, analytic {}",
+                    "{name} {role:?} param {p}: numeric {numeric}, analytic {}",
                     grads[p]
                 );
             }
@@ -697,10 +1123,42 @@ mod tests {
         }
     }
 
+    /// The batched forward that trains against the single-sample forward that flies, through
+    /// the safetensors export and the loader (batch norm folded).
+    #[test]
+    fn batched_actor_matches_the_flying_one() {
+        use crate::net::{from_parts, init, Network};
+        for name in ["dense", "default"] {
+            let arch = variant(name).expect("variant");
+            let net = BatchNet::new(&arch, Role::Actor, &mut lcg(11)).expect("net");
+            let bytes = init::to_safetensors(&net.export()).expect("bytes");
+            let manifest = init::manifest_for(arch, "w.safetensors", "test");
+            let loaded = from_parts(manifest, &bytes, std::path::Path::new("(test)"))
+                .expect("the loader takes it");
+            let Network::SarActor(mut flying) = loaded.network else {
+                panic!("a sar_actor");
+            };
+            let n = 5;
+            let x = rows(n);
+            let mut tape = Tape::default();
+            let batched = net.forward(&x, None, &mut tape).to_vec();
+            let (d, l) = (DEPTH_W * DEPTH_H, SCAN_SECTORS);
+            for (r, row) in x.chunks_exact(INPUT_LEN).enumerate() {
+                let a = flying.forward(&row[..d], &row[d..d + l], &row[d + l..]);
+                for k in 0..3 {
+                    let diff = (a[k] - batched[r * 3 + k]).abs();
+                    assert!(diff < 1e-5, "{name} row {r} output {k}: {diff}");
+                }
+            }
+            assert!((batched[0] - batched[3]).abs() > 1e-4, "outputs vary");
+        }
+    }
+
     #[test]
     fn refuses_what_it_cannot_train() {
-        let conv = variant("default").expect("default");
-        assert!(BatchNet::new(&conv, Role::Actor, &mut lcg(1)).is_err());
+        // The paper's 64 x 48 depth image is not what the observation builder makes.
+        let paper = variant("paper").expect("paper");
+        assert!(BatchNet::new(&paper, Role::Actor, &mut lcg(1)).is_err());
         let mlp = variant("mlp37").expect("mlp37");
         assert!(BatchNet::new(&mlp, Role::Actor, &mut lcg(1)).is_err());
     }
