@@ -554,7 +554,7 @@ mod tests {
     fn bundled_config_parses() {
         let c = Config::bundled().expect("bundled");
         assert_eq!(c.system_id, 1);
-        assert!(matches!(c.guidance, GuidanceKind::Apf { .. }));
+        assert!(matches!(c.guidance, GuidanceKind::Trained));
         assert_eq!(c.apf_repulse_within_m, 0.8);
         assert_eq!((c.realtime_priority, c.log_keep), (0, 0));
     }
@@ -581,10 +581,10 @@ mod tests {
         let bad = DEFAULT_CONFIG_TOML.replace("max_vertical_m_s = 0.3", "max_vertical_m_s = 2.0");
         let e = Config::from_toml(&bad).expect_err("too fast");
         assert!(e.to_string().contains("limits.max_vertical_m_s"), "{e}");
-        let bad = DEFAULT_CONFIG_TOML.replace("kind = \"apf\"", "kind = \"magic\"");
+        let bad = DEFAULT_CONFIG_TOML.replace("kind = \"trained\"", "kind = \"magic\"");
         let e = Config::from_toml(&bad).expect_err("kind");
         assert!(e.to_string().contains("guidance.kind"), "{e}");
-        let bad = DEFAULT_CONFIG_TOML.replace("kind = \"apf\"", "kind = \"policy\"");
+        let bad = DEFAULT_CONFIG_TOML.replace("kind = \"trained\"", "kind = \"policy\"");
         let e = Config::from_toml(&bad).expect_err("no manifest");
         assert!(e.to_string().contains("guidance.manifest"), "{e}");
         let bad = DEFAULT_CONFIG_TOML.replace("takeoff_height_m", "takeof_height_m");

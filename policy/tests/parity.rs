@@ -145,7 +145,13 @@ fn the_bundled_trained_policy_loads_and_decides() {
         "{:?}",
         loaded.manifest.provenance
     );
-    assert!(loaded.manifest.provenance.validation.contains("/320 goals"));
+    // Its checkpoint was chosen on the selection set, which the provenance names.
+    assert!(loaded.manifest.provenance.validation.contains("goals"));
+    assert!(loaded
+        .manifest
+        .provenance
+        .validation
+        .contains("selection set"));
     let mut g = policy::net::PolicyGuidance::new(loaded).expect("fits the observation");
     let mut obs = policy::obs::Observation::default();
     obs.state[0] = 4.0;
