@@ -101,6 +101,7 @@ impl Allocator for Matching {
 #[derive(Debug, Clone)]
 pub struct Planned {
     routes: Vec<Vec<usize>>,
+    name: &'static str,
 }
 
 impl Planned {
@@ -111,13 +112,22 @@ impl Planned {
     pub fn new(g: &WaypointGraph, starts: &[usize], tasks: &[usize]) -> Result<Self, ExactError> {
         Ok(Self {
             routes: exact(g, starts, tasks)?.routes,
+            name: "plan",
         })
+    }
+
+    /// Plans with [`crate::heuristic::plan`] (insertion and local search), for any size.
+    pub fn insertion(g: &WaypointGraph, starts: &[usize], tasks: &[usize]) -> Self {
+        Self {
+            routes: crate::heuristic::plan(g, starts, tasks).routes,
+            name: "insertion",
+        }
     }
 }
 
 impl Allocator for Planned {
     fn name(&self) -> &'static str {
-        "plan"
+        self.name
     }
     fn vehicle_failed(&mut self, v: usize) {
         if let Some(r) = self.routes.get_mut(v) {

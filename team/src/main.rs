@@ -26,6 +26,22 @@ enum Cmd {
         #[arg(long, default_value_t = 1.5)]
         height: f64,
     },
+    /// The allocators at scale: generated layouts (`team::layout`) of 5-100 tasks and 2-8
+    /// vehicles; mean makespan and distance, and decision time, per size; a Markdown table.
+    Scale {
+        /// Task counts.
+        #[arg(long, value_delimiter = ',', default_value = "5,10,20,50,100")]
+        tasks: Vec<usize>,
+        /// Vehicle counts (1-8).
+        #[arg(long, value_delimiter = ',', default_value = "2,4,8")]
+        vehicles: Vec<usize>,
+        /// Layouts per size.
+        #[arg(long, default_value_t = 5)]
+        layouts: usize,
+        /// Seed of the first layout.
+        #[arg(long, default_value_t = 1)]
+        seed: u64,
+    },
     /// Run the allocation server (MAVLink mission protocol over UDP; messages in docs/team.md)
     /// until every task is done and every vehicle is home.
     Server {
@@ -38,8 +54,9 @@ enum Cmd {
         /// Vehicle system ids, one per start pose of the map, in order.
         #[arg(long, value_delimiter = ',', default_value = "1,2")]
         vehicles: Vec<u8>,
-        /// Allocator: greedy, auction, matching, or plan (the exact solver's plan, step by step).
-        #[arg(long, default_value = "plan", value_parser = ["greedy", "auction", "matching", "plan"])]
+        /// Allocator: greedy, auction, matching, plan (the exact solver's plan, step by step)
+        /// or insertion (the classical planner's plan, for layouts too large for exact).
+        #[arg(long, default_value = "plan", value_parser = ["greedy", "auction", "matching", "plan", "insertion"])]
         allocator: String,
         /// Seconds of silence after which a vehicle has failed.
         #[arg(long, default_value_t = 3.0)]
@@ -72,6 +89,30 @@ fn main() -> anyhow::Result<()> {
                 g.tasks().len()
             );
             print!("{}", team::compare::markdown(&g, &rows));
+        }
+        Cmd::Scale {
+            tasks,
+            vehicles,
+            layouts,
+            seed,
+        } => {
+            anyhow::ensure!(layouts > 0, "--layouts must be at least 1");
+            // Progress as one line per size on stderr: the team crate is linked by the onboard
+            // binary, which should not carry a progress-bar crate for a desk tool.
+            let (n, mut k) = (tasks.len() * vehicles.len(), 0);
+            let mut rows = Vec::new();
+            for &t in &tasks {
+                for &v in &vehicles {
+                    k += 1;
+                    let t0 = std::time::Instant::now();
+                    rows.extend(team::compare::scale(t, v, layouts, seed)?);
+                    eprintln!(
+                        "team scale: [{k}/{n}] {t} tasks, {v} vehicles: {:.1} s",
+                        t0.elapsed().as_secs_f64()
+                    );
+                }
+            }
+            print!("{}", team::compare::scale_markdown(&rows));
         }
         Cmd::Server {
             map,
@@ -109,6 +150,7 @@ fn main() -> anyhow::Result<()> {
                 "greedy" => Box::new(team::alloc::Greedy),
                 "auction" => Box::new(team::alloc::Auction),
                 "matching" => Box::new(team::alloc::Matching),
+                "insertion" => Box::new(team::alloc::Planned::insertion(&g, &starts, &g.tasks())),
                 _ => Box::new(
                     team::alloc::Planned::new(&g, &starts, &g.tasks())
                         .context("--allocator plan (use greedy, auction or matching)")?,

@@ -410,7 +410,8 @@ fn world_yaw(rng: &mut Rng) -> f64 {
     rng.uniform(-30.0, 30.0).to_radians()
 }
 
-fn wall(name: &str, min: [f64; 2], max: [f64; 2]) -> MapBox {
+/// A wall of [`WALL_HEIGHT_M`] on the floor over the plan rectangle `min`..`max` (north, east).
+pub fn wall(name: &str, min: [f64; 2], max: [f64; 2]) -> MapBox {
     MapBox {
         name: name.into(),
         kind: BoxKind::Wall,
