@@ -14,8 +14,13 @@ fn layout(name: &str) -> WaypointGraph {
     WaypointGraph::from_world(&w, &GraphConfig::default(), 1.5).expect("graph")
 }
 
-fn allocators() -> [Box<dyn Allocator>; 3] {
-    [Box::new(Greedy), Box::new(Auction), Box::new(Matching)]
+fn allocators(g: &WaypointGraph) -> [Box<dyn Allocator>; 4] {
+    [
+        Box::new(Greedy),
+        Box::new(Auction),
+        Box::new(Matching),
+        Box::new(Planned::insertion(g, &g.starts(), &g.tasks())),
+    ]
 }
 
 fn check_run(g: &WaypointGraph, starts: &[usize], tasks: &[usize], m: &RunMetrics) {
@@ -65,7 +70,7 @@ fn no_allocator_beats_the_exact_makespan_and_each_finishes_every_task() {
         let (starts, tasks) = (g.starts(), g.tasks());
         let exact = alloc::exact(&g, &starts, &tasks).expect("small enough");
         check_run(&g, &starts, &tasks, &exact);
-        for mut a in allocators() {
+        for mut a in allocators(&g) {
             let m = alloc::run(&g, &starts, &tasks, a.as_mut());
             check_run(&g, &starts, &tasks, &m);
             assert!(
@@ -84,7 +89,7 @@ fn on_the_competition_layout_every_allocator_is_optimal() {
     let g = layout("competition");
     let (starts, tasks) = (g.starts(), g.tasks());
     let exact = alloc::exact(&g, &starts, &tasks).expect("small enough");
-    for mut a in allocators() {
+    for mut a in allocators(&g) {
         let m = alloc::run(&g, &starts, &tasks, a.as_mut());
         assert!(
             (m.makespan_m - exact.makespan_m).abs() < 1e-6,
@@ -150,4 +155,16 @@ fn following_the_plan_step_by_step_flies_the_exact_solution() {
         assert!((m.total_distance_m - exact.total_distance_m).abs() < 1e-9);
         assert_eq!(m.routes, exact.routes);
     }
+}
+
+#[test]
+fn the_insertion_planner_finds_the_exact_plan_where_one_step_methods_do_not() {
+    let g = layout("demonstration");
+    let (starts, tasks) = (g.starts(), g.tasks());
+    let exact = alloc::exact(&g, &starts, &tasks).expect("small enough");
+    let mut ins = Planned::insertion(&g, &starts, &tasks);
+    let m = alloc::run(&g, &starts, &tasks, &mut ins);
+    assert!((m.makespan_m - exact.makespan_m).abs() < 1e-6, "{m:?}");
+    let one_step = alloc::run(&g, &starts, &tasks, &mut Matching);
+    assert!(one_step.makespan_m > 1.2 * m.makespan_m);
 }
