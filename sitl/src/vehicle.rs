@@ -37,6 +37,12 @@ pub struct VehicleParams {
     pub hold_noise_tau_s: f64,
     /// Seed of that error.
     pub hold_noise_seed: u64,
+    /// Horizontal speed limit, m/s (PX4's MPC_XY_VEL_MAX: 12 by default); faster demands are
+    /// scaled down to it.
+    pub max_speed_xy_m_s: f64,
+    /// Latency between a demand and the airframe acting on it, seconds (0: none). Stands for
+    /// the whole loop's delay, sensing to thrust, as a delay line on the demand.
+    pub command_delay_s: f64,
 }
 
 impl Default for VehicleParams {
@@ -52,6 +58,8 @@ impl Default for VehicleParams {
             hold_noise_m_s: 0.0,
             hold_noise_tau_s: 5.0,
             hold_noise_seed: 1,
+            max_speed_xy_m_s: 12.0,
+            command_delay_s: 0.0,
         }
     }
 }
@@ -131,6 +139,10 @@ pub struct Vehicle {
     /// The velocity-tracking error now, north and east, m/s.
     tracking_error_m_s: [f64; 2],
     rng: world::rng::Rng,
+    /// Demands waiting out `command_delay_s`: (model time they were given, velocity, yaw rate).
+    delayed: std::collections::VecDeque<(f64, Vector3<f64>, f64)>,
+    /// Model time, seconds.
+    t_s: f64,
 }
 
 /// Wraps an angle into (-pi, pi].
@@ -158,6 +170,9 @@ impl Vehicle {
         Self {
             tracking_error_m_s: [0.0; 2],
             rng,
+            // 0.2 s of 2.5 ms physics ticks: no allocation in flight for delays up to that.
+            delayed: std::collections::VecDeque::with_capacity(80),
+            t_s: 0.0,
             params,
             state: VehicleState {
                 pos_ned_m: Vector3::new(north_m, east_m, -ground),
@@ -170,6 +185,33 @@ impl Vehicle {
         }
     }
 
+    /// The demand the airframe acts on now: the newest one at least `command_delay_s` old
+    /// (the oldest one held, until then). Motors off acts at once and clears the line.
+    fn delay(&mut self, actuation: Actuation) -> Actuation {
+        let Actuation::Track {
+            vel_ned_m_s,
+            yaw_rate_rad_s,
+        } = actuation
+        else {
+            self.delayed.clear();
+            return actuation;
+        };
+        if self.params.command_delay_s <= 0.0 {
+            return actuation;
+        }
+        self.delayed
+            .push_back((self.t_s, vel_ned_m_s, yaw_rate_rad_s));
+        let due = self.t_s - self.params.command_delay_s;
+        while self.delayed.len() > 1 && self.delayed[1].0 <= due + 1e-12 {
+            self.delayed.pop_front();
+        }
+        let (_, v, y) = self.delayed[0];
+        Actuation::Track {
+            vel_ned_m_s: v,
+            yaw_rate_rad_s: y,
+        }
+    }
+
     /// Centre of the collision sphere, local NED.
     pub fn sphere_centre_ned_m(&self) -> Vector3<f64> {
         self.state.pos_ned_m - Vector3::new(0.0, 0.0, self.params.radius_m)
@@ -177,6 +219,8 @@ impl Vehicle {
 
     /// Advances the model by `dt_s` seconds under `actuation`.
     pub fn step(&mut self, world: &World, actuation: Actuation, dt_s: f64) -> StepEvent {
+        self.t_s += dt_s;
+        let actuation = self.delay(actuation);
         let p = &self.params;
         let s = &mut self.state;
         let (accel, yaw_accel) = match actuation {
@@ -193,6 +237,12 @@ impl Vehicle {
                 yaw_rate_rad_s,
             } => {
                 let mut demand = vel_ned_m_s;
+                let sxy = demand.x.hypot(demand.y);
+                if sxy > p.max_speed_xy_m_s {
+                    let k = p.max_speed_xy_m_s / sxy;
+                    demand.x *= k;
+                    demand.y *= k;
+                }
                 if p.hold_noise_m_s > 0.0 && !s.on_ground {
                     // Exact discretisation of an Ornstein-Uhlenbeck process.
                     let k = (-dt_s / p.hold_noise_tau_s.max(1e-3)).exp();
@@ -325,6 +375,44 @@ mod tests {
             v.step(&w, stop, dt);
         }
         assert!(v.state.pos_ned_m.x - x0 > 0.5);
+    }
+
+    #[test]
+    fn a_delayed_demand_acts_late_and_a_speed_limit_caps_it() {
+        let w = open_world();
+        let params = VehicleParams {
+            command_delay_s: 0.1,
+            max_speed_xy_m_s: 0.5,
+            ..VehicleParams::default()
+        };
+        let mut v = Vehicle::on_ground(params, &w, 0.0, 0.0, 0.0);
+        v.state.pos_ned_m.z = -1.5;
+        v.state.on_ground = false;
+        let (dt, track) = (0.0025, |x: f64| Actuation::Track {
+            vel_ned_m_s: Vector3::new(x, 0.0, 0.0),
+            yaw_rate_rad_s: 0.0,
+        });
+        for _ in 0..40 {
+            v.step(&w, track(0.0), dt);
+        }
+        // 0.095 s after a step to 2 m/s the airframe still acts on the old demand ...
+        for _ in 0..38 {
+            v.step(&w, track(2.0), dt);
+        }
+        assert!(
+            v.state.vel_ned_m_s.x.abs() < 1e-9,
+            "{}",
+            v.state.vel_ned_m_s.x
+        );
+        // ... then it moves, and never faster than its limit.
+        for _ in 0..2000 {
+            v.step(&w, track(2.0), dt);
+        }
+        assert!(
+            (v.state.vel_ned_m_s.x - 0.5).abs() < 0.01,
+            "{}",
+            v.state.vel_ned_m_s.x
+        );
     }
 
     #[test]
