@@ -2,14 +2,16 @@
 //! insertion, then local search, on makespan first and total distance second (the exact
 //! solver's order).
 //!
-//! - Insertion: tasks farthest from every start first, each where it raises the objective
-//!   least (any vehicle, any position).
+//! - Insertion: each task where it raises the objective least (any vehicle, any position), in
+//!   several orders (farthest from every start first, nearest first, seeded shuffles); each
+//!   start is searched and the best plan kept.
 //! - Local search, first improvement until none is left: move one task to any position of any
 //!   route (relocate), exchange two tasks of different routes (swap), and reverse a stretch of
 //!   one route (2-opt; routes are open paths from the start, with no return).
 //!
 //! Moves are scored from the changed route lengths alone, so a pass over `n` tasks costs
-//! about `n^2` route-length updates; at 100 tasks and 8 vehicles a plan takes milliseconds.
+//! about `n^2` route-length updates; at 100 tasks and 8 vehicles a plan takes a fraction of a
+//! second.
 
 use crate::alloc::RunMetrics;
 use crate::graph::WaypointGraph;
@@ -199,31 +201,56 @@ fn replace_delta(p: &Plan, v: usize, i: usize, t: usize) -> f64 {
     d
 }
 
+/// Insertion orders tried: farthest-first, nearest-first, then this many seeded shuffles. Local
+/// search ends in a local optimum; other starting plans end in others, and the best is kept.
+const SHUFFLES: usize = 6;
+
 /// Plans every task of `tasks` for vehicles at `starts`: insertion, then local search (module
-/// doc). The routes are in the vehicles' order.
+/// doc), from several insertion orders; the best plan is kept. The routes are in the
+/// vehicles' order. Deterministic.
 pub fn plan(g: &WaypointGraph, starts: &[usize], tasks: &[usize]) -> RunMetrics {
-    let mut p = Plan {
-        g,
-        starts: starts.to_vec(),
-        routes: vec![Vec::new(); starts.len()],
-        len: vec![0.0; starts.len()],
-    };
     if starts.is_empty() {
-        return RunMetrics::of_routes(g, starts, p.routes);
+        return RunMetrics::of_routes(g, starts, vec![Vec::new(); starts.len()]);
     }
-    let mut order: Vec<usize> = tasks.to_vec();
     let near = |t: usize| {
         starts
             .iter()
             .map(|&s| g.cost(s, t))
             .fold(f64::INFINITY, f64::min)
     };
-    order.sort_by(|&a, &b| near(b).total_cmp(&near(a)));
-    for t in order {
-        p.insert_best(t);
+    let mut far_first: Vec<usize> = tasks.to_vec();
+    far_first.sort_by(|&a, &b| near(b).total_cmp(&near(a)));
+    let near_first: Vec<usize> = far_first.iter().rev().copied().collect();
+    let mut rng = world::rng::Rng::new(0x1A5E_7710);
+    let shuffles = (0..SHUFFLES).map(|_| {
+        let mut o = far_first.clone();
+        for i in (1..o.len()).rev() {
+            let j = (rng.uniform(0.0, (i + 1) as f64) as usize).min(i);
+            o.swap(i, j);
+        }
+        o
+    });
+    let mut best: Option<Plan> = None;
+    for order in [far_first.clone(), near_first].into_iter().chain(shuffles) {
+        let mut p = Plan {
+            g,
+            starts: starts.to_vec(),
+            routes: vec![Vec::new(); starts.len()],
+            len: vec![0.0; starts.len()],
+        };
+        for t in order {
+            p.insert_best(t);
+        }
+        while p.relocate() || p.swap() || p.two_opt() {}
+        if best
+            .as_ref()
+            .is_none_or(|b| better(p.objective(), b.objective()))
+        {
+            best = Some(p);
+        }
     }
-    while p.relocate() || p.swap() || p.two_opt() {}
-    RunMetrics::of_routes(g, starts, p.routes)
+    let routes = best.map_or_else(|| vec![Vec::new(); starts.len()], |p| p.routes);
+    RunMetrics::of_routes(g, starts, routes)
 }
 
 #[cfg(test)]
