@@ -52,9 +52,7 @@ impl Variation {
     /// A draw from `rng`: velocity lag 0.3-1.0 s (PX4 SIH: about 1 s to the same half-rise
     /// time), yaw-rate lag 0.15-0.5 s (PX4: about 0.5 s), acceleration limits 1.5-3.5 m/s^2
     /// horizontal and 1.5-3 m/s^2 vertical, a velocity-tracking error of 0-0.35 m/s (PX4:
-    /// 0.2-0.4 m/s), sensor noise from half to twice nominal, a horizontal speed limit of
-    /// 0.6-1.5 m/s (below the 0.8 m/s the flight limits command, for some vehicles), and a
-    /// loop latency of 0-100 ms.
+    /// 0.2-0.4 m/s), and sensor noise from half to twice nominal.
     pub fn draw(rng: &mut Rng, seed: u64) -> Self {
         let mut v = Self::nominal(seed);
         let p = &mut v.vehicle;
@@ -72,9 +70,16 @@ impl Variation {
         s.depth_noise_per_m2 *= k;
         s.accel_noise_m_s2 *= k;
         s.gyro_noise_rad_s *= k;
-        v.vehicle.max_speed_xy_m_s = rng.uniform(0.6, 1.5);
-        v.vehicle.command_delay_s = rng.uniform(0.0, 0.1);
         v
+    }
+
+    /// This vehicle with a horizontal speed limit of 0.6-1.5 m/s (below the 0.8 m/s the
+    /// flight limits command, for some vehicles) and a loop latency of 0-100 ms, drawn from
+    /// `rng` (`[run] randomise_latency`).
+    pub fn with_latency(mut self, rng: &mut Rng) -> Self {
+        self.vehicle.max_speed_xy_m_s = rng.uniform(0.6, 1.5);
+        self.vehicle.command_delay_s = rng.uniform(0.0, 0.1);
+        self
     }
 }
 
@@ -467,6 +472,10 @@ mod tests {
             assert!((1.5..=3.5).contains(&p.max_accel_xy_m_s2));
             assert!((1.5..=3.0).contains(&p.max_accel_z_m_s2));
             assert!((0.0..=0.35).contains(&p.hold_noise_m_s));
+            assert_eq!(p.command_delay_s, 0.0, "latency only when asked");
+            let l = v.clone().with_latency(&mut rng).vehicle;
+            assert!((0.6..=1.5).contains(&l.max_speed_xy_m_s));
+            assert!((0.0..=0.1).contains(&l.command_delay_s));
             let k_noise = v.sensors.scan_noise_m / SensorConfig::default().scan_noise_m;
             assert!((0.5..=2.0).contains(&k_noise));
             assert_eq!(v.sensors.seed, k);

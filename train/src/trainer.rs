@@ -103,6 +103,9 @@ pub struct RunConfig {
     /// tracking error, sensor noise) and its start heading.
     #[serde(default)]
     pub randomise: bool,
+    /// With `randomise`, also a speed limit and a loop latency (`env::Variation::with_latency`).
+    #[serde(default)]
+    pub randomise_latency: bool,
 }
 
 /// The `[env]` table.
@@ -439,6 +442,7 @@ struct Worker {
     norm: Normalisation,
     generated: bool,
     randomise: bool,
+    randomise_latency: bool,
     /// Drawn vehicles that crashed or were refused before their route began.
     failed_starts: u64,
 }
@@ -473,7 +477,10 @@ impl Worker {
                         .rng
                         .uniform(-std::f64::consts::PI, std::f64::consts::PI);
                 }
-                let v = crate::env::Variation::draw(&mut self.rng, seed);
+                let mut v = crate::env::Variation::draw(&mut self.rng, seed);
+                if self.randomise_latency {
+                    v = v.with_latency(&mut self.rng);
+                }
                 if let Ok(e) = TrainEnv::with_vehicle(w, 0, self.config, &v) {
                     env = Some(e);
                     break;
@@ -745,6 +752,7 @@ pub fn train(
             norm: norm.clone(),
             generated: cfg.run.generated_arenas,
             randomise: cfg.run.randomise,
+            randomise_latency: cfg.run.randomise_latency,
             failed_starts: 0,
         })
         .collect();

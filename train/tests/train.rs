@@ -59,9 +59,10 @@ fn smoke_config() -> TrainConfig {
             use_previous_action: true,
             arenas: vec![maps("train_corridors.toml"), maps("train_platforms.toml")],
             validation_arena: maps("validation_arena.toml"),
-            // Both on, so the smoke run flies generated arenas with drawn vehicles too.
+            // All on, so the smoke run flies generated arenas with drawn vehicles too.
             generated_arenas: true,
             randomise: true,
+            randomise_latency: true,
         },
         env: EnvSection {
             decision_hz: 10.0,
