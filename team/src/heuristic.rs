@@ -224,10 +224,7 @@ pub fn plan(g: &WaypointGraph, starts: &[usize], tasks: &[usize]) -> RunMetrics 
     let mut rng = world::rng::Rng::new(0x1A5E_7710);
     let shuffles = (0..SHUFFLES).map(|_| {
         let mut o = far_first.clone();
-        for i in (1..o.len()).rev() {
-            let j = (rng.uniform(0.0, (i + 1) as f64) as usize).min(i);
-            o.swap(i, j);
-        }
+        rng.shuffle(&mut o);
         o
     });
     let mut best: Option<Plan> = None;

@@ -70,7 +70,7 @@ pub fn generate(seed: u64, tasks: usize, vehicles: usize) -> Result<World, Layou
             }
         }
     }
-    shuffle(&mut edges, &mut rng);
+    rng.shuffle(&mut edges);
     let mut parent: Vec<usize> = (0..rows * cols).collect();
     fn root(p: &mut [usize], mut i: usize) -> usize {
         while p[i] != i {
@@ -165,13 +165,6 @@ pub fn generate(seed: u64, tasks: usize, vehicles: usize) -> Result<World, Layou
         starts,
         movers: Vec::new(),
     })
-}
-
-fn shuffle<T>(v: &mut [T], rng: &mut Rng) {
-    for i in (1..v.len()).rev() {
-        let j = (rng.uniform(0.0, (i + 1) as f64) as usize).min(i);
-        v.swap(i, j);
-    }
 }
 
 #[cfg(test)]

@@ -293,10 +293,7 @@ pub fn generate(seed: u64, config: &ArenaConfig) -> World {
     let mut order = Vec::with_capacity(cells);
     while order.len() < cells {
         let mut block = FEATURES;
-        for k in (1..block.len()).rev() {
-            let j = (rng.next_u64() % (k as u64 + 1)) as usize;
-            block.swap(k, j);
-        }
+        rng.shuffle(&mut block);
         order.extend(block);
     }
     order.truncate(cells);

@@ -28,6 +28,14 @@ impl Rng {
         z ^ (z >> 31)
     }
 
+    /// Shuffles `v` in place (Fisher-Yates), the same way for the same state.
+    pub fn shuffle<T>(&mut self, v: &mut [T]) {
+        for k in (1..v.len()).rev() {
+            let j = (self.next_u64() % (k as u64 + 1)) as usize;
+            v.swap(k, j);
+        }
+    }
+
     /// Uniform in [lo, hi).
     pub fn uniform(&mut self, lo: f64, hi: f64) -> f64 {
         let u = (self.next_u64() >> 11) as f64 / (1u64 << 53) as f64;
