@@ -68,6 +68,43 @@ enum Cmd {
         #[arg(long)]
         states: Option<u64>,
     },
+    /// Train the graph-attention task allocator (DAgger imitation of the classical planner on
+    /// generated layouts; progress bar, curve.csv and its plot, OUT/best and OUT/last).
+    TrainGat {
+        /// Output directory.
+        #[arg(long, default_value = "runs/gat")]
+        out: PathBuf,
+        /// Seed of the layouts and the initial weights.
+        #[arg(long, default_value_t = 1)]
+        seed: u64,
+        /// DAgger rounds.
+        #[arg(long, default_value_t = 10)]
+        rounds: usize,
+        /// Training layouts (each flown once a round).
+        #[arg(long, default_value_t = 300)]
+        layouts: usize,
+        /// Passes over the labelled states per round.
+        #[arg(long, default_value_t = 3)]
+        epochs: usize,
+        /// Most vehicles of a training layout (the least is 2).
+        #[arg(long, default_value_t = 8)]
+        max_vehicles: usize,
+        /// Width of each attention head (5 heads).
+        #[arg(long, default_value_t = 16)]
+        head_dim: usize,
+        /// Policy-gradient rounds on the makespan after the imitation rounds.
+        #[arg(long, default_value_t = 4)]
+        pg_rounds: usize,
+        /// Sampled runs per layout in a policy-gradient round.
+        #[arg(long, default_value_t = 8)]
+        pg_samples: usize,
+        /// Learning rate of the policy-gradient rounds.
+        #[arg(long, default_value_t = 3e-5)]
+        pg_lr: f64,
+        /// Selection layouts (seeds 3000000..).
+        #[arg(long, default_value_t = 24)]
+        selection: usize,
+    },
     /// Score a guidance on the validation protocol (runs x the validation arena's goals).
     Validate {
         /// Training configuration (its validation arena, episode settings and run count).
@@ -316,6 +353,43 @@ fn run(cli: Cli) -> anyhow::Result<bool> {
                 "learning curve: {} and {}",
                 out.join("learning_curve.png").display(),
                 out.join("learning_curve.svg").display()
+            );
+            Ok(true)
+        }
+        Cmd::TrainGat {
+            out,
+            seed,
+            rounds,
+            layouts,
+            epochs,
+            max_vehicles,
+            head_dim,
+            pg_rounds,
+            pg_samples,
+            pg_lr,
+            selection,
+        } => {
+            let cfg = train::gat::GatTrainConfig {
+                seed,
+                rounds,
+                layouts,
+                epochs,
+                vehicles: (2, max_vehicles),
+                head_dim,
+                pg_rounds,
+                pg_samples,
+                pg_lr,
+                selection,
+                ..Default::default()
+            };
+            let r = train::gat::train(&cfg, &out, true)?;
+            println!(
+                "trained on {} labelled decisions in {:.0} s; best round {} ({:+.2} % makespan against the planner on the selection layouts) in {}",
+                r.states,
+                r.wall_s,
+                r.best_round,
+                r.best_gap_percent,
+                out.join("best").display()
             );
             Ok(true)
         }

@@ -12,13 +12,33 @@ use crate::graph::WaypointGraph;
 /// gets, or `None` (idle).
 pub type Decision = Vec<(usize, Option<usize>)>;
 
+/// A live vehicle at a decision step, as allocators that balance the whole fleet see it.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct FleetVehicle {
+    /// Vehicle index.
+    pub vehicle: usize,
+    /// Node where it is next free: where it is when idle, its task node when busy.
+    pub node: usize,
+    /// Distance left before it is free there, metres (zero when idle).
+    pub free_in_m: f64,
+    /// Distance it will have flown when free there, metres.
+    pub flown_m: f64,
+}
+
 /// A task allocator.
 pub trait Allocator {
     /// Short name, for tables.
     fn name(&self) -> &'static str;
     /// Assigns open tasks to idle vehicles. `idle` holds (vehicle, node it is at); every
-    /// vehicle in `idle` appears once in the answer, and no task twice.
-    fn assign(&mut self, g: &WaypointGraph, idle: &[(usize, usize)], open: &[usize]) -> Decision;
+    /// vehicle in `idle` appears once in the answer, and no task twice. `fleet` is every live
+    /// vehicle, idle ones included (one-step rules ignore it).
+    fn assign(
+        &mut self,
+        g: &WaypointGraph,
+        idle: &[(usize, usize)],
+        open: &[usize],
+        fleet: &[FleetVehicle],
+    ) -> Decision;
     /// Vehicle `v` is gone (crashed or silent); allocators that plan ahead drop its plan.
     fn vehicle_failed(&mut self, _v: usize) {}
 }
@@ -31,7 +51,13 @@ impl Allocator for Greedy {
     fn name(&self) -> &'static str {
         "greedy"
     }
-    fn assign(&mut self, g: &WaypointGraph, idle: &[(usize, usize)], open: &[usize]) -> Decision {
+    fn assign(
+        &mut self,
+        g: &WaypointGraph,
+        idle: &[(usize, usize)],
+        open: &[usize],
+        _fleet: &[FleetVehicle],
+    ) -> Decision {
         let mut left: Vec<usize> = open.to_vec();
         idle.iter()
             .map(|&(v, at)| {
@@ -52,7 +78,13 @@ impl Allocator for Auction {
     fn name(&self) -> &'static str {
         "auction"
     }
-    fn assign(&mut self, g: &WaypointGraph, idle: &[(usize, usize)], open: &[usize]) -> Decision {
+    fn assign(
+        &mut self,
+        g: &WaypointGraph,
+        idle: &[(usize, usize)],
+        open: &[usize],
+        _fleet: &[FleetVehicle],
+    ) -> Decision {
         let mut out: Decision = idle.iter().map(|&(v, _)| (v, None)).collect();
         let mut bidders: Vec<usize> = (0..idle.len()).collect();
         let mut left: Vec<usize> = open.to_vec();
@@ -82,7 +114,13 @@ impl Allocator for Matching {
     fn name(&self) -> &'static str {
         "matching"
     }
-    fn assign(&mut self, g: &WaypointGraph, idle: &[(usize, usize)], open: &[usize]) -> Decision {
+    fn assign(
+        &mut self,
+        g: &WaypointGraph,
+        idle: &[(usize, usize)],
+        open: &[usize],
+        _fleet: &[FleetVehicle],
+    ) -> Decision {
         let cost: Vec<Vec<f64>> = idle
             .iter()
             .map(|&(_, at)| open.iter().map(|&t| g.cost(at, t)).collect())
@@ -134,7 +172,13 @@ impl Allocator for Planned {
             r.clear();
         }
     }
-    fn assign(&mut self, g: &WaypointGraph, idle: &[(usize, usize)], open: &[usize]) -> Decision {
+    fn assign(
+        &mut self,
+        g: &WaypointGraph,
+        idle: &[(usize, usize)],
+        open: &[usize],
+        _fleet: &[FleetVehicle],
+    ) -> Decision {
         let mut left: Vec<usize> = open.to_vec();
         idle.iter()
             .map(|&(v, at)| {
@@ -289,6 +333,8 @@ pub fn run(
     let mut busy: Vec<Option<Busy>> = vec![None; nv];
     let mut open: Vec<usize> = tasks.to_vec();
     let mut routes = vec![Vec::new(); nv];
+    // Distance each vehicle will have flown when next free.
+    let mut flown = vec![0.0f64; nv];
     let mut steps = 0;
     // The run's clock: metres flown at unit speed.
     let mut now = 0.0f64;
@@ -298,7 +344,15 @@ pub fn run(
             .map(|v| (v, at[v]))
             .collect();
         if !idle.is_empty() && !open.is_empty() {
-            let decision = alloc.assign(g, &idle, &open);
+            let fleet: Vec<FleetVehicle> = (0..nv)
+                .map(|v| FleetVehicle {
+                    vehicle: v,
+                    node: busy[v].map_or(at[v], |b| b.task),
+                    free_in_m: busy[v].map_or(0.0, |b| b.arrives_m - now),
+                    flown_m: flown[v],
+                })
+                .collect();
+            let decision = alloc.assign(g, &idle, &open, &fleet);
             let mut assigned = false;
             for (v, task) in decision {
                 let Some(t) = task else { continue };
@@ -310,6 +364,7 @@ pub fn run(
                     continue;
                 }
                 open.swap_remove(k);
+                flown[v] += g.cost(at[v], t);
                 busy[v] = Some(Busy {
                     task: t,
                     arrives_m: now + g.cost(at[v], t),

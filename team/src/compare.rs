@@ -2,6 +2,7 @@
 //! table in the shape of the SAR paper's (total distance, makespan, decision steps).
 
 use crate::alloc::{self, Allocator, Auction, Greedy, Matching, Planned, RunMetrics};
+use crate::gat::Gat;
 use crate::graph::{GraphConfig, GraphError, WaypointGraph};
 use crate::layout::{self, LayoutError};
 use std::fmt::Write;
@@ -16,16 +17,16 @@ pub struct Row {
     pub metrics: RunMetrics,
 }
 
-/// Runs every allocator, then the exact solver (when the layout is small enough), from every
-/// start node to every task node of `g`.
-pub fn compare(g: &WaypointGraph) -> Vec<Row> {
+/// Runs every allocator (the learned one when `gat` is given), then the exact solver (when the
+/// layout is small enough), from every start node to every task node of `g`.
+pub fn compare(g: &WaypointGraph, gat: Option<Gat>) -> Vec<Row> {
     let (starts, tasks) = (g.starts(), g.tasks());
-    let mut allocators: [Box<dyn Allocator>; 4] = [
-        Box::new(Greedy),
-        Box::new(Auction),
-        Box::new(Matching),
-        Box::new(Planned::insertion(g, &starts, &tasks)),
-    ];
+    let mut allocators: Vec<Box<dyn Allocator>> =
+        vec![Box::new(Greedy), Box::new(Auction), Box::new(Matching)];
+    if let Some(gat) = gat {
+        allocators.push(Box::new(gat));
+    }
+    allocators.push(Box::new(Planned::insertion(g, &starts, &tasks)));
     let mut rows: Vec<Row> = allocators
         .iter_mut()
         .map(|a| Row {
@@ -134,17 +135,18 @@ impl Allocator for Timed<'_> {
         g: &WaypointGraph,
         idle: &[(usize, usize)],
         open: &[usize],
+        fleet: &[alloc::FleetVehicle],
     ) -> alloc::Decision {
         let t = Instant::now();
-        let d = self.inner.assign(g, idle, open);
+        let d = self.inner.assign(g, idle, open, fleet);
         self.times.push(t.elapsed());
         d
     }
 }
 
 /// Every method on `layouts` generated layouts (seeds `seed`, `seed + 1`, ...) of `tasks`
-/// tasks and `vehicles` vehicles: greedy, auction, matching, insertion (planned, then
-/// followed step by step), and exact where it takes the size.
+/// tasks and `vehicles` vehicles: greedy, auction, matching, the learned allocator (when
+/// given), insertion (planned, then followed step by step), and exact where it takes the size.
 ///
 /// # Errors
 /// [`ScaleError`] when a layout cannot be made or has no graph.
@@ -153,8 +155,9 @@ pub fn scale(
     vehicles: usize,
     layouts: usize,
     seed: u64,
+    mut gat: Option<&mut Gat>,
 ) -> Result<Vec<ScaleRow>, ScaleError> {
-    const METHODS: [&str; 5] = ["greedy", "auction", "matching", "insertion", "exact"];
+    const METHODS: [&str; 6] = ["greedy", "auction", "matching", "gat", "insertion", "exact"];
     /// One method's samples: makespans, distances, decision times, plan times.
     type Samples = (Vec<f64>, Vec<f64>, Vec<f64>, Vec<f64>);
     let mut acc: Vec<Samples> = vec![Default::default(); METHODS.len()];
@@ -171,6 +174,10 @@ pub fn scale(
                 "greedy" => (&mut Greedy, None),
                 "auction" => (&mut Auction, None),
                 "matching" => (&mut Matching, None),
+                "gat" => match gat.as_deref_mut() {
+                    Some(g) => (g, None),
+                    None => continue,
+                },
                 "insertion" => {
                     planned = Planned::insertion(&g, &starts, &task_nodes);
                     (&mut planned, Some(t0.elapsed().as_secs_f64() * 1e3))

@@ -15,7 +15,7 @@
 //!   a more urgent task, so it cannot oscillate. A task left in the pool when every live
 //!   vehicle is already on its way home (or hovering there) goes to the nearest of them.
 
-use crate::alloc::Allocator;
+use crate::alloc::{Allocator, FleetVehicle};
 use crate::graph::{Point, WaypointGraph};
 
 /// What a vehicle is told to fly.
@@ -61,6 +61,11 @@ enum VehicleState {
     Failed,
 }
 
+/// Length of a polyline, metres.
+fn path_length(path: &[Point]) -> f64 {
+    path.windows(2).map(|w| w[0].dist(&w[1])).sum()
+}
+
 /// The dispatcher.
 pub struct Dispatcher {
     graph: WaypointGraph,
@@ -71,6 +76,9 @@ pub struct Dispatcher {
     positions: Vec<Option<Point>>,
     open: Vec<usize>,
     done: Vec<usize>,
+    /// Length of every leg issued to each vehicle so far, metres (a re-tasked leg counts
+    /// whole, so this errs long).
+    flown_m: Vec<f64>,
     separation_m: f64,
     sync_landing: bool,
     /// Re-taskings made after failures: (vehicle, from task or `None` when it was going home,
@@ -151,6 +159,7 @@ impl Dispatcher {
         Self {
             state: starts.iter().map(|&s| VehicleState::At(s)).collect(),
             positions: vec![None; starts.len()],
+            flown_m: vec![0.0; starts.len()],
             graph,
             alloc,
             starts,
@@ -300,7 +309,10 @@ impl Dispatcher {
             self.state[v] = VehicleState::Home { path };
             return Answer::Fly(leg);
         }
-        let decision = self.alloc.assign(&self.graph, &[(v, at)], &self.open);
+        let fleet = self.fleet();
+        let decision = self
+            .alloc
+            .assign(&self.graph, &[(v, at)], &self.open, &fleet);
         let Some(task) = decision
             .into_iter()
             .find(|(w, _)| *w == v)
@@ -314,8 +326,36 @@ impl Dispatcher {
         }
         self.open.retain(|&t| t != task);
         let leg = self.leg_of(&path, task, Some(task));
+        self.flown_m[v] += path_length(&path);
         self.state[v] = VehicleState::ToTask { task, path };
         Answer::Fly(leg)
+    }
+
+    /// The live vehicles that can still take tasks, for allocators that balance the fleet: at
+    /// a node, or flying to a task (free there after the rest of the leg, estimated from the
+    /// last reported position).
+    fn fleet(&self) -> Vec<FleetVehicle> {
+        (0..self.state.len())
+            .filter_map(|v| {
+                let (node, free_in_m) = match &self.state[v] {
+                    VehicleState::At(n) => (*n, 0.0),
+                    VehicleState::ToTask { task, path } => {
+                        let target = self.graph.nodes()[*task].pos;
+                        let left = self.positions[v]
+                            .map_or(path_length(path), |p| p.dist(&target))
+                            .min(path_length(path));
+                        (*task, left)
+                    }
+                    _ => return None,
+                };
+                Some(FleetVehicle {
+                    vehicle: v,
+                    node,
+                    free_in_m,
+                    flown_m: self.flown_m[v],
+                })
+            })
+            .collect()
     }
 
     /// Vehicle `v` reached the end of its leg.
@@ -345,6 +385,7 @@ impl Dispatcher {
             return None;
         }
         let leg = self.leg_of(&path, task, Some(task));
+        self.flown_m[w] += path_length(&path);
         self.state[w] = VehicleState::ToTask { task, path };
         Some(leg)
     }
@@ -421,18 +462,29 @@ mod tests {
     use world::World;
 
     fn dispatcher() -> Dispatcher {
+        with(Box::new(Matching))
+    }
+
+    fn with(alloc: Box<dyn Allocator + Send>) -> Dispatcher {
         let w = World::from_file(
             &std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("layouts/demonstration.toml"),
         )
         .expect("layout");
         let g = WaypointGraph::from_world(&w, &GraphConfig::default(), 1.5).expect("graph");
         let starts = g.starts();
-        Dispatcher::new(g, starts, Box::new(Matching), 1.0)
+        Dispatcher::new(g, starts, alloc, 1.0)
     }
 
     #[test]
     fn every_task_is_done_once_and_both_fly_home() {
-        let mut d = dispatcher();
+        every_task_once(dispatcher());
+        // The learned allocator decides per request from the fleet the dispatcher reports.
+        every_task_once(with(Box::new(
+            crate::gat::Gat::bundled().expect("bundled allocator"),
+        )));
+    }
+
+    fn every_task_once(mut d: Dispatcher) {
         let mut flown = 0;
         for _ in 0..100 {
             for v in 0..2 {

@@ -27,6 +27,8 @@ fn better(a: (f64, f64), b: (f64, f64)) -> bool {
 struct Plan<'g> {
     g: &'g WaypointGraph,
     starts: Vec<usize>,
+    /// Distance each vehicle has flown before its start node (zero for a fresh plan).
+    flown: Vec<f64>,
     routes: Vec<Vec<usize>>,
     len: Vec<f64>,
 }
@@ -34,7 +36,7 @@ struct Plan<'g> {
 impl Plan<'_> {
     fn length(&self, v: usize, route: &[usize]) -> f64 {
         let mut at = self.starts[v];
-        let mut l = 0.0;
+        let mut l = self.flown[v];
         for &t in route {
             l += self.g.cost(at, t);
             at = t;
@@ -209,8 +211,20 @@ const SHUFFLES: usize = 6;
 /// doc), from several insertion orders; the best plan is kept. The routes are in the
 /// vehicles' order. Deterministic.
 pub fn plan(g: &WaypointGraph, starts: &[usize], tasks: &[usize]) -> RunMetrics {
-    if starts.is_empty() {
-        return RunMetrics::of_routes(g, starts, vec![Vec::new(); starts.len()]);
+    let routes = plan_from(g, starts, &vec![0.0; starts.len()], tasks);
+    RunMetrics::of_routes(g, starts, routes)
+}
+
+/// [`plan`] from the middle of a run: vehicle `v` is free at `starts[v]` having flown
+/// `flown_m[v]` by then, and the makespan counts that. Returns each vehicle's route.
+pub fn plan_from(
+    g: &WaypointGraph,
+    starts: &[usize],
+    flown_m: &[f64],
+    tasks: &[usize],
+) -> Vec<Vec<usize>> {
+    if starts.is_empty() || flown_m.len() != starts.len() {
+        return vec![Vec::new(); starts.len()];
     }
     let near = |t: usize| {
         starts
@@ -232,8 +246,9 @@ pub fn plan(g: &WaypointGraph, starts: &[usize], tasks: &[usize]) -> RunMetrics 
         let mut p = Plan {
             g,
             starts: starts.to_vec(),
+            flown: flown_m.to_vec(),
             routes: vec![Vec::new(); starts.len()],
-            len: vec![0.0; starts.len()],
+            len: flown_m.to_vec(),
         };
         for t in order {
             p.insert_best(t);
@@ -246,8 +261,7 @@ pub fn plan(g: &WaypointGraph, starts: &[usize], tasks: &[usize]) -> RunMetrics 
             best = Some(p);
         }
     }
-    let routes = best.map_or_else(|| vec![Vec::new(); starts.len()], |p| p.routes);
-    RunMetrics::of_routes(g, starts, routes)
+    best.map_or_else(|| vec![Vec::new(); starts.len()], |p| p.routes)
 }
 
 #[cfg(test)]

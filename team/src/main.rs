@@ -25,6 +25,9 @@ enum Cmd {
         /// Flight height of the starts, metres.
         #[arg(long, default_value_t = 1.5)]
         height: f64,
+        /// The learned allocator's manifest; the bundled one when omitted.
+        #[arg(long, value_name = "MANIFEST")]
+        gat: Option<PathBuf>,
     },
     /// The allocators at scale: generated layouts (`team::layout`) of 5-100 tasks and 2-8
     /// vehicles; mean makespan and distance, and decision time, per size; a Markdown table.
@@ -41,6 +44,9 @@ enum Cmd {
         /// Seed of the first layout.
         #[arg(long, default_value_t = 1)]
         seed: u64,
+        /// The learned allocator's manifest; the bundled one when omitted.
+        #[arg(long, value_name = "MANIFEST")]
+        gat: Option<PathBuf>,
     },
     /// Run the allocation server (MAVLink mission protocol over UDP; messages in docs/team.md)
     /// until every task is done and every vehicle is home.
@@ -54,10 +60,15 @@ enum Cmd {
         /// Vehicle system ids, one per start pose of the map, in order.
         #[arg(long, value_delimiter = ',', default_value = "1,2")]
         vehicles: Vec<u8>,
-        /// Allocator: greedy, auction, matching, plan (the exact solver's plan, step by step)
-        /// or insertion (the classical planner's plan, for layouts too large for exact).
-        #[arg(long, default_value = "plan", value_parser = ["greedy", "auction", "matching", "plan", "insertion"])]
+        /// Allocator: greedy, auction, matching, plan (the exact solver's plan, step by step),
+        /// insertion (the classical planner's plan, for layouts too large for exact) or gat
+        /// (the learned graph-attention allocator, deciding at each request).
+        #[arg(long, default_value = "plan", value_parser = ["greedy", "auction", "matching", "plan", "insertion", "gat"])]
         allocator: String,
+        /// The learned allocator's manifest (with `--allocator gat`); the bundled one when
+        /// omitted.
+        #[arg(long, value_name = "MANIFEST")]
+        gat: Option<PathBuf>,
         /// Seconds of silence after which a vehicle has failed.
         #[arg(long, default_value_t = 3.0)]
         silence_s: f64,
@@ -72,16 +83,25 @@ enum Cmd {
     },
 }
 
+/// The learned allocator from `path`, or the bundled one.
+fn load_gat(path: Option<&std::path::Path>) -> anyhow::Result<team::gat::Gat> {
+    Ok(match path {
+        Some(p) => team::gat::Gat::load(p)
+            .with_context(|| format!("learned allocator `{}`", p.display()))?,
+        None => team::gat::Gat::bundled().context("bundled learned allocator")?,
+    })
+}
+
 fn main() -> anyhow::Result<()> {
     match Cli::parse().command {
-        Cmd::Compare { map, height } => {
+        Cmd::Compare { map, height, gat } => {
             let world = match &map {
                 Some(p) => World::from_file(p)?,
                 None => World::default_arena(),
             };
             let g = WaypointGraph::from_world(&world, &GraphConfig::default(), height)
                 .with_context(|| format!("waypoint graph of `{}`", world.name))?;
-            let rows = team::compare::compare(&g);
+            let rows = team::compare::compare(&g, Some(load_gat(gat.as_deref())?));
             println!(
                 "{}: {} vehicles, {} tasks\n",
                 world.name,
@@ -95,8 +115,10 @@ fn main() -> anyhow::Result<()> {
             vehicles,
             layouts,
             seed,
+            gat,
         } => {
             anyhow::ensure!(layouts > 0, "--layouts must be at least 1");
+            let mut gat = load_gat(gat.as_deref())?;
             // Progress as one line per size on stderr: the team crate is linked by the onboard
             // binary, which should not carry a progress-bar crate for a desk tool.
             let (n, mut k) = (tasks.len() * vehicles.len(), 0);
@@ -105,7 +127,7 @@ fn main() -> anyhow::Result<()> {
                 for &v in &vehicles {
                     k += 1;
                     let t0 = std::time::Instant::now();
-                    rows.extend(team::compare::scale(t, v, layouts, seed)?);
+                    rows.extend(team::compare::scale(t, v, layouts, seed, Some(&mut gat))?);
                     eprintln!(
                         "team scale: [{k}/{n}] {t} tasks, {v} vehicles: {:.1} s",
                         t0.elapsed().as_secs_f64()
@@ -119,6 +141,7 @@ fn main() -> anyhow::Result<()> {
             listen,
             vehicles,
             allocator,
+            gat,
             silence_s,
             sync_landing,
             key,
@@ -151,6 +174,7 @@ fn main() -> anyhow::Result<()> {
                 "auction" => Box::new(team::alloc::Auction),
                 "matching" => Box::new(team::alloc::Matching),
                 "insertion" => Box::new(team::alloc::Planned::insertion(&g, &starts, &g.tasks())),
+                "gat" => Box::new(load_gat(gat.as_deref())?),
                 _ => Box::new(
                     team::alloc::Planned::new(&g, &starts, &g.tasks())
                         .context("--allocator plan (use greedy, auction or matching)")?,

@@ -14,12 +14,13 @@ fn layout(name: &str) -> WaypointGraph {
     WaypointGraph::from_world(&w, &GraphConfig::default(), 1.5).expect("graph")
 }
 
-fn allocators(g: &WaypointGraph) -> [Box<dyn Allocator>; 4] {
+fn allocators(g: &WaypointGraph) -> [Box<dyn Allocator>; 5] {
     [
         Box::new(Greedy),
         Box::new(Auction),
         Box::new(Matching),
         Box::new(Planned::insertion(g, &g.starts(), &g.tasks())),
+        Box::new(team::gat::Gat::bundled().expect("bundled learned allocator")),
     ]
 }
 

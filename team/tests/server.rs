@@ -14,13 +14,17 @@ use team::graph::{GraphConfig, WaypointGraph};
 use team::server::{serve, ServerConfig, ServerEvent, SERVER_SYSTEM_ID};
 
 fn dispatcher() -> Dispatcher {
+    dispatcher_with(Box::new(Matching))
+}
+
+fn dispatcher_with(alloc: Box<dyn team::alloc::Allocator + Send>) -> Dispatcher {
     let w = world::World::from_file(
         &Path::new(env!("CARGO_MANIFEST_DIR")).join("layouts/demonstration.toml"),
     )
     .expect("layout");
     let g = WaypointGraph::from_world(&w, &GraphConfig::default(), 1.5).expect("graph");
     let starts = g.starts();
-    Dispatcher::new(g, starts, Box::new(Matching), 1.0)
+    Dispatcher::new(g, starts, alloc, 1.0)
 }
 
 /// A vehicle of the team, as a flight process would be on the wire.
@@ -214,6 +218,16 @@ fn run_server(
     SocketAddr,
     std::thread::JoinHandle<(Dispatcher, Vec<ServerEvent>)>,
 ) {
+    run_server_with(config, dispatcher())
+}
+
+fn run_server_with(
+    config: ServerConfig,
+    dispatcher: Dispatcher,
+) -> (
+    SocketAddr,
+    std::thread::JoinHandle<(Dispatcher, Vec<ServerEvent>)>,
+) {
     let std_sock = UdpSocket::bind("127.0.0.1:0").expect("bind");
     std_sock.set_nonblocking(true).expect("nonblocking");
     let addr = std_sock.local_addr().expect("addr");
@@ -229,7 +243,7 @@ fn run_server(
                 let ev = events.clone();
                 tokio::time::timeout(
                     Duration::from_secs(40),
-                    serve(sock, dispatcher(), config, move |e| {
+                    serve(sock, dispatcher, config, move |e| {
                         if let Ok(mut v) = ev.lock() {
                             v.push(e);
                         }
@@ -248,6 +262,29 @@ fn run_server(
 fn target_of(leg: &[MISSION_ITEM_INT_DATA]) -> (f64, f64) {
     let last = leg.last().expect("items");
     (f64::from(last.x) / 1e4, f64::from(last.y) / 1e4)
+}
+
+#[test]
+fn the_learned_allocator_serves_two_vehicles_every_task_once() {
+    let gat = team::gat::Gat::bundled().expect("bundled allocator");
+    let (addr, server) = run_server_with(
+        ServerConfig {
+            vehicles: vec![1, 2],
+            silence_timeout: Duration::from_secs(3),
+            startup_grace: Duration::from_secs(30),
+            signing: None,
+        },
+        dispatcher_with(Box::new(gat)),
+    );
+    let a = std::thread::spawn(move || fly(Client::new(1, addr), None, false));
+    let b = std::thread::spawn(move || fly(Client::new(2, addr), None, false));
+    let (la, lb) = (a.join().expect("a"), b.join().expect("b"));
+    let (d, events) = server.join().expect("server");
+    assert!(events.contains(&ServerEvent::Finished), "{events:?}");
+    let mut done = d.done().to_vec();
+    done.sort_unstable();
+    assert_eq!(done, d.graph().tasks(), "every task once");
+    assert_eq!(la.len() + lb.len(), 7 + 2, "seven tasks and two ways home");
 }
 
 #[test]

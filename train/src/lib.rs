@@ -9,6 +9,7 @@
 //! safety layer, and `sitl`'s vehicle model, so training steps the same stages that fly.
 
 pub mod env;
+pub mod gat;
 pub mod reward;
 pub mod td3;
 pub mod trainer;

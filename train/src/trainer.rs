@@ -1019,7 +1019,7 @@ fn write_outputs(out: &Path, curve: &str, val: &str) -> Result<(), TrainError> {
 }
 
 /// Today's date (UTC, ISO 8601) from the system clock.
-fn date_now() -> String {
+pub(crate) fn date_now() -> String {
     let secs = std::time::SystemTime::now()
         .duration_since(std::time::UNIX_EPOCH)
         .map_or(0, |d| d.as_secs());

@@ -917,27 +917,27 @@ fn maxpool(
 }
 
 /// A read-only strided matrix view.
-struct Mat<'a> {
+pub(crate) struct Mat<'a> {
     data: &'a [f32],
     rs: usize,
     cs: usize,
 }
 
 impl<'a> Mat<'a> {
-    fn new(data: &'a [f32], rs: usize, cs: usize) -> Self {
+    pub(crate) fn new(data: &'a [f32], rs: usize, cs: usize) -> Self {
         Self { data, rs, cs }
     }
 }
 
 /// A writable strided matrix view.
-struct MatMut<'a> {
+pub(crate) struct MatMut<'a> {
     data: &'a mut [f32],
     rs: usize,
     cs: usize,
 }
 
 impl<'a> MatMut<'a> {
-    fn new(data: &'a mut [f32], rs: usize, cs: usize) -> Self {
+    pub(crate) fn new(data: &'a mut [f32], rs: usize, cs: usize) -> Self {
         Self { data, rs, cs }
     }
 }
@@ -952,7 +952,7 @@ fn extent(r: usize, c: usize, rs: usize, cs: usize) -> usize {
 }
 
 /// `C (m x n) = A (m x k) B (k x n) + beta C`.
-fn gemm(m: usize, k: usize, n: usize, a: Mat, b: Mat, beta: f32, c: MatMut) {
+pub(crate) fn gemm(m: usize, k: usize, n: usize, a: Mat, b: Mat, beta: f32, c: MatMut) {
     // The bounds that make the raw-pointer call below sound.
     assert!(extent(m, k, a.rs, a.cs) <= a.data.len(), "A out of bounds");
     assert!(extent(k, n, b.rs, b.cs) <= b.data.len(), "B out of bounds");

@@ -201,16 +201,21 @@ pub fn tensor_specs(arch: &Architecture) -> Vec<(String, Vec<usize>)> {
     v
 }
 
-/// Seeded pseudo-random weights (fan-in scaled; batch-norm statistics away from identity so
-/// folding is exercised).
-pub fn random_tensors(arch: &Architecture, seed: u64) -> Vec<(String, Vec<usize>, Vec<f32>)> {
+/// A seeded xorshift stream of uniform numbers in [-1, 1) for weight initialisation.
+pub(crate) fn uniform(seed: u64) -> impl FnMut() -> f32 {
     let mut state = seed.wrapping_mul(0x9E37_79B9_7F4A_7C15) | 1;
-    let mut next = move || {
+    move || {
         state ^= state << 13;
         state ^= state >> 7;
         state ^= state << 17;
         ((state >> 40) as f32 / (1u64 << 24) as f32) * 2.0 - 1.0
-    };
+    }
+}
+
+/// Seeded pseudo-random weights (fan-in scaled; batch-norm statistics away from identity so
+/// folding is exercised).
+pub fn random_tensors(arch: &Architecture, seed: u64) -> Vec<(String, Vec<usize>, Vec<f32>)> {
+    let mut next = uniform(seed);
     tensor_specs(arch)
         .into_iter()
         .map(|(name, shape)| {

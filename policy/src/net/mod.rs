@@ -107,12 +107,12 @@ struct Conv {
 }
 
 /// Weights by name, checked as they are taken.
-struct Tensors<'a> {
-    st: SafeTensors<'a>,
+pub(crate) struct Tensors<'a> {
+    pub(crate) st: SafeTensors<'a>,
 }
 
 impl Tensors<'_> {
-    fn get(&self, name: &str, shape: &[usize]) -> Result<Vec<f32>, LoadError> {
+    pub(crate) fn get(&self, name: &str, shape: &[usize]) -> Result<Vec<f32>, LoadError> {
         let t = self
             .st
             .tensor(name)
@@ -551,7 +551,7 @@ pub struct LoadedPolicy {
     pub memory_bytes: usize,
 }
 
-fn manifest_err(path: &Path, reason: impl Into<String>) -> LoadError {
+pub(crate) fn manifest_err(path: &Path, reason: impl Into<String>) -> LoadError {
     LoadError::Manifest {
         path: path.display().to_string(),
         reason: reason.into(),
@@ -650,21 +650,30 @@ pub fn from_parts(
 /// # Errors
 /// [`LoadError`] naming the file, field or tensor at fault.
 pub fn load(manifest_path: &Path) -> Result<LoadedPolicy, LoadError> {
+    let (manifest, bytes) = read_manifest(manifest_path, |m: &Manifest| &m.weights)?;
+    from_parts(manifest, &bytes, manifest_path)
+}
+
+/// Reads a JSON manifest and the weights file it names (`weights`, relative to the manifest).
+pub(crate) fn read_manifest<M: serde::de::DeserializeOwned>(
+    manifest_path: &Path,
+    weights: impl Fn(&M) -> &str,
+) -> Result<(M, Vec<u8>), LoadError> {
     let text = std::fs::read_to_string(manifest_path).map_err(|source| LoadError::Io {
         path: manifest_path.display().to_string(),
         source,
     })?;
-    let manifest: Manifest =
+    let manifest: M =
         serde_json::from_str(&text).map_err(|e| manifest_err(manifest_path, e.to_string()))?;
     let weights_path: PathBuf = manifest_path
         .parent()
         .unwrap_or(Path::new("."))
-        .join(&manifest.weights);
+        .join(weights(&manifest));
     let bytes = std::fs::read(&weights_path).map_err(|source| LoadError::Io {
         path: weights_path.display().to_string(),
         source,
     })?;
-    from_parts(manifest, &bytes, manifest_path)
+    Ok((manifest, bytes))
 }
 
 /// Manifest of the actor this project trained (`sar train`), compiled in.

@@ -1,0 +1,413 @@
+//! The learned allocator (REFERENCE.md section 7): what the graph-attention network sees at a
+//! decision step, and how its scores become a decision. The network itself is
+//! `policy::gat`; `train::gat` trains it.
+//!
+//! - Nodes: every live vehicle (where it is next free), then every open task. Features (all
+//!   distances are path distances over the waypoint graph, divided by the mean distance between
+//!   the decision's nodes, so that a layout's size does not matter): kind (vehicle, task),
+//!   position from the nodes' centroid, the distance a vehicle will have flown when free
+//!   (above the least of the fleet), whether it decides now, how far it is from being free,
+//!   a task's distance to the nearest vehicle, each node's mean distance to the open tasks,
+//!   and `ln(1 + tasks / vehicles)`. Per (deciding vehicle, task) pair: the distance; the
+//!   distance flown on arrival there less the least any other vehicle would have (negative:
+//!   this vehicle gets there first); the distance flown on arrival above the fleet's least;
+//!   the task's distance to its nearest other open task.
+//! - Decoding: each deciding vehicle's softmax over the open tasks and "idle"; the most
+//!   probable (vehicle, choice) pairs are taken first, each task once. When no vehicle is
+//!   flying and every decider chose idle, the most probable task is taken anyway, so a run
+//!   always progresses.
+
+use crate::alloc::{Allocator, Decision, FleetVehicle};
+use crate::graph::WaypointGraph;
+use policy::gat::{GatNet, GatTape, GraphInput, LoadedGat, Mode};
+use policy::net::LoadError;
+use std::path::Path;
+
+/// Version of the node features below; a manifest must name it.
+pub const FEATURE_VERSION: u32 = 1;
+/// Features per node.
+pub const FEATURES: usize = 9;
+/// Features per (deciding vehicle, task) pair.
+pub const PAIR_FEATURES: usize = 4;
+/// Normalised distances are clipped here (unreachable pairs have infinite cost).
+const DIST_CLIP: f64 = 20.0;
+
+/// Why the learned allocator could not be built.
+#[derive(Debug, thiserror::Error)]
+#[non_exhaustive]
+pub enum GatLoadError {
+    /// The manifest or weights could not be loaded.
+    #[error(transparent)]
+    Load(#[from] LoadError),
+    /// The network was trained on other features.
+    #[error("the allocator network takes {found} node features of version {version}; this build makes {FEATURES} (and {PAIR_FEATURES} per pair) of version {FEATURE_VERSION}")]
+    Features {
+        /// Features per node in the manifest.
+        found: usize,
+        /// Feature version in the manifest.
+        version: u32,
+    },
+}
+
+/// Builds the network's input for one decision into `out` (its buffers are reused). Vehicles
+/// in `idle` missing from `fleet` are added as idle vehicles that have flown the fleet's least.
+/// Returns each node row's vehicle (for vehicle rows) so that decisions can be mapped back.
+pub fn observe(
+    g: &WaypointGraph,
+    idle: &[(usize, usize)],
+    open: &[usize],
+    fleet: &[FleetVehicle],
+    out: &mut GraphInput,
+    vehicles: &mut Vec<FleetVehicle>,
+) {
+    vehicles.clear();
+    vehicles.extend_from_slice(fleet);
+    let least = fleet
+        .iter()
+        .map(|f| f.flown_m)
+        .fold(f64::INFINITY, f64::min);
+    let least = if least.is_finite() { least } else { 0.0 };
+    for &(v, at) in idle {
+        if !vehicles.iter().any(|f| f.vehicle == v) {
+            vehicles.push(FleetVehicle {
+                vehicle: v,
+                node: at,
+                free_in_m: 0.0,
+                flown_m: least,
+            });
+        }
+    }
+    let nv = vehicles.len();
+    let n = nv + open.len();
+    let node = |r: usize| {
+        if r < nv {
+            vehicles[r].node
+        } else {
+            open[r - nv]
+        }
+    };
+    let cost = |a: usize, b: usize| {
+        let c = g.cost(node(a), node(b));
+        if c.is_finite() {
+            c
+        } else {
+            f64::NAN
+        }
+    };
+    // Scale: the mean finite distance between distinct nodes.
+    let (mut sum, mut count) = (0.0, 0usize);
+    for a in 0..n {
+        for b in 0..n {
+            let c = cost(a, b);
+            if a != b && c.is_finite() {
+                sum += c;
+                count += 1;
+            }
+        }
+    }
+    let scale = if count > 0 && sum > 1e-6 {
+        sum / count as f64
+    } else {
+        1.0
+    };
+    let d = |a: usize, b: usize| {
+        let c = cost(a, b) / scale;
+        if c.is_finite() {
+            c.min(DIST_CLIP)
+        } else {
+            DIST_CLIP
+        }
+    };
+    out.nodes = n;
+    out.dist.clear();
+    for a in 0..n {
+        for b in 0..n {
+            out.dist.push(d(a, b) as f32);
+        }
+    }
+    let pos = |r: usize| g.nodes()[node(r)].pos;
+    let (cn, ce) = (0..n).fold((0.0, 0.0), |(x, y), r| {
+        (x + pos(r).north_m / n as f64, y + pos(r).east_m / n as f64)
+    });
+    let least_flown = vehicles
+        .iter()
+        .map(|f| f.flown_m)
+        .fold(f64::INFINITY, f64::min);
+    let ratio = (1.0 + open.len() as f64 / nv.max(1) as f64).ln();
+    out.features.clear();
+    for r in 0..n {
+        let p = pos(r);
+        let mean_to_tasks = if open.is_empty() {
+            0.0
+        } else {
+            (nv..n).map(|t| d(r, t)).sum::<f64>() / open.len() as f64
+        };
+        let (is_v, flown, deciding, sixth) = if let Some(f) = vehicles.get(r) {
+            (
+                1.0,
+                (f.flown_m - least_flown) / scale,
+                if idle.iter().any(|&(v, _)| v == f.vehicle) {
+                    1.0
+                } else {
+                    0.0
+                },
+                f.free_in_m / scale,
+            )
+        } else {
+            let nearest = (0..nv).map(|v| d(v, r)).fold(DIST_CLIP, f64::min);
+            (0.0, 0.0, 0.0, nearest)
+        };
+        let row = [
+            is_v,
+            1.0 - is_v,
+            (p.north_m - cn) / scale,
+            (p.east_m - ce) / scale,
+            flown.clamp(-DIST_CLIP, DIST_CLIP),
+            deciding,
+            sixth.clamp(0.0, DIST_CLIP),
+            mean_to_tasks,
+            ratio,
+        ];
+        out.features.extend(row.iter().map(|&x| x as f32));
+    }
+    out.deciders.clear();
+    out.deciders
+        .extend((0..nv).filter(|&r| idle.iter().any(|&(v, _)| v == vehicles[r].vehicle)));
+    out.tasks.clear();
+    out.tasks.extend(nv..n);
+    out.pair.clear();
+    for &dv in &out.deciders {
+        for t in nv..n {
+            let dvt = d(dv, t);
+            let arrive = |r: usize| (vehicles[r].flown_m - least_flown) / scale + d(r, t);
+            let others = (0..nv)
+                .filter(|&w| w != dv)
+                .map(arrive)
+                .fold(DIST_CLIP, f64::min);
+            let next = (nv..n)
+                .filter(|&o| o != t)
+                .map(|o| d(t, o))
+                .fold(DIST_CLIP, f64::min);
+            let row = [
+                dvt,
+                (arrive(dv) - others).clamp(-DIST_CLIP, DIST_CLIP),
+                arrive(dv).min(DIST_CLIP),
+                next,
+            ];
+            out.pair.extend(row.iter().map(|&x| x as f32));
+        }
+    }
+}
+
+/// Turns logits (`deciders x (tasks + 1)`) into choices per decider (`Some(task index)` or
+/// `None` for idle): most probable pairs first, each task once. `must_progress`: if nothing
+/// was assigned, the most probable task is assigned anyway.
+pub fn decode(
+    logits: &[f32],
+    deciders: usize,
+    tasks: usize,
+    must_progress: bool,
+) -> Vec<Option<usize>> {
+    let m = tasks + 1;
+    let mut prob = vec![0.0f32; deciders * m];
+    for d in 0..deciders {
+        let row = &logits[d * m..(d + 1) * m];
+        let mx = row.iter().copied().fold(f32::NEG_INFINITY, f32::max);
+        let z: f32 = row.iter().map(|x| (x - mx).exp()).sum();
+        for c in 0..m {
+            prob[d * m + c] = (row[c] - mx).exp() / z;
+        }
+    }
+    let mut order: Vec<usize> = (0..deciders * m).collect();
+    order.sort_by(|&a, &b| prob[b].total_cmp(&prob[a]));
+    let mut choice: Vec<Option<Option<usize>>> = vec![None; deciders];
+    let mut taken = vec![false; tasks];
+    for &k in &order {
+        let (d, c) = (k / m, k % m);
+        if choice[d].is_some() {
+            continue;
+        }
+        if c == tasks {
+            choice[d] = Some(None);
+        } else if !taken[c] {
+            taken[c] = true;
+            choice[d] = Some(Some(c));
+        }
+    }
+    let mut out: Vec<Option<usize>> = choice.into_iter().map(Option::flatten).collect();
+    if must_progress && tasks > 0 && out.iter().all(Option::is_none) {
+        let best = (0..deciders * m)
+            .filter(|k| k % m != tasks)
+            .max_by(|&a, &b| prob[a].total_cmp(&prob[b]));
+        if let Some(k) = best {
+            out[k / m] = Some(k % m);
+        }
+    }
+    out
+}
+
+/// Manifest of the allocator this project trained (`sar train-gat`), compiled in.
+const BUNDLED_MANIFEST: &str = include_str!("../weights/gat/manifest.json");
+/// Its weights.
+const BUNDLED_WEIGHTS: &[u8] = include_bytes!("../weights/gat/gat.safetensors");
+
+/// The graph-attention allocator.
+#[derive(Debug, Clone)]
+pub struct Gat {
+    net: GatNet,
+    input: GraphInput,
+    tape: GatTape,
+    vehicles: Vec<FleetVehicle>,
+}
+
+impl Gat {
+    /// The allocator over a loaded network.
+    ///
+    /// # Errors
+    /// [`GatLoadError::Features`] when the network was trained on other features.
+    pub fn new(loaded: LoadedGat) -> Result<Self, GatLoadError> {
+        let m = &loaded.manifest;
+        if m.architecture.features != FEATURES
+            || m.architecture.pair_features != PAIR_FEATURES
+            || m.feature_version != FEATURE_VERSION
+        {
+            return Err(GatLoadError::Features {
+                found: m.architecture.features,
+                version: m.feature_version,
+            });
+        }
+        Ok(Self::from_net(loaded.net))
+    }
+
+    /// The allocator over a network (trainer's use: its features are this module's).
+    pub fn from_net(net: GatNet) -> Self {
+        Self {
+            net,
+            input: GraphInput::default(),
+            tape: GatTape::default(),
+            vehicles: Vec::new(),
+        }
+    }
+
+    /// The network this project trained (`team/weights/gat`), compiled in.
+    ///
+    /// # Errors
+    /// [`GatLoadError`] if the committed files are inconsistent (a test loads them).
+    pub fn bundled() -> Result<Self, GatLoadError> {
+        let path = Path::new("team/weights/gat/manifest.json");
+        let manifest = serde_json::from_str(BUNDLED_MANIFEST).map_err(|e| LoadError::Manifest {
+            path: path.display().to_string(),
+            reason: e.to_string(),
+        })?;
+        Self::new(policy::gat::from_parts(manifest, BUNDLED_WEIGHTS, path)?)
+    }
+
+    /// Loads a manifest (`sar train-gat`'s `best/manifest.json`).
+    ///
+    /// # Errors
+    /// [`GatLoadError`] naming what is wrong.
+    pub fn load(path: &Path) -> Result<Self, GatLoadError> {
+        Self::new(policy::gat::load(path)?)
+    }
+
+    /// The network.
+    pub fn net(&self) -> &GatNet {
+        &self.net
+    }
+
+    /// The last decision's network input (the trainer records it).
+    pub fn last_input(&self) -> &GraphInput {
+        &self.input
+    }
+
+    /// Builds the decision's input and runs the network: logits, `deciders x (open + 1)`
+    /// (deciders in [`Gat::last_input`] order). `None` if the network refused the input.
+    pub fn scores(
+        &mut self,
+        g: &WaypointGraph,
+        idle: &[(usize, usize)],
+        open: &[usize],
+        fleet: &[FleetVehicle],
+    ) -> Option<&[f32]> {
+        observe(g, idle, open, fleet, &mut self.input, &mut self.vehicles);
+        self.net
+            .forward(&[&self.input], Mode::Eval, &mut self.tape)
+            .ok()?;
+        Some(self.tape.logits(0))
+    }
+
+    /// Whether any vehicle of the last decision was still flying to its task.
+    pub fn last_any_flying(&self) -> bool {
+        self.vehicles.iter().any(|f| f.free_in_m > 0.0)
+    }
+
+    /// The vehicle of each vehicle row of [`Gat::last_input`].
+    pub fn last_vehicles(&self) -> &[FleetVehicle] {
+        &self.vehicles
+    }
+}
+
+impl Allocator for Gat {
+    fn name(&self) -> &'static str {
+        "gat"
+    }
+
+    fn assign(
+        &mut self,
+        g: &WaypointGraph,
+        idle: &[(usize, usize)],
+        open: &[usize],
+        fleet: &[FleetVehicle],
+    ) -> Decision {
+        let mut out: Decision = idle.iter().map(|&(v, _)| (v, None)).collect();
+        if self.scores(g, idle, open, fleet).is_none() {
+            // A malformed decision input cannot come from the graph; stay idle, and the run
+            // (or the vehicle asking again) goes on.
+            return out;
+        }
+        let flying = self.last_any_flying();
+        let picks = decode(
+            self.tape.logits(0),
+            self.input.deciders.len(),
+            open.len(),
+            !flying,
+        );
+        for (&row, pick) in self.input.deciders.iter().zip(picks) {
+            let v = self.vehicles[row].vehicle;
+            if let Some(slot) = out.iter_mut().find(|(w, _)| *w == v) {
+                slot.1 = pick.map(|c| open[c]);
+            }
+        }
+        out
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn decoding_takes_each_task_once_and_progresses_when_asked() {
+        // Two deciders, two tasks: both prefer task 0; the first more strongly.
+        let logits = [3.0, 1.0, 0.0, 2.0, 1.5, 0.0];
+        assert_eq!(decode(&logits, 2, 2, false), vec![Some(0), Some(1)]);
+        // Idle preferred by everyone.
+        let logits = [0.0, 5.0];
+        assert_eq!(decode(&logits, 1, 1, false), vec![None]);
+        assert_eq!(decode(&logits, 1, 1, true), vec![Some(0)]);
+    }
+
+    #[test]
+    fn the_bundled_allocator_loads_and_does_every_task() {
+        let gat = Gat::bundled().expect("bundled allocator");
+        let w = crate::layout::generate(3, 12, 3).expect("layout");
+        let g = WaypointGraph::from_world(&w, &crate::graph::GraphConfig::default(), 1.5)
+            .expect("graph");
+        let (s, t) = (g.starts(), g.tasks());
+        let mut gat = gat;
+        let m = crate::alloc::run(&g, &s, &t, &mut gat);
+        let mut done = m.routes.concat();
+        done.sort_unstable();
+        assert_eq!(done, t, "every task once");
+    }
+}
