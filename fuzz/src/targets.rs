@@ -341,7 +341,7 @@ impl Target for Samples {
         let est = self
             .est
             .get_or_insert_with(|| flight::estimator::Estimator::new(Default::default()));
-        match tag % 4 {
+        match tag % 6 {
             0 => {
                 let s: ImuSample = from_bytes(rest);
                 if s.validate().is_ok() {
@@ -389,11 +389,15 @@ impl Target for Samples {
 }
 
 /// The file loaders (the first byte picks one): map TOML, flight config TOML, policy manifest
-/// JSON (with the bundled weights), safetensors weights (with the bundled manifest).
+/// JSON (with the bundled weights), safetensors weights (with the bundled manifest), and the
+/// same two for the learned allocator (each loaded network then makes one team run).
 pub struct Loaders {
     files: Vec<(u8, PathBuf)>,
     manifest: Option<policy::net::manifest::Manifest>,
     weights: Vec<u8>,
+    gat_manifest: Option<policy::gat::GatManifest>,
+    gat_weights: Vec<u8>,
+    layout: Option<team::graph::WaypointGraph>,
 }
 
 impl Loaders {
@@ -418,10 +422,39 @@ impl Loaders {
             .ok()
             .and_then(|b| serde_json::from_slice(&b).ok());
         let weights = std::fs::read(&w).unwrap_or_default();
+        let gm = root.join("team/weights/gat/manifest.json");
+        files.push((4, gm.clone()));
+        let gw = root.join("team/weights/gat/gat.safetensors");
+        files.push((5, gw.clone()));
+        let gat_manifest = std::fs::read(&gm)
+            .ok()
+            .and_then(|b| serde_json::from_slice(&b).ok());
+        let gat_weights = std::fs::read(&gw).unwrap_or_default();
+        let layout = world::World::from_file(&root.join("team/layouts/demonstration.toml"))
+            .ok()
+            .and_then(|w| {
+                team::graph::WaypointGraph::from_world(&w, &Default::default(), 1.5).ok()
+            });
         Self {
             files,
             manifest,
             weights,
+            gat_manifest,
+            gat_weights,
+            layout,
+        }
+    }
+}
+
+impl Loaders {
+    /// One allocation run on the demonstration layout with a loaded allocator network.
+    fn fly_gat(&self, loaded: Result<policy::gat::LoadedGat, policy::net::LoadError>) {
+        let (Ok(l), Some(g)) = (loaded, &self.layout) else {
+            return;
+        };
+        if let Ok(mut gat) = team::gat::Gat::new(l) {
+            let m = team::alloc::run(g, &g.starts(), &g.tasks(), &mut gat);
+            std::hint::black_box(m.makespan_m);
         }
     }
 }
@@ -451,7 +484,7 @@ impl Target for Loaders {
             return;
         };
         let text = String::from_utf8_lossy(rest);
-        match tag % 4 {
+        match tag % 6 {
             0 => {
                 if let Ok(w) = world::World::from_toml(&text) {
                     // What the flight log and the team layer do with a map.
@@ -467,6 +500,20 @@ impl Target for Loaders {
                     if let Ok(p) = policy::net::from_parts(m, &self.weights, Path::new("fuzz")) {
                         let _ = policy::net::PolicyGuidance::new(p);
                     }
+                }
+            }
+            4 => {
+                if let Ok(m) = serde_json::from_slice::<policy::gat::GatManifest>(rest) {
+                    self.fly_gat(policy::gat::from_parts(
+                        m,
+                        &self.gat_weights,
+                        Path::new("fuzz"),
+                    ));
+                }
+            }
+            5 => {
+                if let Some(m) = self.gat_manifest.clone() {
+                    self.fly_gat(policy::gat::from_parts(m, rest, Path::new("fuzz")));
                 }
             }
             _ => {

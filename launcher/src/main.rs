@@ -87,7 +87,7 @@ enum Cmd {
         #[arg(long, default_value_t = 3)]
         epochs: usize,
         /// Most vehicles of a training layout (the least is 2).
-        #[arg(long, default_value_t = 8)]
+        #[arg(long, default_value_t = 4)]
         max_vehicles: usize,
         /// Width of each attention head (5 heads).
         #[arg(long, default_value_t = 16)]

@@ -11,7 +11,9 @@
 //!   and `ln(1 + tasks / vehicles)`. Per (deciding vehicle, task) pair: the distance; the
 //!   distance flown on arrival there less the least any other vehicle would have (negative:
 //!   this vehicle gets there first); the distance flown on arrival above the fleet's least;
-//!   the task's distance to its nearest other open task.
+//!   the task's distance to its nearest other open task; the least detour of going to another
+//!   open task by way of this one (small: this task is on the way); the least detour of going
+//!   to this task by way of another (small: another task is on the way here).
 //! - Decoding: each deciding vehicle's softmax over the open tasks and "idle"; the most
 //!   probable (vehicle, choice) pairs are taken first, each task once. When no vehicle is
 //!   flying and every decider chose idle, the most probable task is taken anyway, so a run
@@ -28,7 +30,7 @@ pub const FEATURE_VERSION: u32 = 1;
 /// Features per node.
 pub const FEATURES: usize = 9;
 /// Features per (deciding vehicle, task) pair.
-pub const PAIR_FEATURES: usize = 4;
+pub const PAIR_FEATURES: usize = 6;
 /// Normalised distances are clipped here (unreachable pairs have infinite cost).
 const DIST_CLIP: f64 = 20.0;
 
@@ -188,11 +190,19 @@ pub fn observe(
                 .filter(|&o| o != t)
                 .map(|o| d(t, o))
                 .fold(DIST_CLIP, f64::min);
+            let (mut via_this, mut via_other) = (DIST_CLIP, DIST_CLIP);
+            for u in (nv..n).filter(|&u| u != t) {
+                let dvu = d(dv, u);
+                via_this = via_this.min(dvt + d(t, u) - dvu);
+                via_other = via_other.min(dvu + d(u, t) - dvt);
+            }
             let row = [
                 dvt,
                 (arrive(dv) - others).clamp(-DIST_CLIP, DIST_CLIP),
                 arrive(dv).min(DIST_CLIP),
                 next,
+                via_this.max(0.0),
+                via_other.max(0.0),
             ];
             out.pair.extend(row.iter().map(|&x| x as f32));
         }

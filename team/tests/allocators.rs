@@ -169,3 +169,43 @@ fn the_insertion_planner_finds_the_exact_plan_where_one_step_methods_do_not() {
     let one_step = alloc::run(&g, &starts, &tasks, &mut Matching);
     assert!(one_step.makespan_m > 1.2 * m.makespan_m);
 }
+
+#[test]
+fn the_learned_allocator_finds_the_exact_plan_on_the_demonstration_layout() {
+    // One-step methods are 62-68 % above exact here (docs/team.md); the bundled network,
+    // deciding one step at a time, balances the two routes as exact does (measured: equal).
+    let g = layout("demonstration");
+    let (starts, tasks) = (g.starts(), g.tasks());
+    let exact = alloc::exact(&g, &starts, &tasks).expect("small enough");
+    let mut gat = team::gat::Gat::bundled().expect("bundled learned allocator");
+    let m = alloc::run(&g, &starts, &tasks, &mut gat);
+    check_run(&g, &starts, &tasks, &m);
+    assert!(
+        m.makespan_m <= 1.05 * exact.makespan_m,
+        "gat {} against exact {}",
+        m.makespan_m,
+        exact.makespan_m
+    );
+}
+
+#[test]
+fn the_learned_allocator_beats_one_step_matching_above_ten_tasks() {
+    let mut gat = team::gat::Gat::bundled().expect("bundled learned allocator");
+    for (tasks, vehicles) in [(20, 2), (20, 4), (30, 3)] {
+        let (mut ours, mut matching) = (0.0, 0.0);
+        for seed in 1..=3 {
+            let w = team::layout::generate(seed, tasks, vehicles).expect("layout");
+            let g = WaypointGraph::from_world(&w, &GraphConfig::default(), 1.5).expect("graph");
+            let (s, t) = (g.starts(), g.tasks());
+            let m = alloc::run(&g, &s, &t, &mut gat);
+            check_run(&g, &s, &t, &m);
+            ours += m.makespan_m;
+            matching += alloc::run(&g, &s, &t, &mut Matching).makespan_m;
+        }
+        // Measured 2026-12-17: 25-60 % below matching at these sizes.
+        assert!(
+            ours < 0.9 * matching,
+            "{tasks} tasks, {vehicles} vehicles: gat {ours} against matching {matching}"
+        );
+    }
+}

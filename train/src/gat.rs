@@ -71,7 +71,7 @@ impl Default for GatTrainConfig {
             batch: 32,
             lr: 1e-3,
             tasks: (4, 30),
-            vehicles: (2, 8),
+            vehicles: (2, 4),
             selection: 24,
             threads: 2,
             lr_decay: 0.95,
