@@ -92,6 +92,9 @@ enum Cmd {
         /// Width of each attention head (5 heads).
         #[arg(long, default_value_t = 16)]
         head_dim: usize,
+        /// Hidden width of the pair MLP that scores each (vehicle, task) pair.
+        #[arg(long, default_value_t = 32)]
+        pair_hidden: usize,
         /// Policy-gradient rounds on the makespan after the imitation rounds.
         #[arg(long, default_value_t = 4)]
         pg_rounds: usize,
@@ -364,6 +367,7 @@ fn run(cli: Cli) -> anyhow::Result<bool> {
             epochs,
             max_vehicles,
             head_dim,
+            pair_hidden,
             pg_rounds,
             pg_samples,
             pg_lr,
@@ -376,6 +380,7 @@ fn run(cli: Cli) -> anyhow::Result<bool> {
                 epochs,
                 vehicles: (2, max_vehicles),
                 head_dim,
+                pair_hidden,
                 pg_rounds,
                 pg_samples,
                 pg_lr,

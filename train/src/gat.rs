@@ -53,6 +53,8 @@ pub struct GatTrainConfig {
     pub lr_decay: f64,
     /// Width of each attention head.
     pub head_dim: usize,
+    /// Hidden width of the pair MLP.
+    pub pair_hidden: usize,
     /// Policy-gradient rounds after imitation (0: imitation only).
     pub pg_rounds: usize,
     /// Sampled runs per layout and policy-gradient round.
@@ -76,6 +78,7 @@ impl Default for GatTrainConfig {
             threads: 2,
             lr_decay: 0.95,
             head_dim: 16,
+            pair_hidden: 32,
             pg_rounds: 4,
             pg_samples: 8,
             pg_lr: 3e-5,
@@ -500,6 +503,7 @@ pub fn train(cfg: &GatTrainConfig, out: &Path, progress: bool) -> Result<GatRepo
     let selection = selection_cases(cfg.selection)?;
     let arch = GatArch {
         head_dim: cfg.head_dim,
+        pair_hidden: cfg.pair_hidden,
         pair_features: PAIR_FEATURES,
         ..GatArch::paper(FEATURES)
     };
