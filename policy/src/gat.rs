@@ -33,6 +33,10 @@ pub const GAT_FORMAT: &str = "sar-gat-allocator";
 pub const GAT_VERSION: u32 = 1;
 /// Largest width of any layer a manifest may ask for.
 const MAX_WIDTH: usize = 4096;
+/// Most graph-attention layers a manifest may ask for.
+const MAX_LAYERS: usize = 16;
+/// Most trained parameters a manifest may ask for (the bundled network has 19 k).
+const MAX_PARAMS: usize = 16 << 20;
 
 /// Layer sizes of the allocator network.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -88,6 +92,20 @@ impl GatArch {
         if widths.iter().any(|&w| w == 0 || w > MAX_WIDTH) || self.heads * self.head_dim > MAX_WIDTH
         {
             return Err(format!("every width must be in 1..={MAX_WIDTH}"));
+        }
+        if self.layers > MAX_LAYERS {
+            return Err(format!("at most {MAX_LAYERS} graph-attention layers"));
+        }
+        // Before anything is allocated for it: a manifest must not be able to ask for more
+        // memory than the machine has.
+        let params = specs(self)
+            .iter()
+            .map(|(_, shape)| shape.iter().product::<usize>())
+            .sum::<usize>();
+        if params > MAX_PARAMS {
+            return Err(format!(
+                "{params} parameters; at most {MAX_PARAMS} are accepted"
+            ));
         }
         if !(0.0..1.0).contains(&self.leaky_relu_slope) {
             return Err("leaky_relu_slope must be in [0, 1)".into());
@@ -1104,6 +1122,27 @@ mod tests {
                 "{mode:?}: worst relative gradient error {worst}"
             );
         }
+    }
+
+    #[test]
+    fn an_architecture_too_large_to_hold_is_refused_before_allocating() {
+        let huge = GatArch {
+            embed: 4096,
+            heads: 64,
+            head_dim: 64,
+            layers: 16,
+            ..small()
+        };
+        assert!(matches!(
+            GatNet::from_safetensors(huge.clone(), &[]),
+            Err(LoadError::Architecture(_))
+        ));
+        assert!(GatNet::new(huge, 1).is_err());
+        let deep = GatArch {
+            layers: 4000,
+            ..small()
+        };
+        assert!(GatNet::new(deep, 1).is_err());
     }
 
     #[test]

@@ -88,7 +88,19 @@ pub enum GraphError {
     /// Bad configuration.
     #[error("graph config: {0}")]
     Config(String),
+    /// The map is too large for a roadmap at this grid spacing.
+    #[error("the map spans {cells:.0} roadmap cells at {grid_m} m spacing; at most {MAX_GRID_CELLS} are built")]
+    TooLarge {
+        /// Cells the map would need.
+        cells: f64,
+        /// Grid spacing, metres.
+        grid_m: f64,
+    },
 }
+
+/// Most roadmap cells a map may need (500 m x 500 m at 0.25 m); a map file cannot make the
+/// graph allocate more than this.
+pub const MAX_GRID_CELLS: usize = 4_000_000;
 
 /// An inflated plan-view rectangle.
 #[derive(Debug, Clone, Copy)]
@@ -261,7 +273,7 @@ impl WaypointGraph {
         if let Some(n) = nodes.iter().find(|n| !free.is_free(&n.pos)) {
             return Err(GraphError::Blocked(n.name.clone()));
         }
-        let grid = Grid::new(&free, config.grid_m);
+        let grid = Grid::new(&free, config.grid_m)?;
         let n = nodes.len();
         let mut cost = vec![vec![0.0; n]; n];
         let mut paths = vec![vec![Vec::new(); n]; n];
@@ -367,11 +379,18 @@ struct Grid {
 }
 
 impl Grid {
-    fn new(free: &FreeSpace, step_m: f64) -> Self {
+    fn new(free: &FreeSpace, step_m: f64) -> Result<Self, GraphError> {
         let b = free.bounds;
         let origin = Point::new(b.min[0], b.min[1]);
-        let rows = ((b.max[0] - b.min[0]) / step_m).ceil() as usize + 1;
-        let cols = ((b.max[1] - b.min[1]) / step_m).ceil() as usize + 1;
+        let span = |k: usize| ((b.max[k] - b.min[k]) / step_m).ceil().max(0.0) + 1.0;
+        let cells = span(0) * span(1);
+        if !(cells.is_finite() && cells <= MAX_GRID_CELLS as f64) {
+            return Err(GraphError::TooLarge {
+                cells,
+                grid_m: step_m,
+            });
+        }
+        let (rows, cols) = (span(0) as usize, span(1) as usize);
         let mut cells = Vec::with_capacity(rows * cols);
         for r in 0..rows {
             for c in 0..cols {
@@ -382,12 +401,12 @@ impl Grid {
                 cells.push(free.is_free(&p).then_some(p));
             }
         }
-        Self {
+        Ok(Self {
             origin,
             step_m,
             cols,
             cells,
-        }
+        })
     }
 
     fn neighbours(&self, i: usize) -> impl Iterator<Item = usize> + '_ {
@@ -502,6 +521,23 @@ impl Grid {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn a_map_too_large_for_a_roadmap_is_refused_before_allocating() {
+        // 10 km across: 1.6e9 cells at 0.25 m (found by the fuzz campaign as an abort).
+        let w = World::from_toml(
+            "name = \"huge\"\nfloor_height_m = 0.0\n\
+             [[boxes]]\nname = \"a\"\nkind = \"wall\"\nmin_m = [-5000.0, -5000.0, 0.0]\nmax_m = [-4999.0, -4999.0, 2.4]\n\
+             [[boxes]]\nname = \"b\"\nkind = \"wall\"\nmin_m = [4999.0, 4999.0, 0.0]\nmax_m = [5000.0, 5000.0, 2.4]\n\
+             [[goals]]\nname = \"g\"\npos_m = [4.0, 0.0, 1.5]\n\
+             [[starts]]\nname = \"s\"\npos_m = [0.0, 0.0]\n",
+        )
+        .expect("map");
+        assert!(matches!(
+            WaypointGraph::from_world(&w, &GraphConfig::default(), 1.5),
+            Err(GraphError::TooLarge { .. })
+        ));
+    }
 
     #[test]
     fn a_barrier_below_the_flight_height_is_flown_over_and_a_wall_is_not() {
