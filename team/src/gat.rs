@@ -51,9 +51,9 @@ pub enum GatLoadError {
     },
 }
 
-/// Builds the network's input for one decision into `out` (its buffers are reused). Vehicles
+/// Builds the network's input for one decision into `out` (its buffers are reused), and the
+/// vehicle of each vehicle row into `vehicles`, so that decisions can be mapped back. Vehicles
 /// in `idle` missing from `fleet` are added as idle vehicles that have flown the fleet's least.
-/// Returns each node row's vehicle (for vehicle rows) so that decisions can be mapped back.
 pub fn observe(
     g: &WaypointGraph,
     idle: &[(usize, usize)],
@@ -131,10 +131,8 @@ pub fn observe(
     let (cn, ce) = (0..n).fold((0.0, 0.0), |(x, y), r| {
         (x + pos(r).north_m / n as f64, y + pos(r).east_m / n as f64)
     });
-    let least_flown = vehicles
-        .iter()
-        .map(|f| f.flown_m)
-        .fold(f64::INFINITY, f64::min);
+    // The added vehicles have flown `least`, so it is the least of `vehicles` too.
+    let least_flown = least;
     let ratio = (1.0 + open.len() as f64 / nv.max(1) as f64).ln();
     out.features.clear();
     for r in 0..n {
