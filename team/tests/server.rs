@@ -265,8 +265,18 @@ fn target_of(leg: &[MISSION_ITEM_INT_DATA]) -> (f64, f64) {
 }
 
 #[test]
-fn the_learned_allocator_serves_two_vehicles_every_task_once() {
-    let gat = team::gat::Gat::bundled().expect("bundled allocator");
+fn two_vehicles_do_every_task_once_and_fly_home() {
+    whole_mission(dispatcher());
+}
+
+#[test]
+fn the_learned_allocator_serves_a_whole_mission_the_same_way() {
+    let gat = team::gat::Gat::bundled().expect("bundled learned allocator");
+    whole_mission(dispatcher_with(Box::new(gat)));
+}
+
+/// Two vehicles fly a whole mission from `dispatcher`'s server: every task once, each home.
+fn whole_mission(dispatcher: Dispatcher) {
     let (addr, server) = run_server_with(
         ServerConfig {
             vehicles: vec![1, 2],
@@ -274,27 +284,8 @@ fn the_learned_allocator_serves_two_vehicles_every_task_once() {
             startup_grace: Duration::from_secs(30),
             signing: None,
         },
-        dispatcher_with(Box::new(gat)),
+        dispatcher,
     );
-    let a = std::thread::spawn(move || fly(Client::new(1, addr), None, false));
-    let b = std::thread::spawn(move || fly(Client::new(2, addr), None, false));
-    let (la, lb) = (a.join().expect("a"), b.join().expect("b"));
-    let (d, events) = server.join().expect("server");
-    assert!(events.contains(&ServerEvent::Finished), "{events:?}");
-    let mut done = d.done().to_vec();
-    done.sort_unstable();
-    assert_eq!(done, d.graph().tasks(), "every task once");
-    assert_eq!(la.len() + lb.len(), 7 + 2, "seven tasks and two ways home");
-}
-
-#[test]
-fn two_vehicles_do_every_task_once_and_fly_home() {
-    let (addr, server) = run_server(ServerConfig {
-        vehicles: vec![1, 2],
-        silence_timeout: Duration::from_secs(3),
-        startup_grace: Duration::from_secs(30),
-        signing: None,
-    });
     // Vehicle 2 reports every leg twice, as after a lost acknowledgement.
     let a = std::thread::spawn(move || fly(Client::new(1, addr), None, false));
     let b = std::thread::spawn(move || fly(Client::new(2, addr), None, true));
