@@ -7,7 +7,9 @@
 //! solver takes, `docs/team.md`), so every decision can be labelled with the planner's first
 //! move. DAgger (Ross et al., 2011) labels the states the learner itself reaches: round `k`
 //! flies the planner with probability `0.5^k` and the network otherwise, and the network is
-//! trained on every labelled state so far.
+//! trained on every labelled state so far. Then (`pg_rounds`) REINFORCE on the makespan
+//! itself: several sampled runs per layout, each run's makespan against their mean as the
+//! advantage, from the imitation's best network; a round is kept only if it scores better.
 //!
 //! - Training layouts: `team::layout::generate` with seeds from `2^40 + seed * 2^20`, 4-30
 //!   tasks, 2-4 vehicles. Selection: 24 layouts with seeds from 3,000,000 (5-30 tasks), scored
