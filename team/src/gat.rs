@@ -367,11 +367,10 @@ impl Allocator for Gat {
         open: &[usize],
         fleet: &[FleetVehicle],
     ) -> Decision {
-        let mut out: Decision = idle.iter().map(|&(v, _)| (v, None)).collect();
         if self.scores(g, idle, open, fleet).is_none() {
             // A malformed decision input cannot come from the graph; stay idle, and the run
             // (or the vehicle asking again) goes on.
-            return out;
+            return idle.iter().map(|&(v, _)| (v, None)).collect();
         }
         let flying = self.last_any_flying();
         let picks = decode(
@@ -380,10 +379,24 @@ impl Allocator for Gat {
             open.len(),
             !flying,
         );
+        self.decision(idle, open, &picks)
+    }
+}
+
+impl Gat {
+    /// The decision for `idle` from one choice per decider of [`Gat::last_input`] (an index
+    /// into `open`, or `None` for idle).
+    pub fn decision(
+        &self,
+        idle: &[(usize, usize)],
+        open: &[usize],
+        picks: &[Option<usize>],
+    ) -> Decision {
+        let mut out: Decision = idle.iter().map(|&(v, _)| (v, None)).collect();
         for (&row, pick) in self.input.deciders.iter().zip(picks) {
             let v = self.vehicles[row].vehicle;
             if let Some(slot) = out.iter_mut().find(|(w, _)| *w == v) {
-                slot.1 = pick.map(|c| open[c]);
+                slot.1 = pick.and_then(|c| open.get(c).copied());
             }
         }
         out

@@ -237,9 +237,8 @@ impl Allocator for Sampler {
         open: &[usize],
         fleet: &[FleetVehicle],
     ) -> Decision {
-        let mut out: Decision = idle.iter().map(|&(v, _)| (v, None)).collect();
         let Some(logits) = self.gat.scores(g, idle, open, fleet) else {
-            return out;
+            return idle.iter().map(|&(v, _)| (v, None)).collect();
         };
         let logits = logits.to_vec();
         let flying = self.gat.last_any_flying();
@@ -247,27 +246,21 @@ impl Allocator for Sampler {
         let (nd, m) = (input.deciders.len(), open.len() + 1);
         let mut taken = vec![false; open.len()];
         let mut allowed = vec![false; nd * m];
+        let mut prob = vec![0.0f32; m];
         let mut chosen = Vec::with_capacity(nd);
         for d in 0..nd {
             // The last decider may not idle when nobody flies and nobody took a task.
             let must = !flying && d + 1 == nd && !taken.iter().any(|&t| t);
-            for c in 0..m {
-                allowed[d * m + c] = if c == open.len() { !must } else { !taken[c] };
+            let ok = &mut allowed[d * m..(d + 1) * m];
+            for (c, a) in ok.iter_mut().enumerate() {
+                *a = if c == open.len() { !must } else { !taken[c] };
             }
-            let row = &logits[d * m..(d + 1) * m];
-            let mx = (0..m)
-                .filter(|&c| allowed[d * m + c])
-                .map(|c| row[c])
-                .fold(f32::NEG_INFINITY, f32::max);
-            let z: f32 = (0..m)
-                .filter(|&c| allowed[d * m + c])
-                .map(|c| (row[c] - mx).exp())
-                .sum();
-            let mut u = self.rng.uniform(0.0, 1.0) as f32 * z;
+            masked_softmax(&logits[d * m..(d + 1) * m], ok, &mut prob);
+            let mut u = self.rng.uniform(0.0, 1.0) as f32;
             let mut pick = open.len();
-            for c in (0..m).filter(|&c| allowed[d * m + c]) {
+            for c in (0..m).filter(|&c| ok[c]) {
                 pick = c;
-                u -= (row[c] - mx).exp();
+                u -= prob[c];
                 if u <= 0.0 {
                     break;
                 }
@@ -276,11 +269,12 @@ impl Allocator for Sampler {
                 taken[pick] = true;
             }
             chosen.push(pick);
-            let v = self.gat.last_vehicles()[input.deciders[d]].vehicle;
-            if let Some(slot) = out.iter_mut().find(|(w, _)| *w == v) {
-                slot.1 = (pick < open.len()).then(|| open[pick]);
-            }
         }
+        let picks: Vec<Option<usize>> = chosen
+            .iter()
+            .map(|&c| (c < open.len()).then_some(c))
+            .collect();
+        let out = self.gat.decision(idle, open, &picks);
         self.steps.push(Step {
             input,
             allowed,
@@ -291,21 +285,31 @@ impl Allocator for Sampler {
     }
 }
 
+/// Softmax of `row` over the choices `ok` allows (zero elsewhere), into `p`.
+fn masked_softmax(row: &[f32], ok: &[bool], p: &mut [f32]) {
+    let mx = row
+        .iter()
+        .zip(ok)
+        .filter(|(_, &a)| a)
+        .map(|(&x, _)| x)
+        .fold(f32::NEG_INFINITY, f32::max);
+    for ((q, &x), &a) in p.iter_mut().zip(row).zip(ok) {
+        *q = if a { (x - mx).exp() } else { 0.0 };
+    }
+    let z: f32 = p.iter().sum();
+    p.iter_mut().for_each(|q| *q /= z);
+}
+
 /// `d(A log p(chosen)) / d logits` of one step, over its allowed choices, scaled by `scale`.
 fn pg_gradient(step: &Step, logits: &[f32], scale: f32, out: &mut [f32]) {
     let m = step.input.choices();
     for (d, &a) in step.chosen.iter().enumerate() {
-        let row = &logits[d * m..(d + 1) * m];
         let ok = &step.allowed[d * m..(d + 1) * m];
-        let mx = (0..m)
-            .filter(|&c| ok[c])
-            .map(|c| row[c])
-            .fold(f32::NEG_INFINITY, f32::max);
-        let z: f32 = (0..m).filter(|&c| ok[c]).map(|c| (row[c] - mx).exp()).sum();
-        for c in 0..m {
-            out[d * m + c] = if ok[c] {
-                let p = (row[c] - mx).exp() / z;
-                scale * step.advantage * (f32::from(c == a) - p)
+        let o = &mut out[d * m..(d + 1) * m];
+        masked_softmax(&logits[d * m..(d + 1) * m], ok, o);
+        for (c, g) in o.iter_mut().enumerate() {
+            *g = if ok[c] {
+                scale * step.advantage * (f32::from(c == a) - *g)
             } else {
                 0.0
             };
