@@ -46,15 +46,19 @@ enum Cmd {
         #[command(flatten)]
         args: sitl::cli::SitlArgs,
     },
-    /// Train the guidance policy with TD3 against the lockstep SITL (progress bar, CSV, and the
-    /// learning curve as PNG and SVG, checkpoints, the best validated actor in OUT/best).
+    /// Train the guidance policy (TD3 by default) against the lockstep SITL (progress bar, CSV,
+    /// and the learning curve as PNG and SVG, checkpoints, the best validated policy in
+    /// OUT/best).
     Train {
         /// Training configuration (TOML).
         #[arg(long, default_value = "train/config/train.toml")]
         config: PathBuf,
-        /// Output directory.
-        #[arg(long, default_value = "runs/td3_apf")]
-        out: PathBuf,
+        /// Output directory [default: runs/ALGO_REWARD, e.g. runs/td3_apf].
+        #[arg(long)]
+        out: Option<PathBuf>,
+        /// Override the config's learner: td3, sac, ppo, ddqn, dueling, d3qn or fuzzy.
+        #[arg(long, value_parser = ["td3", "sac", "ppo", "ddqn", "dueling", "d3qn", "fuzzy"])]
+        algo: Option<String>,
         /// Continue from OUT/checkpoint.*.
         #[arg(long)]
         resume: bool,
@@ -307,6 +311,7 @@ fn run(cli: Cli) -> anyhow::Result<bool> {
         Cmd::Train {
             config,
             out,
+            algo,
             resume,
             reward,
             seed,
@@ -322,7 +327,13 @@ fn run(cli: Cli) -> anyhow::Result<bool> {
             if let Some(s) = states {
                 tc.run.states = s;
             }
+            if let Some(a) = algo {
+                tc.run.algo = a;
+            }
             tc.check()?;
+            let out = out.unwrap_or_else(|| {
+                PathBuf::from(format!("runs/{}_{}", tc.run.algo, tc.run.reward))
+            });
             let flight_config = Config::bundled()?;
             let opts = train::trainer::RunOptions {
                 out: out.clone(),

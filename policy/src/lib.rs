@@ -6,11 +6,14 @@
 //!   3), the baseline any learned policy must beat and the reference of its reward.
 //! - [`net`]: embedded inference of the learned actor (and an MLP variant) from a manifest and
 //!   safetensors weights; no ONNX runtime, no framework in the hot path.
+//! - [`fuzzy`]: the fuzzy rule base over potential-field features (a baseline learner's
+//!   policy, flown through a manifest like a network).
 //! - [`gat`]: the graph-attention task allocator's network (inference and training passes),
 //!   used by `team::gat`.
 //! - [`Action`]: `[vx, yaw_rate, vz]` in [-1, 1], scaled to the vehicle's limits by the caller.
 
 pub mod apf;
+pub mod fuzzy;
 pub mod gat;
 pub mod net;
 pub mod obs;

@@ -58,6 +58,7 @@ fn every_variant_matches_candle_to_1e5() {
                         );
                     }
                 }
+                Network::Fuzzy(_) => panic!("{name}: not a network variant"),
             }
         }
     }

@@ -1,5 +1,6 @@
-//! Training the guidance policy with TD3: the lockstep environment ([`env`]), the rewards
-//! ([`reward`]), TD3 over `policy::net::batch` networks ([`td3`]), the training loop
+//! Training the guidance policy: the lockstep environment ([`env`]), the rewards
+//! ([`reward`]), TD3 over `policy::net::batch` networks ([`td3`]) and the other learners on
+//! the same environment ([`learner`]: [`sac`], [`ppo`], [`dqn`], [`fuzzy`]), the training loop
 //! ([`trainer`]) with its learning curve (drawn by the desk-side `plots` crate), and the
 //! validation protocol ([`validate`]).
 //!
@@ -8,9 +9,14 @@
 //! binary (`flight`) links none of them. It uses the flight crate's estimator and
 //! safety layer, and `sitl`'s vehicle model, so training steps the same stages that fly.
 
+pub mod dqn;
 pub mod env;
+pub mod fuzzy;
 pub mod gat;
+pub mod learner;
+pub mod ppo;
 pub mod reward;
+pub mod sac;
 pub mod td3;
 pub mod trainer;
 pub mod validate;

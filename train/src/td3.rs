@@ -8,8 +8,11 @@
 //!
 //! Noise comes from the caller's seeded generator, so a seeded run repeats.
 
+use crate::learner::{Behaviour, Chunk, ExportInfo, Learner, PhaseLosses};
+use crate::trainer::TrainError;
 use policy::net::batch::{Adam, BatchError, BatchNet, Role, Tape, ACTION_LEN};
 use policy::net::init::{self, NamedTensor};
+use policy::net::manifest::Manifest;
 use policy::net::{Architecture, INPUT_LEN};
 use serde::Deserialize;
 use world::rng::Rng;
@@ -453,4 +456,102 @@ fn restore_moments(
         *i += 1;
     }
     Ok(())
+}
+
+/// TD3 with its replay buffer, as the training loop drives it.
+#[derive(Debug)]
+pub struct Td3Learner {
+    /// The agent.
+    pub td3: Td3,
+    replay: Replay,
+}
+
+impl Td3Learner {
+    /// A fresh agent and an empty buffer.
+    ///
+    /// # Errors
+    /// [`Td3Error::Net`] for an architecture without batched passes.
+    pub fn new(arch: &Architecture, params: Td3Params, rng: &mut Rng) -> Result<Self, Td3Error> {
+        Ok(Self {
+            td3: Td3::new(arch, params, rng)?,
+            replay: Replay::new(params.buffer),
+        })
+    }
+}
+
+impl Learner for Td3Learner {
+    fn behaviour(&self, info: &ExportInfo) -> Result<Behaviour, TrainError> {
+        let (m, b) = self.export(info)?;
+        Ok(Behaviour::Gaussian {
+            policy: info.guidance(&m, &b)?,
+            sigma: [self.td3.params.exploration_noise; 3],
+        })
+    }
+
+    fn warmup(&self) -> Option<Behaviour> {
+        Some(Behaviour::Random(None))
+    }
+
+    fn export(&self, info: &ExportInfo) -> Result<(Manifest, Vec<u8>), TrainError> {
+        info.pack(&self.td3.actor.export(), None)
+    }
+
+    fn ingest(&mut self, c: &Chunk) {
+        for i in 0..c.len() {
+            self.replay.push(&Transition {
+                obs: &c.obs[i * INPUT_LEN..(i + 1) * INPUT_LEN],
+                action: c.action[i],
+                reward: c.reward[i],
+                next_obs: &c.next[i * INPUT_LEN..(i + 1) * INPUT_LEN],
+                terminal: c.terminal[i],
+            });
+        }
+    }
+
+    fn held(&self) -> usize {
+        self.replay.len()
+    }
+
+    fn min_batch(&self) -> usize {
+        self.td3.params.batch
+    }
+
+    fn learn(&mut self, budget: u64, rng: &mut Rng) -> Option<PhaseLosses> {
+        if budget == 0 {
+            return None;
+        }
+        let (mut c, mut a, mut na) = (0.0f64, 0.0f64, 0u32);
+        for _ in 0..budget {
+            let l = self.td3.update(&self.replay, rng);
+            c += f64::from(l.critic);
+            if let Some(x) = l.actor {
+                a += f64::from(x);
+                na += 1;
+            }
+        }
+        Some(PhaseLosses {
+            critic: (c / budget as f64) as f32,
+            actor: if na > 0 {
+                (a / f64::from(na)) as f32
+            } else {
+                f32::NAN
+            },
+        })
+    }
+
+    fn updates(&self) -> u64 {
+        self.td3.updates
+    }
+
+    fn state(&self) -> Vec<NamedTensor> {
+        self.td3.state()
+    }
+
+    fn restore(
+        &mut self,
+        updates: u64,
+        get: &dyn Fn(&str) -> Option<Vec<f32>>,
+    ) -> Result<(), TrainError> {
+        Ok(self.td3.restore(updates, get)?)
+    }
 }

@@ -1,6 +1,7 @@
 //! The training loop: several [`TrainEnv`]s collect experience in parallel threads with a
-//! frozen copy of the actor (run by the embedded inference, from the weights as exported),
-//! while the learner thread runs TD3 updates on what earlier chunks collected. Chunks are
+//! frozen copy of the policy (run by the embedded inference, from the weights as exported),
+//! while the learner thread learns from what earlier chunks collected. The learner is chosen
+//! by `run.algo` (`--algo`: TD3, SAC, PPO, the DQN family; [`crate::learner`]). Chunks are
 //! joined in a fixed order, so a seeded run repeats.
 //!
 //! Episodes: each training arena's goals are a route flown from its first start in map order
@@ -8,12 +9,18 @@
 //! episode; a reached goal hands over to the next from where the vehicle is, a collision or
 //! a timeout restarts the route.
 
+use crate::dqn::{Dqn, DqnParams};
 use crate::env::{EnvConfig, EnvError, TrainEnv};
+use crate::fuzzy::{FuzzyParams, FuzzyQ};
+use crate::learner::{Algo, Behaviour, Chunk, ExportInfo, Learner};
+use crate::ppo::{Ppo, PpoParams};
 use crate::reward::{Outcome, RewardKind};
-use crate::td3::{Replay, Td3, Td3Params, Transition};
+use crate::sac::{Sac, SacParams};
+use crate::td3::{Td3, Td3Learner, Td3Params};
 use crate::validate::{self, Score};
 use flight::config::Config;
 use policy::apf::ApfParams;
+use policy::net::batch::Tape;
 use policy::net::manifest::{Manifest, Normalisation};
 use policy::net::{init, normalise_row, Architecture, PolicyGuidance, INPUT_LEN};
 use policy::{Action, Guidance};
@@ -33,6 +40,18 @@ pub struct TrainConfig {
     pub env: EnvSection,
     /// TD3.
     pub td3: Td3Params,
+    /// SAC (defaults when absent).
+    #[serde(default)]
+    pub sac: SacParams,
+    /// PPO (defaults when absent).
+    #[serde(default)]
+    pub ppo: PpoParams,
+    /// The DQN family (defaults when absent).
+    #[serde(default)]
+    pub dqn: DqnParams,
+    /// Fuzzy rule-base Q(lambda) (defaults when absent).
+    #[serde(default)]
+    pub fuzzy: FuzzyParams,
     /// The set that chooses the checkpoint (absent: the validation arena does, and is then
     /// not a test arena).
     #[serde(default)]
@@ -65,6 +84,9 @@ pub struct SelectionSection {
 #[derive(Debug, Clone, PartialEq, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct RunConfig {
+    /// The learner (`td3`, `sac`, `ppo`, `ddqn`, `dueling`, `d3qn`, `fuzzy`; [`Algo`]).
+    #[serde(default = "default_algo")]
+    pub algo: String,
     /// Seed of everything random (networks, noise, sampling, sensors).
     pub seed: u64,
     /// States (decisions) to collect in all.
@@ -106,6 +128,10 @@ pub struct RunConfig {
     /// With `randomise`, also a speed limit and a loop latency (`env::Variation::with_latency`).
     #[serde(default)]
     pub randomise_latency: bool,
+}
+
+fn default_algo() -> String {
+    "td3".into()
 }
 
 /// The `[env]` table.
@@ -210,6 +236,11 @@ impl TrainConfig {
         let bad = |f: &str, why: &str| Err(TrainError::Config(format!("{f}: {why}")));
         let r = &self.run;
         let t = &self.td3;
+        Algo::parse(&r.algo)?;
+        self.sac.check()?;
+        self.ppo.check()?;
+        self.dqn.check()?;
+        self.fuzzy.check()?;
         if r.envs == 0 || r.envs > 64 {
             return bad("run.envs", "must be 1..=64");
         }
@@ -404,28 +435,6 @@ struct EpisodeEnd {
     outcome: Outcome,
 }
 
-/// Transitions of one chunk, flat.
-#[derive(Debug, Default)]
-struct ChunkBuf {
-    obs: Vec<f32>,
-    next: Vec<f32>,
-    action: Vec<[f32; 3]>,
-    reward: Vec<f32>,
-    terminal: Vec<bool>,
-    episodes: Vec<EpisodeEnd>,
-}
-
-impl ChunkBuf {
-    fn clear(&mut self) {
-        self.obs.clear();
-        self.next.clear();
-        self.action.clear();
-        self.reward.clear();
-        self.terminal.clear();
-        self.episodes.clear();
-    }
-}
-
 /// One environment and the route it is flying.
 struct Worker {
     id: usize,
@@ -445,6 +454,8 @@ struct Worker {
     randomise_latency: bool,
     /// Drawn vehicles that crashed or were refused before their route began.
     failed_starts: u64,
+    /// A stochastic actor's passes (SAC's behaviour).
+    tape: Tape,
 }
 
 impl Worker {
@@ -508,15 +519,18 @@ impl Worker {
         self.ret = 0.0;
     }
 
-    /// Collects `n` decisions with `actor` (random actions while `None`) plus Gaussian noise.
+    /// Collects `n` decisions acting as `behaviour` says.
     fn collect(
         &mut self,
         n: usize,
-        mut actor: Option<PolicyGuidance>,
-        noise: f64,
-        buf: &mut ChunkBuf,
+        mut behaviour: Behaviour,
+        buf: &mut Chunk,
     ) -> Result<(), TrainError> {
         buf.clear();
+        buf.sigma = match &behaviour {
+            Behaviour::Gaussian { sigma, .. } => *sigma,
+            _ => [0.0; 3],
+        };
         let mut next_row = vec![0.0f32; INPUT_LEN];
         for _ in 0..n {
             if self.env.is_none() || self.route.is_empty() {
@@ -525,13 +539,50 @@ impl Worker {
             let Some(env) = self.env.as_mut() else {
                 continue;
             };
-            let action = match actor.as_mut() {
-                Some(a) => {
-                    let d = a.decide(env.observation()).to_array();
-                    d.map(|x| (x + self.rng.gauss(noise) as f32).clamp(-1.0, 1.0))
+            // (sample before clipping, mean action)
+            let (raw, mean) = match &mut behaviour {
+                Behaviour::Random(None) => {
+                    let a = [0; 3].map(|_| self.rng.uniform(-1.0, 1.0) as f32);
+                    (a, a)
                 }
-                None => [0; 3].map(|_| self.rng.uniform(-1.0, 1.0) as f32),
+                Behaviour::Random(Some(set)) => {
+                    let a = set[(self.rng.next_u64() % set.len().max(1) as u64) as usize];
+                    (a, a)
+                }
+                Behaviour::Gaussian { policy, sigma } => {
+                    let d = policy.decide(env.observation()).to_array();
+                    let mut raw = d;
+                    for (x, s) in raw.iter_mut().zip(sigma.iter()) {
+                        *x += self.rng.gauss(*s) as f32;
+                    }
+                    (raw, d)
+                }
+                Behaviour::EpsilonGreedy {
+                    policy,
+                    epsilon,
+                    actions,
+                } => {
+                    let d = policy.decide(env.observation()).to_array();
+                    let a = if self.rng.uniform(0.0, 1.0) < *epsilon {
+                        actions[(self.rng.next_u64() % actions.len().max(1) as u64) as usize]
+                    } else {
+                        d
+                    };
+                    (a, d)
+                }
+                Behaviour::Squashed { net, log_std } => {
+                    let out = net.forward(&self.row, None, &mut self.tape);
+                    let mut raw = [0.0f32; 3];
+                    let mut mean = [0.0f32; 3];
+                    for i in 0..3 {
+                        let sigma = out[3 + i].clamp(log_std.0, log_std.1).exp();
+                        raw[i] = (out[i] + sigma * self.rng.gauss(1.0) as f32).tanh();
+                        mean[i] = out[i].tanh();
+                    }
+                    (raw, mean)
+                }
             };
+            let action = raw.map(|x| x.clamp(-1.0, 1.0));
             let step = env.step(Action {
                 vx: action[0],
                 yaw_rate: action[1],
@@ -541,19 +592,19 @@ impl Worker {
             buf.obs.extend_from_slice(&self.row);
             buf.next.extend_from_slice(&next_row);
             buf.action.push(action);
+            buf.raw.push(raw);
+            buf.mean.push(mean);
             buf.reward.push(step.reward);
             let terminal = matches!(
                 step.outcome,
                 Some(Outcome::GoalReached | Outcome::Collision)
             );
             buf.terminal.push(terminal);
+            buf.ended.push(step.outcome.is_some());
             self.ret += step.reward;
             std::mem::swap(&mut self.row, &mut next_row);
             if let Some(outcome) = step.outcome {
-                buf.episodes.push(EpisodeEnd {
-                    ret: self.ret,
-                    outcome,
-                });
+                buf.episodes.push((self.ret, outcome));
                 if outcome == Outcome::GoalReached && self.next_goal + 1 < self.route.len() {
                     self.next_goal += 1;
                     self.begin_goal();
@@ -566,6 +617,29 @@ impl Worker {
     }
 }
 
+/// The learner `cfg.run.algo` names, fresh.
+///
+/// # Errors
+/// [`TrainError`] for an unknown learner or an architecture without batched passes.
+pub fn build_learner(
+    cfg: &TrainConfig,
+    arch: &Architecture,
+    rng: &mut Rng,
+) -> Result<Box<dyn Learner>, TrainError> {
+    Ok(match Algo::parse(&cfg.run.algo)? {
+        Algo::Td3 => Box::new(Td3Learner::new(arch, cfg.td3, rng)?),
+        Algo::Sac => Box::new(Sac::new(arch, cfg.sac, rng)?),
+        Algo::Ppo => Box::new(Ppo::new(arch, cfg.ppo, rng)?),
+        a @ (Algo::DoubleDqn | Algo::DuelingDqn | Algo::D3qn) => {
+            Box::new(Dqn::new(a, arch, cfg.dqn, rng)?)
+        }
+        Algo::FuzzyQ => Box::new(FuzzyQ::new(
+            cfg.fuzzy,
+            normalisation(cfg.run.use_previous_action),
+        )),
+    })
+}
+
 /// What a training run did.
 #[derive(Debug, Clone)]
 pub struct TrainReport {
@@ -573,7 +647,7 @@ pub struct TrainReport {
     pub states: u64,
     /// Episodes (goal attempts).
     pub episodes: u64,
-    /// TD3 updates.
+    /// Gradient updates of the learner.
     pub updates: u64,
     /// Wall-clock seconds of this invocation.
     pub wall_s: f64,
@@ -581,9 +655,10 @@ pub struct TrainReport {
     pub validations: Vec<(u64, Score)>,
     /// The best validation, if any ran.
     pub best: Option<(u64, Score)>,
-    /// Last losses (critic, actor); finite in a healthy run.
+    /// Last losses (value side, policy side); finite in a healthy run (the policy side is
+    /// `NaN` for the DQN family, which has none).
     pub last_losses: (f32, f32),
-    /// Transitions in the replay buffer at the end.
+    /// Transitions the learner holds at the end (its replay buffer; PPO's unfinished rollout).
     pub replay_len: usize,
     /// Drawn vehicles that crashed or were refused before their route began (drawn again).
     pub failed_starts: u64,
@@ -596,6 +671,8 @@ struct CheckpointMeta {
     episodes: u64,
     updates: u64,
     seed: u64,
+    #[serde(default = "default_algo")]
+    algo: String,
     reward: String,
     arch: String,
     best: Option<(u64, u32, u32, f64)>,
@@ -674,11 +751,19 @@ pub fn train(
         ..env_config
     };
     let mut rng = Rng::new(cfg.run.seed);
-    let mut td3 = Td3::new(&arch, cfg.td3, &mut rng)?;
-    let trained_by = format!(
-        "sar train (TD3, {} reward, seed {})",
-        cfg.run.reward, cfg.run.seed
-    );
+    let algo = Algo::parse(&cfg.run.algo)?;
+    let mut learner = build_learner(cfg, &arch, &mut rng)?;
+    let info = ExportInfo {
+        arch: arch.clone(),
+        norm: norm.clone(),
+        decision_hz: cfg.env.decision_hz,
+        trained_by: format!(
+            "sar train ({}, {} reward, seed {})",
+            algo.name().to_uppercase(),
+            cfg.run.reward,
+            cfg.run.seed
+        ),
+    };
     let ckpt_t = opts.out.join("checkpoint.safetensors");
     let ckpt_j = opts.out.join("checkpoint.json");
     let (mut states, mut episodes, mut best, mut wall_before) = (0u64, 0u64, None, 0.0);
@@ -690,12 +775,12 @@ pub fn train(
             path: ckpt_j.clone(),
             reason: e.to_string(),
         })?;
-        if meta.reward != cfg.run.reward || meta.arch != cfg.run.arch {
+        if meta.reward != cfg.run.reward || meta.arch != cfg.run.arch || meta.algo != cfg.run.algo {
             return Err(TrainError::Checkpoint {
                 path: ckpt_j,
                 reason: format!(
-                    "made with reward {} / arch {}, the config says {} / {}",
-                    meta.reward, meta.arch, cfg.run.reward, cfg.run.arch
+                    "made with {} / reward {} / arch {}, the config says {} / {} / {}",
+                    meta.algo, meta.reward, meta.arch, cfg.run.algo, cfg.run.reward, cfg.run.arch
                 ),
             });
         }
@@ -714,7 +799,7 @@ pub fn train(
                     .collect()
             })
         };
-        td3.restore(meta.updates, &get)?;
+        learner.restore(meta.updates, &get)?;
         states = meta.states;
         episodes = meta.episodes;
         wall_before = meta.wall_s;
@@ -735,7 +820,6 @@ pub fn train(
     let target_states = opts
         .max_states
         .map_or(cfg.run.states, |m| m.min(cfg.run.states));
-    let mut replay = Replay::new(cfg.td3.buffer);
     let mut workers: Vec<Worker> = (0..cfg.run.envs)
         .map(|id| Worker {
             id,
@@ -754,9 +838,10 @@ pub fn train(
             randomise: cfg.run.randomise,
             randomise_latency: cfg.run.randomise_latency,
             failed_starts: 0,
+            tape: Tape::default(),
         })
         .collect();
-    let mut bufs: Vec<ChunkBuf> = (0..cfg.run.envs).map(|_| ChunkBuf::default()).collect();
+    let mut bufs: Vec<Chunk> = (0..cfg.run.envs).map(|_| Chunk::default()).collect();
     let bar = if opts.progress {
         indicatif::ProgressBar::new(target_states)
     } else {
@@ -789,20 +874,23 @@ pub fn train(
     let mut last_losses = (f32::NAN, f32::NAN);
     let mut next_validation =
         (states / cfg.run.validate_every.max(1) + 1) * cfg.run.validate_every.max(1);
-    let learn_from = cfg.run.warmup_states.max(cfg.td3.batch as u64) as usize;
+    // A learner without a warm-up (PPO) learns from its own actions from the first state.
+    let warmup_states = if learner.warmup().is_some() {
+        cfg.run.warmup_states
+    } else {
+        0
+    };
+    let learn_from = warmup_states.max(learner.min_batch() as u64) as usize;
     while states < target_states {
-        let random = states < cfg.run.warmup_states && !opts.resume;
-        let snapshot = if random {
-            None
-        } else {
-            let (m, b) = export_actor(&td3, &arch, &norm, cfg.env.decision_hz, &trained_by)?;
-            Some(guidance_from(&m, &b)?)
+        let behaviour = match learner.warmup() {
+            Some(random) if states < warmup_states && !opts.resume => random,
+            _ => learner.behaviour(&info)?,
         };
         let chunk = cfg.run.chunk.min(
             usize::try_from((target_states - states).div_ceil(cfg.run.envs as u64))
                 .unwrap_or(usize::MAX),
         );
-        let n_updates = if replay.len() >= learn_from {
+        let n_updates = if learner.held() >= learn_from {
             let n = pending_updates.floor();
             pending_updates -= n;
             n as u64
@@ -810,20 +898,16 @@ pub fn train(
             pending_updates = 0.0;
             0
         };
-        let noise = cfg.td3.exploration_noise;
         let (results, losses) = std::thread::scope(|s| {
             let handles: Vec<_> = workers
                 .iter_mut()
                 .zip(bufs.iter_mut())
                 .map(|(w, b)| {
-                    let snap = snapshot.clone();
-                    s.spawn(move || w.collect(chunk, snap, noise, b))
+                    let be = behaviour.clone();
+                    s.spawn(move || w.collect(chunk, be, b))
                 })
                 .collect();
-            let mut losses = Vec::with_capacity(n_updates as usize);
-            for _ in 0..n_updates {
-                losses.push(td3.update(&replay, &mut rng));
-            }
+            let losses = learner.learn(n_updates, &mut rng);
             let results: Vec<Result<(), TrainError>> = handles
                 .into_iter()
                 .map(|h| h.join().unwrap_or_else(|e| std::panic::resume_unwind(e)))
@@ -833,39 +917,15 @@ pub fn train(
         for r in results {
             r?;
         }
-        let (mut cl, mut al, mut na) = (0.0f64, 0.0f64, 0u32);
-        let n_losses = losses.len();
-        for l in losses {
-            cl += f64::from(l.critic);
-            if let Some(a) = l.actor {
-                al += f64::from(a);
-                na += 1;
-            }
-        }
-        if n_losses > 0 {
-            last_losses = (
-                (cl / n_losses as f64) as f32,
-                if na > 0 {
-                    (al / f64::from(na)) as f32
-                } else {
-                    f32::NAN
-                },
-            );
+        if let Some(l) = losses {
+            last_losses = (l.critic, l.actor);
         }
         let mut collected = 0u64;
         for b in &bufs {
-            for i in 0..b.reward.len() {
-                replay.push(&Transition {
-                    obs: &b.obs[i * INPUT_LEN..(i + 1) * INPUT_LEN],
-                    action: b.action[i],
-                    reward: b.reward[i],
-                    next_obs: &b.next[i * INPUT_LEN..(i + 1) * INPUT_LEN],
-                    terminal: b.terminal[i],
-                });
-            }
-            collected += b.reward.len() as u64;
-            for e in &b.episodes {
-                recent.push_back(*e);
+            learner.ingest(b);
+            collected += b.len() as u64;
+            for &(ret, outcome) in &b.episodes {
+                recent.push_back(EpisodeEnd { ret, outcome });
                 if recent.len() > 50 {
                     recent.pop_front();
                 }
@@ -902,7 +962,7 @@ pub fn train(
         ));
         if states >= next_validation || states >= target_states {
             next_validation += cfg.run.validate_every.max(1);
-            let (m, b) = export_actor(&td3, &arch, &norm, cfg.env.decision_hz, &trained_by)?;
+            let (m, b) = learner.export(&info)?;
             if selection_runs > 0 {
                 let g = guidance_from(&m, &b)?;
                 let mut score = Score::default();
@@ -960,14 +1020,15 @@ pub fn train(
                 }
             }
             // Checkpoint with each validation, and write the curves so far.
-            let st = td3.state();
+            let st = learner.state();
             let bytes = init::to_safetensors(&st).map_err(TrainError::Export)?;
             std::fs::write(&ckpt_t, bytes).map_err(io(&ckpt_t))?;
             let meta = CheckpointMeta {
                 states,
                 episodes,
-                updates: td3.updates,
+                updates: learner.updates(),
                 seed: cfg.run.seed,
+                algo: cfg.run.algo.clone(),
                 reward: cfg.run.reward.clone(),
                 arch: cfg.run.arch.clone(),
                 best: best
@@ -986,12 +1047,12 @@ pub fn train(
     Ok(TrainReport {
         states,
         episodes,
-        updates: td3.updates,
+        updates: learner.updates(),
         wall_s: t0.elapsed().as_secs_f64(),
         validations,
         best,
         last_losses,
-        replay_len: replay.len(),
+        replay_len: learner.held(),
         failed_starts: workers.iter().map(|w| w.failed_starts).sum(),
     })
 }

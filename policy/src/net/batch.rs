@@ -35,6 +35,9 @@ pub enum Role {
     Actor,
     /// Observation and action to Q (linear head, 1 output).
     Critic,
+    /// Observation to `n` linear outputs: a state value (`n = 1`), the Q-values of a
+    /// discrete action set, or a stochastic actor's means and log standard deviations.
+    Linear(usize),
 }
 
 /// Why a network cannot be built as a [`BatchNet`].
@@ -287,6 +290,8 @@ impl BatchNet {
         let (out, act) = match role {
             Role::Actor => (3, Act::Tanh),
             Role::Critic => (1, Act::Linear),
+            Role::Linear(0) => return Err(BatchError::Unsupported("a head of no outputs")),
+            Role::Linear(n) => (n, Act::Linear),
         };
         fusion_layers.push(layer("head".into(), vec![out, n_in], act));
         Ok(Self {
@@ -305,7 +310,7 @@ impl BatchNet {
         self.role
     }
 
-    /// Outputs per row: 3 for the actor, 1 for a critic.
+    /// Outputs per row: 3 for the actor, 1 for a critic, `n` for `Linear(n)`.
     pub fn out_len(&self) -> usize {
         self.fusion.last().map_or(0, |l| l.n_out)
     }
@@ -1059,6 +1064,8 @@ mod tests {
             ("dense", Role::Critic),
             ("default", Role::Actor),
             ("default", Role::Critic),
+            ("dense", Role::Linear(1)),
+            ("dense", Role::Linear(6)),
         ] {
             let arch = variant(name).expect("variant");
             let mut net = BatchNet::new(&arch, role, &mut lcg(7)).expect("net");

@@ -197,6 +197,8 @@ pub fn tensor_specs(arch: &Architecture) -> Vec<(String, Vec<usize>)> {
             }
             dense(&mut v, "head".into(), n_in, *output);
         }
+        // Its width is the action set's, which the architecture does not give.
+        Architecture::FuzzyRules { .. } => {}
     }
     v
 }
@@ -289,6 +291,7 @@ pub fn manifest_for(arch: Architecture, weights: &str, trained_by: &str) -> Mani
     let state_len = match &arch {
         Architecture::SarActor { state, .. } => state.size,
         Architecture::Mlp { input, .. } => *input,
+        Architecture::FuzzyRules { .. } => crate::obs::STATE_LEN,
     };
     Manifest {
         format: "sar-policy".into(),
@@ -308,6 +311,7 @@ pub fn manifest_for(arch: Architecture, weights: &str, trained_by: &str) -> Mani
             vz_m_s: 0.3,
         },
         decision_hz: None,
+        discrete_actions: None,
         provenance: Provenance {
             trained_by: trained_by.into(),
             date: String::new(),

@@ -29,6 +29,11 @@ pub struct Manifest {
     /// every control decision). Absent: a new action on every control decision.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub decision_hz: Option<f32>,
+    /// A discrete action set (the DQN family's): the head then gives one linear score per
+    /// entry, and the entry of the highest score is the action (in units of `action_scale`).
+    /// Absent: the head is three tanh outputs, the action itself.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub discrete_actions: Option<Vec<[f32; 3]>>,
     /// Where the weights come from.
     pub provenance: Provenance,
 }
@@ -62,6 +67,14 @@ pub enum Architecture {
         hidden: Vec<usize>,
         /// Output length (tanh).
         output: usize,
+    },
+    /// A fuzzy rule base over potential-field features (`policy::fuzzy`): tensor `theta`,
+    /// `[rules][discrete_actions]`, whose greedy action flies.
+    FuzzyRules {
+        /// Features and labels version (`policy::fuzzy::FEATURES_VERSION`).
+        features_version: u32,
+        /// Rules (`policy::fuzzy::RULES`).
+        rules: usize,
     },
 }
 

@@ -215,6 +215,10 @@ pub struct SarActor {
     state: Vec<Dense>,
     fusion: Vec<Dense>,
     head: Dense,
+    /// The discrete action set whose scores the head gives (empty: the head is the action).
+    actions: Vec<[f32; 3]>,
+    /// The head's outputs.
+    scores: Vec<f32>,
     slope: f32,
     buf_a: Vec<f32>,
     buf_b: Vec<f32>,
@@ -259,8 +263,15 @@ fn dense_chain(
     Ok((v, n_in))
 }
 
+/// The most entries a discrete action set may have.
+pub const MAX_DISCRETE_ACTIONS: usize = 1024;
+
 impl SarActor {
-    fn build(arch: &Architecture, t: &Tensors) -> Result<Self, LoadError> {
+    fn build(
+        arch: &Architecture,
+        t: &Tensors,
+        actions: Option<&[[f32; 3]]>,
+    ) -> Result<Self, LoadError> {
         let Architecture::SarActor {
             leaky_relu_slope,
             batch_norm,
@@ -356,12 +367,18 @@ impl SarActor {
             Act::Leaky(*leaky_relu_slope),
             &mut max,
         )?;
-        let head = t.dense("head", f_out, 3, Some(Act::Tanh))?;
+        let head = match actions {
+            Some(a) => t.dense("head", f_out, a.len(), None)?,
+            None => t.dense("head", f_out, 3, Some(Act::Tanh))?,
+        };
+        let actions = actions.map_or_else(Vec::new, <[_]>::to_vec);
         Ok(Self {
             depth: depth_b,
             lidar: lidar_b,
             state: sfc,
             fusion: fus,
+            scores: vec![0.0; actions.len().max(3)],
+            actions,
             head,
             slope: *leaky_relu_slope,
             buf_a: vec![0.0; max.max(concat_len)],
@@ -394,6 +411,8 @@ impl SarActor {
             state: sb,
             fusion,
             head,
+            actions,
+            scores,
             slope,
             buf_a,
             buf_b,
@@ -469,9 +488,25 @@ impl SarActor {
             d.run(buf_a, buf_b);
             std::mem::swap(buf_a, buf_b);
         }
-        let mut out = [0.0f32; 3];
-        head.run(buf_a, &mut out);
-        out
+        if actions.is_empty() {
+            let mut out = [0.0f32; 3];
+            head.run(buf_a, &mut out);
+            return out;
+        }
+        head.run(buf_a, scores);
+        // The first of equal scores wins, so a decision repeats exactly.
+        let mut best = 0;
+        for (i, s) in scores.iter().enumerate() {
+            if *s > scores[best] {
+                best = i;
+            }
+        }
+        actions[best]
+    }
+
+    /// The discrete action set (empty for a continuous actor).
+    pub fn discrete_actions(&self) -> &[[f32; 3]] {
+        &self.actions
     }
 }
 
@@ -538,6 +573,8 @@ pub enum Network {
     SarActor(Box<SarActor>),
     /// The MLP.
     Mlp(Mlp),
+    /// A fuzzy rule base.
+    Fuzzy(Box<crate::fuzzy::FuzzyRuleBase>),
 }
 
 /// A manifest and its network.
@@ -606,11 +643,65 @@ pub fn from_parts(
             "decision_hz must be a rate in (0, 1000] decisions per second",
         ));
     }
+    if let Some(a) = &manifest.discrete_actions {
+        if a.is_empty() || a.len() > MAX_DISCRETE_ACTIONS {
+            return Err(manifest_err(
+                path,
+                format!("discrete_actions must have 1 to {MAX_DISCRETE_ACTIONS} entries"),
+            ));
+        }
+        if a.iter()
+            .flatten()
+            .any(|v| !(v.is_finite() && v.abs() <= 1.0))
+        {
+            return Err(manifest_err(
+                path,
+                "discrete_actions entries must be in [-1, 1] (units of action_scale)",
+            ));
+        }
+        if matches!(manifest.architecture, Architecture::Mlp { .. }) {
+            return Err(manifest_err(
+                path,
+                "discrete_actions need a sar_actor network",
+            ));
+        }
+    }
+    if let Architecture::FuzzyRules {
+        features_version,
+        rules,
+    } = &manifest.architecture
+    {
+        if *features_version != crate::fuzzy::FEATURES_VERSION || *rules != crate::fuzzy::RULES {
+            return Err(LoadError::Architecture(format!(
+                "fuzzy rules v{features_version} x {rules}; this build has v{} x {}",
+                crate::fuzzy::FEATURES_VERSION,
+                crate::fuzzy::RULES
+            )));
+        }
+        if manifest.discrete_actions.is_none() {
+            return Err(manifest_err(
+                path,
+                "a fuzzy rule base needs discrete_actions",
+            ));
+        }
+    }
     let st = SafeTensors::deserialize(weights).map_err(|e| LoadError::Weights(e.to_string()))?;
     let t = Tensors { st };
     let network = match &manifest.architecture {
-        a @ Architecture::SarActor { .. } => Network::SarActor(Box::new(SarActor::build(a, &t)?)),
+        a @ Architecture::SarActor { .. } => Network::SarActor(Box::new(SarActor::build(
+            a,
+            &t,
+            manifest.discrete_actions.as_deref(),
+        )?)),
         a @ Architecture::Mlp { .. } => Network::Mlp(Mlp::build(a, &t)?),
+        Architecture::FuzzyRules { rules, .. } => {
+            let actions = manifest.discrete_actions.clone().unwrap_or_default();
+            let theta = t.get("theta", &[*rules, actions.len()])?;
+            Network::Fuzzy(Box::new(
+                crate::fuzzy::FuzzyRuleBase::new(theta, actions)
+                    .map_err(LoadError::Architecture)?,
+            ))
+        }
     };
     let memory_bytes = match &network {
         Network::SarActor(n) => {
@@ -628,8 +719,9 @@ pub fn from_parts(
                 .chain(&n.fusion)
                 .map(dense)
                 .sum::<usize>();
-            v + dense(&n.head)
+            v + dense(&n.head) + n.scores.len() * 4 + n.actions.len() * 12
         }
+        Network::Fuzzy(f) => f.memory_bytes(),
         Network::Mlp(m) => {
             (m.buf_a.len() + m.buf_b.len()) * 4
                 + m.layers
@@ -696,7 +788,7 @@ pub fn bundled() -> Result<LoadedPolicy, LoadError> {
 /// A learned actor flying through the shared observation builder.
 #[derive(Debug, Clone)]
 pub struct PolicyGuidance {
-    net: SarActor,
+    net: Flown,
     norm: manifest::Normalisation,
     depth_in: Vec<f32>,
     lidar_in: Vec<f32>,
@@ -705,17 +797,20 @@ pub struct PolicyGuidance {
     decision_hz: Option<f32>,
 }
 
+/// What a [`PolicyGuidance`] runs.
+#[derive(Debug, Clone)]
+enum Flown {
+    Actor(Box<SarActor>),
+    Fuzzy(Box<crate::fuzzy::FuzzyRuleBase>),
+}
+
 impl PolicyGuidance {
-    /// Wraps a loaded actor whose inputs match observation v[`OBS_VERSION`].
+    /// Wraps a loaded actor (or fuzzy rule base) whose inputs match observation
+    /// v[`OBS_VERSION`].
     ///
     /// # Errors
     /// [`LoadError::Architecture`] when the network's inputs do not fit the observation.
     pub fn new(policy: LoadedPolicy) -> Result<Self, LoadError> {
-        let Network::SarActor(net) = policy.network else {
-            return Err(LoadError::Architecture(
-                "flight guidance needs a sar_actor network".into(),
-            ));
-        };
         if policy.manifest.obs_version != OBS_VERSION {
             return Err(LoadError::Architecture(format!(
                 "trained on observation v{}, this build makes v{OBS_VERSION}",
@@ -723,20 +818,31 @@ impl PolicyGuidance {
             )));
         }
         let expect = [DEPTH_W * DEPTH_H, SCAN_SECTORS, STATE_LEN];
-        if net.input_lens() != expect || net.depth_shape() != (1, DEPTH_H, DEPTH_W) {
-            return Err(LoadError::Architecture(format!(
-                "network inputs {:?} (depth {:?}) do not match the observation's {expect:?}",
-                net.input_lens(),
-                net.depth_shape()
-            )));
-        }
+        let net = match policy.network {
+            Network::SarActor(net) => {
+                if net.input_lens() != expect || net.depth_shape() != (1, DEPTH_H, DEPTH_W) {
+                    return Err(LoadError::Architecture(format!(
+                        "network inputs {:?} (depth {:?}) do not match the observation's {expect:?}",
+                        net.input_lens(),
+                        net.depth_shape()
+                    )));
+                }
+                Flown::Actor(net)
+            }
+            Network::Fuzzy(f) => Flown::Fuzzy(f),
+            Network::Mlp(_) => {
+                return Err(LoadError::Architecture(
+                    "flight guidance needs a sar_actor network or a fuzzy rule base".into(),
+                ))
+            }
+        };
         let name = format!("policy ({})", policy.manifest.provenance.trained_by);
         Ok(Self {
             norm: policy.manifest.normalisation,
             depth_in: vec![0.0; expect[0]],
             lidar_in: vec![0.0; expect[1]],
             state_in: vec![0.0; expect[2]],
-            net: *net,
+            net,
             name,
             decision_hz: policy.manifest.decision_hz,
         })
@@ -778,6 +884,27 @@ pub fn normalise_row(norm: &manifest::Normalisation, obs: &Observation, row: &mu
     normalise(norm, obs, depth, lidar, state);
 }
 
+/// The inverse of [`normalise_row`] for the scan and the state (the depth too), so a learner
+/// that keeps network rows can still read an observation's features (`train::fuzzy`).
+pub fn denormalise_row(norm: &manifest::Normalisation, row: &[f32], obs: &mut Observation) {
+    let (depth, rest) = row.split_at(DEPTH_W * DEPTH_H);
+    let (lidar, state) = rest.split_at(SCAN_SECTORS);
+    let inv = |s: f32| if s != 0.0 { 1.0 / s } else { 0.0 };
+    for (o, d) in obs.depth_m.iter_mut().zip(depth) {
+        *o = d * inv(norm.depth_scale);
+    }
+    for (o, l) in obs.scan_m.iter_mut().zip(lidar) {
+        *o = l * inv(norm.lidar_scale);
+    }
+    for (i, (o, x)) in obs.state.iter_mut().zip(state).enumerate() {
+        let (m, sd) = (
+            norm.state_mean.get(i).copied().unwrap_or(0.0),
+            norm.state_std.get(i).copied().unwrap_or(1.0),
+        );
+        *o = x * sd + m;
+    }
+}
+
 impl PolicyGuidance {
     /// The same guidance under another name (logs and summaries).
     pub fn named(mut self, name: String) -> Self {
@@ -788,16 +915,21 @@ impl PolicyGuidance {
 
 impl Guidance for PolicyGuidance {
     fn decide(&mut self, obs: &Observation) -> Action {
-        normalise(
-            &self.norm,
-            obs,
-            &mut self.depth_in,
-            &mut self.lidar_in,
-            &mut self.state_in,
-        );
-        let [vx, yaw_rate, vz_up] =
-            self.net
-                .forward(&self.depth_in, &self.lidar_in, &self.state_in);
+        let [vx, yaw_rate, vz_up] = match &mut self.net {
+            Flown::Actor(net) => {
+                normalise(
+                    &self.norm,
+                    obs,
+                    &mut self.depth_in,
+                    &mut self.lidar_in,
+                    &mut self.state_in,
+                );
+                net.forward(&self.depth_in, &self.lidar_in, &self.state_in)
+            }
+            // The rule base reads the observation's potential-field features, not the network
+            // inputs.
+            Flown::Fuzzy(f) => f.decide(obs),
+        };
         Action {
             vx,
             yaw_rate,
