@@ -341,7 +341,7 @@ impl Target for Samples {
         let est = self
             .est
             .get_or_insert_with(|| flight::estimator::Estimator::new(Default::default()));
-        match tag % 6 {
+        match tag % 8 {
             0 => {
                 let s: ImuSample = from_bytes(rest);
                 if s.validate().is_ok() {
@@ -389,12 +389,16 @@ impl Target for Samples {
 }
 
 /// The file loaders (the first byte picks one): map TOML, flight config TOML, policy manifest
-/// JSON (with the bundled weights), safetensors weights (with the bundled manifest), and the
-/// same two for the learned allocator (each loaded network then makes one team run).
+/// JSON (with the bundled weights), safetensors weights (with the bundled manifest), the
+/// same two for the learned allocator (each loaded network then makes one team run), and the
+/// same two for the other learners' policies (`policy/weights/learners`: a discrete-action
+/// Q-network and a fuzzy rule base; each loaded policy then decides once).
 pub struct Loaders {
     files: Vec<(u8, PathBuf)>,
     manifest: Option<policy::net::manifest::Manifest>,
     weights: Vec<u8>,
+    /// The other learners' manifests and weights, by the index the input's second byte picks.
+    learners: Vec<(policy::net::manifest::Manifest, Vec<u8>)>,
     gat_manifest: Option<policy::gat::GatManifest>,
     gat_weights: Vec<u8>,
     layout: Option<team::graph::WaypointGraph>,
@@ -430,6 +434,19 @@ impl Loaders {
             .ok()
             .and_then(|b| serde_json::from_slice(&b).ok());
         let gat_weights = std::fs::read(&gw).unwrap_or_default();
+        let mut learners = Vec::new();
+        for algo in ["d3qn", "fuzzy", "sac"] {
+            let dir = root.join("policy/weights/learners").join(algo);
+            let (m, w) = (dir.join("manifest.json"), dir.join("actor.safetensors"));
+            let manifest = std::fs::read(&m)
+                .ok()
+                .and_then(|b| serde_json::from_slice(&b).ok());
+            if let (Some(manifest), Ok(bytes)) = (manifest, std::fs::read(&w)) {
+                learners.push((manifest, bytes));
+                files.push((6, m));
+                files.push((7, w));
+            }
+        }
         let layout = world::World::from_file(&root.join("team/layouts/demonstration.toml"))
             .ok()
             .and_then(|w| {
@@ -439,6 +456,7 @@ impl Loaders {
             files,
             manifest,
             weights,
+            learners,
             gat_manifest,
             gat_weights,
             layout,
@@ -470,10 +488,19 @@ impl Target for Loaders {
         "loaders"
     }
     fn corpus(&mut self, _rng: &mut Rng) -> Vec<Vec<u8>> {
+        // The learners' files come in order, a manifest and its weights for each: the second
+        // byte of their inputs names the learner whose other half they are loaded with.
+        let mut learner = 0u8;
         self.files
             .iter()
             .filter_map(|(tag, p)| {
                 let mut v = vec![*tag];
+                if *tag >= 6 {
+                    v.push(learner);
+                    if *tag == 7 {
+                        learner += 1;
+                    }
+                }
                 v.extend(std::fs::read(p).ok()?);
                 Some(v)
             })
@@ -514,6 +541,29 @@ impl Target for Loaders {
             5 => {
                 if let Some(m) = self.gat_manifest.clone() {
                     self.fly_gat(policy::gat::from_parts(m, rest, Path::new("fuzz")));
+                }
+            }
+            t @ (6 | 7) => {
+                let Some((&which, body)) = rest.split_first() else {
+                    return;
+                };
+                if self.learners.is_empty() {
+                    return;
+                }
+                let (m, w) = &self.learners[which as usize % self.learners.len()];
+                let loaded = if t == 6 {
+                    match serde_json::from_slice::<policy::net::manifest::Manifest>(body) {
+                        Ok(m) => policy::net::from_parts(m, w, Path::new("fuzz")),
+                        Err(_) => return,
+                    }
+                } else {
+                    policy::net::from_parts(m.clone(), body, Path::new("fuzz"))
+                };
+                if let Ok(p) = loaded {
+                    if let Ok(mut g) = policy::net::PolicyGuidance::new(p) {
+                        use policy::Guidance;
+                        std::hint::black_box(g.decide(&policy::obs::Observation::default()));
+                    }
                 }
             }
             _ => {

@@ -109,18 +109,47 @@ struct Sample {
 
 /// `tanh(m + sigma e)` and its log-density from a row of the actor's six outputs.
 fn sample(out: &[f32], rng: &mut Rng) -> Sample {
-    let mut s = Sample::default();
+    let e = [0; 3].map(|_| rng.gauss(1.0) as f32);
+    sample_with(out, e)
+}
+
+/// [`sample`] for given standard normal draws `e`.
+fn sample_with(out: &[f32], e: [f32; 3]) -> Sample {
+    let mut s = Sample {
+        e,
+        ..Sample::default()
+    };
     for i in 0..3 {
         let raw = out[3 + i];
         let ls = raw.clamp(LOG_STD.0, LOG_STD.1);
         s.clamped[i] = raw != ls;
         s.sigma[i] = ls.exp();
-        s.e[i] = rng.gauss(1.0) as f32;
         s.a[i] = (out[i] + s.sigma[i] * s.e[i]).tanh();
         s.log_p +=
             -0.5 * s.e[i] * s.e[i] - ls - 0.918_938_5 - (1.0 - s.a[i] * s.a[i] + SQUASH_EPS).ln();
     }
     s
+}
+
+/// Gradient of one row's actor loss `alpha log pi(a|s) - Q(s, a)` with respect to the actor's
+/// six outputs, given the sample and `dQ/da` there (reparameterised: `a = tanh(m + sigma e)`
+/// with `e` held).
+fn row_gradient(sm: &Sample, dq_da: [f32; 3], alpha: f32) -> [f32; 6] {
+    let mut g = [0.0f32; 6];
+    for i in 0..3 {
+        let a = sm.a[i];
+        let one = 1.0 - a * a;
+        // Through tanh; the squash term -log(1 - a^2 + eps) of log pi adds 2a(1-a^2)/(1-a^2+eps).
+        let g_u = alpha * 2.0 * a * one / (one + SQUASH_EPS) - dq_da[i] * one;
+        g[i] = g_u;
+        // u = m + sigma e, d u / d log sigma = sigma e; the density's -log sigma gives -alpha.
+        g[3 + i] = if sm.clamped[i] {
+            0.0
+        } else {
+            g_u * sm.sigma[i] * sm.e[i] - alpha
+        };
+    }
+    g
 }
 
 /// The agent: actor, twin critics, their targets, the temperature, the replay buffer.
@@ -283,18 +312,10 @@ impl Sac {
         for r in 0..n {
             let sm = &s.samples[r];
             mean_log_p += sm.log_p * inv_n;
-            for i in 0..3 {
-                let a = sm.a[i];
-                let one = 1.0 - a * a;
-                // d(min Q)/da, then through tanh; the squash term of log pi adds 2a(1-a^2)/(1-a^2+eps).
-                let dq_da = s.d_a[r * 3 + i] + s.d_a2[r * 3 + i];
-                let g_u = inv_n * (alpha * 2.0 * a * one / (one + SQUASH_EPS) - dq_da * one);
-                s.d_out[r * 6 + i] = g_u;
-                s.d_out[r * 6 + 3 + i] = if sm.clamped[i] {
-                    0.0
-                } else {
-                    g_u * sm.sigma[i] * sm.e[i] - alpha * inv_n
-                };
+            let dq_da = [0, 1, 2].map(|i| s.d_a[r * 3 + i] + s.d_a2[r * 3 + i]);
+            let g = row_gradient(sm, dq_da, alpha);
+            for (d, g) in s.d_out[r * 6..r * 6 + 6].iter_mut().zip(g) {
+                *d = g * inv_n;
             }
         }
         self.actor
@@ -455,6 +476,40 @@ mod tests {
             total += f64::from(lp.exp()) * 2.0 / k as f64;
         }
         assert!((total - 1.0).abs() < 1e-2, "{total}");
+    }
+
+    /// The hand-derived gradient of the actor's loss against central differences, with a
+    /// quadratic stand-in for the critic.
+    #[test]
+    fn the_actor_gradient_matches_finite_differences() {
+        let c = [0.7f32, -1.3, 0.4];
+        let q = |a: &[f32; 3]| (0..3).map(|i| c[i] * a[i] - 0.5 * a[i] * a[i]).sum::<f32>();
+        let alpha = 0.3f32;
+        let loss = |out: &[f32; 6], e: [f32; 3]| {
+            let sm = sample_with(out, e);
+            f64::from(alpha * sm.log_p - q(&sm.a))
+        };
+        let e = [0.4f32, -1.1, 0.8];
+        for out in [
+            [0.2f32, -0.5, 0.9, -1.0, -0.3, -2.0],
+            [-1.5, 0.1, 0.0, 0.5, -4.0, 0.2],
+        ] {
+            let sm = sample_with(&out, e);
+            let dq_da = [0, 1, 2].map(|i| c[i] - sm.a[i]);
+            let g = row_gradient(&sm, dq_da, alpha);
+            for j in 0..6 {
+                let h = 1e-3f32;
+                let (mut up, mut down) = (out, out);
+                up[j] += h;
+                down[j] -= h;
+                let numeric = (loss(&up, e) - loss(&down, e)) / (2.0 * f64::from(h));
+                assert!(
+                    (numeric - f64::from(g[j])).abs() < 2e-3 * (1.0 + numeric.abs()),
+                    "output {j}: numeric {numeric}, analytic {}",
+                    g[j]
+                );
+            }
+        }
     }
 
     #[test]

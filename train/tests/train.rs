@@ -390,3 +390,21 @@ fn batched_td3_follows_candle_td3_update_for_update() {
     assert!(moved > 1e-3, "the actor learned nothing: {moved}");
     assert!(worst < 1e-4, "actors differ by {worst} after 12 updates");
 }
+
+/// `train/config/train.toml` says its learner tables are the defaults an absent table takes.
+#[test]
+fn the_committed_config_spells_out_the_learners_defaults() {
+    let path = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("config/train.toml");
+    let c = TrainConfig::from_file(&path).expect("the committed config");
+    assert_eq!(c.run.algo, "td3");
+    assert_eq!(c.sac, train::sac::SacParams::default());
+    assert_eq!(c.ppo, train::ppo::PpoParams::default());
+    assert_eq!(c.dqn, train::dqn::DqnParams::default());
+    assert_eq!(c.fuzzy, train::fuzzy::FuzzyParams::default());
+    let mut bad = c.clone();
+    bad.run.algo = "a2c".into();
+    assert!(bad.check().is_err());
+    let mut bad = c;
+    bad.dqn.n_step = 0;
+    assert!(bad.check().is_err());
+}
