@@ -83,69 +83,86 @@ fn smoke_config() -> TrainConfig {
 }
 
 /// Every other learner of `--algo` through the same loop on a tiny budget: it learns (finite
-/// losses), is validated, and its `best/` loads into flight guidance (the DQN family's with its
-/// action set) and flies a decision.
+/// losses), is validated, and its `best/` loads into flight guidance (the DQN family's and the
+/// rule base's with their action set) and flies a decision. The learners run side by side.
 #[test]
 fn every_learner_trains_validates_and_exports_a_flyable_policy() {
-    let flight = Config::bundled().expect("config");
-    for algo in ["sac", "ppo", "ddqn", "dueling", "d3qn", "fuzzy"] {
-        let mut cfg = smoke_config();
-        cfg.run.algo = algo.into();
-        cfg.run.states = 300;
-        cfg.run.validate_every = 300;
-        cfg.run.validation_runs = 1;
-        cfg.sac.batch = 32;
-        cfg.ppo.rollout = 100;
-        cfg.ppo.minibatch = 50;
-        cfg.ppo.epochs = 2;
-        cfg.dqn.batch = 32;
-        cfg.dqn.buffer = 500;
-        cfg.check().expect("valid config");
-        let out = std::env::temp_dir().join(format!("flight-train-{algo}-{}", std::process::id()));
-        let _ = std::fs::remove_dir_all(&out);
-        let r = train(
-            &cfg,
-            &flight,
-            &RunOptions {
-                out: out.clone(),
-                resume: false,
-                progress: false,
-                max_states: None,
-                threads: 1,
-            },
-        )
-        .unwrap_or_else(|e| panic!("{algo}: {e}"));
-        assert_eq!(r.states, 300, "{algo}");
-        assert!(r.updates > 0, "{algo}: no updates");
-        assert!(r.last_losses.0.is_finite(), "{algo}: {:?}", r.last_losses);
-        let discrete = !matches!(algo, "sac" | "ppo");
-        assert_eq!(
-            r.last_losses.1.is_finite(),
-            !discrete,
-            "{algo}: the DQN family and the rule base have no policy loss, the others do: {:?}",
-            r.last_losses
-        );
-        assert_eq!(r.validations.len(), 1, "{algo}");
-        let loaded = policy::net::load(&out.join("best/manifest.json"))
-            .unwrap_or_else(|e| panic!("{algo}: {e}"));
-        assert_eq!(
-            loaded.manifest.discrete_actions.is_some(),
-            discrete,
-            "{algo}"
-        );
-        assert!(loaded
-            .manifest
-            .provenance
-            .trained_by
-            .contains(&algo.to_uppercase()));
-        let mut g = policy::net::PolicyGuidance::new(loaded).expect("flight guidance");
-        let a = g.decide(&policy::obs::Observation::default()).to_array();
-        assert!(
-            a.iter().all(|x| x.is_finite() && x.abs() <= 1.0),
-            "{algo}: {a:?}"
-        );
-        let _ = std::fs::remove_dir_all(&out);
+    let handles: Vec<_> = ["sac", "ppo", "ddqn", "dueling", "d3qn", "fuzzy"]
+        .into_iter()
+        .map(|algo| std::thread::spawn(move || learner_smoke(algo)))
+        .collect();
+    for h in handles {
+        if let Err(e) = h.join() {
+            std::panic::resume_unwind(e);
+        }
     }
+}
+
+fn learner_smoke(algo: &str) {
+    let flight = Config::bundled().expect("config");
+    let mut cfg = smoke_config();
+    cfg.run.algo = algo.into();
+    // Fixed arenas and the nominal vehicle (the smoke run above covers the others); what is
+    // checked here is each learner's path to `best/`.
+    cfg.run.generated_arenas = false;
+    cfg.run.randomise = false;
+    cfg.run.randomise_latency = false;
+    cfg.env.max_steps = 20;
+    cfg.run.states = 200;
+    cfg.run.chunk = 25;
+    cfg.run.validate_every = 200;
+    cfg.run.validation_runs = 1;
+    cfg.sac.batch = 32;
+    cfg.ppo.rollout = 50;
+    cfg.ppo.minibatch = 25;
+    cfg.ppo.epochs = 2;
+    cfg.dqn.batch = 32;
+    cfg.dqn.buffer = 500;
+    cfg.check().expect("valid config");
+    let out = std::env::temp_dir().join(format!("flight-train-{algo}-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&out);
+    let r = train(
+        &cfg,
+        &flight,
+        &RunOptions {
+            out: out.clone(),
+            resume: false,
+            progress: false,
+            max_states: None,
+            threads: 1,
+        },
+    )
+    .unwrap_or_else(|e| panic!("{algo}: {e}"));
+    assert_eq!(r.states, 200, "{algo}");
+    assert!(r.updates > 0, "{algo}: no updates");
+    assert!(r.last_losses.0.is_finite(), "{algo}: {:?}", r.last_losses);
+    let discrete = !matches!(algo, "sac" | "ppo");
+    assert_eq!(
+        r.last_losses.1.is_finite(),
+        !discrete,
+        "{algo}: the DQN family and the rule base have no policy loss, the others do: {:?}",
+        r.last_losses
+    );
+    assert_eq!(r.validations.len(), 1, "{algo}");
+    let loaded = policy::net::load(&out.join("best/manifest.json"))
+        .unwrap_or_else(|e| panic!("{algo}: {e}"));
+    assert_eq!(
+        loaded.manifest.discrete_actions.is_some(),
+        discrete,
+        "{algo}"
+    );
+    assert!(loaded
+        .manifest
+        .provenance
+        .trained_by
+        .contains(&algo.to_uppercase()));
+    let mut g = policy::net::PolicyGuidance::new(loaded).expect("flight guidance");
+    let a = g.decide(&policy::obs::Observation::default()).to_array();
+    assert!(
+        a.iter().all(|x| x.is_finite() && x.abs() <= 1.0),
+        "{algo}: {a:?}"
+    );
+    let _ = std::fs::remove_dir_all(&out);
 }
 
 #[test]
