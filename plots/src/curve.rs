@@ -9,8 +9,6 @@ use crate::{
 use plotters::coord::Shift;
 use plotters::prelude::*;
 
-/// The figure's title.
-const TITLE: &str = "TD3 learning curve";
 /// x of both panels.
 const X_DESC: &str = "training states (simulator steps)";
 
@@ -38,11 +36,16 @@ fn pairs(rows: &[Vec<f64>], x: usize, y: usize) -> Vec<(f64, f64)> {
 /// Draws the learning curve from the trainer's `learning_curve.csv` and `validation.csv`
 /// text: top panel the mean episode return over the last 50 episodes; bottom panel, on 0..1,
 /// the success and collision rates over the last 50 episodes and each validation's fraction
-/// of goals reached. Rows that do not parse are skipped.
+/// of goals reached. Rows that do not parse are skipped. `title` names the learner (e.g. "TD3
+/// learning curve").
 ///
 /// # Errors
 /// The font cannot be loaded, or drawing or encoding fails.
-pub fn learning_curve(curve_csv: &str, validation_csv: &str) -> Result<Figure, PlotError> {
+pub fn learning_curve(
+    title: &str,
+    curve_csv: &str,
+    validation_csv: &str,
+) -> Result<Figure, PlotError> {
     let curve = rows(curve_csv);
     let val = rows(validation_csv);
     let validation: Vec<(f64, f64)> = val
@@ -50,6 +53,7 @@ pub fn learning_curve(curve_csv: &str, validation_csv: &str) -> Result<Figure, P
         .filter_map(|r| Some((*r.first()?, r.get(1)? / r.get(2)?.max(1.0))))
         .collect();
     let plot = Curve {
+        title,
         ret: pairs(&curve, 0, 3),
         success: pairs(&curve, 0, 4),
         collision: pairs(&curve, 0, 5),
@@ -58,7 +62,8 @@ pub fn learning_curve(curve_csv: &str, validation_csv: &str) -> Result<Figure, P
     render(&plot, (1100, 760))
 }
 
-struct Curve {
+struct Curve<'a> {
+    title: &'a str,
     ret: Vec<(f64, f64)>,
     success: Vec<(f64, f64)>,
     collision: Vec<(f64, f64)>,
@@ -72,12 +77,12 @@ const SUCCESS: RGBColor = RGBColor(39, 174, 96);
 /// Red of the collision rate.
 const COLLISION: RGBColor = RGBColor(192, 57, 43);
 
-impl Draw for Curve {
+impl Draw for Curve<'_> {
     fn draw<DB: DrawingBackend>(
         &self,
         root: &DrawingArea<DB, Shift>,
     ) -> Result<(), DrawingAreaErrorKind<DB::ErrorType>> {
-        let area = root.titled(TITLE, title_style())?;
+        let area = root.titled(self.title, title_style())?;
         let panels = area.split_evenly((2, 1));
         let (x0, x1) = span(
             [&self.ret, &self.success, &self.collision, &self.validation]

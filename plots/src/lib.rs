@@ -5,6 +5,7 @@
 //!   north up, east right, equal aspect, metres.
 //! - [`time_series`]: lines over time with labelled markers (the altitude evaluation).
 //! - [`learning_curve`]: the trainer's CSV as two panels (return; rates and validation).
+//!   Several runs' validations side by side are a [`time_series`].
 //!
 //! Text is laid out and rasterised with `ab_glyph` from a font compiled into the binary
 //! (`epaint_default_fonts`' Ubuntu Light), so a PNG has its labels on a machine with no system
@@ -428,7 +429,7 @@ mod tests {
         let curve = "states,episodes,wall_s,mean_return_50,success_50,collisions_50,critic_loss,actor_loss\n0,0,0,-1,0,0.5,1,1\n500,5,1,2,0.5,0.1,1,1\n1000,9,2,5,1,0,1,1\nnot,a,row\n";
         let val =
             "states,goals,attempts,collisions,timeouts,mean_goal_time_s\n1000,300,320,1,19,8\n";
-        let fig = learning_curve(curve, val).expect("plot");
+        let fig = learning_curve("TD3 learning curve", curve, val).expect("plot");
         check(
             &fig,
             "TD3 learning curve",
@@ -453,15 +454,15 @@ mod tests {
 
     #[test]
     fn learning_curve_of_empty_files_still_draws() {
-        let fig = learning_curve("", "").expect("plot");
-        check(&fig, "TD3 learning curve", &["training states"]);
+        let fig = learning_curve("SAC learning curve", "", "").expect("plot");
+        check(&fig, "SAC learning curve", &["training states"]);
     }
 
     #[test]
     fn write_puts_both_files_beside_the_base() {
         let dir = std::env::temp_dir().join(format!("plots-test-{}", std::process::id()));
         std::fs::create_dir_all(&dir).expect("dir");
-        let fig = learning_curve("", "").expect("plot");
+        let fig = learning_curve("", "", "").expect("plot");
         let (p, s) = fig.write(&dir.join("flight-1.altitude")).expect("write");
         assert!(p.ends_with("flight-1.altitude.png") && s.ends_with("flight-1.altitude.svg"));
         assert_eq!(std::fs::read(&p).expect("png"), fig.png);

@@ -484,12 +484,7 @@ impl Dqn {
 
 impl Learner for Dqn {
     fn behaviour(&self, info: &ExportInfo) -> Result<Behaviour, TrainError> {
-        let (m, b) = self.export(info)?;
-        Ok(Behaviour::EpsilonGreedy {
-            policy: info.guidance(&m, &b)?,
-            epsilon: self.epsilon(),
-            actions: self.actions.clone(),
-        })
+        learner::epsilon_greedy(self.export(info)?, info, self.epsilon(), &self.actions)
     }
 
     fn warmup(&self) -> Option<Behaviour> {

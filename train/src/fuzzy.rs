@@ -9,7 +9,7 @@
 //! navigation task has only the motion one. Its actions are the DQN family's discrete set.
 
 use crate::dqn::action_set;
-use crate::learner::{Behaviour, Chunk, ExportInfo, Learner, PhaseLosses};
+use crate::learner::{self, Behaviour, Chunk, ExportInfo, Learner, PhaseLosses};
 use crate::trainer::TrainError;
 use policy::fuzzy::{self, RULES};
 use policy::net::init::NamedTensor;
@@ -142,12 +142,7 @@ impl FuzzyQ {
 
 impl Learner for FuzzyQ {
     fn behaviour(&self, info: &ExportInfo) -> Result<Behaviour, TrainError> {
-        let (m, b) = self.export(info)?;
-        Ok(Behaviour::EpsilonGreedy {
-            policy: info.guidance(&m, &b)?,
-            epsilon: self.epsilon(),
-            actions: self.actions.clone(),
-        })
+        learner::epsilon_greedy(self.export(info)?, info, self.epsilon(), &self.actions)
     }
 
     fn warmup(&self) -> Option<Behaviour> {

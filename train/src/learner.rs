@@ -59,6 +59,19 @@ impl Algo {
         }
     }
 
+    /// Its name in titles and provenance.
+    pub fn label(self) -> &'static str {
+        match self {
+            Algo::Td3 => "TD3",
+            Algo::Sac => "SAC",
+            Algo::Ppo => "PPO",
+            Algo::DoubleDqn => "Double DQN",
+            Algo::DuelingDqn => "Dueling DQN",
+            Algo::D3qn => "D3QN",
+            Algo::FuzzyQ => "fuzzy Q(lambda)",
+        }
+    }
+
     /// The learner named `s`.
     ///
     /// # Errors
@@ -288,21 +301,7 @@ pub fn save_state(
         }
     }
     for (prefix, net, opt) in opts {
-        let mut off = 0;
-        for (i, (_, shape)) in net.names().enumerate() {
-            let len: usize = shape.iter().product();
-            out.push((
-                format!("{prefix}.m{i}"),
-                shape.to_vec(),
-                opt.m[off..off + len].to_vec(),
-            ));
-            out.push((
-                format!("{prefix}.v{i}"),
-                shape.to_vec(),
-                opt.v[off..off + len].to_vec(),
-            ));
-            off += len;
-        }
+        crate::td3::push_moments(&mut out, prefix, &mut 0, net, opt);
     }
     out
 }
@@ -329,24 +328,51 @@ pub fn restore_state(
             })?;
     }
     for (prefix, net, opt) in opts.iter_mut() {
-        let mut off = 0;
-        for (i, (_, shape)) in net.names().enumerate() {
-            let len: usize = shape.iter().product();
-            for (key, is_m) in [
-                (format!("{prefix}.m{i}"), true),
-                (format!("{prefix}.v{i}"), false),
-            ] {
-                let slot = if is_m { &mut opt.m } else { &mut opt.v };
-                match get(&key) {
-                    Some(v) if v.len() == len => slot[off..off + len].copy_from_slice(&v),
-                    _ => return Err(bad(key)),
-                }
-            }
-            off += len;
-        }
+        crate::td3::restore_moments(get, prefix, &mut 0, net, opt)?;
         opt.t = t;
     }
     Ok(())
+}
+
+/// Copies the small tensors `keys` name (a temperature, log standard deviations, their
+/// moments) out of a checkpoint into their slots.
+///
+/// # Errors
+/// [`TrainError::Checkpoint`] for one that is missing or of another length.
+pub fn restore_small(
+    get: &dyn Fn(&str) -> Option<Vec<f32>>,
+    slots: &mut [(&str, &mut [f32])],
+) -> Result<(), TrainError> {
+    for (key, slot) in slots.iter_mut() {
+        match get(key) {
+            Some(v) if v.len() == slot.len() => slot.copy_from_slice(&v),
+            _ => {
+                return Err(TrainError::Checkpoint {
+                    path: "checkpoint.safetensors".into(),
+                    reason: format!("tensor `{key}` is missing or has the wrong shape"),
+                })
+            }
+        }
+    }
+    Ok(())
+}
+
+/// The epsilon-greedy behaviour around an exported discrete policy (the DQN family, the rule
+/// base).
+///
+/// # Errors
+/// The export does not load.
+pub fn epsilon_greedy(
+    export: (Manifest, Vec<u8>),
+    info: &ExportInfo,
+    epsilon: f64,
+    actions: &[[f32; 3]],
+) -> Result<Behaviour, TrainError> {
+    Ok(Behaviour::EpsilonGreedy {
+        policy: info.guidance(&export.0, &export.1)?,
+        epsilon,
+        actions: actions.to_vec(),
+    })
 }
 
 /// Log-density of `x` under a diagonal Gaussian of mean `m` and log standard deviation `ls`.

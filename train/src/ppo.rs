@@ -399,21 +399,14 @@ impl Learner for Ppo {
             t,
             get,
         )?;
-        for (key, slot) in [
-            ("log_std", &mut self.log_std[..]),
-            ("adam_std.m", &mut self.opt_std.m[..]),
-            ("adam_std.v", &mut self.opt_std.v[..]),
-        ] {
-            match get(key) {
-                Some(v) if v.len() == 3 => slot.copy_from_slice(&v),
-                _ => {
-                    return Err(TrainError::Checkpoint {
-                        path: "checkpoint.safetensors".into(),
-                        reason: format!("tensor `{key}` is missing"),
-                    })
-                }
-            }
-        }
+        learner::restore_small(
+            get,
+            &mut [
+                ("log_std", &mut self.log_std[..]),
+                ("adam_std.m", &mut self.opt_std.m[..]),
+                ("adam_std.v", &mut self.opt_std.v[..]),
+            ],
+        )?;
         self.opt_std.t = t;
         self.updates = updates;
         Ok(())

@@ -7,12 +7,12 @@
 //! `sar_actor` by keeping the head's first three rows. Critics, replay and Adam are TD3's.
 
 use crate::learner::{self, Behaviour, Chunk, ExportInfo, Learner, PhaseLosses};
-use crate::td3::{Batch, Replay, Transition};
+use crate::td3::{fit_critic, Batch, Replay};
 use crate::trainer::TrainError;
 use policy::net::batch::{Adam, BatchNet, Role, Tape, ACTION_LEN};
 use policy::net::init::NamedTensor;
 use policy::net::manifest::Manifest;
-use policy::net::{Architecture, INPUT_LEN};
+use policy::net::Architecture;
 use serde::Deserialize;
 use world::rng::Rng;
 
@@ -113,6 +113,17 @@ fn sample(out: &[f32], rng: &mut Rng) -> Sample {
     sample_with(out, e)
 }
 
+/// A sample per row of the actor's outputs into `samples`, their actions into `a`.
+fn sample_rows(out: &[f32], rng: &mut Rng, samples: &mut Vec<Sample>, a: &mut Vec<f32>) {
+    samples.clear();
+    a.clear();
+    for row in out.chunks_exact(6) {
+        let sm = sample(row, rng);
+        a.extend_from_slice(&sm.a);
+        samples.push(sm);
+    }
+}
+
 /// [`sample`] for given standard normal draws `e`.
 fn sample_with(out: &[f32], e: [f32; 3]) -> Sample {
     let mut s = Sample {
@@ -178,6 +189,7 @@ struct Scratch {
     samples: Vec<Sample>,
     a: Vec<f32>,
     target: Vec<f32>,
+    q1: Vec<f32>,
     d_q: Vec<f32>,
     d_q2: Vec<f32>,
     d_a: Vec<f32>,
@@ -247,13 +259,7 @@ impl Sac {
         let gamma = p.gamma as f32;
         // Target: r + gamma not_done (min Q'(s', a') - alpha log pi(a'|s')), a' ~ pi(s').
         let out = self.actor.forward(&b.next_obs, None, &mut s.t_actor);
-        s.samples.clear();
-        s.a.clear();
-        for r in 0..n {
-            let sm = sample(&out[r * 6..r * 6 + 6], rng);
-            s.a.extend_from_slice(&sm.a);
-            s.samples.push(sm);
-        }
+        sample_rows(out, rng, &mut s.samples, &mut s.a);
         let tq1 = self.q1_t.forward(&b.next_obs, Some(&s.a), &mut s.t_q1_t);
         let tq2 = self.q2_t.forward(&b.next_obs, Some(&s.a), &mut s.t_q2_t);
         s.target.clear();
@@ -266,28 +272,15 @@ impl Sac {
             (&mut self.q1, &mut s.t_q1, &mut s.g_q1, &mut self.opt_q1),
             (&mut self.q2, &mut s.t_q2, &mut s.g_q2, &mut self.opt_q2),
         ] {
-            let q = net.forward(&b.obs, Some(&b.action), tape);
-            s.d_q.clear();
-            let mut sq = 0.0f32;
-            for (q, y) in q.iter().zip(&s.target) {
-                let e = q - y;
-                sq += e * e;
-                s.d_q.push(2.0 * e / n as f32);
-            }
-            critic += sq / n as f32;
-            net.backward(&b.obs, tape, &s.d_q, Some(grads), None);
-            opt.step(&mut net.params, grads);
+            critic += fit_critic(net, opt, tape, grads, b, &s.target, &mut s.d_q);
         }
         // Actor: loss = mean (alpha log pi(a|s) - min Q(s, a)), a = tanh(m + sigma e).
         let out = self.actor.forward(&b.obs, None, &mut s.t_actor);
-        s.samples.clear();
-        s.a.clear();
-        for r in 0..n {
-            let sm = sample(&out[r * 6..r * 6 + 6], rng);
-            s.a.extend_from_slice(&sm.a);
-            s.samples.push(sm);
-        }
-        let q1 = self.q1.forward(&b.obs, Some(&s.a), &mut s.t_q1).to_vec();
+        sample_rows(out, rng, &mut s.samples, &mut s.a);
+        let q1 = self.q1.forward(&b.obs, Some(&s.a), &mut s.t_q1);
+        s.q1.clear();
+        s.q1.extend_from_slice(q1);
+        let q1 = &s.q1;
         let q2 = self.q2.forward(&b.obs, Some(&s.a), &mut s.t_q2);
         // The gradient of the minimum goes through whichever critic is lower on each row.
         s.d_q.clear();
@@ -351,15 +344,7 @@ impl Learner for Sac {
     }
 
     fn ingest(&mut self, c: &Chunk) {
-        for i in 0..c.len() {
-            self.replay.push(&Transition {
-                obs: &c.obs[i * INPUT_LEN..(i + 1) * INPUT_LEN],
-                action: c.action[i],
-                reward: c.reward[i],
-                next_obs: &c.next[i * INPUT_LEN..(i + 1) * INPUT_LEN],
-                terminal: c.terminal[i],
-            });
-        }
+        self.replay.push_chunk(c);
     }
 
     fn held(&self) -> usize {
@@ -434,21 +419,14 @@ impl Learner for Sac {
             t,
             get,
         )?;
-        for (key, slot) in [
-            ("log_alpha", &mut self.log_alpha[..]),
-            ("adam_alpha.m", &mut self.opt_alpha.m[..]),
-            ("adam_alpha.v", &mut self.opt_alpha.v[..]),
-        ] {
-            match get(key) {
-                Some(v) if v.len() == 1 => slot.copy_from_slice(&v),
-                _ => {
-                    return Err(TrainError::Checkpoint {
-                        path: "checkpoint.safetensors".into(),
-                        reason: format!("tensor `{key}` is missing"),
-                    })
-                }
-            }
-        }
+        learner::restore_small(
+            get,
+            &mut [
+                ("log_alpha", &mut self.log_alpha[..]),
+                ("adam_alpha.m", &mut self.opt_alpha.m[..]),
+                ("adam_alpha.v", &mut self.opt_alpha.v[..]),
+            ],
+        )?;
         self.opt_alpha.t = t;
         self.updates = updates;
         Ok(())
@@ -458,7 +436,7 @@ impl Learner for Sac {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use policy::net::init;
+    use policy::net::{init, INPUT_LEN};
 
     #[test]
     fn squashed_log_density_integrates_to_one() {

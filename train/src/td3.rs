@@ -98,6 +98,19 @@ impl Replay {
         self.len == 0
     }
 
+    /// Adds a chunk's transitions, in order.
+    pub fn push_chunk(&mut self, c: &Chunk) {
+        for i in 0..c.len() {
+            self.push(&Transition {
+                obs: &c.obs[i * INPUT_LEN..(i + 1) * INPUT_LEN],
+                action: c.action[i],
+                reward: c.reward[i],
+                next_obs: &c.next[i * INPUT_LEN..(i + 1) * INPUT_LEN],
+                terminal: c.terminal[i],
+            });
+        }
+    }
+
     /// Adds one transition.
     pub fn push(&mut self, t: &Transition) {
         let i = self.next_slot;
@@ -290,17 +303,7 @@ impl Td3 {
             (&mut self.q1, &mut sc.t_q1, &mut sc.g_q1, &mut self.opt_q1),
             (&mut self.q2, &mut sc.t_q2, &mut sc.g_q2, &mut self.opt_q2),
         ] {
-            let q = net.forward(&b.obs, Some(&b.action), tape);
-            sc.d_q.clear();
-            let mut sq = 0.0f32;
-            for (q, y) in q.iter().zip(&sc.target) {
-                let e = q - y;
-                sq += e * e;
-                sc.d_q.push(2.0 * e / n as f32);
-            }
-            critic += sq / n as f32;
-            net.backward(&b.obs, tape, &sc.d_q, Some(grads), None);
-            opt.step(&mut net.params, grads);
+            critic += fit_critic(net, opt, tape, grads, b, &sc.target, &mut sc.d_q);
         }
         self.updates += 1;
         let mut losses = Losses {
@@ -406,9 +409,34 @@ impl Td3 {
     }
 }
 
+/// One Adam step of a critic towards `target` on the batch's (observation, action) pairs:
+/// loss `mean (Q - y)^2`, returned. TD3's and SAC's critics both learn this way.
+pub(crate) fn fit_critic(
+    net: &mut BatchNet,
+    opt: &mut Adam,
+    tape: &mut Tape,
+    grads: &mut [f32],
+    b: &Batch,
+    target: &[f32],
+    d_q: &mut Vec<f32>,
+) -> f32 {
+    let n = target.len().max(1) as f32;
+    let q = net.forward(&b.obs, Some(&b.action), tape);
+    d_q.clear();
+    let mut sq = 0.0f32;
+    for (q, y) in q.iter().zip(target) {
+        let e = q - y;
+        sq += e * e;
+        d_q.push(2.0 * e / n);
+    }
+    net.backward(&b.obs, tape, d_q, Some(grads), None);
+    opt.step(&mut net.params, grads);
+    sq / n
+}
+
 /// Adam's moments, one pair of tensors per parameter tensor (`{prefix}.m{i}`, `.v{i}`), `i`
 /// counting on across the networks that share an optimiser.
-fn push_moments(
+pub(crate) fn push_moments(
     out: &mut Vec<NamedTensor>,
     prefix: &str,
     i: &mut usize,
@@ -433,7 +461,7 @@ fn push_moments(
     }
 }
 
-fn restore_moments(
+pub(crate) fn restore_moments(
     get: &dyn Fn(&str) -> Option<Vec<f32>>,
     prefix: &str,
     i: &mut usize,
@@ -497,15 +525,7 @@ impl Learner for Td3Learner {
     }
 
     fn ingest(&mut self, c: &Chunk) {
-        for i in 0..c.len() {
-            self.replay.push(&Transition {
-                obs: &c.obs[i * INPUT_LEN..(i + 1) * INPUT_LEN],
-                action: c.action[i],
-                reward: c.reward[i],
-                next_obs: &c.next[i * INPUT_LEN..(i + 1) * INPUT_LEN],
-                terminal: c.terminal[i],
-            });
-        }
+        self.replay.push_chunk(c);
     }
 
     fn held(&self) -> usize {

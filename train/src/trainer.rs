@@ -752,6 +752,7 @@ pub fn train(
     };
     let mut rng = Rng::new(cfg.run.seed);
     let algo = Algo::parse(&cfg.run.algo)?;
+    let title = format!("{} learning curve", algo.label());
     let mut learner = build_learner(cfg, &arch, &mut rng)?;
     let info = ExportInfo {
         arch: arch.clone(),
@@ -759,7 +760,7 @@ pub fn train(
         decision_hz: cfg.env.decision_hz,
         trained_by: format!(
             "sar train ({}, {} reward, seed {})",
-            algo.name().to_uppercase(),
+            algo.label(),
             cfg.run.reward,
             cfg.run.seed
         ),
@@ -1039,10 +1040,10 @@ pub fn train(
             let text = serde_json::to_string_pretty(&meta)
                 .map_err(|e| TrainError::Export(e.to_string()))?;
             std::fs::write(&ckpt_j, text).map_err(io(&ckpt_j))?;
-            write_outputs(&opts.out, &curve, &val_csv)?;
+            write_outputs(&opts.out, &title, &curve, &val_csv)?;
         }
     }
-    write_outputs(&opts.out, &curve, &val_csv)?;
+    write_outputs(&opts.out, &title, &curve, &val_csv)?;
     bar.finish_and_clear();
     Ok(TrainReport {
         states,
@@ -1066,12 +1067,12 @@ fn write_policy(dir: &Path, m: &Manifest, weights: &[u8]) -> Result<(), TrainErr
     std::fs::write(&wp, weights).map_err(io(&wp))
 }
 
-fn write_outputs(out: &Path, curve: &str, val: &str) -> Result<(), TrainError> {
+fn write_outputs(out: &Path, title: &str, curve: &str, val: &str) -> Result<(), TrainError> {
     let cp = out.join("learning_curve.csv");
     std::fs::write(&cp, curve).map_err(io(&cp))?;
     let vp = out.join("validation.csv");
     std::fs::write(&vp, val).map_err(io(&vp))?;
-    let fig = plots::learning_curve(curve, val)?;
+    let fig = plots::learning_curve(title, curve, val)?;
     let pp = out.join("learning_curve.png");
     std::fs::write(&pp, &fig.png).map_err(io(&pp))?;
     let sp = out.join("learning_curve.svg");

@@ -151,11 +151,12 @@ fn learner_smoke(algo: &str) {
         discrete,
         "{algo}"
     );
-    assert!(loaded
-        .manifest
-        .provenance
-        .trained_by
-        .contains(&algo.to_uppercase()));
+    let label = train::learner::Algo::parse(algo).expect("algo").label();
+    assert!(
+        loaded.manifest.provenance.trained_by.contains(label),
+        "{algo}: {}",
+        loaded.manifest.provenance.trained_by
+    );
     let mut g = policy::net::PolicyGuidance::new(loaded).expect("flight guidance");
     let a = g.decide(&policy::obs::Observation::default()).to_array();
     assert!(
