@@ -118,6 +118,9 @@ enum Cmd {
         /// Output path without extension.
         #[arg(long)]
         out: PathBuf,
+        /// The figure's title.
+        #[arg(long, default_value = "Validation during training")]
+        title: String,
         /// Run directories (each with the `validation.csv` that `sar train` writes), as
         /// `NAME=DIR` to name the line (else the directory's name).
         #[arg(required = true)]
@@ -420,7 +423,7 @@ fn run(cli: Cli) -> anyhow::Result<bool> {
             );
             Ok(true)
         }
-        Cmd::CompareRuns { out, runs } => {
+        Cmd::CompareRuns { out, title, runs } => {
             let mut lines = Vec::new();
             for r in &runs {
                 let (name, dir) = match r.split_once('=') {
@@ -448,7 +451,7 @@ fn run(cli: Cli) -> anyhow::Result<bool> {
                 })
                 .collect();
             let fig = plots::time_series(
-                "Validation during training",
+                &title,
                 "training states (simulator steps)",
                 "goals reached / attempts",
                 &series,

@@ -59,16 +59,16 @@ impl Algo {
         }
     }
 
-    /// Its name in titles and provenance.
+    /// Its name in titles and provenance (the committed policies carry these).
     pub fn label(self) -> &'static str {
         match self {
             Algo::Td3 => "TD3",
             Algo::Sac => "SAC",
             Algo::Ppo => "PPO",
-            Algo::DoubleDqn => "Double DQN",
-            Algo::DuelingDqn => "Dueling DQN",
+            Algo::DoubleDqn => "DDQN",
+            Algo::DuelingDqn => "DUELING",
             Algo::D3qn => "D3QN",
-            Algo::FuzzyQ => "fuzzy Q(lambda)",
+            Algo::FuzzyQ => "FUZZY",
         }
     }
 

@@ -426,3 +426,66 @@ fn the_committed_config_spells_out_the_learners_defaults() {
     bad.dqn.n_step = 0;
     assert!(bad.check().is_err());
 }
+
+/// Every learner's checkpoint (`Learner::state`) restores into a fresh learner of the same kind
+/// exactly: the same tensors back, the same exported policy, the same next behaviour's policy.
+#[test]
+fn every_learner_checkpoint_round_trips() {
+    let arch = variant("dense").expect("dense");
+    for algo in ["td3", "sac", "ppo", "ddqn", "dueling", "d3qn", "fuzzy"] {
+        let mut cfg = smoke_config();
+        cfg.run.algo = algo.into();
+        cfg.sac.batch = 8;
+        cfg.dqn.batch = 8;
+        cfg.ppo.rollout = 16;
+        cfg.ppo.minibatch = 8;
+        cfg.td3.batch = 8;
+        let mut rng = Rng::new(21);
+        let mut a = train::trainer::build_learner(&cfg, &arch, &mut rng).expect("learner");
+        let mut c = train::learner::Chunk {
+            sigma: [0.3; 3],
+            ..Default::default()
+        };
+        let set = train::dqn::action_set();
+        for i in 0..32 {
+            let row: Vec<f32> = (0..INPUT_LEN)
+                .map(|k| ((i * 5 + k) % 11) as f32 / 11.0)
+                .collect();
+            c.obs.extend_from_slice(&row);
+            c.next.extend_from_slice(&row);
+            c.action.push(set[i % set.len()]);
+            c.raw.push(set[i % set.len()]);
+            c.mean.push([0.0; 3]);
+            c.reward.push((i % 3) as f32 - 1.0);
+            c.terminal.push(i % 9 == 8);
+            c.ended.push(i % 9 == 8);
+        }
+        a.ingest(&c);
+        a.learn(6, &mut rng);
+        let state = a.state();
+        let mut b = train::trainer::build_learner(&cfg, &arch, &mut Rng::new(99)).expect("b");
+        let get = |n: &str| {
+            state
+                .iter()
+                .find(|(k, _, _)| k == n)
+                .map(|(_, _, v)| v.clone())
+        };
+        b.restore(a.updates(), &get)
+            .unwrap_or_else(|e| panic!("{algo}: {e}"));
+        assert_eq!(b.updates(), a.updates(), "{algo}");
+        assert!(b.state() == state, "{algo}: restored state differs");
+        let info = train::learner::ExportInfo {
+            arch: arch.clone(),
+            norm: normalisation(true),
+            decision_hz: 10.0,
+            trained_by: "test".into(),
+        };
+        let (ma, wa) = a.export(&info).expect("export a");
+        let (mb, wb) = b.export(&info).expect("export b");
+        assert_eq!(ma, mb, "{algo}");
+        assert!(wa == wb, "{algo}: exported weights differ");
+        // A checkpoint missing a tensor is refused, naming it.
+        let short = |n: &str| if n == state[0].0 { None } else { get(n) };
+        assert!(b.restore(1, &short).is_err(), "{algo}");
+    }
+}
