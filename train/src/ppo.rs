@@ -97,6 +97,37 @@ impl PpoParams {
     }
 }
 
+/// One transition's clipped-surrogate loss `-min(r A, clip(r, 1 - c, 1 + c) A)`,
+/// `r = pi(raw | mean, sigma) / pi_old`, and its gradient with respect to the mean and the log
+/// standard deviations, times `scale` (a minibatch's `1/n`).
+fn surrogate_row(
+    raw: &[f32; 3],
+    mean: &[f32; 3],
+    log_std: &[f32; 3],
+    (log_p_old, adv): (f32, f32),
+    clip: f32,
+    scale: f32,
+) -> (f32, [f32; 3], [f32; 3]) {
+    let lp = gauss_log_prob(raw, mean, log_std);
+    let ratio = (lp - log_p_old).exp();
+    let clipped = ratio.clamp(1.0 - clip, 1.0 + clip);
+    let loss = -(ratio * adv).min(clipped * adv);
+    let (mut d_mean, mut d_ls) = ([0.0f32; 3], [0.0f32; 3]);
+    // The unclipped term is the minimum unless the ratio left the band on the side the
+    // advantage pushes it; there the loss is flat.
+    let active = !((adv > 0.0 && ratio > 1.0 + clip) || (adv < 0.0 && ratio < 1.0 - clip));
+    if active {
+        let d_lp = -ratio * adv * scale;
+        for j in 0..3 {
+            let sig2 = (2.0 * log_std[j]).exp();
+            let diff = raw[j] - mean[j];
+            d_mean[j] = d_lp * diff / sig2;
+            d_ls[j] = d_lp * (diff * diff / sig2 - 1.0);
+        }
+    }
+    (loss, d_mean, d_ls)
+}
+
 /// The agent and the rollout it is gathering.
 #[derive(Debug)]
 pub struct Ppo {
@@ -248,25 +279,20 @@ impl Ppo {
                 s.d_out.resize(m * ACTION_LEN, 0.0);
                 let mut g_std = [0.0f32; 3];
                 let mut surrogate = 0.0f32;
-                let sig2 = self.log_std.map(|l| (2.0 * l).exp());
                 for (k, &i) in idx.iter().enumerate() {
                     let mean = [mu[k * 3], mu[k * 3 + 1], mu[k * 3 + 2]];
-                    let lp = gauss_log_prob(&self.raw[i], &mean, &self.log_std);
-                    let ratio = (lp - self.log_p_old[i]).exp();
-                    let a = s.adv[i];
-                    let clipped = ratio.clamp(1.0 - clip, 1.0 + clip);
-                    surrogate -= (ratio * a).min(clipped * a) * inv;
-                    // The unclipped term is the minimum unless the ratio left the band on the
-                    // side the advantage pushes it.
-                    let active =
-                        !((a > 0.0 && ratio > 1.0 + clip) || (a < 0.0 && ratio < 1.0 - clip));
-                    if active {
-                        let d_lp = -ratio * a * inv;
-                        for j in 0..3 {
-                            let diff = self.raw[i][j] - mean[j];
-                            s.d_out[k * 3 + j] = d_lp * diff / sig2[j];
-                            g_std[j] += d_lp * (diff * diff / sig2[j] - 1.0);
-                        }
+                    let (loss, d_mean, d_ls) = surrogate_row(
+                        &self.raw[i],
+                        &mean,
+                        &self.log_std,
+                        (self.log_p_old[i], s.adv[i]),
+                        clip,
+                        inv,
+                    );
+                    surrogate += loss * inv;
+                    s.d_out[k * 3..k * 3 + 3].copy_from_slice(&d_mean);
+                    for j in 0..3 {
+                        g_std[j] += d_ls[j];
                     }
                 }
                 // Entropy bonus: the Gaussian's entropy is sum log sigma + const.
@@ -417,6 +443,46 @@ impl Learner for Ppo {
 mod tests {
     use super::*;
     use policy::net::init;
+
+    /// The surrogate's hand-written gradient against central differences, inside the clip
+    /// band, outside it on the flat side, and for both signs of the advantage.
+    #[test]
+    fn the_surrogate_gradient_matches_finite_differences() {
+        let raw = [0.3f32, -0.4, 0.9];
+        let mean0 = [0.1f32, -0.2, 0.5];
+        let ls0 = [-0.9f32, -1.1, -0.7];
+        let lp0 = gauss_log_prob(&raw, &mean0, &ls0);
+        for (shift, adv) in [
+            (0.0f32, 1.3f32),
+            (0.0, -0.8),
+            (0.05, 2.0),
+            (-0.05, -1.0),
+            (0.6, 1.0),
+            (-0.5, 1.0),
+            (0.5, -1.0),
+        ] {
+            let old = lp0 + shift;
+            let (_, dm, dl) = surrogate_row(&raw, &mean0, &ls0, (old, adv), 0.2, 1.0);
+            let h = 1e-3f32;
+            for j in 0..6 {
+                let f = |d: f32| {
+                    let (mut m, mut l) = (mean0, ls0);
+                    if j < 3 {
+                        m[j] += d;
+                    } else {
+                        l[j - 3] += d;
+                    }
+                    f64::from(surrogate_row(&raw, &m, &l, (old, adv), 0.2, 1.0).0)
+                };
+                let numeric = (f(h) - f(-h)) / (2.0 * f64::from(h));
+                let analytic = f64::from(if j < 3 { dm[j] } else { dl[j - 3] });
+                assert!(
+                    (numeric - analytic).abs() < 3e-3 * (1.0 + numeric.abs()),
+                    "shift {shift} adv {adv} param {j}: numeric {numeric}, analytic {analytic}"
+                );
+            }
+        }
+    }
 
     /// A one-state bandit: the action's first entry is rewarded for being near 0.5. PPO's mean
     /// must move there from wherever it starts.

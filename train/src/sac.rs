@@ -144,20 +144,20 @@ fn sample_with(out: &[f32], e: [f32; 3]) -> Sample {
 
 /// Gradient of one row's actor loss `alpha log pi(a|s) - Q(s, a)` with respect to the actor's
 /// six outputs, given the sample and `dQ/da` there (reparameterised: `a = tanh(m + sigma e)`
-/// with `e` held).
-fn row_gradient(sm: &Sample, dq_da: [f32; 3], alpha: f32) -> [f32; 6] {
+/// with `e` held), times `scale` (a batch's `1/n`).
+fn row_gradient(sm: &Sample, dq_da: [f32; 3], alpha: f32, scale: f32) -> [f32; 6] {
     let mut g = [0.0f32; 6];
     for i in 0..3 {
         let a = sm.a[i];
         let one = 1.0 - a * a;
         // Through tanh; the squash term -log(1 - a^2 + eps) of log pi adds 2a(1-a^2)/(1-a^2+eps).
-        let g_u = alpha * 2.0 * a * one / (one + SQUASH_EPS) - dq_da[i] * one;
+        let g_u = scale * (alpha * 2.0 * a * one / (one + SQUASH_EPS) - dq_da[i] * one);
         g[i] = g_u;
         // u = m + sigma e, d u / d log sigma = sigma e; the density's -log sigma gives -alpha.
         g[3 + i] = if sm.clamped[i] {
             0.0
         } else {
-            g_u * sm.sigma[i] * sm.e[i] - alpha
+            g_u * sm.sigma[i] * sm.e[i] - alpha * scale
         };
     }
     g
@@ -306,10 +306,8 @@ impl Sac {
             let sm = &s.samples[r];
             mean_log_p += sm.log_p * inv_n;
             let dq_da = [0, 1, 2].map(|i| s.d_a[r * 3 + i] + s.d_a2[r * 3 + i]);
-            let g = row_gradient(sm, dq_da, alpha);
-            for (d, g) in s.d_out[r * 6..r * 6 + 6].iter_mut().zip(g) {
-                *d = g * inv_n;
-            }
+            let g = row_gradient(sm, dq_da, alpha, inv_n);
+            s.d_out[r * 6..r * 6 + 6].copy_from_slice(&g);
         }
         self.actor
             .backward(&b.obs, &mut s.t_actor, &s.d_out, Some(&mut s.g_actor), None);
@@ -474,7 +472,7 @@ mod tests {
         ] {
             let sm = sample_with(&out, e);
             let dq_da = [0, 1, 2].map(|i| c[i] - sm.a[i]);
-            let g = row_gradient(&sm, dq_da, alpha);
+            let g = row_gradient(&sm, dq_da, alpha, 1.0);
             for j in 0..6 {
                 let h = 1e-3f32;
                 let (mut up, mut down) = (out, out);
