@@ -569,6 +569,9 @@ impl Learner for Dqn {
         )?;
         self.updates = updates;
         self.beta = (self.params.beta + self.params.beta_step * updates as f64).min(1.0);
+        // One update per collected state by default: the exploration schedule goes on from
+        // about where it was (the replay buffer itself is not checkpointed).
+        self.ingested = updates;
         Ok(())
     }
 }
