@@ -560,10 +560,9 @@ impl Learner for Dqn {
         updates: u64,
         get: &dyn Fn(&str) -> Option<Vec<f32>>,
     ) -> Result<(), TrainError> {
-        let q = self.q.clone();
-        learner::restore_state(
-            &mut [("q", &mut self.q), ("q_target", &mut self.q_t)],
-            &mut [("adam_q", &q, &mut self.opt)],
+        learner::restore_nets(&mut [("q", &mut self.q), ("q_target", &mut self.q_t)], get)?;
+        learner::restore_moments(
+            &mut [("adam_q", &self.q, &mut self.opt)],
             i32::try_from(updates).unwrap_or(i32::MAX),
             get,
         )?;

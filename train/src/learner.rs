@@ -306,27 +306,37 @@ pub fn save_state(
     out
 }
 
-/// Restores [`save_state`]'s tensors; `t` is the optimisers' step count.
+/// Restores the networks of [`save_state`]'s tensors.
 ///
 /// # Errors
 /// [`TrainError::Checkpoint`] naming the first missing or mis-sized tensor.
-pub fn restore_state(
+pub fn restore_nets(
     nets: &mut [(&str, &mut BatchNet)],
+    get: &dyn Fn(&str) -> Option<Vec<f32>>,
+) -> Result<(), TrainError> {
+    for (prefix, net) in nets.iter_mut() {
+        net.import(&format!("{prefix}."), get)
+            .map_err(|e| match e {
+                BatchError::Tensor(k) => TrainError::Checkpoint {
+                    path: "checkpoint.safetensors".into(),
+                    reason: format!("tensor `{k}` is missing or has the wrong shape"),
+                },
+                other => TrainError::Export(other.to_string()),
+            })?;
+    }
+    Ok(())
+}
+
+/// Restores the Adam moments of [`save_state`]'s tensors (each optimiser with the network
+/// whose tensor shapes it follows); `t` is their step count.
+///
+/// # Errors
+/// [`TrainError::Net`] naming the first missing or mis-sized tensor.
+pub fn restore_moments(
     opts: &mut [(&str, &BatchNet, &mut Adam)],
     t: i32,
     get: &dyn Fn(&str) -> Option<Vec<f32>>,
 ) -> Result<(), TrainError> {
-    let bad = |key: String| TrainError::Checkpoint {
-        path: "checkpoint.safetensors".into(),
-        reason: format!("tensor `{key}` is missing or has the wrong shape"),
-    };
-    for (prefix, net) in nets.iter_mut() {
-        net.import(&format!("{prefix}."), get)
-            .map_err(|e| match e {
-                BatchError::Tensor(k) => bad(k),
-                other => TrainError::Export(other.to_string()),
-            })?;
-    }
     for (prefix, net, opt) in opts.iter_mut() {
         crate::td3::restore_moments(get, prefix, &mut 0, net, opt)?;
         opt.t = t;

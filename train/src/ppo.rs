@@ -415,12 +415,14 @@ impl Learner for Ppo {
         get: &dyn Fn(&str) -> Option<Vec<f32>>,
     ) -> Result<(), TrainError> {
         let t = i32::try_from(updates).unwrap_or(i32::MAX);
-        let (actor, value) = (self.actor.clone(), self.value.clone());
-        learner::restore_state(
+        learner::restore_nets(
             &mut [("actor", &mut self.actor), ("value", &mut self.value)],
+            get,
+        )?;
+        learner::restore_moments(
             &mut [
-                ("adam_actor", &actor, &mut self.opt_actor),
-                ("adam_value", &value, &mut self.opt_value),
+                ("adam_actor", &self.actor, &mut self.opt_actor),
+                ("adam_value", &self.value, &mut self.opt_value),
             ],
             t,
             get,

@@ -400,8 +400,7 @@ impl Learner for Sac {
         get: &dyn Fn(&str) -> Option<Vec<f32>>,
     ) -> Result<(), TrainError> {
         let t = i32::try_from(updates).unwrap_or(i32::MAX);
-        let (actor, q1, q2) = (self.actor.clone(), self.q1.clone(), self.q2.clone());
-        learner::restore_state(
+        learner::restore_nets(
             &mut [
                 ("actor", &mut self.actor),
                 ("q1", &mut self.q1),
@@ -409,10 +408,13 @@ impl Learner for Sac {
                 ("q1_target", &mut self.q1_t),
                 ("q2_target", &mut self.q2_t),
             ],
+            get,
+        )?;
+        learner::restore_moments(
             &mut [
-                ("adam_actor", &actor, &mut self.opt_actor),
-                ("adam_q1", &q1, &mut self.opt_q1),
-                ("adam_q2", &q2, &mut self.opt_q2),
+                ("adam_actor", &self.actor, &mut self.opt_actor),
+                ("adam_q1", &self.q1, &mut self.opt_q1),
+                ("adam_q2", &self.q2, &mut self.opt_q2),
             ],
             t,
             get,
