@@ -30,6 +30,17 @@ fn temp_dir(tag: &str) -> PathBuf {
 
 type Events = Arc<Mutex<Vec<(f64, ServerEvent)>>>;
 
+/// One team mission at a time: two at once (four flight processes, two SITLs rendering four
+/// vehicles' sensors, unoptimised test builds) starve a 2-core CI machine until the sensor
+/// streams go stale, the vehicles hover, and a mission runs past its deadline (seen in CI:
+/// a lone vehicle's five tasks took over 240 s).
+static ONE_MISSION: Mutex<()> = Mutex::new(());
+
+fn one_mission() -> std::sync::MutexGuard<'static, ()> {
+    // A test that failed while holding it poisons it; the next may still run.
+    ONE_MISSION.lock().unwrap_or_else(|e| e.into_inner())
+}
+
 /// The server on an ephemeral loopback port, in its own thread; returns when it finishes.
 fn start_server(
     ids: Vec<u8>,
@@ -102,9 +113,22 @@ fn flight(id: u8, server: SocketAddr, dir: &Path) -> Child {
         .arg("--summary-json")
         .arg(dir.join(format!("v{id}.json")))
         .stdout(Stdio::piped())
-        .stderr(Stdio::piped())
+        // To a file, not a pipe: nobody reads a pipe until the process ends, and a full one
+        // would stall the flight process mid-mission.
+        .stderr(err_file(dir, id))
         .spawn()
         .expect("spawn flight")
+}
+
+fn err_file(dir: &Path, id: u8) -> std::fs::File {
+    std::fs::File::create(dir.join(format!("v{id}.err"))).expect("stderr file")
+}
+
+/// The last lines a flight process wrote on stderr, for a failure message.
+fn err_tail(dir: &Path, id: u8) -> String {
+    let text = std::fs::read_to_string(dir.join(format!("v{id}.err"))).unwrap_or_default();
+    let lines: Vec<&str> = text.lines().collect();
+    lines[lines.len().saturating_sub(40)..].join("\n")
 }
 
 fn wait(mut c: Child, limit: Duration) -> (bool, String) {
@@ -155,6 +179,7 @@ fn closest(sitl_err: &str) -> f64 {
 
 #[test]
 fn two_vehicles_share_the_tasks_fly_home_and_land_together() {
+    let _one = one_mission();
     let dir = temp_dir("two");
     let (addr, events, server) = start_server(vec![61, 62], true);
     let world = sitl(60);
@@ -164,7 +189,12 @@ fn two_vehicles_share_the_tasks_fly_home_and_land_together() {
     let (ok_b, out_b) = wait(b, Duration::from_secs(200));
     let d = server.join().expect("server thread");
     let sitl_err = stop_sitl(world);
-    assert!(ok_a && ok_b, "{out_a}\n{out_b}");
+    assert!(
+        ok_a && ok_b,
+        "{out_a}\n{}\n{out_b}\n{}\n{sitl_err}",
+        err_tail(&dir, 61),
+        err_tail(&dir, 62)
+    );
     let d = d.expect("server finished");
     let mut done = d.done().to_vec();
     done.sort_unstable();
@@ -215,6 +245,7 @@ fn two_vehicles_share_the_tasks_fly_home_and_land_together() {
 
 #[test]
 fn a_vehicle_whose_flight_process_dies_leaves_its_task_to_the_other() {
+    let _one = one_mission();
     let dir = temp_dir("failure");
     // Instance 63, not 70: PX4's GCS port of instance i (14550 + i) is the offboard port of
     // instance i + 10, so instances 10 apart running together would hear each other.
@@ -245,9 +276,13 @@ fn a_vehicle_whose_flight_process_dies_leaves_its_task_to_the_other() {
     let (ok_a, out_a) = wait(a, Duration::from_secs(240));
     let d = server.join().expect("server thread");
     let sitl_err = stop_sitl(world);
-    assert!(ok_a, "{out_a}");
-    let d = d.expect("server finished");
     let ev = events.lock().map(|v| v.clone()).unwrap_or_default();
+    assert!(
+        ok_a,
+        "{out_a}\n{}\n{sitl_err}\nserver events: {ev:?}",
+        err_tail(&dir, 64)
+    );
+    let d = d.expect("server finished");
     assert!(
         ev.iter()
             .any(|(_, e)| *e == ServerEvent::Failed(65, "silent")),

@@ -163,6 +163,22 @@ impl Planned {
     }
 }
 
+impl Planned {
+    /// Follows the learned allocator's best of `samples` sampled runs ([`crate::gat::plan`]).
+    pub fn gat(
+        gat: &mut crate::gat::Gat,
+        g: &WaypointGraph,
+        starts: &[usize],
+        tasks: &[usize],
+        samples: usize,
+    ) -> Self {
+        Self {
+            routes: crate::gat::plan(gat, g, starts, tasks, samples, 1).routes,
+            name: "gat-plan",
+        }
+    }
+}
+
 impl Allocator for Planned {
     fn name(&self) -> &'static str {
         self.name

@@ -23,7 +23,14 @@ pub fn compare(g: &WaypointGraph, gat: Option<Gat>) -> Vec<Row> {
     let (starts, tasks) = (g.starts(), g.tasks());
     let mut allocators: Vec<Box<dyn Allocator>> =
         vec![Box::new(Greedy), Box::new(Auction), Box::new(Matching)];
-    if let Some(gat) = gat {
+    if let Some(mut gat) = gat {
+        allocators.push(Box::new(Planned::gat(
+            &mut gat,
+            g,
+            &starts,
+            &tasks,
+            crate::gat::PLAN_SAMPLES,
+        )));
         allocators.push(Box::new(gat));
     }
     allocators.push(Box::new(Planned::insertion(g, &starts, &tasks)));
@@ -146,7 +153,7 @@ impl Allocator for Timed<'_> {
 
 /// Every method on `layouts` generated layouts (seeds `seed`, `seed + 1`, ...) of `tasks`
 /// tasks and `vehicles` vehicles: greedy, auction, matching, the learned allocator (when
-/// given), insertion (planned, then followed step by step), and exact where it takes the size.
+/// given, deciding step by step and planning as `gat-plan`), insertion (planned, then followed step by step), and exact where it takes the size.
 ///
 /// # Errors
 /// [`ScaleError`] when a layout cannot be made or has no graph.
@@ -157,7 +164,15 @@ pub fn scale(
     seed: u64,
     mut gat: Option<&mut Gat>,
 ) -> Result<Vec<ScaleRow>, ScaleError> {
-    const METHODS: [&str; 6] = ["greedy", "auction", "matching", "gat", "insertion", "exact"];
+    const METHODS: [&str; 7] = [
+        "greedy",
+        "auction",
+        "matching",
+        "gat",
+        "gat-plan",
+        "insertion",
+        "exact",
+    ];
     /// One method's samples: makespans, distances, decision times, plan times.
     type Samples = (Vec<f64>, Vec<f64>, Vec<f64>, Vec<f64>);
     let mut acc: Vec<Samples> = vec![Default::default(); METHODS.len()];
@@ -176,6 +191,14 @@ pub fn scale(
                 "matching" => (&mut Matching, None),
                 "gat" => match gat.as_deref_mut() {
                     Some(g) => (g, None),
+                    None => continue,
+                },
+                "gat-plan" => match gat.as_deref_mut() {
+                    Some(n) => {
+                        planned =
+                            Planned::gat(n, &g, &starts, &task_nodes, crate::gat::PLAN_SAMPLES);
+                        (&mut planned, Some(t0.elapsed().as_secs_f64() * 1e3))
+                    }
                     None => continue,
                 },
                 "insertion" => {

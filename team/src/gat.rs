@@ -31,6 +31,9 @@ pub const FEATURE_VERSION: u32 = 1;
 pub const FEATURES: usize = 9;
 /// Features per (deciding vehicle, task) pair.
 pub const PAIR_FEATURES: usize = 6;
+/// Sampled runs `gat-plan` draws besides the network's own (`team compare`, `team scale`,
+/// `team server --allocator gat-plan`).
+pub const PLAN_SAMPLES: usize = 128;
 /// Normalised distances are clipped here (unreachable pairs have infinite cost).
 const DIST_CLIP: f64 = 20.0;
 
@@ -254,6 +257,141 @@ pub fn decode(
     out
 }
 
+/// Samples one choice per decider from the network's softmax over the choices still open to
+/// it (`deciders x (tasks + 1)` logits; choice `tasks` is idle), in decider order, each task
+/// once. `must_progress`: the last decider may not idle when nobody took a task. Writes which
+/// choices each decider had into `allowed` and what it took into `chosen` (the trainer's
+/// policy gradient needs both).
+pub fn sample(
+    logits: &[f32],
+    deciders: usize,
+    tasks: usize,
+    must_progress: bool,
+    rng: &mut world::rng::Rng,
+    allowed: &mut Vec<bool>,
+    chosen: &mut Vec<usize>,
+) {
+    let m = tasks + 1;
+    let mut taken = vec![false; tasks];
+    let mut prob = vec![0.0f32; m];
+    allowed.clear();
+    allowed.resize(deciders * m, false);
+    chosen.clear();
+    for d in 0..deciders {
+        let must = must_progress && d + 1 == deciders && !taken.iter().any(|&t| t);
+        let ok = &mut allowed[d * m..(d + 1) * m];
+        for (c, a) in ok.iter_mut().enumerate() {
+            *a = if c == tasks { !must } else { !taken[c] };
+        }
+        masked_softmax(&logits[d * m..(d + 1) * m], ok, &mut prob);
+        let mut u = rng.uniform(0.0, 1.0) as f32;
+        let mut pick = tasks;
+        for c in (0..m).filter(|&c| ok[c]) {
+            pick = c;
+            u -= prob[c];
+            if u <= 0.0 {
+                break;
+            }
+        }
+        if pick < tasks {
+            taken[pick] = true;
+        }
+        chosen.push(pick);
+    }
+}
+
+/// Softmax of `row` over the choices `ok` allows (zero elsewhere), into `p`.
+pub fn masked_softmax(row: &[f32], ok: &[bool], p: &mut [f32]) {
+    let mx = row
+        .iter()
+        .zip(ok)
+        .filter(|(_, &a)| a)
+        .map(|(&x, _)| x)
+        .fold(f32::NEG_INFINITY, f32::max);
+    for ((q, &x), &a) in p.iter_mut().zip(row).zip(ok) {
+        *q = if a { (x - mx).exp() } else { 0.0 };
+    }
+    let z: f32 = p.iter().sum();
+    if z > 0.0 {
+        p.iter_mut().for_each(|q| *q /= z);
+    }
+}
+
+/// The network deciding by sampling its softmax instead of taking the most probable choices:
+/// one draw of the run that [`plan`] picks the best of.
+struct Sampled<'a> {
+    gat: &'a mut Gat,
+    rng: world::rng::Rng,
+    allowed: Vec<bool>,
+    chosen: Vec<usize>,
+    picks: Vec<Option<usize>>,
+}
+
+impl Allocator for Sampled<'_> {
+    fn name(&self) -> &'static str {
+        "gat-sampled"
+    }
+    fn assign(
+        &mut self,
+        g: &WaypointGraph,
+        idle: &[(usize, usize)],
+        open: &[usize],
+        fleet: &[FleetVehicle],
+    ) -> Decision {
+        if self.gat.scores(g, idle, open, fleet).is_none() {
+            return idle.iter().map(|&(v, _)| (v, None)).collect();
+        }
+        let flying = self.gat.last_any_flying();
+        sample(
+            self.gat.tape.logits(0),
+            self.gat.input.deciders.len(),
+            open.len(),
+            !flying,
+            &mut self.rng,
+            &mut self.allowed,
+            &mut self.chosen,
+        );
+        self.picks.clear();
+        self.picks
+            .extend(self.chosen.iter().map(|&c| (c < open.len()).then_some(c)));
+        self.gat.decision(idle, open, &self.picks)
+    }
+}
+
+/// The learned allocator planning ahead: the network's own run (most probable choices) and
+/// `samples` runs that sample its softmax, from vehicles at `starts`; the one with the least
+/// makespan (then the least total distance) is kept. Sampling a learned constructive policy
+/// and keeping the best is the usual way to trade planning time for makespan; every run is
+/// the network's, no other planner takes part. Deterministic for a given `seed`.
+pub fn plan(
+    gat: &mut Gat,
+    g: &WaypointGraph,
+    starts: &[usize],
+    tasks: &[usize],
+    samples: usize,
+    seed: u64,
+) -> crate::alloc::RunMetrics {
+    let better = |a: &crate::alloc::RunMetrics, b: &crate::alloc::RunMetrics| {
+        (a.makespan_m, a.total_distance_m) < (b.makespan_m, b.total_distance_m)
+    };
+    let mut best = crate::alloc::run(g, starts, tasks, gat);
+    let mut sampled = Sampled {
+        gat,
+        rng: world::rng::Rng::new(seed),
+        allowed: Vec::new(),
+        chosen: Vec::new(),
+        picks: Vec::new(),
+    };
+    for _ in 0..samples {
+        let m = crate::alloc::run(g, starts, tasks, &mut sampled);
+        // A sampled run that left tasks undone cannot win.
+        if m.routes.iter().map(Vec::len).sum::<usize>() == tasks.len() && better(&m, &best) {
+            best = m;
+        }
+    }
+    best
+}
+
 /// Manifest of the allocator this project trained (`sar train-gat`), compiled in.
 const BUNDLED_MANIFEST: &str = include_str!("../weights/gat/manifest.json");
 /// Its weights.
@@ -416,6 +554,50 @@ mod tests {
         let logits = [0.0, 5.0];
         assert_eq!(decode(&logits, 1, 1, false), vec![None]);
         assert_eq!(decode(&logits, 1, 1, true), vec![Some(0)]);
+    }
+
+    #[test]
+    fn sampling_respects_what_each_decider_may_take() {
+        // Two deciders, one task: the second may not take the task the first took, and with
+        // must_progress the last may not idle when nothing was taken.
+        let mut rng = world::rng::Rng::new(5);
+        let (mut allowed, mut chosen) = (Vec::new(), Vec::new());
+        for _ in 0..200 {
+            sample(
+                &[0.0, 9.0, 0.0, 9.0],
+                2,
+                1,
+                true,
+                &mut rng,
+                &mut allowed,
+                &mut chosen,
+            );
+            assert_eq!(chosen.len(), 2);
+            assert!(!(chosen[0] == 0 && chosen[1] == 0), "task taken twice");
+            assert!(chosen.contains(&0), "nobody took the only task");
+        }
+    }
+
+    #[test]
+    fn the_learned_plan_does_every_task_once_and_is_no_worse_than_its_own_run() {
+        let mut gat = Gat::bundled().expect("bundled allocator");
+        for seed in [3, 4] {
+            let w = crate::layout::generate(seed, 10, 3).expect("layout");
+            let g = WaypointGraph::from_world(&w, &crate::graph::GraphConfig::default(), 1.5)
+                .expect("graph");
+            let (s, t) = (g.starts(), g.tasks());
+            let own = crate::alloc::run(&g, &s, &t, &mut gat);
+            let best = plan(&mut gat, &g, &s, &t, 16, 1);
+            let mut done = best.routes.concat();
+            done.sort_unstable();
+            assert_eq!(done, t, "every task once");
+            assert!(best.makespan_m <= own.makespan_m + 1e-9);
+            // Deterministic for a seed; followed step by step it flies the planned routes.
+            assert_eq!(plan(&mut gat, &g, &s, &t, 16, 1), best);
+            let mut followed = crate::alloc::Planned::gat(&mut gat, &g, &s, &t, 16);
+            let m = crate::alloc::run(&g, &s, &t, &mut followed);
+            assert!((m.makespan_m - best.makespan_m).abs() < 1e-9);
+        }
     }
 
     #[test]

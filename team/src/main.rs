@@ -61,11 +61,12 @@ enum Cmd {
         #[arg(long, value_delimiter = ',', default_value = "1,2")]
         vehicles: Vec<u8>,
         /// Allocator: greedy, auction, matching, plan (the exact solver's plan, step by step),
-        /// insertion (the classical planner's plan, for layouts too large for exact) or gat
-        /// (the learned graph-attention allocator, deciding at each request).
-        #[arg(long, default_value = "plan", value_parser = ["greedy", "auction", "matching", "plan", "insertion", "gat"])]
+        /// insertion (the classical planner's plan, for layouts too large for exact), gat
+        /// (the learned graph-attention allocator, deciding at each request) or gat-plan (the
+        /// best of the learned allocator's own run and 32 sampled ones, planned at start).
+        #[arg(long, default_value = "plan", value_parser = ["greedy", "auction", "matching", "plan", "insertion", "gat", "gat-plan"])]
         allocator: String,
-        /// The learned allocator's manifest (with `--allocator gat`); the bundled one when
+        /// The learned allocator's manifest (with `--allocator gat` or `gat-plan`); the bundled one when
         /// omitted.
         #[arg(long, value_name = "MANIFEST")]
         gat: Option<PathBuf>,
@@ -175,6 +176,13 @@ fn main() -> anyhow::Result<()> {
                 "matching" => Box::new(team::alloc::Matching),
                 "insertion" => Box::new(team::alloc::Planned::insertion(&g, &starts, &g.tasks())),
                 "gat" => Box::new(load_gat(gat.as_deref())?),
+                "gat-plan" => Box::new(team::alloc::Planned::gat(
+                    &mut load_gat(gat.as_deref())?,
+                    &g,
+                    &starts,
+                    &g.tasks(),
+                    team::gat::PLAN_SAMPLES,
+                )),
                 _ => Box::new(
                     team::alloc::Planned::new(&g, &starts, &g.tasks())
                         .context("--allocator plan (use greedy, auction or matching)")?,

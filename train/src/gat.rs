@@ -243,33 +243,17 @@ impl Allocator for Sampler {
         let logits = logits.to_vec();
         let flying = self.gat.last_any_flying();
         let input = self.gat.last_input().clone();
-        let (nd, m) = (input.deciders.len(), open.len() + 1);
-        let mut taken = vec![false; open.len()];
-        let mut allowed = vec![false; nd * m];
-        let mut prob = vec![0.0f32; m];
-        let mut chosen = Vec::with_capacity(nd);
-        for d in 0..nd {
-            // The last decider may not idle when nobody flies and nobody took a task.
-            let must = !flying && d + 1 == nd && !taken.iter().any(|&t| t);
-            let ok = &mut allowed[d * m..(d + 1) * m];
-            for (c, a) in ok.iter_mut().enumerate() {
-                *a = if c == open.len() { !must } else { !taken[c] };
-            }
-            masked_softmax(&logits[d * m..(d + 1) * m], ok, &mut prob);
-            let mut u = self.rng.uniform(0.0, 1.0) as f32;
-            let mut pick = open.len();
-            for c in (0..m).filter(|&c| ok[c]) {
-                pick = c;
-                u -= prob[c];
-                if u <= 0.0 {
-                    break;
-                }
-            }
-            if pick < open.len() {
-                taken[pick] = true;
-            }
-            chosen.push(pick);
-        }
+        let nd = input.deciders.len();
+        let (mut allowed, mut chosen) = (Vec::new(), Vec::new());
+        team::gat::sample(
+            &logits,
+            nd,
+            open.len(),
+            !flying,
+            &mut self.rng,
+            &mut allowed,
+            &mut chosen,
+        );
         let picks: Vec<Option<usize>> = chosen
             .iter()
             .map(|&c| (c < open.len()).then_some(c))
@@ -285,28 +269,13 @@ impl Allocator for Sampler {
     }
 }
 
-/// Softmax of `row` over the choices `ok` allows (zero elsewhere), into `p`.
-fn masked_softmax(row: &[f32], ok: &[bool], p: &mut [f32]) {
-    let mx = row
-        .iter()
-        .zip(ok)
-        .filter(|(_, &a)| a)
-        .map(|(&x, _)| x)
-        .fold(f32::NEG_INFINITY, f32::max);
-    for ((q, &x), &a) in p.iter_mut().zip(row).zip(ok) {
-        *q = if a { (x - mx).exp() } else { 0.0 };
-    }
-    let z: f32 = p.iter().sum();
-    p.iter_mut().for_each(|q| *q /= z);
-}
-
 /// `d(A log p(chosen)) / d logits` of one step, over its allowed choices, scaled by `scale`.
 fn pg_gradient(step: &Step, logits: &[f32], scale: f32, out: &mut [f32]) {
     let m = step.input.choices();
     for (d, &a) in step.chosen.iter().enumerate() {
         let ok = &step.allowed[d * m..(d + 1) * m];
         let o = &mut out[d * m..(d + 1) * m];
-        masked_softmax(&logits[d * m..(d + 1) * m], ok, o);
+        team::gat::masked_softmax(&logits[d * m..(d + 1) * m], ok, o);
         for (c, g) in o.iter_mut().enumerate() {
             *g = if ok[c] {
                 scale * step.advantage * (f32::from(c == a) - *g)
