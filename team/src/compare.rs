@@ -24,14 +24,9 @@ pub fn compare(g: &WaypointGraph, gat: Option<Gat>) -> Vec<Row> {
     let mut allocators: Vec<Box<dyn Allocator>> =
         vec![Box::new(Greedy), Box::new(Auction), Box::new(Matching)];
     if let Some(mut gat) = gat {
-        allocators.push(Box::new(Planned::gat(
-            &mut gat,
-            g,
-            &starts,
-            &tasks,
-            crate::gat::PLAN_SAMPLES,
-        )));
+        let planned = Planned::gat(&mut gat, g, &starts, &tasks, crate::gat::PLAN_SAMPLES);
         allocators.push(Box::new(gat));
+        allocators.push(Box::new(planned));
     }
     allocators.push(Box::new(Planned::insertion(g, &starts, &tasks)));
     let mut rows: Vec<Row> = allocators
