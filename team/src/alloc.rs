@@ -161,9 +161,7 @@ impl Planned {
             name: "insertion",
         }
     }
-}
 
-impl Planned {
     /// Follows the learned allocator's best of `samples` sampled runs ([`crate::gat::plan`]).
     pub fn gat(
         gat: &mut crate::gat::Gat,
