@@ -8,6 +8,7 @@
 //! One [`TrainEnv`] is one vehicle in one world; step several in parallel threads for more
 //! experience (nothing is shared between them).
 
+use crate::movers::MovingObstacles;
 use crate::reward::{reward, Outcome, RewardKind, Shaping};
 use flight::config::{AltitudeConfig, Limits, SafetyConfig};
 use flight::estimator::Estimator;
@@ -35,6 +36,9 @@ pub struct Variation {
     pub vehicle: VehicleParams,
     /// Sensors (and their seed).
     pub sensors: SensorConfig,
+    /// Moving obstacles flying about the arena once the vehicle is up (`crate::movers`;
+    /// `[run] moving_obstacles`), drawn from the sensors' seed. None in the nominal vehicle.
+    pub moving_obstacles: usize,
 }
 
 impl Variation {
@@ -46,6 +50,7 @@ impl Variation {
                 seed,
                 ..SensorConfig::default()
             },
+            moving_obstacles: 0,
         }
     }
 
@@ -176,6 +181,7 @@ pub struct TrainEnv {
     steps: u32,
     out: Vec<u8>,
     stats: DecodeStats,
+    movers: Option<MovingObstacles>,
 }
 
 impl std::fmt::Debug for TrainEnv {
@@ -188,6 +194,8 @@ impl std::fmt::Debug for TrainEnv {
 }
 
 const SYSTEM_ID: u8 = 1;
+/// Moving obstacles start at least this far from the vehicle, metres.
+const MOVER_START_CLEARANCE_M: f64 = 2.5;
 
 impl TrainEnv {
     /// A vehicle on start pose `start` of `world`, armed, in the air at the take-off height
@@ -238,6 +246,7 @@ impl TrainEnv {
             steps: 0,
             out: Vec::with_capacity(512),
             stats: DecodeStats::default(),
+            movers: None,
         };
         env.run_s(1.0, None);
         let nan = f32::NAN;
@@ -273,6 +282,19 @@ impl TrainEnv {
                 }
             }
         }
+        if v.moving_obstacles > 0 {
+            // Placed once the vehicle is up, clear of it, so that take-off stays as it was.
+            let at = env.sim.vehicle.state.pos_ned_m;
+            let movers = MovingObstacles::new(
+                &env.sim.world,
+                v.moving_obstacles,
+                f64::from(env.config.takeoff_height_m),
+                at,
+                MOVER_START_CLEARANCE_M,
+                v.sensors.seed,
+            );
+            env.movers = Some(movers);
+        }
         Ok(env)
     }
 
@@ -294,6 +316,11 @@ impl TrainEnv {
     pub fn true_position_ned_m(&self) -> [f64; 3] {
         let p = self.sim.vehicle.state.pos_ned_m;
         [p.x, p.y, p.z]
+    }
+
+    /// Where the moving obstacles are (box feet, local NED; empty without them).
+    pub fn moving_obstacles_ned_m(&self) -> &[nalgebra::Vector3<f64>] {
+        self.movers.as_ref().map_or(&[], |m| m.positions_ned_m())
     }
 
     /// The vehicle crashed (it stays crashed: make a new environment).
@@ -385,6 +412,9 @@ impl TrainEnv {
                 self.send(&msg);
             }
             self.sim.step();
+            if let Some(m) = &mut self.movers {
+                m.step(&mut self.sim.world, dt);
+            }
             self.sensors.poll(&self.sim.scene(), &mut self.feed);
             self.endpoint.tick(&mut self.sim);
             self.drain();
@@ -562,5 +592,37 @@ mod tests {
         }
         assert!(!env.crashed(), "the safety layer keeps it off the wall");
         assert_ne!(last, Some(Outcome::GoalReached));
+    }
+
+    #[test]
+    fn moving_obstacles_fly_and_the_sensors_see_them() {
+        let c = config(RewardKind::Distance { per_metre: 1.0 });
+        let still = Variation::nominal(11);
+        let moving = Variation {
+            moving_obstacles: 3,
+            ..Variation::nominal(11)
+        };
+        let mut a = TrainEnv::with_vehicle(World::default_arena(), 0, c, &still).expect("env");
+        let mut b = TrainEnv::with_vehicle(World::default_arena(), 0, c, &moving).expect("env");
+        assert!(a.moving_obstacles_ned_m().is_empty());
+        assert_eq!(b.moving_obstacles_ned_m().len(), 3);
+        let start: Vec<_> = b.moving_obstacles_ned_m().to_vec();
+        a.set_goal([3.0, 0.0, -1.5]);
+        b.set_goal([3.0, 0.0, -1.5]);
+        // Hover for 20 s: the same vehicle and sensor noise, so any difference between the
+        // scans is the movers.
+        let mut differs = 0;
+        for _ in 0..200 {
+            a.step(Action::default());
+            b.step(Action::default());
+            if a.observation().scan_m != b.observation().scan_m {
+                differs += 1;
+            }
+            if b.crashed() {
+                break; // a mover flew into the hovering vehicle: also seen, the hard way
+            }
+        }
+        assert!(differs > 0, "the scan never showed a mover");
+        assert_ne!(start, b.moving_obstacles_ned_m(), "the movers moved");
     }
 }

@@ -14,6 +14,7 @@ pub mod env;
 pub mod fuzzy;
 pub mod gat;
 pub mod learner;
+pub mod movers;
 pub mod ppo;
 pub mod reward;
 pub mod sac;

@@ -128,6 +128,10 @@ pub struct RunConfig {
     /// With `randomise`, also a speed limit and a loop latency (`env::Variation::with_latency`).
     #[serde(default)]
     pub randomise_latency: bool,
+    /// Moving obstacles in every training route (`train::movers`: team-mate-sized boxes
+    /// flying about the arena at 0.2-0.6 m/s); 0 for none. Validation flies without them.
+    #[serde(default)]
+    pub moving_obstacles: usize,
 }
 
 fn default_algo() -> String {
@@ -452,6 +456,7 @@ struct Worker {
     generated: bool,
     randomise: bool,
     randomise_latency: bool,
+    moving_obstacles: usize,
     /// Drawn vehicles that crashed or were refused before their route began.
     failed_starts: u64,
     /// A stochastic actor's passes (SAC's behaviour).
@@ -492,6 +497,7 @@ impl Worker {
                 if self.randomise_latency {
                     v = v.with_latency(&mut self.rng);
                 }
+                v.moving_obstacles = self.moving_obstacles;
                 if let Ok(e) = TrainEnv::with_vehicle(w, 0, self.config, &v) {
                     env = Some(e);
                     break;
@@ -501,7 +507,13 @@ impl Worker {
         }
         let env = match env {
             Some(e) => e,
-            None => TrainEnv::new(world, 0, self.config, seed)?,
+            None => {
+                let v = crate::env::Variation {
+                    moving_obstacles: self.moving_obstacles,
+                    ..crate::env::Variation::nominal(seed)
+                };
+                TrainEnv::with_vehicle(world, 0, self.config, &v)?
+            }
         };
         self.env = Some(env);
         self.route = route;
@@ -838,6 +850,7 @@ pub fn train(
             generated: cfg.run.generated_arenas,
             randomise: cfg.run.randomise,
             randomise_latency: cfg.run.randomise_latency,
+            moving_obstacles: cfg.run.moving_obstacles,
             failed_starts: 0,
             tape: Tape::default(),
         })

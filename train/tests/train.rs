@@ -64,6 +64,7 @@ fn smoke_config() -> TrainConfig {
             generated_arenas: true,
             randomise: true,
             randomise_latency: true,
+            moving_obstacles: 2,
         },
         env: EnvSection {
             decision_hz: 10.0,
