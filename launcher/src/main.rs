@@ -153,6 +153,10 @@ enum Cmd {
         /// the time allowed per goal stays the same.
         #[arg(long)]
         decision_hz: Option<f64>,
+        /// Moving obstacles in every run (team-mate-sized boxes flying about the arena at
+        /// 0.2-0.6 m/s, `train::movers`); the protocol's arenas are static (0).
+        #[arg(long, default_value_t = 0, value_parser = clap::value_parser!(u8).range(0..=8))]
+        moving_obstacles: u8,
         /// Also write the score as JSON here.
         #[arg(long)]
         json: Option<PathBuf>,
@@ -470,6 +474,7 @@ fn run(cli: Cli) -> anyhow::Result<bool> {
             seed,
             save_arenas,
             decision_hz,
+            moving_obstacles,
             json,
         } => {
             let tc = train::trainer::TrainConfig::from_file(&config)?;
@@ -498,7 +503,15 @@ fn run(cli: Cli) -> anyhow::Result<bool> {
                     arena.as_deref().unwrap_or(&tc.run.validation_arena),
                 )?],
             };
-            validate(&tc, &guidance, runs, decision_hz, &arenas, json.as_deref())
+            validate(
+                &tc,
+                &guidance,
+                runs,
+                decision_hz,
+                usize::from(moving_obstacles),
+                &arenas,
+                json.as_deref(),
+            )
         }
         Cmd::Sitl { args } => sitl::cli::run(args).map(|()| true),
     }
@@ -511,12 +524,15 @@ fn validate(
     guidance: &str,
     runs: Option<u32>,
     decision_hz: Option<f64>,
+    moving_obstacles: usize,
     arenas: &[world::World],
     json: Option<&Path>,
 ) -> anyhow::Result<bool> {
     let flight_config = Config::bundled()?;
     let mut env = train::env::EnvConfig {
         reward: train::reward::RewardKind::Distance { per_metre: 0.0 },
+        // The command line's, not the training config's: scores compare on the same arenas.
+        moving_obstacles,
         ..tc.env_config(&flight_config)
     };
     if let Some(hz) = decision_hz {

@@ -26,6 +26,7 @@ fn main() {
         safety: c.safety,
         altitude: c.altitude,
         shaping: train::reward::Shaping::default(),
+        moving_obstacles: 0,
     };
     let world = World::default_arena();
     let t = Instant::now();

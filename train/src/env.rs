@@ -36,9 +36,6 @@ pub struct Variation {
     pub vehicle: VehicleParams,
     /// Sensors (and their seed).
     pub sensors: SensorConfig,
-    /// Moving obstacles flying about the arena once the vehicle is up (`crate::movers`;
-    /// `[run] moving_obstacles`), drawn from the sensors' seed. None in the nominal vehicle.
-    pub moving_obstacles: usize,
 }
 
 impl Variation {
@@ -50,7 +47,6 @@ impl Variation {
                 seed,
                 ..SensorConfig::default()
             },
-            moving_obstacles: 0,
         }
     }
 
@@ -111,6 +107,10 @@ pub struct EnvConfig {
     pub altitude: AltitudeConfig,
     /// Clearance shaping added to the reward (zero weights: none).
     pub shaping: Shaping,
+    /// Moving obstacles flying about the arena once the vehicle is up (`crate::movers`,
+    /// drawn from the sensors' seed; `[run] moving_obstacles`, `sar validate
+    /// --moving-obstacles`); 0 for none.
+    pub moving_obstacles: usize,
 }
 
 /// Why an environment could not be made or reset.
@@ -282,12 +282,12 @@ impl TrainEnv {
                 }
             }
         }
-        if v.moving_obstacles > 0 {
+        if env.config.moving_obstacles > 0 {
             // Placed once the vehicle is up, clear of it, so that take-off stays as it was.
             let at = env.sim.vehicle.state.pos_ned_m;
             let movers = MovingObstacles::new(
                 &env.sim.world,
-                v.moving_obstacles,
+                env.config.moving_obstacles,
                 f64::from(env.config.takeoff_height_m),
                 at,
                 MOVER_START_CLEARANCE_M,
@@ -487,6 +487,7 @@ mod tests {
             safety: c.safety,
             altitude: c.altitude,
             shaping: crate::reward::Shaping::default(),
+            moving_obstacles: 0,
         }
     }
 
@@ -597,13 +598,12 @@ mod tests {
     #[test]
     fn moving_obstacles_fly_and_the_sensors_see_them() {
         let c = config(RewardKind::Distance { per_metre: 1.0 });
-        let still = Variation::nominal(11);
-        let moving = Variation {
+        let moving = EnvConfig {
             moving_obstacles: 3,
-            ..Variation::nominal(11)
+            ..c
         };
-        let mut a = TrainEnv::with_vehicle(World::default_arena(), 0, c, &still).expect("env");
-        let mut b = TrainEnv::with_vehicle(World::default_arena(), 0, c, &moving).expect("env");
+        let mut a = TrainEnv::new(World::default_arena(), 0, c, 11).expect("env");
+        let mut b = TrainEnv::new(World::default_arena(), 0, moving, 11).expect("env");
         assert!(a.moving_obstacles_ned_m().is_empty());
         assert_eq!(b.moving_obstacles_ned_m().len(), 3);
         let start: Vec<_> = b.moving_obstacles_ned_m().to_vec();

@@ -367,6 +367,7 @@ impl TrainConfig {
                 emergency_penalty: self.env.emergency_penalty,
                 progress_per_metre: self.env.progress_per_metre,
             },
+            moving_obstacles: self.run.moving_obstacles,
         }
     }
 }
@@ -456,7 +457,6 @@ struct Worker {
     generated: bool,
     randomise: bool,
     randomise_latency: bool,
-    moving_obstacles: usize,
     /// Drawn vehicles that crashed or were refused before their route began.
     failed_starts: u64,
     /// A stochastic actor's passes (SAC's behaviour).
@@ -497,7 +497,6 @@ impl Worker {
                 if self.randomise_latency {
                     v = v.with_latency(&mut self.rng);
                 }
-                v.moving_obstacles = self.moving_obstacles;
                 if let Ok(e) = TrainEnv::with_vehicle(w, 0, self.config, &v) {
                     env = Some(e);
                     break;
@@ -507,13 +506,7 @@ impl Worker {
         }
         let env = match env {
             Some(e) => e,
-            None => {
-                let v = crate::env::Variation {
-                    moving_obstacles: self.moving_obstacles,
-                    ..crate::env::Variation::nominal(seed)
-                };
-                TrainEnv::with_vehicle(world, 0, self.config, &v)?
-            }
+            None => TrainEnv::new(world, 0, self.config, seed)?,
         };
         self.env = Some(env);
         self.route = route;
@@ -758,8 +751,10 @@ pub fn train(
         .sum();
     let env_config = cfg.env_config(flight);
     let norm = normalisation(cfg.run.use_previous_action);
+    // Selection flies the protocol's arenas as they are, without moving obstacles.
     let val_config = EnvConfig {
         reward: RewardKind::Distance { per_metre: 0.0 },
+        moving_obstacles: 0,
         ..env_config
     };
     let mut rng = Rng::new(cfg.run.seed);
@@ -850,7 +845,6 @@ pub fn train(
             generated: cfg.run.generated_arenas,
             randomise: cfg.run.randomise,
             randomise_latency: cfg.run.randomise_latency,
-            moving_obstacles: cfg.run.moving_obstacles,
             failed_starts: 0,
             tape: Tape::default(),
         })
