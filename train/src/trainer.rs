@@ -251,6 +251,9 @@ impl TrainConfig {
         if r.chunk == 0 {
             return bad("run.chunk", "must be at least 1");
         }
+        if r.moving_obstacles > 8 {
+            return bad("run.moving_obstacles", "must be 0..=8");
+        }
         if !(r.updates_per_state.is_finite() && (0.0..=16.0).contains(&r.updates_per_state)) {
             return bad("run.updates_per_state", "must be in [0, 16]");
         }

@@ -335,6 +335,8 @@ fn the_bundled_policy_flies_the_default_arena_route_in_lockstep() {
     let cfg = smoke_config();
     let mut env = cfg.env_config(&flight);
     env.max_steps = 400;
+    // The default arena as it is: the smoke config's moving obstacles are for training.
+    env.moving_obstacles = 0;
     let loaded = policy::net::bundled().expect("bundled");
     let mut g = policy::net::PolicyGuidance::new(loaded).expect("guidance");
     let world = world::World::default_arena();
@@ -423,9 +425,23 @@ fn the_committed_config_spells_out_the_learners_defaults() {
     let mut bad = c.clone();
     bad.run.algo = "a2c".into();
     assert!(bad.check().is_err());
-    let mut bad = c;
+    let mut bad = c.clone();
     bad.dqn.n_step = 0;
     assert!(bad.check().is_err());
+    // A count that would allocate without bound is refused before anything is built.
+    assert_eq!(c.run.moving_obstacles, 0);
+    let mut bad = c;
+    bad.run.moving_obstacles = 1_000_000_000;
+    assert!(bad.check().is_err());
+    // The moving-obstacles configuration differs from the committed one in that count only.
+    let movers =
+        std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("config/moving_obstacles.toml");
+    let m = TrainConfig::from_file(&movers).expect("the moving-obstacles config");
+    let committed = TrainConfig::from_file(&path).expect("the committed config");
+    assert_eq!(m.run.moving_obstacles, 3);
+    let mut same = m.clone();
+    same.run.moving_obstacles = 0;
+    assert_eq!(same, committed);
 }
 
 /// Every learner's checkpoint (`Learner::state`) restores into a fresh learner of the same kind
