@@ -801,13 +801,24 @@ pub async fn fly(
     };
     phase.set(Phase::Finished);
     stop.store(true, Ordering::Relaxed);
-    let loop_stats = match tokio::time::timeout(Duration::from_secs(3), stats_rx).await {
+    let loop_stats = match tokio::time::timeout(STATS_WAIT, stats_rx).await {
         Ok(Ok(stats)) => stats,
-        _ => {
+        Ok(Err(_)) => {
             event(
                 &log,
                 "control",
-                "the control loop did not stop; its figures are lost".into(),
+                "the control loop ended without its figures (it panicked); they are lost".into(),
+            );
+            LoopStats::default()
+        }
+        Err(_) => {
+            event(
+                &log,
+                "control",
+                format!(
+                    "the control loop did not stop within {} s; its figures are lost",
+                    STATS_WAIT.as_secs()
+                ),
             );
             LoopStats::default()
         }
@@ -859,6 +870,10 @@ pub async fn fly(
     }
     Ok(summary)
 }
+
+/// How long the landed vehicle's mission waits for the control loop's figures. The vehicle is
+/// down by then, so waiting costs nothing; one loaded CI run lost the figures waiting 3 s.
+const STATS_WAIT: Duration = Duration::from_secs(10);
 
 /// No decision for this long while guiding: the control loop is stuck.
 const LOOP_STALL: Duration = Duration::from_secs(1);

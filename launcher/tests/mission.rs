@@ -250,19 +250,21 @@ fn sensor_publisher_killed_mid_flight_hovers_then_lands() {
         "a mission cut short is a failure"
     );
     let s = summary(&sj);
+    let stderr = String::from_utf8_lossy(&out.stderr);
     assert!(
         s["abort_reason"]
             .as_str()
             .is_some_and(|r| r.contains("sensors stale")),
-        "{s}"
+        "{s}\n{stderr}"
     );
+    // With the IMU gone, the loop's 10 Hz watchdog decides: 30 hover decisions over the 3 s
+    // before landing (about 56 here), fewer where a loaded machine wakes it late.
     assert!(
-        s["degraded_decisions"].as_u64().is_some_and(|n| n > 50),
-        "hovered first: {s}"
+        s["degraded_decisions"].as_u64().is_some_and(|n| n > 20),
+        "hovered first: {s}\n{stderr}"
     );
     assert_eq!(s["landed_disarmed"], true, "{s}");
     assert_eq!(s["collisions"], 0);
-    let stderr = String::from_utf8_lossy(&out.stderr);
     assert!(stderr.contains("degraded: hovering"), "{stderr}");
     let report = check_mcap(
         s["log_path"].as_str().expect("log"),
