@@ -65,7 +65,7 @@ fn compute_only() {
         let t0 = Instant::now();
         let mut e = est;
         e.yaw_rad += (i % 100) as f32 * 1e-3;
-        build(&e, &r, Some(&s), None, Action::default(), &mut obs);
+        build(&e, &r, Some(&s), None, Action::default(), &[], &mut obs);
         let a = g.decide(&obs);
         let out = safety.apply(a, &obs, None, [0.5, 0.1]);
         std::hint::black_box(out);

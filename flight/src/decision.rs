@@ -314,6 +314,7 @@ impl Decider {
                 self.scan.latest(),
                 self.fwd.latest(),
                 self.prev,
+                &[],
                 &mut self.obs,
             );
             let (sp, done) = self.safety.climb(&state, hold, self.climb_up_m, &self.obs);
@@ -366,6 +367,7 @@ impl Decider {
             self.scan.latest(),
             self.fwd.latest(),
             self.prev,
+            &[],
             &mut self.obs,
         );
         let due = match (self.policy_period_ns, self.last_policy_ns) {

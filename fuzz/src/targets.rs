@@ -358,6 +358,7 @@ impl Target for Samples {
                         Some(&s),
                         None,
                         policy::Action::default(),
+                        &[],
                         &mut self.obs,
                     );
                 }
@@ -373,9 +374,39 @@ impl Target for Samples {
                         None,
                         Some(&s),
                         policy::Action::default(),
+                        &[],
                         &mut self.obs,
                     );
                 }
+            }
+            // Team-mates' states come off the network: any floats, NaN and infinities too.
+            3 => {
+                let mut movers = [policy::obs::MoverNed::default(); 8];
+                let f: Vec<f32> = rest
+                    .chunks_exact(4)
+                    .map(|b| f32::from_le_bytes([b[0], b[1], b[2], b[3]]))
+                    .collect();
+                let n = (f.len() / 6).min(movers.len());
+                for (m, c) in movers.iter_mut().zip(f.chunks_exact(6)) {
+                    m.pos_ned_m = [c[0], c[1], c[2]];
+                    m.vel_ned_m_s = [c[3], c[4], c[5]];
+                }
+                let st = est.state();
+                policy::obs::build(
+                    &st,
+                    &policy::obs::GuidanceRef::default(),
+                    None,
+                    None,
+                    policy::Action::default(),
+                    &movers[..n],
+                    &mut self.obs,
+                );
+                let mut features = [0.0; policy::obs::MLP37_LEN];
+                policy::obs::mlp37(&self.obs, &mut features);
+                assert!(
+                    features.iter().all(|x| x.is_finite()),
+                    "mlp37 features must be finite: {features:?}"
+                );
             }
             _ => {
                 let s: SlamPose = from_bytes(rest);

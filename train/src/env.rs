@@ -182,6 +182,8 @@ pub struct TrainEnv {
     out: Vec<u8>,
     stats: DecodeStats,
     movers: Option<MovingObstacles>,
+    /// The movers' states as the observation takes them (team-mates' broadcasts, in flight).
+    mover_states: Vec<policy::obs::MoverNed>,
 }
 
 impl std::fmt::Debug for TrainEnv {
@@ -247,6 +249,7 @@ impl TrainEnv {
             out: Vec::with_capacity(512),
             stats: DecodeStats::default(),
             movers: None,
+            mover_states: Vec::new(),
         };
         env.run_s(1.0, None);
         let nan = f32::NAN;
@@ -390,12 +393,16 @@ impl TrainEnv {
         let reference = GuidanceRef {
             goal_ned_m: self.goal_ned_m,
         };
+        if let Some(m) = &self.movers {
+            m.states(&mut self.mover_states);
+        }
         build(
             &est,
             &reference,
             self.feed.latest.scan.as_deref(),
             self.feed.latest.depth_forward.as_deref(),
             self.prev,
+            &self.mover_states,
             &mut self.obs,
         );
     }

@@ -12,6 +12,8 @@ use world::World;
 const PATH_CLEARANCE_M: f64 = 0.5;
 /// Spacing of the points a path is checked at, metres.
 const PATH_CHECK_STEP_M: f64 = 0.25;
+/// Half the height of a mover's box ([`World::set_movers`]: feet to 0.5 m above), metres.
+const MOVER_HALF_HEIGHT_M: f64 = 0.25;
 /// Tries at a new free target before a mover waits where it is for this step.
 const TARGET_TRIES: usize = 16;
 
@@ -65,7 +67,7 @@ impl MovingObstacles {
             hi,
         };
         // The box spans its feet to 0.5 m above: centred on the flight height.
-        let feet_z = -(height_m - 0.25);
+        let feet_z = -(height_m - MOVER_HALF_HEIGHT_M);
         for _ in 0..count {
             let mut start = None;
             for _ in 0..TARGET_TRIES * 4 {
@@ -88,6 +90,27 @@ impl MovingObstacles {
     /// Where the movers are (box feet, local NED).
     pub fn positions_ned_m(&self) -> &[Vector3<f64>] {
         &self.pos_ned_m
+    }
+
+    /// The movers as a team-mate's broadcast would give them: box centres and velocities,
+    /// local NED, written over `out` (which keeps its capacity).
+    pub fn states(&self, out: &mut Vec<policy::obs::MoverNed>) {
+        out.clear();
+        for i in 0..self.pos_ned_m.len() {
+            let (p, t) = (self.pos_ned_m[i], self.target_ned_m[i]);
+            let d = t - p;
+            let left = d.norm();
+            // Waiting at its target: still until a new one is drawn at the next step.
+            let v = if left > 1e-9 {
+                d * (self.speed_m_s[i] / left)
+            } else {
+                Vector3::zeros()
+            };
+            out.push(policy::obs::MoverNed {
+                pos_ned_m: [p.x as f32, p.y as f32, (p.z - MOVER_HALF_HEIGHT_M) as f32],
+                vel_ned_m_s: [v.x as f32, v.y as f32, v.z as f32],
+            });
+        }
     }
 
     /// Advances every mover by `dt_s` and places their boxes in `world`.

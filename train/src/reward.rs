@@ -112,6 +112,7 @@ mod tests {
             None,
             None,
             Action::default(),
+            &[],
             &mut o,
         );
         o
