@@ -161,6 +161,30 @@ enum Cmd {
         #[arg(long)]
         json: Option<PathBuf>,
     },
+    /// One guidance copied to every vehicle of a team (the swarm paper's test), in lockstep:
+    /// generated task layouts (`team::layout`, one task per vehicle), the team layer's
+    /// dispatcher, each vehicle seeing the others as moving obstacles; a vehicle fails
+    /// mid-mission in every second episode. Prints priority-task and all-tasks success.
+    TeamCopy {
+        /// Training configuration (episode settings).
+        #[arg(long, default_value = "train/config/train.toml")]
+        config: PathBuf,
+        /// `apf`, `trained` (the bundled actor), or a policy manifest path.
+        #[arg(long, default_value = "apf")]
+        guidance: String,
+        /// Episodes (layouts SEED..SEED+N).
+        #[arg(long, default_value_t = 50, value_parser = clap::value_parser!(u64).range(1..=10000))]
+        episodes: u64,
+        /// First layout seed (neither training nor checkpoint selection draws team layouts).
+        #[arg(long, default_value_t = 5_000_000)]
+        seed: u64,
+        /// Vehicles (and tasks) per layout.
+        #[arg(long, default_value_t = 3, value_parser = clap::value_parser!(u8).range(2..=8))]
+        vehicles: u8,
+        /// Also write every episode and the totals as JSON here.
+        #[arg(long)]
+        json: Option<PathBuf>,
+    },
     /// Compare a flight log's altitude with a SITL truth log (`sitl --truth-log`).
     AltitudeReport {
         /// The MCAP flight log.
@@ -513,8 +537,115 @@ fn run(cli: Cli) -> anyhow::Result<bool> {
                 json.as_deref(),
             )
         }
+        Cmd::TeamCopy {
+            config,
+            guidance,
+            episodes,
+            seed,
+            vehicles,
+            json,
+        } => team_copy(
+            &config,
+            &guidance,
+            episodes,
+            seed,
+            vehicles,
+            json.as_deref(),
+        ),
         Cmd::Sitl { args } => sitl::cli::run(args).map(|()| true),
     }
+}
+
+/// The learned guidance `guidance` names (`trained` or a manifest path); `None` for `apf`.
+fn learned_guidance(guidance: &str) -> anyhow::Result<Option<policy::net::PolicyGuidance>> {
+    if guidance == "apf" {
+        return Ok(None);
+    }
+    let loaded = if guidance == "trained" {
+        policy::net::bundled().context("the bundled trained policy")?
+    } else {
+        policy::net::load(Path::new(guidance))
+            .with_context(|| format!("policy manifest {guidance}"))?
+    };
+    Ok(Some(
+        policy::net::PolicyGuidance::new(loaded)
+            .with_context(|| format!("policy manifest {guidance}"))?,
+    ))
+}
+
+/// `sar team-copy`: flies the episodes, prints the totals, writes the JSON.
+fn team_copy(
+    config: &Path,
+    guidance: &str,
+    episodes: u64,
+    seed: u64,
+    vehicles: u8,
+    json: Option<&Path>,
+) -> anyhow::Result<bool> {
+    let tc = train::trainer::TrainConfig::from_file(config)?;
+    let flight_config = Config::bundled()?;
+    let env = train::env::EnvConfig {
+        reward: train::reward::RewardKind::Distance { per_metre: 0.0 },
+        ..tc.env_config(&flight_config)
+    };
+    let cfg = train::team_copy::TeamCopyConfig {
+        vehicles: usize::from(vehicles),
+        ..Default::default()
+    };
+    let policy = learned_guidance(guidance)?;
+    let params = train::trainer::apf_params(&flight_config);
+    let all = match &policy {
+        None => train::team_copy::evaluate(
+            seed,
+            episodes,
+            env,
+            cfg,
+            2,
+            || policy::apf::ApfGuidance { params },
+            true,
+        )?,
+        Some(g) => train::team_copy::evaluate(seed, episodes, env, cfg, 2, || g.clone(), true)?,
+    };
+    let score = train::team_copy::TeamScore::of(&all);
+    println!(
+        "{guidance}, {vehicles} vehicles, layouts {seed}..{}: {score}",
+        seed + episodes
+    );
+    for e in all
+        .iter()
+        .filter(|e| !e.priority_reached || e.collisions > 0)
+    {
+        println!(
+            "  layout {}: {}/{} tasks, priority {}, crashes (vehicle, s, nearest team-mate m) {:?}, failure {:?}",
+            e.seed, e.tasks_reached, vehicles, e.priority_reached, e.crashes, e.failed
+        );
+    }
+    if let Some(p) = json {
+        let eps: Vec<serde_json::Value> = all
+            .iter()
+            .map(|e| {
+                serde_json::json!({
+                    "seed": e.seed, "failed": e.failed.map(|(v, t)| serde_json::json!({"vehicle": v, "at_s": t})),
+                    "priority_reached": e.priority_reached, "all_reached": e.all_reached,
+                    "tasks_reached": e.tasks_reached, "collisions": e.collisions,
+                    "retasked": e.retasked, "time_s": e.time_s,
+                    "crashes": e.crashes.iter().map(|c| serde_json::json!({"vehicle": c.0, "at_s": c.1, "nearest_mate_m": c.2})).collect::<Vec<_>>(),
+                    "tracks_ned_m": e.tracks,
+                })
+            })
+            .collect();
+        let v = serde_json::json!({
+            "guidance": guidance, "vehicles": vehicles, "first_seed": seed,
+            "episodes": score.episodes, "with_failure": score.with_failure,
+            "priority_reached": score.priority_reached, "all_reached": score.all_reached,
+            "priority_reached_with_failure": score.priority_reached_with_failure,
+            "all_reached_with_failure": score.all_reached_with_failure,
+            "collisions": score.collisions, "mean_all_time_s": score.mean_all_time_s,
+            "per_episode": eps,
+        });
+        std::fs::write(p, v.to_string()).with_context(|| format!("writing {}", p.display()))?;
+    }
+    Ok(true)
 }
 
 /// Scores `guidance` on the protocol over `arenas`; prints each arena's score, the failures
@@ -544,20 +675,7 @@ fn validate(
         env.decision_hz = hz;
     }
     let runs = runs.unwrap_or(tc.run.validation_runs);
-    let policy = if guidance == "apf" {
-        None
-    } else {
-        let loaded = if guidance == "trained" {
-            policy::net::bundled().context("the bundled trained policy")?
-        } else {
-            policy::net::load(Path::new(guidance))
-                .with_context(|| format!("policy manifest {guidance}"))?
-        };
-        Some(
-            policy::net::PolicyGuidance::new(loaded)
-                .with_context(|| format!("policy manifest {guidance}"))?,
-        )
-    };
+    let policy = learned_guidance(guidance)?;
     let params = train::trainer::apf_params(&flight_config);
     let mut per_arena = Vec::with_capacity(arenas.len());
     let mut total = train::validate::Score::default();

@@ -52,7 +52,8 @@ pub const NEIGHBOURS: usize = 3;
 /// A moving obstacle as it is known: a team-mate's broadcast state, or a training mover's.
 #[derive(Debug, Clone, Copy, Default, PartialEq)]
 pub struct MoverNed {
-    /// Centre, local NED, metres.
+    /// Position as a vehicle reports its own (its body origin, as the estimate's), local NED,
+    /// metres.
     pub pos_ned_m: [f32; 3],
     /// Velocity, local NED, m/s.
     pub vel_ned_m_s: [f32; 3],
@@ -62,7 +63,7 @@ pub struct MoverNed {
 /// heading's rotation only, the vehicle is kept level).
 #[derive(Debug, Clone, Copy, Default, PartialEq)]
 pub struct Neighbour {
-    /// Its centre minus ours, metres, FRD.
+    /// Its position minus ours, metres, FRD.
     pub rel_pos_frd_m: [f32; 3],
     /// Its velocity minus ours, m/s, FRD.
     pub rel_vel_frd_m_s: [f32; 3],

@@ -63,7 +63,7 @@ enum Cmd {
         /// Allocator: greedy, auction, matching, plan (the exact solver's plan, step by step),
         /// insertion (the classical planner's plan, for layouts too large for exact), gat
         /// (the learned graph-attention allocator, deciding at each request) or gat-plan (the
-        /// best of the learned allocator's own run and 32 sampled ones, planned at start).
+        /// best of the learned allocator's own run and 128 sampled ones, planned at start).
         #[arg(long, default_value = "plan", value_parser = ["greedy", "auction", "matching", "plan", "insertion", "gat", "gat-plan"])]
         allocator: String,
         /// The learned allocator's manifest (with `--allocator gat` or `gat-plan`); the bundled one when

@@ -40,7 +40,7 @@ fn main() {
         noise_clip: 0.5,
         exploration_noise: 0.2,
     };
-    let mut replay = Replay::new(params.buffer);
+    let mut replay = Replay::new(params.buffer, policy::net::INPUT_LEN);
     let mut fill = Rng::new(9);
     for i in 0..params.buffer {
         let row: Vec<f32> = (0..INPUT_LEN)

@@ -184,6 +184,8 @@ pub struct TrainEnv {
     movers: Option<MovingObstacles>,
     /// The movers' states as the observation takes them (team-mates' broadcasts, in flight).
     mover_states: Vec<policy::obs::MoverNed>,
+    /// Team-mates' box feet ([`TrainEnv::set_team_mates`]), kept for its capacity.
+    mate_feet: Vec<nalgebra::Vector3<f64>>,
 }
 
 impl std::fmt::Debug for TrainEnv {
@@ -250,6 +252,7 @@ impl TrainEnv {
             stats: DecodeStats::default(),
             movers: None,
             mover_states: Vec::new(),
+            mate_feet: Vec::new(),
         };
         env.run_s(1.0, None);
         let nan = f32::NAN;
@@ -324,6 +327,34 @@ impl TrainEnv {
     /// Where the moving obstacles are (box feet, local NED; empty without them).
     pub fn moving_obstacles_ned_m(&self) -> &[nalgebra::Vector3<f64>] {
         self.movers.as_ref().map_or(&[], |m| m.positions_ned_m())
+    }
+
+    /// True state as a team-mate's broadcast would give it: position (the body origin, at the
+    /// feet) and velocity, local NED.
+    pub fn true_state(&self) -> policy::obs::MoverNed {
+        let st = &self.sim.vehicle.state;
+        let (p, v) = (st.pos_ned_m, st.vel_ned_m_s);
+        policy::obs::MoverNed {
+            pos_ned_m: [p.x as f32, p.y as f32, p.z as f32],
+            vel_ned_m_s: [v.x as f32, v.y as f32, v.z as f32],
+        }
+    }
+
+    /// Places team-mates (positions and velocities, local NED): the sensors see their boxes
+    /// ([`World::set_movers`], feet at the position, as the SITL places a team's vehicles),
+    /// touching one is a crash, and the observation knows their states (from the next
+    /// observation on). For an environment without its own moving obstacles; they stay where
+    /// they are put until the next call.
+    pub fn set_team_mates(&mut self, mates: &[policy::obs::MoverNed]) {
+        self.mate_feet.clear();
+        self.mate_feet.extend(
+            mates
+                .iter()
+                .map(|m| nalgebra::Vector3::from(m.pos_ned_m.map(f64::from))),
+        );
+        self.sim.world.set_movers(&self.mate_feet);
+        self.mover_states.clear();
+        self.mover_states.extend_from_slice(mates);
     }
 
     /// The vehicle crashed (it stays crashed: make a new environment).
@@ -631,5 +662,40 @@ mod tests {
         }
         assert!(differs > 0, "the scan never showed a mover");
         assert_ne!(start, b.moving_obstacles_ned_m(), "the movers moved");
+    }
+
+    #[test]
+    fn a_team_mate_is_seen_by_the_lidar_and_known_to_the_observation() {
+        let c = config(RewardKind::Distance { per_metre: 1.0 });
+        let mut env = TrainEnv::new(World::default_arena(), 0, c, 12).expect("env");
+        env.set_goal([3.0, 0.0, -1.5]);
+        env.step(Action::default());
+        let me = env.true_state();
+        let ahead = |o: &Observation| o.scan_m[0].min(o.scan_m[1]).min(o.scan_m[71]);
+        let clear_before = ahead(env.observation());
+        // A team-mate 1.5 m ahead (the vehicle faces north), at the same height, coming closer.
+        let mate = policy::obs::MoverNed {
+            pos_ned_m: [me.pos_ned_m[0] + 1.5, me.pos_ned_m[1], me.pos_ned_m[2]],
+            vel_ned_m_s: [-0.5, 0.0, 0.0],
+        };
+        env.set_team_mates(&[mate]);
+        env.step(Action::default());
+        let o = env.observation();
+        let n = o.neighbours[0].expect("the team-mate is in the observation");
+        assert!((n.rel_pos_frd_m[0] - 1.5).abs() < 0.1, "{n:?}");
+        assert!(n.rel_pos_frd_m[1].abs() < 0.1, "{n:?}");
+        // Relative to our own (estimated) velocity.
+        let closing = -0.5 - o.vel_frd_m_s[0];
+        assert!((n.rel_vel_frd_m_s[0] - closing).abs() < 1e-4, "{n:?}");
+        assert!(o.neighbours[1].is_none());
+        // Its box's face is 0.3 m nearer than its origin; the LiDAR sees it ahead.
+        let range = ahead(o);
+        assert!(
+            range < 1.4 && range < clear_before,
+            "ahead {range} m, before {clear_before} m"
+        );
+        env.set_team_mates(&[]);
+        env.step(Action::default());
+        assert!(env.observation().neighbours.iter().all(Option::is_none));
     }
 }

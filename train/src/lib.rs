@@ -2,7 +2,8 @@
 //! ([`reward`]), TD3 over `policy::net::batch` networks ([`td3`]) and the other learners on
 //! the same environment ([`learner`]: [`sac`], [`ppo`], [`dqn`], [`fuzzy`]), the training loop
 //! ([`trainer`]) with its learning curve (drawn by the desk-side `plots` crate), and the
-//! validation protocol ([`validate`]).
+//! validation protocol ([`validate`]); one policy copied to a team, scored in lockstep
+//! ([`team_copy`]).
 //!
 //! Its own crate so that the plotting and the progress bars are compiled only here and in the
 //! launcher (candle only for the tests and benchmarks that check TD3 against it): the onboard
@@ -19,5 +20,6 @@ pub mod ppo;
 pub mod reward;
 pub mod sac;
 pub mod td3;
+pub mod team_copy;
 pub mod trainer;
 pub mod validate;

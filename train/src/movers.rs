@@ -12,8 +12,6 @@ use world::World;
 const PATH_CLEARANCE_M: f64 = 0.5;
 /// Spacing of the points a path is checked at, metres.
 const PATH_CHECK_STEP_M: f64 = 0.25;
-/// Half the height of a mover's box ([`World::set_movers`]: feet to 0.5 m above), metres.
-const MOVER_HALF_HEIGHT_M: f64 = 0.25;
 /// Tries at a new free target before a mover waits where it is for this step.
 const TARGET_TRIES: usize = 16;
 
@@ -32,9 +30,10 @@ pub struct MovingObstacles {
 }
 
 impl MovingObstacles {
-    /// `count` movers in `world` with their centres at `height_m` (up), each starting at
-    /// least `keep_clear_m` from `clear_of_ned_m` (the vehicle), at 0.2-0.6 m/s, drawn from
-    /// `seed`.
+    /// `count` movers in `world` with their feet at `height_m` (up), where a team-mate flying
+    /// at that height has its body origin (its box then spans the LiDAR's height), each
+    /// starting at least `keep_clear_m` from `clear_of_ned_m` (the vehicle), at 0.2-0.6 m/s,
+    /// drawn from `seed`.
     pub fn new(
         world: &World,
         count: usize,
@@ -66,8 +65,9 @@ impl MovingObstacles {
             lo,
             hi,
         };
-        // The box spans its feet to 0.5 m above: centred on the flight height.
-        let feet_z = -(height_m - MOVER_HALF_HEIGHT_M);
+        // As a team-mate at the flight height: its box spans the feet to 0.5 m above, and the
+        // LiDAR (0.3 m above the body origin) sees it.
+        let feet_z = -height_m;
         for _ in 0..count {
             let mut start = None;
             for _ in 0..TARGET_TRIES * 4 {
@@ -92,8 +92,9 @@ impl MovingObstacles {
         &self.pos_ned_m
     }
 
-    /// The movers as a team-mate's broadcast would give them: box centres and velocities,
-    /// local NED, written over `out` (which keeps its capacity).
+    /// The movers as a team-mate's broadcast would give them: positions (a box's feet, where
+    /// a vehicle's body origin is) and velocities, local NED, written over `out` (which keeps
+    /// its capacity).
     pub fn states(&self, out: &mut Vec<policy::obs::MoverNed>) {
         out.clear();
         for i in 0..self.pos_ned_m.len() {
@@ -107,7 +108,7 @@ impl MovingObstacles {
                 Vector3::zeros()
             };
             out.push(policy::obs::MoverNed {
-                pos_ned_m: [p.x as f32, p.y as f32, (p.z - MOVER_HALF_HEIGHT_M) as f32],
+                pos_ned_m: [p.x as f32, p.y as f32, p.z as f32],
                 vel_ned_m_s: [v.x as f32, v.y as f32, v.z as f32],
             });
         }

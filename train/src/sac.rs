@@ -224,6 +224,7 @@ impl Sac {
             g_q2: vec![0.0; q2.params.len()],
             ..Scratch::default()
         };
+        let replay = Replay::new(params.buffer, actor.row_len());
         Ok(Self {
             opt_actor: Adam::new(actor.params.len(), params.actor_lr),
             opt_q1: Adam::new(q1.params.len(), params.critic_lr),
@@ -235,7 +236,7 @@ impl Sac {
             actor,
             q1,
             q2,
-            replay: Replay::new(params.buffer),
+            replay,
             params,
             updates: 0,
             s,

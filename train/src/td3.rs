@@ -13,7 +13,7 @@ use crate::trainer::TrainError;
 use policy::net::batch::{Adam, BatchError, BatchNet, Role, Tape, ACTION_LEN};
 use policy::net::init::{self, NamedTensor};
 use policy::net::manifest::Manifest;
-use policy::net::{Architecture, INPUT_LEN};
+use policy::net::Architecture;
 use serde::Deserialize;
 use world::rng::Rng;
 
@@ -47,6 +47,8 @@ pub struct Td3Params {
 #[derive(Debug)]
 pub struct Replay {
     cap: usize,
+    /// Values per observation row.
+    row: usize,
     len: usize,
     next_slot: usize,
     obs: Vec<f32>,
@@ -73,15 +75,17 @@ pub struct Transition<'a> {
 }
 
 impl Replay {
-    /// An empty buffer for `cap` transitions (all memory taken now).
-    pub fn new(cap: usize) -> Self {
+    /// An empty buffer for `cap` transitions of observation rows of `row` values (all memory
+    /// taken now).
+    pub fn new(cap: usize, row: usize) -> Self {
         let cap = cap.max(1);
         Self {
             cap,
+            row,
             len: 0,
             next_slot: 0,
-            obs: vec![0.0; cap * INPUT_LEN],
-            next_obs: vec![0.0; cap * INPUT_LEN],
+            obs: vec![0.0; cap * row],
+            next_obs: vec![0.0; cap * row],
             action: vec![0.0; cap * 3],
             reward: vec![0.0; cap],
             not_done: vec![0.0; cap],
@@ -102,10 +106,10 @@ impl Replay {
     pub fn push_chunk(&mut self, c: &Chunk) {
         for i in 0..c.len() {
             self.push(&Transition {
-                obs: &c.obs[i * INPUT_LEN..(i + 1) * INPUT_LEN],
+                obs: &c.obs[i * self.row..(i + 1) * self.row],
                 action: c.action[i],
                 reward: c.reward[i],
-                next_obs: &c.next[i * INPUT_LEN..(i + 1) * INPUT_LEN],
+                next_obs: &c.next[i * self.row..(i + 1) * self.row],
                 terminal: c.terminal[i],
             });
         }
@@ -113,9 +117,9 @@ impl Replay {
 
     /// Adds one transition.
     pub fn push(&mut self, t: &Transition) {
-        let i = self.next_slot;
-        self.obs[i * INPUT_LEN..(i + 1) * INPUT_LEN].copy_from_slice(&t.obs[..INPUT_LEN]);
-        self.next_obs[i * INPUT_LEN..(i + 1) * INPUT_LEN].copy_from_slice(&t.next_obs[..INPUT_LEN]);
+        let (i, n) = (self.next_slot, self.row);
+        self.obs[i * n..(i + 1) * n].copy_from_slice(&t.obs[..n]);
+        self.next_obs[i * n..(i + 1) * n].copy_from_slice(&t.next_obs[..n]);
         self.action[i * 3..i * 3 + 3].copy_from_slice(&t.action);
         self.reward[i] = t.reward;
         self.not_done[i] = if t.terminal { 0.0 } else { 1.0 };
@@ -133,10 +137,10 @@ impl Replay {
         out.not_done.clear();
         for _ in 0..n {
             let i = (rng.next_u64() % self.len.max(1) as u64) as usize;
-            out.obs
-                .extend_from_slice(&self.obs[i * INPUT_LEN..(i + 1) * INPUT_LEN]);
+            let n = self.row;
+            out.obs.extend_from_slice(&self.obs[i * n..(i + 1) * n]);
             out.next_obs
-                .extend_from_slice(&self.next_obs[i * INPUT_LEN..(i + 1) * INPUT_LEN]);
+                .extend_from_slice(&self.next_obs[i * n..(i + 1) * n]);
             out.action.extend_from_slice(&self.action[i * 3..i * 3 + 3]);
             out.reward.push(self.reward[i]);
             out.not_done.push(self.not_done[i]);
@@ -147,7 +151,7 @@ impl Replay {
 /// A sampled batch, row-major.
 #[derive(Debug, Default, Clone)]
 pub struct Batch {
-    /// Observation rows, `[n][INPUT_LEN]`.
+    /// Observation rows, `[n][row]`.
     pub obs: Vec<f32>,
     /// Next observation rows.
     pub next_obs: Vec<f32>,
@@ -500,10 +504,9 @@ impl Td3Learner {
     /// # Errors
     /// [`Td3Error::Net`] for an architecture without batched passes.
     pub fn new(arch: &Architecture, params: Td3Params, rng: &mut Rng) -> Result<Self, Td3Error> {
-        Ok(Self {
-            td3: Td3::new(arch, params, rng)?,
-            replay: Replay::new(params.buffer),
-        })
+        let td3 = Td3::new(arch, params, rng)?;
+        let replay = Replay::new(params.buffer, td3.actor.row_len());
+        Ok(Self { td3, replay })
     }
 }
 

@@ -22,7 +22,7 @@ use flight::config::Config;
 use policy::apf::ApfParams;
 use policy::net::batch::Tape;
 use policy::net::manifest::{Manifest, Normalisation};
-use policy::net::{init, normalise_row, Architecture, PolicyGuidance, INPUT_LEN};
+use policy::net::{init, Architecture, InputLayout, PolicyGuidance};
 use policy::{Action, Guidance};
 use serde::{Deserialize, Serialize};
 use std::path::{Path, PathBuf};
@@ -457,6 +457,8 @@ struct Worker {
     ret: f32,
     row: Vec<f32>,
     norm: Normalisation,
+    /// How observations become the learner's rows (the actor's input).
+    layout: InputLayout,
     generated: bool,
     randomise: bool,
     randomise_latency: bool,
@@ -522,7 +524,7 @@ impl Worker {
         if let Some(env) = &mut self.env {
             let g = self.route[self.next_goal];
             let obs = env.set_goal(g);
-            normalise_row(&self.norm, obs, &mut self.row);
+            self.layout.write(&self.norm, obs, &mut self.row);
         }
         self.ret = 0.0;
     }
@@ -539,7 +541,7 @@ impl Worker {
             Behaviour::Gaussian { sigma, .. } => *sigma,
             _ => [0.0; 3],
         };
-        let mut next_row = vec![0.0f32; INPUT_LEN];
+        let mut next_row = vec![0.0f32; self.layout.len()];
         for _ in 0..n {
             if self.env.is_none() || self.route.is_empty() {
                 self.start_route()?;
@@ -596,7 +598,8 @@ impl Worker {
                 yaw_rate: action[1],
                 vz_up: action[2],
             });
-            normalise_row(&self.norm, env.observation(), &mut next_row);
+            self.layout
+                .write(&self.norm, env.observation(), &mut next_row);
             buf.obs.extend_from_slice(&self.row);
             buf.next.extend_from_slice(&next_row);
             buf.action.push(action);
@@ -634,7 +637,17 @@ pub fn build_learner(
     arch: &Architecture,
     rng: &mut Rng,
 ) -> Result<Box<dyn Learner>, TrainError> {
-    Ok(match Algo::parse(&cfg.run.algo)? {
+    let algo = Algo::parse(&cfg.run.algo)?;
+    // Only TD3 and SAC keep rows of any length (the swarm paper's MLP learned with SAC).
+    if InputLayout::of(arch) != Some(InputLayout::Branches)
+        && !matches!(algo, Algo::Td3 | Algo::Sac)
+    {
+        return Err(TrainError::Config(format!(
+            "run.arch {:?}: an mlp trains with td3 or sac, not {}",
+            cfg.run.arch, cfg.run.algo
+        )));
+    }
+    Ok(match algo {
         Algo::Td3 => Box::new(Td3Learner::new(arch, cfg.td3, rng)?),
         Algo::Sac => Box::new(Sac::new(arch, cfg.sac, rng)?),
         Algo::Ppo => Box::new(Ppo::new(arch, cfg.ppo, rng)?),
@@ -717,6 +730,8 @@ pub fn train(
     std::fs::create_dir_all(&opts.out).map_err(io(&opts.out))?;
     let arch = init::variant(&cfg.run.arch)
         .ok_or_else(|| TrainError::Config("run.arch: unknown variant".into()))?;
+    let layout = InputLayout::of(&arch)
+        .ok_or_else(|| TrainError::Config("run.arch: an mlp of no known input".into()))?;
     let worlds = cfg
         .run
         .arenas
@@ -843,8 +858,9 @@ pub fn train(
             rng: Rng::new(cfg.run.seed ^ (0xA5A5 + id as u64) ^ states),
             seed: cfg.run.seed ^ states,
             ret: 0.0,
-            row: vec![0.0; INPUT_LEN],
+            row: vec![0.0; layout.len()],
             norm: norm.clone(),
+            layout,
             generated: cfg.run.generated_arenas,
             randomise: cfg.run.randomise,
             randomise_latency: cfg.run.randomise_latency,

@@ -88,10 +88,20 @@ fn smoke_config() -> TrainConfig {
 /// rule base's with their action set) and flies a decision. The learners run side by side.
 #[test]
 fn every_learner_trains_validates_and_exports_a_flyable_policy() {
-    let handles: Vec<_> = ["sac", "ppo", "ddqn", "dueling", "d3qn", "fuzzy"]
-        .into_iter()
-        .map(|algo| std::thread::spawn(move || learner_smoke(algo)))
-        .collect();
+    let handles: Vec<_> = [
+        ("sac", "dense"),
+        ("ppo", "dense"),
+        ("ddqn", "dense"),
+        ("dueling", "dense"),
+        ("d3qn", "dense"),
+        ("fuzzy", "dense"),
+        // The team-copy policy's MLP over the 37-d observation, among moving obstacles.
+        ("td3", "mlp37"),
+        ("sac", "mlp37"),
+    ]
+    .into_iter()
+    .map(|(algo, arch)| std::thread::spawn(move || learner_smoke(algo, arch)))
+    .collect();
     for h in handles {
         if let Err(e) = h.join() {
             std::panic::resume_unwind(e);
@@ -99,10 +109,11 @@ fn every_learner_trains_validates_and_exports_a_flyable_policy() {
     }
 }
 
-fn learner_smoke(algo: &str) {
+fn learner_smoke(algo: &str, arch: &str) {
     let flight = Config::bundled().expect("config");
     let mut cfg = smoke_config();
     cfg.run.algo = algo.into();
+    cfg.run.arch = arch.into();
     // Fixed arenas and the nominal vehicle (the smoke run above covers the others); what is
     // checked here is each learner's path to `best/`.
     cfg.run.generated_arenas = false;
@@ -120,7 +131,8 @@ fn learner_smoke(algo: &str) {
     cfg.dqn.batch = 32;
     cfg.dqn.buffer = 500;
     cfg.check().expect("valid config");
-    let out = std::env::temp_dir().join(format!("flight-train-{algo}-{}", std::process::id()));
+    let out =
+        std::env::temp_dir().join(format!("flight-train-{algo}-{arch}-{}", std::process::id()));
     let _ = std::fs::remove_dir_all(&out);
     let r = train(
         &cfg,
@@ -137,7 +149,7 @@ fn learner_smoke(algo: &str) {
     assert_eq!(r.states, 200, "{algo}");
     assert!(r.updates > 0, "{algo}: no updates");
     assert!(r.last_losses.0.is_finite(), "{algo}: {:?}", r.last_losses);
-    let discrete = !matches!(algo, "sac" | "ppo");
+    let discrete = !matches!(algo, "sac" | "ppo" | "td3");
     assert_eq!(
         r.last_losses.1.is_finite(),
         !discrete,
@@ -151,6 +163,14 @@ fn learner_smoke(algo: &str) {
         loaded.manifest.discrete_actions.is_some(),
         discrete,
         "{algo}"
+    );
+    assert_eq!(
+        matches!(
+            loaded.manifest.architecture,
+            policy::net::manifest::Architecture::Mlp { input: 37, .. }
+        ),
+        arch == "mlp37",
+        "{algo} {arch}"
     );
     let label = train::learner::Algo::parse(algo).expect("algo").label();
     assert!(
@@ -355,7 +375,7 @@ fn batched_td3_follows_candle_td3_update_for_update() {
     // A seed gives both the same networks.
     let mut ours = Td3::new(&arch, p, &mut Rng::new(11)).expect("td3");
     let mut theirs = CandleTd3::new(&arch, p, &mut Rng::new(11)).expect("candle");
-    let mut replay = Replay::new(500);
+    let mut replay = Replay::new(500, policy::net::INPUT_LEN);
     let mut fill = Rng::new(5);
     for i in 0..500 {
         let obs: Vec<f32> = (0..INPUT_LEN)
@@ -442,6 +462,21 @@ fn the_committed_config_spells_out_the_learners_defaults() {
     let mut same = m.clone();
     same.run.moving_obstacles = 0;
     assert_eq!(same, committed);
+    // The team-copy policy's config: the moving-obstacles one over the mlp37 observation.
+    let mlp = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("config/mlp37.toml");
+    let mlp = TrainConfig::from_file(&mlp).expect("the mlp37 config");
+    assert_eq!(mlp.run.arch, "mlp37");
+    let mut same = mlp.clone();
+    same.run.arch = m.run.arch.clone();
+    assert_eq!(same, m);
+    // An mlp trains with TD3 or SAC; the others keep the three-branch rows and refuse it.
+    let arch = variant("mlp37").expect("mlp37");
+    for algo in ["td3", "sac", "ppo", "ddqn", "fuzzy"] {
+        let mut c = mlp.clone();
+        c.run.algo = algo.into();
+        let built = train::trainer::build_learner(&c, &arch, &mut Rng::new(1));
+        assert_eq!(built.is_ok(), algo == "td3" || algo == "sac", "{algo}");
+    }
 }
 
 /// Every learner's checkpoint (`Learner::state`) restores into a fresh learner of the same kind

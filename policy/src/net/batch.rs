@@ -121,6 +121,10 @@ pub struct BatchNet {
     /// Depth, LiDAR and state branches (tanh), then fusion (LeakyReLU) and the head.
     branches: [Vec<Layer>; 3],
     fusion: Vec<Layer>,
+    /// Where each branch reads its input in a row: (offset, length).
+    inputs: [(usize, usize); 3],
+    /// Values per input row: [`INPUT_LEN`] for a `sar_actor`, the input of an MLP.
+    row_len: usize,
     /// Every parameter, in [`BatchNet::names`] order.
     pub params: Vec<f32>,
     names: Vec<(String, Vec<usize>, usize)>,
@@ -147,18 +151,32 @@ impl BatchNet {
         role: Role,
         uniform: &mut dyn FnMut(f64, f64) -> f64,
     ) -> Result<Self, BatchError> {
-        let Architecture::SarActor {
-            leaky_relu_slope,
-            batch_norm,
-            bn_eps,
-            depth,
-            lidar,
-            state,
-            fusion,
-            ..
-        } = arch
-        else {
-            return Err(BatchError::Unsupported("got an mlp"));
+        let (leaky_relu_slope, batch_norm, bn_eps, depth, lidar, state, fusion) = match arch {
+            Architecture::SarActor {
+                leaky_relu_slope,
+                batch_norm,
+                bn_eps,
+                depth,
+                lidar,
+                state,
+                fusion,
+            } => (
+                leaky_relu_slope,
+                batch_norm,
+                bn_eps,
+                depth,
+                lidar,
+                state,
+                fusion,
+            ),
+            Architecture::Mlp {
+                input,
+                hidden,
+                output,
+            } => return Self::mlp(*input, hidden, *output, role, uniform),
+            Architecture::FuzzyRules { .. } => {
+                return Err(BatchError::Unsupported("got a fuzzy rule base"))
+            }
         };
         // The backward pass reads the LeakyReLU's derivative from the sign of its output.
         if !(*leaky_relu_slope > 0.0 && *leaky_relu_slope <= 1.0) {
@@ -299,10 +317,89 @@ impl BatchNet {
             stems,
             branches,
             fusion: fusion_layers,
+            inputs: BRANCH_INPUT,
+            row_len: INPUT_LEN,
             params,
             names,
             fixed,
         })
+    }
+
+    /// An MLP over a flat row of `input` values (`Architecture::Mlp`). The actor is what
+    /// `policy::net` flies: `hidden` tanh layers (`mlp.fc{j}`), a tanh `head` of `output`.
+    /// `Role::Linear(n)` has the same hidden layers and a linear head of `n`. A critic is the
+    /// usual one over the joined observation and action: `hidden` LeakyReLU (0.01) layers
+    /// (`fusion.fc{j}`) and a linear head; joining the action after tanh layers of the
+    /// observation alone would leave Q linear in the action.
+    fn mlp(
+        input: usize,
+        hidden: &[usize],
+        output: usize,
+        role: Role,
+        uniform: &mut dyn FnMut(f64, f64) -> f64,
+    ) -> Result<Self, BatchError> {
+        if input == 0 || hidden.contains(&0) {
+            return Err(BatchError::Unsupported("an mlp layer of no width"));
+        }
+        let mut params = Vec::new();
+        let mut names = Vec::new();
+        let mut layer = |name: String, n_in: usize, n_out: usize, act: Act| {
+            let k = 1.0 / (n_in as f64).sqrt();
+            let w = params.len();
+            params.extend((0..n_in * n_out).map(|_| uniform(-k, k) as f32));
+            let b = params.len();
+            params.extend((0..n_out).map(|_| uniform(-k, k) as f32));
+            names.push((format!("{name}.weight"), vec![n_out, n_in], w));
+            names.push((format!("{name}.bias"), vec![n_out], b));
+            Layer {
+                n_in,
+                n_out,
+                w,
+                b,
+                act,
+            }
+        };
+        let mut branches: [Vec<Layer>; 3] = Default::default();
+        let mut fusion = Vec::new();
+        let mut n_in = input;
+        match role {
+            Role::Critic => {
+                n_in += ACTION_LEN;
+                for (j, &o) in hidden.iter().enumerate() {
+                    fusion.push(layer(format!("fusion.fc{j}"), n_in, o, Act::Leaky(0.01)));
+                    n_in = o;
+                }
+                fusion.push(layer("head".into(), n_in, 1, Act::Linear));
+            }
+            Role::Actor | Role::Linear(_) => {
+                for (j, &o) in hidden.iter().enumerate() {
+                    branches[2].push(layer(format!("mlp.fc{j}"), n_in, o, Act::Tanh));
+                    n_in = o;
+                }
+                let (out, act) = match role {
+                    Role::Linear(0) => return Err(BatchError::Unsupported("a head of no outputs")),
+                    Role::Linear(n) => (n, Act::Linear),
+                    _ => (output, Act::Tanh),
+                };
+                fusion.push(layer("head".into(), n_in, out, act));
+            }
+        }
+        Ok(Self {
+            role,
+            stems: Default::default(),
+            branches,
+            fusion,
+            inputs: [(0, 0), (0, 0), (0, input)],
+            row_len: input,
+            params,
+            names,
+            fixed: Vec::new(),
+        })
+    }
+
+    /// Values per input row.
+    pub fn row_len(&self) -> usize {
+        self.row_len
     }
 
     /// Actor or critic.
@@ -376,7 +473,7 @@ impl BatchNet {
         }
     }
 
-    /// Runs a batch: `x` holds rows of [`INPUT_LEN`] normalised inputs, `action` (critics
+    /// Runs a batch: `x` holds rows of [`BatchNet::row_len`] normalised inputs, `action` (critics
     /// only) rows of [`ACTION_LEN`]. Returns the outputs, `[rows][out_len]`, which stay in
     /// `tape` for [`BatchNet::backward`].
     ///
@@ -384,13 +481,13 @@ impl BatchNet {
     /// If `x` is not a whole number of rows, or a critic gets no action of as many rows; both
     /// are programming errors of the trainer, never input.
     pub fn forward<'t>(&self, x: &[f32], action: Option<&[f32]>, tape: &'t mut Tape) -> &'t [f32] {
-        assert!(x.len().is_multiple_of(INPUT_LEN), "whole rows");
-        let rows = x.len() / INPUT_LEN;
+        assert!(x.len().is_multiple_of(self.row_len), "whole rows");
+        let rows = x.len() / self.row_len;
         tape.fit(self, rows);
         let fusion_in = self.fusion[0].n_in;
         let mut col = 0;
         for (i, layers) in self.branches.iter().enumerate() {
-            let (start, _) = BRANCH_INPUT[i];
+            let (start, _) = self.inputs[i];
             let stem = !self.stems[i].is_empty();
             if stem {
                 self.stem_forward(i, &x[start..], rows, tape);
@@ -400,15 +497,15 @@ impl BatchNet {
                 let out = &mut rest[0];
                 match prev.last() {
                     None if stem => self.layer_forward(l, &tape.flat[i], l.n_in, rows, out),
-                    None => self.layer_forward(l, &x[start..], INPUT_LEN, rows, out),
+                    None => self.layer_forward(l, &x[start..], self.row_len, rows, out),
                     Some(h) => self.layer_forward(l, h, l.n_in, rows, out),
                 }
             }
             let (emb, h) = match layers.last() {
                 Some(l) => (l.n_out, &tape.branch_out[i][layers.len() - 1][..]),
-                None => (BRANCH_INPUT[i].1, &x[start..]),
+                None => (self.inputs[i].1, &x[start.min(x.len())..]),
             };
-            let stride = if layers.is_empty() { INPUT_LEN } else { emb };
+            let stride = if layers.is_empty() { self.row_len } else { emb };
             for r in 0..rows {
                 tape.concat[r * fusion_in + col..r * fusion_in + col + emb]
                     .copy_from_slice(&h[r * stride..r * stride + emb]);
@@ -482,7 +579,7 @@ impl BatchNet {
         let mut col = 0;
         for (i, layers) in self.branches.iter().enumerate() {
             let Some(last) = layers.last() else {
-                col += BRANCH_INPUT[i].1;
+                col += self.inputs[i].1;
                 continue;
             };
             let emb = last.n_out;
@@ -499,7 +596,7 @@ impl BatchNet {
                 let (d_prev, d_rest) = tape.d_branch[i].split_at_mut(j);
                 let (input, ld): (&[f32], usize) = match j {
                     0 if stem => (&tape.flat[i], l.n_in),
-                    0 => (&x[BRANCH_INPUT[i].0..], INPUT_LEN),
+                    0 => (&x[self.inputs[i].0..], self.row_len),
                     _ => (&tape.branch_out[i][j - 1], l.n_in),
                 };
                 // The observation needs no gradient; a convolution stem's output does.
@@ -525,7 +622,7 @@ impl BatchNet {
         }
     }
 
-    /// Runs branch `i`'s convolution stem on its input `x` (row stride [`INPUT_LEN`], one
+    /// Runs branch `i`'s convolution stem on its input `x` (row stride `row_len`, one
     /// channel) and leaves the result flattened channel-major in `tape.flat[i]`.
     fn stem_forward(&self, i: usize, x: &[f32], rows: usize, tape: &mut Tape) {
         let stages = &self.stems[i];
@@ -535,7 +632,7 @@ impl BatchNet {
             let cur = &mut rest[0];
             let (src, stride): (&[f32], usize) = match prev.last() {
                 Some(p) => (&p.out, stage.in_len()),
-                None => (x, INPUT_LEN),
+                None => (x, self.row_len),
             };
             match *stage {
                 Stage::Conv {
@@ -1051,7 +1148,11 @@ mod tests {
     }
 
     fn rows(n: usize) -> Vec<f32> {
-        (0..n * INPUT_LEN)
+        rows_of(n, INPUT_LEN)
+    }
+
+    fn rows_of(n: usize, len: usize) -> Vec<f32> {
+        (0..n * len)
             .map(|i| ((i * 37 % 101) as f32 / 50.0 - 1.0) * 0.8)
             .collect()
     }
@@ -1066,11 +1167,14 @@ mod tests {
             ("default", Role::Critic),
             ("dense", Role::Linear(1)),
             ("dense", Role::Linear(6)),
+            ("mlp37", Role::Actor),
+            ("mlp37", Role::Critic),
+            ("mlp37", Role::Linear(6)),
         ] {
             let arch = variant(name).expect("variant");
             let mut net = BatchNet::new(&arch, role, &mut lcg(7)).expect("net");
             let n = 3;
-            let x = rows(n);
+            let x = rows_of(n, net.row_len());
             let a: Vec<f32> = (0..n * 3).map(|i| (i as f32 * 0.3).sin() * 0.9).collect();
             let act = (role == Role::Critic).then_some(&a[..]);
             let mut tape = Tape::default();
@@ -1161,13 +1265,46 @@ mod tests {
         }
     }
 
+    /// The same for the MLP, whose hidden and head activations are all tanh.
+    #[test]
+    fn batched_mlp_matches_the_flying_one() {
+        use crate::net::{from_parts, init, Network};
+        let arch = variant("mlp37").expect("mlp37");
+        let net = BatchNet::new(&arch, Role::Actor, &mut lcg(11)).expect("net");
+        assert_eq!(net.row_len(), 37);
+        let bytes = init::to_safetensors(&net.export()).expect("bytes");
+        let manifest = init::manifest_for(arch, "w.safetensors", "test");
+        let loaded = from_parts(manifest, &bytes, std::path::Path::new("(test)"))
+            .expect("the loader takes it");
+        let Network::Mlp(mut flying) = loaded.network else {
+            panic!("an mlp");
+        };
+        let n = 5;
+        let x = rows_of(n, 37);
+        let mut tape = Tape::default();
+        let batched = net.forward(&x, None, &mut tape).to_vec();
+        for (r, row) in x.chunks_exact(37).enumerate() {
+            let mut a = [0.0; 3];
+            flying.forward(row, &mut a);
+            for k in 0..3 {
+                let diff = (a[k] - batched[r * 3 + k]).abs();
+                assert!(diff < 1e-5, "row {r} output {k}: {diff}");
+            }
+        }
+        assert!((batched[0] - batched[3]).abs() > 1e-4, "outputs vary");
+    }
+
     #[test]
     fn refuses_what_it_cannot_train() {
         // The paper's 64 x 48 depth image is not what the observation builder makes.
         let paper = variant("paper").expect("paper");
         assert!(BatchNet::new(&paper, Role::Actor, &mut lcg(1)).is_err());
-        let mlp = variant("mlp37").expect("mlp37");
-        assert!(BatchNet::new(&mlp, Role::Actor, &mut lcg(1)).is_err());
+        let narrow = Architecture::Mlp {
+            input: 37,
+            hidden: vec![64, 0],
+            output: 3,
+        };
+        assert!(BatchNet::new(&narrow, Role::Actor, &mut lcg(1)).is_err());
     }
 
     #[test]

@@ -14,7 +14,7 @@ pub mod init;
 pub mod kernels;
 pub mod manifest;
 
-use crate::obs::{Observation, DEPTH_H, DEPTH_W, OBS_VERSION, SCAN_SECTORS, STATE_LEN};
+use crate::obs::{Observation, DEPTH_H, DEPTH_W, MLP37_LEN, OBS_VERSION, SCAN_SECTORS, STATE_LEN};
 use crate::{Action, Guidance};
 pub use manifest::{Architecture, Manifest, MANIFEST_VERSION};
 use safetensors::{Dtype, SafeTensors};
@@ -802,6 +802,8 @@ pub struct PolicyGuidance {
 enum Flown {
     Actor(Box<SarActor>),
     Fuzzy(Box<crate::fuzzy::FuzzyRuleBase>),
+    /// The MLP over `obs::mlp37`'s features.
+    Mlp37(Mlp, Box<[f32; MLP37_LEN]>),
 }
 
 impl PolicyGuidance {
@@ -830,10 +832,14 @@ impl PolicyGuidance {
                 Flown::Actor(net)
             }
             Network::Fuzzy(f) => Flown::Fuzzy(f),
-            Network::Mlp(_) => {
-                return Err(LoadError::Architecture(
-                    "flight guidance needs a sar_actor network or a fuzzy rule base".into(),
-                ))
+            Network::Mlp(m) => {
+                if m.dims() != (MLP37_LEN, 3) {
+                    return Err(LoadError::Architecture(format!(
+                        "an mlp flies over the {MLP37_LEN} mlp37 features to 3 actions; this one maps {:?}",
+                        m.dims()
+                    )));
+                }
+                Flown::Mlp37(m, Box::new([0.0; MLP37_LEN]))
             }
         };
         let name = format!("policy ({})", policy.manifest.provenance.trained_by);
@@ -874,6 +880,51 @@ pub fn normalise(
             norm.state_std.get(i).copied().unwrap_or(1.0),
         );
         *d = (obs.state[i] - m) / sd;
+    }
+}
+
+/// How a network takes an observation: the three branches' inputs, or the `mlp37` features.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum InputLayout {
+    /// Depth, scan and state ([`normalise_row`]), [`INPUT_LEN`] values.
+    Branches,
+    /// `obs::mlp37`'s features, scaled there ([`MLP37_LEN`] values).
+    Mlp37,
+}
+
+impl InputLayout {
+    /// The layout `arch` takes; `None` for an MLP of another input length.
+    pub fn of(arch: &Architecture) -> Option<Self> {
+        match arch {
+            Architecture::Mlp { input, .. } => (*input == MLP37_LEN).then_some(Self::Mlp37),
+            _ => Some(Self::Branches),
+        }
+    }
+
+    /// Values per row.
+    pub fn len(self) -> usize {
+        match self {
+            Self::Branches => INPUT_LEN,
+            Self::Mlp37 => MLP37_LEN,
+        }
+    }
+
+    /// Always false: a row has values.
+    pub fn is_empty(self) -> bool {
+        false
+    }
+
+    /// Writes `obs` as one row (at least [`InputLayout::len`] long): the one place the trainer
+    /// and flight guidance turn observations into network inputs.
+    pub fn write(self, norm: &manifest::Normalisation, obs: &Observation, row: &mut [f32]) {
+        match self {
+            Self::Branches => normalise_row(norm, obs, row),
+            Self::Mlp37 => {
+                if let Some(r) = row.get_mut(..MLP37_LEN).and_then(|r| r.try_into().ok()) {
+                    crate::obs::mlp37(obs, r);
+                }
+            }
+        }
     }
 }
 
@@ -929,6 +980,12 @@ impl Guidance for PolicyGuidance {
             // The rule base reads the observation's potential-field features, not the network
             // inputs.
             Flown::Fuzzy(f) => f.decide(obs),
+            Flown::Mlp37(m, x) => {
+                InputLayout::Mlp37.write(&self.norm, obs, &mut x[..]);
+                let mut a = [0.0; 3];
+                m.forward(&x[..], &mut a);
+                a
+            }
         };
         Action {
             vx,
