@@ -181,9 +181,18 @@ enum Cmd {
         /// Vehicles (and tasks) per layout.
         #[arg(long, default_value_t = 3, value_parser = clap::value_parser!(u8).range(2..=8))]
         vehicles: u8,
+        /// The dispatcher's separation between legs, metres, as `team server` uses it; 0 gives
+        /// every vehicle its leg at once (the swarm paper's test: only the guidance keeps them
+        /// apart).
+        #[arg(long, default_value_t = 1.0)]
+        separation_m: f64,
         /// Also write every episode and the totals as JSON here.
         #[arg(long)]
         json: Option<PathBuf>,
+        /// Also draw plan views (PNG and SVG) into this directory: the first two episodes and
+        /// every one with a crash or a missed priority task.
+        #[arg(long, value_name = "DIR")]
+        plots: Option<PathBuf>,
     },
     /// Compare a flight log's altitude with a SITL truth log (`sitl --truth-log`).
     AltitudeReport {
@@ -543,14 +552,15 @@ fn run(cli: Cli) -> anyhow::Result<bool> {
             episodes,
             seed,
             vehicles,
+            separation_m,
             json,
+            plots,
         } => team_copy(
             &config,
             &guidance,
-            episodes,
-            seed,
-            vehicles,
+            (episodes, seed, vehicles, separation_m),
             json.as_deref(),
+            plots.as_deref(),
         ),
         Cmd::Sitl { args } => sitl::cli::run(args).map(|()| true),
     }
@@ -577,10 +587,9 @@ fn learned_guidance(guidance: &str) -> anyhow::Result<Option<policy::net::Policy
 fn team_copy(
     config: &Path,
     guidance: &str,
-    episodes: u64,
-    seed: u64,
-    vehicles: u8,
+    (episodes, seed, vehicles, separation_m): (u64, u64, u8, f64),
     json: Option<&Path>,
+    plots: Option<&Path>,
 ) -> anyhow::Result<bool> {
     let tc = train::trainer::TrainConfig::from_file(config)?;
     let flight_config = Config::bundled()?;
@@ -588,8 +597,13 @@ fn team_copy(
         reward: train::reward::RewardKind::Distance { per_metre: 0.0 },
         ..tc.env_config(&flight_config)
     };
+    anyhow::ensure!(
+        separation_m.is_finite() && (0.0..=10.0).contains(&separation_m),
+        "--separation-m must be in [0, 10]"
+    );
     let cfg = train::team_copy::TeamCopyConfig {
         vehicles: usize::from(vehicles),
+        separation_m,
         ..Default::default()
     };
     let policy = learned_guidance(guidance)?;
@@ -620,6 +634,35 @@ fn team_copy(
             e.seed, e.tasks_reached, vehicles, e.priority_reached, e.crashes, e.failed
         );
     }
+    if let Some(dir) = plots {
+        std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
+        for e in all
+            .iter()
+            .filter(|e| e.seed < seed + 2 || e.collisions > 0 || !e.priority_reached)
+        {
+            let world = train::team_copy::layout(e.seed, usize::from(vehicles))?;
+            let names: Vec<String> = (0..e.tracks.len())
+                .map(|v| format!("vehicle {v}"))
+                .collect();
+            let tracks: Vec<(&str, &[[f32; 3]])> = names
+                .iter()
+                .zip(&e.tracks)
+                .map(|(n, t)| (n.as_str(), t.as_slice()))
+                .collect();
+            let title = format!(
+                "{guidance}, layout {}: {}/{vehicles} tasks, {} crashed{}",
+                e.seed,
+                e.tasks_reached,
+                e.collisions,
+                e.failed
+                    .map(|(v, t)| format!(", vehicle {v} failed at {t:.1} s"))
+                    .unwrap_or_default()
+            );
+            let fig = plots::plan_view_tracks(&world, &tracks, &title)?;
+            let (png, _) = fig.write(&dir.join(format!("team_{}", e.seed)))?;
+            println!("  {}", png.display());
+        }
+    }
     if let Some(p) = json {
         let eps: Vec<serde_json::Value> = all
             .iter()
@@ -635,7 +678,7 @@ fn team_copy(
             })
             .collect();
         let v = serde_json::json!({
-            "guidance": guidance, "vehicles": vehicles, "first_seed": seed,
+            "guidance": guidance, "vehicles": vehicles, "first_seed": seed, "separation_m": separation_m,
             "episodes": score.episodes, "with_failure": score.with_failure,
             "priority_reached": score.priority_reached, "all_reached": score.all_reached,
             "priority_reached_with_failure": score.priority_reached_with_failure,

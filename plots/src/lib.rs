@@ -2,7 +2,7 @@
 //! backend, encoded by `png`) and an SVG (plotters' SVG backend) of the same figure.
 //!
 //! - [`plan_view`]: a flight seen from above (the map's boxes by kind, the goals, the track);
-//!   north up, east right, equal aspect, metres.
+//!   north up, east right, equal aspect, metres; [`plan_view_tracks`] with a team's tracks.
 //! - [`time_series`]: lines over time with labelled markers (the altitude evaluation).
 //! - [`learning_curve`]: the trainer's CSV as two panels (return; rates and validation).
 //!   Several runs' validations side by side are a [`time_series`].
@@ -24,7 +24,7 @@ mod plan;
 mod series;
 
 pub use curve::learning_curve;
-pub use plan::plan_view;
+pub use plan::{plan_view, plan_view_tracks};
 pub use series::{time_series, Series};
 
 /// The font family every text is drawn in (registered with plotters on first use).
@@ -373,6 +373,23 @@ mod tests {
         labels.extend(w.goals.iter().map(|g| g.name.as_str()));
         check(&fig, "arena flight, apf", &labels);
         assert!(fig.svg.contains("<polyline"), "the track is a line");
+    }
+
+    #[test]
+    fn a_team_plan_view_has_a_line_per_vehicle() {
+        let w = World::default_arena();
+        let a = [[1.0, 1.0, -1.5], [5.0, 1.0, -1.5]];
+        let b = [[1.0, 2.0, -1.5], [4.0, 3.0, -1.5]];
+        let fig =
+            plan_view_tracks(&w, &[("vehicle 0", &a), ("vehicle 1", &b)], "team").expect("plot");
+        check(&fig, "team", &["vehicle 0", "vehicle 1", "start", "goals"]);
+        // Grid and legend lines too: one track less, one line less (and one legend line).
+        let one = plan_view_tracks(&w, &[("vehicle 0", &a)], "team").expect("plot");
+        assert_eq!(
+            fig.svg.matches("<polyline").count(),
+            one.svg.matches("<polyline").count() + 2,
+            "a line and a legend line per vehicle"
+        );
     }
 
     #[test]

@@ -22,7 +22,24 @@ pub fn plan_view(
     track_ned_m: &[[f32; 3]],
     title: &str,
 ) -> Result<Figure, PlotError> {
-    let (n0, n1, e0, e1) = extent(world, track_ned_m);
+    plan_view_tracks(world, &[("track (estimated)", track_ned_m)], title)
+}
+
+/// The plan view with several named tracks (a team's vehicles), each in its own colour with
+/// its start ringed.
+///
+/// # Errors
+/// The font cannot be loaded, or drawing or encoding fails.
+pub fn plan_view_tracks(
+    world: &World,
+    tracks_ned_m: &[(&str, &[[f32; 3]])],
+    title: &str,
+) -> Result<Figure, PlotError> {
+    let all: Vec<[f32; 3]> = tracks_ned_m
+        .iter()
+        .flat_map(|(_, t)| t.iter().copied())
+        .collect();
+    let (n0, n1, e0, e1) = extent(world, &all);
     let (n0, n1, e0, e1) = (n0 - PAD_M, n1 + PAD_M, e0 - PAD_M, e1 + PAD_M);
     // About 800 pixels along the longer side of the map.
     let scale = (800.0 / (n1 - n0).max(e1 - e0)).clamp(8.0, 160.0);
@@ -30,10 +47,17 @@ pub fn plan_view(
     let h = ((n1 - n0) * scale + 130.0).max(360.0);
     let plan = Plan {
         world,
-        track: track_ned_m
+        tracks: tracks_ned_m
             .iter()
-            .map(|p| (f64::from(p[1]), f64::from(p[0])))
-            .filter(|p| p.0.is_finite() && p.1.is_finite())
+            .map(|(name, t)| {
+                (
+                    *name,
+                    t.iter()
+                        .map(|p| (f64::from(p[1]), f64::from(p[0])))
+                        .filter(|p| p.0.is_finite() && p.1.is_finite())
+                        .collect(),
+                )
+            })
             .collect(),
         title,
         north: (n0, n1),
@@ -42,10 +66,18 @@ pub fn plan_view(
     render(&plan, (w.round() as u32, h.round() as u32))
 }
 
+/// Track colours, in order (the first is the single-flight plan view's).
+const TRACK_COLOURS: [RGBColor; 4] = [
+    RGBColor(0xc0, 0x39, 0x2b),
+    RGBColor(0x29, 0x80, 0xb9),
+    RGBColor(0x8e, 0x44, 0xad),
+    RGBColor(0xd3, 0x54, 0x00),
+];
+
 struct Plan<'a> {
     world: &'a World,
-    /// (east, north) points.
-    track: Vec<(f64, f64)>,
+    /// Named tracks of (east, north) points.
+    tracks: Vec<(&'a str, Vec<(f64, f64)>)>,
     title: &'a str,
     north: (f64, f64),
     east: (f64, f64),
@@ -107,19 +139,26 @@ impl Draw for Plan<'_> {
                 entries.push((name, Mark::Square(colour)));
             }
         }
-        let track = RGBColor(0xc0, 0x39, 0x2b);
-        if !self.track.is_empty() {
+        let mut started = false;
+        for (k, (name, track)) in self.tracks.iter().enumerate() {
+            if track.is_empty() {
+                continue;
+            }
+            let colour = TRACK_COLOURS[k % TRACK_COLOURS.len()];
             chart.draw_series(LineSeries::new(
-                self.track.iter().copied(),
-                track.stroke_width(2),
+                track.iter().copied(),
+                colour.stroke_width(2),
             ))?;
-            entries.push(("track (estimated)", Mark::Line(track)));
+            entries.push((*name, Mark::Line(colour)));
             chart.draw_series(
-                self.track
+                track
                     .first()
-                    .map(|&p| Circle::new(p, 6, track.stroke_width(2))),
+                    .map(|&p| Circle::new(p, 6, colour.stroke_width(2))),
             )?;
-            entries.push(("start", Mark::Ring(track)));
+            if !started {
+                started = true;
+                entries.push(("start", Mark::Ring(colour)));
+            }
         }
         let goal = RGBColor(0x27, 0xae, 0x60);
         if !self.world.goals.is_empty() {
@@ -144,7 +183,7 @@ mod tests {
         let w = World::default_arena();
         let plan = Plan {
             world: &w,
-            track: Vec::new(),
+            tracks: Vec::new(),
             title: "t",
             north: (0.0, 10.0),
             east: (-1.0, 3.0),

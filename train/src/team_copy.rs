@@ -48,6 +48,10 @@ pub struct TeamCopyConfig {
     pub max_s: f64,
     /// A failure happens at a time drawn in this range, seconds after the start.
     pub fail_between_s: (f64, f64),
+    /// The dispatcher's separation between legs, metres (`team server`'s is 1 m: a leg that
+    /// passes that close to another's waits). 0: every vehicle gets its leg at once, and
+    /// only the guidance keeps them apart, as in the swarm paper.
+    pub separation_m: f64,
 }
 
 impl Default for TeamCopyConfig {
@@ -56,6 +60,7 @@ impl Default for TeamCopyConfig {
             vehicles: 3,
             max_s: 120.0,
             fail_between_s: (3.0, 12.0),
+            separation_m: 1.0,
         }
     }
 }
@@ -131,6 +136,14 @@ impl Member {
     }
 }
 
+/// The layout of episode `seed`: `vehicles` start poses and as many tasks.
+///
+/// # Errors
+/// [`TeamCopyError::Layout`] for a team size the layouts do not hold.
+pub fn layout(seed: u64, vehicles: usize) -> Result<world::World, TeamCopyError> {
+    Ok(team::layout::generate(seed, vehicles, vehicles)?)
+}
+
 /// Flies one episode on layout `seed` with copies of the guidance `make` gives; `fail` asks for
 /// a vehicle failure.
 ///
@@ -143,7 +156,7 @@ pub fn episode<G: Guidance>(
     fail: bool,
     make: &dyn Fn() -> G,
 ) -> Result<TeamEpisode, TeamCopyError> {
-    let world = team::layout::generate(seed, cfg.vehicles, cfg.vehicles)?;
+    let world = layout(seed, cfg.vehicles)?;
     let graph = WaypointGraph::from_world(
         &world,
         &GraphConfig::default(),
@@ -154,13 +167,13 @@ pub fn episode<G: Guidance>(
     // Priority: a task's place in the map's goal list, the lowest node most urgent (as the
     // dispatcher ranks them).
     let priority = tasks.iter().min().copied();
-    // As `team server` does by default: the exact solver's plan, 1 m separation.
+    // As `team server` does by default: the exact solver's plan.
     let alloc: Box<dyn team::alloc::Allocator + Send> =
         match team::alloc::Planned::new(&graph, &starts, &tasks) {
             Ok(p) => Box::new(p),
             Err(_) => Box::new(team::alloc::Matching),
         };
-    let mut dispatcher = Dispatcher::new(graph, starts, alloc, 1.0);
+    let mut dispatcher = Dispatcher::new(graph, starts, alloc, cfg.separation_m);
     // The environments' own movers stay off: the team-mates are the moving obstacles.
     let env = EnvConfig {
         moving_obstacles: 0,
