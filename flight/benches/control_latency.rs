@@ -145,6 +145,7 @@ fn end_to_end(system_id: u8, priority: u8) {
         stop: stop.clone(),
         legs: None,
         decisions: Default::default(),
+        mates: None,
     };
     let loop_thread = std::thread::spawn(move || {
         if priority > 0 {

@@ -21,11 +21,13 @@ use mavlink_bridge::{SetpointFrame, SetpointStreamer, VelocitySetpoint};
 use perception::samples::{DepthImage, ImuSample, LidarScan, SlamPose};
 use perception::time::monotonic_now_ns;
 use perception::transport::{SensorNode, SensorSubscriber, Stream, TransportError, WakeListener};
+use policy::obs::MoverNed;
 use policy::Guidance;
 use std::sync::atomic::{AtomicBool, AtomicU64, AtomicU8, Ordering};
 use std::sync::mpsc::Sender;
 use std::sync::Arc;
 use std::time::Duration;
+use team::mates::MAX_MATES;
 
 /// `log.inputs = "display"`: a depth image when the last logged one is this old (every third
 /// image of a 30 Hz stream, 10 Hz), ns.
@@ -221,7 +223,12 @@ pub struct ControlLoop {
     pub legs: Option<std::sync::mpsc::Receiver<(u32, Vec<Waypoint>)>>,
     /// Decisions made so far: the supervisor's sign that the loop lives.
     pub decisions: Arc<AtomicU64>,
+    /// Team missions: the team-mates' states the allocation server relays.
+    pub mates: Option<Arc<team::mates::TeamMates>>,
 }
+
+/// A team-mate not heard for this long is forgotten (the client sends at 10 Hz).
+const MATE_MAX_AGE_NS: u64 = 1_000_000_000;
 
 /// The real-time loop's outputs: the streamer, the supervisor's channel, the flight log.
 struct Live<'a> {
@@ -229,6 +236,7 @@ struct Live<'a> {
     events: &'a Sender<LoopEvent>,
     log: &'a FlightLog,
     legs: Option<&'a std::sync::mpsc::Receiver<(u32, Vec<Waypoint>)>>,
+    mates: Option<&'a team::mates::TeamMates>,
     vision: Option<&'a VisionConfig>,
     /// The vision pose waits until the setpoint is out: handing it to the runtime thread
     /// wakes that thread, which would otherwise delay the setpoint.
@@ -278,6 +286,23 @@ impl Outputs for Live<'_> {
         }
     }
 
+    fn team_mates(
+        &mut self,
+        tick: u64,
+        now_ns: u64,
+        out: &mut [MoverNed; MAX_MATES],
+    ) -> Option<usize> {
+        let n = self.mates?.snapshot(now_ns, MATE_MAX_AGE_NS, out);
+        // Replay needs what each decision knew.
+        self.log.log(LogRecord::TeamMates {
+            tick,
+            t_ns: now_ns,
+            count: n as u8,
+            mates: *out,
+        });
+        Some(n)
+    }
+
     fn take_leg(&mut self, tick: u64, now_ns: u64) -> Option<(u32, Vec<Waypoint>)> {
         let (id, leg) = self.legs?.try_recv().ok()?;
         // Replay needs the leg and the decision it was taken at.
@@ -305,6 +330,7 @@ impl ControlLoop {
             events: &self.events,
             log: &self.log,
             legs: self.legs.as_ref(),
+            mates: self.mates.as_deref(),
             vision: self.odometry.is_some().then_some(&self.config.vision),
             pending_vision: None,
         };

@@ -16,8 +16,9 @@ use crate::safety::{body_velocity, floor_spread_m, Interventions, SafeSetpoint, 
 use perception::samples::{DepthImage, ImuSample, LidarScan, SlamPose};
 use perception::stream::{Freshness, Stream, StreamState};
 use perception::time::monotonic_now_ns;
-use policy::obs::{build, GuidanceRef, Observation};
+use policy::obs::{build, GuidanceRef, MoverNed, Observation};
 use policy::{Action, Guidance};
+use team::mates::MAX_MATES;
 
 /// Decide on every n-th IMU sample.
 const IMU_PER_DECISION: u64 = 4;
@@ -133,6 +134,15 @@ pub trait Outputs {
     /// Team missions: the next leg, if one arrived (called while guiding at decision `tick`,
     /// time `now_ns`).
     fn take_leg(&mut self, tick: u64, now_ns: u64) -> Option<(u32, Vec<Waypoint>)>;
+    /// Team missions: the team-mates' states known at decision `tick` (relayed by the
+    /// allocation server) written into `out`; how many, or `None` for no change since the
+    /// last call. Called while guiding, before the observation is built.
+    fn team_mates(
+        &mut self,
+        tick: u64,
+        now_ns: u64,
+        out: &mut [MoverNed; MAX_MATES],
+    ) -> Option<usize>;
 }
 
 /// The decision state of one flight.
@@ -156,6 +166,9 @@ pub struct Decider {
     team: bool,
     leg_id: u32,
     last_pos: Option<[f32; 3]>,
+    /// Team-mates' states (`Outputs::team_mates`): the first `n_mates` are current.
+    mates: [MoverNed; MAX_MATES],
+    n_mates: usize,
     land_after_ns: u64,
     decision_count: u64,
     floor_changes: u32,
@@ -210,6 +223,8 @@ impl Decider {
             team,
             leg_id: 0,
             last_pos: None,
+            mates: [MoverNed::default(); MAX_MATES],
+            n_mates: 0,
             land_after_ns: (config.degraded.land_after_stale_s * 1e9) as u64,
             decision_count: 0,
             floor_changes: 0,
@@ -334,6 +349,9 @@ impl Decider {
             self.leg_id = id;
             self.complete_sent = false;
         }
+        if let Some(n) = out.team_mates(tick.n, tick.now_ns, &mut self.mates) {
+            self.n_mates = n.min(MAX_MATES);
+        }
         if let Some(w) = self.mission.update(&state) {
             if w.is_goal {
                 self.stats.goals_reached += 1;
@@ -367,7 +385,7 @@ impl Decider {
             self.scan.latest(),
             self.fwd.latest(),
             self.prev,
-            &[],
+            &self.mates[..self.n_mates],
             &mut self.obs,
         );
         let due = match (self.policy_period_ns, self.last_policy_ns) {

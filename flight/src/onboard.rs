@@ -481,6 +481,7 @@ pub async fn fly(
         stop: stop.clone(),
         legs: team.is_some().then_some(legs_rx),
         decisions: decisions.clone(),
+        mates: team.as_ref().map(|c| c.mates.clone()),
     };
     // iceoryx2 ports stay on the thread that made them, so the loop thread opens its own. It
     // answers once: how its scheduling went (when asked for real time), then the sensors.
@@ -605,7 +606,8 @@ pub async fn fly(
         let (mut flying_leg, mut final_leg, mut hold_leg, mut legs_seen) =
             (false, false, false, 0u32);
         let mut current_leg = 0u32;
-        let mut position_tick = tokio::time::interval(Duration::from_millis(200));
+        // The client sends at 10 Hz: team-mates avoid each other from these.
+        let mut position_tick = tokio::time::interval(Duration::from_millis(100));
         let team_position = team.as_ref().map(|c| c.position.clone());
         // An autopilot other than ours says nothing on MAVLink when a simulator force-disarms
         // it after contact (or its own failsafe does): disarmed in flight ends the mission.
@@ -632,8 +634,12 @@ pub async fn fly(
                 e = async_rx.recv() => e,
                 _ = position_tick.tick(), if team_position.is_some() => {
                     // The server re-tasks from where the vehicle is.
-                    if let (Some(tx), Some(p)) = (&team_position, vehicle.state().pos_ned_m) {
-                        tx.send_replace(Some(p));
+                    let st = vehicle.state();
+                    if let (Some(tx), Some(p)) = (&team_position, st.pos_ned_m) {
+                        tx.send_replace(Some(policy::obs::MoverNed {
+                            pos_ned_m: p,
+                            vel_ned_m_s: st.vel_ned_m_s.unwrap_or_default(),
+                        }));
                     }
                     continue;
                 }

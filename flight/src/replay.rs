@@ -20,9 +20,11 @@ use crate::mission::{Mission, Waypoint};
 use crate::safety::{Interventions, SafeSetpoint};
 use perception::samples::{DepthImage, ImuSample, LidarScan, SampleHeader, SlamPose};
 use perception::samples::{DEPTH_MAX_PIXELS, SCAN_MAX_SECTORS};
+use policy::obs::MoverNed;
 use serde::{Deserialize, Serialize};
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
+use team::mates::MAX_MATES;
 
 /// The guidance a flight flew, as its log records it.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -280,6 +282,8 @@ struct Collect<'a> {
     setpoints: Vec<LoggedSetpoint>,
     goals: Vec<String>,
     legs: &'a BTreeMap<u64, (u32, Vec<Waypoint>)>,
+    /// The team-mates each decision knew, by decision.
+    mates: &'a BTreeMap<u64, Vec<MoverNed>>,
     log: Option<&'a FlightLog>,
 }
 
@@ -319,6 +323,24 @@ impl Outputs for Collect<'_> {
     }
 
     fn pose_estimate(&mut self, _: &SlamPose, _: &policy::obs::EstState) {}
+
+    fn team_mates(
+        &mut self,
+        tick: u64,
+        now_ns: u64,
+        out: &mut [MoverNed; MAX_MATES],
+    ) -> Option<usize> {
+        let logged = self.mates.get(&tick)?;
+        let n = logged.len().min(MAX_MATES);
+        out[..n].copy_from_slice(&logged[..n]);
+        self.log(LogRecord::TeamMates {
+            tick,
+            t_ns: now_ns,
+            count: n as u8,
+            mates: *out,
+        });
+        Some(n)
+    }
 
     fn take_leg(&mut self, tick: u64, now_ns: u64) -> Option<(u32, Vec<Waypoint>)> {
         let leg = self.legs.get(&tick).cloned()?;
@@ -470,6 +492,8 @@ struct Logged {
     inputs: Vec<(u64, Input)>,
     /// The legs a team mission took, by the decision that took them.
     legs: BTreeMap<u64, (u32, Vec<Waypoint>)>,
+    /// The team-mates' states each decision of a team mission took.
+    mates: BTreeMap<u64, Vec<MoverNed>>,
     /// The setpoints sent, in order.
     recorded: Vec<LoggedSetpoint>,
     /// The file ends early (the writer was killed).
@@ -479,6 +503,7 @@ struct Logged {
 fn read_logged(buf: &[u8]) -> Result<Logged, ReadError> {
     let mut inputs: Vec<(u64, Input)> = Vec::new();
     let mut legs = BTreeMap::new();
+    let mut mates = BTreeMap::new();
     let mut recorded = Vec::new();
     // The newest calibration of each camera: it holds for every image after it.
     let mut fwd_cal: Option<foxglove::schemas::CameraCalibration> = None;
@@ -523,6 +548,21 @@ fn read_logged(buf: &[u8]) -> Result<Logged, ReadError> {
                 }
                 None
             }
+            "/team/mates" => {
+                if let Some(t) = read::decode::<schema::TeamMates>(m) {
+                    let v: Vec<MoverNed> = t
+                        .pos_ned_m
+                        .chunks_exact(3)
+                        .zip(t.vel_ned_m_s.chunks_exact(3))
+                        .map(|(p, v)| MoverNed {
+                            pos_ned_m: [p[0], p[1], p[2]],
+                            vel_ned_m_s: [v[0], v[1], v[2]],
+                        })
+                        .collect();
+                    mates.insert(t.tick, v);
+                }
+                None
+            }
             "/setpoint" => {
                 if let Some(s) = read::decode::<schema::Setpoint>(m)
                     .and_then(|s| LoggedSetpoint::from_message(&s))
@@ -542,6 +582,7 @@ fn read_logged(buf: &[u8]) -> Result<Logged, ReadError> {
     Ok(Logged {
         inputs,
         legs,
+        mates,
         recorded,
         truncated,
     })
@@ -596,6 +637,7 @@ pub fn replay(path: &Path, options: &ReplayOptions) -> Result<ReplayReport, Repl
     let Logged {
         inputs,
         legs,
+        mates,
         recorded,
         truncated,
     } = read_logged(&buf)?;
@@ -611,6 +653,7 @@ pub fn replay(path: &Path, options: &ReplayOptions) -> Result<ReplayReport, Repl
         setpoints: Vec::with_capacity(recorded.len()),
         goals: Vec::new(),
         legs: &legs,
+        mates: &mates,
         log: log.as_ref(),
     };
     let mut report = ReplayReport {

@@ -90,6 +90,7 @@ fn fly(system_id: u8, hz: Option<f32>, seconds: f64) -> (u64, u64) {
         stop: stop.clone(),
         legs: None,
         decisions: Default::default(),
+        mates: None,
     };
     // iceoryx2 ports stay on the thread that opened them.
     let loop_thread = std::thread::spawn(move || {

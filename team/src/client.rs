@@ -2,6 +2,7 @@
 //! that keeps a heartbeat going, asks for legs, downloads them with the mission protocol,
 //! reports them done, and takes re-taskings the server pushes.
 
+use crate::mates::TeamMates;
 use crate::server::SERVER_SYSTEM_ID;
 use mavlink::dialects::common::{
     MavAutopilot, MavCmd, MavMessage, MavMissionResult, MavMissionType, MavModeFlag, MavResult,
@@ -11,6 +12,7 @@ use mavlink::dialects::common::{
 };
 use mavlink_bridge::codec::{decode_checked, DecodeStats, Encoder};
 use mavlink_bridge::signing::{Refusal, Signer, SigningKey, Verifier};
+use policy::obs::MoverNed;
 use std::net::SocketAddr;
 use std::sync::atomic::{AtomicU64, Ordering};
 use std::sync::Arc;
@@ -55,8 +57,11 @@ pub struct TeamClient {
     pub instructions: mpsc::UnboundedReceiver<Instruction>,
     /// Tell the client leg `id` is done (a replaced leg's completion is ignored).
     pub reached: mpsc::UnboundedSender<u32>,
-    /// The vehicle's position, local NED, metres (shared: whoever knows it may set it).
-    pub position: std::sync::Arc<tokio::sync::watch::Sender<Option<[f32; 3]>>>,
+    /// The vehicle's position and velocity, local NED (shared: whoever knows it may set it);
+    /// sent at 10 Hz: the server re-tasks from it and relays it to the team-mates.
+    pub position: std::sync::Arc<tokio::sync::watch::Sender<Option<MoverNed>>>,
+    /// The team-mates' states the server relays (their own reports, under their system ids).
+    pub mates: Arc<TeamMates>,
     /// Frames from the server's address that were refused (signed links only).
     pub refused: Arc<RefusedCounts>,
     task: tokio::task::JoinHandle<()>,
@@ -175,6 +180,7 @@ pub async fn spawn_signed(
     let (reached, reached_rx) = mpsc::unbounded_channel();
     let (position, position_rx) = tokio::sync::watch::channel(None);
     let refused = Arc::new(RefusedCounts::default());
+    let mates = Arc::new(TeamMates::new());
     let task = tokio::spawn(run(
         sock,
         server,
@@ -185,12 +191,14 @@ pub async fn spawn_signed(
             position: position_rx,
             key,
             refused: refused.clone(),
+            mates: mates.clone(),
         },
     ));
     Ok(TeamClient {
         instructions,
         reached,
         position: std::sync::Arc::new(position),
+        mates,
         refused,
         task,
     })
@@ -200,9 +208,10 @@ pub async fn spawn_signed(
 struct Link {
     legs: mpsc::UnboundedSender<Instruction>,
     reached: mpsc::UnboundedReceiver<u32>,
-    position: tokio::sync::watch::Receiver<Option<[f32; 3]>>,
+    position: tokio::sync::watch::Receiver<Option<MoverNed>>,
     key: Option<SigningKey>,
     refused: Arc<RefusedCounts>,
+    mates: Arc<TeamMates>,
 }
 
 async fn run(sock: UdpSocket, server: SocketAddr, sys: u8, link: Link) {
@@ -212,6 +221,7 @@ async fn run(sock: UdpSocket, server: SocketAddr, sys: u8, link: Link) {
         position,
         key,
         refused,
+        mates,
     } = link;
     let mut enc = Encoder::new(sys, 191); // MAV_COMP_ID_ONBOARD_COMPUTER
                                           // Without a key nothing is checked, signed frames included (as a receiver without
@@ -251,7 +261,6 @@ async fn run(sock: UdpSocket, server: SocketAddr, sys: u8, link: Link) {
     let mut phase = Phase::Asking { last: None };
     let mut tick = tokio::time::interval(Duration::from_millis(100));
     let mut last_heartbeat: Option<Instant> = None;
-    let mut last_position: Option<Instant> = None;
     let mut last_heard = Instant::now();
     loop {
         tokio::select! {
@@ -274,15 +283,17 @@ async fn run(sock: UdpSocket, server: SocketAddr, sys: u8, link: Link) {
                         mavlink_version: 3,
                     }));
                 }
+                // Every tick (10 Hz): team-mates avoid each other from these.
                 let p = *position.borrow();
-                if let Some(p) = p.filter(|_| last_position.is_none_or(|t| t.elapsed() >= Duration::from_millis(500))) {
-                    last_position = Some(Instant::now());
+                if let Some(p) = p {
                     send(&mut enc, MavMessage::LOCAL_POSITION_NED(LOCAL_POSITION_NED_DATA {
                         time_boot_ms: started.elapsed().as_millis() as u32,
-                        x: p[0],
-                        y: p[1],
-                        z: p[2],
-                        ..LOCAL_POSITION_NED_DATA::default()
+                        x: p.pos_ned_m[0],
+                        y: p.pos_ned_m[1],
+                        z: p.pos_ned_m[2],
+                        vx: p.vel_ned_m_s[0],
+                        vy: p.vel_ned_m_s[1],
+                        vz: p.vel_ned_m_s[2],
                     }));
                 }
                 match &mut phase {
@@ -326,7 +337,7 @@ async fn run(sock: UdpSocket, server: SocketAddr, sys: u8, link: Link) {
                     continue;
                 }
                 let mut frames = Vec::new();
-                decode_checked(&buf[..n], &mut stats, verifier.as_mut(), |f| frames.push(f.msg), |f, r| {
+                decode_checked(&buf[..n], &mut stats, verifier.as_mut(), |f| frames.push((f.header.system_id, f.msg)), |f, r| {
                     refused.count(r);
                     let (u, b, p) = refused.get();
                     // Every refusal is counted; the first ten and then every hundredth logged.
@@ -341,8 +352,20 @@ async fn run(sock: UdpSocket, server: SocketAddr, sys: u8, link: Link) {
                 if !frames.is_empty() {
                     last_heard = Instant::now();
                 }
-                for msg in frames {
+                for (from_sys, msg) in frames {
                     match msg {
+                        // A team-mate's own report, relayed by the server under its id.
+                        MavMessage::LOCAL_POSITION_NED(p) => {
+                            if let Ok(id) = u8::try_from(from_sys) {
+                                if id != sys && id != SERVER_SYSTEM_ID {
+                                    let state = MoverNed {
+                                        pos_ned_m: [p.x, p.y, p.z],
+                                        vel_ned_m_s: [p.vx, p.vy, p.vz],
+                                    };
+                                    mates.update(id, state, perception::time::monotonic_now_ns());
+                                }
+                            }
+                        }
                         MavMessage::MISSION_COUNT(c) if c.target_system == sys => {
                             // Nothing now (the Asking timer asks again), or done for good. A
                             // vehicle hovering ready still takes a re-tasking.

@@ -11,4 +11,5 @@ pub mod gat;
 pub mod graph;
 pub mod heuristic;
 pub mod layout;
+pub mod mates;
 pub mod server;

@@ -160,12 +160,23 @@ pub async fn serve(
     config: ServerConfig,
     mut events: impl FnMut(ServerEvent),
 ) -> Result<Dispatcher, ServerError> {
-    let mut enc = Encoder::new(SERVER_SYSTEM_ID, 190); // MAV_COMP_ID_MISSIONPLANNER
-                                                       // Without a key nothing is checked, signed frames included.
-    let mut verifier = config.signing.as_ref().map(|k| {
-        enc = enc.share_signed_by(Some(std::sync::Arc::new(Signer::new(k.clone(), 0))));
-        Verifier::new(k.clone(), false)
-    });
+    // Without a key nothing is checked, signed frames included.
+    let signer = config
+        .signing
+        .as_ref()
+        .map(|k| std::sync::Arc::new(Signer::new(k.clone(), 0)));
+    let mut enc = Encoder::new(SERVER_SYSTEM_ID, 190).share_signed_by(signer.clone()); // MAV_COMP_ID_MISSIONPLANNER
+    let mut verifier = config
+        .signing
+        .as_ref()
+        .map(|k| Verifier::new(k.clone(), false));
+    // Each vehicle's position is relayed to the others under its own system id, as a MAVLink
+    // router forwards a frame (re-encoded: signed with the server's key on a signed link).
+    let mut relay: HashMap<u8, Encoder> = config
+        .vehicles
+        .iter()
+        .map(|&sys| (sys, Encoder::new(sys, 191).share_signed_by(signer.clone())))
+        .collect();
     let mut stats = DecodeStats::default();
     let started = Instant::now();
     // Every configured vehicle from the start: one that is never heard fails too.
@@ -231,6 +242,16 @@ pub async fn serve(
                         }
                         MavMessage::LOCAL_POSITION_NED(p) => {
                             dispatcher.position(v, Point::new(f64::from(p.x), f64::from(p.y)));
+                            let to: Vec<SocketAddr> = peers
+                                .iter()
+                                .filter(|(&w, _)| w != sys && index_of(w).is_some_and(|i| !dispatcher.is_failed(i)))
+                                .filter_map(|(_, q)| q.addr)
+                                .collect();
+                            if let Some(e) = relay.get_mut(&sys) {
+                                for addr in to {
+                                    send(&socket, e, MavMessage::LOCAL_POSITION_NED(p.clone()), addr);
+                                }
+                            }
                         }
                         MavMessage::MISSION_REQUEST_LIST(r) if r.target_system == SERVER_SYSTEM_ID => {
                             let (items, task) = match dispatcher.request(v) {

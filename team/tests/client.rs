@@ -51,7 +51,10 @@ async fn vehicle(server: SocketAddr, sys: u8, landed: Arc<Mutex<Vec<u8>>>) {
             Instruction::Fly(leg) => {
                 tokio::time::sleep(Duration::from_millis(50)).await;
                 if let Some(p) = leg.waypoints_ned_m.last() {
-                    c.position.send_replace(Some(*p));
+                    c.position.send_replace(Some(policy::obs::MoverNed {
+                        pos_ned_m: *p,
+                        vel_ned_m_s: [0.0; 3],
+                    }));
                 }
                 let _ = c.reached.send(leg.id);
             }
@@ -122,5 +125,41 @@ fn a_silent_server_is_given_up_on_after_five_seconds() {
             waited >= team::client::SERVER_SILENT,
             "given up after {waited:?}, before the silence limit"
         );
+    });
+}
+
+/// Each vehicle's LOCAL_POSITION_NED reaches its team-mates through the server, under its own
+/// system id, with its velocity: what the flight process's observation takes them from.
+#[test]
+fn positions_are_relayed_to_team_mates() {
+    let rt = tokio::runtime::Builder::new_current_thread()
+        .enable_all()
+        .build()
+        .expect("runtime");
+    rt.block_on(async {
+        let (server_addr, _events, _server) = common::demonstration_server(None).await;
+        let a = spawn(server_addr, 1).await.expect("client 1");
+        let b = spawn(server_addr, 2).await.expect("client 2");
+        let state = policy::obs::MoverNed {
+            pos_ned_m: [1.25, -0.5, -1.5],
+            vel_ned_m_s: [0.3, 0.1, -0.05],
+        };
+        a.position.send_replace(Some(state));
+        let mut out = [policy::obs::MoverNed::default(); team::mates::MAX_MATES];
+        let deadline = std::time::Instant::now() + Duration::from_secs(5);
+        let mut heard = 0;
+        while std::time::Instant::now() < deadline {
+            tokio::time::sleep(Duration::from_millis(100)).await;
+            let now = perception::time::monotonic_now_ns();
+            heard = b.mates.snapshot(now, 1_000_000_000, &mut out);
+            if heard > 0 {
+                break;
+            }
+        }
+        assert_eq!(heard, 1, "vehicle 2 hears vehicle 1");
+        assert_eq!(out[0], state);
+        // Vehicle 1 reported nothing from 2 (no position yet), and never hears itself.
+        let now = perception::time::monotonic_now_ns();
+        assert_eq!(a.mates.snapshot(now, 1_000_000_000, &mut out), 0);
     });
 }

@@ -145,7 +145,10 @@ async fn vehicle(
             Instruction::Fly(leg) => {
                 tokio::time::sleep(Duration::from_millis(100)).await;
                 if let Some(p) = leg.waypoints_ned_m.last() {
-                    c.position.send_replace(Some(*p));
+                    c.position.send_replace(Some(policy::obs::MoverNed {
+                        pos_ned_m: *p,
+                        vel_ned_m_s: [0.0; 3],
+                    }));
                 }
                 let _ = c.reached.send(leg.id);
             }

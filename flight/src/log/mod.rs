@@ -74,6 +74,18 @@ pub enum LogRecord {
         /// Its waypoints.
         waypoints: Vec<Waypoint>,
     },
+    /// The team-mates' states the decision at `tick` took (a fixed array: the loop does not
+    /// allocate), the first `count` current.
+    TeamMates {
+        /// Decision number.
+        tick: u64,
+        /// The decision's time, ns.
+        t_ns: u64,
+        /// How many of `mates` are current.
+        count: u8,
+        /// Positions and velocities, local NED.
+        mates: [policy::obs::MoverNed; team::mates::MAX_MATES],
+    },
     /// The estimate, at `t_ns`.
     Estimate(u64, EstState),
     /// The altitude estimate beside SLAM's own z, stamped on the sensors' clock.
@@ -216,7 +228,7 @@ impl SetpointRecord {
 }
 
 /// Topics and their schema names, as a reader finds them.
-pub const TOPICS: [(&str, &str); 24] = [
+pub const TOPICS: [(&str, &str); 25] = [
     ("/imu", "imu.Imu"),
     ("/scan", "foxglove.LaserScan"),
     ("/sensors/scan", "scansample.ScanSample"),
@@ -241,6 +253,7 @@ pub const TOPICS: [(&str, &str); 24] = [
     ("/mission/plan", "foxglove.SceneUpdate"),
     ("/loop/tick", "tick.Tick"),
     ("/mission/leg", "leg.Leg"),
+    ("/team/mates", "teammates.TeamMates"),
 ];
 
 /// The metadata record that holds the flight's setup (JSON under key `json`).
@@ -489,6 +502,7 @@ struct Channels {
     plan: Channel<SceneUpdate>,
     tick: Channel<schema::Tick>,
     leg: Channel<schema::Leg>,
+    mates: Channel<schema::TeamMates>,
 }
 
 impl Channels {
@@ -523,6 +537,7 @@ impl Channels {
             plan: ch(ctx, "/mission/plan"),
             tick: ch(ctx, "/loop/tick"),
             leg: ch(ctx, "/mission/leg"),
+            mates: ch(ctx, "/team/mates"),
         }
     }
 
@@ -635,6 +650,22 @@ impl Channels {
                 },
                 *t_ns,
             ),
+            LogRecord::TeamMates {
+                tick,
+                t_ns,
+                count,
+                mates,
+            } => {
+                let current = &mates[..usize::from(*count).min(mates.len())];
+                self.mates.log_with_time(
+                    &schema::TeamMates {
+                        tick: *tick,
+                        pos_ned_m: current.iter().flat_map(|m| m.pos_ned_m).collect(),
+                        vel_ned_m_s: current.iter().flat_map(|m| m.vel_ned_m_s).collect(),
+                    },
+                    *t_ns,
+                );
+            }
             LogRecord::Leg {
                 tick,
                 t_ns,

@@ -260,6 +260,20 @@ pub struct Leg {
     pub via: Vec<bool>,
 }
 
+/// The team-mates' states a decision took (relayed by the allocation server).
+#[derive(Clone, PartialEq, foxglove::Encode, prost::Message)]
+pub struct TeamMates {
+    /// Decision number.
+    #[prost(uint64, tag = "1")]
+    pub tick: u64,
+    /// Positions, local NED, m, three per team-mate.
+    #[prost(float, repeated, tag = "2")]
+    pub pos_ned_m: Vec<f32>,
+    /// Velocities, local NED, m/s, three per team-mate.
+    #[prost(float, repeated, tag = "3")]
+    pub vel_ned_m_s: Vec<f32>,
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
