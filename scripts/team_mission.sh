@@ -1,9 +1,12 @@
 #!/usr/bin/env bash
-# A team mission on the bundled team arena: N vehicles (1 or 2) in one SITL world, the
-# allocation server, one flight process per vehicle. Prints the server's timed events.
+# A team mission on the bundled team arena (or MAP): N vehicles (1 or 2 on the team arena;
+# as many as MAP has start poses) in one SITL world, the allocation server, one flight process
+# per vehicle. Prints the server's timed events.
 # Usage: scripts/team_mission.sh N [team server options, e.g. --allocator matching]
 # Environment: PROFILE=release builds and runs the release binaries; FLIGHT_ARGS are passed
-# to every flight process (e.g. FLIGHT_ARGS="--policy runs/c1/best/manifest.json").
+# to every flight process (e.g. FLIGHT_ARGS="--policy runs/c1/best/manifest.json"); MAP
+# another map (e.g. a layout from `sar team-copy --save-layouts DIR`); KILL_AFTER_S kills the
+# last vehicle's flight process that many seconds in (a vehicle failing mid-mission).
 set -euo pipefail
 cd "$(dirname "$0")/.."
 N=${1:-2}; shift || true
@@ -14,7 +17,7 @@ else
   cargo build -q -p launcher -p flight -p team
 fi
 B=target/$PROFILE
-M=world/maps/team_arena.toml
+M=${MAP:-world/maps/team_arena.toml}
 OUT=$(mktemp -d)
 ids=$(seq -s, 51 $((50 + N)))
 $B/sar sitl --instance 50 --vehicles "$N" --map $M 2>"$OUT/sitl.err" &
@@ -30,7 +33,10 @@ for k in $(seq 1 "$N"); do
     >"$OUT/v$id.out" 2>"$OUT/v$id.err" &
   flights+=($!)
 done
-for p in "${flights[@]}"; do wait "$p" || echo "a flight process failed (see $OUT)"; done
+if [ -n "${KILL_AFTER_S:-}" ]; then
+  (sleep "$KILL_AFTER_S"; kill -KILL "${flights[-1]}" 2>/dev/null && echo "killed vehicle $((50 + N))'s flight process at ${KILL_AFTER_S} s") &
+fi
+for p in "${flights[@]}"; do wait "$p" || echo "a flight process ended with an error or was killed (see $OUT)"; done
 wait $server || true
 kill -TERM $sitl; wait $sitl || true
 grep "t=" "$OUT/server.err"

@@ -193,6 +193,10 @@ enum Cmd {
         /// every one with a crash or a missed priority task.
         #[arg(long, value_name = "DIR")]
         plots: Option<PathBuf>,
+        /// Also write each episode's layout as a map file into this directory (to fly it with
+        /// `sar sitl --vehicles N` and the flight processes: `scripts/team_mission.sh`).
+        #[arg(long, value_name = "DIR")]
+        save_layouts: Option<PathBuf>,
     },
     /// Compare a flight log's altitude with a SITL truth log (`sitl --truth-log`).
     AltitudeReport {
@@ -555,12 +559,13 @@ fn run(cli: Cli) -> anyhow::Result<bool> {
             separation_m,
             json,
             plots,
+            save_layouts,
         } => team_copy(
             &config,
             &guidance,
             (episodes, seed, vehicles, separation_m),
             json.as_deref(),
-            plots.as_deref(),
+            (plots.as_deref(), save_layouts.as_deref()),
         ),
         Cmd::Sitl { args } => sitl::cli::run(args).map(|()| true),
     }
@@ -589,7 +594,7 @@ fn team_copy(
     guidance: &str,
     (episodes, seed, vehicles, separation_m): (u64, u64, u8, f64),
     json: Option<&Path>,
-    plots: Option<&Path>,
+    (plots, save_layouts): (Option<&Path>, Option<&Path>),
 ) -> anyhow::Result<bool> {
     let tc = train::trainer::TrainConfig::from_file(config)?;
     let flight_config = Config::bundled()?;
@@ -606,6 +611,14 @@ fn team_copy(
         separation_m,
         ..Default::default()
     };
+    if let Some(dir) = save_layouts {
+        std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
+        for k in 0..episodes {
+            let w = train::team_copy::layout(seed + k, usize::from(vehicles))?;
+            let p = dir.join(format!("layout_{}.toml", seed + k));
+            std::fs::write(&p, w.to_toml()).with_context(|| format!("writing {}", p.display()))?;
+        }
+    }
     let policy = learned_guidance(guidance)?;
     let params = train::trainer::apf_params(&flight_config);
     let all = match &policy {

@@ -401,8 +401,8 @@ impl std::fmt::Display for TeamScore {
         };
         write!(
             f,
-            "{} episodes ({} with a failure): priority task {}/{} ({:.0} %), all tasks {}/{} \
-             ({:.0} %); with a failure: priority {}/{}, all {}/{}; {} crashed vehicles; \
+            "{} episodes ({} with a failure): priority task {}/{} ({:.1} %), all tasks {}/{} \
+             ({:.1} %); with a failure: priority {}/{}, all {}/{}; {} crashed vehicles; \
              {:.1} s mean to all tasks",
             self.episodes,
             self.with_failure,
