@@ -294,7 +294,7 @@ impl Outputs for Live<'_> {
     ) -> Option<usize> {
         let n = self.mates?.snapshot(now_ns, MATE_MAX_AGE_NS, out);
         // Replay needs what each decision knew.
-        self.log.log(LogRecord::TeamMates {
+        self.log.log_sample(SampleRecord::TeamMates {
             tick,
             t_ns: now_ns,
             count: n as u8,

@@ -333,7 +333,7 @@ impl Outputs for Collect<'_> {
         let logged = self.mates.get(&tick)?;
         let n = logged.len().min(MAX_MATES);
         out[..n].copy_from_slice(&logged[..n]);
-        self.log(LogRecord::TeamMates {
+        self.sample(SampleRecord::TeamMates {
             tick,
             t_ns: now_ns,
             count: n as u8,

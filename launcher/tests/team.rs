@@ -226,6 +226,10 @@ fn two_vehicles_share_the_tasks_fly_home_and_land_together() {
         let report = check_mcap(log, &["--min-duration", "10"]);
         let duration_s = report["duration_s"].as_f64().expect("duration");
         assert!(duration_s < 300.0, "log spans {duration_s} s");
+        // The team-mate's relayed state, one record per guiding decision (10 s or more at
+        // 50 Hz), decoded by the independent reader like every message.
+        let mates = report["counts"]["/team/mates"].as_u64().unwrap_or(0);
+        assert!(mates > 500, "/team/mates records: {mates}");
         let out = Command::new(flight_bin())
             .args(["replay", log])
             .output()

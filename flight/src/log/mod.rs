@@ -74,18 +74,6 @@ pub enum LogRecord {
         /// Its waypoints.
         waypoints: Vec<Waypoint>,
     },
-    /// The team-mates' states the decision at `tick` took (a fixed array: the loop does not
-    /// allocate), the first `count` current.
-    TeamMates {
-        /// Decision number.
-        tick: u64,
-        /// The decision's time, ns.
-        t_ns: u64,
-        /// How many of `mates` are current.
-        count: u8,
-        /// Positions and velocities, local NED.
-        mates: [policy::obs::MoverNed; team::mates::MAX_MATES],
-    },
     /// The estimate, at `t_ns`.
     Estimate(u64, EstState),
     /// The altitude estimate beside SLAM's own z, stamped on the sensors' clock.
@@ -153,6 +141,18 @@ pub enum SampleRecord {
     DepthForward(u64, DepthImage),
     /// A downward depth image, with its arrival time.
     DepthDown(u64, DepthImage),
+    /// The team-mates' states the decision at `tick` took (a fixed array: the loop does not
+    /// allocate; on the samples' queue, as large as it is), the first `count` current.
+    TeamMates {
+        /// Decision number.
+        tick: u64,
+        /// The decision's time, ns.
+        t_ns: u64,
+        /// How many of `mates` are current.
+        count: u8,
+        /// Positions and velocities, local NED.
+        mates: [policy::obs::MoverNed; team::mates::MAX_MATES],
+    },
 }
 
 /// A setpoint the loop sent and why.
@@ -544,6 +544,22 @@ impl Channels {
     /// Encodes and writes one large sample (and its Foxglove view).
     fn write_sample(&mut self, rec: &SampleRecord) {
         match rec {
+            SampleRecord::TeamMates {
+                tick,
+                t_ns,
+                count,
+                mates,
+            } => {
+                let current = &mates[..usize::from(*count).min(mates.len())];
+                self.mates.log_with_time(
+                    &schema::TeamMates {
+                        tick: *tick,
+                        pos_ned_m: current.iter().flat_map(|m| m.pos_ned_m).collect(),
+                        vel_ned_m_s: current.iter().flat_map(|m| m.vel_ned_m_s).collect(),
+                    },
+                    *t_ns,
+                );
+            }
             SampleRecord::Scan(t, s) => {
                 let n = (s.count as usize).min(s.ranges_m.len());
                 let ranges = &s.ranges_m[..n];
@@ -650,22 +666,6 @@ impl Channels {
                 },
                 *t_ns,
             ),
-            LogRecord::TeamMates {
-                tick,
-                t_ns,
-                count,
-                mates,
-            } => {
-                let current = &mates[..usize::from(*count).min(mates.len())];
-                self.mates.log_with_time(
-                    &schema::TeamMates {
-                        tick: *tick,
-                        pos_ned_m: current.iter().flat_map(|m| m.pos_ned_m).collect(),
-                        vel_ned_m_s: current.iter().flat_map(|m| m.vel_ned_m_s).collect(),
-                    },
-                    *t_ns,
-                );
-            }
             LogRecord::Leg {
                 tick,
                 t_ns,
@@ -1069,7 +1069,8 @@ impl Drop for FlightLog {
 /// Records the channel holds: 50 ms of a flight's records (about 30) many times over; a record
 /// can be 14 KiB (a depth image), so not more.
 const LOG_QUEUE: usize = 256;
-/// Large samples the second queue holds: 50 ms of them (about 4) many times over.
+/// Large samples the second queue holds: 50 ms of them (about 4; 6 with the team-mates of a
+/// team mission) many times over.
 const SAMPLE_QUEUE: usize = 64;
 /// How often the logger thread drains the channel.
 const DRAIN_PERIOD: Duration = Duration::from_millis(50);
