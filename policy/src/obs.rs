@@ -315,6 +315,19 @@ pub fn mlp37(o: &Observation, out: &mut [f32; MLP37_LEN]) {
 mod tests {
     use super::*;
 
+    /// A full 72-sector sweep with every return at `range_m`.
+    fn ring_scan(range_m: f32) -> LidarScan {
+        let mut scan = LidarScan {
+            angle_increment_rad: std::f32::consts::TAU / 72.0,
+            range_min_m: 0.1,
+            range_max_m: 12.0,
+            count: 72,
+            ..LidarScan::default()
+        };
+        scan.ranges_m[..72].fill(range_m);
+        scan
+    }
+
     #[test]
     fn goal_geometry_and_scan_sectors() {
         let est = EstState {
@@ -325,14 +338,7 @@ mod tests {
         let r = GuidanceRef {
             goal_ned_m: [3.0, 0.0, -2.0],
         };
-        let mut scan = LidarScan {
-            angle_increment_rad: std::f32::consts::TAU / 72.0,
-            range_min_m: 0.1,
-            range_max_m: 12.0,
-            count: 72,
-            ..LidarScan::default()
-        };
-        scan.ranges_m[..72].fill(10.0);
+        let mut scan = ring_scan(10.0);
         scan.ranges_m[18] = 0.9; // 90 degrees right
         let mut o = Observation::default();
         build(&est, &r, Some(&scan), None, Action::default(), &[], &mut o);
@@ -366,14 +372,7 @@ mod tests {
             mover(0.0, 9.0),      // 9 m ahead
             mover(3.0, 0.0),      // 3 m north: left
         ];
-        let mut scan = LidarScan {
-            angle_increment_rad: std::f32::consts::TAU / 72.0,
-            range_min_m: 0.1,
-            range_max_m: 12.0,
-            count: 72,
-            ..LidarScan::default()
-        };
-        scan.ranges_m[..72].fill(10.0);
+        let mut scan = ring_scan(10.0);
         scan.ranges_m[18] = 0.9; // right
         scan.ranges_m[19] = 1.0; // right again: the same obstacle
         scan.ranges_m[54] = 2.4; // left

@@ -151,32 +151,25 @@ impl BatchNet {
         role: Role,
         uniform: &mut dyn FnMut(f64, f64) -> f64,
     ) -> Result<Self, BatchError> {
-        let (leaky_relu_slope, batch_norm, bn_eps, depth, lidar, state, fusion) = match arch {
-            Architecture::SarActor {
-                leaky_relu_slope,
-                batch_norm,
-                bn_eps,
-                depth,
-                lidar,
-                state,
-                fusion,
-            } => (
-                leaky_relu_slope,
-                batch_norm,
-                bn_eps,
-                depth,
-                lidar,
-                state,
-                fusion,
-            ),
-            Architecture::Mlp {
-                input,
-                hidden,
-                output,
-            } => return Self::mlp(*input, hidden, *output, role, uniform),
-            Architecture::FuzzyRules { .. } => {
-                return Err(BatchError::Unsupported("got a fuzzy rule base"))
-            }
+        if let Architecture::Mlp {
+            input,
+            hidden,
+            output,
+        } = arch
+        {
+            return Self::mlp(*input, hidden, *output, role, uniform);
+        }
+        let Architecture::SarActor {
+            leaky_relu_slope,
+            batch_norm,
+            bn_eps,
+            depth,
+            lidar,
+            state,
+            fusion,
+        } = arch
+        else {
+            return Err(BatchError::Unsupported("got a fuzzy rule base"));
         };
         // The backward pass reads the LeakyReLU's derivative from the sign of its output.
         if !(*leaky_relu_slope > 0.0 && *leaky_relu_slope <= 1.0) {
