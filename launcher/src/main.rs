@@ -181,9 +181,10 @@ enum Cmd {
         /// Vehicles (and tasks) per layout.
         #[arg(long, default_value_t = 3, value_parser = clap::value_parser!(u8).range(2..=8))]
         vehicles: u8,
-        /// The dispatcher's separation between legs, metres, as `team server` uses it; 0 gives
-        /// every vehicle its leg at once (the swarm paper's test: only the guidance keeps them
-        /// apart).
+        /// The dispatcher's separation, metres, as `team server` uses it (a way home that would
+        /// pass this close to another vehicle's active leg waits; legs to tasks never do); 0
+        /// lets every way home go at once too (the swarm paper's test: only the guidance keeps
+        /// them apart).
         #[arg(long, default_value_t = 1.0)]
         separation_m: f64,
         /// Also write every episode and the totals as JSON here.
@@ -718,8 +719,10 @@ fn validate(
     let flight_config = Config::bundled()?;
     let mut env = train::env::EnvConfig {
         reward: train::reward::RewardKind::Distance { per_metre: 0.0 },
-        // The command line's, not the training config's: scores compare on the same arenas.
+        // The command line's, not the training config's: scores compare on the same arenas,
+        // among the same movers (ones that never stop).
         moving_obstacles,
+        mover_pause_s: 0.0,
         ..tc.env_config(&flight_config)
     };
     if let Some(hz) = decision_hz {

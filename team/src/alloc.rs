@@ -135,11 +135,16 @@ impl Allocator for Matching {
 
 /// The exact solver's plan, followed step by step: each idle vehicle takes the next task of
 /// its planned route that is still open. Once its route is used up it takes the nearest open
-/// task that no live vehicle's plan holds (tasks of a failed vehicle), or waits.
+/// task that no live vehicle's plan holds (tasks of a failed vehicle), or waits; after a
+/// failure the plan no longer holds, and it takes the nearest open task whoever's plan it is in
+/// (a vehicle the plan left idle would otherwise wait at its start while the survivors fly
+/// the failed one's share).
 #[derive(Debug, Clone)]
 pub struct Planned {
     routes: Vec<Vec<usize>>,
     name: &'static str,
+    /// A vehicle has failed since the plan was made.
+    stale: bool,
 }
 
 impl Planned {
@@ -151,6 +156,7 @@ impl Planned {
         Ok(Self {
             routes: exact(g, starts, tasks)?.routes,
             name: "plan",
+            stale: false,
         })
     }
 
@@ -159,6 +165,7 @@ impl Planned {
         Self {
             routes: crate::heuristic::plan(g, starts, tasks).routes,
             name: "insertion",
+            stale: false,
         }
     }
 
@@ -173,6 +180,7 @@ impl Planned {
         Self {
             routes: crate::gat::plan(gat, g, starts, tasks, samples, 1).routes,
             name: "gat-plan",
+            stale: false,
         }
     }
 }
@@ -185,6 +193,7 @@ impl Allocator for Planned {
         if let Some(r) = self.routes.get_mut(v) {
             r.clear();
         }
+        self.stale = true;
     }
     fn assign(
         &mut self,
@@ -200,13 +209,16 @@ impl Allocator for Planned {
                     .routes
                     .get(v)
                     .and_then(|r| r.iter().find(|t| left.contains(t)).copied());
-                let routes = &self.routes;
-                let pick = planned.or_else(|| {
+                let (routes, stale) = (&self.routes, self.stale);
+                let nearest = |free: &dyn Fn(usize) -> bool| {
                     left.iter()
                         .copied()
-                        .filter(|t| !routes.iter().any(|r| r.contains(t)))
+                        .filter(|&t| free(t))
                         .min_by(|&a, &b| g.cost(at, a).total_cmp(&g.cost(at, b)))
-                });
+                };
+                let pick = planned
+                    .or_else(|| nearest(&|t| !routes.iter().any(|r| r.contains(&t))))
+                    .or_else(|| if stale { nearest(&|_| true) } else { None });
                 if let Some(t) = pick {
                     left.retain(|&o| o != t);
                 }
@@ -580,6 +592,32 @@ mod tests {
             });
             assert!((got - best).abs() < 1e-9, "{got} vs {best}");
         }
+    }
+
+    #[test]
+    fn after_a_failure_a_vehicle_the_plan_left_idle_takes_a_planned_task() {
+        let w = world::World::from_file(
+            &std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("layouts/demonstration.toml"),
+        )
+        .expect("layout");
+        let g = WaypointGraph::from_world(&w, &crate::graph::GraphConfig::default(), 1.5)
+            .expect("graph");
+        let (t, s) = (g.tasks(), g.starts());
+        // Vehicle 0 has nothing planned; vehicle 1 plans two tasks, vehicle 2 one.
+        let mut p = Planned {
+            routes: vec![vec![], vec![t[0], t[1]], vec![t[2]]],
+            name: "plan",
+            stale: false,
+        };
+        let idle = [(0, s[0])];
+        // Vehicle 1 flies to t[0]; t[1] is open but planned for it: vehicle 0 leaves it.
+        assert_eq!(p.assign(&g, &idle, &[t[1]], &[]), vec![(0, None)]);
+        // Vehicle 2 fails: the plan is stale, and vehicle 0 helps with what is left.
+        p.vehicle_failed(2);
+        assert_eq!(p.assign(&g, &idle, &[t[1]], &[]), vec![(0, Some(t[1]))]);
+        // The failed vehicle's own task (planned for nobody now) goes before another's.
+        let got = p.assign(&g, &idle, &[t[1], t[2]], &[]);
+        assert_eq!(got, vec![(0, Some(t[2]))]);
     }
 
     fn permute(p: &mut [usize; 5], k: usize, f: &mut dyn FnMut(&[usize; 5])) {

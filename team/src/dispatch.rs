@@ -5,9 +5,13 @@
 //!   is one decision step) and the answer is the path to the chosen task node, intermediate
 //!   waypoints included. With no task left, the answer is the path back to the vehicle's
 //!   start, ending in a landing (or, for synchronised delivery, in a hover there).
-//! - Paths must not conflict: a path that passes within `separation_m` of another vehicle's
-//!   active path, or of where another vehicle hovers, is not issued; the vehicle is told to
-//!   wait and asks again.
+//! - The way home yields: a path home that passes within `separation_m` of another vehicle's
+//!   active path is not issued; the vehicle is told to wait (hovering where its last task
+//!   was) and asks again. A leg to a task is never held: the vehicle would hover where it is
+//!   (at its start, or at the task it just finished), which is often in the way of the leg it
+//!   waits for, and both would then wait until the mission's time is up; a task is also what
+//!   is urgent, the way home is not. Flying past a team-mate is the onboard guidance's and
+//!   safety layer's job (they see team-mates as obstacles).
 //! - Failure: the failed vehicle's task goes back to the pool. Tasks have priorities (map
 //!   order: earlier is more urgent); if the failed task outranks the lowest-priority task a
 //!   live vehicle is flying to, that vehicle is re-tasked to the failed one from where it is,
@@ -39,7 +43,7 @@ pub struct Leg {
 pub enum Answer {
     /// Fly this leg.
     Fly(Leg),
-    /// Nothing can be issued now (tasks all held, or the path would conflict); ask again.
+    /// Nothing can be issued now (tasks all held, or the way home would conflict); ask again.
     Wait,
     /// Done: already home.
     Done,
@@ -321,7 +325,7 @@ impl Dispatcher {
             return Answer::Wait;
         };
         let path = self.graph.path(at, task).to_vec();
-        if !self.open.contains(&task) || self.conflicts(v, &path) {
+        if !self.open.contains(&task) {
             return Answer::Wait;
         }
         self.open.retain(|&t| t != task);
@@ -376,14 +380,11 @@ impl Dispatcher {
         }
     }
 
-    /// Sends vehicle `w` from where it is to `task`; false when its position is unknown, no
-    /// clear route exists or the route conflicts.
+    /// Sends vehicle `w` from where it is to `task` (a task leg: never held, as in
+    /// [`Dispatcher::request`]); None when its position is unknown or no clear route exists.
     fn retask(&mut self, w: usize, task: usize) -> Option<Leg> {
         let from = self.positions.get(w).copied().flatten()?;
         let path = self.graph.route_from(from, task)?;
-        if self.conflicts(w, &path) {
-            return None;
-        }
         let leg = self.leg_of(&path, task, Some(task));
         self.flown_m[w] += path_length(&path);
         self.state[w] = VehicleState::ToTask { task, path };
@@ -418,7 +419,7 @@ impl Dispatcher {
 
     /// Tasks in the pool that nobody will ask for (every live vehicle is on its way home or
     /// hovering there): the nearest such vehicle goes back for the first. Called after a
-    /// failure and periodically, since a refused re-tasking (no route, a conflict) may succeed
+    /// failure and periodically, since a refused re-tasking (no route) may succeed
     /// later.
     pub fn rescue_open_tasks(&mut self) -> Option<(usize, Leg)> {
         let lost = *self.open.first()?;
@@ -628,6 +629,34 @@ mod tests {
         assert!(matches!(d.request(0), Answer::Fly(l) if l.task.is_none()));
         d.reached(0);
         assert!(d.finished());
+    }
+
+    #[test]
+    fn a_task_leg_is_never_held_and_the_way_home_yields() {
+        let mut d = dispatcher();
+        // A separation no two paths keep: every path conflicts with every other.
+        d.separation_m = 100.0;
+        let (Answer::Fly(a), Answer::Fly(b)) = (d.request(0), d.request(1)) else {
+            panic!("both get a task at once: {d:?}");
+        };
+        assert!(a.task.is_some() && b.task.is_some());
+        // Vehicle 0 does every task left while vehicle 1 still flies to its first.
+        d.reached(0);
+        while let Answer::Fly(l) = d.request(0) {
+            assert!(
+                l.task.is_some(),
+                "no way home while vehicle 1 flies a task leg"
+            );
+            d.reached(0);
+        }
+        assert_eq!(d.request(0), Answer::Wait, "the way home waits");
+        d.reached(1);
+        // Vehicle 1 is at its task now, not on a path: vehicle 0 goes home, then vehicle 1
+        // waits for it to land.
+        assert!(matches!(d.request(0), Answer::Fly(l) if l.land_at_end));
+        assert_eq!(d.request(1), Answer::Wait);
+        d.reached(0);
+        assert!(matches!(d.request(1), Answer::Fly(l) if l.land_at_end));
     }
 
     #[test]

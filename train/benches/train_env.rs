@@ -27,6 +27,7 @@ fn main() {
         altitude: c.altitude,
         shaping: train::reward::Shaping::default(),
         moving_obstacles: 0,
+        mover_pause_s: 0.0,
     };
     let world = World::default_arena();
     let t = Instant::now();

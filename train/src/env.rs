@@ -111,6 +111,9 @@ pub struct EnvConfig {
     /// drawn from the sensors' seed; `[run] moving_obstacles`, `sar validate
     /// --moving-obstacles`); 0 for none.
     pub moving_obstacles: usize,
+    /// Longest hover of a moving obstacle at each point it reaches, seconds (each draws
+    /// 0..this; `[run] mover_pause_s`); 0: they never stop.
+    pub mover_pause_s: f64,
 }
 
 /// Why an environment could not be made or reset.
@@ -294,6 +297,7 @@ impl TrainEnv {
             let movers = MovingObstacles::new(
                 &env.sim.world,
                 env.config.moving_obstacles,
+                env.config.mover_pause_s,
                 f64::from(env.config.takeoff_height_m),
                 at,
                 MOVER_START_CLEARANCE_M,
@@ -526,6 +530,7 @@ mod tests {
             altitude: c.altitude,
             shaping: crate::reward::Shaping::default(),
             moving_obstacles: 0,
+            mover_pause_s: 0.0,
         }
     }
 

@@ -14,6 +14,8 @@ const PATH_CLEARANCE_M: f64 = 0.5;
 const PATH_CHECK_STEP_M: f64 = 0.25;
 /// Tries at a new free target before a mover waits where it is for this step.
 const TARGET_TRIES: usize = 16;
+/// Chance that a mover hovers at a point it reaches (for up to its longest pause).
+const PAUSE_CHANCE: f64 = 0.5;
 
 /// The moving obstacles of one environment.
 #[derive(Debug, Clone)]
@@ -24,6 +26,10 @@ pub struct MovingObstacles {
     pos_ned_m: Vec<Vector3<f64>>,
     target_ned_m: Vec<Vector3<f64>>,
     speed_m_s: Vec<f64>,
+    /// Hover time left at the current point, seconds.
+    pause_left_s: Vec<f64>,
+    /// Longest hover at a reached point, seconds.
+    max_pause_s: f64,
     rng: Rng,
     lo: [f64; 2],
     hi: [f64; 2],
@@ -33,10 +39,11 @@ impl MovingObstacles {
     /// `count` movers in `world` with their feet at `height_m` (up), where a team-mate flying
     /// at that height has its body origin (its box then spans the LiDAR's height), each
     /// starting at least `keep_clear_m` from `clear_of_ned_m` (the vehicle), at 0.2-0.6 m/s,
-    /// drawn from `seed`.
+    /// hovering for up to `max_pause_s` at half the points they reach, drawn from `seed`.
     pub fn new(
         world: &World,
         count: usize,
+        max_pause_s: f64,
         height_m: f64,
         clear_of_ned_m: Vector3<f64>,
         keep_clear_m: f64,
@@ -61,6 +68,12 @@ impl MovingObstacles {
             pos_ned_m: Vec::with_capacity(count),
             target_ned_m: Vec::with_capacity(count),
             speed_m_s: Vec::with_capacity(count),
+            pause_left_s: vec![0.0; count],
+            max_pause_s: if max_pause_s.is_finite() {
+                max_pause_s.max(0.0)
+            } else {
+                0.0
+            },
             rng: Rng::new(seed ^ 0x00B5_7AC1E5),
             lo,
             hi,
@@ -101,8 +114,8 @@ impl MovingObstacles {
             let (p, t) = (self.pos_ned_m[i], self.target_ned_m[i]);
             let d = t - p;
             let left = d.norm();
-            // Waiting at its target: still until a new one is drawn at the next step.
-            let v = if left > 1e-9 {
+            // Waiting at its target or hovering: still.
+            let v = if left > 1e-9 && self.pause_left_s[i] <= 0.0 {
                 d * (self.speed_m_s[i] / left)
             } else {
                 Vector3::zeros()
@@ -121,10 +134,15 @@ impl MovingObstacles {
             let d = t - p;
             let left = d.norm();
             let stride = self.speed_m_s[i] * dt_s;
-            if left <= stride {
+            if self.pause_left_s[i] > 0.0 {
+                self.pause_left_s[i] -= dt_s;
+            } else if left <= stride {
                 self.pos_ned_m[i] = t;
                 if let Some(next) = self.reachable_target(t) {
                     self.target_ned_m[i] = next;
+                }
+                if self.max_pause_s > 0.0 && self.rng.uniform(0.0, 1.0) < PAUSE_CHANCE {
+                    self.pause_left_s[i] = self.rng.uniform(0.0, self.max_pause_s);
                 }
             } else {
                 self.pos_ned_m[i] = p + d * (stride / left);
@@ -183,8 +201,8 @@ mod tests {
     fn movers_fly_through_free_space_and_repeat_per_seed() {
         let world = World::default_arena();
         let start = Vector3::new(0.0, 0.0, -1.5);
-        let mut a = MovingObstacles::new(&world, 3, 1.5, start, 2.5, 7);
-        let mut b = MovingObstacles::new(&world, 3, 1.5, start, 2.5, 7);
+        let mut a = MovingObstacles::new(&world, 3, 0.0, 1.5, start, 2.5, 7);
+        let mut b = MovingObstacles::new(&world, 3, 0.0, 1.5, start, 2.5, 7);
         assert_eq!(a.positions_ned_m().len(), 3);
         for p in a.positions_ned_m() {
             assert!(horizontal(p, &start) >= 2.5, "starts clear of the vehicle");
@@ -217,11 +235,45 @@ mod tests {
             assert!(*t <= 0.6 * 60.0 + 1e-6, "mover {i} too fast: {t} m");
         }
         assert_ne!(first, a.positions_ned_m(), "they moved");
-        let c = MovingObstacles::new(&world, 3, 1.5, start, 2.5, 8);
+        let c = MovingObstacles::new(&world, 3, 0.0, 1.5, start, 2.5, 8);
         assert_ne!(
             c.positions_ned_m(),
             &first[..],
             "another seed, other movers"
         );
+    }
+
+    #[test]
+    fn pausing_movers_hover_still_at_some_points_and_move_on() {
+        let world = World::default_arena();
+        let start = Vector3::new(0.0, 0.0, -1.5);
+        let mut m = MovingObstacles::new(&world, 3, 5.0, 1.5, start, 2.5, 7);
+        let mut w = world.clone();
+        let (mut still, mut moving, mut travelled) = (0, 0, 0.0);
+        let mut states = Vec::new();
+        for _ in 0..(120.0 / 0.02) as usize {
+            let before: Vec<Vector3<f64>> = m.positions_ned_m().to_vec();
+            m.states(&mut states);
+            m.step(&mut w, 0.02);
+            for (i, p) in m.positions_ned_m().iter().enumerate() {
+                let d = (p - before[i]).norm();
+                travelled += d;
+                let v = states[i].vel_ned_m_s;
+                let speed = v.iter().map(|x| x * x).sum::<f32>().sqrt();
+                if d == 0.0 {
+                    still += 1;
+                    // A hovering mover says so in its state (as a hovering team-mate would).
+                    assert_eq!(speed, 0.0, "mover {i} still but reports {v:?}");
+                } else {
+                    moving += 1;
+                }
+            }
+        }
+        // 3 movers x 6000 steps: hovers take a visible share, and they still get about.
+        assert!(
+            still > 600 && moving > 3000,
+            "still {still}, moving {moving}"
+        );
+        assert!(travelled > 15.0, "{travelled} m");
     }
 }

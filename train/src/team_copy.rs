@@ -48,9 +48,9 @@ pub struct TeamCopyConfig {
     pub max_s: f64,
     /// A failure happens at a time drawn in this range, seconds after the start.
     pub fail_between_s: (f64, f64),
-    /// The dispatcher's separation between legs, metres (`team server`'s is 1 m: a leg that
-    /// passes that close to another's waits). 0: every vehicle gets its leg at once, and
-    /// only the guidance keeps them apart, as in the swarm paper.
+    /// The dispatcher's separation, metres (`team server`'s is 1 m: a way home that passes
+    /// that close to another vehicle's active leg waits; legs to tasks never do). 0: every
+    /// leg goes at once, and only the guidance keeps the vehicles apart, as in the swarm paper.
     pub separation_m: f64,
 }
 

@@ -132,6 +132,11 @@ pub struct RunConfig {
     /// flying about the arena at 0.2-0.6 m/s); 0 for none. Validation flies without them.
     #[serde(default)]
     pub moving_obstacles: usize,
+    /// Longest hover of a moving obstacle at each point it reaches, seconds (0: they never
+    /// stop). Team-mates hover (at a task, waiting for a leg, waiting for each other); a
+    /// policy that only ever met obstacles that move on learns to wait for them.
+    #[serde(default)]
+    pub mover_pause_s: f64,
 }
 
 fn default_algo() -> String {
@@ -254,6 +259,9 @@ impl TrainConfig {
         if r.moving_obstacles > 8 {
             return bad("run.moving_obstacles", "must be 0..=8");
         }
+        if !(r.mover_pause_s.is_finite() && (0.0..=60.0).contains(&r.mover_pause_s)) {
+            return bad("run.mover_pause_s", "must be in [0, 60]");
+        }
         if !(r.updates_per_state.is_finite() && (0.0..=16.0).contains(&r.updates_per_state)) {
             return bad("run.updates_per_state", "must be in [0, 16]");
         }
@@ -371,6 +379,7 @@ impl TrainConfig {
                 progress_per_metre: self.env.progress_per_metre,
             },
             moving_obstacles: self.run.moving_obstacles,
+            mover_pause_s: self.run.mover_pause_s,
         }
     }
 }

@@ -65,6 +65,7 @@ fn smoke_config() -> TrainConfig {
             randomise: true,
             randomise_latency: true,
             moving_obstacles: 2,
+            mover_pause_s: 5.0,
         },
         env: EnvSection {
             decision_hz: 10.0,
@@ -462,13 +463,20 @@ fn the_committed_config_spells_out_the_learners_defaults() {
     let mut same = m.clone();
     same.run.moving_obstacles = 0;
     assert_eq!(same, committed);
-    // The team-copy policy's config: the moving-obstacles one over the mlp37 observation.
+    // The team-copy policy's config: the moving-obstacles one over the mlp37 observation,
+    // its movers hovering at times.
     let mlp = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("config/mlp37.toml");
     let mlp = TrainConfig::from_file(&mlp).expect("the mlp37 config");
     assert_eq!(mlp.run.arch, "mlp37");
+    assert_eq!(m.run.mover_pause_s, 0.0);
+    assert!(mlp.run.mover_pause_s > 0.0);
     let mut same = mlp.clone();
     same.run.arch = m.run.arch.clone();
+    same.run.mover_pause_s = 0.0;
     assert_eq!(same, m);
+    let mut bad = mlp.clone();
+    bad.run.mover_pause_s = f64::NAN;
+    assert!(bad.check().is_err());
     // An mlp trains with TD3 or SAC; the others keep the three-branch rows and refuse it.
     let arch = variant("mlp37").expect("mlp37");
     for algo in ["td3", "sac", "ppo", "ddqn", "fuzzy"] {
@@ -540,4 +548,29 @@ fn every_learner_checkpoint_round_trips() {
         let short = |n: &str| if n == state[0].0 { None } else { get(n) };
         assert!(b.restore(1, &short).is_err(), "{algo}");
     }
+}
+
+/// The committed team policy (`policy/weights/mlp37_td3`, `sar train --config
+/// train/config/mlp37.toml`) flies a team: three copies on a team layout in lockstep, each
+/// seeing the others as moving obstacles, do every task without touching anything, and the
+/// two survivors of a failure still do the most urgent one.
+#[test]
+fn the_committed_team_policy_flies_a_team_layout() {
+    let root = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("..");
+    let loaded = policy::net::load(&root.join("policy/weights/mlp37_td3/manifest.json"))
+        .expect("the committed team policy");
+    let flight = Config::bundled().expect("config");
+    // As `sar team-copy` flies it: its default episode settings.
+    let cfg = TrainConfig::from_file(&root.join("train/config/train.toml")).expect("config");
+    let env = train::env::EnvConfig {
+        reward: train::reward::RewardKind::Distance { per_metre: 0.0 },
+        ..cfg.env_config(&flight)
+    };
+    let make = || policy::net::PolicyGuidance::new(loaded.clone()).expect("flyable");
+    let tc = train::team_copy::TeamCopyConfig::default();
+    let calm = train::team_copy::episode(5_000_000, env, tc, false, &make).expect("episode");
+    assert!(calm.all_reached && calm.collisions == 0, "{calm:?}");
+    let hurt = train::team_copy::episode(5_000_001, env, tc, true, &make).expect("episode");
+    assert!(hurt.failed.is_some(), "{hurt:?}");
+    assert!(hurt.priority_reached && hurt.collisions == 0, "{hurt:?}");
 }
