@@ -77,6 +77,10 @@ enum Cmd {
         /// point) and all land together when all are there.
         #[arg(long)]
         sync_landing: bool,
+        /// A way home that would pass this close to another vehicle's active leg waits,
+        /// metres (legs to tasks never wait); 0 issues every leg at once.
+        #[arg(long, default_value_t = 1.0)]
+        separation_m: f64,
         /// MAVLink 2 signing key file (64 hex digits, mode 600): sign everything sent, refuse
         /// unsigned, wrongly signed and replayed frames (README "Signing").
         #[arg(long, value_name = "FILE")]
@@ -145,6 +149,7 @@ fn main() -> anyhow::Result<()> {
             gat,
             silence_s,
             sync_landing,
+            separation_m,
             key,
         } => {
             // Refused before anything starts: a key others can read is no secret.
@@ -169,6 +174,10 @@ fn main() -> anyhow::Result<()> {
                 silence_s.is_finite() && silence_s > 0.0,
                 "--silence-s must be positive"
             );
+            anyhow::ensure!(
+                separation_m.is_finite() && (0.0..=10.0).contains(&separation_m),
+                "--separation-m must be in [0, 10]"
+            );
             let starts = starts[..vehicles.len()].to_vec();
             let alloc: Box<dyn team::alloc::Allocator + Send> = match allocator.as_str() {
                 "greedy" => Box::new(team::alloc::Greedy),
@@ -188,7 +197,7 @@ fn main() -> anyhow::Result<()> {
                         .context("--allocator plan (use greedy, auction or matching)")?,
                 ),
             };
-            let dispatcher = team::dispatch::Dispatcher::new(g, starts, alloc, 1.0)
+            let dispatcher = team::dispatch::Dispatcher::new(g, starts, alloc, separation_m)
                 .with_sync_landing(sync_landing);
             let rt = tokio::runtime::Builder::new_current_thread()
                 .enable_all()
