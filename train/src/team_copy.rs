@@ -510,6 +510,10 @@ mod tests {
         // The failed vehicle's urgent task is taken over and reached. (Not every task: here
         // the two survivors meet face to face on the way to the last and stall.)
         assert!(hurt.retasked >= 1 && hurt.priority_reached, "{hurt:?}");
+        // On another layout the re-tasked survivors reach every task, the failed one's too.
+        let taken = episode(5_000_005, env(), cfg, true, &make).expect("episode");
+        assert!(taken.failed.is_some() && taken.retasked >= 1, "{taken:?}");
+        assert!(taken.all_reached, "{taken:?}");
         let again = episode(5_000_001, env(), cfg, true, &make).expect("episode");
         assert_eq!(hurt, again, "an episode repeats from its seed");
     }
