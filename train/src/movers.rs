@@ -68,7 +68,7 @@ impl MovingObstacles {
             pos_ned_m: Vec::with_capacity(count),
             target_ned_m: Vec::with_capacity(count),
             speed_m_s: Vec::with_capacity(count),
-            pause_left_s: vec![0.0; count],
+            pause_left_s: Vec::with_capacity(count),
             max_pause_s: if max_pause_s.is_finite() {
                 max_pause_s.max(0.0)
             } else {
@@ -96,6 +96,7 @@ impl MovingObstacles {
             m.target_ned_m.push(p);
             let s = m.rng.uniform(0.2, 0.6);
             m.speed_m_s.push(s);
+            m.pause_left_s.push(0.0);
         }
         m
     }
