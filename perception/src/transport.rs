@@ -300,6 +300,14 @@ impl WakeListener {
     /// # Errors
     /// [`TransportError::Wait`] when the underlying wait fails (not on timeout or EINTR).
     pub fn wait(&self, timeout: Duration) -> Result<u64, TransportError> {
+        // iceoryx2 hands the timeout to SO_RCVTIMEO as whole microseconds, and a zero there
+        // means "never time out": a sub-microsecond timeout would sleep until the next signal,
+        // forever when the publisher is dead. So round up, and never ask for zero.
+        if timeout.is_zero() {
+            return self.take();
+        }
+        let timeout =
+            Duration::from_micros(timeout.as_nanos().div_ceil(1000).min(u64::MAX as u128) as u64);
         self.listener
             .timed_wait(|_| {}, timeout)
             .map_err(|e| TransportError::Wait(format!("{e:?}")))

@@ -1,6 +1,6 @@
 //! The iceoryx2 transport on real shared memory: delivery, validation, freshness.
 
-use perception::samples::{LidarScan, SampleHeader};
+use perception::samples::{ImuSample, LidarScan, SampleHeader};
 use perception::time::monotonic_now_ns;
 use perception::transport::{Freshness, SensorNode, Stream};
 use std::time::Duration;
@@ -47,4 +47,40 @@ fn fresh_stale_dead_and_rejected() {
     // No publisher left: dead.
     drop(publisher);
     assert_eq!(sub.freshness(monotonic_now_ns()), Freshness::Dead);
+}
+
+#[test]
+fn a_sub_microsecond_wait_on_a_dead_publisher_times_out() {
+    // iceoryx2 rounds the timeout down to whole microseconds, where zero means "block until a
+    // signal": with the publisher gone, a wait of a few ns slept forever (CI, stop 25).
+    let (done_tx, done_rx) = std::sync::mpsc::channel();
+    std::thread::spawn(move || {
+        let system_id = 241;
+        let driver = SensorNode::new("transport-test-wake-driver", system_id).expect("node");
+        let reader = SensorNode::new("transport-test-wake-reader", system_id).expect("node");
+        let wake = reader.wake_listener(Stream::Imu).expect("listener");
+        let mut publisher = driver.publisher::<ImuSample>(Stream::Imu).expect("pub");
+        publisher.publish(&ImuSample::default()).expect("send");
+        assert_eq!(
+            wake.wait(Duration::from_nanos(1)).expect("wait"),
+            1,
+            "the signal is taken"
+        );
+        drop(publisher);
+        drop(driver);
+        let got: Vec<u64> = [0, 1, 999, 1_001]
+            .into_iter()
+            .map(|ns| wake.wait(Duration::from_nanos(ns)).expect("wait"))
+            .collect();
+        let _ = done_tx.send(got);
+    });
+    // Generous: this checks that the waits return at all, not how fast.
+    let got = done_rx
+        .recv_timeout(Duration::from_secs(30))
+        .expect("every short wait returned");
+    assert_eq!(
+        got,
+        vec![0, 0, 0, 0],
+        "nothing signalled after the publisher died"
+    );
 }
