@@ -91,6 +91,9 @@ pub enum LoopEvent {
     MissionComplete,
     /// Team missions: every waypoint of leg `id` was reached.
     LegComplete(u32),
+    /// Holding the last waypoint of leg `id` (team missions; 0 otherwise): within
+    /// [`crate::decision::SETTLED_M`] of it and nearly still, so a landing now lands there.
+    Settled(u32),
     /// Sensors went stale: hovering.
     Degraded(&'static str),
     /// Sensors are fresh again.

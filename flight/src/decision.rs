@@ -26,6 +26,11 @@ const IMU_PER_DECISION: u64 = 4;
 const POLICY_SLACK_NS: u64 = 5_000_000;
 /// Log the estimate every n-th decision.
 const ESTIMATE_LOG_EVERY: u64 = 5;
+/// Holding the last waypoint counts as settled this close to it (horizontally), metres: a
+/// team's pads are 1 m apart, and a vehicle touches a landed team-mate at 0.7 m.
+pub const SETTLED_M: f32 = 0.1;
+/// ... and this slow (horizontally), m/s.
+const SETTLED_M_S: f32 = 0.1;
 
 /// Why a setpoint was sent.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -163,6 +168,8 @@ pub struct Decider {
     land_sent: bool,
     /// A team mission has nothing to complete until its first leg arrives.
     complete_sent: bool,
+    /// [`LoopEvent::Settled`] sent for the current leg.
+    settled_sent: bool,
     team: bool,
     leg_id: u32,
     last_pos: Option<[f32; 3]>,
@@ -220,6 +227,7 @@ impl Decider {
             stale_since: None,
             land_sent: false,
             complete_sent: team,
+            settled_sent: false,
             team,
             leg_id: 0,
             last_pos: None,
@@ -348,6 +356,7 @@ impl Decider {
             self.mission.set_leg(leg);
             self.leg_id = id;
             self.complete_sent = false;
+            self.settled_sent = false;
         }
         if let Some(n) = out.team_mates(tick.n, tick.now_ns, &mut self.mates) {
             self.n_mates = n.min(MAX_MATES);
@@ -359,12 +368,24 @@ impl Decider {
             }
         }
         let Some(target) = self.mission.target() else {
-            out.setpoint(
-                now,
-                SafeSetpoint::HOVER,
-                SetpointSource::Idle,
-                Interventions::default(),
-            );
+            let hold = self.mission.waypoints().last().map(|w| w.pos_ned_m);
+            let sp = match hold {
+                Some(p) => {
+                    build(
+                        &state,
+                        &GuidanceRef { goal_ned_m: p },
+                        self.scan.latest(),
+                        self.fwd.latest(),
+                        self.prev,
+                        &self.mates[..self.n_mates],
+                        &mut self.obs,
+                    );
+                    self.safety.hold(&state, [p[0], p[1]], &self.obs)
+                }
+                // A team mission before its first leg: nothing to hold yet.
+                None => SafeSetpoint::HOVER,
+            };
+            out.setpoint(now, sp, SetpointSource::Idle, Interventions::default());
             if !self.complete_sent {
                 self.complete_sent = true;
                 out.event(if self.team {
@@ -372,6 +393,14 @@ impl Decider {
                 } else {
                     LoopEvent::MissionComplete
                 });
+            }
+            if let (Some(p), false) = (hold, self.settled_sent) {
+                let off = (p[0] - state.pos_ned_m[0]).hypot(p[1] - state.pos_ned_m[1]);
+                let [vf, vr] = body_velocity(&state);
+                if off < SETTLED_M && vf.hypot(vr) < SETTLED_M_S {
+                    self.settled_sent = true;
+                    out.event(LoopEvent::Settled(self.leg_id));
+                }
             }
             return;
         };

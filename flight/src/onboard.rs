@@ -606,6 +606,8 @@ pub async fn fly(
         let (mut flying_leg, mut final_leg, mut hold_leg, mut legs_seen) =
             (false, false, false, 0u32);
         let mut current_leg = 0u32;
+        // The final leg is done: land once the loop holds the pad (or after SETTLE_WAIT).
+        let mut settle_by: Option<tokio::time::Instant> = None;
         // The client sends at 10 Hz: team-mates avoid each other from these.
         let mut position_tick = tokio::time::interval(Duration::from_millis(100));
         let team_position = team.as_ref().map(|c| c.position.clone());
@@ -698,6 +700,8 @@ pub async fn fly(
                         ),
                     );
                     hold_leg = leg.hold_at_end;
+                    // A re-tasking on the way home: no landing yet.
+                    settle_by = None;
                     current_leg = leg.id;
                     flying_leg = true;
                     final_leg = leg.land_at_end;
@@ -745,6 +749,15 @@ pub async fn fly(
                     abort = Some(format!("mission timeout {} s", config.mission.timeout_s));
                     break;
                 }
+                _ = async {
+                    match settle_by {
+                        Some(t) => tokio::time::sleep_until(t).await,
+                        None => std::future::pending().await,
+                    }
+                } => {
+                    event(&log, "mission_complete", format!("not settled over the pad within {} s", SETTLE_WAIT.as_secs()));
+                    break;
+                }
             };
             match ev {
                 Some(LoopEvent::GoalReached(name)) => event(&log, "goal_reached", name),
@@ -768,8 +781,14 @@ pub async fn fly(
                         event(&log, "leg_done", String::new());
                         continue;
                     }
-                    event(&log, "mission_complete", String::new());
-                    break;
+                    settle_by = Some(tokio::time::Instant::now() + SETTLE_WAIT);
+                    continue;
+                }
+                Some(LoopEvent::Settled(id)) => {
+                    if settle_by.is_some() && id == current_leg {
+                        event(&log, "mission_complete", String::new());
+                        break;
+                    }
                 }
                 Some(LoopEvent::Degraded(why)) => {
                     event(&log, "degraded", format!("hovering: {why}"))
@@ -880,6 +899,10 @@ pub async fn fly(
 /// How long the landed vehicle's mission waits for the control loop's figures. The vehicle is
 /// down by then, so waiting costs nothing; one loaded CI run lost the figures waiting 3 s.
 const STATS_WAIT: Duration = Duration::from_secs(10);
+
+/// Longest the final leg's landing waits for the loop to hold the pad ([`LoopEvent::Settled`]):
+/// from the goal tolerance at the hold's 0.3 m/s it takes 1-2 s.
+const SETTLE_WAIT: Duration = Duration::from_secs(5);
 
 /// No decision for this long while guiding: the control loop is stuck.
 const LOOP_STALL: Duration = Duration::from_secs(1);

@@ -151,30 +151,9 @@ impl SafetyLayer {
         target_up_m: f32,
         obs: &Observation,
     ) -> (SafeSetpoint, bool) {
-        const HOLD_GAIN_PER_S: f32 = 1.0;
-        const HOLD_MAX_M_S: f32 = 0.3;
         let up = state.height_above_floor_m.unwrap_or(-state.pos_ned_m[2]);
         let done = up >= target_up_m - 0.1;
-        let en = [
-            (hold_ned_m[0] - state.pos_ned_m[0]) * HOLD_GAIN_PER_S,
-            (hold_ned_m[1] - state.pos_ned_m[1]) * HOLD_GAIN_PER_S,
-        ];
-        let n = (en[0] * en[0] + en[1] * en[1]).sqrt();
-        let k = if n > HOLD_MAX_M_S {
-            HOLD_MAX_M_S / n
-        } else {
-            1.0
-        };
-        let (s, c) = state.yaw_rad.sin_cos();
-        let mut fwd = k * (c * en[0] + s * en[1]);
-        let mut right = k * (-s * en[0] + c * en[1]);
-        let (sector, nearest) = self.nearest_after_braking(obs, body_velocity(state));
-        if nearest < self.config.emergency_within_m {
-            let th = sector_angle(sector);
-            let v = self.config.emergency_speed_m_s;
-            fwd = -v * th.cos();
-            right = -v * th.sin();
-        }
+        let [fwd, right] = self.hold_horizontal(state, hold_ned_m, obs);
         let vz_up = if done {
             0.0
         } else {
@@ -189,6 +168,52 @@ impl SafetyLayer {
             },
             done,
         )
+    }
+
+    /// Hovering at a point: holds `hold_ned_m` (north, east) by the estimate as the climb
+    /// does, at constant height, with the emergency override. A zero velocity would leave the
+    /// vehicle where it coasted to, and the autopilot lands where the vehicle is when told.
+    pub fn hold(
+        &self,
+        state: &policy::obs::EstState,
+        hold_ned_m: [f32; 2],
+        obs: &Observation,
+    ) -> SafeSetpoint {
+        let [fwd, right] = self.hold_horizontal(state, hold_ned_m, obs);
+        SafeSetpoint {
+            vel_body_frd_m_s: [fwd, right, 0.0],
+            yaw_rate_rad_s: 0.0,
+        }
+    }
+
+    /// Horizontal command (forward, right) towards `hold_ned_m` (gain 1/s, at most 0.3 m/s),
+    /// or straight away from the nearest return inside the emergency range, m/s.
+    fn hold_horizontal(
+        &self,
+        state: &policy::obs::EstState,
+        hold_ned_m: [f32; 2],
+        obs: &Observation,
+    ) -> [f32; 2] {
+        const HOLD_GAIN_PER_S: f32 = 1.0;
+        const HOLD_MAX_M_S: f32 = 0.3;
+        let en = [
+            (hold_ned_m[0] - state.pos_ned_m[0]) * HOLD_GAIN_PER_S,
+            (hold_ned_m[1] - state.pos_ned_m[1]) * HOLD_GAIN_PER_S,
+        ];
+        let n = (en[0] * en[0] + en[1] * en[1]).sqrt();
+        let k = if n > HOLD_MAX_M_S {
+            HOLD_MAX_M_S / n
+        } else {
+            1.0
+        };
+        let (s, c) = state.yaw_rad.sin_cos();
+        let (sector, nearest) = self.nearest_after_braking(obs, body_velocity(state));
+        if nearest < self.config.emergency_within_m {
+            let th = sector_angle(sector);
+            let v = self.config.emergency_speed_m_s;
+            return [-v * th.cos(), -v * th.sin()];
+        }
+        [k * (c * en[0] + s * en[1]), k * (-s * en[0] + c * en[1])]
     }
 
     /// The fastest horizontal speed along `dir_body` (forward, right; any length) from which a
@@ -341,6 +366,30 @@ mod tests {
         };
         let (sp, done) = layer().climb(&high, [1.0, 1.2], 1.5, &o);
         assert!(done && sp.vel_body_frd_m_s()[2] == 0.0);
+    }
+
+    #[test]
+    fn hold_flies_back_to_the_point_at_most_0_3_m_s_and_yields_to_the_override() {
+        let o = far_goal();
+        let state = policy::obs::EstState {
+            pos_ned_m: [1.0, 2.0, -1.5],
+            yaw_rad: 0.0, // facing north
+            ..Default::default()
+        };
+        // The point 1 m north: forward at the hold's cap, level.
+        let v = layer().hold(&state, [2.0, 2.0], &o).vel_body_frd_m_s();
+        assert!(
+            (v[0] - 0.3).abs() < 1e-5 && v[1].abs() < 1e-5 && v[2] == 0.0,
+            "{v:?}"
+        );
+        // 0.05 m west of it: right at 0.05 m/s.
+        let v = layer().hold(&state, [1.0, 2.05], &o).vel_body_frd_m_s();
+        assert!(v[0].abs() < 1e-5 && (v[1] - 0.05).abs() < 1e-5, "{v:?}");
+        // A return 0.5 m to the right: away from it, whatever the point.
+        let mut near = far_goal();
+        near.scan_m[18] = 0.5;
+        let v = layer().hold(&state, [1.0, 3.0], &near).vel_body_frd_m_s();
+        assert!(v[1] < -0.19, "{v:?}");
     }
 
     #[test]
