@@ -7,7 +7,8 @@
 //!   start, ending in a landing (or, for synchronised delivery, in a hover there).
 //! - The way home yields: a path home that passes within `separation_m` of another vehicle's
 //!   active path is not issued; the vehicle is told to wait (hovering where its last task
-//!   was) and asks again. A leg to a task is never held: the vehicle would hover where it is
+//!   was) and asks again, unless it hovers within `separation_m` of that path itself (then
+//!   it is in the way, and waiting would hold both). A leg to a task is never held: the vehicle would hover where it is
 //!   (at its start, or at the task it just finished), which is often in the way of the leg it
 //!   waits for, and both would then wait until the mission's time is up; a task is also what
 //!   is urgent, the way home is not. Flying past a team-mate is the onboard guidance's and
@@ -65,6 +66,13 @@ enum VehicleState {
     Failed,
 }
 
+/// A vehicle on a leg that stays within this of one point for [`STUCK_FOR_S`] is stuck,
+/// metres.
+pub const STUCK_WITHIN_M: f64 = 0.5;
+/// How long a vehicle may stay within [`STUCK_WITHIN_M`] of one point before it is sent its
+/// leg again, from where it is, seconds.
+pub const STUCK_FOR_S: f64 = 20.0;
+
 /// Length of a polyline, metres.
 fn path_length(path: &[Point]) -> f64 {
     path.windows(2).map(|w| w[0].dist(&w[1])).sum()
@@ -78,6 +86,8 @@ pub struct Dispatcher {
     state: Vec<VehicleState>,
     /// Last reported positions (plan view).
     positions: Vec<Option<Point>>,
+    /// Where and when (seconds) each vehicle on a leg was last seen to make headway.
+    headway: Vec<Option<(Point, f64)>>,
     open: Vec<usize>,
     done: Vec<usize>,
     /// Length of every leg issued to each vehicle so far, metres (a re-tasked leg counts
@@ -163,6 +173,7 @@ impl Dispatcher {
         Self {
             state: starts.iter().map(|&s| VehicleState::At(s)).collect(),
             positions: vec![None; starts.len()],
+            headway: vec![None; starts.len()],
             flown_m: vec![0.0; starts.len()],
             graph,
             alloc,
@@ -272,6 +283,22 @@ impl Dispatcher {
             .any(|other| paths_distance(path, other) < self.separation_m)
     }
 
+    /// Whether vehicle `v`, waiting at node `at` (or where it last reported),
+    /// hovers within `separation_m` of another vehicle's path: holding it there would hold
+    /// that vehicle up too, and then both wait until the mission's time is up (layout
+    /// 5000000, real processes, 2026-12-17), so it goes home instead.
+    fn in_the_way(&self, v: usize, at: usize) -> bool {
+        let node = self.graph.nodes().get(at).map(|n| n.pos);
+        let here: Vec<Point> = node.into_iter().chain(self.positions[v]).collect();
+        (0..self.state.len())
+            .filter(|&w| w != v)
+            .filter_map(|w| self.occupied(w))
+            .any(|other| {
+                here.iter()
+                    .any(|p| paths_distance(&[*p], other) < self.separation_m)
+            })
+    }
+
     fn leg_of(&self, path: &[Point], to: usize, task: Option<usize>) -> Leg {
         let home = task.is_none();
         Leg {
@@ -306,7 +333,7 @@ impl Dispatcher {
         if self.open.is_empty() {
             let home = self.starts[v];
             let path = self.graph.path(at, home).to_vec();
-            if self.conflicts(v, &path) {
+            if self.conflicts(v, &path) && !self.in_the_way(v, at) {
                 return Answer::Wait;
             }
             let leg = self.leg_of(&path, home, None);
@@ -378,6 +405,49 @@ impl Dispatcher {
             }
             _ => {}
         }
+    }
+
+    /// Vehicles flying a leg that have stayed within [`STUCK_WITHIN_M`] of one point for
+    /// [`STUCK_FOR_S`] (at `now_s`, seconds, any clock), each with its leg again, routed
+    /// from where it is. A vehicle pushed off its path (guidance avoiding a team-mate or a
+    /// wall) can end up where the straight line to its next waypoint runs into a wall end:
+    /// guidance then hovers there, and a route from the position goes round the corner
+    /// (layouts 5000002 and 5000006, real processes, 2026-12-17: 250 s each).
+    pub fn reroute_stuck(&mut self, now_s: f64) -> Vec<(usize, Leg)> {
+        let mut out = Vec::new();
+        for v in 0..self.state.len() {
+            let target = match &self.state[v] {
+                VehicleState::ToTask { task, .. } => Some((*task, Some(*task))),
+                VehicleState::Home { .. } => Some((self.starts[v], None)),
+                _ => None,
+            };
+            let (Some((to, task)), Some(here)) = (target, self.positions[v]) else {
+                self.headway[v] = None;
+                continue;
+            };
+            match self.headway[v] {
+                Some((p, t)) if p.dist(&here) <= STUCK_WITHIN_M => {
+                    if now_s - t < STUCK_FOR_S {
+                        continue;
+                    }
+                }
+                _ => {
+                    self.headway[v] = Some((here, now_s));
+                    continue;
+                }
+            }
+            self.headway[v] = Some((here, now_s));
+            let Some(path) = self.graph.route_from(here, to) else {
+                continue;
+            };
+            let leg = self.leg_of(&path, to, task);
+            self.state[v] = match task {
+                Some(task) => VehicleState::ToTask { task, path },
+                None => VehicleState::Home { path },
+            };
+            out.push((v, leg));
+        }
+        out
     }
 
     /// Sends vehicle `w` from where it is to `task` (a task leg: never held, as in
@@ -634,29 +704,72 @@ mod tests {
     #[test]
     fn a_task_leg_is_never_held_and_the_way_home_yields() {
         let mut d = dispatcher();
-        // A separation no two paths keep: every path conflicts with every other.
+        // A separation no two paths keep: every path conflicts with every other, and every
+        // vehicle is in every other's way.
         d.separation_m = 100.0;
         let (Answer::Fly(a), Answer::Fly(b)) = (d.request(0), d.request(1)) else {
             panic!("both get a task at once: {d:?}");
         };
         assert!(a.task.is_some() && b.task.is_some());
-        // Vehicle 0 does every task left while vehicle 1 still flies to its first.
+        // Vehicle 0 does every task left while vehicle 1 still flies to its first; then,
+        // hovering in vehicle 1's way, it goes home rather than wait.
         d.reached(0);
-        while let Answer::Fly(l) = d.request(0) {
-            assert!(
-                l.task.is_some(),
-                "no way home while vehicle 1 flies a task leg"
-            );
-            d.reached(0);
-        }
-        assert_eq!(d.request(0), Answer::Wait, "the way home waits");
+        let last = loop {
+            match d.request(0) {
+                Answer::Fly(l) if l.task.is_some() => d.reached(0),
+                other => break other,
+            }
+        };
+        assert!(matches!(last, Answer::Fly(l) if l.land_at_end), "{d:?}");
         d.reached(1);
-        // Vehicle 1 is at its task now, not on a path: vehicle 0 goes home, then vehicle 1
-        // waits for it to land.
-        assert!(matches!(d.request(0), Answer::Fly(l) if l.land_at_end));
+        let VehicleState::At(at1) = d.state[1] else {
+            panic!("vehicle 1 waits at its task: {d:?}");
+        };
+        let path0 = d.occupied(0).expect("vehicle 0 flies home").to_vec();
+        let path1 = d.graph.path(at1, d.starts[1]).to_vec();
+        let cross = paths_distance(&path1, &path0);
+        let clear = paths_distance(&[d.graph.nodes()[at1].pos], &path0);
+        assert!(
+            cross < clear,
+            "the two ways home meet near the starts: {cross} {clear}"
+        );
+        // The ways home come closer than the separation, but vehicle 1 hovers clear of
+        // vehicle 0's: it waits for vehicle 0 to land.
+        d.separation_m = (cross + clear) / 2.0;
         assert_eq!(d.request(1), Answer::Wait);
-        d.reached(0);
+        // Hovering within the separation of vehicle 0's way, it would hold vehicle 0 up
+        // while it waits for it: it goes.
+        d.separation_m = clear + 0.1;
         assert!(matches!(d.request(1), Answer::Fly(l) if l.land_at_end));
+    }
+
+    #[test]
+    fn a_vehicle_without_headway_for_20_s_gets_its_leg_again_from_where_it_is() {
+        let mut d = dispatcher();
+        let (Answer::Fly(a), Answer::Fly(_)) = (d.request(0), d.request(1)) else {
+            panic!("both get a task: {d:?}");
+        };
+        let start0 = d.graph.nodes()[d.starts[0]].pos;
+        let start1 = d.graph.nodes()[d.starts[1]].pos;
+        // Vehicle 0 hovers at its start; vehicle 1 makes headway (1 m every 10 s).
+        for (k, t) in [0.0, 10.0, 19.0].into_iter().enumerate() {
+            d.position(0, start0);
+            d.position(1, Point::new(start1.north_m + k as f64, start1.east_m));
+            assert!(d.reroute_stuck(t).is_empty(), "at {t} s: {d:?}");
+        }
+        d.position(0, Point::new(start0.north_m + 0.3, start0.east_m));
+        d.position(1, Point::new(start1.north_m + 3.0, start1.east_m));
+        let again = d.reroute_stuck(20.5);
+        assert_eq!(again.len(), 1, "{again:?}");
+        let (v, leg) = &again[0];
+        assert_eq!((*v, leg.task), (0, a.task), "the same task, vehicle 0 only");
+        assert_eq!(leg.waypoints.last(), a.waypoints.last());
+        // Counted afresh from the new leg: not again at once.
+        assert!(d.reroute_stuck(21.0).is_empty());
+        // Waiting or done, nobody is stuck.
+        d.reached(0);
+        d.position(0, start0);
+        assert!(d.reroute_stuck(60.0).iter().all(|(v, _)| *v != 0));
     }
 
     #[test]

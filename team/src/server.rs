@@ -50,6 +50,9 @@ pub enum ServerEvent {
     Failed(u8, &'static str),
     /// A vehicle was re-tasked after a failure (system id, new task).
     Retasked(u8, usize),
+    /// A vehicle stuck on its leg was sent it again, from where it is (system id,
+    /// waypoints).
+    Rerouted(u8, usize),
     /// Synchronised delivery: every live vehicle is ready, this one is commanded to land.
     Land(u8),
     /// Every task done and every live vehicle home.
@@ -332,6 +335,14 @@ pub async fn serve(
                     let wsys = config.vehicles[w];
                     if let (Some(task), Some(p)) = (leg.task, peers.get_mut(&wsys)) {
                         events(ServerEvent::Retasked(wsys, task));
+                        push_leg(p, wsys, &leg, &mut next_leg_id, |to, m| send(&socket, &mut enc, m, to));
+                    }
+                }
+                // A vehicle that makes no headway on its leg gets it again, from where it is.
+                for (w, leg) in dispatcher.reroute_stuck(started.elapsed().as_secs_f64()) {
+                    let wsys = config.vehicles[w];
+                    if let Some(p) = peers.get_mut(&wsys) {
+                        events(ServerEvent::Rerouted(wsys, leg.waypoints.len()));
                         push_leg(p, wsys, &leg, &mut next_leg_id, |to, m| send(&socket, &mut enc, m, to));
                     }
                 }

@@ -241,6 +241,10 @@ pub fn episode<G: Guidance>(
             members[w].active = true;
             members[w].take(Answer::Fly(leg));
         }
+        // ... and a vehicle stuck on its leg gets it again, from where it is.
+        for (w, leg) in dispatcher.reroute_stuck(t_s) {
+            members[w].take(Answer::Fly(leg));
+        }
         for v in 0..cfg.vehicles {
             if members[v].gone {
                 continue;
