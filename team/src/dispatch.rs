@@ -19,6 +19,8 @@
 //!   and its own task goes back to the pool. One re-tasking per failure, and only ever towards
 //!   a more urgent task, so it cannot oscillate. A task left in the pool when every live
 //!   vehicle is already on its way home (or hovering there) goes to the nearest of them.
+//! - Stuck: a vehicle on a leg that makes no headway for [`STUCK_FOR_S`] is sent the leg
+//!   again, routed from where it is ([`Dispatcher::reroute_stuck`]).
 
 use crate::alloc::{Allocator, FleetVehicle};
 use crate::graph::{Point, WaypointGraph};
