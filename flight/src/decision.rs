@@ -394,7 +394,7 @@ impl Decider {
                     LoopEvent::MissionComplete
                 });
             }
-            if let (Some(p), false) = (hold, self.settled_sent) {
+            if let Some(p) = hold.filter(|_| !self.settled_sent) {
                 let off = (p[0] - state.pos_ned_m[0]).hypot(p[1] - state.pos_ned_m[1]);
                 let [vf, vr] = body_velocity(&state);
                 if off < SETTLED_M && vf.hypot(vr) < SETTLED_M_S {
