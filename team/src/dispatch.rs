@@ -290,13 +290,13 @@ impl Dispatcher {
     /// that vehicle up too, and then both wait until the mission's time is up (layout
     /// 5000000, real processes, 2026-12-17), so it goes home instead.
     fn in_the_way(&self, v: usize, at: usize) -> bool {
-        let node = self.graph.nodes().get(at).map(|n| n.pos);
-        let here: Vec<Point> = node.into_iter().chain(self.positions[v]).collect();
+        let here = [self.graph.nodes().get(at).map(|n| n.pos), self.positions[v]];
         (0..self.state.len())
             .filter(|&w| w != v)
             .filter_map(|w| self.occupied(w))
             .any(|other| {
                 here.iter()
+                    .flatten()
                     .any(|p| paths_distance(&[*p], other) < self.separation_m)
             })
     }
