@@ -141,7 +141,7 @@ impl Mission {
             .collect();
         stops.extend(back);
         if let Some(s) = world.starts.get(start_index) {
-            let ground = world.ground_height_m(s.north_m, s.east_m) as f32;
+            let ground = world.start_ground_m(s) as f32;
             let w = Waypoint {
                 name: "home".into(),
                 pos_ned_m: [

@@ -161,7 +161,7 @@ impl Follower {
                 count: world.starts.len(),
             })?
             .clone();
-        let ground = world.ground_height_m(start.north_m, start.east_m);
+        let ground = world.start_ground_m(&start);
         let state = VehicleState {
             pos_ned_m: Vector3::new(start.north_m, start.east_m, -ground),
             vel_ned_m_s: Vector3::zeros(),
@@ -318,7 +318,11 @@ impl Follower {
         let fix = self.fix?;
         let dt = (now_s - fix.at_s).clamp(0.0, MAX_EXTRAPOLATION_S);
         let raw = fix.pos_ned_m + fix.vel_ned_m_s * dt;
-        let ground_ned_z = -self.world.ground_height_m(raw.x, raw.y);
+        let ground_ned_z = -self.world.surface_below_m(
+            raw.x,
+            raw.y,
+            -raw.z + crate::vehicle::STEP_UP_M,
+        );
         let s = &mut self.state;
         let impact_m_s = fix.vel_ned_m_s.z;
         // Render from on the surface, never inside it: PX4 SIH's ground contact lets the
@@ -432,7 +436,11 @@ pub fn truth_of(f: &Follower, now_s: f64, suite: Option<&SensorSuite>, mode: u32
         crashes: f.crash().cloned().into_iter().collect(),
         onboard_link: Default::default(),
         gcs_link: Default::default(),
-        ground_up_m: f.world().ground_height_m(s.pos_ned_m.x, s.pos_ned_m.y),
+        ground_up_m: f.world().surface_below_m(
+            s.pos_ned_m.x,
+            s.pos_ned_m.y,
+            -s.pos_ned_m.z + crate::vehicle::STEP_UP_M,
+        ),
         sensor_stamp_ns: suite.map(|x| x.stamp_ns(now_s)),
         slam_z_error_m: suite.map(SensorSuite::slam_z_error_m),
         min_teammate_distance_m: None,

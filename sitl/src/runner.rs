@@ -202,7 +202,11 @@ pub struct Truth {
 fn truth_of(sim: &Sim, endpoint: &Endpoint, sensors: Option<&SensorSuite>) -> Truth {
     let v = &sim.vehicle.state;
     Truth {
-        ground_up_m: sim.world.ground_height_m(v.pos_ned_m.x, v.pos_ned_m.y),
+        ground_up_m: sim.world.surface_below_m(
+            v.pos_ned_m.x,
+            v.pos_ned_m.y,
+            -v.pos_ned_m.z + crate::vehicle::STEP_UP_M,
+        ),
         sensor_stamp_ns: sensors.map(|s| s.stamp_ns(sim.now_s())),
         slam_z_error_m: sensors.map(SensorSuite::slam_z_error_m),
         min_teammate_distance_m: None,

@@ -97,9 +97,9 @@ impl Sim {
                 count: world.starts.len(),
             })?
             .clone();
-        let vehicle = Vehicle::on_ground(
+        let vehicle = Vehicle::on_surface(
             config.vehicle,
-            &world,
+            world.start_ground_m(&start),
             start.north_m,
             start.east_m,
             start.yaw_rad,

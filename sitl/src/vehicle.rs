@@ -10,6 +10,9 @@ use world::{Contact, World};
 
 /// Standard gravity, m/s^2.
 const GRAVITY_M_S2: f64 = 9.81;
+/// A surface this far above the feet still counts as under them (the gear steps onto it):
+/// more than a physics tick of the fastest descent.
+pub const STEP_UP_M: f64 = 0.05;
 
 /// Parameters of the vehicle model.
 #[derive(Debug, Clone, PartialEq)]
@@ -157,7 +160,7 @@ pub(crate) fn wrap_pi(a: f64) -> f64 {
 }
 
 impl Vehicle {
-    /// A vehicle resting on the ground at `(north_m, east_m)` with heading `yaw_rad`.
+    /// A vehicle resting on the topmost surface at `(north_m, east_m)` with heading `yaw_rad`.
     pub fn on_ground(
         params: VehicleParams,
         world: &World,
@@ -166,6 +169,17 @@ impl Vehicle {
         yaw_rad: f64,
     ) -> Self {
         let ground = world.ground_height_m(north_m, east_m);
+        Self::on_surface(params, ground, north_m, east_m, yaw_rad)
+    }
+
+    /// A vehicle resting at `ground` metres up at `(north_m, east_m)`, heading `yaw_rad`.
+    pub fn on_surface(
+        params: VehicleParams,
+        ground: f64,
+        north_m: f64,
+        east_m: f64,
+        yaw_rad: f64,
+    ) -> Self {
         let rng = world::rng::Rng::new(params.hold_noise_seed);
         Self {
             tracking_error_m_s: [0.0; 2],
@@ -282,7 +296,13 @@ impl Vehicle {
         s.pos_ned_m += s.vel_ned_m_s * dt_s;
         s.yaw_rad = wrap_pi(s.yaw_rad + s.yaw_rate_rad_s * dt_s);
 
-        let ground_ned_z = -world.ground_height_m(s.pos_ned_m.x, s.pos_ned_m.y);
+        // The first surface under the feet (a few cm of step-up allowed, so a descent onto a
+        // platform lands on it): under a beam or a table that is the floor.
+        let ground_ned_z = -world.surface_below_m(
+            s.pos_ned_m.x,
+            s.pos_ned_m.y,
+            -s.pos_ned_m.z + STEP_UP_M,
+        );
         let mut event = StepEvent::None;
         if s.pos_ned_m.z >= ground_ned_z {
             let impact = s.vel_ned_m_s.z;

@@ -257,7 +257,7 @@ impl WaypointGraph {
             name: s.name.clone(),
             kind: NodeKind::Start,
             pos: Point::new(s.north_m, s.east_m),
-            height_m: world.ground_height_m(s.north_m, s.east_m) + flight_height_m,
+            height_m: world.start_ground_m(s) + flight_height_m,
         }));
         // Flown over: boxes whose top is `fly_over_m` below the lowest flight height.
         let lowest_m = nodes

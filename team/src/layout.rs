@@ -136,6 +136,7 @@ pub fn generate(seed: u64, tasks: usize, vehicles: usize) -> Result<World, Layou
         north_m: f64::from(n),
         east_m: f64::from(e),
         yaw_rad: 0.0,
+        up_m: None,
     })
     .collect();
     let mut taken: Vec<(f64, f64)> = starts.iter().map(|s| (s.north_m, s.east_m)).collect();
@@ -160,6 +161,7 @@ pub fn generate(seed: u64, tasks: usize, vehicles: usize) -> Result<World, Layou
     Ok(World {
         name: format!("layout_{tasks}t_{vehicles}v_{seed}"),
         floor_height_m: 0.0,
+        ceiling_height_m: None,
         boxes,
         goals,
         starts,

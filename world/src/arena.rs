@@ -373,6 +373,7 @@ pub fn generate(seed: u64, config: &ArenaConfig) -> World {
     let mut world = World {
         name: format!("generated_{seed}"),
         floor_height_m: 0.0,
+        ceiling_height_m: None,
         boxes,
         goals: b.goals,
         starts: Vec::new(),
@@ -385,6 +386,7 @@ pub fn generate(seed: u64, config: &ArenaConfig) -> World {
         north_m: start[0],
         east_m: start[1],
         yaw_rad,
+        up_m: None,
     });
     // Not over a platform: a take-off from its top would start inside it.
     let unders: Vec<StartPose> = world
@@ -396,6 +398,7 @@ pub fn generate(seed: u64, config: &ArenaConfig) -> World {
             north_m: g.pos_ned_m.x,
             east_m: g.pos_ned_m.y,
             yaw_rad: 0.0,
+            up_m: None,
         })
         .collect();
     world.starts.extend(unders);
@@ -424,6 +427,9 @@ impl World {
         let mut s = String::new();
         let _ = writeln!(s, "name = {:?}", self.name);
         let _ = writeln!(s, "floor_height_m = {:.3}", self.floor_height_m);
+        if let Some(c) = self.ceiling_height_m {
+            let _ = writeln!(s, "ceiling_height_m = {c:.3}");
+        }
         let v = |a: &[f64; 3]| format!("[{:.3}, {:.3}, {:.3}]", a[0], a[1], a[2]);
         for b in &self.boxes {
             let kind = match b.kind {
@@ -444,9 +450,10 @@ impl World {
             let _ = write!(s, "\n[[goals]]\nname = {:?}\npos_m = {}\n", g.name, v(&p));
         }
         for st in &self.starts {
+            let up = st.up_m.map(|u| format!(", {u:.3}")).unwrap_or_default();
             let _ = write!(
                 s,
-                "\n[[starts]]\nname = {:?}\npos_m = [{:.3}, {:.3}]\nyaw_deg = {:.3}\n",
+                "\n[[starts]]\nname = {:?}\npos_m = [{:.3}, {:.3}{up}]\nyaw_deg = {:.3}\n",
                 st.name,
                 st.north_m,
                 st.east_m,

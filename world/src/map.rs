@@ -53,6 +53,8 @@ struct RawMap {
     name: String,
     floor_height_m: f64,
     #[serde(default)]
+    ceiling_height_m: Option<f64>,
+    #[serde(default)]
     boxes: Vec<RawBox>,
     #[serde(default)]
     goals: Vec<RawGoal>,
@@ -79,7 +81,8 @@ struct RawGoal {
 #[serde(deny_unknown_fields)]
 struct RawStart {
     name: String,
-    pos_m: [f64; 2],
+    /// `[north, east]`, or `[north, east, up]` to stand on the first surface below `up`.
+    pos_m: Vec<f64>,
     #[serde(default)]
     yaw_deg: f64,
 }
@@ -117,6 +120,9 @@ pub struct StartPose {
     pub east_m: f64,
     /// Heading, radians clockwise from north.
     pub yaw_rad: f64,
+    /// Height given in the map file, metres up: the pose stands on the first surface below
+    /// it (under a table, a shelf). None: on the topmost surface there.
+    pub up_m: Option<f64>,
 }
 
 /// A validated map.
@@ -126,6 +132,9 @@ pub struct World {
     pub name: String,
     /// Height of the floor, metres up.
     pub floor_height_m: f64,
+    /// Height of a ceiling over the whole map, metres up (None: open above). A ceiling over
+    /// part of the map is a box.
+    pub ceiling_height_m: Option<f64>,
     /// Walls, obstacles and platforms.
     pub boxes: Vec<MapBox>,
     /// Goals in mission order.
@@ -141,9 +150,12 @@ pub struct World {
 /// Where the vehicle's collision sphere touches the world, if it does.
 #[derive(Debug, Clone, PartialEq)]
 pub enum Contact {
-    /// The sphere intersects the named box.
+    /// The sphere intersects the named box (`ceiling` for the map's ceiling).
     Box(String),
 }
+
+/// The name a contact with the map's ceiling carries.
+pub const CEILING: &str = "ceiling";
 
 fn finite3(field: &str, v: &[f64]) -> Result<(), MapError> {
     if v.iter().all(|x| x.is_finite()) {
@@ -192,6 +204,14 @@ impl World {
                 reason: "must be a finite number".into(),
             });
         }
+        if let Some(c) = raw.ceiling_height_m {
+            if !(c.is_finite() && c > raw.floor_height_m + 0.5) {
+                return Err(MapError::Invalid {
+                    field: "ceiling_height_m".into(),
+                    reason: format!("{c} must be a finite number over 0.5 m above the floor"),
+                });
+            }
+        }
         let mut boxes = Vec::with_capacity(raw.boxes.len());
         for (i, b) in raw.boxes.into_iter().enumerate() {
             finite3(&format!("boxes[{i}].min_m"), &b.min_m)?;
@@ -218,33 +238,47 @@ impl World {
         let mut world = World {
             name: raw.name,
             floor_height_m: raw.floor_height_m,
+            ceiling_height_m: raw.ceiling_height_m,
             boxes,
             goals: Vec::new(),
             starts: Vec::new(),
             movers: Vec::new(),
         };
         for (i, s) in raw.starts.into_iter().enumerate() {
-            finite3(&format!("starts[{i}].pos_m"), &s.pos_m)?;
+            let field = format!("starts[{i}].pos_m");
+            finite3(&field, &s.pos_m)?;
+            let (north_m, east_m, up_m) = match s.pos_m[..] {
+                [n, e] => (n, e, None),
+                [n, e, u] => (n, e, Some(u)),
+                _ => {
+                    return Err(MapError::Invalid {
+                        field,
+                        reason: "must be [north, east] or [north, east, up]".into(),
+                    })
+                }
+            };
             if !s.yaw_deg.is_finite() {
                 return Err(MapError::Invalid {
                     field: format!("starts[{i}].yaw_deg"),
                     reason: "must be a finite number".into(),
                 });
             }
-            let ground = world.ground_height_m(s.pos_m[0], s.pos_m[1]);
-            let probe = Vector3::new(s.pos_m[0], s.pos_m[1], -ground);
+            let start = StartPose {
+                name: s.name,
+                north_m,
+                east_m,
+                yaw_rad: s.yaw_deg.to_radians(),
+                up_m,
+            };
+            let ground = world.start_ground_m(&start);
+            let probe = Vector3::new(north_m, east_m, -ground);
             if let Some(Contact::Box(name)) = world.sphere_contact(&probe, 0.05) {
                 return Err(MapError::Invalid {
-                    field: format!("starts[{i}].pos_m"),
+                    field,
                     reason: format!("lies inside box `{name}`"),
                 });
             }
-            world.starts.push(StartPose {
-                name: s.name,
-                north_m: s.pos_m[0],
-                east_m: s.pos_m[1],
-                yaw_rad: s.yaw_deg.to_radians(),
-            });
+            world.starts.push(start);
         }
         for (i, g) in raw.goals.into_iter().enumerate() {
             finite3(&format!("goals[{i}].pos_m"), &g.pos_m)?;
@@ -255,10 +289,16 @@ impl World {
                     reason: "lies inside a box".into(),
                 });
             }
-            if g.pos_m[2] <= world.ground_height_m(g.pos_m[0], g.pos_m[1]) {
+            if g.pos_m[2] <= world.floor_height_m {
                 return Err(MapError::Invalid {
                     field: format!("goals[{i}].pos_m"),
-                    reason: "must be above the floor under it".into(),
+                    reason: "must be above the floor".into(),
+                });
+            }
+            if world.ceiling_height_m.is_some_and(|c| g.pos_m[2] >= c) {
+                return Err(MapError::Invalid {
+                    field: format!("goals[{i}].pos_m"),
+                    reason: "must be below the ceiling".into(),
                 });
             }
             world.goals.push(Goal {
@@ -295,23 +335,44 @@ impl World {
         }
     }
 
-    /// Height (up, metres) of the surface under a point: the floor or the top of the highest
-    /// box whose footprint contains it.
+    /// Height (up, metres) of the topmost surface at a plan point: the floor or the top of
+    /// the highest box whose footprint contains it. What stands under an overhang is
+    /// [`World::surface_below_m`]'s.
     pub fn ground_height_m(&self, north_m: f64, east_m: f64) -> f64 {
+        self.surface_below_m(north_m, east_m, f64::INFINITY)
+    }
+
+    /// Height (up, metres) of the first surface at or below `up_m` at a plan point: the floor
+    /// or the highest box top there that is not above `up_m`. Under a beam, a shelf or a
+    /// table this is the floor, not the top of what hangs over it.
+    pub fn surface_below_m(&self, north_m: f64, east_m: f64, up_m: f64) -> f64 {
         self.boxes
             .iter()
             .filter(|b| {
-                (b.min_m[0]..=b.max_m[0]).contains(&north_m)
+                b.max_m[2] <= up_m
+                    && (b.min_m[0]..=b.max_m[0]).contains(&north_m)
                     && (b.min_m[1]..=b.max_m[1]).contains(&east_m)
             })
             .map(|b| b.max_m[2])
             .fold(self.floor_height_m, f64::max)
     }
 
+    /// Height (up, metres) of the surface a start pose stands on: below its `up_m` when the
+    /// map gives one, else the topmost there.
+    pub fn start_ground_m(&self, s: &StartPose) -> f64 {
+        self.surface_below_m(s.north_m, s.east_m, s.up_m.unwrap_or(f64::INFINITY))
+    }
+
     fn inside_any_box(&self, pos_ned_m: &Vector3<f64>) -> Option<&MapBox> {
         let p = [pos_ned_m.x, pos_ned_m.y, -pos_ned_m.z];
         self.solid_boxes()
             .find(|b| (0..3).all(|k| p[k] > b.min_m[k] && p[k] < b.max_m[k]))
+    }
+
+    /// Distance from a NED point down to the ceiling, metres (infinite without one; 0 above it).
+    fn ceiling_distance_m(&self, pos_ned_m: &Vector3<f64>) -> f64 {
+        self.ceiling_height_m
+            .map_or(f64::INFINITY, |c| (c + pos_ned_m.z).max(0.0))
     }
 
     /// Distance from a NED point to the surface of a box (0 inside it).
@@ -331,16 +392,20 @@ impl World {
     pub fn sphere_contact(&self, centre_ned_m: &Vector3<f64>, radius_m: f64) -> Option<Contact> {
         // A small tolerance so a sphere resting exactly on a surface does not count.
         const TOUCH_TOLERANCE_M: f64 = 1e-6;
+        if self.ceiling_distance_m(centre_ned_m) < radius_m - TOUCH_TOLERANCE_M {
+            return Some(Contact::Box(CEILING.into()));
+        }
         self.solid_boxes()
             .find(|b| Self::box_distance_m(b, centre_ned_m) < radius_m - TOUCH_TOLERANCE_M)
             .map(|b| Contact::Box(b.name.clone()))
     }
 
-    /// Distance from a NED point to the nearest box surface, metres (infinite with no boxes).
+    /// Distance from a NED point to the nearest box surface or the ceiling, metres (infinite
+    /// with neither).
     pub fn clearance_m(&self, pos_ned_m: &Vector3<f64>) -> f64 {
         self.solid_boxes()
             .map(|b| Self::box_distance_m(b, pos_ned_m))
-            .fold(f64::INFINITY, f64::min)
+            .fold(self.ceiling_distance_m(pos_ned_m), f64::min)
     }
 }
 
@@ -354,6 +419,12 @@ pub fn raycast(world: &World, origin_ned: &Vector3<f64>, dir_ned: &Vector3<f64>)
         let t = (world.floor_height_m - o[2]) / d[2];
         if t > 0.0 {
             best = t;
+        }
+    }
+    if let Some(c) = world.ceiling_height_m.filter(|_| d[2] > 0.0) {
+        let t = (c - o[2]) / d[2];
+        if t > 0.0 {
+            best = best.min(t);
         }
     }
     for b in world.solid_boxes() {
@@ -456,6 +527,73 @@ pos_m = [0.0, 0.0]
         // Inside the outer west wall.
         let in_wall = Vector3::new(5.0, 0.05, -1.5);
         assert!(w.sphere_contact(&in_wall, 0.4).is_some());
+    }
+
+    const OVERHANG_MAP: &str = r#"
+name = "overhangs"
+floor_height_m = 0.0
+ceiling_height_m = 2.6
+[[boxes]]
+name = "beam"
+kind = "obstacle"
+min_m = [2.0, 0.0, 1.8]
+max_m = [2.3, 4.0, 2.0]
+[[boxes]]
+name = "table"
+kind = "obstacle"
+min_m = [4.0, 1.0, 0.7]
+max_m = [5.0, 2.0, 0.75]
+[[goals]]
+name = "under_beam"
+pos_m = [2.15, 1.0, 1.2]
+[[goals]]
+name = "over_beam"
+pos_m = [2.15, 1.0, 2.3]
+[[starts]]
+name = "pad"
+pos_m = [0.5, 0.5]
+[[starts]]
+name = "under_table"
+pos_m = [4.5, 1.5, 0.3]
+"#;
+
+    #[test]
+    fn the_floor_under_an_overhang_is_the_first_surface_below() {
+        let w = World::from_toml(OVERHANG_MAP).expect("a goal under a beam is accepted");
+        assert_eq!(w.ceiling_height_m, Some(2.6));
+        // Under the beam the floor; over it, the beam's top.
+        assert_eq!(w.surface_below_m(2.15, 1.0, 1.2), 0.0);
+        assert!((w.surface_below_m(2.15, 1.0, 2.3) - 2.0).abs() < 1e-9);
+        assert!((w.ground_height_m(2.15, 1.0) - 2.0).abs() < 1e-9);
+        // A start with a height stands on what is below it, the floor under the table.
+        assert_eq!(w.start_ground_m(&w.starts[1]), 0.0);
+        assert!((w.ground_height_m(4.5, 1.5) - 0.75).abs() < 1e-9);
+        // Flying under the beam at 1.2 m (sphere 0.4 m) is clear; at 1.5 m it touches.
+        assert_eq!(w.sphere_contact(&Vector3::new(2.15, 1.0, -1.2), 0.4), None);
+        assert!(w.sphere_contact(&Vector3::new(2.15, 1.0, -1.5), 0.4).is_some());
+        // The ceiling: seen by rays, touched by the sphere, counted in clearance.
+        let up = raycast(&w, &Vector3::new(0.5, 0.5, -1.0), &Vector3::new(0.0, 0.0, -1.0));
+        assert!((up.expect("ceiling") - 1.6).abs() < 1e-9);
+        assert_eq!(
+            w.sphere_contact(&Vector3::new(0.5, 0.5, -2.3), 0.4),
+            Some(Contact::Box(CEILING.into()))
+        );
+        assert!((w.clearance_m(&Vector3::new(0.5, 0.5, -2.1)) - 0.5).abs() < 1e-9);
+        // It round-trips through the map format.
+        let back = World::from_toml(&w.to_toml()).expect("reads back");
+        assert_eq!(back.ceiling_height_m, w.ceiling_height_m);
+        assert_eq!(back.starts[1].up_m, Some(0.3));
+    }
+
+    #[test]
+    fn a_goal_above_the_ceiling_or_a_bad_ceiling_is_refused() {
+        let err = World::from_toml(&OVERHANG_MAP.replace("2.6", "2.1")).expect_err("goal");
+        assert!(err.to_string().contains("goals[1].pos_m"), "{err}");
+        let err = World::from_toml(&OVERHANG_MAP.replace("2.6", "0.2")).expect_err("ceiling");
+        assert!(err.to_string().contains("ceiling_height_m"), "{err}");
+        let err = World::from_toml(&OVERHANG_MAP.replace("[4.5, 1.5, 0.3]", "[4.5, 1.5, 0.3, 1]"))
+            .expect_err("start");
+        assert!(err.to_string().contains("starts[1].pos_m"), "{err}");
     }
 
     #[test]
