@@ -48,7 +48,7 @@ fn scan() -> LidarScan {
 
 fn compute_only() {
     let cfg = Config::bundled().expect("config");
-    let safety = SafetyLayer::new(cfg.limits, cfg.safety);
+    let mut safety = SafetyLayer::new(cfg.limits, cfg.safety);
     let mut g = ApfGuidance::default();
     let mut obs = Observation::default();
     let s = scan();
@@ -67,7 +67,7 @@ fn compute_only() {
         e.yaw_rad += (i % 100) as f32 * 1e-3;
         build(&e, &r, Some(&s), None, Action::default(), &[], &mut obs);
         let a = g.decide(&obs);
-        let out = safety.apply(a, &obs, None, [0.5, 0.1]);
+        let out = safety.apply(a, &obs, None, &e);
         std::hint::black_box(out);
         times.push(t0.elapsed().as_nanos() as u64);
     }

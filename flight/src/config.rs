@@ -155,6 +155,48 @@ pub struct SafetyConfig {
     /// Deceleration of the autopilot's failsafe stop, m/s^2.
     #[serde(default = "default_failsafe_decel_m_s2")]
     pub failsafe_decel_m_s2: f32,
+    /// The 3D safety filter over every range sensor (`[safety.filter]`; defaults when absent).
+    #[serde(default)]
+    pub filter: FilterSettings,
+}
+
+/// Settings of the 3D safety filter and its local obstacle map (`flight::safety::filter`).
+/// The reaction time is the layer's `braking_time_s`, the deceleration its
+/// `failsafe_decel_m_s2`, the escape speed its `emergency_speed_m_s`.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct FilterSettings {
+    /// Off: the layer's planar rules only (a baseline, never for flight).
+    pub enabled: bool,
+    /// Radius of the collision sphere, metres.
+    pub radius_m: f32,
+    /// Height of its centre above the body origin (the feet), metres.
+    pub centre_up_m: f32,
+    /// Clearance kept between the sphere and anything a sensor saw, metres.
+    pub margin_m: f32,
+    /// Points not seen again for this long are forgotten, seconds.
+    pub hold_s: f32,
+    /// Edge of a voxel of the local map, metres.
+    pub voxel_m: f32,
+    /// Height of the scan plane above the body origin, metres.
+    pub lidar_up_m: f32,
+    /// Height of the depth cameras above the body origin, metres.
+    pub camera_up_m: f32,
+}
+
+impl Default for FilterSettings {
+    fn default() -> Self {
+        Self {
+            enabled: true,
+            radius_m: 0.4,
+            centre_up_m: 0.4,
+            margin_m: 0.1,
+            hold_s: 2.0,
+            voxel_m: 0.15,
+            lidar_up_m: 0.3,
+            camera_up_m: 0.2,
+        }
+    }
 }
 
 fn default_link_loss_coast_s() -> f32 {
@@ -402,6 +444,18 @@ impl Config {
             raw.safety.failsafe_decel_m_s2,
             20.0,
         )?;
+        let fs = &raw.safety.filter;
+        for (field, v, max) in [
+            ("safety.filter.radius_m", fs.radius_m, 3.0),
+            ("safety.filter.centre_up_m", fs.centre_up_m, 3.0),
+            ("safety.filter.margin_m", fs.margin_m, 2.0),
+            ("safety.filter.hold_s", fs.hold_s, 60.0),
+            ("safety.filter.voxel_m", fs.voxel_m, 1.0),
+            ("safety.filter.lidar_up_m", fs.lidar_up_m, 3.0),
+            ("safety.filter.camera_up_m", fs.camera_up_m, 3.0),
+        ] {
+            positive(field, v, max)?;
+        }
         positive(
             "mission.takeoff_height_m",
             raw.mission.takeoff_height_m,

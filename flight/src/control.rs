@@ -129,6 +129,8 @@ pub struct LoopStats {
     pub track_ned_m: Vec<[f32; 3]>,
     /// Decisions where the emergency override fired.
     pub emergencies: u64,
+    /// Decisions where the 3D safety filter changed the command.
+    pub filtered: u64,
     /// Decisions spent hovering on stale sensors.
     pub degraded_decisions: u64,
 }

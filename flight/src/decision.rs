@@ -278,6 +278,9 @@ impl Decider {
             self.down.accept(d, now);
         }
         let state = self.est.state();
+        // Every phase: what the sensors saw during the climb is known once guiding starts.
+        self.safety
+            .observe(&state, arrived.scan, arrived.fwd, arrived.down);
         if self.decision_count.is_multiple_of(ESTIMATE_LOG_EVERY) {
             out.log(LogRecord::Estimate(now, state));
         }
@@ -428,9 +431,7 @@ impl Decider {
             self.prev
         };
         let spread = self.down.latest().and_then(floor_spread_m);
-        let (sp, iv) = self
-            .safety
-            .apply(action, &self.obs, spread, body_velocity(&state));
+        let (sp, iv) = self.safety.apply(action, &self.obs, spread, &state);
         let computed_ns = monotonic_now_ns();
         let done_ns = out.setpoint(now, sp, SetpointSource::Guided, iv);
         let (_, nearest) = self.obs.nearest();
@@ -454,6 +455,7 @@ impl Decider {
         self.prev = action;
         stats.decisions += 1;
         stats.emergencies += u64::from(iv.emergency);
+        stats.filtered += u64::from(iv.filtered);
         stats.min_clearance_m = stats.min_clearance_m.min(nearest);
         if let Some(lp) = self.last_pos {
             let d: f32 = (0..3)

@@ -12,7 +12,7 @@ use crate::movers::MovingObstacles;
 use crate::reward::{reward, Outcome, RewardKind, Shaping};
 use flight::config::{AltitudeConfig, Limits, SafetyConfig};
 use flight::estimator::Estimator;
-use flight::safety::{body_velocity, floor_spread_m, SafetyLayer};
+use flight::safety::{floor_spread_m, SafetyLayer};
 use mavlink::dialects::common::{MavCmd, MavMessage, MavResult, COMMAND_LONG_DATA};
 use mavlink_bridge::codec::{decode_datagram, DecodeStats, Encoder};
 use mavlink_bridge::streamer::setpoint_message;
@@ -375,8 +375,15 @@ impl TrainEnv {
             .depth_down
             .as_deref()
             .and_then(floor_spread_m);
-        let vel = body_velocity(&self.feed.est.state());
-        let (sp, iv) = self.safety.apply(action, &before, spread, vel);
+        let est = self.feed.est.state();
+        let l = &self.feed.latest;
+        self.safety.observe(
+            &est,
+            l.scan.as_deref(),
+            l.depth_forward.as_deref(),
+            l.depth_down.as_deref(),
+        );
+        let (sp, iv) = self.safety.apply(action, &before, spread, &est);
         let sp = VelocitySetpoint {
             frame: SetpointFrame::BodyNed,
             vel_m_s: sp.vel_body_frd_m_s(),

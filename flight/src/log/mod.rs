@@ -167,8 +167,8 @@ pub struct SetpointRecord {
     /// Yaw rate, rad/s.
     pub yaw_rate_rad_s: f32,
     /// Safety interventions, as flags: emergency, vz limited, ledge hold, slowed, link-loss
-    /// limited.
-    pub interventions: [bool; 5],
+    /// limited, 3D filter.
+    pub interventions: [bool; 6],
 }
 
 impl SetpointRecord {
@@ -190,6 +190,7 @@ impl SetpointRecord {
                 iv.ledge_hold,
                 iv.slowed,
                 iv.link_loss_limited,
+                iv.filtered,
             ],
         }
     }
@@ -206,6 +207,7 @@ impl SetpointRecord {
             ledge_hold: self.interventions[2],
             slowed: self.interventions[3],
             link_loss_limited: self.interventions[4],
+            filtered: self.interventions[5],
         }
     }
 
@@ -222,6 +224,7 @@ impl SetpointRecord {
                 m.ledge_hold,
                 m.slowed,
                 m.link_loss_limited,
+                m.filtered,
             ],
         })
     }

@@ -191,6 +191,9 @@ pub struct Setpoint {
     /// Slowed so that the command could be flown on after a link loss.
     #[prost(bool, tag = "9")]
     pub link_loss_limited: bool,
+    /// Changed by the 3D safety filter.
+    #[prost(bool, tag = "10")]
+    pub filtered: bool,
 }
 
 /// Vehicle telemetry from MAVLink.
@@ -297,6 +300,7 @@ mod tests {
             ledge_hold: true,
             slowed: true,
             link_loss_limited: true,
+            filtered: true,
         };
         assert!(round_trip(&s) == s);
         let e = Estimate {

@@ -1,11 +1,22 @@
 //! The safety layer (REFERENCE.md section 5): the last stage, and the only one that can build a
 //! [`SafeSetpoint`], the one type the setpoint output accepts.
+//!
+//! Two parts, in order: the paper's rules over the planar scan (emergency override, ledge
+//! hold, vertical limit, goal slow-down, the link-loss coast), then the 3D safety filter
+//! ([`filter`]) over the local obstacle map ([`local_map`]) that every range sensor feeds.
+//! The filter sees what the scan plane misses (a platform's edge, a barrier's top, a beam, a
+//! ceiling) and changes the command as little as keeps the vehicle clear of it.
+
+pub mod filter;
+pub mod local_map;
 
 use crate::altitude::FloorRegions;
 use crate::config::{Limits, SafetyConfig};
-use perception::samples::DepthImage;
+use filter::{FilterConfig, FilterReport, SafetyFilter};
+use local_map::{DepthView, LocalMap, MapConfig};
+use perception::samples::{DepthImage, LidarScan};
 use policy::apf::sector_angle;
-use policy::obs::Observation;
+use policy::obs::{EstState, Observation};
 use policy::Action;
 
 /// A setpoint that went through the safety layer: heading-aligned body velocity and yaw rate.
@@ -46,6 +57,8 @@ pub struct Interventions {
     pub slowed: bool,
     /// Slowed so that the command, flown on after a link loss, stops clear of the scan.
     pub link_loss_limited: bool,
+    /// The 3D safety filter changed the command.
+    pub filtered: bool,
 }
 
 /// Floor-depth spread under the vehicle, metres: the spread of the five altimetry regions'
@@ -68,23 +81,100 @@ pub fn body_velocity(state: &policy::obs::EstState) -> [f32; 2] {
 pub struct SafetyLayer {
     limits: Limits,
     config: SafetyConfig,
+    map: LocalMap,
+    filter: SafetyFilter,
+    last_filter: FilterReport,
 }
 
 impl SafetyLayer {
     /// A safety layer with these limits and settings.
     pub fn new(limits: Limits, config: SafetyConfig) -> Self {
-        Self { limits, config }
+        let fs = config.filter;
+        let map = LocalMap::new(MapConfig {
+            voxel_m: fs.voxel_m,
+            hold_s: fs.hold_s,
+            lidar_up_m: fs.lidar_up_m,
+            camera_up_m: fs.camera_up_m,
+            ..MapConfig::default()
+        });
+        let filter = SafetyFilter::new(FilterConfig {
+            enabled: fs.enabled,
+            radius_m: fs.radius_m,
+            centre_up_m: fs.centre_up_m,
+            margin_m: fs.margin_m,
+            reaction_s: config.braking_time_s,
+            decel_m_s2: config.failsafe_decel_m_s2,
+            escape_gain_per_s: 1.0,
+            escape_max_m_s: config.emergency_speed_m_s,
+            max_horizontal_m_s: limits.max_forward_m_s,
+            max_vertical_m_s: limits.max_vertical_m_s,
+        });
+        Self {
+            limits,
+            config,
+            map,
+            filter,
+            last_filter: FilterReport::default(),
+        }
     }
 
-    /// Scales `action` to the limits and applies every rule; `floor_spread_m` is from the
-    /// downward camera, `vel_body_m_s` the estimated horizontal velocity (forward, right).
+    /// Takes the range sensors' newest samples seen from `state` into the local obstacle
+    /// map; a sample already taken (same stamp) is skipped, so passing the latest of each
+    /// every decision is fine.
+    pub fn observe(
+        &mut self,
+        state: &EstState,
+        scan: Option<&LidarScan>,
+        forward: Option<&DepthImage>,
+        down: Option<&DepthImage>,
+    ) {
+        if let Some(s) = scan {
+            self.map.observe_scan(s, state);
+        }
+        if let Some(d) = forward {
+            self.map.observe_depth(DepthView::Forward, d, state);
+        }
+        if let Some(d) = down {
+            self.map.observe_depth(DepthView::Down, d, state);
+        }
+    }
+
+    /// The local obstacle map.
+    pub fn local_map(&self) -> &LocalMap {
+        &self.map
+    }
+
+    /// What the filter did at the last setpoint.
+    pub fn last_filter(&self) -> FilterReport {
+        self.last_filter
+    }
+
+    /// The 3D filter over a body-frame command (forward, right, down) of a vehicle in `state`.
+    fn filter_body(&mut self, v_frd: [f32; 3], state: &EstState) -> ([f32; 3], bool) {
+        let (s, c) = state.yaw_rad.sin_cos();
+        let ned = [
+            c * v_frd[0] - s * v_frd[1],
+            s * v_frd[0] + c * v_frd[1],
+            v_frd[2],
+        ];
+        let (out, report) = self.filter.filter(ned, state, &self.map);
+        self.last_filter = report;
+        (
+            [c * out[0] + s * out[1], -s * out[0] + c * out[1], out[2]],
+            report.changed,
+        )
+    }
+
+    /// Scales `action` to the limits and applies every rule, then the 3D filter;
+    /// `floor_spread_m` is from the downward camera, `state` the estimate.
     pub fn apply(
-        &self,
+        &mut self,
         action: Action,
         obs: &Observation,
         floor_spread_m: Option<f32>,
-        vel_body_m_s: [f32; 2],
+        state: &EstState,
     ) -> (SafeSetpoint, Interventions) {
+        let vel_body_m_s = body_velocity(state);
         let a = action.clamped();
         let mut iv = Interventions::default();
         let mut fwd = a.vx * self.limits.max_forward_m_s;
@@ -129,9 +219,11 @@ impl SafetyLayer {
             vz_up = vz_up.clamp(-vmax, vmax);
             iv.vz_limited = true;
         }
+        let (v, filtered) = self.filter_body([fwd, right, -vz_up], state);
+        iv.filtered = filtered;
         (
             SafeSetpoint {
-                vel_body_frd_m_s: [fwd, right, -vz_up],
+                vel_body_frd_m_s: v,
                 yaw_rate_rad_s: yaw_rate,
             },
             iv,
@@ -145,7 +237,7 @@ impl SafetyLayer {
     /// the emergency override as in flight. Returns the setpoint and whether the height is
     /// reached (within 0.1 m).
     pub fn climb(
-        &self,
+        &mut self,
         state: &policy::obs::EstState,
         hold_ned_m: [f32; 2],
         target_up_m: f32,
@@ -161,9 +253,10 @@ impl SafetyLayer {
                 .max_vertical_m_s
                 .min((target_up_m - up).max(0.0) + 0.1)
         };
+        let (v, _) = self.filter_body([fwd, right, -vz_up], state);
         (
             SafeSetpoint {
-                vel_body_frd_m_s: [fwd, right, -vz_up],
+                vel_body_frd_m_s: v,
                 yaw_rate_rad_s: 0.0,
             },
             done,
@@ -174,14 +267,15 @@ impl SafetyLayer {
     /// does, at constant height, with the emergency override. A zero velocity would leave the
     /// vehicle where it coasted to, and the autopilot lands where the vehicle is when told.
     pub fn hold(
-        &self,
+        &mut self,
         state: &policy::obs::EstState,
         hold_ned_m: [f32; 2],
         obs: &Observation,
     ) -> SafeSetpoint {
         let [fwd, right] = self.hold_horizontal(state, hold_ned_m, obs);
+        let (v, _) = self.filter_body([fwd, right, 0.0], state);
         SafeSetpoint {
-            vel_body_frd_m_s: [fwd, right, 0.0],
+            vel_body_frd_m_s: v,
             yaw_rate_rad_s: 0.0,
         }
     }
@@ -292,8 +386,18 @@ mod tests {
                 link_loss_coast_s: 1.5,
                 link_loss_clearance_m: 0.5,
                 failsafe_decel_m_s2: 2.0,
+                filter: Default::default(),
             },
         )
+    }
+
+    /// An estimate at rest facing north, moving (forward, right) at `vf`, `vr` m/s.
+    fn moving(vf: f32, vr: f32) -> EstState {
+        EstState {
+            pos_ned_m: [0.0, 0.0, -1.5],
+            vel_ned_m_s: [vf, vr, 0.0],
+            ..EstState::default()
+        }
     }
 
     fn far_goal() -> Observation {
@@ -314,7 +418,7 @@ mod tests {
             },
             &o,
             None,
-            [0.0, 0.0],
+            &moving(0.0, 0.0),
         );
         assert!(iv.emergency);
         let v = sp.vel_body_frd_m_s();
@@ -330,15 +434,15 @@ mod tests {
             yaw_rate: 0.0,
             vz_up: 0.0,
         };
-        let (_, at_rest) = layer().apply(cmd, &o, None, [0.0, 0.0]);
+        let (_, at_rest) = layer().apply(cmd, &o, None, &moving(0.0, 0.0));
         assert!(!at_rest.emergency, "0.9 m away and still: no override");
-        let (_, along) = layer().apply(cmd, &o, None, [1.0, 0.0]);
+        let (_, along) = layer().apply(cmd, &o, None, &moving(1.0, 0.0));
         assert!(!along.emergency, "flying along the wall: no override");
         // Sliding right at 0.8 m/s: 0.9 - 0.4 = 0.5 m after braking, inside 0.6 m.
-        let (sp, sliding) = layer().apply(cmd, &o, None, [0.0, 0.8]);
+        let (sp, sliding) = layer().apply(cmd, &o, None, &moving(0.0, 0.8));
         assert!(sliding.emergency);
         assert!(sp.vel_body_frd_m_s()[1] < -0.19, "escape to the left");
-        let (_, bad) = layer().apply(cmd, &o, None, [f32::NAN, 0.8]);
+        let (_, bad) = layer().apply(cmd, &o, None, &moving(f32::NAN, 0.8));
         assert!(
             !bad.emergency,
             "an unknown velocity falls back to the plain range"
@@ -428,7 +532,7 @@ mod tests {
             },
             &o,
             Some(1.0),
-            [0.0, 0.0],
+            &moving(0.0, 0.0),
         );
         assert!(iv.ledge_hold);
         assert_eq!(sp.vel_body_frd_m_s()[2], 0.0);
@@ -440,7 +544,7 @@ mod tests {
             },
             &o,
             None,
-            [0.0, 0.0],
+            &moving(0.0, 0.0),
         );
         assert!((sp.vel_body_frd_m_s()[2] + 0.3).abs() < 1e-6);
         let (sp, _) = layer().apply(
@@ -451,7 +555,7 @@ mod tests {
             },
             &o,
             None,
-            [0.0, 0.0],
+            &moving(0.0, 0.0),
         );
         assert_eq!(sp, SafeSetpoint::HOVER);
     }
@@ -468,7 +572,7 @@ mod tests {
             },
             &o,
             None,
-            [0.0, 0.0],
+            &moving(0.0, 0.0),
         );
         assert!(iv.slowed && (sp.vel_body_frd_m_s()[0] - 0.5).abs() < 1e-6);
     }
@@ -484,7 +588,7 @@ mod tests {
         // allows 2 * (sqrt(2.25 + 1) - 1.5) = 0.606 m/s.
         let mut o = far_goal();
         o.scan_m[0] = 1.5;
-        let (sp, iv) = layer().apply(cmd, &o, None, [0.0, 0.0]);
+        let (sp, iv) = layer().apply(cmd, &o, None, &moving(0.0, 0.0));
         assert!(iv.link_loss_limited && !iv.emergency, "{iv:?}");
         let v = sp.vel_body_frd_m_s()[0];
         assert!((v - 0.606).abs() < 0.01, "{v}");
@@ -492,7 +596,7 @@ mod tests {
         let mut o = far_goal();
         o.scan_m[18] = 0.6;
         o.scan_m[54] = 0.6;
-        let (sp, iv) = layer().apply(cmd, &o, None, [0.0, 0.0]);
+        let (sp, iv) = layer().apply(cmd, &o, None, &moving(0.0, 0.0));
         assert!(!iv.link_loss_limited, "{iv:?}");
         assert!((sp.vel_body_frd_m_s()[0] - 1.0).abs() < 1e-6);
     }

@@ -1,0 +1,753 @@
+//! The 3D safety filter: the last change to every velocity command, whatever flies it.
+//!
+//! Each obstacle point of the [`LocalMap`] near the vehicle bounds the command's speed
+//! towards it: the vehicle flies on at its current speed towards the point for the
+//! autopilot's reaction time `t` (PX4 SIH, measured in docs/px4.md: 0.2 s before the velocity
+//! responds, 0.8 s and 0.74 m to stop from 0.73 m/s), then at the command for as long again
+//! and brakes at `decel_m_s2`, and must still stop with its collision sphere `margin_m` clear
+//! of the point. That is a barrier on the closing speed, `n . v <= s(D)` for the unit vector
+//! `n` towards the point and the free distance `D` (sphere to point, less the margin, less
+//! the current closing speed times `t`):
+//!
+//! `s(D) = a (sqrt(t^2 + 2 D / a) - t)` for `D >= 0`; inside the margin an escape,
+//! `n . v <= gain * D`.
+//!
+//! The current speed counts only for points its line would pass within the margin: flying
+//! along a corridor wall closes on the wall's points ahead, but the momentum carries the
+//! vehicle past them; counted anyway, it would halve the speed in every corridor. Without that
+//! term the barrier overshoots the margin with a lagging autopilot (the closed-loop test).
+//!
+//! The coast after a link loss (1.5 s and more) is the layer's own rule over the scan, which
+//! is exact along the direction of flight; as a barrier on every point it would slow every
+//! corridor.
+//!
+//! Why a barrier on velocity, solved as a small QP, rather than a velocity-obstacle cut or an
+//! override: the constraints are half-spaces in velocity, so the safe set is convex and the
+//! command closest to the guidance's (least change) is one projection. Motion along a wall,
+//! under a beam or over a barrier keeps its full speed; only the component that closes on
+//! something is cut, and vertically as horizontally (descents onto a ledge, a climb into a
+//! ceiling, forward flight that would clip a barrier's top). The QP has three variables, so
+//! it is solved exactly by trying every active set of up to three constraints over the
+//! tightest constraint of each of 26 directions (the optimum is the closest feasible of those
+//! candidates); the result is checked against every point, and a point it violates joins the
+//! set. Nothing allocates.
+
+use super::local_map::LocalMap;
+use policy::obs::EstState;
+
+/// Directions the constraints are binned by (a 3 x 3 x 3 cube without its centre).
+const BINS: usize = 26;
+/// Constraints the QP takes at most (the tightest bins).
+const MAX_ACTIVE: usize = 8;
+/// A constraint met within this is met, m/s.
+const EPS_M_S: f32 = 1e-4;
+/// Passes of solve-then-check against every binding constraint.
+const PASSES: usize = 4;
+/// Binding constraints kept for the check.
+const MAX_CANDIDATES: usize = 2048;
+
+/// Settings of the filter.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct FilterConfig {
+    /// Off: commands pass unchanged (the falsifier's baseline).
+    pub enabled: bool,
+    /// Radius of the vehicle's collision sphere, metres.
+    pub radius_m: f32,
+    /// Height of the sphere's centre above the body origin (the feet), metres.
+    pub centre_up_m: f32,
+    /// Clearance kept between the sphere and every point, metres.
+    pub margin_m: f32,
+    /// From a command to the vehicle braking on it, delay included, seconds (PX4 SIH: 0.8 s,
+    /// the layer's `braking_time_s`).
+    pub reaction_s: f32,
+    /// The stop's deceleration, m/s^2.
+    pub decel_m_s2: f32,
+    /// Inside the margin, the speed away demanded per metre of intrusion, 1/s.
+    pub escape_gain_per_s: f32,
+    /// ... at most this fast, m/s.
+    pub escape_max_m_s: f32,
+    /// Largest horizontal speed the command can have, m/s.
+    pub max_horizontal_m_s: f32,
+    /// Largest vertical speed the command can have, m/s.
+    pub max_vertical_m_s: f32,
+}
+
+/// What the filter did to one command.
+#[derive(Debug, Clone, Copy, Default, PartialEq)]
+pub struct FilterReport {
+    /// The command was changed (by more than 1 cm/s).
+    pub changed: bool,
+    /// No command met every constraint: hover was sent.
+    pub infeasible: bool,
+    /// Constraints that bound within the limits.
+    pub constraints: u16,
+    /// Smallest free distance of any point (sphere to point, less the margin), metres.
+    pub min_free_m: f32,
+}
+
+/// One half-space of the velocity command: `n . v <= s`.
+#[derive(Debug, Clone, Copy, Default, PartialEq)]
+struct Halfspace {
+    n: [f32; 3],
+    s: f32,
+}
+
+impl Halfspace {
+    fn slack(&self, v: [f32; 3]) -> f32 {
+        self.s - dot(self.n, v)
+    }
+}
+
+/// The safety filter (a plain struct: no clock, no I/O).
+#[derive(Debug, Clone)]
+pub struct SafetyFilter {
+    config: FilterConfig,
+    /// Every binding constraint of the current decision (allocated once).
+    cands: Box<[Halfspace]>,
+}
+
+impl SafetyFilter {
+    /// A filter with these settings.
+    pub fn new(config: FilterConfig) -> Self {
+        Self {
+            config,
+            cands: vec![Halfspace::default(); MAX_CANDIDATES].into_boxed_slice(),
+        }
+    }
+
+    /// The settings in use.
+    pub fn config(&self) -> &FilterConfig {
+        &self.config
+    }
+
+    /// The greatest closing speed (m/s) towards a point at free distance `free_m` (sphere
+    /// to point, less the margin) when the vehicle's momentum closes on it at `closing_m_s`.
+    pub fn closing_bound_m_s(&self, free_m: f32, closing_m_s: f32) -> f32 {
+        let c = &self.config;
+        let t = c.reaction_s.max(0.0);
+        let free = free_m - closing_m_s.max(0.0) * t;
+        if free >= 0.0 {
+            let a = c.decel_m_s2.max(0.1);
+            a * ((t * t + 2.0 * free / a).sqrt() - t)
+        } else {
+            (c.escape_gain_per_s * free).max(-c.escape_max_m_s)
+        }
+    }
+
+    /// How far from the sphere's centre a point can bind at all when the vehicle flies at
+    /// `speed_m_s`, metres.
+    fn reach_m(&self, speed_m_s: f32) -> f32 {
+        let c = &self.config;
+        let v = c.max_horizontal_m_s.max(c.max_vertical_m_s);
+        let t = c.reaction_s.max(0.0);
+        let a = c.decel_m_s2.max(0.1);
+        c.radius_m + c.margin_m + (v + speed_m_s) * t + v * v / (2.0 * a) + 0.05
+    }
+
+    /// The half-space a point at offset `off` (from the sphere's centre, NED) and distance
+    /// `dist` puts on the command of a vehicle flying at `vel`; None where it cannot bind
+    /// for a command within the limits.
+    fn constraint(&self, off: [f32; 3], dist: f32, vel: [f32; 3]) -> Option<Halfspace> {
+        let c = &self.config;
+        let clear = c.radius_m + c.margin_m;
+        let n = [off[0] / dist, off[1] / dist, off[2] / dist];
+        // Momentum counts where the velocity's line passes within the margin.
+        let along = dot(off, vel);
+        let speed2 = dot(vel, vel);
+        let passes_within =
+            along > 0.0 && speed2 > 1e-6 && dist * dist - along * along / speed2 < clear * clear;
+        let momentum = if passes_within { dot(n, vel) } else { 0.0 };
+        let s = self.closing_bound_m_s(dist - clear, momentum);
+        let most = (n[0] * n[0] + n[1] * n[1]).sqrt() * c.max_horizontal_m_s
+            + n[2].abs() * c.max_vertical_m_s;
+        (s < most).then_some(Halfspace { n, s })
+    }
+
+    /// The command closest to `v_ned_m_s` (local NED) that keeps the vehicle clear of every
+    /// point of `map`, for the vehicle in `state`.
+    pub fn filter(
+        &mut self,
+        v_ned_m_s: [f32; 3],
+        state: &EstState,
+        map: &LocalMap,
+    ) -> ([f32; 3], FilterReport) {
+        let mut report = FilterReport {
+            min_free_m: f32::INFINITY,
+            ..FilterReport::default()
+        };
+        let c = self.config;
+        let v_ok = v_ned_m_s.iter().all(|x| x.is_finite());
+        if !c.enabled || !v_ok || !state.pos_ned_m.iter().all(|x| x.is_finite()) {
+            return (v_ned_m_s, report);
+        }
+        let [pn, pe, pd] = state.pos_ned_m;
+        let centre = [pn, pe, pd - c.centre_up_m];
+        let vel = if state.vel_ned_m_s.iter().all(|x| x.is_finite()) {
+            state.vel_ned_m_s
+        } else {
+            [0.0; 3]
+        };
+        let clear = c.radius_m + c.margin_m;
+        let reach = self.reach_m(dot(vel, vel).sqrt());
+        // Every binding constraint once; the tightest at the command in each direction.
+        let mut bins = [None::<Halfspace>; BINS];
+        let mut n_cands = 0;
+        let mut overflow = false;
+        for (off, dist) in map.near(centre, reach) {
+            if dist < 1e-3 {
+                continue;
+            }
+            report.min_free_m = report.min_free_m.min(dist - clear);
+            let Some(h) = self.constraint(off, dist, vel) else {
+                continue;
+            };
+            report.constraints = report.constraints.saturating_add(1);
+            let b = &mut bins[bin_of(h.n)];
+            if b.is_none_or(|old| h.slack(v_ned_m_s) < old.slack(v_ned_m_s)) {
+                *b = Some(h);
+            }
+            match self.cands.get_mut(n_cands) {
+                Some(slot) => {
+                    *slot = h;
+                    n_cands += 1;
+                }
+                None => overflow = true,
+            }
+        }
+        let mut set = [Halfspace::default(); MAX_ACTIVE];
+        let mut k = gather(&bins, v_ned_m_s, &mut set);
+        let mut v = v_ned_m_s;
+        for _ in 0..PASSES {
+            if k == 0 {
+                break;
+            }
+            match solve(v_ned_m_s, &set[..k]) {
+                Some(sol) => v = sol,
+                None => {
+                    report.infeasible = true;
+                    v = [0.0; 3];
+                    break;
+                }
+            }
+            // A constraint the solution misses, that its bin's representative did not stand
+            // for, joins the set.
+            let worst = self.cands[..n_cands]
+                .iter()
+                .filter(|h| h.slack(v) < -EPS_M_S)
+                .min_by(|a, b| a.slack(v).total_cmp(&b.slack(v)));
+            let Some(w) = worst else { break };
+            if k < MAX_ACTIVE {
+                set[k] = *w;
+                k += 1;
+            } else {
+                set[MAX_ACTIVE - 1] = *w;
+            }
+        }
+        // More candidates than the buffer holds: the unchecked ones are checked now, and a
+        // command that misses any of them is not sent.
+        if overflow && !report.infeasible {
+            let ok = map.near(centre, reach).all(|(off, dist)| {
+                dist < 1e-3
+                    || self
+                        .constraint(off, dist, vel)
+                        .is_none_or(|h| h.slack(v) >= -EPS_M_S)
+            });
+            if !ok {
+                report.infeasible = true;
+                v = [0.0; 3];
+            }
+        }
+        // Within the limits (an escape may ask for more than the vertical limit).
+        let h = v[0].hypot(v[1]);
+        let hmax = c.max_horizontal_m_s.max(c.escape_max_m_s);
+        if h > hmax {
+            v[0] *= hmax / h;
+            v[1] *= hmax / h;
+        }
+        v[2] = v[2].clamp(-c.max_vertical_m_s, c.max_vertical_m_s);
+        let dv = [
+            v[0] - v_ned_m_s[0],
+            v[1] - v_ned_m_s[1],
+            v[2] - v_ned_m_s[2],
+        ];
+        report.changed = dot(dv, dv) > 1e-4;
+        (v, report)
+    }
+}
+
+fn dot(a: [f32; 3], b: [f32; 3]) -> f32 {
+    a[0] * b[0] + a[1] * b[1] + a[2] * b[2]
+}
+
+/// Which of the 26 direction bins a unit vector falls in.
+fn bin_of(n: [f32; 3]) -> usize {
+    // Components beyond sin(22.5 deg) count as a side; every unit vector has one.
+    const SIDE: f32 = 0.383;
+    let t = |x: f32| {
+        if x > SIDE {
+            2
+        } else if x < -SIDE {
+            0
+        } else {
+            1
+        }
+    };
+    let i = t(n[0]) * 9 + t(n[1]) * 3 + t(n[2]);
+    // Index 13 is the centre, which no unit vector reaches.
+    if i > 13 {
+        i - 1
+    } else {
+        i.min(BINS - 1)
+    }
+}
+
+/// The tightest bins (smallest slack at `v`) into `set`; how many.
+fn gather(
+    bins: &[Option<Halfspace>; BINS],
+    v: [f32; 3],
+    set: &mut [Halfspace; MAX_ACTIVE],
+) -> usize {
+    let mut k = 0;
+    for h in bins.iter().flatten() {
+        if k < MAX_ACTIVE {
+            set[k] = *h;
+            k += 1;
+        } else {
+            // Replace the loosest kept one if this is tighter.
+            let (j, loosest) =
+                set.iter()
+                    .enumerate()
+                    .fold((0, f32::NEG_INFINITY), |acc, (j, s)| {
+                        if s.slack(v) > acc.1 {
+                            (j, s.slack(v))
+                        } else {
+                            acc
+                        }
+                    });
+            if h.slack(v) < loosest {
+                set[j] = *h;
+            }
+        }
+    }
+    // Unused entries have a zero normal: keep them out.
+    for s in set.iter_mut().skip(k) {
+        *s = Halfspace::default();
+    }
+    k
+}
+
+/// The point closest to `v` meeting every half-space of `hs`, or None if none does. Exact:
+/// the optimum has an active set of at most three independent constraints, and the
+/// projection of `v` onto the intersection of some of the half-spaces that meets all of them
+/// is the optimum (the safe set lies inside that intersection). So the first feasible one,
+/// by increasing active-set size, is returned.
+fn solve(v: [f32; 3], hs: &[Halfspace]) -> Option<[f32; 3]> {
+    let feasible = |x: [f32; 3]| hs.iter().all(|h| h.slack(x) >= -EPS_M_S);
+    if feasible(v) {
+        return Some(v);
+    }
+    let n = hs.len();
+    for h in hs {
+        // Only a violated plane can be active alone.
+        let e = -h.slack(v);
+        if e > 0.0 {
+            let x = [v[0] - e * h.n[0], v[1] - e * h.n[1], v[2] - e * h.n[2]];
+            if feasible(x) {
+                return Some(x);
+            }
+        }
+    }
+    for i in 0..n {
+        for j in i + 1..n {
+            if let Some(x) = project(v, &[hs[i], hs[j]]).filter(|&x| feasible(x)) {
+                return Some(x);
+            }
+        }
+    }
+    for i in 0..n {
+        for j in i + 1..n {
+            for k in j + 1..n {
+                if let Some(x) = project(v, &[hs[i], hs[j], hs[k]]).filter(|&x| feasible(x)) {
+                    return Some(x);
+                }
+            }
+        }
+    }
+    None
+}
+
+/// Projection of `v` onto the intersection of the planes `n . x = s` of `hs` (two or three),
+/// with every multiplier non-negative; None where the planes are dependent or a multiplier
+/// is negative (that set is not an active set).
+fn project(v: [f32; 3], hs: &[Halfspace]) -> Option<[f32; 3]> {
+    // x = v - sum(l_i n_i), with G l = N v - s, G the Gram matrix of the normals.
+    let m = hs.len();
+    let mut g = [[0.0f32; 3]; 3];
+    let mut r = [0.0f32; 3];
+    for i in 0..m {
+        for j in 0..m {
+            g[i][j] = dot(hs[i].n, hs[j].n);
+        }
+        r[i] = dot(hs[i].n, v) - hs[i].s;
+    }
+    let l = if m == 2 {
+        let det = g[0][0] * g[1][1] - g[0][1] * g[1][0];
+        if det.abs() < 1e-6 {
+            return None;
+        }
+        [
+            (r[0] * g[1][1] - g[0][1] * r[1]) / det,
+            (g[0][0] * r[1] - g[1][0] * r[0]) / det,
+            0.0,
+        ]
+    } else {
+        let det = g[0][0] * (g[1][1] * g[2][2] - g[1][2] * g[2][1])
+            - g[0][1] * (g[1][0] * g[2][2] - g[1][2] * g[2][0])
+            + g[0][2] * (g[1][0] * g[2][1] - g[1][1] * g[2][0]);
+        if det.abs() < 1e-6 {
+            return None;
+        }
+        // Cramer's rule.
+        let col = |k: usize| {
+            let mut a = g;
+            for (row, rv) in a.iter_mut().zip(r) {
+                row[k] = rv;
+            }
+            a[0][0] * (a[1][1] * a[2][2] - a[1][2] * a[2][1])
+                - a[0][1] * (a[1][0] * a[2][2] - a[1][2] * a[2][0])
+                + a[0][2] * (a[1][0] * a[2][1] - a[1][1] * a[2][0])
+        };
+        [col(0) / det, col(1) / det, col(2) / det]
+    };
+    if l[..m].iter().any(|&x| x < -1e-6) {
+        return None;
+    }
+    let mut x = v;
+    for (h, li) in hs.iter().zip(l) {
+        for k in 0..3 {
+            x[k] -= li * h.n[k];
+        }
+    }
+    Some(x)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::safety::local_map::{DepthView, MapConfig};
+    use perception::samples::{DepthImage, LidarScan};
+
+    fn config() -> FilterConfig {
+        FilterConfig {
+            enabled: true,
+            radius_m: 0.4,
+            centre_up_m: 0.4,
+            margin_m: 0.1,
+            reaction_s: 0.8,
+            decel_m_s2: 2.0,
+            escape_gain_per_s: 1.0,
+            escape_max_m_s: 0.35,
+            max_horizontal_m_s: 1.0,
+            max_vertical_m_s: 0.3,
+        }
+    }
+
+    fn at(pos: [f32; 3]) -> EstState {
+        EstState {
+            pos_ned_m: pos,
+            ..EstState::default()
+        }
+    }
+
+    /// A map holding the given points (NED), each seen twice.
+    fn map_of(points: &[[f32; 3]]) -> LocalMap {
+        // Points go in as returns of a forward camera one pixel wide, from a pose just behind.
+        // Voxels finer than the test planes' 0.1 m grid: every point is held as it is.
+        let mut m = LocalMap::new(MapConfig {
+            forward_stride: 1,
+            down_stride: 1,
+            voxel_m: 0.05,
+            ..MapConfig::default()
+        });
+        let mut img = DepthImage {
+            width: 1,
+            height: 1,
+            fx: 1.0,
+            fy: 1.0,
+            ..DepthImage::default()
+        };
+        let mut t = 1;
+        for p in points {
+            // A pose 1 m north of nothing: the camera at (p.n - 1, p.e, p.d), facing north.
+            let cam = EstState {
+                pos_ned_m: [p[0] - 1.0, p[1], p[2] + 0.2],
+                ..EstState::default()
+            };
+            img.depth_mm[0] = 1000;
+            for _ in 0..2 {
+                img.header.stamp_ns = t;
+                t += 1;
+                m.observe_depth(DepthView::Forward, &img, &cam);
+            }
+        }
+        m
+    }
+
+    /// A plane of points: all (n, e, d) on a grid over two axes, the third fixed.
+    fn plane(fixed_axis: usize, value: f32, a: (f32, f32), b: (f32, f32)) -> Vec<[f32; 3]> {
+        let mut out = Vec::new();
+        let step = 0.1;
+        let mut x = a.0;
+        while x <= a.1 {
+            let mut y = b.0;
+            while y <= b.1 {
+                let p = match fixed_axis {
+                    0 => [value, x, y],
+                    1 => [x, value, y],
+                    _ => [x, y, value],
+                };
+                out.push(p);
+                y += step;
+            }
+            x += step;
+        }
+        out
+    }
+
+    #[test]
+    fn a_free_command_passes_unchanged() {
+        let mut f = SafetyFilter::new(config());
+        let m = map_of(&plane(0, 6.0, (-2.0, 2.0), (-3.0, 0.0)));
+        let v = [0.8, 0.1, -0.2];
+        let (out, r) = f.filter(v, &at([0.0, 0.0, -1.5]), &m);
+        assert_eq!(out, v);
+        assert!(!r.changed && !r.infeasible);
+    }
+
+    #[test]
+    fn flying_at_a_wall_is_slowed_to_the_speed_that_stops_in_time_and_sliding_along_it_is_not() {
+        let mut f = SafetyFilter::new(config());
+        // A wall 1.0 m north of the sphere's centre (centre at 1.9 m up).
+        let m = map_of(&plane(0, 1.0, (-3.0, 3.0), (-2.6, -1.2)));
+        let st = at([0.0, 0.0, -1.5]);
+        let (out, r) = f.filter([1.0, 0.0, 0.0], &st, &m);
+        assert!(r.changed);
+        // Free distance 0.5 m, 0.8 s to react: 2 (sqrt(0.64 + 0.5) - 0.8) = 0.535 m/s.
+        assert!((out[0] - 0.535).abs() < 0.02, "{out:?}");
+        assert!(out[1].abs() < 0.02 && out[2].abs() < 0.02, "{out:?}");
+        // Along the wall: unchanged.
+        let (out, r) = f.filter([0.0, 1.0, 0.0], &st, &m);
+        assert!(!r.changed, "{out:?}");
+        // Diagonally: towards the wall cut, along it mostly kept.
+        let (out, _) = f.filter([0.7, 0.7, 0.0], &st, &m);
+        assert!(out[0] < 0.55 && out[1] > 0.3, "{out:?}");
+    }
+
+    #[test]
+    fn no_descent_onto_a_platform_edge_below() {
+        let mut f = SafetyFilter::new(config());
+        // A platform top 0.25 m under the feet, ahead and below (its edge under the vehicle).
+        let top = plane(2, -0.75, (-0.2, 2.0), (-1.0, 1.0));
+        let m = map_of(&top);
+        let st = at([0.0, 0.0, -1.0]);
+        let (out, r) = f.filter([0.0, 0.0, 0.3], &st, &m);
+        assert!(r.changed);
+        // Free distance 0.15 m: 2 (sqrt(0.64 + 0.15) - 0.8) = 0.178 m/s down at most.
+        assert!(out[2] < 0.185 && out[2] >= 0.0, "{out:?}");
+        // Within the margin of the top: it climbs away.
+        let st = at([0.0, 0.0, -0.8]);
+        let (out, _) = f.filter([0.0, 0.0, 0.3], &st, &m);
+        assert!(
+            out[2] < 0.0,
+            "climbs away from a top 0.05 m under the feet: {out:?}"
+        );
+    }
+
+    #[test]
+    fn forward_flight_that_would_clip_a_barrier_top_is_cut_but_flying_over_it_is_not() {
+        let mut f = SafetyFilter::new(config());
+        // A barrier face 1.0 m ahead whose top is at 1.0 m up: the sphere (centre 1.3 m up,
+        // bottom 0.9 m) would clip it.
+        let mut pts = plane(0, 1.0, (-2.0, 2.0), (-1.0, 0.0));
+        pts.extend(plane(2, -1.0, (1.0, 1.3), (-2.0, 2.0)));
+        let m = map_of(&pts);
+        let low = at([0.0, 0.0, -0.9]);
+        let (out, r) = f.filter([1.0, 0.0, 0.0], &low, &m);
+        // The top's edge: free 0.544 m at 17 degrees down: 0.576 / 0.958 = 0.60 m/s.
+        assert!(r.changed && out[0] < 0.65, "{out:?}");
+        // The same command 1 m higher passes.
+        let high = at([0.0, 0.0, -1.9]);
+        let (out, r) = f.filter([1.0, 0.0, 0.0], &high, &m);
+        assert!(!r.changed, "{out:?}");
+    }
+
+    #[test]
+    fn no_climb_into_a_beam_or_a_ceiling_above() {
+        let mut f = SafetyFilter::new(config());
+        // A beam's underside 0.6 m above the sphere's top: centre at 1.9 m up, beam at 2.9 m.
+        let m = map_of(&plane(2, -2.9, (-0.5, 0.5), (-2.0, 2.0)));
+        let st = at([0.0, 0.0, -1.5]);
+        let (out, r) = f.filter([0.0, 0.0, -0.3], &st, &m);
+        // Free 0.5 m: 0.535 m/s: a 0.3 m/s climb is still allowed.
+        assert!(!r.changed, "{out:?}");
+        let st = at([0.0, 0.0, -1.9]);
+        let (out, r) = f.filter([0.0, 0.0, -0.3], &st, &m);
+        // Free 0.1 m: 2 (sqrt(0.74) - 0.8) = 0.120 m/s up at most (the voxel's point may sit
+        // 0.1 m off the vertical).
+        assert!(r.changed && out[2] > -0.14, "{out:?}");
+    }
+
+    #[test]
+    fn the_bound_accounts_for_the_speed_already_flown() {
+        let mut f = SafetyFilter::new(config());
+        let m = map_of(&plane(0, 1.0, (-3.0, 3.0), (-2.6, -1.2)));
+        let still = at([0.0, 0.0, -1.5]);
+        let moving = EstState {
+            vel_ned_m_s: [1.0, 0.0, 0.0],
+            ..still
+        };
+        let (a, _) = f.filter([1.0, 0.0, 0.0], &still, &m);
+        let (b, _) = f.filter([1.0, 0.0, 0.0], &moving, &m);
+        assert!(
+            b[0] < a[0] - 0.05,
+            "already closing at 1 m/s: {b:?} vs {a:?}"
+        );
+    }
+
+    #[test]
+    fn a_corridor_keeps_forward_speed_and_a_dead_end_corner_stops_it() {
+        let mut f = SafetyFilter::new(config());
+        // Walls 0.9 m either side of the centre.
+        let mut pts = plane(1, 0.9, (-3.0, 3.0), (-2.4, -0.4));
+        pts.extend(plane(1, -0.9, (-3.0, 3.0), (-2.4, -0.4)));
+        let st = at([0.0, 0.0, -1.0]);
+        let (out, _) = f.filter([1.0, 0.0, 0.0], &st, &map_of(&pts));
+        assert!(out[0] > 0.9, "{out:?}");
+        // An end wall 0.7 m ahead: free 0.2 m, 2 (sqrt(0.84) - 0.8) = 0.233 m/s forward; the
+        // side wall (free 0.4 m, 0.44 m/s) and the corner leave some sideways.
+        pts.extend(plane(0, 0.7, (-0.9, 0.9), (-2.4, -0.4)));
+        let (out, r) = f.filter([1.0, 0.5, 0.0], &st, &map_of(&pts));
+        assert!(r.changed && out[0] < 0.25 && out[1] > 0.2, "{out:?}");
+    }
+
+    #[test]
+    fn a_lone_speckle_does_not_stop_the_vehicle_and_a_disabled_filter_changes_nothing() {
+        let mut f = SafetyFilter::new(config());
+        let mut m = LocalMap::new(MapConfig::default());
+        let mut s = LidarScan {
+            angle_increment_rad: std::f32::consts::TAU / 72.0,
+            range_min_m: 0.1,
+            range_max_m: 12.0,
+            count: 72,
+            ..LidarScan::default()
+        };
+        s.ranges_m[..72].fill(12.0);
+        s.ranges_m[0] = 0.3;
+        s.header.stamp_ns = 1;
+        let st = at([0.0, 0.0, -1.0]);
+        m.observe_scan(&s, &st);
+        let (out, r) = f.filter([1.0, 0.0, 0.0], &st, &m);
+        assert!(!r.changed && out == [1.0, 0.0, 0.0]);
+        let mut off = SafetyFilter::new(FilterConfig {
+            enabled: false,
+            ..config()
+        });
+        let m = map_of(&plane(0, 0.6, (-1.0, 1.0), (-2.0, -0.5)));
+        assert_eq!(off.filter([1.0, 0.0, 0.0], &st, &m).0, [1.0, 0.0, 0.0]);
+        // A non-finite command passes through for the layer's own hover rule to catch.
+        let (out, _) = f.filter([f32::NAN, 0.0, 0.0], &st, &m);
+        assert!(out[0].is_nan());
+    }
+
+    /// A vehicle with PX4 SIH's response (0.2 s delay, first-order lag 0.4 s, 3 m/s^2)
+    /// commanded `cmd` for `seconds` through the filter at 50 Hz; the smallest free distance.
+    fn fly(pts: &[[f32; 3]], start: [f32; 3], cmd: [f32; 3], seconds: f32) -> f32 {
+        let mut f = SafetyFilter::new(config());
+        let m = map_of(pts);
+        let dt = 0.02;
+        let mut pos = start;
+        let mut vel = [0.0f32; 3];
+        let mut queue = std::collections::VecDeque::from(vec![[0.0f32; 3]; 10]);
+        let mut worst = f32::INFINITY;
+        for _ in 0..(seconds / dt) as usize {
+            let st = EstState {
+                pos_ned_m: pos,
+                vel_ned_m_s: vel,
+                ..EstState::default()
+            };
+            let (v, r) = f.filter(cmd, &st, &m);
+            worst = worst.min(r.min_free_m);
+            queue.push_back(v);
+            let acting = queue.pop_front().unwrap_or_default();
+            for k in 0..3 {
+                let a = ((acting[k] - vel[k]) / 0.4).clamp(-3.0, 3.0);
+                vel[k] += a * dt;
+                pos[k] += vel[k] * dt;
+            }
+        }
+        worst
+    }
+
+    #[test]
+    fn closed_loop_with_px4_like_response_the_margin_holds() {
+        // Straight at a wall at full speed.
+        let wall = plane(0, 3.0, (-2.0, 2.0), (-2.6, -0.2));
+        let worst = fly(&wall, [0.0, 0.0, -1.5], [1.0, 0.0, 0.0], 8.0);
+        assert!(worst > -0.02, "{worst}");
+        // At the wall 30 degrees off its normal.
+        let worst = fly(&wall, [0.0, 0.0, -1.5], [0.87, 0.5, 0.0], 8.0);
+        assert!(worst > -0.02, "{worst}");
+        // Along a corridor wall 0.9 m away: full speed, and the margin holds.
+        let side = plane(1, 0.9, (-1.0, 12.0), (-2.6, -0.2));
+        let worst = fly(&side, [0.0, 0.0, -1.5], [1.0, 0.0, 0.0], 6.0);
+        assert!((worst - 0.0).abs() < 0.5 && worst > 0.3, "{worst}");
+        // Descending onto a platform top at full vertical speed.
+        let top = plane(2, -0.7, (-1.0, 1.0), (-1.0, 1.0));
+        let worst = fly(&top, [0.0, 0.0, -2.0], [0.0, 0.0, 0.3], 10.0);
+        assert!(worst > -0.02, "{worst}");
+        // Forward at a barrier whose top the sphere would clip, climbing slowly meanwhile.
+        let mut barrier = plane(0, 2.0, (-2.0, 2.0), (-1.1, 0.0));
+        barrier.extend(plane(2, -1.1, (2.0, 2.3), (-2.0, 2.0)));
+        let worst = fly(&barrier, [0.0, 0.0, -0.9], [1.0, 0.0, -0.1], 8.0);
+        assert!(worst > -0.02, "{worst}");
+    }
+
+    #[test]
+    fn the_qp_finds_the_closest_command_meeting_every_constraint() {
+        // Two planes: x <= 0.2 and y <= 0.1; from (1, 1, 0) the closest is (0.2, 0.1, 0).
+        let hs = [
+            Halfspace {
+                n: [1.0, 0.0, 0.0],
+                s: 0.2,
+            },
+            Halfspace {
+                n: [0.0, 1.0, 0.0],
+                s: 0.1,
+            },
+        ];
+        let x = solve([1.0, 1.0, 0.0], &hs).expect("feasible");
+        assert!((x[0] - 0.2).abs() < 1e-5 && (x[1] - 0.1).abs() < 1e-5 && x[2].abs() < 1e-5);
+        // Only the x plane is active from (1, 0, 0).
+        let x = solve([1.0, 0.0, 0.0], &hs).expect("feasible");
+        assert!((x[0] - 0.2).abs() < 1e-5 && x[1].abs() < 1e-5);
+        // Opposite planes that leave nothing: x <= -0.1 and -x <= -0.1.
+        let none = [
+            Halfspace {
+                n: [1.0, 0.0, 0.0],
+                s: -0.1,
+            },
+            Halfspace {
+                n: [-1.0, 0.0, 0.0],
+                s: -0.1,
+            },
+        ];
+        assert_eq!(solve([0.0; 3], &none), None);
+        // Every unit direction lands in a bin.
+        for k in 0..1000 {
+            let a = k as f32 * 0.37;
+            let b = k as f32 * 0.11;
+            let n = [a.cos() * b.cos(), a.sin() * b.cos(), b.sin()];
+            assert!(bin_of(n) < BINS);
+        }
+    }
+}
