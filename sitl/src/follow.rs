@@ -318,11 +318,10 @@ impl Follower {
         let fix = self.fix?;
         let dt = (now_s - fix.at_s).clamp(0.0, MAX_EXTRAPOLATION_S);
         let raw = fix.pos_ned_m + fix.vel_ned_m_s * dt;
-        let ground_ned_z = -self.world.surface_below_m(
-            raw.x,
-            raw.y,
-            -raw.z + crate::vehicle::STEP_UP_M,
-        );
+        let ground_ned_z =
+            -self
+                .world
+                .surface_below_m(raw.x, raw.y, -raw.z + crate::vehicle::STEP_UP_M);
         let s = &mut self.state;
         let impact_m_s = fix.vel_ned_m_s.z;
         // Render from on the surface, never inside it: PX4 SIH's ground contact lets the

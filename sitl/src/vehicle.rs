@@ -298,11 +298,8 @@ impl Vehicle {
 
         // The first surface under the feet (a few cm of step-up allowed, so a descent onto a
         // platform lands on it): under a beam or a table that is the floor.
-        let ground_ned_z = -world.surface_below_m(
-            s.pos_ned_m.x,
-            s.pos_ned_m.y,
-            -s.pos_ned_m.z + STEP_UP_M,
-        );
+        let ground_ned_z =
+            -world.surface_below_m(s.pos_ned_m.x, s.pos_ned_m.y, -s.pos_ned_m.z + STEP_UP_M);
         let mut event = StepEvent::None;
         if s.pos_ned_m.z >= ground_ned_z {
             let impact = s.vel_ned_m_s.z;

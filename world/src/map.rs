@@ -570,9 +570,15 @@ pos_m = [4.5, 1.5, 0.3]
         assert!((w.ground_height_m(4.5, 1.5) - 0.75).abs() < 1e-9);
         // Flying under the beam at 1.2 m (sphere 0.4 m) is clear; at 1.5 m it touches.
         assert_eq!(w.sphere_contact(&Vector3::new(2.15, 1.0, -1.2), 0.4), None);
-        assert!(w.sphere_contact(&Vector3::new(2.15, 1.0, -1.5), 0.4).is_some());
+        assert!(w
+            .sphere_contact(&Vector3::new(2.15, 1.0, -1.5), 0.4)
+            .is_some());
         // The ceiling: seen by rays, touched by the sphere, counted in clearance.
-        let up = raycast(&w, &Vector3::new(0.5, 0.5, -1.0), &Vector3::new(0.0, 0.0, -1.0));
+        let up = raycast(
+            &w,
+            &Vector3::new(0.5, 0.5, -1.0),
+            &Vector3::new(0.0, 0.0, -1.0),
+        );
         assert!((up.expect("ceiling") - 1.6).abs() < 1e-9);
         assert_eq!(
             w.sphere_contact(&Vector3::new(0.5, 0.5, -2.3), 0.4),
