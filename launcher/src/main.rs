@@ -157,6 +157,10 @@ enum Cmd {
         /// 0.2-0.6 m/s, `train::movers`); the protocol's arenas are static (0).
         #[arg(long, default_value_t = 0, value_parser = clap::value_parser!(u8).range(0..=8))]
         moving_obstacles: u8,
+        /// Fly without the 3D safety filter (the planar rules only): the baseline that shows
+        /// what the filter prevents. Never how a vehicle flies.
+        #[arg(long)]
+        no_filter: bool,
         /// Also write the score as JSON here.
         #[arg(long)]
         json: Option<PathBuf>,
@@ -513,6 +517,7 @@ fn run(cli: Cli) -> anyhow::Result<bool> {
             save_arenas,
             decision_hz,
             moving_obstacles,
+            no_filter,
             json,
         } => {
             let tc = train::trainer::TrainConfig::from_file(&config)?;
@@ -544,8 +549,7 @@ fn run(cli: Cli) -> anyhow::Result<bool> {
             validate(
                 &tc,
                 &guidance,
-                runs,
-                decision_hz,
+                (runs, decision_hz, !no_filter),
                 usize::from(moving_obstacles),
                 &arenas,
                 json.as_deref(),
@@ -710,13 +714,13 @@ fn team_copy(
 fn validate(
     tc: &train::trainer::TrainConfig,
     guidance: &str,
-    runs: Option<u32>,
-    decision_hz: Option<f64>,
+    (runs, decision_hz, filter): (Option<u32>, Option<f64>, bool),
     moving_obstacles: usize,
     arenas: &[world::World],
     json: Option<&Path>,
 ) -> anyhow::Result<bool> {
-    let flight_config = Config::bundled()?;
+    let mut flight_config = Config::bundled()?;
+    flight_config.safety.filter.enabled = filter;
     let mut env = train::env::EnvConfig {
         reward: train::reward::RewardKind::Distance { per_metre: 0.0 },
         // The command line's, not the training config's: scores compare on the same arenas,

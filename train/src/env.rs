@@ -366,6 +366,14 @@ impl TrainEnv {
         !self.sim.crashes().is_empty()
     }
 
+    /// What the vehicle crashed into, and where it was (true position, local NED), if it did.
+    pub fn crash(&self) -> Option<(String, [f64; 3])> {
+        self.sim
+            .crashes()
+            .first()
+            .map(|c| (format!("{:?}", c.cause), self.true_position_ned_m()))
+    }
+
     /// Applies `action` through the safety layer for one decision period.
     pub fn step(&mut self, action: Action) -> Step {
         let before = self.obs.clone();

@@ -434,8 +434,8 @@ fn project(v: [f32; 3], hs: &[Halfspace]) -> Option<[f32; 3]> {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::safety::local_map::{DepthView, MapConfig};
-    use perception::samples::{DepthImage, LidarScan};
+    use crate::safety::local_map::MapConfig;
+    use perception::samples::LidarScan;
 
     fn config() -> FilterConfig {
         FilterConfig {
@@ -459,36 +459,15 @@ mod tests {
         }
     }
 
-    /// A map holding the given points (NED), each seen twice.
+    /// A map holding the given points (NED), confirmed.
     fn map_of(points: &[[f32; 3]]) -> LocalMap {
-        // Points go in as returns of a forward camera one pixel wide, from a pose just behind.
         // Voxels finer than the test planes' 0.1 m grid: every point is held as it is.
         let mut m = LocalMap::new(MapConfig {
-            forward_stride: 1,
-            down_stride: 1,
             voxel_m: 0.05,
             ..MapConfig::default()
         });
-        let mut img = DepthImage {
-            width: 1,
-            height: 1,
-            fx: 1.0,
-            fy: 1.0,
-            ..DepthImage::default()
-        };
-        let mut t = 1;
         for p in points {
-            // A pose 1 m north of nothing: the camera at (p.n - 1, p.e, p.d), facing north.
-            let cam = EstState {
-                pos_ned_m: [p[0] - 1.0, p[1], p[2] + 0.2],
-                ..EstState::default()
-            };
-            img.depth_mm[0] = 1000;
-            for _ in 0..2 {
-                img.header.stamp_ns = t;
-                t += 1;
-                m.observe_depth(DepthView::Forward, &img, &cam);
-            }
+            m.insert_confirmed(*p, 1);
         }
         m
     }

@@ -7,6 +7,13 @@
 //! over them vectorises) and an open-addressed table from voxel to ring slot that merges
 //! repeated returns. Nothing allocates after [`LocalMap::new`]. A voxel counts as an obstacle
 //! once it was hit twice: a lone speckle pixel of a depth camera does not stop the vehicle.
+//!
+//! Forgetting: a point is dropped when a sensor looks through where it was (a return from
+//! farther along the same ray: a team-mate that moved on, a speckle), or when it was not seen
+//! for `hold_s` while farther than `keep_m` from the vehicle. Near the vehicle time alone
+//! never drops a point: no sensor looks straight up, so a beam, a slab or a ceiling overhead
+//! is known only from having been seen ahead, however long the vehicle stays under it. The
+//! ring's oldest slot is not reused for a point near the vehicle while a farther one can go.
 
 use perception::samples::{DepthImage, LidarScan};
 use policy::obs::EstState;
@@ -19,14 +26,23 @@ const TABLE: usize = 2 * CAPACITY;
 const PROBES: usize = 4;
 /// Depth closer than this is the camera's own noise, metres.
 const DEPTH_MIN_M: f32 = 0.1;
+/// A return this much (plus 3 % of the range) beyond a point shows the ray passed it, metres.
+const SEE_THROUGH_M: f32 = 0.2;
+/// Slots tried past a protected one before the oldest is overwritten anyway.
+const OVERWRITE_TRIES: usize = 32;
 
 /// Where the sensors sit and how the map keeps what they see.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct MapConfig {
     /// Edge of a voxel, metres.
     pub voxel_m: f32,
-    /// A point not seen again for this long is dropped, seconds.
+    /// A point not seen again for this long is dropped, seconds, unless it is within
+    /// `keep_m` of the vehicle.
     pub hold_s: f32,
+    /// Points this close to the vehicle are kept until a sensor sees through them, metres.
+    pub keep_m: f32,
+    /// Sensors clear points up to this far from them, metres.
+    pub clear_range_m: f32,
     /// Hits before a voxel counts as an obstacle.
     pub min_hits: u8,
     /// Every n-th row and column of the forward image is used (it sees far, the map
@@ -45,6 +61,8 @@ impl Default for MapConfig {
         Self {
             voxel_m: 0.15,
             hold_s: 2.0,
+            keep_m: 3.0,
+            clear_range_m: 4.0,
             min_hits: 2,
             forward_stride: 4,
             down_stride: 2,
@@ -79,6 +97,8 @@ pub struct LocalMap {
     len: usize,
     /// Newest sample stamp taken in: the map's clock, ns.
     now_ns: u64,
+    /// Where the vehicle was at the newest sample (local NED).
+    at_ned_m: [f32; 3],
     last_scan_ns: u64,
     last_fwd_ns: u64,
     last_down_ns: u64,
@@ -106,6 +126,7 @@ impl LocalMap {
             head: 0,
             len: 0,
             now_ns: 0,
+            at_ned_m: [0.0; 3],
             last_scan_ns: 0,
             last_fwd_ns: 0,
             last_down_ns: 0,
@@ -152,9 +173,11 @@ impl LocalMap {
         }
         self.last_scan_ns = t;
         self.now_ns = self.now_ns.max(t);
+        self.at_ned_m = state.pos_ned_m;
         let n = (scan.count as usize).min(scan.ranges_m.len());
         let [pn, pe, pd] = state.pos_ned_m;
         let d = pd - self.config.lidar_up_m;
+        self.clear_by_scan(scan, n, [pn, pe, d], state.yaw_rad);
         for (i, &r) in scan.ranges_m[..n].iter().enumerate() {
             // No return reads the longest range; below the shortest is the sensor's own.
             if !(r.is_finite() && r > scan.range_min_m && r < scan.range_max_m) {
@@ -179,6 +202,7 @@ impl LocalMap {
         }
         *last = t;
         self.now_ns = self.now_ns.max(t);
+        self.at_ned_m = state.pos_ned_m;
         let (w, h) = (img.width as usize, img.height as usize);
         let px = img.pixels();
         let intrinsics_ok = [img.fx, img.fy, img.cx, img.cy]
@@ -189,6 +213,7 @@ impl LocalMap {
         if px.len() != w * h || !intrinsics_ok {
             return;
         }
+        self.clear_by_depth(view, img, state);
         let stride = match view {
             DepthView::Forward => self.config.forward_stride,
             DepthView::Down => self.config.down_stride,
@@ -216,6 +241,83 @@ impl LocalMap {
         }
     }
 
+    /// Drops the points the scan (from `origin`, NED, heading `yaw`) looks through.
+    fn clear_by_scan(&mut self, scan: &LidarScan, n: usize, origin: [f32; 3], yaw: f32) {
+        let inc = scan.angle_increment_rad;
+        if n == 0 || !(inc.is_finite() && inc.abs() > 1e-6) || !scan.angle_min_rad.is_finite() {
+            return;
+        }
+        let r2max = self.config.clear_range_m * self.config.clear_range_m;
+        let half = self.config.voxel_m;
+        for i in 0..self.len {
+            let dd = self.down[i] - origin[2];
+            if self.hits[i] == 0 || dd.abs() > half {
+                continue;
+            }
+            let (dn, de) = (self.north[i] - origin[0], self.east[i] - origin[1]);
+            let r2 = dn * dn + de * de;
+            if r2 > r2max || r2 < 0.01 {
+                continue;
+            }
+            let bearing = de.atan2(dn) - yaw - scan.angle_min_rad;
+            let k = (bearing / inc).round() as i64;
+            let k = k.rem_euclid(n as i64) as usize;
+            let r = r2.sqrt();
+            let seen = scan.ranges_m[k];
+            // No return reads the longest range: the ray went on, past the point.
+            if seen.is_finite() && seen > r + SEE_THROUGH_M + 0.03 * r {
+                self.hits[i] = 0;
+            }
+        }
+    }
+
+    /// Drops the points a depth image looks through.
+    fn clear_by_depth(&mut self, view: DepthView, img: &DepthImage, state: &EstState) {
+        let (w, h) = (img.width as i64, img.height as i64);
+        let px = img.pixels();
+        let (sy, cy) = state.yaw_rad.sin_cos();
+        let [pn, pe, pd] = state.pos_ned_m;
+        let cam = [pn, pe, pd - self.config.camera_up_m];
+        let r2max = self.config.clear_range_m * self.config.clear_range_m;
+        for i in 0..self.len {
+            if self.hits[i] == 0 {
+                continue;
+            }
+            let rel = [self.north[i] - cam[0], self.east[i] - cam[1], self.down[i] - cam[2]];
+            if rel[0] * rel[0] + rel[1] * rel[1] + rel[2] * rel[2] > r2max {
+                continue;
+            }
+            // Body frame, then the camera's optical frame (depth, image right, image down).
+            let f = cy * rel[0] + sy * rel[1];
+            let r = -sy * rel[0] + cy * rel[1];
+            let (z, x, y) = match view {
+                DepthView::Forward => (f, r, rel[2]),
+                DepthView::Down => (rel[2], r, -f),
+            };
+            if z < DEPTH_MIN_M {
+                continue;
+            }
+            let col = (img.cx + img.fx * x / z).round() as i64;
+            let row = (img.cy + img.fy * y / z).round() as i64;
+            if !(0..w).contains(&col) || !(0..h).contains(&row) {
+                continue;
+            }
+            let mm = px[(row * w + col) as usize];
+            // 0: no depth there (beyond the camera's range, or invalid): no evidence.
+            if mm != 0 && f32::from(mm) * 1e-3 > z + SEE_THROUGH_M + 0.03 * z {
+                self.hits[i] = 0;
+            }
+        }
+    }
+
+    /// A confirmed obstacle point at `p` (local NED), for tests that build a map by hand.
+    #[cfg(test)]
+    pub(crate) fn insert_confirmed(&mut self, p: [f32; 3], t_ns: u64) {
+        self.now_ns = self.now_ns.max(t_ns);
+        self.insert(p, t_ns);
+        self.insert(p, t_ns);
+    }
+
     /// Merges a return at `p` (local NED) seen at `t_ns` into its voxel.
     fn insert(&mut self, p: [f32; 3], t_ns: u64) {
         let inv = 1.0 / self.config.voxel_m.max(0.01);
@@ -240,7 +342,30 @@ impl LocalMap {
             self.hits[i] = self.hits[i].saturating_add(1);
             return;
         }
-        let i = self.head;
+        // The oldest slot, unless it holds a live point near the vehicle and a farther or
+        // dead one follows soon.
+        let keep2 = self.config.keep_m * self.config.keep_m;
+        let mut i = self.head;
+        if self.len == CAPACITY {
+            for k in 0..OVERWRITE_TRIES {
+                let j = (self.head + k) % CAPACITY;
+                let d2 = (0..3)
+                    .map(|a| {
+                        let v = [self.north[j], self.east[j], self.down[j]][a] - self.at_ned_m[a];
+                        v * v
+                    })
+                    .sum::<f32>();
+                if self.hits[j] == 0 || d2 > keep2 {
+                    i = j;
+                    break;
+                }
+            }
+            if i != self.head {
+                // The protected slot moves into the one freed, so the ring stays in order.
+                self.move_slot(self.head, i);
+                i = self.head;
+            }
+        }
         self.head = (self.head + 1) % CAPACITY;
         self.len = (self.len + 1).min(CAPACITY);
         self.north[i] = p[0];
@@ -256,8 +381,28 @@ impl LocalMap {
         }
     }
 
-    /// The confirmed obstacle points seen within the hold time, within `radius_m` of
-    /// `centre_ned_m`: each with its offset from the centre (north, east, down) and distance.
+    /// Moves the point in slot `from` into slot `to` (whose point is dropped), table included.
+    fn move_slot(&mut self, from: usize, to: usize) {
+        self.north[to] = self.north[from];
+        self.east[to] = self.east[from];
+        self.down[to] = self.down[from];
+        self.seen_ns[to] = self.seen_ns[from];
+        self.hits[to] = self.hits[from];
+        self.key[to] = self.key[from];
+        let key = self.key[from];
+        let h = (key.wrapping_mul(0x9E37_79B9_7F4A_7C15) >> 40) as usize;
+        for k in 0..PROBES {
+            let slot = (h + k) & (TABLE - 1);
+            if self.table[slot] as usize == from + 1 {
+                self.table[slot] = (to + 1) as u32;
+            }
+        }
+        self.hits[from] = 0;
+    }
+
+    /// The confirmed obstacle points within `radius_m` of `centre_ned_m`, seen within the
+    /// hold time or near the vehicle: each with its offset from the centre (north, east,
+    /// down) and distance.
     pub fn near(
         &self,
         centre_ned_m: [f32; 3],
@@ -266,12 +411,20 @@ impl LocalMap {
         let hold_ns = (self.config.hold_s.max(0.0) * 1e9) as u64;
         let oldest = self.now_ns.saturating_sub(hold_ns);
         let r2 = radius_m * radius_m;
+        let keep2 = self.config.keep_m * self.config.keep_m;
         let [cn, ce, cd] = centre_ned_m;
+        let [an, ae, ad] = self.at_ned_m;
         (0..self.len).filter_map(move |i| {
             let (dn, de, dd) = (self.north[i] - cn, self.east[i] - ce, self.down[i] - cd);
             let d2 = dn * dn + de * de + dd * dd;
-            (d2 <= r2 && self.hits[i] >= self.config.min_hits && self.seen_ns[i] >= oldest)
-                .then(|| ([dn, de, dd], d2.sqrt()))
+            if d2 > r2 || self.hits[i] < self.config.min_hits {
+                return None;
+            }
+            let fresh = self.seen_ns[i] >= oldest || {
+                let (vn, ve, vd) = (self.north[i] - an, self.east[i] - ae, self.down[i] - ad);
+                vn * vn + ve * ve + vd * vd <= keep2
+            };
+            fresh.then(|| ([dn, de, dd], d2.sqrt()))
         })
     }
 
@@ -337,16 +490,66 @@ mod tests {
     }
 
     #[test]
-    fn points_are_held_for_the_hold_time_then_dropped() {
+    fn a_point_the_scan_sees_through_is_dropped() {
         let mut m = LocalMap::new(MapConfig::default());
         let st = state([0.0, 0.0, -1.0], 0.0);
         m.observe_scan(&scan(1, &[(0, 1.0)]), &st);
         m.observe_scan(&scan(2, &[(0, 1.0)]), &st);
-        // Out of view (nothing returned) for 1.9 s: still held.
-        m.observe_scan(&scan(1_900_000_000, &[]), &st);
         assert_eq!(m.near([0.0; 3], 5.0).count(), 1);
-        m.observe_scan(&scan(2_100_000_000, &[]), &st);
-        assert_eq!(m.near([0.0; 3], 5.0).count(), 0, "older than 2 s");
+        // The next scan's ray in that direction returns from 3 m: what was at 1 m has gone.
+        m.observe_scan(&scan(3, &[(0, 3.0)]), &st);
+        let near: Vec<_> = m.near([0.0, 0.0, -1.3], 1.5).collect();
+        assert!(near.is_empty(), "{near:?}");
+    }
+
+    #[test]
+    fn near_points_are_kept_out_of_view_and_far_ones_expire() {
+        // Every later scan returns from 0.5 m all round: it never looks past the point.
+        let short: Vec<_> = (0..72).map(|i| (i, 0.5)).collect();
+        let mut m = LocalMap::new(MapConfig::default());
+        let st = state([0.0, 0.0, -1.0], 0.0);
+        m.observe_scan(&scan(1, &[(0, 1.0)]), &st);
+        m.observe_scan(&scan(2, &[(0, 1.0)]), &st);
+        let at_point = [1.0, 0.0, -1.3];
+        // The vehicle stays beside it, 10 s unseen: kept (it might be the beam overhead).
+        m.observe_scan(&scan(10_000_000_000, &short), &st);
+        assert_eq!(m.near(at_point, 0.3).count(), 1);
+        // The vehicle 5 m away: dropped after the hold time.
+        let away = state([6.0, 0.0, -1.0], 0.0);
+        m.observe_scan(&scan(10_000_000_001, &short), &away);
+        assert_eq!(m.near(at_point, 0.3).count(), 0);
+    }
+
+    #[test]
+    fn a_point_a_camera_sees_through_is_dropped() {
+        let cfg = MapConfig {
+            forward_stride: 1,
+            ..MapConfig::default()
+        };
+        let mut m = LocalMap::new(cfg);
+        let mut img = DepthImage {
+            width: 4,
+            height: 4,
+            fx: 2.0,
+            fy: 2.0,
+            cx: 1.5,
+            cy: 1.5,
+            ..DepthImage::default()
+        };
+        img.depth_mm[..16].fill(2000);
+        let st = state([0.0, 0.0, -1.0], 0.0);
+        for t in 1..3 {
+            img.header.stamp_ns = t;
+            m.observe_depth(DepthView::Forward, &img, &st);
+        }
+        let wall = m.points().count();
+        assert!(wall > 0);
+        // The wall has gone: every pixel now reads 5 m.
+        img.depth_mm[..16].fill(5000);
+        img.header.stamp_ns = 3;
+        m.observe_depth(DepthView::Forward, &img, &st);
+        let left = m.points().filter(|p| p.pos_ned_m[0] < 3.0).count();
+        assert_eq!(left, 0, "of {wall}");
     }
 
     #[test]
