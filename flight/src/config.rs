@@ -174,6 +174,10 @@ pub struct FilterSettings {
     pub centre_up_m: f32,
     /// Clearance kept between the sphere and anything a sensor saw, metres.
     pub margin_m: f32,
+    /// From a command to the vehicle braking on it, seconds: the filter takes the larger of
+    /// this and the layer's `braking_time_s` (PX4 SIH's measured 0.8 s, less than the
+    /// slowest autopilots the falsifier draws).
+    pub reaction_s: f32,
     /// Points not seen again for this long are forgotten, seconds.
     pub hold_s: f32,
     /// Edge of a voxel of the local map, metres.
@@ -191,6 +195,7 @@ impl Default for FilterSettings {
             radius_m: 0.4,
             centre_up_m: 0.4,
             margin_m: 0.1,
+            reaction_s: 1.0,
             hold_s: 2.0,
             voxel_m: 0.15,
             lidar_up_m: 0.3,
@@ -449,6 +454,7 @@ impl Config {
             ("safety.filter.radius_m", fs.radius_m, 3.0),
             ("safety.filter.centre_up_m", fs.centre_up_m, 3.0),
             ("safety.filter.margin_m", fs.margin_m, 2.0),
+            ("safety.filter.reaction_s", fs.reaction_s, 5.0),
             ("safety.filter.hold_s", fs.hold_s, 60.0),
             ("safety.filter.voxel_m", fs.voxel_m, 1.0),
             ("safety.filter.lidar_up_m", fs.lidar_up_m, 3.0),

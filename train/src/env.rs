@@ -366,6 +366,24 @@ impl TrainEnv {
         !self.sim.crashes().is_empty()
     }
 
+    /// The safety layer (its filter's state, for reports).
+    pub fn safety(&self) -> &SafetyLayer {
+        &self.safety
+    }
+
+    /// Sets the vehicle's velocity-tracking error from now on, m/s (1 sigma): a search may
+    /// take off without it (the take-off is the autopilot's, not the safety layer's).
+    pub fn set_tracking_error_m_s(&mut self, sigma_m_s: f64) {
+        self.sim.vehicle.params.hold_noise_m_s = sigma_m_s.max(0.0);
+    }
+
+    /// True clearance of the collision sphere from every box and the ceiling, metres (the
+    /// floor is contact, not clearance); negative inside something.
+    pub fn true_clearance_m(&self) -> f64 {
+        let v = &self.sim.vehicle;
+        self.sim.world.clearance_m(&v.sphere_centre_ned_m()) - v.params.radius_m
+    }
+
     /// What the vehicle crashed into, and where it was (true position, local NED), if it did.
     pub fn crash(&self) -> Option<(String, [f64; 3])> {
         self.sim

@@ -12,6 +12,7 @@
 
 pub mod dqn;
 pub mod env;
+pub mod falsify;
 pub mod fuzzy;
 pub mod gat;
 pub mod learner;

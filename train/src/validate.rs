@@ -219,9 +219,6 @@ pub fn run_once(
             Outcome::Collision | Outcome::Timeout => {
                 if outcome == Outcome::Collision {
                     score.collisions += 1;
-                    if std::env::var_os("SAR_DEBUG_CRASH").is_some() {
-                        eprintln!("crash on the way to {name}: {:?}", env.crash());
-                    }
                 } else {
                     score.timeouts += 1;
                 }

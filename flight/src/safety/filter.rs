@@ -39,8 +39,12 @@ use policy::obs::EstState;
 const BINS: usize = 26;
 /// Constraints the QP takes at most (the tightest bins).
 const MAX_ACTIVE: usize = 8;
-/// A constraint met within this is met, m/s.
-const EPS_M_S: f32 = 1e-4;
+/// A constraint met within this is met, m/s (a wall's points give near-parallel planes, whose
+/// intersections are ill-conditioned: a tighter tolerance calls them infeasible).
+const EPS_M_S: f32 = 1e-3;
+/// A command still missing a constraint by more than this after the polish is reported
+/// infeasible, m/s.
+const INFEASIBLE_M_S: f32 = 0.02;
 /// Passes of solve-then-check against every binding constraint.
 const PASSES: usize = 4;
 /// Binding constraints kept for the check.
@@ -104,6 +108,14 @@ pub struct SafetyFilter {
     config: FilterConfig,
     /// Every binding constraint of the current decision (allocated once).
     cands: Box<[Halfspace]>,
+    /// The map clock at the last command, ns.
+    last_ns: u64,
+    /// The last command sent, local NED.
+    last_cmd: [f32; 3],
+    /// The velocity the autopilot should have from the commands sent (a first-order lag).
+    model_vel: [f32; 3],
+    /// What the estimate shows beyond that, low-passed: tracking error, wind.
+    disturbance: [f32; 3],
 }
 
 impl SafetyFilter {
@@ -112,7 +124,43 @@ impl SafetyFilter {
         Self {
             config,
             cands: vec![Halfspace::default(); MAX_CANDIDATES].into_boxed_slice(),
+            last_ns: 0,
+            last_cmd: [0.0; 3],
+            model_vel: [0.0; 3],
+            disturbance: [0.0; 3],
         }
+    }
+
+    /// The disturbance the filter allows for now (local NED, m/s): the estimated velocity
+    /// less what the commands sent should have made, low-passed over a second.
+    pub fn disturbance_m_s(&self) -> [f32; 3] {
+        self.disturbance
+    }
+
+    /// Updates the disturbance estimate at the map clock `now_ns` from the estimated
+    /// velocity `vel`. A gap of more than 0.2 s (the climb was the autopilot's) restarts it.
+    fn observe_disturbance(&mut self, now_ns: u64, vel: [f32; 3]) {
+        const LOW_PASS_S: f32 = 0.4;
+        const MAX_M_S: f32 = 0.6;
+        let dt = now_ns.saturating_sub(self.last_ns) as f32 * 1e-9;
+        if self.last_ns == 0 || dt > 0.2 || now_ns < self.last_ns {
+            self.model_vel = vel;
+            self.disturbance = [0.0; 3];
+        } else if dt > 0.0 {
+            // The autopilot's response as a first-order lag of half the reaction time.
+            let k = (dt / (0.5 * self.config.reaction_s).max(0.05)).min(1.0);
+            let j = (dt / LOW_PASS_S).min(1.0);
+            for a in 0..3 {
+                self.model_vel[a] += k * (self.last_cmd[a] - self.model_vel[a]);
+                let e = vel[a] - self.model_vel[a];
+                self.disturbance[a] += j * (e - self.disturbance[a]);
+            }
+            let n = dot(self.disturbance, self.disturbance).sqrt();
+            if n > MAX_M_S {
+                self.disturbance = self.disturbance.map(|d| d * MAX_M_S / n);
+            }
+        }
+        self.last_ns = now_ns;
     }
 
     /// The settings in use.
@@ -157,7 +205,12 @@ impl SafetyFilter {
         let passes_within =
             along > 0.0 && speed2 > 1e-6 && dist * dist - along * along / speed2 < clear * clear;
         let momentum = if passes_within { dot(n, vel) } else { 0.0 };
-        let s = self.closing_bound_m_s(dist - clear, momentum);
+        // A disturbance towards the point is flown whatever the command: it shortens the free
+        // distance by what it carries the vehicle in a reaction time, and the command leaves
+        // room for it.
+        let push = dot(n, self.disturbance).max(0.0);
+        let free = dist - clear - push * c.reaction_s.max(0.0);
+        let s = self.closing_bound_m_s(free, momentum) - push;
         let most = (n[0] * n[0] + n[1] * n[1]).sqrt() * c.max_horizontal_m_s
             + n[2].abs() * c.max_vertical_m_s;
         (s < most).then_some(Halfspace { n, s })
@@ -187,6 +240,7 @@ impl SafetyFilter {
         } else {
             [0.0; 3]
         };
+        self.observe_disturbance(map.now_ns(), vel);
         let clear = c.radius_m + c.margin_m;
         let reach = self.reach_m(dot(vel, vel).sqrt());
         // Every binding constraint once; the tightest at the command in each direction.
@@ -223,11 +277,10 @@ impl SafetyFilter {
             }
             match solve(v_ned_m_s, &set[..k]) {
                 Some(sol) => v = sol,
-                None => {
-                    report.infeasible = true;
-                    v = [0.0; 3];
-                    break;
-                }
+                // No exact optimum within the set: the polish below finds the nearest
+                // command it can. Hovering would not do: a vehicle pushed by a disturbance
+                // hovers into the wall.
+                None => break,
             }
             // A constraint the solution misses, that its bin's representative did not stand
             // for, joins the set.
@@ -243,18 +296,32 @@ impl SafetyFilter {
                 set[MAX_ACTIVE - 1] = *w;
             }
         }
-        // More candidates than the buffer holds: the unchecked ones are checked now, and a
-        // command that misses any of them is not sent.
-        if overflow && !report.infeasible {
-            let ok = map.near(centre, reach).all(|(off, dist)| {
-                dist < 1e-3
-                    || self
-                        .constraint(off, dist, vel)
-                        .is_none_or(|h| h.slack(v) >= -EPS_M_S)
-            });
-            if !ok {
-                report.infeasible = true;
-                v = [0.0; 3];
+        // Whatever is still missed: cyclic projections onto the missed half-spaces, which
+        // move the command into (or, boxed in, towards) the safe set.
+        let worst = polish(&mut v, &self.cands[..n_cands]);
+        report.infeasible = worst > INFEASIBLE_M_S;
+        // More candidates than the buffer holds: the unchecked ones too.
+        if overflow {
+            for _ in 0..POLISH_SWEEPS {
+                let mut missed = 0.0f32;
+                for (off, dist) in map.near(centre, reach) {
+                    if let Some(h) = (dist >= 1e-3)
+                        .then(|| self.constraint(off, dist, vel))
+                        .flatten()
+                    {
+                        let e = -h.slack(v);
+                        if e > 0.0 {
+                            missed = missed.max(e);
+                            for a in 0..3 {
+                                v[a] -= e * h.n[a];
+                            }
+                        }
+                    }
+                }
+                report.infeasible = missed > INFEASIBLE_M_S;
+                if missed <= EPS_M_S {
+                    break;
+                }
             }
         }
         // Within the limits (an escape may ask for more than the vertical limit).
@@ -271,8 +338,34 @@ impl SafetyFilter {
             v[2] - v_ned_m_s[2],
         ];
         report.changed = dot(dv, dv) > 1e-4;
+        self.last_cmd = v;
         (v, report)
     }
+}
+
+/// Sweeps of the polish.
+const POLISH_SWEEPS: usize = 6;
+
+/// Projects `v` onto each half-space of `hs` it misses, in turn, `POLISH_SWEEPS` times at
+/// most; the largest miss of the last sweep, m/s.
+fn polish(v: &mut [f32; 3], hs: &[Halfspace]) -> f32 {
+    let mut missed = 0.0f32;
+    for _ in 0..POLISH_SWEEPS {
+        missed = 0.0;
+        for h in hs {
+            let e = -h.slack(*v);
+            if e > EPS_M_S {
+                missed = missed.max(e);
+                for a in 0..3 {
+                    v[a] -= e * h.n[a];
+                }
+            }
+        }
+        if missed <= EPS_M_S {
+            break;
+        }
+    }
+    missed
 }
 
 fn dot(a: [f32; 3], b: [f32; 3]) -> f32 {

@@ -283,7 +283,11 @@ impl LocalMap {
             if self.hits[i] == 0 {
                 continue;
             }
-            let rel = [self.north[i] - cam[0], self.east[i] - cam[1], self.down[i] - cam[2]];
+            let rel = [
+                self.north[i] - cam[0],
+                self.east[i] - cam[1],
+                self.down[i] - cam[2],
+            ];
             if rel[0] * rel[0] + rel[1] * rel[1] + rel[2] * rel[2] > r2max {
                 continue;
             }

@@ -102,7 +102,7 @@ impl SafetyLayer {
             radius_m: fs.radius_m,
             centre_up_m: fs.centre_up_m,
             margin_m: fs.margin_m,
-            reaction_s: config.braking_time_s,
+            reaction_s: config.braking_time_s.max(fs.reaction_s),
             decel_m_s2: config.failsafe_decel_m_s2,
             escape_gain_per_s: 1.0,
             escape_max_m_s: config.emergency_speed_m_s,
@@ -142,6 +142,11 @@ impl SafetyLayer {
     /// The local obstacle map.
     pub fn local_map(&self) -> &LocalMap {
         &self.map
+    }
+
+    /// The 3D filter (its disturbance estimate, for reports).
+    pub fn filter(&self) -> &SafetyFilter {
+        &self.filter
     }
 
     /// What the filter did at the last setpoint.
