@@ -399,7 +399,17 @@ pub fn fly_map_file(
     if world.goals.is_empty() {
         return Err(FalsifyError::NoGoals);
     }
+    // A map the search wrote flies with the noise it was found with.
+    let seed = episode_seed(&world.name).unwrap_or(seed);
     fly(&world, config, &v, seed, guidance).map_err(FalsifyError::Env)
+}
+
+/// The seed of the episode a search map is named after (`falsify_SEED_EPISODE`).
+fn episode_seed(name: &str) -> Option<u64> {
+    let rest = name.strip_prefix("falsify_")?;
+    let (s, e) = rest.split_once('_')?;
+    let (s, e): (u64, u64) = (s.parse().ok()?, e.parse().ok()?);
+    Some(s ^ (e << 20))
 }
 
 /// Why a map file could not be flown.

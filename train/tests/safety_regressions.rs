@@ -1,0 +1,93 @@
+//! Regression cases of the 3D safety filter: every map under `tests/regressions/` is a
+//! collision that `sar falsify --no-filter` found (the guidance and the planar rules alone
+//! crashed there, on the vehicle its header names), and the hand-built test arenas under
+//! `world/maps/test/`. With the filter, neither guidance may collide on any of them.
+
+use flight::config::Config;
+use std::path::{Path, PathBuf};
+use train::env::EnvConfig;
+use train::trainer::TrainConfig;
+
+fn repo(rel: &str) -> PathBuf {
+    PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("..").join(rel)
+}
+
+fn env_config(filter: bool) -> (EnvConfig, policy::apf::ApfParams) {
+    let tc = TrainConfig::from_file(&repo("train/config/train.toml")).expect("train config");
+    let mut flight = Config::bundled().expect("config");
+    flight.safety.filter.enabled = filter;
+    let env = EnvConfig {
+        moving_obstacles: 0,
+        ..tc.env_config(&flight)
+    };
+    (env, train::trainer::apf_params(&flight))
+}
+
+fn maps_in(dir: &Path) -> Vec<PathBuf> {
+    let mut v: Vec<PathBuf> = std::fs::read_dir(dir)
+        .unwrap_or_else(|e| panic!("{}: {e}", dir.display()))
+        .filter_map(|e| e.ok().map(|e| e.path()))
+        .filter(|p| p.extension().is_some_and(|x| x == "toml"))
+        .collect();
+    v.sort();
+    v
+}
+
+#[test]
+fn no_falsifier_regression_map_collides_with_the_filter() {
+    let maps = maps_in(&repo("tests/regressions"));
+    assert!(maps.len() >= 5, "the regression maps are there: {maps:?}");
+    let (env, params) = env_config(true);
+    let loaded = policy::net::bundled().expect("bundled policy");
+    let mut trained = policy::net::PolicyGuidance::new(loaded).expect("guidance");
+    let mut apf = policy::apf::ApfGuidance { params };
+    let mut crashed = Vec::new();
+    for p in &maps {
+        let text = std::fs::read_to_string(p).expect("map");
+        for (name, g) in [
+            ("apf", &mut apf as &mut dyn policy::Guidance),
+            ("trained", &mut trained),
+        ] {
+            let f = train::falsify::fly_map_file(&text, env, 1, g).expect("flies");
+            if f.collided {
+                crashed.push(format!("{} ({name}): {:?}", p.display(), f.crash));
+            }
+        }
+    }
+    assert!(crashed.is_empty(), "{crashed:#?}");
+}
+
+#[test]
+fn each_regression_map_is_a_crash_without_the_filter() {
+    // The cases were found with the filter off: there they still crash for the guidance
+    // they were found with, so the test above is about the filter, not an easy map.
+    let (env, params) = env_config(false);
+    let mut apf = policy::apf::ApfGuidance { params };
+    let loaded = policy::net::bundled().expect("bundled policy");
+    let mut trained = policy::net::PolicyGuidance::new(loaded).expect("guidance");
+    for p in maps_in(&repo("tests/regressions")) {
+        let text = std::fs::read_to_string(&p).expect("map");
+        let g: &mut dyn policy::Guidance = if text.contains("guidance trained") {
+            &mut trained
+        } else {
+            &mut apf
+        };
+        let f = train::falsify::fly_map_file(&text, env, 1, g).expect("flies");
+        assert!(f.collided, "{}: no crash without the filter", p.display());
+    }
+}
+
+#[test]
+fn the_hand_built_arenas_have_no_collision_with_the_filter() {
+    let (env, params) = env_config(true);
+    let loaded = policy::net::bundled().expect("bundled policy");
+    let trained = policy::net::PolicyGuidance::new(loaded).expect("guidance");
+    for p in maps_in(&repo("world/maps/test")) {
+        let w = world::World::from_file(&p).expect("map");
+        let apf = train::validate::protocol(&w, env, 2, 2, || policy::apf::ApfGuidance { params })
+            .expect("apf");
+        assert_eq!(apf.collisions, 0, "{}: apf {apf}", p.display());
+        let tr = train::validate::protocol(&w, env, 2, 2, || trained.clone()).expect("trained");
+        assert_eq!(tr.collisions, 0, "{}: trained {tr}", p.display());
+    }
+}
