@@ -82,12 +82,16 @@ fn the_hand_built_arenas_have_no_collision_with_the_filter() {
     let (env, params) = env_config(true);
     let loaded = policy::net::bundled().expect("bundled policy");
     let trained = policy::net::PolicyGuidance::new(loaded).expect("guidance");
+    // One run each (the route forward, restarts after failures), the one guidance forward
+    // and the other reversed: the debug build flies the simulation unoptimised. The full
+    // protocol, 20 runs, is `sar validate --arena` (docs/safety.md).
     for p in maps_in(&repo("world/maps/test")) {
         let w = world::World::from_file(&p).expect("map");
-        let apf = train::validate::protocol(&w, env, 2, 2, || policy::apf::ApfGuidance { params })
-            .expect("apf");
-        assert_eq!(apf.collisions, 0, "{}: apf {apf}", p.display());
-        let tr = train::validate::protocol(&w, env, 2, 2, || trained.clone()).expect("trained");
-        assert_eq!(tr.collisions, 0, "{}: trained {tr}", p.display());
+        let mut apf = policy::apf::ApfGuidance { params };
+        let a = train::validate::run_once(&w, env, &mut apf, 1, false).expect("apf");
+        assert_eq!(a.collisions, 0, "{}: apf {a}", p.display());
+        let mut tr = trained.clone();
+        let t = train::validate::run_once(&w, env, &mut tr, 2, true).expect("trained");
+        assert_eq!(t.collisions, 0, "{}: trained {t}", p.display());
     }
 }
