@@ -26,8 +26,16 @@ const TABLE: usize = 2 * CAPACITY;
 const PROBES: usize = 4;
 /// Depth closer than this is the camera's own noise, metres.
 const DEPTH_MIN_M: f32 = 0.1;
-/// A return this much (plus 3 % of the range) beyond a point shows the ray passed it, metres.
+/// A return this much (plus a share of the range) beyond a point shows the ray passed it,
+/// metres.
 const SEE_THROUGH_M: f32 = 0.2;
+/// ... the share: a surface seen at a slant reads a pixel's width farther along it.
+const SEE_THROUGH_SHARE: f32 = 0.1;
+/// Points this far above a camera are never cleared by it, metres.
+const OVERHEAD_M: f32 = 0.5;
+/// Each sample clears this share of the map (the next share with the next sample): a point
+/// seen through is dropped within four samples of the sensor, at a quarter of the cost.
+const CLEAR_SHARE: usize = CAPACITY / 4;
 /// Slots tried past a protected one before the oldest is overwritten anyway.
 const OVERWRITE_TRIES: usize = 32;
 
@@ -102,6 +110,8 @@ pub struct LocalMap {
     last_scan_ns: u64,
     last_fwd_ns: u64,
     last_down_ns: u64,
+    /// Where the next clearing pass starts, per sensor (scan, forward, down).
+    clear_from: [usize; 3],
 }
 
 /// A point of the map, as [`LocalMap::points`] yields it.
@@ -130,6 +140,7 @@ impl LocalMap {
             last_scan_ns: 0,
             last_fwd_ns: 0,
             last_down_ns: 0,
+            clear_from: [0; 3],
         }
     }
 
@@ -241,6 +252,15 @@ impl LocalMap {
         }
     }
 
+    /// The slots sensor `which` clears this time, and the start of its next share.
+    fn clear_slice(&mut self, which: usize) -> std::ops::Range<usize> {
+        let from = self.clear_from[which];
+        let from = if from >= self.len { 0 } else { from };
+        let to = (from + CLEAR_SHARE).min(self.len);
+        self.clear_from[which] = to;
+        from..to
+    }
+
     /// Drops the points the scan (from `origin`, NED, heading `yaw`) looks through.
     fn clear_by_scan(&mut self, scan: &LidarScan, n: usize, origin: [f32; 3], yaw: f32) {
         let inc = scan.angle_increment_rad;
@@ -249,7 +269,7 @@ impl LocalMap {
         }
         let r2max = self.config.clear_range_m * self.config.clear_range_m;
         let half = self.config.voxel_m;
-        for i in 0..self.len {
+        for i in self.clear_slice(0) {
             let dd = self.down[i] - origin[2];
             if self.hits[i] == 0 || dd.abs() > half {
                 continue;
@@ -279,7 +299,11 @@ impl LocalMap {
         let [pn, pe, pd] = state.pos_ned_m;
         let cam = [pn, pe, pd - self.config.camera_up_m];
         let r2max = self.config.clear_range_m * self.config.clear_range_m;
-        for i in 0..self.len {
+        let which = match view {
+            DepthView::Forward => 1,
+            DepthView::Down => 2,
+        };
+        for i in self.clear_slice(which) {
             if self.hits[i] == 0 {
                 continue;
             }
@@ -298,7 +322,10 @@ impl LocalMap {
                 DepthView::Forward => (f, r, rel[2]),
                 DepthView::Down => (rel[2], r, -f),
             };
-            if z < DEPTH_MIN_M {
+            // Nothing clears what hangs over the vehicle: no sensor looks up, and a ceiling
+            // seen at a grazing angle reads farther a pixel away, which would pass for
+            // seeing through it.
+            if z < DEPTH_MIN_M || rel[2] < -OVERHEAD_M {
                 continue;
             }
             let col = (img.cx + img.fx * x / z).round() as i64;
@@ -308,7 +335,7 @@ impl LocalMap {
             }
             let mm = px[(row * w + col) as usize];
             // 0: no depth there (beyond the camera's range, or invalid): no evidence.
-            if mm != 0 && f32::from(mm) * 1e-3 > z + SEE_THROUGH_M + 0.03 * z {
+            if mm != 0 && f32::from(mm) * 1e-3 > z + SEE_THROUGH_M + SEE_THROUGH_SHARE * z {
                 self.hits[i] = 0;
             }
         }
@@ -552,8 +579,14 @@ mod tests {
         img.depth_mm[..16].fill(5000);
         img.header.stamp_ns = 3;
         m.observe_depth(DepthView::Forward, &img, &st);
-        let left = m.points().filter(|p| p.pos_ned_m[0] < 3.0).count();
-        assert_eq!(left, 0, "of {wall}");
+        // All gone but the points more than 0.5 m above the camera (at 1.2 m up): what
+        // hangs overhead is never cleared.
+        let left: Vec<_> = m
+            .points()
+            .filter(|p| p.pos_ned_m[0] < 3.0 && p.pos_ned_m[2] > -1.7)
+            .collect();
+        assert!(left.is_empty(), "of {wall}: {left:?}");
+        assert!(m.points().count() > 0, "the overhead ones are kept");
     }
 
     #[test]
