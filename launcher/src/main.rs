@@ -709,7 +709,10 @@ fn falsify(
         std::fs::create_dir_all(out).with_context(|| format!("creating {}", out.display()))?;
         for f in &report.found {
             let p = out.join(format!("{}.toml", f.world.name));
-            let text = format!("# guidance {guidance}, filter {filter_word}\n{}", f.map_file());
+            let text = format!(
+                "# guidance {guidance}, filter {filter_word}\n{}",
+                f.map_file()
+            );
             std::fs::write(&p, text).with_context(|| format!("writing {}", p.display()))?;
         }
         println!("maps of the collisions: {}", out.display());

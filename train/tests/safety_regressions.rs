@@ -9,7 +9,9 @@ use train::env::EnvConfig;
 use train::trainer::TrainConfig;
 
 fn repo(rel: &str) -> PathBuf {
-    PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("..").join(rel)
+    PathBuf::from(env!("CARGO_MANIFEST_DIR"))
+        .join("..")
+        .join(rel)
 }
 
 fn env_config(filter: bool) -> (EnvConfig, policy::apf::ApfParams) {
