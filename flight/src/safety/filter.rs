@@ -150,9 +150,9 @@ impl SafetyFilter {
             // The autopilot's response as a first-order lag of half the reaction time.
             let k = (dt / (0.5 * self.config.reaction_s).max(0.05)).min(1.0);
             let j = (dt / LOW_PASS_S).min(1.0);
-            for a in 0..3 {
+            for (a, &va) in vel.iter().enumerate() {
                 self.model_vel[a] += k * (self.last_cmd[a] - self.model_vel[a]);
-                let e = vel[a] - self.model_vel[a];
+                let e = va - self.model_vel[a];
                 self.disturbance[a] += j * (e - self.disturbance[a]);
             }
             let n = dot(self.disturbance, self.disturbance).sqrt();
@@ -312,8 +312,8 @@ impl SafetyFilter {
                         let e = -h.slack(v);
                         if e > 0.0 {
                             missed = missed.max(e);
-                            for a in 0..3 {
-                                v[a] -= e * h.n[a];
+                            for (x, n) in v.iter_mut().zip(h.n) {
+                                *x -= e * n;
                             }
                         }
                     }
@@ -356,8 +356,8 @@ fn polish(v: &mut [f32; 3], hs: &[Halfspace]) -> f32 {
             let e = -h.slack(*v);
             if e > EPS_M_S {
                 missed = missed.max(e);
-                for a in 0..3 {
-                    v[a] -= e * h.n[a];
+                for (x, n) in v.iter_mut().zip(h.n) {
+                    *x -= e * n;
                 }
             }
         }
@@ -517,8 +517,8 @@ fn project(v: [f32; 3], hs: &[Halfspace]) -> Option<[f32; 3]> {
     }
     let mut x = v;
     for (h, li) in hs.iter().zip(l) {
-        for k in 0..3 {
-            x[k] -= li * h.n[k];
+        for (xk, n) in x.iter_mut().zip(h.n) {
+            *xk -= li * n;
         }
     }
     Some(x)
