@@ -179,6 +179,10 @@ enum Cmd {
         /// Also write each generated arena as a map file into this directory.
         #[arg(long, value_name = "DIR", requires = "generated")]
         save_arenas: Option<PathBuf>,
+        /// Generated arenas with overhangs: beams and tables too, under a ceiling
+        /// (`world::arena::ArenaConfig::with_overhangs`; eight goals each).
+        #[arg(long, requires = "generated")]
+        overhangs: bool,
         /// Decide at this rate instead of the config's (the flight loop decides at 50 Hz);
         /// the time allowed per goal stays the same.
         #[arg(long)]
@@ -568,21 +572,22 @@ fn run(cli: Cli) -> anyhow::Result<bool> {
             generated,
             seed,
             save_arenas,
+            overhangs,
             decision_hz,
             moving_obstacles,
             no_filter,
             json,
         } => {
+            let arena_config = if overhangs {
+                world::arena::ArenaConfig::with_overhangs()
+            } else {
+                world::arena::ArenaConfig::default()
+            };
             let tc = train::trainer::TrainConfig::from_file(&config)?;
             let arenas = match generated {
                 Some(n) => {
                     let arenas: Vec<world::World> = (0..u64::from(n))
-                        .map(|k| {
-                            world::arena::generate(
-                                seed.wrapping_add(k),
-                                &world::arena::ArenaConfig::default(),
-                            )
-                        })
+                        .map(|k| world::arena::generate(seed.wrapping_add(k), &arena_config))
                         .collect();
                     if let Some(dir) = &save_arenas {
                         std::fs::create_dir_all(dir)

@@ -46,9 +46,17 @@ pub enum Feature {
     Platform,
     /// A crate beside the route, before a goal lower than the flight height (a descent).
     Crate,
+    /// A beam across the lane (it does not stand on the floor), its underside 1.6-2.1 m up,
+    /// with the goal beyond it low enough to be reached under it. With
+    /// [`ArenaConfig::overhangs`] only.
+    Beam,
+    /// A table on the line to the goal (a top on four thin legs that the scan at flight
+    /// height does not see), the goal beyond it lower than the flight height. With
+    /// [`ArenaConfig::overhangs`] only.
+    Table,
 }
 
-/// Every feature, in a fixed order (the generator shuffles it per seed).
+/// Every feature of the planar arenas, in a fixed order (the generator shuffles it per seed).
 pub const FEATURES: [Feature; 6] = [
     Feature::Corridor,
     Feature::OffsetWalls,
@@ -57,6 +65,18 @@ pub const FEATURES: [Feature; 6] = [
     Feature::Platform,
     Feature::Crate,
 ];
+
+/// ... and with [`ArenaConfig::overhangs`]: what hangs and what stands on legs too.
+pub const FEATURES_3D: [Feature; 8] = {
+    let mut all = [Feature::Beam; 8];
+    let mut k = 0;
+    while k < FEATURES.len() {
+        all[k] = FEATURES[k];
+        k += 1;
+    }
+    all[7] = Feature::Table;
+    all
+};
 
 impl Feature {
     /// Name used in box and goal names, and in per-feature failure counts.
@@ -68,13 +88,15 @@ impl Feature {
             Feature::Barrier => "barrier",
             Feature::Platform => "platform",
             Feature::Crate => "crate",
+            Feature::Beam => "beam",
+            Feature::Table => "table",
         }
     }
 
     /// The feature a generated goal belongs to, from its name (`g3_pillar` -> Pillar).
     pub fn of_goal(goal_name: &str) -> Option<Feature> {
         let tail = goal_name.rsplit('_').next()?;
-        FEATURES.into_iter().find(|f| f.name() == tail)
+        FEATURES_3D.into_iter().find(|f| f.name() == tail)
     }
 }
 
@@ -83,11 +105,28 @@ impl Feature {
 pub struct ArenaConfig {
     /// Cells (and goals) along the route; at least 1.
     pub cells: usize,
+    /// Also beams and tables ([`FEATURES_3D`], blocks of eight cells), under a ceiling at
+    /// 3.0-3.3 m. Off by default, so that the planar arenas (the training and test sets so
+    /// far) stay what they were.
+    pub overhangs: bool,
 }
 
 impl Default for ArenaConfig {
     fn default() -> Self {
-        Self { cells: 6 }
+        Self {
+            cells: 6,
+            overhangs: false,
+        }
+    }
+}
+
+impl ArenaConfig {
+    /// Arenas with overhangs: one of each of the eight features.
+    pub fn with_overhangs() -> Self {
+        Self {
+            cells: FEATURES_3D.len(),
+            overhangs: true,
+        }
     }
 }
 
@@ -280,6 +319,60 @@ impl Builder {
                 let up = self.rng.uniform(1.0, 1.3);
                 self.goal(i, f, x_goal, y_goal, up);
             }
+            Feature::Beam => {
+                let under = self.rng.uniform(1.6, 2.1);
+                let depth = self.rng.uniform(0.15, 0.3);
+                let x = x0 + len / 2.0;
+                self.add(
+                    name("beam"),
+                    BoxKind::Obstacle,
+                    [x - depth / 2.0, 0.0, under],
+                    [x + depth / 2.0, w, (under + 0.25).min(WALL_HEIGHT_M)],
+                );
+                // Low enough that the vehicle (0.8 m tall) passes under with 0.1 m to
+                // spare, and 0.6 m up at least.
+                let up = self.rng.uniform(0.6, under - 0.9);
+                let y = self.across(1.3);
+                self.goal(i, f, x_goal, y, up);
+            }
+            Feature::Table => {
+                let (tl, tw) = (self.rng.uniform(1.0, 1.6), self.rng.uniform(0.7, 1.0));
+                let top = self.rng.uniform(0.7, 0.8);
+                let y_goal = self.across(1.3);
+                let prev = self.prev_local();
+                // On the line of the leg, half-way, clear of the goal by 0.7 m.
+                let mx =
+                    ((prev[0] + x_goal) / 2.0).clamp(x0 + 0.3 + tl / 2.0, x_goal - 0.7 - tl / 2.0);
+                let my = ((prev[1] + y_goal) / 2.0).clamp(0.2 + tw / 2.0, w - 0.2 - tw / 2.0);
+                let (ua, ub) = (mx - tl / 2.0, mx + tl / 2.0);
+                let (va, vb) = (my - tw / 2.0, my + tw / 2.0);
+                self.add(
+                    name("table_top"),
+                    BoxKind::Obstacle,
+                    [ua, va, top - 0.04],
+                    [ub, vb, top],
+                );
+                const LEG_M: f64 = 0.05;
+                for (k, (u, v)) in [
+                    (ua, va),
+                    (ua, vb - LEG_M),
+                    (ub - LEG_M, va),
+                    (ub - LEG_M, vb - LEG_M),
+                ]
+                .into_iter()
+                .enumerate()
+                {
+                    self.add(
+                        name(&format!("table_leg{k}")),
+                        BoxKind::Obstacle,
+                        [u, v, 0.0],
+                        [u + LEG_M, v + LEG_M, top - 0.04],
+                    );
+                }
+                // A descent past the table: the goal is lower than the flight height.
+                let up = self.rng.uniform(1.0, 1.3);
+                self.goal(i, f, x_goal, y_goal, up);
+            }
         }
     }
 }
@@ -289,12 +382,18 @@ pub fn generate(seed: u64, config: &ArenaConfig) -> World {
     let mut rng = Rng::new(seed ^ 0xA2E4_A000);
     let width_m = rng.uniform(7.0, 8.5);
     let cells = config.cells.max(1);
-    // The feature order: a shuffle of the six per block of six cells.
+    // The feature order: a shuffle of the features per block of as many cells.
     let mut order = Vec::with_capacity(cells);
     while order.len() < cells {
-        let mut block = FEATURES;
-        rng.shuffle(&mut block);
-        order.extend(block);
+        if config.overhangs {
+            let mut block = FEATURES_3D;
+            rng.shuffle(&mut block);
+            order.extend(block);
+        } else {
+            let mut block = FEATURES;
+            rng.shuffle(&mut block);
+            order.extend(block);
+        }
     }
     order.truncate(cells);
     // Two lanes, west northbound and east southbound: both ends of the route are near the
@@ -306,6 +405,8 @@ pub fn generate(seed: u64, config: &ArenaConfig) -> World {
         .map(|f| match f {
             Feature::OffsetWalls => rng.uniform(4.0, 4.8),
             Feature::Platform => rng.uniform(3.2, 4.0),
+            // The table and 0.7 m of floor either side of it before the goal.
+            Feature::Table => rng.uniform(3.4, 4.2),
             _ => rng.uniform(3.0, 4.0),
         })
         .collect();
@@ -379,6 +480,10 @@ pub fn generate(seed: u64, config: &ArenaConfig) -> World {
         starts: Vec::new(),
         movers: Vec::new(),
     };
+    if config.overhangs {
+        world.ceiling_height_m = Some(b.rng.uniform(3.0, 3.3));
+        world.name = format!("generated_3d_{seed}");
+    }
     // The take-off pose, then one under each goal for restarts after a failure.
     let yaw_rad = world_yaw(&mut b.rng);
     world.starts.push(StartPose {
@@ -468,6 +573,17 @@ impl World {
 mod tests {
     use super::*;
 
+    /// Distance in plan from a goal to a box, metres (0 over it).
+    fn plan_distance_m(g: &Goal, b: &MapBox) -> f64 {
+        (0..2)
+            .map(|k| {
+                let p = g.pos_ned_m[k];
+                (b.min_m[k] - p).max(p - b.max_m[k]).max(0.0).powi(2)
+            })
+            .sum::<f64>()
+            .sqrt()
+    }
+
     #[test]
     fn arenas_load_back_have_every_feature_and_differ_by_seed() {
         for seed in 0..50 {
@@ -485,13 +601,7 @@ mod tests {
             // Goals keep 0.7 m in plan from every box but platforms.
             for g in &w.goals {
                 for b in w.boxes.iter().filter(|b| b.kind != BoxKind::Platform) {
-                    let d = (0..2)
-                        .map(|k| {
-                            let p = g.pos_ned_m[k];
-                            (b.min_m[k] - p).max(p - b.max_m[k]).max(0.0).powi(2)
-                        })
-                        .sum::<f64>()
-                        .sqrt();
+                    let d = plan_distance_m(g, b);
                     assert!(
                         d >= 0.69,
                         "seed {seed}: {} is {d:.2} m from {}",
@@ -512,9 +622,82 @@ mod tests {
     }
 
     #[test]
+    fn arenas_with_overhangs_have_beams_tables_and_a_ceiling_that_a_vehicle_fits_under() {
+        const TALL_M: f64 = 0.8;
+        for seed in 0..50 {
+            let w = generate(seed, &ArenaConfig::with_overhangs());
+            let back = World::from_toml(&w.to_toml())
+                .unwrap_or_else(|e| panic!("seed {seed}: {e}\n{}", w.to_toml()));
+            assert_eq!(back.boxes.len(), w.boxes.len());
+            assert!(back.ceiling_height_m.is_some());
+            assert_eq!(w.goals.len(), 8);
+            for f in FEATURES_3D {
+                assert!(
+                    w.goals.iter().any(|g| Feature::of_goal(&g.name) == Some(f)),
+                    "seed {seed} lacks {f:?}"
+                );
+            }
+            let ceiling = w.ceiling_height_m.expect("a ceiling");
+            assert!((3.0..=3.3).contains(&ceiling));
+            for g in &w.goals {
+                let up = -g.pos_ned_m.z;
+                assert!(up + TALL_M + 0.1 < ceiling, "seed {seed}: {}", g.name);
+                // Clear in plan of whatever reaches its height, overhangs above it excepted.
+                for b in w
+                    .boxes
+                    .iter()
+                    .filter(|b| b.kind != BoxKind::Platform && b.min_m[2] < up + TALL_M)
+                {
+                    let d = plan_distance_m(g, b);
+                    assert!(
+                        d >= 0.69,
+                        "seed {seed}: {} {d:.2} m from {}",
+                        g.name,
+                        b.name
+                    );
+                }
+            }
+            // A beam hangs (1.6 m up at least) and its goal passes under it with 0.1 m.
+            for b in w.boxes.iter().filter(|b| b.name.ends_with("_beam")) {
+                assert!(
+                    b.min_m[2] >= 1.6 && b.max_m[2] <= WALL_HEIGHT_M,
+                    "{}",
+                    b.name
+                );
+                let cell = b.name.trim_end_matches("_beam").trim_start_matches('c');
+                let g = w
+                    .goals
+                    .iter()
+                    .find(|g| g.name == format!("g{cell}_beam"))
+                    .expect("its goal");
+                assert!(-g.pos_ned_m.z + TALL_M + 0.1 <= b.min_m[2] + 1e-9);
+            }
+            // A table's top stands on its legs: the floor under its middle is the top.
+            for b in w.boxes.iter().filter(|b| b.name.ends_with("_table_top")) {
+                let (n, e) = (
+                    (b.min_m[0] + b.max_m[0]) / 2.0,
+                    (b.min_m[1] + b.max_m[1]) / 2.0,
+                );
+                assert!((w.surface_below_m(n, e, 2.0) - b.max_m[2]).abs() < 1e-9);
+                assert!(b.min_m[2] > 0.5);
+            }
+        }
+        // The planar arenas are what they were: no overhang, no ceiling.
+        let planar = generate(3, &ArenaConfig::default());
+        assert!(planar.ceiling_height_m.is_none());
+        assert!(planar.boxes.iter().all(|b| b.min_m[2] == 0.0));
+    }
+
+    #[test]
     fn corridors_gaps_and_low_obstacles_are_in_range() {
         for seed in 0..50 {
-            let w = generate(seed, &ArenaConfig { cells: 12 });
+            let w = generate(
+                seed,
+                &ArenaConfig {
+                    cells: 12,
+                    ..ArenaConfig::default()
+                },
+            );
             // Across a corridor goal, the walls on either side are 1.5-2.5 m apart.
             for g in w
                 .goals
