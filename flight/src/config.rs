@@ -186,6 +186,9 @@ pub struct FilterSettings {
     pub lidar_up_m: f32,
     /// Height of the depth cameras above the body origin, metres.
     pub camera_up_m: f32,
+    /// Climb only into space a sensor has seen free or the vehicle has flown (no sensor
+    /// looks up); off, a ceiling never in the forward camera's view is not known.
+    pub seen_headroom: bool,
 }
 
 impl Default for FilterSettings {
@@ -194,12 +197,13 @@ impl Default for FilterSettings {
             enabled: true,
             radius_m: 0.4,
             centre_up_m: 0.4,
-            margin_m: 0.1,
+            margin_m: 0.15,
             reaction_s: 1.0,
             hold_s: 2.0,
             voxel_m: 0.15,
             lidar_up_m: 0.3,
             camera_up_m: 0.2,
+            seen_headroom: true,
         }
     }
 }

@@ -156,12 +156,17 @@ impl Candidate {
         }
     }
 
-    /// The vehicle it flies.
+    /// The vehicle it flies: anywhere in the envelope the safety filter is set for. Its
+    /// `reaction_s` (1.0 s) covers the latency and the lag together (PX4 SIH: 0.2 s and
+    /// about 0.4 s, docs/px4.md); the tracking error reaches 0.3 m/s per axis (the stand-in
+    /// matches PX4 SIH's square at 0.25). A slower autopilot, or a disturbance near the
+    /// vehicle's top speed, is outside what any setting of the filter can answer for: the
+    /// command has no authority left (docs/safety.md).
     pub fn vehicle(&self) -> VehicleDraw {
         VehicleDraw {
             delay_s: lerp(self.u[7], 0.0, 0.3),
-            tracking_m_s: lerp(self.u[8], 0.0, 0.35),
-            lag_s: lerp(self.u[9], 0.3, 1.0),
+            tracking_m_s: lerp(self.u[8], 0.0, 0.3),
+            lag_s: lerp(self.u[9], 0.3, 0.7),
         }
     }
 

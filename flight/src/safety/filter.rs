@@ -87,6 +87,8 @@ pub struct FilterReport {
     pub constraints: u16,
     /// Smallest free distance of any point (sphere to point, less the margin), metres.
     pub min_free_m: f32,
+    /// The command sent, local NED, m/s.
+    pub command_ned_m_s: [f32; 3],
 }
 
 /// One half-space of the velocity command: `n . v <= s`.
@@ -140,8 +142,8 @@ impl SafetyFilter {
     /// Updates the disturbance estimate at the map clock `now_ns` from the estimated
     /// velocity `vel`. A gap of more than 0.2 s (the climb was the autopilot's) restarts it.
     fn observe_disturbance(&mut self, now_ns: u64, vel: [f32; 3]) {
-        const LOW_PASS_S: f32 = 0.4;
-        const MAX_M_S: f32 = 0.6;
+        const LOW_PASS_S: f32 = 0.2;
+        const MAX_M_S: f32 = 0.9;
         let dt = now_ns.saturating_sub(self.last_ns) as f32 * 1e-9;
         if self.last_ns == 0 || dt > 0.2 || now_ns < self.last_ns {
             self.model_vel = vel;
@@ -208,21 +210,46 @@ impl SafetyFilter {
         // A disturbance towards the point is flown whatever the command: it shortens the free
         // distance by what it carries the vehicle in a reaction time, and the command leaves
         // room for it.
-        let push = dot(n, self.disturbance).max(0.0);
-        let free = dist - clear - push * c.reaction_s.max(0.0);
+        let push = dot(n, self.disturbance);
+        let free = dist - clear;
         let s = self.closing_bound_m_s(free, momentum) - push;
         let most = (n[0] * n[0] + n[1] * n[1]).sqrt() * c.max_horizontal_m_s
             + n[2].abs() * c.max_vertical_m_s;
         (s < most).then_some(Halfspace { n, s })
     }
 
+    /// The bound on the climb under space known free up to `top_up_m` (metres up) for the
+    /// sphere at `centre` (NED) flying at `vel`: the same barrier as a point's, never below
+    /// zero (what is unknown is not an obstacle: the vehicle is not pushed down from it).
+    fn headroom_constraint(
+        &self,
+        top_up_m: f32,
+        centre: [f32; 3],
+        vel: [f32; 3],
+    ) -> Option<Halfspace> {
+        let c = &self.config;
+        let up = [0.0, 0.0, -1.0];
+        let push = dot(up, self.disturbance);
+        let free = top_up_m - (-centre[2] + c.radius_m) - c.margin_m;
+        let s = if free.is_nan() {
+            0.0
+        } else {
+            (self.closing_bound_m_s(free.max(-1.0), -vel[2]) - push).max(0.0)
+        };
+        (s < c.max_vertical_m_s).then_some(Halfspace { n: up, s })
+    }
+
     /// The command closest to `v_ned_m_s` (local NED) that keeps the vehicle clear of every
-    /// point of `map`, for the vehicle in `state`.
+    /// point of `map`, for the vehicle in `state`; with `headroom_up_m` (the height up to
+    /// which the space over the sphere's footprint is known free, [`super::headroom`]), it
+    /// climbs only into that space. None: the climb is bounded by the map's points alone
+    /// (the take-off climb, whose height the operator chose).
     pub fn filter(
         &mut self,
         v_ned_m_s: [f32; 3],
         state: &EstState,
         map: &LocalMap,
+        headroom_up_m: Option<f32>,
     ) -> ([f32; 3], FilterReport) {
         let mut report = FilterReport {
             min_free_m: f32::INFINITY,
@@ -247,20 +274,24 @@ impl SafetyFilter {
         let mut bins = [None::<Halfspace>; BINS];
         let mut n_cands = 0;
         let mut overflow = false;
-        for (off, dist) in map.near(centre, reach) {
+        let headroom = headroom_up_m.and_then(|top| self.headroom_constraint(top, centre, vel));
+        // The buffer leaves `self` while `self.constraint` reads it (an empty box: no
+        // allocation).
+        let mut cands = std::mem::take(&mut self.cands);
+        let points = map.near(centre, reach).filter_map(|(off, dist)| {
             if dist < 1e-3 {
-                continue;
+                return None;
             }
             report.min_free_m = report.min_free_m.min(dist - clear);
-            let Some(h) = self.constraint(off, dist, vel) else {
-                continue;
-            };
+            self.constraint(off, dist, vel)
+        });
+        for h in points.chain(headroom) {
             report.constraints = report.constraints.saturating_add(1);
             let b = &mut bins[bin_of(h.n)];
             if b.is_none_or(|old| h.slack(v_ned_m_s) < old.slack(v_ned_m_s)) {
                 *b = Some(h);
             }
-            match self.cands.get_mut(n_cands) {
+            match cands.get_mut(n_cands) {
                 Some(slot) => {
                     *slot = h;
                     n_cands += 1;
@@ -268,6 +299,7 @@ impl SafetyFilter {
                 None => overflow = true,
             }
         }
+        self.cands = cands;
         let mut set = [Halfspace::default(); MAX_ACTIVE];
         let mut k = gather(&bins, v_ned_m_s, &mut set);
         let mut v = v_ned_m_s;
@@ -338,6 +370,7 @@ impl SafetyFilter {
             v[2] - v_ned_m_s[2],
         ];
         report.changed = dot(dv, dv) > 1e-4;
+        report.command_ned_m_s = v;
         self.last_cmd = v;
         (v, report)
     }
@@ -591,7 +624,7 @@ mod tests {
         let mut f = SafetyFilter::new(config());
         let m = map_of(&plane(0, 6.0, (-2.0, 2.0), (-3.0, 0.0)));
         let v = [0.8, 0.1, -0.2];
-        let (out, r) = f.filter(v, &at([0.0, 0.0, -1.5]), &m);
+        let (out, r) = f.filter(v, &at([0.0, 0.0, -1.5]), &m, None);
         assert_eq!(out, v);
         assert!(!r.changed && !r.infeasible);
     }
@@ -602,16 +635,16 @@ mod tests {
         // A wall 1.0 m north of the sphere's centre (centre at 1.9 m up).
         let m = map_of(&plane(0, 1.0, (-3.0, 3.0), (-2.6, -1.2)));
         let st = at([0.0, 0.0, -1.5]);
-        let (out, r) = f.filter([1.0, 0.0, 0.0], &st, &m);
+        let (out, r) = f.filter([1.0, 0.0, 0.0], &st, &m, None);
         assert!(r.changed);
         // Free distance 0.5 m, 0.8 s to react: 2 (sqrt(0.64 + 0.5) - 0.8) = 0.535 m/s.
         assert!((out[0] - 0.535).abs() < 0.02, "{out:?}");
         assert!(out[1].abs() < 0.02 && out[2].abs() < 0.02, "{out:?}");
         // Along the wall: unchanged.
-        let (out, r) = f.filter([0.0, 1.0, 0.0], &st, &m);
+        let (out, r) = f.filter([0.0, 1.0, 0.0], &st, &m, None);
         assert!(!r.changed, "{out:?}");
         // Diagonally: towards the wall cut, along it mostly kept.
-        let (out, _) = f.filter([0.7, 0.7, 0.0], &st, &m);
+        let (out, _) = f.filter([0.7, 0.7, 0.0], &st, &m, None);
         assert!(out[0] < 0.55 && out[1] > 0.3, "{out:?}");
     }
 
@@ -622,13 +655,13 @@ mod tests {
         let top = plane(2, -0.75, (-0.2, 2.0), (-1.0, 1.0));
         let m = map_of(&top);
         let st = at([0.0, 0.0, -1.0]);
-        let (out, r) = f.filter([0.0, 0.0, 0.3], &st, &m);
+        let (out, r) = f.filter([0.0, 0.0, 0.3], &st, &m, None);
         assert!(r.changed);
         // Free distance 0.15 m: 2 (sqrt(0.64 + 0.15) - 0.8) = 0.178 m/s down at most.
         assert!(out[2] < 0.185 && out[2] >= 0.0, "{out:?}");
         // Within the margin of the top: it climbs away.
         let st = at([0.0, 0.0, -0.8]);
-        let (out, _) = f.filter([0.0, 0.0, 0.3], &st, &m);
+        let (out, _) = f.filter([0.0, 0.0, 0.3], &st, &m, None);
         assert!(
             out[2] < 0.0,
             "climbs away from a top 0.05 m under the feet: {out:?}"
@@ -644,12 +677,12 @@ mod tests {
         pts.extend(plane(2, -1.0, (1.0, 1.3), (-2.0, 2.0)));
         let m = map_of(&pts);
         let low = at([0.0, 0.0, -0.9]);
-        let (out, r) = f.filter([1.0, 0.0, 0.0], &low, &m);
+        let (out, r) = f.filter([1.0, 0.0, 0.0], &low, &m, None);
         // The top's edge: free 0.544 m at 17 degrees down: 0.576 / 0.958 = 0.60 m/s.
         assert!(r.changed && out[0] < 0.65, "{out:?}");
         // The same command 1 m higher passes.
         let high = at([0.0, 0.0, -1.9]);
-        let (out, r) = f.filter([1.0, 0.0, 0.0], &high, &m);
+        let (out, r) = f.filter([1.0, 0.0, 0.0], &high, &m, None);
         assert!(!r.changed, "{out:?}");
     }
 
@@ -659,14 +692,46 @@ mod tests {
         // A beam's underside 0.6 m above the sphere's top: centre at 1.9 m up, beam at 2.9 m.
         let m = map_of(&plane(2, -2.9, (-0.5, 0.5), (-2.0, 2.0)));
         let st = at([0.0, 0.0, -1.5]);
-        let (out, r) = f.filter([0.0, 0.0, -0.3], &st, &m);
+        let (out, r) = f.filter([0.0, 0.0, -0.3], &st, &m, None);
         // Free 0.5 m: 0.535 m/s: a 0.3 m/s climb is still allowed.
         assert!(!r.changed, "{out:?}");
         let st = at([0.0, 0.0, -1.9]);
-        let (out, r) = f.filter([0.0, 0.0, -0.3], &st, &m);
+        let (out, r) = f.filter([0.0, 0.0, -0.3], &st, &m, None);
         // Free 0.1 m: 2 (sqrt(0.74) - 0.8) = 0.120 m/s up at most (the voxel's point may sit
         // 0.1 m off the vertical).
         assert!(r.changed && out[2] > -0.14, "{out:?}");
+    }
+
+    #[test]
+    fn the_climb_stays_under_the_seen_headroom_and_is_never_pushed_down_from_the_unseen() {
+        let mut f = SafetyFilter::new(config());
+        let m = map_of(&[]);
+        // Sphere top at 1.5 + 0.4 + 0.4 = 2.3 m; known free to 3.3 m: 0.9 m less the margin.
+        let st = at([0.0, 0.0, -1.5]);
+        let (out, _) = f.filter([0.0, 0.0, -0.3], &st, &m, Some(3.3));
+        assert!((out[2] + 0.3).abs() < 1e-4, "{out:?}");
+        // Known free to 2.45 m: 0.05 m left, the climb is cut to what stops in it.
+        let (out, r) = f.filter([0.0, 0.0, -0.3], &st, &m, Some(2.45));
+        let cut = f.closing_bound_m_s(0.05, 0.0);
+        assert!(r.changed && (out[2] + cut).abs() < 1e-4, "{out:?} {cut}");
+        // Nothing known above (or the vehicle above what is known): no climb, no push down,
+        // and level flight and descents pass.
+        for top in [f32::NEG_INFINITY, 1.0] {
+            let (out, _) = f.filter([0.5, 0.0, -0.3], &st, &m, Some(top));
+            assert!(
+                out[2].abs() < 1e-4 && (out[0] - 0.5).abs() < 1e-4,
+                "{out:?}"
+            );
+            let (out, _) = f.filter([0.0, 0.0, 0.2], &st, &m, Some(top));
+            assert!((out[2] - 0.2).abs() < 1e-4, "{out:?}");
+        }
+        // Already climbing at 0.3 m/s with 0.3 m left: the momentum counts.
+        let climbing = EstState {
+            vel_ned_m_s: [0.0, 0.0, -0.3],
+            ..st
+        };
+        let (out, _) = f.filter([0.0, 0.0, -0.3], &climbing, &m, Some(2.7));
+        assert!(out[2] > -f.closing_bound_m_s(0.3, 0.3) - 1e-4, "{out:?}");
     }
 
     #[test]
@@ -678,8 +743,8 @@ mod tests {
             vel_ned_m_s: [1.0, 0.0, 0.0],
             ..still
         };
-        let (a, _) = f.filter([1.0, 0.0, 0.0], &still, &m);
-        let (b, _) = f.filter([1.0, 0.0, 0.0], &moving, &m);
+        let (a, _) = f.filter([1.0, 0.0, 0.0], &still, &m, None);
+        let (b, _) = f.filter([1.0, 0.0, 0.0], &moving, &m, None);
         assert!(
             b[0] < a[0] - 0.05,
             "already closing at 1 m/s: {b:?} vs {a:?}"
@@ -693,12 +758,12 @@ mod tests {
         let mut pts = plane(1, 0.9, (-3.0, 3.0), (-2.4, -0.4));
         pts.extend(plane(1, -0.9, (-3.0, 3.0), (-2.4, -0.4)));
         let st = at([0.0, 0.0, -1.0]);
-        let (out, _) = f.filter([1.0, 0.0, 0.0], &st, &map_of(&pts));
+        let (out, _) = f.filter([1.0, 0.0, 0.0], &st, &map_of(&pts), None);
         assert!(out[0] > 0.9, "{out:?}");
         // An end wall 0.7 m ahead: free 0.2 m, 2 (sqrt(0.84) - 0.8) = 0.233 m/s forward; the
         // side wall (free 0.4 m, 0.44 m/s) and the corner leave some sideways.
         pts.extend(plane(0, 0.7, (-0.9, 0.9), (-2.4, -0.4)));
-        let (out, r) = f.filter([1.0, 0.5, 0.0], &st, &map_of(&pts));
+        let (out, r) = f.filter([1.0, 0.5, 0.0], &st, &map_of(&pts), None);
         assert!(r.changed && out[0] < 0.25 && out[1] > 0.2, "{out:?}");
     }
 
@@ -718,16 +783,19 @@ mod tests {
         s.header.stamp_ns = 1;
         let st = at([0.0, 0.0, -1.0]);
         m.observe_scan(&s, &st);
-        let (out, r) = f.filter([1.0, 0.0, 0.0], &st, &m);
+        let (out, r) = f.filter([1.0, 0.0, 0.0], &st, &m, None);
         assert!(!r.changed && out == [1.0, 0.0, 0.0]);
         let mut off = SafetyFilter::new(FilterConfig {
             enabled: false,
             ..config()
         });
         let m = map_of(&plane(0, 0.6, (-1.0, 1.0), (-2.0, -0.5)));
-        assert_eq!(off.filter([1.0, 0.0, 0.0], &st, &m).0, [1.0, 0.0, 0.0]);
+        assert_eq!(
+            off.filter([1.0, 0.0, 0.0], &st, &m, None).0,
+            [1.0, 0.0, 0.0]
+        );
         // A non-finite command passes through for the layer's own hover rule to catch.
-        let (out, _) = f.filter([f32::NAN, 0.0, 0.0], &st, &m);
+        let (out, _) = f.filter([f32::NAN, 0.0, 0.0], &st, &m, None);
         assert!(out[0].is_nan());
     }
 
@@ -747,7 +815,7 @@ mod tests {
                 vel_ned_m_s: vel,
                 ..EstState::default()
             };
-            let (v, r) = f.filter(cmd, &st, &m);
+            let (v, r) = f.filter(cmd, &st, &m, None);
             worst = worst.min(r.min_free_m);
             queue.push_back(v);
             let acting = queue.pop_front().unwrap_or_default();

@@ -31,8 +31,15 @@ const DEPTH_MIN_M: f32 = 0.1;
 const SEE_THROUGH_M: f32 = 0.2;
 /// ... the share: a surface seen at a slant reads a pixel's width farther along it.
 const SEE_THROUGH_SHARE: f32 = 0.1;
-/// Points this far above a camera are never cleared by it, metres.
-const OVERHEAD_M: f32 = 0.5;
+/// Points this far above a camera are never cleared by it, metres: a ceiling seen at a
+/// grazing angle reads farther a pixel away, and a thin shelf's edge is missed by the rays
+/// beside it (at 0.5 m, the falsifier found a vehicle backing into a shelf 0.45 m above its
+/// camera).
+const OVERHEAD_M: f32 = 0.2;
+/// The scan clears only points this close to its plane, metres: its beam is thin, and a
+/// shelf's edge 0.14 m under the plane was dropped by the scan passing over it (found by the
+/// falsifier with a voxel's width, 0.15 m, as the band).
+const SCAN_BAND_M: f32 = 0.05;
 /// Each sample clears this share of the map (the next share with the next sample): a point
 /// seen through is dropped within four samples of the sensor, at a quarter of the cost.
 const CLEAR_SHARE: usize = CAPACITY / 4;
@@ -268,10 +275,9 @@ impl LocalMap {
             return;
         }
         let r2max = self.config.clear_range_m * self.config.clear_range_m;
-        let half = self.config.voxel_m;
         for i in self.clear_slice(0) {
             let dd = self.down[i] - origin[2];
-            if self.hits[i] == 0 || dd.abs() > half {
+            if self.hits[i] == 0 || dd.abs() > SCAN_BAND_M {
                 continue;
             }
             let (dn, de) = (self.north[i] - origin[0], self.east[i] - origin[1]);

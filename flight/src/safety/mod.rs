@@ -8,11 +8,13 @@
 //! ceiling) and changes the command as little as keeps the vehicle clear of it.
 
 pub mod filter;
+pub mod headroom;
 pub mod local_map;
 
 use crate::altitude::FloorRegions;
 use crate::config::{Limits, SafetyConfig};
 use filter::{FilterConfig, FilterReport, SafetyFilter};
+use headroom::Headroom;
 use local_map::{DepthView, LocalMap, MapConfig};
 use perception::samples::{DepthImage, LidarScan};
 use policy::apf::sector_angle;
@@ -76,12 +78,28 @@ pub fn body_velocity(state: &policy::obs::EstState) -> [f32; 2] {
     [c * n + s * e, -s * n + c * e]
 }
 
+/// Edge of a cell of the headroom grid, metres.
+const HEADROOM_CELL_M: f32 = 0.2;
+/// The forward camera's rays count for the headroom this far ahead, metres (as far as its
+/// returns clear the map): a cell seen from 4 m is known free 2.2 m above the camera.
+const HEADROOM_RANGE_M: f32 = 4.0;
+
+/// Which space a command may climb into.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+enum Climb {
+    /// Only what a sensor saw free, or the vehicle flew (guided flight, holding).
+    IntoSeen,
+    /// Up to the take-off height, seen or not.
+    TakeOff,
+}
+
 /// The safety layer.
 #[derive(Debug, Clone)]
 pub struct SafetyLayer {
     limits: Limits,
     config: SafetyConfig,
     map: LocalMap,
+    headroom: Headroom,
     filter: SafetyFilter,
     last_filter: FilterReport,
 }
@@ -109,10 +127,12 @@ impl SafetyLayer {
             max_horizontal_m_s: limits.max_forward_m_s,
             max_vertical_m_s: limits.max_vertical_m_s,
         });
+        let headroom = Headroom::new(HEADROOM_CELL_M, HEADROOM_RANGE_M);
         Self {
             limits,
             config,
             map,
+            headroom,
             filter,
             last_filter: FilterReport::default(),
         }
@@ -133,7 +153,11 @@ impl SafetyLayer {
         }
         if let Some(d) = forward {
             self.map.observe_depth(DepthView::Forward, d, state);
+            self.headroom
+                .observe_forward(d, state, self.config.filter.camera_up_m);
         }
+        let fs = self.config.filter;
+        self.headroom.sweep(state, fs.centre_up_m, fs.radius_m);
         if let Some(d) = down {
             self.map.observe_depth(DepthView::Down, d, state);
         }
@@ -142,6 +166,11 @@ impl SafetyLayer {
     /// The local obstacle map.
     pub fn local_map(&self) -> &LocalMap {
         &self.map
+    }
+
+    /// What is known free overhead.
+    pub fn headroom(&self) -> &Headroom {
+        &self.headroom
     }
 
     /// The 3D filter (its disturbance estimate, for reports).
@@ -154,15 +183,21 @@ impl SafetyLayer {
         self.last_filter
     }
 
-    /// The 3D filter over a body-frame command (forward, right, down) of a vehicle in `state`.
-    fn filter_body(&mut self, v_frd: [f32; 3], state: &EstState) -> ([f32; 3], bool) {
+    /// The 3D filter over a body-frame command (forward, right, down) of a vehicle in `state`;
+    /// `climb` bounded by the seen headroom where the settings ask for it.
+    fn filter_body(&mut self, v_frd: [f32; 3], state: &EstState, climb: Climb) -> ([f32; 3], bool) {
         let (s, c) = state.yaw_rad.sin_cos();
         let ned = [
             c * v_frd[0] - s * v_frd[1],
             s * v_frd[0] + c * v_frd[1],
             v_frd[2],
         ];
-        let (out, report) = self.filter.filter(ned, state, &self.map);
+        let fs = self.config.filter;
+        let headroom = (fs.seen_headroom && climb == Climb::IntoSeen).then(|| {
+            self.headroom
+                .top_over_m(state.pos_ned_m[0], state.pos_ned_m[1], fs.radius_m)
+        });
+        let (out, report) = self.filter.filter(ned, state, &self.map, headroom);
         self.last_filter = report;
         (
             [c * out[0] + s * out[1], -s * out[0] + c * out[1], out[2]],
@@ -224,7 +259,7 @@ impl SafetyLayer {
             vz_up = vz_up.clamp(-vmax, vmax);
             iv.vz_limited = true;
         }
-        let (v, filtered) = self.filter_body([fwd, right, -vz_up], state);
+        let (v, filtered) = self.filter_body([fwd, right, -vz_up], state, Climb::IntoSeen);
         iv.filtered = filtered;
         (
             SafeSetpoint {
@@ -258,7 +293,9 @@ impl SafetyLayer {
                 .max_vertical_m_s
                 .min((target_up_m - up).max(0.0) + 0.1)
         };
-        let (v, _) = self.filter_body([fwd, right, -vz_up], state);
+        // The take-off climb goes up into space no sensor saw, to the height the operator
+        // chose (as the autopilot's own take-off would).
+        let (v, _) = self.filter_body([fwd, right, -vz_up], state, Climb::TakeOff);
         (
             SafeSetpoint {
                 vel_body_frd_m_s: v,
@@ -278,7 +315,7 @@ impl SafetyLayer {
         obs: &Observation,
     ) -> SafeSetpoint {
         let [fwd, right] = self.hold_horizontal(state, hold_ned_m, obs);
-        let (v, _) = self.filter_body([fwd, right, 0.0], state);
+        let (v, _) = self.filter_body([fwd, right, 0.0], state, Climb::IntoSeen);
         SafeSetpoint {
             vel_body_frd_m_s: v,
             yaw_rate_rad_s: 0.0,
@@ -403,6 +440,67 @@ mod tests {
             vel_ned_m_s: [vf, vr, 0.0],
             ..EstState::default()
         }
+    }
+
+    /// 2.5 m south of [`moving`]'s position, facing north.
+    fn from_behind() -> EstState {
+        EstState {
+            pos_ned_m: [-2.5, 0.0, -1.5],
+            ..EstState::default()
+        }
+    }
+
+    /// A forward image (64 x 48, 87 x 58 degrees) with no return in range: open space.
+    fn open_view() -> DepthImage {
+        DepthImage {
+            header: perception::samples::SampleHeader {
+                stamp_ns: 1,
+                seq: 0,
+            },
+            width: 64,
+            height: 48,
+            fx: 32.0 / 43.5f32.to_radians().tan(),
+            fy: 24.0 / 29.0f32.to_radians().tan(),
+            cx: 31.5,
+            cy: 23.5,
+            ..DepthImage::default()
+        }
+    }
+
+    #[test]
+    fn a_climb_goes_only_into_space_seen_or_flown_except_the_take_off() {
+        let o = far_goal();
+        let up = Action {
+            vx: 0.0,
+            yaw_rate: 0.0,
+            vz_up: 1.0,
+        };
+        // Nothing seen overhead: no climb (the vehicle's own space is all that is known).
+        let mut l = layer();
+        l.observe(&moving(0.0, 0.0), None, None, None);
+        let (sp, iv) = l.apply(up, &o, None, &moving(0.0, 0.0));
+        assert!(iv.filtered);
+        assert!(sp.vel_body_frd_m_s()[2].abs() < 1e-3, "{sp:?}");
+        // The take-off climb is the operator's: it goes up.
+        let (sp, _) = l.climb(&moving(0.0, 0.0), [0.0, 0.0], 3.0, &o);
+        assert!(sp.vel_body_frd_m_s()[2] < -0.29, "{sp:?}");
+        // Seen from behind, the space over the vehicle is open: the climb is free.
+        l.observe(&from_behind(), None, Some(&open_view()), None);
+        let (sp, _) = l.apply(up, &o, None, &moving(0.0, 0.0));
+        assert!(sp.vel_body_frd_m_s()[2] < -0.29, "{sp:?}");
+        // Off in the settings: the map's points alone bound the climb.
+        let mut off = SafetyLayer::new(
+            l.limits,
+            SafetyConfig {
+                filter: crate::config::FilterSettings {
+                    seen_headroom: false,
+                    ..Default::default()
+                },
+                ..l.config
+            },
+        );
+        let (sp, _) = off.apply(up, &o, None, &moving(0.0, 0.0));
+        assert!(sp.vel_body_frd_m_s()[2] < -0.29, "{sp:?}");
     }
 
     fn far_goal() -> Observation {
@@ -541,7 +639,10 @@ mod tests {
         );
         assert!(iv.ledge_hold);
         assert_eq!(sp.vel_body_frd_m_s()[2], 0.0);
-        let (sp, _) = layer().apply(
+        // The camera saw open space ahead from 2.5 m behind: the climb is the limit's alone.
+        let mut l = layer();
+        l.observe(&from_behind(), None, Some(&open_view()), None);
+        let (sp, _) = l.apply(
             Action {
                 vx: 0.0,
                 yaw_rate: 0.0,
