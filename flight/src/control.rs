@@ -27,7 +27,7 @@ use std::sync::atomic::{AtomicBool, AtomicU64, AtomicU8, Ordering};
 use std::sync::mpsc::Sender;
 use std::sync::Arc;
 use std::time::Duration;
-use team::mates::MAX_MATES;
+use team_link::mates::MAX_MATES;
 
 /// `log.inputs = "display"`: a depth image when the last logged one is this old (every third
 /// image of a 30 Hz stream, 10 Hz), ns.
@@ -229,7 +229,7 @@ pub struct ControlLoop {
     /// Decisions made so far: the supervisor's sign that the loop lives.
     pub decisions: Arc<AtomicU64>,
     /// Team missions: the team-mates' states the allocation server relays.
-    pub mates: Option<Arc<team::mates::TeamMates>>,
+    pub mates: Option<Arc<team_link::mates::TeamMates>>,
 }
 
 /// A team-mate not heard for this long is forgotten (the client sends at 10 Hz).
@@ -241,7 +241,7 @@ struct Live<'a> {
     events: &'a Sender<LoopEvent>,
     log: &'a FlightLog,
     legs: Option<&'a std::sync::mpsc::Receiver<(u32, Vec<Waypoint>)>>,
-    mates: Option<&'a team::mates::TeamMates>,
+    mates: Option<&'a team_link::mates::TeamMates>,
     vision: Option<&'a VisionConfig>,
     /// The vision pose waits until the setpoint is out: handing it to the runtime thread
     /// wakes that thread, which would otherwise delay the setpoint.

@@ -18,7 +18,7 @@ use perception::stream::{Freshness, Stream, StreamState};
 use perception::time::monotonic_now_ns;
 use policy::obs::{build, GuidanceRef, MoverNed, Observation};
 use policy::{Action, Guidance};
-use team::mates::MAX_MATES;
+use team_link::mates::MAX_MATES;
 
 /// Decide on every n-th IMU sample.
 const IMU_PER_DECISION: u64 = 4;

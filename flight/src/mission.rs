@@ -1,12 +1,12 @@
 //! The mission: take off, visit the map's goals in order, come back the same way, land.
 //!
 //! Between two waypoints that cannot see each other the mission routes through the map's
-//! waypoint graph (`team::graph`, the roadmap the team layer plans on): the corners of the
+//! waypoint graph (`team_link::graph`, the roadmap the team layer plans on): the corners of the
 //! collision-free path become pass-through waypoints ("via"), accepted within
 //! [`VIA_PASS_M`]. Guidance then only ever flies towards a point it can see.
 
 use policy::obs::EstState;
-use team::graph::{GraphConfig, WaypointGraph};
+use team_link::graph::{GraphConfig, WaypointGraph};
 use world::World;
 
 /// A pass-through waypoint counts as reached this close (horizontally), metres: the graph's

@@ -449,7 +449,7 @@ pub async fn fly(
             // A key that cannot be read, or that others may read, stops the flight here.
             let key = signing_key(config.team_key_file.as_deref())?;
             Some(
-                team::client::spawn_signed(addr, config.system_id, key)
+                team_link::client::spawn_signed(addr, config.system_id, key)
                     .await
                     .with_context(|| format!("team client for the allocation server {addr}"))?,
             )
@@ -650,18 +650,18 @@ pub async fn fly(
                 ins = next_leg => {
                     let leg = match ins {
                         None => bail!("team client stopped"),
-                        Some(team::client::Instruction::Land) => {
+                        Some(team_link::client::Instruction::Land) => {
                             event(&log, "land_commanded", "all vehicles ready".into());
                             break;
                         }
-                        Some(team::client::Instruction::ServerLost) => {
+                        Some(team_link::client::Instruction::ServerLost) => {
                             abort = Some(format!(
                                 "the allocation server has been silent for {} s: landing",
-                                team::client::SERVER_SILENT.as_secs()
+                                team_link::client::SERVER_SILENT.as_secs()
                             ));
                             break;
                         }
-                        Some(team::client::Instruction::Fly(leg)) => leg,
+                        Some(team_link::client::Instruction::Fly(leg)) => leg,
                     };
                     legs_seen += 1;
                     let n = leg.waypoints_ned_m.len();

@@ -24,7 +24,7 @@ use policy::obs::MoverNed;
 use serde::{Deserialize, Serialize};
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
-use team::mates::MAX_MATES;
+use team_link::mates::MAX_MATES;
 
 /// The guidance a flight flew, as its log records it.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]

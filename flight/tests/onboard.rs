@@ -33,10 +33,18 @@ fn dependency_names() -> Vec<String> {
 }
 
 #[test]
-fn the_onboard_binary_links_no_simulator_trainer_or_plotting_crate() {
+fn the_onboard_binary_links_no_simulator_trainer_plotting_or_team_ground_crate() {
     let names = dependency_names();
     // What it must link: otherwise the tree below proves nothing.
-    for needed in ["flight", "iceoryx2", "mavlink", "mcap", "policy", "world"] {
+    for needed in [
+        "flight",
+        "iceoryx2",
+        "mavlink",
+        "mcap",
+        "policy",
+        "team_link",
+        "world",
+    ] {
         assert!(
             names.iter().any(|n| n == needed),
             "{needed} missing: {names:?}"
@@ -46,6 +54,8 @@ fn the_onboard_binary_links_no_simulator_trainer_or_plotting_crate() {
         matches!(
             n,
             "sitl" | "train" | "launcher" | "png" | "indicatif" | "tokenizers" | "plots"
+        // The team layer's ground side: allocators, the exact solver, the GAT, the server.
+                | "team"
         ) || n.starts_with("candle")
             || n.starts_with("plotters")
     };

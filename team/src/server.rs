@@ -19,8 +19,7 @@ use std::net::SocketAddr;
 use std::time::{Duration, Instant};
 use tokio::net::UdpSocket;
 
-/// MAVLink system id of the server (a ground station's range).
-pub const SERVER_SYSTEM_ID: u8 = 250;
+pub use team_link::SERVER_SYSTEM_ID;
 
 /// How long the server stays after the mission is finished, answering repeats.
 const LINGER: Duration = Duration::from_secs(2);

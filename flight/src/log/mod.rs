@@ -151,7 +151,7 @@ pub enum SampleRecord {
         /// How many of `mates` are current.
         count: u8,
         /// Positions and velocities, local NED.
-        mates: [policy::obs::MoverNed; team::mates::MAX_MATES],
+        mates: [policy::obs::MoverNed; team_link::mates::MAX_MATES],
     },
 }
 

@@ -3,7 +3,7 @@
 //! reports them done, and takes re-taskings the server pushes.
 
 use crate::mates::TeamMates;
-use crate::server::SERVER_SYSTEM_ID;
+use crate::SERVER_SYSTEM_ID;
 use mavlink::dialects::common::{
     MavAutopilot, MavCmd, MavMessage, MavMissionResult, MavMissionType, MavModeFlag, MavResult,
     MavState, MavType, COMMAND_ACK_DATA, HEARTBEAT_DATA, LOCAL_POSITION_NED_DATA, MISSION_ACK_DATA,
