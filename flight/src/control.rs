@@ -13,10 +13,12 @@
 //! decision, so `flight replay` can run the same decisions again.
 
 use crate::config::{Config, LogInputs, VisionConfig};
-use crate::decision::{Arrived, Connected, Decider, Outputs, SetpointSource, Tick};
+use crate::decision::{Arrived, Decider, Outputs, Tick};
 use crate::log::{FlightLog, LogRecord, SampleRecord, SetpointRecord};
 use crate::mission::{Mission, Waypoint};
 use crate::safety::{Interventions, SafeSetpoint};
+use crate::vocab::{Connected, SetpointSource};
+pub use crate::vocab::{LoopEvent, LoopStats, Phase};
 use mavlink_bridge::{SetpointFrame, SetpointStreamer, VelocitySetpoint};
 use perception::samples::{DepthImage, ImuSample, LidarScan, SlamPose};
 use perception::time::monotonic_now_ns;
@@ -40,33 +42,6 @@ const FALLBACK_POLL: Duration = Duration::from_millis(1);
 /// Without IMU samples for this long, the loop decides anyway (and finds the IMU stale), ns.
 const WATCHDOG_NS: u64 = 100_000_000;
 
-/// Phase the supervisor sets for the loop.
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
-#[repr(u8)]
-pub enum Phase {
-    /// Not in offboard yet: estimate and log only.
-    Standby = 0,
-    /// Guidance flies.
-    Guiding = 1,
-    /// The mission is over; the loop ends.
-    Finished = 2,
-    /// Offboard take-off: climb to the take-off height over the start point, holding it by
-    /// the loop's own estimate (the autopilot's AUTO.TAKEOFF drifts 0.4-0.6 m on PX4 SIH).
-    Climbing = 3,
-}
-
-impl Phase {
-    /// From its number (`as u8`); unknown numbers are [`Phase::Standby`].
-    pub fn from_u8(v: u8) -> Self {
-        match v {
-            1 => Self::Guiding,
-            2 => Self::Finished,
-            3 => Self::Climbing,
-            _ => Self::Standby,
-        }
-    }
-}
-
 /// Shared phase cell (an atomic: the loop never locks).
 #[derive(Debug, Default)]
 pub struct PhaseCell(AtomicU8);
@@ -80,59 +55,6 @@ impl PhaseCell {
     pub fn get(&self) -> Phase {
         Phase::from_u8(self.0.load(Ordering::Acquire))
     }
-}
-
-/// What the loop tells the supervisor.
-#[derive(Debug, Clone, PartialEq)]
-pub enum LoopEvent {
-    /// A map goal was reached.
-    GoalReached(String),
-    /// Every waypoint was reached: time to land.
-    MissionComplete,
-    /// Team missions: every waypoint of leg `id` was reached.
-    LegComplete(u32),
-    /// Holding the last waypoint of leg `id` (team missions; 0 otherwise): within
-    /// [`crate::decision::SETTLED_M`] of it and nearly still, so a landing now lands there.
-    Settled(u32),
-    /// Sensors went stale: hovering.
-    Degraded(&'static str),
-    /// Sensors are fresh again.
-    Recovered,
-    /// Sensors stayed stale: land now.
-    LandNow(&'static str),
-    /// The offboard climb reached the take-off height.
-    ClimbDone,
-}
-
-/// Figures the loop gathered.
-#[derive(Debug, Clone, Default)]
-pub struct LoopStats {
-    /// Decisions made while guiding.
-    pub decisions: u64,
-    /// Goals reached.
-    pub goals_reached: usize,
-    /// Goals in the mission.
-    pub goal_count: usize,
-    /// Shortest scan return while guiding, metres (from the vehicle's centre).
-    pub min_clearance_m: f32,
-    /// Horizontal and vertical path length while guiding, metres.
-    pub path_length_m: f32,
-    /// Samples rejected by validation: imu, scan, forward depth, down depth, pose.
-    pub rejected: [u64; 5],
-    /// Samples received: same order.
-    pub received: [u64; 5],
-    /// Latency from IMU sample stamp to setpoint handed over, nanoseconds, per decision.
-    pub latencies_ns: Vec<u64>,
-    /// Compute time of each decision (observation, guidance, safety layer), nanoseconds.
-    pub compute_ns: Vec<u64>,
-    /// Estimated positions while guiding (local NED, metres), every tenth decision.
-    pub track_ned_m: Vec<[f32; 3]>,
-    /// Decisions where the emergency override fired.
-    pub emergencies: u64,
-    /// Decisions where the 3D safety filter changed the command.
-    pub filtered: u64,
-    /// Decisions spent hovering on stale sensors.
-    pub degraded_decisions: u64,
 }
 
 /// The sensor subscribers of one vehicle.

@@ -8,11 +8,12 @@
 //! log records, the vision pose, and (team missions) the next leg.
 
 use crate::config::Config;
-use crate::control::{LoopEvent, LoopStats, Phase};
 use crate::estimator::Estimator;
 use crate::log::LogRecord;
 use crate::mission::{Mission, Waypoint};
 use crate::safety::{body_velocity, floor_spread_m, Interventions, SafeSetpoint, SafetyLayer};
+pub use crate::vocab::{Connected, SetpointSource};
+use crate::vocab::{LoopEvent, LoopStats, Phase};
 use perception::samples::{DepthImage, ImuSample, LidarScan, SlamPose};
 use perception::stream::{Freshness, Stream, StreamState};
 use perception::time::monotonic_now_ns;
@@ -31,65 +32,6 @@ const ESTIMATE_LOG_EVERY: u64 = 5;
 pub const SETTLED_M: f32 = 0.1;
 /// ... and this slow (horizontally), m/s.
 const SETTLED_M_S: f32 = 0.1;
-
-/// Why a setpoint was sent.
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
-pub enum SetpointSource {
-    /// Guidance, through the safety layer.
-    Guided,
-    /// The offboard climb.
-    Climb,
-    /// Hovering: sensors stale or the estimate not ready.
-    Degraded,
-    /// Hovering: no waypoint left (mission or leg complete).
-    Idle,
-}
-
-impl SetpointSource {
-    /// Name in logs.
-    pub fn name(self) -> &'static str {
-        match self {
-            Self::Guided => "guided",
-            Self::Climb => "climb",
-            Self::Degraded => "degraded",
-            Self::Idle => "idle",
-        }
-    }
-
-    /// From a logged name.
-    pub fn from_name(s: &str) -> Option<Self> {
-        [Self::Guided, Self::Climb, Self::Degraded, Self::Idle]
-            .into_iter()
-            .find(|v| v.name() == s)
-    }
-}
-
-/// Whether each stream the loop checks for freshness still has a publisher.
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
-pub struct Connected {
-    /// IMU.
-    pub imu: bool,
-    /// Scan.
-    pub scan: bool,
-    /// SLAM pose.
-    pub pose: bool,
-}
-
-impl Connected {
-    /// As bits: imu 1, scan 2, pose 4 (the log's form).
-    pub fn bits(self) -> u8 {
-        u8::from(self.imu) | (u8::from(self.scan) << 1) | (u8::from(self.pose) << 2)
-    }
-
-    /// From [`Self::bits`].
-    pub fn from_bits(b: u8) -> Self {
-        Self {
-            imu: b & 1 != 0,
-            scan: b & 2 != 0,
-            pose: b & 4 != 0,
-        }
-    }
-}
 
 /// What starts a decision: when, in which phase, on which IMU sample (None: the watchdog).
 #[derive(Debug, Clone, Copy)]

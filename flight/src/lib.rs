@@ -10,6 +10,7 @@
 //! - [`log`], [`summary`]: MCAP flight logs and their summary. The flight draws nothing: the
 //!   desk side (`sar`, crate `plots`) plots the track it records (`LoopStats::track_ned_m`).
 //! - [`doctor`]: pre-flight checks of the link, the sensors and the log directory.
+//! - [`vocab`]: what the loop, the decision, the log and replay share (no module cycles).
 
 pub mod altitude;
 pub mod cli;
@@ -25,3 +26,4 @@ pub mod realtime;
 pub mod replay;
 pub mod safety;
 pub mod summary;
+pub mod vocab;

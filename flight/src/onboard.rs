@@ -2,9 +2,10 @@
 //! mission (arm, take off, offboard, land, disarm), logs telemetry, and reports the outcome.
 
 use crate::config::{signing_key, Config, GuidanceKind, Limits, TakeoffKind};
-use crate::control::{ControlLoop, LoopEvent, LoopStats, Phase, PhaseCell, Subscribers};
+use crate::control::{ControlLoop, PhaseCell, Subscribers};
 use crate::log::{FlightLog, LogRecord};
 use crate::mission::{Mission, Waypoint};
+use crate::vocab::{LoopEvent, LoopStats, Phase};
 use anyhow::{bail, Context};
 use mavlink::dialects::common::{
     MavLandedState, MavMessage, ATTITUDE_DATA, ATTITUDE_QUATERNION_DATA, LOCAL_POSITION_NED_DATA,
@@ -300,7 +301,7 @@ pub async fn fly(
     let (guidance, limits) = guidance_of(&config)?;
     let guidance_name = guidance.name().to_string();
     let config = Config { limits, ..config };
-    let setup = crate::replay::Setup::of(&config, &mission, team_server.is_some(), &guidance_name);
+    let setup = crate::vocab::Setup::of(&config, &mission, team_server.is_some(), &guidance_name);
     let log = Arc::new(
         FlightLog::create(&config.log_dir, &world, monotonic_now_ns(), &setup)
             .context("flight log")?,
@@ -371,7 +372,7 @@ pub async fn fly(
     let config = with_autopilot_coast(config, &vehicle, &log, &event).await;
     if config.safety != setup.safety {
         // Replay must decide with the raised setting too.
-        log.log(LogRecord::Setup(Box::new(crate::replay::Setup {
+        log.log(LogRecord::Setup(Box::new(crate::vocab::Setup {
             safety: config.safety,
             ..setup
         })));

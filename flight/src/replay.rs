@@ -9,137 +9,22 @@
 //! policy or configuration, the replay writes a new log with its setpoints on `/setpoint` and
 //! the recorded ones on `/setpoint/recorded`, and reports where and how much they differ.
 
-use crate::config::{AltitudeConfig, Config, GuidanceKind, Limits, SafetyConfig};
-use crate::control::{LoopEvent, Phase};
-use crate::decision::{Arrived, Connected, Decider, Outputs, SetpointSource, Tick};
+use crate::config::{Config, GuidanceKind};
+use crate::decision::{Arrived, Decider, Outputs, Tick};
 use crate::log::read::{self, ReadError};
 use crate::log::{
     schema, FlightLog, LogError, LogRecord, SampleRecord, SetpointRecord as LoggedSetpoint,
 };
 use crate::mission::{Mission, Waypoint};
 use crate::safety::{Interventions, SafeSetpoint};
+use crate::vocab::{Connected, LoopEvent, Phase, SetpointSource};
+pub use crate::vocab::{LoggedGuidance, Setup};
 use perception::samples::{DepthImage, ImuSample, LidarScan, SampleHeader, SlamPose};
 use perception::samples::{DEPTH_MAX_PIXELS, SCAN_MAX_SECTORS};
 use policy::obs::MoverNed;
-use serde::{Deserialize, Serialize};
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
 use team_link::mates::MAX_MATES;
-
-/// The guidance a flight flew, as its log records it.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-#[serde(tag = "kind", rename_all = "snake_case")]
-pub enum LoggedGuidance {
-    /// APF with its repulsive range, metres.
-    Apf {
-        /// Repulsive-mode range, metres.
-        repulse_within_m: f32,
-    },
-    /// The bundled trained actor.
-    Trained,
-    /// A policy from a manifest file.
-    Policy {
-        /// Manifest path, as given to the flight.
-        manifest: PathBuf,
-    },
-}
-
-impl From<&GuidanceKind> for LoggedGuidance {
-    fn from(g: &GuidanceKind) -> Self {
-        match g {
-            GuidanceKind::Apf { repulse_within_m } => Self::Apf {
-                repulse_within_m: *repulse_within_m,
-            },
-            GuidanceKind::Trained => Self::Trained,
-            GuidanceKind::Policy { manifest } => Self::Policy {
-                manifest: manifest.clone(),
-            },
-        }
-    }
-}
-
-impl LoggedGuidance {
-    /// As the configuration's guidance.
-    pub fn kind(&self) -> GuidanceKind {
-        match self {
-            Self::Apf { repulse_within_m } => GuidanceKind::Apf {
-                repulse_within_m: *repulse_within_m,
-            },
-            Self::Trained => GuidanceKind::Trained,
-            Self::Policy { manifest } => GuidanceKind::Policy {
-                manifest: manifest.clone(),
-            },
-        }
-    }
-}
-
-/// What shapes a flight's decisions besides its samples: written at the start of each log.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-pub struct Setup {
-    /// The guidance flown.
-    pub guidance: LoggedGuidance,
-    /// Its name, as summaries print it.
-    pub guidance_name: String,
-    /// Speed limits in force (after a policy manifest's own).
-    pub limits: Limits,
-    /// Safety layer.
-    pub safety: SafetyConfig,
-    /// Altitude filter.
-    pub altitude: AltitudeConfig,
-    /// Stale sensors for this long mean land, seconds.
-    pub land_after_stale_s: f32,
-    /// Take-off height, metres (the offboard climb's).
-    pub takeoff_height_m: f32,
-    /// Horizontal goal tolerance, metres.
-    pub goal_tolerance_m: f32,
-    /// Vertical goal tolerance, metres.
-    pub goal_height_tolerance_m: f32,
-    /// Legs come from an allocation server (logged on `/mission/leg`).
-    pub team: bool,
-    /// The mission's waypoints at the start (none for a team mission).
-    pub waypoints: Vec<Waypoint>,
-    /// Every sample the loop took is in the log (`log.inputs = "all"`).
-    pub all_inputs: bool,
-}
-
-impl Setup {
-    /// The setup of a flight of `mission` under `config` (its limits already the flown ones).
-    pub fn of(config: &Config, mission: &Mission, team: bool, guidance_name: &str) -> Self {
-        let (tol, htol) = mission.tolerances_m();
-        Self {
-            guidance: LoggedGuidance::from(&config.guidance),
-            guidance_name: guidance_name.to_string(),
-            limits: config.limits,
-            safety: config.safety,
-            altitude: config.altitude,
-            land_after_stale_s: config.degraded.land_after_stale_s,
-            takeoff_height_m: config.mission.takeoff_height_m,
-            goal_tolerance_m: tol,
-            goal_height_tolerance_m: htol,
-            team,
-            waypoints: mission.waypoints().to_vec(),
-            all_inputs: config.log_inputs == crate::config::LogInputs::All,
-        }
-    }
-
-    /// The mission's waypoints at the start.
-    pub fn waypoints(&self) -> Vec<Waypoint> {
-        self.waypoints.clone()
-    }
-
-    /// `base` with this setup's decision settings.
-    pub fn apply_to(&self, mut base: Config) -> Config {
-        base.guidance = self.guidance.kind();
-        base.limits = self.limits;
-        base.safety = self.safety;
-        base.altitude = self.altitude;
-        base.degraded.land_after_stale_s = self.land_after_stale_s;
-        base.mission.takeoff_height_m = self.takeoff_height_m;
-        base.mission.goal_tolerance_m = self.goal_tolerance_m;
-        base.mission.goal_height_tolerance_m = self.goal_height_tolerance_m;
-        base
-    }
-}
 
 /// Why a replay could not run.
 #[derive(Debug, thiserror::Error)]

@@ -20,10 +20,9 @@
 pub mod read;
 pub mod schema;
 
-use crate::control::Phase;
-use crate::decision::{Connected, SetpointSource};
 use crate::estimator::AltitudeEstimate;
 use crate::mission::Waypoint;
+use crate::vocab::{Connected, Phase, SetpointSource};
 use foxglove::schemas::{
     CameraCalibration, Color, CubePrimitive, FrameTransform, LaserScan, LinePrimitive, Log, Point3,
     Pose, PoseInFrame, Quaternion, RawImage, SceneEntity, SceneUpdate, SpherePrimitive, Timestamp,
@@ -127,7 +126,7 @@ pub enum LogRecord {
     },
     /// The setup changed after the log was opened (a setting raised at connect): written as
     /// another `flight_setup` metadata record; readers take the last one.
-    Setup(Box<crate::replay::Setup>),
+    Setup(Box<crate::vocab::Setup>),
 }
 
 /// The large samples, on a queue of their own: a record is as large as the largest kind it
@@ -900,7 +899,7 @@ impl FlightLog {
         dir: &Path,
         world: &World,
         t_ns: u64,
-        setup: &crate::replay::Setup,
+        setup: &crate::vocab::Setup,
     ) -> Result<Self, LogError> {
         Self::open(dir, Some(world), t_ns, setup, false)
     }
@@ -914,7 +913,7 @@ impl FlightLog {
         dir: &Path,
         world: Option<&World>,
         t_ns: u64,
-        setup: &crate::replay::Setup,
+        setup: &crate::vocab::Setup,
     ) -> Result<Self, LogError> {
         Self::open(dir, world, t_ns, setup, true)
     }
@@ -923,7 +922,7 @@ impl FlightLog {
         dir: &Path,
         world: Option<&World>,
         t_ns: u64,
-        setup: &crate::replay::Setup,
+        setup: &crate::vocab::Setup,
         batch: bool,
     ) -> Result<Self, LogError> {
         std::fs::create_dir_all(dir).map_err(|source| LogError::Io {
@@ -1093,7 +1092,7 @@ fn take<T>(rx: &Receiver<T>, open: &mut bool) -> Option<T> {
 /// Writes `setup` as a `flight_setup` metadata record.
 fn write_setup(
     mcap: &McapWriterHandle<BufWriter<File>>,
-    setup: &crate::replay::Setup,
+    setup: &crate::vocab::Setup,
 ) -> Result<(), LogError> {
     let json = serde_json::to_string(setup).unwrap_or_default();
     mcap.write_metadata(SETUP_METADATA, BTreeMap::from([("json".to_string(), json)]))

@@ -4,7 +4,7 @@
 //! message that says so.
 
 use super::SETUP_METADATA;
-use crate::replay::Setup;
+use crate::vocab::Setup;
 use std::path::Path;
 
 const MAGIC: &[u8] = b"\x89MCAP0\r\n";
