@@ -160,26 +160,12 @@ impl Planned {
         })
     }
 
-    /// Plans with [`crate::heuristic::plan`] (insertion and local search), for any size.
-    pub fn insertion(g: &WaypointGraph, starts: &[usize], tasks: &[usize]) -> Self {
+    /// Follows `routes` (per vehicle, task indices in order), reported as `name`: how the
+    /// planners built on this module (the insertion heuristic, the GAT) hand theirs over.
+    pub(crate) fn from_routes(routes: Vec<Vec<usize>>, name: &'static str) -> Self {
         Self {
-            routes: crate::heuristic::plan(g, starts, tasks).routes,
-            name: "insertion",
-            stale: false,
-        }
-    }
-
-    /// Follows the learned allocator's best of `samples` sampled runs ([`crate::gat::plan`]).
-    pub fn gat(
-        gat: &mut crate::gat::Gat,
-        g: &WaypointGraph,
-        starts: &[usize],
-        tasks: &[usize],
-        samples: usize,
-    ) -> Self {
-        Self {
-            routes: crate::gat::plan(gat, g, starts, tasks, samples, 1).routes,
-            name: "gat-plan",
+            routes,
+            name,
             stale: false,
         }
     }

@@ -19,7 +19,7 @@
 //!   flying and every decider chose idle, the most probable task is taken anyway, so a run
 //!   always progresses.
 
-use crate::alloc::{Allocator, Decision, FleetVehicle};
+use crate::alloc::{Allocator, Decision, FleetVehicle, Planned};
 use crate::graph::WaypointGraph;
 use policy::gat::{GatNet, GatTape, GraphInput, LoadedGat, Mode};
 use policy::net::LoadError;
@@ -538,6 +538,19 @@ impl Gat {
             }
         }
         out
+    }
+}
+
+impl Planned {
+    /// Follows the learned allocator's best of `samples` sampled runs ([`plan`]).
+    pub fn gat(
+        gat: &mut Gat,
+        g: &WaypointGraph,
+        starts: &[usize],
+        tasks: &[usize],
+        samples: usize,
+    ) -> Self {
+        Self::from_routes(plan(gat, g, starts, tasks, samples, 1).routes, "gat-plan")
     }
 }
 

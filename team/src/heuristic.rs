@@ -13,7 +13,7 @@
 //! about `n^2` route-length updates; at 100 tasks and 8 vehicles a plan takes a fraction of a
 //! second.
 
-use crate::alloc::RunMetrics;
+use crate::alloc::{Planned, RunMetrics};
 use crate::graph::WaypointGraph;
 
 /// Improvements smaller than this (metres) are not taken, so the search ends.
@@ -262,6 +262,13 @@ pub fn plan_from(
         }
     }
     best.map_or_else(|| vec![Vec::new(); starts.len()], |p| p.routes)
+}
+
+impl Planned {
+    /// Plans with [`plan`] (insertion and local search), for any size.
+    pub fn insertion(g: &WaypointGraph, starts: &[usize], tasks: &[usize]) -> Self {
+        Self::from_routes(plan(g, starts, tasks).routes, "insertion")
+    }
 }
 
 #[cfg(test)]
