@@ -203,7 +203,7 @@ impl Default for FilterSettings {
             voxel_m: 0.15,
             lidar_up_m: 0.3,
             camera_up_m: 0.2,
-            seen_headroom: true,
+            seen_headroom: false,
         }
     }
 }

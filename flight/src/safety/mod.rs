@@ -476,7 +476,16 @@ mod tests {
             vz_up: 1.0,
         };
         // Nothing seen overhead: no climb (the vehicle's own space is all that is known).
-        let mut l = layer();
+        let mut l = SafetyLayer::new(
+            layer().limits,
+            SafetyConfig {
+                filter: crate::config::FilterSettings {
+                    seen_headroom: true,
+                    ..Default::default()
+                },
+                ..layer().config
+            },
+        );
         l.observe(&moving(0.0, 0.0), None, None, None);
         let (sp, iv) = l.apply(up, &o, None, &moving(0.0, 0.0));
         assert!(iv.filtered);
