@@ -618,7 +618,7 @@ mod tests {
     fn bundled_config_parses() {
         let c = Config::bundled().expect("bundled");
         assert_eq!(c.system_id, 1);
-        assert!(matches!(c.guidance, GuidanceKind::Trained));
+        assert!(matches!(c.guidance, GuidanceKind::Apf { .. }));
         assert_eq!(c.apf_repulse_within_m, 0.8);
         assert_eq!((c.realtime_priority, c.log_keep), (0, 0));
     }

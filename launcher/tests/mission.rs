@@ -97,8 +97,9 @@ fn default_mission_two_processes_all_goals_no_collision() {
     let clearance = s["min_clearance_m"].as_f64().expect("clearance");
     assert!(clearance > 0.5, "min clearance {clearance} m");
     assert_eq!(s["rejected"], serde_json::json!([0, 0, 0, 0, 0]));
-    // The default guidance: the bundled trained actor (issue 12).
-    assert!(stdout.contains("guidance:       trained"), "{stdout}");
+    // The default guidance: APF again (issue 27: the trained actor falls short of it with the
+    // 3D safety filter).
+    assert!(stdout.contains("guidance:       apf"), "{stdout}");
     // Issue 6: the SITL's SLAM z drifts in the corridor; the depth + IMU estimate does not.
     let a = &s["altitude"];
     let num = |k: &str| a[k].as_f64().unwrap_or_else(|| panic!("{k} in {a}"));
