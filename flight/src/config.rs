@@ -645,10 +645,10 @@ mod tests {
         let bad = DEFAULT_CONFIG_TOML.replace("max_vertical_m_s = 0.3", "max_vertical_m_s = 2.0");
         let e = Config::from_toml(&bad).expect_err("too fast");
         assert!(e.to_string().contains("limits.max_vertical_m_s"), "{e}");
-        let bad = DEFAULT_CONFIG_TOML.replace("kind = \"trained\"", "kind = \"magic\"");
+        let bad = DEFAULT_CONFIG_TOML.replace("kind = \"apf\"", "kind = \"magic\"");
         let e = Config::from_toml(&bad).expect_err("kind");
         assert!(e.to_string().contains("guidance.kind"), "{e}");
-        let bad = DEFAULT_CONFIG_TOML.replace("kind = \"trained\"", "kind = \"policy\"");
+        let bad = DEFAULT_CONFIG_TOML.replace("kind = \"apf\"", "kind = \"policy\"");
         let e = Config::from_toml(&bad).expect_err("no manifest");
         assert!(e.to_string().contains("guidance.manifest"), "{e}");
         let bad = DEFAULT_CONFIG_TOML.replace("takeoff_height_m", "takeof_height_m");

@@ -204,16 +204,17 @@ fn default_mission_two_processes_all_goals_no_collision() {
         )),
         "{text}"
     );
-    // Another guidance on the same inputs: a new log with both, and the differences.
+    // Another guidance on the same inputs (the trained actor; APF flew the mission): a new log
+    // with both, and the differences.
     let out_dir = dir.join("replay");
     let cf = Command::new(flight_bin())
-        .args(["replay", log, "--guidance", "apf", "--out-dir"])
+        .args(["replay", log, "--guidance", "trained", "--out-dir"])
         .arg(&out_dir)
         .output()
         .expect("counterfactual replay");
     let text = String::from_utf8_lossy(&cf.stdout);
     assert!(cf.status.success(), "{text}");
-    assert!(text.contains("guidance:    apf"), "{text}");
+    assert!(text.contains("guidance:    trained"), "{text}");
     assert!(text.contains("result:      differs"), "{text}");
     let new_log = std::fs::read_dir(&out_dir)
         .expect("replay dir")
