@@ -8,10 +8,11 @@
 //! Run: `cargo bench -p flight --bench control_latency`. Results go in docs/benchmarks.md.
 
 use flight::config::Config;
-use flight::control::{ControlLoop, Phase, PhaseCell, Subscribers};
+use flight::control::{ControlLoop, PhaseCell, Subscribers};
 use flight::log::FlightLog;
 use flight::mission::Mission;
 use flight::safety::SafetyLayer;
+use flight::vocab::Phase;
 use mavlink::dialects::common::MavMessage;
 use mavlink_bridge::codec::{decode_datagram, DecodeStats};
 use mavlink_bridge::{BridgeConfig, SetpointStreamer, Vehicle};
@@ -127,7 +128,7 @@ fn end_to_end(system_id: u8, priority: u8) {
     let cfg = Config::bundled().expect("config");
     let dir = std::env::temp_dir().join("flight-bench-log");
     let mission = Mission::from_world(&world, 0, 1.5, 0.3, 0.25);
-    let setup = flight::replay::Setup::of(&cfg, &mission, false, "apf");
+    let setup = flight::vocab::Setup::of(&cfg, &mission, false, "apf");
     let log = Arc::new(FlightLog::create(&dir, &world, monotonic_now_ns(), &setup).expect("log"));
     let phase = Arc::new(PhaseCell::default());
     phase.set(Phase::Guiding);

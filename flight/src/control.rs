@@ -18,7 +18,7 @@ use crate::log::{FlightLog, LogRecord, SampleRecord, SetpointRecord};
 use crate::mission::{Mission, Waypoint};
 use crate::safety::{Interventions, SafeSetpoint};
 use crate::vocab::{Connected, SetpointSource};
-pub use crate::vocab::{LoopEvent, LoopStats, Phase};
+use crate::vocab::{LoopEvent, LoopStats, Phase};
 use mavlink_bridge::{SetpointFrame, SetpointStreamer, VelocitySetpoint};
 use perception::samples::{DepthImage, ImuSample, LidarScan, SlamPose};
 use perception::time::monotonic_now_ns;

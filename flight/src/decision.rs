@@ -12,7 +12,7 @@ use crate::estimator::Estimator;
 use crate::log::LogRecord;
 use crate::mission::{Mission, Waypoint};
 use crate::safety::{body_velocity, floor_spread_m, Interventions, SafeSetpoint, SafetyLayer};
-pub use crate::vocab::{Connected, SetpointSource};
+use crate::vocab::{Connected, SetpointSource};
 use crate::vocab::{LoopEvent, LoopStats, Phase};
 use perception::samples::{DepthImage, ImuSample, LidarScan, SlamPose};
 use perception::stream::{Freshness, Stream, StreamState};

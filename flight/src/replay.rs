@@ -17,8 +17,8 @@ use crate::log::{
 };
 use crate::mission::{Mission, Waypoint};
 use crate::safety::{Interventions, SafeSetpoint};
+use crate::vocab::Setup;
 use crate::vocab::{Connected, LoopEvent, Phase, SetpointSource};
-pub use crate::vocab::{LoggedGuidance, Setup};
 use perception::samples::{DepthImage, ImuSample, LidarScan, SampleHeader, SlamPose};
 use perception::samples::{DEPTH_MAX_PIXELS, SCAN_MAX_SECTORS};
 use policy::obs::MoverNed;

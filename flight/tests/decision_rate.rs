@@ -4,9 +4,10 @@
 //! UDP link, as in flight.
 
 use flight::config::Config;
-use flight::control::{ControlLoop, Phase, PhaseCell, Subscribers};
+use flight::control::{ControlLoop, PhaseCell, Subscribers};
 use flight::log::FlightLog;
 use flight::mission::Mission;
+use flight::vocab::Phase;
 use mavlink_bridge::{BridgeConfig, SetpointStreamer, Vehicle};
 use perception::samples::{ImuSample, LidarScan, SampleHeader, SlamPose};
 use perception::time::monotonic_now_ns;
@@ -68,7 +69,7 @@ fn fly(system_id: u8, hz: Option<f32>, seconds: f64) -> (u64, u64) {
     let dir = std::env::temp_dir().join(format!("flight-rate-{system_id}-{}", std::process::id()));
     let config = Config::bundled().expect("config");
     let mission = Mission::from_world(&world, 0, 1.5, 0.3, 0.25);
-    let setup = flight::replay::Setup::of(&config, &mission, false, "counting");
+    let setup = flight::vocab::Setup::of(&config, &mission, false, "counting");
     let log = Arc::new(FlightLog::create(&dir, &world, monotonic_now_ns(), &setup).expect("log"));
     let phase = Arc::new(PhaseCell::default());
     phase.set(Phase::Guiding);

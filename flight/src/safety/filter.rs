@@ -87,8 +87,6 @@ pub struct FilterReport {
     pub constraints: u16,
     /// Smallest free distance of any point (sphere to point, less the margin), metres.
     pub min_free_m: f32,
-    /// The command sent, local NED, m/s.
-    pub command_ned_m_s: [f32; 3],
 }
 
 /// One half-space of the velocity command: `n . v <= s`.
@@ -370,7 +368,6 @@ impl SafetyFilter {
             v[2] - v_ned_m_s[2],
         ];
         report.changed = dot(dv, dv) > 1e-4;
-        report.command_ned_m_s = v;
         self.last_cmd = v;
         (v, report)
     }

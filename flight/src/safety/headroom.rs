@@ -15,7 +15,8 @@
 //! unknown; nothing allocates after [`Headroom::new`] and nothing expires (what was seen free
 //! stays free; anything that comes into it later is an obstacle point of the map).
 
-use perception::samples::DepthImage;
+use super::local_map::pose_ok;
+use perception::samples::{DepthImage, Validate};
 use policy::obs::EstState;
 
 /// Cells along each side of the grid (a power of two).
@@ -96,9 +97,12 @@ impl Headroom {
         }
     }
 
-    /// The cells whose centre lies within `radius_m` of (north, east), as (i, j).
+    /// The cells whose centre lies within `radius_m` of (north, east), as (i, j); never none
+    /// (the radius is at least 0.75 of a cell, more than a cell centre can be from any point
+    /// of its cell).
     fn footprint(&self, n: f32, e: f32, radius_m: f32) -> impl Iterator<Item = (i64, i64)> {
         let c = self.cell_m;
+        let radius_m = radius_m.max(0.75 * c);
         let (i0, j0) = self.cell(n - radius_m, e - radius_m);
         let (i1, j1) = self.cell(n + radius_m, e + radius_m);
         let r2 = radius_m * radius_m;
@@ -119,18 +123,8 @@ impl Headroom {
             return;
         }
         let top = -d + centre_up_m + radius_m;
-        // At least the cell under the centre, however small the sphere.
-        let r = radius_m.max(0.5 * self.cell_m);
-        let (lo, hi) = self.cell(n - r, e - r);
-        let (lo2, hi2) = self.cell(n + r, e + r);
-        for i in lo..=lo2 {
-            for j in hi..=hi2 {
-                let dn = (i as f32 + 0.5) * self.cell_m - n;
-                let de = (j as f32 + 0.5) * self.cell_m - e;
-                if dn * dn + de * de <= r * r + 0.5 * self.cell_m * self.cell_m {
-                    self.raise(i, j, top);
-                }
-            }
+        for (i, j) in self.footprint(n, e, radius_m) {
+            self.raise(i, j, top);
         }
     }
 
@@ -140,18 +134,9 @@ impl Headroom {
         if !(n.is_finite() && e.is_finite()) {
             return UNKNOWN_UP_M;
         }
-        let r = radius_m.max(0.5 * self.cell_m);
-        let mut low = f32::INFINITY;
-        let mut any = false;
-        for (i, j) in self.footprint(n, e, r) {
-            low = low.min(self.top(i, j));
-            any = true;
-        }
-        if !any {
-            let (i, j) = self.cell(n, e);
-            low = self.top(i, j);
-        }
-        low
+        self.footprint(n, e, radius_m)
+            .map(|(i, j)| self.top(i, j))
+            .fold(f32::INFINITY, f32::min)
     }
 
     /// Takes a forward depth image seen from `state`, the camera `camera_up_m` above the body
@@ -168,20 +153,14 @@ impl Headroom {
         const ROW_STRIDE: usize = 4;
         const STEP_CELLS: f32 = 0.5;
         let t = img.header.stamp_ns;
-        let [pn, pe, pd] = state.pos_ned_m;
-        let pose_ok = [pn, pe, pd, state.yaw_rad].iter().all(|v| v.is_finite());
-        if t <= self.last_fwd_ns || !pose_ok {
+        if t <= self.last_fwd_ns || !pose_ok(state) {
             return;
         }
         self.last_fwd_ns = t;
+        let [pn, pe, pd] = state.pos_ned_m;
         let (w, h) = (img.width as usize, img.height as usize);
         let px = img.pixels();
-        let ok = [img.fx, img.fy, img.cx, img.cy]
-            .iter()
-            .all(|v| v.is_finite())
-            && img.fx > 0.0
-            && img.fy > 0.0;
-        if px.len() != w * h || !ok || w < 3 {
+        if img.validate().is_err() || w < 3 {
             return;
         }
         let (sy, cy) = state.yaw_rad.sin_cos();

@@ -15,7 +15,7 @@
 //! is known only from having been seen ahead, however long the vehicle stays under it. The
 //! ring's oldest slot is not reused for a point near the vehicle while a farther one can go.
 
-use perception::samples::{DepthImage, LidarScan};
+use perception::samples::{DepthImage, LidarScan, Validate};
 use policy::obs::EstState;
 
 /// Points the map holds; the oldest is overwritten first.
@@ -223,12 +223,7 @@ impl LocalMap {
         self.at_ned_m = state.pos_ned_m;
         let (w, h) = (img.width as usize, img.height as usize);
         let px = img.pixels();
-        let intrinsics_ok = [img.fx, img.fy, img.cx, img.cy]
-            .iter()
-            .all(|v| v.is_finite())
-            && img.fx > 0.0
-            && img.fy > 0.0;
-        if px.len() != w * h || !intrinsics_ok {
+        if img.validate().is_err() {
             return;
         }
         self.clear_by_depth(view, img, state);
@@ -473,7 +468,7 @@ impl LocalMap {
 }
 
 /// A pose the map can place returns from.
-fn pose_ok(state: &EstState) -> bool {
+pub(super) fn pose_ok(state: &EstState) -> bool {
     state.pos_ned_m.iter().all(|v| v.is_finite()) && state.yaw_rad.is_finite()
 }
 
