@@ -6,7 +6,8 @@
 //! - [`estimator`], [`safety`], [`mission`]: plain structs stepped by the loop.
 //! - [`altitude`]: depth + IMU altitude with floor-change detection.
 //! - [`control`]: the sample-driven control loop thread.
-//! - [`onboard`]: the supervisor that connects, arms, takes off, hands over to the loop, lands.
+//! - [`supervisor`]: the mission's phases and transitions, one pure `step` (no I/O).
+//! - [`onboard`]: the supervisor's driver: connects, starts the loop, carries out the actions.
 //! - [`log`], [`summary`]: MCAP flight logs and their summary. The flight draws nothing: the
 //!   desk side (`sar`, crate `plots`) plots the track it records (`LoopStats::track_ned_m`).
 //! - [`doctor`]: pre-flight checks of the link, the sensors and the log directory.
@@ -26,4 +27,5 @@ pub mod realtime;
 pub mod replay;
 pub mod safety;
 pub mod summary;
+pub mod supervisor;
 pub mod vocab;

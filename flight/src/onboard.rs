@@ -1,18 +1,20 @@
-//! The onboard process: connects to PX4, starts the control loop thread, supervises the
-//! mission (arm, take off, offboard, land, disarm), logs telemetry, and reports the outcome.
+//! The onboard process: connects to PX4, starts the control loop thread, drives the
+//! [`crate::supervisor`] through the mission (arm, take off, offboard, land, disarm), logs
+//! telemetry, and reports the outcome.
 
-use crate::config::{signing_key, Config, GuidanceKind, Limits, TakeoffKind};
+use crate::config::{signing_key, Config, GuidanceKind, Limits};
 use crate::control::{ControlLoop, PhaseCell, Subscribers};
 use crate::log::{FlightLog, LogRecord};
 use crate::mission::{Mission, Waypoint};
-use crate::vocab::{LoopEvent, LoopStats, Phase};
+use crate::supervisor::{Action, Command, Input, Supervisor, VehicleView};
+use crate::vocab::{LoopEvent, LoopStats, Setup};
 use anyhow::{bail, Context};
 use mavlink::dialects::common::{
     MavLandedState, MavMessage, ATTITUDE_DATA, ATTITUDE_QUATERNION_DATA, LOCAL_POSITION_NED_DATA,
     SYS_STATUS_DATA,
 };
 use mavlink::MessageData;
-use mavlink_bridge::{BridgeConfig, Px4Mode, SetpointStreamer, Vehicle};
+use mavlink_bridge::{BridgeConfig, SetpointStreamer, Vehicle};
 use perception::time::monotonic_now_ns;
 use perception::transport::SensorNode;
 use policy::apf::{ApfGuidance, ApfParams};
@@ -171,14 +173,10 @@ const TELEMETRY: [(u32, Option<Duration>); 4] = [
 ];
 
 /// Sets the autopilot's telemetry rates; an autopilot that refuses keeps its own (logged).
-async fn request_telemetry(
-    vehicle: &Vehicle,
-    log: &FlightLog,
-    event: &impl Fn(&FlightLog, &'static str, String),
-) {
+async fn request_telemetry(vehicle: &Vehicle, log: &FlightLog) {
     for (id, interval) in TELEMETRY {
         if let Err(e) = vehicle.set_message_interval(id, interval).await {
-            event(
+            note(
                 log,
                 "telemetry",
                 format!("rate of message {id} unchanged: {e}"),
@@ -273,7 +271,8 @@ fn landed_name(s: Option<MavLandedState>) -> &'static str {
 /// Flies the mission of `world` with `config`; returns the summary (also on a failed mission).
 ///
 /// # Errors
-/// Setup failures: no sensor transport, no log file, no vehicle on the link.
+/// Setup failures: a policy that does not load, no sensor transport, no log file, no vehicle
+/// on the link. Nothing has flown when one comes back.
 pub async fn fly(
     config: Config,
     world: World,
@@ -284,61 +283,153 @@ pub async fn fly(
     let rotated = crate::log::rotate(&config.log_dir, config.log_keep);
     // The guidance and the mission before anything else: a policy that does not load stops
     // the flight here, and the log's setup record names both.
-    let mission = if team_server.is_some() {
-        Mission::empty(
-            config.mission.goal_tolerance_m,
-            config.mission.goal_height_tolerance_m,
-        )
-    } else {
-        Mission::from_world(
-            &world,
-            start_index,
-            config.mission.takeoff_height_m,
-            config.mission.goal_tolerance_m,
-            config.mission.goal_height_tolerance_m,
-        )
-    };
+    let mission = mission_of(&config, &world, start_index, team_server.is_some());
     let (guidance, limits) = guidance_of(&config)?;
     let guidance_name = guidance.name().to_string();
     let config = Config { limits, ..config };
-    let setup = crate::vocab::Setup::of(&config, &mission, team_server.is_some(), &guidance_name);
+    let setup = Setup::of(&config, &mission, team_server.is_some(), &guidance_name);
     let log = Arc::new(
         FlightLog::create(&config.log_dir, &world, monotonic_now_ns(), &setup)
             .context("flight log")?,
     );
     // The live view lasts as long as this handle: the whole flight.
-    let _live = match config.live {
-        Some(addr) => {
-            let server = log
-                .serve_live(addr)
-                .await
-                .with_context(|| format!("live view on {addr}"))?;
-            eprintln!(
-                "flight: live: Foxglove WebSocket on ws://{}:{} (Foxglove: Open connection)",
-                addr.ip(),
-                server.port()
-            );
-            Some(server)
-        }
-        None => None,
-    };
-    let event = |log: &FlightLog, kind: &'static str, text: String| {
-        eprintln!("flight: {kind}: {text}");
-        log.log(LogRecord::Event {
-            t_ns: monotonic_now_ns(),
-            kind,
-            text,
-        });
-    };
+    let _live = serve_live(&config, &log).await?;
     match rotated {
         Ok(0) => {}
-        Ok(n) => event(
+        Ok(n) => note(
             &log,
             "log",
             format!("removed the logs of {n} old flight(s)"),
         ),
-        Err(e) => event(&log, "log", format!("old logs not rotated: {e}")),
+        Err(e) => note(&log, "log", format!("old logs not rotated: {e}")),
     }
+    let (vehicle, config) = connect(config, &setup, &log).await?;
+    let collisions = Arc::new(AtomicU64::new(0));
+    let log_tasks = spawn_log_tasks(&vehicle, &log, &collisions);
+    // A team mission's legs come from the allocation server; otherwise the map's goals.
+    let mut team = match team_server {
+        Some(addr) => {
+            // A key that cannot be read, or that others may read, stops the flight here.
+            let key = signing_key(config.team_key_file.as_deref())?;
+            Some(
+                team_link::client::spawn_signed(addr, config.system_id, key)
+                    .await
+                    .with_context(|| format!("team client for the allocation server {addr}"))?,
+            )
+        }
+        None => None,
+    };
+    let streamer = Arc::new(SetpointStreamer::start(
+        &vehicle,
+        50.0,
+        Duration::from_millis(200),
+    ));
+    let (mut control, legs) =
+        start_control(&config, mission, guidance, &vehicle, &streamer, &log, &team)?;
+    let mut supervisor = Supervisor::new(
+        config.mission.takeoff,
+        config.mission.takeoff_height_m,
+        config.mission.timeout_s,
+        team.is_some(),
+        &guidance_name,
+    );
+    let airborne = airborne_at_start(&vehicle).await;
+    let started = Instant::now();
+    let parts = Parts {
+        vehicle,
+        streamer,
+        log: log.clone(),
+        phase: control.phase.clone(),
+        decisions: control.decisions.clone(),
+        collisions: collisions.clone(),
+        legs,
+    };
+    drive(
+        &mut supervisor,
+        &parts,
+        &mut control.events,
+        &mut team,
+        airborne,
+    )
+    .await?;
+    // The streamer hovers no one once the summary is written; drop it with the parts.
+    drop(parts);
+    control.stop.store(true, Ordering::Relaxed);
+    let loop_stats = loop_figures(control.stats, &log).await;
+    let (landed_disarmed, touchdown_ns) = supervisor.landed();
+    let summary = FlightSummary {
+        guidance: guidance_name,
+        goals: (loop_stats.goals_reached, loop_stats.goal_count),
+        collisions: collisions.load(Ordering::Relaxed),
+        flight_time_s: started.elapsed().as_secs_f32(),
+        path_length_m: loop_stats.path_length_m,
+        min_clearance_m: loop_stats.min_clearance_m,
+        landed_disarmed,
+        abort_reason: supervisor.abort_reason().map(str::to_string),
+        log_path: log.path().to_path_buf(),
+        log_dropped: log.dropped(),
+        log_error: None,
+        plot_path: None,
+        loop_stats,
+        touchdown_ns,
+    };
+    Ok(close_log(summary, log, log_tasks).await)
+}
+
+/// The map's mission from `start_index`, or an empty one that the team server's legs fill.
+fn mission_of(config: &Config, world: &World, start_index: usize, team: bool) -> Mission {
+    let m = &config.mission;
+    if team {
+        Mission::empty(m.goal_tolerance_m, m.goal_height_tolerance_m)
+    } else {
+        Mission::from_world(
+            world,
+            start_index,
+            m.takeoff_height_m,
+            m.goal_tolerance_m,
+            m.goal_height_tolerance_m,
+        )
+    }
+}
+
+/// Logs an event and says it on stderr.
+fn note(log: &FlightLog, kind: &'static str, text: String) {
+    eprintln!("flight: {kind}: {text}");
+    log.log(LogRecord::Event {
+        t_ns: monotonic_now_ns(),
+        kind,
+        text,
+    });
+}
+
+/// The live Foxglove view, when configured.
+async fn serve_live(
+    config: &Config,
+    log: &FlightLog,
+) -> anyhow::Result<Option<foxglove::WebSocketServerHandle>> {
+    let Some(addr) = config.live else {
+        return Ok(None);
+    };
+    let server = log
+        .serve_live(addr)
+        .await
+        .with_context(|| format!("live view on {addr}"))?;
+    eprintln!(
+        "flight: live: Foxglove WebSocket on ws://{}:{} (Foxglove: Open connection)",
+        addr.ip(),
+        server.port()
+    );
+    Ok(Some(server))
+}
+
+/// Connects to the autopilot: the link, the telemetry rates, the coast its link-loss failsafe
+/// needs, the estimator's origin when configured. Returns the vehicle and the configuration
+/// as the autopilot raised it.
+async fn connect(
+    config: Config,
+    setup: &Setup,
+    log: &FlightLog,
+) -> anyhow::Result<(Vehicle, Config)> {
     let vehicle = Vehicle::connect(
         &config.mavlink_url,
         BridgeConfig {
@@ -363,27 +454,39 @@ pub async fn fly(
         }
         return Err(anyhow::Error::new(e).context("no vehicle on the MAVLink link"));
     }
-    event(
-        &log,
+    note(
+        log,
         "connected",
         format!("vehicle {} on {}", config.system_id, config.mavlink_url),
     );
-    request_telemetry(&vehicle, &log, &event).await;
-    let config = with_autopilot_coast(config, &vehicle, &log, &event).await;
+    request_telemetry(&vehicle, log).await;
+    let config = with_autopilot_coast(config, &vehicle, log).await;
     if config.safety != setup.safety {
         // Replay must decide with the raised setting too.
-        log.log(LogRecord::Setup(Box::new(crate::vocab::Setup {
+        log.log(LogRecord::Setup(Box::new(Setup {
             safety: config.safety,
-            ..setup
+            ..setup.clone()
         })));
     }
+    if let Some([lat, lon, alt]) = config.vision.global_origin {
+        vehicle
+            .set_global_origin(lat, lon, alt)
+            .await
+            .context("estimator origin")?;
+        note(log, "origin", format!("{lat:.7}, {lon:.7}, {alt:.1} m"));
+    }
+    Ok((vehicle, config))
+}
 
-    // Crash reports and telemetry into the log.
-    let collisions = Arc::new(AtomicU64::new(0));
-    let statustext_task = {
+/// Crash reports (counted in `collisions`) and telemetry into the log, until aborted.
+fn spawn_log_tasks(
+    vehicle: &Vehicle,
+    log: &Arc<FlightLog>,
+    collisions: &Arc<AtomicU64>,
+) -> [tokio::task::JoinHandle<()>; 2] {
+    let statustext = {
         let mut frames = vehicle.link().subscribe();
-        let log = log.clone();
-        let collisions = collisions.clone();
+        let (log, collisions) = (log.clone(), collisions.clone());
         tokio::spawn(async move {
             while let Ok(f) = frames.recv().await {
                 if let MavMessage::STATUSTEXT(t) = &f.msg {
@@ -400,13 +503,11 @@ pub async fn fly(
             }
         })
     };
-    let telemetry_task = {
-        let vehicle = vehicle.clone();
-        let log = log.clone();
+    let telemetry = {
+        let (vehicle, log) = (vehicle.clone(), log.clone());
         tokio::spawn(async move {
             let mut tick = tokio::time::interval(Duration::from_millis(100));
             let mut last_mode = None;
-            let mut was_alive = true;
             loop {
                 tick.tick().await;
                 let s = vehicle.state();
@@ -416,20 +517,6 @@ pub async fn fly(
                         t_ns: monotonic_now_ns(),
                         kind: "mode",
                         text: s.mode.map_or("unknown", |m| m.name()).to_string(),
-                    });
-                }
-                if s.link_alive != was_alive {
-                    was_alive = s.link_alive;
-                    let text = if s.link_alive {
-                        "MAVLink link back".to_string()
-                    } else {
-                        "MAVLink link lost: the vehicle's own failsafe takes over".to_string()
-                    };
-                    eprintln!("flight: link: {text}");
-                    log.log(LogRecord::Event {
-                        t_ns: monotonic_now_ns(),
-                        kind: "link",
-                        text,
                     });
                 }
                 log.log(LogRecord::Telemetry {
@@ -443,26 +530,36 @@ pub async fn fly(
             }
         })
     };
+    [statustext, telemetry]
+}
 
-    // A team mission's legs come from the allocation server; otherwise the map's goals.
-    let mut team = match team_server {
-        Some(addr) => {
-            // A key that cannot be read, or that others may read, stops the flight here.
-            let key = signing_key(config.team_key_file.as_deref())?;
-            Some(
-                team_link::client::spawn_signed(addr, config.system_id, key)
-                    .await
-                    .with_context(|| format!("team client for the allocation server {addr}"))?,
-            )
-        }
-        None => None,
-    };
+/// Where team legs go to the control loop (id, waypoints).
+type Legs = mpsc::Sender<(u32, Vec<Waypoint>)>;
+
+/// The running control loop, as the supervisor sees it.
+struct Control {
+    phase: Arc<PhaseCell>,
+    stop: Arc<AtomicBool>,
+    decisions: Arc<AtomicU64>,
+    events: tokio::sync::mpsc::UnboundedReceiver<LoopEvent>,
+    /// The loop's figures come back on a channel, not through `join`: a loop stuck in a call
+    /// must not keep the vehicle from landing.
+    stats: tokio::sync::oneshot::Receiver<LoopStats>,
+}
+
+/// Starts the control loop thread on its own sensor ports; returns it, and where team legs
+/// go to it.
+#[allow(clippy::too_many_arguments)]
+fn start_control(
+    config: &Config,
+    mission: Mission,
+    guidance: Box<dyn Guidance + Send>,
+    vehicle: &Vehicle,
+    streamer: &Arc<SetpointStreamer>,
+    log: &Arc<FlightLog>,
+    team: &Option<team_link::client::TeamClient>,
+) -> anyhow::Result<(Control, Legs)> {
     let (legs_tx, legs_rx) = mpsc::channel::<(u32, Vec<Waypoint>)>();
-    let streamer = Arc::new(SetpointStreamer::start(
-        &vehicle,
-        50.0,
-        Duration::from_millis(200),
-    ));
     let phase = Arc::new(PhaseCell::default());
     let stop = Arc::new(AtomicBool::new(false));
     let decisions = Arc::new(AtomicU64::new(0));
@@ -474,7 +571,7 @@ pub async fn fly(
         streamer: streamer.clone(),
         odometry: config.vision.send_odometry.then(|| {
             Arc::new(mavlink_bridge::OdometrySender::start(
-                &vehicle,
+                vehicle,
                 config.vision.frame,
             ))
         }),
@@ -490,8 +587,6 @@ pub async fn fly(
     // answers once: how its scheduling went (when asked for real time), then the sensors.
     type Ready = (Option<Result<(), String>>, Result<(), String>);
     let (ready_tx, ready_rx) = std::sync::mpsc::sync_channel::<Ready>(1);
-    // The loop's figures come back on a channel, not through `join`: a loop stuck in a call
-    // must not keep the vehicle from landing.
     let (stats_tx, stats_rx) = tokio::sync::oneshot::channel::<LoopStats>();
     let system_id = config.system_id;
     let priority = config.realtime_priority;
@@ -519,13 +614,13 @@ pub async fn fly(
         bail!("control thread ended before opening the sensors");
     };
     match scheduled {
-        Some(Ok(())) => event(
-            &log,
+        Some(Ok(())) => note(
+            log,
             "realtime",
             format!("control thread at SCHED_FIFO priority {priority}"),
         ),
-        Some(Err(e)) => event(
-            &log,
+        Some(Err(e)) => note(
+            log,
             "realtime",
             format!("control thread stays at normal priority: {e}"),
         ),
@@ -535,7 +630,7 @@ pub async fn fly(
         bail!("sensor transport: {e}");
     }
     // Events arrive on a std channel (the loop never touches async code); relay them.
-    let (async_tx, mut async_rx) = tokio::sync::mpsc::unbounded_channel();
+    let (async_tx, async_rx) = tokio::sync::mpsc::unbounded_channel();
     std::thread::spawn(move || {
         while let Ok(e) = ev_rx.recv() {
             if async_tx.send(e).is_err() {
@@ -543,305 +638,211 @@ pub async fn fly(
             }
         }
     });
+    let control = Control {
+        phase,
+        stop,
+        decisions,
+        events: async_rx,
+        stats: stats_rx,
+    };
+    Ok((control, legs_tx))
+}
 
-    let started = Instant::now();
-    let mut abort: Option<String> = None;
-    let mut handed_over = false;
-    let result: anyhow::Result<()> = async {
-        if let Some([lat, lon, alt]) = config.vision.global_origin {
-            vehicle
-                .set_global_origin(lat, lon, alt)
-                .await
-                .context("estimator origin")?;
-            event(&log, "origin", format!("{lat:.7}, {lon:.7}, {alt:.1} m"));
-        }
-        let h = config.mission.takeoff_height_m;
-        let flying = airborne_at_start(&vehicle).await;
-        if let Some(mode) = flying {
-            // A restarted flight process (or a second one) finds the vehicle in the air: take
-            // it over where it is, rather than arm and take off again.
-            event(
-                &log,
-                "takeover",
-                format!("the vehicle is armed and in the air ({mode}): taking it over"),
-            );
-            retry_temporarily_rejected(|| {
-                vehicle.start_offboard(&streamer, Duration::from_millis(500))
-            })
-            .await
-            .context("offboard, taking over a flying vehicle")?;
-            phase.set(Phase::Climbing);
-            climb(&mut async_rx, &log, &event, h).await?;
-            event(&log, "took_over", format!("holding {h} m or higher"));
-        }
-        match config.mission.takeoff {
-            _ if flying.is_some() => {}
-            TakeoffKind::Autopilot => {
-                arm(&vehicle, &log, &event).await?;
-                vehicle.takeoff(h).await.context("take off")?;
-                event(&log, "took_off", format!("{h} m"));
-                vehicle
-                    .start_offboard(&streamer, Duration::from_millis(1200))
-                    .await
-                    .context("offboard")?;
+/// What the supervisor's actions act on.
+struct Parts {
+    vehicle: Vehicle,
+    streamer: Arc<SetpointStreamer>,
+    log: Arc<FlightLog>,
+    phase: Arc<PhaseCell>,
+    decisions: Arc<AtomicU64>,
+    collisions: Arc<AtomicU64>,
+    legs: Legs,
+}
+
+/// A command in flight; it answers as the supervisor's input.
+type Pending = std::pin::Pin<Box<dyn std::future::Future<Output = Input> + Send>>;
+
+/// The supervisor's driver: turns MAVLink, control-loop, team-link, timer and signal events
+/// into [`Supervisor::step`] calls and carries out the actions, until the flight is over.
+async fn drive(
+    supervisor: &mut Supervisor,
+    parts: &Parts,
+    events: &mut tokio::sync::mpsc::UnboundedReceiver<LoopEvent>,
+    team: &mut Option<team_link::client::TeamClient>,
+    airborne: Option<&'static str>,
+) -> anyhow::Result<()> {
+    use tokio::signal::unix::{signal, SignalKind};
+    // One stream each, made once: a signal between two iterations is kept, not lost.
+    let mut int = signal(SignalKind::interrupt()).context("Ctrl-C handler")?;
+    let mut term = signal(SignalKind::terminate()).context("SIGTERM handler")?;
+    let t0 = Instant::now();
+    let mut state = parts.vehicle.watch_state();
+    let mut seen = view_of(&state.borrow_and_update());
+    let mut inputs =
+        std::collections::VecDeque::from([Input::Vehicle(seen), Input::Connected { airborne }]);
+    let mut pending: Option<Pending> = None;
+    let mut tick = tokio::time::interval(Duration::from_millis(250));
+    // The client sends at 10 Hz: team-mates avoid each other from these.
+    let mut position_tick = tokio::time::interval(Duration::from_millis(100));
+    let team_position = team.as_ref().map(|c| c.position.clone());
+    let mut crashes = 0;
+    let mut state_open = true;
+    loop {
+        while let Some(input) = inputs.pop_front() {
+            for action in supervisor.step(input, t0.elapsed()) {
+                match action {
+                    Action::Run(c) => pending = Some(run_command(parts, c)),
+                    Action::LoopPhase(p) => parts.phase.set(p),
+                    Action::Leg { id, waypoints } => {
+                        let _ = parts.legs.send((id, waypoints));
+                    }
+                    Action::Reached(id) => {
+                        if let Some(c) = team.as_ref() {
+                            let _ = c.reached.send(id);
+                        }
+                    }
+                    Action::Event(kind, text) => note(&parts.log, kind, text),
+                    Action::Finish => return Ok(()),
+                }
             }
-            TakeoffKind::Offboard => {
-                arm(&vehicle, &log, &event).await?;
-                retry_temporarily_rejected(|| {
-                    vehicle.start_offboard(&streamer, Duration::from_millis(500))
-                })
-                .await
-                .context("offboard on the ground")?;
-                phase.set(Phase::Climbing);
-                climb(&mut async_rx, &log, &event, h).await?;
-                event(&log, "took_off", format!("{h} m, offboard climb"));
-            }
         }
-        event(&log, "offboard", guidance_name.clone());
-        phase.set(Phase::Guiding);
-        let deadline =
-            tokio::time::Instant::now() + Duration::from_secs_f32(config.mission.timeout_s);
-        // One stream each, made once: a signal between two iterations is kept, not lost.
-        use tokio::signal::unix::{signal, SignalKind};
-        let mut int = signal(SignalKind::interrupt()).context("Ctrl-C handler")?;
-        let mut term = signal(SignalKind::terminate()).context("SIGTERM handler")?;
-        // Team missions: whether a leg is being flown, whether it ends with the landing.
-        let (mut flying_leg, mut final_leg, mut hold_leg, mut legs_seen) =
-            (false, false, false, 0u32);
-        let mut current_leg = 0u32;
-        // The final leg is done: land once the loop holds the pad (or after SETTLE_WAIT).
-        let mut settle_by: Option<tokio::time::Instant> = None;
-        // The client sends at 10 Hz: team-mates avoid each other from these.
-        let mut position_tick = tokio::time::interval(Duration::from_millis(100));
-        let team_position = team.as_ref().map(|c| c.position.clone());
-        // An autopilot other than ours says nothing on MAVLink when a simulator force-disarms
-        // it after contact (or its own failsafe does): disarmed in flight ends the mission.
-        let disarmed = vehicle.wait_for("disarm", Duration::from_secs(86_400), |s| !s.armed);
-        tokio::pin!(disarmed);
-        // The autopilot leaving OFFBOARD while the link is up: a pilot, a GCS or its own
-        // failsafe has the vehicle now.
-        let left_offboard = vehicle.wait_for("OFFBOARD left", Duration::from_secs(86_400), |s| {
-            s.armed && s.link_alive && s.mode.is_some_and(|m| m != Px4Mode::Offboard)
-        });
-        tokio::pin!(left_offboard);
-        // The loop's pulse: no decision for LOOP_STALL means it is stuck (the streamer hovers
-        // the vehicle meanwhile); land.
-        let mut pulse = tokio::time::interval(Duration::from_millis(250));
-        let (mut last_decisions, mut last_pulse) = (decisions.load(Ordering::Relaxed), Instant::now());
-        loop {
-            let next_leg = async {
+        let input = tokio::select! {
+            i = async {
+                match pending.as_mut() {
+                    Some(f) => f.await,
+                    None => std::future::pending().await,
+                }
+            } => {
+                pending = None;
+                i
+            }
+            e = events.recv() => e.map_or(Input::LoopEnded, Input::Loop),
+            i = async {
                 match team.as_mut() {
                     Some(c) => c.instructions.recv().await,
                     None => std::future::pending().await,
                 }
-            };
-            let ev = tokio::select! {
-                e = async_rx.recv() => e,
-                _ = position_tick.tick(), if team_position.is_some() => {
-                    // The server re-tasks from where the vehicle is.
-                    let st = vehicle.state();
-                    if let (Some(tx), Some(p)) = (&team_position, st.pos_ned_m) {
-                        tx.send_replace(Some(policy::obs::MoverNed {
-                            pos_ned_m: p,
-                            vel_ned_m_s: st.vel_ned_m_s.unwrap_or_default(),
-                        }));
+            } => i.map_or(Input::TeamStopped, Input::Team),
+            changed = state.changed(), if state_open => {
+                let v = match changed {
+                    Ok(()) => view_of(&state.borrow_and_update()),
+                    Err(_) => {
+                        // The link task is gone: the vehicle is unreachable either way.
+                        state_open = false;
+                        VehicleView { link_alive: false, ..seen }
                     }
+                };
+                if v == seen {
                     continue;
                 }
-                ins = next_leg => {
-                    let leg = match ins {
-                        None => bail!("team client stopped"),
-                        Some(team_link::client::Instruction::Land) => {
-                            event(&log, "land_commanded", "all vehicles ready".into());
-                            break;
-                        }
-                        Some(team_link::client::Instruction::ServerLost) => {
-                            abort = Some(format!(
-                                "the allocation server has been silent for {} s: landing",
-                                team_link::client::SERVER_SILENT.as_secs()
-                            ));
-                            break;
-                        }
-                        Some(team_link::client::Instruction::Fly(leg)) => leg,
-                    };
-                    legs_seen += 1;
-                    let n = leg.waypoints_ned_m.len();
-                    let home = leg.land_at_end || leg.hold_at_end;
-                    let waypoints: Vec<Waypoint> = leg
-                        .waypoints_ned_m
-                        .iter()
-                        .enumerate()
-                        .map(|(i, p)| Waypoint {
-                            name: if i + 1 < n {
-                                format!("leg {legs_seen} waypoint {}", i + 1)
-                            } else if home {
-                                "home".into()
-                            } else {
-                                format!("task {legs_seen}")
-                            },
-                            pos_ned_m: *p,
-                            is_goal: i + 1 == n && !home,
-                            // The server's corners, passed as the mission's own are.
-                            via: i + 1 < n,
-                        })
-                        .collect();
-                    event(
-                        &log,
-                        "leg",
-                        format!(
-                            "{} waypoint(s) to ({:.2}, {:.2}){}",
-                            n,
-                            leg.waypoints_ned_m.last().map_or(0.0, |p| p[0]),
-                            leg.waypoints_ned_m.last().map_or(0.0, |p| p[1]),
-                            if leg.land_at_end {
-                                ", then land"
-                            } else if leg.hold_at_end {
-                                ", then hold for the landing order"
-                            } else {
-                                ""
-                            }
-                        ),
-                    );
-                    hold_leg = leg.hold_at_end;
-                    // A re-tasking on the way home: no landing yet.
-                    settle_by = None;
-                    current_leg = leg.id;
-                    flying_leg = true;
-                    final_leg = leg.land_at_end;
-                    let _ = legs_tx.send((leg.id, waypoints));
-                    continue;
-                }
-                _ = &mut disarmed => {
-                    abort = Some("the vehicle disarmed in flight".into());
-                    break;
-                }
-                s = &mut left_offboard => {
-                    let mode = s.ok().and_then(|s| s.mode);
-                    let name = mode.map_or("an unknown mode", |m| m.name());
-                    if mode.is_some_and(Px4Mode::is_piloted) {
-                        // Someone flies it by hand: do not fight them for it.
-                        handed_over = true;
-                        abort = Some(format!("the autopilot left OFFBOARD for {name}: handed over"));
-                    } else {
-                        abort = Some(format!("the autopilot left OFFBOARD for {name}: landing"));
-                    }
-                    break;
-                }
-                _ = pulse.tick() => {
-                    let n = decisions.load(Ordering::Relaxed);
-                    if n != last_decisions {
-                        (last_decisions, last_pulse) = (n, Instant::now());
-                    } else if last_pulse.elapsed() >= LOOP_STALL {
-                        abort = Some(format!(
-                            "the control loop stalled: no decision for {} ms",
-                            last_pulse.elapsed().as_millis()
-                        ));
-                        break;
-                    }
-                    continue;
-                }
-                _ = int.recv() => {
-                    abort = Some("interrupted (Ctrl-C)".into());
-                    break;
-                }
-                _ = term.recv() => {
-                    abort = Some("terminated (SIGTERM)".into());
-                    break;
-                }
-                _ = tokio::time::sleep_until(deadline) => {
-                    abort = Some(format!("mission timeout {} s", config.mission.timeout_s));
-                    break;
-                }
-                _ = async {
-                    match settle_by {
-                        Some(t) => tokio::time::sleep_until(t).await,
-                        None => std::future::pending().await,
-                    }
-                } => {
-                    event(&log, "mission_complete", format!("not settled over the pad within {} s", SETTLE_WAIT.as_secs()));
-                    break;
-                }
-            };
-            match ev {
-                Some(LoopEvent::GoalReached(name)) => event(&log, "goal_reached", name),
-                Some(LoopEvent::MissionComplete) => {
-                    event(&log, "mission_complete", String::new());
-                    break;
-                }
-                Some(LoopEvent::LegComplete(id)) => {
-                    // Only the leg being flown counts: a replaced leg's completion may still
-                    // be on its way.
-                    let Some(c) = team.as_ref().filter(|_| flying_leg && id == current_leg) else {
-                        continue;
-                    };
-                    flying_leg = false;
-                    let _ = c.reached.send(id);
-                    if hold_leg {
-                        event(&log, "ready", "hovering for the landing order".into());
-                        continue;
-                    }
-                    if !final_leg {
-                        event(&log, "leg_done", String::new());
-                        continue;
-                    }
-                    settle_by = Some(tokio::time::Instant::now() + SETTLE_WAIT);
-                    continue;
-                }
-                Some(LoopEvent::Settled(id)) => {
-                    if settle_by.is_some() && id == current_leg {
-                        event(&log, "mission_complete", String::new());
-                        break;
-                    }
-                }
-                Some(LoopEvent::Degraded(why)) => {
-                    event(&log, "degraded", format!("hovering: {why}"))
-                }
-                Some(LoopEvent::Recovered) => event(&log, "recovered", String::new()),
-                // Only sent while climbing, before this loop runs.
-                Some(LoopEvent::ClimbDone) => {}
-                Some(LoopEvent::LandNow(why)) => {
-                    abort = Some(format!("landed early: {why}"));
-                    break;
-                }
-                None => bail!("control loop ended"),
+                seen = v;
+                Input::Vehicle(v)
             }
-            if collisions.load(Ordering::Relaxed) > 0 {
-                abort = Some("collision".into());
-                break;
+            _ = tick.tick() => {
+                let n = parts.collisions.load(Ordering::Relaxed);
+                if n > crashes {
+                    crashes = n;
+                    Input::Collision
+                } else {
+                    Input::Tick { decisions: parts.decisions.load(Ordering::Relaxed) }
+                }
             }
-        }
-        Ok(())
+            _ = position_tick.tick(), if team_position.is_some() => {
+                // The server re-tasks from where the vehicle is.
+                let st = parts.vehicle.state();
+                if let (Some(tx), Some(p)) = (&team_position, st.pos_ned_m) {
+                    tx.send_replace(Some(policy::obs::MoverNed {
+                        pos_ned_m: p,
+                        vel_ned_m_s: st.vel_ned_m_s.unwrap_or_default(),
+                    }));
+                }
+                continue;
+            }
+            _ = int.recv() => Input::Signal("interrupted (Ctrl-C)"),
+            _ = term.recv() => Input::Signal("terminated (SIGTERM)"),
+        };
+        inputs.push_back(input);
     }
-    .await;
-    if let Err(e) = &result {
-        abort.get_or_insert_with(|| format!("{e:#}"));
+}
+
+/// What the supervisor reads of the bridge's vehicle state.
+fn view_of(s: &mavlink_bridge::VehicleState) -> VehicleView {
+    VehicleView {
+        armed: s.armed,
+        mode: s.mode,
+        link_alive: s.link_alive,
     }
-    // Whatever happened: land, then disarm; unless someone else flies it now.
-    let (landed_disarmed, touchdown_ns) = if handed_over {
-        event(
-            &log,
-            "handed_over",
-            "no more commands: the vehicle is the pilot's".into(),
-        );
-        (false, None)
-    } else {
-        land_and_disarm(&vehicle, &log).await
-    };
-    phase.set(Phase::Finished);
-    stop.store(true, Ordering::Relaxed);
-    let loop_stats = match tokio::time::timeout(STATS_WAIT, stats_rx).await {
+}
+
+/// Starts `command` on the vehicle; its outcome comes back as the supervisor's input.
+fn run_command(parts: &Parts, command: Command) -> Pending {
+    let (vehicle, streamer, log) = (
+        parts.vehicle.clone(),
+        parts.streamer.clone(),
+        parts.log.clone(),
+    );
+    Box::pin(async move {
+        let result = match &command {
+            // PX4 fails its pre-arm checks for a few seconds after boot.
+            Command::WaitArmable => vehicle
+                .wait_armable(Duration::from_secs(30))
+                .await
+                .map(|_| ()),
+            Command::Arm => retry_temporarily_rejected(|| vehicle.arm()).await,
+            Command::Takeoff(h) => vehicle.takeoff(*h).await,
+            Command::Offboard { pre_stream, retry } => match retry {
+                true => {
+                    retry_temporarily_rejected(|| vehicle.start_offboard(&streamer, *pre_stream))
+                        .await
+                }
+                false => vehicle.start_offboard(&streamer, *pre_stream).await,
+            },
+            Command::Land => {
+                let (landed_disarmed, touchdown_ns) = land_and_disarm(&vehicle, &log).await;
+                return Input::Down {
+                    landed_disarmed,
+                    touchdown_ns,
+                };
+            }
+        };
+        Input::Done(command, result.map_err(|e| error_chain(&e)))
+    })
+}
+
+/// An error with its causes, as anyhow's `{:#}` writes them.
+fn error_chain(e: &dyn std::error::Error) -> String {
+    let mut text = e.to_string();
+    let mut source = e.source();
+    while let Some(s) = source {
+        text.push_str(": ");
+        text.push_str(&s.to_string());
+        source = s.source();
+    }
+    text
+}
+
+/// How long the landed vehicle's mission waits for the control loop's figures. The vehicle is
+/// down by then, so waiting costs nothing; one loaded CI run lost the figures waiting 3 s.
+const STATS_WAIT: Duration = Duration::from_secs(10);
+
+/// The control loop's figures, once it has stopped (empty if it cannot give them).
+async fn loop_figures(
+    stats: tokio::sync::oneshot::Receiver<LoopStats>,
+    log: &FlightLog,
+) -> LoopStats {
+    match tokio::time::timeout(STATS_WAIT, stats).await {
         Ok(Ok(stats)) => stats,
         Ok(Err(_)) => {
-            event(
-                &log,
+            note(
+                log,
                 "control",
                 "the control loop ended without its figures (it panicked); they are lost".into(),
             );
             LoopStats::default()
         }
         Err(_) => {
-            event(
-                &log,
+            note(
+                log,
                 "control",
                 format!(
                     "the control loop did not stop within {} s; its figures are lost",
@@ -850,23 +851,16 @@ pub async fn fly(
             );
             LoopStats::default()
         }
-    };
-    let mut summary = FlightSummary {
-        guidance: guidance_name,
-        goals: (loop_stats.goals_reached, loop_stats.goal_count),
-        collisions: collisions.load(Ordering::Relaxed),
-        flight_time_s: started.elapsed().as_secs_f32(),
-        path_length_m: loop_stats.path_length_m,
-        min_clearance_m: loop_stats.min_clearance_m,
-        landed_disarmed,
-        abort_reason: abort,
-        log_path: log.path().to_path_buf(),
-        log_dropped: log.dropped(),
-        log_error: None,
-        plot_path: None,
-        loop_stats,
-        touchdown_ns,
-    };
+    }
+}
+
+/// Writes the outcome into the log and closes it: a log that could not be written (a full
+/// disk) does not lose the flight's summary, since the vehicle is down either way.
+async fn close_log(
+    mut summary: FlightSummary,
+    log: Arc<FlightLog>,
+    tasks: [tokio::task::JoinHandle<()>; 2],
+) -> FlightSummary {
     log.log(LogRecord::Event {
         t_ns: monotonic_now_ns(),
         kind: "outcome",
@@ -882,33 +876,19 @@ pub async fn fly(
             summary.collisions
         ),
     });
-    drop(streamer);
     // The logging tasks hold the last other references to the log: stop them, then close it.
-    statustext_task.abort();
-    telemetry_task.abort();
-    let _ = statustext_task.await;
-    let _ = telemetry_task.await;
-    // A log that could not be written (a full disk) does not lose the flight's summary: the
-    // vehicle is down either way.
+    for t in tasks {
+        t.abort();
+        let _ = t.await;
+    }
     if let Ok(log) = Arc::try_unwrap(log) {
         if let Err(e) = log.finish() {
             eprintln!("flight: log: {e} (the log ends at its last complete chunk)");
             summary.log_error = Some(e.to_string());
         }
     }
-    Ok(summary)
+    summary
 }
-
-/// How long the landed vehicle's mission waits for the control loop's figures. The vehicle is
-/// down by then, so waiting costs nothing; one loaded CI run lost the figures waiting 3 s.
-const STATS_WAIT: Duration = Duration::from_secs(10);
-
-/// Longest the final leg's landing waits for the loop to hold the pad ([`LoopEvent::Settled`]):
-/// from the goal tolerance at the hold's 0.3 m/s it takes 1-2 s.
-const SETTLE_WAIT: Duration = Duration::from_secs(5);
-
-/// No decision for this long while guiding: the control loop is stuck.
-const LOOP_STALL: Duration = Duration::from_secs(1);
 
 /// What the autopilot's failsafe adds to COM_OF_LOSS_T before it acts, seconds (PX4 SIH:
 /// 0.1-1.1 s, docs/px4.md), for the coast the safety layer plans for.
@@ -916,19 +896,14 @@ const FAILSAFE_REACTION_S: f32 = 0.5;
 
 /// The configuration with `safety.link_loss_coast_s` raised to what the autopilot's
 /// COM_OF_LOSS_T says, when it says more.
-async fn with_autopilot_coast(
-    mut config: Config,
-    vehicle: &Vehicle,
-    log: &FlightLog,
-    event: &impl Fn(&FlightLog, &'static str, String),
-) -> Config {
+async fn with_autopilot_coast(mut config: Config, vehicle: &Vehicle, log: &FlightLog) -> Config {
     let configured = config.safety.link_loss_coast_s;
     match vehicle.read_param("COM_OF_LOSS_T").await {
         Ok(Some(t)) if t.is_finite() && t >= 0.0 => {
             let needed = t as f32 + FAILSAFE_REACTION_S;
             if needed > configured {
                 config.safety.link_loss_coast_s = needed.min(10.0);
-                event(
+                note(
                     log,
                     "safety",
                     format!(
@@ -938,7 +913,7 @@ async fn with_autopilot_coast(
                 );
             }
         }
-        other => event(
+        other => note(
             log,
             "safety",
             format!(
@@ -967,53 +942,6 @@ async fn airborne_at_start(vehicle: &Vehicle) -> Option<&'static str> {
         .unwrap_or_else(|_| vehicle.state());
     (s.armed && s.landed != Some(MavLandedState::MAV_LANDED_STATE_ON_GROUND))
         .then(|| s.mode.map_or("unknown mode", |m| m.name()))
-}
-
-/// Waits for the pre-arm checks, then arms.
-async fn arm(
-    vehicle: &Vehicle,
-    log: &FlightLog,
-    event: &impl Fn(&FlightLog, &'static str, String),
-) -> anyhow::Result<()> {
-    // PX4 fails its pre-arm checks for a few seconds after boot.
-    vehicle
-        .wait_armable(Duration::from_secs(30))
-        .await
-        .context("pre-arm checks")?;
-    retry_temporarily_rejected(|| vehicle.arm())
-        .await
-        .context("arm")?;
-    event(log, "armed", String::new());
-    Ok(())
-}
-
-/// Waits for the control loop's offboard climb to `h` metres.
-async fn climb(
-    events: &mut tokio::sync::mpsc::UnboundedReceiver<LoopEvent>,
-    log: &FlightLog,
-    event: &impl Fn(&FlightLog, &'static str, String),
-    h: f32,
-) -> anyhow::Result<()> {
-    let climbed = tokio::time::timeout(Duration::from_secs_f32(10.0 + 4.0 * h), async {
-        loop {
-            match events.recv().await {
-                Some(LoopEvent::ClimbDone) => return Ok(()),
-                Some(LoopEvent::LandNow(why)) => bail!("during the climb: {why}"),
-                Some(LoopEvent::Degraded(why)) => {
-                    event(log, "degraded", format!("hovering in the climb: {why}"))
-                }
-                Some(LoopEvent::Recovered) => event(log, "recovered", String::new()),
-                // Goals and legs only come while guiding.
-                Some(_) => {}
-                None => bail!("control loop ended during the climb"),
-            }
-        }
-    })
-    .await;
-    match climbed {
-        Ok(r) => r,
-        Err(_) => bail!("offboard climb to {h} m timed out"),
-    }
 }
 
 /// Lands (unless down already) and disarms; true when the vehicle ended landed and disarmed,
