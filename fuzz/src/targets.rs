@@ -166,7 +166,8 @@ impl TeamServer {
                     return false;
                 };
                 let w = world::World::default_arena();
-                let Ok(g) = team::graph::WaypointGraph::from_world(&w, &Default::default(), 1.5)
+                let Ok(g) =
+                    team_link::graph::WaypointGraph::from_world(&w, &Default::default(), 1.5)
                 else {
                     return false;
                 };
@@ -432,7 +433,7 @@ pub struct Loaders {
     learners: Vec<(policy::net::manifest::Manifest, Vec<u8>)>,
     gat_manifest: Option<policy::gat::GatManifest>,
     gat_weights: Vec<u8>,
-    layout: Option<team::graph::WaypointGraph>,
+    layout: Option<team_link::graph::WaypointGraph>,
 }
 
 impl Loaders {
@@ -481,7 +482,7 @@ impl Loaders {
         let layout = world::World::from_file(&root.join("team/layouts/demonstration.toml"))
             .ok()
             .and_then(|w| {
-                team::graph::WaypointGraph::from_world(&w, &Default::default(), 1.5).ok()
+                team_link::graph::WaypointGraph::from_world(&w, &Default::default(), 1.5).ok()
             });
         Self {
             files,
@@ -547,7 +548,8 @@ impl Target for Loaders {
                 if let Ok(w) = world::World::from_toml(&text) {
                     // What the flight log and the team layer do with a map.
                     std::hint::black_box(w.to_toml());
-                    let _ = team::graph::WaypointGraph::from_world(&w, &Default::default(), 1.5);
+                    let _ =
+                        team_link::graph::WaypointGraph::from_world(&w, &Default::default(), 1.5);
                 }
             }
             1 => {

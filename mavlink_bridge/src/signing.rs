@@ -304,20 +304,42 @@ impl Verifier {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::codec::Encoder;
     use mavlink::dialects::common::{MavMessage, HEARTBEAT_DATA};
-    use mavlink::Message;
+    use mavlink::{MavHeader, Message};
+
+    /// The longest MAVLink 2 frame: 10 header bytes, 255 of payload, CRC, 13 of signature.
+    const FRAME_MAX: usize = 280;
 
     fn key() -> SigningKey {
         SigningKey::from_bytes(core::array::from_fn(|i| i as u8 * 7 + 1))
     }
 
+    /// An unsigned frame as the mavlink crate writes it, not our codec (which signs through
+    /// this module; tests/signing_pymavlink.rs checks the pair against pymavlink); returns its
+    /// length.
+    fn frame_into(msg: &MavMessage, buf: &mut [u8]) -> usize {
+        let mut w: &mut [u8] = buf;
+        let room = w.len();
+        let header = MavHeader {
+            system_id: 5,
+            component_id: 1,
+            sequence: 0,
+        };
+        mavlink::write_v2_msg(&mut w, header, msg).expect("write");
+        room - w.len()
+    }
+
+    /// The frame's CRC checks, over the header with its flags and the payload.
+    fn crc_ok(frame: &[u8], msg_id: u32) -> bool {
+        let len = frame[1] as usize;
+        let crc = u16::from_le_bytes([frame[10 + len], frame[11 + len]]);
+        mavlink::calculate_crc(&frame[1..10 + len], MavMessage::extra_crc(msg_id)) == crc
+    }
+
     fn signed_heartbeat(signer: &Signer) -> Vec<u8> {
         let msg = MavMessage::HEARTBEAT(HEARTBEAT_DATA::default());
-        let mut buf = [0u8; crate::codec::MAX_FRAME_LEN];
-        let n = Encoder::new(5, 1)
-            .encode_into(&msg, &mut buf)
-            .expect("encode");
+        let mut buf = [0u8; FRAME_MAX];
+        let n = frame_into(&msg, &mut buf);
         let extra = MavMessage::extra_crc(msg.message_id());
         let n = signer.sign_in_place(&mut buf, n, extra).expect("sign");
         buf[..n].to_vec()
@@ -327,9 +349,8 @@ mod tests {
     fn a_signed_frame_decodes_and_verifies_once() {
         let signer = Signer::new(key(), 3);
         let frame = signed_heartbeat(&signer);
-        let mut got = 0;
-        crate::codec::decode_datagram(&frame, &mut Default::default(), |_| got += 1);
-        assert_eq!(got, 1, "the CRC covers the signed flag");
+        assert_eq!(frame[2] & 1, 1, "the signed flag");
+        assert!(crc_ok(&frame, 0), "the CRC covers the signed flag");
         let mut v = Verifier::new(key(), false);
         assert_eq!(v.check(&frame), Ok(()));
         assert_eq!(
@@ -355,11 +376,9 @@ mod tests {
         let mut t = frame.clone();
         t[12] ^= 0x40; // a payload byte
         assert_eq!(v.check(&t), Err(Refusal::BadSignature));
-        let mut unsigned = Vec::new();
-        Encoder::new(5, 1).encode(
-            &MavMessage::HEARTBEAT(HEARTBEAT_DATA::default()),
-            &mut unsigned,
-        );
+        let mut buf = [0u8; FRAME_MAX];
+        let n = frame_into(&MavMessage::HEARTBEAT(HEARTBEAT_DATA::default()), &mut buf);
+        let unsigned = buf[..n].to_vec();
         assert_eq!(v.check(&unsigned), Err(Refusal::Unsigned));
         let mut lenient = Verifier::new(key(), true);
         assert_eq!(lenient.check(&unsigned), Ok(()));
@@ -376,10 +395,8 @@ mod tests {
             .last
             .store(now_timestamp() - 12_000_000, Ordering::Relaxed);
         let msg = MavMessage::HEARTBEAT(HEARTBEAT_DATA::default());
-        let mut buf = [0u8; crate::codec::MAX_FRAME_LEN];
-        let n = Encoder::new(5, 1)
-            .encode_into(&msg, &mut buf)
-            .expect("encode");
+        let mut buf = [0u8; FRAME_MAX];
+        let n = frame_into(&msg, &mut buf);
         let n = signer.sign_in_place(&mut buf, n, 50).expect("sign");
         // Timestamps never go back, so this one is "now" again: fresh.
         assert_eq!(v.check(&buf[..n]), Ok(()));

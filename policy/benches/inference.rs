@@ -3,7 +3,7 @@
 //!
 //! Run: `cargo bench -p policy --bench inference`. Results go in docs/benchmarks.md.
 
-#[path = "../tests/common/candle_ref.rs"]
+#[path = "../tests/integration/common/candle_ref.rs"]
 mod candle_ref;
 
 use policy::net::init::{manifest_for, random_tensors, to_safetensors, variant};

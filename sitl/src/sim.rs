@@ -198,3 +198,71 @@ impl Sim {
         )
     }
 }
+
+/// The sensor suite polled on the built-in model: here, not in `sensors`, which the model
+/// imports (a test there would import the model back).
+#[cfg(test)]
+mod sensor_tests {
+    use super::{Sim, SimConfig};
+    use crate::sensors::{LatestSamples, SensorConfig, SensorSuite};
+    use perception::samples::Validate;
+    use world::World;
+
+    #[test]
+    fn rates_and_validity_in_lockstep() {
+        let mut sim = Sim::new(World::default_arena(), SimConfig::default()).expect("sim");
+        let mut suite = SensorSuite::new(SensorConfig::default(), 0);
+        let mut sink = LatestSamples::default();
+        for _ in 0..(2.0 / sim.dt_s()).round() as usize {
+            sim.step();
+            suite.poll(&sim.scene(), &mut sink);
+        }
+        let [imu, scan, fwd, down, pose] = sink.counts;
+        assert!((395..=405).contains(&imu), "imu {imu}");
+        assert!((19..=21).contains(&scan), "scan {scan}");
+        assert!(
+            (59..=61).contains(&fwd) && (59..=61).contains(&down),
+            "{fwd} {down}"
+        );
+        assert!((59..=61).contains(&pose), "pose {pose}");
+        let scan = sink.scan.expect("scan");
+        assert_eq!(scan.validate(), Ok(()));
+        assert_eq!(scan.count, 72);
+        // At the pad (1.1, 1.1) facing north: the west wall is 1 m away at sector 54 (270 deg).
+        assert!(
+            (scan.ranges_m[54] - 1.0).abs() < 0.05,
+            "{}",
+            scan.ranges_m[54]
+        );
+        let down = sink.depth_down.expect("down");
+        assert_eq!(down.validate(), Ok(()));
+        // On the ground the downward camera (0.2 m up) sees the floor 0.2 m away.
+        let centre = down.depth_mm[(12 * 32 + 16) as usize];
+        assert!(centre == 0 || (150..=250).contains(&centre), "{centre}");
+        let imu = sink.imu.expect("imu");
+        assert!((imu.accel_body_m_s2[2] + 9.81).abs() < 0.3);
+        assert_eq!(sink.pose.expect("pose").validate(), Ok(()));
+    }
+
+    #[test]
+    fn same_seed_same_samples() {
+        let run = |seed| {
+            let mut sim = Sim::new(World::default_arena(), SimConfig::default()).expect("sim");
+            let mut suite = SensorSuite::new(
+                SensorConfig {
+                    seed,
+                    ..SensorConfig::default()
+                },
+                0,
+            );
+            let mut sink = LatestSamples::default();
+            for _ in 0..100 {
+                sim.step();
+                suite.poll(&sim.scene(), &mut sink);
+            }
+            (sink.imu, sink.pose)
+        };
+        assert_eq!(run(7), run(7));
+        assert_ne!(run(7), run(8));
+    }
+}

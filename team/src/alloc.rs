@@ -6,7 +6,7 @@
 //! fly their paths at one speed; the next decision step comes when the first busy vehicle
 //! reaches its task. Metrics are path lengths, so they do not depend on the speed.
 
-use crate::graph::WaypointGraph;
+use team_link::graph::WaypointGraph;
 
 /// One decision: for each idle vehicle (by index into the run's vehicles), the task node it
 /// gets, or `None` (idle).
@@ -586,7 +586,7 @@ mod tests {
             &std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("layouts/demonstration.toml"),
         )
         .expect("layout");
-        let g = WaypointGraph::from_world(&w, &crate::graph::GraphConfig::default(), 1.5)
+        let g = WaypointGraph::from_world(&w, &team_link::graph::GraphConfig::default(), 1.5)
             .expect("graph");
         let (t, s) = (g.tasks(), g.starts());
         // Vehicle 0 has nothing planned; vehicle 1 plans two tasks, vehicle 2 one.

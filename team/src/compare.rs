@@ -3,10 +3,10 @@
 
 use crate::alloc::{self, Allocator, Auction, Greedy, Matching, Planned, RunMetrics};
 use crate::gat::Gat;
-use crate::graph::{GraphConfig, GraphError, WaypointGraph};
 use crate::layout::{self, LayoutError};
 use std::fmt::Write;
 use std::time::{Duration, Instant};
+use team_link::graph::{GraphConfig, GraphError, WaypointGraph};
 
 /// One row of the comparison.
 #[derive(Debug, Clone, PartialEq)]

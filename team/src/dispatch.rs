@@ -23,7 +23,7 @@
 //!   again, routed from where it is ([`Dispatcher::reroute_stuck`]).
 
 use crate::alloc::{Allocator, FleetVehicle};
-use crate::graph::{Point, WaypointGraph};
+use team_link::graph::{Point, WaypointGraph};
 
 /// What a vehicle is told to fly.
 #[derive(Debug, Clone, PartialEq)]
@@ -531,7 +531,7 @@ impl Dispatcher {
 mod tests {
     use super::*;
     use crate::alloc::Matching;
-    use crate::graph::GraphConfig;
+    use team_link::graph::GraphConfig;
     use world::World;
 
     fn dispatcher() -> Dispatcher {

@@ -20,10 +20,10 @@
 //!   always progresses.
 
 use crate::alloc::{Allocator, Decision, FleetVehicle, Planned};
-use crate::graph::WaypointGraph;
 use policy::gat::{GatNet, GatTape, GraphInput, LoadedGat, Mode};
 use policy::net::LoadError;
 use std::path::Path;
+use team_link::graph::WaypointGraph;
 
 /// Version of the node features below; a manifest must name it.
 pub const FEATURE_VERSION: u32 = 1;
@@ -596,7 +596,7 @@ mod tests {
         let mut gat = Gat::bundled().expect("bundled allocator");
         for seed in [3, 4] {
             let w = crate::layout::generate(seed, 10, 3).expect("layout");
-            let g = WaypointGraph::from_world(&w, &crate::graph::GraphConfig::default(), 1.5)
+            let g = WaypointGraph::from_world(&w, &team_link::graph::GraphConfig::default(), 1.5)
                 .expect("graph");
             let (s, t) = (g.starts(), g.tasks());
             let own = crate::alloc::run(&g, &s, &t, &mut gat);
@@ -617,7 +617,7 @@ mod tests {
     fn the_bundled_allocator_loads_and_does_every_task() {
         let gat = Gat::bundled().expect("bundled allocator");
         let w = crate::layout::generate(3, 12, 3).expect("layout");
-        let g = WaypointGraph::from_world(&w, &crate::graph::GraphConfig::default(), 1.5)
+        let g = WaypointGraph::from_world(&w, &team_link::graph::GraphConfig::default(), 1.5)
             .expect("graph");
         let (s, t) = (g.starts(), g.tasks());
         let mut gat = gat;

@@ -14,7 +14,7 @@
 //! second.
 
 use crate::alloc::{Planned, RunMetrics};
-use crate::graph::WaypointGraph;
+use team_link::graph::WaypointGraph;
 
 /// Improvements smaller than this (metres) are not taken, so the search ends.
 const EPS_M: f64 = 1e-9;
@@ -275,8 +275,8 @@ impl Planned {
 mod tests {
     use super::*;
     use crate::alloc::{exact, run, Matching};
-    use crate::graph::GraphConfig;
     use crate::layout;
+    use team_link::graph::GraphConfig;
 
     fn graph(seed: u64, tasks: usize, vehicles: usize) -> WaypointGraph {
         let w = layout::generate(seed, tasks, vehicles).expect("layout");

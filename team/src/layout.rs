@@ -172,7 +172,7 @@ pub fn generate(seed: u64, tasks: usize, vehicles: usize) -> Result<World, Layou
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::graph::{GraphConfig, WaypointGraph};
+    use team_link::graph::{GraphConfig, WaypointGraph};
 
     #[test]
     fn every_task_of_a_layout_is_reachable_from_every_start() {

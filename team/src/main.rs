@@ -3,7 +3,7 @@
 use anyhow::Context;
 use clap::{Parser, Subcommand};
 use std::path::PathBuf;
-use team::graph::{GraphConfig, WaypointGraph};
+use team_link::graph::{GraphConfig, WaypointGraph};
 use world::World;
 
 /// The team layer: waypoint graphs, task allocation.

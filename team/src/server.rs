@@ -6,7 +6,6 @@
 //! across machines: it answers whatever address a vehicle's datagrams come from.
 
 use crate::dispatch::{Answer, Dispatcher, Leg};
-use crate::graph::Point;
 use mavlink::dialects::common::{
     MavAutopilot, MavCmd, MavFrame, MavMessage, MavMissionResult, MavMissionType, MavModeFlag,
     MavState, MavType, COMMAND_LONG_DATA, HEARTBEAT_DATA, MISSION_ACK_DATA, MISSION_COUNT_DATA,
@@ -17,6 +16,7 @@ use mavlink_bridge::signing::{Refusal, Signer, SigningKey, Verifier};
 use std::collections::HashMap;
 use std::net::SocketAddr;
 use std::time::{Duration, Instant};
+use team_link::graph::Point;
 use tokio::net::UdpSocket;
 
 pub use team_link::SERVER_SYSTEM_ID;

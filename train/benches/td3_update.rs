@@ -6,7 +6,7 @@
 //!
 //! Run: `cargo bench -p train --bench td3_update`. Results go in docs/benchmarks.md.
 
-#[path = "../tests/reference/mod.rs"]
+#[path = "../tests/integration/reference/mod.rs"]
 mod reference;
 
 use policy::net::init::variant;

@@ -8,8 +8,8 @@
 //! gives the Q-values, so the flight binary takes the action of the highest one. A dueling head
 //! is folded into that plain head at export (it is linear).
 
+use crate::error::TrainError;
 use crate::learner::{self, Algo, Behaviour, Chunk, ExportInfo, Learner, PhaseLosses};
-use crate::trainer::TrainError;
 use policy::net::batch::{Adam, BatchNet, Role, Tape};
 use policy::net::init::NamedTensor;
 use policy::net::manifest::Manifest;
@@ -659,7 +659,7 @@ mod tests {
         Dqn::q_values(true, &out, &mut q);
         let info = ExportInfo {
             arch,
-            norm: crate::trainer::normalisation(true),
+            norm: crate::learner::normalisation(true),
             decision_hz: 10.0,
             trained_by: "test".into(),
         };
@@ -722,7 +722,7 @@ mod tests {
             d.learn(600, &mut rng).expect("learned");
             let info = ExportInfo {
                 arch: arch.clone(),
-                norm: crate::trainer::normalisation(true),
+                norm: crate::learner::normalisation(true),
                 decision_hz: 10.0,
                 trained_by: "test".into(),
             };

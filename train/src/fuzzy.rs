@@ -9,8 +9,8 @@
 //! navigation task has only the motion one. Its actions are the DQN family's discrete set.
 
 use crate::dqn::action_set;
+use crate::error::TrainError;
 use crate::learner::{self, Behaviour, Chunk, ExportInfo, Learner, PhaseLosses};
-use crate::trainer::TrainError;
 use policy::fuzzy::{self, RULES};
 use policy::net::init::NamedTensor;
 use policy::net::manifest::{Manifest, Normalisation};
@@ -268,7 +268,7 @@ mod tests {
     /// the goal. The greedy actions must turn the right way after learning.
     #[test]
     fn learns_to_turn_towards_the_goal() {
-        let norm = crate::trainer::normalisation(true);
+        let norm = crate::learner::normalisation(true);
         let mut f = FuzzyQ::new(FuzzyParams::default(), norm.clone());
         let actions = action_set();
         let mut rng = Rng::new(4);

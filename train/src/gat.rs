@@ -25,7 +25,7 @@ use std::path::{Path, PathBuf};
 use std::time::Instant;
 use team::alloc::{self, Allocator, Decision, FleetVehicle};
 use team::gat::{Gat, FEATURES, FEATURE_VERSION, PAIR_FEATURES};
-use team::graph::{GraphConfig, WaypointGraph};
+use team_link::graph::{GraphConfig, WaypointGraph};
 use world::rng::Rng;
 
 /// What a training run does.

@@ -8,11 +8,12 @@
 //! exports the policy that flies ([`Learner::export`]): a `sar-policy` manifest that the flight
 //! binary loads like any other.
 
-use crate::trainer::TrainError;
+use crate::error::TrainError;
 use policy::net::batch::{Adam, BatchError, BatchNet};
 use policy::net::init::NamedTensor;
 use policy::net::manifest::{Manifest, Normalisation};
 use policy::net::{Architecture, PolicyGuidance};
+use std::path::Path;
 use world::rng::Rng;
 
 /// The learners `sar train --algo` offers.
@@ -269,7 +270,7 @@ impl ExportInfo {
     /// # Errors
     /// [`TrainError::Export`] when the loader refuses it.
     pub fn guidance(&self, m: &Manifest, bytes: &[u8]) -> Result<PolicyGuidance, TrainError> {
-        crate::trainer::guidance_from(m, bytes)
+        guidance_from(m, bytes)
     }
 }
 
@@ -301,7 +302,7 @@ pub fn save_state(
         }
     }
     for (prefix, net, opt) in opts {
-        crate::td3::push_moments(&mut out, prefix, &mut 0, net, opt);
+        push_net_moments(&mut out, prefix, &mut 0, net, opt);
     }
     out
 }
@@ -338,7 +339,7 @@ pub fn restore_moments(
     get: &dyn Fn(&str) -> Option<Vec<f32>>,
 ) -> Result<(), TrainError> {
     for (prefix, net, opt) in opts.iter_mut() {
-        crate::td3::restore_moments(get, prefix, &mut 0, net, opt)?;
+        restore_net_moments(get, prefix, &mut 0, net, opt)?;
         opt.t = t;
     }
     Ok(())
@@ -394,6 +395,81 @@ pub fn gauss_log_prob(x: &[f32; 3], m: &[f32; 3], ls: &[f32; 3]) -> f32 {
             -0.5 * z * z - ls[i] - HALF_LOG_2PI
         })
         .sum()
+}
+
+/// Input normalisation of trained policies: depth and scan to [0, 1], the state roughly to
+/// unit scale (goal range and height are metres, the bearing radians). Without the previous
+/// action its three entries are divided by 1e9, which makes them zero to f32 precision.
+pub fn normalisation(use_previous_action: bool) -> Normalisation {
+    let p = if use_previous_action { 1.0 } else { 1e9 };
+    Normalisation {
+        depth_scale: 1.0 / policy::obs::DEPTH_CLIP_M,
+        lidar_scale: 1.0 / policy::obs::SCAN_CLIP_M,
+        state_mean: vec![3.0, 0.0, 0.0, 1.5, 0.0, 0.0, 0.0],
+        state_std: vec![3.0, 1.5, 1.0, 1.0, p, p, p],
+    }
+}
+
+/// Flight guidance from exported weights, through the embedded inference's loader.
+///
+/// # Errors
+/// [`TrainError::Export`] when the loader refuses them.
+pub fn guidance_from(manifest: &Manifest, bytes: &[u8]) -> Result<PolicyGuidance, TrainError> {
+    let loaded = policy::net::from_parts(manifest.clone(), bytes, Path::new("(exported)"))
+        .map_err(|e| TrainError::Export(e.to_string()))?;
+    PolicyGuidance::new(loaded).map_err(|e| TrainError::Export(e.to_string()))
+}
+
+/// Adam's moments, one pair of tensors per parameter tensor (`{prefix}.m{i}`, `.v{i}`), `i`
+/// counting on across the networks that share an optimiser.
+pub(crate) fn push_net_moments(
+    out: &mut Vec<NamedTensor>,
+    prefix: &str,
+    i: &mut usize,
+    net: &BatchNet,
+    opt: &Adam,
+) {
+    let mut off = 0;
+    for (_, shape) in net.names() {
+        let len: usize = shape.iter().product();
+        out.push((
+            format!("{prefix}.m{i}"),
+            shape.to_vec(),
+            opt.m[off..off + len].to_vec(),
+        ));
+        out.push((
+            format!("{prefix}.v{i}"),
+            shape.to_vec(),
+            opt.v[off..off + len].to_vec(),
+        ));
+        off += len;
+        *i += 1;
+    }
+}
+
+pub(crate) fn restore_net_moments(
+    get: &dyn Fn(&str) -> Option<Vec<f32>>,
+    prefix: &str,
+    i: &mut usize,
+    net: &BatchNet,
+    opt: &mut Adam,
+) -> Result<(), crate::error::Td3Error> {
+    let mut off = 0;
+    for (_, shape) in net.names() {
+        let len: usize = shape.iter().product();
+        for (key, slot) in [
+            (format!("{prefix}.m{i}"), &mut opt.m),
+            (format!("{prefix}.v{i}"), &mut opt.v),
+        ] {
+            match get(&key) {
+                Some(v) if v.len() == len => slot[off..off + len].copy_from_slice(&v),
+                _ => return Err(crate::error::Td3Error::Checkpoint(key)),
+            }
+        }
+        off += len;
+        *i += 1;
+    }
+    Ok(())
 }
 
 #[cfg(test)]

@@ -3,7 +3,7 @@
 //! the same environment ([`learner`]: [`sac`], [`ppo`], [`dqn`], [`fuzzy`]), the training loop
 //! ([`trainer`]) with its learning curve (drawn by the desk-side `plots` crate), and the
 //! validation protocol ([`validate`]); one policy copied to a team, scored in lockstep
-//! ([`team_copy`]).
+//! ([`team_copy`]). The errors ([`error`]) sit below the learners and the trainer.
 //!
 //! Its own crate so that the plotting and the progress bars are compiled only here and in the
 //! launcher (candle only for the tests and benchmarks that check TD3 against it): the onboard
@@ -12,6 +12,7 @@
 
 pub mod dqn;
 pub mod env;
+pub mod error;
 pub mod falsify;
 pub mod fuzzy;
 pub mod gat;

@@ -8,8 +8,8 @@
 //! log-probability under the policy that chose it, and the ratio is taken against that: the
 //! clip bounds the step from the behaviour, as PPO's does.
 
+use crate::error::TrainError;
 use crate::learner::{self, gauss_log_prob, Behaviour, Chunk, ExportInfo, Learner, PhaseLosses};
-use crate::trainer::TrainError;
 use policy::net::batch::{Adam, BatchNet, Role, Tape, ACTION_LEN};
 use policy::net::init::NamedTensor;
 use policy::net::manifest::Manifest;

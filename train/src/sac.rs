@@ -6,9 +6,9 @@
 //! standard deviations); what flies is the deterministic `tanh(m(s))`, exported as an ordinary
 //! `sar_actor` by keeping the head's first three rows. Critics, replay and Adam are TD3's.
 
+use crate::error::TrainError;
 use crate::learner::{self, Behaviour, Chunk, ExportInfo, Learner, PhaseLosses};
 use crate::td3::{fit_critic, Batch, Replay};
-use crate::trainer::TrainError;
 use policy::net::batch::{Adam, BatchNet, Role, Tape, ACTION_LEN};
 use policy::net::init::NamedTensor;
 use policy::net::manifest::Manifest;
@@ -523,7 +523,7 @@ mod tests {
         assert_ne!(sac.alpha(), before, "the temperature moves");
         let info = ExportInfo {
             arch,
-            norm: crate::trainer::normalisation(true),
+            norm: crate::learner::normalisation(true),
             decision_hz: 10.0,
             trained_by: "test".into(),
         };

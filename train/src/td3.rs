@@ -8,8 +8,10 @@
 //!
 //! Noise comes from the caller's seeded generator, so a seeded run repeats.
 
-use crate::learner::{Behaviour, Chunk, ExportInfo, Learner, PhaseLosses};
-use crate::trainer::TrainError;
+use crate::error::{Td3Error, TrainError};
+use crate::learner::{
+    push_net_moments, restore_net_moments, Behaviour, Chunk, ExportInfo, Learner, PhaseLosses,
+};
 use policy::net::batch::{Adam, BatchError, BatchNet, Role, Tape, ACTION_LEN};
 use policy::net::init::{self, NamedTensor};
 use policy::net::manifest::Manifest;
@@ -170,18 +172,6 @@ pub struct Losses {
     pub critic: f32,
     /// `-mean Q1(s, pi(s))`, when the actor was updated.
     pub actor: Option<f32>,
-}
-
-/// Why an agent cannot be built or restored.
-#[derive(Debug, thiserror::Error)]
-#[non_exhaustive]
-pub enum Td3Error {
-    /// The architecture has no batched passes.
-    #[error(transparent)]
-    Net(#[from] BatchError),
-    /// A tensor in a checkpoint is missing or has the wrong size.
-    #[error("checkpoint tensor `{0}` is missing or has the wrong shape")]
-    Checkpoint(String),
 }
 
 /// Buffers reused by every update.
@@ -355,10 +345,10 @@ impl Td3 {
             }
         }
         let mut i = 0;
-        push_moments(&mut out, "adam_actor", &mut i, &self.actor, &self.opt_actor);
+        push_net_moments(&mut out, "adam_actor", &mut i, &self.actor, &self.opt_actor);
         let mut i = 0;
         for (net, opt) in [(&self.q1, &self.opt_q1), (&self.q2, &self.opt_q2)] {
-            push_moments(&mut out, "adam_critic", &mut i, net, opt);
+            push_net_moments(&mut out, "adam_critic", &mut i, net, opt);
         }
         out
     }
@@ -390,10 +380,10 @@ impl Td3 {
         let actor_t =
             i32::try_from(updates / u64::from(self.params.policy_delay.max(1))).unwrap_or(i32::MAX);
         let mut i = 0;
-        restore_moments(get, "adam_actor", &mut i, &self.actor, &mut self.opt_actor)?;
+        restore_net_moments(get, "adam_actor", &mut i, &self.actor, &mut self.opt_actor)?;
         let mut i = 0;
-        restore_moments(get, "adam_critic", &mut i, &self.q1, &mut self.opt_q1)?;
-        restore_moments(get, "adam_critic", &mut i, &self.q2, &mut self.opt_q2)?;
+        restore_net_moments(get, "adam_critic", &mut i, &self.q1, &mut self.opt_q1)?;
+        restore_net_moments(get, "adam_critic", &mut i, &self.q2, &mut self.opt_q2)?;
         self.opt_actor.t = actor_t;
         self.opt_q1.t = t;
         self.opt_q2.t = t;
@@ -436,58 +426,6 @@ pub(crate) fn fit_critic(
     net.backward(&b.obs, tape, d_q, Some(grads), None);
     opt.step(&mut net.params, grads);
     sq / n
-}
-
-/// Adam's moments, one pair of tensors per parameter tensor (`{prefix}.m{i}`, `.v{i}`), `i`
-/// counting on across the networks that share an optimiser.
-pub(crate) fn push_moments(
-    out: &mut Vec<NamedTensor>,
-    prefix: &str,
-    i: &mut usize,
-    net: &BatchNet,
-    opt: &Adam,
-) {
-    let mut off = 0;
-    for (_, shape) in net.names() {
-        let len: usize = shape.iter().product();
-        out.push((
-            format!("{prefix}.m{i}"),
-            shape.to_vec(),
-            opt.m[off..off + len].to_vec(),
-        ));
-        out.push((
-            format!("{prefix}.v{i}"),
-            shape.to_vec(),
-            opt.v[off..off + len].to_vec(),
-        ));
-        off += len;
-        *i += 1;
-    }
-}
-
-pub(crate) fn restore_moments(
-    get: &dyn Fn(&str) -> Option<Vec<f32>>,
-    prefix: &str,
-    i: &mut usize,
-    net: &BatchNet,
-    opt: &mut Adam,
-) -> Result<(), Td3Error> {
-    let mut off = 0;
-    for (_, shape) in net.names() {
-        let len: usize = shape.iter().product();
-        for (key, slot) in [
-            (format!("{prefix}.m{i}"), &mut opt.m),
-            (format!("{prefix}.v{i}"), &mut opt.v),
-        ] {
-            match get(&key) {
-                Some(v) if v.len() == len => slot[off..off + len].copy_from_slice(&v),
-                _ => return Err(Td3Error::Checkpoint(key)),
-            }
-        }
-        off += len;
-        *i += 1;
-    }
-    Ok(())
 }
 
 /// TD3 with its replay buffer, as the training loop drives it.

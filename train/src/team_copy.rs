@@ -21,7 +21,7 @@ use crate::reward::Outcome;
 use policy::obs::MoverNed;
 use policy::Guidance;
 use team::dispatch::{Answer, Dispatcher, Leg};
-use team::graph::{GraphConfig, WaypointGraph};
+use team_link::graph::{GraphConfig, WaypointGraph};
 use world::rng::Rng;
 
 /// Why an episode could not be flown.
@@ -33,7 +33,7 @@ pub enum TeamCopyError {
     Layout(#[from] team::layout::LayoutError),
     /// The layout's waypoint graph could not be built.
     #[error("waypoint graph: {0}")]
-    Graph(#[from] team::graph::GraphError),
+    Graph(#[from] team_link::graph::GraphError),
     /// A vehicle's environment refused its start.
     #[error(transparent)]
     Env(#[from] EnvError),
@@ -232,7 +232,7 @@ pub fn episode<G: Guidance>(
             // What each vehicle reports to the server (LOCAL_POSITION_NED) for re-tasking.
             if let Some(s) = &states[v] {
                 let p = s.pos_ned_m.map(f64::from);
-                dispatcher.position(v, team::graph::Point::new(p[0], p[1]));
+                dispatcher.position(v, team_link::graph::Point::new(p[0], p[1]));
             }
         }
         // As the server does on every pass: tasks nobody will ask for go to a vehicle on its

@@ -10,9 +10,10 @@
 //! a timeout restarts the route.
 
 use crate::dqn::{Dqn, DqnParams};
-use crate::env::{EnvConfig, EnvError, TrainEnv};
+use crate::env::{EnvConfig, TrainEnv};
+use crate::error::{io, TrainError};
 use crate::fuzzy::{FuzzyParams, FuzzyQ};
-use crate::learner::{Algo, Behaviour, Chunk, ExportInfo, Learner};
+use crate::learner::{guidance_from, normalisation, Algo, Behaviour, Chunk, ExportInfo, Learner};
 use crate::ppo::{Ppo, PpoParams};
 use crate::reward::{Outcome, RewardKind};
 use crate::sac::{Sac, SacParams};
@@ -22,7 +23,7 @@ use flight::config::Config;
 use policy::apf::ApfParams;
 use policy::net::batch::Tape;
 use policy::net::manifest::{Manifest, Normalisation};
-use policy::net::{init, Architecture, InputLayout, PolicyGuidance};
+use policy::net::{init, Architecture, InputLayout};
 use policy::{Action, Guidance};
 use serde::{Deserialize, Serialize};
 use std::path::{Path, PathBuf};
@@ -165,58 +166,6 @@ pub struct EnvSection {
     /// paid for leaving APF's local minima, not only for agreeing with it).
     #[serde(default)]
     pub progress_per_metre: f32,
-}
-
-/// Why training could not run.
-#[derive(Debug, thiserror::Error)]
-#[non_exhaustive]
-pub enum TrainError {
-    /// A file could not be read or written.
-    #[error("{path}: {source}")]
-    Io {
-        /// Path.
-        path: PathBuf,
-        /// Underlying error.
-        source: std::io::Error,
-    },
-    /// The configuration is wrong; the message names the field.
-    #[error("training config: {0}")]
-    Config(String),
-    /// A map did not load.
-    #[error("map {path}: {source}")]
-    Map {
-        /// Path.
-        path: PathBuf,
-        /// Underlying error.
-        source: world::MapError,
-    },
-    /// The environment refused.
-    #[error(transparent)]
-    Env(#[from] EnvError),
-    /// The networks.
-    #[error(transparent)]
-    Net(#[from] crate::td3::Td3Error),
-    /// Exported weights that the embedded inference refuses (a bug, reported, not hidden).
-    #[error("exported weights: {0}")]
-    Export(String),
-    /// The learning curve could not be drawn.
-    #[error("learning-curve plot: {0}")]
-    Plot(#[from] plots::PlotError),
-    /// A checkpoint that does not fit this configuration.
-    #[error("checkpoint {path}: {reason}")]
-    Checkpoint {
-        /// Path.
-        path: PathBuf,
-        /// What is wrong.
-        reason: String,
-    },
-}
-
-fn io(path: &Path) -> impl FnOnce(std::io::Error) -> TrainError + '_ {
-    move |source| TrainError::Io {
-        path: path.to_path_buf(),
-        source,
-    }
 }
 
 impl TrainConfig {
@@ -403,19 +352,6 @@ pub fn load_map(path: &Path) -> Result<World, TrainError> {
     })
 }
 
-/// Input normalisation of trained policies: depth and scan to [0, 1], the state roughly to
-/// unit scale (goal range and height are metres, the bearing radians). Without the previous
-/// action its three entries are divided by 1e9, which makes them zero to f32 precision.
-pub fn normalisation(use_previous_action: bool) -> Normalisation {
-    let p = if use_previous_action { 1.0 } else { 1e9 };
-    Normalisation {
-        depth_scale: 1.0 / policy::obs::DEPTH_CLIP_M,
-        lidar_scale: 1.0 / policy::obs::SCAN_CLIP_M,
-        state_mean: vec![3.0, 0.0, 0.0, 1.5, 0.0, 0.0, 0.0],
-        state_std: vec![3.0, 1.5, 1.0, 1.0, p, p, p],
-    }
-}
-
 /// The actor as a manifest and safetensors bytes: what gets committed and what flies.
 ///
 /// # Errors
@@ -433,16 +369,6 @@ pub fn export_actor(
     m.normalisation = norm.clone();
     m.decision_hz = Some(decision_hz as f32);
     Ok((m, bytes))
-}
-
-/// Flight guidance from exported weights, through the embedded inference's loader.
-///
-/// # Errors
-/// [`TrainError::Export`] when the loader refuses them.
-pub fn guidance_from(manifest: &Manifest, bytes: &[u8]) -> Result<PolicyGuidance, TrainError> {
-    let loaded = policy::net::from_parts(manifest.clone(), bytes, Path::new("(exported)"))
-        .map_err(|e| TrainError::Export(e.to_string()))?;
-    PolicyGuidance::new(loaded).map_err(|e| TrainError::Export(e.to_string()))
 }
 
 /// How one episode (one goal attempt) ended.

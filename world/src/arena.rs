@@ -10,7 +10,7 @@
 //! from the seed. Goals
 //! stay at least 0.7 m from every box in plan (platforms excepted: goals hover over them),
 //! and every obstacle a vehicle cannot fly over leaves a way around it, which
-//! `team/tests/arenas.rs` checks with the waypoint graph.
+//! `team/tests/integration/arenas.rs` checks with the waypoint graph.
 
 use crate::map::{BoxKind, Goal, MapBox, StartPose, World};
 use crate::rng::Rng;

@@ -77,3 +77,140 @@ fn the_onboard_binary_names_its_commands_and_refuses_unknown_ones() {
         assert!(!out.status.success(), "flight {cmd} was accepted");
     }
 }
+
+/// The workspace's crates, each with `src/`.
+const CRATES: [&str; 12] = [
+    "world",
+    "perception",
+    "policy",
+    "sitl",
+    "mavlink_bridge",
+    "flight",
+    "team_link",
+    "team",
+    "train",
+    "launcher",
+    "plots",
+    "fuzz",
+];
+
+/// A crate's top-level modules and the siblings each names through `crate::` (comments
+/// aside), test modules included: a test that imports a module back is a cycle too.
+fn module_imports(src: &std::path::Path) -> std::collections::BTreeMap<String, Vec<String>> {
+    fn rust_files(p: &std::path::Path, out: &mut Vec<std::path::PathBuf>) {
+        if p.is_dir() {
+            for e in std::fs::read_dir(p).expect("read dir").flatten() {
+                rust_files(&e.path(), out);
+            }
+        } else if p.extension().is_some_and(|e| e == "rs") {
+            out.push(p.to_path_buf());
+        }
+    }
+    let mut modules = std::collections::BTreeMap::new();
+    for e in std::fs::read_dir(src).expect("src").flatten() {
+        let p = e.path();
+        let stem = p.file_stem().map(|s| s.to_string_lossy().to_string());
+        match stem.as_deref() {
+            Some("lib" | "main") | None => {}
+            Some(name) if p.is_dir() || p.extension().is_some_and(|e| e == "rs") => {
+                let mut files = Vec::new();
+                rust_files(&p, &mut files);
+                modules.insert(name.to_string(), files);
+            }
+            Some(_) => {}
+        }
+    }
+    let names: Vec<String> = modules.keys().cloned().collect();
+    let mut graph = std::collections::BTreeMap::new();
+    for (m, files) in &modules {
+        let mut deps = std::collections::BTreeSet::new();
+        for f in files {
+            let text = std::fs::read_to_string(f).expect("read");
+            for line in text.lines().filter(|l| !l.trim_start().starts_with("//")) {
+                // `crate::a::...` and `crate::{a, b::c}`.
+                for (i, _) in line.match_indices("crate::") {
+                    let rest = &line[i + "crate::".len()..];
+                    let parts: Vec<&str> = match rest.strip_prefix('{') {
+                        Some(group) => group.split('}').next().unwrap_or("").split(',').collect(),
+                        None => vec![rest],
+                    };
+                    for part in parts {
+                        let name: String = part
+                            .trim()
+                            .chars()
+                            .take_while(|c| c.is_alphanumeric() || *c == '_')
+                            .collect();
+                        if names.contains(&name) && &name != m {
+                            deps.insert(name);
+                        }
+                    }
+                }
+            }
+        }
+        graph.insert(m.clone(), deps.into_iter().collect());
+    }
+    graph
+}
+
+/// A cycle through `from`, if there is one (a path back to it).
+fn cycle_from(
+    graph: &std::collections::BTreeMap<String, Vec<String>>,
+    from: &str,
+) -> Option<Vec<String>> {
+    let mut stack = vec![(from.to_string(), vec![from.to_string()])];
+    let mut seen = std::collections::BTreeSet::new();
+    while let Some((m, path)) = stack.pop() {
+        for d in graph.get(&m).into_iter().flatten() {
+            if d == from {
+                let mut p = path.clone();
+                p.push(d.clone());
+                return Some(p);
+            }
+            if seen.insert(d.clone()) {
+                let mut p = path.clone();
+                p.push(d.clone());
+                stack.push((d.clone(), p));
+            }
+        }
+    }
+    None
+}
+
+#[test]
+fn no_module_imports_a_module_that_imports_it_back_in_any_crate() {
+    let root = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("..");
+    let mut cycles = Vec::new();
+    for c in CRATES {
+        let graph = module_imports(&root.join(c).join("src"));
+        assert!(!graph.is_empty(), "{c} has no modules?");
+        for m in graph.keys() {
+            if let Some(p) = cycle_from(&graph, m) {
+                cycles.push(format!("{c}: {}", p.join(" -> ")));
+            }
+        }
+    }
+    // The check itself: flight's onboard module imports the control loop's, and a cycle
+    // through a test module and a brace group is found.
+    let flight = module_imports(&root.join("flight/src"));
+    assert!(flight["onboard"].contains(&"control".to_string()));
+    let dir = std::env::temp_dir().join(format!("module-cycle-{}", std::process::id()));
+    std::fs::create_dir_all(dir.join("c")).expect("dir");
+    std::fs::write(dir.join("a.rs"), "use crate::{x::Y, b::Z};\n").expect("a");
+    std::fs::write(dir.join("b.rs"), "// crate::a in a comment\n").expect("b");
+    std::fs::write(
+        dir.join("c/mod.rs"),
+        "#[cfg(test)]\nmod t { use crate::a::W; }\n",
+    )
+    .expect("c");
+    let g = module_imports(&dir);
+    assert_eq!(cycle_from(&g, "a"), None, "{g:?}");
+    std::fs::write(dir.join("b.rs"), "fn f() { crate::c::g() }\n").expect("b");
+    let g = module_imports(&dir);
+    assert_eq!(
+        cycle_from(&g, "a").map(|p| p.join(" -> ")).as_deref(),
+        Some("a -> b -> c -> a"),
+        "{g:?}"
+    );
+    let _ = std::fs::remove_dir_all(&dir);
+    assert!(cycles.is_empty(), "module cycles: {cycles:#?}");
+}

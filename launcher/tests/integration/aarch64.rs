@@ -3,9 +3,7 @@
 //! and `qemu-aarch64-static`; `FLIGHT_AARCH64=<binary>` turns it on. Without it the test says
 //! loudly that it skipped (a cross toolchain and a 5-minute build are not in CI).
 
-mod common;
-
-use common::{temp_dir, wait_with_deadline, SAR};
+use crate::common::{temp_dir, wait_with_deadline, SAR};
 use std::process::{Command, Stdio};
 use std::time::Duration;
 

@@ -1,9 +1,7 @@
 //! `flight doctor` against the stand-in: a ready vehicle passes, a missing one fails in plain
 //! words.
 
-mod common;
-
-use common::{flight_bin, wait_with_deadline, SAR};
+use crate::common::{flight_bin, wait_with_deadline, SAR};
 use std::process::{Command, Stdio};
 use std::time::Duration;
 
@@ -30,7 +28,7 @@ fn doctor(seconds: &str, log_dir: &std::path::Path) -> (bool, String) {
 
 #[test]
 fn doctor_passes_a_ready_vehicle_and_names_what_is_missing() {
-    let dir = common::temp_dir("doctor");
+    let dir = crate::common::temp_dir("doctor");
     let mut sitl = Command::new(SAR)
         .args(["sitl", "--instance", INSTANCE])
         .stdout(Stdio::null())

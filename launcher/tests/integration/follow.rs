@@ -11,9 +11,7 @@ use std::path::{Path, PathBuf};
 use std::process::{Child, Command, Stdio};
 use std::time::{Duration, Instant};
 
-mod common;
-
-use common::{temp_dir, wait_with_deadline, SAR};
+use crate::common::{temp_dir, wait_with_deadline, SAR};
 
 /// A child process stopped with SIGTERM when dropped; `finish` stops it and returns stderr.
 struct Proc(Option<Child>);

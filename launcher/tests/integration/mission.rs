@@ -9,9 +9,7 @@ use std::path::{Path, PathBuf};
 use std::process::{Child, Command, Output, Stdio};
 use std::time::{Duration, Instant};
 
-mod common;
-
-use common::{check_mcap, flight_bin, python, script, temp_dir, wait_with_deadline, SAR};
+use crate::common::{check_mcap, flight_bin, python, script, temp_dir, wait_with_deadline, SAR};
 
 /// Runs `sar mission ARGS --log-dir DIR --summary-json SJ` to completion (or the deadline).
 fn run_mission(args: &[&str], dir: &Path, sj: &Path, limit: Duration) -> Output {

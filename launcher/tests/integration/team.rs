@@ -3,9 +3,7 @@
 //! UDP. The server runs in this test process (the `team` library, the same code as
 //! `team server`).
 
-mod common;
-
-use common::{check_mcap, flight_bin, SAR};
+use crate::common::{check_mcap, flight_bin, SAR};
 use std::io::Read;
 use std::net::SocketAddr;
 use std::path::{Path, PathBuf};
@@ -14,8 +12,8 @@ use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
 use team::alloc::Planned;
 use team::dispatch::Dispatcher;
-use team::graph::{GraphConfig, WaypointGraph};
 use team::server::{serve, ServerConfig, ServerEvent};
+use team_link::graph::{GraphConfig, WaypointGraph};
 
 fn map() -> PathBuf {
     Path::new(env!("CARGO_MANIFEST_DIR")).join("../world/maps/team_arena.toml")

@@ -1,9 +1,7 @@
 //! `sar validate` with its default training configuration, on a one-goal arena: the paths the
 //! launcher defaults to exist, and the protocol runs and reports.
 
-mod common;
-
-use common::{temp_dir, wait_with_deadline, SAR};
+use crate::common::{temp_dir, wait_with_deadline, SAR};
 use std::process::{Command, Stdio};
 use std::time::Duration;
 

@@ -1,9 +1,7 @@
 //! Parity: our folded, allocation-free inference against candle running the same tensors with
 //! batch norm applied explicitly; and the loader's refusals.
 
-mod common;
-
-use common::candle_ref::CandleNet;
+use crate::common::candle_ref::CandleNet;
 use policy::net::init::{manifest_for, random_tensors, to_safetensors, variant};
 use policy::net::{from_parts, LoadError, Network};
 use std::path::Path;

@@ -3,7 +3,7 @@
 
 use std::path::Path;
 use team::alloc::{self, Allocator, Auction, Greedy, Matching, Planned, RunMetrics};
-use team::graph::{GraphConfig, WaypointGraph};
+use team_link::graph::{GraphConfig, WaypointGraph};
 use world::World;
 
 fn layout(name: &str) -> WaypointGraph {

@@ -2,7 +2,7 @@
 //! collision radius, finds a path between every pair of goals and starts. Barriers and crates
 //! are flown over at the flight height, so the planar graph leaves them out.
 
-use team::graph::{GraphConfig, WaypointGraph};
+use team_link::graph::{GraphConfig, WaypointGraph};
 use world::arena::{generate, ArenaConfig, FLIGHT_HEIGHT_M, LOW_OBSTACLE_MAX_M};
 
 #[test]

@@ -1,14 +1,12 @@
-//! The real team client (`team::client`) against the server over loopback UDP, through a
+//! The real team client (`team_link::client`) against the server over loopback UDP, through a
 //! relay that drops every fourth datagram each way: the protocol's repeats and
 //! acknowledgements must still get every task done once and both vehicles landed together.
-
-mod common;
 
 use std::net::SocketAddr;
 use std::sync::{Arc, Mutex};
 use std::time::Duration;
-use team::client::{spawn, Instruction};
 use team::server::ServerEvent;
+use team_link::client::{spawn, Instruction};
 use tokio::net::UdpSocket;
 
 /// Forwards between a client (on `front`) and the server, dropping every `drop_every`-th
@@ -79,7 +77,7 @@ fn the_real_client_completes_a_mission_through_a_lossy_link() {
         .build()
         .expect("runtime");
     rt.block_on(async {
-        let (server_addr, events, server) = common::demonstration_server(None).await;
+        let (server_addr, events, server) = crate::common::demonstration_server(None).await;
         let landed = Arc::new(Mutex::new(Vec::new()));
         for sys in [1u8, 2] {
             let front = UdpSocket::bind("127.0.0.1:0").await.expect("bind");
@@ -122,7 +120,7 @@ fn a_silent_server_is_given_up_on_after_five_seconds() {
         assert_eq!(first, Some(Instruction::ServerLost));
         let waited = started.elapsed();
         assert!(
-            waited >= team::client::SERVER_SILENT,
+            waited >= team_link::client::SERVER_SILENT,
             "given up after {waited:?}, before the silence limit"
         );
     });
@@ -137,7 +135,7 @@ fn positions_are_relayed_to_team_mates() {
         .build()
         .expect("runtime");
     rt.block_on(async {
-        let (server_addr, _events, _server) = common::demonstration_server(None).await;
+        let (server_addr, _events, _server) = crate::common::demonstration_server(None).await;
         let a = spawn(server_addr, 1).await.expect("client 1");
         let b = spawn(server_addr, 2).await.expect("client 2");
         let state = policy::obs::MoverNed {
@@ -145,7 +143,7 @@ fn positions_are_relayed_to_team_mates() {
             vel_ned_m_s: [0.3, 0.1, -0.05],
         };
         a.position.send_replace(Some(state));
-        let mut out = [policy::obs::MoverNed::default(); team::mates::MAX_MATES];
+        let mut out = [policy::obs::MoverNed::default(); team_link::mates::MAX_MATES];
         let deadline = std::time::Instant::now() + Duration::from_secs(5);
         let mut heard = 0;
         while std::time::Instant::now() < deadline {

@@ -10,8 +10,8 @@ use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
 use team::alloc::Matching;
 use team::dispatch::Dispatcher;
-use team::graph::{GraphConfig, WaypointGraph};
 use team::server::{serve, ServerConfig, ServerEvent, SERVER_SYSTEM_ID};
+use team_link::graph::{GraphConfig, WaypointGraph};
 
 fn dispatcher() -> Dispatcher {
     dispatcher_with(Box::new(Matching))
@@ -306,7 +306,7 @@ fn whole_mission(dispatcher: Dispatcher) {
             assert!(g
                 .tasks()
                 .iter()
-                .any(|&t| g.nodes()[t].pos.dist(&team::graph::Point::new(n, e)) < 1e-3));
+                .any(|&t| g.nodes()[t].pos.dist(&team_link::graph::Point::new(n, e)) < 1e-3));
         }
     }
     assert_eq!(la.len() + lb.len(), 7 + 2);

@@ -10,8 +10,6 @@
 //! be refused and counted, and the mission must carry on to every task done once and both
 //! vehicles landed together.
 
-mod common;
-
 use mavlink::dialects::common::{
     MavCmd, MavFrame, MavMessage, MavMissionType, COMMAND_LONG_DATA, MISSION_COUNT_DATA,
     MISSION_ITEM_INT_DATA, MISSION_ITEM_REACHED_DATA,
@@ -22,8 +20,8 @@ use std::net::SocketAddr;
 use std::sync::atomic::{AtomicU64, Ordering};
 use std::sync::{Arc, Mutex};
 use std::time::Duration;
-use team::client::{spawn_signed, Instruction};
 use team::server::{ServerEvent, SERVER_SYSTEM_ID};
+use team_link::client::{spawn_signed, Instruction};
 use tokio::net::UdpSocket;
 
 const FORGED_LEG: u32 = 0xBAD;
@@ -172,7 +170,7 @@ fn forged_unsigned_and_replayed_commands_are_refused_and_the_mission_carries_on(
         .build()
         .expect("runtime");
     rt.block_on(async {
-        let (server_addr, events, server) = common::demonstration_server(Some(key())).await;
+        let (server_addr, events, server) = crate::common::demonstration_server(Some(key())).await;
         let log = Arc::new(Mutex::new(Vec::new()));
         let refused = Arc::new(Mutex::new(Vec::new()));
         let injected = Arc::new(AtomicU64::new(0));

@@ -2,15 +2,13 @@
 //!
 //! Each test uses its own PX4 instance number, so the suites can run in parallel.
 
-mod util;
-
+use crate::util::{connect, dist_xy, start_sitl, ONE_WALL, OPEN_FLOOR};
 use mavlink::dialects::common::{MavLandedState, MavResult};
 use mavlink_bridge::{
     BridgeConfig, CommandError, Px4Mode, SetpointFrame, SetpointStreamer, Vehicle, VelocitySetpoint,
 };
 use std::time::Duration;
 use tokio::time::Instant;
-use util::{connect, dist_xy, start_sitl, ONE_WALL, OPEN_FLOOR};
 
 const STREAM_HZ: f64 = 50.0;
 

@@ -10,15 +10,13 @@
 //!
 //! Needs Python 3 with pymavlink and mavsdk (`.ci/run` installs both).
 
-mod util;
-
+use crate::util::{start_sitl, OPEN_FLOOR};
 use mavlink::dialects::common::MavResult;
 use mavlink_bridge::{
     BridgeConfig, CommandError, Px4Mode, SetpointFrame, SetpointStreamer, Vehicle, VelocitySetpoint,
 };
 use std::path::PathBuf;
 use std::time::{Duration, Instant};
-use util::{start_sitl, OPEN_FLOOR};
 
 /// PX4 cases share PX4's instance and ports: one at a time.
 static PX4_LOCK: tokio::sync::Mutex<()> = tokio::sync::Mutex::const_new(());

@@ -35,8 +35,8 @@ fn a_short_run_writes_its_curve_and_networks_that_the_allocator_flies() {
         let mut gat = team::gat::Gat::load(&out.join(which).join("manifest.json"))
             .unwrap_or_else(|e| panic!("{which}: {e}"));
         let w = team::layout::generate(9, 6, 2).expect("layout");
-        let g =
-            team::graph::WaypointGraph::from_world(&w, &Default::default(), 1.5).expect("graph");
+        let g = team_link::graph::WaypointGraph::from_world(&w, &Default::default(), 1.5)
+            .expect("graph");
         let m = team::alloc::run(&g, &g.starts(), &g.tasks(), &mut gat);
         let mut done = m.routes.concat();
         done.sort_unstable();

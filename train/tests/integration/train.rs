@@ -3,23 +3,20 @@
 //! parity of the exported actor with the embedded inference that flies it, and of the batched
 //! TD3 with the candle implementation it replaced.
 
+use crate::reference::candle_td3::CandleTd3;
 use flight::config::Config;
 use policy::net::batch::Tape;
 use policy::net::init::variant;
 use policy::net::{normalise_row, INPUT_LEN};
 use policy::{Action, Guidance};
-use reference::candle_td3::CandleTd3;
 use std::path::PathBuf;
 use train::env::TrainEnv;
+use train::learner::{guidance_from, normalisation};
 use train::td3::{Replay, Td3, Td3Params, Transition};
 use train::trainer::{
-    export_actor, guidance_from, load_map, normalisation, train, EnvSection, RunConfig, RunOptions,
-    TrainConfig,
+    export_actor, load_map, train, EnvSection, RunConfig, RunOptions, TrainConfig,
 };
 use world::rng::Rng;
-
-#[path = "reference/mod.rs"]
-mod reference;
 
 fn maps(name: &str) -> PathBuf {
     PathBuf::from(env!("CARGO_MANIFEST_DIR"))

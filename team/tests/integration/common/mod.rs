@@ -8,8 +8,8 @@ use std::sync::{Arc, Mutex};
 use std::time::Duration;
 use team::alloc::Planned;
 use team::dispatch::Dispatcher;
-use team::graph::{GraphConfig, WaypointGraph};
 use team::server::{serve, ServerConfig, ServerError, ServerEvent};
+use team_link::graph::{GraphConfig, WaypointGraph};
 use tokio::net::UdpSocket;
 
 /// What the server recorded, in order.

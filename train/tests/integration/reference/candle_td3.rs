@@ -1,5 +1,5 @@
 //! TD3 on candle: the trainer's learner before `policy::net::batch` replaced it, kept as the
-//! independent implementation that `train/tests/train.rs` checks the batched one against and
+//! independent implementation that `train/tests/integration/train.rs` checks the batched one against and
 //! that `benches/td3_update.rs` times beside it. Same initialisation order and the same draws
 //! from the generator, so a seed gives both the same networks and the same batches.
 
