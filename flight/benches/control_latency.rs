@@ -3,7 +3,12 @@
 //! layer, setpoint streamer and MAVLink encoder. Also the compute-only cost of one decision.
 //!
 //! The end-to-end pass runs twice: at normal scheduling, then with the control thread in
-//! SCHED_FIFO 50 as `deploy/jetson.toml` deploys it (needs the permission to).
+//! SCHED_FIFO 50 as `deploy/jetson.toml` deploys it (needs the permission to). Before each,
+//! the bare pipeline on the same parts with no project code (issue 30): a publisher puts an
+//! 8-byte stamp on iceoryx2 and signals the event every 5 ms, a listener woken by it sends one
+//! UDP datagram on loopback, a receiver measures. The stack's figures are also given as a
+//! ratio to the bare pipeline's of the same run, since this VM's wake-up cost sets any
+//! absolute figure.
 //!
 //! Run: `cargo bench -p flight --bench control_latency`. Results go in docs/benchmarks.md.
 
@@ -82,15 +87,144 @@ fn compute_only() {
 
 fn main() {
     compute_only();
-    end_to_end(SYSTEM_ID, 0);
-    // As deployed (deploy/jetson.toml): the control thread in SCHED_FIFO, so the runtime
-    // thread it wakes cannot preempt it. Needs root, RLIMIT_RTPRIO or CAP_SYS_NICE.
-    end_to_end(SYSTEM_ID + 1, 50);
+    // As deployed (deploy/jetson.toml) second: the control thread (and the bare listener) in
+    // SCHED_FIFO, so the runtime thread it wakes cannot preempt it. Needs root, RLIMIT_RTPRIO
+    // or CAP_SYS_NICE.
+    for (system_id, priority) in [(SYSTEM_ID, 0), (SYSTEM_ID + 1, 50)] {
+        let mut bare = bare_pipeline(priority);
+        let mut stack = end_to_end(system_id, priority);
+        let (b50, b99) = (pct(&mut bare, 0.5), pct(&mut bare, 0.99));
+        let (s50, s99) = (pct(&mut stack, 0.5), pct(&mut stack, 0.99));
+        println!(
+            "[priority {priority}] stack / bare pipeline: median {:.2}x ({s50:.1} / {b50:.1} us), p99 {:.2}x ({s99:.1} / {b99:.1} us)",
+            s50 / b50,
+            s99 / b99
+        );
+    }
+}
+
+/// One side's iceoryx2 node with the bare pipeline's two services: an 8-byte stamp and its
+/// wake-up event, under one name (as the sensor services are).
+fn bare_services(
+    name: &str,
+) -> (
+    iceoryx2::node::Node<iceoryx2::prelude::ipc::Service>,
+    iceoryx2::service::port_factory::publish_subscribe::PortFactory<
+        iceoryx2::prelude::ipc::Service,
+        u64,
+        (),
+    >,
+    iceoryx2::service::port_factory::event::PortFactory<iceoryx2::prelude::ipc::Service>,
+) {
+    use iceoryx2::prelude::*;
+    let node = NodeBuilder::new()
+        .signal_handling_mode(SignalHandlingMode::Disabled)
+        .create::<ipc::Service>()
+        .expect("node");
+    let service_name = ServiceName::new(name).expect("name");
+    let samples = node
+        .service_builder(&service_name)
+        .publish_subscribe::<u64>()
+        .open_or_create()
+        .expect("service");
+    let event = node
+        .service_builder(&service_name)
+        .event()
+        .open_or_create()
+        .expect("event");
+    (node, samples, event)
+}
+
+/// The bare pipeline on the same parts, with no project code: returns its latencies, ns.
+fn bare_pipeline(priority: u8) -> Vec<u64> {
+    let name = format!("bench/bare/{}/{priority}", std::process::id());
+    let rx = std::net::UdpSocket::bind("127.0.0.1:0").expect("bind");
+    let rx_addr = rx.local_addr().expect("addr");
+    rx.set_read_timeout(Some(Duration::from_millis(4)))
+        .expect("timeout");
+    let stop = Arc::new(AtomicBool::new(false));
+    let (ready_tx, ready_rx) = std::sync::mpsc::channel();
+    let listener_thread = {
+        let (name, stop) = (name.clone(), stop.clone());
+        std::thread::spawn(move || {
+            if priority > 0 {
+                if let Err(e) = flight::realtime::make_current_thread_fifo(priority) {
+                    println!("{e}: the bare listener runs at normal priority");
+                }
+            }
+            let (_node, samples, event) = bare_services(&name);
+            let subscriber = samples.subscriber_builder().create().expect("subscriber");
+            let listener = event.listener_builder().create().expect("listener");
+            let tx = std::net::UdpSocket::bind("127.0.0.1:0").expect("bind");
+            ready_tx.send(()).expect("ready");
+            while !stop.load(std::sync::atomic::Ordering::Relaxed) {
+                let Ok(n) = listener.timed_wait(|_| {}, Duration::from_millis(20)) else {
+                    continue;
+                };
+                if n == 0 {
+                    continue;
+                }
+                let mut newest = None;
+                while let Ok(Some(s)) = subscriber.receive() {
+                    newest = Some(*s.payload());
+                }
+                if let Some(stamp) = newest {
+                    let _ = tx.send_to(&stamp.to_le_bytes(), rx_addr);
+                }
+            }
+        })
+    };
+    ready_rx.recv().expect("listener ready");
+    let (_node, samples, event) = bare_services(&name);
+    let publisher = samples.publisher_builder().create().expect("publisher");
+    let notifier = event.notifier_builder().create().expect("notifier");
+    std::thread::sleep(Duration::from_millis(300));
+    let mut latencies = Vec::new();
+    let mut buf = [0u8; 64];
+    let start = Instant::now();
+    let mut k = 0u64;
+    while start.elapsed() < Duration::from_secs(SECONDS) {
+        // Nothing late in the socket: the next datagram is this stamp's.
+        rx.set_nonblocking(true).expect("nonblocking");
+        while rx.recv(&mut buf).is_ok() {}
+        rx.set_nonblocking(false).expect("blocking");
+        rx.set_read_timeout(Some(Duration::from_millis(4)))
+            .expect("timeout");
+        let t = monotonic_now_ns();
+        let loan = publisher.loan_uninit().expect("loan");
+        loan.write_payload(t).send().expect("send");
+        let _ = notifier.notify();
+        k += 1;
+        // The warm-up the stack's pass skips too.
+        if k > 40 {
+            if let Ok(8) = rx.recv(&mut buf) {
+                let mut b = [0u8; 8];
+                b.copy_from_slice(&buf[..8]);
+                if u64::from_le_bytes(b) == t {
+                    latencies.push(monotonic_now_ns().saturating_sub(t));
+                }
+            }
+        }
+        let next = t + 5_000_000;
+        while monotonic_now_ns() < next {
+            std::thread::sleep(Duration::from_micros(100));
+        }
+    }
+    stop.store(true, std::sync::atomic::Ordering::Relaxed);
+    listener_thread.join().expect("listener");
+    let mut l = latencies.clone();
+    println!(
+        "[bare pipeline, priority {priority}] stamp on iceoryx2 -> woken listener -> UDP datagram received, {} samples: median {:.1} us, p99 {:.1} us",
+        l.len(),
+        pct(&mut l, 0.5),
+        pct(&mut l, 0.99)
+    );
+    latencies
 }
 
 /// One pass of the end-to-end measurement; `priority` > 0 puts the control thread in
-/// SCHED_FIFO at that priority.
-fn end_to_end(system_id: u8, priority: u8) {
+/// SCHED_FIFO at that priority. Returns the latencies on the wire, ns.
+fn end_to_end(system_id: u8, priority: u8) -> Vec<u64> {
     let label = if priority > 0 {
         format!("control thread SCHED_FIFO {priority}")
     } else {
@@ -235,11 +369,12 @@ fn end_to_end(system_id: u8, priority: u8) {
     let stats = loop_thread.join().expect("loop");
     let mut inner = stats.latencies_ns.clone();
     drop(vehicle);
+    let mut wire = latencies.clone();
     println!(
         "[{label}] sample -> setpoint on the wire (iceoryx2 in, loop, streamer, UDP out), {} decisions: median {:.1} us, p99 {:.1} us",
-        latencies.len(),
-        pct(&mut latencies, 0.5),
-        pct(&mut latencies, 0.99)
+        wire.len(),
+        pct(&mut wire, 0.5),
+        pct(&mut wire, 0.99)
     );
     println!(
         "[{label}] sample stamp -> setpoint handed to the streamer (inside the loop), {} decisions: median {:.1} us, p99 {:.1} us",
@@ -247,4 +382,5 @@ fn end_to_end(system_id: u8, priority: u8) {
         pct(&mut inner, 0.5),
         pct(&mut inner, 0.99)
     );
+    latencies
 }
