@@ -145,35 +145,57 @@ mod tests {
 
     #[test]
     fn a_reader_beside_the_writer_sees_whole_states() {
+        use std::sync::atomic::AtomicBool;
         let m = std::sync::Arc::new(TeamMates::new());
-        let w = m.clone();
-        let writer = std::thread::spawn(move || {
-            for i in 0..100_000u32 {
-                let x = i as f32;
-                w.update(
-                    52,
-                    MoverNed {
-                        pos_ned_m: [x, x, x],
-                        vel_ned_m_s: [x, x, x],
-                    },
-                    u64::from(i),
-                );
-            }
-        });
+        let stop = std::sync::Arc::new(AtomicBool::new(false));
+        // The writer writes until the reader has read enough: a fixed number of writes could
+        // all be done before the reader starts (optimised, 100 000 took under a millisecond,
+        // and the test then read nothing).
+        let writer = {
+            let (w, stop) = (m.clone(), stop.clone());
+            std::thread::spawn(move || {
+                let mut i = 0u32;
+                while !stop.load(Ordering::Relaxed) {
+                    let x = (i % 1_000_000) as f32;
+                    w.update(
+                        52,
+                        MoverNed {
+                            pos_ned_m: [x, x, x],
+                            vel_ned_m_s: [x, x, x],
+                        },
+                        u64::from(i),
+                    );
+                    i = i.wrapping_add(1);
+                }
+                i
+            })
+        };
         let mut out = [MoverNed::default(); 1];
-        let mut seen = 0;
-        while !writer.is_finished() {
+        let (mut seen, mut values) = (0, std::collections::BTreeSet::new());
+        let deadline = std::time::Instant::now() + std::time::Duration::from_secs(20);
+        while (seen < 1_000 || values.len() < 10) && std::time::Instant::now() < deadline {
             if m.snapshot(u64::MAX / 2, u64::MAX, &mut out) == 1 {
                 let x = out[0].pos_ned_m[0];
-                assert!(out[0]
-                    .pos_ned_m
-                    .iter()
-                    .chain(&out[0].vel_ned_m_s)
-                    .all(|v| *v == x));
+                assert!(
+                    out[0]
+                        .pos_ned_m
+                        .iter()
+                        .chain(&out[0].vel_ned_m_s)
+                        .all(|v| *v == x),
+                    "a torn state: {:?}",
+                    out[0]
+                );
                 seen += 1;
+                values.insert(x.to_bits());
             }
         }
-        writer.join().expect("writer");
-        assert!(seen > 0);
+        stop.store(true, Ordering::Relaxed);
+        let writes = writer.join().expect("writer");
+        // Whole states, read while the writer wrote (several different ones).
+        assert!(
+            seen >= 1_000 && values.len() >= 10,
+            "{seen} reads, {} values, {writes} writes",
+            values.len()
+        );
     }
 }
