@@ -437,11 +437,8 @@ impl Supervisor {
                     "takeover",
                     format!("the vehicle is armed and in the air ({mode}): taking it over"),
                 ));
-                self.phase = FlightPhase::TakingOff(TakeoffStep::Offboard);
-                out.push(Action::Run(Command::Offboard {
-                    pre_stream: Duration::from_millis(500),
-                    retry: true,
-                }));
+                // The same switch the offboard take-off makes (`expected` says which).
+                self.switch_to_offboard(out);
             }
             None => {
                 self.phase = FlightPhase::PreflightChecks;
@@ -705,10 +702,7 @@ impl Supervisor {
 
     /// Lands early for `why` (the first reason stands); nothing to land before connecting.
     fn fail(&mut self, why: Failsafe, out: &mut Vec<Action>) {
-        if matches!(
-            self.phase,
-            FlightPhase::Landing | FlightPhase::Failsafe(_) | FlightPhase::Landed
-        ) || self.finished()
+        if self.finished() || matches!(self.phase, FlightPhase::Landing | FlightPhase::Failsafe(_))
         {
             return;
         }
