@@ -141,7 +141,7 @@ impl SafetyFilter {
     /// velocity `vel`. A gap of more than 0.2 s (the climb was the autopilot's) restarts it.
     fn observe_disturbance(&mut self, now_ns: u64, vel: [f32; 3]) {
         const LOW_PASS_S: f32 = 0.2;
-        const MAX_M_S: f32 = 0.9;
+        const MAX_M_S: f32 = 1.5;
         let dt = now_ns.saturating_sub(self.last_ns) as f32 * 1e-9;
         if self.last_ns == 0 || dt > 0.2 || now_ns < self.last_ns {
             self.model_vel = vel;
@@ -161,6 +161,20 @@ impl SafetyFilter {
             }
         }
         self.last_ns = now_ns;
+    }
+
+    /// The largest horizontal and vertical command, m/s: the limits (an escape's speed
+    /// horizontally, if it is larger) plus the disturbance's size on that axis. The limits
+    /// hold for the velocity flown, command plus disturbance; clamped to the limits alone, a
+    /// command cannot answer a push as large as them (a vehicle pushed at a wall at 0.9 m/s,
+    /// told to fly away at the 0.8 m/s limit, drifted into it at 0.15 m/s).
+    fn command_limits_m_s(&self) -> (f32, f32) {
+        let c = &self.config;
+        let [dn, de, dd] = self.disturbance;
+        (
+            c.max_horizontal_m_s.max(c.escape_max_m_s) + dn.hypot(de),
+            c.max_vertical_m_s + dd.abs(),
+        )
     }
 
     /// The settings in use.
@@ -183,10 +197,11 @@ impl SafetyFilter {
     }
 
     /// How far from the sphere's centre a point can bind at all when the vehicle flies at
-    /// `speed_m_s`, metres.
+    /// `speed_m_s`, metres (a push shortens every point's bound by up to its size).
     fn reach_m(&self, speed_m_s: f32) -> f32 {
         let c = &self.config;
-        let v = c.max_horizontal_m_s.max(c.max_vertical_m_s);
+        let (h, z) = self.command_limits_m_s();
+        let v = h.max(z) + dot(self.disturbance, self.disturbance).sqrt();
         let t = c.reaction_s.max(0.0);
         let a = c.decel_m_s2.max(0.1);
         c.radius_m + c.margin_m + (v + speed_m_s) * t + v * v / (2.0 * a) + 0.05
@@ -211,8 +226,8 @@ impl SafetyFilter {
         let push = dot(n, self.disturbance);
         let free = dist - clear;
         let s = self.closing_bound_m_s(free, momentum) - push;
-        let most = (n[0] * n[0] + n[1] * n[1]).sqrt() * c.max_horizontal_m_s
-            + n[2].abs() * c.max_vertical_m_s;
+        let (h_max, v_max) = self.command_limits_m_s();
+        let most = (n[0] * n[0] + n[1] * n[1]).sqrt() * h_max + n[2].abs() * v_max;
         (s < most).then_some(Halfspace { n, s })
     }
 
@@ -354,14 +369,14 @@ impl SafetyFilter {
                 }
             }
         }
-        // Within the limits (an escape may ask for more than the vertical limit).
+        // Within the limits, and what answers the disturbance (an escape may ask for more).
+        let (hmax, vmax) = self.command_limits_m_s();
         let h = v[0].hypot(v[1]);
-        let hmax = c.max_horizontal_m_s.max(c.escape_max_m_s);
         if h > hmax {
             v[0] *= hmax / h;
             v[1] *= hmax / h;
         }
-        v[2] = v[2].clamp(-c.max_vertical_m_s, c.max_vertical_m_s);
+        v[2] = v[2].clamp(-vmax, vmax);
         let dv = [
             v[0] - v_ned_m_s[0],
             v[1] - v_ned_m_s[1],
@@ -799,14 +814,29 @@ mod tests {
     /// A vehicle with PX4 SIH's response (0.2 s delay, first-order lag 0.4 s, 3 m/s^2)
     /// commanded `cmd` for `seconds` through the filter at 50 Hz; the smallest free distance.
     fn fly(pts: &[[f32; 3]], start: [f32; 3], cmd: [f32; 3], seconds: f32) -> f32 {
+        fly_pushed(pts, start, cmd, [0.0; 3], seconds).0
+    }
+
+    /// As [`fly`], with `push` (m/s) added to every command the vehicle tracks (PX4's
+    /// tracking error, wind); also the largest command the filter sent, m/s.
+    fn fly_pushed(
+        pts: &[[f32; 3]],
+        start: [f32; 3],
+        cmd: [f32; 3],
+        push: [f32; 3],
+        seconds: f32,
+    ) -> (f32, f32) {
         let mut f = SafetyFilter::new(config());
-        let m = map_of(pts);
+        let mut m = map_of(pts);
         let dt = 0.02;
         let mut pos = start;
         let mut vel = [0.0f32; 3];
         let mut queue = std::collections::VecDeque::from(vec![[0.0f32; 3]; 10]);
         let mut worst = f32::INFINITY;
-        for _ in 0..(seconds / dt) as usize {
+        let mut fastest = 0.0f32;
+        for i in 0..(seconds / dt) as usize {
+            // The map's clock is the filter's: it estimates the push over time.
+            m.age_to(1 + i as u64 * 20_000_000, pos);
             let st = EstState {
                 pos_ned_m: pos,
                 vel_ned_m_s: vel,
@@ -814,15 +844,26 @@ mod tests {
             };
             let (v, r) = f.filter(cmd, &st, &m, None);
             worst = worst.min(r.min_free_m);
+            fastest = fastest.max(dot(v, v).sqrt());
             queue.push_back(v);
             let acting = queue.pop_front().unwrap_or_default();
             for k in 0..3 {
-                let a = ((acting[k] - vel[k]) / 0.4).clamp(-3.0, 3.0);
+                let a = ((acting[k] + push[k] - vel[k]) / 0.4).clamp(-3.0, 3.0);
                 vel[k] += a * dt;
                 pos[k] += vel[k] * dt;
             }
         }
-        worst
+        (worst, fastest)
+    }
+
+    #[test]
+    fn a_push_larger_than_the_speed_limit_is_answered_beyond_it() {
+        // Hovering 0.8 m from a wall, pushed at it at 1.2 m/s (more than the 1.0 m/s limit):
+        // the filter asks for more than the limit away, and the margin holds.
+        let wall = plane(1, 1.35, (-3.0, 3.0), (-2.6, -0.2));
+        let (worst, fastest) = fly_pushed(&wall, [0.0, 0.0, -1.5], [0.0; 3], [0.0, 1.2, 0.0], 8.0);
+        assert!(worst > -0.05, "{worst}");
+        assert!(fastest > 1.0, "{fastest}");
     }
 
     #[test]

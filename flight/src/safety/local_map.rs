@@ -284,9 +284,14 @@ impl LocalMap {
             let k = (bearing / inc).round() as i64;
             let k = k.rem_euclid(n as i64) as usize;
             let r = r2.sqrt();
-            let seen = scan.ranges_m[k];
-            // No return reads the longest range: the ray went on, past the point.
-            if seen.is_finite() && seen > r + SEE_THROUGH_M + 0.03 * r {
+            // The beam and both its neighbours read past the point (as a depth image's
+            // neighbourhood, for an edge); no return reads the longest range: the ray went on.
+            let past = r + SEE_THROUGH_M + 0.03 * r;
+            let seen_past = [n - 1, 0, 1].iter().all(|&dk| {
+                let seen = scan.ranges_m[(k + dk) % n];
+                seen.is_finite() && seen > past
+            });
+            if seen_past {
                 self.hits[i] = 0;
             }
         }
@@ -334,12 +339,32 @@ impl LocalMap {
             if !(0..w).contains(&col) || !(0..h).contains(&row) {
                 continue;
             }
-            let mm = px[(row * w + col) as usize];
-            // 0: no depth there (beyond the camera's range, or invalid): no evidence.
-            if mm != 0 && f32::from(mm) * 1e-3 > z + SEE_THROUGH_M + SEE_THROUGH_SHARE * z {
+            // The pixel and its 8 neighbours must all read past the point: a point at an
+            // object's edge, or on a surface seen at a grazing angle (a beam's underside from
+            // just below it), projects a pixel off onto what lies beyond, and that pixel
+            // alone would drop it (the falsifier found a vehicle under a beam that the
+            // descending camera had cleared so). 0: no depth there (beyond the camera's
+            // range, or invalid): no evidence.
+            let past = z + SEE_THROUGH_M + SEE_THROUGH_SHARE * z;
+            let near = (row - 1).max(0)..=(row + 1).min(h - 1);
+            let seen_past = near.into_iter().all(|rr| {
+                ((col - 1).max(0)..=(col + 1).min(w - 1)).all(|cc| {
+                    let mm = px[(rr * w + cc) as usize];
+                    mm != 0 && f32::from(mm) * 1e-3 > past
+                })
+            });
+            if seen_past {
                 self.hits[i] = 0;
             }
         }
+    }
+
+    /// Moves the map's clock to `t_ns` with the vehicle at `at_ned_m` (no sensor seen), for
+    /// tests that fly a hand-built map in time.
+    #[cfg(test)]
+    pub(crate) fn age_to(&mut self, t_ns: u64, at_ned_m: [f32; 3]) {
+        self.now_ns = self.now_ns.max(t_ns);
+        self.at_ned_m = at_ned_m;
     }
 
     /// A confirmed obstacle point at `p` (local NED), for tests that build a map by hand.
@@ -588,6 +613,55 @@ mod tests {
             .collect();
         assert!(left.is_empty(), "of {wall}: {left:?}");
         assert!(m.points().count() > 0, "the overhead ones are kept");
+    }
+
+    #[test]
+    fn a_point_at_an_edge_is_kept_while_a_neighbouring_pixel_still_sees_the_object() {
+        let cfg = MapConfig {
+            forward_stride: 1,
+            ..MapConfig::default()
+        };
+        let mut m = LocalMap::new(cfg);
+        let mut img = DepthImage {
+            width: 4,
+            height: 4,
+            fx: 2.0,
+            fy: 2.0,
+            cx: 1.5,
+            cy: 1.5,
+            ..DepthImage::default()
+        };
+        // A barrier's top edge in row 2 (rows 2 and 3 read 2 m, under the camera's axis).
+        img.depth_mm[..16].fill(5000);
+        img.depth_mm[8..16].fill(2000);
+        let st = state([0.0, 0.0, -1.0], 0.0);
+        for t in 1..3 {
+            img.header.stamp_ns = t;
+            m.observe_depth(DepthView::Forward, &img, &st);
+        }
+        // Row 2's points lie 1 m above row 3's.
+        let lowest = m.points().map(|p| p.pos_ned_m[2]).fold(f32::MIN, f32::max);
+        let edge = move |m: &LocalMap| {
+            m.points()
+                .filter(|p| p.pos_ned_m[0] < 3.0 && p.pos_ned_m[2] < lowest - 0.5)
+                .count()
+        };
+        assert!(edge(&m) > 0);
+        // The camera moved a little: row 2 now reads past (a grazing view of the edge), row 3
+        // still sees the barrier. Row 2's points, next to row 3: kept.
+        img.depth_mm[8..12].fill(5000);
+        for t in 3..8 {
+            img.header.stamp_ns = t;
+            m.observe_depth(DepthView::Forward, &img, &st);
+        }
+        assert!(edge(&m) > 0);
+        // The barrier has gone: every pixel reads 5 m, and the edge goes too.
+        img.depth_mm[..16].fill(5000);
+        for t in 8..12 {
+            img.header.stamp_ns = t;
+            m.observe_depth(DepthView::Forward, &img, &st);
+        }
+        assert_eq!(edge(&m), 0);
     }
 
     #[test]
