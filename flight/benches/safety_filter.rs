@@ -24,6 +24,7 @@ struct Latest {
     scan: Option<Box<LidarScan>>,
     fwd: Option<Box<DepthImage>>,
     down: Option<Box<DepthImage>>,
+    up: Option<Box<DepthImage>>,
 }
 
 impl SensorSink for Latest {
@@ -35,6 +36,7 @@ impl SensorSink for Latest {
         let slot = match camera {
             Camera::Forward => &mut self.fwd,
             Camera::Down => &mut self.down,
+            Camera::Up => &mut self.up,
         };
         *slot = Some(Box::new(*d));
     }
@@ -113,6 +115,7 @@ fn main() {
                     latest.scan.as_deref(),
                     latest.fwd.as_deref(),
                     latest.down.as_deref(),
+                    latest.up.as_deref(),
                 );
                 let t1 = Instant::now();
                 let out = layer.apply(cmd, &obs, None, &est);

@@ -186,8 +186,8 @@ pub struct FilterSettings {
     pub lidar_up_m: f32,
     /// Height of the depth cameras above the body origin, metres.
     pub camera_up_m: f32,
-    /// Climb only into space a sensor has seen free or the vehicle has flown (no sensor
-    /// looks up); off, a ceiling never in the forward camera's view is not known.
+    /// Climb only into space a sensor has seen free (the forward camera, the upward ranger)
+    /// or the vehicle has flown; off, a ceiling no sensor saw is not known.
     pub seen_headroom: bool,
 }
 
@@ -203,7 +203,7 @@ impl Default for FilterSettings {
             voxel_m: 0.15,
             lidar_up_m: 0.3,
             camera_up_m: 0.2,
-            seen_headroom: false,
+            seen_headroom: true,
         }
     }
 }

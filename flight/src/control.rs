@@ -63,12 +63,14 @@ pub struct Subscribers {
     scan: SensorSubscriber<LidarScan>,
     fwd: SensorSubscriber<DepthImage>,
     down: SensorSubscriber<DepthImage>,
+    up: SensorSubscriber<DepthImage>,
     pose: SensorSubscriber<SlamPose>,
     imu_wake: WakeListener,
 }
 
 impl Subscribers {
-    /// Opens the five streams of vehicle `node`, and the IMU's wake-up event.
+    /// Opens the six streams of vehicle `node` (the upward ranger's may have no publisher),
+    /// and the IMU's wake-up event.
     ///
     /// # Errors
     /// [`TransportError`] if a service cannot be opened.
@@ -78,6 +80,7 @@ impl Subscribers {
             scan: node.subscriber(Stream::Scan)?,
             fwd: node.subscriber(Stream::DepthForward)?,
             down: node.subscriber(Stream::DepthDown)?,
+            up: node.subscriber(Stream::DepthUp)?,
             pose: node.subscriber(Stream::Pose)?,
             imu_wake: node.wake_listener(Stream::Imu)?,
         })
@@ -309,6 +312,7 @@ impl ControlLoop {
             let scan = subs.scan.receive();
             let fwd = subs.fwd.receive();
             let down = subs.down.receive();
+            let up = subs.up.receive();
             let tick = Tick {
                 n: tick_n,
                 now_ns: now,
@@ -325,6 +329,7 @@ impl ControlLoop {
                 scan: scan.as_ref(),
                 fwd: fwd.as_ref(),
                 down: down.as_ref(),
+                up: up.as_ref(),
             };
             decider.decide(&tick, arrived, &mut out);
             // Logged after the setpoint is out: `flight replay` orders by arrival time, not by
@@ -348,6 +353,10 @@ impl ControlLoop {
                     self.log.log_sample(SampleRecord::DepthDown(now, d));
                 }
             }
+            // 8 x 8 zones at 15 Hz: every one.
+            if let Some(d) = up {
+                self.log.log_sample(SampleRecord::DepthUp(now, d));
+            }
             self.log.log(LogRecord::Tick {
                 n: tick.n,
                 t_ns: now,
@@ -363,6 +372,7 @@ impl ControlLoop {
             subs.fwd.stats(),
             subs.down.stats(),
             subs.pose.stats(),
+            subs.up.stats(),
         ];
         for (i, s) in all.iter().enumerate() {
             stats.rejected[i] = s.rejected;

@@ -59,6 +59,8 @@ pub struct Arrived<'a> {
     pub fwd: Option<&'a DepthImage>,
     /// Downward depth image.
     pub down: Option<&'a DepthImage>,
+    /// Upward ranger image (none on a vehicle without one).
+    pub up: Option<&'a DepthImage>,
 }
 
 /// Where a decision's results go.
@@ -222,7 +224,7 @@ impl Decider {
         let state = self.est.state();
         // Every phase: what the sensors saw during the climb is known once guiding starts.
         self.safety
-            .observe(&state, arrived.scan, arrived.fwd, arrived.down);
+            .observe(&state, arrived.scan, arrived.fwd, arrived.down, arrived.up);
         if self.decision_count.is_multiple_of(ESTIMATE_LOG_EVERY) {
             out.log(LogRecord::Estimate(now, state));
         }

@@ -399,7 +399,17 @@ impl<T: SensorPayload> Watch for Watched<T> {
                     watched.as_secs_f64()
                 )
             };
-            report.add(name, Verdict::Fail, detail);
+            // A vehicle without an upward ranger flies; the filter then climbs only into space
+            // the forward camera saw (docs/safety.md).
+            if self.stream == Stream::DepthUp && stats.rejected == 0 {
+                report.add(
+                    name,
+                    Verdict::Warn,
+                    format!("{detail} (optional: without an upward ranger a climb goes only into space the forward camera saw)"),
+                );
+            } else {
+                report.add(name, Verdict::Fail, detail);
+            }
             return;
         }
         let fresh = self.sub.freshness(monotonic_now_ns());
@@ -439,7 +449,7 @@ impl<T: SensorPayload> Watch for Watched<T> {
     }
 }
 
-/// Watches the five sensor streams of `system_id` for `watch`.
+/// Watches the sensor streams of `system_id` for `watch` (the upward ranger's is optional).
 pub fn sensors(system_id: u8, watch: Duration) -> Report {
     let mut report = Report::default();
     let node = match SensorNode::new(&format!("flight-doctor-{}", std::process::id()), system_id) {
@@ -459,6 +469,7 @@ pub fn sensors(system_id: u8, watch: Duration) -> Report {
         Watched::<DepthImage>::open(&node, Stream::DepthForward, &mut report),
         Watched::<DepthImage>::open(&node, Stream::DepthDown, &mut report),
         Watched::<SlamPose>::open(&node, Stream::Pose, &mut report),
+        Watched::<DepthImage>::open(&node, Stream::DepthUp, &mut report),
     ]
     .into_iter()
     .flatten()

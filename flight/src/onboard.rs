@@ -119,7 +119,7 @@ impl FlightSummary {
         let (p50, p99) = self.latency_ns();
         let (c50, c99) = self.compute_ns();
         format!(
-            "outcome:        {}\nguidance:       {}\ngoals reached:  {} / {}\ncollisions:     {}\nflight time:    {:.1} s\npath length:    {:.1} m\nmin clearance:  {:.2} m (scan, from the vehicle centre)\nlanded+disarmed:{}\ndecisions:      {} (emergency overrides {}, 3D filter changed {}, degraded {})\nrejected samples (imu, scan, fwd, down, pose): {:?}\nsample stamp to setpoint: median {:.1} us, p99 {:.1} us (with the SITL, stamps lag up to one 2.5 ms physics tick; see docs/benchmarks.md)\ndecision compute: median {:.1} us, p99 {:.1} us\nlog:            {} ({} records dropped)\n",
+            "outcome:        {}\nguidance:       {}\ngoals reached:  {} / {}\ncollisions:     {}\nflight time:    {:.1} s\npath length:    {:.1} m\nmin clearance:  {:.2} m (scan, from the vehicle centre)\nlanded+disarmed:{}\ndecisions:      {} (emergency overrides {}, 3D filter changed {}, degraded {})\nrejected samples (imu, scan, fwd, down, pose, up): {:?}\nsample stamp to setpoint: median {:.1} us, p99 {:.1} us (with the SITL, stamps lag up to one 2.5 ms physics tick; see docs/benchmarks.md)\ndecision compute: median {:.1} us, p99 {:.1} us\nlog:            {} ({} records dropped)\n",
             if self.success() { "SUCCESS" } else { "FAILURE" },
             self.guidance,
             self.goals.0,

@@ -345,6 +345,7 @@ enum Input {
     Scan(Box<LidarScan>),
     Fwd(Box<DepthImage>),
     Down(Box<DepthImage>),
+    Up(Box<DepthImage>),
     Tick(schema::Tick),
 }
 
@@ -367,6 +368,7 @@ struct Pending {
     scan: Option<LidarScan>,
     fwd: Option<Box<DepthImage>>,
     down: Option<Box<DepthImage>>,
+    up: Option<Box<DepthImage>>,
 }
 
 /// What a replay reads from a log, in one pass.
@@ -393,6 +395,7 @@ fn read_logged(buf: &[u8]) -> Result<Logged, ReadError> {
     // The newest calibration of each camera: it holds for every image after it.
     let mut fwd_cal: Option<foxglove::schemas::CameraCalibration> = None;
     let mut down_cal: Option<foxglove::schemas::CameraCalibration> = None;
+    let mut up_cal: Option<foxglove::schemas::CameraCalibration> = None;
     let truncated = read::for_each_message(buf, |m| {
         let t = m.log_time;
         let image = |cal: &Option<foxglove::schemas::CameraCalibration>| {
@@ -417,12 +420,17 @@ fn read_logged(buf: &[u8]) -> Result<Logged, ReadError> {
             "/loop/tick" => read::decode::<schema::Tick>(m).map(Input::Tick),
             "/depth/forward" => image(&fwd_cal).map(Input::Fwd),
             "/depth/down" => image(&down_cal).map(Input::Down),
+            "/depth/up" => image(&up_cal).map(Input::Up),
             "/depth/forward/calibration" => {
                 fwd_cal = read::decode(m);
                 None
             }
             "/depth/down/calibration" => {
                 down_cal = read::decode(m);
+                None
+            }
+            "/depth/up/calibration" => {
+                up_cal = read::decode(m);
                 None
             }
             "/mission/leg" => {
@@ -562,6 +570,7 @@ pub fn replay(path: &Path, options: &ReplayOptions) -> Result<ReplayReport, Repl
             Input::Scan(s) => arrived.scan = Some(**s),
             Input::Fwd(d) => arrived.fwd = Some(d.clone()),
             Input::Down(d) => arrived.down = Some(d.clone()),
+            Input::Up(d) => arrived.up = Some(d.clone()),
             Input::Tick(k) => {
                 report.missing_ticks += k.n.saturating_sub(last_tick + 1);
                 last_tick = k.n;
@@ -587,6 +596,9 @@ pub fn replay(path: &Path, options: &ReplayOptions) -> Result<ReplayReport, Repl
                 if let Some(d) = &a.down {
                     out.sample(SampleRecord::DepthDown(t, **d));
                 }
+                if let Some(d) = &a.up {
+                    out.sample(SampleRecord::DepthUp(t, **d));
+                }
                 out.log(LogRecord::Tick {
                     n: tick.n,
                     t_ns: tick.now_ns,
@@ -599,6 +611,7 @@ pub fn replay(path: &Path, options: &ReplayOptions) -> Result<ReplayReport, Repl
                     scan: a.scan.as_ref(),
                     fwd: a.fwd.as_deref(),
                     down: a.down.as_deref(),
+                    up: a.up.as_deref(),
                 };
                 decider.decide(&tick, view, &mut out);
             }

@@ -70,10 +70,10 @@ pub struct LoopStats {
     pub min_clearance_m: f32,
     /// Horizontal and vertical path length while guiding, metres.
     pub path_length_m: f32,
-    /// Samples rejected by validation: imu, scan, forward depth, down depth, pose.
-    pub rejected: [u64; 5],
+    /// Samples rejected by validation: imu, scan, forward depth, down depth, pose, up.
+    pub rejected: [u64; 6],
     /// Samples received: same order.
-    pub received: [u64; 5],
+    pub received: [u64; 6],
     /// Latency from IMU sample stamp to setpoint handed over, nanoseconds, per decision.
     pub latencies_ns: Vec<u64>,
     /// Compute time of each decision (observation, guidance, safety layer), nanoseconds.

@@ -16,6 +16,9 @@ pub enum Stream {
     DepthForward,
     /// Downward depth camera, 30 Hz.
     DepthDown,
+    /// Upward multizone time-of-flight ranger (an 8 x 8 depth image), 15 Hz; optional: a
+    /// vehicle without one flies on the other streams.
+    DepthUp,
     /// SLAM pose, 30 Hz.
     Pose,
 }
@@ -28,6 +31,7 @@ impl Stream {
             Stream::Scan => "scan",
             Stream::DepthForward => "depth_forward",
             Stream::DepthDown => "depth_down",
+            Stream::DepthUp => "depth_up",
             Stream::Pose => "slam_pose",
         }
     }
@@ -37,6 +41,7 @@ impl Stream {
         match self {
             Stream::Imu => Duration::from_millis(5),
             Stream::Scan => Duration::from_millis(100),
+            Stream::DepthUp => Duration::from_micros(66_667),
             Stream::DepthForward | Stream::DepthDown | Stream::Pose => {
                 Duration::from_micros(33_333)
             }

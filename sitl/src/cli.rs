@@ -35,7 +35,7 @@ pub struct SitlArgs {
     #[arg(long, value_name = "SECONDS", requires = "kill_sensors_at")]
     pub restart_sensors_after: Option<f64>,
     /// Fault injection: STREAM publishes nothing from FROM_S for FOR_S simulated seconds
-    /// (`scan:25:0.5`; streams: imu, scan, depth_forward, depth_down, slam_pose). Repeatable.
+    /// (`scan:25:0.5`; streams: imu, scan, depth_forward, depth_down, slam_pose, depth_up). Repeatable.
     #[arg(long, value_name = "STREAM:FROM_S:FOR_S")]
     pub stall: Vec<crate::faults::Stall>,
     /// Vehicles in the world: instance i + k and start pose `start` + k for vehicle k, each

@@ -7,12 +7,13 @@ use perception::samples::{DepthImage, ImuSample, LidarScan, SlamPose};
 use perception::stream::Stream;
 
 /// The streams in the order [`Gate`] keeps them.
-const STREAMS: [Stream; 5] = [
+const STREAMS: [Stream; 6] = [
     Stream::Imu,
     Stream::Scan,
     Stream::DepthForward,
     Stream::DepthDown,
     Stream::Pose,
+    Stream::DepthUp,
 ];
 
 /// One stream publishing nothing for a while.
@@ -30,7 +31,7 @@ impl std::str::FromStr for Stall {
     type Err = String;
 
     /// `STREAM:FROM:FOR`, e.g. `scan:25:0.5` (stream names as the services': imu, scan,
-    /// depth_forward, depth_down, slam_pose).
+    /// depth_forward, depth_down, slam_pose, depth_up).
     fn from_str(s: &str) -> Result<Self, Self::Err> {
         let mut parts = s.split(':');
         let (Some(name), Some(from), Some(dur), None) =
@@ -81,7 +82,7 @@ impl SensorFaults {
     }
 
     /// Which streams are stalled at `t_s`, in [`Gate`]'s order.
-    pub fn stalled(&self, t_s: f64) -> [bool; 5] {
+    pub fn stalled(&self, t_s: f64) -> [bool; 6] {
         STREAMS.map(|k| {
             self.stalls
                 .iter()
@@ -95,7 +96,7 @@ pub(crate) struct Gate<'a, S> {
     /// Where samples go; None while the publishers are dead.
     pub inner: Option<&'a mut S>,
     /// Stalled streams, in [`STREAMS`] order.
-    pub blocked: [bool; 5],
+    pub blocked: [bool; 6],
 }
 
 impl<S: SensorSink> Gate<'_, S> {
@@ -124,6 +125,7 @@ impl<S: SensorSink> SensorSink for Gate<'_, S> {
         let k = match camera {
             Camera::Forward => Stream::DepthForward,
             Camera::Down => Stream::DepthDown,
+            Camera::Up => Stream::DepthUp,
         };
         if let Some(o) = self.open(k) {
             o.depth(camera, s);
@@ -148,9 +150,9 @@ mod tests {
             stalls: vec![s],
             ..Default::default()
         };
-        assert_eq!(f.stalled(24.9), [false; 5]);
-        assert_eq!(f.stalled(25.2), [false, true, false, false, false]);
-        assert_eq!(f.stalled(25.5), [false; 5]);
+        assert_eq!(f.stalled(24.9), [false; 6]);
+        assert_eq!(f.stalled(25.2), [false, true, false, false, false, false]);
+        assert_eq!(f.stalled(25.5), [false; 6]);
         for bad in ["scan:25", "lidar:1:1", "imu:-1:1", "imu:1:nan", "imu:1:1:1"] {
             assert!(bad.parse::<Stall>().is_err(), "{bad}");
         }

@@ -281,6 +281,7 @@ pub(crate) struct IceoryxSink {
     scan: SensorPublisher<LidarScan>,
     fwd: SensorPublisher<DepthImage>,
     down: SensorPublisher<DepthImage>,
+    up: SensorPublisher<DepthImage>,
     pose: SensorPublisher<SlamPose>,
     failures: u64,
 }
@@ -293,6 +294,7 @@ impl IceoryxSink {
             scan: node.publisher(Stream::Scan)?,
             fwd: node.publisher(Stream::DepthForward)?,
             down: node.publisher(Stream::DepthDown)?,
+            up: node.publisher(Stream::DepthUp)?,
             pose: node.publisher(Stream::Pose)?,
             _node: node,
             failures: 0,
@@ -311,6 +313,7 @@ impl SensorSink for IceoryxSink {
         let p = match camera {
             Camera::Forward => &mut self.fwd,
             Camera::Down => &mut self.down,
+            Camera::Up => &mut self.up,
         };
         self.failures += u64::from(p.publish(s).is_err());
     }

@@ -82,6 +82,8 @@ pub struct SensorConfig {
     pub depth_forward: CameraConfig,
     /// Downward camera.
     pub depth_down: CameraConfig,
+    /// Upward ranger (None: the vehicle has none, and nothing is published).
+    pub depth_up: Option<CameraConfig>,
     /// Depth noise coefficient: sigma = k * d^2, metres.
     pub depth_noise_per_m2: f64,
     /// Fraction of pixels reported invalid (0).
@@ -128,6 +130,15 @@ impl Default for SensorConfig {
                 rate_hz: 30.0,
                 outlier_fraction: 0.02,
             },
+            depth_up: Some(CameraConfig {
+                width: 8,
+                height: 8,
+                hfov_deg: 45.0,
+                vfov_deg: 45.0,
+                max_range_m: 4.0,
+                rate_hz: 15.0,
+                outlier_fraction: 0.0,
+            }),
             depth_noise_per_m2: 0.002,
             depth_invalid: 0.01,
             slam_rate_hz: 30.0,
@@ -145,6 +156,9 @@ pub enum Camera {
     Forward,
     /// Looking straight down.
     Down,
+    /// Looking straight up: a multizone time-of-flight ranger (8 x 8 zones over 45 degrees,
+    /// as the VL53L5CX), since no camera sees a ceiling or a slab overhead.
+    Up,
 }
 
 /// What the sensors see at one instant: the world and the vehicle's true state, whether it
@@ -209,6 +223,7 @@ pub struct SensorSuite {
     scan_s: Schedule,
     fwd_s: Schedule,
     down_s: Schedule,
+    up_s: Schedule,
     slam_s: Schedule,
     drift: SlamDrift,
     enabled: bool,
@@ -237,6 +252,7 @@ impl SensorSuite {
             scan_s: Schedule::new(config.scan_rate_hz),
             fwd_s: Schedule::new(config.depth_forward.rate_hz),
             down_s: Schedule::new(config.depth_down.rate_hz),
+            up_s: Schedule::new(config.depth_up.as_ref().map_or(0.0, |c| c.rate_hz)),
             slam_s: Schedule::new(config.slam_rate_hz),
             rng,
             epoch_ns,
@@ -299,6 +315,10 @@ impl SensorSuite {
         if self.down_s.due(now) {
             self.fill_image(sim, header, Camera::Down);
             sink.depth(Camera::Down, &self.image);
+        }
+        if self.config.depth_up.is_some() && self.up_s.due(now) {
+            self.fill_image(sim, header, Camera::Up);
+            sink.depth(Camera::Up, &self.image);
         }
     }
 
@@ -381,6 +401,10 @@ impl SensorSuite {
         let cam = match camera {
             Camera::Forward => self.config.depth_forward.clone(),
             Camera::Down => self.config.depth_down.clone(),
+            Camera::Up => match &self.config.depth_up {
+                Some(c) => c.clone(),
+                None => return,
+            },
         };
         let (w, h) = (cam.width.max(1), cam.height.max(1));
         let (w, h) = if (w as usize) * (h as usize) > DEPTH_MAX_PIXELS {
@@ -413,6 +437,8 @@ impl SensorSuite {
                     Camera::Forward => fwd + right * xc + down * yc,
                     // Looking down: image right is body right, image down is body backward.
                     Camera::Down => down + right * xc - fwd * yc,
+                    // Looking up: image right is body right, image down is body forward.
+                    Camera::Up => -down + right * xc + fwd * yc,
                 };
                 let depth = raycast(sim.world, &origin, &dir);
                 let noisy = depth
@@ -445,10 +471,12 @@ pub struct LatestSamples {
     pub depth_forward: Option<Box<DepthImage>>,
     /// Latest downward depth image.
     pub depth_down: Option<Box<DepthImage>>,
+    /// Latest upward ranger image.
+    pub depth_up: Option<Box<DepthImage>>,
     /// Latest SLAM pose.
     pub pose: Option<SlamPose>,
-    /// Samples received per stream: imu, scan, forward, down, pose.
-    pub counts: [u64; 5],
+    /// Samples received per stream: imu, scan, forward, down, pose, up.
+    pub counts: [u64; 6],
 }
 
 impl SensorSink for LatestSamples {
@@ -467,6 +495,7 @@ impl SensorSink for LatestSamples {
         let (slot, i) = match camera {
             Camera::Forward => (&mut self.depth_forward, 2),
             Camera::Down => (&mut self.depth_down, 3),
+            Camera::Up => (&mut self.depth_up, 5),
         };
         match slot {
             Some(b) => **b = *s,

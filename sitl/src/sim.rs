@@ -209,6 +209,28 @@ mod sensor_tests {
     use world::World;
 
     #[test]
+    fn the_upward_ranger_sees_a_ceiling_and_nothing_else_does_overhead() {
+        let mut world = World::default_arena();
+        world.ceiling_height_m = Some(2.5);
+        let mut sim = Sim::new(world, SimConfig::default()).expect("sim");
+        let mut suite = SensorSuite::new(SensorConfig::default(), 0);
+        let mut sink = LatestSamples::default();
+        for _ in 0..(0.2 / sim.dt_s()).round() as usize {
+            sim.step();
+            suite.poll(&sim.scene(), &mut sink);
+        }
+        // On the ground, the ranger 0.2 m up: the ceiling 2.3 m above it along its axis,
+        // farther along the slanted zones (at most 1 / cos 22.5 deg more).
+        let up = sink.depth_up.expect("up");
+        let valid: Vec<u16> = up.pixels().iter().copied().filter(|&mm| mm != 0).collect();
+        assert!(valid.len() >= 60, "{valid:?}");
+        assert!(
+            valid.iter().all(|&mm| (2200..=2550).contains(&mm)),
+            "{valid:?}"
+        );
+    }
+
+    #[test]
     fn rates_and_validity_in_lockstep() {
         let mut sim = Sim::new(World::default_arena(), SimConfig::default()).expect("sim");
         let mut suite = SensorSuite::new(SensorConfig::default(), 0);
@@ -217,7 +239,8 @@ mod sensor_tests {
             sim.step();
             suite.poll(&sim.scene(), &mut sink);
         }
-        let [imu, scan, fwd, down, pose] = sink.counts;
+        let [imu, scan, fwd, down, pose, up] = sink.counts;
+        assert!((29..=31).contains(&up), "up {up}");
         assert!((395..=405).contains(&imu), "imu {imu}");
         assert!((19..=21).contains(&scan), "scan {scan}");
         assert!(
@@ -239,6 +262,10 @@ mod sensor_tests {
         // On the ground the downward camera (0.2 m up) sees the floor 0.2 m away.
         let centre = down.depth_mm[(12 * 32 + 16) as usize];
         assert!(centre == 0 || (150..=250).contains(&centre), "{centre}");
+        // Open above: no zone of the upward ranger has a return within its 4 m.
+        let up = sink.depth_up.expect("up");
+        assert_eq!(up.validate(), Ok(()));
+        assert!(up.pixels().iter().filter(|&&mm| mm != 0).count() <= 2);
         let imu = sink.imu.expect("imu");
         assert!((imu.accel_body_m_s2[2] + 9.81).abs() < 0.3);
         assert_eq!(sink.pose.expect("pose").validate(), Ok(()));

@@ -24,6 +24,7 @@ EXPECTED = {
     "/depth/forward": "foxglove.RawImage",
     "/depth/forward/calibration": "foxglove.CameraCalibration",
     "/depth/down": "foxglove.RawImage",
+    "/depth/up": "foxglove.RawImage",
     "/slam/pose": "foxglove.PoseInFrame",
     "/tf": "foxglove.FrameTransform",
     "/imu": "imu.Imu",

@@ -408,6 +408,7 @@ impl TrainEnv {
             l.scan.as_deref(),
             l.depth_forward.as_deref(),
             l.depth_down.as_deref(),
+            l.depth_up.as_deref(),
         );
         let (sp, iv) = self.safety.apply(action, &before, spread, &est);
         let sp = VelocitySetpoint {

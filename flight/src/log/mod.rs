@@ -140,6 +140,8 @@ pub enum SampleRecord {
     DepthForward(u64, DepthImage),
     /// A downward depth image, with its arrival time.
     DepthDown(u64, DepthImage),
+    /// An image of the upward ranger, with its arrival time.
+    DepthUp(u64, DepthImage),
     /// The team-mates' states the decision at `tick` took (a fixed array: the loop does not
     /// allocate; on the samples' queue, as large as it is), the first `count` current.
     TeamMates {
@@ -230,7 +232,7 @@ impl SetpointRecord {
 }
 
 /// Topics and their schema names, as a reader finds them.
-pub const TOPICS: [(&str, &str); 25] = [
+pub const TOPICS: [(&str, &str); 27] = [
     ("/imu", "imu.Imu"),
     ("/scan", "foxglove.LaserScan"),
     ("/sensors/scan", "scansample.ScanSample"),
@@ -238,6 +240,8 @@ pub const TOPICS: [(&str, &str); 25] = [
     ("/depth/forward/calibration", "foxglove.CameraCalibration"),
     ("/depth/down", "foxglove.RawImage"),
     ("/depth/down/calibration", "foxglove.CameraCalibration"),
+    ("/depth/up", "foxglove.RawImage"),
+    ("/depth/up/calibration", "foxglove.CameraCalibration"),
     ("/slam/pose", "foxglove.PoseInFrame"),
     ("/sensors/pose", "posesample.PoseSample"),
     ("/estimate", "estimate.Estimate"),
@@ -487,6 +491,9 @@ struct Channels {
     down: Channel<RawImage>,
     down_cal: Channel<CameraCalibration>,
     down_cal_last: Option<Vec<f64>>,
+    up: Channel<RawImage>,
+    up_cal: Channel<CameraCalibration>,
+    up_cal_last: Option<Vec<f64>>,
     pose: Channel<PoseInFrame>,
     pose_raw: Channel<schema::PoseSample>,
     estimate: Channel<schema::Estimate>,
@@ -522,6 +529,9 @@ impl Channels {
             down: ch(ctx, "/depth/down"),
             down_cal: ch(ctx, "/depth/down/calibration"),
             down_cal_last: None,
+            up: ch(ctx, "/depth/up"),
+            up_cal: ch(ctx, "/depth/up/calibration"),
+            up_cal_last: None,
             pose: ch(ctx, "/slam/pose"),
             pose_raw: ch(ctx, "/sensors/pose"),
             estimate: ch(ctx, "/estimate"),
@@ -615,6 +625,14 @@ impl Channels {
                     self.down_cal_last = Some(cal.k);
                 }
                 self.down.log_with_time(&img, *t);
+            }
+            SampleRecord::DepthUp(t, d) => {
+                let (img, cal) = depth_image(d, "ranger_up");
+                if self.up_cal_last.as_ref() != Some(&cal.k) {
+                    self.up_cal.log_with_time(&cal, *t);
+                    self.up_cal_last = Some(cal.k);
+                }
+                self.up.log_with_time(&img, *t);
             }
         }
     }

@@ -41,6 +41,7 @@ pub struct Headroom {
     /// The cell each slot stands for (packed), so that one that rolled off reads as unknown.
     tag: Box<[u64]>,
     last_fwd_ns: u64,
+    last_up_ns: u64,
 }
 
 impl Headroom {
@@ -52,6 +53,7 @@ impl Headroom {
             top_up_m: vec![UNKNOWN_UP_M; SIDE * SIDE].into_boxed_slice(),
             tag: vec![u64::MAX; SIDE * SIDE].into_boxed_slice(),
             last_fwd_ns: 0,
+            last_up_ns: 0,
         }
     }
 
@@ -60,6 +62,7 @@ impl Headroom {
         self.top_up_m.fill(UNKNOWN_UP_M);
         self.tag.fill(u64::MAX);
         self.last_fwd_ns = 0;
+        self.last_up_ns = 0;
     }
 
     /// The cell index of a horizontal position (north, east).
@@ -205,6 +208,79 @@ impl Headroom {
                 done_m = done_m.max(reach);
                 if reach >= self.range_m {
                     break;
+                }
+            }
+        }
+    }
+
+    /// Takes an image of the upward ranger seen from `state`, the ranger `sensor_up_m` above
+    /// the body origin (each sample once). Each zone's ray marks the cells it passes over as
+    /// free up to its height there (the height a step nearer, as the forward rays), up to its
+    /// return less a gap; a zone without a return sees to the range only where its four
+    /// neighbours have none either, otherwise as far as the nearest of them.
+    pub fn observe_up(&mut self, img: &DepthImage, state: &EstState, sensor_up_m: f32) {
+        // Depth steps: at most half a cell across, at most 0.1 m up.
+        const STEP_CELLS: f32 = 0.5;
+        const MAX_STEP_M: f32 = 0.1;
+        let t = img.header.stamp_ns;
+        if t <= self.last_up_ns || !pose_ok(state) {
+            return;
+        }
+        self.last_up_ns = t;
+        let (w, h) = (img.width as usize, img.height as usize);
+        if img.validate().is_err() || w == 0 || h == 0 {
+            return;
+        }
+        let px = img.pixels();
+        let depth_m = |row: usize, col: usize| {
+            let mm = px[row * w + col];
+            let z = f32::from(mm) * 1e-3;
+            (mm != 0 && z >= DEPTH_MIN_M).then_some(z)
+        };
+        let [pn, pe, pd] = state.pos_ned_m;
+        let (sy, cy) = state.yaw_rad.sin_cos();
+        let sensor_up = -pd + sensor_up_m;
+        for row in 0..h {
+            for col in 0..w {
+                let reach = match depth_m(row, col) {
+                    Some(z) => z - RETURN_GAP_M,
+                    None => {
+                        let near = [
+                            (row.wrapping_sub(1), col),
+                            (row + 1, col),
+                            (row, col.wrapping_sub(1)),
+                            (row, col + 1),
+                        ]
+                        .into_iter()
+                        .filter(|&(r, c)| r < h && c < w)
+                        .filter_map(|(r, c)| depth_m(r, c))
+                        .fold(f32::INFINITY, f32::min);
+                        if near.is_finite() {
+                            near - RETURN_GAP_M
+                        } else {
+                            self.range_m
+                        }
+                    }
+                }
+                .min(self.range_m);
+                // Per metre of depth (up): image right is body right, image down is body
+                // forward.
+                let (f, r) = (
+                    (row as f32 - img.cy) / img.fy,
+                    (col as f32 - img.cx) / img.fx,
+                );
+                let (dn, de) = (cy * f - sy * r, sy * f + cy * r);
+                let across = (dn * dn + de * de).sqrt();
+                let step = if across > 1e-6 {
+                    (STEP_CELLS * self.cell_m / across).min(MAX_STEP_M)
+                } else {
+                    MAX_STEP_M
+                };
+                let mut z = step;
+                while z <= reach {
+                    let (i, j) = self.cell(pn + dn * z, pe + de * z);
+                    self.raise(i, j, sensor_up + z - step);
+                    z += step;
                 }
             }
         }

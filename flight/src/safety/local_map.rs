@@ -94,6 +94,9 @@ pub enum DepthView {
     Forward,
     /// Straight down; image right is body right, image down is body backward.
     Down,
+    /// Straight up (the upward ranger); image right is body right, image down is body
+    /// forward.
+    Up,
 }
 
 /// The obstacle points around the vehicle, local NED.
@@ -117,8 +120,9 @@ pub struct LocalMap {
     last_scan_ns: u64,
     last_fwd_ns: u64,
     last_down_ns: u64,
+    last_up_ns: u64,
     /// Where the next clearing pass starts, per sensor (scan, forward, down).
-    clear_from: [usize; 3],
+    clear_from: [usize; 4],
 }
 
 /// A point of the map, as [`LocalMap::points`] yields it.
@@ -147,7 +151,8 @@ impl LocalMap {
             last_scan_ns: 0,
             last_fwd_ns: 0,
             last_down_ns: 0,
-            clear_from: [0; 3],
+            last_up_ns: 0,
+            clear_from: [0; 4],
         }
     }
 
@@ -165,6 +170,7 @@ impl LocalMap {
         self.last_scan_ns = 0;
         self.last_fwd_ns = 0;
         self.last_down_ns = 0;
+        self.last_up_ns = 0;
     }
 
     /// Points held (obstacles or not yet confirmed).
@@ -214,6 +220,7 @@ impl LocalMap {
         let last = match view {
             DepthView::Forward => &mut self.last_fwd_ns,
             DepthView::Down => &mut self.last_down_ns,
+            DepthView::Up => &mut self.last_up_ns,
         };
         if t <= *last || !pose_ok(state) {
             return;
@@ -230,6 +237,8 @@ impl LocalMap {
         let stride = match view {
             DepthView::Forward => self.config.forward_stride,
             DepthView::Down => self.config.down_stride,
+            // A handful of zones: every one.
+            DepthView::Up => 1,
         }
         .max(1) as usize;
         let (sy, cy) = state.yaw_rad.sin_cos();
@@ -248,6 +257,7 @@ impl LocalMap {
                 let (f, r, dn) = match view {
                     DepthView::Forward => (z, xc * z, yc * z),
                     DepthView::Down => (-yc * z, xc * z, z),
+                    DepthView::Up => (yc * z, xc * z, -z),
                 };
                 self.insert([pn + cy * f - sy * r, pe + sy * f + cy * r, cam_d + dn], t);
             }
@@ -308,6 +318,7 @@ impl LocalMap {
         let which = match view {
             DepthView::Forward => 1,
             DepthView::Down => 2,
+            DepthView::Up => 3,
         };
         for i in self.clear_slice(which) {
             if self.hits[i] == 0 {
@@ -327,11 +338,13 @@ impl LocalMap {
             let (z, x, y) = match view {
                 DepthView::Forward => (f, r, rel[2]),
                 DepthView::Down => (rel[2], r, -f),
+                DepthView::Up => (-rel[2], r, f),
             };
-            // Nothing clears what hangs over the vehicle: no sensor looks up, and a ceiling
-            // seen at a grazing angle reads farther a pixel away, which would pass for
-            // seeing through it.
-            if z < DEPTH_MIN_M || rel[2] < -OVERHEAD_M {
+            // No camera clears what hangs over the vehicle: a ceiling seen at a grazing angle
+            // reads farther a pixel away, which would pass for seeing through it. The upward
+            // ranger looks at it squarely.
+            let overhead = view != DepthView::Up && rel[2] < -OVERHEAD_M;
+            if z < DEPTH_MIN_M || overhead {
                 continue;
             }
             let col = (img.cx + img.fx * x / z).round() as i64;

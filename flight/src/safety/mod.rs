@@ -147,6 +147,7 @@ impl SafetyLayer {
         scan: Option<&LidarScan>,
         forward: Option<&DepthImage>,
         down: Option<&DepthImage>,
+        up: Option<&DepthImage>,
     ) {
         if let Some(s) = scan {
             self.map.observe_scan(s, state);
@@ -160,6 +161,11 @@ impl SafetyLayer {
         self.headroom.sweep(state, fs.centre_up_m, fs.radius_m);
         if let Some(d) = down {
             self.map.observe_depth(DepthView::Down, d, state);
+        }
+        // The upward ranger sits at the camera's height (sitl::sensors mounts both there).
+        if let Some(d) = up {
+            self.map.observe_depth(DepthView::Up, d, state);
+            self.headroom.observe_up(d, state, fs.camera_up_m);
         }
     }
 
@@ -486,7 +492,7 @@ mod tests {
                 ..layer().config
             },
         );
-        l.observe(&moving(0.0, 0.0), None, None, None);
+        l.observe(&moving(0.0, 0.0), None, None, None, None);
         let (sp, iv) = l.apply(up, &o, None, &moving(0.0, 0.0));
         assert!(iv.filtered);
         assert!(sp.vel_body_frd_m_s()[2].abs() < 1e-3, "{sp:?}");
@@ -494,7 +500,7 @@ mod tests {
         let (sp, _) = l.climb(&moving(0.0, 0.0), [0.0, 0.0], 3.0, &o);
         assert!(sp.vel_body_frd_m_s()[2] < -0.29, "{sp:?}");
         // Seen from behind, the space over the vehicle is open: the climb is free.
-        l.observe(&from_behind(), None, Some(&open_view()), None);
+        l.observe(&from_behind(), None, Some(&open_view()), None, None);
         let (sp, _) = l.apply(up, &o, None, &moving(0.0, 0.0));
         assert!(sp.vel_body_frd_m_s()[2] < -0.29, "{sp:?}");
         // Off in the settings: the map's points alone bound the climb.
@@ -510,6 +516,76 @@ mod tests {
         );
         let (sp, _) = off.apply(up, &o, None, &moving(0.0, 0.0));
         assert!(sp.vel_body_frd_m_s()[2] < -0.29, "{sp:?}");
+    }
+
+    /// An image of the upward ranger (8 x 8 zones over 45 degrees) reading `mm` in every
+    /// zone (0: no return within its range), stamped `stamp_ns`.
+    fn ranger(mm: u16, stamp_ns: u64) -> DepthImage {
+        let f = 4.0 / 22.5f32.to_radians().tan();
+        let mut img = DepthImage {
+            header: perception::samples::SampleHeader { stamp_ns, seq: 0 },
+            width: 8,
+            height: 8,
+            fx: f,
+            fy: f,
+            cx: 3.5,
+            cy: 3.5,
+            ..DepthImage::default()
+        };
+        img.depth_mm[..64].fill(mm);
+        img
+    }
+
+    #[test]
+    fn the_upward_ranger_opens_a_climb_in_place_and_stops_one_under_a_ceiling() {
+        let o = far_goal();
+        let up = Action {
+            vx: 0.0,
+            yaw_rate: 0.0,
+            vz_up: 1.0,
+        };
+        let layer_with_rule = || {
+            SafetyLayer::new(
+                layer().limits,
+                SafetyConfig {
+                    filter: crate::config::FilterSettings {
+                        seen_headroom: true,
+                        ..Default::default()
+                    },
+                    ..layer().config
+                },
+            )
+        };
+        // Nothing overhead within the ranger's 4 m: the climb in place is free.
+        let mut l = layer_with_rule();
+        l.observe(&moving(0.0, 0.0), None, None, None, Some(&ranger(0, 1)));
+        let (sp, _) = l.apply(up, &o, None, &moving(0.0, 0.0));
+        assert!(sp.vel_body_frd_m_s()[2] < -0.29, "{sp:?}");
+        // A ceiling 0.75 m above the ranger (0.2 m above the feet, under a sphere whose top
+        // is 0.8 m up): 0.15 m to the sphere's top, the margin: no climb.
+        let mut l = layer_with_rule();
+        for t in 1..4 {
+            l.observe(&moving(0.0, 0.0), None, None, None, Some(&ranger(750, t)));
+        }
+        let (sp, iv) = l.apply(up, &o, None, &moving(0.0, 0.0));
+        assert!(iv.filtered);
+        assert!(sp.vel_body_frd_m_s()[2] > -0.05, "{sp:?}");
+        // Without the seen-headroom rule the ceiling's points stop it as well.
+        let mut off = SafetyLayer::new(
+            layer().limits,
+            SafetyConfig {
+                filter: crate::config::FilterSettings {
+                    seen_headroom: false,
+                    ..Default::default()
+                },
+                ..layer().config
+            },
+        );
+        for t in 1..4 {
+            off.observe(&moving(0.0, 0.0), None, None, None, Some(&ranger(750, t)));
+        }
+        let (sp, _) = off.apply(up, &o, None, &moving(0.0, 0.0));
+        assert!(sp.vel_body_frd_m_s()[2] > -0.05, "{sp:?}");
     }
 
     fn far_goal() -> Observation {
@@ -650,7 +726,7 @@ mod tests {
         assert_eq!(sp.vel_body_frd_m_s()[2], 0.0);
         // The camera saw open space ahead from 2.5 m behind: the climb is the limit's alone.
         let mut l = layer();
-        l.observe(&from_behind(), None, Some(&open_view()), None);
+        l.observe(&from_behind(), None, Some(&open_view()), None, None);
         let (sp, _) = l.apply(
             Action {
                 vx: 0.0,
