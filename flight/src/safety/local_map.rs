@@ -36,10 +36,12 @@ const SEE_THROUGH_SHARE: f32 = 0.1;
 /// beside it (at 0.5 m, the falsifier found a vehicle backing into a shelf 0.45 m above its
 /// camera).
 const OVERHEAD_M: f32 = 0.2;
-/// The scan clears only points this close to its plane, metres: its beam is thin, and a
-/// shelf's edge 0.14 m under the plane was dropped by the scan passing over it (found by the
-/// falsifier with a voxel's width, 0.15 m, as the band).
-const SCAN_BAND_M: f32 = 0.05;
+/// The scan clears only points this close to its plane (the pose's noise), metres: its beam
+/// is thin and proves free only the space along it. With a voxel's width, 0.15 m, as the band,
+/// the scan passing over a shelf dropped its edge 0.14 m under the plane; with 2-5 cm it
+/// dropped the top of a shelf 2 cm under it, and the vehicle later drifted back into the
+/// shelf (both found by the falsifier).
+const SCAN_BAND_M: f32 = 0.01;
 /// Each sample clears this share of the map (the next share with the next sample): a point
 /// seen through is dropped within four samples of the sensor, at a quarter of the cost.
 const CLEAR_SHARE: usize = CAPACITY / 4;
@@ -56,7 +58,10 @@ pub struct MapConfig {
     pub hold_s: f32,
     /// Points this close to the vehicle are kept until a sensor sees through them, metres.
     pub keep_m: f32,
-    /// Sensors clear points up to this far from them, metres.
+    /// Sensors take in and clear points up to this far from them, metres. Farther returns
+    /// lie beyond any bound the filter draws (about 3 m at full speed) and would only turn
+    /// the ring over faster: a camera's 6 m of floor and walls pushed out the points of a
+    /// shelf 2 m behind the vehicle, which then drifted back into it.
     pub clear_range_m: f32,
     /// Hits before a voxel counts as an obstacle.
     pub min_hits: u8,
@@ -204,7 +209,9 @@ impl LocalMap {
         self.clear_by_scan(scan, n, [pn, pe, d], state.yaw_rad);
         for (i, &r) in scan.ranges_m[..n].iter().enumerate() {
             // No return reads the longest range; below the shortest is the sensor's own.
-            if !(r.is_finite() && r > scan.range_min_m && r < scan.range_max_m) {
+            if !(r.is_finite() && r > scan.range_min_m && r < scan.range_max_m)
+                || r > self.config.clear_range_m
+            {
                 continue;
             }
             let a = state.yaw_rad + scan.angle_min_rad + i as f32 * scan.angle_increment_rad;
@@ -244,15 +251,36 @@ impl LocalMap {
         let (sy, cy) = state.yaw_rad.sin_cos();
         let [pn, pe, pd] = state.pos_ned_m;
         let cam_d = pd - self.config.camera_up_m;
-        for row in (stride / 2..h).step_by(stride) {
-            let yc = (row as f32 - img.cy) / img.fy;
-            for col in (stride / 2..w).step_by(stride) {
-                let mm = px[row * w + col];
+        // One point per block of stride x stride pixels. Forward: the block's nearest return,
+        // so that a thin shelf seen edge-on (a row or two of pixels) is in the map whichever
+        // rows it falls on (a fixed pixel per block missed one 10 cm thick at the camera's
+        // height, and the vehicle later drifted back into it). Down: the block's centre
+        // pixel, since the nearest of a block would pick the downward camera's speckle.
+        let nearest = view == DepthView::Forward;
+        let valid = |i: usize| {
+            let mm = px[i];
+            (mm != 0 && f32::from(mm) * 1e-3 >= DEPTH_MIN_M).then_some(mm)
+        };
+        for row0 in (0..h).step_by(stride) {
+            for col0 in (0..w).step_by(stride) {
+                let pick = if nearest {
+                    (row0..(row0 + stride).min(h))
+                        .flat_map(|r| (col0..(col0 + stride).min(w)).map(move |c| (r, c)))
+                        .filter_map(|(r, c)| valid(r * w + c).map(|mm| (mm, r, c)))
+                        .min()
+                } else {
+                    let (r, c) = (row0 + stride / 2, col0 + stride / 2);
+                    (r < h && c < w)
+                        .then(|| valid(r * w + c).map(|mm| (mm, r, c)))
+                        .flatten()
+                };
+                let Some((mm, row, col)) = pick else { continue };
                 let z = f32::from(mm) * 1e-3;
-                if mm == 0 || z < DEPTH_MIN_M {
+                if z > self.config.clear_range_m {
                     continue;
                 }
                 let xc = (col as f32 - img.cx) / img.fx;
+                let yc = (row as f32 - img.cy) / img.fy;
                 // Body frame (forward, right, down) of the point.
                 let (f, r, dn) = match view {
                     DepthView::Forward => (z, xc * z, yc * z),
@@ -570,6 +598,50 @@ mod tests {
         m.observe_scan(&scan(3, &[(0, 3.0)]), &st);
         let near: Vec<_> = m.near([0.0, 0.0, -1.3], 1.5).collect();
         assert!(near.is_empty(), "{near:?}");
+    }
+
+    #[test]
+    fn the_scan_keeps_a_surface_it_passes_just_over() {
+        let mut m = LocalMap::new(MapConfig::default());
+        // The plane is 0.3 m above the feet: 1.3 m up. A shelf's top 2 cm under it, 1 m ahead.
+        let top = [1.0, 0.0, -1.28];
+        m.insert_confirmed(top, 1);
+        let st = state([0.0, 0.0, -1.0], 0.0);
+        // Every ray returns from nothing (12 m): the one over the shelf passes 2 cm above it.
+        for t in 2..6 {
+            m.observe_scan(&scan(t, &[]), &st);
+        }
+        assert_eq!(m.near(top, 0.05).count(), 1);
+    }
+
+    #[test]
+    fn a_thin_shelf_seen_edge_on_is_in_the_map_whichever_row_it_falls_on() {
+        let cfg = MapConfig::default();
+        assert_eq!(cfg.forward_stride, 4);
+        let mut img = DepthImage {
+            width: 8,
+            height: 8,
+            fx: 4.0,
+            fy: 4.0,
+            cx: 3.5,
+            cy: 3.5,
+            ..DepthImage::default()
+        };
+        // Beyond the map's range but row 1, a shelf's edge 2 m ahead.
+        img.depth_mm[..64].fill(6000);
+        img.depth_mm[8..16].fill(2000);
+        let st = state([0.0, 0.0, -1.0], 0.0);
+        let mut m = LocalMap::new(cfg);
+        for t in 1..3 {
+            img.header.stamp_ns = t;
+            m.observe_depth(DepthView::Forward, &img, &st);
+        }
+        let p: Vec<_> = m.points().collect();
+        assert!(!p.is_empty());
+        assert!(
+            p.iter().all(|p| (p.pos_ned_m[0] - 2.0).abs() < 1e-3),
+            "{p:?}"
+        );
     }
 
     #[test]
