@@ -4,9 +4,12 @@
 //! difference smoothed by a first-order filter. Altitude is not SLAM's (it drifts in corridors,
 //! REFERENCE.md section 6): it is the [`AltitudeFilter`]'s floor offset plus height above the
 //! floor, from downward depth and IMU. SLAM z only seeds the floor offset at the first depth
-//! reading, and stands in while no depth reading is recent.
+//! reading, and stands in while no depth reading is recent: then the altitude follows SLAM
+//! z's changes from where the fused altitude left it, not SLAM z itself (which would jump by
+//! its drift, half a metre and more in a corridor). A depth image whose regions disagree by
+//! more than [`EDGE_SPREAD_M`] (an edge under the camera) is not a reading of the floor.
 
-use crate::altitude::{downward_altimetry, AltitudeConfig, AltitudeFilter};
+use crate::altitude::{AltitudeConfig, AltitudeFilter, FloorRegions};
 use perception::samples::{DepthImage, ImuSample, SlamPose};
 use policy::obs::EstState;
 
@@ -16,6 +19,12 @@ const VEL_ALPHA: f32 = 0.3;
 const SEED_READINGS: u32 = 30;
 /// Standard gravity, m/s^2.
 const GRAVITY_M_S2: f32 = 9.81;
+/// Region medians of a downward image further apart than this are an edge under the camera
+/// (a shelf's or a platform's), not a floor, metres (the safety layer's ledge test uses the
+/// same spread). Hovering at a shelf's edge, the readings walked between its top and the
+/// floor, each step small enough to pass for a climb, and the altitude fell 0.9 m below
+/// the truth in a second: the filter then climbed the vehicle into the ceiling.
+pub const EDGE_SPREAD_M: f32 = 0.3;
 
 /// Where the altitude of the estimate comes from.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -67,6 +76,9 @@ pub struct Estimator {
     last_depth_ns: u64,
     /// Sum and count of `SLAM altitude - height above floor` over the first readings.
     floor_seed: (f32, u32),
+    /// Fused altitude less SLAM's at the last depth reading, metres: what carries the
+    /// altitude on SLAM's changes while depth is stale.
+    slam_offset_up_m: f32,
 }
 
 impl Default for Estimator {
@@ -87,6 +99,7 @@ impl Estimator {
             last_imu_ns: None,
             last_depth_ns: 0,
             floor_seed: (0.0, 0),
+            slam_offset_up_m: 0.0,
         }
     }
 
@@ -118,13 +131,17 @@ impl Estimator {
     }
 
     /// Takes a downward depth image: height below the camera by the five-region median
-    /// ([`downward_altimetry`]), fused into the altitude; frames without enough valid pixels
+    /// ([`crate::altitude::downward_altimetry`]), fused into the altitude; frames without enough valid pixels
     /// are skipped. The floor offset is seeded from SLAM z, averaged over the first second of
     /// readings (SLAM has not drifted yet where it started).
     pub fn on_down_depth(&mut self, d: &DepthImage) {
-        let Some(h_cam) = downward_altimetry(d) else {
+        let Some(regions) = FloorRegions::of(d) else {
             return;
         };
+        if regions.spread_m() > EDGE_SPREAD_M {
+            return;
+        }
+        let h_cam = regions.height_m();
         let h = (h_cam - self.config.camera_mount_up_m).max(0.0);
         let t = d.header.stamp_ns;
         let Some(p) = &self.last_pose else {
@@ -140,7 +157,14 @@ impl Estimator {
             f.reseed_floor(self.floor_seed.0 / self.floor_seed.1 as f32);
         }
         f.on_height(t, h);
+        self.slam_offset_up_m = f.altitude_up_m() - slam_up;
         self.last_depth_ns = t;
+    }
+
+    /// SLAM's altitude carried from where the fused one left it (SLAM's alone before any
+    /// depth reading), metres up.
+    fn slam_carried_up_m(&self) -> f32 {
+        self.last_pose.map_or(0.0, |p| -p.pos_ned_m[2]) + self.slam_offset_up_m
     }
 
     /// True once a pose has arrived.
@@ -185,11 +209,12 @@ impl Estimator {
                     .altitude
                     .as_ref()
                     .map_or(0.0, |f| f.altitude_up_m() - f.height_above_floor_m());
+                let altitude_up_m = self.slam_carried_up_m();
                 AltitudeEstimate {
                     stamp_ns,
-                    altitude_up_m: slam_up_m,
+                    altitude_up_m,
                     slam_up_m,
-                    height_above_floor_m: slam_up_m - floor_up_m,
+                    height_above_floor_m: altitude_up_m - floor_up_m,
                     floor_up_m,
                     floor_changes,
                     source: AltitudeSource::Slam,
@@ -208,6 +233,8 @@ impl Estimator {
             pos_ned_m[2] = -f.altitude_up_m();
             vel_ned_m_s[2] = -f.vel_up_m_s();
             height_above_floor_m = Some(f.height_above_floor_m());
+        } else {
+            pos_ned_m[2] = -self.slam_carried_up_m();
         }
         EstState {
             pos_ned_m,
@@ -288,14 +315,62 @@ mod tests {
         assert_eq!(a.source, AltitudeSource::DepthImu);
         assert!((a.slam_up_m + slam_down(396)).abs() < 1e-3);
         assert!(a.slam_up_m < 0.0, "SLAM drifted by more than the altitude");
-        // Depth stops: after the timeout the estimate is SLAM's again, and says so.
+        // Depth stops: after the timeout SLAM carries the altitude, and the estimate says
+        // so. It goes on from where the fused altitude was, not from SLAM's drifted z: SLAM
+        // reads 0.1 m up while the vehicle hovers at 1.5 m.
+        let drifted = slam_down(396);
         for i in 400..600u64 {
             let t = i * 5_000_000;
             e.on_imu(&imu(t));
-            e.on_pose(&pose(t, -1.4));
+            e.on_pose(&pose(t, drifted));
         }
         assert_eq!(e.altitude().source, AltitudeSource::Slam);
-        assert!((e.state().pos_ned_m[2] + 1.4).abs() < 1e-6);
+        assert!(
+            (e.state().pos_ned_m[2] + 1.5).abs() < 0.02,
+            "{:?}",
+            e.state()
+        );
         assert_eq!(e.state().height_above_floor_m, None);
+        // SLAM's changes carry it: SLAM climbs 0.2 m, so does the estimate.
+        e.on_pose(&pose(600 * 5_000_000, drifted - 0.2));
+        assert!(
+            (e.state().pos_ned_m[2] + 1.7).abs() < 0.02,
+            "{:?}",
+            e.state()
+        );
+        assert!((e.altitude().altitude_up_m - 1.7).abs() < 0.02);
+    }
+
+    #[test]
+    fn an_edge_under_the_camera_is_not_a_reading_of_the_floor() {
+        let mut e = Estimator::default();
+        for i in 0..120u64 {
+            let t = i * 5_000_000;
+            e.on_imu(&imu(t));
+            if i % 6 == 0 {
+                e.on_pose(&pose(t, -1.5));
+                e.on_down_depth(&flat_image(t, 1700));
+            }
+        }
+        let before = e.state().pos_ned_m[2];
+        // Hovering at a shelf's edge: the left half of the image sees its top 0.5 m below
+        // the camera, the right half the floor. Nothing moves the altitude.
+        for i in 120..240u64 {
+            let t = i * 5_000_000;
+            e.on_imu(&imu(t));
+            if i % 6 == 0 {
+                e.on_pose(&pose(t, -1.5));
+                let mut d = flat_image(t, 1700);
+                for row in 0..12 {
+                    d.depth_mm[row * 16..row * 16 + 8].fill(500);
+                }
+                e.on_down_depth(&d);
+            }
+        }
+        assert!(
+            (e.state().pos_ned_m[2] - before).abs() < 0.02,
+            "{:?}",
+            e.state()
+        );
     }
 }

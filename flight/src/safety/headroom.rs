@@ -315,6 +315,46 @@ mod tests {
         img
     }
 
+    /// An 8 x 8 image of the upward ranger (45 degrees), every zone `mm`.
+    fn ranger(mm: u16, stamp_ns: u64) -> DepthImage {
+        let f = 4.0 / 22.5f32.to_radians().tan();
+        let mut img = DepthImage {
+            header: SampleHeader { stamp_ns, seq: 0 },
+            width: 8,
+            height: 8,
+            fx: f,
+            fy: f,
+            cx: 3.5,
+            cy: 3.5,
+            ..DepthImage::default()
+        };
+        img.depth_mm[..64].fill(mm);
+        img
+    }
+
+    #[test]
+    fn the_upward_ranger_shows_the_space_over_the_vehicle_free_up_to_its_returns() {
+        let st = at([0.0, 0.0, -1.5]);
+        // Nothing within its 4 m: the footprint is known free far above the sphere (the
+        // ranger 1.7 m up; the footprint's edge is passed by the slanted zones 1-4 m up).
+        let mut h = Headroom::new(0.2, 4.0);
+        h.observe_up(&ranger(0, 1), &st, 0.2);
+        let open = h.top_over_m(0.0, 0.0, 0.4);
+        assert!(open > 1.7 + 2.0, "{open}");
+        // Out of its cone, 2 m to the side: unknown.
+        assert_eq!(h.top_over_m(0.0, 2.0, 0.4), f32::NEG_INFINITY);
+        // A ceiling 0.75 m above it: free up to about 0.1 m short of the returns.
+        let mut h = Headroom::new(0.2, 4.0);
+        h.observe_up(&ranger(750, 1), &st, 0.2);
+        let under = h.top_over_m(0.0, 0.0, 0.4);
+        assert!(under <= 1.7 + 0.75 && under > 1.7 + 0.4, "{under}");
+        // A bad image (no zones) changes nothing.
+        let mut bad = ranger(0, 2);
+        bad.width = 0;
+        h.observe_up(&bad, &st, 0.2);
+        assert_eq!(h.top_over_m(0.0, 0.0, 0.4), under);
+    }
+
     #[test]
     fn nothing_is_known_free_above_an_unseen_cell_and_the_vehicle_knows_where_it_has_been() {
         let mut h = Headroom::new(0.2, 4.0);

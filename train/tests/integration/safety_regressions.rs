@@ -1,9 +1,9 @@
 //! Regression cases of the 3D safety filter: every map under `tests/regressions/` is a
 //! collision that `sar falsify --no-filter` found (the guidance and the planar rules alone
 //! crashed there, on the vehicle its header names), and the hand-built test arenas under
-//! `world/maps/test/`. With the filter, neither guidance may collide on any of them; those
-//! under `tests/regressions/needs_headroom/` (a ceiling no sensor had seen) are flown with
-//! the seen-headroom rule on, which is off by default (docs/safety.md).
+//! `world/maps/test/`. With the filter (the bundled configuration: the seen-headroom rule on,
+//! the SITL's upward ranger), neither guidance may collide on any of them; those under
+//! `tests/regressions/needs_headroom/` are a ceiling no camera had seen (docs/safety.md).
 
 use flight::config::Config;
 use std::path::{Path, PathBuf};
@@ -16,11 +16,10 @@ fn repo(rel: &str) -> PathBuf {
         .join(rel)
 }
 
-fn env_config(filter: bool, headroom: bool) -> (EnvConfig, policy::apf::ApfParams) {
+fn env_config(filter: bool) -> (EnvConfig, policy::apf::ApfParams) {
     let tc = TrainConfig::from_file(&repo("train/config/train.toml")).expect("train config");
     let mut flight = Config::bundled().expect("config");
     flight.safety.filter.enabled = filter;
-    flight.safety.filter.seen_headroom |= headroom;
     let env = EnvConfig {
         moving_obstacles: 0,
         ..tc.env_config(&flight)
@@ -47,12 +46,8 @@ fn no_falsifier_regression_map_collides_with_the_filter() {
     let loaded = policy::net::bundled().expect("bundled policy");
     let mut trained = policy::net::PolicyGuidance::new(loaded).expect("guidance");
     let mut crashed = Vec::new();
-    let runs = maps
-        .iter()
-        .map(|p| (p, false))
-        .chain(ceilings.iter().map(|p| (p, true)));
-    for (p, headroom) in runs {
-        let (env, params) = env_config(true, headroom);
+    let (env, params) = env_config(true);
+    for p in maps.iter().chain(&ceilings) {
         let mut apf = policy::apf::ApfGuidance { params };
         let text = std::fs::read_to_string(p).expect("map");
         for (name, g) in [
@@ -72,7 +67,7 @@ fn no_falsifier_regression_map_collides_with_the_filter() {
 fn each_regression_map_is_a_crash_without_the_filter() {
     // The cases were found with the filter off: there they still crash for the guidance
     // they were found with, so the test above is about the filter, not an easy map.
-    let (env, params) = env_config(false, false);
+    let (env, params) = env_config(false);
     let mut apf = policy::apf::ApfGuidance { params };
     let loaded = policy::net::bundled().expect("bundled policy");
     let mut trained = policy::net::PolicyGuidance::new(loaded).expect("guidance");
@@ -92,7 +87,7 @@ fn each_regression_map_is_a_crash_without_the_filter() {
 
 #[test]
 fn the_hand_built_arenas_have_no_collision_with_the_filter() {
-    let (env, params) = env_config(true, false);
+    let (env, params) = env_config(true);
     let loaded = policy::net::bundled().expect("bundled policy");
     let trained = policy::net::PolicyGuidance::new(loaded).expect("guidance");
     // One run each (the route forward, restarts after failures), the one guidance forward
