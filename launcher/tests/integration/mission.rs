@@ -94,7 +94,9 @@ fn default_mission_two_processes_all_goals_no_collision() {
     // The emergency override acts at 0.6 m; the collision sphere is 0.4 m.
     let clearance = s["min_clearance_m"].as_f64().expect("clearance");
     assert!(clearance > 0.5, "min clearance {clearance} m");
-    assert_eq!(s["rejected"], serde_json::json!([0, 0, 0, 0, 0]));
+    // imu, scan, forward, down, pose, up: none rejected, and the upward ranger streamed.
+    assert_eq!(s["rejected"], serde_json::json!([0, 0, 0, 0, 0, 0]));
+    assert!(s["received"][5].as_u64().unwrap_or(0) > 100, "{s}");
     // The default guidance: APF again (issue 27: the trained actor falls short of it with the
     // 3D safety filter).
     assert!(stdout.contains("guidance:       apf"), "{stdout}");

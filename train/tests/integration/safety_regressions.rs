@@ -3,7 +3,9 @@
 //! crashed there, on the vehicle its header names), and the hand-built test arenas under
 //! `world/maps/test/`. With the filter (the bundled configuration: the seen-headroom rule on,
 //! the SITL's upward ranger), neither guidance may collide on any of them; those under
-//! `tests/regressions/needs_headroom/` are a ceiling no camera had seen (docs/safety.md).
+//! `tests/regressions/needs_headroom/` are a ceiling no camera had seen, and those under
+//! `tests/regressions/found_with_filter/` collisions that the search found with an earlier
+//! version of the filter on (docs/safety.md).
 
 use flight::config::Config;
 use std::path::{Path, PathBuf};
@@ -43,11 +45,13 @@ fn no_falsifier_regression_map_collides_with_the_filter() {
     assert!(maps.len() >= 5, "the regression maps are there: {maps:?}");
     let ceilings = maps_in(&repo("tests/regressions/needs_headroom"));
     assert!(!ceilings.is_empty(), "the ceiling maps are there");
+    let with_filter = maps_in(&repo("tests/regressions/found_with_filter"));
+    assert!(with_filter.len() >= 5, "{with_filter:?}");
     let loaded = policy::net::bundled().expect("bundled policy");
     let mut trained = policy::net::PolicyGuidance::new(loaded).expect("guidance");
     let mut crashed = Vec::new();
     let (env, params) = env_config(true);
-    for p in maps.iter().chain(&ceilings) {
+    for p in maps.iter().chain(&ceilings).chain(&with_filter) {
         let mut apf = policy::apf::ApfGuidance { params };
         let text = std::fs::read_to_string(p).expect("map");
         for (name, g) in [
@@ -73,6 +77,7 @@ fn each_regression_map_is_a_crash_without_the_filter() {
     let mut trained = policy::net::PolicyGuidance::new(loaded).expect("guidance");
     let mut maps = maps_in(&repo("tests/regressions"));
     maps.extend(maps_in(&repo("tests/regressions/needs_headroom")));
+    maps.extend(maps_in(&repo("tests/regressions/found_with_filter")));
     for p in maps {
         let text = std::fs::read_to_string(&p).expect("map");
         let g: &mut dyn policy::Guidance = if text.contains("guidance trained") {
