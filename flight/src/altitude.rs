@@ -79,6 +79,17 @@ impl FloorRegions {
         self.medians_m[self.count / 2]
     }
 
+    /// Whether at least three regions lie within `tol_m` of the median: a floor most of the
+    /// view agrees on, rather than an edge whose median is one region's reading.
+    pub fn agreed(&self, tol_m: f32) -> bool {
+        let m = self.height_m();
+        self.medians_m[..self.count]
+            .iter()
+            .filter(|&&v| (v - m).abs() <= tol_m)
+            .count()
+            >= 3
+    }
+
     /// Largest minus smallest region median, metres: a ledge under the vehicle when large.
     /// Single wild pixels and walls at the edge of the view do not reach it.
     pub fn spread_m(&self) -> f32 {
@@ -236,6 +247,25 @@ impl AltitudeFilter {
         }
         self.height_m += self.config.k_height * e;
         self.vel_up_m_s += self.config.k_velocity * e / dt;
+    }
+
+    /// Starts again from a reading `height_m` at `t_ns` with the altitude at `altitude_up_m`
+    /// (after the readings stopped for longer than the depth timeout, the altitude another
+    /// source carried): what the IMU alone integrated meanwhile is dropped, and a floor that
+    /// moved by more than [`LONG_GAP_STEP_M`] counts as a floor change.
+    pub fn restart(&mut self, t_ns: u64, height_m: f32, altitude_up_m: f32) {
+        if !(height_m.is_finite() && height_m >= 0.0 && altitude_up_m.is_finite()) {
+            return;
+        }
+        let floor = altitude_up_m - height_m;
+        if (floor - self.floor_up_m).abs() > LONG_GAP_STEP_M {
+            self.floor_changes += 1;
+        }
+        self.floor_up_m = floor;
+        self.height_m = height_m;
+        self.vel_up_m_s = 0.0;
+        self.last_meas = Some((t_ns, height_m));
+        self.pending = None;
     }
 
     /// Moves the floor offset, as long as no floor change has been detected: the seed from SLAM

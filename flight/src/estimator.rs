@@ -6,8 +6,10 @@
 //! floor, from downward depth and IMU. SLAM z only seeds the floor offset at the first depth
 //! reading, and stands in while no depth reading is recent: then the altitude follows SLAM
 //! z's changes from where the fused altitude left it, not SLAM z itself (which would jump by
-//! its drift, half a metre and more in a corridor). A depth image whose regions disagree by
-//! more than [`EDGE_SPREAD_M`] (an edge under the camera) is not a reading of the floor.
+//! its drift, half a metre and more in a corridor); when depth comes back the filter starts
+//! again from that altitude, not from what the IMU alone integrated meanwhile. A depth image
+//! on which fewer than three regions agree within [`AGREE_M`] (an edge under the camera) is
+//! not a reading of the floor.
 
 use crate::altitude::{AltitudeConfig, AltitudeFilter, FloorRegions};
 use perception::samples::{DepthImage, ImuSample, SlamPose};
@@ -19,12 +21,14 @@ const VEL_ALPHA: f32 = 0.3;
 const SEED_READINGS: u32 = 30;
 /// Standard gravity, m/s^2.
 const GRAVITY_M_S2: f32 = 9.81;
-/// Region medians of a downward image further apart than this are an edge under the camera
-/// (a shelf's or a platform's), not a floor, metres (the safety layer's ledge test uses the
-/// same spread). Hovering at a shelf's edge, the readings walked between its top and the
-/// floor, each step small enough to pass for a climb, and the altitude fell 0.9 m below
-/// the truth in a second: the filter then climbed the vehicle into the ceiling.
-pub const EDGE_SPREAD_M: f32 = 0.3;
+/// A downward image is a floor reading only where at least three of its five regions lie
+/// within this of their median, metres: otherwise the median is one region's reading of an
+/// edge (a shelf's, a platform's). Hovering at a shelf's edge, the readings walked between
+/// its top and the floor, each step small enough to pass for a climb, and the altitude fell
+/// 0.9 m below the truth in a second: the filter then climbed the vehicle into the ceiling.
+/// (All five within 0.3 m was too strict: beside a pillar one region sees its side, and the
+/// readings stopped for long enough that the IMU alone carried the altitude 6 m off.)
+pub const AGREE_M: f32 = 0.1;
 
 /// Where the altitude of the estimate comes from.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -138,7 +142,7 @@ impl Estimator {
         let Some(regions) = FloorRegions::of(d) else {
             return;
         };
-        if regions.spread_m() > EDGE_SPREAD_M {
+        if !regions.agreed(AGREE_M) {
             return;
         }
         let h_cam = regions.height_m();
@@ -156,7 +160,13 @@ impl Estimator {
             self.floor_seed.1 += 1;
             f.reseed_floor(self.floor_seed.0 / self.floor_seed.1 as f32);
         }
-        f.on_height(t, h);
+        let stale_s = t.saturating_sub(self.last_depth_ns) as f32 * 1e-9;
+        if self.last_depth_ns != 0 && stale_s > self.config.depth_timeout_s {
+            // SLAM carried the altitude meanwhile (what the estimate showed): go on from it.
+            f.restart(t, h, slam_up + self.slam_offset_up_m);
+        } else {
+            f.on_height(t, h);
+        }
         self.slam_offset_up_m = f.altitude_up_m() - slam_up;
         self.last_depth_ns = t;
     }
@@ -342,6 +352,47 @@ mod tests {
     }
 
     #[test]
+    fn after_a_long_dropout_depth_goes_on_from_the_carried_altitude_not_the_imus() {
+        let mut e = Estimator::default();
+        for i in 0..120u64 {
+            let t = i * 5_000_000;
+            e.on_imu(&imu(t));
+            if i % 6 == 0 {
+                e.on_pose(&pose(t, -1.5));
+                e.on_down_depth(&flat_image(t, 1700));
+            }
+        }
+        let changes = e.altitude().floor_changes;
+        // 3 s without depth, the IMU biased 0.3 m/s^2 up: alone it would carry the height
+        // 1.35 m off. SLAM holds, and carries the altitude.
+        for i in 120..720u64 {
+            let t = i * 5_000_000;
+            let mut s = imu(t);
+            s.accel_body_m_s2[2] -= 0.3;
+            e.on_imu(&s);
+            if i % 6 == 0 {
+                e.on_pose(&pose(t, -1.5));
+            }
+        }
+        assert!(
+            (e.state().pos_ned_m[2] + 1.5).abs() < 0.02,
+            "{:?}",
+            e.state()
+        );
+        // Depth is back over the same floor: the altitude goes on at 1.5 m, no floor change.
+        let t = 720 * 5_000_000;
+        e.on_imu(&imu(t));
+        e.on_down_depth(&flat_image(t, 1700));
+        assert!(
+            (e.state().pos_ned_m[2] + 1.5).abs() < 0.02,
+            "{:?}",
+            e.state()
+        );
+        assert_eq!(e.altitude().floor_changes, changes);
+        assert_eq!(e.altitude().source, AltitudeSource::DepthImu);
+    }
+
+    #[test]
     fn an_edge_under_the_camera_is_not_a_reading_of_the_floor() {
         let mut e = Estimator::default();
         for i in 0..120u64 {
@@ -353,16 +404,22 @@ mod tests {
             }
         }
         let before = e.state().pos_ned_m[2];
-        // Hovering at a shelf's edge: the left half of the image sees its top 0.5 m below
-        // the camera, the right half the floor. Nothing moves the altitude.
+        // Hovering at an edge: nothing moves the altitude.
         for i in 120..240u64 {
             let t = i * 5_000_000;
             e.on_imu(&imu(t));
             if i % 6 == 0 {
                 e.on_pose(&pose(t, -1.5));
+                // Three levels, no three regions agreeing: the top-left quadrant 0.5 m, the
+                // bottom-left 1.0 m, the rest of the left half 0.75 m, the right half the floor.
                 let mut d = flat_image(t, 1700);
                 for row in 0..12 {
-                    d.depth_mm[row * 16..row * 16 + 8].fill(500);
+                    let mm = match row {
+                        0..=4 => 500,
+                        7..=11 => 1000,
+                        _ => 750,
+                    };
+                    d.depth_mm[row * 16..row * 16 + 8].fill(mm);
                 }
                 e.on_down_depth(&d);
             }
