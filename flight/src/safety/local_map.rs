@@ -387,13 +387,16 @@ impl LocalMap {
             // descending camera had cleared so). 0: no depth there (beyond the camera's
             // range, or invalid): no evidence.
             let past = z + SEE_THROUGH_M + SEE_THROUGH_SHARE * z;
-            let near = (row - 1).max(0)..=(row + 1).min(h - 1);
-            let seen_past = near.into_iter().all(|rr| {
-                ((col - 1).max(0)..=(col + 1).min(w - 1)).all(|cc| {
-                    let mm = px[(rr * w + cc) as usize];
-                    mm != 0 && f32::from(mm) * 1e-3 > past
-                })
-            });
+            let reads_past = |rr: i64, cc: i64| {
+                let mm = px[(rr * w + cc) as usize];
+                mm != 0 && f32::from(mm) * 1e-3 > past
+            };
+            // The point's own pixel first: most points are seen where they are, and that
+            // settles it without the neighbours.
+            let seen_past = reads_past(row, col)
+                && ((row - 1).max(0)..=(row + 1).min(h - 1)).all(|rr| {
+                    ((col - 1).max(0)..=(col + 1).min(w - 1)).all(|cc| reads_past(rr, cc))
+                });
             if seen_past {
                 self.hits[i] = 0;
             }
