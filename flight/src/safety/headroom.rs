@@ -288,7 +288,7 @@ impl Headroom {
 }
 
 #[cfg(test)]
-mod tests {
+pub(crate) mod tests {
     use super::*;
     use perception::samples::SampleHeader;
 
@@ -315,8 +315,9 @@ mod tests {
         img
     }
 
-    /// An 8 x 8 image of the upward ranger (45 degrees), every zone `mm`.
-    fn ranger(mm: u16, stamp_ns: u64) -> DepthImage {
+    /// An 8 x 8 image of the upward ranger (45 degrees), every zone `mm` (also the layer's
+    /// tests').
+    pub(crate) fn ranger(mm: u16, stamp_ns: u64) -> DepthImage {
         let f = 4.0 / 22.5f32.to_radians().tan();
         let mut img = DepthImage {
             header: SampleHeader { stamp_ns, seq: 0 },

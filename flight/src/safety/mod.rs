@@ -518,23 +518,7 @@ mod tests {
         assert!(sp.vel_body_frd_m_s()[2] < -0.29, "{sp:?}");
     }
 
-    /// An image of the upward ranger (8 x 8 zones over 45 degrees) reading `mm` in every
-    /// zone (0: no return within its range), stamped `stamp_ns`.
-    fn ranger(mm: u16, stamp_ns: u64) -> DepthImage {
-        let f = 4.0 / 22.5f32.to_radians().tan();
-        let mut img = DepthImage {
-            header: perception::samples::SampleHeader { stamp_ns, seq: 0 },
-            width: 8,
-            height: 8,
-            fx: f,
-            fy: f,
-            cx: 3.5,
-            cy: 3.5,
-            ..DepthImage::default()
-        };
-        img.depth_mm[..64].fill(mm);
-        img
-    }
+    use super::headroom::tests::ranger;
 
     #[test]
     fn the_upward_ranger_opens_a_climb_in_place_and_stops_one_under_a_ceiling() {
