@@ -57,9 +57,10 @@ impl Drop for Proc {
 }
 
 #[test]
-fn default_mission_flies_an_autopilot_whose_sensors_a_follower_renders() {
+fn a_mission_flies_an_autopilot_whose_sensors_a_follower_renders() {
     let dir = temp_dir("follow-mission");
     let sj = dir.join("summary.json");
+    let map = two_goal_arena(&dir);
     // The autopilot: the stand-in's own model, no sensors of its own (the follower has them).
     let autopilot = Proc::spawn(&["sitl", "--instance", "80", "--no-sensors"]);
     let mission = Command::new(SAR)
@@ -75,8 +76,10 @@ fn default_mission_flies_an_autopilot_whose_sensors_a_follower_renders() {
             // loop climbs holding the pad.
             "--takeoff",
             "offboard",
-            "--log-dir",
+            "--map",
         ])
+        .arg(&map)
+        .arg("--log-dir")
         .arg(&dir)
         .arg("--summary-json")
         .arg(&sj)
@@ -103,8 +106,8 @@ fn default_mission_flies_an_autopilot_whose_sensors_a_follower_renders() {
     );
     let s: serde_json::Value =
         serde_json::from_str(&std::fs::read_to_string(&sj).expect("summary")).expect("json");
-    assert_eq!(s["goal_count"], 5, "{s}");
-    assert_eq!(s["goals_reached"], 5, "{s}");
+    assert_eq!(s["goal_count"], 2, "{s}");
+    assert_eq!(s["goals_reached"], 2, "{s}");
     assert_eq!(s["collisions"], 0, "{s}");
     assert_eq!(s["landed_disarmed"], true, "{s}");
     let clearance = s["min_clearance_m"].as_f64().expect("clearance");
@@ -127,9 +130,11 @@ fn default_mission_flies_an_autopilot_whose_sensors_a_follower_renders() {
         .and_then(|p| p.split(" vision pose(s)").next())
         .and_then(|n| n.trim().parse().ok())
         .unwrap_or_else(|| panic!("count in `{line}`"));
+    // The SLAM pose comes at 30 Hz; most of the flight's time must have reached it.
+    let flight_s = s["flight_time_s"].as_f64().expect("flight time");
     assert!(
-        count > 1000,
-        "ODOMETRY at the SLAM rate over the flight: {line}"
+        count as f64 > 20.0 * flight_s && flight_s > 15.0,
+        "ODOMETRY at the SLAM rate over the {flight_s} s flight: {line}"
     );
     let err_m: f64 = line
         .rsplit("the last ")
@@ -138,6 +143,24 @@ fn default_mission_flies_an_autopilot_whose_sensors_a_follower_renders() {
         .and_then(|n| n.parse().ok())
         .unwrap_or_else(|| panic!("error in `{line}`"));
     assert!(err_m < 0.2, "vision pose off the autopilot's truth: {line}");
+}
+
+/// The default arena with its first two goals only (up the corridor, into the hall): the
+/// same walls, sensors and take-off as the default mission, in under half its flight time
+/// (CI time; the full mission flies in `mission.rs`).
+fn two_goal_arena(dir: &Path) -> PathBuf {
+    let full = std::fs::read_to_string(concat!(
+        env!("CARGO_MANIFEST_DIR"),
+        "/../world/maps/sar_arena.toml"
+    ))
+    .expect("default arena");
+    let third = full
+        .find("[[goals]]\nname = \"hall_south\"")
+        .expect("third goal");
+    let starts = full.find("[[starts]]").expect("starts");
+    let path = dir.join("two_goals.toml");
+    std::fs::write(&path, format!("{}{}", &full[..third], &full[starts..])).expect("map");
+    path
 }
 
 /// Two maps: an open floor where the autopilot flies, and the same floor with a wall 1.5 m
