@@ -52,7 +52,7 @@ CHECK = ROOT / "tests/py/check_mcap.py"
 FAULT_AT_S = 25.0  # after take-off (about 10 s), while guiding
 TEAM_FAULT_AT_S = 12.0
 
-STREAMS = ["imu", "scan", "depth_forward", "depth_down", "slam_pose"]
+STREAMS = ["imu", "scan", "depth_forward", "depth_down", "slam_pose", "depth_up"]
 # SET_POSITION_TARGET_LOCAL_NED: without it the autopilot refuses OFFBOARD (PX4's rule).
 SETPOINT_MSGID = 84
 

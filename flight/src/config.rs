@@ -186,6 +186,9 @@ pub struct FilterSettings {
     pub lidar_up_m: f32,
     /// Height of the depth cameras above the body origin, metres.
     pub camera_up_m: f32,
+    /// Height of the upward ranger above the body origin, metres (on a real frame it sits
+    /// on top, higher than the cameras; the SITL mounts it with them).
+    pub ranger_up_m: f32,
     /// Climb only into space a sensor has seen free (the forward camera, the upward ranger)
     /// or the vehicle has flown; off, a ceiling no sensor saw is not known.
     pub seen_headroom: bool,
@@ -203,6 +206,7 @@ impl Default for FilterSettings {
             voxel_m: 0.15,
             lidar_up_m: 0.3,
             camera_up_m: 0.2,
+            ranger_up_m: 0.2,
             seen_headroom: true,
         }
     }
@@ -463,6 +467,7 @@ impl Config {
             ("safety.filter.voxel_m", fs.voxel_m, 1.0),
             ("safety.filter.lidar_up_m", fs.lidar_up_m, 3.0),
             ("safety.filter.camera_up_m", fs.camera_up_m, 3.0),
+            ("safety.filter.ranger_up_m", fs.ranger_up_m, 3.0),
         ] {
             positive(field, v, max)?;
         }

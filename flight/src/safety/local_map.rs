@@ -74,6 +74,8 @@ pub struct MapConfig {
     pub lidar_up_m: f32,
     /// Height of both cameras above the body origin, metres.
     pub camera_up_m: f32,
+    /// Height of the upward ranger above the body origin, metres.
+    pub ranger_up_m: f32,
 }
 
 impl Default for MapConfig {
@@ -88,6 +90,7 @@ impl Default for MapConfig {
             down_stride: 2,
             lidar_up_m: 0.3,
             camera_up_m: 0.2,
+            ranger_up_m: 0.2,
         }
     }
 }
@@ -250,7 +253,7 @@ impl LocalMap {
         .max(1) as usize;
         let (sy, cy) = state.yaw_rad.sin_cos();
         let [pn, pe, pd] = state.pos_ned_m;
-        let cam_d = pd - self.config.camera_up_m;
+        let cam_d = pd - self.mount_up_m(view);
         // One point per block of stride x stride pixels. Forward: the block's nearest return,
         // so that a thin shelf seen edge-on (a row or two of pixels) is in the map whichever
         // rows it falls on (a fixed pixel per block missed one 10 cm thick at the camera's
@@ -289,6 +292,14 @@ impl LocalMap {
                 };
                 self.insert([pn + cy * f - sy * r, pe + sy * f + cy * r, cam_d + dn], t);
             }
+        }
+    }
+
+    /// Height of the sensor looking `view` above the body origin, metres.
+    fn mount_up_m(&self, view: DepthView) -> f32 {
+        match view {
+            DepthView::Forward | DepthView::Down => self.config.camera_up_m,
+            DepthView::Up => self.config.ranger_up_m,
         }
     }
 
@@ -341,7 +352,7 @@ impl LocalMap {
         let px = img.pixels();
         let (sy, cy) = state.yaw_rad.sin_cos();
         let [pn, pe, pd] = state.pos_ned_m;
-        let cam = [pn, pe, pd - self.config.camera_up_m];
+        let cam = [pn, pe, pd - self.mount_up_m(view)];
         let r2max = self.config.clear_range_m * self.config.clear_range_m;
         let which = match view {
             DepthView::Forward => 1,
@@ -785,6 +796,26 @@ mod tests {
         let [n, e, d] = m.points().next().expect("point").pos_ned_m;
         // Looking down: 1.5 m behind, 0.5 m left, 2 m below the camera.
         assert!((n + 1.5).abs() < 1e-5 && (e + 0.5).abs() < 1e-5 && (d - 0.8).abs() < 1e-5);
+    }
+
+    #[test]
+    fn the_upward_ranger_places_its_returns_from_its_own_mount() {
+        // A ranger 0.35 m above the feet, cameras at 0.2 m: a ceiling 1 m above the ranger
+        // is 1.35 m above the feet, not 1.2 m.
+        let cfg = MapConfig {
+            min_hits: 1,
+            ranger_up_m: 0.35,
+            ..MapConfig::default()
+        };
+        let st = state([0.0, 0.0, -1.0], 0.0);
+        let mut m = LocalMap::new(cfg);
+        m.observe_depth(
+            DepthView::Up,
+            &crate::safety::headroom::tests::ranger(1000, 1),
+            &st,
+        );
+        let highest = m.points().map(|p| p.pos_ned_m[2]).fold(f32::MAX, f32::min);
+        assert!((highest - (-1.0 - 0.35 - 1.0)).abs() < 1e-4, "{highest}");
     }
 
     #[test]

@@ -113,6 +113,7 @@ impl SafetyLayer {
             hold_s: fs.hold_s,
             lidar_up_m: fs.lidar_up_m,
             camera_up_m: fs.camera_up_m,
+            ranger_up_m: fs.ranger_up_m,
             ..MapConfig::default()
         });
         let filter = SafetyFilter::new(FilterConfig {
@@ -162,10 +163,9 @@ impl SafetyLayer {
         if let Some(d) = down {
             self.map.observe_depth(DepthView::Down, d, state);
         }
-        // The upward ranger sits at the camera's height (sitl::sensors mounts both there).
         if let Some(d) = up {
             self.map.observe_depth(DepthView::Up, d, state);
-            self.headroom.observe_up(d, state, fs.camera_up_m);
+            self.headroom.observe_up(d, state, fs.ranger_up_m);
         }
     }
 
