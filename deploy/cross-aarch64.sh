@@ -1,7 +1,12 @@
 #!/usr/bin/env bash
 # Builds the onboard binary for aarch64-unknown-linux-gnu (Jetson-class boards) with Debian's
 # cross toolchain, into target/cross/aarch64-unknown-linux-gnu/onboard/flight (the `onboard`
-# profile: release with LTO, stripped). `--profile release` instead builds faster, unstripped.
+# profile: release with LTO, stripped).
+#
+#   deploy/cross-aarch64.sh [--profile onboard|release]
+#
+# `--profile release` builds faster, into .../release/flight (stripped here too);
+# scripts/qemu_mission.sh takes the same option.
 #
 # One-time setup (Debian 12, as root):
 #   dpkg --add-architecture arm64 && apt-get update
@@ -18,6 +23,15 @@
 # `--version` and `log-summary`, which start none, run. `-L /` loads the matching pair.
 set -euo pipefail
 cd "$(dirname "$0")/.."
+PROFILE=onboard
+while [ $# -gt 0 ]; do
+  case "$1" in
+    --profile) PROFILE=${2:?--profile needs onboard or release}; shift 2 ;;
+    -h|--help) sed -n '2,9p' "$0"; exit 0 ;;
+    *) echo "cross-aarch64.sh: unknown option $1" >&2; exit 1 ;;
+  esac
+done
+case "$PROFILE" in onboard|release) ;; *) echo "cross-aarch64.sh: --profile takes onboard or release" >&2; exit 1 ;; esac
 TARGET=aarch64-unknown-linux-gnu
 # Debian's rustc-web carries the arm64 standard library (libstd-rust-web-dev:arm64); the
 # rustup toolchain on PATH does not, so name Debian's compiler and cargo explicitly.
@@ -32,9 +46,9 @@ export CARGO_TARGET_AARCH64_UNKNOWN_LINUX_GNU_LINKER=aarch64-linux-gnu-gcc
 export CC_aarch64_unknown_linux_gnu=aarch64-linux-gnu-gcc
 export AR_aarch64_unknown_linux_gnu=aarch64-linux-gnu-ar
 export CARGO_TARGET_DIR=target/cross
-PROFILE=${PROFILE:-onboard}
 "$CARGO_BIN" build --profile "$PROFILE" --locked --target "$TARGET" -p flight --bin flight
 out="$CARGO_TARGET_DIR/$TARGET/$PROFILE/flight"
-aarch64-linux-gnu-strip -o "$out.stripped" "$out"
-file "$out.stripped" 2>/dev/null || true
-ls -l "$out.stripped" | awk '{printf "%s: %.2f MB (%d bytes) stripped\n", $9, $5 / 1e6, $5}'
+# The onboard profile strips already; release does not.
+[ "$PROFILE" = onboard ] || aarch64-linux-gnu-strip "$out"
+file "$out" 2>/dev/null || true
+ls -l "$out" | awk '{printf "%s: %.2f MB (%d bytes) stripped\n", $9, $5 / 1e6, $5}'

@@ -4,25 +4,31 @@
 # compute time (the loop's "decision" latency line) beside a native run when --native is given.
 #
 #   deploy/cross-aarch64.sh && cargo build --release -p launcher
-#   scripts/qemu_mission.sh [--speed X] [--native] [--instance I]
+#   scripts/qemu_mission.sh [--speed X] [--native] [--instance I] [--profile onboard|release]
 #
 # --speed X slows the SITL (X < 1) should emulation not keep up; 1 (real time) by default.
+# --native also flies the native x86-64 build (target/release/flight, built first if stale:
+#   cargo build --release -p flight) for the decision compute beside it.
+# --profile: which cross build (deploy/cross-aarch64.sh --profile); onboard by default.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 speed=1
 native=0
 instance=3
+profile=onboard
 while [ $# -gt 0 ]; do
   case "$1" in
-    --speed) speed="$2"; shift 2 ;;
+    --speed) speed="${2:?--speed needs a factor}"; shift 2 ;;
     --native) native=1; shift ;;
-    --instance) instance="$2"; shift 2 ;;
+    --instance) instance="${2:?--instance needs a number}"; shift 2 ;;
+    --profile) profile="${2:?--profile needs onboard or release}"; shift 2 ;;
+    -h|--help) sed -n '2,12p' "$0"; exit 0 ;;
     *) echo "qemu_mission.sh: unknown option $1" >&2; exit 1 ;;
   esac
 done
-ARM=target/cross/aarch64-unknown-linux-gnu/onboard/flight
+ARM=target/cross/aarch64-unknown-linux-gnu/$profile/flight
 SAR=target/release/sar
-[ -x "$ARM" ] || { echo "build it first: deploy/cross-aarch64.sh" >&2; exit 1; }
+[ -x "$ARM" ] || { echo "build it first: deploy/cross-aarch64.sh --profile $profile" >&2; exit 1; }
 [ -x "$SAR" ] || { echo "build it first: cargo build --release -p launcher" >&2; exit 1; }
 OUT=$(mktemp -d)
 sysid=$((instance + 1))
@@ -39,7 +45,7 @@ fly() { # $1: label, rest: the onboard command
   kill -TERM "$sitl" 2>/dev/null || true
   wait "$sitl" 2>/dev/null || true
   echo "== $label (exit $rc)"
-  grep -E "outcome|goals reached|collisions|flight time|min clearance|decision|stamp to" "$OUT/$label.out" || cat "$OUT/$label.err"
+  grep -E "outcome|guidance|goals reached|collisions|flight time|min clearance|decision|stamp to" "$OUT/$label.out" || cat "$OUT/$label.err"
   grep -E "crash|stopped" "$OUT/$label.sitl.err" | tail -2 || true
   return $rc
 }
@@ -48,6 +54,7 @@ status=0
 # -L /: the loader and libc of the same glibc build (libc6:arm64); see deploy/cross-aarch64.sh.
 fly aarch64-qemu qemu-aarch64-static -L / "$ARM" || status=$?
 if [ "$native" = 1 ]; then
+  echo "building the native flight binary (cargo build --release -p flight) ..."
   cargo build --release -q -p flight
   fly native target/release/flight || status=$?
 fi

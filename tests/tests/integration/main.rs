@@ -5,4 +5,5 @@
 mod bridge_sitl;
 mod conformance;
 mod lockstep;
+mod scripts;
 mod util;
