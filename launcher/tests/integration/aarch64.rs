@@ -1,7 +1,7 @@
 //! The default mission flown by the aarch64 onboard binary under qemu-user against the native
 //! SITL: what a Jetson runs, on this machine. Needs the cross build (`deploy/cross-aarch64.sh`)
 //! and `qemu-aarch64-static`; `FLIGHT_AARCH64=<binary>` turns it on. Without it the test says
-//! loudly that it skipped (a cross toolchain and a 5-minute build are not in CI).
+//! loudly that it skipped (a cross toolchain and a build of about 11 minutes are not in CI).
 
 use crate::common::{temp_dir, wait_with_deadline, SAR};
 use std::process::{Command, Stdio};
