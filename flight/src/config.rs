@@ -360,6 +360,164 @@ fn positive(field: &'static str, v: f32, max: f32) -> Result<(), ConfigError> {
     }
 }
 
+/// The `[vehicle]` fields that are not plain ranges.
+fn check_vehicle(v: &RawVehicle) -> Result<(), ConfigError> {
+    if v.system_id == 0 {
+        return Err(ConfigError::Invalid {
+            field: "vehicle.system_id",
+            reason: "0 is the broadcast id".into(),
+        });
+    }
+    if v.realtime_priority > 99 {
+        return Err(ConfigError::Invalid {
+            field: "vehicle.realtime_priority",
+            reason: "SCHED_FIFO priorities are 1-99 (0: normal scheduling)".into(),
+        });
+    }
+    mavlink_bridge::LinkUrl::parse(&v.mavlink_url).map_err(|e| ConfigError::Invalid {
+        field: "vehicle.mavlink_url",
+        reason: e.to_string(),
+    })?;
+    Ok(())
+}
+
+/// Every field that must lie in (0, max]: its name, value and max, in file order.
+fn ranges(raw: &Raw) -> Vec<(&'static str, f32, f32)> {
+    let (l, s, fs, m) = (&raw.limits, &raw.safety, &raw.safety.filter, &raw.mission);
+    let (a, v) = (&raw.altitude, &raw.vision);
+    vec![
+        ("limits.max_forward_m_s", l.max_forward_m_s, 5.0),
+        ("limits.max_yaw_rate_rad_s", l.max_yaw_rate_rad_s, 3.0),
+        ("limits.max_vertical_m_s", l.max_vertical_m_s, 0.3),
+        (
+            "guidance.repulse_within_m",
+            raw.guidance.repulse_within_m,
+            5.0,
+        ),
+        ("safety.emergency_within_m", s.emergency_within_m, 3.0),
+        ("safety.emergency_speed_m_s", s.emergency_speed_m_s, 1.0),
+        (
+            "safety.goal_slowdown_within_m",
+            s.goal_slowdown_within_m,
+            10.0,
+        ),
+        ("safety.ledge_depth_spread_m", s.ledge_depth_spread_m, 5.0),
+        ("safety.link_loss_coast_s", s.link_loss_coast_s, 10.0),
+        ("safety.link_loss_clearance_m", s.link_loss_clearance_m, 3.0),
+        ("safety.failsafe_decel_m_s2", s.failsafe_decel_m_s2, 20.0),
+        ("safety.filter.radius_m", fs.radius_m, 3.0),
+        ("safety.filter.centre_up_m", fs.centre_up_m, 3.0),
+        ("safety.filter.margin_m", fs.margin_m, 2.0),
+        ("safety.filter.reaction_s", fs.reaction_s, 5.0),
+        ("safety.filter.hold_s", fs.hold_s, 60.0),
+        ("safety.filter.voxel_m", fs.voxel_m, 1.0),
+        ("safety.filter.lidar_up_m", fs.lidar_up_m, 3.0),
+        ("safety.filter.camera_up_m", fs.camera_up_m, 3.0),
+        ("safety.filter.ranger_up_m", fs.ranger_up_m, 3.0),
+        ("mission.takeoff_height_m", m.takeoff_height_m, 10.0),
+        ("mission.goal_tolerance_m", m.goal_tolerance_m, 2.0),
+        (
+            "mission.goal_height_tolerance_m",
+            m.goal_height_tolerance_m,
+            2.0,
+        ),
+        ("mission.timeout_s", m.timeout_s, 3600.0),
+        (
+            "degraded.land_after_stale_s",
+            raw.degraded.land_after_stale_s,
+            60.0,
+        ),
+        ("altitude.k_height", a.k_height, 1.0),
+        ("altitude.k_velocity", a.k_velocity, 1.0),
+        ("altitude.floor_step_rate_m_s", a.floor_step_rate_m_s, 50.0),
+        ("altitude.floor_confirm_m", a.floor_confirm_m, 2.0),
+        ("altitude.depth_timeout_s", a.depth_timeout_s, 5.0),
+        ("vision.pos_sigma_m", v.pos_sigma_m, 10.0),
+        ("vision.yaw_sigma_rad", v.yaw_sigma_rad, 3.2),
+        ("vision.vel_sigma_m_s", v.vel_sigma_m_s, 10.0),
+    ]
+}
+
+/// The value named `text` among `choices`, or an error naming `field` and the choices.
+fn one_of<T: Copy>(
+    field: &'static str,
+    text: &str,
+    choices: &[(&str, T)],
+) -> Result<T, ConfigError> {
+    choices
+        .iter()
+        .find(|(name, _)| *name == text)
+        .map(|&(_, v)| v)
+        .ok_or_else(|| ConfigError::Invalid {
+            field,
+            reason: format!(
+                "`{text}` is not one of {}",
+                choices
+                    .iter()
+                    .map(|(n, _)| format!("\"{n}\""))
+                    .collect::<Vec<_>>()
+                    .join(", ")
+            ),
+        })
+}
+
+/// The `[guidance]` section's guidance.
+fn guidance_of(g: &RawGuidance) -> Result<GuidanceKind, ConfigError> {
+    match g.kind.as_str() {
+        "trained" => Ok(GuidanceKind::Trained),
+        "apf" => Ok(GuidanceKind::Apf {
+            repulse_within_m: g.repulse_within_m,
+        }),
+        "policy" if g.manifest.is_empty() => Err(ConfigError::Invalid {
+            field: "guidance.manifest",
+            reason: "required when guidance.kind = \"policy\"".into(),
+        }),
+        "policy" => Ok(GuidanceKind::Policy {
+            manifest: PathBuf::from(&g.manifest),
+        }),
+        other => Err(ConfigError::Invalid {
+            field: "guidance.kind",
+            reason: format!(
+                "unknown guidance `{other}` (expected \"trained\", \"apf\" or \"policy\")"
+            ),
+        }),
+    }
+}
+
+/// The `[vision]` section as the bridge takes it.
+fn vision_of(rv: &RawVision) -> Result<VisionConfig, ConfigError> {
+    let frame = one_of(
+        "vision.frame",
+        &rv.frame,
+        &[
+            ("ned", mavlink_bridge::VisionFrame::LocalNed),
+            ("frd", mavlink_bridge::VisionFrame::LocalFrd),
+        ],
+    )?;
+    let global_origin = match rv.global_origin.as_slice() {
+        [] => None,
+        &[lat, lon, alt]
+            if lat.abs() < 89.0 && lon.abs() <= 180.0 && alt.is_finite() && alt.abs() < 1e4 =>
+        {
+            Some([lat, lon, alt])
+        }
+        _ => {
+            return Err(ConfigError::Invalid {
+                field: "vision.global_origin",
+                reason: "must be [] or [latitude deg, longitude deg, altitude m] in range".into(),
+            })
+        }
+    };
+    Ok(VisionConfig {
+        send_odometry: rv.send_odometry,
+        frame,
+        global_origin,
+        pos_sigma_m: rv.pos_sigma_m,
+        vel_sigma_m_s: rv.vel_sigma_m_s,
+        yaw_sigma_rad: rv.yaw_sigma_rad,
+    })
+}
+
 impl Config {
     /// Parses and checks a configuration.
     ///
@@ -367,196 +525,41 @@ impl Config {
     /// [`ConfigError`] naming the offending field.
     pub fn from_toml(text: &str) -> Result<Self, ConfigError> {
         let raw: Raw = toml::from_str(text).map_err(|e| ConfigError::Syntax(e.to_string()))?;
-        if raw.vehicle.system_id == 0 {
-            return Err(ConfigError::Invalid {
-                field: "vehicle.system_id",
-                reason: "0 is the broadcast id".into(),
-            });
-        }
-        if raw.vehicle.realtime_priority > 99 {
-            return Err(ConfigError::Invalid {
-                field: "vehicle.realtime_priority",
-                reason: "SCHED_FIFO priorities are 1-99 (0: normal scheduling)".into(),
-            });
-        }
-        mavlink_bridge::LinkUrl::parse(&raw.vehicle.mavlink_url).map_err(|e| {
-            ConfigError::Invalid {
-                field: "vehicle.mavlink_url",
-                reason: e.to_string(),
-            }
-        })?;
-        positive("limits.max_forward_m_s", raw.limits.max_forward_m_s, 5.0)?;
-        positive(
-            "limits.max_yaw_rate_rad_s",
-            raw.limits.max_yaw_rate_rad_s,
-            3.0,
-        )?;
-        positive("limits.max_vertical_m_s", raw.limits.max_vertical_m_s, 0.3)?;
-        positive(
-            "guidance.repulse_within_m",
-            raw.guidance.repulse_within_m,
-            5.0,
-        )?;
-        let guidance = match raw.guidance.kind.as_str() {
-            "trained" => GuidanceKind::Trained,
-            "apf" => GuidanceKind::Apf {
-                repulse_within_m: raw.guidance.repulse_within_m,
-            },
-            "policy" => {
-                if raw.guidance.manifest.is_empty() {
-                    return Err(ConfigError::Invalid {
-                        field: "guidance.manifest",
-                        reason: "required when guidance.kind = \"policy\"".into(),
-                    });
-                }
-                GuidanceKind::Policy {
-                    manifest: PathBuf::from(raw.guidance.manifest),
-                }
-            }
-            other => {
-                return Err(ConfigError::Invalid {
-                    field: "guidance.kind",
-                    reason: format!(
-                        "unknown guidance `{other}` (expected \"trained\", \"apf\" or \"policy\")"
-                    ),
-                })
-            }
-        };
-        positive(
-            "safety.emergency_within_m",
-            raw.safety.emergency_within_m,
-            3.0,
-        )?;
-        positive(
-            "safety.emergency_speed_m_s",
-            raw.safety.emergency_speed_m_s,
-            1.0,
-        )?;
-        positive(
-            "safety.goal_slowdown_within_m",
-            raw.safety.goal_slowdown_within_m,
-            10.0,
-        )?;
-        positive(
-            "safety.ledge_depth_spread_m",
-            raw.safety.ledge_depth_spread_m,
-            5.0,
-        )?;
-        positive(
-            "safety.link_loss_coast_s",
-            raw.safety.link_loss_coast_s,
-            10.0,
-        )?;
-        positive(
-            "safety.link_loss_clearance_m",
-            raw.safety.link_loss_clearance_m,
-            3.0,
-        )?;
-        positive(
-            "safety.failsafe_decel_m_s2",
-            raw.safety.failsafe_decel_m_s2,
-            20.0,
-        )?;
-        let fs = &raw.safety.filter;
-        for (field, v, max) in [
-            ("safety.filter.radius_m", fs.radius_m, 3.0),
-            ("safety.filter.centre_up_m", fs.centre_up_m, 3.0),
-            ("safety.filter.margin_m", fs.margin_m, 2.0),
-            ("safety.filter.reaction_s", fs.reaction_s, 5.0),
-            ("safety.filter.hold_s", fs.hold_s, 60.0),
-            ("safety.filter.voxel_m", fs.voxel_m, 1.0),
-            ("safety.filter.lidar_up_m", fs.lidar_up_m, 3.0),
-            ("safety.filter.camera_up_m", fs.camera_up_m, 3.0),
-            ("safety.filter.ranger_up_m", fs.ranger_up_m, 3.0),
-        ] {
+        check_vehicle(&raw.vehicle)?;
+        for (field, v, max) in ranges(&raw) {
             positive(field, v, max)?;
         }
-        positive(
-            "mission.takeoff_height_m",
-            raw.mission.takeoff_height_m,
-            10.0,
-        )?;
-        positive(
-            "mission.goal_tolerance_m",
-            raw.mission.goal_tolerance_m,
-            2.0,
-        )?;
-        positive(
-            "mission.goal_height_tolerance_m",
-            raw.mission.goal_height_tolerance_m,
-            2.0,
-        )?;
-        positive("mission.timeout_s", raw.mission.timeout_s, 3600.0)?;
-        let takeoff = match raw.mission.takeoff.as_str() {
-            "autopilot" => TakeoffKind::Autopilot,
-            "offboard" => TakeoffKind::Offboard,
-            other => {
-                return Err(ConfigError::Invalid {
-                    field: "mission.takeoff",
-                    reason: format!("`{other}` is not \"autopilot\" or \"offboard\""),
-                })
-            }
-        };
-        positive(
-            "degraded.land_after_stale_s",
-            raw.degraded.land_after_stale_s,
-            60.0,
-        )?;
         let a = &raw.altitude;
-        positive("altitude.k_height", a.k_height, 1.0)?;
-        positive("altitude.k_velocity", a.k_velocity, 1.0)?;
-        positive("altitude.floor_step_rate_m_s", a.floor_step_rate_m_s, 50.0)?;
-        positive("altitude.floor_confirm_m", a.floor_confirm_m, 2.0)?;
-        positive("altitude.depth_timeout_s", a.depth_timeout_s, 5.0)?;
         if !(a.camera_mount_up_m.is_finite() && (0.0..=2.0).contains(&a.camera_mount_up_m)) {
             return Err(ConfigError::Invalid {
                 field: "altitude.camera_mount_up_m",
                 reason: format!("{} must be in [0, 2]", a.camera_mount_up_m),
             });
         }
-        let rv = &raw.vision;
-        positive("vision.pos_sigma_m", rv.pos_sigma_m, 10.0)?;
-        positive("vision.yaw_sigma_rad", rv.yaw_sigma_rad, 3.2)?;
-        positive("vision.vel_sigma_m_s", rv.vel_sigma_m_s, 10.0)?;
-        let frame = match rv.frame.as_str() {
-            "ned" => mavlink_bridge::VisionFrame::LocalNed,
-            "frd" => mavlink_bridge::VisionFrame::LocalFrd,
-            other => {
-                return Err(ConfigError::Invalid {
-                    field: "vision.frame",
-                    reason: format!("`{other}` is not \"ned\" or \"frd\""),
-                })
-            }
-        };
-        let global_origin = match rv.global_origin.as_slice() {
-            [] => None,
-            &[lat, lon, alt]
-                if lat.abs() < 89.0 && lon.abs() <= 180.0 && alt.is_finite() && alt.abs() < 1e4 =>
-            {
-                Some([lat, lon, alt])
-            }
-            _ => {
-                return Err(ConfigError::Invalid {
-                    field: "vision.global_origin",
-                    reason: "must be [] or [latitude deg, longitude deg, altitude m] in range"
-                        .into(),
-                })
-            }
-        };
-        let vision = VisionConfig {
-            send_odometry: rv.send_odometry,
-            frame,
-            global_origin,
-            pos_sigma_m: rv.pos_sigma_m,
-            vel_sigma_m_s: rv.vel_sigma_m_s,
-            yaw_sigma_rad: rv.yaw_sigma_rad,
-        };
         if raw.log.dir.is_empty() {
             return Err(ConfigError::Invalid {
                 field: "log.dir",
                 reason: "must not be empty".into(),
             });
         }
+        let guidance = guidance_of(&raw.guidance)?;
+        let takeoff = one_of(
+            "mission.takeoff",
+            &raw.mission.takeoff,
+            &[
+                ("autopilot", TakeoffKind::Autopilot),
+                ("offboard", TakeoffKind::Offboard),
+            ],
+        )?;
+        let vision = vision_of(&raw.vision)?;
+        let log_inputs = match raw.log.inputs.as_deref() {
+            None => LogInputs::All,
+            Some(v) => one_of(
+                "log.inputs",
+                v,
+                &[("all", LogInputs::All), ("display", LogInputs::Display)],
+            )?,
+        };
         Ok(Self {
             system_id: raw.vehicle.system_id,
             mavlink_url: raw.vehicle.mavlink_url,
@@ -579,16 +582,7 @@ impl Config {
             vision,
             log_dir: PathBuf::from(raw.log.dir),
             log_keep: raw.log.keep,
-            log_inputs: match raw.log.inputs.as_deref() {
-                None | Some("all") => LogInputs::All,
-                Some("display") => LogInputs::Display,
-                Some(other) => {
-                    return Err(ConfigError::Invalid {
-                        field: "log.inputs",
-                        reason: format!("must be \"all\" or \"display\", not {other:?}"),
-                    })
-                }
-            },
+            log_inputs,
             team_key_file: raw.team.key_file.map(PathBuf::from),
             live: None,
         })
@@ -662,5 +656,33 @@ mod tests {
         let bad = DEFAULT_CONFIG_TOML.replace("udpin:127.0.0.1:14540", "carrier-pigeon");
         let e = Config::from_toml(&bad).expect_err("url");
         assert!(e.to_string().contains("vehicle.mavlink_url"), "{e}");
+        // A choice names the field and what it may be; a range in each section its field.
+        for (from, to, field) in [
+            (
+                "takeoff = \"autopilot\"",
+                "takeoff = \"rocket\"",
+                "mission.takeoff",
+            ),
+            ("frame = \"ned\"", "frame = \"enu\"", "vision.frame"),
+            (
+                "ranger_up_m = 0.2",
+                "ranger_up_m = -0.1",
+                "safety.filter.ranger_up_m",
+            ),
+            (
+                "depth_timeout_s = ",
+                "depth_timeout_s = 99.0 #",
+                "altitude.depth_timeout_s",
+            ),
+        ] {
+            assert!(DEFAULT_CONFIG_TOML.contains(from), "{from}");
+            let e = Config::from_toml(&DEFAULT_CONFIG_TOML.replace(from, to)).expect_err(field);
+            assert!(e.to_string().contains(field), "{e}");
+        }
+        let e = Config::from_toml(
+            &DEFAULT_CONFIG_TOML.replace("takeoff = \"autopilot\"", "takeoff = \"rocket\""),
+        )
+        .expect_err("choice");
+        assert!(e.to_string().contains("\"autopilot\", \"offboard\""), "{e}");
     }
 }
