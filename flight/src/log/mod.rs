@@ -637,6 +637,143 @@ impl Channels {
         }
     }
 
+    /// A SLAM pose: Foxglove's pose view and the raw sample.
+    fn write_pose(&self, t: &u64, p: &SlamPose) {
+        self.pose.log_with_time(
+            &PoseInFrame {
+                timestamp: stamp(p.header.stamp_ns),
+                frame_id: "map".into(),
+                pose: pose_nwu(p.pos_ned_m, nwu_quat(p.q_ned_from_body)),
+            },
+            *t,
+        );
+        self.pose_raw.log_with_time(
+            &schema::PoseSample {
+                stamp_ns: p.header.stamp_ns,
+                seq: p.header.seq,
+                pos_ned_m: p.pos_ned_m.to_vec(),
+                q_ned_from_body: p.q_ned_from_body.to_vec(),
+                quality: p.quality,
+            },
+            *t,
+        );
+    }
+
+    /// A leg: its waypoints and the plan's scene.
+    fn write_leg(&self, tick: &u64, t_ns: &u64, id: &u32, waypoints: &[Waypoint]) {
+        // On the loop's clock, as every other record (the SDK's default is the wall
+        // clock).
+        self.leg.log_with_time(
+            &schema::Leg {
+                tick: *tick,
+                id: *id,
+                names: waypoints.iter().map(|w| w.name.clone()).collect(),
+                pos_ned_m: waypoints.iter().flat_map(|w| w.pos_ned_m).collect(),
+                is_goal: waypoints.iter().map(|w| w.is_goal).collect(),
+                via: waypoints.iter().map(|w| w.via).collect(),
+            },
+            *t_ns,
+        );
+        self.plan
+            .log_with_time(&plan_scene(waypoints, *t_ns), *t_ns);
+    }
+
+    /// An estimate: the record, its pose and the vehicle's frame for the 3D panel.
+    fn write_estimate(&self, t: &u64, e: &EstState) {
+        self.estimate.log_with_time(
+            &schema::Estimate {
+                t_ns: *t,
+                pos_ned_m: e.pos_ned_m.to_vec(),
+                vel_ned_m_s: e.vel_ned_m_s.to_vec(),
+                yaw_rad: e.yaw_rad,
+                height_above_floor_m: e.height_above_floor_m,
+            },
+            *t,
+        );
+        // Poses and the vehicle frame also feed Foxglove's 3D panel.
+        self.estimate_pose.log_with_time(
+            &PoseInFrame {
+                timestamp: stamp(*t),
+                frame_id: "map".into(),
+                pose: pose_nwu(e.pos_ned_m, yaw_quat(e.yaw_rad)),
+            },
+            *t,
+        );
+        self.tf.log_with_time(
+            &FrameTransform {
+                timestamp: stamp(*t),
+                parent_frame_id: "map".into(),
+                child_frame_id: "base_link".into(),
+                translation: Some(nwu(e.pos_ned_m)),
+                rotation: Some(yaw_quat(e.yaw_rad)),
+            },
+            *t,
+        );
+    }
+
+    /// The policy's input and its action.
+    fn write_policy(
+        &self,
+        t_ns: &u64,
+        state: &[f32; policy::obs::STATE_LEN],
+        nearest_m: &f32,
+        action: &Action,
+    ) {
+        self.policy_in.log_with_time(
+            &schema::PolicyInput {
+                t_ns: *t_ns,
+                goal_range_m: state[0],
+                goal_bearing_rad: state[1],
+                altitude_error_m: state[2],
+                height_above_floor_m: state[3],
+                prev_action: state[4..7].to_vec(),
+                nearest_m: *nearest_m,
+                action: vec![action.vx, action.yaw_rate, action.vz_up],
+            },
+            *t_ns,
+        );
+        self.policy_out.log_with_time(
+            &schema::Action {
+                t_ns: *t_ns,
+                vx: action.vx,
+                yaw_rate: action.yaw_rate,
+                vz_up: action.vz_up,
+            },
+            *t_ns,
+        );
+    }
+
+    /// Autopilot telemetry and the autopilot's position as a pose.
+    fn write_telemetry(
+        &self,
+        t_ns: &u64,
+        armed: &bool,
+        mode: &&'static str,
+        landed: &&'static str,
+        pos_ned_m: &[f32; 3],
+        link_alive: &bool,
+    ) {
+        self.telemetry.log_with_time(
+            &schema::Telemetry {
+                t_ns: *t_ns,
+                armed: *armed,
+                mode: (*mode).into(),
+                landed: (*landed).into(),
+                pos_ned_m: pos_ned_m.to_vec(),
+                link_alive: *link_alive,
+            },
+            *t_ns,
+        );
+        self.vehicle_pose.log_with_time(
+            &PoseInFrame {
+                timestamp: stamp(*t_ns),
+                frame_id: "map".into(),
+                pose: pose_nwu(*pos_ned_m, yaw_quat(0.0)),
+            },
+            *t_ns,
+        );
+    }
+
     /// Encodes and writes one record (and its Foxglove views).
     fn write(&self, rec: &LogRecord) {
         use foxglove::schemas::log::Level;
@@ -650,26 +787,7 @@ impl Channels {
                 },
                 *t,
             ),
-            LogRecord::Pose(t, p) => {
-                self.pose.log_with_time(
-                    &PoseInFrame {
-                        timestamp: stamp(p.header.stamp_ns),
-                        frame_id: "map".into(),
-                        pose: pose_nwu(p.pos_ned_m, nwu_quat(p.q_ned_from_body)),
-                    },
-                    *t,
-                );
-                self.pose_raw.log_with_time(
-                    &schema::PoseSample {
-                        stamp_ns: p.header.stamp_ns,
-                        seq: p.header.seq,
-                        pos_ned_m: p.pos_ned_m.to_vec(),
-                        q_ned_from_body: p.q_ned_from_body.to_vec(),
-                        quality: p.quality,
-                    },
-                    *t,
-                );
-            }
+            LogRecord::Pose(t, p) => self.write_pose(t, p),
             LogRecord::Tick {
                 n,
                 t_ns,
@@ -691,54 +809,8 @@ impl Channels {
                 t_ns,
                 id,
                 waypoints,
-            } => {
-                // On the loop's clock, as every other record (the SDK's default is the wall
-                // clock).
-                self.leg.log_with_time(
-                    &schema::Leg {
-                        tick: *tick,
-                        id: *id,
-                        names: waypoints.iter().map(|w| w.name.clone()).collect(),
-                        pos_ned_m: waypoints.iter().flat_map(|w| w.pos_ned_m).collect(),
-                        is_goal: waypoints.iter().map(|w| w.is_goal).collect(),
-                        via: waypoints.iter().map(|w| w.via).collect(),
-                    },
-                    *t_ns,
-                );
-                self.plan
-                    .log_with_time(&plan_scene(waypoints, *t_ns), *t_ns);
-            }
-            LogRecord::Estimate(t, e) => {
-                self.estimate.log_with_time(
-                    &schema::Estimate {
-                        t_ns: *t,
-                        pos_ned_m: e.pos_ned_m.to_vec(),
-                        vel_ned_m_s: e.vel_ned_m_s.to_vec(),
-                        yaw_rad: e.yaw_rad,
-                        height_above_floor_m: e.height_above_floor_m,
-                    },
-                    *t,
-                );
-                // Poses and the vehicle frame also feed Foxglove's 3D panel.
-                self.estimate_pose.log_with_time(
-                    &PoseInFrame {
-                        timestamp: stamp(*t),
-                        frame_id: "map".into(),
-                        pose: pose_nwu(e.pos_ned_m, yaw_quat(e.yaw_rad)),
-                    },
-                    *t,
-                );
-                self.tf.log_with_time(
-                    &FrameTransform {
-                        timestamp: stamp(*t),
-                        parent_frame_id: "map".into(),
-                        child_frame_id: "base_link".into(),
-                        translation: Some(nwu(e.pos_ned_m)),
-                        rotation: Some(yaw_quat(e.yaw_rad)),
-                    },
-                    *t,
-                );
-            }
+            } => self.write_leg(tick, t_ns, id, waypoints),
+            LogRecord::Estimate(t, e) => self.write_estimate(t, e),
             LogRecord::Altitude(a) => self.altitude.log_with_time(
                 &schema::Altitude {
                     stamp_ns: a.stamp_ns,
@@ -756,30 +828,7 @@ impl Channels {
                 state,
                 nearest_m,
                 action,
-            } => {
-                self.policy_in.log_with_time(
-                    &schema::PolicyInput {
-                        t_ns: *t_ns,
-                        goal_range_m: state[0],
-                        goal_bearing_rad: state[1],
-                        altitude_error_m: state[2],
-                        height_above_floor_m: state[3],
-                        prev_action: state[4..7].to_vec(),
-                        nearest_m: *nearest_m,
-                        action: vec![action.vx, action.yaw_rate, action.vz_up],
-                    },
-                    *t_ns,
-                );
-                self.policy_out.log_with_time(
-                    &schema::Action {
-                        t_ns: *t_ns,
-                        vx: action.vx,
-                        yaw_rate: action.yaw_rate,
-                        vz_up: action.vz_up,
-                    },
-                    *t_ns,
-                );
-            }
+            } => self.write_policy(t_ns, state, nearest_m, action),
             LogRecord::Setpoint(sp) => self.setpoint.log_with_time(&sp.message(), sp.t_ns),
             LogRecord::RecordedSetpoint(sp) => {
                 self.setpoint_recorded.log_with_time(&sp.message(), sp.t_ns)
@@ -791,27 +840,7 @@ impl Channels {
                 landed,
                 pos_ned_m,
                 link_alive,
-            } => {
-                self.telemetry.log_with_time(
-                    &schema::Telemetry {
-                        t_ns: *t_ns,
-                        armed: *armed,
-                        mode: (*mode).into(),
-                        landed: (*landed).into(),
-                        pos_ned_m: pos_ned_m.to_vec(),
-                        link_alive: *link_alive,
-                    },
-                    *t_ns,
-                );
-                self.vehicle_pose.log_with_time(
-                    &PoseInFrame {
-                        timestamp: stamp(*t_ns),
-                        frame_id: "map".into(),
-                        pose: pose_nwu(*pos_ned_m, yaw_quat(0.0)),
-                    },
-                    *t_ns,
-                );
-            }
+            } => self.write_telemetry(t_ns, armed, mode, landed, pos_ned_m, link_alive),
             LogRecord::FloorChange { t_ns, floor_up_m } => self.events.log_with_time(
                 &foxglove_log(
                     *t_ns,
