@@ -17,7 +17,7 @@ use crate::vocab::{LoopEvent, LoopStats, Phase};
 use perception::samples::{DepthImage, ImuSample, LidarScan, SlamPose};
 use perception::stream::{Freshness, Stream, StreamState};
 use perception::time::monotonic_now_ns;
-use policy::obs::{build, GuidanceRef, MoverNed, Observation};
+use policy::obs::{build, EstState, GuidanceRef, MoverNed, Observation};
 use policy::{Action, Guidance};
 use team_link::mates::MAX_MATES;
 
@@ -202,9 +202,54 @@ impl Decider {
         self.guidance.name()
     }
 
-    /// One decision.
+    /// One decision: the new samples taken in, then by phase a hover (stale sensors), the
+    /// take-off climb, a hold at the last waypoint, or the guidance through the safety layer.
     pub fn decide(&mut self, tick: &Tick, arrived: Arrived<'_>, out: &mut impl Outputs) {
         let now = tick.now_ns;
+        let state = self.take_in(now, &arrived, out);
+        let phase = tick.phase;
+        if !matches!(phase, Phase::Guiding | Phase::Climbing) {
+            return;
+        }
+        // Degraded operation (climbing too): stale pose or scan means hover; if it lasts,
+        // land.
+        let c = tick.connected;
+        let worst = self
+            .pose
+            .freshness(now, c.pose)
+            .max(self.scan.freshness(now, c.scan))
+            .max(self.imu.freshness(now, c.imu));
+        let Some(imu) = tick
+            .imu
+            .filter(|_| worst == Freshness::Fresh && self.est.ready())
+        else {
+            self.hover_degraded(now, out);
+            return;
+        };
+        if self.stale_since.take().is_some() {
+            out.event(LoopEvent::Recovered);
+        }
+        if phase == Phase::Climbing {
+            self.climb(now, &state, out);
+            return;
+        }
+        self.take_team_input(tick, out);
+        if let Some(w) = self.mission.update(&state) {
+            if w.is_goal {
+                self.stats.goals_reached += 1;
+                out.event(LoopEvent::GoalReached(w.name.clone()));
+            }
+        }
+        match self.mission.target().map(|w| w.pos_ned_m) {
+            Some(goal_ned_m) => self.guide(now, imu.header.stamp_ns, &state, goal_ned_m, out),
+            None => self.hold_last(now, &state, out),
+        }
+    }
+
+    /// Takes the new samples into the estimator, the stream states and the safety layer's
+    /// map (every phase: what the sensors saw during the climb is known once guiding
+    /// starts), logs the estimate and the altitude; the estimate.
+    fn take_in(&mut self, now: u64, arrived: &Arrived<'_>, out: &mut impl Outputs) -> EstState {
         if let Some(p) = arrived.pose {
             self.est.on_pose(p);
             self.pose.accept(p, now);
@@ -222,7 +267,6 @@ impl Decider {
             self.down.accept(d, now);
         }
         let state = self.est.state();
-        // Every phase: what the sensors saw during the climb is known once guiding starts.
         self.safety
             .observe(&state, arrived.scan, arrived.fwd, arrived.down, arrived.up);
         if self.decision_count.is_multiple_of(ESTIMATE_LOG_EVERY) {
@@ -238,63 +282,52 @@ impl Decider {
                 floor_up_m: altitude.floor_up_m,
             });
         }
-        let phase = tick.phase;
-        if !matches!(phase, Phase::Guiding | Phase::Climbing) {
-            return;
+        state
+    }
+
+    /// Stale sensors: a hover, and the landing once they stay stale.
+    fn hover_degraded(&mut self, now: u64, out: &mut impl Outputs) {
+        self.stats.degraded_decisions += 1;
+        out.setpoint(
+            now,
+            SafeSetpoint::HOVER,
+            SetpointSource::Degraded,
+            Interventions::default(),
+        );
+        let since = *self.stale_since.get_or_insert_with(|| {
+            out.event(LoopEvent::Degraded("pose or scan stale"));
+            now
+        });
+        if now.saturating_sub(since) > self.land_after_ns && !self.land_sent {
+            self.land_sent = true;
+            out.event(LoopEvent::LandNow("sensors stale"));
         }
-        // Degraded operation (climbing too): stale pose or scan means hover; if it lasts,
-        // land.
-        let c = tick.connected;
-        let worst = self
-            .pose
-            .freshness(now, c.pose)
-            .max(self.scan.freshness(now, c.scan))
-            .max(self.imu.freshness(now, c.imu));
-        let Some(imu) = tick
-            .imu
-            .filter(|_| worst == Freshness::Fresh && self.est.ready())
-        else {
-            self.stats.degraded_decisions += 1;
-            out.setpoint(
-                now,
-                SafeSetpoint::HOVER,
-                SetpointSource::Degraded,
-                Interventions::default(),
-            );
-            let since = *self.stale_since.get_or_insert_with(|| {
-                out.event(LoopEvent::Degraded("pose or scan stale"));
-                now
-            });
-            if now.saturating_sub(since) > self.land_after_ns && !self.land_sent {
-                self.land_sent = true;
-                out.event(LoopEvent::LandNow("sensors stale"));
-            }
-            return;
-        };
-        if self.stale_since.take().is_some() {
-            out.event(LoopEvent::Recovered);
+    }
+
+    /// The take-off climb over the point where it began.
+    fn climb(&mut self, now: u64, state: &EstState, out: &mut impl Outputs) {
+        let hold = *self
+            .climb_from
+            .get_or_insert([state.pos_ned_m[0], state.pos_ned_m[1]]);
+        build(
+            state,
+            &GuidanceRef::default(),
+            self.scan.latest(),
+            self.fwd.latest(),
+            self.prev,
+            &[],
+            &mut self.obs,
+        );
+        let (sp, done) = self.safety.climb(state, hold, self.climb_up_m, &self.obs);
+        out.setpoint(now, sp, SetpointSource::Climb, Interventions::default());
+        if done && !self.climb_done_sent {
+            self.climb_done_sent = true;
+            out.event(LoopEvent::ClimbDone);
         }
-        if phase == Phase::Climbing {
-            let hold = *self
-                .climb_from
-                .get_or_insert([state.pos_ned_m[0], state.pos_ned_m[1]]);
-            build(
-                &state,
-                &GuidanceRef::default(),
-                self.scan.latest(),
-                self.fwd.latest(),
-                self.prev,
-                &[],
-                &mut self.obs,
-            );
-            let (sp, done) = self.safety.climb(&state, hold, self.climb_up_m, &self.obs);
-            out.setpoint(now, sp, SetpointSource::Climb, Interventions::default());
-            if done && !self.climb_done_sent {
-                self.climb_done_sent = true;
-                out.event(LoopEvent::ClimbDone);
-            }
-            return;
-        }
+    }
+
+    /// A new leg from the team server, and the team-mates' positions.
+    fn take_team_input(&mut self, tick: &Tick, out: &mut impl Outputs) {
         if let Some((id, leg)) = out.take_leg(tick.n, tick.now_ns) {
             // A leg that replaces one in flight (a re-tasking) takes its goal with it.
             let stats = &mut self.stats;
@@ -308,56 +341,61 @@ impl Decider {
         if let Some(n) = out.team_mates(tick.n, tick.now_ns, &mut self.mates) {
             self.n_mates = n.min(MAX_MATES);
         }
-        if let Some(w) = self.mission.update(&state) {
-            if w.is_goal {
-                self.stats.goals_reached += 1;
-                out.event(LoopEvent::GoalReached(w.name.clone()));
+    }
+
+    /// Every waypoint flown: hold the last one (hover before a team's first leg), say so
+    /// once, and once more when the vehicle has settled there.
+    fn hold_last(&mut self, now: u64, state: &EstState, out: &mut impl Outputs) {
+        let hold = self.mission.waypoints().last().map(|w| w.pos_ned_m);
+        let sp = match hold {
+            Some(p) => {
+                build(
+                    state,
+                    &GuidanceRef { goal_ned_m: p },
+                    self.scan.latest(),
+                    self.fwd.latest(),
+                    self.prev,
+                    &self.mates[..self.n_mates],
+                    &mut self.obs,
+                );
+                self.safety.hold(state, [p[0], p[1]], &self.obs)
+            }
+            // A team mission before its first leg: nothing to hold yet.
+            None => SafeSetpoint::HOVER,
+        };
+        out.setpoint(now, sp, SetpointSource::Idle, Interventions::default());
+        if !self.complete_sent {
+            self.complete_sent = true;
+            out.event(if self.team {
+                LoopEvent::LegComplete(self.leg_id)
+            } else {
+                LoopEvent::MissionComplete
+            });
+        }
+        if let Some(p) = hold.filter(|_| !self.settled_sent) {
+            let off = (p[0] - state.pos_ned_m[0]).hypot(p[1] - state.pos_ned_m[1]);
+            let [vf, vr] = body_velocity(state);
+            if off < SETTLED_M && vf.hypot(vr) < SETTLED_M_S {
+                self.settled_sent = true;
+                out.event(LoopEvent::Settled(self.leg_id));
             }
         }
-        let Some(target) = self.mission.target() else {
-            let hold = self.mission.waypoints().last().map(|w| w.pos_ned_m);
-            let sp = match hold {
-                Some(p) => {
-                    build(
-                        &state,
-                        &GuidanceRef { goal_ned_m: p },
-                        self.scan.latest(),
-                        self.fwd.latest(),
-                        self.prev,
-                        &self.mates[..self.n_mates],
-                        &mut self.obs,
-                    );
-                    self.safety.hold(&state, [p[0], p[1]], &self.obs)
-                }
-                // A team mission before its first leg: nothing to hold yet.
-                None => SafeSetpoint::HOVER,
-            };
-            out.setpoint(now, sp, SetpointSource::Idle, Interventions::default());
-            if !self.complete_sent {
-                self.complete_sent = true;
-                out.event(if self.team {
-                    LoopEvent::LegComplete(self.leg_id)
-                } else {
-                    LoopEvent::MissionComplete
-                });
-            }
-            if let Some(p) = hold.filter(|_| !self.settled_sent) {
-                let off = (p[0] - state.pos_ned_m[0]).hypot(p[1] - state.pos_ned_m[1]);
-                let [vf, vr] = body_velocity(&state);
-                if off < SETTLED_M && vf.hypot(vr) < SETTLED_M_S {
-                    self.settled_sent = true;
-                    out.event(LoopEvent::Settled(self.leg_id));
-                }
-            }
-            return;
-        };
-        let reference = GuidanceRef {
-            goal_ned_m: target.pos_ned_m,
-        };
+    }
+
+    /// The guidance towards `goal_ned_m` (at its own rate), through the safety layer; the
+    /// decision's statistics (latency from the IMU sample stamped `imu_stamp_ns`).
+    fn guide(
+        &mut self,
+        now: u64,
+        imu_stamp_ns: u64,
+        state: &EstState,
+        goal_ned_m: [f32; 3],
+        out: &mut impl Outputs,
+    ) {
         let compute_from = monotonic_now_ns();
         build(
-            &state,
-            &reference,
+            state,
+            &GuidanceRef { goal_ned_m },
             self.scan.latest(),
             self.fwd.latest(),
             self.prev,
@@ -375,7 +413,7 @@ impl Decider {
             self.prev
         };
         let spread = self.down.latest().and_then(floor_spread_m);
-        let (sp, iv) = self.safety.apply(action, &self.obs, spread, &state);
+        let (sp, iv) = self.safety.apply(action, &self.obs, spread, state);
         let computed_ns = monotonic_now_ns();
         let done_ns = out.setpoint(now, sp, SetpointSource::Guided, iv);
         let (_, nearest) = self.obs.nearest();
@@ -385,18 +423,18 @@ impl Decider {
             nearest_m: nearest,
             action,
         });
+        self.prev = action;
         let stats = &mut self.stats;
         if stats.latencies_ns.len() < stats.latencies_ns.capacity() {
             stats
                 .latencies_ns
-                .push(done_ns.saturating_sub(imu.header.stamp_ns));
+                .push(done_ns.saturating_sub(imu_stamp_ns));
         }
         if stats.compute_ns.len() < stats.compute_ns.capacity() {
             stats
                 .compute_ns
                 .push(computed_ns.saturating_sub(compute_from));
         }
-        self.prev = action;
         stats.decisions += 1;
         stats.emergencies += u64::from(iv.emergency);
         stats.filtered += u64::from(iv.filtered);
