@@ -501,17 +501,7 @@ pub fn replay(path: &Path, options: &ReplayOptions) -> Result<ReplayReport, Repl
     let buf = read::load(path)?;
     let setup =
         read::setup(&buf)?.ok_or_else(|| ReplayError::NoSetup(path.display().to_string()))?;
-    let bundled = Config::bundled().map_err(|e| ReplayError::Guidance(e.into()))?;
-    let logged_config = setup.apply_to(bundled);
-    let mut config = options
-        .config
-        .clone()
-        .unwrap_or_else(|| logged_config.clone());
-    if let Some(g) = &options.guidance {
-        config.guidance = g.clone();
-    }
-    let (guidance, limits) = crate::onboard::guidance_of(&config).map_err(ReplayError::Guidance)?;
-    config.limits = limits;
+    let (config, logged_config, guidance) = config_for(&setup, options)?;
     let counterfactual = config != logged_config;
     let mut mission = Mission::empty(
         config.mission.goal_tolerance_m,
@@ -555,10 +545,60 @@ pub fn replay(path: &Path, options: &ReplayOptions) -> Result<ReplayReport, Repl
         partial_inputs: !setup.all_inputs,
         ..ReplayReport::default()
     };
+    feed(&inputs, &mut decider, &mut out, &mut report);
+    // The recorded setpoints beside the replayed ones, in the new log.
+    for s in &recorded {
+        out.log(LogRecord::RecordedSetpoint(*s));
+    }
+    let replayed = std::mem::take(&mut out.setpoints);
+    report.goals_reached = std::mem::take(&mut out.goals);
+    drop(out);
+    report.recorded = recorded.len();
+    report.replayed = replayed.len();
+    report.emergencies = (
+        replayed.iter().filter(|s| s.interventions[0]).count(),
+        recorded.iter().filter(|s| s.interventions[0]).count(),
+    );
+    compare(&replayed, &recorded, &mut report);
+    if let Some(log) = log {
+        report.log_path = Some(log.path().to_path_buf());
+        log.finish()?;
+    }
+    Ok(report)
+}
+
+/// The settings to replay with (the logged ones, or the options' counterfactual), the logged
+/// ones, and the guidance they fly.
+fn config_for(
+    setup: &Setup,
+    options: &ReplayOptions,
+) -> Result<(Config, Config, Box<dyn policy::Guidance + Send>), ReplayError> {
+    let bundled = Config::bundled().map_err(|e| ReplayError::Guidance(e.into()))?;
+    let logged_config = setup.apply_to(bundled);
+    let mut config = options
+        .config
+        .clone()
+        .unwrap_or_else(|| logged_config.clone());
+    if let Some(g) = &options.guidance {
+        config.guidance = g.clone();
+    }
+    let (guidance, limits) = crate::onboard::guidance_of(&config).map_err(ReplayError::Guidance)?;
+    config.limits = limits;
+    Ok((config, logged_config, guidance))
+}
+
+/// Feeds the logged inputs to the decider in their order, each tick a decision, logging them
+/// as the loop logs them.
+fn feed(
+    inputs: &[(u64, Input)],
+    decider: &mut Decider,
+    out: &mut Collect<'_>,
+    report: &mut ReplayReport,
+) {
     let mut last_imu: Option<ImuSample> = None;
     let mut arrived = Pending::default();
     let mut last_tick = 0u64;
-    for (t, input) in &inputs {
+    for (t, input) in inputs {
         let t = *t;
         match input {
             Input::Imu(imu) => {
@@ -613,25 +653,17 @@ pub fn replay(path: &Path, options: &ReplayOptions) -> Result<ReplayReport, Repl
                     down: a.down.as_deref(),
                     up: a.up.as_deref(),
                 };
-                decider.decide(&tick, view, &mut out);
+                decider.decide(&tick, view, out);
             }
         }
     }
-    // The recorded setpoints beside the replayed ones, in the new log.
-    for s in &recorded {
-        out.log(LogRecord::RecordedSetpoint(*s));
-    }
-    let replayed = std::mem::take(&mut out.setpoints);
-    report.goals_reached = std::mem::take(&mut out.goals);
-    drop(out);
-    report.recorded = recorded.len();
-    report.replayed = replayed.len();
-    report.emergencies = (
-        replayed.iter().filter(|s| s.interventions[0]).count(),
-        recorded.iter().filter(|s| s.interventions[0]).count(),
-    );
+}
+
+/// The replayed setpoints against the recorded ones: how many are identical, and the largest
+/// difference per second.
+fn compare(replayed: &[LoggedSetpoint], recorded: &[LoggedSetpoint], report: &mut ReplayReport) {
     let mut per_second: BTreeMap<u64, Difference> = BTreeMap::new();
-    for (a, b) in replayed.iter().zip(&recorded) {
+    for (a, b) in replayed.iter().zip(recorded) {
         if same(a, b) {
             report.identical += 1;
             continue;
@@ -655,9 +687,4 @@ pub fn replay(path: &Path, options: &ReplayOptions) -> Result<ReplayReport, Repl
         }
     }
     report.differences = per_second.into_values().collect();
-    if let Some(log) = log {
-        report.log_path = Some(log.path().to_path_buf());
-        log.finish()?;
-    }
-    Ok(report)
 }
