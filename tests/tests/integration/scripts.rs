@@ -24,11 +24,15 @@ fn stderr(o: &Output) -> String {
 
 #[test]
 fn scripts_parse_the_options_their_headers_document() {
-    for script in ["deploy/cross-aarch64.sh", "scripts/qemu_mission.sh"] {
+    for (script, option) in [
+        ("deploy/cross-aarch64.sh", "--profile"),
+        ("scripts/qemu_mission.sh", "--profile"),
+        ("scripts/figures.sh", "--slow"),
+    ] {
         let help = run(script, &["--help"]);
         let text = String::from_utf8_lossy(&help.stdout);
         assert!(help.status.success(), "{script} --help: {}", stderr(&help));
-        assert!(text.contains("--profile"), "{script}'s header: {text}");
+        assert!(text.contains(option), "{script}'s header: {text}");
         let bad = run(script, &["--no-such-option"]);
         assert!(!bad.status.success(), "{script} took an unknown option");
         assert!(stderr(&bad).contains("unknown option"), "{}", stderr(&bad));
@@ -56,5 +60,16 @@ fn scripts_parse_the_options_their_headers_document() {
         stderr(&qemu).contains("deploy/cross-aarch64.sh --profile never-built"),
         "{}",
         stderr(&qemu)
+    );
+    // figures.sh: its options parse up to the check of the last one's value (before any
+    // build starts).
+    let figures = run(
+        "scripts/figures.sh",
+        &["--slow", "--out", "/dev/null", "--runs", "none"],
+    );
+    assert!(
+        stderr(&figures).contains("--runs takes a positive number"),
+        "{}",
+        stderr(&figures)
     );
 }
