@@ -5,8 +5,12 @@ use crate::common::{flight_bin, wait_with_deadline, SAR};
 use std::process::{Command, Stdio};
 use std::time::Duration;
 
-const INSTANCE: &str = "110";
-const SYSTEM_ID: &str = "111";
+// Not 110: instance i's GCS link sends to 14550 + i, which is where instance i - 30's
+// offboard link listens (14580 + i - 30), and the follow test's autopilot is instance 80: run
+// together, its offboard link took the doctor's SITL for its peer and the follow mission never
+// connected. (Likewise i + 10: 14550 + i is instance i + 10's flight process.)
+const INSTANCE: &str = "115";
+const SYSTEM_ID: &str = "116";
 
 fn doctor(seconds: &str, log_dir: &std::path::Path) -> (bool, String) {
     let child = Command::new(flight_bin())
