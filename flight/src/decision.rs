@@ -32,6 +32,9 @@ const ESTIMATE_LOG_EVERY: u64 = 5;
 pub const SETTLED_M: f32 = 0.1;
 /// ... and this slow (horizontally), m/s.
 const SETTLED_M_S: f32 = 0.1;
+/// The offboard descent ends this high over the floor (the sphere's bottom is the feet), and
+/// the autopilot's landing flies the rest: too little height to drift into anything.
+const DESCEND_TO_M: f32 = 0.25;
 
 /// What starts a decision: when, in which phase, on which IMU sample (None: the watchdog).
 #[derive(Debug, Clone, Copy)]
@@ -125,6 +128,9 @@ pub struct Decider {
     floor_changes: u32,
     climb_from: Option<[f32; 2]>,
     climb_done_sent: bool,
+    /// Where the offboard descent holds (north, east), once it began.
+    descend_over: Option<[f32; 2]>,
+    descent_done_sent: bool,
     climb_up_m: f32,
     policy_period_ns: Option<u64>,
     last_policy_ns: Option<u64>,
@@ -182,6 +188,8 @@ impl Decider {
             floor_changes: 0,
             climb_from: None,
             climb_done_sent: false,
+            descend_over: None,
+            descent_done_sent: false,
             climb_up_m: config.mission.takeoff_height_m,
             policy_period_ns,
             last_policy_ns: None,
@@ -208,7 +216,7 @@ impl Decider {
         let now = tick.now_ns;
         let state = self.take_in(now, &arrived, out);
         let phase = tick.phase;
-        if !matches!(phase, Phase::Guiding | Phase::Climbing) {
+        if !matches!(phase, Phase::Guiding | Phase::Climbing | Phase::Descending) {
             return;
         }
         // Degraded operation (climbing too): stale pose or scan means hover; if it lasts,
@@ -231,6 +239,10 @@ impl Decider {
         }
         if phase == Phase::Climbing {
             self.climb(now, &state, out);
+            return;
+        }
+        if phase == Phase::Descending {
+            self.descend(now, &state, out);
             return;
         }
         self.take_team_input(tick, out);
@@ -323,6 +335,32 @@ impl Decider {
         if done && !self.climb_done_sent {
             self.climb_done_sent = true;
             out.event(LoopEvent::ClimbDone);
+        }
+    }
+
+    /// The offboard descent over the last waypoint (the pad), or where it began.
+    fn descend(&mut self, now: u64, state: &EstState, out: &mut impl Outputs) {
+        let here = [state.pos_ned_m[0], state.pos_ned_m[1]];
+        let hold = *self.descend_over.get_or_insert_with(|| {
+            self.mission
+                .waypoints()
+                .last()
+                .map_or(here, |w| [w.pos_ned_m[0], w.pos_ned_m[1]])
+        });
+        build(
+            state,
+            &GuidanceRef::default(),
+            self.scan.latest(),
+            self.fwd.latest(),
+            self.prev,
+            &self.mates[..self.n_mates],
+            &mut self.obs,
+        );
+        let (sp, done) = self.safety.descend(state, hold, DESCEND_TO_M, &self.obs);
+        out.setpoint(now, sp, SetpointSource::Descent, Interventions::default());
+        if done && !self.descent_done_sent {
+            self.descent_done_sent = true;
+            out.event(LoopEvent::DescentDone);
         }
     }
 

@@ -16,6 +16,10 @@ use team_link::client::{ClientLeg, Instruction, SERVER_SILENT};
 /// from the goal tolerance at the hold's 0.3 m/s it takes 1-2 s.
 pub const SETTLE_WAIT: Duration = Duration::from_secs(5);
 
+/// Longest the offboard descent before the landing may take (from the take-off height at
+/// the vertical limit it takes about 5 s); then the autopilot lands from wherever it is.
+pub const DESCENT_WAIT: Duration = Duration::from_secs(20);
+
 /// No decision for this long while guiding: the control loop is stuck (the streamer hovers the
 /// vehicle meanwhile).
 pub const LOOP_STALL: Duration = Duration::from_secs(1);
@@ -262,6 +266,8 @@ pub struct Supervisor {
     climb_by: Option<Duration>,
     mission_by: Option<Duration>,
     settle_by: Option<Duration>,
+    /// The offboard descent before the landing runs until then.
+    descend_by: Option<Duration>,
     last_decisions: u64,
     last_progress: Duration,
     leg: LegState,
@@ -298,6 +304,7 @@ impl Supervisor {
             climb_by: None,
             mission_by: None,
             settle_by: None,
+            descend_by: None,
             last_decisions: 0,
             last_progress: Duration::ZERO,
             leg: LegState::default(),
@@ -377,7 +384,7 @@ impl Supervisor {
             Input::LoopEnded => self.fail(Failsafe::LoopEnded, &mut out),
             Input::Team(instruction) => {
                 if self.guiding() {
-                    self.instruction(instruction, &mut out);
+                    self.instruction(instruction, now, &mut out);
                 } else if !matches!(self.phase, FlightPhase::Landing | FlightPhase::Failsafe(_)) {
                     self.early.push(instruction);
                 }
@@ -419,7 +426,13 @@ impl Supervisor {
                     SETTLE_WAIT.as_secs()
                 ),
             ));
-            self.land(out);
+            self.land(now, out);
+        } else if self.phase == FlightPhase::Landing && past(self.descend_by) {
+            out.push(Action::Event(
+                "descent_timeout",
+                format!("not down to the floor within {} s", DESCENT_WAIT.as_secs()),
+            ));
+            self.autopilot_lands(out);
         }
     }
 
@@ -545,15 +558,31 @@ impl Supervisor {
         self.vehicle_changed(v, out);
         for i in std::mem::take(&mut self.early) {
             if self.guiding() {
-                self.instruction(i, out);
+                self.instruction(i, now, out);
             }
         }
     }
 
     fn loop_event(&mut self, event: LoopEvent, now: Duration, out: &mut Vec<Action>) {
         let climbing = self.phase == FlightPhase::TakingOff(TakeoffStep::Climb);
+        if self.phase == FlightPhase::Landing && self.descend_by.is_some() {
+            match event {
+                LoopEvent::DescentDone => {
+                    out.push(Action::Event("descended", String::new()));
+                    self.autopilot_lands(out);
+                }
+                // Sensors stale in the descent: the autopilot lands from here.
+                LoopEvent::LandNow(why) => {
+                    out.push(Action::Event("degraded", format!("in the descent: {why}")));
+                    self.autopilot_lands(out);
+                }
+                _ => {}
+            }
+            return;
+        }
         if !climbing && !self.guiding() {
-            // The loop speaks only while climbing or guiding; anything else is late.
+            // The loop speaks only while climbing, guiding or descending; anything else is
+            // late.
             return;
         }
         match event {
@@ -575,11 +604,11 @@ impl Supervisor {
                 self.start_guiding(now, out);
             }
             _ if climbing => {}
-            LoopEvent::ClimbDone => {}
+            LoopEvent::ClimbDone | LoopEvent::DescentDone => {}
             LoopEvent::GoalReached(name) => out.push(Action::Event("goal_reached", name)),
             LoopEvent::MissionComplete => {
                 out.push(Action::Event("mission_complete", String::new()));
-                self.land(out);
+                self.land(now, out);
             }
             LoopEvent::LegComplete(id) => {
                 // Only the leg being flown counts: a replaced leg's completion may still be on
@@ -609,17 +638,17 @@ impl Supervisor {
                     && id == self.leg.id
                 {
                     out.push(Action::Event("mission_complete", String::new()));
-                    self.land(out);
+                    self.land(now, out);
                 }
             }
         }
     }
 
-    fn instruction(&mut self, instruction: Instruction, out: &mut Vec<Action>) {
+    fn instruction(&mut self, instruction: Instruction, now: Duration, out: &mut Vec<Action>) {
         match instruction {
             Instruction::Land => {
                 out.push(Action::Event("land_commanded", "all vehicles ready".into()));
-                self.land(out);
+                self.land(now, out);
             }
             Instruction::ServerLost => self.fail(Failsafe::ServerLost, out),
             Instruction::Fly(leg) => {
@@ -694,9 +723,24 @@ impl Supervisor {
         }
     }
 
-    /// The mission is over: land.
-    fn land(&mut self, out: &mut Vec<Action>) {
+    /// The mission is over: land. After an offboard take-off the loop first descends over the
+    /// pad, holding it with the safety filter on, as it climbed ([`Phase::Descending`]): PX4
+    /// SIH's AUTO.LAND drifts as its AUTO.TAKEOFF does, and from the take-off height it put a
+    /// vehicle into the wall beside its pad.
+    fn land(&mut self, now: Duration, out: &mut Vec<Action>) {
         self.phase = FlightPhase::Landing;
+        match self.takeoff {
+            TakeoffKind::Offboard => {
+                self.descend_by = Some(now + DESCENT_WAIT);
+                out.push(Action::LoopPhase(Phase::Descending));
+            }
+            TakeoffKind::Autopilot => out.push(Action::Run(Command::Land)),
+        }
+    }
+
+    /// The autopilot's landing, after the descent (or in place of it).
+    fn autopilot_lands(&mut self, out: &mut Vec<Action>) {
+        self.descend_by = None;
         out.push(Action::Run(Command::Land));
     }
 
@@ -890,9 +934,22 @@ mod tests {
             s
         }
 
-        /// The land command, answered: the flight ends landed.
+        /// The landing, answered: after an offboard take-off the loop's descent first (done),
+        /// then the land command; the flight ends landed.
         fn lands(&mut self, a: &[Action]) {
-            assert_eq!(ran(a), vec![Command::Land], "{a:?}");
+            // Failsafes land at once; the mission's end descends first after an offboard
+            // take-off (`the_offboard_take_off_lands_through_a_descent_over_the_pad`).
+            let a = if a.contains(&Action::LoopPhase(Phase::Descending)) {
+                assert_eq!(self.sup.takeoff, TakeoffKind::Offboard);
+                assert!(ran(a).is_empty(), "no landing before the descent: {a:?}");
+                assert_eq!(self.phase(), FlightPhase::Landing);
+                let d = self.at(100, Input::Loop(LoopEvent::DescentDone));
+                assert!(has_event(&d, "descended"), "{d:?}");
+                d
+            } else {
+                a.to_vec()
+            };
+            assert_eq!(ran(&a), vec![Command::Land], "{a:?}");
             let a = self.at(
                 1000,
                 Input::Down {
@@ -1331,5 +1388,45 @@ mod tests {
         assert!(s.at(10, view(false, Some(Px4Mode::Land), true)).is_empty());
         s.lands(&a);
         assert_eq!(s.sup.abort_reason(), Some("collision"));
+    }
+
+    #[test]
+    fn the_offboard_take_off_lands_through_a_descent_over_the_pad() {
+        // The mission's end after an offboard take-off: the loop descends, then the autopilot
+        // lands; after the autopilot's take-off, the autopilot lands at once.
+        for takeoff in [TakeoffKind::Autopilot, TakeoffKind::Offboard] {
+            let mut s = Sim::to_guiding(takeoff, false);
+            let a = s.at(10, Input::Loop(LoopEvent::MissionComplete));
+            assert_eq!(s.phase(), FlightPhase::Landing);
+            match takeoff {
+                TakeoffKind::Autopilot => assert_eq!(ran(&a), vec![Command::Land]),
+                TakeoffKind::Offboard => {
+                    assert_eq!(ran(&a), vec![], "{a:?}");
+                    assert!(a.contains(&Action::LoopPhase(Phase::Descending)), "{a:?}");
+                    // Nothing else the loop says lands it early, nor twice.
+                    assert!(ran(&s.at(10, Input::Loop(LoopEvent::Recovered))).is_empty());
+                    let a = s.at(10, Input::Loop(LoopEvent::DescentDone));
+                    assert_eq!(ran(&a), vec![Command::Land]);
+                    assert!(ran(&s.at(10, Input::Loop(LoopEvent::DescentDone))).is_empty());
+                }
+            }
+        }
+        // A descent that does not get down lands by the autopilot after DESCENT_WAIT.
+        let mut s = Sim::to_guiding(TakeoffKind::Offboard, false);
+        s.at(10, Input::Loop(LoopEvent::MissionComplete));
+        let wait = DESCENT_WAIT.as_millis() as u64;
+        assert!(ran(&s.at(wait - 100, Input::Tick { decisions: 1 })).is_empty());
+        let a = s.at(200, Input::Tick { decisions: 2 });
+        assert!(has_event(&a, "descent_timeout"), "{a:?}");
+        assert_eq!(ran(&a), vec![Command::Land]);
+        // Sensors stale in the descent: the autopilot lands from there at once.
+        let mut s = Sim::to_guiding(TakeoffKind::Offboard, false);
+        s.at(10, Input::Loop(LoopEvent::MissionComplete));
+        let a = s.at(10, Input::Loop(LoopEvent::LandNow("sensors stale")));
+        assert_eq!(ran(&a), vec![Command::Land]);
+        // A failsafe after an offboard take-off lands at once (the loop may be the cause).
+        let mut s = Sim::to_guiding(TakeoffKind::Offboard, false);
+        let a = s.at(10, Input::Loop(LoopEvent::LandNow("sensors stale")));
+        assert_eq!(ran(&a), vec![Command::Land]);
     }
 }

@@ -21,6 +21,10 @@ pub enum Phase {
     /// Offboard take-off: climb to the take-off height over the start point, holding it by
     /// the loop's own estimate (the autopilot's AUTO.TAKEOFF drifts 0.4-0.6 m on PX4 SIH).
     Climbing = 3,
+    /// Offboard landing: descend over the pad, holding it by the loop's estimate with the
+    /// safety filter on, to just above the floor; the autopilot's AUTO.LAND does the rest
+    /// (on PX4 SIH it drifts 0.4-0.6 m, and a pad beside a wall was hit).
+    Descending = 4,
 }
 
 impl Phase {
@@ -30,6 +34,7 @@ impl Phase {
             1 => Self::Guiding,
             2 => Self::Finished,
             3 => Self::Climbing,
+            4 => Self::Descending,
             _ => Self::Standby,
         }
     }
@@ -55,6 +60,8 @@ pub enum LoopEvent {
     LandNow(&'static str),
     /// The offboard climb reached the take-off height.
     ClimbDone,
+    /// The offboard descent reached the height the autopilot's landing takes over from.
+    DescentDone,
 }
 
 /// Figures the loop gathered.
@@ -95,6 +102,8 @@ pub enum SetpointSource {
     Guided,
     /// The offboard climb.
     Climb,
+    /// The offboard descent before the landing.
+    Descent,
     /// Hovering: sensors stale or the estimate not ready.
     Degraded,
     /// Hovering: no waypoint left (mission or leg complete).
@@ -107,6 +116,7 @@ impl SetpointSource {
         match self {
             Self::Guided => "guided",
             Self::Climb => "climb",
+            Self::Descent => "descent",
             Self::Degraded => "degraded",
             Self::Idle => "idle",
         }

@@ -311,6 +311,37 @@ impl SafetyLayer {
         )
     }
 
+    /// The offboard descent before the landing: down over `hold_ned_m` (north, east), held by
+    /// the estimate as the climb is, to `target_up_m` above the floor (true when there),
+    /// through the filter, which refuses a descent onto anything below.
+    pub fn descend(
+        &mut self,
+        state: &policy::obs::EstState,
+        hold_ned_m: [f32; 2],
+        target_up_m: f32,
+        obs: &Observation,
+    ) -> (SafeSetpoint, bool) {
+        let up = state.height_above_floor_m.unwrap_or(-state.pos_ned_m[2]);
+        let done = up <= target_up_m + 0.05;
+        let [fwd, right] = self.hold_horizontal(state, hold_ned_m, obs);
+        let vz_up = if done {
+            0.0
+        } else {
+            -self
+                .limits
+                .max_vertical_m_s
+                .min((up - target_up_m).max(0.0) + 0.1)
+        };
+        let (v, _) = self.filter_body([fwd, right, -vz_up], state, Climb::IntoSeen);
+        (
+            SafeSetpoint {
+                vel_body_frd_m_s: v,
+                yaw_rate_rad_s: 0.0,
+            },
+            done,
+        )
+    }
+
     /// Hovering at a point: holds `hold_ned_m` (north, east) by the estimate as the climb
     /// does, at constant height, with the emergency override. A zero velocity would leave the
     /// vehicle where it coasted to, and the autopilot lands where the vehicle is when told.
@@ -642,6 +673,45 @@ mod tests {
         };
         let (sp, done) = layer().climb(&high, [1.0, 1.2], 1.5, &o);
         assert!(done && sp.vel_body_frd_m_s()[2] == 0.0);
+    }
+
+    #[test]
+    fn the_descent_holds_the_pad_stops_over_the_floor_and_not_onto_a_ledge() {
+        let o = far_goal();
+        let state = policy::obs::EstState {
+            pos_ned_m: [1.0, 1.2, -1.5],
+            yaw_rad: std::f32::consts::FRAC_PI_2, // facing east
+            height_above_floor_m: Some(1.5),
+            ..Default::default()
+        };
+        let (sp, done) = layer().descend(&state, [1.0, 1.0], 0.25, &o);
+        assert!(!done);
+        let v = sp.vel_body_frd_m_s();
+        // 0.2 m east of the pad, facing east: back at 0.2 m/s; down at the limit.
+        assert!((v[0] + 0.2).abs() < 1e-5 && v[1].abs() < 1e-5, "{v:?}");
+        assert!((v[2] - 0.3).abs() < 1e-6, "{v:?}");
+        let low = policy::obs::EstState {
+            pos_ned_m: [1.0, 1.0, -0.28],
+            height_above_floor_m: Some(0.28),
+            ..state
+        };
+        let (sp, done) = layer().descend(&low, [1.0, 1.0], 0.25, &o);
+        assert!(done && sp.vel_body_frd_m_s()[2] == 0.0, "{sp:?}");
+        // A ledge under the sphere, the margin (0.15 m) below the feet: the filter refuses
+        // the descent (0.3 m below, it slows it to what stops in time).
+        let mut l = layer();
+        for dn in [-0.3f32, -0.15, 0.0, 0.15, 0.3] {
+            for de in [-0.3f32, -0.15, 0.0, 0.15, 0.3] {
+                l.map.insert_confirmed([1.0 + dn, 1.0 + de, -1.35], 1);
+            }
+        }
+        let over = policy::obs::EstState {
+            pos_ned_m: [1.0, 1.0, -1.5],
+            ..state
+        };
+        let (sp, done) = l.descend(&over, [1.0, 1.0], 0.25, &o);
+        assert!(!done);
+        assert!(sp.vel_body_frd_m_s()[2] < 0.05, "{sp:?}");
     }
 
     #[test]
