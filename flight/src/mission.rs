@@ -156,10 +156,19 @@ impl Mission {
         }
         let graph = graph_of(world, takeoff_height_m);
         let mut from = start_node(world, start_index);
+        let mut from_down_m = -takeoff_height_m;
         let mut waypoints = Vec::new();
         for (w, node) in stops {
+            // Out to a goal, the corners are flown at the goal's height; back, at the height
+            // they were flown out (the goal left behind): at the lower goal's height, the way
+            // back from a mezzanine's deck to a goal below it ran into the deck's edge.
+            let via_down_m = if w.is_goal {
+                w.pos_ned_m[2]
+            } else {
+                from_down_m
+            };
             if let Some(g) = &graph {
-                for (k, p) in vias(g, from, node, w.pos_ned_m[2]).into_iter().enumerate() {
+                for (k, p) in vias(g, from, node, via_down_m).into_iter().enumerate() {
                     waypoints.push(Waypoint {
                         name: format!("via {} to {}", k + 1, w.name),
                         pos_ned_m: p,
@@ -169,6 +178,7 @@ impl Mission {
                 }
             }
             from = node;
+            from_down_m = w.pos_ned_m[2];
             waypoints.push(w);
         }
         Self {
@@ -297,6 +307,31 @@ pos_m = [4.0, 0.0, 1.5]
 name = "s"
 pos_m = [0.0, 0.0]
 "#;
+
+    #[test]
+    fn the_way_back_retraces_the_corners_at_the_heights_they_were_flown_out() {
+        // The mezzanine test arena: out, the corners to a goal are at its height; back from
+        // the deck (2.5 m) to a goal under its edge (1.2 m), they were at 1.2 m and one lay
+        // in the deck's edge: the vehicle hovered over the deck until the mission timed out.
+        let world = World::from_file(std::path::Path::new(concat!(
+            env!("CARGO_MANIFEST_DIR"),
+            "/../world/maps/test/mezzanine.toml"
+        )))
+        .expect("map");
+        let m = Mission::from_world(&world, 0, 1.5, 0.3, 0.25);
+        let vias: Vec<&Waypoint> = m.waypoints().iter().filter(|w| w.via).collect();
+        assert!(vias.len() >= 2, "{vias:?}");
+        for v in vias {
+            // The collision sphere (0.4 m, centred 0.4 m above the feet) is clear of every box.
+            let [n, e, d] = v.pos_ned_m.map(f64::from);
+            let centre = nalgebra::Vector3::new(n, e, d - 0.4);
+            assert!(
+                world.sphere_contact(&centre, 0.4).is_none(),
+                "{} in a box",
+                v.name
+            );
+        }
+    }
 
     #[test]
     fn a_goal_behind_a_wall_is_reached_through_pass_through_corners() {
