@@ -297,6 +297,25 @@ impl Decider {
         state
     }
 
+    /// The one observation of `state` towards `reference`, from the latest scan and forward
+    /// image, with the team-mates unless `with_mates` is false (the take-off climb).
+    fn observe(&mut self, state: &EstState, reference: GuidanceRef, with_mates: bool) {
+        let mates = if with_mates {
+            &self.mates[..self.n_mates]
+        } else {
+            &[]
+        };
+        build(
+            state,
+            &reference,
+            self.scan.latest(),
+            self.fwd.latest(),
+            self.prev,
+            mates,
+            &mut self.obs,
+        );
+    }
+
     /// Stale sensors: a hover, and the landing once they stay stale.
     fn hover_degraded(&mut self, now: u64, out: &mut impl Outputs) {
         self.stats.degraded_decisions += 1;
@@ -321,15 +340,7 @@ impl Decider {
         let hold = *self
             .climb_from
             .get_or_insert([state.pos_ned_m[0], state.pos_ned_m[1]]);
-        build(
-            state,
-            &GuidanceRef::default(),
-            self.scan.latest(),
-            self.fwd.latest(),
-            self.prev,
-            &[],
-            &mut self.obs,
-        );
+        self.observe(state, GuidanceRef::default(), false);
         let (sp, done) = self.safety.climb(state, hold, self.climb_up_m, &self.obs);
         out.setpoint(now, sp, SetpointSource::Climb, Interventions::default());
         if done && !self.climb_done_sent {
@@ -347,15 +358,7 @@ impl Decider {
                 .last()
                 .map_or(here, |w| [w.pos_ned_m[0], w.pos_ned_m[1]])
         });
-        build(
-            state,
-            &GuidanceRef::default(),
-            self.scan.latest(),
-            self.fwd.latest(),
-            self.prev,
-            &self.mates[..self.n_mates],
-            &mut self.obs,
-        );
+        self.observe(state, GuidanceRef::default(), true);
         let (sp, done) = self.safety.descend(state, hold, DESCEND_TO_M, &self.obs);
         out.setpoint(now, sp, SetpointSource::Descent, Interventions::default());
         if done && !self.descent_done_sent {
@@ -387,15 +390,7 @@ impl Decider {
         let hold = self.mission.waypoints().last().map(|w| w.pos_ned_m);
         let sp = match hold {
             Some(p) => {
-                build(
-                    state,
-                    &GuidanceRef { goal_ned_m: p },
-                    self.scan.latest(),
-                    self.fwd.latest(),
-                    self.prev,
-                    &self.mates[..self.n_mates],
-                    &mut self.obs,
-                );
+                self.observe(state, GuidanceRef { goal_ned_m: p }, true);
                 self.safety.hold(state, [p[0], p[1]], &self.obs)
             }
             // A team mission before its first leg: nothing to hold yet.
@@ -431,15 +426,7 @@ impl Decider {
         out: &mut impl Outputs,
     ) {
         let compute_from = monotonic_now_ns();
-        build(
-            state,
-            &GuidanceRef { goal_ned_m },
-            self.scan.latest(),
-            self.fwd.latest(),
-            self.prev,
-            &self.mates[..self.n_mates],
-            &mut self.obs,
-        );
+        self.observe(state, GuidanceRef { goal_ned_m }, true);
         let due = match (self.policy_period_ns, self.last_policy_ns) {
             (Some(period), Some(last)) => now.saturating_sub(last) + POLICY_SLACK_NS >= period,
             _ => true,

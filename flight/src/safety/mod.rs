@@ -290,24 +290,15 @@ impl SafetyLayer {
         obs: &Observation,
     ) -> (SafeSetpoint, bool) {
         let up = state.height_above_floor_m.unwrap_or(-state.pos_ned_m[2]);
-        let done = up >= target_up_m - 0.1;
-        let [fwd, right] = self.hold_horizontal(state, hold_ned_m, obs);
-        let vz_up = if done {
-            0.0
-        } else {
-            self.limits
-                .max_vertical_m_s
-                .min((target_up_m - up).max(0.0) + 0.1)
-        };
         // The take-off climb goes up into space no sensor saw, to the height the operator
         // chose (as the autopilot's own take-off would).
-        let (v, _) = self.filter_body([fwd, right, -vz_up], state, Climb::TakeOff);
-        (
-            SafeSetpoint {
-                vel_body_frd_m_s: v,
-                yaw_rate_rad_s: 0.0,
-            },
-            done,
+        self.vertical(
+            state,
+            hold_ned_m,
+            target_up_m - up,
+            up >= target_up_m - 0.1,
+            obs,
+            Climb::TakeOff,
         )
     }
 
@@ -322,17 +313,34 @@ impl SafetyLayer {
         obs: &Observation,
     ) -> (SafeSetpoint, bool) {
         let up = state.height_above_floor_m.unwrap_or(-state.pos_ned_m[2]);
-        let done = up <= target_up_m + 0.05;
+        self.vertical(
+            state,
+            hold_ned_m,
+            target_up_m - up,
+            up <= target_up_m + 0.05,
+            obs,
+            Climb::IntoSeen,
+        )
+    }
+
+    /// The climb's and the descent's setpoint: `to_go_up_m` up (negative: down) at the vertical
+    /// limit, slowing over its last 0.2 m, holding `hold_ned_m`; level once `done`.
+    fn vertical(
+        &mut self,
+        state: &policy::obs::EstState,
+        hold_ned_m: [f32; 2],
+        to_go_up_m: f32,
+        done: bool,
+        obs: &Observation,
+        climb: Climb,
+    ) -> (SafeSetpoint, bool) {
         let [fwd, right] = self.hold_horizontal(state, hold_ned_m, obs);
         let vz_up = if done {
             0.0
         } else {
-            -self
-                .limits
-                .max_vertical_m_s
-                .min((up - target_up_m).max(0.0) + 0.1)
+            to_go_up_m.signum() * self.limits.max_vertical_m_s.min(to_go_up_m.abs() + 0.1)
         };
-        let (v, _) = self.filter_body([fwd, right, -vz_up], state, Climb::IntoSeen);
+        let (v, _) = self.filter_body([fwd, right, -vz_up], state, climb);
         (
             SafeSetpoint {
                 vel_body_frd_m_s: v,
