@@ -33,8 +33,11 @@ pub const SETTLED_M: f32 = 0.1;
 /// ... and this slow (horizontally), m/s.
 const SETTLED_M_S: f32 = 0.1;
 /// The offboard descent ends this high over the floor (the sphere's bottom is the feet), and
-/// the autopilot's landing flies the rest: too little height to drift into anything.
-const DESCEND_TO_M: f32 = 0.25;
+/// the autopilot's landing flies the rest: too little height to drift into anything. The
+/// filter takes the floor for what lies below, so with its margin the descent slows to a
+/// stop some 0.3 m up: at 0.25 m (done at 0.3) the stand-in hovered 0.31-0.34 m over the
+/// competition mock-up's pad until the 20 s ran out.
+const DESCEND_TO_M: f32 = 0.4;
 
 /// What starts a decision: when, in which phase, on which IMU sample (None: the watchdog).
 #[derive(Debug, Clone, Copy)]
@@ -131,6 +134,8 @@ pub struct Decider {
     /// Where the offboard descent holds (north, east), once it began.
     descend_over: Option<[f32; 2]>,
     descent_done_sent: bool,
+    /// The mission was turned back home ([`Phase::Homing`]).
+    turned_back: bool,
     climb_up_m: f32,
     policy_period_ns: Option<u64>,
     last_policy_ns: Option<u64>,
@@ -190,6 +195,7 @@ impl Decider {
             climb_done_sent: false,
             descend_over: None,
             descent_done_sent: false,
+            turned_back: false,
             climb_up_m: config.mission.takeoff_height_m,
             policy_period_ns,
             last_policy_ns: None,
@@ -216,7 +222,10 @@ impl Decider {
         let now = tick.now_ns;
         let state = self.take_in(now, &arrived, out);
         let phase = tick.phase;
-        if !matches!(phase, Phase::Guiding | Phase::Climbing | Phase::Descending) {
+        if !matches!(
+            phase,
+            Phase::Guiding | Phase::Climbing | Phase::Descending | Phase::Homing
+        ) {
             return;
         }
         // Degraded operation (climbing too): stale pose or scan means hover; if it lasts,
@@ -244,6 +253,10 @@ impl Decider {
         if phase == Phase::Descending {
             self.descend(now, &state, out);
             return;
+        }
+        if phase == Phase::Homing && !self.turned_back {
+            self.turned_back = true;
+            self.mission.turn_back();
         }
         self.take_team_input(tick, out);
         if let Some(w) = self.mission.update(&state) {

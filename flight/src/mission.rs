@@ -265,6 +265,40 @@ impl Mission {
     pub fn done(&self) -> bool {
         self.current >= self.waypoints.len()
     }
+
+    /// Gives up the goals not reached and flies home the way it came: every waypoint reached
+    /// so far, in reverse, at the heights they were flown, then the mission's last waypoint
+    /// (home). The reverse of a flown track, not a new route: its segments were flown once, and
+    /// the vehicle's stuck spot lies on the first one (PX4's RTL_TYPE 2 returns the same way).
+    /// False (nothing changes) when no goal is left: the rest of the mission is the way home.
+    pub fn turn_back(&mut self) -> bool {
+        if self.goals_left() == 0 {
+            return false;
+        }
+        let Some(home) = self.waypoints.last().cloned() else {
+            return false;
+        };
+        let reached = self.current.min(self.waypoints.len());
+        let back: Vec<Waypoint> = self.waypoints[..reached]
+            .iter()
+            .rev()
+            .map(|w| Waypoint {
+                name: format!("back:{}", w.name),
+                is_goal: false,
+                ..w.clone()
+            })
+            .chain(std::iter::once(Waypoint {
+                is_goal: false,
+                via: false,
+                ..home
+            }))
+            .collect();
+        // Reached waypoints stay in front, so goals_reached still counts them.
+        let mut waypoints = self.waypoints[..reached].to_vec();
+        waypoints.extend(back);
+        self.waypoints = waypoints;
+        true
+    }
 }
 
 #[cfg(test)]
@@ -331,6 +365,58 @@ pos_m = [0.0, 0.0]
                 v.name
             );
         }
+    }
+
+    #[test]
+    fn turned_back_it_retraces_what_it_flew_in_reverse_to_home_and_gives_up_the_rest() {
+        let world = World::from_file(std::path::Path::new(concat!(
+            env!("CARGO_MANIFEST_DIR"),
+            "/../world/maps/test/mezzanine.toml"
+        )))
+        .expect("map");
+        let mut m = Mission::from_world(&world, 0, 1.5, 0.3, 0.25);
+        let at = |p: [f32; 3]| EstState {
+            pos_ned_m: p,
+            ..Default::default()
+        };
+        // Fly the first two goals and their corners; the time runs out on the way to the third.
+        while m.goals_reached() < 2 {
+            let p = m.target().map(|t| t.pos_ned_m).expect("a target");
+            assert!(m.update(&at(p)).is_some());
+        }
+        let flown: Vec<Waypoint> = m.waypoints()[..m.current].to_vec();
+        let home = m.waypoints().last().cloned().expect("home");
+        assert!(m.goals_left() > 0);
+        assert!(m.turn_back());
+        assert_eq!((m.goals_reached(), m.goals_left()), (2, 0));
+        let mut back = Vec::new();
+        while let Some(t) = m.target().cloned() {
+            assert!(!t.is_goal, "{t:?}");
+            m.update(&at(t.pos_ned_m));
+            back.push(t);
+        }
+        // Every flown waypoint again, newest first, where it was flown; then home.
+        assert_eq!(back.len(), flown.len() + 1);
+        for (b, f) in back.iter().zip(flown.iter().rev()) {
+            assert_eq!((b.pos_ned_m, b.via), (f.pos_ned_m, f.via));
+            assert_eq!(b.name, format!("back:{}", f.name));
+        }
+        let last = back.last().expect("home");
+        assert_eq!(
+            (last.name.as_str(), last.pos_ned_m),
+            ("home", home.pos_ned_m)
+        );
+        assert!(m.done());
+        // Nothing left to give up: turning back again, or on the way back, changes nothing.
+        assert!(!m.turn_back());
+        let mut m = Mission::from_world(&world, 0, 1.5, 0.3, 0.25);
+        while m.goals_left() > 0 {
+            let p = m.target().map(|t| t.pos_ned_m).expect("a target");
+            m.update(&at(p));
+        }
+        let rest = m.waypoints().to_vec();
+        assert!(!m.turn_back());
+        assert_eq!(m.waypoints(), &rest[..]);
     }
 
     #[test]

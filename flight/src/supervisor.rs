@@ -20,6 +20,10 @@ pub const SETTLE_WAIT: Duration = Duration::from_secs(5);
 /// the vertical limit it takes about 5 s); then the autopilot lands from wherever it is.
 pub const DESCENT_WAIT: Duration = Duration::from_secs(20);
 
+/// The way home after a mission's timeout gets as long as the mission had, and at least this:
+/// a short timeout must still leave time to come back.
+pub const HOME_WAIT_MIN: Duration = Duration::from_secs(60);
+
 /// No decision for this long while guiding: the control loop is stuck (the streamer hovers the
 /// vehicle meanwhile).
 pub const LOOP_STALL: Duration = Duration::from_secs(1);
@@ -41,6 +45,8 @@ pub enum FlightPhase {
     Holding,
     /// Team missions: flying the last leg home, then settling over the pad.
     Returning,
+    /// The mission's time ran out: flying home the way it came, then landing there.
+    Homing,
     /// Landing at the mission's end.
     Landing,
     /// Landing early, for this reason.
@@ -99,8 +105,13 @@ pub enum Failsafe {
     Collision,
     /// SIGINT or SIGTERM.
     Signal(&'static str),
-    /// The mission's time ran out.
+    /// The mission's time ran out (team missions; a mission of its own flies home first).
     Timeout {
+        /// The configured timeout, seconds.
+        s: f32,
+    },
+    /// Flying home after the mission's timeout took as long again (at least [`HOME_WAIT_MIN`]).
+    HomeTimedOut {
         /// The configured timeout, seconds.
         s: f32,
     },
@@ -132,6 +143,10 @@ impl fmt::Display for Failsafe {
             Self::Collision => f.write_str("collision"),
             Self::Signal(s) => f.write_str(s),
             Self::Timeout { s } => write!(f, "mission timeout {s} s"),
+            Self::HomeTimedOut { s } => write!(
+                f,
+                "mission timeout {s} s, and not home {s} s later: landing where it is"
+            ),
             Self::ServerLost => write!(
                 f,
                 "the allocation server has been silent for {} s: landing",
@@ -266,6 +281,8 @@ pub struct Supervisor {
     climb_by: Option<Duration>,
     mission_by: Option<Duration>,
     settle_by: Option<Duration>,
+    /// Flying home after the mission's timeout runs until then.
+    home_by: Option<Duration>,
     /// The offboard descent before the landing runs until then.
     descend_by: Option<Duration>,
     last_decisions: u64,
@@ -304,6 +321,7 @@ impl Supervisor {
             climb_by: None,
             mission_by: None,
             settle_by: None,
+            home_by: None,
             descend_by: None,
             last_decisions: 0,
             last_progress: Duration::ZERO,
@@ -343,14 +361,18 @@ impl Supervisor {
                 | FlightPhase::Guiding
                 | FlightPhase::Holding
                 | FlightPhase::Returning
+                | FlightPhase::Homing
         )
     }
 
-    /// True while guidance flies (a mission or team legs).
+    /// True while guidance flies (a mission or team legs, or the way home).
     fn guiding(&self) -> bool {
         matches!(
             self.phase,
-            FlightPhase::Guiding | FlightPhase::Holding | FlightPhase::Returning
+            FlightPhase::Guiding
+                | FlightPhase::Holding
+                | FlightPhase::Returning
+                | FlightPhase::Homing
         )
     }
 
@@ -417,7 +439,14 @@ impl Supervisor {
             self.fail(Failsafe::ClimbTimedOut { height_m }, out);
         } else if self.guiding() && past(self.mission_by) {
             let s = self.mission_timeout_s;
-            self.fail(Failsafe::Timeout { s }, out);
+            match self.team {
+                // The allocation server owns a team's goals and its way home.
+                true => self.fail(Failsafe::Timeout { s }, out),
+                false => self.fly_home(now, out),
+            }
+        } else if self.phase == FlightPhase::Homing && past(self.home_by) {
+            let s = self.mission_timeout_s;
+            self.fail(Failsafe::HomeTimedOut { s }, out);
         } else if self.phase == FlightPhase::Returning && past(self.settle_by) {
             out.push(Action::Event(
                 "mission_complete",
@@ -607,7 +636,11 @@ impl Supervisor {
             LoopEvent::ClimbDone | LoopEvent::DescentDone => {}
             LoopEvent::GoalReached(name) => out.push(Action::Event("goal_reached", name)),
             LoopEvent::MissionComplete => {
-                out.push(Action::Event("mission_complete", String::new()));
+                let text = match self.phase == FlightPhase::Homing {
+                    true => "home, after the mission's timeout".to_string(),
+                    false => String::new(),
+                };
+                out.push(Action::Event("mission_complete", text));
                 self.land(now, out);
             }
             LoopEvent::LegComplete(id) => {
@@ -736,6 +769,26 @@ impl Supervisor {
             }
             TakeoffKind::Autopilot => out.push(Action::Run(Command::Land)),
         }
+    }
+
+    /// The mission's time ran out: give up the goals left and fly home the way the vehicle
+    /// came ([`Phase::Homing`]), for as long again (at least [`HOME_WAIT_MIN`]), then land as at the mission's end. Landing
+    /// where the time ran out (the autopilot's AUTO.LAND, without the safety filter) put PX4
+    /// SIH vehicles onto a mezzanine's deck and beside a wall into it.
+    fn fly_home(&mut self, now: Duration, out: &mut Vec<Action>) {
+        let s = self.mission_timeout_s;
+        self.abort = Some(format!(
+            "{}: flew home the way it came",
+            Failsafe::Timeout { s }
+        ));
+        self.phase = FlightPhase::Homing;
+        self.mission_by = None;
+        self.home_by = Some(now + Duration::from_secs_f32(s.max(0.0)).max(HOME_WAIT_MIN));
+        out.push(Action::Event(
+            "mission_timeout",
+            format!("{s} s: the goals left are given up; flying home the way it came"),
+        ));
+        out.push(Action::LoopPhase(Phase::Homing));
     }
 
     /// The autopilot's landing, after the descent (or in place of it).
@@ -1353,16 +1406,67 @@ mod tests {
         assert_eq!(s.sup.abort_reason(), Some("control loop ended"));
     }
 
-    #[test]
-    fn the_mission_timeout_counts_from_guiding() {
-        let mut s = Sim::to_guiding(TakeoffKind::Autopilot, false);
-        // Decisions keep coming; the time runs out.
-        let mut n = 0;
-        for _ in 0..1199 {
-            n += 1;
-            assert!(ran(&s.at(250, Input::Tick { decisions: n })).is_empty());
+    /// Ticks 250 ms apart with decisions coming, `count` of them from decision `n`; every
+    /// action they gave.
+    fn tick_for(s: &mut Sim, n: &mut u64, count: usize) -> Vec<Action> {
+        let mut all = Vec::new();
+        for _ in 0..count {
+            *n += 1;
+            all.extend(s.at(250, Input::Tick { decisions: *n }));
         }
-        let a = s.at(250, Input::Tick { decisions: n + 1 });
+        all
+    }
+
+    #[test]
+    fn the_mission_timeout_counts_from_guiding_and_flies_home_before_it_lands() {
+        for takeoff in [TakeoffKind::Autopilot, TakeoffKind::Offboard] {
+            let mut s = Sim::to_guiding(takeoff, false);
+            let mut n = 0;
+            let a = tick_for(&mut s, &mut n, 1199);
+            assert!(a.is_empty(), "nothing before 300 s: {a:?}");
+            let a = tick_for(&mut s, &mut n, 1);
+            // The time runs out: no landing where it is, the loop flies home.
+            assert!(ran(&a).is_empty(), "{a:?}");
+            assert!(a.contains(&Action::LoopPhase(Phase::Homing)), "{a:?}");
+            assert!(has_event(&a, "mission_timeout"), "{a:?}");
+            assert_eq!(s.phase(), FlightPhase::Homing);
+            // Home after another minute: landed as at the mission's end, the timeout said.
+            assert!(ran(&tick_for(&mut s, &mut n, 240)).is_empty());
+            let a = s.at(10, Input::Loop(LoopEvent::MissionComplete));
+            assert!(has_event(&a, "mission_complete"), "{a:?}");
+            s.lands(&a);
+            assert_eq!(
+                s.sup.abort_reason(),
+                Some("mission timeout 300 s: flew home the way it came")
+            );
+        }
+    }
+
+    #[test]
+    fn not_home_as_long_again_after_the_timeout_lands_where_it_is() {
+        let mut s = Sim::to_guiding(TakeoffKind::Offboard, false);
+        let mut n = 0;
+        tick_for(&mut s, &mut n, 1200);
+        assert_eq!(s.phase(), FlightPhase::Homing);
+        let a = tick_for(&mut s, &mut n, 1199);
+        assert!(ran(&a).is_empty(), "{a:?}");
+        // 300 s more: the autopilot lands it at once (no descent over a pad it never reached).
+        let a = tick_for(&mut s, &mut n, 1);
+        assert_eq!(ran(&a), vec![Command::Land], "{a:?}");
+        assert!(!a.contains(&Action::LoopPhase(Phase::Descending)), "{a:?}");
+        s.lands(&a);
+        assert_eq!(
+            s.sup.abort_reason(),
+            Some("mission timeout 300 s, and not home 300 s later: landing where it is")
+        );
+    }
+
+    #[test]
+    fn a_team_mission_lands_at_its_timeout_where_it_is() {
+        let mut s = Sim::to_guiding(TakeoffKind::Autopilot, true);
+        let mut n = 0;
+        let a = tick_for(&mut s, &mut n, 1200);
+        assert_eq!(ran(&a), vec![Command::Land], "{a:?}");
         s.lands(&a);
         assert_eq!(s.sup.abort_reason(), Some("mission timeout 300 s"));
     }

@@ -25,6 +25,10 @@ pub enum Phase {
     /// safety filter on, to just above the floor; the autopilot's AUTO.LAND does the rest
     /// (on PX4 SIH it drifts 0.4-0.6 m, and a pad beside a wall was hit).
     Descending = 4,
+    /// The mission ran out of time: guidance flies back the way it came (every waypoint
+    /// reached so far, in reverse) to home, then lands as at the mission's end. Landing where
+    /// the time ran out put PX4 SIH vehicles onto a mezzanine's deck and into a wall.
+    Homing = 5,
 }
 
 impl Phase {
@@ -35,6 +39,7 @@ impl Phase {
             2 => Self::Finished,
             3 => Self::Climbing,
             4 => Self::Descending,
+            5 => Self::Homing,
             _ => Self::Standby,
         }
     }

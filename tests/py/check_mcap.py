@@ -4,7 +4,8 @@
 Usage: check_mcap.py FILE [--truncated-ok] [--faulted] [--min-duration S]
 (--faulted: a flight under a fault may lack topics (it ended before guiding) and stream rates
 (a sensor stalled); every message there is must still decode, with the expected schema)
-Prints one JSON object (topics, schemas, counts, duration, outcome) and exits 0 when the
+Prints one JSON object (topics, schemas, counts, duration, outcome, the last SLAM pose, the
+events' kinds) and exits 0 when the
 expected channels are there with Foxglove schemas in protobuf, every message of every channel
 decodes with `mcap-protobuf-support` (from the descriptors in the file), and counts are
 plausible; 1 otherwise.
@@ -46,6 +47,7 @@ EXPECTED = {
 def read_stream(path):
     """Reads records in file order, stopping at the first damaged one (an unfinished chunk)."""
     schemas, channels, counts, times, events = {}, {}, {}, [], []
+    last_pose = None
     decoders, factory = {}, DecoderFactory()
     complete = True
     with open(path, "rb") as f:
@@ -64,13 +66,16 @@ def read_stream(path):
                     msg = decoders[r.channel_id](r.data)
                     if ch.topic == "/events":
                         events.append({"kind": msg.name, "text": msg.message})
+                    elif ch.topic == "/slam/pose":
+                        p = msg.pose.position
+                        last_pose = [p.x, p.y, p.z]
         except Exception as e:  # noqa: BLE001 - the reader raises various errors on truncation
             complete = False
             print(f"stream ended early: {type(e).__name__}: {e}", file=sys.stderr)
     topics = {c.topic: schemas[c.schema_id].name for c in channels.values() if c.schema_id in schemas}
     encodings = {c.topic: (c.message_encoding, schemas[c.schema_id].encoding)
                  for c in channels.values() if c.schema_id in schemas}
-    return topics, encodings, counts, times, events, complete
+    return topics, encodings, counts, times, events, complete, last_pose
 
 
 def main():
@@ -80,7 +85,7 @@ def main():
     ap.add_argument("--faulted", action="store_true")
     ap.add_argument("--min-duration", type=float, default=5.0)
     args = ap.parse_args()
-    topics, encodings, counts, times, events, complete = read_stream(args.file)
+    topics, encodings, counts, times, events, complete, last_pose = read_stream(args.file)
     if complete:
         # A finished file also has a summary section that the seeking reader uses.
         with open(args.file, "rb") as f:
@@ -94,7 +99,10 @@ def main():
     duration = (max(times) - min(times)) / 1e9 if times else 0.0
     outcome = next((e["text"] for e in reversed(events) if e.get("kind") == "outcome"), None)
     report = {"complete": complete, "duration_s": duration, "counts": counts, "outcome": outcome,
-              "goals": [e["text"] for e in events if e.get("kind") == "goal_reached"]}
+              "goals": [e["text"] for e in events if e.get("kind") == "goal_reached"],
+              # Where the SITL's SLAM pose last put the vehicle (the log's frame, metres).
+              "last_slam_pose_m": last_pose,
+              "events": [e["kind"] for e in events]}
     print(json.dumps(report))
     if not complete and not args.truncated_ok:
         print("FAIL: file is not finished")

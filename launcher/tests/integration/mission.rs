@@ -557,36 +557,99 @@ fn a_bad_policy_is_refused_before_anything_flies() {
     assert!(start.elapsed() < Duration::from_secs(10));
 }
 
+/// Flies `sar mission ARGS` on `map` with the bundled config but a mission timeout of
+/// `timeout_s`; its output and summary.
+fn fly_with_timeout(
+    dir: &Path,
+    map: &Path,
+    timeout_s: f32,
+    args: &[&str],
+) -> (Output, serde_json::Value) {
+    let config = dir.join("config.toml");
+    std::fs::write(
+        &config,
+        flight::config::DEFAULT_CONFIG_TOML
+            .replace("timeout_s = 300.0", &format!("timeout_s = {timeout_s:.1}")),
+    )
+    .expect("config");
+    let sj = dir.join("summary.json");
+    let mut all = args.to_vec();
+    all.extend(["--config", path_str(&config), "--map", path_str(map)]);
+    // The mission's time, the way home's (at least a minute), take-off and landing.
+    let limit = Duration::from_secs_f32(2.0 * timeout_s + 120.0);
+    let out = run_mission(&all, dir, &sj, limit);
+    (out, summary(&sj))
+}
+
+#[test]
+fn at_the_mission_timeout_it_flies_home_the_way_it_came_and_lands_on_its_pad() {
+    let dir = temp_dir("timeout-home");
+    // One goal near the start, one far beyond it: the time runs out on the way to the second.
+    let map = dir.join("far.toml");
+    std::fs::write(
+        &map,
+        SHORT_MAP.replace(
+            "[[starts]]",
+            "[[goals]]\nname = \"far\"\npos_m = [30.0, 0.0, 1.5]\n[[starts]]",
+        ),
+    )
+    .expect("map");
+    let (out, s) = fly_with_timeout(&dir, &map, 12.0, &["--instance", "43", "--guidance", "apf"]);
+    // Not a success (a goal was given up), but home: the reason is the timeout's, not the
+    // later "not home" one, and nothing else ended the flight.
+    assert_eq!(out.status.code(), Some(2), "{s}");
+    assert_eq!(
+        (s["goals_reached"].as_u64(), s["goal_count"].as_u64()),
+        (Some(1), Some(2)),
+        "{s}"
+    );
+    assert_eq!(
+        s["abort_reason"], "mission timeout 12 s: flew home the way it came",
+        "{s}"
+    );
+    assert_eq!(s["collisions"], 0);
+    assert_eq!(s["landed_disarmed"], true, "{s}");
+    // The independent reader: the timeout and the way home are in the log, and the SITL's last
+    // SLAM pose is on the pad (the start, at the origin), not where the time ran out.
+    let report = check_mcap(
+        s["log_path"].as_str().expect("log"),
+        &["--min-duration", "10"],
+    );
+    let events: Vec<&str> = report["events"]
+        .as_array()
+        .expect("events")
+        .iter()
+        .filter_map(|e| e.as_str())
+        .collect();
+    let at = |k: &str| events.iter().position(|e| *e == k);
+    assert!(at("mission_timeout") < at("mission_complete"), "{events:?}");
+    assert!(at("mission_timeout").is_some(), "{events:?}");
+    let p = &report["last_slam_pose_m"];
+    let xy = (
+        p[0].as_f64().unwrap_or(f64::NAN),
+        p[1].as_f64().unwrap_or(f64::NAN),
+    );
+    // The time ran out some 9 m out; the autopilot's landing drifts up to about 0.6 m.
+    assert!(
+        xy.0.hypot(xy.1) < 1.0,
+        "landed at {p} (the log's frame), not on the pad"
+    );
+}
+
 #[test]
 fn a_learned_policy_flies_through_the_same_loop_and_safety_layer() {
     let dir = temp_dir("policy-flight");
     let manifest = write_policy(&dir, None);
     let map = dir.join("short.toml");
     std::fs::write(&map, SHORT_MAP).expect("map");
-    // Random weights will not find the goal: give the mission 10 s, then it lands.
-    let config = dir.join("config.toml");
-    std::fs::write(
-        &config,
-        flight::config::DEFAULT_CONFIG_TOML.replace("timeout_s = 300.0", "timeout_s = 10.0"),
-    )
-    .expect("config");
-    let sj = dir.join("summary.json");
-    let out = run_mission(
-        &[
-            "--instance",
-            "36",
-            "--policy",
-            path_str(&manifest),
-            "--config",
-            path_str(&config),
-            "--map",
-            path_str(&map),
-        ],
+    // Random weights will not find the goal (nor home after it): give the mission 10 s, then
+    // the way home its minute, then it lands.
+    let (out, s) = fly_with_timeout(
         &dir,
-        &sj,
-        Duration::from_secs(120),
+        &map,
+        10.0,
+        &["--instance", "36", "--policy", path_str(&manifest)],
     );
-    let s = summary(&sj);
     assert_eq!(out.status.code(), Some(2), "{s}");
     assert!(
         s["guidance"]
