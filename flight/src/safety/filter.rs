@@ -197,11 +197,13 @@ impl SafetyFilter {
     }
 
     /// How far from the sphere's centre a point can bind at all when the vehicle flies at
-    /// `speed_m_s`, metres (a push shortens every point's bound by up to its size).
+    /// `speed_m_s`, metres (a push shortens every point's bound by up to its size). A
+    /// direction's largest command is at most the hypotenuse of the two limits (Cauchy-Schwarz
+    /// on `|n_h| h + |n_z| z`), so beyond this the bound exceeds any command.
     fn reach_m(&self, speed_m_s: f32) -> f32 {
         let c = &self.config;
         let (h, z) = self.command_limits_m_s();
-        let v = h.max(z) + dot(self.disturbance, self.disturbance).sqrt();
+        let v = h.hypot(z) + dot(self.disturbance, self.disturbance).sqrt();
         let t = c.reaction_s.max(0.0);
         let a = c.decel_m_s2.max(0.1);
         c.radius_m + c.margin_m + (v + speed_m_s) * t + v * v / (2.0 * a) + 0.05
@@ -209,16 +211,28 @@ impl SafetyFilter {
 
     /// The half-space a point at offset `off` (from the sphere's centre, NED) and distance
     /// `dist` puts on the command of a vehicle flying at `vel`; None where it cannot bind
-    /// for a command within the limits.
-    fn constraint(&self, off: [f32; 3], dist: f32, vel: [f32; 3]) -> Option<Halfspace> {
+    /// for a command within the limits. `still_reach_m` is [`Self::reach_m`] at rest.
+    fn constraint(
+        &self,
+        off: [f32; 3],
+        dist: f32,
+        vel: [f32; 3],
+        still_reach_m: f32,
+    ) -> Option<Halfspace> {
         let c = &self.config;
         let clear = c.radius_m + c.margin_m;
-        let n = [off[0] / dist, off[1] / dist, off[2] / dist];
         // Momentum counts where the velocity's line passes within the margin.
         let along = dot(off, vel);
         let speed2 = dot(vel, vel);
         let passes_within =
             along > 0.0 && speed2 > 1e-6 && dist * dist - along * along / speed2 < clear * clear;
+        // A point that the momentum does not close on binds only within the reach at rest:
+        // that skips some two thirds of the points within reach at full speed before the
+        // divisions and square roots (an exact cut: the same bound as `reach_m`).
+        if !passes_within && dist > still_reach_m {
+            return None;
+        }
+        let n = [off[0] / dist, off[1] / dist, off[2] / dist];
         let momentum = if passes_within { dot(n, vel) } else { 0.0 };
         // A disturbance towards the point is flown whatever the command: it shortens the free
         // distance by what it carries the vehicle in a reaction time, and the command leaves
@@ -283,6 +297,7 @@ impl SafetyFilter {
         self.observe_disturbance(map.now_ns(), vel);
         let clear = c.radius_m + c.margin_m;
         let reach = self.reach_m(dot(vel, vel).sqrt());
+        let still = self.reach_m(0.0);
         // Every binding constraint once; the tightest at the command in each direction.
         let mut bins = [None::<Halfspace>; BINS];
         let mut n_cands = 0;
@@ -296,7 +311,7 @@ impl SafetyFilter {
                 return None;
             }
             report.min_free_m = report.min_free_m.min(dist - clear);
-            self.constraint(off, dist, vel)
+            self.constraint(off, dist, vel, still)
         });
         for h in points.chain(headroom) {
             report.constraints = report.constraints.saturating_add(1);
@@ -351,7 +366,7 @@ impl SafetyFilter {
                 let mut missed = 0.0f32;
                 for (off, dist) in map.near(centre, reach) {
                     if let Some(h) = (dist >= 1e-3)
-                        .then(|| self.constraint(off, dist, vel))
+                        .then(|| self.constraint(off, dist, vel, still))
                         .flatten()
                     {
                         let e = -h.slack(v);
@@ -854,6 +869,43 @@ mod tests {
             }
         }
         (worst, fastest)
+    }
+
+    #[test]
+    fn the_cut_at_the_reach_at_rest_drops_only_points_that_cannot_bind() {
+        // Random points, velocities and pushes: a point beyond the reach at rest that the
+        // momentum does not close on gives no constraint when computed in full either.
+        let mut rng = world::rng::Rng::new(27);
+        let mut u = |lo: f32, hi: f32| rng.uniform(f64::from(lo), f64::from(hi)) as f32;
+        let mut cut = 0;
+        for _ in 0..20_000 {
+            let mut f = SafetyFilter::new(config());
+            f.disturbance = [u(-0.4, 0.4), u(-0.4, 0.4), u(-0.2, 0.2)];
+            let vel = [u(-1.2, 1.2), u(-1.2, 1.2), u(-0.5, 0.5)];
+            let off = [u(-3.5, 3.5), u(-3.5, 3.5), u(-2.0, 2.0)];
+            let dist = dot(off, off).sqrt();
+            if dist < 1e-3 {
+                continue;
+            }
+            let still = f.reach_m(0.0);
+            let full = f.constraint(off, dist, vel, f32::INFINITY);
+            assert_eq!(f.constraint(off, dist, vel, still), full, "{off:?} {vel:?}");
+            cut += usize::from(dist > still && full.is_none());
+        }
+        assert!(cut > 1000, "the cut was tried: {cut}");
+        // And the reach bounds every constraint: none binds from farther.
+        let f = SafetyFilter::new(config());
+        let reach = f.reach_m(1.0);
+        for k in 0..100 {
+            let a = k as f32 * 0.0628;
+            let off = [reach * a.cos(), 0.0, reach * a.sin()];
+            let vel = [a.cos(), 0.0, a.sin() * 0.3];
+            assert_eq!(
+                f.constraint(off, reach, vel, f32::INFINITY),
+                None,
+                "{off:?}"
+            );
+        }
     }
 
     #[test]
