@@ -76,6 +76,12 @@ pub struct MapConfig {
     pub camera_up_m: f32,
     /// Height of the upward ranger above the body origin, metres.
     pub ranger_up_m: f32,
+    /// The vehicle's collision sphere: its radius and its centre's height above the body
+    /// origin, metres. A return inside it is the vehicle's own body or the sensor's noise,
+    /// never an obstacle (one there would be touching the vehicle): it is not taken in.
+    pub body_radius_m: f32,
+    /// ... the centre's height.
+    pub body_centre_up_m: f32,
 }
 
 impl Default for MapConfig {
@@ -91,6 +97,8 @@ impl Default for MapConfig {
             lidar_up_m: 0.3,
             camera_up_m: 0.2,
             ranger_up_m: 0.2,
+            body_radius_m: 0.4,
+            body_centre_up_m: 0.4,
         }
     }
 }
@@ -219,7 +227,7 @@ impl LocalMap {
             }
             let a = state.yaw_rad + scan.angle_min_rad + i as f32 * scan.angle_increment_rad;
             let (s, c) = a.sin_cos();
-            self.insert([pn + r * c, pe + r * s, d], t);
+            self.insert_seen([pn + r * c, pe + r * s, d], t, state);
         }
     }
 
@@ -290,7 +298,11 @@ impl LocalMap {
                     DepthView::Down => (-yc * z, xc * z, z),
                     DepthView::Up => (yc * z, xc * z, -z),
                 };
-                self.insert([pn + cy * f - sy * r, pe + sy * f + cy * r, cam_d + dn], t);
+                self.insert_seen(
+                    [pn + cy * f - sy * r, pe + sy * f + cy * r, cam_d + dn],
+                    t,
+                    state,
+                );
             }
         }
     }
@@ -427,6 +439,25 @@ impl LocalMap {
     pub(crate) fn insert_confirmed(&mut self, p: [f32; 3], t_ns: u64) {
         self.now_ns = self.now_ns.max(t_ns);
         self.insert(p, t_ns);
+        self.insert(p, t_ns);
+    }
+
+    /// Merges a return at `p` (local NED) seen at `t_ns` from `state` into its voxel, unless it
+    /// lies inside the vehicle's own collision sphere. The downward camera's speckle (2 % of
+    /// its pixels on the stand-in, a random range) read twice 0.14 m under it made a point
+    /// 0.35 m from the sphere's centre; the filter's escape from it lifted a vehicle that was
+    /// passing under a door's lintel into the lintel (the office test arena).
+    fn insert_seen(&mut self, p: [f32; 3], t_ns: u64, state: &EstState) {
+        let [pn, pe, pd] = state.pos_ned_m;
+        let rel = [
+            p[0] - pn,
+            p[1] - pe,
+            p[2] - (pd - self.config.body_centre_up_m),
+        ];
+        let r = self.config.body_radius_m;
+        if rel[0] * rel[0] + rel[1] * rel[1] + rel[2] * rel[2] < r * r {
+            return;
+        }
         self.insert(p, t_ns);
     }
 
@@ -656,6 +687,49 @@ mod tests {
             p.iter().all(|p| (p.pos_ned_m[0] - 2.0).abs() < 1e-3),
             "{p:?}"
         );
+    }
+
+    #[test]
+    fn a_return_inside_the_vehicles_own_sphere_is_not_an_obstacle() {
+        // The downward camera (0.2 m above the feet, the sphere's centre 0.4 m): the floor
+        // 1.2 m under it, and one speckle pixel at the block's centre reading 0.14 m, twice.
+        let mut img = DepthImage {
+            width: 4,
+            height: 4,
+            fx: 4.0,
+            fy: 4.0,
+            cx: 1.5,
+            cy: 1.5,
+            ..DepthImage::default()
+        };
+        let st = state([0.0, 0.0, -1.0], 0.0);
+        let mut m = LocalMap::new(MapConfig::default());
+        let centre = [0.0, 0.0, -1.4];
+        for (t, near_mm) in [(1, 140u16), (2, 140)] {
+            img.depth_mm[..16].fill(1200);
+            img.depth_mm[4 + 1] = near_mm;
+            img.header.stamp_ns = t;
+            m.observe_depth(DepthView::Down, &img, &st);
+        }
+        assert_eq!(m.near(centre, 0.4).count(), 0, "nothing inside the sphere");
+        // The same pixel reading 0.5 m (0.3 m under the feet, outside the sphere): held.
+        for t in [3, 4] {
+            img.depth_mm[..16].fill(1200);
+            img.depth_mm[4 + 1] = 500;
+            img.header.stamp_ns = t;
+            m.observe_depth(DepthView::Down, &img, &st);
+        }
+        let near: Vec<_> = m.near(centre, 0.75).collect();
+        assert_eq!(near.len(), 1, "{near:?}");
+        assert!(near[0].1 > 0.4, "{near:?}");
+        // A scan return 0.35 m from the centre (contact) is not taken in either; 0.6 m is.
+        let mut m = LocalMap::new(MapConfig::default());
+        for t in [5, 6] {
+            m.observe_scan(&scan(t, &[(0, 0.35), (36, 0.6)]), &st);
+        }
+        let p: Vec<_> = m.points().map(|p| p.pos_ned_m[0]).collect();
+        assert_eq!(p.len(), 1, "{p:?}");
+        assert!((p[0] + 0.6).abs() < 1e-4, "{p:?}");
     }
 
     #[test]
