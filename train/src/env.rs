@@ -75,11 +75,11 @@ impl Variation {
     }
 
     /// This vehicle with a horizontal speed limit of 0.6-1.5 m/s (below the 0.8 m/s the
-    /// flight limits command, for some vehicles) and a loop latency of 0-100 ms, drawn from
-    /// `rng` (`[run] randomise_latency`).
+    /// flight limits command, for some vehicles) and a loop latency of 0-250 ms (PX4 SIH's
+    /// 0.2 s inside, docs/px4.md), drawn from `rng` (`[run] randomise_latency`).
     pub fn with_latency(mut self, rng: &mut Rng) -> Self {
         self.vehicle.max_speed_xy_m_s = rng.uniform(0.6, 1.5);
-        self.vehicle.command_delay_s = rng.uniform(0.0, 0.1);
+        self.vehicle.command_delay_s = rng.uniform(0.0, 0.25);
         self
     }
 }
@@ -583,7 +583,7 @@ mod tests {
             assert_eq!(p.command_delay_s, 0.0, "latency only when asked");
             let l = v.clone().with_latency(&mut rng).vehicle;
             assert!((0.6..=1.5).contains(&l.max_speed_xy_m_s));
-            assert!((0.0..=0.1).contains(&l.command_delay_s));
+            assert!((0.0..=0.25).contains(&l.command_delay_s));
             let k_noise = v.sensors.scan_noise_m / SensorConfig::default().scan_noise_m;
             assert!((0.5..=2.0).contains(&k_noise));
             assert_eq!(v.sensors.seed, k);
