@@ -19,6 +19,7 @@ set -euo pipefail
 
 die() { echo "px4_sih.sh: $*" >&2; exit 1; }
 cmd=${1:-}; shift || true
+case "$cmd" in -h|--help) sed -n '2,17p' "$0"; exit 0 ;; esac
 inst=0 fresh=0 vision=0 truth_hz=100
 while [ $# -gt 0 ]; do
   case "$1" in

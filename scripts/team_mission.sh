@@ -9,6 +9,7 @@
 # last vehicle's flight process that many seconds in (a vehicle failing mid-mission).
 set -euo pipefail
 cd "$(dirname "$0")/.."
+case "${1:-}" in -h|--help) sed -n '2,9p' "$0"; exit 0 ;; esac
 N=${1:-2}; shift || true
 PROFILE=${PROFILE:-debug}
 if [ "$PROFILE" = release ]; then

@@ -5,6 +5,7 @@
 #
 #   scripts/test_set.sh OUT apf trained runs/seed1/best/manifest.json ...
 set -euo pipefail
+case "${1:-}" in -h|--help|"") sed -n '2,6p' "$0"; [ -n "${1:-}" ]; exit ;; esac
 out=$1
 shift
 mkdir -p "$out"

@@ -76,12 +76,6 @@ pub struct MapConfig {
     pub camera_up_m: f32,
     /// Height of the upward ranger above the body origin, metres.
     pub ranger_up_m: f32,
-    /// The vehicle's collision sphere: its radius and its centre's height above the body
-    /// origin, metres. A return inside it is the vehicle's own body or the sensor's noise,
-    /// never an obstacle (one there would be touching the vehicle): it is not taken in.
-    pub body_radius_m: f32,
-    /// ... the centre's height.
-    pub body_centre_up_m: f32,
 }
 
 impl Default for MapConfig {
@@ -97,8 +91,6 @@ impl Default for MapConfig {
             lidar_up_m: 0.3,
             camera_up_m: 0.2,
             ranger_up_m: 0.2,
-            body_radius_m: 0.4,
-            body_centre_up_m: 0.4,
         }
     }
 }
@@ -227,7 +219,7 @@ impl LocalMap {
             }
             let a = state.yaw_rad + scan.angle_min_rad + i as f32 * scan.angle_increment_rad;
             let (s, c) = a.sin_cos();
-            self.insert_seen([pn + r * c, pe + r * s, d], t, state);
+            self.insert([pn + r * c, pe + r * s, d], t);
         }
     }
 
@@ -286,6 +278,9 @@ impl LocalMap {
                         .flatten()
                 };
                 let Some((mm, row, col)) = pick else { continue };
+                if !nearest && !has_a_neighbour_near(px, w, h, row, col, mm) {
+                    continue;
+                }
                 let z = f32::from(mm) * 1e-3;
                 if z > self.config.clear_range_m {
                     continue;
@@ -298,11 +293,7 @@ impl LocalMap {
                     DepthView::Down => (-yc * z, xc * z, z),
                     DepthView::Up => (yc * z, xc * z, -z),
                 };
-                self.insert_seen(
-                    [pn + cy * f - sy * r, pe + sy * f + cy * r, cam_d + dn],
-                    t,
-                    state,
-                );
+                self.insert([pn + cy * f - sy * r, pe + sy * f + cy * r, cam_d + dn], t);
             }
         }
     }
@@ -442,25 +433,6 @@ impl LocalMap {
         self.insert(p, t_ns);
     }
 
-    /// Merges a return at `p` (local NED) seen at `t_ns` from `state` into its voxel, unless it
-    /// lies inside the vehicle's own collision sphere. The downward camera's speckle (2 % of
-    /// its pixels on the stand-in, a random range) read twice 0.14 m under it made a point
-    /// 0.35 m from the sphere's centre; the filter's escape from it lifted a vehicle that was
-    /// passing under a door's lintel into the lintel (the office test arena).
-    fn insert_seen(&mut self, p: [f32; 3], t_ns: u64, state: &EstState) {
-        let [pn, pe, pd] = state.pos_ned_m;
-        let rel = [
-            p[0] - pn,
-            p[1] - pe,
-            p[2] - (pd - self.config.body_centre_up_m),
-        ];
-        let r = self.config.body_radius_m;
-        if rel[0] * rel[0] + rel[1] * rel[1] + rel[2] * rel[2] < r * r {
-            return;
-        }
-        self.insert(p, t_ns);
-    }
-
     /// Merges a return at `p` (local NED) seen at `t_ns` into its voxel.
     fn insert(&mut self, p: [f32; 3], t_ns: u64) {
         let inv = 1.0 / self.config.voxel_m.max(0.01);
@@ -578,6 +550,23 @@ impl LocalMap {
     }
 }
 
+/// True when a pixel next to (`row`, `col`) of a `w` x `h` image reads within 10 % (at least
+/// 5 cm) of `mm`: a surface spans pixels, a speckle is one. The downward camera's speckle (2 %
+/// of its pixels on the stand-in read a random range), read twice 0.14 m under it, made a
+/// point inside the vehicle's sphere, and the filter's escape from it lifted a vehicle passing
+/// under a door's lintel into the lintel (the office test arena). Dropping every return
+/// inside the sphere instead lost real ones: the map places them from an estimate that may be
+/// centimetres off, and a falsifier regression case then grazed a stub wall's top.
+fn has_a_neighbour_near(px: &[u16], w: usize, h: usize, row: usize, col: usize, mm: u16) -> bool {
+    let tol = (u32::from(mm) / 10).max(50);
+    (row.saturating_sub(1)..(row + 2).min(h)).any(|r| {
+        (col.saturating_sub(1)..(col + 2).min(w)).any(|c| {
+            let v = px[r * w + c];
+            (r, c) != (row, col) && v != 0 && u32::from(v).abs_diff(u32::from(mm)) <= tol
+        })
+    })
+}
+
 /// A pose the map can place returns from.
 pub(super) fn pose_ok(state: &EstState) -> bool {
     state.pos_ned_m.iter().all(|v| v.is_finite()) && state.yaw_rad.is_finite()
@@ -690,9 +679,9 @@ mod tests {
     }
 
     #[test]
-    fn a_return_inside_the_vehicles_own_sphere_is_not_an_obstacle() {
-        // The downward camera (0.2 m above the feet, the sphere's centre 0.4 m): the floor
-        // 1.2 m under it, and one speckle pixel at the block's centre reading 0.14 m, twice.
+    fn a_lone_speckle_of_the_downward_camera_is_not_taken_in_and_a_surface_is() {
+        // The downward camera 1.2 m over the floor; one pixel (a block's centre) reads 0.14 m,
+        // in two images: a speckle, not a surface.
         let mut img = DepthImage {
             width: 4,
             height: 4,
@@ -705,31 +694,26 @@ mod tests {
         let st = state([0.0, 0.0, -1.0], 0.0);
         let mut m = LocalMap::new(MapConfig::default());
         let centre = [0.0, 0.0, -1.4];
-        for (t, near_mm) in [(1, 140u16), (2, 140)] {
+        for t in [1, 2] {
             img.depth_mm[..16].fill(1200);
-            img.depth_mm[4 + 1] = near_mm;
+            img.depth_mm[4 + 1] = 140;
             img.header.stamp_ns = t;
             m.observe_depth(DepthView::Down, &img, &st);
         }
-        assert_eq!(m.near(centre, 0.4).count(), 0, "nothing inside the sphere");
-        // The same pixel reading 0.5 m (0.3 m under the feet, outside the sphere): held.
+        assert_eq!(
+            m.near(centre, 0.6).count(),
+            0,
+            "the speckle is not an obstacle"
+        );
+        // A surface 0.14 m under the camera over two pixels (a wall's top): taken in.
         for t in [3, 4] {
             img.depth_mm[..16].fill(1200);
-            img.depth_mm[4 + 1] = 500;
+            img.depth_mm[4 + 1] = 140;
+            img.depth_mm[4 + 2] = 145;
             img.header.stamp_ns = t;
             m.observe_depth(DepthView::Down, &img, &st);
         }
-        let near: Vec<_> = m.near(centre, 0.75).collect();
-        assert_eq!(near.len(), 1, "{near:?}");
-        assert!(near[0].1 > 0.4, "{near:?}");
-        // A scan return 0.35 m from the centre (contact) is not taken in either; 0.6 m is.
-        let mut m = LocalMap::new(MapConfig::default());
-        for t in [5, 6] {
-            m.observe_scan(&scan(t, &[(0, 0.35), (36, 0.6)]), &st);
-        }
-        let p: Vec<_> = m.points().map(|p| p.pos_ned_m[0]).collect();
-        assert_eq!(p.len(), 1, "{p:?}");
-        assert!((p[0] + 0.6).abs() < 1e-4, "{p:?}");
+        assert_eq!(m.near(centre, 0.6).count(), 1);
     }
 
     #[test]
@@ -865,11 +849,16 @@ mod tests {
         // Forward 2 m, left 0.5 m, 1.5 m below the camera (1.2 m up).
         let [n, e, d] = p[0].pos_ned_m;
         assert!((n - 2.0).abs() < 1e-5 && (e + 0.5).abs() < 1e-5 && (d - 0.3).abs() < 1e-5);
+        // The downward camera takes a surface, not a lone pixel (a speckle): a neighbour too.
+        img.depth_mm[2 * 4 + 1] = 2000;
         let mut m = LocalMap::new(cfg);
         m.observe_depth(DepthView::Down, &img, &st);
-        let [n, e, d] = m.points().next().expect("point").pos_ned_m;
         // Looking down: 1.5 m behind, 0.5 m left, 2 m below the camera.
-        assert!((n + 1.5).abs() < 1e-5 && (e + 0.5).abs() < 1e-5 && (d - 0.8).abs() < 1e-5);
+        let at = |p: &MapPoint| {
+            let [n, e, d] = p.pos_ned_m;
+            (n + 1.5).abs() < 1e-5 && (e + 0.5).abs() < 1e-5 && (d - 0.8).abs() < 1e-5
+        };
+        assert!(m.points().any(|p| at(&p)), "{:?}", m.points().collect::<Vec<_>>());
     }
 
     #[test]

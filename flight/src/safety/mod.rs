@@ -114,8 +114,6 @@ impl SafetyLayer {
             lidar_up_m: fs.lidar_up_m,
             camera_up_m: fs.camera_up_m,
             ranger_up_m: fs.ranger_up_m,
-            body_radius_m: fs.radius_m,
-            body_centre_up_m: fs.centre_up_m,
             ..MapConfig::default()
         });
         let filter = SafetyFilter::new(FilterConfig {

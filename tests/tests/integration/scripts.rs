@@ -73,3 +73,118 @@ fn scripts_parse_the_options_their_headers_document() {
         stderr(&figures)
     );
 }
+
+#[test]
+fn every_script_prints_its_header_on_help_and_starts_nothing() {
+    for dir in ["scripts", "deploy"] {
+        let mut names: Vec<String> = std::fs::read_dir(root().join(dir))
+            .unwrap_or_else(|e| panic!("{dir}: {e}"))
+            .filter_map(|e| e.ok())
+            .map(|e| e.file_name().to_string_lossy().into_owned())
+            .filter(|n| n.ends_with(".sh"))
+            .collect();
+        names.sort();
+        assert!(!names.is_empty(), "{dir} has scripts");
+        for n in names {
+            let script = format!("{dir}/{n}");
+            let help = run(&script, &["--help"]);
+            let text = String::from_utf8_lossy(&help.stdout);
+            assert!(help.status.success(), "{script} --help: {}", stderr(&help));
+            assert!(
+                !text.trim().is_empty() && text.lines().all(|l| l.starts_with('#')),
+                "{script} --help prints its header only: {text}"
+            );
+        }
+    }
+}
+
+/// The README's shell commands: one per logical line (continuations folded, trailing
+/// comments and comment lines dropped, runs of spaces made one).
+fn readme_commands(readme: &str) -> Vec<String> {
+    let mut out = Vec::new();
+    let (mut in_sh, mut in_block, mut cur) = (false, false, String::new());
+    for line in readme.lines() {
+        if let Some(lang) = line.strip_prefix("```") {
+            in_sh = !in_block && lang.trim() == "sh";
+            in_block = !in_block;
+            continue;
+        }
+        let t = line.trim();
+        if !in_sh || t.is_empty() || t.starts_with('#') {
+            continue;
+        }
+        let t = t.find(" #").map_or(t, |i| t[..i].trim_end());
+        let joined = if cur.is_empty() {
+            t.to_string()
+        } else {
+            format!("{cur} {t}")
+        };
+        match joined.strip_suffix('\\') {
+            Some(head) => cur = head.trim_end().to_string(),
+            None => {
+                cur.clear();
+                out.push(joined.split_whitespace().collect::<Vec<_>>().join(" "));
+            }
+        }
+    }
+    out
+}
+
+/// Every Rust source under the crates' `tests/` and `src/` directories, concatenated.
+fn test_sources() -> String {
+    fn walk(dir: &std::path::Path, out: &mut String) {
+        let Ok(entries) = std::fs::read_dir(dir) else {
+            return;
+        };
+        for e in entries.filter_map(|e| e.ok()) {
+            let p = e.path();
+            let name = e.file_name().to_string_lossy().into_owned();
+            if p.is_dir() && name != "target" && !name.starts_with('.') {
+                walk(&p, out);
+            } else if name.ends_with(".rs") {
+                out.push_str(&std::fs::read_to_string(&p).unwrap_or_default());
+            }
+        }
+    }
+    let mut all = String::new();
+    walk(&root(), &mut all);
+    all
+}
+
+#[test]
+fn every_readme_command_is_run_by_a_test_or_says_why_not() {
+    let readme = std::fs::read_to_string(root().join("README.md")).expect("README.md");
+    let listed =
+        std::fs::read_to_string(root().join("docs/readme_commands.txt")).expect("the list");
+    let commands = readme_commands(&readme);
+    assert!(commands.len() >= 10, "{commands:?}");
+    let entries: Vec<(&str, &str)> = listed
+        .lines()
+        .filter(|l| !l.trim().is_empty() && !l.starts_with('#'))
+        .map(|l| {
+            l.split_once("\t=> ")
+                .unwrap_or_else(|| panic!("bad line: {l}"))
+        })
+        .collect();
+    let sources = test_sources();
+    for c in &commands {
+        assert!(
+            entries.iter().any(|(e, _)| e == c),
+            "README command missing from docs/readme_commands.txt: {c}"
+        );
+    }
+    for (c, how) in &entries {
+        assert!(
+            commands.iter().any(|r| r == c),
+            "docs/readme_commands.txt lists a command the README no longer has: {c}"
+        );
+        match how.split_once(' ') {
+            Some(("test", name)) => assert!(
+                sources.contains(&format!("fn {name}(")) || sources.contains(&format!("{name},")),
+                "{c}: no test called {name}"
+            ),
+            Some(("manual", why)) => assert!(why.len() > 5, "{c}: say why no test runs it"),
+            _ => panic!("{c}: `test NAME` or `manual WHY`, not {how}"),
+        }
+    }
+}
