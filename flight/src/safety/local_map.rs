@@ -45,6 +45,10 @@ const SCAN_BAND_M: f32 = 0.01;
 /// Each sample clears this share of the map (the next share with the next sample): a point
 /// seen through is dropped within four samples of the sensor, at a quarter of the cost.
 const CLEAR_SHARE: usize = CAPACITY / 4;
+/// The downward camera's returns nearer than this need a neighbouring pixel that agrees, mm:
+/// so near, one 0.15 m voxel spans many pixels' rays and speckle piles up in it; farther,
+/// a lone pixel may be a thin edge (a shelf's), and speckle is spread thin.
+const SPECKLE_NEAR_MM: u16 = 600;
 /// Slots tried past a protected one before the oldest is overwritten anyway.
 const OVERWRITE_TRIES: usize = 32;
 
@@ -278,7 +282,8 @@ impl LocalMap {
                         .flatten()
                 };
                 let Some((mm, row, col)) = pick else { continue };
-                if !nearest && !has_a_neighbour_near(px, w, h, row, col, mm) {
+                if !nearest && mm < SPECKLE_NEAR_MM && !has_a_neighbour_near(px, w, h, row, col, mm)
+                {
                     continue;
                 }
                 let z = f32::from(mm) * 1e-3;
@@ -551,7 +556,8 @@ impl LocalMap {
 }
 
 /// True when a pixel next to (`row`, `col`) of a `w` x `h` image reads within 10 % (at least
-/// 5 cm) of `mm`: a surface spans pixels, a speckle is one. The downward camera's speckle (2 %
+/// 5 cm) of `mm`: a surface spans pixels, a speckle is one (asked of the downward camera's
+/// returns within [`SPECKLE_NEAR_MM`]; asked of all, a regression case hit a shelf). The downward camera's speckle (2 %
 /// of its pixels on the stand-in read a random range), read twice 0.14 m under it, made a
 /// point inside the vehicle's sphere, and the filter's escape from it lifted a vehicle passing
 /// under a door's lintel into the lintel (the office test arena). Dropping every return
@@ -849,7 +855,8 @@ mod tests {
         // Forward 2 m, left 0.5 m, 1.5 m below the camera (1.2 m up).
         let [n, e, d] = p[0].pos_ned_m;
         assert!((n - 2.0).abs() < 1e-5 && (e + 0.5).abs() < 1e-5 && (d - 0.3).abs() < 1e-5);
-        // The downward camera takes a surface, not a lone pixel (a speckle): a neighbour too.
+        // A neighbour too (near the camera the downward one takes only a surface, not a lone
+        // pixel; at 2 m either).
         img.depth_mm[2 * 4 + 1] = 2000;
         let mut m = LocalMap::new(cfg);
         m.observe_depth(DepthView::Down, &img, &st);
@@ -858,7 +865,11 @@ mod tests {
             let [n, e, d] = p.pos_ned_m;
             (n + 1.5).abs() < 1e-5 && (e + 0.5).abs() < 1e-5 && (d - 0.8).abs() < 1e-5
         };
-        assert!(m.points().any(|p| at(&p)), "{:?}", m.points().collect::<Vec<_>>());
+        assert!(
+            m.points().any(|p| at(&p)),
+            "{:?}",
+            m.points().collect::<Vec<_>>()
+        );
     }
 
     #[test]
