@@ -278,8 +278,11 @@ impl Mission {
         let Some(home) = self.waypoints.last().cloned() else {
             return false;
         };
-        let reached = self.current.min(self.waypoints.len());
-        let back: Vec<Waypoint> = self.waypoints[..reached]
+        // Reached waypoints stay in front, so goals_reached still counts them. Once a flight,
+        // at the timeout: the one allocation is not in every decision.
+        self.waypoints.truncate(self.current);
+        let back: Vec<Waypoint> = self
+            .waypoints
             .iter()
             .rev()
             .map(|w| Waypoint {
@@ -293,10 +296,7 @@ impl Mission {
                 ..home
             }))
             .collect();
-        // Reached waypoints stay in front, so goals_reached still counts them.
-        let mut waypoints = self.waypoints[..reached].to_vec();
-        waypoints.extend(back);
-        self.waypoints = waypoints;
+        self.waypoints.extend(back);
         true
     }
 }

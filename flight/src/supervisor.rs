@@ -114,6 +114,8 @@ pub enum Failsafe {
     HomeTimedOut {
         /// The configured timeout, seconds.
         s: f32,
+        /// How long the way home had, seconds.
+        home_s: f32,
     },
     /// The allocation server has been silent with no leg left to fly.
     ServerLost,
@@ -143,9 +145,9 @@ impl fmt::Display for Failsafe {
             Self::Collision => f.write_str("collision"),
             Self::Signal(s) => f.write_str(s),
             Self::Timeout { s } => write!(f, "mission timeout {s} s"),
-            Self::HomeTimedOut { s } => write!(
+            Self::HomeTimedOut { s, home_s } => write!(
                 f,
-                "mission timeout {s} s, and not home {s} s later: landing where it is"
+                "mission timeout {s} s, and not home {home_s} s later: landing where it is"
             ),
             Self::ServerLost => write!(
                 f,
@@ -445,8 +447,8 @@ impl Supervisor {
                 false => self.fly_home(now, out),
             }
         } else if self.phase == FlightPhase::Homing && past(self.home_by) {
-            let s = self.mission_timeout_s;
-            self.fail(Failsafe::HomeTimedOut { s }, out);
+            let (s, home_s) = (self.mission_timeout_s, self.home_wait().as_secs_f32());
+            self.fail(Failsafe::HomeTimedOut { s, home_s }, out);
         } else if self.phase == FlightPhase::Returning && past(self.settle_by) {
             out.push(Action::Event(
                 "mission_complete",
@@ -772,8 +774,8 @@ impl Supervisor {
     }
 
     /// The mission's time ran out: give up the goals left and fly home the way the vehicle
-    /// came ([`Phase::Homing`]), for as long again (at least [`HOME_WAIT_MIN`]), then land as at the mission's end. Landing
-    /// where the time ran out (the autopilot's AUTO.LAND, without the safety filter) put PX4
+    /// came ([`Phase::Homing`]), for as long again ([`Self::home_wait`]), then land as at the
+    /// mission's end. Landing where the time ran out (the autopilot's AUTO.LAND, without the safety filter) put PX4
     /// SIH vehicles onto a mezzanine's deck and beside a wall into it.
     fn fly_home(&mut self, now: Duration, out: &mut Vec<Action>) {
         let s = self.mission_timeout_s;
@@ -783,12 +785,17 @@ impl Supervisor {
         ));
         self.phase = FlightPhase::Homing;
         self.mission_by = None;
-        self.home_by = Some(now + Duration::from_secs_f32(s.max(0.0)).max(HOME_WAIT_MIN));
+        self.home_by = Some(now + self.home_wait());
         out.push(Action::Event(
             "mission_timeout",
             format!("{s} s: the goals left are given up; flying home the way it came"),
         ));
         out.push(Action::LoopPhase(Phase::Homing));
+    }
+
+    /// How long the way home has: as long as the mission had, at least [`HOME_WAIT_MIN`].
+    fn home_wait(&self) -> Duration {
+        Duration::from_secs_f32(self.mission_timeout_s.max(0.0)).max(HOME_WAIT_MIN)
     }
 
     /// The autopilot's landing, after the descent (or in place of it).

@@ -556,13 +556,9 @@ impl LocalMap {
 }
 
 /// True when a pixel next to (`row`, `col`) of a `w` x `h` image reads within 10 % (at least
-/// 5 cm) of `mm`: a surface spans pixels, a speckle is one (asked of the downward camera's
-/// returns within [`SPECKLE_NEAR_MM`]; asked of all, a regression case hit a shelf). The downward camera's speckle (2 %
-/// of its pixels on the stand-in read a random range), read twice 0.14 m under it, made a
-/// point inside the vehicle's sphere, and the filter's escape from it lifted a vehicle passing
-/// under a door's lintel into the lintel (the office test arena). Dropping every return
-/// inside the sphere instead lost real ones: the map places them from an estimate that may be
-/// centimetres off, and a falsifier regression case then grazed a stub wall's top.
+/// 5 cm) of `mm`: a surface spans pixels, a speckle is one. Two speckles 0.14 m under the
+/// downward camera made a point inside the vehicle's sphere, and the filter's escape from it
+/// lifted a vehicle into a door's lintel (docs/safety.md, the local obstacle map).
 fn has_a_neighbour_near(px: &[u16], w: usize, h: usize, row: usize, col: usize, mm: u16) -> bool {
     let tol = (u32::from(mm) / 10).max(50);
     (row.saturating_sub(1)..(row + 2).min(h)).any(|r| {
