@@ -89,6 +89,22 @@ pub struct FilterReport {
     pub min_free_m: f32,
 }
 
+/// What every point's constraint shares within one decision.
+#[derive(Debug, Clone, Copy)]
+struct PerDecision {
+    /// The vehicle's speed, squared, (m/s)^2.
+    speed2: f32,
+    /// Sphere plus margin, metres, and squared.
+    clear: f32,
+    clear2: f32,
+    /// The reach at rest ([`SafetyFilter::reach_m`] at zero speed), squared, m^2.
+    still2: f32,
+    /// The largest horizontal and vertical command, m/s, and their hypotenuse.
+    h_max: f32,
+    v_max: f32,
+    most: f32,
+}
+
 /// One half-space of the velocity command: `n . v <= s`.
 #[derive(Debug, Clone, Copy, Default, PartialEq)]
 struct Halfspace {
@@ -108,6 +124,8 @@ pub struct SafetyFilter {
     config: FilterConfig,
     /// Every binding constraint of the current decision (allocated once).
     cands: Box<[Halfspace]>,
+    /// 2 / the deceleration, s^2/m.
+    two_over_decel: f32,
     /// The map clock at the last command, ns.
     last_ns: u64,
     /// The last command sent, local NED.
@@ -124,6 +142,7 @@ impl SafetyFilter {
         Self {
             config,
             cands: vec![Halfspace::default(); MAX_CANDIDATES].into_boxed_slice(),
+            two_over_decel: 2.0 / config.decel_m_s2.max(0.1),
             last_ns: 0,
             last_cmd: [0.0; 3],
             model_vel: [0.0; 3],
@@ -189,8 +208,10 @@ impl SafetyFilter {
         let t = c.reaction_s.max(0.0);
         let free = free_m - closing_m_s.max(0.0) * t;
         if free >= 0.0 {
+            // 2 / a held since construction: a division per point was a fifth of the bound's
+            // cost (the compiler may not turn one into a product).
             let a = c.decel_m_s2.max(0.1);
-            a * ((t * t + 2.0 * free / a).sqrt() - t)
+            a * ((t * t + free * self.two_over_decel).sqrt() - t)
         } else {
             (c.escape_gain_per_s * free).max(-c.escape_max_m_s)
         }
@@ -209,40 +230,60 @@ impl SafetyFilter {
         c.radius_m + c.margin_m + (v + speed_m_s) * t + v * v / (2.0 * a) + 0.05
     }
 
-    /// The half-space a point at offset `off` (from the sphere's centre, NED) and distance
-    /// `dist` puts on the command of a vehicle flying at `vel`; None where it cannot bind
-    /// for a command within the limits. `still_reach_m` is [`Self::reach_m`] at rest.
+    /// The half-space a point at offset `off` (from the sphere's centre, NED) and squared
+    /// distance `d2` puts on the command of a vehicle flying at `vel`; None where it cannot
+    /// bind for a command within the limits. `k` holds what is the same for every point.
     fn constraint(
         &self,
         off: [f32; 3],
-        dist: f32,
+        d2: f32,
         vel: [f32; 3],
-        still_reach_m: f32,
+        k: &PerDecision,
     ) -> Option<Halfspace> {
-        let c = &self.config;
-        let clear = c.radius_m + c.margin_m;
-        // Momentum counts where the velocity's line passes within the margin.
+        // Momentum counts where the velocity's line passes within the margin (squared and
+        // multiplied out: no root or division for the points it does not close on).
         let along = dot(off, vel);
-        let speed2 = dot(vel, vel);
         let passes_within =
-            along > 0.0 && speed2 > 1e-6 && dist * dist - along * along / speed2 < clear * clear;
+            along > 0.0 && k.speed2 > 1e-6 && d2 * k.speed2 - along * along < k.clear2 * k.speed2;
         // A point that the momentum does not close on binds only within the reach at rest:
         // that skips some two thirds of the points within reach at full speed before the
         // divisions and square roots (an exact cut: the same bound as `reach_m`).
-        if !passes_within && dist > still_reach_m {
+        if !passes_within && d2 > k.still2 {
             return None;
         }
-        let n = [off[0] / dist, off[1] / dist, off[2] / dist];
+        let dist = d2.sqrt();
+        let inv = 1.0 / dist;
+        let n = [off[0] * inv, off[1] * inv, off[2] * inv];
         let momentum = if passes_within { dot(n, vel) } else { 0.0 };
         // A disturbance towards the point is flown whatever the command: it shortens the free
         // distance by what it carries the vehicle in a reaction time, and the command leaves
         // room for it.
         let push = dot(n, self.disturbance);
-        let free = dist - clear;
-        let s = self.closing_bound_m_s(free, momentum) - push;
-        let (h_max, v_max) = self.command_limits_m_s();
-        let most = (n[0] * n[0] + n[1] * n[1]).sqrt() * h_max + n[2].abs() * v_max;
+        let s = self.closing_bound_m_s(dist - k.clear, momentum) - push;
+        // No command within the limits reaches more than their hypotenuse: decided without
+        // the horizontal root for most points.
+        if s >= k.most {
+            return None;
+        }
+        let most = (n[0] * n[0] + n[1] * n[1]).sqrt() * k.h_max + n[2].abs() * k.v_max;
         (s < most).then_some(Halfspace { n, s })
+    }
+
+    /// What every point's constraint shares, for a vehicle flying at `speed2` (squared, (m/s)^2).
+    fn per_decision(&self, speed2: f32) -> PerDecision {
+        let c = &self.config;
+        let clear = c.radius_m + c.margin_m;
+        let still = self.reach_m(0.0);
+        let (h_max, v_max) = self.command_limits_m_s();
+        PerDecision {
+            speed2,
+            clear,
+            clear2: clear * clear,
+            still2: still * still,
+            h_max,
+            v_max,
+            most: h_max.hypot(v_max),
+        }
     }
 
     /// The bound on the climb under space known free up to `top_up_m` (metres up) for the
@@ -295,9 +336,10 @@ impl SafetyFilter {
             [0.0; 3]
         };
         self.observe_disturbance(map.now_ns(), vel);
-        let clear = c.radius_m + c.margin_m;
-        let reach = self.reach_m(dot(vel, vel).sqrt());
-        let still = self.reach_m(0.0);
+        let speed2 = dot(vel, vel);
+        let reach = self.reach_m(speed2.sqrt());
+        let pd = self.per_decision(speed2);
+        let clear = pd.clear;
         // Every binding constraint once; the tightest at the command in each direction.
         let mut bins = [None::<Halfspace>; BINS];
         let mut n_cands = 0;
@@ -306,12 +348,13 @@ impl SafetyFilter {
         // The buffer leaves `self` while `self.constraint` reads it (an empty box: no
         // allocation).
         let mut cands = std::mem::take(&mut self.cands);
-        let points = map.near(centre, reach).filter_map(|(off, dist)| {
-            if dist < 1e-3 {
+        let mut min_d2 = f32::INFINITY;
+        let points = map.near(centre, reach).filter_map(|(off, d2)| {
+            if d2 < 1e-6 {
                 return None;
             }
-            report.min_free_m = report.min_free_m.min(dist - clear);
-            self.constraint(off, dist, vel, still)
+            min_d2 = min_d2.min(d2);
+            self.constraint(off, d2, vel, &pd)
         });
         for h in points.chain(headroom) {
             report.constraints = report.constraints.saturating_add(1);
@@ -328,6 +371,7 @@ impl SafetyFilter {
             }
         }
         self.cands = cands;
+        report.min_free_m = min_d2.sqrt() - clear;
         let mut set = [Halfspace::default(); MAX_ACTIVE];
         let mut k = gather(&bins, v_ned_m_s, &mut set);
         let mut v = v_ned_m_s;
@@ -364,9 +408,9 @@ impl SafetyFilter {
         if overflow {
             for _ in 0..POLISH_SWEEPS {
                 let mut missed = 0.0f32;
-                for (off, dist) in map.near(centre, reach) {
-                    if let Some(h) = (dist >= 1e-3)
-                        .then(|| self.constraint(off, dist, vel, still))
+                for (off, d2) in map.near(centre, reach) {
+                    if let Some(h) = (d2 >= 1e-6)
+                        .then(|| self.constraint(off, d2, vel, &pd))
                         .flatten()
                     {
                         let e = -h.slack(v);
@@ -883,14 +927,21 @@ mod tests {
             f.disturbance = [u(-0.4, 0.4), u(-0.4, 0.4), u(-0.2, 0.2)];
             let vel = [u(-1.2, 1.2), u(-1.2, 1.2), u(-0.5, 0.5)];
             let off = [u(-3.5, 3.5), u(-3.5, 3.5), u(-2.0, 2.0)];
-            let dist = dot(off, off).sqrt();
-            if dist < 1e-3 {
+            let d2 = dot(off, off);
+            if d2 < 1e-6 {
                 continue;
             }
-            let still = f.reach_m(0.0);
-            let full = f.constraint(off, dist, vel, f32::INFINITY);
-            assert_eq!(f.constraint(off, dist, vel, still), full, "{off:?} {vel:?}");
-            cut += usize::from(dist > still && full.is_none());
+            // Neither cut (at the reach at rest, at the limits' hypotenuse) changes a
+            // constraint.
+            let pd = f.per_decision(dot(vel, vel));
+            let uncut = PerDecision {
+                still2: f32::INFINITY,
+                most: f32::INFINITY,
+                ..pd
+            };
+            let full = f.constraint(off, d2, vel, &uncut);
+            assert_eq!(f.constraint(off, d2, vel, &pd), full, "{off:?} {vel:?}");
+            cut += usize::from(d2 > pd.still2 && full.is_none());
         }
         assert!(cut > 1000, "the cut was tried: {cut}");
         // And the reach bounds every constraint: none binds from farther.
@@ -900,8 +951,13 @@ mod tests {
             let a = k as f32 * 0.0628;
             let off = [reach * a.cos(), 0.0, reach * a.sin()];
             let vel = [a.cos(), 0.0, a.sin() * 0.3];
+            let uncut = PerDecision {
+                still2: f32::INFINITY,
+                most: f32::INFINITY,
+                ..f.per_decision(dot(vel, vel))
+            };
             assert_eq!(
-                f.constraint(off, reach, vel, f32::INFINITY),
+                f.constraint(off, reach * reach, vel, &uncut),
                 None,
                 "{off:?}"
             );

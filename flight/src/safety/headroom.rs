@@ -15,7 +15,7 @@
 //! unknown; nothing allocates after [`Headroom::new`] and nothing expires (what was seen free
 //! stays free; anything that comes into it later is an obstacle point of the map).
 
-use super::local_map::pose_ok;
+use super::local_map::{floor_i64, pose_ok};
 use perception::samples::{DepthImage, Validate};
 use policy::obs::EstState;
 
@@ -68,7 +68,7 @@ impl Headroom {
     /// The cell index of a horizontal position (north, east).
     fn cell(&self, n: f32, e: f32) -> (i64, i64) {
         let inv = 1.0 / self.cell_m;
-        ((n * inv).floor() as i64, (e * inv).floor() as i64)
+        (floor_i64(n * inv), floor_i64(e * inv))
     }
 
     /// Slot and tag of cell (i, j).

@@ -137,6 +137,22 @@ pub struct LocalMap {
     clear_from: [usize; 4],
 }
 
+/// What keeps a held point in the map now ([`LocalMap::freshness`]).
+#[derive(Debug, Clone, Copy)]
+struct Freshness {
+    oldest_ns: u64,
+    at_ned_m: [f32; 3],
+    keep2: f32,
+}
+
+impl Freshness {
+    /// Slot `i` of `map` is seen recently enough or near the vehicle.
+    #[inline]
+    fn holds(&self, map: &LocalMap, i: usize) -> bool {
+        map.seen_ns[i] >= self.oldest_ns || map.offset(i, self.at_ned_m).1 <= self.keep2
+    }
+}
+
 /// A point of the map, as [`LocalMap::points`] yields it.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct MapPoint {
@@ -271,10 +287,18 @@ impl LocalMap {
         for row0 in (0..h).step_by(stride) {
             for col0 in (0..w).step_by(stride) {
                 let pick = if nearest {
-                    (row0..(row0 + stride).min(h))
-                        .flat_map(|r| (col0..(col0 + stride).min(w)).map(move |c| (r, c)))
-                        .filter_map(|(r, c)| valid(r * w + c).map(|mm| (mm, r, c)))
-                        .min()
+                    // Plain loops: the iterator chain cost a third of the forward image.
+                    let mut best: Option<(u16, usize, usize)> = None;
+                    for r in row0..(row0 + stride).min(h) {
+                        for c in col0..(col0 + stride).min(w) {
+                            if let Some(mm) = valid(r * w + c) {
+                                if best.is_none_or(|b| (mm, r, c) < b) {
+                                    best = Some((mm, r, c));
+                                }
+                            }
+                        }
+                    }
+                    best
                 } else {
                     let (r, c) = (row0 + stride / 2, col0 + stride / 2);
                     (r < h && c < w)
@@ -338,7 +362,7 @@ impl LocalMap {
                 continue;
             }
             let bearing = de.atan2(dn) - yaw - scan.angle_min_rad;
-            let k = (bearing / inc).round() as i64;
+            let k = floor_i64(bearing / inc + 0.5);
             let k = k.rem_euclid(n as i64) as usize;
             let r = r2.sqrt();
             // The beam and both its neighbours read past the point (as a depth image's
@@ -394,8 +418,9 @@ impl LocalMap {
             if z < DEPTH_MIN_M || overhead {
                 continue;
             }
-            let col = (img.cx + img.fx * x / z).round() as i64;
-            let row = (img.cy + img.fy * y / z).round() as i64;
+            let iz = 1.0 / z;
+            let col = floor_i64(img.cx + img.fx * x * iz + 0.5);
+            let row = floor_i64(img.cy + img.fy * y * iz + 0.5);
             if !(0..w).contains(&col) || !(0..h).contains(&row) {
                 continue;
             }
@@ -441,7 +466,7 @@ impl LocalMap {
     /// Merges a return at `p` (local NED) seen at `t_ns` into its voxel.
     fn insert(&mut self, p: [f32; 3], t_ns: u64) {
         let inv = 1.0 / self.config.voxel_m.max(0.01);
-        let q = |v: f32| ((v * inv).floor() as i64 & 0x1F_FFFF) as u64;
+        let q = |v: f32| (floor_i64(v * inv) & 0x1F_FFFF) as u64;
         let key = (q(p[0]) << 42) | (q(p[1]) << 21) | q(p[2]);
         // Fibonacci hashing of the packed voxel.
         let h = (key.wrapping_mul(0x9E37_79B9_7F4A_7C15) >> 40) as usize;
@@ -522,30 +547,40 @@ impl LocalMap {
 
     /// The confirmed obstacle points within `radius_m` of `centre_ned_m`, seen within the
     /// hold time or near the vehicle: each with its offset from the centre (north, east,
-    /// down) and distance.
+    /// down) and its distance squared (the filter takes the root only where a point binds).
     pub fn near(
         &self,
         centre_ned_m: [f32; 3],
         radius_m: f32,
     ) -> impl Iterator<Item = ([f32; 3], f32)> + '_ {
-        let hold_ns = (self.config.hold_s.max(0.0) * 1e9) as u64;
-        let oldest = self.now_ns.saturating_sub(hold_ns);
+        let fresh = self.freshness();
         let r2 = radius_m * radius_m;
-        let keep2 = self.config.keep_m * self.config.keep_m;
-        let [cn, ce, cd] = centre_ned_m;
-        let [an, ae, ad] = self.at_ned_m;
         (0..self.len).filter_map(move |i| {
-            let (dn, de, dd) = (self.north[i] - cn, self.east[i] - ce, self.down[i] - cd);
-            let d2 = dn * dn + de * de + dd * dd;
-            if d2 > r2 || self.hits[i] < self.config.min_hits {
-                return None;
-            }
-            let fresh = self.seen_ns[i] >= oldest || {
-                let (vn, ve, vd) = (self.north[i] - an, self.east[i] - ae, self.down[i] - ad);
-                vn * vn + ve * ve + vd * vd <= keep2
-            };
-            fresh.then(|| ([dn, de, dd], d2.sqrt()))
+            let (off, d2) = self.offset(i, centre_ned_m);
+            (d2 <= r2 && self.hits[i] >= self.config.min_hits && fresh.holds(self, i))
+                .then_some((off, d2))
         })
+    }
+
+    /// Slot `i`'s offset from `centre` and its distance squared.
+    #[inline]
+    fn offset(&self, i: usize, centre: [f32; 3]) -> ([f32; 3], f32) {
+        let off = [
+            self.north[i] - centre[0],
+            self.east[i] - centre[1],
+            self.down[i] - centre[2],
+        ];
+        (off, off[0] * off[0] + off[1] * off[1] + off[2] * off[2])
+    }
+
+    /// What keeps a point now: seen within the hold time, or near the vehicle.
+    fn freshness(&self) -> Freshness {
+        let hold_ns = (self.config.hold_s.max(0.0) * 1e9) as u64;
+        Freshness {
+            oldest_ns: self.now_ns.saturating_sub(hold_ns),
+            at_ned_m: self.at_ned_m,
+            keep2: self.config.keep_m * self.config.keep_m,
+        }
     }
 
     /// Every confirmed point within the hold time (for logs and tests).
@@ -567,6 +602,14 @@ fn has_a_neighbour_near(px: &[u16], w: usize, h: usize, row: usize, col: usize, 
             (r, c) != (row, col) && v != 0 && u32::from(v).abs_diff(u32::from(mm)) <= tol
         })
     })
+}
+
+/// `x.floor() as i64` without a call into libm: the baseline x86-64 target has no rounding
+/// instruction, and `floor` and `round` were a tenth of the map update's time.
+#[inline]
+pub(super) fn floor_i64(x: f32) -> i64 {
+    let i = x as i64;
+    i - i64::from((i as f32) > x)
 }
 
 /// A pose the map can place returns from.
@@ -621,6 +664,22 @@ mod tests {
             (d + 1.8).abs() < 1e-5,
             "at the scan plane, 0.3 m above the feet: {d}"
         );
+    }
+
+    #[test]
+    fn floor_without_libm_agrees_with_floor() {
+        let mut rng = world::rng::Rng::new(5);
+        for k in 0..20_000 {
+            // Whole numbers, halves and random values on both sides of zero.
+            let x = match k % 3 {
+                0 => (k as f32 - 10_000.0) * 0.5,
+                1 => -(k as f32) * 0.5,
+                _ => rng.uniform(-1e4, 1e4) as f32,
+            };
+            assert_eq!(floor_i64(x), x.floor() as i64, "{x}");
+        }
+        assert_eq!(floor_i64(-0.0), 0);
+        assert_eq!(floor_i64(f32::NAN), 0);
     }
 
     #[test]
