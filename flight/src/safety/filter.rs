@@ -32,7 +32,7 @@
 //! candidates); the result is checked against every point, and a point it violates joins the
 //! set. Nothing allocates.
 
-use super::local_map::LocalMap;
+use super::local_map::{LocalMap, CAPACITY};
 use policy::obs::EstState;
 
 /// Directions the constraints are binned by (a 3 x 3 x 3 cube without its centre).
@@ -89,6 +89,35 @@ pub struct FilterReport {
     pub min_free_m: f32,
 }
 
+/// The points within reach of one decision and their barriers, structure of arrays
+/// (allocated once, [`CAPACITY`] each, by [`PointBuf::new`]; the default is empty and
+/// allocates nothing, for taking it out of the filter while the filter is read).
+#[derive(Debug, Clone, Default)]
+struct PointBuf {
+    /// Offsets from the sphere's centre, north, east, down, metres.
+    off: [Box<[f32]>; 3],
+    /// Distances squared, m^2.
+    d2: Box<[f32]>,
+    /// The barriers' unit normals and bounds, m/s.
+    n: [Box<[f32]>; 3],
+    s: Box<[f32]>,
+    /// Whether each binds within the limits.
+    binds: Box<[bool]>,
+}
+
+impl PointBuf {
+    fn new() -> Self {
+        let zeros = || vec![0.0f32; CAPACITY].into_boxed_slice();
+        Self {
+            off: [zeros(), zeros(), zeros()],
+            d2: zeros(),
+            n: [zeros(), zeros(), zeros()],
+            s: zeros(),
+            binds: vec![false; CAPACITY].into_boxed_slice(),
+        }
+    }
+}
+
 /// What every point's constraint shares within one decision.
 #[derive(Debug, Clone, Copy)]
 struct PerDecision {
@@ -99,10 +128,9 @@ struct PerDecision {
     clear2: f32,
     /// The reach at rest ([`SafetyFilter::reach_m`] at zero speed), squared, m^2.
     still2: f32,
-    /// The largest horizontal and vertical command, m/s, and their hypotenuse.
-    h_max: f32,
+    /// The largest horizontal command squared, (m/s)^2, and the largest vertical, m/s.
+    h_max2: f32,
     v_max: f32,
-    most: f32,
 }
 
 /// One half-space of the velocity command: `n . v <= s`.
@@ -124,6 +152,8 @@ pub struct SafetyFilter {
     config: FilterConfig,
     /// Every binding constraint of the current decision (allocated once).
     cands: Box<[Halfspace]>,
+    /// The points within reach and their barriers (allocated once).
+    points: PointBuf,
     /// 2 / the deceleration, s^2/m.
     two_over_decel: f32,
     /// The map clock at the last command, ns.
@@ -142,6 +172,7 @@ impl SafetyFilter {
         Self {
             config,
             cands: vec![Halfspace::default(); MAX_CANDIDATES].into_boxed_slice(),
+            points: PointBuf::new(),
             two_over_decel: 2.0 / config.decel_m_s2.max(0.1),
             last_ns: 0,
             last_cmd: [0.0; 3],
@@ -207,13 +238,15 @@ impl SafetyFilter {
         let c = &self.config;
         let t = c.reaction_s.max(0.0);
         let free = free_m - closing_m_s.max(0.0) * t;
+        // Both sides computed and one picked (no branch: the pass over the points runs
+        // several at once). 2 / a is held: a division per point was a fifth of the bound.
+        let a = c.decel_m_s2.max(0.1);
+        let stop = a * ((t * t + free.max(0.0) * self.two_over_decel).sqrt() - t);
+        let escape = (c.escape_gain_per_s * free).max(-c.escape_max_m_s);
         if free >= 0.0 {
-            // 2 / a held since construction: a division per point was a fifth of the bound's
-            // cost (the compiler may not turn one into a product).
-            let a = c.decel_m_s2.max(0.1);
-            a * ((t * t + free * self.two_over_decel).sqrt() - t)
+            stop
         } else {
-            (c.escape_gain_per_s * free).max(-c.escape_max_m_s)
+            escape
         }
     }
 
@@ -240,17 +273,24 @@ impl SafetyFilter {
         vel: [f32; 3],
         k: &PerDecision,
     ) -> Option<Halfspace> {
+        let (h, binds) = self.barrier(off, d2, vel, k);
+        binds.then_some(h)
+    }
+
+    /// [`Self::constraint`]'s half-space, and whether it binds, without a branch: the pass
+    /// over every point within reach then runs four at a time (one at a time, each point's
+    /// two roots and a division waited on the last, and its jumps ended the overlap).
+    #[inline(always)]
+    fn barrier(&self, off: [f32; 3], d2: f32, vel: [f32; 3], k: &PerDecision) -> (Halfspace, bool) {
         // Momentum counts where the velocity's line passes within the margin (squared and
-        // multiplied out: no root or division for the points it does not close on).
+        // multiplied out).
         let along = dot(off, vel);
-        let passes_within =
-            along > 0.0 && k.speed2 > 1e-6 && d2 * k.speed2 - along * along < k.clear2 * k.speed2;
-        // A point that the momentum does not close on binds only within the reach at rest:
-        // that skips some two thirds of the points within reach at full speed before the
-        // divisions and square roots (an exact cut: the same bound as `reach_m`).
-        if !passes_within && d2 > k.still2 {
-            return None;
-        }
+        let passes_within = (along > 0.0)
+            & (k.speed2 > 1e-6)
+            & (d2 * k.speed2 - along * along < k.clear2 * k.speed2);
+        // A point that the momentum does not close on binds only within the reach at rest
+        // (an exact cut: the same bound as `reach_m`).
+        let within = passes_within | (d2 <= k.still2);
         let dist = d2.sqrt();
         let inv = 1.0 / dist;
         let n = [off[0] * inv, off[1] * inv, off[2] * inv];
@@ -260,13 +300,12 @@ impl SafetyFilter {
         // room for it.
         let push = dot(n, self.disturbance);
         let s = self.closing_bound_m_s(dist - k.clear, momentum) - push;
-        // No command within the limits reaches more than their hypotenuse: decided without
-        // the horizontal root for most points.
-        if s >= k.most {
-            return None;
-        }
-        let most = (n[0] * n[0] + n[1] * n[1]).sqrt() * k.h_max + n[2].abs() * k.v_max;
-        (s < most).then_some(Halfspace { n, s })
+        // It binds where s < |n_h| h_max + |n_z| v_max (squared where both sides are
+        // positive: no third root).
+        let rest = s - n[2].abs() * k.v_max;
+        let reachable = (rest < 0.0) | (rest * rest < (n[0] * n[0] + n[1] * n[1]) * k.h_max2);
+        // A point at the centre has no direction (a return inside the sphere: no bound).
+        (Halfspace { n, s }, within & reachable & (d2 >= 1e-6))
     }
 
     /// What every point's constraint shares, for a vehicle flying at `speed2` (squared, (m/s)^2).
@@ -280,9 +319,8 @@ impl SafetyFilter {
             clear,
             clear2: clear * clear,
             still2: still * still,
-            h_max,
+            h_max2: h_max * h_max,
             v_max,
-            most: h_max.hypot(v_max),
         }
     }
 
@@ -348,20 +386,64 @@ impl SafetyFilter {
         // The buffer leaves `self` while `self.constraint` reads it (an empty box: no
         // allocation).
         let mut cands = std::mem::take(&mut self.cands);
-        let mut min_d2 = f32::INFINITY;
-        let points = map.near(centre, reach).filter_map(|(off, d2)| {
-            if d2 < 1e-6 {
-                return None;
+        // Three passes: the points within reach into a buffer, the barrier of each (no
+        // branch: several at once), then the binding ones into their bins. The buffer leaves
+        // `self` while `self.barrier` reads it (an empty one in its place: no allocation).
+        let mut buf = std::mem::take(&mut self.points);
+        let m = {
+            let [on, oe, od] = &mut buf.off;
+            map.near_into(centre, reach, [on, oe, od], &mut buf.d2)
+        };
+        let min_d2 = buf.d2[..m]
+            .iter()
+            .copied()
+            .filter(|&d2| d2 >= 1e-6)
+            .fold(f32::INFINITY, f32::min);
+        {
+            let PointBuf {
+                off,
+                d2,
+                n,
+                s,
+                binds,
+            } = &mut buf;
+            let (on, oe, od, d2) = (&off[0][..m], &off[1][..m], &off[2][..m], &d2[..m]);
+            let [nn, ne, nd] = n;
+            let (nn, ne, nd, s, binds) = (
+                &mut nn[..m],
+                &mut ne[..m],
+                &mut nd[..m],
+                &mut s[..m],
+                &mut binds[..m],
+            );
+            for j in 0..m {
+                let (h, b) = self.barrier([on[j], oe[j], od[j]], d2[j], vel, &pd);
+                nn[j] = h.n[0];
+                ne[j] = h.n[1];
+                nd[j] = h.n[2];
+                s[j] = h.s;
+                binds[j] = b;
             }
-            min_d2 = min_d2.min(d2);
-            self.constraint(off, d2, vel, &pd)
-        });
-        for h in points.chain(headroom) {
-            report.constraints = report.constraints.saturating_add(1);
-            let b = &mut bins[bin_of(h.n)];
-            if b.is_none_or(|old| h.slack(v_ned_m_s) < old.slack(v_ned_m_s)) {
-                *b = Some(h);
+        }
+        // The binding ones into the candidates, without a branch per point (each is written,
+        // and the count moves on only past one that binds), then the headroom's, for which
+        // a slot is kept (the overflow's check below walks the map's points only).
+        {
+            let cap = cands.len().saturating_sub(1);
+            let PointBuf { n, s, binds, .. } = &buf;
+            for j in 0..m {
+                if n_cands == cap {
+                    overflow = true;
+                    break;
+                }
+                cands[n_cands] = Halfspace {
+                    n: [n[0][j], n[1][j], n[2][j]],
+                    s: s[j],
+                };
+                n_cands += usize::from(binds[j]);
             }
+        }
+        if let Some(h) = headroom {
             match cands.get_mut(n_cands) {
                 Some(slot) => {
                     *slot = h;
@@ -370,6 +452,18 @@ impl SafetyFilter {
                 None => overflow = true,
             }
         }
+        report.constraints = u16::try_from(n_cands).unwrap_or(u16::MAX);
+        // The tightest at the command in each direction.
+        let mut bin_slack = [f32::INFINITY; BINS];
+        for h in &cands[..n_cands] {
+            let b = bin_of(h.n);
+            let slack = h.slack(v_ned_m_s);
+            if slack < bin_slack[b] {
+                bin_slack[b] = slack;
+                bins[b] = Some(*h);
+            }
+        }
+        self.points = buf;
         self.cands = cands;
         report.min_free_m = min_d2.sqrt() - clear;
         let mut set = [Halfspace::default(); MAX_ACTIVE];
@@ -478,24 +572,13 @@ fn dot(a: [f32; 3], b: [f32; 3]) -> f32 {
 
 /// Which of the 26 direction bins a unit vector falls in.
 fn bin_of(n: [f32; 3]) -> usize {
-    // Components beyond sin(22.5 deg) count as a side; every unit vector has one.
+    // Components beyond sin(22.5 deg) count as a side; every unit vector has one. Counted
+    // without a branch: 2 above the side, 1 between, 0 below.
     const SIDE: f32 = 0.383;
-    let t = |x: f32| {
-        if x > SIDE {
-            2
-        } else if x < -SIDE {
-            0
-        } else {
-            1
-        }
-    };
+    let t = |x: f32| usize::from(x > SIDE) + usize::from(x >= -SIDE);
     let i = t(n[0]) * 9 + t(n[1]) * 3 + t(n[2]);
     // Index 13 is the centre, which no unit vector reaches.
-    if i > 13 {
-        i - 1
-    } else {
-        i.min(BINS - 1)
-    }
+    (i - usize::from(i > 13)).min(BINS - 1)
 }
 
 /// The tightest bins (smallest slack at `v`) into `set`; how many.
@@ -931,12 +1014,10 @@ mod tests {
             if d2 < 1e-6 {
                 continue;
             }
-            // Neither cut (at the reach at rest, at the limits' hypotenuse) changes a
-            // constraint.
+            // The cut at the reach at rest changes no constraint.
             let pd = f.per_decision(dot(vel, vel));
             let uncut = PerDecision {
                 still2: f32::INFINITY,
-                most: f32::INFINITY,
                 ..pd
             };
             let full = f.constraint(off, d2, vel, &uncut);
@@ -953,7 +1034,6 @@ mod tests {
             let vel = [a.cos(), 0.0, a.sin() * 0.3];
             let uncut = PerDecision {
                 still2: f32::INFINITY,
-                most: f32::INFINITY,
                 ..f.per_decision(dot(vel, vel))
             };
             assert_eq!(

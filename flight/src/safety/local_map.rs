@@ -145,14 +145,6 @@ struct Freshness {
     keep2: f32,
 }
 
-impl Freshness {
-    /// Slot `i` of `map` is seen recently enough or near the vehicle.
-    #[inline]
-    fn holds(&self, map: &LocalMap, i: usize) -> bool {
-        map.seen_ns[i] >= self.oldest_ns || map.offset(i, self.at_ned_m).1 <= self.keep2
-    }
-}
-
 /// A point of the map, as [`LocalMap::points`] yields it.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct MapPoint {
@@ -556,10 +548,58 @@ impl LocalMap {
         let fresh = self.freshness();
         let r2 = radius_m * radius_m;
         (0..self.len).filter_map(move |i| {
-            let (off, d2) = self.offset(i, centre_ned_m);
-            (d2 <= r2 && self.hits[i] >= self.config.min_hits && fresh.holds(self, i))
-                .then_some((off, d2))
+            let (off, d2, kept) = self.sample(i, centre_ned_m, r2, &fresh);
+            kept.then_some((off, d2))
         })
+    }
+
+    /// [`LocalMap::near`] into buffers: the offsets (north, east, down) and distances squared
+    /// of the points it yields, in order, into the first slots of `off` and `d2`; how many
+    /// (at most the shortest buffer's length). Every slot is written and the count moves on
+    /// past a point kept, so the pass has no branch per slot: it was three quarters of the
+    /// filter's time as an iterator (which branch a slot takes is not predictable).
+    pub fn near_into(
+        &self,
+        centre_ned_m: [f32; 3],
+        radius_m: f32,
+        off: [&mut [f32]; 3],
+        d2: &mut [f32],
+    ) -> usize {
+        let fresh = self.freshness();
+        let r2 = radius_m * radius_m;
+        let [on, oe, od] = off;
+        let cap = on.len().min(oe.len()).min(od.len()).min(d2.len());
+        let mut m = 0;
+        for i in 0..self.len {
+            if m == cap {
+                break;
+            }
+            let (o, dd, kept) = self.sample(i, centre_ned_m, r2, &fresh);
+            on[m] = o[0];
+            oe[m] = o[1];
+            od[m] = o[2];
+            d2[m] = dd;
+            m += usize::from(kept);
+        }
+        m
+    }
+
+    /// Slot `i`'s offset from `centre`, its distance squared, and whether it is a confirmed
+    /// point within `r2` of it, seen within the hold time or near the vehicle; without a
+    /// branch.
+    #[inline(always)]
+    fn sample(
+        &self,
+        i: usize,
+        centre: [f32; 3],
+        r2: f32,
+        fresh: &Freshness,
+    ) -> ([f32; 3], f32, bool) {
+        let (off, d2) = self.offset(i, centre);
+        let at2 = self.offset(i, fresh.at_ned_m).1;
+        let seen = (self.seen_ns[i] >= fresh.oldest_ns) | (at2 <= fresh.keep2);
+        let kept = (d2 <= r2) & (self.hits[i] >= self.config.min_hits) & seen;
+        (off, d2, kept)
     }
 
     /// Slot `i`'s offset from `centre` and its distance squared.
