@@ -8,7 +8,8 @@
 #   scripts/px4_sih.sh stop  [-i N]
 #
 # Instance N (default 0) binds 14580+N (offboard link, sends to 14540+N), 18570+N (GCS, sends
-# to 14550+N) and 19450+N (SIH display: HIL_STATE_QUATERNION to 19410+N); system id N+1.
+# to 14550 whatever N: PX4 gives that link no remote port) and 19450+N (SIH display:
+# HIL_STATE_QUATERNION to 19410+N); system id N+1.
 #   --fresh       wipe parameters and dataman first, so every start is the same
 #   --vision      EKF2 on external vision (the flight process's ODOMETRY) instead of GPS
 #   --truth-hz    rate of the ground truth on the display link (default 100; PX4's own: 25)
@@ -19,7 +20,7 @@ set -euo pipefail
 
 die() { echo "px4_sih.sh: $*" >&2; exit 1; }
 cmd=${1:-}; shift || true
-case "$cmd" in -h|--help) sed -n '2,17p' "$0"; exit 0 ;; esac
+case "$cmd" in -h|--help) sed -n '2,18p' "$0"; exit 0 ;; esac
 inst=0 fresh=0 vision=0 truth_hz=100
 while [ $# -gt 0 ]; do
   case "$1" in
@@ -51,7 +52,7 @@ stop() {
 case "$cmd" in
   stop) stop; exit 0 ;;
   start) ;;
-  *) sed -n '2,16p' "$0"; exit 2 ;;
+  *) sed -n '2,17p' "$0"; exit 2 ;;
 esac
 
 build=${PX4_SIH:?set PX4_SIH to a PX4 v1.16 build directory (build/px4_sitl_default)}

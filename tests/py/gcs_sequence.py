@@ -5,6 +5,12 @@ Behaves as a ground-control program would on PX4's GCS link: listens where the v
 (udpin 14550+i), waits for HEARTBEAT, checks health and position, arms, takes off, flies an
 offboard velocity square of 2 m legs, lands and waits for the disarm. Exits 0 on success and
 prints one line per step; any failure exits 1 with the reason.
+
+The ground truth comes from the display link (udpin 19410+i: HIL_STATE_QUATERNION, which PX4
+SIH and the stand-in both send): the take-off height is checked on it, since PX4 SIH's EKF2
+drifts about 1.5 m during the climb (../shared/px4/README.md) and an estimate short of 1 m for
+5 s after a good take-off failed this check on PX4 half the time. One `MEASURE` line at the end
+carries every measured quantity for `scripts/px4_conformance.sh`.
 """
 
 import argparse
@@ -21,6 +27,37 @@ PX4_OFFBOARD = 6
 PX4_AUTO = 4
 PX4_SUB_LOITER = 3
 VEL_YAWRATE_MASK = 0x05C7
+TAKEOFF_M = 2.5
+
+
+R_EARTH_M = 6378137.0
+
+
+class Truth:
+    """The ground truth from the display link: position relative to its first fix."""
+
+    def __init__(self, url):
+        self.m = mavutil.mavlink_connection(url, source_system=255, source_component=191)
+        self.origin = None
+        self.last = None
+
+    def pump(self):
+        while True:
+            msg = self.m.recv_match(type="HIL_STATE_QUATERNION", blocking=False)
+            if msg is None:
+                return
+            if self.origin is None:
+                self.origin = msg
+            self.last = msg
+
+    def ned(self):
+        """North, east, down of the last fix from the first, metres (None before any)."""
+        if self.last is None:
+            return None
+        o, m = self.origin, self.last
+        k = math.radians(1e-7) * R_EARTH_M
+        return ((m.lat - o.lat) * k, (m.lon - o.lon) * k * math.cos(math.radians(o.lat * 1e-7)),
+                -(m.alt - o.alt) * 1e-3)
 
 
 def fail(msg):
@@ -40,15 +77,20 @@ class Gcs:
         self.home = None
         self.texts = []
         self.params = {}
+        self.truth = None
 
     def pump(self, timeout=0.05):
         """Reads every message available within `timeout`, updating the state."""
+        if self.truth is not None:
+            self.truth.pump()
         end = time.time() + timeout
         got = []
         while True:
             msg = self.m.recv_match(blocking=True, timeout=max(0.0, end - time.time()))
             if msg is None:
                 return got
+            if msg.get_srcSystem() != self.m.target_system:
+                continue
             got.append(msg)
             t = msg.get_type()
             if t == "HEARTBEAT" and msg.get_srcComponent() == 1:
@@ -102,13 +144,21 @@ def main():
     ap.add_argument("--instance", type=int, default=0)
     args = ap.parse_args()
     gcs = Gcs(f"udpin:127.0.0.1:{14550 + args.instance}")
-    hb = gcs.m.wait_heartbeat(timeout=10)
+    gcs.truth = Truth(f"udpin:127.0.0.1:{19410 + args.instance}")
+    # PX4 sends every instance's GCS link to 14550: listen for the expected system only, as
+    # a ground station with several vehicles does.
+    want = args.instance + 1
+    end = time.time() + 10
+    hb = None
+    while hb is None and time.time() < end:
+        msg = gcs.m.recv_match(type="HEARTBEAT", blocking=True, timeout=1)
+        if msg is not None and msg.get_srcSystem() == want and msg.get_srcComponent() == 1:
+            hb = msg
     if hb is None:
-        fail("no HEARTBEAT")
+        fail(f"no HEARTBEAT from system {want}")
+    gcs.m.target_system, gcs.m.target_component = want, 1
     if hb.autopilot != MAV.MAV_AUTOPILOT_PX4 or hb.type != MAV.MAV_TYPE_QUADROTOR:
         fail(f"not a PX4 quadrotor: autopilot {hb.autopilot} type {hb.type}")
-    if gcs.m.target_system != args.instance + 1:
-        fail(f"system id {gcs.m.target_system}, expected {args.instance + 1}")
     print(f"heartbeat from system {gcs.m.target_system}", flush=True)
 
     # What MAVSDK and QGC ask for at connect.
@@ -135,42 +185,67 @@ def main():
     print("health ok, on ground", flush=True)
 
     # Parameters: read one, write one, as PX4 clients do.
-    gcs.m.mav.param_set_send(gcs.m.target_system, 1, b"MIS_TAKEOFF_ALT", 1.5, MAV.MAV_PARAM_TYPE_REAL32)
-    gcs.wait("PARAM_VALUE echo", lambda: abs(gcs.params.get("MIS_TAKEOFF_ALT", 0.0) - 1.5) < 1e-4, 3)
+    # 2.5 m up: PX4 SIH's EKF2 ends a 1.5 m take-off 0.6-0.8 m up in truth, and its drift
+    # during the square then set one vehicle down on the ground, where it stayed for a leg
+    # (`scripts/px4_conformance.sh`, docs/px4.md).
+    gcs.m.mav.param_set_send(gcs.m.target_system, 1, b"MIS_TAKEOFF_ALT", TAKEOFF_M, MAV.MAV_PARAM_TYPE_REAL32)
+    gcs.wait("PARAM_VALUE echo", lambda: abs(gcs.params.get("MIS_TAKEOFF_ALT", 0.0) - TAKEOFF_M) < 1e-4, 3)
 
+    gcs.wait("ground truth on the display link", lambda: gcs.truth.last is not None, 5)
+    truth0 = gcs.truth.ned()
+    measure = {}
     gcs.command(MAV.MAV_CMD_COMPONENT_ARM_DISARM, [1, 0, 0, 0, 0, 0, 0])
     gcs.wait("armed", lambda: gcs.armed, 3)
+    t_cmd = time.time()
     gcs.command(MAV.MAV_CMD_NAV_TAKEOFF, [math.nan, 0, 0, math.nan, math.nan, math.nan, math.nan])
-    # PX4 ends the take-off by switching to HOLD in the air; SIH settles 0.05-0.3 m short of
-    # the target by its own estimate, so the height is checked loosely.
+    # PX4 ends the take-off by switching to HOLD in the air.
     gcs.wait("in air", lambda: gcs.landed == MAV.MAV_LANDED_STATE_IN_AIR
              and gcs.custom_mode == (PX4_AUTO << 16 | PX4_SUB_LOITER << 24), 15)
-    gcs.wait("take-off height", lambda: gcs.pos[2] < -1.0, 5)
+    measure["takeoff_to_hold_s"] = time.time() - t_cmd
+    # The height by the ground truth, within 1.2 m of the height asked for, within 5 s of
+    # HOLD: over fifteen fresh starts PX4 SIH stopped 0.59-1.30 m up in truth from 1.5 m asked
+    # for, while its estimate read 0.77-1.64 m (EKF2 drifts in the climb;
+    # `scripts/px4_conformance.sh`, docs/px4.md), so the estimate is measured, not checked, and
+    # the bound catches a take-off that did not happen or ran away.
+    up = lambda: -(gcs.truth.ned()[2] - truth0[2])  # noqa: E731
+    gcs.wait("take-off height by the ground truth",
+             lambda: TAKEOFF_M - 1.2 < up() < TAKEOFF_M + 1.2, 5)
+    gcs.pump(1.0)
     start = gcs.pos
-    print(f"took off to {start[2]:.2f}", flush=True)
+    start_truth = gcs.truth.ned()
+    measure["takeoff_truth_m"] = up()
+    measure["takeoff_est_m"] = -(start[2] - gcs.home[2]) if gcs.home else -start[2]
+    print(f"took off to {start[2]:.2f} by the estimate, {up():.2f} m up by the ground truth",
+          flush=True)
 
     # PX4 wants a setpoint within COM_OF_LOSS_T before the switch to OFFBOARD.
     t0 = time.time()
     while time.time() - t0 < 0.3:
         gcs.send_velocity(0, 0, 0)
         gcs.pump(0.02)
+    t_cmd = time.time()
     gcs.command(MAV.MAV_CMD_DO_SET_MODE, [MAV.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED | MAV.MAV_MODE_FLAG_SAFETY_ARMED,
                                           PX4_OFFBOARD, 0, 0, 0, 0, 0])
     gcs.wait("OFFBOARD in HEARTBEAT", lambda: (gcs.send_velocity(0, 0, 0) or True)
              and gcs.custom_mode == PX4_OFFBOARD << 16, 3)
+    measure["offboard_in_heartbeat_s"] = time.time() - t_cmd
     print("offboard", flush=True)
 
     # Each leg: closed-loop velocity (P gain 1/s, 1 m/s cap) towards the corner for 6 s, then
     # the corner error is the distance left, by the vehicle's own estimate. The same script and
-    # bound on every backend: PX4 SIH leaves 0.12-0.65 m (its velocity estimate is off by
-    # 0.2-0.4 m/s, docs/px4.md), so 0.8 m catches a leg that went wrong, not PX4's wander.
+    # bound on every backend: PX4 SIH leaves 0.10-0.88 m (its velocity estimate is off by
+    # 0.2-0.4 m/s; `scripts/px4_conformance.sh`, docs/px4.md), so 1.2 m, more than half a
+    # 2 m leg, catches a leg that went wrong, not PX4's wander.
     corners = [(2, 0), (2, 2), (0, 2), (0, 0)]
     errors = []
+    truth_errors = []
+    lowest = up()
     for dx, dy in corners:
         tx, ty = start[0] + dx, start[1] + dy
         end = time.time() + 6.0
         while time.time() < end:
             gcs.pump(0.02)
+            lowest = min(lowest, up())
             ex, ey, ez = tx - gcs.pos[0], ty - gcs.pos[1], start[2] - gcs.pos[2]
             vx, vy = ex, ey
             n = math.hypot(vx, vy)
@@ -179,19 +254,33 @@ def main():
             gcs.send_velocity(vx, vy, max(-0.5, min(0.5, ez)))
         err = math.hypot(tx - gcs.pos[0], ty - gcs.pos[1])
         errors.append(err)
-        print(f"corner ({tx:.2f}, {ty:.2f}) error {err:.3f} m", flush=True)
-        if err > 0.8:
+        tn = gcs.truth.ned()
+        truth_err = math.hypot(start_truth[0] + dx - tn[0], start_truth[1] + dy - tn[1])
+        truth_errors.append(truth_err)
+        print(f"corner ({tx:.2f}, {ty:.2f}) error {err:.3f} m by the estimate, "
+              f"{truth_err:.3f} m by the ground truth", flush=True)
+        if err > 1.2:
             fail(f"corner ({tx:.1f}, {ty:.1f}) missed by {err:.2f} m, at {gcs.pos}")
     worst = max(errors)
 
+    t_cmd = time.time()
     gcs.command(MAV.MAV_CMD_NAV_LAND, [0, 0, 0, math.nan, math.nan, math.nan, math.nan])
-    gcs.wait("on ground", lambda: gcs.landed == MAV.MAV_LANDED_STATE_ON_GROUND, 10)
+    # PX4 SIH reported on ground 8.2-9.3 s after the command from 0.6-0.8 m up (five fresh
+    # starts, docs/px4.md); from 2.5 m it descends for longer: 20 s.
+    gcs.wait("on ground", lambda: gcs.landed == MAV.MAV_LANDED_STATE_ON_GROUND, 20)
+    measure["land_to_on_ground_s"] = time.time() - t_cmd
     gcs.wait("auto-disarm", lambda: not gcs.armed, 5)
+    measure["land_to_disarm_s"] = time.time() - t_cmd
     crashes = [t for t in gcs.texts if t.startswith("Crash")]
     if crashes:
         fail(f"crash reported: {crashes}")
     print(f"landed and disarmed; worst corner error {worst:.3f} m", flush=True)
     print("CORNERS " + " ".join(f"{e:.3f}" for e in errors), flush=True)
+    measure["square_lowest_truth_m"] = lowest
+    for i, (e, t) in enumerate(zip(errors, truth_errors)):
+        measure[f"corner{i + 1}_est_m"] = e
+        measure[f"corner{i + 1}_truth_m"] = t
+    print("MEASURE " + " ".join(f"{k}={v:.3f}" for k, v in measure.items()), flush=True)
     print("OK", flush=True)
 
 

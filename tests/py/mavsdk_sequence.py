@@ -4,10 +4,19 @@
 Checks what MAVSDK derives from the vehicle's telemetry: a PX4 quadrotor autopilot, health all
 ok and armable, flight modes, landed and in-air state; then arms, takes off, flies offboard
 velocity commands, lands and waits for the disarm. Exits 0 and prints OK on success.
+
+The take-off height is checked on the ground truth of the display link (udpin 19410+i, read
+with pymavlink beside MAVSDK), as in `gcs_sequence.py`: PX4 SIH's estimate is off by up to
+0.6 m after the climb. One `MEASURE` line carries the measured quantities.
 """
 
+import math
+import os
 import sys
 import time
+
+os.environ.setdefault("MAVLINK20", "1")
+from pymavlink import mavutil  # noqa: E402
 
 from mavsdk import ComponentType, Configuration, Mavsdk
 from mavsdk.plugins.action import Action
@@ -18,6 +27,26 @@ from mavsdk.plugins.telemetry import Telemetry
 def fail(msg):
     print(f"FAIL: {msg}", flush=True)
     sys.exit(1)
+
+
+class Truth:
+    """Height from the display link's HIL_STATE_QUATERNION, relative to the first fix."""
+
+    def __init__(self, port):
+        self.m = mavutil.mavlink_connection(f"udpin:127.0.0.1:{port}", source_system=255,
+                                            source_component=191)
+        self.alt0 = None
+        self.alt = None
+
+    def up_m(self):
+        while True:
+            msg = self.m.recv_match(type="HIL_STATE_QUATERNION", blocking=False)
+            if msg is None:
+                break
+            if self.alt0 is None:
+                self.alt0 = msg.alt
+            self.alt = msg.alt
+        return math.nan if self.alt is None else (self.alt - self.alt0) * 1e-3
 
 
 def wait(what, pred, timeout):
@@ -31,6 +60,7 @@ def wait(what, pred, timeout):
 
 def main():
     instance = int(sys.argv[1]) if len(sys.argv) > 1 else 0
+    truth = Truth(19410 + instance)
     m = Mavsdk(Configuration.create_with_component_type(ComponentType.COMPANION_COMPUTER))
     m.add_any_connection(f"udpin://127.0.0.1:{14540 + instance}")
     system = m.first_autopilot(10.0)
@@ -49,22 +79,32 @@ def main():
     wait("on ground", lambda: not t.in_air() and int(t.landed_state()) == 1, 5)
     print(f"health ok: {h}", flush=True)
 
+    wait("ground truth on the display link", lambda: not math.isnan(truth.up_m()), 5)
     a.set_takeoff_altitude(1.5)
     a.arm()
     wait("armed", t.armed, 3)
+    t_cmd = time.time()
     a.takeoff()
-    # PX4 says the take-off is done by switching to HOLD; SIH settles 0.05-0.3 m short of the
-    # target by its own estimate, so the height is checked loosely.
-    wait("take-off done (HOLD in air above 1 m)", lambda: t.in_air()
-         and "HOLD" in repr(t.flight_mode()).upper()
-         and -t.position_velocity_ned().position.down_m > 1.0, 15)
-    print(f"took off to {-t.position_velocity_ned().position.down_m:.2f} m", flush=True)
+    # PX4 says the take-off is done by switching to HOLD; the height is checked on the
+    # ground truth, with the ground station's bound (within 0.9 m of the 1.5 m asked for,
+    # within 5 s of HOLD; gcs_sequence.py says why).
+    wait("take-off done (HOLD in air)", lambda: t.in_air()
+         and "HOLD" in repr(t.flight_mode()).upper(), 15)
+    hold_s = time.time() - t_cmd
+    wait("take-off height by the ground truth", lambda: 0.6 < truth.up_m() < 2.4, 5)
+    time.sleep(1.0)
+    est_up = -t.position_velocity_ned().position.down_m
+    truth_up = truth.up_m()
+    print(f"took off to {est_up:.2f} m by the estimate, {truth_up:.2f} m by the ground truth",
+          flush=True)
 
     # MAVSDK's standard sequence as shipped: one setpoint, then start() (PX4 accepts OFFBOARD
     # once a setpoint arrived within COM_OF_LOSS_T).
     o.set_velocity_body(VelocityBodyYawspeed(0.0, 0.0, 0.0, 0.0))
+    t_cmd = time.time()
     o.start()
     wait("OFFBOARD", lambda: "OFFBOARD" in repr(t.flight_mode()).upper(), 3)
+    offboard_s = time.time() - t_cmd
     north0 = t.position_velocity_ned().position.north_m
     o.set_velocity_body(VelocityBodyYawspeed(1.0, 0.0, 0.0, 0.0))
     time.sleep(2.0)
@@ -80,6 +120,9 @@ def main():
     wait("LAND", lambda: "LAND" in repr(t.flight_mode()).upper(), 3)
     wait("on ground", lambda: not t.in_air(), 10)
     wait("auto-disarm", lambda: not t.armed(), 5)
+    print(f"MEASURE takeoff_to_hold_s={hold_s:.3f} takeoff_est_m={est_up:.3f} "
+          f"takeoff_truth_m={truth_up:.3f} offboard_in_mode_s={offboard_s:.3f} moved_m={moved:.3f}",
+          flush=True)
     print("OK", flush=True)
 
 

@@ -8,6 +8,13 @@
 //! our bridge's own helpers with the PX4 rules a client meets on the way (arming refused
 //! during boot, OFFBOARD refused without a setpoint, offboard loss, landing and auto-disarm).
 //!
+//! Every case prints one `MEASURE <case> key=value ...` line of what it measured (heights by the
+//! estimate and by the ground truth, corner errors, mode-change delays): `scripts/px4_conformance.sh N`
+//! runs the PX4 cases N times on fresh PX4 starts and reports each case's pass rate and the
+//! spread of each quantity. The PX4 cases take PX4 instances of their own (the ground station
+//! 0: PX4's GCS link sends to 14550 whatever its instance; the others 2 and 3), so they can
+//! run at once.
+//!
 //! Needs Python 3 with pymavlink and mavsdk (`.ci/run` installs both).
 
 use crate::util::{start_sitl, OPEN_FLOOR};
@@ -17,9 +24,6 @@ use mavlink_bridge::{
 };
 use std::path::PathBuf;
 use std::time::{Duration, Instant};
-
-/// PX4 cases share PX4's instance and ports: one at a time.
-static PX4_LOCK: tokio::sync::Mutex<()> = tokio::sync::Mutex::const_new(());
 
 /// A running PX4 SIH, stopped when dropped.
 struct Px4 {
@@ -90,33 +94,48 @@ async fn run_script(name: &str, args: &[String]) -> String {
     stdout
 }
 
-/// The pymavlink ground station: health after boot, parameters, arm, take-off, an offboard
-/// square by closed-loop velocity, land, auto-disarm. Returns the corner errors, metres.
-async fn gcs_sequence(instance: u8) -> Vec<f64> {
+/// The pymavlink ground station: health after boot, parameters, arm, take-off (its height on
+/// the ground truth), an offboard square by closed-loop velocity, land, auto-disarm. Returns
+/// what it measured (`key=value` pairs: corner errors in metres by the estimate and the
+/// ground truth, heights, mode-change delays).
+async fn gcs_sequence(instance: u8) -> String {
     let stdout = run_script(
         "gcs_sequence.py",
         &["--instance".into(), instance.to_string()],
     )
     .await;
-    let corners: Vec<f64> = stdout
+    let corners = stdout
         .lines()
         .find_map(|l| l.strip_prefix("CORNERS "))
         .expect("corner errors printed")
         .split_whitespace()
-        .map(|x| x.parse().expect("number"))
-        .collect();
+        .map(|x| x.parse::<f64>())
+        .collect::<Result<Vec<_>, _>>()
+        .expect("numbers");
     assert_eq!(corners.len(), 4, "{stdout}");
-    corners
+    measured(&stdout)
+}
+
+/// The `MEASURE` line of a script's output, without its prefix.
+fn measured(stdout: &str) -> String {
+    stdout
+        .lines()
+        .find_map(|l| l.strip_prefix("MEASURE "))
+        .expect("measured quantities printed")
+        .to_string()
 }
 
 /// MAVSDK's standard sequence, as it ships: one setpoint, then `offboard.start()`.
-async fn mavsdk_sequence(instance: u8) {
+async fn mavsdk_sequence(instance: u8) -> String {
     let stdout = run_script("mavsdk_sequence.py", &[instance.to_string()]).await;
     assert!(stdout.contains("Autopilot.PX4"), "{stdout}");
     assert!(stdout.contains("is_armable=True"), "{stdout}");
+    measured(&stdout)
 }
 
-/// The bridge's helpers and the rules a client meets; returns a line of figures.
+/// The bridge's helpers and the rules a client meets; returns what it measured (the height by
+/// the estimate, metres moved in 2 s at 1 m/s, seconds to leave OFFBOARD after the stream
+/// stopped).
 async fn bridge_sequence(instance: u8) -> String {
     let v = Vehicle::connect(
         &format!("udpin:127.0.0.1:{}", 14540 + u16::from(instance)),
@@ -205,16 +224,16 @@ async fn bridge_sequence(instance: u8) -> String {
     v.wait_for("auto-disarm", Duration::from_secs(8), |s| !s.armed)
         .await
         .expect("auto-disarm after landing");
-    format!("took off to {up:.2} m, moved {moved:.2} m in 2 s at 1 m/s, offboard lost after {loss_s:.2} s")
+    format!("takeoff_est_m={up:.3} moved_m={moved:.3} offboard_loss_s={loss_s:.3}")
 }
 
 macro_rules! both_backends {
-    ($sitl:ident, $px4:ident, $instance:expr, $body:expr) => {
+    ($sitl:ident, $px4:ident, $instance:expr, $px4_instance:expr, $body:expr) => {
         #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
         async fn $sitl() {
             let sitl = start_sitl($instance, OPEN_FLOOR).await;
             let r = $body($instance).await;
-            eprintln!("{} against the stand-in: {r:?}", stringify!($sitl));
+            eprintln!("MEASURE {} {r}", stringify!($sitl));
             let t = sitl.truth();
             assert!(t.crashes.is_empty(), "{:?}", t.crashes);
             sitl.stop().await.expect("stop");
@@ -222,12 +241,11 @@ macro_rules! both_backends {
 
         #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
         async fn $px4() {
-            let _one = PX4_LOCK.lock().await;
-            let Some(px4) = Px4::start(stringify!($px4), 0) else {
+            let Some(px4) = Px4::start(stringify!($px4), $px4_instance) else {
                 return;
             };
-            let r = $body(0).await;
-            eprintln!("{} against PX4 SIH: {r:?}", stringify!($px4));
+            let r = $body($px4_instance).await;
+            eprintln!("MEASURE {} {r}", stringify!($px4));
             drop(px4);
         }
     };
@@ -237,17 +255,20 @@ both_backends!(
     gcs_sequence_on_the_stand_in,
     gcs_sequence_on_px4,
     16,
+    0,
     gcs_sequence
 );
 both_backends!(
     mavsdk_sequence_on_the_stand_in,
     mavsdk_sequence_on_px4,
     21,
+    2,
     mavsdk_sequence
 );
 both_backends!(
     bridge_sequence_on_the_stand_in,
     bridge_sequence_on_px4,
     22,
+    3,
     bridge_sequence
 );
