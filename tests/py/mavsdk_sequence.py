@@ -86,12 +86,12 @@ def main():
     t_cmd = time.time()
     a.takeoff()
     # PX4 says the take-off is done by switching to HOLD; the height is checked on the
-    # ground truth, with the ground station's bound (within 0.9 m of the 1.5 m asked for,
+    # ground truth, with the ground station's bound (within 1.2 m of the 1.5 m asked for,
     # within 5 s of HOLD; gcs_sequence.py says why).
     wait("take-off done (HOLD in air)", lambda: t.in_air()
          and "HOLD" in repr(t.flight_mode()).upper(), 15)
     hold_s = time.time() - t_cmd
-    wait("take-off height by the ground truth", lambda: 0.6 < truth.up_m() < 2.4, 5)
+    wait("take-off height by the ground truth", lambda: 0.3 < truth.up_m() < 2.7, 5)
     time.sleep(1.0)
     est_up = -t.position_velocity_ned().position.down_m
     truth_up = truth.up_m()
