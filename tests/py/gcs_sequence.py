@@ -22,42 +22,14 @@ import time
 os.environ.setdefault("MAVLINK20", "1")
 from pymavlink import mavutil  # noqa: E402
 
+from display_truth import Truth  # noqa: E402
+
 MAV = mavutil.mavlink
 PX4_OFFBOARD = 6
 PX4_AUTO = 4
 PX4_SUB_LOITER = 3
 VEL_YAWRATE_MASK = 0x05C7
 TAKEOFF_M = 2.5
-
-
-R_EARTH_M = 6378137.0
-
-
-class Truth:
-    """The ground truth from the display link: position relative to its first fix."""
-
-    def __init__(self, url):
-        self.m = mavutil.mavlink_connection(url, source_system=255, source_component=191)
-        self.origin = None
-        self.last = None
-
-    def pump(self):
-        while True:
-            msg = self.m.recv_match(type="HIL_STATE_QUATERNION", blocking=False)
-            if msg is None:
-                return
-            if self.origin is None:
-                self.origin = msg
-            self.last = msg
-
-    def ned(self):
-        """North, east, down of the last fix from the first, metres (None before any)."""
-        if self.last is None:
-            return None
-        o, m = self.origin, self.last
-        k = math.radians(1e-7) * R_EARTH_M
-        return ((m.lat - o.lat) * k, (m.lon - o.lon) * k * math.cos(math.radians(o.lat * 1e-7)),
-                -(m.alt - o.alt) * 1e-3)
 
 
 def fail(msg):
@@ -144,7 +116,7 @@ def main():
     ap.add_argument("--instance", type=int, default=0)
     args = ap.parse_args()
     gcs = Gcs(f"udpin:127.0.0.1:{14550 + args.instance}")
-    gcs.truth = Truth(f"udpin:127.0.0.1:{19410 + args.instance}")
+    gcs.truth = Truth(args.instance)
     # PX4 sends every instance's GCS link to 14550: listen for the expected system only, as
     # a ground station with several vehicles does.
     want = args.instance + 1

@@ -11,13 +11,10 @@ with pymavlink beside MAVSDK), as in `gcs_sequence.py`: PX4 SIH's estimate is of
 """
 
 import math
-import os
 import sys
 import time
 
-os.environ.setdefault("MAVLINK20", "1")
-from pymavlink import mavutil  # noqa: E402
-
+from display_truth import Truth
 from mavsdk import ComponentType, Configuration, Mavsdk
 from mavsdk.plugins.action import Action
 from mavsdk.plugins.offboard import Offboard, VelocityBodyYawspeed
@@ -27,26 +24,6 @@ from mavsdk.plugins.telemetry import Telemetry
 def fail(msg):
     print(f"FAIL: {msg}", flush=True)
     sys.exit(1)
-
-
-class Truth:
-    """Height from the display link's HIL_STATE_QUATERNION, relative to the first fix."""
-
-    def __init__(self, port):
-        self.m = mavutil.mavlink_connection(f"udpin:127.0.0.1:{port}", source_system=255,
-                                            source_component=191)
-        self.alt0 = None
-        self.alt = None
-
-    def up_m(self):
-        while True:
-            msg = self.m.recv_match(type="HIL_STATE_QUATERNION", blocking=False)
-            if msg is None:
-                break
-            if self.alt0 is None:
-                self.alt0 = msg.alt
-            self.alt = msg.alt
-        return math.nan if self.alt is None else (self.alt - self.alt0) * 1e-3
 
 
 def wait(what, pred, timeout):
@@ -60,7 +37,7 @@ def wait(what, pred, timeout):
 
 def main():
     instance = int(sys.argv[1]) if len(sys.argv) > 1 else 0
-    truth = Truth(19410 + instance)
+    truth = Truth(instance)
     m = Mavsdk(Configuration.create_with_component_type(ComponentType.COMPANION_COMPUTER))
     m.add_any_connection(f"udpin://127.0.0.1:{14540 + instance}")
     system = m.first_autopilot(10.0)
