@@ -383,12 +383,10 @@ impl SafetyFilter {
         let mut n_cands = 0;
         let mut overflow = false;
         let headroom = headroom_up_m.and_then(|top| self.headroom_constraint(top, centre, vel));
-        // The buffer leaves `self` while `self.constraint` reads it (an empty box: no
-        // allocation).
+        // Both buffers leave `self` while `self.barrier` reads it (empty ones in their place:
+        // no allocation). Three passes: the points within reach into `buf`, the barrier of
+        // each (no branch: several at once), then the binding ones into `cands` and their bins.
         let mut cands = std::mem::take(&mut self.cands);
-        // Three passes: the points within reach into a buffer, the barrier of each (no
-        // branch: several at once), then the binding ones into their bins. The buffer leaves
-        // `self` while `self.barrier` reads it (an empty one in its place: no allocation).
         let mut buf = std::mem::take(&mut self.points);
         let m = {
             let [on, oe, od] = &mut buf.off;

@@ -556,8 +556,9 @@ impl LocalMap {
     /// [`LocalMap::near`] into buffers: the offsets (north, east, down) and distances squared
     /// of the points it yields, in order, into the first slots of `off` and `d2`; how many
     /// (at most the shortest buffer's length). Every slot is written and the count moves on
-    /// past a point kept, so the pass has no branch per slot: it was three quarters of the
-    /// filter's time as an iterator (which branch a slot takes is not predictable).
+    /// past a point kept, so the pass has no branch per slot and the filter's barriers can
+    /// then run over the buffers four at a time (as an iterator feeding them one by one, the
+    /// pass was three quarters of the filter's time; docs/benchmarks.md).
     pub fn near_into(
         &self,
         centre_ned_m: [f32; 3],
