@@ -55,16 +55,40 @@ pub struct SitlArgs {
     /// instance + k, start pose start + k), each seeing the others.
     #[arg(long, value_name = "URL")]
     pub follow: Option<String>,
-    /// Velocity-tracking error of the built-in model, m/s (1 sigma, correlated over 5 s):
-    /// 0.25 reproduces PX4 SIH's corner errors on a closed-loop square (docs/px4.md); 0 (the
-    /// default) tracks ideally.
-    #[arg(long, value_name = "M_S", default_value_t = 0.0)]
-    pub hold_noise: f64,
+    /// What the built-in autopilot reports and flies on: `px4-sih` (the default) an estimate
+    /// off the truth as PX4 SIH's EKF2 is (the position wanders some tenths of a metre, the
+    /// velocity loop misses by a Gauss-Markov error of 0.16 m/s; docs/px4.md), seeded by
+    /// `--seed`; `exact` the truth. The truth log and the display link always carry the truth.
+    #[arg(long, value_enum, default_value_t = EstimateKind::Px4Sih)]
+    pub estimate: EstimateKind,
+    /// Velocity-tracking error of the built-in model, m/s (1 sigma, correlated over 5 s);
+    /// `--estimate` sets it when omitted: 0.16 for `px4-sih`, 0 for `exact`.
+    #[arg(long, value_name = "M_S")]
+    pub hold_noise: Option<f64>,
     /// Require MAVLink 2 signing with the key in this file (64 hex digits, mode 600) on every
     /// link, as an autopilot that enforces signing does. Without it everything is accepted and
     /// SETUP_SIGNING is ignored, as PX4 v1.16 does (`scripts/signing_probe.py`).
     #[arg(long, value_name = "FILE")]
     pub signing_key: Option<PathBuf>,
+}
+
+/// What the stand-in autopilot's estimate is.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
+pub enum EstimateKind {
+    /// Off the truth as PX4 SIH's EKF2 is.
+    Px4Sih,
+    /// The truth.
+    Exact,
+}
+
+impl EstimateKind {
+    /// The simulation's settings for this estimate, seeded from `seed`.
+    pub fn sim_config(self, seed: u64) -> SimConfig {
+        match self {
+            Self::Px4Sih => SimConfig::px4_sih_estimate(seed),
+            Self::Exact => SimConfig::default(),
+        }
+    }
 }
 
 /// Runs the stand-in until Ctrl-C (SIGINT) or SIGTERM.
@@ -77,7 +101,8 @@ pub fn run(args: SitlArgs) -> anyhow::Result<()> {
         None => World::default_arena(),
     };
     anyhow::ensure!(
-        args.hold_noise.is_finite() && (0.0..=2.0).contains(&args.hold_noise),
+        args.hold_noise
+            .is_none_or(|h| h.is_finite() && (0.0..=2.0).contains(&h)),
         "--hold-noise must be in [0, 2] m/s"
     );
     if let Some(url) = &args.follow {
@@ -107,14 +132,13 @@ pub fn run(args: SitlArgs) -> anyhow::Result<()> {
     let options: Vec<SitlOptions> = (0..n)
         .map(|k| SitlOptions {
             instance: args.instance.saturating_add(k as u8),
-            sim: SimConfig {
-                start_index: args.start + k,
-                vehicle: crate::vehicle::VehicleParams {
-                    hold_noise_m_s: args.hold_noise,
-                    hold_noise_seed: args.seed + 1000 + k as u64,
-                    ..Default::default()
-                },
-                ..SimConfig::default()
+            sim: {
+                let mut sim = args.estimate.sim_config(args.seed + k as u64);
+                sim.start_index = args.start + k;
+                if let Some(h) = args.hold_noise {
+                    sim.vehicle.hold_noise_m_s = h;
+                }
+                sim
             },
             speed: args.speed,
             sensors: (!args.no_sensors).then(|| SensorConfig {

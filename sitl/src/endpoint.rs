@@ -294,7 +294,7 @@ impl Endpoint {
                 if let Some(mode) = FlightMode::from_custom_mode(m.custom_mode) {
                     let now_s = sim.now_s();
                     let (cmd, vehicle, events, _) = sim.parts_mut();
-                    if let Err(r) = cmd.set_mode(mode, now_s, &vehicle.state, events) {
+                    if let Err(r) = cmd.set_mode(mode, now_s, vehicle, events) {
                         self.statustext(MavSeverity::MAV_SEVERITY_CRITICAL, &r.text);
                     }
                 }
@@ -395,8 +395,7 @@ impl Endpoint {
         self.links[link].stats.commands += 1;
         let now_s = sim.now_s();
         let result: Result<(), Refusal> = {
-            let (cmd, vehicle, events, battery) = sim.parts_mut();
-            let v = &vehicle.state;
+            let (cmd, v, events, battery) = sim.parts_mut();
             match command {
                 MavCmd::MAV_CMD_COMPONENT_ARM_DISARM => {
                     if !p[0].is_finite() {
@@ -743,7 +742,8 @@ fn decode_setpoint(
 }
 
 fn build_stream_message(msgid: u32, sim: &Sim) -> Option<MavMessage> {
-    let v = &sim.vehicle.state;
+    // What PX4 reports is its estimate; only the display link's HIL_STATE_QUATERNION is truth.
+    let v = sim.believed();
     let cmd = &sim.commander;
     let time_boot_ms = (sim.now_s() * 1000.0) as u32;
     Some(match msgid {

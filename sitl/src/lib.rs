@@ -3,6 +3,7 @@
 //!
 //! - [`vehicle`]: the kinematic model (first-order velocity lag, acceleration limits, ground).
 //! - [`commander`]: PX4's arming, flight modes, offboard rules and failsafes.
+//! - [`estimate`]: what the autopilot believes (its estimate, off the truth as PX4 SIH's is).
 //! - [`sim`]: the lockstep simulation ([`sim::Sim::step`] advances the world; nothing else does).
 //! - [`endpoint`]: the MAVLink endpoint, free of sockets and clocks.
 //! - [`runner`]: the real-time runner on PX4 SITL's UDP ports.
@@ -20,6 +21,7 @@
 pub mod cli;
 pub mod commander;
 pub mod endpoint;
+pub mod estimate;
 pub mod faults;
 pub mod follow;
 pub mod geo;

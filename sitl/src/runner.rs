@@ -124,7 +124,8 @@ impl Default for SitlOptions {
     fn default() -> Self {
         Self {
             instance: 0,
-            sim: SimConfig::default(),
+            // As the binary: the autopilot's estimate is off the truth as PX4 SIH's is.
+            sim: SimConfig::px4_sih_estimate(1),
             host: IpAddr::V4(Ipv4Addr::LOCALHOST),
             speed: 1.0,
             sensors: None,

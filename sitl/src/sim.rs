@@ -4,6 +4,7 @@
 //! and training run as fast as the CPU allows. The real-time runner calls the same `step`.
 
 use crate::commander::{Commander, CommanderEvent};
+use crate::estimate::{Estimate, EstimateParams};
 use crate::params::Params;
 use crate::vehicle::{CrashCause, StepEvent, Vehicle, VehicleParams};
 use world::World;
@@ -24,6 +25,8 @@ pub struct SimConfig {
     pub start_index: usize,
     /// Seconds after start before the pre-arm checks pass (PX4 SIH: about 4 s).
     pub health_after_s: f64,
+    /// How far the autopilot's estimate is off the truth (exact by default).
+    pub estimate: EstimateParams,
 }
 
 impl Default for SimConfig {
@@ -34,6 +37,28 @@ impl Default for SimConfig {
             dt_s: 0.0025,
             start_index: 0,
             health_after_s: 4.0,
+            estimate: EstimateParams::default(),
+        }
+    }
+}
+
+impl SimConfig {
+    /// The real-time stand-in's default: the autopilot flies on, and reports, an estimate off
+    /// the truth as PX4 SIH's EKF2 is ([`EstimateParams::PX4_SIH`] with its velocity-tracking
+    /// error), both seeded from `seed`. The lockstep default stays exact, so training and the
+    /// falsifier draw their own errors.
+    pub fn px4_sih_estimate(seed: u64) -> Self {
+        Self {
+            vehicle: VehicleParams {
+                hold_noise_m_s: crate::estimate::PX4_SIH_TRACKING_M_S,
+                hold_noise_seed: seed.wrapping_add(1000),
+                ..VehicleParams::default()
+            },
+            estimate: EstimateParams {
+                seed: seed.wrapping_add(2000),
+                ..EstimateParams::PX4_SIH
+            },
+            ..Self::default()
         }
     }
 }
@@ -71,8 +96,9 @@ pub struct Sim {
     pub world: World,
     /// The vehicle (true state).
     pub vehicle: Vehicle,
-    /// PX4-like mode logic.
+    /// PX4-like mode logic: it flies on the estimate, as PX4 does.
     pub commander: Commander,
+    estimate: Estimate,
     now_s: f64,
     dt_s: f64,
     battery: f64,
@@ -106,10 +132,12 @@ impl Sim {
         );
         let commander =
             Commander::new(config.params, &vehicle.state).ready_from(config.health_after_s);
+        let estimate = Estimate::new(config.estimate, &vehicle.state);
         Ok(Self {
             world,
             vehicle,
             commander,
+            estimate,
             now_s: 0.0,
             dt_s: config.dt_s,
             battery: 1.0,
@@ -138,6 +166,16 @@ impl Sim {
         &self.crashes
     }
 
+    /// What the autopilot believes now (its estimate): what it flies on and reports.
+    pub fn believed(&self) -> &crate::vehicle::VehicleState {
+        self.estimate.believed()
+    }
+
+    /// The autopilot's estimate and its error.
+    pub fn estimate(&self) -> &Estimate {
+        &self.estimate
+    }
+
     /// What the sensors see now.
     pub fn scene(&self) -> crate::sensors::Scene<'_> {
         crate::sensors::Scene {
@@ -152,8 +190,13 @@ impl Sim {
     pub fn step(&mut self) {
         let actuation = self
             .commander
-            .step(self.now_s, &self.vehicle.state, &mut self.events);
+            .step(self.now_s, self.estimate.believed(), &mut self.events);
         let event = self.vehicle.step(&self.world, actuation, self.dt_s);
+        self.estimate.update(
+            &self.vehicle.state,
+            self.vehicle.tracking_error_m_s(),
+            self.dt_s,
+        );
         self.now_s += self.dt_s;
         if let StepEvent::Crashed(cause) = &event {
             if self.commander.crashed().is_none() {
@@ -188,11 +231,19 @@ impl Sim {
         out.append(&mut self.events);
     }
 
-    /// Splits the simulation into the parts a command handler needs at once.
-    pub fn parts_mut(&mut self) -> (&mut Commander, &Vehicle, &mut Vec<CommanderEvent>, f64) {
+    /// Splits the simulation into the parts a command handler needs at once: the commander,
+    /// what it believes, its events and the battery.
+    pub fn parts_mut(
+        &mut self,
+    ) -> (
+        &mut Commander,
+        &crate::vehicle::VehicleState,
+        &mut Vec<CommanderEvent>,
+        f64,
+    ) {
         (
             &mut self.commander,
-            &self.vehicle,
+            self.estimate.believed(),
             &mut self.events,
             self.battery,
         )

@@ -226,6 +226,12 @@ impl Vehicle {
         }
     }
 
+    /// The velocity-tracking error now, north and east, m/s: the true velocity is the demand
+    /// plus it.
+    pub fn tracking_error_m_s(&self) -> [f64; 2] {
+        self.tracking_error_m_s
+    }
+
     /// Centre of the collision sphere, local NED.
     pub fn sphere_centre_ned_m(&self) -> Vector3<f64> {
         self.state.pos_ned_m - Vector3::new(0.0, 0.0, self.params.radius_m)

@@ -249,6 +249,7 @@ def main():
     print(f"landed and disarmed; worst corner error {worst:.3f} m", flush=True)
     print("CORNERS " + " ".join(f"{e:.3f}" for e in errors), flush=True)
     measure["square_lowest_truth_m"] = lowest
+    measure["square_max_est_m"] = worst
     for i, (e, t) in enumerate(zip(errors, truth_errors)):
         measure[f"corner{i + 1}_est_m"] = e
         measure[f"corner{i + 1}_truth_m"] = t

@@ -17,7 +17,7 @@
 //!
 //! Needs Python 3 with pymavlink and mavsdk (`.ci/run` installs both).
 
-use crate::util::{start_sitl, OPEN_FLOOR};
+use crate::util::OPEN_FLOOR;
 use mavlink::dialects::common::MavResult;
 use mavlink_bridge::{
     BridgeConfig, CommandError, Px4Mode, SetpointFrame, SetpointStreamer, Vehicle, VelocitySetpoint,
@@ -202,8 +202,11 @@ async fn bridge_sequence(instance: u8) -> String {
     }
     let x1 = v.state().pos_ned_m.expect("position");
     let moved = x1[0] - x0[0];
+    // As in mavsdk_sequence.py: PX4 SIH 1.3-1.8 m, the stand-in's drawn velocity error
+    // about 1 m either way over these 4 s; the bound catches a command that did nothing, went
+    // the wrong way or ran away.
     assert!(
-        (1.0..2.5).contains(&moved),
+        (0.2..4.5).contains(&moved),
         "2 s at 1 m/s north moved {moved:.2} m"
     );
     // Offboard loss: the stream stops; the autopilot leaves OFFBOARD after COM_OF_LOSS_T.
@@ -227,11 +230,30 @@ async fn bridge_sequence(instance: u8) -> String {
     format!("takeoff_est_m={up:.3} moved_m={moved:.3} offboard_loss_s={loss_s:.3}")
 }
 
+/// The stand-in on the open floor, its estimate's errors seeded by `SITL_SEED` (default 1):
+/// `scripts/px4_conformance.sh --stand-in N` draws N seeds, as it draws N PX4 starts.
+async fn start_seeded(instance: u8) -> sitl::runner::SitlHandle {
+    let seed = match std::env::var("SITL_SEED") {
+        Ok(s) => s.parse().expect("SITL_SEED is a whole number"),
+        Err(_) => 1,
+    };
+    sitl::runner::start(
+        world::World::from_toml(OPEN_FLOOR).expect("test map"),
+        sitl::runner::SitlOptions {
+            instance,
+            sim: sitl::sim::SimConfig::px4_sih_estimate(seed),
+            ..sitl::runner::SitlOptions::default()
+        },
+    )
+    .await
+    .expect("sitl starts")
+}
+
 macro_rules! both_backends {
     ($sitl:ident, $px4:ident, $instance:expr, $px4_instance:expr, $body:expr) => {
         #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
         async fn $sitl() {
-            let sitl = start_sitl($instance, OPEN_FLOOR).await;
+            let sitl = start_seeded($instance).await;
             let r = $body($instance).await;
             eprintln!("MEASURE {} {r}", stringify!($sitl));
             let t = sitl.truth();
