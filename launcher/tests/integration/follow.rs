@@ -189,11 +189,14 @@ fn maps(dir: &Path) -> (PathBuf, PathBuf) {
 fn contact_in_the_followers_world_force_disarms_the_autopilot() {
     let dir = temp_dir("follow-contact");
     let (open, wall) = maps(&dir);
+    // The autopilot's estimate exact: the check below reads where it says it was disarmed.
     let autopilot = Proc::spawn(&[
         "sitl",
         "--instance",
         "81",
         "--no-sensors",
+        "--estimate",
+        "exact",
         "--map",
         open.to_str().expect("utf-8"),
     ]);

@@ -86,7 +86,8 @@ fn start_server(
     (addr, events, handle)
 }
 
-fn sitl(instance: u8) -> Child {
+/// Two stand-in vehicles in the team arena, with `extra` options for the SITL.
+fn sitl(instance: u8, extra: &[&str]) -> Child {
     Command::new(SAR)
         .args([
             "sitl",
@@ -97,6 +98,7 @@ fn sitl(instance: u8) -> Child {
             "--map",
         ])
         .arg(map())
+        .args(extra)
         .stderr(Stdio::piped())
         .spawn()
         .expect("spawn sitl")
@@ -180,7 +182,7 @@ fn two_vehicles_share_the_tasks_fly_home_and_land_together() {
     let _one = one_mission();
     let dir = temp_dir("two");
     let (addr, events, server) = start_server(vec![61, 62], true);
-    let world = sitl(60);
+    let world = sitl(60, &[]);
     std::thread::sleep(Duration::from_millis(500));
     let (a, b) = (flight(61, addr, &dir), flight(62, addr, &dir));
     let (ok_a, out_a) = wait(a, Duration::from_secs(200));
@@ -252,7 +254,11 @@ fn a_vehicle_whose_flight_process_dies_leaves_its_task_to_the_other() {
     // Instance 63, not 70: PX4's GCS port of instance i (14550 + i) is the offboard port of
     // instance i + 10, so instances 10 apart running together would hear each other.
     let (addr, events, server) = start_server(vec![64, 65], false);
-    let world = sitl(63);
+    // The estimate exact: the vehicle whose companion dies is landed in place by the
+    // autopilot's own failsafe (hold, then land) on its own estimate; with the stand-in's
+    // PX4 SIH-like one (a GNSS EKF's wander, no vision fused) it drifted into the arena on the
+    // way down once. That is the autopilot's failsafe, not the team layer this test is about.
+    let world = sitl(63, &["--estimate", "exact"]);
     std::thread::sleep(Duration::from_millis(500));
     let a = flight(64, addr, &dir);
     let mut b = flight(65, addr, &dir);

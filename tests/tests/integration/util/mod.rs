@@ -30,13 +30,17 @@ name = "centre"
 pos_m = [0.0, 0.0]
 "#;
 
-/// Starts a stand-in vehicle on PX4 instance `instance` with the given map.
+/// Starts a stand-in vehicle on PX4 instance `instance` with the given map, its estimate exact.
 pub async fn start_sitl(instance: u8, map: &str) -> SitlHandle {
     let world = World::from_toml(map).expect("test map");
     start(
         world,
         SitlOptions {
             instance,
+            // The bridge's tests check telemetry against the truth (a square's corners, a
+            // hover's stop): the autopilot's estimate is exact here. The conformance suite
+            // and the missions fly the stand-in's default, PX4 SIH's imperfect estimate.
+            sim: sitl::sim::SimConfig::default(),
             ..SitlOptions::default()
         },
     )
