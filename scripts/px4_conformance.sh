@@ -15,7 +15,7 @@
 # that table between the `standin_conformance` markers.
 set -euo pipefail
 
-case "${1:-}" in -h|--help) sed -n '2,13p' "$0"; exit 0 ;; esac
+case "${1:-}" in -h|--help) sed -n '2,15p' "$0"; exit 0 ;; esac
 rounds=5 write=0 backend=px4
 for a in "$@"; do
   case "$a" in
