@@ -175,7 +175,11 @@ mod tests {
         }
         assert_eq!(e.believed().pos_ned_m, truth.pos_ned_m, "still on the pad");
         e.update(&truth, [0.2, 0.1], 0.0025);
-        assert_eq!(e.believed().vel_ned_m_s, truth.vel_ned_m_s, "at rest on the pad");
+        assert_eq!(
+            e.believed().vel_ned_m_s,
+            truth.vel_ned_m_s,
+            "at rest on the pad"
+        );
         truth.on_ground = false;
         // 40 correlation times of 2.5 ms steps: the offsets' spread is the sigma asked for.
         let (mut sum2, mut n) = (Vector3::zeros(), 0.0);
