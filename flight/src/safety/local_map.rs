@@ -18,8 +18,12 @@
 use perception::samples::{DepthImage, LidarScan, Validate};
 use policy::obs::EstState;
 
-/// Points the map holds; the oldest is overwritten first.
-pub const CAPACITY: usize = 4096;
+/// Points the map holds; the oldest is overwritten first. At 4096 a vehicle hovering in a
+/// cluttered corridor filled the ring with points within `keep_m`, overwrote them anyway, and
+/// forgot a shelf's corner overhead that no sensor could see from under it (the falsifier's
+/// `falsify_1_806`, docs/safety.md); 8192 holds that corridor, at a third more of the
+/// filter's pass (docs/benchmarks.md).
+pub const CAPACITY: usize = 8192;
 /// Slots of the voxel table (a power of two, twice the capacity).
 const TABLE: usize = 2 * CAPACITY;
 /// Probes of the voxel table before a voxel is inserted anew.
