@@ -38,7 +38,8 @@ pub struct EstimateParams {
 pub const PX4_SIH_TRACKING_M_S: f64 = 0.16;
 
 impl EstimateParams {
-    /// The estimate is the truth.
+    /// The position is the truth; the velocity is the truth less the vehicle model's tracking
+    /// error (what the velocity loop met), which is none unless a tracking error is drawn.
     pub const EXACT: Self = Self {
         pos_sigma_xy_m: 0.0,
         pos_sigma_z_m: 0.0,
@@ -59,7 +60,7 @@ impl EstimateParams {
         seed: 1,
     };
 
-    /// True when the estimate is always the truth.
+    /// True when the position reported is always the truth.
     pub fn is_exact(&self) -> bool {
         self.pos_sigma_xy_m <= 0.0 && self.pos_sigma_z_m <= 0.0 && self.noise_m <= 0.0
     }
