@@ -86,6 +86,8 @@ def main():
     north0 = t.position_velocity_ned().position.north_m
     o.set_velocity_body(VelocityBodyYawspeed(1.0, 0.0, 0.0, 0.0))
     time.sleep(2.0)
+    vel = t.position_velocity_ned().velocity
+    speed = math.hypot(vel.north_m_s, vel.east_m_s)
     o.set_velocity_body(VelocityBodyYawspeed(0.0, 0.0, 0.0, 0.0))
     time.sleep(2.5)
     moved = t.position_velocity_ned().position.north_m - north0
@@ -95,6 +97,10 @@ def main():
     # bound catches a command that did nothing, went the wrong way or ran away, not the wander.
     if not 0.2 < moved < 4.5:
         fail(f"2 s at 1 m/s moved {moved:.2f} m")
+    # The reported speed at the end of the command: the velocity loop closes on the estimate,
+    # so it meets the command on both backends (PX4 SIH: about 0.8 m/s), whatever the drift.
+    if not 0.5 < speed < 1.5:
+        fail(f"reported {speed:.2f} m/s after 2 s at 1 m/s")
     print(f"offboard: moved {moved:.2f} m north", flush=True)
 
     # The offboard square as MAVSDK's position example flies it: position setpoints, one
@@ -127,7 +133,7 @@ def main():
     wait("on ground", lambda: not t.in_air(), 10)
     wait("auto-disarm", lambda: not t.armed(), 5)
     print(f"MEASURE takeoff_to_hold_s={hold_s:.3f} takeoff_est_m={est_up:.3f} "
-          f"takeoff_truth_m={truth_up:.3f} offboard_in_mode_s={offboard_s:.3f} moved_m={moved:.3f} "
+          f"takeoff_truth_m={truth_up:.3f} offboard_in_mode_s={offboard_s:.3f} moved_m={moved:.3f} speed_m_s={speed:.3f} "
           + " ".join(f"{k}={v:.3f}" for k, v in measure.items()), flush=True)
     print("OK", flush=True)
 

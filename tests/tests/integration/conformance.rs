@@ -195,6 +195,13 @@ async fn bridge_sequence(instance: u8) -> String {
         streamer.set(fwd);
         tokio::time::sleep(Duration::from_millis(50)).await;
     }
+    // The reported velocity at the end of the command: the autopilot's loop closes on its
+    // estimate, so it meets the command on both backends whatever the drift (mavsdk_sequence.py).
+    let speed = v.state().vel_ned_m_s.map_or(f32::NAN, |u| u[0].hypot(u[1]));
+    assert!(
+        (0.5..1.5).contains(&speed),
+        "reported {speed:.2} m/s after 2 s at 1 m/s"
+    );
     let t = Instant::now();
     while t.elapsed() < Duration::from_secs(2) {
         streamer.set(VelocitySetpoint::HOVER);
@@ -227,7 +234,9 @@ async fn bridge_sequence(instance: u8) -> String {
     v.wait_for("auto-disarm", Duration::from_secs(8), |s| !s.armed)
         .await
         .expect("auto-disarm after landing");
-    format!("takeoff_est_m={up:.3} moved_m={moved:.3} offboard_loss_s={loss_s:.3}")
+    format!(
+        "takeoff_est_m={up:.3} moved_m={moved:.3} speed_m_s={speed:.3} offboard_loss_s={loss_s:.3}"
+    )
 }
 
 /// The stand-in on the open floor, its estimate's errors seeded by `SITL_SEED` (default 1):
