@@ -33,8 +33,10 @@ pub struct EstimateParams {
 }
 
 /// The velocity-tracking error that goes with [`EstimateParams::PX4_SIH`], m/s (1 sigma):
-/// PX4 SIH's velocity estimate is off by 0.2-0.4 m/s, so a client closing a position loop
-/// around it is left 0.2-0.4 m short (docs/px4.md).
+/// with it (and the position offset) MAVSDK's offboard square leaves the stand-in's corners
+/// as far off by the estimate as PX4 SIH's (largest corner of a run, median of five: 0.57
+/// against 0.54 m); at 0.25 the distance moved in 2 s at 1 m/s spread past PX4's bound
+/// (docs/px4.md, "The stand-in's estimate").
 pub const PX4_SIH_TRACKING_M_S: f64 = 0.16;
 
 impl EstimateParams {
@@ -115,12 +117,9 @@ impl Estimate {
     pub fn update(&mut self, truth: &VehicleState, tracking_error_m_s: [f64; 2], dt_s: f64) {
         let p = &self.params;
         if !truth.on_ground && !p.is_exact() {
-            // Exact discretisation of an Ornstein-Uhlenbeck process.
-            let k = (-dt_s / p.pos_tau_s.max(1e-3)).exp();
-            let q = (1.0 - k * k).sqrt();
             let sigma = [p.pos_sigma_xy_m, p.pos_sigma_xy_m, p.pos_sigma_z_m];
             for (e, s) in self.offset_ned_m.iter_mut().zip(sigma) {
-                *e = *e * k + self.rng.gauss(s * q);
+                *e = self.rng.gauss_markov(*e, s, p.pos_tau_s, dt_s);
             }
         }
         let b = &mut self.believed;

@@ -171,11 +171,6 @@ impl Sim {
         self.estimate.believed()
     }
 
-    /// The autopilot's estimate and its error.
-    pub fn estimate(&self) -> &Estimate {
-        &self.estimate
-    }
-
     /// What the sensors see now.
     pub fn scene(&self) -> crate::sensors::Scene<'_> {
         crate::sensors::Scene {

@@ -264,11 +264,10 @@ impl Vehicle {
                     demand.y *= k;
                 }
                 if p.hold_noise_m_s > 0.0 && !s.on_ground {
-                    // Exact discretisation of an Ornstein-Uhlenbeck process.
-                    let k = (-dt_s / p.hold_noise_tau_s.max(1e-3)).exp();
-                    let q = p.hold_noise_m_s * (1.0 - k * k).sqrt();
                     for e in &mut self.tracking_error_m_s {
-                        *e = *e * k + self.rng.gauss(q);
+                        *e = self
+                            .rng
+                            .gauss_markov(*e, p.hold_noise_m_s, p.hold_noise_tau_s, dt_s);
                     }
                     demand.x += self.tracking_error_m_s[0];
                     demand.y += self.tracking_error_m_s[1];

@@ -42,6 +42,14 @@ impl Rng {
         lo + (hi - lo) * u
     }
 
+    /// One step of `dt_s` of a Gauss-Markov (Ornstein-Uhlenbeck) process now at `x`, with
+    /// stationary standard deviation `sigma` and correlation time `tau_s`: the exact
+    /// discretisation, so the spread is `sigma` whatever the step.
+    pub fn gauss_markov(&mut self, x: f64, sigma: f64, tau_s: f64, dt_s: f64) -> f64 {
+        let k = (-dt_s / tau_s.max(1e-3)).exp();
+        x * k + self.gauss(sigma * (1.0 - k * k).sqrt())
+    }
+
     /// Gaussian with mean 0 and standard deviation `sigma`.
     pub fn gauss(&mut self, sigma: f64) -> f64 {
         if sigma == 0.0 {

@@ -17,7 +17,7 @@
 //!
 //! Needs Python 3 with pymavlink and mavsdk (`.ci/run` installs both).
 
-use crate::util::OPEN_FLOOR;
+use crate::util::{start_sitl_with, OPEN_FLOOR};
 use mavlink::dialects::common::MavResult;
 use mavlink_bridge::{
     BridgeConfig, CommandError, Px4Mode, SetpointFrame, SetpointStreamer, Vehicle, VelocitySetpoint,
@@ -246,16 +246,12 @@ async fn start_seeded(instance: u8) -> sitl::runner::SitlHandle {
         Ok(s) => s.parse().expect("SITL_SEED is a whole number"),
         Err(_) => 1,
     };
-    sitl::runner::start(
-        world::World::from_toml(OPEN_FLOOR).expect("test map"),
-        sitl::runner::SitlOptions {
-            instance,
-            sim: sitl::sim::SimConfig::px4_sih_estimate(seed),
-            ..sitl::runner::SitlOptions::default()
-        },
+    start_sitl_with(
+        instance,
+        OPEN_FLOOR,
+        sitl::sim::SimConfig::px4_sih_estimate(seed),
     )
     .await
-    .expect("sitl starts")
 }
 
 macro_rules! both_backends {

@@ -32,15 +32,20 @@ pos_m = [0.0, 0.0]
 
 /// Starts a stand-in vehicle on PX4 instance `instance` with the given map, its estimate exact.
 pub async fn start_sitl(instance: u8, map: &str) -> SitlHandle {
+    // The bridge's tests check telemetry against the truth (a square's corners, a hover's
+    // stop): the autopilot's estimate is exact here. The conformance suite and the missions
+    // fly the stand-in's default, PX4 SIH's imperfect estimate.
+    start_sitl_with(instance, map, sitl::sim::SimConfig::default()).await
+}
+
+/// Starts a stand-in vehicle on PX4 instance `instance` with the given map and simulation.
+pub async fn start_sitl_with(instance: u8, map: &str, sim: sitl::sim::SimConfig) -> SitlHandle {
     let world = World::from_toml(map).expect("test map");
     start(
         world,
         SitlOptions {
             instance,
-            // The bridge's tests check telemetry against the truth (a square's corners, a
-            // hover's stop): the autopilot's estimate is exact here. The conformance suite
-            // and the missions fly the stand-in's default, PX4 SIH's imperfect estimate.
-            sim: sitl::sim::SimConfig::default(),
+            sim,
             ..SitlOptions::default()
         },
     )
