@@ -122,7 +122,9 @@ pub struct LocalMap {
     north: Box<[f32]>,
     east: Box<[f32]>,
     down: Box<[f32]>,
-    seen_ns: Box<[u64]>,
+    /// When each point was last seen, ms after `epoch_ns` (32 bits, so the query's pass
+    /// over the ring runs four slots at a time: baseline x86-64 has no 64-bit compare).
+    seen_ms: Box<[u32]>,
     hits: Box<[u8]>,
     key: Box<[u64]>,
     /// Ring slot + 1 per voxel-table slot; 0 is empty.
@@ -131,6 +133,8 @@ pub struct LocalMap {
     len: usize,
     /// Newest sample stamp taken in: the map's clock, ns.
     now_ns: u64,
+    /// The stamp that `seen_ms` counts from (moved on before it overflows), ns.
+    epoch_ns: u64,
     /// Where the vehicle was at the newest sample (local NED).
     at_ned_m: [f32; 3],
     last_scan_ns: u64,
@@ -144,7 +148,7 @@ pub struct LocalMap {
 /// What keeps a held point in the map now ([`LocalMap::freshness`]).
 #[derive(Debug, Clone, Copy)]
 struct Freshness {
-    oldest_ns: u64,
+    oldest_ms: u32,
     at_ned_m: [f32; 3],
     keep2: f32,
 }
@@ -164,13 +168,14 @@ impl LocalMap {
             north: vec![0.0; CAPACITY].into_boxed_slice(),
             east: vec![0.0; CAPACITY].into_boxed_slice(),
             down: vec![0.0; CAPACITY].into_boxed_slice(),
-            seen_ns: vec![0; CAPACITY].into_boxed_slice(),
+            seen_ms: vec![0; CAPACITY].into_boxed_slice(),
             hits: vec![0; CAPACITY].into_boxed_slice(),
             key: vec![0; CAPACITY].into_boxed_slice(),
             table: vec![0; TABLE].into_boxed_slice(),
             head: 0,
             len: 0,
             now_ns: 0,
+            epoch_ns: 0,
             at_ned_m: [0.0; 3],
             last_scan_ns: 0,
             last_fwd_ns: 0,
@@ -220,7 +225,7 @@ impl LocalMap {
             return;
         }
         self.last_scan_ns = t;
-        self.now_ns = self.now_ns.max(t);
+        self.advance_to(t);
         self.at_ned_m = state.pos_ned_m;
         let n = (scan.count as usize).min(scan.ranges_m.len());
         let [pn, pe, pd] = state.pos_ned_m;
@@ -252,7 +257,7 @@ impl LocalMap {
             return;
         }
         *last = t;
-        self.now_ns = self.now_ns.max(t);
+        self.advance_to(t);
         self.at_ned_m = state.pos_ned_m;
         let (w, h) = (img.width as usize, img.height as usize);
         let px = img.pixels();
@@ -447,14 +452,14 @@ impl LocalMap {
     /// tests that fly a hand-built map in time.
     #[cfg(test)]
     pub(crate) fn age_to(&mut self, t_ns: u64, at_ned_m: [f32; 3]) {
-        self.now_ns = self.now_ns.max(t_ns);
+        self.advance_to(t_ns);
         self.at_ned_m = at_ned_m;
     }
 
     /// A confirmed obstacle point at `p` (local NED), for tests that build a map by hand.
     #[cfg(test)]
     pub(crate) fn insert_confirmed(&mut self, p: [f32; 3], t_ns: u64) {
-        self.now_ns = self.now_ns.max(t_ns);
+        self.advance_to(t_ns);
         self.insert(p, t_ns);
         self.insert(p, t_ns);
     }
@@ -479,7 +484,7 @@ impl LocalMap {
             self.north[i] = p[0];
             self.east[i] = p[1];
             self.down[i] = p[2];
-            self.seen_ns[i] = t_ns;
+            self.seen_ms[i] = self.tick(t_ns);
             self.hits[i] = self.hits[i].saturating_add(1);
             return;
         }
@@ -512,7 +517,7 @@ impl LocalMap {
         self.north[i] = p[0];
         self.east[i] = p[1];
         self.down[i] = p[2];
-        self.seen_ns[i] = t_ns;
+        self.seen_ms[i] = self.tick(t_ns);
         self.hits[i] = 1;
         self.key[i] = key;
         // With every probed slot taken by live voxels, the point is still held, only not
@@ -527,7 +532,7 @@ impl LocalMap {
         self.north[to] = self.north[from];
         self.east[to] = self.east[from];
         self.down[to] = self.down[from];
-        self.seen_ns[to] = self.seen_ns[from];
+        self.seen_ms[to] = self.seen_ms[from];
         self.hits[to] = self.hits[from];
         self.key[to] = self.key[from];
         let key = self.key[from];
@@ -559,10 +564,14 @@ impl LocalMap {
 
     /// [`LocalMap::near`] into buffers: the offsets (north, east, down) and distances squared
     /// of the points it yields, in order, into the first slots of `off` and `d2`; how many
-    /// (at most the shortest buffer's length). Every slot is written and the count moves on
-    /// past a point kept, so the pass has no branch per slot and the filter's barriers can
-    /// then run over the buffers four at a time (as an iterator feeding them one by one, the
-    /// pass was three quarters of the filter's time; docs/benchmarks.md).
+    /// (at most the shortest buffer's length).
+    ///
+    /// Two passes: the first writes every slot's distance squared into `d2` (infinite for
+    /// one not kept) with nothing but arithmetic over the arrays, so it runs four slots at
+    /// a time; the second moves the kept ones to the buffers' front, in place (a point goes
+    /// to a slot at or before its own). As
+    /// one pass per slot, with its outputs written at a moving count, it compiled to scalar
+    /// code with spilled registers and was half the filter's time (docs/benchmarks.md).
     pub fn near_into(
         &self,
         centre_ned_m: [f32; 3],
@@ -574,17 +583,57 @@ impl LocalMap {
         let r2 = radius_m * radius_m;
         let [on, oe, od] = off;
         let cap = on.len().min(oe.len()).min(od.len()).min(d2.len());
+        // Slots beyond the buffers cannot be staged in `d2`: the slot-at-a-time pass.
+        if d2.len() < self.len {
+            let mut m = 0;
+            for i in 0..self.len {
+                if m == cap {
+                    break;
+                }
+                let (o, dd, kept) = self.sample(i, centre_ned_m, r2, &fresh);
+                on[m] = o[0];
+                oe[m] = o[1];
+                od[m] = o[2];
+                d2[m] = dd;
+                m += usize::from(kept);
+            }
+            return m;
+        }
+        let n = self.len;
+        let min_hits = self.config.min_hits;
+        let [cn, ce, cd] = centre_ned_m;
+        let [an, ae, ad] = fresh.at_ned_m;
+        let staged = &mut d2[..n];
+        for (((((q, &x), &y), &z), &h), &seen) in staged
+            .iter_mut()
+            .zip(&self.north[..n])
+            .zip(&self.east[..n])
+            .zip(&self.down[..n])
+            .zip(&self.hits[..n])
+            .zip(&self.seen_ms[..n])
+        {
+            let (a, b, c) = (x - cn, y - ce, z - cd);
+            let dd = a * a + b * b + c * c;
+            let (a, b, c) = (x - an, y - ae, z - ad);
+            let at2 = a * a + b * b + c * c;
+            let kept =
+                (h >= min_hits) & (dd <= r2) & ((seen >= fresh.oldest_ms) | (at2 <= fresh.keep2));
+            *q = if kept { dd } else { f32::INFINITY };
+        }
         let mut m = 0;
-        for i in 0..self.len {
+        for i in 0..n {
+            let dd = d2[i];
+            if dd == f32::INFINITY {
+                continue;
+            }
             if m == cap {
                 break;
             }
-            let (o, dd, kept) = self.sample(i, centre_ned_m, r2, &fresh);
-            on[m] = o[0];
-            oe[m] = o[1];
-            od[m] = o[2];
+            on[m] = self.north[i] - cn;
+            oe[m] = self.east[i] - ce;
+            od[m] = self.down[i] - cd;
             d2[m] = dd;
-            m += usize::from(kept);
+            m += 1;
         }
         m
     }
@@ -602,7 +651,7 @@ impl LocalMap {
     ) -> ([f32; 3], f32, bool) {
         let (off, d2) = self.offset(i, centre);
         let at2 = self.offset(i, fresh.at_ned_m).1;
-        let seen = (self.seen_ns[i] >= fresh.oldest_ns) | (at2 <= fresh.keep2);
+        let seen = (self.seen_ms[i] >= fresh.oldest_ms) | (at2 <= fresh.keep2);
         let kept = (d2 <= r2) & (self.hits[i] >= self.config.min_hits) & seen;
         (off, d2, kept)
     }
@@ -618,11 +667,32 @@ impl LocalMap {
         (off, off[0] * off[0] + off[1] * off[1] + off[2] * off[2])
     }
 
+    /// `t_ns` as `seen_ms` counts it (stamps before the epoch count as it).
+    fn tick(&self, t_ns: u64) -> u32 {
+        u32::try_from(t_ns.saturating_sub(self.epoch_ns) / 1_000_000).unwrap_or(u32::MAX)
+    }
+
+    /// Moves the clock to `t_ns`; the epoch moves on by 2^30 ms (12 days) when `seen_ms`
+    /// nears half its range, the points' stamps with it.
+    fn advance_to(&mut self, t_ns: u64) {
+        const SHIFT_MS: u32 = 1 << 30;
+        if self.epoch_ns == 0 {
+            self.epoch_ns = t_ns;
+        }
+        self.now_ns = self.now_ns.max(t_ns);
+        if self.tick(self.now_ns) >= 2 * SHIFT_MS {
+            self.epoch_ns += u64::from(SHIFT_MS) * 1_000_000;
+            for s in self.seen_ms.iter_mut() {
+                *s = s.saturating_sub(SHIFT_MS);
+            }
+        }
+    }
+
     /// What keeps a point now: seen within the hold time, or near the vehicle.
     fn freshness(&self) -> Freshness {
         let hold_ns = (self.config.hold_s.max(0.0) * 1e9) as u64;
         Freshness {
-            oldest_ns: self.now_ns.saturating_sub(hold_ns),
+            oldest_ms: self.tick(self.now_ns.saturating_sub(hold_ns)),
             at_ned_m: self.at_ned_m,
             keep2: self.config.keep_m * self.config.keep_m,
         }
@@ -838,6 +908,75 @@ mod tests {
         let away = state([6.0, 0.0, -1.0], 0.0);
         m.observe_scan(&scan(10_000_000_001, &short), &away);
         assert_eq!(m.near(at_point, 0.3).count(), 0);
+    }
+
+    /// The buffered query yields what the plain one does, in the same order, whatever mix of
+    /// confirmed, unconfirmed, fresh, stale, near and far points the ring holds.
+    #[test]
+    fn the_buffered_query_yields_the_points_the_plain_one_does() {
+        let mut m = LocalMap::new(MapConfig::default());
+        let mut rng = world::rng::Rng::new(7);
+        for k in 0..3000u64 {
+            let p = [
+                rng.uniform(-8.0, 8.0) as f32,
+                rng.uniform(-8.0, 8.0) as f32,
+                rng.uniform(-3.0, 0.0) as f32,
+            ];
+            let t = k * 3_000_000;
+            if rng.uniform(0.0, 1.0) < 0.7 {
+                m.insert_confirmed(p, t);
+            } else {
+                m.age_to(t, [0.0; 3]);
+                m.insert(p, t);
+            }
+        }
+        // Late enough that the first points are past the hold time.
+        m.age_to(9_500_000_000, [1.0, -2.0, -1.0]);
+        let centre = [0.5, 0.5, -1.2];
+        let plain: Vec<_> = m.near(centre, 4.0).collect();
+        let (mut on, mut oe, mut od, mut d2) = (
+            vec![0.0; CAPACITY],
+            vec![0.0; CAPACITY],
+            vec![0.0; CAPACITY],
+            vec![0.0; CAPACITY],
+        );
+        let n = m.near_into(centre, 4.0, [&mut on, &mut oe, &mut od], &mut d2);
+        let buffered: Vec<_> = (0..n).map(|i| ([on[i], oe[i], od[i]], d2[i])).collect();
+        assert!(
+            plain.len() > 100 && plain.len() < m.len(),
+            "{}",
+            plain.len()
+        );
+        assert_eq!(plain, buffered);
+        // Buffers shorter than the ring: the first that fit.
+        let short = m.near_into(
+            centre,
+            4.0,
+            [&mut on[..50], &mut oe, &mut od],
+            &mut d2[..60],
+        );
+        assert_eq!(short, 50);
+        assert_eq!(
+            on[..50],
+            buffered.iter().map(|b| b.0[0]).take(50).collect::<Vec<_>>()[..]
+        );
+    }
+
+    /// Past half the 32-bit millisecond range the epoch moves on and the points' ages hold.
+    #[test]
+    fn ages_hold_across_a_move_of_the_epoch() {
+        let mut m = LocalMap::new(MapConfig::default());
+        let t0 = 1_000_000_000;
+        m.insert_confirmed([4.0, 0.0, -1.0], t0);
+        // 25 days on (past 2^31 ms), the vehicle far off: the old point has expired.
+        let later = t0 + 25 * 86_400 * 1_000_000_000;
+        m.age_to(later, [0.0; 3]);
+        m.insert_confirmed([4.0, 1.0, -1.0], later);
+        m.age_to(later + 1_000_000_000, [-10.0, 0.0, -1.0]);
+        assert!(m.epoch_ns > t0);
+        let pts: Vec<_> = m.near([4.0, 0.5, -1.0], 1.0).collect();
+        assert_eq!(pts.len(), 1, "only the point seen a second ago");
+        assert!((pts[0].0[1] - 0.5).abs() < 1e-3);
     }
 
     #[test]
