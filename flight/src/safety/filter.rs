@@ -32,7 +32,7 @@
 //! candidates); the result is checked against every point, and a point it violates joins the
 //! set. Nothing allocates.
 
-use super::local_map::{LocalMap, CAPACITY};
+use super::local_map::{Ahead, LocalMap, CAPACITY};
 use policy::obs::EstState;
 
 /// Directions the constraints are binned by (a 3 x 3 x 3 cube without its centre).
@@ -388,9 +388,23 @@ impl SafetyFilter {
         // each (no branch: several at once), then the binding ones into `cands` and their bins.
         let mut cands = std::mem::take(&mut self.cands);
         let mut buf = std::mem::take(&mut self.points);
+        // Only the points that can bind: within the reach at rest, or in the corridor that
+        // the momentum sweeps up to the reach (the barrier's own cut, made in the map's
+        // vector pass: a quarter fewer points for the barriers).
         let m = {
             let [on, oe, od] = &mut buf.off;
-            map.near_into(centre, reach, [on, oe, od], &mut buf.d2)
+            let ahead = Ahead {
+                vel_ned_m_s: vel,
+                reach_m: reach,
+                width_m: clear,
+            };
+            map.near_into(
+                centre,
+                self.reach_m(0.0),
+                Some(ahead),
+                [on, oe, od],
+                &mut buf.d2,
+            )
         };
         let min_d2 = buf.d2[..m]
             .iter()

@@ -153,6 +153,19 @@ struct Freshness {
     keep2: f32,
 }
 
+/// The corridor that a sphere flying at `vel_ned_m_s` sweeps: the points up to `reach_m`
+/// from its centre whose distance from the velocity's line ahead is under `width_m`
+/// ([`LocalMap::near_into`]).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Ahead {
+    /// The velocity, local NED, m/s.
+    pub vel_ned_m_s: [f32; 3],
+    /// How far ahead, metres.
+    pub reach_m: f32,
+    /// Half-width of the corridor, metres.
+    pub width_m: f32,
+}
+
 /// A point of the map, as [`LocalMap::points`] yields it.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct MapPoint {
@@ -572,15 +585,31 @@ impl LocalMap {
     /// to a slot at or before its own). As
     /// one pass per slot, with its outputs written at a moving count, it compiled to scalar
     /// code with spilled registers and was half the filter's time (docs/benchmarks.md).
+    /// With `ahead`, the points beyond `radius_m` within its corridor are yielded too.
     pub fn near_into(
         &self,
         centre_ned_m: [f32; 3],
         radius_m: f32,
+        ahead: Option<Ahead>,
         off: [&mut [f32]; 3],
         d2: &mut [f32],
     ) -> usize {
         let fresh = self.freshness();
         let r2 = radius_m * radius_m;
+        let ahead = ahead.unwrap_or(Ahead {
+            vel_ned_m_s: [0.0; 3],
+            reach_m: 0.0,
+            width_m: 0.0,
+        });
+        let v = ahead.vel_ned_m_s;
+        let speed2 = v[0] * v[0] + v[1] * v[1] + v[2] * v[2];
+        // No corridor without a speed (its test divides by it, multiplied out).
+        let reach2 = if speed2 > 1e-6 {
+            ahead.reach_m * ahead.reach_m
+        } else {
+            -1.0
+        };
+        let width2_speed2 = ahead.width_m * ahead.width_m * speed2;
         let [on, oe, od] = off;
         let cap = on.len().min(oe.len()).min(od.len()).min(d2.len());
         // Slots beyond the buffers cannot be staged in `d2`: the slot-at-a-time pass.
@@ -590,12 +619,15 @@ impl LocalMap {
                 if m == cap {
                     break;
                 }
-                let (o, dd, kept) = self.sample(i, centre_ned_m, r2, &fresh);
+                let (o, dd, kept) = self.sample(i, centre_ned_m, r2.max(reach2), &fresh);
+                let along = o[0] * v[0] + o[1] * v[1] + o[2] * v[2];
+                let within =
+                    (dd <= r2) | ((along > 0.0) & (dd * speed2 - along * along < width2_speed2));
                 on[m] = o[0];
                 oe[m] = o[1];
                 od[m] = o[2];
                 d2[m] = dd;
-                m += usize::from(kept);
+                m += usize::from(kept & within);
             }
             return m;
         }
@@ -614,10 +646,13 @@ impl LocalMap {
         {
             let (a, b, c) = (x - cn, y - ce, z - cd);
             let dd = a * a + b * b + c * c;
+            let along = a * v[0] + b * v[1] + c * v[2];
+            let within = (dd <= r2)
+                | ((dd <= reach2) & (along > 0.0) & (dd * speed2 - along * along < width2_speed2));
             let (a, b, c) = (x - an, y - ae, z - ad);
             let at2 = a * a + b * b + c * c;
             let kept =
-                (h >= min_hits) & (dd <= r2) & ((seen >= fresh.oldest_ms) | (at2 <= fresh.keep2));
+                (h >= min_hits) & within & ((seen >= fresh.oldest_ms) | (at2 <= fresh.keep2));
             *q = if kept { dd } else { f32::INFINITY };
         }
         let mut m = 0;
@@ -940,7 +975,7 @@ mod tests {
             vec![0.0; CAPACITY],
             vec![0.0; CAPACITY],
         );
-        let n = m.near_into(centre, 4.0, [&mut on, &mut oe, &mut od], &mut d2);
+        let n = m.near_into(centre, 4.0, None, [&mut on, &mut oe, &mut od], &mut d2);
         let buffered: Vec<_> = (0..n).map(|i| ([on[i], oe[i], od[i]], d2[i])).collect();
         assert!(
             plain.len() > 100 && plain.len() < m.len(),
@@ -952,6 +987,7 @@ mod tests {
         let short = m.near_into(
             centre,
             4.0,
+            None,
             [&mut on[..50], &mut oe, &mut od],
             &mut d2[..60],
         );
@@ -960,6 +996,41 @@ mod tests {
             on[..50],
             buffered.iter().map(|b| b.0[0]).take(50).collect::<Vec<_>>()[..]
         );
+    }
+
+    /// With a corridor: the points within the radius, and beyond it those ahead within the
+    /// corridor's width up to its reach; none behind, none beside it, none past its reach;
+    /// the slot-at-a-time pass (short buffers) agrees.
+    #[test]
+    fn the_corridor_ahead_adds_the_points_the_momentum_sweeps_and_no_others() {
+        let mut m = LocalMap::new(MapConfig::default());
+        let pts = [
+            ([1.0, 0.0, 0.0], true),   // within the radius
+            ([0.0, -1.2, 0.0], true),  // within the radius, beside
+            ([2.5, 0.3, 0.0], true),   // ahead, in the corridor
+            ([2.5, 0.0, 0.45], true),  // ahead, in the corridor, below
+            ([2.5, 1.0, 0.0], false),  // ahead, beside the corridor
+            ([-2.5, 0.0, 0.0], false), // behind
+            ([3.5, 0.0, 0.0], false),  // past the reach
+        ];
+        for (p, _) in pts {
+            m.insert_confirmed(p, 1);
+        }
+        let ahead = Ahead {
+            vel_ned_m_s: [0.8, 0.0, 0.0],
+            reach_m: 3.0,
+            width_m: 0.5,
+        };
+        let mut b = [[0.0f32; 16]; 4];
+        let [on, oe, od, d2] = &mut b;
+        let n = m.near_into([0.0; 3], 1.5, Some(ahead), [on, oe, od], d2);
+        let got: Vec<_> = (0..n).map(|i| [on[i], oe[i], od[i]]).collect();
+        let want: Vec<_> = pts.iter().filter(|p| p.1).map(|p| p.0).collect();
+        assert_eq!(got, want);
+        let [on, oe, od, d2] = &mut b;
+        let short = m.near_into([0.0; 3], 1.5, Some(ahead), [on, oe, od], &mut d2[..3]);
+        assert_eq!(short, 3);
+        assert_eq!([on[2], oe[2], od[2]], want[2]);
     }
 
     /// Past half the 32-bit millisecond range the epoch moves on and the points' ages hold.
