@@ -43,6 +43,10 @@ impl SensorSink for Latest {
     fn pose(&mut self, _: &SlamPose) {}
 }
 
+fn mean(v: &[u64]) -> f64 {
+    v.iter().sum::<u64>() as f64 / v.len().max(1) as f64 / 1000.0
+}
+
 fn pct(v: &mut [u64], p: f64) -> f64 {
     v.sort_unstable();
     v[((v.len() as f64 - 1.0) * p).round() as usize] as f64 / 1000.0
@@ -132,19 +136,22 @@ fn main() {
     let n = both.len();
     println!("3D safety filter along the default arena's route, {n} decisions:");
     println!(
-        "  map update (scan + both depth images when new): median {:.1} us, p99 {:.1} us",
+        "  map update (scan + both depth images when new): median {:.1} us, p99 {:.1} us, mean {:.1} us",
         pct(&mut observe, 0.5),
-        pct(&mut observe, 0.99)
+        pct(&mut observe, 0.99),
+        mean(&observe)
     );
     println!(
-        "  safety layer apply (rules + filter):             median {:.1} us, p99 {:.1} us",
+        "  safety layer apply (rules + filter):             median {:.1} us, p99 {:.1} us, mean {:.1} us",
         pct(&mut filter, 0.5),
-        pct(&mut filter, 0.99)
+        pct(&mut filter, 0.99),
+        mean(&filter)
     );
     println!(
-        "  per decision, both:                              median {:.1} us, p99 {:.1} us",
+        "  per decision, both:                              median {:.1} us, p99 {:.1} us, mean {:.1} us",
         pct(&mut both, 0.5),
-        pct(&mut both, 0.99)
+        pct(&mut both, 0.99),
+        mean(&both)
     );
     println!("  points held at the end: {}", layer.local_map().len());
 }

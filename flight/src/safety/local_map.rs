@@ -141,8 +141,13 @@ pub struct LocalMap {
     last_fwd_ns: u64,
     last_down_ns: u64,
     last_up_ns: u64,
-    /// Where the next clearing pass starts, per sensor (scan, forward, down).
+    /// Where the next clearing pass starts, per sensor (scan, forward, down, up).
     clear_from: [usize; 4],
+    /// A depth image's clearing pass: each slot's depth in the camera (negative: not in
+    /// view) and pixel coordinates ([`LocalMap::clear_by_depth`]), `CLEAR_SHARE` each.
+    proj_z: Box<[f32]>,
+    proj_col: Box<[f32]>,
+    proj_row: Box<[f32]>,
 }
 
 /// What keeps a held point in the map now ([`LocalMap::freshness`]).
@@ -195,6 +200,9 @@ impl LocalMap {
             last_down_ns: 0,
             last_up_ns: 0,
             clear_from: [0; 4],
+            proj_z: vec![0.0; CLEAR_SHARE].into_boxed_slice(),
+            proj_col: vec![0.0; CLEAR_SHARE].into_boxed_slice(),
+            proj_row: vec![0.0; CLEAR_SHARE].into_boxed_slice(),
         }
     }
 
@@ -393,9 +401,13 @@ impl LocalMap {
     }
 
     /// Drops the points a depth image looks through.
+    ///
+    /// Two passes, as [`LocalMap::near_into`]: every slot of this share projected into the
+    /// image over the arrays (four at a time: the view's axes as coefficients, no branch),
+    /// into `proj`; then the pixel tests for the ones that fall in it. Slot by slot, this
+    /// was most of a depth image's cost (docs/benchmarks.md).
     fn clear_by_depth(&mut self, view: DepthView, img: &DepthImage, state: &EstState) {
         let (w, h) = (img.width as i64, img.height as i64);
-        let px = img.pixels();
         let (sy, cy) = state.yaw_rad.sin_cos();
         let [pn, pe, pd] = state.pos_ned_m;
         let cam = [pn, pe, pd - self.mount_up_m(view)];
@@ -405,39 +417,66 @@ impl LocalMap {
             DepthView::Down => 2,
             DepthView::Up => 3,
         };
-        for i in self.clear_slice(which) {
-            if self.hits[i] == 0 {
-                continue;
-            }
-            let rel = [
-                self.north[i] - cam[0],
-                self.east[i] - cam[1],
-                self.down[i] - cam[2],
+        // The camera's optical frame (depth, image right, image down) from the body frame
+        // (forward, right, down) of a point: one coefficient row per axis.
+        let (kz, kx, ky) = match view {
+            DepthView::Forward => ([1.0, 0.0, 0.0], [0.0, 1.0, 0.0], [0.0, 0.0, 1.0]),
+            DepthView::Down => ([0.0, 0.0, 1.0], [0.0, 1.0, 0.0], [-1.0, 0.0, 0.0]),
+            DepthView::Up => ([0.0, 0.0, -1.0], [0.0, 1.0, 0.0], [1.0, 0.0, 0.0]),
+        };
+        // No camera clears what hangs over the vehicle: a ceiling seen at a grazing angle
+        // reads farther a pixel away, which would pass for seeing through it. The upward
+        // ranger looks at it squarely.
+        let overhead_d = if view == DepthView::Up {
+            f32::NEG_INFINITY
+        } else {
+            -OVERHEAD_M
+        };
+        let (wf, hf) = (w as f32, h as f32);
+        let slice = self.clear_slice(which);
+        let from = slice.start;
+        let n = slice.len().min(self.proj_z.len());
+        let slots = from..from + n;
+        for (((((((z_out, c_out), r_out), &pn_), &pe_), &pd_), &hit), _) in self
+            .proj_z
+            .iter_mut()
+            .zip(self.proj_col.iter_mut())
+            .zip(self.proj_row.iter_mut())
+            .zip(&self.north[slots.clone()])
+            .zip(&self.east[slots.clone()])
+            .zip(&self.down[slots.clone()])
+            .zip(&self.hits[slots.clone()])
+            .zip(0..n)
+        {
+            let rel = [pn_ - cam[0], pe_ - cam[1], pd_ - cam[2]];
+            let r2 = rel[0] * rel[0] + rel[1] * rel[1] + rel[2] * rel[2];
+            let body = [
+                cy * rel[0] + sy * rel[1],
+                -sy * rel[0] + cy * rel[1],
+                rel[2],
             ];
-            if rel[0] * rel[0] + rel[1] * rel[1] + rel[2] * rel[2] > r2max {
-                continue;
-            }
-            // Body frame, then the camera's optical frame (depth, image right, image down).
-            let f = cy * rel[0] + sy * rel[1];
-            let r = -sy * rel[0] + cy * rel[1];
-            let (z, x, y) = match view {
-                DepthView::Forward => (f, r, rel[2]),
-                DepthView::Down => (rel[2], r, -f),
-                DepthView::Up => (-rel[2], r, f),
-            };
-            // No camera clears what hangs over the vehicle: a ceiling seen at a grazing angle
-            // reads farther a pixel away, which would pass for seeing through it. The upward
-            // ranger looks at it squarely.
-            let overhead = view != DepthView::Up && rel[2] < -OVERHEAD_M;
-            if z < DEPTH_MIN_M || overhead {
-                continue;
-            }
+            let z = kz[0] * body[0] + kz[1] * body[1] + kz[2] * body[2];
+            let x = kx[0] * body[0] + kx[1] * body[1] + kx[2] * body[2];
+            let y = ky[0] * body[0] + ky[1] * body[1] + ky[2] * body[2];
             let iz = 1.0 / z;
-            let col = floor_i64(img.cx + img.fx * x * iz + 0.5);
-            let row = floor_i64(img.cy + img.fy * y * iz + 0.5);
-            if !(0..w).contains(&col) || !(0..h).contains(&row) {
+            // The pixel's corner coordinates; its index is their floor.
+            let col = img.cx + img.fx * x * iz + 0.5;
+            let row = img.cy + img.fy * y * iz + 0.5;
+            let inside = (col >= 0.0) & (col < wf) & (row >= 0.0) & (row < hf);
+            let candidate =
+                (hit != 0) & (r2 <= r2max) & (z >= DEPTH_MIN_M) & (rel[2] >= overhead_d) & inside;
+            *z_out = if candidate { z } else { -1.0 };
+            *c_out = col;
+            *r_out = row;
+        }
+        let px = img.pixels();
+        for k in 0..n {
+            let z = self.proj_z[k];
+            if z < 0.0 {
                 continue;
             }
+            // Non-negative and inside: truncation is the floor.
+            let (col, row) = (self.proj_col[k] as i64, self.proj_row[k] as i64);
             // The pixel and its 8 neighbours must all read past the point: a point at an
             // object's edge, or on a surface seen at a grazing angle (a beam's underside from
             // just below it), projects a pixel off onto what lies beyond, and that pixel
@@ -456,7 +495,7 @@ impl LocalMap {
                     ((col - 1).max(0)..=(col + 1).min(w - 1)).all(|cc| reads_past(rr, cc))
                 });
             if seen_past {
-                self.hits[i] = 0;
+                self.hits[from + k] = 0;
             }
         }
     }
