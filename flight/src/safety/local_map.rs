@@ -292,7 +292,8 @@ impl LocalMap {
             // A handful of zones: every one.
             DepthView::Up => 1,
         }
-        .max(1) as usize;
+        // At most 255: a pixel's place in its block fits the search key's low 16 bits.
+        .clamp(1, 255) as usize;
         let (sy, cy) = state.yaw_rad.sin_cos();
         let [pn, pe, pd] = state.pos_ned_m;
         let cam_d = pd - self.mount_up_m(view);
@@ -309,18 +310,28 @@ impl LocalMap {
         for row0 in (0..h).step_by(stride) {
             for col0 in (0..w).step_by(stride) {
                 let pick = if nearest {
-                    // Plain loops: the iterator chain cost a third of the forward image.
-                    let mut best: Option<(u16, usize, usize)> = None;
+                    // The least (depth, row, column) of the block as one key, depth in the
+                    // high half and the pixel's place in the block in the low, so the search
+                    // is a minimum without a branch (with one per pixel it was a third of
+                    // the forward image's cost).
+                    let mut best = u32::MAX;
                     for r in row0..(row0 + stride).min(h) {
-                        for c in col0..(col0 + stride).min(w) {
-                            if let Some(mm) = valid(r * w + c) {
-                                if best.is_none_or(|b| (mm, r, c) < b) {
-                                    best = Some((mm, r, c));
-                                }
-                            }
+                        let line = &px[r * w + col0..r * w + (col0 + stride).min(w)];
+                        let base = ((r - row0) * stride) as u32;
+                        for (k, &mm) in line.iter().enumerate() {
+                            let ok = (mm != 0) & (f32::from(mm) * 1e-3 >= DEPTH_MIN_M);
+                            let key = (u32::from(mm) << 16) | (base + k as u32);
+                            best = best.min(if ok { key } else { u32::MAX });
                         }
                     }
-                    best
+                    let local = (best & 0xFFFF) as usize;
+                    (best != u32::MAX).then(|| {
+                        (
+                            (best >> 16) as u16,
+                            row0 + local / stride,
+                            col0 + local % stride,
+                        )
+                    })
                 } else {
                     let (r, c) = (row0 + stride / 2, col0 + stride / 2);
                     (r < h && c < w)
@@ -418,12 +429,16 @@ impl LocalMap {
             DepthView::Up => 3,
         };
         // The camera's optical frame (depth, image right, image down) from the body frame
-        // (forward, right, down) of a point: one coefficient row per axis.
+        // (forward, right, down) of a point, one coefficient row per axis; then each row
+        // times the heading's rotation, so a point's offset (north, east, down) maps
+        // straight to it.
         let (kz, kx, ky) = match view {
             DepthView::Forward => ([1.0, 0.0, 0.0], [0.0, 1.0, 0.0], [0.0, 0.0, 1.0]),
             DepthView::Down => ([0.0, 0.0, 1.0], [0.0, 1.0, 0.0], [-1.0, 0.0, 0.0]),
             DepthView::Up => ([0.0, 0.0, -1.0], [0.0, 1.0, 0.0], [1.0, 0.0, 0.0]),
         };
+        let ned = |k: [f32; 3]| [k[0] * cy - k[1] * sy, k[0] * sy + k[1] * cy, k[2]];
+        let (kz, kx, ky) = (ned(kz), ned(kx), ned(ky));
         // No camera clears what hangs over the vehicle: a ceiling seen at a grazing angle
         // reads farther a pixel away, which would pass for seeing through it. The upward
         // ranger looks at it squarely.
@@ -437,7 +452,7 @@ impl LocalMap {
         let from = slice.start;
         let n = slice.len().min(self.proj_z.len());
         let slots = from..from + n;
-        for (((((((z_out, c_out), r_out), &pn_), &pe_), &pd_), &hit), _) in self
+        for ((((((z_out, c_out), r_out), &pn_), &pe_), &pd_), &hit) in self
             .proj_z
             .iter_mut()
             .zip(self.proj_col.iter_mut())
@@ -446,18 +461,12 @@ impl LocalMap {
             .zip(&self.east[slots.clone()])
             .zip(&self.down[slots.clone()])
             .zip(&self.hits[slots.clone()])
-            .zip(0..n)
         {
             let rel = [pn_ - cam[0], pe_ - cam[1], pd_ - cam[2]];
             let r2 = rel[0] * rel[0] + rel[1] * rel[1] + rel[2] * rel[2];
-            let body = [
-                cy * rel[0] + sy * rel[1],
-                -sy * rel[0] + cy * rel[1],
-                rel[2],
-            ];
-            let z = kz[0] * body[0] + kz[1] * body[1] + kz[2] * body[2];
-            let x = kx[0] * body[0] + kx[1] * body[1] + kx[2] * body[2];
-            let y = ky[0] * body[0] + ky[1] * body[1] + ky[2] * body[2];
+            let z = kz[0] * rel[0] + kz[1] * rel[1] + kz[2] * rel[2];
+            let x = kx[0] * rel[0] + kx[1] * rel[1] + kx[2] * rel[2];
+            let y = ky[0] * rel[0] + ky[1] * rel[1] + ky[2] * rel[2];
             let iz = 1.0 / z;
             // The pixel's corner coordinates; its index is their floor.
             let col = img.cx + img.fx * x * iz + 0.5;
