@@ -10,7 +10,7 @@
 //! the sensors render where it is. **Open loop** (the stress case): the vehicle flies the
 //! route at 0.8 m/s whatever the layer sends, so the filter's disturbance estimate, which
 //! takes the motion for a push, grows to its 1.5 m/s cap and every bound reaches farthest
-//! (about 4.7 m against 2.4 m): the most points a decision can meet. Until 2026-12-24 the
+//! (about 4.7 m against 2.4 m): the most points a decision can meet. Until 2026-12-23 the
 //! bench ran only that case and called it the per-decision cost.
 //!
 //! Run: `cargo bench -p flight --bench safety_filter`. Results go in docs/benchmarks.md.
