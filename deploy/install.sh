@@ -2,11 +2,12 @@
 # Builds the onboard binary and installs it as a systemd service on this machine (the
 # companion computer), or installs a binary built elsewhere (deploy/cross-aarch64.sh).
 #
-#   sudo deploy/install.sh                      build here (release) and install
+#   sudo deploy/install.sh                      build here (the onboard profile) and install
 #   sudo deploy/install.sh --binary PATH        install PATH instead of building
 #   sudo deploy/install.sh --prefix DIR         install under DIR (default /; for packaging)
 #
-# Installs /usr/local/bin/flight, /etc/systemd/system/flight.service and, when absent,
+# Installs /usr/local/bin/flight, /etc/systemd/system/flight.service, the README that the
+# unit names (/usr/local/share/doc/flight/README.md) and, when absent,
 # /etc/flight/flight.toml (from deploy/jetson.toml; an existing config is never overwritten).
 # Creates the service user `flight`. Does not start anything: run `flight doctor` first.
 set -euo pipefail
@@ -16,9 +17,9 @@ prefix=""
 binary=""
 while [ $# -gt 0 ]; do
   case "$1" in
-    --binary) binary="$2"; shift 2 ;;
-    --prefix) prefix="${2%/}"; shift 2 ;;
-    -h|--help) sed -n '2,11p' "$0"; exit 0 ;;
+    --binary) binary="${2:?--binary needs the path of a built flight binary}"; shift 2 ;;
+    --prefix) prefix="${2:?--prefix needs a directory}"; prefix="${prefix%/}"; shift 2 ;;
+    -h|--help) sed -n '2,12p' "$0"; exit 0 ;;
     *) echo "install.sh: unknown option $1" >&2; exit 1 ;;
   esac
 done
@@ -27,12 +28,15 @@ if [ -z "$binary" ]; then
   cargo build --profile onboard -p flight --bin flight
   binary=target/onboard/flight
 fi
-[ -x "$binary" ] || { echo "install.sh: $binary is not an executable" >&2; exit 1; }
+# A file: `--binary flight` would name the crate directory, which `-x` lets through.
+[ -f "$binary" ] && [ -x "$binary" ] || { echo "install.sh: $binary is not an executable file" >&2; exit 1; }
 "$binary" --version >/dev/null 2>&1 || echo "install.sh: note: $binary does not run here (another architecture?)"
 
-install -d "$prefix/usr/local/bin" "$prefix/etc/systemd/system" "$prefix/etc/flight"
+install -d "$prefix/usr/local/bin" "$prefix/etc/systemd/system" "$prefix/etc/flight" \
+  "$prefix/usr/local/share/doc/flight"
 install -m 0755 "$binary" "$prefix/usr/local/bin/flight"
 install -m 0644 deploy/flight.service "$prefix/etc/systemd/system/flight.service"
+install -m 0644 README.md "$prefix/usr/local/share/doc/flight/README.md"
 if [ -e "$prefix/etc/flight/flight.toml" ]; then
   echo "install.sh: keeping the existing $prefix/etc/flight/flight.toml"
 else

@@ -74,6 +74,46 @@ fn scripts_parse_the_options_their_headers_document() {
     );
 }
 
+/// `deploy/install.sh` into a prefix: a directory for `--binary` (the README once wrote
+/// `--binary flight`, the crate's directory) is refused; a file is installed with the unit,
+/// the README that the unit names, and the config.
+#[test]
+fn install_takes_a_binary_file_into_a_prefix_and_refuses_a_directory() {
+    let prefix = std::env::temp_dir().join(format!("install-test-{}", std::process::id()));
+    let p = prefix.to_string_lossy().into_owned();
+    let dir = run("deploy/install.sh", &["--prefix", &p, "--binary", "flight"]);
+    assert!(!dir.status.success(), "a directory was installed");
+    assert!(
+        stderr(&dir).contains("not an executable file"),
+        "{}",
+        stderr(&dir)
+    );
+    let none = run("deploy/install.sh", &["--binary"]);
+    assert!(!none.status.success());
+    assert!(
+        stderr(&none).contains("--binary needs"),
+        "{}",
+        stderr(&none)
+    );
+    let ok = run(
+        "deploy/install.sh",
+        &["--prefix", &p, "--binary", "/bin/true"],
+    );
+    assert!(ok.status.success(), "{}", stderr(&ok));
+    for f in [
+        "usr/local/bin/flight",
+        "etc/systemd/system/flight.service",
+        "usr/local/share/doc/flight/README.md",
+        "etc/flight/flight.toml",
+    ] {
+        assert!(prefix.join(f).is_file(), "{f} not installed");
+    }
+    let unit = std::fs::read_to_string(prefix.join("etc/systemd/system/flight.service"))
+        .unwrap_or_default();
+    assert!(unit.contains("file:///usr/local/share/doc/flight/README.md"));
+    let _ = std::fs::remove_dir_all(&prefix);
+}
+
 #[test]
 fn every_script_prints_its_header_on_help_and_starts_nothing() {
     for dir in ["scripts", "deploy"] {
