@@ -6,6 +6,7 @@
 #   scripts/figures.sh [--slow] [--out FILE] [--runs N]
 #
 # Always: the default mission's summary (`cargo run --release`, N runs, default 1), the
+# onboard process's CPU and memory on it (`/usr/bin/time -v`, beside `sar sitl`), the
 # benches (flight: safety_filter, control_latency; perception: wake; policy: inference;
 # train: train_env, td3_update) and the binary sizes (release `sar` and `flight`, the
 # `onboard` `flight`). --slow also: the aarch64 cross build (deploy/cross-aarch64.sh, about
@@ -69,6 +70,28 @@ for i in $(seq 1 "$runs"); do
     "cargo run --release"
 done
 
+echo "figures.sh: the onboard process's CPU and memory ..." >&2
+cpu_cmd="/usr/bin/time -v target/release/flight run --system-id 3 (beside target/release/sar sitl --instance 2)"
+if [ -x /usr/bin/time ]; then
+  target/release/sar sitl --instance 2 >"$work/cpu_sitl.txt" 2>&1 &
+  sitl_pid=$!
+  sleep 2
+  /usr/bin/time -v target/release/flight run --system-id 3 --log-dir "$work/cpu_logs" \
+    >"$work/cpu.txt" 2>&1 || true
+  kill -INT "$sitl_pid" 2>/dev/null || true
+  wait "$sitl_pid" 2>/dev/null || true
+  # Wall clock as h:mm:ss or m:ss.ss; user and system in seconds; RSS in kB.
+  row "flight process, default mission" "$(awk -F': ' '
+      /User time/ {u = $2} /System time/ {s = $2} /Maximum resident/ {r = $2}
+      /Elapsed \(wall clock\)/ {n = split($2, p, ":"); w = 0; for (i = 1; i <= n; i++) w = w * 60 + p[i]}
+      /^outcome/ {o = $0; gsub(/  +/, " ", o)}
+      END {if (w > 0) printf "%s; user %.2f s + system %.2f s over %.1f s: %.1f %% of one core; max RSS %.1f MB",
+             o, u, s, w, 100 * (u + s) / w, r / 1000; else print "FAILED (no timing)"}' "$work/cpu.txt")" \
+    "$cpu_cmd"
+else
+  row "flight process, default mission" "not run: no /usr/bin/time (Debian: apt-get install time)" "$cpu_cmd"
+fi
+
 echo "figures.sh: benches ..." >&2
 bench flight safety_filter "per decision|map update|apply"
 bench flight control_latency "ratio|bare|normal|SCHED"
@@ -81,7 +104,17 @@ size "flight, x86-64, release" target/release/flight "cargo build --release -p f
 size "flight, x86-64, onboard" target/onboard/flight "cargo build --profile onboard -p flight"
 size "sar, x86-64, release" target/release/sar "cargo build --release -p launcher"
 
+# The cross tools first: a machine without them keeps its target/cross.
+missing=""
 if [ "$slow" = 1 ]; then
+  for t in "${RUSTC_CROSS:-/usr/bin/rustc}" "${CARGO_CROSS:-/usr/bin/cargo}" aarch64-linux-gnu-gcc \
+    qemu-aarch64-static; do
+    command -v "$t" >/dev/null || missing="$missing $t"
+  done
+  [ -z "$missing" ] || row "cross build" "not run: missing$missing (deploy/cross-aarch64.sh's header)" \
+    "deploy/cross-aarch64.sh"
+fi
+if [ "$slow" = 1 ] && [ -z "$missing" ]; then
   echo "figures.sh: cross build (cold target/cross) ..." >&2
   rm -rf target/cross
   start=$(date +%s)
