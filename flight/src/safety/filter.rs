@@ -85,7 +85,9 @@ pub struct FilterReport {
     pub infeasible: bool,
     /// Constraints that bound within the limits.
     pub constraints: u16,
-    /// Smallest free distance of any point (sphere to point, less the margin), metres.
+    /// Smallest free distance (sphere to point, less the margin) of any point that can bind:
+    /// within the reach at rest, or ahead in the corridor the momentum sweeps; metres,
+    /// infinite when there is none.
     pub min_free_m: f32,
 }
 
