@@ -760,7 +760,10 @@ impl LocalMap {
     fn advance_to(&mut self, t_ns: u64) {
         const SHIFT_MS: u32 = 1 << 30;
         if self.epoch_ns == 0 {
-            self.epoch_ns = t_ns;
+            // A second before the first stamp: another sensor's samples may be stamped a
+            // little earlier, and a stamp before the epoch would count as the epoch itself,
+            // so its point would expire early.
+            self.epoch_ns = t_ns.saturating_sub(1_000_000_000).max(1);
         }
         self.now_ns = self.now_ns.max(t_ns);
         if self.tick(self.now_ns) >= 2 * SHIFT_MS {
