@@ -22,6 +22,12 @@ fn stderr(o: &Output) -> String {
     String::from_utf8_lossy(&o.stderr).into_owned()
 }
 
+/// Asserts that the script refused (a non-zero exit) and said `says` on stderr.
+fn assert_refused(o: &Output, says: &str) {
+    assert!(!o.status.success(), "exited 0: {}", stderr(o));
+    assert!(stderr(o).contains(says), "{}", stderr(o));
+}
+
 #[test]
 fn scripts_parse_the_options_their_headers_document() {
     for (script, option) in [
@@ -33,17 +39,11 @@ fn scripts_parse_the_options_their_headers_document() {
         let text = String::from_utf8_lossy(&help.stdout);
         assert!(help.status.success(), "{script} --help: {}", stderr(&help));
         assert!(text.contains(option), "{script}'s header: {text}");
-        let bad = run(script, &["--no-such-option"]);
-        assert!(!bad.status.success(), "{script} took an unknown option");
-        assert!(stderr(&bad).contains("unknown option"), "{}", stderr(&bad));
+        assert_refused(&run(script, &["--no-such-option"]), "unknown option");
     }
     // Every documented option is parsed (a profile that was never built is then named).
     let cross = run("deploy/cross-aarch64.sh", &["--profile", "fast"]);
-    assert!(
-        stderr(&cross).contains("--profile takes onboard or release"),
-        "{}",
-        stderr(&cross)
-    );
+    assert_refused(&cross, "--profile takes onboard or release");
     let qemu = run(
         "scripts/qemu_mission.sh",
         &[
@@ -56,22 +56,14 @@ fn scripts_parse_the_options_their_headers_document() {
             "never-built",
         ],
     );
-    assert!(
-        stderr(&qemu).contains("deploy/cross-aarch64.sh --profile never-built"),
-        "{}",
-        stderr(&qemu)
-    );
+    assert_refused(&qemu, "deploy/cross-aarch64.sh --profile never-built");
     // figures.sh: its options parse up to the check of the last one's value (before any
     // build starts).
     let figures = run(
         "scripts/figures.sh",
         &["--slow", "--out", "/dev/null", "--runs", "none"],
     );
-    assert!(
-        stderr(&figures).contains("--runs takes a positive number"),
-        "{}",
-        stderr(&figures)
-    );
+    assert_refused(&figures, "--runs takes a positive number");
 }
 
 /// `deploy/install.sh` into a prefix: a directory for `--binary` (the README once wrote
@@ -82,19 +74,9 @@ fn install_takes_a_binary_file_into_a_prefix_and_refuses_a_directory() {
     let prefix = std::env::temp_dir().join(format!("install-test-{}", std::process::id()));
     let p = prefix.to_string_lossy().into_owned();
     let dir = run("deploy/install.sh", &["--prefix", &p, "--binary", "flight"]);
-    assert!(!dir.status.success(), "a directory was installed");
-    assert!(
-        stderr(&dir).contains("not an executable file"),
-        "{}",
-        stderr(&dir)
-    );
+    assert_refused(&dir, "not an executable file");
     let none = run("deploy/install.sh", &["--binary"]);
-    assert!(!none.status.success());
-    assert!(
-        stderr(&none).contains("--binary needs"),
-        "{}",
-        stderr(&none)
-    );
+    assert_refused(&none, "--binary needs");
     let ok = run(
         "deploy/install.sh",
         &["--prefix", &p, "--binary", "/bin/true"],
