@@ -6,9 +6,11 @@
 //!   stale and dead streams apart, and clean up after crashed processes.
 //! - [`stream`]: what a consumer knows of a stream (newest sample, freshness), without transport.
 //! - [`time`]: the CLOCK_MONOTONIC time base.
+//! - [`wire`]: the samples as bytes in the documented layout (for relays and files).
 
 pub mod samples;
 pub mod stream;
 pub mod time;
 #[cfg(feature = "iceoryx")]
 pub mod transport;
+pub mod wire;

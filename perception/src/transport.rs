@@ -280,6 +280,25 @@ impl<T: SensorPayload> SensorPublisher<T> {
     }
 }
 
+impl<T: SensorPayload> SensorPublisher<T> {
+    /// Sends a copy of `sample` with its header as it is (a relay's: the sequence number and
+    /// stamp that the driver gave it), and signals the stream's event.
+    ///
+    /// # Errors
+    /// [`TransportError::Send`] when no sample could be loaned or delivered.
+    pub fn forward(&mut self, sample: &T) -> Result<(), TransportError> {
+        let loan = self
+            .publisher
+            .loan_uninit()
+            .map_err(|e| TransportError::Send(format!("{e:?}")))?;
+        loan.write_payload(*sample)
+            .send()
+            .map_err(|e| TransportError::Send(format!("{e:?}")))?;
+        let _ = self.notifier.notify();
+        Ok(())
+    }
+}
+
 /// Sleeps until a stream's publisher signals a sample, or a timeout passes.
 pub struct WakeListener {
     listener: Listener<ipc::Service>,
@@ -348,6 +367,14 @@ impl<T: SensorPayload> SensorSubscriber<T> {
     /// that keeps its own [`StreamState`] (the flight loop, so that its replay is the same).
     pub fn receive(&mut self) -> Option<T> {
         let mut newest = None;
+        self.receive_each(|s| newest = Some(*s));
+        newest
+    }
+
+    /// Drains the queue in order, handing `each` every valid sample (a relay's: it keeps
+    /// none back); counts as [`Self::receive`] does. Returns how many it handed on.
+    pub fn receive_each(&mut self, mut each: impl FnMut(&T)) -> usize {
+        let mut n = 0;
         while let Ok(Some(sample)) = self.subscriber.receive() {
             let s: T = *sample;
             if s.validate().is_err() {
@@ -360,9 +387,10 @@ impl<T: SensorPayload> SensorSubscriber<T> {
             }
             self.last_seq = Some(seq);
             self.stats.received += 1;
-            newest = Some(s);
+            n += 1;
+            each(&s);
         }
-        newest
+        n
     }
 
     /// The newest valid sample [`Self::poll`] took.
