@@ -70,6 +70,14 @@ pub struct SitlArgs {
     /// SETUP_SIGNING is ignored, as PX4 v1.16 does (`scripts/signing_probe.py`).
     #[arg(long, value_name = "FILE")]
     pub signing_key: Option<PathBuf>,
+    /// Address the MAVLink links bind (loopback by default; on a two-host bench, this host's
+    /// address on the link to the companion computer).
+    #[arg(long, value_name = "ADDR", default_value = "127.0.0.1")]
+    pub host: std::net::IpAddr,
+    /// Where the links send until they hear a peer, if not `--host`: the companion
+    /// computer's address (PX4's `mavlink start -t`).
+    #[arg(long, value_name = "ADDR")]
+    pub partner: Option<std::net::IpAddr>,
 }
 
 /// What the stand-in autopilot's estimate is.
@@ -109,6 +117,10 @@ pub fn run(args: SitlArgs) -> anyhow::Result<()> {
         anyhow::ensure!(
             args.kill_sensors_at.is_none() && args.stall.is_empty() && (args.speed - 1.0).abs() < 1e-9,
             "--follow runs at the autopilot's pace: --speed, --kill-sensors-at and --stall do not apply"
+        );
+        anyhow::ensure!(
+            args.partner.is_none() && args.host.is_loopback(),
+            "--follow binds no PX4 ports (the autopilot has them): --host and --partner do not apply"
         );
         return run_follow(world, url, &args);
     }
@@ -152,7 +164,8 @@ pub fn run(args: SitlArgs) -> anyhow::Result<()> {
             },
             team: positions.clone().map(|p| (p, k)),
             signing_key: signing_key.clone(),
-            ..SitlOptions::default()
+            host: args.host,
+            partner: args.partner,
         })
         .collect();
     let rt = tokio::runtime::Builder::new_current_thread()
@@ -168,8 +181,14 @@ pub fn run(args: SitlArgs) -> anyhow::Result<()> {
             let handle = start(world.clone(), o).await?;
             let p = handle.ports;
             eprintln!(
-                "sitl: system {} up; offboard link udp 127.0.0.1:{} -> :{}, GCS link :{} -> :{}; Ctrl-C stops",
-                handle.system_id, p.onboard_listen, p.onboard_remote, p.gcs_listen, p.gcs_remote
+                "sitl: system {} up; offboard link udp {}:{} -> {}:{}, GCS link :{} -> :{}; Ctrl-C stops",
+                handle.system_id,
+                args.host,
+                p.onboard_listen,
+                args.partner.unwrap_or(args.host),
+                p.onboard_remote,
+                p.gcs_listen,
+                p.gcs_remote
             );
             handles.push(handle);
         }

@@ -59,6 +59,9 @@ pub struct SitlOptions {
     pub sim: SimConfig,
     /// Address to bind and to send to; loopback unless a test sets up its own hosts.
     pub host: IpAddr,
+    /// Where the links send until a peer is heard, if not `host`: the companion computer's
+    /// address on a two-host bench (PX4's `mavlink start -t PARTNER`).
+    pub partner: Option<IpAddr>,
     /// Simulated seconds per wall-clock second (1.0 = real time).
     pub speed: f64,
     /// Simulated sensors published over iceoryx2 (`None`: MAVLink only).
@@ -127,6 +130,7 @@ impl Default for SitlOptions {
             // As the binary: the autopilot's estimate is off the truth as PX4 SIH's is.
             sim: SimConfig::px4_sih_estimate(1),
             host: IpAddr::V4(Ipv4Addr::LOCALHOST),
+            partner: None,
             speed: 1.0,
             sensors: None,
             sensor_faults: Default::default(),
@@ -358,10 +362,11 @@ pub async fn start(world: World, options: SitlOptions) -> Result<SitlHandle, Sit
     let (truth_tx, truth_rx) = watch::channel(truth_of(&sim, &endpoint, None));
     let (stop_tx, stop_rx) = oneshot::channel();
     let (ready_tx, ready_rx) = oneshot::channel();
+    let partner = options.partner.unwrap_or(options.host);
     let peers = [
-        SocketAddr::new(options.host, ports.onboard_remote),
-        SocketAddr::new(options.host, ports.gcs_remote),
-        SocketAddr::new(options.host, ports.display_remote),
+        SocketAddr::new(partner, ports.onboard_remote),
+        SocketAddr::new(partner, ports.gcs_remote),
+        SocketAddr::new(partner, ports.display_remote),
     ];
     let thread = std::thread::Builder::new()
         .name(format!("sitl-{system_id}"))
