@@ -56,7 +56,10 @@ fn the_onboard_binary_links_no_simulator_trainer_plotting_or_team_ground_crate()
             "sitl" | "train" | "launcher" | "png" | "indicatif" | "tokenizers" | "plots"
         // The team layer's ground side: allocators, the exact solver, the GAT, the server.
                 | "team"
+        // The network relay is its own process (issue 29).
+                | "relay"
         ) || n.starts_with("candle")
+            || n.starts_with("zenoh")
             || n.starts_with("plotters")
     };
     let found: Vec<&String> = names.iter().filter(|n| banned(n)).collect();
@@ -79,7 +82,7 @@ fn the_onboard_binary_names_its_commands_and_refuses_unknown_ones() {
 }
 
 /// The workspace's crates, each with `src/`.
-const CRATES: [&str; 12] = [
+const CRATES: [&str; 13] = [
     "world",
     "perception",
     "policy",
@@ -92,6 +95,7 @@ const CRATES: [&str; 12] = [
     "launcher",
     "plots",
     "fuzz",
+    "relay",
 ];
 
 /// A crate's top-level modules and the siblings each names through `crate::` (comments

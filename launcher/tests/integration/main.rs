@@ -6,6 +6,7 @@ mod aarch64;
 mod common;
 mod doctor;
 mod follow;
+mod hil_bench;
 mod mission;
 mod team;
 mod validate;

@@ -9,7 +9,9 @@ use std::path::{Path, PathBuf};
 use std::process::{Child, Command, Output, Stdio};
 use std::time::{Duration, Instant};
 
-use crate::common::{check_mcap, flight_bin, python, script, temp_dir, wait_with_deadline, SAR};
+use crate::common::{
+    check_mcap, flight_bin, python, script, temp_dir, wait_with_deadline, SAR, SHORT_MAP,
+};
 
 /// Runs `sar mission ARGS --log-dir DIR --summary-json SJ` to completion (or the deadline).
 fn run_mission(args: &[&str], dir: &Path, sj: &Path, limit: Duration) -> Output {
@@ -276,18 +278,6 @@ fn sensor_publisher_killed_mid_flight_hovers_then_lands() {
         .as_str()
         .is_some_and(|o| o.starts_with("failure")));
 }
-
-/// A map with one goal straight ahead, for short flights.
-const SHORT_MAP: &str = r#"
-name = "short"
-floor_height_m = 0.0
-[[goals]]
-name = "ahead"
-pos_m = [2.0, 0.0, 1.5]
-[[starts]]
-name = "s"
-pos_m = [0.0, 0.0]
-"#;
 
 #[test]
 fn flight_process_killed_the_sitl_failsafe_lands_and_the_log_is_readable() {

@@ -35,6 +35,18 @@ pub fn wait_with_deadline(mut child: Child, limit: Duration) -> Output {
     }
 }
 
+/// A map with one goal straight ahead, for short flights.
+pub const SHORT_MAP: &str = r#"
+name = "short"
+floor_height_m = 0.0
+[[goals]]
+name = "ahead"
+pos_m = [2.0, 0.0, 1.5]
+[[starts]]
+name = "s"
+pos_m = [0.0, 0.0]
+"#;
+
 /// The launcher (`sar mission`, `sar sitl`, `sar altitude-report`).
 pub const SAR: &str = env!("CARGO_BIN_EXE_sar");
 

@@ -1,0 +1,440 @@
+//! The hardware-in-the-loop bench on two hosts (issue 29): the SITL and `relay out` on the
+//! desk, `relay in` and the flight process on the vehicle, each host a network namespace
+//! with its own mount namespace (its own `/dev/shm` and iceoryx2 directory, so no shared
+//! memory crosses), joined by a veth pair. MAVLink and Zenoh cross the veth; nothing else.
+//!
+//! Needs root (namespaces, mounts); where they are refused the tests say so and skip.
+
+use crate::common::{flight_bin, python, script, temp_dir, wait_with_deadline, SAR, SHORT_MAP};
+use std::path::{Path, PathBuf};
+use std::process::{Child, Command, Output, Stdio};
+use std::time::Duration;
+
+/// The relay binary, beside the launcher in the target directory.
+fn relay_bin() -> PathBuf {
+    let bin = flight_bin().with_file_name("relay");
+    assert!(
+        bin.is_file(),
+        "{} is missing: cargo test --workspace builds it",
+        bin.display()
+    );
+    bin
+}
+
+/// Two hosts: network namespaces `<tag>d` (desk) and `<tag>v` (vehicle) on a veth pair,
+/// each with a persistent mount namespace whose `/dev/shm` and `/tmp/iceoryx2` are its own.
+struct Bench {
+    tag: String,
+    mnt: PathBuf,
+    /// The desk's and the vehicle's addresses on the veth.
+    desk: String,
+    vehicle: String,
+}
+
+fn sh(cmd: &str) -> Result<(), String> {
+    let out = Command::new("sh")
+        .args(["-c", cmd])
+        .output()
+        .map_err(|e| e.to_string())?;
+    if out.status.success() {
+        Ok(())
+    } else {
+        Err(format!(
+            "`{cmd}`: {}",
+            String::from_utf8_lossy(&out.stderr).trim()
+        ))
+    }
+}
+
+impl Bench {
+    /// Sets the two hosts up on subnet `10.77.<net>.0/24` (the test's own hosts: nothing
+    /// outside the namespaces has these addresses); Err says why it cannot here.
+    fn new(tag: &str, net: u8) -> Result<Self, String> {
+        let mnt = PathBuf::from(format!("/run/sar-bench-{tag}-{}", std::process::id()));
+        let b = Self {
+            tag: tag.into(),
+            mnt,
+            desk: format!("10.77.{net}.1"),
+            vehicle: format!("10.77.{net}.2"),
+        };
+        b.set_up().inspect_err(|_| b.tear_down())?;
+        Ok(b)
+    }
+
+    fn ns(&self, host: char) -> String {
+        format!("{}{host}", self.tag)
+    }
+
+    fn set_up(&self) -> Result<(), String> {
+        let (d, v) = (self.ns('d'), self.ns('v'));
+        let m = self.mnt.display();
+        // A private mount point holds the two mount namespaces open.
+        sh(&format!(
+            "mkdir -p {m} && mount --bind {m} {m} && mount --make-private {m} && touch {m}/d {m}/v"
+        ))?;
+        for host in ['d', 'v'] {
+            sh(&format!(
+                "unshare --mount={m}/{host} --propagation private sh -c \
+                 'mount -t tmpfs tmpfs /dev/shm && mkdir -p /tmp/iceoryx2 && mount -t tmpfs tmpfs /tmp/iceoryx2'"
+            ))?;
+        }
+        sh(&format!(
+            "ip netns add {d} && ip netns add {v} && \
+             ip link add {d}0 type veth peer name {v}0 && \
+             ip link set {d}0 netns {d} && ip link set {v}0 netns {v} && \
+             ip -n {d} addr add {}/24 dev {d}0 && ip -n {v} addr add {}/24 dev {v}0 && \
+             ip -n {d} link set {d}0 up && ip -n {v} link set {v}0 up && \
+             ip -n {d} link set lo up && ip -n {v} link set lo up",
+            self.desk, self.vehicle
+        ))
+    }
+
+    fn tear_down(&self) {
+        let m = self.mnt.display();
+        let _ = sh(&format!(
+            "ip netns del {} ; ip netns del {} ; umount {m}/d ; umount {m}/v ; umount {m} ; rm -rf {m}",
+            self.ns('d'),
+            self.ns('v')
+        ));
+    }
+
+    /// `program args` on `host` ('d' or 'v'): in its network and mount namespaces.
+    fn command(&self, host: char, program: &Path) -> Command {
+        let mut c = Command::new("nsenter");
+        c.arg(format!("--net=/run/netns/{}", self.ns(host)))
+            .arg(format!("--mount={}/{host}", self.mnt.display()))
+            .arg("--")
+            .arg(program);
+        c
+    }
+}
+
+impl Drop for Bench {
+    fn drop(&mut self) {
+        self.tear_down();
+    }
+}
+
+/// A bench, or the reason it cannot be built here (printed, so a skip is never silent).
+fn bench_or_skip(tag: &str, net: u8) -> Option<Bench> {
+    match Bench::new(tag, net) {
+        Ok(b) => Some(b),
+        Err(why) => {
+            eprintln!(
+                "SKIPPED: the two-host bench needs network and mount namespaces (root): {why}"
+            );
+            None
+        }
+    }
+}
+
+/// The bundled flight config with the MAVLink link on the vehicle's veth address.
+fn vehicle_config(dir: &Path, vehicle: &str) -> PathBuf {
+    let text = std::fs::read_to_string(
+        Path::new(env!("CARGO_MANIFEST_DIR")).join("../flight/config/default.toml"),
+    )
+    .expect("bundled config");
+    let line = "mavlink_url = \"udpin:127.0.0.1:14540\"";
+    assert!(text.contains(line), "the bundled config's link moved");
+    let p = dir.join("vehicle.toml");
+    std::fs::write(
+        &p,
+        text.replace(line, &format!("mavlink_url = \"udpin:{vehicle}:14540\"")),
+    )
+    .expect("write config");
+    p
+}
+
+/// A key file for the link, mode 600.
+fn key_file(dir: &Path) -> PathBuf {
+    use std::os::unix::fs::PermissionsExt;
+    let p = dir.join("relay.key");
+    std::fs::write(&p, "bench:9f2c4e7a1b3d5f60718293a4b5c6d7e8\n").expect("key");
+    std::fs::set_permissions(&p, std::fs::Permissions::from_mode(0o600)).expect("chmod");
+    p
+}
+
+struct Desk {
+    sitl: Child,
+    relay: Child,
+}
+
+/// Starts the desk: the SITL (its links on the desk's address, sending to the vehicle's)
+/// and `relay out` listening on the veth.
+fn start_desk(b: &Bench, dir: &Path, key: &Path, map: Option<&Path>) -> Desk {
+    let mut sitl = b.command('d', Path::new(SAR));
+    sitl.args(["sitl", "--host", &b.desk, "--partner", &b.vehicle])
+        .arg("--truth-log")
+        .arg(dir.join("truth.csv"));
+    if let Some(m) = map {
+        sitl.arg("--map").arg(m);
+    }
+    let sitl = sitl
+        .stdout(Stdio::null())
+        .stderr(std::fs::File::create(dir.join("sitl.err")).expect("log"))
+        .spawn()
+        .expect("sitl");
+    let relay = b
+        .command('d', &relay_bin())
+        .args(["out", "--listen", &format!("tcp/{}:7447", b.desk)])
+        .arg("--key")
+        .arg(key)
+        .arg("--stats-json")
+        .arg(dir.join("relay_out.json"))
+        .stdout(std::fs::File::create(dir.join("relay_out.txt")).expect("log"))
+        .stderr(Stdio::piped())
+        .spawn()
+        .expect("relay out");
+    Desk { sitl, relay }
+}
+
+/// `relay in` on the vehicle, connecting to the desk.
+fn start_relay_in(b: &Bench, dir: &Path, key: &Path) -> Child {
+    b.command('v', &relay_bin())
+        .args(["in", "--connect", &format!("tcp/{}:7447", b.desk)])
+        .arg("--key")
+        .arg(key)
+        .arg("--stats-json")
+        .arg(dir.join("relay_in.json"))
+        .stdout(std::fs::File::create(dir.join("relay_in.txt")).expect("log"))
+        .stderr(Stdio::piped())
+        .spawn()
+        .expect("relay in")
+}
+
+/// The flight process on the vehicle.
+fn fly(b: &Bench, dir: &Path, config: &Path, map: Option<&Path>) -> Child {
+    let mut c = b.command('v', &flight_bin());
+    c.arg("run")
+        .arg("--config")
+        .arg(config)
+        .arg("--log-dir")
+        .arg(dir)
+        .arg("--summary-json")
+        .arg(dir.join("summary.json"));
+    if let Some(m) = map {
+        c.arg("--map").arg(m);
+    }
+    c.stdout(Stdio::piped())
+        .stderr(Stdio::piped())
+        .spawn()
+        .expect("flight")
+}
+
+fn stop(mut c: Child) -> Output {
+    // SIGTERM, so the relay prints and writes its counts.
+    let _ = Command::new("kill")
+        .args(["-TERM", &c.id().to_string()])
+        .status();
+    wait_with_deadline_or_kill(&mut c)
+}
+
+fn wait_with_deadline_or_kill(c: &mut Child) -> Output {
+    for _ in 0..100 {
+        if let Ok(Some(_)) = c.try_wait() {
+            break;
+        }
+        std::thread::sleep(Duration::from_millis(50));
+    }
+    let _ = c.kill();
+    let mut out = Output {
+        status: c.wait().expect("wait"),
+        stdout: Vec::new(),
+        stderr: Vec::new(),
+    };
+    if let Some(mut e) = c.stderr.take() {
+        use std::io::Read;
+        let _ = e.read_to_end(&mut out.stderr);
+    }
+    out
+}
+
+fn summary(dir: &Path) -> serde_json::Value {
+    let text = std::fs::read_to_string(dir.join("summary.json")).expect("summary json");
+    serde_json::from_str(&text).expect("summary")
+}
+
+fn relay_stats(dir: &Path, side: &str) -> serde_json::Value {
+    let p = dir.join(format!("relay_{side}.json"));
+    let text = std::fs::read_to_string(&p).unwrap_or_else(|e| panic!("{}: {e}", p.display()));
+    serde_json::from_str(&text).expect("relay json")
+}
+
+#[test]
+fn the_default_mission_flies_across_two_hosts_through_the_relay() {
+    let Some(b) = bench_or_skip("sarhb", 1) else {
+        return;
+    };
+    let dir = temp_dir("hil-bench");
+    let key = key_file(&dir);
+    let config = vehicle_config(&dir, &b.vehicle);
+    // The flight process's host has no SITL: without the relay it would see no sensor at all.
+    let desk = start_desk(&b, &dir, &key, None);
+    let relay_in = start_relay_in(&b, &dir, &key);
+    // An independent Zenoh peer (Zenoh's Python binding) on the desk, with the key, reads the
+    // relayed streams in the documented layout; one without the key sees nothing.
+    let peer = |with_key: bool| {
+        let mut c = b.command('d', Path::new(&python()));
+        c.arg(script("zenoh_subscribe.py")).args([
+            "--connect",
+            &format!("tcp/{}:7447", b.desk),
+            "--seconds",
+            "4",
+        ]);
+        if with_key {
+            c.args([
+                "--user",
+                "bench",
+                "--password",
+                "9f2c4e7a1b3d5f60718293a4b5c6d7e8",
+            ]);
+        }
+        c.stdout(Stdio::piped())
+            .stderr(Stdio::piped())
+            .spawn()
+            .expect("python peer")
+    };
+    std::thread::sleep(Duration::from_secs(2));
+    let keyed = peer(true);
+    let keyless = peer(false);
+    let flight = fly(&b, &dir, &config, None);
+    let read = |c: Child| {
+        let out = wait_with_deadline(c, Duration::from_secs(60));
+        let text = String::from_utf8_lossy(&out.stdout).to_string();
+        assert!(
+            out.status.success(),
+            "peer: {text}\n{}",
+            String::from_utf8_lossy(&out.stderr)
+        );
+        let line = text
+            .lines()
+            .find(|l| l.starts_with('{'))
+            .expect("peer report");
+        serde_json::from_str::<serde_json::Value>(line).expect("peer json")
+    };
+    let keyed = read(keyed);
+    let keyless = read(keyless);
+    let out = wait_with_deadline(flight, Duration::from_secs(400));
+    let relay_in = stop(relay_in);
+    let relay_out = stop(desk.relay);
+    let _ = stop(desk.sitl);
+    let stdout = String::from_utf8_lossy(&out.stdout);
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    assert!(
+        out.status.success(),
+        "mission across the bench failed ({}):\n{stdout}\n{stderr}\nrelay in: {}\nrelay out: {}",
+        out.status,
+        String::from_utf8_lossy(&relay_in.stderr),
+        String::from_utf8_lossy(&relay_out.stderr),
+    );
+    let s = summary(&dir);
+    assert_eq!(s["goal_count"], 5, "{s}");
+    assert_eq!(s["goals_reached"], 5, "{s}");
+    assert_eq!(s["collisions"], 0, "{s}");
+    assert_eq!(s["landed_disarmed"], true, "{s}");
+    assert_eq!(s["rejected"], serde_json::json!([0, 0, 0, 0, 0, 0]), "{s}");
+
+    // The relays' own counts: every stream crossed, sequence numbers kept, nothing refused.
+    let (si, so) = (relay_stats(&dir, "in"), relay_stats(&dir, "out"));
+    for side in [&si, &so] {
+        for st in side["streams"].as_array().expect("streams") {
+            let name = st["stream"].as_str().unwrap_or("?");
+            assert_eq!(st["refused"], 0, "{name}: {side}");
+            assert!(
+                st["forwarded"].as_u64().unwrap_or(0) > 100,
+                "{name}: {side}"
+            );
+        }
+    }
+    let imu_in = &si["streams"][0];
+    assert_eq!(imu_in["stream"], "imu");
+    assert!(
+        imu_in["latency_p99_us"].as_u64().is_some(),
+        "stamp to hand-over measured: {si}"
+    );
+    eprintln!(
+        "relay in:\n{}",
+        String::from_utf8_lossy(&std::fs::read(dir.join("relay_in.txt")).unwrap_or_default())
+    );
+
+    // The independent peer: samples of each stream in the documented layout, in order.
+    assert_eq!(keyed["opened"], true, "{keyed}");
+    for stream in ["imu", "scan", "depth_forward", "depth_down", "slam_pose"] {
+        let st = &keyed["streams"][stream];
+        assert!(st["count"].as_u64().unwrap_or(0) > 10, "{stream}: {keyed}");
+        assert_eq!(st["errors"], serde_json::json!([]), "{stream}: {keyed}");
+        assert_eq!(st["steps_back"], 0, "{stream}: {keyed}");
+        assert_eq!(st["stamps_back"], 0, "{stream}: {keyed}");
+    }
+    let g = keyed["streams"]["imu"]["first"]["accel_norm"]
+        .as_f64()
+        .expect("accel");
+    assert!((g - 9.81).abs() < 1.0, "specific force about 1 g: {g}");
+    let pixels = keyed["streams"]["depth_forward"]["first"]["pixels"].as_u64();
+    assert!(pixels.is_some_and(|p| p > 0 && p <= 96 * 72), "{keyed}");
+    // Without the key: refused at the handshake, or connected to nothing; no sample either way.
+    let none = keyless["streams"].as_object().map_or(0, |m| {
+        m.values().map(|s| s["count"].as_u64().unwrap_or(0)).sum()
+    });
+    assert_eq!(none, 0, "a peer without the key saw samples: {keyless}");
+}
+
+#[test]
+fn a_relay_killed_mid_flight_leaves_the_vehicle_hovering_then_landed() {
+    let Some(b) = bench_or_skip("sarhk", 2) else {
+        return;
+    };
+    let dir = temp_dir("hil-bench-kill");
+    let key = key_file(&dir);
+    let config = vehicle_config(&dir, &b.vehicle);
+    // Open floor, one goal 8 m ahead: blind, the vehicle drifts as the autopilot's own
+    // estimate lets it (the stand-in's EKF2 model: 0.16 m/s, correlated over 5 s), 1.8 m over
+    // the hover and the landing in a run on the default map, where a wall 1 m away was hit.
+    // Nothing on board can see that drift once every sensor is gone; what this test holds
+    // the flight process to is the failsafe: hover, land, a readable log.
+    let map = dir.join("open.toml");
+    std::fs::write(&map, SHORT_MAP.replace("2.0, 0.0, 1.5", "8.0, 0.0, 1.5")).expect("map");
+    let desk = start_desk(&b, &dir, &key, Some(&map));
+    let mut relay_in = start_relay_in(&b, &dir, &key);
+    std::thread::sleep(Duration::from_secs(1));
+    let flight = fly(&b, &dir, &config, Some(&map));
+    // Into the leg (the take-off is over by about 10 s).
+    std::thread::sleep(Duration::from_secs(14));
+    let _ = relay_in.kill();
+    let _ = relay_in.wait();
+    let out = wait_with_deadline(flight, Duration::from_secs(200));
+    let _ = stop(desk.relay);
+    let _ = stop(desk.sitl);
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    assert_eq!(
+        out.status.code(),
+        Some(2),
+        "a mission cut short is a failure\n{stderr}"
+    );
+    let s = summary(&dir);
+    assert!(
+        s["abort_reason"]
+            .as_str()
+            .is_some_and(|r| r.contains("sensors stale")),
+        "{s}\n{stderr}"
+    );
+    assert!(
+        s["degraded_decisions"].as_u64().is_some_and(|n| n > 20),
+        "hovered first: {s}\n{stderr}"
+    );
+    assert!(stderr.contains("degraded: hovering"), "{stderr}");
+    assert_eq!(s["landed_disarmed"], true, "{s}");
+    assert_eq!(
+        s["collisions"],
+        0,
+        "{s}\n{stderr}\nsitl: {}",
+        std::fs::read_to_string(dir.join("sitl.err")).unwrap_or_default()
+    );
+    let report = crate::common::check_mcap(
+        s["log_path"].as_str().expect("log"),
+        &["--min-duration", "10"],
+    );
+    assert!(report["outcome"]
+        .as_str()
+        .is_some_and(|o| o.starts_with("failure")));
+}
