@@ -438,3 +438,79 @@ fn a_relay_killed_mid_flight_leaves_the_vehicle_hovering_then_landed() {
         .as_str()
         .is_some_and(|o| o.starts_with("failure")));
 }
+
+/// The default mission over an impaired link (5 ms delay, 20 ms jitter, 1 % of chunks held
+/// a TCP retransmission timeout): `tests/py/impaired_link.py` between the relays, on the
+/// vehicle's side. What the mission came to is printed (docs/hil_bench.md records it); what
+/// is held is that the impairment never costs safety: no collision, landed and disarmed, no
+/// sample refused.
+#[test]
+fn the_default_mission_over_an_impaired_link_stays_safe() {
+    let Some(b) = bench_or_skip("sarhi", 3) else {
+        return;
+    };
+    let dir = temp_dir("hil-bench-impaired");
+    let key = key_file(&dir);
+    let config = vehicle_config(&dir, &b.vehicle);
+    let desk = start_desk(&b, &dir, &key, None);
+    let proxy = b
+        .command('v', Path::new(&python()))
+        .arg(script("impaired_link.py"))
+        .args([
+            "--listen",
+            "127.0.0.1:7448",
+            "--to",
+            &format!("{}:7447", b.desk),
+        ])
+        .args(["--delay-ms", "5", "--jitter-ms", "20", "--loss", "0.01"])
+        .stdout(Stdio::piped())
+        .stderr(Stdio::piped())
+        .spawn()
+        .expect("impaired link");
+    std::thread::sleep(Duration::from_millis(500));
+    let relay_in = b
+        .command('v', &relay_bin())
+        .args(["in", "--connect", "tcp/127.0.0.1:7448"])
+        .arg("--key")
+        .arg(&key)
+        .arg("--stats-json")
+        .arg(dir.join("relay_in.json"))
+        .stdout(std::fs::File::create(dir.join("relay_in.txt")).expect("log"))
+        .stderr(Stdio::piped())
+        .spawn()
+        .expect("relay in");
+    std::thread::sleep(Duration::from_secs(1));
+    let out = wait_with_deadline(fly(&b, &dir, &config, None), Duration::from_secs(400));
+    let _ = stop(relay_in);
+    let _ = stop(desk.relay);
+    let _ = stop(desk.sitl);
+    let proxy = {
+        let _ = Command::new("kill")
+            .args(["-TERM", &proxy.id().to_string()])
+            .status();
+        wait_with_deadline(proxy, Duration::from_secs(10))
+    };
+    let stdout = String::from_utf8_lossy(&out.stdout);
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    let s = summary(&dir);
+    eprintln!(
+        "impaired link: exit {:?}\n{stdout}\nlink: {}\nrelay in:\n{}",
+        out.status.code(),
+        String::from_utf8_lossy(&proxy.stdout).trim(),
+        std::fs::read_to_string(dir.join("relay_in.txt")).unwrap_or_default()
+    );
+    assert_eq!(s["collisions"], 0, "{s}\n{stderr}");
+    assert_eq!(s["landed_disarmed"], true, "{s}\n{stderr}");
+    assert_eq!(s["rejected"], serde_json::json!([0, 0, 0, 0, 0, 0]), "{s}");
+    let link: serde_json::Value = serde_json::from_str(
+        String::from_utf8_lossy(&proxy.stdout)
+            .lines()
+            .find(|l| l.starts_with('{'))
+            .expect("link report"),
+    )
+    .expect("link json");
+    assert!(
+        link["down_lost"].as_u64().unwrap_or(0) > 0,
+        "the link held some chunks back: {link}"
+    );
+}
