@@ -5,21 +5,26 @@
 #   sudo deploy/install.sh                      build here (the onboard profile) and install
 #   sudo deploy/install.sh --binary PATH        install PATH instead of building
 #   sudo deploy/install.sh --prefix DIR         install under DIR (default /; for packaging)
+#   sudo deploy/install.sh --relay PATH         also the bench's sensor relay (docs/hil_bench.md)
 #
 # Installs /usr/local/bin/flight, /etc/systemd/system/flight.service, the README that the
 # unit names (/usr/local/share/doc/flight/README.md) and, when absent,
 # /etc/flight/flight.toml (from deploy/jetson.toml; an existing config is never overwritten).
-# Creates the service user `flight`. Does not start anything: run `flight doctor` first.
+# With --relay: /usr/local/bin/relay, /etc/systemd/system/relay.service and, when absent,
+# /etc/flight/relay.env. Creates the service user `flight`. Does not start anything: run
+# `flight doctor` first.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 
 prefix=""
 binary=""
+relay=""
 while [ $# -gt 0 ]; do
   case "$1" in
     --binary) binary="${2:?--binary needs the path of a built flight binary}"; shift 2 ;;
     --prefix) prefix="${2:?--prefix needs a directory}"; prefix="${prefix%/}"; shift 2 ;;
-    -h|--help) sed -n '2,12p' "$0"; exit 0 ;;
+    --relay) relay="${2:?--relay needs the path of a built relay binary}"; shift 2 ;;
+    -h|--help) sed -n '2,15p' "$0"; exit 0 ;;
     *) echo "install.sh: unknown option $1" >&2; exit 1 ;;
   esac
 done
@@ -37,6 +42,13 @@ install -d "$prefix/usr/local/bin" "$prefix/etc/systemd/system" "$prefix/etc/fli
 install -m 0755 "$binary" "$prefix/usr/local/bin/flight"
 install -m 0644 deploy/flight.service "$prefix/etc/systemd/system/flight.service"
 install -m 0644 README.md "$prefix/usr/local/share/doc/flight/README.md"
+if [ -n "$relay" ]; then
+  [ -f "$relay" ] && [ -x "$relay" ] || { echo "install.sh: $relay is not an executable file" >&2; exit 1; }
+  install -m 0755 "$relay" "$prefix/usr/local/bin/relay"
+  install -m 0644 deploy/relay.service "$prefix/etc/systemd/system/relay.service"
+  [ -e "$prefix/etc/flight/relay.env" ] || install -m 0644 deploy/relay.env "$prefix/etc/flight/relay.env"
+  echo "installed: $prefix/usr/local/bin/relay, $prefix/etc/systemd/system/relay.service (edit $prefix/etc/flight/relay.env, add relay.key)"
+fi
 if [ -e "$prefix/etc/flight/flight.toml" ]; then
   echo "install.sh: keeping the existing $prefix/etc/flight/flight.toml"
 else

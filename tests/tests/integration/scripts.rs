@@ -93,6 +93,35 @@ fn install_takes_a_binary_file_into_a_prefix_and_refuses_a_directory() {
     let unit = std::fs::read_to_string(prefix.join("etc/systemd/system/flight.service"))
         .unwrap_or_default();
     assert!(unit.contains("file:///usr/local/share/doc/flight/README.md"));
+    assert!(
+        !prefix.join("usr/local/bin/relay").exists(),
+        "the relay only when asked"
+    );
+    // The bench's relay: its binary, unit and settings, only with --relay.
+    let relay = run(
+        "deploy/install.sh",
+        &[
+            "--prefix",
+            &p,
+            "--binary",
+            "/bin/true",
+            "--relay",
+            "/bin/true",
+        ],
+    );
+    assert!(relay.status.success(), "{}", stderr(&relay));
+    for f in [
+        "usr/local/bin/relay",
+        "etc/systemd/system/relay.service",
+        "etc/flight/relay.env",
+    ] {
+        assert!(prefix.join(f).is_file(), "{f} not installed");
+    }
+    let bad = run(
+        "deploy/install.sh",
+        &["--prefix", &p, "--binary", "/bin/true", "--relay", "relay"],
+    );
+    assert_refused(&bad, "not an executable file");
     let _ = std::fs::remove_dir_all(&prefix);
 }
 
