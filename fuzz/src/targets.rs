@@ -5,6 +5,7 @@ use mavlink::dialects::common::MavMessage;
 use mavlink::{MavlinkVersion, Message};
 use mavlink_bridge::codec::{decode_datagram, DecodeStats, Encoder, StreamDecoder};
 use perception::samples::{DepthImage, ImuSample, LidarScan, SlamPose, Validate};
+use perception::wire::Wire;
 use std::path::{Path, PathBuf};
 use world::rng::Rng;
 
@@ -236,36 +237,20 @@ impl Target for TeamServer {
     }
 }
 
-/// Bytes as a sensor sample, the way shared memory hands them over: any bit pattern.
-///
-/// # Safety
-/// Only for `repr(C)` types whose every field is a plain integer or float (or an array of
-/// them), so that any bytes are a valid value.
-unsafe trait AnyBits: Copy {}
-// SAFETY: all four are repr(C) structs of u64, u32, u16 and f32 fields and arrays of them.
-unsafe impl AnyBits for ImuSample {}
-// SAFETY: as above.
-unsafe impl AnyBits for LidarScan {}
-// SAFETY: as above.
-unsafe impl AnyBits for DepthImage {}
-// SAFETY: as above.
-unsafe impl AnyBits for SlamPose {}
-
-fn from_bytes<T: AnyBits>(bytes: &[u8]) -> T {
-    let mut buf = vec![0u8; std::mem::size_of::<T>()];
+/// Bytes as a sensor sample: the input cut or zero-padded to the layout's size, read as the
+/// relay reads a sample off the network (`perception::wire`), so any bytes are a sample.
+fn from_bytes<T: Wire>(bytes: &[u8]) -> T {
+    // Bytes as they came: the relay's decoder refuses any other size, never panics.
+    let exact = T::from_bytes(bytes);
+    assert!(exact.is_ok() == (bytes.len() == T::SIZE), "size check");
+    let mut buf = vec![0u8; T::SIZE];
     let n = bytes.len().min(buf.len());
     buf[..n].copy_from_slice(&bytes[..n]);
-    // SAFETY: `buf` holds size_of::<T>() bytes and T accepts any bit pattern (AnyBits).
-    unsafe { std::ptr::read_unaligned(buf.as_ptr().cast::<T>()) }
+    T::from_bytes(&buf).expect("a buffer of the layout's size is a sample")
 }
 
-fn bytes_of<T: AnyBits>(v: &T) -> Vec<u8> {
-    let mut out = vec![0u8; std::mem::size_of::<T>()];
-    // SAFETY: copies size_of::<T>() bytes out of a valid T into a buffer of that size.
-    unsafe {
-        std::ptr::copy_nonoverlapping((v as *const T).cast::<u8>(), out.as_mut_ptr(), out.len());
-    }
-    out
+fn bytes_of<T: Wire>(v: &T) -> Vec<u8> {
+    v.to_bytes()
 }
 
 /// Sensor samples of every type (the first byte picks it), validated as the control loop does;
