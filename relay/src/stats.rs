@@ -4,14 +4,18 @@
 //! Zenoh outbound, stamp to iceoryx2 inbound), and, inbound, the link's own share: from the
 //! far relay's hand-over (sent with the sample) to this one's. They mean what they say only
 //! where both ends share that clock: one machine, or the bench's two network namespaces.
-//! Histograms of 1 us bins up to 50 ms, allocated once, so counting costs nothing in the
+//! Histograms of 1 us bins up to 10 ms and 100 us bins up to 1 s (an impaired link holds
+//! samples for hundreds of milliseconds), allocated once, so counting costs nothing in the
 //! loop.
 
 use perception::stream::Stream;
 use serde::Serialize;
 
-/// Bins of the histogram (1 us each); later samples go into the last.
-const BINS: usize = 50_000;
+/// Fine bins (1 us each, to 10 ms), then coarse bins (100 us each, to 1 s); later samples go
+/// into the last.
+const FINE: usize = 10_000;
+const COARSE_US: u64 = 100;
+const BINS: usize = FINE + (1_000_000 - FINE) / COARSE_US as usize;
 
 /// Counts and latencies of one stream.
 #[derive(Debug, Clone)]
@@ -43,8 +47,23 @@ impl Histogram {
     }
 
     fn record_ns(&mut self, d: u64) {
-        let bin = usize::try_from(d / 1000).unwrap_or(BINS - 1).min(BINS - 1);
+        let us = d / 1000;
+        let bin = if us < FINE as u64 {
+            us as usize
+        } else {
+            usize::try_from((us - FINE as u64) / COARSE_US)
+                .map_or(BINS - 1, |b| (FINE + b).min(BINS - 1))
+        };
         self.0[bin] = self.0[bin].saturating_add(1);
+    }
+
+    /// The upper edge of bin `i`, us.
+    fn edge_us(i: usize) -> u64 {
+        if i < FINE {
+            i as u64 + 1
+        } else {
+            FINE as u64 + (i - FINE + 1) as u64 * COARSE_US
+        }
     }
 
     /// The upper edge of the bin below which a share `q` of the counts lies, us.
@@ -58,7 +77,7 @@ impl Histogram {
         for (i, &c) in self.0.iter().enumerate() {
             seen += u64::from(c);
             if seen >= want {
-                return u32::try_from(i + 1).ok();
+                return u32::try_from(Self::edge_us(i)).ok();
             }
         }
         None
@@ -222,8 +241,15 @@ mod tests {
         c.forwarded(2, 0, 10_000_000_000);
         assert_eq!(
             c.quantile_us(1.0),
-            Some(BINS as u32),
+            Some(1_000_000),
             "past the last bin: in it"
+        );
+        let mut h = Histogram::new();
+        h.record_ns(250_049_000);
+        assert_eq!(
+            h.quantile_us(1.0),
+            Some(250_100),
+            "a coarse bin's upper edge"
         );
         assert_eq!(c.link_quantile_us(0.5), None);
         c.crossed(1_000, 251_000);
