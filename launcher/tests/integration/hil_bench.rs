@@ -78,6 +78,10 @@ impl Bench {
                  'mount -t tmpfs tmpfs /dev/shm && mkdir -p /tmp/iceoryx2 && mount -t tmpfs tmpfs /tmp/iceoryx2'"
             ))?;
         }
+        // A run that was killed may have left these (the names are this test's own).
+        let _ = sh(&format!(
+            "ip netns del {d} 2>/dev/null; ip netns del {v} 2>/dev/null; true"
+        ));
         sh(&format!(
             "ip netns add {d} && ip netns add {v} && \
              ip link add {d}0 type veth peer name {v}0 && \
