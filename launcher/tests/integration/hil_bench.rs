@@ -5,7 +5,9 @@
 //!
 //! Needs root (namespaces, mounts); where they are refused the tests say so and skip.
 
-use crate::common::{flight_bin, python, script, temp_dir, wait_with_deadline, SAR, SHORT_MAP};
+use crate::common::{
+    flight_bin, json_line, python, script, temp_dir, wait_with_deadline, SAR, SHORT_MAP,
+};
 use std::path::{Path, PathBuf};
 use std::process::{Child, Command, Output, Stdio};
 use std::time::Duration;
@@ -149,11 +151,15 @@ fn vehicle_config(dir: &Path, vehicle: &str) -> PathBuf {
     p
 }
 
+/// The bench's shared key: user and password (the peer with the key passes them).
+const KEY_USER: &str = "bench";
+const KEY_PASSWORD: &str = "9f2c4e7a1b3d5f60718293a4b5c6d7e8";
+
 /// A key file for the link, mode 600.
 fn key_file(dir: &Path) -> PathBuf {
     use std::os::unix::fs::PermissionsExt;
     let p = dir.join("relay.key");
-    std::fs::write(&p, "bench:9f2c4e7a1b3d5f60718293a4b5c6d7e8\n").expect("key");
+    std::fs::write(&p, format!("{KEY_USER}:{KEY_PASSWORD}\n")).expect("key");
     std::fs::set_permissions(&p, std::fs::Permissions::from_mode(0o600)).expect("chmod");
     p
 }
@@ -254,8 +260,7 @@ fn wait_with_deadline_or_kill(c: &mut Child) -> Output {
 }
 
 fn summary(dir: &Path) -> serde_json::Value {
-    let text = std::fs::read_to_string(dir.join("summary.json")).expect("summary json");
-    serde_json::from_str(&text).expect("summary")
+    crate::common::summary(&dir.join("summary.json"))
 }
 
 fn relay_stats(dir: &Path, side: &str) -> serde_json::Value {
@@ -286,12 +291,7 @@ fn the_default_mission_flies_across_two_hosts_through_the_relay() {
             "4",
         ]);
         if with_key {
-            c.args([
-                "--user",
-                "bench",
-                "--password",
-                "9f2c4e7a1b3d5f60718293a4b5c6d7e8",
-            ]);
+            c.args(["--user", KEY_USER, "--password", KEY_PASSWORD]);
         }
         c.stdout(Stdio::piped())
             .stderr(Stdio::piped())
@@ -310,11 +310,7 @@ fn the_default_mission_flies_across_two_hosts_through_the_relay() {
             "peer: {text}\n{}",
             String::from_utf8_lossy(&out.stderr)
         );
-        let line = text
-            .lines()
-            .find(|l| l.starts_with('{'))
-            .expect("peer report");
-        serde_json::from_str::<serde_json::Value>(line).expect("peer json")
+        json_line(&text, "zenoh_subscribe.py")
     };
     let keyed = read(keyed);
     let keyless = read(keyless);
@@ -506,13 +502,7 @@ fn the_default_mission_over_an_impaired_link_stays_safe() {
     assert_eq!(s["collisions"], 0, "{s}\n{stderr}");
     assert_eq!(s["landed_disarmed"], true, "{s}\n{stderr}");
     assert_eq!(s["rejected"], serde_json::json!([0, 0, 0, 0, 0, 0]), "{s}");
-    let link: serde_json::Value = serde_json::from_str(
-        String::from_utf8_lossy(&proxy.stdout)
-            .lines()
-            .find(|l| l.starts_with('{'))
-            .expect("link report"),
-    )
-    .expect("link json");
+    let link = json_line(&String::from_utf8_lossy(&proxy.stdout), "impaired_link.py");
     assert!(
         link["down_lost"].as_u64().unwrap_or(0) > 0,
         "the link held some chunks back: {link}"

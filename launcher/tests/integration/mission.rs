@@ -10,7 +10,8 @@ use std::process::{Child, Command, Output, Stdio};
 use std::time::{Duration, Instant};
 
 use crate::common::{
-    check_mcap, flight_bin, python, script, temp_dir, wait_with_deadline, SAR, SHORT_MAP,
+    check_mcap, flight_bin, json_line, python, script, summary, temp_dir, wait_with_deadline, SAR,
+    SHORT_MAP,
 };
 
 /// Runs `sar mission ARGS --log-dir DIR --summary-json SJ` to completion (or the deadline).
@@ -31,11 +32,6 @@ fn run_mission(args: &[&str], dir: &Path, sj: &Path, limit: Duration) -> Output 
 
 fn path_str(p: &Path) -> &str {
     p.to_str().expect("temp paths are UTF-8")
-}
-
-fn summary(path: &Path) -> serde_json::Value {
-    let text = std::fs::read_to_string(path).expect("summary json written");
-    serde_json::from_str(&text).expect("summary json")
 }
 
 #[test]
@@ -63,13 +59,7 @@ fn default_mission_two_processes_all_goals_no_collision() {
         "live client: {live_out}\n{}",
         String::from_utf8_lossy(&live.stderr)
     );
-    let live_report: serde_json::Value = serde_json::from_str(
-        live_out
-            .lines()
-            .find(|l| l.starts_with('{'))
-            .expect("live report"),
-    )
-    .expect("live json");
+    let live_report = json_line(&live_out, "live client");
     assert_eq!(live_report["first"]["/scan"]["type"], "foxglove.LaserScan");
     assert!(
         live_report["first"]["/scan"]["ranges"]

@@ -3,7 +3,7 @@
 //! UDP. The server runs in this test process (the `team` library, the same code as
 //! `team server`).
 
-use crate::common::{check_mcap, flight_bin, SAR};
+use crate::common::{check_mcap, flight_bin, summary, SAR};
 use std::io::Read;
 use std::net::SocketAddr;
 use std::path::{Path, PathBuf};
@@ -162,10 +162,6 @@ fn stop_sitl(mut s: Child) -> String {
         let _ = e.read_to_string(&mut err);
     }
     err
-}
-
-fn summary(p: &Path) -> serde_json::Value {
-    serde_json::from_str(&std::fs::read_to_string(p).expect("summary")).expect("json")
 }
 
 /// Closest approach between the vehicles, from the SITL's stop lines.

@@ -96,9 +96,21 @@ pub fn check_mcap(log: &str, extra: &[&str]) -> serde_json::Value {
         "check_mcap failed:\n{stdout}\n{}",
         String::from_utf8_lossy(&out.stderr)
     );
-    let line = stdout
+    json_line(&stdout, "check_mcap")
+}
+
+/// The first line of `text` that is a JSON object (a Python peer's report), parsed; panics
+/// naming `what` when there is none.
+pub fn json_line(text: &str, what: &str) -> serde_json::Value {
+    let line = text
         .lines()
         .find(|l| l.starts_with('{'))
-        .expect("report line");
-    serde_json::from_str(line).expect("report json")
+        .unwrap_or_else(|| panic!("no report line from {what}:\n{text}"));
+    serde_json::from_str(line).unwrap_or_else(|e| panic!("{what}'s report: {e}: {line}"))
+}
+
+/// A flight's summary JSON (`--summary-json`).
+pub fn summary(path: &Path) -> serde_json::Value {
+    let text = std::fs::read_to_string(path).expect("summary json written");
+    serde_json::from_str(&text).expect("summary json")
 }
