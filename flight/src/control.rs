@@ -20,9 +20,11 @@ use crate::safety::{Interventions, SafeSetpoint};
 use crate::vocab::{Connected, SetpointSource};
 use crate::vocab::{LoopEvent, LoopStats, Phase};
 use mavlink_bridge::{SetpointFrame, SetpointStreamer, VelocitySetpoint};
-use perception::samples::{DepthImage, ImuSample, LidarScan, SlamPose};
+use perception::samples::{DepthImage, ImuSample, LidarScan, SlamPose, VehicleStatus};
 use perception::time::monotonic_now_ns;
-use perception::transport::{SensorNode, SensorSubscriber, Stream, TransportError, WakeListener};
+use perception::transport::{
+    SensorNode, SensorPublisher, SensorSubscriber, Stream, TransportError, WakeListener,
+};
 use policy::obs::MoverNed;
 use policy::Guidance;
 use std::sync::atomic::{AtomicBool, AtomicU64, AtomicU8, Ordering};
@@ -57,7 +59,7 @@ impl PhaseCell {
     }
 }
 
-/// The sensor subscribers of one vehicle.
+/// The sensor subscribers of one vehicle, and its status publisher.
 pub struct Subscribers {
     imu: SensorSubscriber<ImuSample>,
     scan: SensorSubscriber<LidarScan>,
@@ -66,11 +68,14 @@ pub struct Subscribers {
     up: SensorSubscriber<DepthImage>,
     pose: SensorSubscriber<SlamPose>,
     imu_wake: WakeListener,
+    /// `sar/vN/status`, for ground stations; a vehicle flies without it (the reason is
+    /// logged).
+    status: Result<SensorPublisher<VehicleStatus>, String>,
 }
 
 impl Subscribers {
     /// Opens the six streams of vehicle `node` (the upward ranger's may have no publisher),
-    /// and the IMU's wake-up event.
+    /// the IMU's wake-up event, and the status publisher.
     ///
     /// # Errors
     /// [`TransportError`] if a service cannot be opened.
@@ -83,6 +88,7 @@ impl Subscribers {
             up: node.subscriber(Stream::DepthUp)?,
             pose: node.subscriber(Stream::Pose)?,
             imu_wake: node.wake_listener(Stream::Imu)?,
+            status: node.publisher(Stream::Status).map_err(|e| e.to_string()),
         })
     }
 }
@@ -157,6 +163,9 @@ pub struct ControlLoop {
     pub mates: Option<Arc<team_link::mates::TeamMates>>,
 }
 
+/// The status goes out on every n-th decision (10 Hz at 50 Hz).
+const STATUS_EVERY: u64 = 5;
+
 /// A team-mate not heard for this long is forgotten (the client sends at 10 Hz).
 const MATE_MAX_AGE_NS: u64 = 1_000_000_000;
 
@@ -171,6 +180,8 @@ struct Live<'a> {
     /// The vision pose waits until the setpoint is out: handing it to the runtime thread
     /// wakes that thread, which would otherwise delay the setpoint.
     pending_vision: Option<mavlink_bridge::VisionPose>,
+    /// The last setpoint sent, body FRD, m/s (for the status).
+    last_setpoint_m_s: [f32; 3],
 }
 
 impl Outputs for Live<'_> {
@@ -187,6 +198,7 @@ impl Outputs for Live<'_> {
             yaw_rate_rad_s: sp.yaw_rate_rad_s(),
         });
         let done_ns = monotonic_now_ns();
+        self.last_setpoint_m_s = sp.vel_body_frd_m_s();
         self.log.log(LogRecord::Setpoint(SetpointRecord::new(
             now_ns, &sp, source, iv,
         )));
@@ -263,7 +275,15 @@ impl ControlLoop {
             mates: self.mates.as_deref(),
             vision: self.odometry.is_some().then_some(&self.config.vision),
             pending_vision: None,
+            last_setpoint_m_s: [0.0; 3],
         };
+        if let Err(why) = &subs.status {
+            self.log.log(LogRecord::Event {
+                t_ns: monotonic_now_ns(),
+                kind: "status",
+                text: format!("no status for ground stations: {why}"),
+            });
+        }
         let mut last_decision_ns = monotonic_now_ns();
         let mut tick_n = 0u64;
         let all_inputs = self.config.log_inputs == LogInputs::All;
@@ -332,6 +352,11 @@ impl ControlLoop {
                 up: up.as_ref(),
             };
             decider.decide(&tick, arrived, &mut out);
+            if let (Ok(p), true) = (&mut subs.status, tick_n.is_multiple_of(STATUS_EVERY)) {
+                // After the setpoint: whoever watches may wait, the vehicle may not. A failed
+                // send is the watcher's loss only.
+                let _ = p.publish(&decider.status(now, tick.phase, out.last_setpoint_m_s));
+            }
             // Logged after the setpoint is out: `flight replay` orders by arrival time, not by
             // the order records reach the file.
             if let Some(p) = pose {

@@ -14,7 +14,10 @@ use crate::mission::{Mission, Waypoint};
 use crate::safety::{body_velocity, floor_spread_m, Interventions, SafeSetpoint, SafetyLayer};
 use crate::vocab::{Connected, SetpointSource};
 use crate::vocab::{LoopEvent, LoopStats, Phase};
-use perception::samples::{DepthImage, ImuSample, LidarScan, SlamPose};
+use perception::samples::{
+    DepthImage, ImuSample, LidarScan, SlamPose, VehicleStatus, STATUS_DEGRADED, STATUS_HAS_TARGET,
+    STATUS_TEAM,
+};
 use perception::stream::{Freshness, Stream, StreamState};
 use perception::time::monotonic_now_ns;
 use policy::obs::{build, EstState, GuidanceRef, MoverNed, Observation};
@@ -214,6 +217,48 @@ impl Decider {
     /// The guidance's name.
     pub fn guidance_name(&self) -> &str {
         self.guidance.name()
+    }
+
+    /// The vehicle's status as this decider knows it at `now_ns` in `phase`, after the
+    /// decision whose setpoint was `setpoint_body_frd_m_s` (for `sar/vN/status`).
+    pub fn status(
+        &self,
+        now_ns: u64,
+        phase: Phase,
+        setpoint_body_frd_m_s: [f32; 3],
+    ) -> VehicleStatus {
+        let est = self.est.state();
+        let target = self.mission.target().map(|w| w.pos_ned_m);
+        let reached = self.stats.goals_reached;
+        let count = reached + self.mission.goals_left();
+        let to_u16 = |n: usize| u16::try_from(n).unwrap_or(u16::MAX);
+        let mut flags = 0;
+        for (on, bit) in [
+            (self.stale_since.is_some(), STATUS_DEGRADED),
+            (target.is_some(), STATUS_HAS_TARGET),
+            (self.team, STATUS_TEAM),
+        ] {
+            if on {
+                flags |= bit;
+            }
+        }
+        VehicleStatus {
+            header: perception::samples::SampleHeader {
+                stamp_ns: now_ns,
+                seq: 0,
+            },
+            pos_ned_m: est.pos_ned_m,
+            vel_ned_m_s: est.vel_ned_m_s,
+            yaw_rad: est.yaw_rad,
+            target_ned_m: target.unwrap_or(est.pos_ned_m),
+            setpoint_body_frd_m_s,
+            leg_id: self.leg_id,
+            goals_reached: to_u16(reached).min(to_u16(count)),
+            goal_count: to_u16(count),
+            phase: phase as u8,
+            flags,
+            reserved: [0; 2],
+        }
     }
 
     /// One decision: the new samples taken in, then by phase a hover (stale sensors), the

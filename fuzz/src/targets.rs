@@ -4,7 +4,7 @@ use crate::Target;
 use mavlink::dialects::common::MavMessage;
 use mavlink::{MavlinkVersion, Message};
 use mavlink_bridge::codec::{decode_datagram, DecodeStats, Encoder, StreamDecoder};
-use perception::samples::{DepthImage, ImuSample, LidarScan, SlamPose, Validate};
+use perception::samples::{DepthImage, ImuSample, LidarScan, SlamPose, Validate, VehicleStatus};
 use perception::wire::Wire;
 use std::path::{Path, PathBuf};
 use world::rng::Rng;
@@ -307,11 +307,23 @@ impl Target for Samples {
                 q_ned_from_body: [1.0, 0.0, 0.0, 0.0],
                 quality: 0.9,
             };
+            let status = VehicleStatus {
+                header,
+                pos_ned_m: [1.0, 2.0, -1.5],
+                target_ned_m: [3.0, 2.0, -1.5],
+                goals_reached: 1,
+                goal_count: 4,
+                phase: 1,
+                flags: perception::samples::STATUS_HAS_TARGET,
+                ..VehicleStatus::default()
+            };
             for (tag, bytes) in [
                 (0u8, bytes_of(&imu)),
                 (1, bytes_of(&scan)),
                 (2, bytes_of(&depth)),
-                (3, bytes_of(&pose)),
+                // 3 is the team-mates' states (any bytes).
+                (5, bytes_of(&pose)),
+                (4, bytes_of(&status)),
             ] {
                 let mut v = vec![tag];
                 v.extend(bytes);
@@ -393,6 +405,15 @@ impl Target for Samples {
                     features.iter().all(|x| x.is_finite()),
                     "mlp37 features must be finite: {features:?}"
                 );
+            }
+            // A vehicle's status off the network (a ground station's relay): what passes
+            // validation writes back to the same bytes.
+            4 => {
+                let s: VehicleStatus = from_bytes(rest);
+                if s.validate().is_ok() {
+                    let again = VehicleStatus::from_bytes(&s.to_bytes());
+                    assert_eq!(again.ok(), Some(s), "status round trip");
+                }
             }
             _ => {
                 let s: SlamPose = from_bytes(rest);

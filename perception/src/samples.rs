@@ -140,6 +140,50 @@ pub struct SlamPose {
     pub quality: f32,
 }
 
+/// The flight process's status, published at 10 Hz on `sar/vN/status` for whoever watches
+/// the vehicle (a ground station, over the relay): where it thinks it is, where it goes, how
+/// far the mission is. Not a sensor sample: the flight process publishes it and reads none.
+#[repr(C)]
+#[derive(Debug, Clone, Copy, Default, PartialEq)]
+#[cfg_attr(feature = "iceoryx", derive(ZeroCopySend))]
+#[cfg_attr(feature = "iceoryx", type_name("sar::VehicleStatus"))]
+pub struct VehicleStatus {
+    /// Time of the decision it reports, and sequence.
+    pub header: SampleHeader,
+    /// Estimated position, local NED, metres.
+    pub pos_ned_m: [f32; 3],
+    /// Estimated velocity, local NED, m/s.
+    pub vel_ned_m_s: [f32; 3],
+    /// Estimated heading, radians (0 = north, positive clockwise seen from above).
+    pub yaw_rad: f32,
+    /// The waypoint being flown to, local NED, metres (the position itself when there is
+    /// none: `STATUS_HAS_TARGET` clear).
+    pub target_ned_m: [f32; 3],
+    /// The last setpoint sent, body FRD velocity, m/s.
+    pub setpoint_body_frd_m_s: [f32; 3],
+    /// Team missions: the leg being flown (0 before the first, or without a team).
+    pub leg_id: u32,
+    /// Goals reached so far.
+    pub goals_reached: u16,
+    /// Goals of the mission (or the legs received so far).
+    pub goal_count: u16,
+    /// The control loop's phase (`flight::vocab::Phase` as a number, 0 ..= 5).
+    pub phase: u8,
+    /// `STATUS_*` bits.
+    pub flags: u8,
+    /// Always 0.
+    pub reserved: [u8; 2],
+}
+
+/// [`VehicleStatus::flags`]: the sensors are stale and the vehicle hovers (or lands).
+pub const STATUS_DEGRADED: u8 = 1;
+/// [`VehicleStatus::flags`]: `target_ned_m` is a waypoint.
+pub const STATUS_HAS_TARGET: u8 = 2;
+/// [`VehicleStatus::flags`]: the vehicle flies legs from a team server.
+pub const STATUS_TEAM: u8 = 4;
+/// Highest phase number a status may carry.
+pub const STATUS_MAX_PHASE: u8 = 5;
+
 /// Why a sample was rejected.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, thiserror::Error)]
 #[non_exhaustive]
@@ -252,6 +296,34 @@ impl Validate for SlamPose {
     }
 }
 
+impl Validate for VehicleStatus {
+    fn validate(&self) -> Result<(), SampleError> {
+        finite(&self.pos_ned_m, "status.pos_ned_m")?;
+        finite(&self.vel_ned_m_s, "status.vel_ned_m_s")?;
+        finite(&[self.yaw_rad], "status.yaw_rad")?;
+        finite(&self.target_ned_m, "status.target_ned_m")?;
+        finite(&self.setpoint_body_frd_m_s, "status.setpoint_body_frd_m_s")?;
+        let far = |v: &[f32; 3]| v.iter().any(|p| p.abs() > POSE_MAX_M);
+        if far(&self.pos_ned_m) || far(&self.target_ned_m) {
+            return Err(SampleError::OutOfRange("status.position"));
+        }
+        // Faster than any multicopter this stack flies: a corrupted sample.
+        if self.vel_ned_m_s.iter().any(|v| v.abs() > 100.0) {
+            return Err(SampleError::OutOfRange("status.vel_ned_m_s"));
+        }
+        if self.phase > STATUS_MAX_PHASE {
+            return Err(SampleError::OutOfRange("status.phase"));
+        }
+        if self.goals_reached > self.goal_count {
+            return Err(SampleError::OutOfRange("status.goals_reached"));
+        }
+        if self.flags & !(STATUS_DEGRADED | STATUS_HAS_TARGET | STATUS_TEAM) != 0 {
+            return Err(SampleError::OutOfRange("status.flags"));
+        }
+        Ok(())
+    }
+}
+
 impl SlamPose {
     /// Heading (yaw), radians, from the attitude quaternion.
     pub fn yaw_rad(&self) -> f32 {
@@ -334,5 +406,40 @@ mod tests {
             ..SlamPose::default()
         };
         assert!((p.yaw_rad() - yaw).abs() < 1e-6);
+    }
+
+    #[test]
+    fn a_status_with_an_impossible_field_is_refused() {
+        let ok = VehicleStatus {
+            goals_reached: 1,
+            goal_count: 2,
+            phase: 1,
+            flags: STATUS_HAS_TARGET | STATUS_TEAM,
+            ..VehicleStatus::default()
+        };
+        assert_eq!(ok.validate(), Ok(()));
+        let bad = [
+            VehicleStatus {
+                pos_ned_m: [f32::NAN, 0.0, 0.0],
+                ..ok
+            },
+            VehicleStatus {
+                target_ned_m: [0.0, 2.0 * POSE_MAX_M, 0.0],
+                ..ok
+            },
+            VehicleStatus {
+                vel_ned_m_s: [0.0, 0.0, 500.0],
+                ..ok
+            },
+            VehicleStatus { phase: 9, ..ok },
+            VehicleStatus {
+                goals_reached: 3,
+                ..ok
+            },
+            VehicleStatus { flags: 0x80, ..ok },
+        ];
+        for b in bad {
+            assert!(b.validate().is_err(), "{b:?}");
+        }
     }
 }

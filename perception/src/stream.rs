@@ -2,10 +2,11 @@
 //! and whether the stream is fresh. No transport here, so the flight loop and its replay
 //! (`flight replay`, which feeds logged samples) keep this state the same way.
 
-use crate::samples::{DepthImage, ImuSample, LidarScan, SampleHeader, SlamPose};
+use crate::samples::{DepthImage, ImuSample, LidarScan, SampleHeader, SlamPose, VehicleStatus};
 use std::time::Duration;
 
-/// The sensor streams and their nominal periods.
+/// A vehicle's streams and their nominal periods: its sensors', which the flight process
+/// reads, and the flight process's own status, which it publishes.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum Stream {
     /// IMU, 200 Hz.
@@ -21,6 +22,8 @@ pub enum Stream {
     DepthUp,
     /// SLAM pose, 30 Hz.
     Pose,
+    /// The flight process's status ([`VehicleStatus`]), 10 Hz: for ground stations.
+    Status,
 }
 
 impl Stream {
@@ -33,6 +36,7 @@ impl Stream {
             Stream::DepthDown => "depth_down",
             Stream::DepthUp => "depth_up",
             Stream::Pose => "slam_pose",
+            Stream::Status => "status",
         }
     }
 
@@ -40,7 +44,7 @@ impl Stream {
     pub fn period(self) -> Duration {
         match self {
             Stream::Imu => Duration::from_millis(5),
-            Stream::Scan => Duration::from_millis(100),
+            Stream::Scan | Stream::Status => Duration::from_millis(100),
             Stream::DepthUp => Duration::from_micros(66_667),
             Stream::DepthForward | Stream::DepthDown | Stream::Pose => {
                 Duration::from_micros(33_333)
@@ -97,6 +101,7 @@ stamped!(ImuSample);
 stamped!(LidarScan);
 stamped!(DepthImage);
 stamped!(SlamPose);
+stamped!(VehicleStatus);
 
 /// The newest valid sample of one stream and its arrival time.
 #[derive(Debug, Clone)]

@@ -9,7 +9,9 @@
 //! sample is there ([`WakeListener`]) instead of polling. Publishers that do not signal still
 //! work: the consumer's wait times out and it polls.
 
-use crate::samples::{DepthImage, ImuSample, LidarScan, SampleHeader, SlamPose, Validate};
+use crate::samples::{
+    DepthImage, ImuSample, LidarScan, SampleHeader, SlamPose, Validate, VehicleStatus,
+};
 use crate::stream::{Stamped, StreamState};
 use iceoryx2::port::listener::Listener;
 use iceoryx2::port::notifier::Notifier;
@@ -80,6 +82,7 @@ payload!(ImuSample);
 payload!(LidarScan);
 payload!(DepthImage);
 payload!(SlamPose);
+payload!(VehicleStatus);
 
 /// Removes shared-memory resources left behind by crashed processes; returns how many dead
 /// nodes were cleaned up.

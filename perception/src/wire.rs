@@ -5,7 +5,8 @@
 //! endianness, and a short or long buffer is an error, not a read past its end.
 
 use crate::samples::{
-    DepthImage, ImuSample, LidarScan, SampleHeader, SlamPose, DEPTH_MAX_PIXELS, SCAN_MAX_SECTORS,
+    DepthImage, ImuSample, LidarScan, SampleHeader, SlamPose, VehicleStatus, DEPTH_MAX_PIXELS,
+    SCAN_MAX_SECTORS,
 };
 
 /// A byte buffer that is not one sample of the type asked for.
@@ -245,6 +246,43 @@ impl Wire for SlamPose {
     }
 }
 
+impl Wire for VehicleStatus {
+    const TYPE_NAME: &'static str = "sar::VehicleStatus";
+    const SIZE: usize = 80;
+    fn write_le(&self, out: &mut [u8]) {
+        let mut p = Put { out, at: 0 };
+        p.header(&self.header);
+        p.f32s(&self.pos_ned_m);
+        p.f32s(&self.vel_ned_m_s);
+        p.f32(self.yaw_rad);
+        p.f32s(&self.target_ned_m);
+        p.f32s(&self.setpoint_body_frd_m_s);
+        p.u32(self.leg_id);
+        p.bytes(self.goals_reached.to_le_bytes());
+        p.bytes(self.goal_count.to_le_bytes());
+        p.bytes([self.phase, self.flags]);
+        p.bytes(self.reserved);
+    }
+    fn read_le(bytes: &[u8]) -> Self {
+        let mut g = Get { bytes, at: 0 };
+        let mut s = Self {
+            header: g.header(),
+            ..Self::default()
+        };
+        g.f32s(&mut s.pos_ned_m);
+        g.f32s(&mut s.vel_ned_m_s);
+        s.yaw_rad = g.f32();
+        g.f32s(&mut s.target_ned_m);
+        g.f32s(&mut s.setpoint_body_frd_m_s);
+        s.leg_id = g.u32();
+        s.goals_reached = u16::from_le_bytes(g.bytes());
+        s.goal_count = u16::from_le_bytes(g.bytes());
+        [s.phase, s.flags] = g.bytes();
+        s.reserved = g.bytes();
+        s
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -255,6 +293,7 @@ mod tests {
         assert_eq!(LidarScan::SIZE, std::mem::size_of::<LidarScan>());
         assert_eq!(DepthImage::SIZE, std::mem::size_of::<DepthImage>());
         assert_eq!(SlamPose::SIZE, std::mem::size_of::<SlamPose>());
+        assert_eq!(VehicleStatus::SIZE, std::mem::size_of::<VehicleStatus>());
     }
 
     #[test]
@@ -307,6 +346,25 @@ mod tests {
         assert_eq!(&b[28..32], &1.0f32.to_le_bytes());
         assert_eq!(&b[44..48], &0.9f32.to_le_bytes());
         assert_eq!(SlamPose::from_bytes(&b), Ok(pose));
+
+        let status = VehicleStatus {
+            pos_ned_m: [1.0, 2.0, -1.5],
+            yaw_rad: 0.5,
+            target_ned_m: [4.0, 5.0, -1.2],
+            leg_id: 7,
+            goals_reached: 2,
+            goal_count: 3,
+            phase: 1,
+            flags: crate::samples::STATUS_HAS_TARGET,
+            ..VehicleStatus::default()
+        };
+        let b = status.to_bytes();
+        assert_eq!(&b[40..44], &0.5f32.to_le_bytes());
+        assert_eq!(&b[44..48], &4.0f32.to_le_bytes());
+        assert_eq!(&b[68..72], &7u32.to_le_bytes());
+        assert_eq!(&b[72..76], &[2, 0, 3, 0]);
+        assert_eq!(&b[76..80], &[1, 2, 0, 0]);
+        assert_eq!(VehicleStatus::from_bytes(&b), Ok(status));
     }
 
     #[test]
