@@ -3,14 +3,15 @@
 //! stamp kept), its wake-up event signalled.
 
 use crate::stats::StreamCounts;
-use crate::{key_of, stream_of, Counted, Legs, RelayError, STREAMS};
-use perception::samples::{DepthImage, ImuSample, LidarScan, SlamPose};
+use crate::{key_of, stream_of, Counted, Legs, RelayError, StreamSet, STREAMS};
+use perception::samples::{DepthImage, ImuSample, LidarScan, SlamPose, VehicleStatus};
 use perception::stream::Stream;
 use perception::time::monotonic_now_ns;
 use perception::transport::{SensorNode, SensorPayload, SensorPublisher};
 use perception::wire::Wire;
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::time::Duration;
+use zenoh::sample::Locality;
 use zenoh::Wait;
 
 /// How long a receive waits before it looks at `stop` again.
@@ -61,56 +62,85 @@ impl<T: SensorPayload + Wire> Counted for Leg<T> {
     }
 }
 
-impl Legs<Leg<ImuSample>, Leg<LidarScan>, Leg<DepthImage>, Leg<SlamPose>> {
-    fn hand_over(&mut self, stream: Stream, bytes: &[u8], sent_ns: Option<u64>) {
+impl Legs<Leg<ImuSample>, Leg<LidarScan>, Leg<DepthImage>, Leg<SlamPose>, Leg<VehicleStatus>> {
+    /// Hands a sample of `stream` over; false when this direction does not carry `stream`.
+    fn hand_over(&mut self, stream: Stream, bytes: &[u8], sent_ns: Option<u64>) -> bool {
+        fn h<T: SensorPayload + Wire>(l: &mut Option<Leg<T>>, b: &[u8], t: Option<u64>) -> bool {
+            l.as_mut().map(|l| l.hand_over(b, t)).is_some()
+        }
         match stream {
-            Stream::Imu => self.imu.hand_over(bytes, sent_ns),
-            Stream::Scan => self.scan.hand_over(bytes, sent_ns),
-            Stream::DepthForward => self.depth_forward.hand_over(bytes, sent_ns),
-            Stream::DepthDown => self.depth_down.hand_over(bytes, sent_ns),
-            Stream::DepthUp => self.depth_up.hand_over(bytes, sent_ns),
-            Stream::Pose => self.pose.hand_over(bytes, sent_ns),
+            Stream::Imu => h(&mut self.imu, bytes, sent_ns),
+            Stream::Scan => h(&mut self.scan, bytes, sent_ns),
+            Stream::DepthForward => h(&mut self.depth_forward, bytes, sent_ns),
+            Stream::DepthDown => h(&mut self.depth_down, bytes, sent_ns),
+            Stream::DepthUp => h(&mut self.depth_up, bytes, sent_ns),
+            Stream::Pose => h(&mut self.pose, bytes, sent_ns),
+            Stream::Status => h(&mut self.status, bytes, sent_ns),
         }
     }
 
-    fn refuse(&mut self, stream: Stream) {
+    /// Counts a refusal of `stream`; false when this direction does not carry `stream`.
+    fn refuse(&mut self, stream: Stream) -> bool {
+        fn r<T: SensorPayload + Wire>(l: &mut Option<Leg<T>>) -> bool {
+            l.as_mut().map(|l| l.counts.refused += 1).is_some()
+        }
         match stream {
-            Stream::Imu => self.imu.counts.refused += 1,
-            Stream::Scan => self.scan.counts.refused += 1,
-            Stream::DepthForward => self.depth_forward.counts.refused += 1,
-            Stream::DepthDown => self.depth_down.counts.refused += 1,
-            Stream::DepthUp => self.depth_up.counts.refused += 1,
-            Stream::Pose => self.pose.counts.refused += 1,
+            Stream::Imu => r(&mut self.imu),
+            Stream::Scan => r(&mut self.scan),
+            Stream::DepthForward => r(&mut self.depth_forward),
+            Stream::DepthDown => r(&mut self.depth_down),
+            Stream::DepthUp => r(&mut self.depth_up),
+            Stream::Pose => r(&mut self.pose),
+            Stream::Status => r(&mut self.status),
         }
     }
 }
 
-/// Relays vehicle `system_id`'s streams from `session` into iceoryx2 until `stop` is set;
-/// returns each stream's counts (in the order of [`STREAMS`]) and how many samples came on
-/// keys that are none of the vehicle's streams.
+/// Relays the streams `which` of vehicle `system_id` from `session` into iceoryx2 until
+/// `stop` is set; returns each stream's counts (in the order of [`STREAMS`]) and how many
+/// samples came on keys that are none of the streams it carries.
 ///
 /// # Errors
 /// [`RelayError`] when a service, port or the subscriber cannot be made.
 pub fn run(
     system_id: u8,
+    which: StreamSet,
     session: &zenoh::Session,
     stop: &AtomicBool,
 ) -> Result<(Vec<StreamCounts>, u64), RelayError> {
     let node = SensorNode::new(&format!("relay_in_v{system_id}"), system_id)?;
-    debug_assert_eq!(STREAMS.len(), 6);
+    debug_assert_eq!(STREAMS.len(), 7);
+    let leg = |s: Stream| which.contains(s);
     let mut legs = Legs {
-        imu: Leg::new(&node, Stream::Imu)?,
-        scan: Leg::new(&node, Stream::Scan)?,
-        depth_forward: Leg::new(&node, Stream::DepthForward)?,
-        depth_down: Leg::new(&node, Stream::DepthDown)?,
-        depth_up: Leg::new(&node, Stream::DepthUp)?,
-        pose: Leg::new(&node, Stream::Pose)?,
+        imu: leg(Stream::Imu)
+            .then(|| Leg::new(&node, Stream::Imu))
+            .transpose()?,
+        scan: leg(Stream::Scan)
+            .then(|| Leg::new(&node, Stream::Scan))
+            .transpose()?,
+        depth_forward: leg(Stream::DepthForward)
+            .then(|| Leg::new(&node, Stream::DepthForward))
+            .transpose()?,
+        depth_down: leg(Stream::DepthDown)
+            .then(|| Leg::new(&node, Stream::DepthDown))
+            .transpose()?,
+        depth_up: leg(Stream::DepthUp)
+            .then(|| Leg::new(&node, Stream::DepthUp))
+            .transpose()?,
+        pose: leg(Stream::Pose)
+            .then(|| Leg::new(&node, Stream::Pose))
+            .transpose()?,
+        status: leg(Stream::Status)
+            .then(|| Leg::new(&node, Stream::Status))
+            .transpose()?,
     };
-    // One subscriber for the vehicle's keys, one thread: the publishers stay on it.
+    // One subscriber for the vehicle's keys, one thread: the publishers stay on it. Remote
+    // samples only: a relay that also sends (`--back`) must not take its own puts back in.
     let prefix = key_of(system_id, Stream::Imu);
     let prefix = prefix.trim_end_matches(Stream::Imu.name());
     let sub = session
         .declare_subscriber(format!("{prefix}*"))
+        .allowed_origin(Locality::Remote)
         .wait()
         .map_err(|e| RelayError::Zenoh(e.to_string()))?;
     let mut stray = 0u64;
@@ -128,7 +158,9 @@ pub fn run(
         };
         // Larger than any sample: refused before a byte is copied.
         if sample.payload().len() > DepthImage::SIZE {
-            legs.refuse(stream);
+            if !legs.refuse(stream) {
+                stray += 1;
+            }
             continue;
         }
         // Contiguous for the decoder (a payload may arrive in fragments); the buffer is kept.
@@ -140,7 +172,9 @@ pub fn run(
             let b: [u8; 8] = a.to_bytes().as_ref().try_into().ok()?;
             Some(u64::from_le_bytes(b))
         });
-        legs.hand_over(stream, &buf, sent_ns);
+        if !legs.hand_over(stream, &buf, sent_ns) {
+            stray += 1;
+        }
     }
     Ok((legs.counts(), stray))
 }

@@ -8,6 +8,7 @@ use anyhow::Context;
 use clap::{Parser, Subcommand};
 use relay::link::{Key, LinkConfig};
 use relay::stats::{StreamCounts, StreamSummary};
+use relay::StreamSet;
 use std::path::PathBuf;
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::Arc;
@@ -33,9 +34,19 @@ enum Direction {
 
 #[derive(Debug, clap::Args)]
 struct Args {
-    /// Vehicle system id: its services `sar/v{id}/...` are carried, and no others.
-    #[arg(long, default_value_t = 1, value_parser = clap::value_parser!(u8).range(1..=254))]
-    system_id: u8,
+    /// Vehicle system ids, comma-separated: their services `sar/v{id}/...` are carried, and
+    /// no others.
+    #[arg(long, default_value = "1", value_delimiter = ',',
+          value_parser = clap::value_parser!(u8).range(1..=254))]
+    system_id: Vec<u8>,
+    /// What this direction carries: `sensors` (the six), `status`, `none`, or stream names,
+    /// comma-separated.
+    #[arg(long, default_value = "sensors", value_parser = parse_streams)]
+    streams: StreamSet,
+    /// What the relay carries the other way at the same time: `status` on the vehicle (`in`)
+    /// and on the desk or ground station (`out`) lets the ground see each vehicle.
+    #[arg(long, default_value = "none", value_parser = parse_streams)]
+    back: StreamSet,
     /// Listen on this endpoint (`tcp/ADDRESS:PORT`); repeatable.
     #[arg(long)]
     listen: Vec<String>,
@@ -51,6 +62,26 @@ struct Args {
     stats_json: Option<PathBuf>,
 }
 
+fn parse_streams(text: &str) -> Result<StreamSet, String> {
+    StreamSet::parse(text).map_err(|e| e.to_string())
+}
+
+/// One direction of one vehicle: a thread.
+struct Worker {
+    system_id: u8,
+    outbound: bool,
+    thread: std::thread::JoinHandle<Result<(Vec<StreamCounts>, u64), relay::RelayError>>,
+}
+
+/// One stream's figures with whose and which way they are.
+#[derive(serde::Serialize)]
+struct Report {
+    vehicle: u8,
+    direction: &'static str,
+    #[serde(flatten)]
+    summary: StreamSummary,
+}
+
 fn main() -> anyhow::Result<()> {
     let cli = Cli::parse();
     let (outbound, args) = match cli.direction {
@@ -60,6 +91,9 @@ fn main() -> anyhow::Result<()> {
     if args.listen.is_empty() && args.connect.is_empty() {
         anyhow::bail!("give --listen or --connect (tcp/ADDRESS:PORT): the relay names its link");
     }
+    if args.streams.iter().any(|s| args.back.contains(s)) {
+        anyhow::bail!("a stream cannot go both ways: --streams and --back overlap");
+    }
     let key = args.key.as_deref().map(Key::from_file).transpose()?;
     let link = LinkConfig {
         listen: args.listen.clone(),
@@ -68,27 +102,47 @@ fn main() -> anyhow::Result<()> {
     };
     let session = link.open().context("opening the Zenoh session")?;
     let stop = Arc::new(AtomicBool::new(false));
-    let id = args.system_id;
-    let worker = {
-        let stop = stop.clone();
-        let session = session.clone();
-        std::thread::Builder::new()
-            .name("relay".into())
-            .spawn(move || {
-                if outbound {
-                    relay::outbound::run(id, &session, &stop).map(|c| (c, 0))
-                } else {
-                    relay::inbound::run(id, &session, &stop)
-                }
-            })
-            .context("starting the relay thread")?
-    };
+    let mut ids = args.system_id.clone();
+    ids.sort_unstable();
+    ids.dedup();
+    let mut workers = Vec::new();
+    for &id in &ids {
+        for (out, which) in [(outbound, args.streams), (!outbound, args.back)] {
+            if which.is_empty() {
+                continue;
+            }
+            let (stop, session) = (stop.clone(), session.clone());
+            let thread = std::thread::Builder::new()
+                .name(format!("relay v{id} {}", if out { "out" } else { "in" }))
+                .spawn(move || {
+                    if out {
+                        relay::outbound::run(id, which, &session, &stop).map(|c| (c, 0))
+                    } else {
+                        relay::inbound::run(id, which, &session, &stop)
+                    }
+                })
+                .context("starting a relay thread")?;
+            workers.push(Worker {
+                system_id: id,
+                outbound: out,
+                thread,
+            });
+        }
+    }
+    let names = |w: StreamSet| w.iter().map(|s| s.name()).collect::<Vec<_>>().join(",");
     eprintln!(
-        "relay {}: vehicle {id}, listen {:?}, connect {:?}{}; SIGINT or SIGTERM stops",
+        "relay {}: vehicles {ids:?}, {} {}{}, listen {:?}, connect {:?}{}; SIGINT or SIGTERM stops",
         if outbound {
             "out (iceoryx2 -> zenoh)"
         } else {
             "in (zenoh -> iceoryx2)"
+        },
+        names(args.streams),
+        if outbound { "out" } else { "in" },
+        if args.back.is_empty() {
+            String::new()
+        } else {
+            format!(", {} back", names(args.back))
         },
         args.listen,
         args.connect,
@@ -98,16 +152,27 @@ fn main() -> anyhow::Result<()> {
             ""
         },
     );
-    wait_for_stop(&worker)?;
+    wait_for_stop(&workers)?;
     stop.store(true, Ordering::Relaxed);
-    let (counts, stray) = worker
-        .join()
-        .map_err(|_| anyhow::anyhow!("the relay thread panicked"))??;
-    report(&counts, stray, args.stats_json.as_deref())
+    let mut reports = Vec::new();
+    let mut stray = 0;
+    for w in workers {
+        let (counts, s) = w
+            .thread
+            .join()
+            .map_err(|_| anyhow::anyhow!("a relay thread panicked"))??;
+        stray += s;
+        reports.extend(counts.iter().map(|c| Report {
+            vehicle: w.system_id,
+            direction: if w.outbound { "out" } else { "in" },
+            summary: c.summary(),
+        }));
+    }
+    report(&reports, stray, args.stats_json.as_deref())
 }
 
-/// Blocks until SIGINT or SIGTERM, or until the relay thread ends by itself (an error).
-fn wait_for_stop<T>(worker: &std::thread::JoinHandle<T>) -> anyhow::Result<()> {
+/// Blocks until SIGINT or SIGTERM, or until a relay thread ends by itself (an error).
+fn wait_for_stop(workers: &[Worker]) -> anyhow::Result<()> {
     let rt = tokio::runtime::Builder::new_current_thread()
         .enable_all()
         .build()
@@ -121,28 +186,28 @@ fn wait_for_stop<T>(worker: &std::thread::JoinHandle<T>) -> anyhow::Result<()> {
             tokio::select! {
                 _ = term.recv() => break,
                 _ = int.recv() => break,
-                _ = tick.tick() => if worker.is_finished() { break },
+                _ = tick.tick() => if workers.iter().any(|w| w.thread.is_finished()) { break },
             }
         }
         Ok(())
     })
 }
 
-fn report(
-    counts: &[StreamCounts],
-    stray: u64,
-    json: Option<&std::path::Path>,
-) -> anyhow::Result<()> {
-    let summaries: Vec<StreamSummary> = counts.iter().map(StreamCounts::summary).collect();
-    for s in &summaries {
-        println!("{s}");
+fn report(reports: &[Report], stray: u64, json: Option<&std::path::Path>) -> anyhow::Result<()> {
+    let many = reports.iter().any(|r| r.vehicle != reports[0].vehicle);
+    for r in reports {
+        if many {
+            println!("v{} {:<3} {}", r.vehicle, r.direction, r.summary);
+        } else {
+            println!("{:<3} {}", r.direction, r.summary);
+        }
     }
     if stray > 0 {
-        println!("{stray} samples on keys that are none of this vehicle's streams: dropped");
+        println!("{stray} samples on keys that are none of the carried streams: dropped");
     }
     if let Some(path) = json {
         let text = serde_json::to_string_pretty(&serde_json::json!({
-            "streams": summaries,
+            "streams": reports,
             "stray": stray,
         }))?;
         std::fs::write(path, text).with_context(|| format!("writing {}", path.display()))?;

@@ -2,8 +2,8 @@
 //! streams, as it is, put on the Zenoh key of the same name.
 
 use crate::stats::StreamCounts;
-use crate::{key_of, Counted, Legs, RelayError, STREAMS};
-use perception::samples::{DepthImage, ImuSample, LidarScan, SlamPose};
+use crate::{key_of, Counted, Legs, RelayError, StreamSet, STREAMS};
+use perception::samples::{DepthImage, ImuSample, LidarScan, SlamPose, VehicleStatus};
 use perception::stream::Stream;
 use perception::time::monotonic_now_ns;
 use perception::transport::{SensorNode, SensorPayload, SensorSubscriber};
@@ -16,6 +16,9 @@ use zenoh::Wait;
 /// How long the loop sleeps on the IMU's wake-up event before it looks at the other streams
 /// anyway (they signal too, but one listener is watched: the others wait at most this).
 const WAKE_EVERY: Duration = Duration::from_millis(1);
+/// The same without the IMU (a vehicle sending its status): the status signals, and nothing
+/// else it carries is as fast.
+const WAKE_EVERY_SLOW: Duration = Duration::from_millis(10);
 
 /// One stream's way out: its iceoryx2 subscriber and its Zenoh publisher.
 struct Leg<T: SensorPayload + Wire> {
@@ -34,7 +37,7 @@ impl<T: SensorPayload + Wire> Leg<T> {
         // for a batch is a late sample. Images may wait behind it.
         let priority = match stream {
             Stream::Imu => Priority::RealTime,
-            Stream::Pose => Priority::InteractiveHigh,
+            Stream::Pose | Stream::Status => Priority::InteractiveHigh,
             Stream::Scan => Priority::DataHigh,
             _ => Priority::Data,
         };
@@ -82,40 +85,72 @@ impl<T: SensorPayload + Wire> Counted for Leg<T> {
     }
 }
 
-impl Legs<Leg<ImuSample>, Leg<LidarScan>, Leg<DepthImage>, Leg<SlamPose>> {
+impl Legs<Leg<ImuSample>, Leg<LidarScan>, Leg<DepthImage>, Leg<SlamPose>, Leg<VehicleStatus>> {
     fn pump(&mut self) {
-        self.imu.pump();
-        self.pose.pump();
-        self.scan.pump();
-        self.depth_forward.pump();
-        self.depth_down.pump();
-        self.depth_up.pump();
+        fn p<T: SensorPayload + Wire>(l: &mut Option<Leg<T>>) {
+            if let Some(l) = l {
+                l.pump();
+            }
+        }
+        p(&mut self.imu);
+        p(&mut self.pose);
+        p(&mut self.scan);
+        p(&mut self.depth_forward);
+        p(&mut self.depth_down);
+        p(&mut self.depth_up);
+        p(&mut self.status);
     }
 }
 
-/// Relays vehicle `system_id`'s streams from iceoryx2 onto `session` until `stop` is set;
-/// returns each stream's counts (in the order of [`STREAMS`]).
+/// Relays the streams `which` of vehicle `system_id` from iceoryx2 onto `session` until
+/// `stop` is set; returns each stream's counts (in the order of [`STREAMS`]).
 ///
 /// # Errors
 /// [`RelayError`] when a service, port or publisher cannot be made, or the wait fails.
 pub fn run(
     system_id: u8,
+    which: StreamSet,
     session: &zenoh::Session,
     stop: &AtomicBool,
 ) -> Result<Vec<StreamCounts>, RelayError> {
     let node = SensorNode::new(&format!("relay_out_v{system_id}"), system_id)?;
-    debug_assert_eq!(STREAMS[0], Stream::Imu);
+    let leg = |s: Stream| which.contains(s);
     let mut legs = Legs {
-        imu: Leg::new(&node, session, Stream::Imu)?,
-        scan: Leg::new(&node, session, Stream::Scan)?,
-        depth_forward: Leg::new(&node, session, Stream::DepthForward)?,
-        depth_down: Leg::new(&node, session, Stream::DepthDown)?,
-        depth_up: Leg::new(&node, session, Stream::DepthUp)?,
-        pose: Leg::new(&node, session, Stream::Pose)?,
+        imu: leg(Stream::Imu)
+            .then(|| Leg::new(&node, session, Stream::Imu))
+            .transpose()?,
+        scan: leg(Stream::Scan)
+            .then(|| Leg::new(&node, session, Stream::Scan))
+            .transpose()?,
+        depth_forward: leg(Stream::DepthForward)
+            .then(|| Leg::new(&node, session, Stream::DepthForward))
+            .transpose()?,
+        depth_down: leg(Stream::DepthDown)
+            .then(|| Leg::new(&node, session, Stream::DepthDown))
+            .transpose()?,
+        depth_up: leg(Stream::DepthUp)
+            .then(|| Leg::new(&node, session, Stream::DepthUp))
+            .transpose()?,
+        pose: leg(Stream::Pose)
+            .then(|| Leg::new(&node, session, Stream::Pose))
+            .transpose()?,
+        status: leg(Stream::Status)
+            .then(|| Leg::new(&node, session, Stream::Status))
+            .transpose()?,
     };
-    let wake = node.wake_listener(Stream::Imu)?;
+    // Woken by the fastest stream carried: the IMU's event, else the first one's.
+    let Some(first) = which.iter().next() else {
+        return Ok(Vec::new());
+    };
+    let (woken_by, every) = if leg(Stream::Imu) {
+        (Stream::Imu, WAKE_EVERY)
+    } else {
+        (first, WAKE_EVERY_SLOW)
+    };
+    debug_assert_eq!(STREAMS[0], Stream::Imu);
+    let wake = node.wake_listener(woken_by)?;
     while !stop.load(Ordering::Relaxed) {
-        wake.wait(WAKE_EVERY)?;
+        wake.wait(every)?;
         legs.pump();
     }
     Ok(legs.counts())

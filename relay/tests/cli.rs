@@ -37,6 +37,24 @@ fn bad_command_lines_are_refused_with_the_reason() {
         &["out", "--system-id", "0", "--listen", "tcp/127.0.0.1:1"],
         "system-id",
     );
+    refused(
+        &[
+            "in",
+            "--streams",
+            "imu,lidar",
+            "--connect",
+            "tcp/127.0.0.1:1",
+        ],
+        "stream \"lidar\"",
+    );
+    refused(
+        &["in", "--back", "imu", "--connect", "tcp/127.0.0.1:1"],
+        "cannot go both ways",
+    );
+    refused(
+        &["out", "--system-id", "1,255", "--listen", "tcp/127.0.0.1:1"],
+        "system-id",
+    );
     refused(&["sideways"], "unrecognized subcommand");
 }
 
