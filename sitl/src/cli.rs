@@ -75,9 +75,11 @@ pub struct SitlArgs {
     #[arg(long, value_name = "ADDR", default_value = "127.0.0.1")]
     pub host: std::net::IpAddr,
     /// Where the links send until they hear a peer, if not `--host`: the companion
-    /// computer's address (PX4's `mavlink start -t`).
-    #[arg(long, value_name = "ADDR")]
-    pub partner: Option<std::net::IpAddr>,
+    /// computer's address (PX4's `mavlink start -t`). With `--vehicles N`, one address per
+    /// vehicle, comma-separated (each vehicle's companion is its own host); the last one
+    /// serves the vehicles after it.
+    #[arg(long, value_name = "ADDR", value_delimiter = ',')]
+    pub partner: Vec<std::net::IpAddr>,
 }
 
 /// What the stand-in autopilot's estimate is.
@@ -119,7 +121,7 @@ pub fn run(args: SitlArgs) -> anyhow::Result<()> {
             "--follow runs at the autopilot's pace: --speed, --kill-sensors-at and --stall do not apply"
         );
         anyhow::ensure!(
-            args.partner.is_none() && args.host.is_loopback(),
+            args.partner.is_empty() && args.host.is_loopback(),
             "--follow binds no PX4 ports (the autopilot has them): --host and --partner do not apply"
         );
         return run_follow(world, url, &args);
@@ -165,7 +167,7 @@ pub fn run(args: SitlArgs) -> anyhow::Result<()> {
             team: positions.clone().map(|p| (p, k)),
             signing_key: signing_key.clone(),
             host: args.host,
-            partner: args.partner,
+            partner: args.partner.get(k).or(args.partner.last()).copied(),
         })
         .collect();
     let rt = tokio::runtime::Builder::new_current_thread()
@@ -185,7 +187,7 @@ pub fn run(args: SitlArgs) -> anyhow::Result<()> {
                 handle.system_id,
                 args.host,
                 p.onboard_listen,
-                args.partner.unwrap_or(args.host),
+                handle.partner,
                 p.onboard_remote,
                 p.gcs_listen,
                 p.gcs_remote

@@ -239,6 +239,8 @@ pub struct SitlHandle {
     pub ports: Ports,
     /// MAVLink system id of the vehicle.
     pub system_id: u8,
+    /// Where its links send until a peer is heard.
+    pub partner: IpAddr,
 }
 
 impl SitlHandle {
@@ -427,6 +429,7 @@ pub async fn start(world: World, options: SitlOptions) -> Result<SitlHandle, Sit
         thread: Some(thread),
         ports,
         system_id,
+        partner,
     })
 }
 
