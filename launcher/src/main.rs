@@ -42,6 +42,9 @@ enum Cmd {
     /// dispatcher, each vehicle seeing the others as moving obstacles; a vehicle fails
     /// mid-mission in every second episode. Prints priority-task and all-tasks success.
     TeamCopy(cmd::team_copy::Args),
+    /// A ground station's view of a fleet: every vehicle's status (`sar/vN/status`, over the
+    /// relay from other hosts) printed and served live to Foxglove (docs/hil_bench.md).
+    Watch(cmd::watch::Args),
     /// Compare a flight log's altitude with a SITL truth log (`sitl --truth-log`).
     AltitudeReport(cmd::altitude_report::Args),
 }
@@ -60,6 +63,7 @@ fn main() -> ExitCode {
         Cmd::Validate(args) => cmd::validate::run(args),
         Cmd::TeamCopy(args) => cmd::team_copy::run(args),
         Cmd::AltitudeReport(args) => cmd::altitude_report::run(args),
+        Cmd::Watch(args) => cmd::watch::run(args),
     };
     match outcome {
         Ok(true) => ExitCode::SUCCESS,

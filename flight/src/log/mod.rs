@@ -18,15 +18,17 @@
 //! expects; NED values are converted on the way out. `base_link` is forward-left-up.
 
 pub mod read;
+pub mod scene;
 pub mod schema;
+
+use scene::{map_scene, nwu, nwu_quat, plan_scene, pose_nwu, stamp, yaw_quat};
 
 use crate::estimator::AltitudeEstimate;
 use crate::mission::Waypoint;
 use crate::vocab::{Connected, Phase, SetpointSource};
 use foxglove::schemas::{
-    CameraCalibration, Color, CubePrimitive, FrameTransform, LaserScan, LinePrimitive, Log, Point3,
-    Pose, PoseInFrame, Quaternion, RawImage, SceneEntity, SceneUpdate, SpherePrimitive, Timestamp,
-    Vector3,
+    CameraCalibration, FrameTransform, LaserScan, Log, PoseInFrame, Quaternion, RawImage,
+    SceneUpdate,
 };
 use foxglove::{Channel, ChannelBuilder, Context, McapWriterHandle};
 use perception::samples::{DepthImage, ImuSample, LidarScan, SlamPose};
@@ -40,7 +42,7 @@ use std::sync::atomic::{AtomicU64, Ordering};
 use std::sync::mpsc::{sync_channel, Receiver, SyncSender, TrySendError};
 use std::sync::Arc;
 use std::time::{Duration, Instant};
-use world::{BoxKind, World};
+use world::World;
 
 /// Records the loop hands to the logger.
 #[derive(Debug, Clone)]
@@ -264,174 +266,6 @@ pub const TOPICS: [(&str, &str); 27] = [
 
 /// The metadata record that holds the flight's setup (JSON under key `json`).
 pub const SETUP_METADATA: &str = "flight_setup";
-
-fn stamp(t_ns: u64) -> Option<Timestamp> {
-    Some(Timestamp::new(
-        u32::try_from(t_ns / 1_000_000_000).unwrap_or(u32::MAX),
-        (t_ns % 1_000_000_000) as u32,
-    ))
-}
-
-/// NED position to the NWU `map` frame.
-fn nwu(p: [f32; 3]) -> Vector3 {
-    Vector3 {
-        x: f64::from(p[0]),
-        y: -f64::from(p[1]),
-        z: -f64::from(p[2]),
-    }
-}
-
-/// Heading about NED down (clockwise) to a quaternion about NWU up.
-fn yaw_quat(yaw_ned_rad: f32) -> Quaternion {
-    let h = -f64::from(yaw_ned_rad) / 2.0;
-    Quaternion {
-        x: 0.0,
-        y: 0.0,
-        z: h.sin(),
-        w: h.cos(),
-    }
-}
-
-/// An attitude NED-from-FRD (w, x, y, z) as NWU-from-FLU: both frames turn half a turn about
-/// their x axes, which flips the sign of y and z.
-fn nwu_quat(q: [f32; 4]) -> Quaternion {
-    Quaternion {
-        w: f64::from(q[0]),
-        x: f64::from(q[1]),
-        y: -f64::from(q[2]),
-        z: -f64::from(q[3]),
-    }
-}
-
-fn pose_nwu(p: [f32; 3], q: Quaternion) -> Option<Pose> {
-    Some(Pose {
-        position: Some(nwu(p)),
-        orientation: Some(q),
-    })
-}
-
-fn rgba(r: f64, g: f64, b: f64, a: f64) -> Option<Color> {
-    Some(Color { r, g, b, a })
-}
-
-fn map_scene(world: &World, t_ns: u64) -> SceneUpdate {
-    let cubes = world
-        .boxes
-        .iter()
-        .map(|b| {
-            let c = [
-                (b.min_m[0] + b.max_m[0]) / 2.0,
-                (b.min_m[1] + b.max_m[1]) / 2.0,
-                (b.min_m[2] + b.max_m[2]) / 2.0,
-            ];
-            let color = match b.kind {
-                BoxKind::Wall => rgba(0.6, 0.6, 0.65, 0.6),
-                BoxKind::Obstacle => rgba(0.9, 0.4, 0.2, 0.8),
-                BoxKind::Platform => rgba(0.3, 0.6, 0.9, 0.5),
-            };
-            // Boxes are stored north, east, up.
-            CubePrimitive {
-                pose: Some(Pose {
-                    position: Some(Vector3 {
-                        x: c[0],
-                        y: -c[1],
-                        z: c[2],
-                    }),
-                    orientation: Some(Quaternion {
-                        w: 1.0,
-                        ..Quaternion::default()
-                    }),
-                }),
-                size: Some(Vector3 {
-                    x: b.max_m[0] - b.min_m[0],
-                    y: b.max_m[1] - b.min_m[1],
-                    z: b.max_m[2] - b.min_m[2],
-                }),
-                color,
-            }
-        })
-        .collect();
-    let spheres = world
-        .goals
-        .iter()
-        .map(|g| SpherePrimitive {
-            pose: pose_nwu(
-                [
-                    g.pos_ned_m.x as f32,
-                    g.pos_ned_m.y as f32,
-                    g.pos_ned_m.z as f32,
-                ],
-                Quaternion {
-                    w: 1.0,
-                    ..Quaternion::default()
-                },
-            ),
-            size: Some(Vector3 {
-                x: 0.25,
-                y: 0.25,
-                z: 0.25,
-            }),
-            color: rgba(0.1, 0.9, 0.2, 1.0),
-        })
-        .collect();
-    let entity = |id: &str| SceneEntity {
-        timestamp: stamp(t_ns),
-        frame_id: "map".into(),
-        id: id.into(),
-        frame_locked: true,
-        ..SceneEntity::default()
-    };
-    SceneUpdate {
-        deletions: Vec::new(),
-        entities: vec![
-            SceneEntity {
-                cubes,
-                ..entity(&world.name)
-            },
-            SceneEntity {
-                spheres,
-                ..entity("goals")
-            },
-        ],
-    }
-}
-
-/// The planned waypoints as a line through them (`/mission/plan`).
-fn plan_scene(waypoints: &[Waypoint], t_ns: u64) -> SceneUpdate {
-    let points = waypoints
-        .iter()
-        .map(|w| Point3 {
-            x: f64::from(w.pos_ned_m[0]),
-            y: -f64::from(w.pos_ned_m[1]),
-            z: -f64::from(w.pos_ned_m[2]),
-        })
-        .collect();
-    SceneUpdate {
-        deletions: Vec::new(),
-        entities: vec![SceneEntity {
-            timestamp: stamp(t_ns),
-            frame_id: "map".into(),
-            id: "plan".into(),
-            frame_locked: true,
-            lines: vec![LinePrimitive {
-                r#type: 0,
-                pose: pose_nwu(
-                    [0.0; 3],
-                    Quaternion {
-                        w: 1.0,
-                        ..Quaternion::default()
-                    },
-                ),
-                thickness: 0.04,
-                scale_invariant: false,
-                points,
-                color: rgba(1.0, 0.85, 0.1, 0.9),
-                ..LinePrimitive::default()
-            }],
-            ..SceneEntity::default()
-        }],
-    }
-}
 
 fn depth_image(d: &DepthImage, frame: &str) -> (RawImage, CameraCalibration) {
     let px = d.pixels();

@@ -12,6 +12,7 @@ pub mod team_copy;
 pub mod train;
 pub mod train_gat;
 pub mod validate;
+pub mod watch;
 
 /// The learned guidance `guidance` names (`trained` or a manifest path); `None` for `apf`.
 pub fn learned_guidance(guidance: &str) -> anyhow::Result<Option<policy::net::PolicyGuidance>> {

@@ -14,7 +14,12 @@ use std::time::Duration;
 
 /// The relay binary, beside the launcher in the target directory.
 fn relay_bin() -> PathBuf {
-    let bin = flight_bin().with_file_name("relay");
+    workspace_bin("relay")
+}
+
+/// A binary of the workspace, beside the flight binary (`cargo test --workspace` builds it).
+fn workspace_bin(name: &str) -> PathBuf {
+    let bin = flight_bin().with_file_name(name);
     assert!(
         bin.is_file(),
         "{} is missing: cargo test --workspace builds it",
@@ -23,12 +28,16 @@ fn relay_bin() -> PathBuf {
     bin
 }
 
-/// Two hosts: network namespaces `<tag>d` (desk) and `<tag>v` (vehicle) on a veth pair,
-/// each with a persistent mount namespace whose `/dev/shm` and `/tmp/iceoryx2` are its own.
+/// Hosts on this machine: a hub (the desk, or the ground station) and leaves (vehicles), each
+/// a network namespace `<tag><host>` with a persistent mount namespace whose `/dev/shm` and
+/// `/tmp/iceoryx2` are its own, each leaf on a veth pair to the hub (its default route).
 struct Bench {
     tag: String,
     mnt: PathBuf,
-    /// The desk's and the vehicle's addresses on the veth.
+    hub: char,
+    /// Each leaf, its address and the hub's address on its veth.
+    leaves: Vec<(char, String, String)>,
+    /// The desk's and the (first) vehicle's addresses.
     desk: String,
     vehicle: String,
 }
@@ -49,15 +58,28 @@ fn sh(cmd: &str) -> Result<(), String> {
 }
 
 impl Bench {
-    /// Sets the two hosts up on subnet `10.77.<net>.0/24` (the test's own hosts: nothing
-    /// outside the namespaces has these addresses); Err says why it cannot here.
+    /// The desk `d` and the vehicle `v` on subnet `10.77.<net>.0/24` (the test's own hosts:
+    /// nothing outside the namespaces has these addresses); Err says why it cannot here.
     fn new(tag: &str, net: u8) -> Result<Self, String> {
+        Self::star(tag, 'd', &['v'], net)
+    }
+
+    /// Hub `hub` and leaves `leaves`, leaf `i` on subnet `10.77.<net + i>.0/24` (hub `.1`,
+    /// leaf `.2`); each leaf reaches the hub's every address through its veth.
+    fn star(tag: &str, hub: char, leaves: &[char], net: u8) -> Result<Self, String> {
         let mnt = PathBuf::from(format!("/run/sar-bench-{tag}-{}", std::process::id()));
+        let leaves: Vec<(char, String, String)> = leaves
+            .iter()
+            .zip(net..)
+            .map(|(&h, n)| (h, format!("10.77.{n}.2"), format!("10.77.{n}.1")))
+            .collect();
         let b = Self {
             tag: tag.into(),
             mnt,
-            desk: format!("10.77.{net}.1"),
-            vehicle: format!("10.77.{net}.2"),
+            hub,
+            desk: leaves[0].2.clone(),
+            vehicle: leaves[0].1.clone(),
+            leaves,
         };
         b.set_up().inspect_err(|_| b.tear_down())?;
         Ok(b)
@@ -67,44 +89,57 @@ impl Bench {
         format!("{}{host}", self.tag)
     }
 
+    fn hosts(&self) -> Vec<char> {
+        std::iter::once(self.hub)
+            .chain(self.leaves.iter().map(|l| l.0))
+            .collect()
+    }
+
     fn set_up(&self) -> Result<(), String> {
-        let (d, v) = (self.ns('d'), self.ns('v'));
         let m = self.mnt.display();
-        // A private mount point holds the two mount namespaces open.
+        let hosts = self.hosts();
+        // A private mount point holds the mount namespaces open.
+        let files: Vec<String> = hosts.iter().map(|h| format!("{m}/{h}")).collect();
         sh(&format!(
-            "mkdir -p {m} && mount --bind {m} {m} && mount --make-private {m} && touch {m}/d {m}/v"
+            "mkdir -p {m} && mount --bind {m} {m} && mount --make-private {m} && touch {}",
+            files.join(" ")
         ))?;
-        for host in ['d', 'v'] {
+        for host in &hosts {
             sh(&format!(
                 "unshare --mount={m}/{host} --propagation private sh -c \
                  'mount -t tmpfs tmpfs /dev/shm && mkdir -p /tmp/iceoryx2 && mount -t tmpfs tmpfs /tmp/iceoryx2'"
             ))?;
         }
-        // A run that was killed may have left these (the names are this test's own).
-        let _ = sh(&format!(
-            "ip netns del {d} 2>/dev/null; ip netns del {v} 2>/dev/null; true"
-        ));
-        sh(&format!(
-            "ip netns add {d} && ip netns add {v} && \
-             ip link add {d}0 type veth peer name {v}0 && \
-             ip link set {d}0 netns {d} && ip link set {v}0 netns {v} && \
-             ip -n {d} addr add {}/24 dev {d}0 && ip -n {v} addr add {}/24 dev {v}0 && \
-             ip -n {d} link set {d}0 up && ip -n {v} link set {v}0 up && \
-             ip -n {d} link set lo up && ip -n {v} link set lo up",
-            self.desk, self.vehicle
-        ))
+        for host in &hosts {
+            let ns = self.ns(*host);
+            // A run that was killed may have left it (the names are this test's own).
+            let _ = sh(&format!("ip netns del {ns} 2>/dev/null; true"));
+            sh(&format!("ip netns add {ns} && ip -n {ns} link set lo up"))?;
+        }
+        let g = self.ns(self.hub);
+        for (leaf, addr, hub_addr) in &self.leaves {
+            let v = self.ns(*leaf);
+            sh(&format!(
+                "ip link add {g}{leaf} type veth peer name {v}0 && \
+                 ip link set {g}{leaf} netns {g} && ip link set {v}0 netns {v} && \
+                 ip -n {g} addr add {hub_addr}/24 dev {g}{leaf} && ip -n {v} addr add {addr}/24 dev {v}0 && \
+                 ip -n {g} link set {g}{leaf} up && ip -n {v} link set {v}0 up && \
+                 ip -n {v} route add default via {hub_addr}"
+            ))?;
+        }
+        Ok(())
     }
 
     fn tear_down(&self) {
         let m = self.mnt.display();
-        let _ = sh(&format!(
-            "ip netns del {} ; ip netns del {} ; umount {m}/d ; umount {m}/v ; umount {m} ; rm -rf {m}",
-            self.ns('d'),
-            self.ns('v')
-        ));
+        let mut cmd = String::new();
+        for host in self.hosts() {
+            cmd += &format!("ip netns del {} ; umount {m}/{host} ; ", self.ns(host));
+        }
+        let _ = sh(&format!("{cmd}umount {m} ; rm -rf {m}"));
     }
 
-    /// `program args` on `host` ('d' or 'v'): in its network and mount namespaces.
+    /// `program args` on `host`: in its network and mount namespaces.
     fn command(&self, host: char, program: &Path) -> Command {
         let mut c = Command::new("nsenter");
         c.arg(format!("--net=/run/netns/{}", self.ns(host)))
@@ -123,7 +158,11 @@ impl Drop for Bench {
 
 /// A bench, or the reason it cannot be built here (printed, so a skip is never silent).
 fn bench_or_skip(tag: &str, net: u8) -> Option<Bench> {
-    match Bench::new(tag, net) {
+    or_skip(Bench::new(tag, net))
+}
+
+fn or_skip(b: Result<Bench, String>) -> Option<Bench> {
+    match b {
         Ok(b) => Some(b),
         Err(why) => {
             eprintln!(
@@ -136,16 +175,26 @@ fn bench_or_skip(tag: &str, net: u8) -> Option<Bench> {
 
 /// The bundled flight config with the MAVLink link on the vehicle's veth address.
 fn vehicle_config(dir: &Path, vehicle: &str) -> PathBuf {
+    vehicle_config_of(dir, vehicle, 1)
+}
+
+/// ... for system id `id` (PX4 instance `id - 1`: its port is 14540 + `id - 1`).
+fn vehicle_config_of(dir: &Path, vehicle: &str, id: u8) -> PathBuf {
     let text = std::fs::read_to_string(
         Path::new(env!("CARGO_MANIFEST_DIR")).join("../flight/config/default.toml"),
     )
     .expect("bundled config");
-    let line = "mavlink_url = \"udpin:127.0.0.1:14540\"";
-    assert!(text.contains(line), "the bundled config's link moved");
-    let p = dir.join("vehicle.toml");
+    let (line, id_line) = ("mavlink_url = \"udpin:127.0.0.1:14540\"", "system_id = 1\n");
+    assert!(
+        text.contains(line) && text.contains(id_line),
+        "the bundled config's link moved"
+    );
+    let p = dir.join(format!("vehicle{id}.toml"));
+    let port = 14540 + u16::from(id) - 1;
     std::fs::write(
         &p,
-        text.replace(line, &format!("mavlink_url = \"udpin:{vehicle}:14540\"")),
+        text.replace(line, &format!("mavlink_url = \"udpin:{vehicle}:{port}\""))
+            .replace(id_line, &format!("system_id = {id}\n")),
     )
     .expect("write config");
     p
@@ -507,4 +556,204 @@ fn the_default_mission_over_an_impaired_link_stays_safe() {
         link["down_lost"].as_u64().unwrap_or(0) > 0,
         "the link held some chunks back: {link}"
     );
+}
+
+/// Issue 29, item 4: a ground station that sees the fleet. Three hosts: the ground (the SITL
+/// of both vehicles, the allocation server, the relay and `sar watch`) and two vehicles (each
+/// its relay and its flight process). The sensors go out to each vehicle and each vehicle's
+/// status comes back over the same relay; the team mission is flown, and the ground's view,
+/// read by a Foxglove WebSocket client, showed both vehicles throughout.
+#[test]
+fn the_ground_station_sees_both_vehicles_of_a_team_mission_over_the_relay() {
+    let Some(b) = or_skip(Bench::star("sarhf", 'g', &['a', 'b'], 4)) else {
+        return;
+    };
+    let dir = temp_dir("hil-bench-fleet");
+    let key = key_file(&dir);
+    let map = Path::new(env!("CARGO_MANIFEST_DIR")).join("../world/maps/team_arena.toml");
+    let ground = b.desk.clone();
+    let vehicles: Vec<(char, u8, String)> = b
+        .leaves
+        .iter()
+        .zip([61u8, 62])
+        .map(|((h, addr, _), id)| (*h, id, addr.clone()))
+        .collect();
+    let partners: Vec<&str> = vehicles.iter().map(|v| v.2.as_str()).collect();
+    let log = |name: &str| std::fs::File::create(dir.join(name)).expect("log");
+    let sitl = b
+        .command('g', Path::new(SAR))
+        .args(["sitl", "--instance", "60", "--vehicles", "2", "--map"])
+        .arg(&map)
+        .args(["--host", &ground, "--partner", &partners.join(",")])
+        .stdout(Stdio::null())
+        .stderr(Stdio::piped())
+        .spawn()
+        .expect("sitl");
+    let relay_ground = b
+        .command('g', &relay_bin())
+        .args(["out", "--system-id", "61,62", "--back", "status"])
+        .args(["--listen", &format!("tcp/{ground}:7447"), "--key"])
+        .arg(&key)
+        .arg("--stats-json")
+        .arg(dir.join("relay_ground.json"))
+        .stdout(log("relay_ground.txt"))
+        .stderr(log("relay_ground.err"))
+        .spawn()
+        .expect("relay on the ground");
+    let server = b
+        .command('g', &workspace_bin("team"))
+        .args(["server", "--vehicles", "61,62", "--sync-landing", "--map"])
+        .arg(&map)
+        .args(["--listen", &format!("{ground}:14700")])
+        .stdout(Stdio::null())
+        .stderr(log("server.err"))
+        .spawn()
+        .expect("team server");
+    let watch = b
+        .command('g', Path::new(SAR))
+        .args([
+            "watch",
+            "--vehicles",
+            "61,62",
+            "--live",
+            "127.0.0.1:8771",
+            "--map",
+        ])
+        .arg(&map)
+        .arg("--summary-json")
+        .arg(dir.join("watch.json"))
+        .stdout(Stdio::null())
+        .stderr(log("watch.err"))
+        .spawn()
+        .expect("sar watch");
+    let live = b
+        .command('g', Path::new(&python()))
+        .arg(script("live_client.py"))
+        .args(["ws://127.0.0.1:8771", "--topics", "/fleet/v61/pose"])
+        .args([
+            "/fleet/v62/pose",
+            "/fleet",
+            "--count",
+            "50",
+            "--timeout",
+            "250",
+        ])
+        .stdout(Stdio::piped())
+        .stderr(Stdio::piped())
+        .spawn()
+        .expect("live client");
+    let mut flights = Vec::new();
+    let mut relays = Vec::new();
+    for (host, id, addr) in &vehicles {
+        relays.push(
+            b.command(*host, &relay_bin())
+                .args(["in", "--system-id", &id.to_string(), "--back", "status"])
+                .args(["--connect", &format!("tcp/{ground}:7447"), "--key"])
+                .arg(&key)
+                .arg("--stats-json")
+                .arg(dir.join(format!("relay_v{id}.json")))
+                .stdout(log(&format!("relay_v{id}.txt")))
+                .stderr(Stdio::piped())
+                .spawn()
+                .expect("relay on a vehicle"),
+        );
+        let config = vehicle_config_of(&dir, addr, *id);
+        flights.push(
+            b.command(*host, &flight_bin())
+                .arg("run")
+                .arg("--config")
+                .arg(&config)
+                .arg("--map")
+                .arg(&map)
+                .args(["--team-server", &format!("{ground}:14700"), "--log-dir"])
+                .arg(dir.join(format!("v{id}")))
+                .arg("--summary-json")
+                .arg(dir.join(format!("v{id}.json")))
+                .stdout(Stdio::piped())
+                .stderr(log(&format!("v{id}.err")))
+                .spawn()
+                .expect("flight"),
+        );
+    }
+    let outs: Vec<Output> = flights
+        .into_iter()
+        .map(|f| wait_with_deadline(f, Duration::from_secs(400)))
+        .collect();
+    let server = wait_with_deadline(server, Duration::from_secs(30));
+    let live = wait_with_deadline(live, Duration::from_secs(30));
+    let watch = stop(watch);
+    for r in relays {
+        let _ = stop(r);
+    }
+    let _ = stop(relay_ground);
+    let sitl = stop(sitl);
+    let sitl_err = String::from_utf8_lossy(&sitl.stderr);
+    let read = |name: &str| std::fs::read_to_string(dir.join(name)).unwrap_or_default();
+    for (out, (_, id, _)) in outs.iter().zip(&vehicles) {
+        assert!(
+            out.status.success(),
+            "vehicle {id} ({}):\n{}\n{}\nserver: {}\nsitl: {sitl_err}",
+            out.status,
+            String::from_utf8_lossy(&out.stdout),
+            read(&format!("v{id}.err")),
+            read("server.err"),
+        );
+        let s = crate::common::summary(&dir.join(format!("v{id}.json")));
+        assert_eq!(s["collisions"], 0, "{s}");
+        assert_eq!(s["landed_disarmed"], true, "{s}");
+    }
+    assert!(server.status.success(), "server: {}", read("server.err"));
+    assert_eq!(sitl_err.matches(", 0 crash(es)").count(), 2, "{sitl_err}");
+
+    // What the ground saw, by its own account: both vehicles, all the way.
+    assert!(watch.status.success(), "sar watch: {}", read("watch.err"));
+    let seen: serde_json::Value = serde_json::from_str(&read("watch.json")).expect("watch summary");
+    let fleet = seen["vehicles"].as_array().expect("vehicles");
+    assert_eq!(fleet.len(), 2, "{seen}");
+    for v in fleet {
+        assert!(v["received"].as_u64().unwrap_or(0) > 300, "{v}");
+        assert_eq!(v["rejected"], 0, "{v}");
+        let phases: Vec<&str> = v["phases"]
+            .as_array()
+            .map(|p| p.iter().filter_map(|x| x.as_str()).collect())
+            .unwrap_or_default();
+        assert!(phases.contains(&"guiding"), "{v}");
+        assert!(
+            v["legs"].as_array().is_some_and(|l| !l.is_empty()),
+            "legs from the server: {v}"
+        );
+        assert!(v["distance_m"].as_f64().unwrap_or(0.0) > 5.0, "{v}");
+        // The last status: low over the floor, about to land or landed.
+        let z = v["last"]["pos_ned_m"][2].as_f64().unwrap_or(-9.0);
+        assert!(z > -0.8, "ended near the floor: {v}");
+    }
+    // ... and by an independent client of its live view (Foxglove's WebSocket protocol).
+    let live_out = String::from_utf8_lossy(&live.stdout);
+    assert!(
+        live.status.success(),
+        "live client: {live_out}\n{}",
+        String::from_utf8_lossy(&live.stderr)
+    );
+    let report = json_line(&live_out, "live client");
+    for t in ["/fleet/v61/pose", "/fleet/v62/pose"] {
+        assert_eq!(
+            report["first"][t]["type"], "foxglove.PoseInFrame",
+            "{report}"
+        );
+    }
+    assert_eq!(report["first"]["/fleet"]["type"], "foxglove.SceneUpdate");
+    // The relays: each vehicle's status crossed to the ground, nothing refused.
+    let ground_stats = relay_stats(&dir, "ground");
+    let statuses: Vec<&serde_json::Value> = ground_stats["streams"]
+        .as_array()
+        .expect("streams")
+        .iter()
+        .filter(|s| s["stream"] == "status")
+        .collect();
+    assert_eq!(statuses.len(), 2, "{ground_stats}");
+    for st in statuses {
+        assert_eq!(st["direction"], "in", "{st}");
+        assert_eq!(st["refused"], 0, "{st}");
+        assert!(st["forwarded"].as_u64().unwrap_or(0) > 300, "{st}");
+    }
 }
