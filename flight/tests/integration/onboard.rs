@@ -56,8 +56,11 @@ fn the_onboard_binary_links_no_simulator_trainer_plotting_or_team_ground_crate()
             "sitl" | "train" | "launcher" | "png" | "indicatif" | "tokenizers" | "plots"
         // The team layer's ground side: allocators, the exact solver, the GAT, the server.
                 | "team"
-        // The network relay is its own process (issue 29).
+        // The network relay is its own process (issue 29), and so is the ROS 2 bridge with
+        // its DDS (issue 28).
                 | "relay"
+                | "ros2_bridge"
+                | "rustdds"
         ) || n.starts_with("candle")
             || n.starts_with("zenoh")
             || n.starts_with("plotters")
