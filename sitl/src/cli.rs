@@ -74,6 +74,11 @@ pub struct SitlArgs {
     /// address on the link to the companion computer).
     #[arg(long, value_name = "ADDR", default_value = "127.0.0.1")]
     pub host: std::net::IpAddr,
+    /// Publish the sensors as vehicle N's services (`sar/vN/...`) instead of the vehicle's
+    /// own (with `--vehicles`, N, N + 1, ...): a driver in between republishes them (the ROS 2
+    /// bridge's bench, README "Real sensors").
+    #[arg(long, value_name = "N", value_parser = clap::value_parser!(u8).range(1..=254))]
+    pub sensor_id: Option<u8>,
     /// Where the links send until they hear a peer, if not `--host`: the companion
     /// computer's address (PX4's `mavlink start -t`). With `--vehicles N`, one address per
     /// vehicle, comma-separated (each vehicle's companion is its own host); the last one
@@ -168,6 +173,7 @@ pub fn run(args: SitlArgs) -> anyhow::Result<()> {
             signing_key: signing_key.clone(),
             host: args.host,
             partner: args.partner.get(k).or(args.partner.last()).copied(),
+            sensor_id: args.sensor_id.map(|n| n.saturating_add(k as u8)),
         })
         .collect();
     let rt = tokio::runtime::Builder::new_current_thread()

@@ -66,6 +66,10 @@ pub struct SitlOptions {
     pub speed: f64,
     /// Simulated sensors published over iceoryx2 (`None`: MAVLink only).
     pub sensors: Option<SensorConfig>,
+    /// Publish the sensors as this vehicle's services (`sar/vN/...`) instead of its own
+    /// system id's: a driver between the SITL and the flight process (the ROS 2 bridge's
+    /// bench) republishes them under the vehicle's.
+    pub sensor_id: Option<u8>,
     /// Fault injection: sensor publishers killed (and restarted), streams stalled.
     pub sensor_faults: crate::faults::SensorFaults,
     /// Several vehicles in one world: the shared positions and this vehicle's slot.
@@ -131,6 +135,7 @@ impl Default for SitlOptions {
             sim: SimConfig::px4_sih_estimate(1),
             host: IpAddr::V4(Ipv4Addr::LOCALHOST),
             partner: None,
+            sensor_id: None,
             speed: 1.0,
             sensors: None,
             sensor_faults: Default::default(),
@@ -352,6 +357,7 @@ pub async fn start(world: World, options: SitlOptions) -> Result<SitlHandle, Sit
     let sim = Sim::new(world, options.sim.clone())?;
     let ports = Ports::for_instance(options.instance);
     let system_id = options.instance.saturating_add(1);
+    let sensor_id = options.sensor_id.unwrap_or(system_id);
     let onboard = bind(options.host, ports.onboard_listen)?;
     let gcs = bind(options.host, ports.gcs_listen)?;
     let display = bind(options.host, ports.display_listen)?;
@@ -380,10 +386,11 @@ pub async fn start(world: World, options: SitlOptions) -> Result<SitlHandle, Sit
             rt.block_on(async move {
                 // Sensors live on this thread: iceoryx2 ports stay where they were made.
                 let sensors = match options.sensors {
-                    Some(cfg) => match IceoryxSink::new(system_id) {
+                    Some(cfg) => match IceoryxSink::new(sensor_id) {
                         Ok(sink) => Some((
                             SensorSuite::new(cfg, perception::time::monotonic_now_ns()),
                             Some(sink),
+                            sensor_id,
                         )),
                         Err(e) => {
                             let _ = ready_tx.send(Err(SitlError::from(e)));
@@ -467,7 +474,7 @@ async fn recv_any(
 /// What a run may add to the bare vehicle: sensors (the publishers None while killed), their
 /// faults, a team slot.
 type Extras = (
-    Option<(SensorSuite, Option<IceoryxSink>)>,
+    Option<(SensorSuite, Option<IceoryxSink>, u8)>,
     crate::faults::SensorFaults,
     Option<(Arc<TeamPositions>, usize)>,
 );
@@ -513,14 +520,14 @@ async fn run_loop(
                 while sim.now_s() + dt <= target_s && budget > 0 {
                     sim.step();
                     budget -= 1;
-                    if let Some((suite, sink)) = &mut sensors {
+                    if let Some((suite, sink, sensor_id)) = &mut sensors {
                         let now_s = sim.now_s();
                         if !faults.publishers_alive(now_s) {
                             // Dropping the publishers and the node is what a crashed driver
                             // does; the suite runs on, so a restarted one carries on in time.
                             *sink = None;
                         } else if sink.is_none() && now_s >= next_restart_s {
-                            match IceoryxSink::new(endpoint.system_id()) {
+                            match IceoryxSink::new(*sensor_id) {
                                 Ok(s) => *sink = Some(s),
                                 // Try again in a second, as a supervised driver would.
                                 Err(_) => next_restart_s = now_s + 1.0,
@@ -550,7 +557,7 @@ async fn run_loop(
                             closest_mate_m = Some(closest_mate_m.map_or(d, |c: f64| c.min(d)));
                         }
                     }
-                    let suite = sensors.as_ref().map(|(suite, _)| suite);
+                    let suite = sensors.as_ref().map(|(suite, _, _)| suite);
                     let mut truth = truth_of(&sim, &endpoint, suite);
                     truth.min_teammate_distance_m = closest_mate_m;
                     let _ = truth_tx.send(truth);
