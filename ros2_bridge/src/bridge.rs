@@ -101,6 +101,8 @@ pub struct Counts {
     pub clock_offset_ns: Option<i64>,
     /// Statuses sent out as ROS 2 topics.
     pub state_out: u64,
+    /// Sensor samples sent out as ROS 2 messages (`[sensors_out]`).
+    pub sensors_out: u64,
 }
 
 fn qos(r: Reliability) -> QosPolicies {
@@ -147,8 +149,9 @@ fn writer<T: RosMessage>(
     dp: &DomainParticipant,
     publ: &rustdds::Publisher,
     name: &str,
+    r: Reliability,
 ) -> Result<Writer<T>, BridgeError> {
-    let q = qos(Reliability::Reliable);
+    let q = qos(r);
     publ.create_datawriter_no_key_cdr::<T>(&topic::<T>(dp, name, &q)?, Some(q))
         .map_err(dds(name))
 }
@@ -196,6 +199,107 @@ struct StateOut {
     child_frame_id: String,
     map: MapFrame,
     system_id: u8,
+}
+
+/// Our sensors out as ROS 2 topics.
+struct SensorsOut {
+    _node: SensorNode,
+    clock: crate::out::RosClock,
+    map: MapFrame,
+    imu: (SensorSubscriber<ImuSample>, Writer<msg::Imu>),
+    scan: (SensorSubscriber<LidarScan>, Writer<msg::LaserScan>),
+    fwd: (
+        SensorSubscriber<DepthImage>,
+        Writer<msg::Image>,
+        Writer<msg::CameraInfo>,
+    ),
+    down: (
+        SensorSubscriber<DepthImage>,
+        Writer<msg::Image>,
+        Writer<msg::CameraInfo>,
+    ),
+    pose: (SensorSubscriber<SlamPose>, Writer<msg::PoseStamped>),
+}
+
+impl SensorsOut {
+    fn open(dp: &DomainParticipant, o: &crate::config::SensorsOut) -> Result<Self, BridgeError> {
+        let node = SensorNode::new(&format!("ros2-bridge-out-v{}", o.system_id), o.system_id)?;
+        // Sensor data as ROS 2 drivers send it: best effort.
+        let publ = dp
+            .create_publisher(&qos(Reliability::BestEffort))
+            .map_err(dds("publisher"))?;
+        let w = |t: &str| format!("{}/{t}", o.prefix.trim_end_matches('/'));
+        const BE: Reliability = Reliability::BestEffort;
+        Ok(Self {
+            clock: crate::out::RosClock::now(),
+            map: o.map_frame,
+            imu: (
+                node.subscriber(Stream::Imu)?,
+                writer(dp, &publ, &w("imu"), BE)?,
+            ),
+            scan: (
+                node.subscriber(Stream::Scan)?,
+                writer(dp, &publ, &w("scan"), BE)?,
+            ),
+            fwd: (
+                node.subscriber(Stream::DepthForward)?,
+                writer(dp, &publ, &w("camera/depth/image_rect_raw"), BE)?,
+                writer(dp, &publ, &w("camera/depth/camera_info"), BE)?,
+            ),
+            down: (
+                node.subscriber(Stream::DepthDown)?,
+                writer(dp, &publ, &w("down/depth/image_rect_raw"), BE)?,
+                writer(dp, &publ, &w("down/depth/camera_info"), BE)?,
+            ),
+            pose: (
+                node.subscriber(Stream::Pose)?,
+                writer(dp, &publ, &w("pose"), BE)?,
+            ),
+            _node: node,
+        })
+    }
+
+    /// Sends every waiting sample; how many.
+    fn pump(&mut self) -> u64 {
+        let mut n = 0;
+        let c = self.clock;
+        while let Some(s) = self.imu.0.receive() {
+            n += u64::from(self.imu.1.write(crate::out::imu(&s, &c), None).is_ok());
+        }
+        while let Some(s) = self.scan.0.receive() {
+            n += u64::from(self.scan.1.write(crate::out::scan(&s, &c), None).is_ok());
+        }
+        for (sub, img, info, frame) in [
+            (
+                &mut self.fwd.0,
+                &self.fwd.1,
+                &self.fwd.2,
+                "camera_depth_optical_frame",
+            ),
+            (
+                &mut self.down.0,
+                &self.down.1,
+                &self.down.2,
+                "down_depth_optical_frame",
+            ),
+        ] {
+            while let Some(d) = sub.receive() {
+                let (m, i) = crate::out::depth(&d, &c, frame);
+                // The info first: a reader takes it for the image after it.
+                let _ = info.write(i, None);
+                n += u64::from(img.write(m, None).is_ok());
+            }
+        }
+        while let Some(p) = self.pose.0.receive() {
+            n += u64::from(
+                self.pose
+                    .1
+                    .write(crate::out::pose(&p, &c, self.map), None)
+                    .is_ok(),
+            );
+        }
+        n
+    }
 }
 
 /// Runs the bridge until `stop` is set; returns the counts.
@@ -284,9 +388,9 @@ pub fn run(config: &Config, stop: &AtomicBool) -> Result<Counts, BridgeError> {
                 .map_err(dds("publisher"))?;
             Some(StateOut {
                 status: node.subscriber(Stream::Status)?,
-                odometry: writer(&dp, &publ, &s.odometry)?,
-                setpoint: writer(&dp, &publ, &s.setpoint)?,
-                diagnostics: writer(&dp, &publ, &s.status)?,
+                odometry: writer(&dp, &publ, &s.odometry, Reliability::Reliable)?,
+                setpoint: writer(&dp, &publ, &s.setpoint, Reliability::Reliable)?,
+                diagnostics: writer(&dp, &publ, &s.status, Reliability::Reliable)?,
                 frame_id: s.frame_id.clone(),
                 child_frame_id: s.child_frame_id.clone(),
                 map: config.pose.as_ref().map_or(MapFrame::Enu, |p| p.map_frame),
@@ -296,8 +400,19 @@ pub fn run(config: &Config, stop: &AtomicBool) -> Result<Counts, BridgeError> {
         None => None,
     };
 
+    let mut sensors_out = config
+        .sensors_out
+        .as_ref()
+        .map(|o| SensorsOut::open(&dp, o))
+        .transpose()?;
+
     while !stop.load(Ordering::Relaxed) {
         let mut busy = false;
+        if let Some(o) = &mut sensors_out {
+            let n = o.pump();
+            counts.sensors_out += n;
+            busy |= n > 0;
+        }
         if let Some((r, mount, out, order)) = &mut imu {
             let c = counts.streams.entry("imu").or_default();
             busy |= drain(r, c, |m, at, c| {

@@ -126,6 +126,25 @@ pub struct StateTopics {
     pub child_frame_id: String,
 }
 
+/// Our sensor services out as ROS 2 topics (a simulator standing in for ROS 2 drivers).
+#[derive(Debug, Clone, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct SensorsOut {
+    /// Whose services are read (`sar/vN/...`): the SITL's `--sensor-id`.
+    pub system_id: u8,
+    /// Topic prefix: `/sim` publishes `/sim/imu`, `/sim/scan`, `/sim/camera/depth/...`,
+    /// `/sim/down/depth/...`, `/sim/pose`.
+    #[serde(default = "default_prefix")]
+    pub prefix: String,
+    /// The pose's map frame.
+    #[serde(default)]
+    pub map_frame: MapFrame,
+}
+
+fn default_prefix() -> String {
+    "/sim".into()
+}
+
 fn default_odometry() -> String {
     "/sar/odometry".into()
 }
@@ -157,6 +176,7 @@ struct Raw {
     depth_down: Option<CameraTopics>,
     pose: Option<PoseTopic>,
     state: Option<StateTopics>,
+    sensors_out: Option<SensorsOut>,
 }
 
 /// The bridge's configuration, checked.
@@ -180,6 +200,8 @@ pub struct Config {
     pub pose: Option<PoseTopic>,
     /// State out (None: not published).
     pub state: Option<StateTopics>,
+    /// Sensors out (None: none).
+    pub sensors_out: Option<SensorsOut>,
 }
 
 impl Config {
@@ -257,6 +279,20 @@ impl Config {
                 names.push(t);
             }
         }
+        if let Some(o) = &raw.sensors_out {
+            if o.system_id == 0 || o.system_id == raw.system_id {
+                return Err(ConfigError::Value {
+                    field: "sensors_out.system_id",
+                    why: "must be another vehicle's than system_id (the bridge would read what it writes)".into(),
+                });
+            }
+            if !topic_ok(&o.prefix) {
+                return Err(ConfigError::Value {
+                    field: "sensors_out.prefix",
+                    why: format!("{:?} is not a ROS 2 topic name", o.prefix),
+                });
+            }
+        }
         let mut sorted = names.clone();
         sorted.sort_unstable();
         if let Some(w) = sorted.windows(2).find(|w| w[0] == w[1]) {
@@ -289,6 +325,7 @@ impl Config {
             depth_down: raw.depth_down,
             pose: raw.pose,
             state: raw.state,
+            sensors_out: raw.sensors_out,
         })
     }
 }

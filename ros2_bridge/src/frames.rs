@@ -119,6 +119,16 @@ pub fn heading_map(m: MapFrame, yaw_ned_rad: f32) -> [f64; 4] {
     [q.i, q.j, q.k, q.w]
 }
 
+/// Ours to ROS's: an attitude (body FRD to NED, w, x, y, z) as the map-frame quaternion of
+/// the body's FLU frame (x, y, z, w).
+pub fn attitude_map_from_flu(m: MapFrame, q_ned_from_frd: [f32; 4]) -> [f64; 4] {
+    let [w, x, y, z] = q_ned_from_frd.map(f64::from);
+    let q = UnitQuaternion::from_quaternion(nalgebra::Quaternion::new(w, x, y, z));
+    let r = ned_from_map(m).inverse() * q.to_rotation_matrix() * frd_from_flu();
+    let q = UnitQuaternion::from_rotation_matrix(&r);
+    [q.i, q.j, q.k, q.w]
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -204,6 +214,11 @@ mod tests {
             let p = [1.5f32, -2.0, -1.2];
             let back = position_ned(m, position_map(m, p));
             assert!(close(&back, &p), "{m:?}");
+            let att = [0.9f32, 0.1, -0.2, 0.37];
+            let n = att.iter().map(|v| v * v).sum::<f32>().sqrt();
+            let att = att.map(|v| v / n);
+            let back = attitude_ned_from_frd(m, attitude_map_from_flu(m, att)).expect("unit");
+            assert!(close(&back, &att), "{m:?}: {back:?} {att:?}");
             let q = heading_map(m, 0.7);
             let a = attitude_ned_from_frd(m, q).expect("unit");
             let yaw =

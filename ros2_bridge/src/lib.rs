@@ -7,7 +7,9 @@
 //! - [`clock`]: ROS stamps onto CLOCK_MONOTONIC, stamps that jump or run back refused;
 //! - [`convert`]: messages to samples (units, encodings, sizes), or the reason not;
 //! - [`config`]: topics, QoS, mountings, the map's frame, the state topics;
-//! - [`bridge`]: the thread that reads DDS, publishes iceoryx2, and sends the state out.
+//! - [`out`]: our samples as ROS 2 messages, for a simulator that stands in for the drivers;
+//! - [`bridge`]: the thread that reads DDS, publishes iceoryx2, and sends the state (and,
+//!   with `[sensors_out]`, a simulator's sensors) out.
 //!
 //! DDS/RTPS is RustDDS's (pure Rust, ROS 2's default wire protocol, no ROS installation);
 //! the messages are typed here with serde rather than through `ros2-client`, whose node and
@@ -19,3 +21,4 @@ pub mod config;
 pub mod convert;
 pub mod frames;
 pub mod msg;
+pub mod out;

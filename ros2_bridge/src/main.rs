@@ -71,6 +71,12 @@ fn main() -> anyhow::Result<()> {
             q(&c.age_us)
         );
     }
+    if counts.sensors_out > 0 || counts.state_out > 0 {
+        println!(
+            "out: {} sensor samples, {} statuses",
+            counts.sensors_out, counts.state_out
+        );
+    }
     if let Some(o) = counts.clock_offset_ns {
         println!("clock: monotonic - ROS time = {:.6} s", o as f64 / 1e9);
     }

@@ -5,12 +5,18 @@ names on the wire (`rt/` topics, `pkg::msg::dds_::Name_` types, CDR as rmw_cyclo
 it, XCDR1), and a reader of the vehicle's state topics.
 
 Usage: ros2_peer.py --domain D [--seconds S] [--rate HZ] [--bad]
+       ros2_peer.py --domain D --relay PREFIX [--seconds S]
 Publishes for S seconds at HZ: /imu, /scan, /camera/depth/image_rect_raw (848 x 480 16UC1)
 with /camera/depth/camera_info, /down/depth/image_rect_raw (32FC1 metres) with its info,
 /pose (PoseWithCovarianceStamped, ENU). With --bad, one message of each bad kind half-way
 (wrong encoding, sizes that disagree, an image far too large, a NaN pose, a scan without
 beams, a stamp from the past). Reads /sar/odometry, /sar/setpoint and /diagnostics. Prints one
 JSON line: what it sent, what it read.
+
+With --relay PREFIX it is the node in the middle of a flight through ROS 2: it decodes every
+message of PREFIX/imu, PREFIX/scan, PREFIX/camera/depth/{image_rect_raw,camera_info},
+PREFIX/down/depth/{...} and PREFIX/pose (PoseStamped) and publishes it again, unchanged, under
+the driver-style name without the prefix, until SIGTERM or S seconds; then prints the counts.
 """
 
 import argparse
@@ -200,12 +206,46 @@ def info(w, h, frame):
                       k=[f, 0, w / 2, 0, f, h / 2, 0, 0, 1], p=[f, 0, w / 2, 0, 0, f, h / 2, 0, 0, 0, 1, 0])
 
 
+@dataclass
+class PoseStamped(IdlStruct, typename="geometry_msgs::msg::dds_::PoseStamped_"):
+    header: Header = field(default_factory=Header)
+    pose: Pose = field(default_factory=Pose)
+
+
+def relay(dp, prefix, seconds, qos):
+    import signal
+    stop = []
+    signal.signal(signal.SIGTERM, lambda *_: stop.append(1))
+    names = [("imu", Imu), ("scan", LaserScan), ("camera/depth/camera_info", CameraInfo),
+             ("camera/depth/image_rect_raw", Image), ("down/depth/camera_info", CameraInfo),
+             ("down/depth/image_rect_raw", Image), ("pose", PoseStamped)]
+    legs = []
+    for name, t in names:
+        r = DataReader(dp, Topic(dp, "rt/" + prefix.strip("/") + "/" + name, t), qos=qos)
+        w = DataWriter(dp, Topic(dp, "rt/" + name, t), qos=qos)
+        legs.append((name, r, w))
+    counts = {name: 0 for name, _, _ in legs}
+    t_end = time.time() + seconds
+    while not stop and time.time() < t_end:
+        idle = True
+        for name, r, w in legs:
+            for m in r.take(N=64):
+                w.write(m)
+                counts[name] += 1
+                idle = False
+        if idle:
+            time.sleep(0.0005)
+    print(json.dumps({"relayed": counts}))
+    return 0
+
+
 def main():
     ap = argparse.ArgumentParser()
     ap.add_argument("--domain", type=int, required=True)
     ap.add_argument("--seconds", type=float, default=4.0)
     ap.add_argument("--rate", type=float, default=30.0)
     ap.add_argument("--bad", action="store_true")
+    ap.add_argument("--relay", metavar="PREFIX")
     args = ap.parse_args()
     dp = DomainParticipant(args.domain)
     # As rmw_cyclonedds writes: XCDR1, best effort for sensor data (SensorDataQoS).
@@ -213,6 +253,8 @@ def main():
                  Policy.DataRepresentation(use_cdrv0_representation=True))
     reliable = Qos(Policy.Reliability.Reliable(0), Policy.History.KeepLast(10),
                    Policy.DataRepresentation(use_cdrv0_representation=True))
+    if args.relay:
+        return relay(dp, args.relay, args.seconds, sensor)
 
     def writer(name, t, q=sensor):
         return DataWriter(dp, Topic(dp, "rt/" + name.lstrip("/"), t), qos=q)

@@ -8,5 +8,6 @@ mod doctor;
 mod follow;
 mod hil_bench;
 mod mission;
+mod ros2;
 mod team;
 mod validate;

@@ -1,0 +1,185 @@
+//! The default mission with every sensor stream through ROS 2 (issue 28): the SITL publishes
+//! its sensors under another vehicle's services (`--sensor-id`), a bridge sends them out as
+//! ROS 2 topics (`/sim/...`), a node of an independent middleware (Eclipse Cyclone DDS,
+//! `tests/py/ros2_peer.py --relay /sim`) decodes each message and publishes it again under the
+//! names drivers use (`/scan`, `/camera/depth/image_rect_raw`, ...), and the vehicle's bridge
+//! feeds them to the flight process, which knows nothing of it. DDS stays on this host
+//! (unicast discovery to 127.0.0.1).
+
+use crate::common::{
+    flight_bin, json_line, python, script, summary, temp_dir, wait_with_deadline, SAR,
+};
+use std::path::{Path, PathBuf};
+use std::process::{Child, Command, Output, Stdio};
+use std::time::Duration;
+
+/// This test's own PX4 instance (vehicle 72), the SITL's sensors as vehicle 172's, DDS domain.
+const INSTANCE: u8 = 71;
+const VEHICLE: u8 = 72;
+const SIM_SENSORS: u8 = 172;
+const DOMAIN: u16 = 43;
+
+fn bridge_bin() -> PathBuf {
+    let bin = flight_bin().with_file_name("ros2-bridge");
+    assert!(
+        bin.is_file(),
+        "{} is missing: cargo test --workspace builds it",
+        bin.display()
+    );
+    bin
+}
+
+fn write(dir: &Path, name: &str, text: &str) -> PathBuf {
+    let p = dir.join(name);
+    std::fs::write(&p, text).expect("config");
+    p
+}
+
+fn stop(mut c: Child) -> Output {
+    let _ = Command::new("kill")
+        .args(["-TERM", &c.id().to_string()])
+        .status();
+    for _ in 0..100 {
+        if let Ok(Some(_)) = c.try_wait() {
+            break;
+        }
+        std::thread::sleep(Duration::from_millis(50));
+    }
+    let _ = c.kill();
+    c.wait_with_output().expect("output")
+}
+
+#[test]
+fn the_default_mission_flies_with_every_sensor_through_ros2_and_cyclone_dds() {
+    let dir = temp_dir("ros2");
+    let sim = write(
+        &dir,
+        "sim.toml",
+        &format!(
+            "domain_id = {DOMAIN}\nsystem_id = {VEHICLE}\ninterfaces = [\"127.0.0.1\"]\n\
+             [sensors_out]\nsystem_id = {SIM_SENSORS}\nprefix = \"/sim\"\nmap_frame = \"nwu\"\n"
+        ),
+    );
+    let vehicle = write(
+        &dir,
+        "vehicle.toml",
+        &format!(
+            r#"domain_id = {DOMAIN}
+system_id = {VEHICLE}
+interfaces = ["127.0.0.1"]
+[imu]
+topic = "/imu"
+[scan]
+topic = "/scan"
+[depth_forward]
+image = "/camera/depth/image_rect_raw"
+info = "/camera/depth/camera_info"
+[depth_down]
+image = "/down/depth/image_rect_raw"
+info = "/down/depth/camera_info"
+[pose]
+topic = "/pose"
+type = "PoseStamped"
+map_frame = "nwu"
+"#
+        ),
+    );
+    let sitl = Command::new(SAR)
+        .args(["sitl", "--instance", &INSTANCE.to_string()])
+        .args(["--sensor-id", &SIM_SENSORS.to_string()])
+        .stdout(Stdio::null())
+        .stderr(std::fs::File::create(dir.join("sitl.err")).expect("log"))
+        .spawn()
+        .expect("sitl");
+    let bridge = |config: &Path, name: &str| {
+        Command::new(bridge_bin())
+            .arg("--config")
+            .arg(config)
+            .arg("--stats-json")
+            .arg(dir.join(format!("{name}.json")))
+            .stdout(std::fs::File::create(dir.join(format!("{name}.txt"))).expect("log"))
+            .stderr(Stdio::piped())
+            .spawn()
+            .expect("ros2-bridge")
+    };
+    let out_bridge = bridge(&sim, "bridge_sim");
+    let in_bridge = bridge(&vehicle, "bridge_vehicle");
+    let relay = Command::new(python())
+        .arg(script("ros2_peer.py"))
+        .args([
+            "--domain",
+            &DOMAIN.to_string(),
+            "--relay",
+            "/sim",
+            "--seconds",
+            "600",
+        ])
+        .stdout(Stdio::piped())
+        .stderr(Stdio::piped())
+        .spawn()
+        .expect("cyclone dds relay");
+    std::thread::sleep(Duration::from_secs(2));
+    let flight = Command::new(flight_bin())
+        .args(["run", "--system-id", &VEHICLE.to_string(), "--log-dir"])
+        .arg(&dir)
+        .arg("--summary-json")
+        .arg(dir.join("summary.json"))
+        .stdout(Stdio::piped())
+        .stderr(Stdio::piped())
+        .spawn()
+        .expect("flight");
+    let out = wait_with_deadline(flight, Duration::from_secs(420));
+    let relay = stop(relay);
+    let _ = stop(in_bridge);
+    let _ = stop(out_bridge);
+    let _ = stop(sitl);
+    let read = |n: &str| std::fs::read_to_string(dir.join(n)).unwrap_or_default();
+    let stdout = String::from_utf8_lossy(&out.stdout);
+    eprintln!(
+        "{stdout}\nvehicle bridge:\n{}\nsim bridge:\n{}\nrelay: {}",
+        read("bridge_vehicle.txt"),
+        read("bridge_sim.txt"),
+        String::from_utf8_lossy(&relay.stdout).trim()
+    );
+    assert!(
+        out.status.success(),
+        "mission through ROS 2 failed ({}):\n{stdout}\n{}",
+        out.status,
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let s = summary(&dir.join("summary.json"));
+    assert_eq!(s["goal_count"], 5, "{s}");
+    assert_eq!(s["goals_reached"], 5, "{s}");
+    assert_eq!(s["collisions"], 0, "{s}");
+    assert_eq!(s["landed_disarmed"], true, "{s}");
+    assert_eq!(s["rejected"], serde_json::json!([0, 0, 0, 0, 0, 0]), "{s}");
+    // imu, scan, forward, down, pose: every one came, through ROS 2 (the SITL published none
+    // of the vehicle's own services).
+    for i in 0..5 {
+        assert!(
+            s["received"][i].as_u64().unwrap_or(0) > 100,
+            "stream {i}: {s}"
+        );
+    }
+    let relayed = json_line(&String::from_utf8_lossy(&relay.stdout), "ros2_peer.py");
+    for t in [
+        "imu",
+        "scan",
+        "camera/depth/image_rect_raw",
+        "down/depth/image_rect_raw",
+        "pose",
+    ] {
+        assert!(
+            relayed["relayed"][t].as_u64().unwrap_or(0) > 100,
+            "{t}: {relayed}"
+        );
+    }
+    let stats: serde_json::Value =
+        serde_json::from_str(&read("bridge_vehicle.json")).expect("bridge stats");
+    for st in ["imu", "scan", "depth_forward", "depth_down", "slam_pose"] {
+        let c = &stats["streams"][st];
+        assert!(c["published"].as_u64().unwrap_or(0) > 100, "{st}: {stats}");
+        assert_eq!(c["refused"], serde_json::json!({}), "{st}: {stats}");
+        assert_eq!(c["undecodable"], 0, "{st}: {stats}");
+    }
+}
