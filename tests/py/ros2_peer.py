@@ -13,10 +13,11 @@ with /camera/depth/camera_info, /down/depth/image_rect_raw (32FC1 metres) with i
 beams, a stamp from the past). Reads /sar/odometry, /sar/setpoint and /diagnostics. Prints one
 JSON line: what it sent, what it read.
 
-With --relay PREFIX it is the node in the middle of a flight through ROS 2: it decodes every
+With --relay PREFIX [--bad-at S] it is the node in the middle of a flight through ROS 2: it decodes every
 message of PREFIX/imu, PREFIX/scan, PREFIX/camera/depth/{image_rect_raw,camera_info},
 PREFIX/down/depth/{...} and PREFIX/pose (PoseStamped) and publishes it again, unchanged, under
 the driver-style name without the prefix, until SIGTERM or S seconds; then prints the counts.
+--bad-at S sends one message of each bad kind (as --bad does) S seconds in, mid-flight.
 """
 
 import argparse
@@ -212,7 +213,24 @@ class PoseStamped(IdlStruct, typename="geometry_msgs::msg::dds_::PoseStamped_"):
     pose: Pose = field(default_factory=Pose)
 
 
-def relay(dp, prefix, seconds, qos):
+def bad_messages(writers, wrap_pose):
+    """One message of each bad kind, on the driver-style topics; their names. `wrap_pose`
+    makes the pose topic's message type of a header and a pose."""
+    h = Header(stamp=stamp(), frame_id="x")
+    inc = 2 * math.pi / 360
+    writers["camera/depth/image_rect_raw"].write(
+        Image(header=h, width=4, height=4, encoding="rgb8", step=12, data=bytes(48)))
+    writers["camera/depth/image_rect_raw"].write(
+        Image(header=h, width=64, height=48, encoding="16UC1", step=128, data=bytes(100)))
+    writers["down/depth/image_rect_raw"].write(
+        Image(header=h, width=100000, height=100000, encoding="16UC1", step=200000, data=bytes(16)))
+    writers["pose"].write(wrap_pose(h, Pose(position=Vector3(float("nan"), 0, 0))))
+    writers["scan"].write(LaserScan(header=h, angle_increment=inc, range_min=0.1, range_max=10.0, ranges=[]))
+    writers["imu"].write(Imu(header=Header(stamp=stamp(time.time() - 30.0)), linear_acceleration=Vector3(0, 0, 9.81)))
+    return ["encoding", "size", "too large", "nan pose", "no beams", "old stamp"]
+
+
+def relay(dp, prefix, seconds, qos, bad_at):
     import signal
     stop = []
     signal.signal(signal.SIGTERM, lambda *_: stop.append(1))
@@ -225,8 +243,13 @@ def relay(dp, prefix, seconds, qos):
         w = DataWriter(dp, Topic(dp, "rt/" + name, t), qos=qos)
         legs.append((name, r, w))
     counts = {name: 0 for name, _, _ in legs}
-    t_end = time.time() + seconds
+    writers = {name: w for name, _, w in legs}
+    bad_sent = []
+    t0 = time.time()
+    t_end = t0 + seconds
     while not stop and time.time() < t_end:
+        if bad_at is not None and not bad_sent and time.time() > t0 + bad_at:
+            bad_sent = bad_messages(writers, lambda h, p: PoseStamped(header=h, pose=p))
         idle = True
         for name, r, w in legs:
             for m in r.take(N=64):
@@ -235,7 +258,7 @@ def relay(dp, prefix, seconds, qos):
                 idle = False
         if idle:
             time.sleep(0.0005)
-    print(json.dumps({"relayed": counts}))
+    print(json.dumps({"relayed": counts, "bad_sent": bad_sent}))
     return 0
 
 
@@ -246,6 +269,8 @@ def main():
     ap.add_argument("--rate", type=float, default=30.0)
     ap.add_argument("--bad", action="store_true")
     ap.add_argument("--relay", metavar="PREFIX")
+    ap.add_argument("--bad-at", type=float, metavar="S",
+                    help="with --relay: one message of each bad kind S seconds in")
     args = ap.parse_args()
     dp = DomainParticipant(args.domain)
     # As rmw_cyclonedds writes: XCDR1, best effort for sensor data (SensorDataQoS).
@@ -254,7 +279,7 @@ def main():
     reliable = Qos(Policy.Reliability.Reliable(0), Policy.History.KeepLast(10),
                    Policy.DataRepresentation(use_cdrv0_representation=True))
     if args.relay:
-        return relay(dp, args.relay, args.seconds, sensor)
+        return relay(dp, args.relay, args.seconds, sensor, args.bad_at)
 
     def writer(name, t, q=sensor):
         return DataWriter(dp, Topic(dp, "rt/" + name.lstrip("/"), t), qos=q)
@@ -313,15 +338,10 @@ def main():
             pose=Pose(position=Vector3(1.0, 2.0, 1.5), orientation=Quaternion(0, 0, 0, 1)), covariance=cov)))
         sent["slam_pose"] += 1
         if args.bad and not bad_sent and time.time() > half:
-            h = Header(stamp=stamp(), frame_id="x")
-            w_fwd.write(Image(header=h, width=4, height=4, encoding="rgb8", step=12, data=bytes(48)))
-            w_fwd.write(Image(header=h, width=64, height=48, encoding="16UC1", step=128, data=bytes(100)))
-            w_down.write(Image(header=h, width=100000, height=100000, encoding="16UC1", step=200000, data=bytes(16)))
-            w_pose.write(PoseWithCovarianceStamped(header=h, pose=PoseWithCovariance(
-                pose=Pose(position=Vector3(float("nan"), 0, 0)))))
-            w_scan.write(LaserScan(header=h, angle_increment=inc, range_min=0.1, range_max=10.0, ranges=[]))
-            w_imu.write(Imu(header=Header(stamp=stamp(time.time() - 30.0)), linear_acceleration=Vector3(0, 0, 9.81)))
-            bad_sent = ["encoding", "size", "too large", "nan pose", "no beams", "old stamp"]
+            bad_sent = bad_messages({
+                "camera/depth/image_rect_raw": w_fwd, "down/depth/image_rect_raw": w_down,
+                "pose": w_pose, "scan": w_scan, "imu": w_imu},
+                lambda h, p: PoseWithCovarianceStamped(header=h, pose=PoseWithCovariance(pose=p)))
         for name, r in [("odometry", r_odom), ("setpoint", r_sp), ("diagnostics", r_diag)]:
             for s in r.take(N=50):
                 got[name] += 1

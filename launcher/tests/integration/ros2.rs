@@ -3,8 +3,9 @@
 //! ROS 2 topics (`/sim/...`), a node of an independent middleware (Eclipse Cyclone DDS,
 //! `tests/py/ros2_peer.py --relay /sim`) decodes each message and publishes it again under the
 //! names drivers use (`/scan`, `/camera/depth/image_rect_raw`, ...), and the vehicle's bridge
-//! feeds them to the flight process, which knows nothing of it. DDS stays on this host
-//! (unicast discovery to 127.0.0.1).
+//! feeds them to the flight process, which knows nothing of it. Forty seconds in, the node
+//! sends one message of each bad kind among the good ones: each is refused and counted, and the
+//! flight flies on. DDS stays on this host (unicast discovery to 127.0.0.1).
 
 use crate::common::{
     flight_bin, json_line, python, script, summary, temp_dir, wait_with_deadline, SAR,
@@ -114,6 +115,8 @@ map_frame = "nwu"
             "--seconds",
             "600",
         ])
+        // Mid-flight, one message of each bad kind among the good ones.
+        .args(["--bad-at", "40"])
         .stdout(Stdio::piped())
         .stderr(Stdio::piped())
         .spawn()
@@ -174,12 +177,41 @@ map_frame = "nwu"
             "{t}: {relayed}"
         );
     }
+    assert_eq!(
+        relayed["bad_sent"].as_array().map(Vec::len),
+        Some(6),
+        "{relayed}"
+    );
     let stats: serde_json::Value =
         serde_json::from_str(&read("bridge_vehicle.json")).expect("bridge stats");
+    // Each bad message refused once, by its reason; nothing else refused; the flight above
+    // flew on (no degraded decision needed: one bad message is one missing sample).
+    let bad = [
+        ("imu", "stamp far from its arrival"),
+        ("scan", "scan: no beams"),
+        ("depth_forward", "image size disagrees"),
+        ("depth_down", "image far too large"),
+        ("slam_pose", "non-finite pose position"),
+    ];
     for st in ["imu", "scan", "depth_forward", "depth_down", "slam_pose"] {
         let c = &stats["streams"][st];
         assert!(c["published"].as_u64().unwrap_or(0) > 100, "{st}: {stats}");
-        assert_eq!(c["refused"], serde_json::json!({}), "{st}: {stats}");
         assert_eq!(c["undecodable"], 0, "{st}: {stats}");
+        let refused = c["refused"].as_object().cloned().unwrap_or_default();
+        let total: u64 = refused.values().filter_map(|v| v.as_u64()).sum();
+        let want = if st == "depth_forward" { 2 } else { 1 };
+        assert_eq!(total, want, "{st}: {stats}");
+        for (_, why) in bad.iter().filter(|(s, _)| *s == st) {
+            assert!(
+                refused.keys().any(|k| k.contains(why)),
+                "{st}: {why}: {stats}"
+            );
+        }
     }
+    assert!(
+        stats["streams"]["depth_forward"]["refused"]
+            .as_object()
+            .is_some_and(|m| m.keys().any(|k| k.contains("rgb8"))),
+        "{stats}"
+    );
 }
