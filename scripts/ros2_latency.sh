@@ -11,14 +11,16 @@
 #   scripts/ros2_latency.sh [--out DIR]
 set -euo pipefail
 cd "$(dirname "$0")/.."
-out=$(mktemp -d)
+out=""
 while [ $# -gt 0 ]; do
   case "$1" in
-    --out) out="${2:?--out needs a directory}"; mkdir -p "$out"; shift 2 ;;
+    --out) out="${2:?--out needs a directory}"; shift 2 ;;
     -h|--help) sed -n '2,11p' "$0"; exit 0 ;;
     *) echo "ros2_latency.sh: unknown option $1" >&2; exit 1 ;;
   esac
 done
+out=${out:-$(mktemp -d)}
+mkdir -p "$out"
 cargo build --release -q -p launcher -p flight -p ros2_bridge
 bin=target/release
 domain=44

@@ -34,6 +34,7 @@ fn scripts_parse_the_options_their_headers_document() {
         ("deploy/cross-aarch64.sh", "--profile"),
         ("scripts/qemu_mission.sh", "--profile"),
         ("scripts/figures.sh", "--slow"),
+        ("scripts/ros2_latency.sh", "--out"),
     ] {
         let help = run(script, &["--help"]);
         let text = String::from_utf8_lossy(&help.stdout);
@@ -64,6 +65,10 @@ fn scripts_parse_the_options_their_headers_document() {
         &["--slow", "--out", "/dev/null", "--runs", "none"],
     );
     assert_refused(&figures, "--runs takes a positive number");
+    assert_refused(
+        &run("scripts/ros2_latency.sh", &["--out"]),
+        "--out needs a directory",
+    );
 }
 
 /// `deploy/install.sh` into a prefix: a directory for `--binary` (the README once wrote
