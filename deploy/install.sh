@@ -6,25 +6,29 @@
 #   sudo deploy/install.sh --binary PATH        install PATH instead of building
 #   sudo deploy/install.sh --prefix DIR         install under DIR (default /; for packaging)
 #   sudo deploy/install.sh --relay PATH         also the bench's sensor relay (docs/hil_bench.md)
+#   sudo deploy/install.sh --ros2-bridge PATH   also the ROS 2 sensor bridge (README "Real sensors")
 #
 # Installs /usr/local/bin/flight, /etc/systemd/system/flight.service, the README that the
 # unit names (/usr/local/share/doc/flight/README.md) and, when absent,
 # /etc/flight/flight.toml (from deploy/jetson.toml; an existing config is never overwritten).
 # With --relay: /usr/local/bin/relay, /etc/systemd/system/relay.service and, when absent,
-# /etc/flight/relay.env. Creates the service user `flight`. Does not start anything: run
-# `flight doctor` first.
+# /etc/flight/relay.env. With --ros2-bridge: /usr/local/bin/ros2-bridge, its unit and, when
+# absent, /etc/flight/ros2_bridge.toml (from ros2_bridge/config/example.toml). Creates the
+# service user `flight`. Does not start anything: run `flight doctor` first.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 
 prefix=""
 binary=""
 relay=""
+bridge=""
 while [ $# -gt 0 ]; do
   case "$1" in
     --binary) binary="${2:?--binary needs the path of a built flight binary}"; shift 2 ;;
     --prefix) prefix="${2:?--prefix needs a directory}"; prefix="${prefix%/}"; shift 2 ;;
     --relay) relay="${2:?--relay needs the path of a built relay binary}"; shift 2 ;;
-    -h|--help) sed -n '2,15p' "$0"; exit 0 ;;
+    --ros2-bridge) bridge="${2:?--ros2-bridge needs the path of a built ros2-bridge binary}"; shift 2 ;;
+    -h|--help) sed -n '2,17p' "$0"; exit 0 ;;
     *) echo "install.sh: unknown option $1" >&2; exit 1 ;;
   esac
 done
@@ -48,6 +52,13 @@ if [ -n "$relay" ]; then
   install -m 0644 deploy/relay.service "$prefix/etc/systemd/system/relay.service"
   [ -e "$prefix/etc/flight/relay.env" ] || install -m 0644 deploy/relay.env "$prefix/etc/flight/relay.env"
   echo "installed: $prefix/usr/local/bin/relay, $prefix/etc/systemd/system/relay.service (edit $prefix/etc/flight/relay.env, add relay.key)"
+fi
+if [ -n "$bridge" ]; then
+  [ -f "$bridge" ] && [ -x "$bridge" ] || { echo "install.sh: $bridge is not an executable file" >&2; exit 1; }
+  install -m 0755 "$bridge" "$prefix/usr/local/bin/ros2-bridge"
+  install -m 0644 deploy/ros2-bridge.service "$prefix/etc/systemd/system/ros2-bridge.service"
+  [ -e "$prefix/etc/flight/ros2_bridge.toml" ] || install -m 0644 ros2_bridge/config/example.toml "$prefix/etc/flight/ros2_bridge.toml"
+  echo "installed: $prefix/usr/local/bin/ros2-bridge, $prefix/etc/systemd/system/ros2-bridge.service (edit $prefix/etc/flight/ros2_bridge.toml)"
 fi
 if [ -e "$prefix/etc/flight/flight.toml" ]; then
   echo "install.sh: keeping the existing $prefix/etc/flight/flight.toml"

@@ -127,6 +127,27 @@ fn install_takes_a_binary_file_into_a_prefix_and_refuses_a_directory() {
         &["--prefix", &p, "--binary", "/bin/true", "--relay", "relay"],
     );
     assert_refused(&bad, "not an executable file");
+    // The ROS 2 bridge: its binary, unit and the example config, only with --ros2-bridge.
+    assert!(!prefix.join("usr/local/bin/ros2-bridge").exists());
+    let bridge = run(
+        "deploy/install.sh",
+        &[
+            "--prefix",
+            &p,
+            "--binary",
+            "/bin/true",
+            "--ros2-bridge",
+            "/bin/true",
+        ],
+    );
+    assert!(bridge.status.success(), "{}", stderr(&bridge));
+    for f in [
+        "usr/local/bin/ros2-bridge",
+        "etc/systemd/system/ros2-bridge.service",
+        "etc/flight/ros2_bridge.toml",
+    ] {
+        assert!(prefix.join(f).is_file(), "{f} not installed");
+    }
     let _ = std::fs::remove_dir_all(&prefix);
 }
 
