@@ -6,22 +6,20 @@
 //! DDS hands each message over as an owned value (its vectors allocated by the decoder): this
 //! process allocates per message, the flight process does not.
 
-use crate::clock::{ClockMap, Order, StampError};
+use crate::clock::ClockMap;
 use crate::config::{CameraTopics, Config, PoseType, Reliability};
-use crate::convert::{self, Refusal};
 use crate::frames::{heading_map, position_map, MapFrame};
+use crate::inputs::{position_variance, Counts, Inputs, DOWN, FORWARD};
 use crate::msg::{self, dds_topic, RosMessage};
 use perception::samples::{DepthImage, ImuSample, LidarScan, SlamPose, VehicleStatus};
 use perception::time::monotonic_now_ns;
-use perception::transport::{SensorNode, SensorPublisher, SensorSubscriber, Stream};
+use perception::transport::{SensorNode, SensorSubscriber, Stream};
 use rustdds::no_key::{DataReader, DataWriter};
 use rustdds::policy::{History, Reliability as DdsReliability};
 use rustdds::{
     CDRDeserializerAdapter, CDRSerializerAdapter, DomainParticipant, DomainParticipantBuilder,
     QosPolicies, QosPolicyBuilder, TopicKind,
 };
-use serde::Serialize;
-use std::collections::BTreeMap;
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::time::Duration;
 
@@ -42,67 +40,6 @@ pub enum BridgeError {
 
 fn dds<E: std::fmt::Debug>(what: &str) -> impl FnOnce(E) -> BridgeError + '_ {
     move |e| BridgeError::Dds(format!("{what}: {e:?}"))
-}
-
-/// One stream's counts.
-#[derive(Debug, Clone, Default, Serialize)]
-pub struct StreamCounts {
-    /// Messages taken off DDS.
-    pub received: u64,
-    /// Samples published on iceoryx2.
-    pub published: u64,
-    /// Refusals by reason.
-    pub refused: BTreeMap<String, u64>,
-    /// Messages DDS could not decode (a type that does not match).
-    pub undecodable: u64,
-    /// Scans: beams read as REP 117 says (no return, too close, erroneous).
-    pub special_ranges: [u64; 3],
-    /// Arrival to publish, microseconds (the bridge's own time per message), kept up to a
-    /// million messages.
-    #[serde(skip)]
-    pub handling_us: Vec<u32>,
-    /// Mapped stamp to publish: what the sample's age is when the flight process can take it.
-    #[serde(skip)]
-    pub age_us: Vec<u32>,
-}
-
-impl StreamCounts {
-    fn refuse(&mut self, why: impl std::fmt::Display) {
-        *self.refused.entry(why.to_string()).or_default() += 1;
-    }
-
-    fn timed(&mut self, arrival_ns: u64, stamp_ns: u64) {
-        if self.handling_us.len() < 1_000_000 {
-            let now = monotonic_now_ns();
-            let us = |d: u64| u32::try_from(d / 1000).unwrap_or(u32::MAX);
-            self.handling_us.push(us(now.saturating_sub(arrival_ns)));
-            self.age_us.push(us(now.saturating_sub(stamp_ns)));
-        }
-    }
-
-    /// The median and 99th percentile of `v`, microseconds.
-    pub fn quantiles(v: &[u32]) -> Option<(u32, u32)> {
-        if v.is_empty() {
-            return None;
-        }
-        let mut s = v.to_vec();
-        s.sort_unstable();
-        let at = |q: f64| s[((q * (s.len() - 1) as f64).round() as usize).min(s.len() - 1)];
-        Some((at(0.5), at(0.99)))
-    }
-}
-
-/// Counts of every stream, by our stream's name, and the clock offset.
-#[derive(Debug, Clone, Default, Serialize)]
-pub struct Counts {
-    /// By stream (`imu`, `scan`, `depth_forward`, `depth_down`, `slam_pose`, `state`).
-    pub streams: BTreeMap<&'static str, StreamCounts>,
-    /// CLOCK_MONOTONIC minus ROS time, ns, as last estimated.
-    pub clock_offset_ns: Option<i64>,
-    /// Statuses sent out as ROS 2 topics.
-    pub state_out: u64,
-    /// Sensor samples sent out as ROS 2 messages (`[sensors_out]`).
-    pub sensors_out: u64,
 }
 
 fn qos(r: Reliability) -> QosPolicies {
@@ -156,41 +93,40 @@ fn writer<T: RosMessage>(
         .map_err(dds(name))
 }
 
-/// Takes every waiting message of `r`; `each` gets it with its arrival time.
+/// Takes every waiting message of `r` into `each` with its arrival time; `bad` for one that
+/// does not decode. True when there was any.
 fn drain<T: RosMessage>(
     r: &mut Reader<T>,
-    counts: &mut StreamCounts,
-    mut each: impl FnMut(T, u64, &mut StreamCounts),
+    mut each: impl FnMut(T, u64),
+    mut bad: impl FnMut(),
 ) -> bool {
     let mut any = false;
     loop {
         match r.take_next_sample() {
             Ok(Some(s)) => {
                 any = true;
-                counts.received += 1;
-                each(s.into_value(), monotonic_now_ns(), counts);
+                each(s.into_value(), monotonic_now_ns());
             }
             Ok(None) => return any,
             Err(_) => {
                 any = true;
-                counts.undecodable += 1;
+                bad();
             }
         }
     }
 }
 
-/// A camera: its image and info readers, the last info, its publisher.
+/// A camera's readers: its images and its infos.
 struct Camera {
     image: Reader<msg::Image>,
     info: Reader<msg::CameraInfo>,
-    last_info: Option<msg::CameraInfo>,
-    out: SensorPublisher<DepthImage>,
-    order: Order,
+    index: usize,
     name: &'static str,
 }
 
 /// The state out: our status in, three ROS 2 writers.
 struct StateOut {
+    _node: SensorNode,
     status: SensorSubscriber<VehicleStatus>,
     odometry: Writer<msg::Odometry>,
     setpoint: Writer<msg::TwistStamped>,
@@ -315,47 +251,34 @@ pub fn run(config: &Config, stop: &AtomicBool) -> Result<Counts, BridgeError> {
     let sub = dp
         .create_subscriber(&qos(Reliability::BestEffort))
         .map_err(dds("subscriber"))?;
-    let node = SensorNode::new(
-        &format!("ros2-bridge-v{}", config.system_id),
-        config.system_id,
-    )?;
-    let mut counts = Counts::default();
-    let mut clock = ClockMap::default();
-
+    let mut inputs = Inputs::open(config)?;
     let mut imu = match &config.imu {
-        Some((t, m)) => Some((
-            reader::<msg::Imu>(&dp, &sub, &t.topic, t.reliability)?,
-            *m,
-            node.publisher::<ImuSample>(Stream::Imu)?,
-            Order::default(),
-        )),
+        Some((t, _)) => Some(reader::<msg::Imu>(&dp, &sub, &t.topic, t.reliability)?),
         None => None,
     };
     let mut scan = match &config.scan {
-        Some((t, m)) => Some((
-            reader::<msg::LaserScan>(&dp, &sub, &t.topic, t.reliability)?,
-            *m,
-            node.publisher::<LidarScan>(Stream::Scan)?,
-            Order::default(),
-        )),
+        Some((t, _)) => Some(reader::<msg::LaserScan>(
+            &dp,
+            &sub,
+            &t.topic,
+            t.reliability,
+        )?),
         None => None,
     };
-    let camera = |c: &CameraTopics, stream: Stream, name| -> Result<Camera, BridgeError> {
+    let camera = |c: &CameraTopics, index, name| -> Result<Camera, BridgeError> {
         Ok(Camera {
             image: reader(&dp, &sub, &c.image, c.reliability)?,
             info: reader(&dp, &sub, &c.info, c.reliability)?,
-            last_info: None,
-            out: node.publisher(stream)?,
-            order: Order::default(),
+            index,
             name,
         })
     };
     let mut cameras: Vec<Camera> = Vec::new();
     if let Some(c) = &config.depth_forward {
-        cameras.push(camera(c, Stream::DepthForward, "depth_forward")?);
+        cameras.push(camera(c, FORWARD, "depth_forward")?);
     }
     if let Some(c) = &config.depth_down {
-        cameras.push(camera(c, Stream::DepthDown, "depth_down")?);
+        cameras.push(camera(c, DOWN, "depth_down")?);
     }
     enum PoseReader {
         Stamped(Reader<msg::PoseStamped>),
@@ -363,22 +286,15 @@ pub fn run(config: &Config, stop: &AtomicBool) -> Result<Counts, BridgeError> {
         Odometry(Reader<msg::Odometry>),
     }
     let mut pose = match &config.pose {
-        Some(p) => Some((
-            match p.kind {
-                PoseType::PoseStamped => {
-                    PoseReader::Stamped(reader(&dp, &sub, &p.topic, p.reliability)?)
-                }
-                PoseType::PoseWithCovarianceStamped => {
-                    PoseReader::Covariance(reader(&dp, &sub, &p.topic, p.reliability)?)
-                }
-                PoseType::Odometry => {
-                    PoseReader::Odometry(reader(&dp, &sub, &p.topic, p.reliability)?)
-                }
-            },
-            p.map_frame,
-            node.publisher::<SlamPose>(Stream::Pose)?,
-            Order::default(),
-        )),
+        Some(p) => Some(match p.kind {
+            PoseType::PoseStamped => {
+                PoseReader::Stamped(reader(&dp, &sub, &p.topic, p.reliability)?)
+            }
+            PoseType::PoseWithCovarianceStamped => {
+                PoseReader::Covariance(reader(&dp, &sub, &p.topic, p.reliability)?)
+            }
+            PoseType::Odometry => PoseReader::Odometry(reader(&dp, &sub, &p.topic, p.reliability)?),
+        }),
         None => None,
     };
     let mut state = match &config.state {
@@ -386,8 +302,13 @@ pub fn run(config: &Config, stop: &AtomicBool) -> Result<Counts, BridgeError> {
             let publ = dp
                 .create_publisher(&qos(Reliability::Reliable))
                 .map_err(dds("publisher"))?;
+            let node = SensorNode::new(
+                &format!("ros2-bridge-state-v{}", config.system_id),
+                config.system_id,
+            )?;
             Some(StateOut {
                 status: node.subscriber(Stream::Status)?,
+                _node: node,
                 odometry: writer(&dp, &publ, &s.odometry, Reliability::Reliable)?,
                 setpoint: writer(&dp, &publ, &s.setpoint, Reliability::Reliable)?,
                 diagnostics: writer(&dp, &publ, &s.status, Reliability::Reliable)?,
@@ -399,7 +320,6 @@ pub fn run(config: &Config, stop: &AtomicBool) -> Result<Counts, BridgeError> {
         }
         None => None,
     };
-
     let mut sensors_out = config
         .sensors_out
         .as_ref()
@@ -410,108 +330,70 @@ pub fn run(config: &Config, stop: &AtomicBool) -> Result<Counts, BridgeError> {
         let mut busy = false;
         if let Some(o) = &mut sensors_out {
             let n = o.pump();
-            counts.sensors_out += n;
+            inputs.counts.sensors_out += n;
             busy |= n > 0;
         }
-        if let Some((r, mount, out, order)) = &mut imu {
-            let c = counts.streams.entry("imu").or_default();
-            busy |= drain(r, c, |m, at, c| {
-                let stamped = stamp_of(&mut clock, order, &m.header, at);
-                publish(
-                    c,
-                    at,
-                    stamped
-                        .map_err(Refusal::from)
-                        .and_then(|t| convert::imu(&m, mount, t)),
-                    out,
-                );
-            });
+        // One handle on the inputs for both closures of each drain.
+        let cell = std::cell::RefCell::new(&mut inputs);
+        if let Some(r) = &mut imu {
+            busy |= drain(
+                r,
+                |m, at| cell.borrow_mut().imu(&m, at),
+                || cell.borrow_mut().undecodable("imu"),
+            );
         }
-        if let Some((r, mount, out, order)) = &mut scan {
-            let c = counts.streams.entry("scan").or_default();
-            busy |= drain(r, c, |m, at, c| {
-                let s = stamp_of(&mut clock, order, &m.header, at)
-                    .map_err(Refusal::from)
-                    .and_then(|t| convert::scan(&m, mount, t));
-                let s = s.map(|(s, notes)| {
-                    c.special_ranges[0] += u64::from(notes.no_return);
-                    c.special_ranges[1] += u64::from(notes.too_close);
-                    c.special_ranges[2] += u64::from(notes.erroneous);
-                    s
-                });
-                publish(c, at, s, out);
-            });
+        if let Some(r) = &mut scan {
+            busy |= drain(
+                r,
+                |m, at| cell.borrow_mut().scan(&m, at),
+                || cell.borrow_mut().undecodable("scan"),
+            );
         }
         for cam in &mut cameras {
-            let c = counts.streams.entry(cam.name).or_default();
-            let Camera {
-                image,
-                info,
-                last_info,
-                out,
-                order,
-                name,
-            } = cam;
+            let (index, name) = (cam.index, cam.name);
             // Infos first: an image and its info usually arrive together.
-            let mut infos = StreamCounts::default();
-            drain(info, &mut infos, |m, _, _| *last_info = Some(m));
-            busy |= drain(image, c, |m, at, c| {
-                let d = stamp_of(&mut clock, order, &m.header, at)
-                    .map_err(Refusal::from)
-                    .and_then(|t| convert::depth(&m, last_info.as_ref(), t, name));
-                publish(c, at, d, out);
-            });
+            drain(
+                &mut cam.info,
+                |m, _| cell.borrow_mut().camera_info(index, m),
+                || (),
+            );
+            busy |= drain(
+                &mut cam.image,
+                |m, at| cell.borrow_mut().image(index, &m, at),
+                || cell.borrow_mut().undecodable(name),
+            );
         }
-        if let Some((r, map, out, order)) = &mut pose {
-            let c = counts.streams.entry("slam_pose").or_default();
-            let map = *map;
-            let mut one = |h: &msg::Header,
-                           p: &msg::Pose,
-                           var: Option<f64>,
-                           at: u64,
-                           c: &mut StreamCounts| {
-                let s = stamp_of(&mut clock, order, h, at)
-                    .map_err(Refusal::from)
-                    .and_then(|t| {
-                        let q = match var {
-                            None => 1.0,
-                            Some(v) => convert::quality_of(v)
-                                .ok_or(Refusal::NonFinite("pose covariance"))?,
-                        };
-                        convert::pose(p, map, q, t)
-                    });
-                publish(c, at, s, out);
-            };
-            let var = |cov: &msg::Fixed<36>| cov.0[0].max(cov.0[7]).max(cov.0[14]);
+        if let Some(r) = &mut pose {
+            let bad = || cell.borrow_mut().undecodable("slam_pose");
             busy |= match r {
-                PoseReader::Stamped(r) => {
-                    drain(r, c, |m, at, c| one(&m.header, &m.pose, None, at, c))
-                }
-                PoseReader::Covariance(r) => drain(r, c, |m, at, c| {
-                    one(
-                        &m.header,
-                        &m.pose.pose,
-                        Some(var(&m.pose.covariance)),
-                        at,
-                        c,
-                    )
-                }),
-                PoseReader::Odometry(r) => drain(r, c, |m, at, c| {
-                    one(
-                        &m.header,
-                        &m.pose.pose,
-                        Some(var(&m.pose.covariance)),
-                        at,
-                        c,
-                    )
-                }),
+                PoseReader::Stamped(r) => drain(
+                    r,
+                    |m, at| cell.borrow_mut().pose(&m.header, &m.pose, None, at),
+                    bad,
+                ),
+                PoseReader::Covariance(r) => drain(
+                    r,
+                    |m, at| {
+                        let v = position_variance(&m.pose.covariance);
+                        cell.borrow_mut().pose(&m.header, &m.pose.pose, Some(v), at)
+                    },
+                    bad,
+                ),
+                PoseReader::Odometry(r) => drain(
+                    r,
+                    |m, at| {
+                        let v = position_variance(&m.pose.covariance);
+                        cell.borrow_mut().pose(&m.header, &m.pose.pose, Some(v), at)
+                    },
+                    bad,
+                ),
             };
         }
         if let Some(s) = &mut state {
             while let Some(st) = s.status.receive() {
                 busy = true;
-                if send_state(s, &st, &clock).is_ok() {
-                    counts.state_out += 1;
+                if send_state(s, &st, inputs.clock()).is_ok() {
+                    inputs.counts.state_out += 1;
                 }
             }
         }
@@ -519,49 +401,7 @@ pub fn run(config: &Config, stop: &AtomicBool) -> Result<Counts, BridgeError> {
             std::thread::sleep(IDLE);
         }
     }
-    counts.clock_offset_ns = clock.offset_ns().and_then(|o| i64::try_from(o).ok());
-    Ok(counts)
-}
-
-/// The message's stamp on our clock, in order for its stream.
-fn stamp_of(
-    clock: &mut ClockMap,
-    order: &mut Order,
-    h: &msg::Header,
-    arrival_ns: u64,
-) -> Result<u64, StampError> {
-    let t = clock.map(h.stamp, arrival_ns)?;
-    order.check(t)?;
-    Ok(t)
-}
-
-fn publish<T: perception::transport::SensorPayload>(
-    c: &mut StreamCounts,
-    arrival_ns: u64,
-    sample: Result<T, Refusal>,
-    out: &mut SensorPublisher<T>,
-) {
-    match sample {
-        Ok(s) => match out.publish(&s) {
-            Ok(()) => {
-                c.published += 1;
-                c.timed(arrival_ns, perception::stream::Stamped::header(&s).stamp_ns);
-            }
-            Err(e) => c.refuse(format!("publish: {e}")),
-        },
-        Err(r) => c.refuse(reason(&r)),
-    }
-}
-
-/// A refusal's kind, for counting (the reason without the values that vary).
-fn reason(r: &Refusal) -> String {
-    let s = r.to_string();
-    match r {
-        Refusal::Stamp(StampError::Jump(_)) => "stamp far from its arrival".into(),
-        Refusal::Size(_) => "image size disagrees".into(),
-        Refusal::TooLarge(_) => "image far too large".into(),
-        _ => s,
-    }
+    Ok(inputs.finish())
 }
 
 /// ROS time of a CLOCK_MONOTONIC stamp, with the clock's offset (none yet: the stamp as is).

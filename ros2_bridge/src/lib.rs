@@ -7,6 +7,8 @@
 //! - [`clock`]: ROS stamps onto CLOCK_MONOTONIC, stamps that jump or run back refused;
 //! - [`convert`]: messages to samples (units, encodings, sizes), or the reason not;
 //! - [`config`]: topics, QoS, mountings, the map's frame, the state topics;
+//! - [`inputs`]: what becomes of one message of a stream, from DDS or a recording;
+//! - [`play`]: a rosbag2 recording (MCAP, CDR) played into the services as its drivers would;
 //! - [`out`]: our samples as ROS 2 messages, for a simulator that stands in for the drivers;
 //! - [`bridge`]: the thread that reads DDS, publishes iceoryx2, and sends the state (and,
 //!   with `[sensors_out]`, a simulator's sensors) out.
@@ -20,5 +22,7 @@ pub mod clock;
 pub mod config;
 pub mod convert;
 pub mod frames;
+pub mod inputs;
 pub mod msg;
 pub mod out;
+pub mod play;

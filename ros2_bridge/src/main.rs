@@ -17,6 +17,13 @@ struct Cli {
     /// Also write the counts as JSON here when stopped.
     #[arg(long)]
     stats_json: Option<PathBuf>,
+    /// Play this rosbag2 recording (MCAP storage, CDR) into the services instead of reading
+    /// DDS; the configuration's topics say which stream each feeds. Ends with the recording.
+    #[arg(long, value_name = "BAG.mcap")]
+    play: Option<PathBuf>,
+    /// With --play: times the recorded rate.
+    #[arg(long, default_value_t = 1.0, requires = "play")]
+    speed: f64,
 }
 
 fn main() -> anyhow::Result<()> {
@@ -24,16 +31,33 @@ fn main() -> anyhow::Result<()> {
     let config = ros2_bridge::config::Config::from_file(&cli.config)?;
     let stop = Arc::new(AtomicBool::new(false));
     let worker = {
-        let (stop, config) = (stop.clone(), config.clone());
+        let (stop, config, bag, speed) =
+            (stop.clone(), config.clone(), cli.play.clone(), cli.speed);
         std::thread::Builder::new()
             .name("ros2-bridge".into())
-            .spawn(move || ros2_bridge::bridge::run(&config, &stop))
+            .spawn(move || -> anyhow::Result<(ros2_bridge::inputs::Counts, Option<ros2_bridge::play::Played>)> {
+                match bag {
+                    Some(b) => {
+                        let p = ros2_bridge::play::play(&config, &b, speed, &stop)?;
+                        Ok((p.counts.clone(), Some(p)))
+                    }
+                    None => Ok((ros2_bridge::bridge::run(&config, &stop)?, None)),
+                }
+            })
             .context("bridge thread")?
     };
-    eprintln!(
-        "ros2-bridge: DDS domain {} -> sar/v{}/...; SIGINT or SIGTERM stops",
-        config.domain_id, config.system_id
-    );
+    match &cli.play {
+        Some(b) => eprintln!(
+            "ros2-bridge: playing {} at {}x -> sar/v{}/...; SIGINT or SIGTERM stops",
+            b.display(),
+            cli.speed,
+            config.system_id
+        ),
+        None => eprintln!(
+            "ros2-bridge: DDS domain {} -> sar/v{}/...; SIGINT or SIGTERM stops",
+            config.domain_id, config.system_id
+        ),
+    }
     let rt = tokio::runtime::Builder::new_current_thread()
         .enable_all()
         .build()
@@ -53,12 +77,18 @@ fn main() -> anyhow::Result<()> {
         anyhow::Ok(())
     })?;
     stop.store(true, Ordering::Relaxed);
-    let counts = worker
+    let (counts, played) = worker
         .join()
         .map_err(|_| anyhow::anyhow!("the bridge thread panicked"))??;
+    if let Some(p) = &played {
+        println!(
+            "played {:.1} s of recording in {:.1} s; other topics {:?}",
+            p.recorded_s, p.played_s, p.other_topics
+        );
+    }
     for (name, c) in &counts.streams {
         let q = |v: &[u32]| {
-            ros2_bridge::bridge::StreamCounts::quantiles(v)
+            ros2_bridge::inputs::StreamCounts::quantiles(v)
                 .map_or("-".to_string(), |(m, p)| format!("{m} us / {p} us"))
         };
         println!(
@@ -81,9 +111,12 @@ fn main() -> anyhow::Result<()> {
         println!("clock: monotonic - ROS time = {:.6} s", o as f64 / 1e9);
     }
     if let Some(p) = &cli.stats_json {
-        let mut v = serde_json::to_value(&counts)?;
+        let mut v = match &played {
+            Some(p) => serde_json::to_value(p)?,
+            None => serde_json::to_value(&counts)?,
+        };
         for (name, c) in &counts.streams {
-            let q = ros2_bridge::bridge::StreamCounts::quantiles;
+            let q = ros2_bridge::inputs::StreamCounts::quantiles;
             v["streams"][name]["handling_us"] = serde_json::json!(q(&c.handling_us));
             v["streams"][name]["age_us"] = serde_json::json!(q(&c.age_us));
         }
