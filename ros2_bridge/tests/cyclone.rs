@@ -1,7 +1,8 @@
 //! The bridge against an independent ROS 2 middleware: Eclipse Cyclone DDS (the `cyclonedds`
 //! Python package, the DDS of ROS 2's rmw_cyclonedds) publishes hand-built messages of each
 //! sensor type with ROS 2's names on the wire (`tests/py/ros2_peer.py`), the bridge turns them
-//! into our iceoryx2 samples, read back here value for value with the frames converted; the
+//! into our iceoryx2 samples, read back here and by the iceoryx2 Python binding
+//! (`tests/py/read_samples.py`) value for value with the frames converted; the
 //! bad ones are refused and counted by reason; and the state the bridge sends out is read by
 //! the same Cyclone DDS peer. DDS stays on this host: discovery by unicast to 127.0.0.1.
 
@@ -126,6 +127,14 @@ fn cyclone_dds_messages_become_our_samples_and_our_state_reaches_it() {
         .stderr(Stdio::piped())
         .spawn()
         .expect("bridge");
+    // The iceoryx2 Python binding reads the same samples: an independent reader of our side.
+    let py_reader = Command::new(python())
+        .arg(Path::new(env!("CARGO_MANIFEST_DIR")).join("../tests/py/read_samples.py"))
+        .args(["--system-id", &SYSTEM_ID.to_string(), "--seconds", "9"])
+        .stdout(Stdio::piped())
+        .stderr(Stdio::piped())
+        .spawn()
+        .expect("python reader (iceoryx2)");
     let peer = Command::new(python())
         .arg(peer_script())
         .args(["--domain", &DOMAIN.to_string(), "--seconds", "8", "--bad"])
@@ -160,6 +169,7 @@ fn cyclone_dds_messages_become_our_samples_and_our_state_reaches_it() {
         std::thread::sleep(Duration::from_millis(5));
     }
     let peer = peer.wait_with_output().expect("peer");
+    let py_read = py_reader.wait_with_output().expect("python reader");
     let _ = Command::new("kill")
         .args(["-TERM", &bridge.id().to_string()])
         .status();
@@ -191,6 +201,35 @@ fn cyclone_dds_messages_become_our_samples_and_our_state_reaches_it() {
     )
     .expect("peer json");
     eprintln!("peer: {report}\nbridge: {bridge_says}");
+
+    // The Python iceoryx2 reader saw the same, in the documented layout.
+    let py: serde_json::Value = serde_json::from_str(
+        String::from_utf8_lossy(&py_read.stdout)
+            .lines()
+            .rev()
+            .find(|l| l.starts_with('{'))
+            .unwrap_or("{}"),
+    )
+    .unwrap_or_else(|_| panic!("reader: {}", String::from_utf8_lossy(&py_read.stderr)));
+    let f = |v: &serde_json::Value| v.as_f64().unwrap_or(f64::NAN);
+    for st in ["imu", "scan", "slam_pose"] {
+        assert!(py[st]["count"].as_u64().unwrap_or(0) > 20, "{st}: {py}");
+    }
+    let acc = &py["imu"]["first"]["accel"];
+    assert!(
+        (f(&acc[0]) - 0.1).abs() < 1e-4
+            && (f(&acc[1]) + 0.2).abs() < 1e-4
+            && (f(&acc[2]) + 9.81).abs() < 1e-4,
+        "{py}"
+    );
+    let pos = &py["slam_pose"]["first"]["pos"];
+    assert!(
+        (f(&pos[0]) - 2.0).abs() < 1e-4
+            && (f(&pos[1]) - 1.0).abs() < 1e-4
+            && (f(&pos[2]) + 1.5).abs() < 1e-4,
+        "{py}"
+    );
+    assert_eq!(py["scan"]["first"]["count"], 360, "{py}");
 
     // Every stream came through, with values converted.
     for (name, n) in [
