@@ -3,6 +3,9 @@
 //! vehicle's iceoryx2 service of its stream; and, with `[state]`, the flight process's status
 //! (`sar/vN/status`) out as ROS 2 topics. Every refusal is counted by stream and reason.
 //!
+//! The loop sleeps until a reader has a message (mio readiness); with `[sensors_out]` it also
+//! polls our iceoryx2 services every millisecond.
+//!
 //! DDS hands each message over as an owned value (its vectors allocated by the decoder): this
 //! process allocates per message, the flight process does not.
 
@@ -23,8 +26,12 @@ use rustdds::{
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::time::Duration;
 
-/// How long the loop sleeps when no reader had anything.
+/// How long the loop sleeps when nothing came, with sensors out (our iceoryx2 services are
+/// polled at this rate).
 const IDLE: Duration = Duration::from_millis(1);
+/// How long the loop waits for a DDS reader to wake it before it looks at the status and its
+/// stop flag anyway.
+const EVENT_WAIT: Duration = Duration::from_millis(10);
 
 /// Errors that stop the bridge.
 #[derive(Debug, thiserror::Error)]
@@ -326,6 +333,37 @@ pub fn run(config: &Config, stop: &AtomicBool) -> Result<Counts, BridgeError> {
         .map(|o| SensorsOut::open(&dp, o))
         .transpose()?;
 
+    // The readers wake the loop when a message arrives (mio readiness), so a message does not
+    // wait for a poll; every reader is drained on each wake-up.
+    let mut poll = rustdds::mio1::Poll::new().map_err(dds("poll"))?;
+    {
+        use rustdds::mio1::{Interest, Token};
+        let reg = poll.registry();
+        let mut token = 0;
+        let mut add = |src: &mut dyn rustdds::mio1::event::Source| -> Result<(), BridgeError> {
+            token += 1;
+            src.register(reg, Token(token), Interest::READABLE)
+                .map_err(dds("register a reader"))
+        };
+        if let Some(r) = &mut imu {
+            add(r)?;
+        }
+        if let Some(r) = &mut scan {
+            add(r)?;
+        }
+        for c in &mut cameras {
+            add(&mut c.image)?;
+            add(&mut c.info)?;
+        }
+        match &mut pose {
+            Some(PoseReader::Stamped(r)) => add(r)?,
+            Some(PoseReader::Covariance(r)) => add(r)?,
+            Some(PoseReader::Odometry(r)) => add(r)?,
+            None => {}
+        }
+    }
+    let mut events = rustdds::mio1::Events::with_capacity(64);
+
     while !stop.load(Ordering::Relaxed) {
         let mut busy = false;
         if let Some(o) = &mut sensors_out {
@@ -398,7 +436,14 @@ pub fn run(config: &Config, stop: &AtomicBool) -> Result<Counts, BridgeError> {
             }
         }
         if !busy {
-            std::thread::sleep(IDLE);
+            let wait = if sensors_out.is_some() {
+                IDLE
+            } else {
+                EVENT_WAIT
+            };
+            if poll.poll(&mut events, Some(wait)).is_err() {
+                std::thread::sleep(IDLE);
+            }
         }
     }
     Ok(inputs.finish())
