@@ -6,7 +6,7 @@
 # the drivers' names, `ros2-bridge` into the vehicle's services), as
 # launcher/tests/integration/ros2.rs flies it. Prints each flight's summary line for "sample
 # stamp to setpoint" and the vehicle bridge's per-stream figures (arrival to publish, stamp to
-# publish). Needs the `cyclonedds` Python package.
+# publish), and each bridge's CPU. Needs the `cyclonedds` Python package.
 #
 #   scripts/ros2_latency.sh [--out DIR]
 set -euo pipefail
@@ -70,9 +70,13 @@ b2=$!
 python3 tests/py/ros2_peer.py --domain "$domain" --relay /sim --seconds 600 >"$out/relay.txt" 2>&1 &
 relay=$!
 fly ros2 --sensor-id 172
+# The bridges' CPU over their lifetime (seconds of CPU, seconds of wall).
+cpu_in=$(ps -o times= -p "$b2" | tr -d ' '); wall_in=$(ps -o etimes= -p "$b2" | tr -d ' ')
+cpu_out=$(ps -o times= -p "$b1" | tr -d ' '); wall_out=$(ps -o etimes= -p "$b1" | tr -d ' ')
 kill -TERM "$relay" "$b2" "$b1" 2>/dev/null || true
 wait "$relay" "$b2" "$b1" 2>/dev/null || true
 echo "vehicle bridge (arrival to publish; stamp to publish):"
 grep -E '^(imu|scan|depth|slam)' "$out/bridge_vehicle.txt"
 echo "relay: $(cat "$out/relay.txt")"
+echo "CPU: vehicle bridge ${cpu_in} s over ${wall_in} s, sim bridge ${cpu_out} s over ${wall_out} s"
 echo "files: $out"
