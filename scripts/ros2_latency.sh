@@ -26,10 +26,10 @@ bin=target/release
 domain=44
 fly() { # name, extra sitl args...
   local name=$1; shift
-  "$bin/sar" sitl --instance 71 "$@" >/dev/null 2>"$out/$name.sitl.err" &
+  "$bin/sar" sitl --instance 78 "$@" >/dev/null 2>"$out/$name.sitl.err" &
   local sitl=$!
   sleep 2
-  "$bin/flight" run --system-id 72 --log-dir "$out/$name" --summary-json "$out/$name.json" \
+  "$bin/flight" run --system-id 79 --log-dir "$out/$name" --summary-json "$out/$name.json" \
     >"$out/$name.txt" 2>"$out/$name.err" || true
   kill -TERM "$sitl" 2>/dev/null || true
   wait "$sitl" 2>/dev/null || true
@@ -38,15 +38,15 @@ fly() { # name, extra sitl args...
 fly direct
 cat >"$out/sim.toml" <<EOF
 domain_id = $domain
-system_id = 72
+system_id = 79
 interfaces = ["127.0.0.1"]
 [sensors_out]
-system_id = 172
+system_id = 179
 map_frame = "nwu"
 EOF
 cat >"$out/vehicle.toml" <<EOF
 domain_id = $domain
-system_id = 72
+system_id = 79
 interfaces = ["127.0.0.1"]
 [imu]
 topic = "/imu"
@@ -69,7 +69,7 @@ b1=$!
 b2=$!
 python3 tests/py/ros2_peer.py --domain "$domain" --relay /sim --seconds 600 >"$out/relay.txt" 2>&1 &
 relay=$!
-fly ros2 --sensor-id 172
+fly ros2 --sensor-id 179
 # The bridges' CPU over their lifetime (seconds of CPU, seconds of wall).
 cpu_in=$(ps -o times= -p "$b2" | tr -d ' '); wall_in=$(ps -o etimes= -p "$b2" | tr -d ' ')
 cpu_out=$(ps -o times= -p "$b1" | tr -d ' '); wall_out=$(ps -o etimes= -p "$b1" | tr -d ' ')

@@ -14,10 +14,12 @@ use std::path::{Path, PathBuf};
 use std::process::{Child, Command, Output, Stdio};
 use std::time::Duration;
 
-/// This test's own PX4 instance (vehicle 72), the SITL's sensors as vehicle 172's, DDS domain.
-const INSTANCE: u8 = 71;
-const VEHICLE: u8 = 72;
-const SIM_SENSORS: u8 = 172;
+/// This test's own PX4 instance (vehicle 79), the SITL's sensors as vehicle 179's, DDS domain.
+/// Instance 71 collided: its flight link's port (14540 + i) is instance 31's SITL port (14580 +
+/// i), and another test flies instance 31 at the same time.
+const INSTANCE: u8 = 78;
+const VEHICLE: u8 = 79;
+const SIM_SENSORS: u8 = 179;
 const DOMAIN: u16 = 43;
 
 fn bridge_bin() -> PathBuf {
