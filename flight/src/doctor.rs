@@ -341,15 +341,109 @@ trait Watch {
     fn judge(&self, system_id: u8, watched: Duration, report: &mut Report);
 }
 
+/// What the doctor checks in a stream's samples themselves, beyond their arrival.
+trait Inspect: SensorPayload {
+    /// What it gathers over the watch.
+    type Seen: Default;
+    /// Takes one sample in.
+    fn inspect(_seen: &mut Self::Seen, _sample: &Self) {}
+    /// Adds its findings, if any.
+    fn judge_content(_seen: &Self::Seen, _report: &mut Report) {}
+}
+
+impl Inspect for LidarScan {
+    type Seen = ();
+}
+impl Inspect for DepthImage {
+    type Seen = ();
+}
+impl Inspect for SlamPose {
+    type Seen = ();
+}
+
+/// The IMU's specific force summed over the watch, body FRD, m/s^2, and the sample count.
+#[derive(Debug, Default)]
+struct ImuGravity {
+    sum: [f64; 3],
+    n: u64,
+}
+
+/// Gravity this far from the body's down is a mounting the samples were not turned by (or a
+/// vehicle standing on its side), degrees.
+const GRAVITY_OFF_FAIL_DEG: f64 = 25.0;
+/// ... and this far, a vehicle not standing level or a mounting a few degrees off.
+const GRAVITY_OFF_WARN_DEG: f64 = 10.0;
+
+impl Inspect for ImuSample {
+    type Seen = ImuGravity;
+
+    fn inspect(seen: &mut ImuGravity, s: &ImuSample) {
+        for (sum, a) in seen.sum.iter_mut().zip(s.accel_body_m_s2) {
+            *sum += f64::from(a);
+        }
+        seen.n += 1;
+    }
+
+    // Why: the estimator takes the body's z axis for the vertical (flight/src/estimator.rs),
+    // so an IMU whose samples are in its own mounting frame reads as a vehicle falling or
+    // climbing at up to 1 g. A real recording had exactly that (a driver publishing in the
+    // IMU's frame, its mounting only in a transform the bridge does not read; README, "Real
+    // sensors (ROS 2)"). At rest, or hovering, the mean specific force is gravity's reaction:
+    // up, -z in FRD.
+    fn judge_content(seen: &ImuGravity, report: &mut Report) {
+        if seen.n < 20 {
+            return;
+        }
+        let m = seen.sum.map(|x| x / seen.n as f64);
+        let g = (m[0] * m[0] + m[1] * m[1] + m[2] * m[2]).sqrt();
+        let off_deg = if g > 1e-3 {
+            (-m[2] / g).clamp(-1.0, 1.0).acos().to_degrees()
+        } else {
+            180.0
+        };
+        let mean = format!(
+            "mean specific force [{:.2}, {:.2}, {:.2}] m/s^2 (FRD)",
+            m[0], m[1], m[2]
+        );
+        let (verdict, detail) = if off_deg > GRAVITY_OFF_FAIL_DEG {
+            (
+                Verdict::Fail,
+                format!(
+                    "gravity reads {off_deg:.0} degrees from the body's down, {mean}: the samples are in the IMU's own mounting, not the body's (ros2-bridge: set [imu] rotation_deg; a driver: its frame), or the vehicle is not upright"
+                ),
+            )
+        } else if off_deg > GRAVITY_OFF_WARN_DEG {
+            (
+                Verdict::Warn,
+                format!("gravity reads {off_deg:.0} degrees from the body's down, {mean}: stand the vehicle level, or check the IMU's mounting rotation"),
+            )
+        } else {
+            (
+                Verdict::Ok,
+                format!("gravity {off_deg:.1} degrees from the body's down, {g:.2} m/s^2"),
+            )
+        };
+        report.add("gravity", verdict, detail);
+        if (g - 9.81).abs() > 1.5 {
+            report.add(
+                "accel scale",
+                Verdict::Warn,
+                format!("the mean specific force is {g:.2} m/s^2, not about 9.81: the units (g rather than m/s^2?) or a vehicle moving during the watch"),
+            );
+        }
+    }
+}
+
 /// One stream under watch.
-struct Watched<T: SensorPayload> {
+struct Watched<T: Inspect> {
     stream: Stream,
     sub: SensorSubscriber<T>,
     wake: Option<WakeListener>,
     signals: u64,
+    seen: T::Seen,
 }
 
-impl<T: SensorPayload> Watched<T> {
+impl<T: Inspect> Watched<T> {
     fn open(node: &SensorNode, stream: Stream, report: &mut Report) -> Option<Box<dyn Watch>> {
         match node.subscriber::<T>(stream) {
             Ok(sub) => Some(Box::new(Self {
@@ -357,6 +451,7 @@ impl<T: SensorPayload> Watched<T> {
                 sub,
                 wake: node.wake_listener(stream).ok(),
                 signals: 0,
+                seen: T::Seen::default(),
             })),
             Err(e) => {
                 report.add(
@@ -373,9 +468,11 @@ impl<T: SensorPayload> Watched<T> {
     }
 }
 
-impl<T: SensorPayload> Watch for Watched<T> {
+impl<T: Inspect> Watch for Watched<T> {
     fn poll(&mut self, now_ns: u64) {
-        self.sub.poll(now_ns);
+        if let Some(s) = self.sub.poll(now_ns) {
+            T::inspect(&mut self.seen, &s);
+        }
         if let Some(w) = &self.wake {
             self.signals += w.take().unwrap_or(0);
         }
@@ -446,6 +543,7 @@ impl<T: SensorPayload> Watch for Watched<T> {
             detail.push_str(&problems.join("; "));
         }
         report.add(name, verdict, detail);
+        T::judge_content(&self.seen, report);
     }
 }
 
@@ -561,6 +659,50 @@ fn free_bytes(dir: &Path) -> Option<u64> {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    fn judged(accel: [f32; 3]) -> Report {
+        let mut seen = ImuGravity::default();
+        for _ in 0..100 {
+            let s = ImuSample {
+                accel_body_m_s2: accel,
+                ..ImuSample::default()
+            };
+            ImuSample::inspect(&mut seen, &s);
+        }
+        let mut r = Report::default();
+        ImuSample::judge_content(&seen, &mut r);
+        r
+    }
+
+    #[test]
+    fn the_imu_check_finds_a_mounting_the_samples_were_not_turned_by() {
+        // Level: gravity's reaction up, -z in FRD.
+        let r = judged([0.0, 0.0, -9.81]);
+        assert_eq!(r.worst(), Verdict::Ok, "{}", r.render());
+        // The real recording's IMU (docs: "Real sensors (ROS 2)"): its y axis up.
+        let r = judged([0.86, -9.62, 0.01]);
+        assert_eq!(r.worst(), Verdict::Fail, "{}", r.render());
+        assert!(r.render().contains("rotation_deg"), "{}", r.render());
+        // Upside down is a mounting too.
+        assert_eq!(judged([0.0, 0.0, 9.81]).worst(), Verdict::Fail);
+        // 15 degrees of tilt: look at it.
+        let t = 15f32.to_radians();
+        let r = judged([9.81 * t.sin(), 0.0, -9.81 * t.cos()]);
+        assert_eq!(r.worst(), Verdict::Warn, "{}", r.render());
+        // In g, not m/s^2.
+        let r = judged([0.0, 0.0, -1.0]);
+        assert!(
+            r.findings
+                .iter()
+                .any(|f| f.subject == "accel scale" && f.verdict == Verdict::Warn),
+            "{}",
+            r.render()
+        );
+        // Too few samples to say: nothing.
+        let mut r = Report::default();
+        ImuSample::judge_content(&ImuGravity::default(), &mut r);
+        assert!(r.findings.is_empty());
+    }
 
     #[test]
     fn judgements_of_the_offboard_parameters() {

@@ -212,7 +212,7 @@ fn cyclone_dds_messages_become_our_samples_and_our_state_reaches_it() {
     )
     .unwrap_or_else(|_| panic!("reader: {}", String::from_utf8_lossy(&py_read.stderr)));
     let f = |v: &serde_json::Value| v.as_f64().unwrap_or(f64::NAN);
-    for st in ["imu", "scan", "slam_pose"] {
+    for st in ["imu", "scan", "depth_forward", "depth_down", "slam_pose"] {
         assert!(py[st]["count"].as_u64().unwrap_or(0) > 20, "{st}: {py}");
     }
     let acc = &py["imu"]["first"]["accel"];
@@ -268,6 +268,46 @@ fn cyclone_dds_messages_become_our_samples_and_our_state_reaches_it() {
     assert_eq!(f.pixels().iter().filter(|&&d| d != 0).min(), Some(&600));
     let d = s_down.first.expect("down");
     assert_eq!((d.width, d.height, d.depth_mm[5]), (64, 48, 1250));
+    // The Python reader saw the same images (the peer sends one image per camera, again and
+    // again): size, intrinsics, every depth by value, and where the near pixel is.
+    for (name, img) in [("depth_forward", &f), ("depth_down", &d)] {
+        let p = &py[name]["first"];
+        let mut counts = std::collections::BTreeMap::<u16, u64>::new();
+        for &px in img.pixels() {
+            *counts.entry(px).or_default() += 1;
+        }
+        let counts: serde_json::Map<String, serde_json::Value> = counts
+            .into_iter()
+            .map(|(k, v)| (k.to_string(), v.into()))
+            .collect();
+        assert_eq!(
+            p["counts"],
+            serde_json::Value::Object(counts),
+            "{name}: {p}"
+        );
+        assert_eq!(
+            (p["width"].as_u64(), p["height"].as_u64()),
+            (Some(u64::from(img.width)), Some(u64::from(img.height))),
+            "{name}: {p}"
+        );
+        for (k, v) in [
+            ("fx", img.fx),
+            ("fy", img.fy),
+            ("cx", img.cx),
+            ("cy", img.cy),
+        ] {
+            assert!(
+                (f64::from(v) - p[k].as_f64().unwrap_or(f64::NAN)).abs() < 1e-3,
+                "{name} {k}: {p}"
+            );
+        }
+    }
+    // The peer's near pixel (row 200, column 400 of 848 x 480) is in block (22, 44).
+    assert_eq!(
+        py["depth_forward"]["first"]["near_index"],
+        22 * 94 + 44,
+        "{py}"
+    );
     let p = s_pose.first.expect("pose");
     assert!(
         close(p.pos_ned_m[0], 2.0) && close(p.pos_ned_m[1], 1.0) && close(p.pos_ned_m[2], -1.5),

@@ -166,3 +166,178 @@ fn a_recording_plays_into_the_services_at_its_rate() {
     }
     let _ = std::fs::remove_dir_all(&dir);
 }
+
+/// Plays `bag` (under `tests/data/ros2/`) with `config` (TOML, the bridge's `system_id` is
+/// `system_id`) at `speed`, reading every stream here; returns the bridge's statistics and the
+/// samples read.
+fn play_real(
+    name: &str,
+    system_id: u8,
+    config: &str,
+    speed: f64,
+) -> (
+    serde_json::Value,
+    Vec<ImuSample>,
+    Vec<LidarScan>,
+    Vec<SlamPose>,
+) {
+    let dir = std::env::temp_dir().join(format!("ros2-bridge-real-{name}-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).expect("dir");
+    let cfg = dir.join("bridge.toml");
+    std::fs::write(
+        &cfg,
+        format!("domain_id = 46\nsystem_id = {system_id}\ninterfaces = [\"127.0.0.1\"]\n{config}"),
+    )
+    .expect("config");
+    let bag = Path::new(env!("CARGO_MANIFEST_DIR")).join(format!("../tests/data/ros2/{name}.mcap"));
+    let node = SensorNode::new(&format!("ros2-bridge-real-{name}"), system_id).expect("node");
+    let mut imu = node.subscriber::<ImuSample>(Stream::Imu).expect("imu");
+    let mut scan = node.subscriber::<LidarScan>(Stream::Scan).expect("scan");
+    let mut pose = node.subscriber::<SlamPose>(Stream::Pose).expect("pose");
+    let stats = dir.join("stats.json");
+    let mut bridge = Command::new(BRIDGE)
+        .arg("--config")
+        .arg(&cfg)
+        .arg("--play")
+        .arg(&bag)
+        .args(["--speed", &speed.to_string()])
+        .arg("--stats-json")
+        .arg(&stats)
+        .spawn()
+        .expect("bridge");
+    let (mut imus, mut scans, mut poses) = (Vec::new(), Vec::new(), Vec::new());
+    let t0 = Instant::now();
+    loop {
+        let done = matches!(bridge.try_wait(), Ok(Some(_)));
+        imu.receive_each(|s| imus.push(*s));
+        scan.receive_each(|s| scans.push(*s));
+        pose.receive_each(|s| poses.push(*s));
+        if done || t0.elapsed() > Duration::from_secs(60) {
+            break;
+        }
+        std::thread::sleep(Duration::from_millis(1));
+    }
+    assert!(
+        bridge.wait().expect("bridge").success(),
+        "{name}: play failed"
+    );
+    let st: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(&stats).expect("stats")).expect("json");
+    let _ = std::fs::remove_dir_all(&dir);
+    (st, imus, scans, poses)
+}
+
+/// Real sensors (`tests/data/ros2/README.md`): a person's backpack with an IMU and a Hokuyo
+/// scanner, and a Husky's IMU and wheel odometry. Every message is taken, none refused, and
+/// what arrives is what the sensors saw, in our frames.
+#[test]
+fn real_recordings_play_through_with_nothing_refused() {
+    let (st, imus, scans, _) = play_real(
+        "backpack_imu_scan",
+        207,
+        "[imu]\ntopic = \"/imu\"\n[scan]\ntopic = \"/scan\"\n",
+        1.0,
+    );
+    let n = |s: &str, k: &str| count(&st, s, k);
+    assert_eq!(
+        [
+            n("imu", "received"),
+            n("imu", "published"),
+            n("scan", "received"),
+            n("scan", "published")
+        ],
+        [593, 593, 106, 106],
+        "{st}"
+    );
+    for s in ["imu", "scan"] {
+        assert_eq!(st["streams"][s]["refused"], serde_json::json!({}), "{st}");
+        assert_eq!(n(s, "undecodable"), 0, "{st}");
+    }
+    // The scanner reports "nothing within 60 m" as 60 m and more: read as no return.
+    assert!(
+        st["streams"]["scan"]["special_ranges"][0]
+            .as_u64()
+            .unwrap_or(0)
+            > 1000,
+        "{st}"
+    );
+    assert!(
+        imus.len() > 500 && scans.len() > 90,
+        "read {} and {}",
+        imus.len(),
+        scans.len()
+    );
+    // Carried by a person standing upright: gravity's reaction up, -z in FRD, about 1 g.
+    let mean_z = imus
+        .iter()
+        .map(|s| f64::from(s.accel_body_m_s2[2]))
+        .sum::<f64>()
+        / imus.len() as f64;
+    assert!((-10.6..-9.0).contains(&mean_z), "mean z {mean_z}");
+    for s in &scans {
+        // 1079 beams over 270 degrees into 360 sectors of 0.75 degrees, right of the body
+        // first (ROS's counter-clockwise angles are our clockwise ones).
+        assert_eq!(s.count, 360);
+        let span = s.angle_increment_rad * 360.0;
+        assert!((span - 270f32.to_radians()).abs() < 0.01, "{span}");
+        let r = &s.ranges_m[..360];
+        assert!(r
+            .iter()
+            .all(|r| r.is_finite() && *r >= s.range_min_m && *r <= s.range_max_m));
+        // A museum hall: walls within metres in part of the field, nothing in another.
+        assert!(
+            r.iter().any(|&r| r < 5.0) && r.iter().any(|&r| r >= 59.9),
+            "{r:?}"
+        );
+    }
+
+    let (st, imus, _, poses) = play_real(
+        "husky_imu_odom",
+        208,
+        "[imu]\ntopic = \"/imu/data\"\n[pose]\ntopic = \"/odom\"\ntype = \"Odometry\"\n",
+        10.0,
+    );
+    assert_eq!(
+        [
+            count(&st, "imu", "published"),
+            count(&st, "slam_pose", "published")
+        ],
+        [901, 300],
+        "{st}"
+    );
+    for s in ["imu", "slam_pose"] {
+        assert_eq!(st["streams"][s]["refused"], serde_json::json!({}), "{st}");
+    }
+    // The Husky's IMU publishes in its own mounting frame (its y axis up), which the recording
+    // gives only as a transform the bridge does not read: gravity arrives on the body's y
+    // axis until `[imu] rotation_deg` says how it is mounted. `flight doctor` says so
+    // (launcher/tests/integration/ros2.rs).
+    let mean = |k: usize| {
+        imus.iter()
+            .map(|s| f64::from(s.accel_body_m_s2[k]))
+            .sum::<f64>()
+            / imus.len() as f64
+    };
+    assert!(
+        mean(1) < -9.0 && mean(2).abs() < 1.0,
+        "y {} z {}",
+        mean(1),
+        mean(2)
+    );
+    // Wheel odometry on flat ground: in the odom frame (ENU) the height stays 0; NED down 0.
+    assert!(poses.len() > 250, "{}", poses.len());
+    assert!(
+        poses.iter().all(|p| p.pos_ned_m[2].abs() < 1e-3),
+        "odometry height"
+    );
+    let moved = {
+        let (a, b) = (poses[0].pos_ned_m, poses[poses.len() - 1].pos_ned_m);
+        ((a[0] - b[0]).powi(2) + (a[1] - b[1]).powi(2)).sqrt()
+    };
+    assert!(moved > 1.0, "the Husky drove: {moved} m");
+}
+
+/// One of the bridge's counters for a stream.
+fn count(st: &serde_json::Value, s: &str, k: &str) -> u64 {
+    st["streams"][s][k].as_u64().unwrap_or(0)
+}

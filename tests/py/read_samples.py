@@ -1,5 +1,5 @@
 #!/usr/bin/env python3
-"""Reads a vehicle's IMU, scan and SLAM pose samples off iceoryx2 with the iceoryx2 Python
+"""Reads a vehicle's IMU, scan, depth image and SLAM pose samples off iceoryx2 with the iceoryx2 Python
 binding, in the byte layout of perception/LAYOUT.md (ctypes): an independent reader of what a
 driver (or the ROS 2 bridge) published.
 
@@ -39,6 +39,16 @@ class LidarScan(ctypes.Structure):
         return "sar::LidarScan"
 
 
+class DepthImage(ctypes.Structure):
+    _fields_ = [("header", SampleHeader), ("width", ctypes.c_uint32), ("height", ctypes.c_uint32),
+                ("fx", ctypes.c_float), ("fy", ctypes.c_float), ("cx", ctypes.c_float),
+                ("cy", ctypes.c_float), ("depth_mm", ctypes.c_uint16 * 6912)]
+
+    @staticmethod
+    def type_name():
+        return "sar::DepthImage"
+
+
 class SlamPose(ctypes.Structure):
     _fields_ = [("header", SampleHeader), ("pos_ned_m", ctypes.c_float * 3),
                 ("q_ned_from_body", ctypes.c_float * 4), ("quality", ctypes.c_float)]
@@ -55,6 +65,15 @@ def first_of(name, s):
     if name == "scan":
         return {"count": s.count, "angle_min_rad": s.angle_min_rad,
                 "angle_increment_rad": s.angle_increment_rad, "ranges": list(s.ranges_m[:s.count])}
+    if name.startswith("depth"):
+        px = list(s.depth_mm[:s.width * s.height])
+        counts = {}
+        for d in px:
+            counts[d] = counts.get(d, 0) + 1
+        near = min((d for d in px if d != 0), default=0)
+        return {"width": s.width, "height": s.height, "fx": s.fx, "fy": s.fy, "cx": s.cx,
+                "cy": s.cy, "counts": {str(k): v for k, v in sorted(counts.items())},
+                "near_index": px.index(near) if near else None}
     return {"pos": list(s.pos_ned_m), "q": list(s.q_ned_from_body), "quality": s.quality}
 
 
@@ -66,7 +85,8 @@ def main():
     iox2.set_log_level_from_env_or(iox2.LogLevel.Error)
     node = iox2.NodeBuilder.new().create(iox2.ServiceType.Ipc)
     subs = {}
-    for name, t in [("imu", ImuSample), ("scan", LidarScan), ("slam_pose", SlamPose)]:
+    for name, t in [("imu", ImuSample), ("scan", LidarScan), ("depth_forward", DepthImage),
+                    ("depth_down", DepthImage), ("slam_pose", SlamPose)]:
         svc = node.service_builder(iox2.ServiceName.new(f"sar/v{args.system_id}/{name}")) \
             .publish_subscribe(t).open_or_create()
         subs[name] = svc.subscriber_builder().create()

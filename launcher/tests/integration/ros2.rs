@@ -217,3 +217,65 @@ map_frame = "nwu"
         "{stats}"
     );
 }
+
+/// `flight doctor` against a real recording played through the bridge
+/// (`tests/data/ros2/husky_imu_odom.mcap`): the Husky's IMU driver publishes in the IMU's own
+/// mounting (its y axis up). Without `[imu] rotation_deg` the doctor fails the vehicle on it
+/// (the estimator would read 1 g of vertical acceleration); told the mounting, it passes it.
+#[test]
+fn the_doctor_finds_a_real_imus_mounting_until_the_bridge_is_told_it() {
+    const SYSTEM_ID: u8 = 209;
+    let dir = temp_dir("ros2-doctor");
+    let bag = Path::new(env!("CARGO_MANIFEST_DIR")).join("../tests/data/ros2/husky_imu_odom.mcap");
+    for (mounting, expect) in [("", "FAIL"), ("rotation_deg = [90.0, 0.0, 0.0]\n", "ok")] {
+        let cfg = write(
+            &dir,
+            "husky.toml",
+            &format!(
+                "domain_id = 48\nsystem_id = {SYSTEM_ID}\ninterfaces = [\"127.0.0.1\"]\n\
+                 [imu]\ntopic = \"/imu/data\"\n{mounting}[pose]\ntopic = \"/odom\"\ntype = \"Odometry\"\n"
+            ),
+        );
+        let bridge = Command::new(bridge_bin())
+            .arg("--config")
+            .arg(&cfg)
+            .arg("--play")
+            .arg(&bag)
+            .stdout(Stdio::null())
+            .stderr(Stdio::null())
+            .spawn()
+            .expect("bridge");
+        std::thread::sleep(Duration::from_millis(500));
+        // No autopilot here: the link's findings fail; the sensors' are what this is about.
+        let out = Command::new(flight_bin())
+            .args([
+                "doctor",
+                "--system-id",
+                &SYSTEM_ID.to_string(),
+                "--seconds",
+                "3",
+            ])
+            .arg("--log-dir")
+            .arg(&dir)
+            .output()
+            .expect("flight doctor");
+        let _ = stop(bridge);
+        let text = String::from_utf8_lossy(&out.stdout);
+        let line = text
+            .lines()
+            .find(|l| l.split_whitespace().nth(1) == Some("gravity"))
+            .unwrap_or_else(|| panic!("no gravity line:\n{text}"));
+        assert!(
+            line.trim_start().starts_with(expect),
+            "{mounting:?}: {line}\n{text}"
+        );
+        if expect == "FAIL" {
+            assert!(line.contains("rotation_deg"), "{line}");
+        }
+        let imu = text
+            .lines()
+            .find(|l| l.split_whitespace().nth(1) == Some("imu"))
+            .unwrap_or_else(|| panic!("no imu line:\n{text}"));
+        assert!(imu.contains("Hz"), "{imu}");
+    }
+}
