@@ -221,7 +221,8 @@ map_frame = "nwu"
 /// `flight doctor` against a real recording played through the bridge
 /// (`tests/data/ros2/husky_imu_odom.mcap`): the Husky's IMU driver publishes in the IMU's own
 /// mounting (its y axis up). Without `[imu] rotation_deg` the doctor fails the vehicle on it
-/// (the estimator would read 1 g of vertical acceleration); told the mounting, it passes it.
+/// (the estimator would read 1 g of vertical acceleration, and no turn), told the mounting, it
+/// passes it, and the estimator's yaw rate follows the turn the odometry shows.
 #[test]
 fn the_doctor_finds_a_real_imus_mounting_until_the_bridge_is_told_it() {
     const SYSTEM_ID: u8 = 209;
@@ -277,5 +278,93 @@ fn the_doctor_finds_a_real_imus_mounting_until_the_bridge_is_told_it() {
             .find(|l| l.split_whitespace().nth(1) == Some("imu"))
             .unwrap_or_else(|| panic!("no imu line:\n{text}"));
         assert!(imu.contains("Hz"), "{imu}");
+
+        // The estimator on the same recording (ten times its rate): the Husky turns 77 degrees
+        // by its odometry. Its yaw rate is the gyro's z: without the mounting it is the IMU's
+        // z, a horizontal axis, and reads no turn at all.
+        let (turned, gyro_turned, speed) = estimate_along(&bridge_bin(), &cfg, &bag, SYSTEM_ID);
+        eprintln!(
+            "{mounting:?}: odometry turned {turned:.3} rad, the estimator's yaw rate {gyro_turned:.3} rad, speed {speed:.2} m/s\n{line}"
+        );
+        // Clockwise seen from above: positive in NED.
+        assert!(turned > 1.2, "the odometry's heading change: {turned} rad");
+        if expect == "ok" {
+            assert!(
+                (gyro_turned - turned).abs() < 0.25 * turned,
+                "the estimator's yaw rate, integrated: {gyro_turned} rad against {turned}"
+            );
+        } else {
+            assert!(gyro_turned.abs() < 0.2, "{gyro_turned} rad");
+        }
+        assert!(
+            (0.6..1.3).contains(&speed),
+            "the estimate's speed {speed} m/s (odometry: about 1)"
+        );
     }
+}
+
+/// Plays `bag` ten times faster through the bridge and feeds what arrives into the flight
+/// process's estimator: the pose's heading change (rad), the estimator's yaw rate integrated
+/// over the IMU's stamps (rad), and the estimate's median horizontal speed (m/s). Played
+/// faster, the stamps run faster too (they are mapped onto the time of play, as a driver's
+/// would be), so the integral and the speed are scaled back by the speed of play.
+fn estimate_along(bridge: &Path, cfg: &Path, bag: &Path, system_id: u8) -> (f64, f64, f64) {
+    use perception::samples::{ImuSample, SlamPose};
+    use perception::transport::{SensorNode, Stream};
+    const SPEED: f64 = 10.0;
+    let node = SensorNode::new("ros2-doctor-estimate", system_id).expect("node");
+    let mut imu = node.subscriber::<ImuSample>(Stream::Imu).expect("imu");
+    let mut pose = node.subscriber::<SlamPose>(Stream::Pose).expect("pose");
+    let mut play = Command::new(bridge)
+        .arg("--config")
+        .arg(cfg)
+        .arg("--play")
+        .arg(bag)
+        .args(["--speed", &SPEED.to_string()])
+        .stdout(Stdio::null())
+        .stderr(Stdio::null())
+        .spawn()
+        .expect("bridge");
+    let mut est = flight::estimator::Estimator::default();
+    let heading = |p: &SlamPose| {
+        let [w, x, y, z] = p.q_ned_from_body.map(f64::from);
+        (2.0 * (w * z + x * y)).atan2(1.0 - 2.0 * (y * y + z * z))
+    };
+    let (mut first, mut last): (Option<f64>, f64) = (None, 0.0);
+    let (mut turned, mut gyro_turned, mut prev_imu_ns) = (0.0, 0.0, None::<u64>);
+    let mut speeds = Vec::new();
+    let t0 = std::time::Instant::now();
+    loop {
+        let done = matches!(play.try_wait(), Ok(Some(_)));
+        // In stamp order is not needed: each stream is integrated on its own.
+        imu.receive_each(|s| {
+            est.on_imu(s);
+            if let Some(p) = prev_imu_ns {
+                gyro_turned += f64::from(est.yaw_rate_rad_s())
+                    * s.header.stamp_ns.saturating_sub(p) as f64
+                    * 1e-9;
+            }
+            prev_imu_ns = Some(s.header.stamp_ns);
+        });
+        pose.receive_each(|p| {
+            est.on_pose(p);
+            let h = heading(p);
+            if first.is_some() {
+                let d = (h - last + std::f64::consts::PI).rem_euclid(2.0 * std::f64::consts::PI)
+                    - std::f64::consts::PI;
+                turned += d;
+            }
+            first.get_or_insert(h);
+            last = h;
+            let v = est.state().vel_ned_m_s;
+            speeds.push(f64::from(v[0].hypot(v[1])));
+        });
+        if done || t0.elapsed() > Duration::from_secs(30) {
+            break;
+        }
+        std::thread::sleep(Duration::from_millis(1));
+    }
+    speeds.sort_by(f64::total_cmp);
+    let speed = speeds.get(speeds.len() / 2).copied().unwrap_or(0.0);
+    (turned, gyro_turned * SPEED, speed / SPEED)
 }
