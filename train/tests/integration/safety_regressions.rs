@@ -39,31 +39,43 @@ fn maps_in(dir: &Path) -> Vec<PathBuf> {
     v
 }
 
-#[test]
-fn no_falsifier_regression_map_collides_with_the_filter() {
+/// Every regression map flown by `guidance` with the filter on: the crashes (none expected).
+fn regression_crashes(guidance: &str) -> Vec<String> {
     let maps = maps_in(&repo("tests/regressions"));
     assert!(maps.len() >= 5, "the regression maps are there: {maps:?}");
     let ceilings = maps_in(&repo("tests/regressions/needs_headroom"));
     assert!(!ceilings.is_empty(), "the ceiling maps are there");
     let with_filter = maps_in(&repo("tests/regressions/found_with_filter"));
     assert!(with_filter.len() >= 5, "{with_filter:?}");
-    let loaded = policy::net::bundled().expect("bundled policy");
-    let mut trained = policy::net::PolicyGuidance::new(loaded).expect("guidance");
-    let mut crashed = Vec::new();
     let (env, params) = env_config(true);
+    let mut g: Box<dyn policy::Guidance> = if guidance == "trained" {
+        let loaded = policy::net::bundled().expect("bundled policy");
+        Box::new(policy::net::PolicyGuidance::new(loaded).expect("guidance"))
+    } else {
+        Box::new(policy::apf::ApfGuidance { params })
+    };
+    let mut crashed = Vec::new();
     for p in maps.iter().chain(&ceilings).chain(&with_filter) {
-        let mut apf = policy::apf::ApfGuidance { params };
         let text = std::fs::read_to_string(p).expect("map");
-        for (name, g) in [
-            ("apf", &mut apf as &mut dyn policy::Guidance),
-            ("trained", &mut trained),
-        ] {
-            let f = train::falsify::fly_map_file(&text, env, 1, g).expect("flies");
-            if f.collided {
-                crashed.push(format!("{} ({name}): {:?}", p.display(), f.crash));
-            }
+        let f = train::falsify::fly_map_file(&text, env, 1, g.as_mut()).expect("flies");
+        if f.collided {
+            crashed.push(format!("{} ({guidance}): {:?}", p.display(), f.crash));
         }
     }
+    crashed
+}
+
+// One test per guidance: they run side by side on CI's two cores (the pass over every map is
+// the longest of this binary's tests).
+#[test]
+fn no_falsifier_regression_map_collides_with_the_filter_under_apf() {
+    let crashed = regression_crashes("apf");
+    assert!(crashed.is_empty(), "{crashed:#?}");
+}
+
+#[test]
+fn no_falsifier_regression_map_collides_with_the_filter_under_the_trained_policy() {
+    let crashed = regression_crashes("trained");
     assert!(crashed.is_empty(), "{crashed:#?}");
 }
 
