@@ -9,6 +9,7 @@
 
 use crate::config::Config;
 use crate::estimator::Estimator;
+use crate::gravity::GravityCheck;
 use crate::log::LogRecord;
 use crate::mission::{Mission, Waypoint};
 use crate::safety::{body_velocity, floor_spread_m, Interventions, SafeSetpoint, SafetyLayer};
@@ -30,6 +31,9 @@ const IMU_PER_DECISION: u64 = 4;
 const POLICY_SLACK_NS: u64 = 5_000_000;
 /// Log the estimate every n-th decision.
 const ESTIMATE_LOG_EVERY: u64 = 5;
+/// IMU samples the pre-flight gravity check averages (half a second at 200 Hz; a 30 Hz IMU
+/// driver takes 3.3 s).
+const GRAVITY_SAMPLES: u64 = 100;
 /// Holding the last waypoint counts as settled this close to it (horizontally), metres: a
 /// team's pads are 1 m apart, and a vehicle touches a landed team-mate at 0.7 m.
 pub const SETTLED_M: f32 = 0.1;
@@ -134,6 +138,9 @@ pub struct Decider {
     floor_changes: u32,
     climb_from: Option<[f32; 2]>,
     climb_done_sent: bool,
+    /// The IMU's first samples, for the pre-flight check of its mounting.
+    gravity: GravityCheck,
+    gravity_judged: bool,
     /// Where the offboard descent holds (north, east), once it began.
     descend_over: Option<[f32; 2]>,
     descent_done_sent: bool,
@@ -196,6 +203,8 @@ impl Decider {
             floor_changes: 0,
             climb_from: None,
             climb_done_sent: false,
+            gravity: GravityCheck::default(),
+            gravity_judged: false,
             descend_over: None,
             descent_done_sent: false,
             turned_back: false,
@@ -209,6 +218,9 @@ impl Decider {
     /// A valid IMU sample arrived at `now_ns`; returns true when it is time to decide.
     pub fn on_imu(&mut self, imu: &ImuSample, now_ns: u64) -> bool {
         self.est.on_imu(imu);
+        if self.gravity.samples() < GRAVITY_SAMPLES {
+            self.gravity.take(imu);
+        }
         self.imu.accept(imu, now_ns);
         self.imu_count += 1;
         self.imu_count.is_multiple_of(IMU_PER_DECISION)
@@ -267,6 +279,21 @@ impl Decider {
         let now = tick.now_ns;
         let state = self.take_in(now, &arrived, out);
         let phase = tick.phase;
+        // The IMU's first samples, judged once: on the ground (Standby) a mounting the samples
+        // were not turned by refuses the flight before anything arms, and the supervisor arms
+        // only once this passed (crate::gravity).
+        if !self.gravity_judged && self.gravity.samples() >= GRAVITY_SAMPLES {
+            self.gravity_judged = true;
+            if phase != Phase::Standby {
+                // Taken over in the air: nothing to gate.
+            } else if self.gravity.mounting_wrong() {
+                out.event(LoopEvent::PreflightRefused(
+                    "the IMU's gravity is more than 25 degrees from the body's down: its samples are not in the body's frame (its mounting rotation; `flight doctor` shows it)",
+                ));
+            } else {
+                out.event(LoopEvent::PreflightPassed);
+            }
+        }
         if !matches!(
             phase,
             Phase::Guiding | Phase::Climbing | Phase::Descending | Phase::Homing
@@ -535,5 +562,102 @@ impl Decider {
         {
             stats.track_ned_m.push(state.pos_ned_m);
         }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::config::DEFAULT_CONFIG_TOML;
+
+    /// What a decision said to the supervisor; the rest is dropped.
+    #[derive(Default)]
+    struct Events(Vec<LoopEvent>);
+
+    impl Outputs for Events {
+        fn setpoint(
+            &mut self,
+            now_ns: u64,
+            _: SafeSetpoint,
+            _: SetpointSource,
+            _: Interventions,
+        ) -> u64 {
+            now_ns
+        }
+        fn event(&mut self, e: LoopEvent) {
+            self.0.push(e);
+        }
+        fn log(&mut self, _: LogRecord) {}
+        fn pose_estimate(&mut self, _: &SlamPose, _: &EstState) {}
+        fn take_leg(&mut self, _: u64, _: u64) -> Option<(u32, Vec<Waypoint>)> {
+            None
+        }
+        fn team_mates(&mut self, _: u64, _: u64, _: &mut [MoverNed; MAX_MATES]) -> Option<usize> {
+            None
+        }
+    }
+
+    /// The pre-flight events of a second of IMU samples reading `accel` (FRD), on the ground
+    /// (Standby) or already guiding.
+    fn first_second(accel: [f32; 3], phase: Phase) -> Vec<LoopEvent> {
+        let config = Config::from_toml(DEFAULT_CONFIG_TOML).expect("config");
+        let world = world::map::World::default_arena();
+        let mission = Mission::from_world(&world, 0, 1.5, 0.3, 0.3);
+        let guidance = Box::new(policy::apf::ApfGuidance::default());
+        let mut d = Decider::new(&config, mission, guidance, false);
+        let mut out = Events::default();
+        for n in 1..=250u64 {
+            let imu = ImuSample {
+                header: perception::samples::SampleHeader {
+                    stamp_ns: n * 5_000_000,
+                    seq: n,
+                },
+                accel_body_m_s2: accel,
+                ..ImuSample::default()
+            };
+            if d.on_imu(&imu, imu.header.stamp_ns) {
+                let tick = Tick {
+                    n,
+                    now_ns: imu.header.stamp_ns,
+                    phase,
+                    imu: Some(imu),
+                    connected: Connected {
+                        imu: true,
+                        scan: true,
+                        pose: true,
+                    },
+                };
+                d.decide(&tick, Arrived::default(), &mut out);
+            }
+        }
+        out.0
+    }
+
+    #[test]
+    fn an_imu_not_in_the_bodys_frame_refuses_the_flight_on_the_ground_once() {
+        let refused = |e: &Vec<LoopEvent>| {
+            e.iter()
+                .filter(|e| matches!(e, LoopEvent::PreflightRefused(_)))
+                .count()
+        };
+        let level = first_second([0.0, 0.0, -9.81], Phase::Standby);
+        assert_eq!(refused(&level), 0);
+        assert_eq!(
+            level
+                .iter()
+                .filter(|e| **e == LoopEvent::PreflightPassed)
+                .count(),
+            1
+        );
+        // The real recording's IMU, its y axis up (README, "Real sensors (ROS 2)").
+        assert_eq!(
+            refused(&first_second([0.86, -9.62, 0.01], Phase::Standby)),
+            1
+        );
+        // A vehicle taken over in the air is not refused for it.
+        assert_eq!(
+            refused(&first_second([0.86, -9.62, 0.01], Phase::Guiding)),
+            0
+        );
     }
 }

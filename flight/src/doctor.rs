@@ -7,6 +7,7 @@
 //! MAVLink URL as `flight run`, so it runs before the flight process starts, not beside it.
 
 use crate::config::Config;
+use crate::gravity::{self, GravityCheck};
 use mavlink_bridge::{BridgeConfig, Vehicle};
 use perception::samples::{DepthImage, ImuSample, LidarScan, SlamPose};
 use perception::time::monotonic_now_ns;
@@ -361,58 +362,31 @@ impl Inspect for SlamPose {
     type Seen = ();
 }
 
-/// The IMU's specific force summed over the watch, body FRD, m/s^2, and the sample count.
-#[derive(Debug, Default)]
-struct ImuGravity {
-    sum: [f64; 3],
-    n: u64,
-}
-
-/// Gravity this far from the body's down is a mounting the samples were not turned by (or a
-/// vehicle standing on its side), degrees.
-const GRAVITY_OFF_FAIL_DEG: f64 = 25.0;
-/// ... and this far, a vehicle not standing level or a mounting a few degrees off.
-const GRAVITY_OFF_WARN_DEG: f64 = 10.0;
-
 impl Inspect for ImuSample {
-    type Seen = ImuGravity;
+    type Seen = GravityCheck;
 
-    fn inspect(seen: &mut ImuGravity, s: &ImuSample) {
-        for (sum, a) in seen.sum.iter_mut().zip(s.accel_body_m_s2) {
-            *sum += f64::from(a);
-        }
-        seen.n += 1;
+    fn inspect(seen: &mut GravityCheck, s: &ImuSample) {
+        seen.take(s);
     }
 
-    // Why: the estimator takes the body's z axis for the vertical (flight/src/estimator.rs),
-    // so an IMU whose samples are in its own mounting frame reads as a vehicle falling or
-    // climbing at up to 1 g. A real recording had exactly that (a driver publishing in the
-    // IMU's frame, its mounting only in a transform the bridge does not read; README, "Real
-    // sensors (ROS 2)"). At rest, or hovering, the mean specific force is gravity's reaction:
-    // up, -z in FRD.
-    fn judge_content(seen: &ImuGravity, report: &mut Report) {
-        if seen.n < 20 {
+    // Why: crate::gravity (an IMU in its own mounting frame reads as a vehicle falling at 1 g
+    // that never turns).
+    fn judge_content(seen: &GravityCheck, report: &mut Report) {
+        let (Some(m), Some((off_deg, g))) = (seen.mean_m_s2(), seen.off_deg_and_g()) else {
             return;
-        }
-        let m = seen.sum.map(|x| x / seen.n as f64);
-        let g = (m[0] * m[0] + m[1] * m[1] + m[2] * m[2]).sqrt();
-        let off_deg = if g > 1e-3 {
-            (-m[2] / g).clamp(-1.0, 1.0).acos().to_degrees()
-        } else {
-            180.0
         };
         let mean = format!(
             "mean specific force [{:.2}, {:.2}, {:.2}] m/s^2 (FRD)",
             m[0], m[1], m[2]
         );
-        let (verdict, detail) = if off_deg > GRAVITY_OFF_FAIL_DEG {
+        let (verdict, detail) = if off_deg > gravity::OFF_FAIL_DEG {
             (
                 Verdict::Fail,
                 format!(
                     "gravity reads {off_deg:.0} degrees from the body's down, {mean}: the samples are in the IMU's own mounting, not the body's (ros2-bridge: set [imu] rotation_deg; a driver: its frame), or the vehicle is not upright"
                 ),
             )
-        } else if off_deg > GRAVITY_OFF_WARN_DEG {
+        } else if off_deg > gravity::OFF_WARN_DEG {
             (
                 Verdict::Warn,
                 format!("gravity reads {off_deg:.0} degrees from the body's down, {mean}: stand the vehicle level, or check the IMU's mounting rotation"),
@@ -661,7 +635,7 @@ mod tests {
     use super::*;
 
     fn judged(accel: [f32; 3]) -> Report {
-        let mut seen = ImuGravity::default();
+        let mut seen = GravityCheck::default();
         for _ in 0..100 {
             let s = ImuSample {
                 accel_body_m_s2: accel,
@@ -700,7 +674,7 @@ mod tests {
         );
         // Too few samples to say: nothing.
         let mut r = Report::default();
-        ImuSample::judge_content(&ImuGravity::default(), &mut r);
+        ImuSample::judge_content(&GravityCheck::default(), &mut r);
         assert!(r.findings.is_empty());
     }
 

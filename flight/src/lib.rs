@@ -5,6 +5,8 @@
 //! - [`config`]: the TOML configuration, checked into typed values.
 //! - [`estimator`], [`safety`], [`mission`]: plain structs stepped by the loop.
 //! - [`altitude`]: depth + IMU altitude with floor-change detection.
+//! - [`gravity`]: the IMU's gravity against the body's down (its mounting), for the loop's
+//!   pre-flight refusal and `flight doctor`.
 //! - [`control`]: the sample-driven control loop thread.
 //! - [`supervisor`]: the mission's phases and transitions, one pure `step` (no I/O).
 //! - [`onboard`]: the supervisor's driver: connects, starts the loop, carries out the actions.
@@ -20,6 +22,7 @@ pub mod control;
 pub mod decision;
 pub mod doctor;
 pub mod estimator;
+pub mod gravity;
 pub mod log;
 pub mod mission;
 pub mod onboard;

@@ -27,6 +27,9 @@ pub const HOME_WAIT_MIN: Duration = Duration::from_secs(60);
 /// No decision for this long while guiding: the control loop is stuck (the streamer hovers the
 /// vehicle meanwhile).
 pub const LOOP_STALL: Duration = Duration::from_secs(1);
+/// Longest the arming waits, after the autopilot's pre-arm checks passed, for the control
+/// loop's own ([`LoopEvent::PreflightPassed`]: a second of IMU samples judged).
+pub const LOOP_PREFLIGHT_WAIT: Duration = Duration::from_secs(10);
 
 /// Where the flight is.
 #[derive(Debug, Clone, PartialEq)]
@@ -121,6 +124,9 @@ pub enum Failsafe {
     ServerLost,
     /// The team client stopped.
     TeamStopped,
+    /// Before the take-off, the control loop refused the flight (the loop's
+    /// [`LoopEvent::PreflightRefused`]).
+    Preflight(&'static str),
 }
 
 impl fmt::Display for Failsafe {
@@ -155,6 +161,7 @@ impl fmt::Display for Failsafe {
                 SERVER_SILENT.as_secs()
             ),
             Self::TeamStopped => f.write_str("team client stopped"),
+            Self::Preflight(why) => write!(f, "pre-flight: {why}"),
         }
     }
 }
@@ -280,6 +287,10 @@ pub struct Supervisor {
     offboard: bool,
     /// Taking over a vehicle found in the air.
     takeover: bool,
+    /// The control loop's pre-flight check passed ([`LoopEvent::PreflightPassed`]).
+    loop_preflight_ok: bool,
+    /// Until when the arming waits for it, once the autopilot's checks passed.
+    loop_preflight_by: Option<Duration>,
     climb_by: Option<Duration>,
     mission_by: Option<Duration>,
     settle_by: Option<Duration>,
@@ -320,6 +331,8 @@ impl Supervisor {
             },
             offboard: false,
             takeover: false,
+            loop_preflight_ok: false,
+            loop_preflight_by: None,
             climb_by: None,
             mission_by: None,
             settle_by: None,
@@ -436,7 +449,14 @@ impl Supervisor {
     /// Deadlines, checked at every step.
     fn timers(&mut self, now: Duration, out: &mut Vec<Action>) {
         let past = |t: Option<Duration>| t.is_some_and(|t| now >= t);
-        if self.phase == FlightPhase::TakingOff(TakeoffStep::Climb) && past(self.climb_by) {
+        if self.phase == FlightPhase::PreflightChecks && past(self.loop_preflight_by) {
+            self.fail(
+                Failsafe::Preflight(
+                    "no pre-flight check from the control loop within 10 s of the autopilot's: no IMU samples?",
+                ),
+                out,
+            );
+        } else if self.phase == FlightPhase::TakingOff(TakeoffStep::Climb) && past(self.climb_by) {
             let height_m = self.height_m;
             self.fail(Failsafe::ClimbTimedOut { height_m }, out);
         } else if self.guiding() && past(self.mission_by) {
@@ -538,8 +558,11 @@ impl Supervisor {
         let h = self.height_m;
         match command {
             Command::WaitArmable => {
-                self.phase = FlightPhase::Arming;
-                out.push(Action::Run(Command::Arm));
+                if self.loop_preflight_ok {
+                    self.arm(out);
+                } else {
+                    self.loop_preflight_by = Some(now + LOOP_PREFLIGHT_WAIT);
+                }
             }
             Command::Arm => {
                 out.push(Action::Event("armed", String::new()));
@@ -571,6 +594,13 @@ impl Supervisor {
         }
     }
 
+    /// Both pre-flight checks passed (the autopilot's and the loop's): arm.
+    fn arm(&mut self, out: &mut Vec<Action>) {
+        self.loop_preflight_by = None;
+        self.phase = FlightPhase::Arming;
+        out.push(Action::Run(Command::Arm));
+    }
+
     fn switch_to_offboard(&mut self, out: &mut Vec<Action>) {
         self.phase = FlightPhase::TakingOff(TakeoffStep::Offboard);
         if let Some(c) = self.expected() {
@@ -595,6 +625,27 @@ impl Supervisor {
     }
 
     fn loop_event(&mut self, event: LoopEvent, now: Duration, out: &mut Vec<Action>) {
+        if event == LoopEvent::PreflightPassed {
+            self.loop_preflight_ok = true;
+            // The autopilot's checks passed first: arm now.
+            if self.phase == FlightPhase::PreflightChecks && self.loop_preflight_by.is_some() {
+                self.arm(out);
+            }
+            return;
+        }
+        if let LoopEvent::PreflightRefused(why) = event {
+            // Only while nothing is armed yet: a vehicle already flying is not dropped for it.
+            if matches!(
+                self.phase,
+                FlightPhase::Connecting | FlightPhase::PreflightChecks | FlightPhase::Arming
+            ) && !self.vehicle.armed
+            {
+                self.fail(Failsafe::Preflight(why), out);
+            } else {
+                out.push(Action::Event("preflight_warning", why.to_string()));
+            }
+            return;
+        }
         let climbing = self.phase == FlightPhase::TakingOff(TakeoffStep::Climb);
         if self.phase == FlightPhase::Landing && self.descend_by.is_some() {
             match event {
@@ -635,7 +686,11 @@ impl Supervisor {
                 self.start_guiding(now, out);
             }
             _ if climbing => {}
-            LoopEvent::ClimbDone | LoopEvent::DescentDone => {}
+            // Handled above, before the phase matters.
+            LoopEvent::ClimbDone
+            | LoopEvent::DescentDone
+            | LoopEvent::PreflightPassed
+            | LoopEvent::PreflightRefused(_) => {}
             LoopEvent::GoalReached(name) => out.push(Action::Event("goal_reached", name)),
             LoopEvent::MissionComplete => {
                 let text = match self.phase == FlightPhase::Homing {
@@ -917,7 +972,15 @@ mod tests {
     }
 
     impl Sim {
+        /// A supervisor whose control loop's pre-flight check has passed (a sound IMU).
         fn new(takeoff: TakeoffKind, team: bool) -> Self {
+            let mut s = Self::unchecked(takeoff, team);
+            s.at(0, Input::Loop(LoopEvent::PreflightPassed));
+            s
+        }
+
+        /// ... and one whose loop has not spoken yet.
+        fn unchecked(takeoff: TakeoffKind, team: bool) -> Self {
             Self {
                 sup: Supervisor::new(takeoff, H, 300.0, team, "apf"),
                 now: Duration::ZERO,
@@ -1199,6 +1262,83 @@ mod tests {
             s.lands(&a);
             assert_eq!(s.sup.abort_reason(), Some("landed early: sensors stale"));
         }
+    }
+
+    #[test]
+    fn arming_waits_for_both_pre_flight_checks_and_gives_up_without_the_loops() {
+        // The autopilot's checks pass first: the arming waits for the loop's.
+        let mut s = Sim::unchecked(TakeoffKind::Autopilot, false);
+        s.at(0, view(false, Some(Px4Mode::Hold), true));
+        s.at(0, Input::Connected { airborne: None });
+        let a = s.at(10, Input::Done(Command::WaitArmable, Ok(())));
+        assert!(ran(&a).is_empty(), "{a:?}");
+        assert_eq!(s.phase(), FlightPhase::PreflightChecks);
+        let a = s.at(500, Input::Loop(LoopEvent::PreflightPassed));
+        assert_eq!(ran(&a), vec![Command::Arm]);
+        assert_eq!(s.phase(), FlightPhase::Arming);
+        // The loop's first: armed as soon as the autopilot's pass (Sim::new, every other test).
+        let mut s = Sim::new(TakeoffKind::Autopilot, false);
+        s.at(0, Input::Connected { airborne: None });
+        let a = s.at(10, Input::Done(Command::WaitArmable, Ok(())));
+        assert_eq!(ran(&a), vec![Command::Arm]);
+        // The loop silent (no IMU): 10 s after the autopilot's checks, nothing armed, the end.
+        let mut s = Sim::unchecked(TakeoffKind::Autopilot, false);
+        s.at(0, Input::Connected { airborne: None });
+        s.at(10, Input::Done(Command::WaitArmable, Ok(())));
+        let a = s.at(9_000, Input::Tick { decisions: 0 });
+        assert!(ran(&a).is_empty(), "{a:?}");
+        let a = s.at(1_100, Input::Tick { decisions: 0 });
+        assert_eq!(ran(&a), vec![Command::Land], "{a:?}");
+        assert!(
+            s.sup
+                .abort_reason()
+                .is_some_and(|r| r.contains("no pre-flight check from the control loop")),
+            "{:?}",
+            s.sup.abort_reason()
+        );
+    }
+
+    #[test]
+    fn a_preflight_refusal_before_arming_flies_nothing_and_after_it_is_only_logged() {
+        // In the pre-arm checks: the flight ends there, nothing armed.
+        let mut s = Sim::new(TakeoffKind::Autopilot, false);
+        s.at(0, view(false, Some(Px4Mode::Hold), true));
+        s.at(0, Input::Connected { airborne: None });
+        assert_eq!(s.phase(), FlightPhase::PreflightChecks);
+        let a = s.at(10, Input::Loop(LoopEvent::PreflightRefused("imu mounting")));
+        assert_eq!(
+            ran(&a),
+            vec![Command::Land],
+            "a land on the ground only disarms"
+        );
+        assert_eq!(s.sup.abort_reason(), Some("pre-flight: imu mounting"));
+        // The pre-arm checks passing afterwards arm nothing.
+        let a = s.at(10, Input::Done(Command::WaitArmable, Ok(())));
+        assert!(ran(&a).is_empty(), "{a:?}");
+        let a = s.at(
+            10,
+            Input::Down {
+                landed_disarmed: true,
+                touchdown_ns: None,
+            },
+        );
+        assert!(a.contains(&Action::Finish), "{a:?}");
+        // While the arm command is out: the same.
+        let mut s = Sim::new(TakeoffKind::Offboard, false);
+        s.at(0, view(false, Some(Px4Mode::Hold), true));
+        s.at(0, Input::Connected { airborne: None });
+        s.at(10, Input::Done(Command::WaitArmable, Ok(())));
+        assert_eq!(s.phase(), FlightPhase::Arming);
+        let a = s.at(10, Input::Loop(LoopEvent::PreflightRefused("imu mounting")));
+        assert_eq!(ran(&a), vec![Command::Land]);
+        // Flying: only an event, the flight goes on.
+        let mut s = Sim::to_guiding(TakeoffKind::Offboard, false);
+        let a = s.at(10, Input::Loop(LoopEvent::PreflightRefused("imu mounting")));
+        assert!(
+            has_event(&a, "preflight_warning") && ran(&a).is_empty(),
+            "{a:?}"
+        );
+        assert_eq!(s.phase(), FlightPhase::Guiding);
     }
 
     #[test]

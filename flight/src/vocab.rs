@@ -67,6 +67,12 @@ pub enum LoopEvent {
     ClimbDone,
     /// The offboard descent reached the height the autopilot's landing takes over from.
     DescentDone,
+    /// The loop's own pre-flight check passed (the IMU's gravity along the body's down): the
+    /// supervisor arms only after it, and after the autopilot's.
+    PreflightPassed,
+    /// Before the take-off, a sensor says the vehicle must not fly (the IMU's gravity far off
+    /// the body's down: [`crate::gravity`]).
+    PreflightRefused(&'static str),
 }
 
 /// Figures the loop gathered.

@@ -368,3 +368,66 @@ fn estimate_along(bridge: &Path, cfg: &Path, bag: &Path, system_id: u8) -> (f64,
     let speed = speeds.get(speeds.len() / 2).copied().unwrap_or(0.0);
     (turned, gyro_turned * SPEED, speed / SPEED)
 }
+
+/// The same recording under a flight process (the stand-in as its autopilot, the stand-in's
+/// own sensors on another vehicle's services): the IMU in its own mounting is refused before
+/// anything arms (`flight::gravity`, the supervisor's pre-flight gate).
+#[test]
+fn a_real_imu_in_its_own_mounting_keeps_the_vehicle_on_the_ground() {
+    // Instance 95: its ports (14635, 14645, 14675) are no other test's (doctor.rs says how
+    // they collide).
+    const INSTANCE: u8 = 95;
+    const VEHICLE: u8 = 96;
+    let dir = temp_dir("ros2-preflight");
+    let bag = Path::new(env!("CARGO_MANIFEST_DIR")).join("../tests/data/ros2/husky_imu_odom.mcap");
+    let cfg = write(
+        &dir,
+        "husky.toml",
+        &format!(
+            "domain_id = 49\nsystem_id = {VEHICLE}\ninterfaces = [\"127.0.0.1\"]\n\
+             [imu]\ntopic = \"/imu/data\"\n[pose]\ntopic = \"/odom\"\ntype = \"Odometry\"\n"
+        ),
+    );
+    let sitl = Command::new(SAR)
+        .args([
+            "sitl",
+            "--instance",
+            &INSTANCE.to_string(),
+            "--sensor-id",
+            "195",
+        ])
+        .stdout(Stdio::null())
+        .stderr(Stdio::null())
+        .spawn()
+        .expect("sitl");
+    let bridge = Command::new(bridge_bin())
+        .arg("--config")
+        .arg(&cfg)
+        .arg("--play")
+        .arg(&bag)
+        .stdout(Stdio::null())
+        .stderr(Stdio::null())
+        .spawn()
+        .expect("bridge");
+    let flight = Command::new(flight_bin())
+        .args(["run", "--system-id", &VEHICLE.to_string(), "--log-dir"])
+        .arg(&dir)
+        .stdout(Stdio::piped())
+        .stderr(Stdio::piped())
+        .spawn()
+        .expect("flight");
+    let out = wait_with_deadline(flight, Duration::from_secs(60));
+    let _ = stop(bridge);
+    let _ = stop(sitl);
+    let text = format!(
+        "{}{}",
+        String::from_utf8_lossy(&out.stdout),
+        String::from_utf8_lossy(&out.stderr)
+    );
+    assert!(!out.status.success(), "{text}");
+    assert!(
+        text.contains("pre-flight: the IMU's gravity is more than 25 degrees"),
+        "{text}"
+    );
+    assert!(!text.contains("flight: armed"), "armed: {text}");
+}
