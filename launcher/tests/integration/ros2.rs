@@ -38,6 +38,20 @@ fn write(dir: &Path, name: &str, text: &str) -> PathBuf {
     p
 }
 
+/// `ros2-bridge --play bag` with `cfg` at `speed` times the recorded rate.
+fn play(cfg: &Path, bag: &Path, speed: f64) -> Child {
+    Command::new(bridge_bin())
+        .arg("--config")
+        .arg(cfg)
+        .arg("--play")
+        .arg(bag)
+        .args(["--speed", &speed.to_string()])
+        .stdout(Stdio::null())
+        .stderr(Stdio::null())
+        .spawn()
+        .expect("ros2-bridge --play")
+}
+
 fn stop(mut c: Child) -> Output {
     let _ = Command::new("kill")
         .args(["-TERM", &c.id().to_string()])
@@ -237,15 +251,7 @@ fn the_doctor_finds_a_real_imus_mounting_until_the_bridge_is_told_it() {
                  [imu]\ntopic = \"/imu/data\"\n{mounting}[pose]\ntopic = \"/odom\"\ntype = \"Odometry\"\n"
             ),
         );
-        let bridge = Command::new(bridge_bin())
-            .arg("--config")
-            .arg(&cfg)
-            .arg("--play")
-            .arg(&bag)
-            .stdout(Stdio::null())
-            .stderr(Stdio::null())
-            .spawn()
-            .expect("bridge");
+        let bridge = play(&cfg, &bag, 1.0);
         std::thread::sleep(Duration::from_millis(500));
         // No autopilot here: the link's findings fail; the sensors' are what this is about.
         let out = Command::new(flight_bin())
@@ -282,7 +288,7 @@ fn the_doctor_finds_a_real_imus_mounting_until_the_bridge_is_told_it() {
         // The estimator on the same recording (ten times its rate): the Husky turns 77 degrees
         // by its odometry. Its yaw rate is the gyro's z: without the mounting it is the IMU's
         // z, a horizontal axis, and reads no turn at all.
-        let (turned, gyro_turned, speed) = estimate_along(&bridge_bin(), &cfg, &bag, SYSTEM_ID);
+        let (turned, gyro_turned, speed) = estimate_along(&cfg, &bag, SYSTEM_ID);
         eprintln!(
             "{mounting:?}: odometry turned {turned:.3} rad, the estimator's yaw rate {gyro_turned:.3} rad, speed {speed:.2} m/s\n{line}"
         );
@@ -308,23 +314,14 @@ fn the_doctor_finds_a_real_imus_mounting_until_the_bridge_is_told_it() {
 /// over the IMU's stamps (rad), and the estimate's median horizontal speed (m/s). Played
 /// faster, the stamps run faster too (they are mapped onto the time of play, as a driver's
 /// would be), so the integral and the speed are scaled back by the speed of play.
-fn estimate_along(bridge: &Path, cfg: &Path, bag: &Path, system_id: u8) -> (f64, f64, f64) {
+fn estimate_along(cfg: &Path, bag: &Path, system_id: u8) -> (f64, f64, f64) {
     use perception::samples::{ImuSample, SlamPose};
     use perception::transport::{SensorNode, Stream};
     const SPEED: f64 = 10.0;
     let node = SensorNode::new("ros2-doctor-estimate", system_id).expect("node");
     let mut imu = node.subscriber::<ImuSample>(Stream::Imu).expect("imu");
     let mut pose = node.subscriber::<SlamPose>(Stream::Pose).expect("pose");
-    let mut play = Command::new(bridge)
-        .arg("--config")
-        .arg(cfg)
-        .arg("--play")
-        .arg(bag)
-        .args(["--speed", &SPEED.to_string()])
-        .stdout(Stdio::null())
-        .stderr(Stdio::null())
-        .spawn()
-        .expect("bridge");
+    let mut play = play(cfg, bag, SPEED);
     let mut est = flight::estimator::Estimator::default();
     let heading = |p: &SlamPose| {
         let [w, x, y, z] = p.q_ned_from_body.map(f64::from);
@@ -400,15 +397,7 @@ fn a_real_imu_in_its_own_mounting_keeps_the_vehicle_on_the_ground() {
         .stderr(Stdio::null())
         .spawn()
         .expect("sitl");
-    let bridge = Command::new(bridge_bin())
-        .arg("--config")
-        .arg(&cfg)
-        .arg("--play")
-        .arg(&bag)
-        .stdout(Stdio::null())
-        .stderr(Stdio::null())
-        .spawn()
-        .expect("bridge");
+    let bridge = play(&cfg, &bag, 1.0);
     let flight = Command::new(flight_bin())
         .args(["run", "--system-id", &VEHICLE.to_string(), "--log-dir"])
         .arg(&dir)
