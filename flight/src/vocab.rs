@@ -23,7 +23,8 @@ pub enum Phase {
     Climbing = 3,
     /// Offboard landing: descend over the pad, holding it by the loop's estimate with the
     /// safety filter on, to just above the floor; the autopilot's AUTO.LAND does the rest
-    /// (on PX4 SIH it drifts 0.4-0.6 m, and a pad beside a wall was hit).
+    /// (on PX4 SIH it drifts 0.4-0.6 m, and a pad beside a wall was hit: the descent moves
+    /// off the pad, up to 0.5 m, to leave room for that drift).
     Descending = 4,
     /// The mission ran out of time: guidance flies back the way it came (every waypoint
     /// reached so far, in reverse) to home, then lands as at the mission's end. Landing where

@@ -84,6 +84,12 @@ const HEADROOM_CELL_M: f32 = 0.2;
 /// returns clear the map): a cell seen from 4 m is known free 2.2 m above the camera.
 const HEADROOM_RANGE_M: f32 = 4.0;
 
+/// How far the autopilot's own landing (AUTO.LAND) drifts from where it was handed the
+/// vehicle, metres: 0.4-0.6 m on PX4 SIH (docs/px4.md), and it flies without this layer.
+const AUTOLAND_DRIFT_M: f32 = 0.5;
+/// How far [`SafetyLayer::landing_point`] may move the descent from the pad, metres.
+const LANDING_SHIFT_MAX_M: f32 = 0.5;
+
 /// Which space a command may climb into.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 enum Climb {
@@ -350,6 +356,66 @@ impl SafetyLayer {
         )
     }
 
+    /// Where to descend for the autopilot's landing near the pad `pad_ned_m` (north, east):
+    /// the pad, moved away from the scan's returns (`obs`, taken where `state` is) until each
+    /// is the sphere, the margin and AUTO.LAND's drift away, by at most
+    /// [`LANDING_SHIFT_MAX_M`]. A pad 0.70 m from a wall face on PX4 SIH: the descent held it,
+    /// then AUTO.LAND drifted into the wall (docs/px4.md). In a corridor the walls push alike
+    /// and the point stays between them.
+    pub fn landing_point(
+        &self,
+        state: &policy::obs::EstState,
+        pad_ned_m: [f32; 2],
+        obs: &Observation,
+    ) -> [f32; 2] {
+        let f = &self.config.filter;
+        let room = f.radius_m + f.margin_m + AUTOLAND_DRIFT_M;
+        if !(state.pos_ned_m.iter().all(|x| x.is_finite()) && state.yaw_rad.is_finite()) {
+            return pad_ned_m;
+        }
+        let (s, c) = state.yaw_rad.sin_cos();
+        let [pn, pe, _] = state.pos_ned_m;
+        let mut p = pad_ned_m;
+        for _ in 0..30 {
+            // The mean of the intrusions into the room, each away from its return: it never
+            // steps past the deepest, and opposite walls cancel.
+            let (mut push, mut k) = ([0.0f32; 2], 0u32);
+            for (i, &r) in obs.scan_m.iter().enumerate() {
+                if !(r.is_finite() && r > 0.0 && r < room + LANDING_SHIFT_MAX_M + 1.0) {
+                    continue;
+                }
+                let th = sector_angle(i);
+                let (bf, br) = (r * th.cos(), r * th.sin());
+                let q = [pn + c * bf - s * br, pe + s * bf + c * br];
+                let d = [p[0] - q[0], p[1] - q[1]];
+                let dist = d[0].hypot(d[1]);
+                if dist < room && dist > 1e-3 {
+                    let w = room - dist;
+                    push[0] += w * d[0] / dist;
+                    push[1] += w * d[1] / dist;
+                    k += 1;
+                }
+            }
+            if k == 0 {
+                break;
+            }
+            let step = [push[0] / k as f32, push[1] / k as f32];
+            if step[0].hypot(step[1]) < 1e-3 {
+                break;
+            }
+            p = [p[0] + step[0], p[1] + step[1]];
+            let off = [p[0] - pad_ned_m[0], p[1] - pad_ned_m[1]];
+            let k = off[0].hypot(off[1]);
+            if k > LANDING_SHIFT_MAX_M {
+                p = [
+                    pad_ned_m[0] + off[0] * LANDING_SHIFT_MAX_M / k,
+                    pad_ned_m[1] + off[1] * LANDING_SHIFT_MAX_M / k,
+                ];
+            }
+        }
+        p
+    }
+
     /// Hovering at a point: holds `hold_ned_m` (north, east) by the estimate as the climb
     /// does, at constant height, with the emergency override. A zero velocity would leave the
     /// vehicle where it coasted to, and the autopilot lands where the vehicle is when told.
@@ -476,6 +542,67 @@ mod tests {
                 filter: Default::default(),
             },
         )
+    }
+
+    /// A scan of straight walls, each at (direction from the body's forward, radians, clockwise;
+    /// distance, metres); open (6 m) elsewhere.
+    fn walls(walls: &[(f32, f32)]) -> Observation {
+        let mut obs = Observation::default();
+        for (i, r) in obs.scan_m.iter_mut().enumerate() {
+            let th = sector_angle(i);
+            for &(dir, d) in walls {
+                let cos = (th - dir).cos();
+                if cos > 0.2 {
+                    *r = r.min(d / cos);
+                }
+            }
+        }
+        obs
+    }
+
+    #[test]
+    fn the_landing_point_leaves_room_for_the_autopilots_drift() {
+        let l = layer();
+        let room = 0.4 + 0.15 + AUTOLAND_DRIFT_M;
+        // Over the pad, facing east (yaw 90 degrees): a wall 0.70 m north, on the left.
+        let state = EstState {
+            pos_ned_m: [0.0, 0.0, -0.5],
+            yaw_rad: std::f32::consts::FRAC_PI_2,
+            ..EstState::default()
+        };
+        let obs = walls(&[(-std::f32::consts::FRAC_PI_2, 0.7)]);
+        let p = l.landing_point(&state, [0.0, 0.0], &obs);
+        assert!(
+            (p[0] + (room - 0.7)).abs() < 0.03 && p[1].abs() < 0.03,
+            "south by {}: {p:?}",
+            room - 0.7
+        );
+        // In the open: the pad.
+        assert_eq!(
+            l.landing_point(&state, [1.0, 2.0], &Observation::default()),
+            [1.0, 2.0]
+        );
+        // A corridor 1.6 m wide (walls east and west): between them, where it was.
+        let p = l.landing_point(
+            &state,
+            [0.0, 0.0],
+            &walls(&[(0.0, 0.8), (std::f32::consts::PI, 0.8)]),
+        );
+        assert!(p[0].abs() < 0.03 && p[1].abs() < 0.03, "{p:?}");
+        // A corner (walls north and east): away from both, at most 0.5 m from the pad.
+        let p = l.landing_point(
+            &state,
+            [0.0, 0.0],
+            &walls(&[(-std::f32::consts::FRAC_PI_2, 0.5), (0.0, 0.5)]),
+        );
+        assert!(
+            p[0] < -0.2 && p[1] < -0.2 && p[0].hypot(p[1]) <= LANDING_SHIFT_MAX_M + 1e-4,
+            "{p:?}"
+        );
+        // A bad estimate: the pad.
+        let mut bad = state;
+        bad.yaw_rad = f32::NAN;
+        assert_eq!(l.landing_point(&bad, [0.5, 0.5], &obs), [0.5, 0.5]);
     }
 
     /// An estimate at rest facing north, moving (forward, right) at `vf`, `vr` m/s.
