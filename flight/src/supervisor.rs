@@ -28,7 +28,7 @@ pub const HOME_WAIT_MIN: Duration = Duration::from_secs(60);
 /// vehicle meanwhile).
 pub const LOOP_STALL: Duration = Duration::from_secs(1);
 /// Longest the arming waits, after the autopilot's pre-arm checks passed, for the control
-/// loop's own ([`LoopEvent::PreflightPassed`]: a second of IMU samples judged).
+/// loop's own ([`LoopEvent::PreflightPassed`]: its first 100 IMU samples judged).
 pub const LOOP_PREFLIGHT_WAIT: Duration = Duration::from_secs(10);
 
 /// Where the flight is.
