@@ -44,25 +44,11 @@ interfaces = ["127.0.0.1"]
 system_id = 179
 map_frame = "nwu"
 EOF
-cat >"$out/vehicle.toml" <<EOF
-domain_id = $domain
-system_id = 79
-interfaces = ["127.0.0.1"]
-[imu]
-topic = "/imu"
-[scan]
-topic = "/scan"
-[depth_forward]
-image = "/camera/depth/image_rect_raw"
-info = "/camera/depth/camera_info"
-[depth_down]
-image = "/down/depth/image_rect_raw"
-info = "/down/depth/camera_info"
-[pose]
-topic = "/pose"
-type = "PoseStamped"
-map_frame = "nwu"
-EOF
+{
+  printf 'domain_id = %s\nsystem_id = 79\ninterfaces = ["127.0.0.1"]\n' "$domain"
+  cat tests/py/ros2_peer_topics.toml
+  printf '[pose]\ntopic = "/pose"\ntype = "PoseStamped"\nmap_frame = "nwu"\n'
+} >"$out/vehicle.toml"
 "$bin/ros2-bridge" --config "$out/sim.toml" >"$out/bridge_sim.txt" 2>&1 &
 b1=$!
 "$bin/ros2-bridge" --config "$out/vehicle.toml" --stats-json "$out/bridge_vehicle.json" >"$out/bridge_vehicle.txt" 2>&1 &

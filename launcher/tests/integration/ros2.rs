@@ -21,6 +21,8 @@ const INSTANCE: u8 = 78;
 const VEHICLE: u8 = 79;
 const SIM_SENSORS: u8 = 179;
 const DOMAIN: u16 = 43;
+/// The sensor topics `tests/py/ros2_peer.py --relay` republishes, as config tables.
+const PEER_TOPICS: &str = include_str!("../../../tests/py/ros2_peer_topics.toml");
 
 fn bridge_bin() -> PathBuf {
     let bin = flight_bin().with_file_name("ros2-bridge");
@@ -84,16 +86,7 @@ fn the_default_mission_flies_with_every_sensor_through_ros2_and_cyclone_dds() {
             r#"domain_id = {DOMAIN}
 system_id = {VEHICLE}
 interfaces = ["127.0.0.1"]
-[imu]
-topic = "/imu"
-[scan]
-topic = "/scan"
-[depth_forward]
-image = "/camera/depth/image_rect_raw"
-info = "/camera/depth/camera_info"
-[depth_down]
-image = "/down/depth/image_rect_raw"
-info = "/down/depth/camera_info"
+{PEER_TOPICS}
 [pose]
 topic = "/pose"
 type = "PoseStamped"
@@ -323,11 +316,7 @@ fn estimate_along(cfg: &Path, bag: &Path, system_id: u8) -> (f64, f64, f64) {
     let mut pose = node.subscriber::<SlamPose>(Stream::Pose).expect("pose");
     let mut play = play(cfg, bag, SPEED);
     let mut est = flight::estimator::Estimator::default();
-    let heading = |p: &SlamPose| {
-        let [w, x, y, z] = p.q_ned_from_body.map(f64::from);
-        (2.0 * (w * z + x * y)).atan2(1.0 - 2.0 * (y * y + z * z))
-    };
-    let (mut first, mut last): (Option<f64>, f64) = (None, 0.0);
+    let mut last_heading: Option<f64> = None;
     let (mut turned, mut gyro_turned, mut prev_imu_ns) = (0.0, 0.0, None::<u64>);
     let mut speeds = Vec::new();
     let t0 = std::time::Instant::now();
@@ -345,14 +334,12 @@ fn estimate_along(cfg: &Path, bag: &Path, system_id: u8) -> (f64, f64, f64) {
         });
         pose.receive_each(|p| {
             est.on_pose(p);
-            let h = heading(p);
-            if first.is_some() {
-                let d = (h - last + std::f64::consts::PI).rem_euclid(2.0 * std::f64::consts::PI)
-                    - std::f64::consts::PI;
-                turned += d;
+            let h = f64::from(p.yaw_rad());
+            if let Some(last) = last_heading {
+                use std::f64::consts::PI;
+                turned += (h - last + PI).rem_euclid(2.0 * PI) - PI;
             }
-            first.get_or_insert(h);
-            last = h;
+            last_heading = Some(h);
             let v = est.state().vel_ned_m_s;
             speeds.push(f64::from(v[0].hypot(v[1])));
         });

@@ -30,6 +30,9 @@ fn peer_script() -> PathBuf {
     Path::new(env!("CARGO_MANIFEST_DIR")).join("../tests/py/ros2_peer.py")
 }
 
+/// The sensor topics the peer publishes, as config tables.
+const PEER_TOPICS: &str = include_str!("../../../tests/py/ros2_peer_topics.toml");
+
 fn config(dir: &Path) -> PathBuf {
     let p = dir.join("bridge.toml");
     std::fs::write(
@@ -38,16 +41,7 @@ fn config(dir: &Path) -> PathBuf {
             r#"domain_id = {DOMAIN}
 system_id = {SYSTEM_ID}
 interfaces = ["127.0.0.1"]
-[imu]
-topic = "/imu"
-[scan]
-topic = "/scan"
-[depth_forward]
-image = "/camera/depth/image_rect_raw"
-info = "/camera/depth/camera_info"
-[depth_down]
-image = "/down/depth/image_rect_raw"
-info = "/down/depth/camera_info"
+{PEER_TOPICS}
 [pose]
 topic = "/pose"
 type = "PoseWithCovarianceStamped"
