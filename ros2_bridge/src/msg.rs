@@ -264,7 +264,8 @@ pub struct Image {
     pub is_bigendian: u8,
     /// Bytes per row.
     pub step: u32,
-    /// `step * height` bytes.
+    /// `step * height` bytes (read and written whole, not byte by byte).
+    #[serde(with = "serde_bytes")]
     pub data: Vec<u8>,
 }
 ros_type!(Image, "sensor_msgs::msg::dds_::Image_");

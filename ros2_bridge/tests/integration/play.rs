@@ -115,8 +115,7 @@ fn a_recording_plays_into_the_services_at_its_rate() {
         "{st}"
     );
     // What a reader here got of it: a subscriber keeps the last few samples, so a reader that
-    // falls behind a burst loses some (an unoptimised build reduces each 848 x 480 image in
-    // tens of milliseconds, and the IMU messages behind it then come at once).
+    // falls behind a burst (the IMU messages behind an 848 x 480 image) may lose some.
     for (name, n) in [
         ("imu", n_imu),
         ("scan", n_scan),
