@@ -18,8 +18,10 @@ fn the_aarch64_onboard_binary_flies_the_default_mission_under_qemu() {
     };
     let dir = temp_dir("aarch64");
     let sj = dir.join("summary.json");
+    // Instance 124: none 10, 30 or 40 from another test's here (120's flight link port,
+    // 14540 + 120, was the follow test's SITL port, 14580 + 80).
     let mut sitl = Command::new(SAR)
-        .args(["sitl", "--instance", "120"])
+        .args(["sitl", "--instance", "124"])
         .stdout(Stdio::null())
         .stderr(Stdio::null())
         .spawn()
@@ -28,7 +30,7 @@ fn the_aarch64_onboard_binary_flies_the_default_mission_under_qemu() {
     let child = Command::new("qemu-aarch64-static")
         .args(["-L", "/"])
         .arg(&binary)
-        .args(["run", "--system-id", "121", "--log-dir"])
+        .args(["run", "--system-id", "125", "--log-dir"])
         .arg(&dir)
         .arg("--summary-json")
         .arg(&sj)

@@ -266,13 +266,13 @@ fn contact_in_the_followers_world_force_disarms_the_autopilot() {
 
 #[test]
 fn one_follower_renders_two_autopilots_that_see_each_other() {
-    // Two stand-in autopilots in one world (systems 91 and 92), followed by one process.
+    // Two stand-in autopilots in one world (systems 93 and 94), followed by one process.
     let map = Path::new(env!("CARGO_MANIFEST_DIR")).join("../world/maps/team_arena.toml");
     let map = map.to_str().expect("utf-8");
     let autopilots = Proc::spawn(&[
         "sitl",
         "--instance",
-        "90",
+        "92",
         "--vehicles",
         "2",
         "--no-sensors",
@@ -282,13 +282,13 @@ fn one_follower_renders_two_autopilots_that_see_each_other() {
     let follower = Proc::spawn(&[
         "sitl",
         "--instance",
-        "90",
+        "92",
         "--follow",
-        "udpin:127.0.0.1:19500,udpin:127.0.0.1:19501",
+        "udpin:127.0.0.1:19502,udpin:127.0.0.1:19503",
         "--map",
         map,
     ]);
-    let mut subs = [91u8, 92].map(|id| {
+    let mut subs = [93u8, 94].map(|id| {
         let n =
             perception::transport::SensorNode::new(&format!("follow-two-{id}"), id).expect("node");
         let s = n
@@ -319,7 +319,7 @@ fn one_follower_renders_two_autopilots_that_see_each_other() {
             ((f64::from(p[0]) - s.north_m).powi(2) + (f64::from(p[1]) - s.east_m).powi(2)).sqrt();
         assert!(d < 0.1, "pose {p:?} is not on start {}", s.name);
     }
-    for id in [91, 92] {
+    for id in [93, 94] {
         assert!(
             err.contains(&format!("system {id} (followed) stopped"))
                 && err

@@ -177,10 +177,10 @@ fn closest(sitl_err: &str) -> f64 {
 fn two_vehicles_share_the_tasks_fly_home_and_land_together() {
     let _one = one_mission();
     let dir = temp_dir("two");
-    let (addr, events, server) = start_server(vec![61, 62], true);
-    let world = sitl(60, &[]);
+    let (addr, events, server) = start_server(vec![57, 58], true);
+    let world = sitl(56, &[]);
     std::thread::sleep(Duration::from_millis(500));
-    let (a, b) = (flight(61, addr, &dir), flight(62, addr, &dir));
+    let (a, b) = (flight(57, addr, &dir), flight(58, addr, &dir));
     let (ok_a, out_a) = wait(a, Duration::from_secs(200));
     let (ok_b, out_b) = wait(b, Duration::from_secs(200));
     let d = server.join().expect("server thread");
@@ -188,8 +188,8 @@ fn two_vehicles_share_the_tasks_fly_home_and_land_together() {
     assert!(
         ok_a && ok_b,
         "{out_a}\n{}\n{out_b}\n{}\n{sitl_err}",
-        err_tail(&dir, 61),
-        err_tail(&dir, 62)
+        err_tail(&dir, 57),
+        err_tail(&dir, 58)
     );
     let d = d.expect("server finished");
     let mut done = d.done().to_vec();
@@ -213,8 +213,8 @@ fn two_vehicles_share_the_tasks_fly_home_and_land_together() {
     let gap_s = t(&sa).abs_diff(t(&sb)) as f64 * 1e-9;
     assert!(gap_s < 1.0, "touch-downs {gap_s} s apart");
     let ev = events.lock().map(|v| v.clone()).unwrap_or_default();
-    assert!(ev.iter().any(|(_, e)| *e == ServerEvent::Land(61)));
-    assert!(ev.iter().any(|(_, e)| *e == ServerEvent::Land(62)));
+    assert!(ev.iter().any(|(_, e)| *e == ServerEvent::Land(57)));
+    assert!(ev.iter().any(|(_, e)| *e == ServerEvent::Land(58)));
     // Each vehicle's log replays with the legs it took, bit for bit (issue 15), and reads in
     // the independent reader on one clock (a leg once came stamped by the wall clock).
     for s in [&sa, &sb] {
@@ -247,30 +247,32 @@ fn two_vehicles_share_the_tasks_fly_home_and_land_together() {
 fn a_vehicle_whose_flight_process_dies_leaves_its_task_to_the_other() {
     let _one = one_mission();
     let dir = temp_dir("failure");
-    // Instance 63, not 70: PX4's GCS port of instance i (14550 + i) is the offboard port of
-    // instance i + 10, so instances 10 apart running together would hear each other.
-    let (addr, events, server) = start_server(vec![64, 65], false);
+    // Instances 56 and 58 (two vehicles each): none 10, 30 or 40 from an instance another test
+    // of this binary flies (PX4's GCS port of instance i, 14550 + i, is the offboard port of
+    // instance i + 10 and the SITL port of instance i - 30; 60 and 63 were 30 from the
+    // mission tests' 30, 31 and 34).
+    let (addr, events, server) = start_server(vec![59, 60], false);
     // The estimate exact: the vehicle whose companion dies is landed in place by the
     // autopilot's own failsafe (hold, then land) on its own estimate; with the stand-in's
     // PX4 SIH-like one (a GNSS EKF's wander, no vision fused) it drifted into the arena on the
     // way down once. That is the autopilot's failsafe, not the team layer this test is about.
-    let world = sitl(63, &["--estimate", "exact"]);
+    let world = sitl(58, &["--estimate", "exact"]);
     std::thread::sleep(Duration::from_millis(500));
-    let a = flight(64, addr, &dir);
-    let mut b = flight(65, addr, &dir);
-    // Kill vehicle 65's flight process 3 s into its first leg.
+    let a = flight(59, addr, &dir);
+    let mut b = flight(60, addr, &dir);
+    // Kill vehicle 60's flight process 3 s into its first leg.
     let start = Instant::now();
     let first_leg = loop {
         let ev = events.lock().map(|v| v.clone()).unwrap_or_default();
         if let Some((t, ServerEvent::Leg(_, Some(task), _))) = ev
             .iter()
-            .find(|(_, e)| matches!(e, ServerEvent::Leg(65, Some(_), _)))
+            .find(|(_, e)| matches!(e, ServerEvent::Leg(60, Some(_), _)))
         {
             break (*t, *task);
         }
         assert!(
             start.elapsed() < Duration::from_secs(60),
-            "no leg for 65: {ev:?}"
+            "no leg for 60: {ev:?}"
         );
         std::thread::sleep(Duration::from_millis(100));
     };
@@ -284,22 +286,22 @@ fn a_vehicle_whose_flight_process_dies_leaves_its_task_to_the_other() {
     assert!(
         ok_a,
         "{out_a}\n{}\n{sitl_err}\nserver events: {ev:?}",
-        err_tail(&dir, 64)
+        err_tail(&dir, 59)
     );
     let d = d.expect("server finished");
     assert!(
         ev.iter()
-            .any(|(_, e)| *e == ServerEvent::Failed(65, "silent")),
+            .any(|(_, e)| *e == ServerEvent::Failed(60, "silent")),
         "{ev:?}"
     );
     let mut done = d.done().to_vec();
     done.sort_unstable();
     assert_eq!(done, d.graph().tasks(), "every task done, the lost one too");
-    // The task 65 held when it died was completed by 64 (it is in `done`, and 65 never
+    // The task 60 held when it died was completed by 59 (it is in `done`, and 60 never
     // reported it).
     let reached_by_65 = ev
         .iter()
-        .filter(|(t, e)| *e == ServerEvent::Reached(65) && *t > first_leg.0)
+        .filter(|(t, e)| *e == ServerEvent::Reached(60) && *t > first_leg.0)
         .count();
     assert_eq!(reached_by_65, 0, "{ev:?}");
     assert!(d.done().contains(&first_leg.1));

@@ -278,24 +278,29 @@ macro_rules! both_backends {
     };
 }
 
+// The stand-in's instances: none 10, 30 or 40 from another of this binary's SITLs (11-19 in
+// bridge_sitl.rs), since instance i's GCS link sends to 14550 + i, where instance i + 10's
+// flight link listens, and 14550 + i and 14540 + i are instances i - 30's and i - 40's SITL
+// ports. At 21 and 22, MAVSDK heard instance 11's SITL on 14561 beside its own and took it
+// (CI, five tests at a time); at 16 the ground station shared a signing test's instance.
 both_backends!(
     gcs_sequence_on_the_stand_in,
     gcs_sequence_on_px4,
-    16,
+    50,
     0,
     gcs_sequence
 );
 both_backends!(
     mavsdk_sequence_on_the_stand_in,
     mavsdk_sequence_on_px4,
-    21,
+    58,
     2,
     mavsdk_sequence
 );
 both_backends!(
     bridge_sequence_on_the_stand_in,
     bridge_sequence_on_px4,
-    22,
+    64,
     3,
     bridge_sequence
 );
