@@ -202,8 +202,8 @@ fn two_vehicles_share_the_tasks_fly_home_and_land_together() {
         "closest approach {c} m\n{sitl_err}"
     );
     let (sa, sb) = (
-        summary(&dir.join("v61.json")),
-        summary(&dir.join("v62.json")),
+        summary(&dir.join("v57.json")),
+        summary(&dir.join("v58.json")),
     );
     let goals = |s: &serde_json::Value| s["goals_reached"].as_u64().expect("goals");
     assert_eq!(goals(&sa) + goals(&sb), 5);
