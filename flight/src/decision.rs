@@ -440,19 +440,14 @@ impl Decider {
         self.observe(state, GuidanceRef::default(), true);
         // Chosen once, from the scan where the descent begins: the pad, with room for the
         // autopilot's landing to drift ([`SafetyLayer::landing_point`]).
-        let hold = match self.descend_over {
-            Some(h) => h,
-            None => {
-                let pad = self
-                    .mission
-                    .waypoints()
-                    .last()
-                    .map_or(here, |w| [w.pos_ned_m[0], w.pos_ned_m[1]]);
-                let h = self.safety.landing_point(state, pad, &self.obs);
-                self.descend_over = Some(h);
-                h
-            }
-        };
+        let hold = *self.descend_over.get_or_insert_with(|| {
+            let pad = self
+                .mission
+                .waypoints()
+                .last()
+                .map_or(here, |w| [w.pos_ned_m[0], w.pos_ned_m[1]]);
+            self.safety.landing_point(state, pad, &self.obs)
+        });
         let (sp, done) = self.safety.descend(state, hold, DESCEND_TO_M, &self.obs);
         out.setpoint(now, sp, SetpointSource::Descent, Interventions::default());
         if done && !self.descent_done_sent {

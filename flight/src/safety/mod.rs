@@ -381,7 +381,7 @@ impl SafetyLayer {
             // steps past the deepest, and opposite walls cancel.
             let (mut push, mut k) = ([0.0f32; 2], 0u32);
             for (i, &r) in obs.scan_m.iter().enumerate() {
-                if !(r.is_finite() && r > 0.0 && r < room + LANDING_SHIFT_MAX_M + 1.0) {
+                if !(r.is_finite() && r > 0.0) {
                     continue;
                 }
                 let th = sector_angle(i);
@@ -405,11 +405,11 @@ impl SafetyLayer {
             }
             p = [p[0] + step[0], p[1] + step[1]];
             let off = [p[0] - pad_ned_m[0], p[1] - pad_ned_m[1]];
-            let k = off[0].hypot(off[1]);
-            if k > LANDING_SHIFT_MAX_M {
+            let shift = off[0].hypot(off[1]);
+            if shift > LANDING_SHIFT_MAX_M {
                 p = [
-                    pad_ned_m[0] + off[0] * LANDING_SHIFT_MAX_M / k,
-                    pad_ned_m[1] + off[1] * LANDING_SHIFT_MAX_M / k,
+                    pad_ned_m[0] + off[0] * LANDING_SHIFT_MAX_M / shift,
+                    pad_ned_m[1] + off[1] * LANDING_SHIFT_MAX_M / shift,
                 ];
             }
         }
