@@ -2,10 +2,12 @@
 //! hands them to the [`Decider`] (estimator, guidance, safety), whose setpoint it sends.
 //!
 //! The loop sleeps on the IMU stream's iceoryx2 event, which the driver signals after each
-//! sample, and decides on every fourth IMU sample (50 Hz at 200 Hz IMU). Other streams are
-//! drained at each decision and their newest valid sample is used. An IMU driver that does not
-//! signal still works: when a timed-out wait finds a sample anyway, the loop polls every
-//! millisecond until signals come.
+//! sample, and decides on every fourth IMU sample (50 Hz at 200 Hz IMU). Between decisions it
+//! sleeps through the samples that start none ([`ImuCadence`]): they wait in the subscriber's
+//! queue and are taken in order when it wakes, shortly before the decision's own sample, on
+//! whose signal it then waits. Other streams are drained at each decision and their newest
+//! valid sample is used. An IMU driver that does not signal still works: when a timed-out wait
+//! finds a sample anyway, the loop polls every millisecond until signals come.
 //!
 //! Nothing in the loop allocates or blocks: samples are copied into fixed buffers, records go to
 //! the logger through a bounded channel, the setpoint goes to the streamer's watch slot. Every
@@ -43,6 +45,67 @@ const EVENT_TIMEOUT: Duration = Duration::from_millis(20);
 const FALLBACK_POLL: Duration = Duration::from_millis(1);
 /// Without IMU samples for this long, the loop decides anyway (and finds the IMU stale), ns.
 const WATCHDOG_NS: u64 = 100_000_000;
+
+/// The IMU's sample period as the loop sees it, so that it can sleep through the samples that
+/// start no decision. Woken by every sample, the loop spent more on wake-ups (the kernel's
+/// switch and iceoryx2's wait) than on its decisions (docs/benchmarks.md, "The onboard
+/// process on the default mission").
+#[derive(Debug, Default)]
+struct ImuCadence {
+    last_stamp_ns: Option<u64>,
+    /// Mean period between sample stamps (smoothed), ns.
+    period_ns: f64,
+    /// Periods averaged since the last gap.
+    periods: u32,
+}
+
+impl ImuCadence {
+    /// Periods averaged before the loop sleeps on the estimate.
+    const SETTLED: u32 = 20;
+    /// Periods the loop sleeps by: 0.5-20 ms (2 kHz to 50 Hz).
+    const PERIOD_NS: std::ops::RangeInclusive<f64> = 0.5e6..=20e6;
+
+    /// Takes the stamp of the next IMU sample; a gap (or a stamp out of order) restarts it.
+    fn observe(&mut self, stamp_ns: u64) {
+        if let Some(last) = self.last_stamp_ns {
+            let dt = stamp_ns.wrapping_sub(last) as f64;
+            if Self::PERIOD_NS.contains(&dt) {
+                self.period_ns = if self.periods == 0 {
+                    dt
+                } else {
+                    self.period_ns + 0.05 * (dt - self.period_ns)
+                };
+                self.periods = self.periods.saturating_add(1);
+            } else {
+                self.periods = 0;
+            }
+        }
+        self.last_stamp_ns = Some(stamp_ns);
+    }
+
+    /// How long the loop may sleep at `now_ns` after the sample that arrived at `arrived_ns`,
+    /// with `left` samples to the next decision's and a queue of `buffer`: until a fifth of a
+    /// period after the sample before the decision's, so that the decision's own sample still
+    /// finds the loop waiting on its signal unless the sleep overruns by four fifths of a
+    /// period. None: wake for every sample (a short queue, an unsettled or odd rate).
+    fn sleep_after(
+        &self,
+        left: u64,
+        buffer: usize,
+        arrived_ns: u64,
+        now_ns: u64,
+    ) -> Option<Duration> {
+        let p = self.period_ns;
+        let ok = self.periods >= Self::SETTLED && Self::PERIOD_NS.contains(&p);
+        // The samples slept through, and the decision's if the sleep overruns.
+        if !ok || left < 2 || (buffer as u64) < left + 1 {
+            return None;
+        }
+        let wake_ns = arrived_ns.saturating_add((((left - 1) as f64 + 0.2) * p) as u64);
+        let d = wake_ns.checked_sub(now_ns)?;
+        (d > 0).then(|| Duration::from_nanos(d))
+    }
+}
 
 /// Shared phase cell (an atomic: the loop never locks).
 #[derive(Debug, Default)]
@@ -292,6 +355,7 @@ impl ControlLoop {
             polling: false,
             timed_out: false,
         };
+        let mut cadence = ImuCadence::default();
         loop {
             if let (Some(v), Some(odometry)) = (out.pending_vision.take(), &self.odometry) {
                 odometry.set(v);
@@ -300,9 +364,12 @@ impl ControlLoop {
                 break;
             }
             let now = monotonic_now_ns();
-            let imu = match subs.imu.receive() {
+            // One sample at a time, in order: each is an estimator step, and a decision
+            // follows its own sample before the next is taken (as `flight replay` does).
+            let imu = match subs.imu.take_oldest() {
                 Some(imu) => {
                     waiter.on_sample();
+                    cadence.observe(imu.header.stamp_ns);
                     let due = decider.on_imu(&imu, now);
                     // Every sample the decider takes is logged, so that a replay takes the same
                     // (`log.inputs = "display"`: only those that start a decision).
@@ -310,8 +377,7 @@ impl ControlLoop {
                         self.log.log(LogRecord::Imu(now, imu));
                     }
                     if !due {
-                        // The queue is drained: sleep now rather than poll it empty first.
-                        waiter.wait(&subs.imu_wake, EVENT_TIMEOUT);
+                        // The next queued sample, or (none left) the wait below.
                         continue;
                     }
                     Some(imu)
@@ -389,6 +455,20 @@ impl ControlLoop {
                 imu: imu.is_some(),
                 connected: tick.connected,
             });
+            // Sleep through the samples before the next decision's (they queue; a driver
+            // that does not signal is polled as before).
+            if imu.is_some() && !waiter.polling {
+                let left = decider.imu_until_decision();
+                let buffer = subs.imu.buffer_size();
+                if let Some(d) = cadence.sleep_after(left, buffer, now, monotonic_now_ns()) {
+                    // The vision pose first: the autopilot's estimator fuses it by its stamp
+                    // and should not wait out the sleep for it.
+                    if let (Some(v), Some(odometry)) = (out.pending_vision.take(), &self.odometry) {
+                        odometry.set(v);
+                    }
+                    std::thread::sleep(d);
+                }
+            }
         }
         let mut stats = decider.stats;
         let all = [
@@ -404,5 +484,56 @@ impl ControlLoop {
             stats.received[i] = s.received;
         }
         stats
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn settled(period_ns: u64) -> ImuCadence {
+        let mut c = ImuCadence::default();
+        for k in 0..=u64::from(ImuCadence::SETTLED) {
+            c.observe(1_000_000_000 + k * period_ns);
+        }
+        c
+    }
+
+    #[test]
+    fn the_loop_sleeps_to_a_fifth_of_a_period_past_the_sample_before_the_decisions() {
+        // 200 Hz, a decision every fourth sample, decided 0.3 ms after its sample arrived.
+        let c = settled(5_000_000);
+        let d = c.sleep_after(4, 8, 0, 300_000).expect("sleeps");
+        assert_eq!(d, Duration::from_nanos(16_000_000 - 300_000));
+        // 400 Hz: the same share of the shorter period.
+        let d = settled(2_500_000).sleep_after(4, 8, 0, 0).expect("sleeps");
+        assert_eq!(d, Duration::from_nanos(8_000_000));
+        // A decision that took past the wake-up: no sleep.
+        assert_eq!(c.sleep_after(4, 8, 0, 17_000_000), None);
+    }
+
+    #[test]
+    fn it_wakes_for_every_sample_on_a_short_queue_an_unsettled_rate_or_a_gap() {
+        let c = settled(5_000_000);
+        // iceoryx2's default queue of 2 (a driver's service): the samples would overwrite.
+        assert_eq!(c.sleep_after(4, 2, 0, 0), None);
+        assert_eq!(c.sleep_after(4, 4, 0, 0), None);
+        // One sample to go: nothing to sleep through.
+        assert_eq!(c.sleep_after(1, 8, 0, 0), None);
+        // Too few periods seen.
+        let mut young = ImuCadence::default();
+        for k in 0..5 {
+            young.observe(k * 5_000_000);
+        }
+        assert_eq!(young.sleep_after(4, 8, 0, 0), None);
+        // A gap of half a second restarts the estimate.
+        let mut gap = settled(5_000_000);
+        let last = gap.last_stamp_ns.expect("stamp");
+        gap.observe(last + 500_000_000);
+        assert_eq!(gap.sleep_after(4, 8, 0, 0), None);
+        // A stamp that goes back restarts it too.
+        let mut back = settled(5_000_000);
+        back.observe(1);
+        assert_eq!(back.sleep_after(4, 8, 0, 0), None);
     }
 }

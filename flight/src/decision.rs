@@ -226,6 +226,12 @@ impl Decider {
         self.imu_count.is_multiple_of(IMU_PER_DECISION)
     }
 
+    /// IMU samples still to come before the next decision (after a decision's sample: all of
+    /// a decision's).
+    pub fn imu_until_decision(&self) -> u64 {
+        IMU_PER_DECISION - self.imu_count % IMU_PER_DECISION
+    }
+
     /// The guidance's name.
     pub fn guidance_name(&self) -> &str {
         self.guidance.name()

@@ -99,6 +99,11 @@ pub fn cleanup_dead_nodes() -> usize {
     cleaned
 }
 
+/// Samples an IMU subscriber holds (iceoryx2's default is 2): the flight loop sleeps through
+/// the samples between two decisions and takes them in order at the next wake-up, instead of
+/// waking for each (`perception/LAYOUT.md`). The other streams are read as their newest.
+pub const IMU_BUFFER: usize = 8;
+
 /// An iceoryx2 node for one process, with signal handling left to the application.
 pub struct SensorNode {
     node: Node<ipc::Service>,
@@ -155,15 +160,25 @@ impl SensorNode {
         stream: Stream,
     ) -> Result<(String, PortFactory<ipc::Service, T, ()>), TransportError> {
         let (name, service_name) = self.name_of(stream)?;
-        let service = self
-            .node
-            .service_builder(&service_name)
-            .publish_subscribe::<T>()
-            .open_or_create()
-            .map_err(|e| TransportError::Service {
-                name: name.clone(),
-                reason: format!("{e:?}"),
-            })?;
+        let builder = || {
+            self.node
+                .service_builder(&service_name)
+                .publish_subscribe::<T>()
+        };
+        // The IMU's subscribers may hold a decision's worth of samples (`IMU_BUFFER`). A
+        // service that a driver made with iceoryx2's default (2) is opened as it is; its
+        // subscribers then hold 2, and the flight loop wakes for every sample.
+        let made = match stream {
+            Stream::Imu => builder()
+                .subscriber_max_buffer_size(IMU_BUFFER)
+                .open_or_create()
+                .or_else(|_| builder().open_or_create()),
+            _ => builder().open_or_create(),
+        };
+        let service = made.map_err(|e| TransportError::Service {
+            name: name.clone(),
+            reason: format!("{e:?}"),
+        })?;
         Ok((name, service))
     }
 
@@ -237,10 +252,13 @@ impl SensorNode {
         stream: Stream,
     ) -> Result<SensorSubscriber<T>, TransportError> {
         let (name, service) = self.service::<T>(stream)?;
-        let subscriber = service
-            .subscriber_builder()
-            .create()
-            .map_err(port_error(&name))?;
+        let builder = service.subscriber_builder();
+        let builder = match stream {
+            Stream::Imu => builder
+                .buffer_size(IMU_BUFFER.min(service.static_config().subscriber_max_buffer_size())),
+            _ => builder,
+        };
+        let subscriber = builder.create().map_err(port_error(&name))?;
         Ok(SensorSubscriber {
             subscriber,
             service,
@@ -374,24 +392,52 @@ impl<T: SensorPayload> SensorSubscriber<T> {
         newest
     }
 
+    /// The oldest valid sample in the queue, if any, counted as [`Self::receive`] counts (the
+    /// flight loop takes the IMU so, one sample per estimator step, none dropped).
+    pub fn take_oldest(&mut self) -> Option<T> {
+        let mut first = None;
+        while first.is_none() {
+            let Ok(Some(sample)) = self.subscriber.receive() else {
+                break;
+            };
+            let s: T = *sample;
+            if self.count(&s) {
+                first = Some(s);
+            }
+        }
+        first
+    }
+
+    /// How many samples this subscriber's queue holds before the oldest is overwritten.
+    pub fn buffer_size(&self) -> usize {
+        self.subscriber.buffer_size()
+    }
+
+    /// Counts a received sample; false for an invalid one (dropped).
+    fn count(&mut self, s: &T) -> bool {
+        if s.validate().is_err() {
+            self.stats.rejected += 1;
+            return false;
+        }
+        let seq = s.header().seq;
+        if self.last_seq.is_some_and(|prev| seq > prev + 1) {
+            self.stats.gaps += 1;
+        }
+        self.last_seq = Some(seq);
+        self.stats.received += 1;
+        true
+    }
+
     /// Drains the queue in order, handing `each` every valid sample (a relay's: it keeps
     /// none back); counts as [`Self::receive`] does. Returns how many it handed on.
     pub fn receive_each(&mut self, mut each: impl FnMut(&T)) -> usize {
         let mut n = 0;
         while let Ok(Some(sample)) = self.subscriber.receive() {
             let s: T = *sample;
-            if s.validate().is_err() {
-                self.stats.rejected += 1;
-                continue;
+            if self.count(&s) {
+                n += 1;
+                each(&s);
             }
-            let seq = s.header().seq;
-            if self.last_seq.is_some_and(|prev| seq > prev + 1) {
-                self.stats.gaps += 1;
-            }
-            self.last_seq = Some(seq);
-            self.stats.received += 1;
-            n += 1;
-            each(&s);
         }
         n
     }

@@ -2,7 +2,7 @@
 
 use perception::samples::{ImuSample, LidarScan, SampleHeader};
 use perception::time::monotonic_now_ns;
-use perception::transport::{Freshness, SensorNode, Stream};
+use perception::transport::{Freshness, SensorNode, Stream, IMU_BUFFER};
 use std::time::Duration;
 
 fn scan(stamp_ns: u64) -> LidarScan {
@@ -83,4 +83,61 @@ fn a_sub_microsecond_wait_on_a_dead_publisher_times_out() {
         vec![0, 0, 0, 0],
         "nothing signalled after the publisher died"
     );
+}
+
+fn imu(seq: u64) -> ImuSample {
+    ImuSample {
+        header: SampleHeader {
+            stamp_ns: monotonic_now_ns(),
+            seq,
+        },
+        accel_body_m_s2: [0.0, 0.0, -9.81],
+        gyro_body_rad_s: [0.0; 3],
+    }
+}
+
+#[test]
+fn an_imu_subscriber_queues_a_decisions_samples_and_hands_them_over_in_order() {
+    let system_id = 238;
+    let driver = SensorNode::new("transport-test-queue-driver", system_id).expect("node");
+    let reader = SensorNode::new("transport-test-queue-reader", system_id).expect("node");
+    let mut sub = reader.subscriber::<ImuSample>(Stream::Imu).expect("sub");
+    assert_eq!(sub.buffer_size(), IMU_BUFFER);
+    let mut publisher = driver.publisher::<ImuSample>(Stream::Imu).expect("pub");
+    // What the flight loop sleeps through between two decisions, and one more.
+    for k in 0..5 {
+        publisher.publish(&imu(k)).expect("send");
+    }
+    let seqs: Vec<u64> = std::iter::from_fn(|| sub.take_oldest())
+        .map(|s| s.header.seq)
+        .collect();
+    assert_eq!(seqs, [0, 1, 2, 3, 4]);
+    assert_eq!(sub.stats().received, 5);
+    assert_eq!(sub.stats().gaps, 0);
+}
+
+#[test]
+fn an_imu_service_a_driver_made_with_iceoryx2s_defaults_still_opens() {
+    use iceoryx2::prelude::*;
+    let system_id = 237;
+    // A driver of our layout that knows nothing of the queue (iceoryx2's default: 2).
+    let node = NodeBuilder::new()
+        .create::<ipc::Service>()
+        .expect("driver node");
+    let name = Stream::Imu.service_name(system_id);
+    let service_name: ServiceName = name.as_str().try_into().expect("name");
+    let service = node
+        .service_builder(&service_name)
+        .publish_subscribe::<ImuSample>()
+        .open_or_create()
+        .expect("driver's service");
+    let publisher = service.publisher_builder().create().expect("publisher");
+    let reader = SensorNode::new("transport-test-default-reader", system_id).expect("node");
+    let mut sub = reader
+        .subscriber::<ImuSample>(Stream::Imu)
+        .expect("opened as the driver made it");
+    // The loop then wakes for every sample (flight::control's cadence needs a longer queue).
+    assert_eq!(sub.buffer_size(), 2);
+    publisher.send_copy(imu(0)).expect("send");
+    assert_eq!(sub.take_oldest().map(|s| s.header.seq), Some(0));
 }

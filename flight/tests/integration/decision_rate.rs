@@ -41,8 +41,33 @@ impl Guidance for Counting {
     }
 }
 
-/// Flies the loop for `seconds` of 200 Hz IMU; returns (policy calls, loop decisions).
-fn fly(system_id: u8, hz: Option<f32>, seconds: f64) -> (u64, u64) {
+/// What one flight of the loop did.
+struct Flown {
+    /// Policy calls.
+    calls: u64,
+    /// Loop decisions.
+    decisions: u64,
+    /// IMU samples published and taken by the loop.
+    published: u64,
+    taken: u64,
+    /// The control thread's voluntary context switches (its sleeps and waits) while it ran.
+    sleeps: u64,
+}
+
+/// The calling thread's voluntary context switches so far.
+fn voluntary_switches() -> u64 {
+    std::fs::read_to_string("/proc/thread-self/status")
+        .ok()
+        .and_then(|s| {
+            s.lines()
+                .find_map(|l| l.strip_prefix("voluntary_ctxt_switches:"))
+                .and_then(|v| v.trim().parse().ok())
+        })
+        .unwrap_or(0)
+}
+
+/// Flies the loop for `seconds` of 200 Hz IMU.
+fn fly(system_id: u8, hz: Option<f32>, seconds: f64) -> Flown {
     let rt = tokio::runtime::Builder::new_current_thread()
         .enable_all()
         .build()
@@ -97,7 +122,9 @@ fn fly(system_id: u8, hz: Option<f32>, seconds: f64) -> (u64, u64) {
     let loop_thread = std::thread::spawn(move || {
         let node = SensorNode::new(&format!("rate-flight-{system_id}"), system_id).expect("node");
         let subs = Subscribers::open(&node).expect("subscribers");
-        control.run(subs)
+        let before = voluntary_switches();
+        let stats = control.run(subs);
+        (stats, voluntary_switches() - before)
     });
     let node = SensorNode::new(&format!("rate-driver-{system_id}"), system_id).expect("node");
     let mut imu = node.publisher::<ImuSample>(Stream::Imu).expect("imu");
@@ -142,15 +169,23 @@ fn fly(system_id: u8, hz: Option<f32>, seconds: f64) -> (u64, u64) {
         }
     }
     stop.store(true, Ordering::Relaxed);
-    let stats = loop_thread.join().expect("loop");
+    let (stats, sleeps) = loop_thread.join().expect("loop");
     drop(vehicle);
     let _ = std::fs::remove_dir_all(&dir);
-    (calls.load(Ordering::Relaxed), stats.decisions)
+    Flown {
+        calls: calls.load(Ordering::Relaxed),
+        decisions: stats.decisions,
+        published: samples,
+        taken: stats.received[0],
+        sleeps,
+    }
 }
 
 #[test]
 fn a_policy_trained_at_10_hz_decides_at_10_hz_in_a_50_hz_loop() {
-    let (calls, decisions) = fly(241, Some(10.0), 3.0);
+    let Flown {
+        calls, decisions, ..
+    } = fly(241, Some(10.0), 3.0);
     // The loop decides at 50 Hz (150 in 3 s, less the start-up); the policy a fifth as often.
     assert!(decisions > 100, "loop decisions {decisions}");
     let ratio = decisions as f64 / calls as f64;
@@ -162,7 +197,36 @@ fn a_policy_trained_at_10_hz_decides_at_10_hz_in_a_50_hz_loop() {
 
 #[test]
 fn guidance_without_a_rate_decides_every_time() {
-    let (calls, decisions) = fly(242, None, 2.0);
+    let Flown {
+        calls, decisions, ..
+    } = fly(242, None, 2.0);
     assert!(decisions > 60, "loop decisions {decisions}");
     assert_eq!(calls, decisions);
+}
+
+#[test]
+fn the_loop_takes_every_imu_sample_and_sleeps_through_those_that_start_no_decision() {
+    let f = fly(243, None, 3.0);
+    // Every sample reaches the estimator, in order, though the loop sleeps through three of
+    // every four (the queue holds them).
+    assert!(
+        f.taken >= f.published - 2,
+        "{} of {} IMU samples taken",
+        f.taken,
+        f.published
+    );
+    // Woken by every sample the loop would sleep four times a decision (200 Hz IMU, 50 Hz
+    // decisions); sleeping through the three that start none, about twice.
+    let per_decision = f.sleeps as f64 / f.decisions.max(1) as f64;
+    eprintln!(
+        "{} sleeps in {} decisions ({per_decision:.2} a decision), {} of {} IMU samples taken",
+        f.sleeps, f.decisions, f.taken, f.published
+    );
+    assert!(f.decisions > 100, "loop decisions {}", f.decisions);
+    assert!(
+        per_decision < 3.2,
+        "{} sleeps in {} decisions: {per_decision:.2} a decision",
+        f.sleeps,
+        f.decisions
+    );
 }
