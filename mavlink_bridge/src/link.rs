@@ -7,9 +7,11 @@ use crate::codec::{decode_datagram_raw, DecodeStats, Encoder, Frame, StreamDecod
 use crate::signing::{Signer, SigningKey, Verifier};
 use mavlink::dialects::common::MavMessage;
 use std::net::SocketAddr;
+use std::net::UdpSocket;
 use std::sync::atomic::{AtomicU64, Ordering};
 use std::sync::{Arc, OnceLock};
-use tokio::net::UdpSocket;
+use tokio::io::unix::AsyncFd;
+use tokio::io::Interest;
 use tokio::sync::{broadcast, mpsc};
 
 /// A parsed connection URL.
@@ -295,16 +297,23 @@ fn udp_pair(
     encoder: &Encoder,
     direct_signer: Option<Arc<Signer>>,
     counters: &Arc<LinkCounters>,
-) -> Result<(Arc<UdpSocket>, DirectSender), LinkError> {
+) -> Result<(Arc<AsyncFd<UdpSocket>>, DirectSender), LinkError> {
     let open = |source| LinkError::Open {
         what: format!("udp {addr}"),
         source,
     };
-    let socket = std::net::UdpSocket::bind(addr).map_err(open)?;
+    let socket = UdpSocket::bind(addr).map_err(open)?;
     // Non-blocking for tokio; the duplicate shares the flag, so a direct send never waits.
     socket.set_nonblocking(true).map_err(open)?;
     let dup = socket.try_clone().map_err(open)?;
-    let socket = UdpSocket::from_std(socket).map_err(open)?;
+    // Registered for reading only. tokio's own UdpSocket also asks for writability, and every
+    // datagram sent on the descriptor (the direct sender's setpoints from the control thread
+    // included) then woke the runtime's thread for nothing: most of its wake-ups on a mission
+    // (docs/benchmarks.md). A UDP send does not wait for room (below).
+    // SAFETY: the AsyncFd owns the socket, so its descriptor stays open and the same for
+    // the AsyncFd's life (the duplicate above is another descriptor).
+    let socket = unsafe { AsyncFd::register_with_interest(socket, Interest::READABLE) }
+        .map_err(|e| open(e.into_parts().1))?;
     let peer = Arc::new(OnceLock::new());
     if let Some(p) = fixed_peer {
         let _ = peer.set(p);
@@ -328,9 +337,12 @@ fn accept(verifier: &mut Option<Verifier>, counters: &LinkCounters, raw: &[u8]) 
     ok
 }
 
+/// Tries of a UDP send that finds the socket's buffer full.
+const SEND_TRIES: usize = 5;
+
 #[allow(clippy::too_many_arguments)]
 fn spawn_udp(
-    socket: Arc<UdpSocket>,
+    socket: Arc<AsyncFd<UdpSocket>>,
     peer: Arc<OnceLock<SocketAddr>>,
     mut encoder: Encoder,
     mut verifier: Option<Verifier>,
@@ -345,10 +357,15 @@ fn spawn_udp(
         let mut buf = vec![0u8; 2048];
         let mut stats = DecodeStats::default();
         loop {
-            let (n, from) = match reader_socket.recv_from(&mut buf).await {
-                Ok(x) => x,
-                Err(e) if e.kind() == std::io::ErrorKind::ConnectionRefused => continue,
-                Err(_) => return,
+            let Ok(mut ready) = reader_socket.readable().await else {
+                return;
+            };
+            let (n, from) = match ready.try_io(|s| s.get_ref().recv_from(&mut buf)) {
+                Ok(Ok(x)) => x,
+                // Drained: wait for the next datagram.
+                Err(_would_block) => continue,
+                Ok(Err(e)) if e.kind() == std::io::ErrorKind::ConnectionRefused => continue,
+                Ok(Err(_)) => return,
             };
             let before = stats;
             let mut accepted = false;
@@ -379,8 +396,20 @@ fn spawn_udp(
             };
             out.clear();
             encoder.encode(&msg, &mut out);
-            if socket.send_to(&out, peer).await.is_ok() {
-                counters.frames_out.fetch_add(1, Ordering::Relaxed);
+            // A datagram is sent whole or not at all: a full send buffer (never seen on
+            // loopback) is retried a few times a millisecond apart, then the message is lost,
+            // as a datagram on the wire can be.
+            for _ in 0..SEND_TRIES {
+                match socket.get_ref().send_to(&out, peer) {
+                    Ok(_) => {
+                        counters.frames_out.fetch_add(1, Ordering::Relaxed);
+                        break;
+                    }
+                    Err(e) if e.kind() == std::io::ErrorKind::WouldBlock => {
+                        tokio::time::sleep(std::time::Duration::from_millis(1)).await;
+                    }
+                    Err(_) => break,
+                }
             }
         }
     });

@@ -6,11 +6,15 @@
 //! height, velocity, yaw) but EKF2 never counts its heading as aligned, so there is no global
 //! position and no AUTO mode (take-off, hold, land) can arm; in MAV_FRAME_LOCAL_NED, with an
 //! origin set (SET_GPS_GLOBAL_ORIGIN, [`crate::Vehicle::set_global_origin`]), it is aligned and
-//! the whole mission flies. Velocity goes in the same frame as the pose. The producer (the
-//! control loop) only writes a watch slot; a task sends each new pose once.
+//! the whole mission flies. Velocity goes in the same frame as the pose. On a UDP link the
+//! producer (the control loop) sends each pose from its own thread, as the setpoint streamer
+//! does; on a serial link it writes a watch slot and a task sends each new pose once.
 
+use crate::link::DirectSender;
 use crate::vehicle::Vehicle;
 use mavlink::dialects::common::*;
+use std::sync::atomic::{AtomicU64, Ordering};
+use std::sync::Arc;
 use tokio::sync::watch;
 
 /// The frame an ODOMETRY pose is declared in.
@@ -121,6 +125,10 @@ pub struct OdometrySender {
     pose: watch::Sender<Option<VisionPose>>,
     sent: watch::Receiver<u64>,
     task: tokio::task::JoinHandle<()>,
+    /// UDP links: the poses go out from the caller's thread (handing each to the task woke
+    /// the runtime's thread at the decision rate for one datagram).
+    direct: Option<(Arc<DirectSender>, VisionFrame)>,
+    sent_direct: AtomicU64,
 }
 
 impl OdometrySender {
@@ -149,17 +157,29 @@ impl OdometrySender {
             pose: pose_tx,
             sent: sent_rx,
             task,
+            direct: vehicle.link().direct().map(|d| (d, frame)),
+            sent_direct: AtomicU64::new(0),
         }
     }
 
-    /// Queues `pose` for sending; a pose not yet sent is replaced (the newest wins).
+    /// Sends `pose` now (UDP links) or queues it for the task, where a pose not yet sent is
+    /// replaced (the newest wins). A pose that is not finite is not sent.
     pub fn set(&self, pose: VisionPose) {
-        let _ = self.pose.send(Some(pose));
+        match &self.direct {
+            Some((direct, frame)) => {
+                if pose.is_finite() && direct.send(&odometry_message(&pose, *frame, 0)) {
+                    self.sent_direct.fetch_add(1, Ordering::Relaxed);
+                }
+            }
+            None => {
+                let _ = self.pose.send(Some(pose));
+            }
+        }
     }
 
     /// ODOMETRY messages sent so far.
     pub fn sent(&self) -> u64 {
-        *self.sent.borrow()
+        *self.sent.borrow() + self.sent_direct.load(Ordering::Relaxed)
     }
 }
 

@@ -217,6 +217,9 @@ impl Shared {
     }
 }
 
+/// Periods between the task's looks while the producer sends directly (UDP links).
+const LOOK_PERIODS: u32 = 4;
+
 /// Handle to a running setpoint stream.
 ///
 /// On a UDP link, [`SetpointStreamer::set`] sends the new setpoint from the caller's thread at
@@ -259,25 +262,30 @@ impl SetpointStreamer {
         let task_wake = wake.clone();
         let task = tokio::spawn(async move {
             let shared = task_shared;
-            let mut tick = tokio::time::interval(period);
-            tick.set_missed_tick_behavior(tokio::time::MissedTickBehavior::Skip);
             let period_ns = period.as_nanos() as u64;
             let watchdog_ns = watchdog.as_nanos() as u64;
+            let mut next = tokio::time::Instant::now() + period;
             loop {
                 // Send at the fixed rate, and at once when woken for a fresh command (serial
                 // links), so the latency from decision to wire is not a tick period.
                 tokio::select! {
-                    _ = tick.tick() => {}
-                    _ = task_wake.notified() => tick.reset(),
+                    _ = tokio::time::sleep_until(next) => {}
+                    _ = task_wake.notified() => {}
                 }
+                next = tokio::time::Instant::now() + period;
                 shared
                     .target_system
                     .store(vehicle.target_system(), Ordering::Relaxed);
                 let now_ns = shared.now_ns();
                 // A setpoint sent within the period (directly, by the producer) stands for
-                // this tick: the stream keeps its rate rather than doubling it.
+                // this tick: the stream keeps its rate rather than doubling it. While the
+                // producer sends, look again only every few periods: each look wakes the
+                // runtime's thread, and a producer that stops leaves a gap of at most
+                // `LOOK_PERIODS` periods before the stream is filled again (PX4 leaves
+                // OFFBOARD after COM_OF_LOSS_T, 1 s).
                 let last = shared.last_sent_ns.load(Ordering::Relaxed);
                 if last != u64::MAX && now_ns.saturating_sub(last) < period_ns * 9 / 10 {
+                    next = tokio::time::Instant::now() + period * LOOK_PERIODS;
                     continue;
                 }
                 let (stale, sp) = match shared.command.read() {
