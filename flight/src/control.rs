@@ -356,6 +356,8 @@ impl ControlLoop {
             timed_out: false,
         };
         let mut cadence = ImuCadence::default();
+        // Read once: iceoryx2 takes a lock to report it.
+        let imu_buffer = subs.imu.buffer_size();
         loop {
             if let (Some(v), Some(odometry)) = (out.pending_vision.take(), &self.odometry) {
                 odometry.set(v);
@@ -459,8 +461,7 @@ impl ControlLoop {
             // that does not signal is polled as before).
             if imu.is_some() && !waiter.polling {
                 let left = decider.imu_until_decision();
-                let buffer = subs.imu.buffer_size();
-                if let Some(d) = cadence.sleep_after(left, buffer, now, monotonic_now_ns()) {
+                if let Some(d) = cadence.sleep_after(left, imu_buffer, now, monotonic_now_ns()) {
                     // The vision pose first: the autopilot's estimator fuses it by its stamp
                     // and should not wait out the sleep for it.
                     if let (Some(v), Some(odometry)) = (out.pending_vision.take(), &self.odometry) {
