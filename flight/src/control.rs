@@ -240,11 +240,21 @@ struct Live<'a> {
     legs: Option<&'a std::sync::mpsc::Receiver<(u32, Vec<Waypoint>)>>,
     mates: Option<&'a team_link::mates::TeamMates>,
     vision: Option<&'a VisionConfig>,
-    /// The vision pose waits until the setpoint is out: handing it to the runtime thread
-    /// wakes that thread, which would otherwise delay the setpoint.
+    /// The vision pose waits until the setpoint is out: sending it (a datagram from this
+    /// thread on a UDP link, a wake of the runtime's thread on a serial one) would otherwise
+    /// delay the setpoint.
     pending_vision: Option<mavlink_bridge::VisionPose>,
     /// The last setpoint sent, body FRD, m/s (for the status).
     last_setpoint_m_s: [f32; 3],
+}
+
+impl Live<'_> {
+    /// Sends the vision pose that waited for the setpoint, if any.
+    fn send_pending_vision(&mut self, odometry: Option<&mavlink_bridge::OdometrySender>) {
+        if let (Some(v), Some(odometry)) = (self.pending_vision.take(), odometry) {
+            odometry.set(v);
+        }
+    }
 }
 
 impl Outputs for Live<'_> {
@@ -359,9 +369,7 @@ impl ControlLoop {
         // Read once: iceoryx2 takes a lock to report it.
         let imu_buffer = subs.imu.buffer_size();
         loop {
-            if let (Some(v), Some(odometry)) = (out.pending_vision.take(), &self.odometry) {
-                odometry.set(v);
-            }
+            out.send_pending_vision(self.odometry.as_deref());
             if self.stop.load(Ordering::Relaxed) || self.phase.get() == Phase::Finished {
                 break;
             }
@@ -464,9 +472,7 @@ impl ControlLoop {
                 if let Some(d) = cadence.sleep_after(left, imu_buffer, now, monotonic_now_ns()) {
                     // The vision pose first: the autopilot's estimator fuses it by its stamp
                     // and should not wait out the sleep for it.
-                    if let (Some(v), Some(odometry)) = (out.pending_vision.take(), &self.odometry) {
-                        odometry.set(v);
-                    }
+                    out.send_pending_vision(self.odometry.as_deref());
                     std::thread::sleep(d);
                 }
             }
