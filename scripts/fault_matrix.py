@@ -496,7 +496,9 @@ def run_fault(name, spec, args, k):
 
 
 def main():
-    ap = argparse.ArgumentParser()
+    ap = argparse.ArgumentParser(
+        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
     ap.add_argument("--only", nargs="*")
     ap.add_argument("--out", type=Path, default=Path("/tmp/fault_matrix"))
     ap.add_argument("--instance", type=int, default=50)

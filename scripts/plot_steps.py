@@ -10,7 +10,12 @@ step (and the stop), each against the time since the step. Needs matplotlib.
 import csv
 import sys
 
-import matplotlib
+# --help before matplotlib's import: the header is readable where matplotlib is not installed.
+if sys.argv[1:2] in (["-h"], ["--help"]):
+    print(__doc__)
+    sys.exit(0)
+
+import matplotlib  # noqa: E402
 
 matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402

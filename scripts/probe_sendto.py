@@ -5,6 +5,7 @@ On a VM whose vCPUs halt when idle, the first system calls after a sleep run slo
 probe shows it without any of the project's code (docs/benchmarks.md, issue 13).
 """
 import socket
+import sys
 import time
 
 
@@ -42,4 +43,7 @@ def main():
 
 
 if __name__ == "__main__":
+    if sys.argv[1:2] in (["-h"], ["--help"]):
+        print(__doc__)
+        sys.exit(0)
     main()

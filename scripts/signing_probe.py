@@ -63,7 +63,9 @@ def answered(conn, datagram, wait_s=1.5):
 
 
 def main():
-    ap = argparse.ArgumentParser()
+    ap = argparse.ArgumentParser(
+        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
     ap.add_argument("--instance", type=int, default=0)
     ap.add_argument("--key", default="")
     args = ap.parse_args()

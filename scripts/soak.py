@@ -125,7 +125,9 @@ def fly_against(i, args, out):
 
 
 def main():
-    ap = argparse.ArgumentParser()
+    ap = argparse.ArgumentParser(
+        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
     ap.add_argument("--minutes", type=float, default=30.0)
     ap.add_argument("--instance", type=int, default=44)
     ap.add_argument("--out", type=Path, default=Path("/tmp/soak"))

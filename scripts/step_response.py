@@ -29,7 +29,9 @@ VEL_YAWRATE = 0x05C7
 
 
 def main():
-    ap = argparse.ArgumentParser()
+    ap = argparse.ArgumentParser(
+        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
     ap.add_argument("--instance", type=int, default=0)
     ap.add_argument("--out", default="steps.csv")
     args = ap.parse_args()

@@ -1,5 +1,5 @@
-//! The shell scripts the README and docs name: each prints its header on `--help`, refuses an
-//! unknown option, and parses every option its header documents (issue 31: a header that
+//! The scripts the README and docs name: each prints its header on `--help` (a Python script
+//! its docstring), a shell script refuses an unknown option, and parses every option its header documents (issue 31: a header that
 //! offered `--profile release` to a script that ignored its arguments). Only the parsing is
 //! run: the builds and flights behind them need a cross toolchain or minutes.
 
@@ -158,19 +158,42 @@ fn every_script_prints_its_header_on_help_and_starts_nothing() {
             .unwrap_or_else(|e| panic!("{dir}: {e}"))
             .filter_map(|e| e.ok())
             .map(|e| e.file_name().to_string_lossy().into_owned())
-            .filter(|n| n.ends_with(".sh"))
+            .filter(|n| n.ends_with(".sh") || n.ends_with(".py"))
             .collect();
         names.sort();
         assert!(!names.is_empty(), "{dir} has scripts");
         for n in names {
             let script = format!("{dir}/{n}");
-            let help = run(&script, &["--help"]);
+            // A Python script runs as the README shows it (its shebang, its executable bit).
+            let help = if n.ends_with(".py") {
+                Command::new(root().join(&script))
+                    .arg("--help")
+                    .output()
+                    .unwrap_or_else(|e| panic!("{script}: {e}"))
+            } else {
+                run(&script, &["--help"])
+            };
             let text = String::from_utf8_lossy(&help.stdout);
             assert!(help.status.success(), "{script} --help: {}", stderr(&help));
-            assert!(
-                !text.trim().is_empty() && text.lines().all(|l| l.starts_with('#')),
-                "{script} --help prints its header only: {text}"
-            );
+            if n.ends_with(".py") {
+                // A Python script's header is its docstring: its first line is in the help.
+                let source = std::fs::read_to_string(root().join(&script))
+                    .unwrap_or_else(|e| panic!("{script}: {e}"));
+                let first = source
+                    .split("\"\"\"")
+                    .nth(1)
+                    .and_then(|d| d.lines().next())
+                    .unwrap_or_else(|| panic!("{script} has no docstring"));
+                assert!(
+                    !first.trim().is_empty() && text.contains(first.trim()),
+                    "{script} --help prints its docstring: {text}"
+                );
+            } else {
+                assert!(
+                    !text.trim().is_empty() && text.lines().all(|l| l.starts_with('#')),
+                    "{script} --help prints its header only: {text}"
+                );
+            }
         }
     }
 }
