@@ -824,6 +824,9 @@ impl FlightLog {
             // In the logger thread: zstd's worker threads (one per CPU by default) only add
             // wake-ups and memory for 1 MiB chunks.
             .compression_threads(0)
+            // zstd's fastest level: still lossless, and the compression was half the logger's
+            // CPU at the default level 3 (perf, docs/benchmarks.md); the files grow a little.
+            .compression_level(1)
             .chunk_size(Some(1024 * 1024))
             .profile("");
         // Its own context: tests fly several vehicles in one process, each with its log.
