@@ -252,12 +252,11 @@ fn real_recordings_play_through_with_nothing_refused() {
         assert_eq!(st["streams"][s]["refused"], serde_json::json!({}), "{st}");
         assert_eq!(n(s, "undecodable"), 0, "{st}");
     }
-    // The scanner reports "nothing within 60 m" as 60 m and more: read as no return.
-    assert!(
-        st["streams"]["scan"]["special_ranges"][0]
-            .as_u64()
-            .unwrap_or(0)
-            > 1000,
+    // The scanner reports "nothing within 60 m" as 60 m and more: read as no return. A fixed
+    // recording: 2663 of its 106 x 1079 beams (the README quotes the count).
+    assert_eq!(
+        st["streams"]["scan"]["special_ranges"][0].as_u64(),
+        Some(2663),
         "{st}"
     );
     assert!(
