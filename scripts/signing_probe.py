@@ -13,7 +13,13 @@ Usage: scripts/signing_probe.py [--instance N] [--key HEX64]
 import argparse
 import json
 import os
+import sys
 import time
+
+# --help before the imports a fresh machine may not have yet: the header reads without them.
+if sys.argv[1:2] in (["-h"], ["--help"]):
+    print(__doc__)
+    sys.exit(0)
 
 from pymavlink import mavutil
 from pymavlink.dialects.v20 import common as mav

@@ -29,6 +29,11 @@ import sys
 import time
 from pathlib import Path
 
+# --help before the imports a fresh machine may not have yet: the header reads without them.
+if sys.argv[1:2] in (["-h"], ["--help"]):
+    print(__doc__)
+    sys.exit(0)
+
 from mcap.reader import make_reader
 from mcap_protobuf.decoder import DecoderFactory
 

@@ -21,6 +21,11 @@ import sys
 import time
 
 os.environ.setdefault("MAVLINK20", "1")
+# --help before the imports a fresh machine may not have yet: the header reads without them.
+if sys.argv[1:2] in (["-h"], ["--help"]):
+    print(__doc__)
+    sys.exit(0)
+
 from pymavlink import mavutil  # noqa: E402
 
 MAV = mavutil.mavlink

@@ -12,6 +12,11 @@ import json
 import math
 import sys
 
+# --help before the imports a fresh machine may not have yet: the header reads without them.
+if sys.argv[1:2] in (["-h"], ["--help"]):
+    print(__doc__)
+    sys.exit(0)
+
 from mcap.reader import make_reader
 
 
@@ -38,7 +43,4 @@ def main():
 
 
 if __name__ == "__main__":
-    if sys.argv[1:2] in (["-h"], ["--help"]):
-        print(__doc__)
-        sys.exit(0)
     main()
