@@ -75,5 +75,6 @@ if [ -z "$prefix" ]; then
   fi
 fi
 echo "installed: $prefix/usr/local/bin/flight, $prefix/etc/systemd/system/flight.service, $prefix/etc/flight/flight.toml"
-echo "next: edit /etc/flight/flight.toml, run 'flight doctor --config /etc/flight/flight.toml',"
-echo "      then 'systemctl enable --now flight' (journalctl -u flight -f to watch)"
+echo "next: edit /etc/flight/flight.toml, run 'sudo -u flight flight doctor --config /etc/flight/flight.toml',"
+echo "      then 'systemctl start flight' flies one mission: it arms and takes off unprompted"
+echo "      (journalctl -u flight -f to watch; 'systemctl enable flight' flies one at every boot)"

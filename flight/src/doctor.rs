@@ -155,7 +155,7 @@ fn offboard_loss_action(v: f64) -> (Verdict, String) {
     let action = match v as i64 {
         0 => "Position mode",
         1 => "Altitude mode",
-        2 => "Manual",
+        2 => "Stabilized",
         3 => "Return",
         4 => "Land",
         5 => "Hold",
