@@ -395,17 +395,13 @@ impl<T: SensorPayload> SensorSubscriber<T> {
     /// The oldest valid sample in the queue, if any, counted as [`Self::receive`] counts (the
     /// flight loop takes the IMU so, one sample per estimator step, none dropped).
     pub fn take_oldest(&mut self) -> Option<T> {
-        let mut first = None;
-        while first.is_none() {
-            let Ok(Some(sample)) = self.subscriber.receive() else {
-                break;
-            };
+        while let Ok(Some(sample)) = self.subscriber.receive() {
             let s: T = *sample;
             if self.count(&s) {
-                first = Some(s);
+                return Some(s);
             }
         }
-        first
+        None
     }
 
     /// How many samples this subscriber's queue holds before the oldest is overwritten.
