@@ -25,8 +25,9 @@ use policy::obs::{build, EstState, GuidanceRef, MoverNed, Observation};
 use policy::{Action, Guidance};
 use team_link::mates::MAX_MATES;
 
-/// Decide on every n-th IMU sample.
-const IMU_PER_DECISION: u64 = 4;
+/// Decide on every n-th IMU sample (50 Hz at a 200 Hz IMU); the safety layer runs at every
+/// decision, the guidance at its own rate.
+pub const IMU_PER_DECISION: u64 = 4;
 /// Slack on a held policy's period, ns (a quarter of the 20 ms decision period).
 const POLICY_SLACK_NS: u64 = 5_000_000;
 /// Log the estimate every n-th decision.

@@ -11,8 +11,9 @@
 use crate::movers::MovingObstacles;
 use crate::reward::{reward, Outcome, RewardKind, Shaping};
 use flight::config::{AltitudeConfig, Limits, SafetyConfig};
+use flight::decision::IMU_PER_DECISION;
 use flight::estimator::Estimator;
-use flight::safety::{floor_spread_m, SafetyLayer};
+use flight::safety::{floor_spread_m, Interventions, SafetyLayer};
 use mavlink::dialects::common::{MavCmd, MavMessage, MavResult, COMMAND_LONG_DATA};
 use mavlink_bridge::codec::{decode_datagram, DecodeStats, Encoder};
 use mavlink_bridge::streamer::setpoint_message;
@@ -189,6 +190,10 @@ pub struct TrainEnv {
     mover_states: Vec<policy::obs::MoverNed>,
     /// Team-mates' box feet ([`TrainEnv::set_team_mates`]), kept for its capacity.
     mate_feet: Vec<nalgebra::Vector3<f64>>,
+    /// The sensor feed's sample counts when the safety layer last took samples in.
+    fed_counts: [u64; 6],
+    /// Safety layer runs per decision ([`safety_runs_per_decision`]).
+    safety_runs: u32,
 }
 
 impl std::fmt::Debug for TrainEnv {
@@ -201,6 +206,19 @@ impl std::fmt::Debug for TrainEnv {
 }
 
 const SYSTEM_ID: u8 = 1;
+/// How many times the safety layer runs in one decision of a guidance deciding at
+/// `decision_hz`, on a vehicle whose IMU samples at `imu_rate_hz`: the flight loop decides on
+/// every [`IMU_PER_DECISION`]-th sample (50 Hz at 200 Hz), and runs the safety layer at each
+/// whatever the guidance's own rate. At least once.
+fn safety_runs_per_decision(imu_rate_hz: f64, decision_hz: f64) -> u32 {
+    let n = (imu_rate_hz / IMU_PER_DECISION as f64 / decision_hz).round();
+    if n.is_finite() && n >= 1.0 {
+        n.min(1000.0) as u32
+    } else {
+        1
+    }
+}
+
 /// Moving obstacles start at least this far from the vehicle, metres.
 const MOVER_START_CLEARANCE_M: f64 = 2.5;
 
@@ -256,6 +274,8 @@ impl TrainEnv {
             movers: None,
             mover_states: Vec::new(),
             mate_feet: Vec::new(),
+            fed_counts: [0; 6],
+            safety_runs: safety_runs_per_decision(v.sensors.imu_rate_hz, config.decision_hz),
         };
         env.run_s(1.0, None);
         let nan = f32::NAN;
@@ -395,28 +415,25 @@ impl TrainEnv {
     /// Applies `action` through the safety layer for one decision period.
     pub fn step(&mut self, action: Action) -> Step {
         let before = self.obs.clone();
-        let spread = self
-            .feed
-            .latest
-            .depth_down
-            .as_deref()
-            .and_then(floor_spread_m);
-        let est = self.feed.est.state();
-        let l = &self.feed.latest;
-        self.safety.observe(
-            &est,
-            l.scan.as_deref(),
-            l.depth_forward.as_deref(),
-            l.depth_down.as_deref(),
-            l.depth_up.as_deref(),
-        );
-        let (sp, iv) = self.safety.apply(action, &before, spread, &est);
-        let sp = VelocitySetpoint {
-            frame: SetpointFrame::BodyNed,
-            vel_m_s: sp.vel_body_frd_m_s(),
-            yaw_rate_rad_s: sp.yaw_rate_rad_s(),
-        };
-        self.run_s(1.0 / self.config.decision_hz, Some(sp));
+        // The guidance's command is held for its decision period, and the safety layer runs
+        // at the flight loop's rate under it, each time on the estimate and the samples of
+        // that moment, as on the vehicle (flight::decision holds a 10 Hz policy between its
+        // 50 Hz decisions). Run once per decision instead, the filter answered 0.1 s late, and
+        // the falsifier searched a vehicle slower than the one that flies.
+        let n = self.safety_runs;
+        let period_s = 1.0 / (self.config.decision_hz * f64::from(n));
+        let mut emergency = false;
+        for k in 0..n {
+            if k > 0 {
+                // The observation of this moment, as the flight loop builds it every decision
+                // (the command held is now the previous one).
+                self.prev = action.clamped();
+                self.observe();
+            }
+            let (sp, iv) = self.safe_setpoint(action);
+            emergency |= iv.emergency;
+            self.run_s(period_s, Some(sp));
+        }
         self.prev = action.clamped();
         self.steps += 1;
         self.observe();
@@ -447,7 +464,7 @@ impl TrainEnv {
         } else {
             self.config.shaping.penalty(
                 self.obs.nearest().1,
-                iv.emergency,
+                emergency,
                 before.goal_range_m() - self.obs.goal_range_m(),
             )
         };
@@ -455,6 +472,33 @@ impl TrainEnv {
             reward: base - shaped,
             outcome,
         }
+    }
+
+    /// Takes the samples that arrived since the last call into the safety layer's map (as
+    /// the flight loop takes each decision's new samples) and passes `action` through it.
+    fn safe_setpoint(&mut self, action: Action) -> (VelocitySetpoint, Interventions) {
+        let est = self.feed.est.state();
+        let l = &self.feed.latest;
+        // Samples received per stream: imu, scan, forward, down, pose, up.
+        let new = l.counts;
+        let fresh = |i: usize| new[i] != self.fed_counts[i];
+        let (scan, fwd, down, up) = (fresh(1), fresh(2), fresh(3), fresh(5));
+        self.safety.observe(
+            &est,
+            l.scan.as_deref().filter(|_| scan),
+            l.depth_forward.as_deref().filter(|_| fwd),
+            l.depth_down.as_deref().filter(|_| down),
+            l.depth_up.as_deref().filter(|_| up),
+        );
+        self.fed_counts = new;
+        let spread = l.depth_down.as_deref().and_then(floor_spread_m);
+        let (sp, iv) = self.safety.apply(action, &self.obs, spread, &est);
+        let sp = VelocitySetpoint {
+            frame: SetpointFrame::BodyNed,
+            vel_m_s: sp.vel_body_frd_m_s(),
+            yaw_rate_rad_s: sp.yaw_rate_rad_s(),
+        };
+        (sp, iv)
     }
 
     fn observe(&mut self) {
@@ -566,6 +610,18 @@ mod tests {
             moving_obstacles: 0,
             mover_pause_s: 0.0,
         }
+    }
+
+    #[test]
+    fn the_safety_layer_runs_at_the_flight_loops_rate_under_a_held_guidance() {
+        // 200 Hz IMU, a decision every 4th sample: 50 Hz, five runs under a 10 Hz policy.
+        assert_eq!(safety_runs_per_decision(200.0, 10.0), 5);
+        assert_eq!(safety_runs_per_decision(200.0, 50.0), 1);
+        assert_eq!(safety_runs_per_decision(400.0, 10.0), 10);
+        // A guidance faster than the loop, or a bad rate: once per decision.
+        assert_eq!(safety_runs_per_decision(200.0, 100.0), 1);
+        assert_eq!(safety_runs_per_decision(200.0, 0.0), 1);
+        assert_eq!(safety_runs_per_decision(f64::NAN, 10.0), 1);
     }
 
     #[test]
