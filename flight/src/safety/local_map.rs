@@ -525,7 +525,8 @@ impl LocalMap {
         self.insert(p, t_ns);
     }
 
-    /// Merges a return at `p` (local NED) seen at `t_ns` into its voxel.
+    /// Merges a return at `p` (local NED) seen at `t_ns` into its voxel: the voxel keeps the
+    /// return nearest the vehicle.
     fn insert(&mut self, p: [f32; 3], t_ns: u64) {
         let inv = 1.0 / self.config.voxel_m.max(0.01);
         let q = |v: f32| (floor_i64(v * inv) & 0x1F_FFFF) as u64;
@@ -542,9 +543,16 @@ impl LocalMap {
                 continue;
             }
             let i = idx - 1;
-            self.north[i] = p[0];
-            self.east[i] = p[1];
-            self.down[i] = p[2];
+            // The voxel stands for the surface nearest the vehicle: a corner or an edge inside
+            // it is what the sphere meets first. Keeping the latest return instead, the point
+            // could lie up to a voxel's diagonal (0.26 m) beyond the surface, more than the
+            // filter's margin (a shelf's corner met with 0.05 m to spare on the map).
+            let old = [self.north[i], self.east[i], self.down[i]];
+            if dist2(p, self.at_ned_m) <= dist2(old, self.at_ned_m) {
+                self.north[i] = p[0];
+                self.east[i] = p[1];
+                self.down[i] = p[2];
+            }
             self.seen_ms[i] = self.tick(t_ns);
             self.hits[i] = self.hits[i].saturating_add(1);
             return;
@@ -805,6 +813,12 @@ fn has_a_neighbour_near(px: &[u16], w: usize, h: usize, row: usize, col: usize, 
     })
 }
 
+/// Squared distance between two points, m^2.
+fn dist2(a: [f32; 3], b: [f32; 3]) -> f32 {
+    let d = [a[0] - b[0], a[1] - b[1], a[2] - b[2]];
+    d[0] * d[0] + d[1] * d[1] + d[2] * d[2]
+}
+
 /// `x.floor() as i64` without a call into libm: the baseline x86-64 target has no rounding
 /// instruction, and `floor` and `round` were a tenth of the map update's time.
 #[inline]
@@ -976,6 +990,23 @@ mod tests {
             m.observe_depth(DepthView::Down, &img, &st);
         }
         assert_eq!(m.near(centre, 0.6).count(), 1);
+    }
+
+    #[test]
+    fn a_voxel_keeps_the_return_nearest_the_vehicle() {
+        let mut m = LocalMap::new(MapConfig::default());
+        // The vehicle at the origin; two returns in one 0.15 m voxel, the nearer first.
+        m.age_to(1_000_000, [0.0; 3]);
+        m.insert([0.91, 0.01, -0.91], 1_000_000);
+        m.insert([1.04, 0.14, -1.04], 2_000_000);
+        let pts: Vec<_> = m.points().collect();
+        assert_eq!(pts.len(), 1);
+        assert_eq!(pts[0].pos_ned_m, [0.91, 0.01, -0.91]);
+        // From the voxel's other side the other return is the nearer one.
+        m.age_to(3_000_000, [2.0, 0.3, -1.5]);
+        m.insert([1.04, 0.14, -1.04], 3_000_000);
+        let pts: Vec<_> = m.points().collect();
+        assert_eq!(pts[0].pos_ned_m, [1.04, 0.14, -1.04]);
     }
 
     #[test]
