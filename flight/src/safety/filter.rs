@@ -166,10 +166,6 @@ pub struct SafetyFilter {
     model_vel: [f32; 3],
     /// What the estimate shows beyond that, low-passed: tracking error, wind.
     disturbance: [f32; 3],
-    /// How fast that is changing, low-passed, m/s^2.
-    trend: [f32; 3],
-    /// The push the bounds allow for: the disturbance carried on by its trend.
-    push: [f32; 3],
 }
 
 impl SafetyFilter {
@@ -184,15 +180,13 @@ impl SafetyFilter {
             last_cmd: [0.0; 3],
             model_vel: [0.0; 3],
             disturbance: [0.0; 3],
-            trend: [0.0; 3],
-            push: [0.0; 3],
         }
     }
 
-    /// The push the filter allows for now (local NED, m/s): the estimated velocity less what
-    /// the commands sent should have made, low-passed over 0.2 s, carried on by its trend.
+    /// The disturbance the filter allows for now (local NED, m/s): the estimated velocity
+    /// less what the commands sent should have made, low-passed over 0.2 s.
     pub fn disturbance_m_s(&self) -> [f32; 3] {
-        self.push
+        self.disturbance
     }
 
     /// Updates the disturbance estimate at the map clock `now_ns` from the estimated
@@ -200,13 +194,6 @@ impl SafetyFilter {
     fn observe_disturbance(&mut self, now_ns: u64, vel: [f32; 3]) {
         const LOW_PASS_S: f32 = 0.2;
         const MAX_M_S: f32 = 1.5;
-        // The trend, low-passed over half a second, carries the estimate on by 0.3 s: about
-        // how far it is behind the push (its own 0.2 s low-pass and the autopilot's delay
-        // before an answer acts, PX4 SIH's 0.2 s). A growing push (a gust, a drawn tracking
-        // error's swing: 0.5 m/s more within a second) otherwise pushed the vehicle into
-        // the margin while the estimate caught up. Of the 2000-episode search's five APF
-        // collisions (with the nearest return per voxel), a lead of 0.2 and 0.3 s cleared
-        // all five (0.3 with the larger clearances), 0.5 s three.
         // The estimate moves by at most 1 m/s per second. A push changes slower (the drawn
         // tracking error at its largest by about 0.5 m/s within a second); a faster swing is
         // the model missing the autopilot's response to the filter's own changes of command,
@@ -215,16 +202,11 @@ impl SafetyFilter {
         // a wall. On that search's eleven collisions (five APF, six trained) a cap of 1.5
         // left three, 1.0 and 0.7 none (1.0 with the larger clearances).
         const MAX_SLEW_M_S2: f32 = 1.0;
-        const TREND_LOW_PASS_S: f32 = 0.5;
-        const TREND_LEAD_S: f32 = 0.3;
-        const MAX_TREND_M_S2: f32 = 2.0;
         let dt = now_ns.saturating_sub(self.last_ns) as f32 * 1e-9;
         if self.last_ns == 0 || dt > 0.2 || now_ns < self.last_ns {
             self.model_vel = vel;
             self.disturbance = [0.0; 3];
-            self.trend = [0.0; 3];
         } else if dt > 0.0 {
-            let before = self.disturbance;
             // The autopilot's response as a first-order lag of half the reaction time.
             let k = (dt / (0.5 * self.config.reaction_s).max(0.05)).min(1.0);
             let j = (dt / LOW_PASS_S).min(1.0);
@@ -238,15 +220,6 @@ impl SafetyFilter {
             if n > MAX_M_S {
                 self.disturbance = self.disturbance.map(|d| d * MAX_M_S / n);
             }
-            let jt = (dt / TREND_LOW_PASS_S).min(1.0);
-            for ((t, d), b) in self.trend.iter_mut().zip(self.disturbance).zip(before) {
-                *t = (*t + jt * ((d - b) / dt - *t)).clamp(-MAX_TREND_M_S2, MAX_TREND_M_S2);
-            }
-        }
-        self.push = std::array::from_fn(|a| self.disturbance[a] + TREND_LEAD_S * self.trend[a]);
-        let n = dot(self.push, self.push).sqrt();
-        if n > MAX_M_S {
-            self.push = self.push.map(|d| d * MAX_M_S / n);
         }
         self.last_ns = now_ns;
     }
@@ -258,7 +231,7 @@ impl SafetyFilter {
     /// told to fly away at the 0.8 m/s limit, drifted into it at 0.15 m/s).
     fn command_limits_m_s(&self) -> (f32, f32) {
         let c = &self.config;
-        let [dn, de, dd] = self.push;
+        let [dn, de, dd] = self.disturbance;
         (
             c.max_horizontal_m_s.max(c.escape_max_m_s) + dn.hypot(de),
             c.max_vertical_m_s + dd.abs(),
@@ -295,7 +268,7 @@ impl SafetyFilter {
     fn reach_m(&self, speed_m_s: f32) -> f32 {
         let c = &self.config;
         let (h, z) = self.command_limits_m_s();
-        let v = h.hypot(z) + dot(self.push, self.push).sqrt();
+        let v = h.hypot(z) + dot(self.disturbance, self.disturbance).sqrt();
         let t = c.reaction_s.max(0.0);
         let a = c.decel_m_s2.max(0.1);
         c.radius_m + c.margin_m + (v + speed_m_s) * t + v * v / (2.0 * a) + 0.05
@@ -336,7 +309,7 @@ impl SafetyFilter {
         // A disturbance towards the point is flown whatever the command: it shortens the free
         // distance by what it carries the vehicle in a reaction time, and the command leaves
         // room for it.
-        let push = dot(n, self.push);
+        let push = dot(n, self.disturbance);
         let s = self.closing_bound_m_s(dist - k.clear, momentum) - push;
         // It binds where s < |n_h| h_max + |n_z| v_max (squared where both sides are
         // positive: no third root).
@@ -373,7 +346,7 @@ impl SafetyFilter {
     ) -> Option<Halfspace> {
         let c = &self.config;
         let up = [0.0, 0.0, -1.0];
-        let push = dot(up, self.push);
+        let push = dot(up, self.disturbance);
         let free = top_up_m - (-centre[2] + c.radius_m) - c.margin_m;
         let s = if free.is_nan() {
             0.0
@@ -1006,7 +979,7 @@ mod tests {
     /// A vehicle with PX4 SIH's response (0.2 s delay, first-order lag 0.4 s, 3 m/s^2)
     /// commanded `cmd` for `seconds` through the filter at 50 Hz; the smallest free distance.
     fn fly(pts: &[[f32; 3]], start: [f32; 3], cmd: [f32; 3], seconds: f32) -> f32 {
-        fly_pushed(pts, start, cmd, [0.0; 3], 0.0, seconds).0
+        fly_pushed(pts, start, cmd, [0.0; 3], seconds).0
     }
 
     /// As [`fly`], with `push` (m/s) added to every command the vehicle tracks (PX4's
@@ -1016,7 +989,6 @@ mod tests {
         start: [f32; 3],
         cmd: [f32; 3],
         push: [f32; 3],
-        ramp_s: f32,
         seconds: f32,
     ) -> (f32, f32) {
         let mut f = SafetyFilter::new(config());
@@ -1040,14 +1012,8 @@ mod tests {
             fastest = fastest.max(dot(v, v).sqrt());
             queue.push_back(v);
             let acting = queue.pop_front().unwrap_or_default();
-            // The push grows to its size over `ramp_s` (0: there from the start).
-            let grown = if ramp_s > 0.0 {
-                (i as f32 * dt / ramp_s).min(1.0)
-            } else {
-                1.0
-            };
             for k in 0..3 {
-                let a = ((acting[k] + grown * push[k] - vel[k]) / 0.4).clamp(-3.0, 3.0);
+                let a = ((acting[k] + push[k] - vel[k]) / 0.4).clamp(-3.0, 3.0);
                 vel[k] += a * dt;
                 pos[k] += vel[k] * dt;
             }
@@ -1065,7 +1031,6 @@ mod tests {
         for _ in 0..20_000 {
             let mut f = SafetyFilter::new(config());
             f.disturbance = [u(-0.4, 0.4), u(-0.4, 0.4), u(-0.2, 0.2)];
-            f.push = f.disturbance;
             let vel = [u(-1.2, 1.2), u(-1.2, 1.2), u(-0.5, 0.5)];
             let off = [u(-3.5, 3.5), u(-3.5, 3.5), u(-2.0, 2.0)];
             let d2 = dot(off, off);
@@ -1107,21 +1072,26 @@ mod tests {
         // Hovering 0.8 m from a wall, pushed at it at 1.2 m/s (more than the 1.0 m/s limit):
         // the filter asks for more than the limit away, and the margin holds.
         let wall = plane(1, 1.35, (-3.0, 3.0), (-2.6, -0.2));
-        let (worst, fastest) =
-            fly_pushed(&wall, [0.0, 0.0, -1.5], [0.0; 3], [0.0, 1.2, 0.0], 0.0, 8.0);
+        let (worst, fastest) = fly_pushed(&wall, [0.0, 0.0, -1.5], [0.0; 3], [0.0, 1.2, 0.0], 8.0);
         assert!(worst > -0.05, "{worst}");
         assert!(fastest > 1.0, "{fastest}");
     }
 
     #[test]
-    fn a_growing_push_is_answered_before_it_has_grown() {
-        // Hovering 0.75 m from a wall while a push towards it grows to 1.2 m/s over 4 s
-        // (a gust; a drawn tracking error's swing): the bound allows for where the push is
-        // going, not only where the low-passed estimate has got to, and the margin holds.
-        let wall = plane(1, 1.3, (-3.0, 3.0), (-2.6, -0.2));
-        let (worst, _) = fly_pushed(&wall, [0.0, 0.0, -1.5], [0.0; 3], [0.0, 1.2, 0.0], 4.0, 8.0);
-        // Without the trend: 0.048 m into the margin.
-        assert!(worst > -0.02, "{worst}");
+    fn the_disturbance_estimate_moves_at_most_a_metre_per_second_each_second() {
+        // The estimated velocity jumps by 2 m/s with no command: the estimate follows at the
+        // cap, not at its 0.2 s low-pass (a swing that fast is the plant model's miss).
+        let mut f = SafetyFilter::new(config());
+        f.observe_disturbance(1, [0.0; 3]);
+        let mut last = 0.0f32;
+        for i in 1..=100u64 {
+            f.observe_disturbance(1 + i * 20_000_000, [2.0, 0.0, 0.0]);
+            let d = f.disturbance_m_s()[0];
+            assert!(d - last <= 1.0 * 0.02 + 1e-6, "{i}: {last} -> {d}");
+            last = d;
+        }
+        // It gets there (capped at 1.5 m/s) within two seconds.
+        assert!((last - 1.5).abs() < 0.01, "{last}");
     }
 
     #[test]
