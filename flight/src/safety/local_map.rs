@@ -547,8 +547,7 @@ impl LocalMap {
             // it is what the sphere meets first. Keeping the latest return instead, the point
             // could lie up to a voxel's diagonal (0.26 m) beyond the surface, more than the
             // filter's margin (a shelf's corner met with 0.05 m to spare on the map).
-            let old = [self.north[i], self.east[i], self.down[i]];
-            if dist2(p, self.at_ned_m) <= dist2(old, self.at_ned_m) {
+            if dist2(p, self.at_ned_m) <= self.offset(i, self.at_ned_m).1 {
                 self.north[i] = p[0];
                 self.east[i] = p[1];
                 self.down[i] = p[2];
@@ -564,12 +563,7 @@ impl LocalMap {
         if self.len == CAPACITY {
             for k in 0..OVERWRITE_TRIES {
                 let j = (self.head + k) % CAPACITY;
-                let d2 = (0..3)
-                    .map(|a| {
-                        let v = [self.north[j], self.east[j], self.down[j]][a] - self.at_ned_m[a];
-                        v * v
-                    })
-                    .sum::<f32>();
+                let d2 = self.offset(j, self.at_ned_m).1;
                 if self.hits[j] == 0 || d2 > keep2 {
                     i = j;
                     break;
