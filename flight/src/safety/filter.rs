@@ -35,6 +35,47 @@
 use super::local_map::{Ahead, LocalMap, CAPACITY};
 use policy::obs::EstState;
 
+/// The autopilots the filter is set for, as a dead time then a first-order lag: the
+/// quickest (no delay, 0.3 s) and the slowest (0.3 s, then 0.7 s) of those the falsifier
+/// draws; PX4 SIH (0.2 s, 0.4 s; docs/px4.md) lies between. The push is estimated against
+/// each, and each constraint takes the one that pushes harder towards its point: an
+/// autopilot that answers a change of command later than the model makes the push look
+/// like it is away from where the command goes, and one model alone (0.5 s, no delay) read
+/// 0.45 m/s of push away from a wall while the true push was 0.2 m/s towards it
+/// (`open/apf_wall_at_the_envelope_top_1_1202`, 0.3 s of delay). Where the command holds
+/// still the two agree, and nothing is lost.
+const RESPONSES: [Response; 2] = [
+    Response {
+        delay_ns: 0,
+        lag_s: 0.3,
+    },
+    Response {
+        delay_ns: 300_000_000,
+        lag_s: 0.7,
+    },
+];
+
+/// Commands kept for the slowest response's delay (0.64 s at the loop's 50 Hz).
+const SENT: usize = 32;
+
+/// One autopilot's response to a velocity command.
+#[derive(Debug, Clone, Copy)]
+struct Response {
+    /// Before the velocity moves, ns.
+    delay_ns: u64,
+    /// Then the first-order lag's time constant, s.
+    lag_s: f32,
+}
+
+/// The push estimated against one [`Response`].
+#[derive(Debug, Clone, Copy, Default)]
+struct PushEstimate {
+    /// The velocity the commands sent should have made, local NED, m/s.
+    model_vel: [f32; 3],
+    /// What the estimate shows beyond that, low-passed: tracking error, wind; m/s.
+    push: [f32; 3],
+}
+
 /// Directions the constraints are binned by (a 3 x 3 x 3 cube without its centre).
 const BINS: usize = 26;
 /// Constraints the QP takes at most (the tightest bins).
@@ -160,12 +201,11 @@ pub struct SafetyFilter {
     two_over_decel: f32,
     /// The map clock at the last command, ns.
     last_ns: u64,
-    /// The last command sent, local NED.
-    last_cmd: [f32; 3],
-    /// The velocity the autopilot should have from the commands sent (a first-order lag).
-    model_vel: [f32; 3],
-    /// What the estimate shows beyond that, low-passed: tracking error, wind.
-    disturbance: [f32; 3],
+    /// The commands sent and when (map clock, ns), a ring; `sent_at` is the newest.
+    sent: [(u64, [f32; 3]); SENT],
+    sent_at: usize,
+    /// The push as each of [`RESPONSES`] explains the estimated velocity.
+    pushes: [PushEstimate; 2],
 }
 
 impl SafetyFilter {
@@ -177,16 +217,50 @@ impl SafetyFilter {
             points: PointBuf::new(),
             two_over_decel: 2.0 / config.decel_m_s2.max(0.1),
             last_ns: 0,
-            last_cmd: [0.0; 3],
-            model_vel: [0.0; 3],
-            disturbance: [0.0; 3],
+            sent: [(0, [0.0; 3]); SENT],
+            sent_at: 0,
+            pushes: [PushEstimate::default(); 2],
         }
     }
 
-    /// The disturbance the filter allows for now (local NED, m/s): the estimated velocity
-    /// less what the commands sent should have made, low-passed over 0.2 s.
-    pub fn disturbance_m_s(&self) -> [f32; 3] {
-        self.disturbance
+    /// The disturbances the filter allows for now (local NED, m/s), one per response it is
+    /// set for (the quickest, the slowest): the estimated velocity less what the commands
+    /// sent should have made with that response, low-passed over 0.2 s.
+    pub fn disturbances_m_s(&self) -> [[f32; 3]; 2] {
+        self.pushes.map(|p| p.push)
+    }
+
+    /// The push towards unit direction `n` that the filter allows for, m/s: the larger of
+    /// the two responses' (signed: negative is a push away).
+    #[inline(always)]
+    fn push_towards(&self, n: [f32; 3]) -> f32 {
+        dot(n, self.pushes[0].push).max(dot(n, self.pushes[1].push))
+    }
+
+    /// The largest push, m/s: horizontal, vertical and whole.
+    fn push_sizes_m_s(&self) -> (f32, f32, f32) {
+        let mut out = (0.0f32, 0.0f32, 0.0f32);
+        for p in &self.pushes {
+            let [dn, de, dd] = p.push;
+            out.0 = out.0.max(dn.hypot(de));
+            out.1 = out.1.max(dd.abs());
+            out.2 = out.2.max(dot(p.push, p.push).sqrt());
+        }
+        out
+    }
+
+    /// The command the autopilot acted on at `t_ns` (map clock): the newest one sent by
+    /// then, or the oldest kept.
+    fn sent_by(&self, t_ns: u64) -> [f32; 3] {
+        let mut cmd = self.sent[self.sent_at].1;
+        for k in 0..SENT {
+            let (t, c) = self.sent[(self.sent_at + SENT - k) % SENT];
+            cmd = c;
+            if t <= t_ns {
+                break;
+            }
+        }
+        cmd
     }
 
     /// Updates the disturbance estimate at the map clock `now_ns` from the estimated
@@ -204,21 +278,29 @@ impl SafetyFilter {
         const MAX_SLEW_M_S2: f32 = 1.0;
         let dt = now_ns.saturating_sub(self.last_ns) as f32 * 1e-9;
         if self.last_ns == 0 || dt > 0.2 || now_ns < self.last_ns {
-            self.model_vel = vel;
-            self.disturbance = [0.0; 3];
-        } else if dt > 0.0 {
-            // The autopilot's response as a first-order lag of half the reaction time.
-            let k = (dt / (0.5 * self.config.reaction_s).max(0.05)).min(1.0);
-            let j = (dt / LOW_PASS_S).min(1.0);
-            for (a, &va) in vel.iter().enumerate() {
-                self.model_vel[a] += k * (self.last_cmd[a] - self.model_vel[a]);
-                let e = va - self.model_vel[a];
-                let cap = MAX_SLEW_M_S2 * dt;
-                self.disturbance[a] += (j * (e - self.disturbance[a])).clamp(-cap, cap);
+            for p in &mut self.pushes {
+                *p = PushEstimate {
+                    model_vel: vel,
+                    push: [0.0; 3],
+                };
             }
-            let n = dot(self.disturbance, self.disturbance).sqrt();
-            if n > MAX_M_S {
-                self.disturbance = self.disturbance.map(|d| d * MAX_M_S / n);
+            // The commands before the gap were not this filter's to model.
+            self.sent = [(0, vel); SENT];
+        } else if dt > 0.0 {
+            let j = (dt / LOW_PASS_S).min(1.0);
+            let cap = MAX_SLEW_M_S2 * dt;
+            let cmds = RESPONSES.map(|r| self.sent_by(self.last_ns.saturating_sub(r.delay_ns)));
+            for ((p, r), cmd) in self.pushes.iter_mut().zip(&RESPONSES).zip(cmds) {
+                let k = (dt / r.lag_s).min(1.0);
+                for (a, &va) in vel.iter().enumerate() {
+                    p.model_vel[a] += k * (cmd[a] - p.model_vel[a]);
+                    let e = va - p.model_vel[a];
+                    p.push[a] += (j * (e - p.push[a])).clamp(-cap, cap);
+                }
+                let n = dot(p.push, p.push).sqrt();
+                if n > MAX_M_S {
+                    p.push = p.push.map(|d| d * MAX_M_S / n);
+                }
             }
         }
         self.last_ns = now_ns;
@@ -231,10 +313,10 @@ impl SafetyFilter {
     /// told to fly away at the 0.8 m/s limit, drifted into it at 0.15 m/s).
     fn command_limits_m_s(&self) -> (f32, f32) {
         let c = &self.config;
-        let [dn, de, dd] = self.disturbance;
+        let (h, z, _) = self.push_sizes_m_s();
         (
-            c.max_horizontal_m_s.max(c.escape_max_m_s) + dn.hypot(de),
-            c.max_vertical_m_s + dd.abs(),
+            c.max_horizontal_m_s.max(c.escape_max_m_s) + h,
+            c.max_vertical_m_s + z,
         )
     }
 
@@ -268,7 +350,7 @@ impl SafetyFilter {
     fn reach_m(&self, speed_m_s: f32) -> f32 {
         let c = &self.config;
         let (h, z) = self.command_limits_m_s();
-        let v = h.hypot(z) + dot(self.disturbance, self.disturbance).sqrt();
+        let v = h.hypot(z) + self.push_sizes_m_s().2;
         let t = c.reaction_s.max(0.0);
         let a = c.decel_m_s2.max(0.1);
         c.radius_m + c.margin_m + (v + speed_m_s) * t + v * v / (2.0 * a) + 0.05
@@ -309,7 +391,7 @@ impl SafetyFilter {
         // A disturbance towards the point is flown whatever the command: it shortens the free
         // distance by what it carries the vehicle in a reaction time, and the command leaves
         // room for it.
-        let push = dot(n, self.disturbance);
+        let push = self.push_towards(n);
         let s = self.closing_bound_m_s(dist - k.clear, momentum) - push;
         // It binds where s < |n_h| h_max + |n_z| v_max (squared where both sides are
         // positive: no third root).
@@ -346,7 +428,7 @@ impl SafetyFilter {
     ) -> Option<Halfspace> {
         let c = &self.config;
         let up = [0.0, 0.0, -1.0];
-        let push = dot(up, self.disturbance);
+        let push = self.push_towards(up);
         let free = top_up_m - (-centre[2] + c.radius_m) - c.margin_m;
         let s = if free.is_nan() {
             0.0
@@ -559,7 +641,8 @@ impl SafetyFilter {
             v[2] - v_ned_m_s[2],
         ];
         report.changed = dot(dv, dv) > 1e-4;
-        self.last_cmd = v;
+        self.sent_at = (self.sent_at + 1) % SENT;
+        self.sent[self.sent_at] = (map.now_ns(), v);
         (v, report)
     }
 }
@@ -1030,7 +1113,8 @@ mod tests {
         let mut cut = 0;
         for _ in 0..20_000 {
             let mut f = SafetyFilter::new(config());
-            f.disturbance = [u(-0.4, 0.4), u(-0.4, 0.4), u(-0.2, 0.2)];
+            f.pushes[0].push = [u(-0.4, 0.4), u(-0.4, 0.4), u(-0.2, 0.2)];
+            f.pushes[1].push = [u(-0.4, 0.4), u(-0.4, 0.4), u(-0.2, 0.2)];
             let vel = [u(-1.2, 1.2), u(-1.2, 1.2), u(-0.5, 0.5)];
             let off = [u(-3.5, 3.5), u(-3.5, 3.5), u(-2.0, 2.0)];
             let d2 = dot(off, off);
@@ -1086,9 +1170,10 @@ mod tests {
         let mut last = 0.0f32;
         for i in 1..=100u64 {
             f.observe_disturbance(1 + i * 20_000_000, [2.0, 0.0, 0.0]);
-            let d = f.disturbance_m_s()[0];
-            assert!(d - last <= 1.0 * 0.02 + 1e-6, "{i}: {last} -> {d}");
-            last = d;
+            for d in f.disturbances_m_s() {
+                assert!(d[0] - last <= 1.0 * 0.02 + 1e-6, "{i}: {last} -> {}", d[0]);
+            }
+            last = f.disturbances_m_s()[0][0];
         }
         // It gets there (capped at 1.5 m/s) within two seconds.
         assert!((last - 1.5).abs() < 0.01, "{last}");
