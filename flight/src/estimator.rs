@@ -1,7 +1,7 @@
 //! State estimate from SLAM pose, IMU and downward depth.
 //!
-//! Position x, y and heading are the SLAM pose's; horizontal velocity is the pose's finite
-//! difference smoothed by a first-order filter. Altitude is not SLAM's (it drifts in corridors,
+//! Position x, y and heading are the SLAM pose's; horizontal velocity is the IMU's
+//! acceleration held to the pose ([`crate::velocity`]). Altitude is not SLAM's (it drifts in corridors,
 //! REFERENCE.md section 6): it is the [`AltitudeFilter`]'s floor offset plus height above the
 //! floor, from downward depth and IMU. SLAM z only seeds the floor offset at the first depth
 //! reading, and stands in while no depth reading is recent: then the altitude follows SLAM
@@ -12,10 +12,12 @@
 //! not a reading of the floor.
 
 use crate::altitude::{AltitudeConfig, AltitudeFilter, FloorRegions};
+use crate::velocity::VelocityObserver;
 use perception::samples::{DepthImage, ImuSample, SlamPose};
 use policy::obs::EstState;
 
-/// Smoothing of the differentiated velocity (0..1, weight of the new value).
+/// Smoothing of SLAM z's finite difference, the vertical velocity while depth is stale (0..1,
+/// weight of the new value).
 const VEL_ALPHA: f32 = 0.3;
 /// Depth readings over which the floor offset's seed from SLAM z is averaged (1 s at 30 Hz).
 const SEED_READINGS: u32 = 30;
@@ -73,7 +75,10 @@ pub struct AltitudeEstimate {
 pub struct Estimator {
     config: AltitudeConfig,
     last_pose: Option<SlamPose>,
-    vel_ned_m_s: [f32; 3],
+    /// North and east velocity.
+    horizontal: VelocityObserver,
+    /// SLAM z's smoothed finite difference, m/s down.
+    slam_vel_down_m_s: f32,
     yaw_rate_rad_s: f32,
     altitude: Option<AltitudeFilter>,
     last_imu_ns: Option<u64>,
@@ -97,7 +102,8 @@ impl Estimator {
         Self {
             config,
             last_pose: None,
-            vel_ned_m_s: [0.0; 3],
+            horizontal: VelocityObserver::default(),
+            slam_vel_down_m_s: 0.0,
             yaw_rate_rad_s: 0.0,
             altitude: None,
             last_imu_ns: None,
@@ -112,18 +118,18 @@ impl Estimator {
         if let Some(prev) = &self.last_pose {
             let dt = p.header.stamp_ns.saturating_sub(prev.header.stamp_ns) as f32 * 1e-9;
             if dt > 1e-4 && dt < 0.5 {
-                for k in 0..3 {
-                    let v = (p.pos_ned_m[k] - prev.pos_ned_m[k]) / dt;
-                    self.vel_ned_m_s[k] += VEL_ALPHA * (v - self.vel_ned_m_s[k]);
-                }
+                let v = (p.pos_ned_m[2] - prev.pos_ned_m[2]) / dt;
+                self.slam_vel_down_m_s += VEL_ALPHA * (v - self.slam_vel_down_m_s);
             }
         }
+        self.horizontal.on_pose(p);
         self.last_pose = Some(*p);
     }
 
     /// Takes a new IMU sample: yaw rate, and vertical acceleration for the altitude filter.
     pub fn on_imu(&mut self, s: &ImuSample) {
         self.yaw_rate_rad_s = s.gyro_body_rad_s[2];
+        self.horizontal.on_imu(s);
         let t = s.header.stamp_ns;
         if let (Some(prev), Some(f)) = (self.last_imu_ns, self.altitude.as_mut()) {
             // Level mount (the SITL's sensors are; a real airframe would rotate by attitude
@@ -237,7 +243,8 @@ impl Estimator {
     pub fn state(&self) -> EstState {
         let p = self.last_pose.unwrap_or_default();
         let mut pos_ned_m = p.pos_ned_m;
-        let mut vel_ned_m_s = self.vel_ned_m_s;
+        let [vn, ve] = self.horizontal.vel_ne_m_s();
+        let mut vel_ned_m_s = [vn, ve, self.slam_vel_down_m_s];
         let mut height_above_floor_m = None;
         if let Some(f) = self.fresh_altitude() {
             pos_ned_m[2] = -f.altitude_up_m();

@@ -4,7 +4,8 @@
 //!
 //! - [`config`]: the TOML configuration, checked into typed values.
 //! - [`estimator`], [`safety`], [`mission`]: plain structs stepped by the loop.
-//! - [`altitude`]: depth + IMU altitude with floor-change detection.
+//! - [`altitude`]: depth + IMU altitude with floor-change detection; [`velocity`]: the IMU's
+//!   acceleration held to the SLAM pose, the horizontal velocity.
 //! - [`gravity`]: the IMU's gravity against the body's down (its mounting), for the loop's
 //!   pre-flight refusal and `flight doctor`.
 //! - [`control`]: the sample-driven control loop thread.
@@ -31,4 +32,5 @@ pub mod replay;
 pub mod safety;
 pub mod summary;
 pub mod supervisor;
+pub mod velocity;
 pub mod vocab;
