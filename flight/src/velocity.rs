@@ -26,8 +26,12 @@ pub const RELOCALISED_M: f32 = 0.5;
 const MAX_IMU_STEP_S: f32 = 0.1;
 /// Poses further apart than this restart the observer, seconds.
 const MAX_POSE_GAP_S: f32 = 0.5;
-/// The largest bias estimate, m/s^2 (a larger one is an attitude the pose has wrong).
-const MAX_BIAS_M_S2: f32 = 0.5;
+/// The largest bias estimate, m/s^2. An IMU mounted a few degrees off the body reads part of
+/// gravity as a horizontal acceleration, which the bias takes up: 2 m/s^2 is 12 degrees
+/// (`flight doctor` warns from 10, the loop refuses to arm from 25: crate::gravity). Beyond the
+/// cap the excess stays in the velocity, `1 / OMEGA_RAD_S` seconds' worth of it (0.4 m/s for a
+/// mounting 10 degrees off under a cap of 0.5).
+const MAX_BIAS_M_S2: f32 = 2.0;
 
 /// The observer, north and east (a plain struct: no clock, no I/O).
 #[derive(Debug, Clone, Default)]
@@ -301,6 +305,40 @@ mod tests {
         }
         let [vn, ve] = o.vel_ne_m_s();
         assert!(vn.abs() < 0.01 && ve.abs() < 0.01, "{vn} {ve}");
+    }
+
+    #[test]
+    fn an_imu_mounted_ten_degrees_off_is_taken_up_by_the_bias() {
+        // Hovering level, the IMU's x axis tilted 10 degrees: it reads 1.7 m/s^2 forward.
+        let th = 10f32.to_radians();
+        let f = [GRAVITY_M_S2 * th.sin(), 0.0, -GRAVITY_M_S2 * th.cos()];
+        let mut o = VelocityObserver::default();
+        let mut worst_late = 0.0f32;
+        for i in 0..4000u64 {
+            let t = 1 + i * 5_000_000;
+            o.on_imu(&ImuSample {
+                header: header(t),
+                accel_body_m_s2: f,
+                gyro_body_rad_s: [0.0; 3],
+            });
+            if i % 7 == 0 {
+                o.on_pose(&SlamPose {
+                    header: header(t),
+                    pos_ned_m: [0.0, 0.0, -1.0],
+                    q_ned_from_body: [1.0, 0.0, 0.0, 0.0],
+                    quality: 1.0,
+                });
+            }
+            if i > 2000 {
+                worst_late = worst_late.max(o.vel_ne_m_s()[0].abs());
+            }
+        }
+        assert!(worst_late < 0.02, "{worst_late}");
+        assert!(
+            (o.bias_ne_m_s2()[0] - f[0]).abs() < 0.05,
+            "{:?}",
+            o.bias_ne_m_s2()
+        );
     }
 
     #[test]
