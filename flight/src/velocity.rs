@@ -29,8 +29,9 @@ const MAX_POSE_GAP_S: f32 = 0.5;
 /// The largest bias estimate, m/s^2. An IMU mounted a few degrees off the body reads part of
 /// gravity as a horizontal acceleration, which the bias takes up: 2 m/s^2 is 12 degrees
 /// (`flight doctor` warns from 10, the loop refuses to arm from 25: crate::gravity). Beyond the
-/// cap the excess stays in the velocity, `1 / OMEGA_RAD_S` seconds' worth of it (0.4 m/s for a
-/// mounting 10 degrees off under a cap of 0.5).
+/// cap the excess would stay in the velocity, `1 / OMEGA_RAD_S` seconds' worth of it (0.4 m/s
+/// for a mounting 10 degrees off under a cap of 0.5): a bias that reaches the cap turns the
+/// IMU out of the velocity for the rest of the run, which goes on on the pose alone.
 const MAX_BIAS_M_S2: f32 = 2.0;
 
 /// The observer, north and east (a plain struct: no clock, no I/O).
@@ -45,6 +46,9 @@ pub struct VelocityObserver {
     q: Option<[f32; 4]>,
     /// Whether a pose has started the observer, and when the last came.
     last_pose_ns: Option<u64>,
+    /// The IMU's acceleration disagreed with the pose beyond any mounting error (the bias
+    /// reached its cap): the pose alone from then on.
+    imu_rejected: bool,
 }
 
 impl VelocityObserver {
@@ -58,9 +62,15 @@ impl VelocityObserver {
         self.bias_m_s2
     }
 
+    /// Whether the IMU was turned out of the velocity (its acceleration disagreed with the
+    /// pose by more than [`MAX_BIAS_M_S2`]).
+    pub fn imu_rejected(&self) -> bool {
+        self.imu_rejected
+    }
+
     /// Takes an IMU sample: carries the state to its time on its acceleration.
     pub fn on_imu(&mut self, s: &ImuSample) {
-        let (Some(q), Some(_)) = (self.q, self.last_pose_ns) else {
+        let (Some(q), Some(_), false) = (self.q, self.last_pose_ns, self.imu_rejected) else {
             return;
         };
         let f = s.accel_body_m_s2;
@@ -111,6 +121,7 @@ impl VelocityObserver {
                 t_ns: t,
                 q: q.or(self.q),
                 last_pose_ns: Some(t),
+                imu_rejected: self.imu_rejected,
             };
             return;
         }
@@ -141,8 +152,15 @@ impl VelocityObserver {
             for k in 0..2 {
                 self.pos_m[k] += k1 * r[k];
                 self.vel_m_s[k] += l2 * dt_pose * r[k];
-                self.bias_m_s2[k] =
-                    (self.bias_m_s2[k] - l3 * dt_pose * r[k]).clamp(-MAX_BIAS_M_S2, MAX_BIAS_M_S2);
+                if !self.imu_rejected {
+                    let b = self.bias_m_s2[k] - l3 * dt_pose * r[k];
+                    if b.abs() >= MAX_BIAS_M_S2 {
+                        self.imu_rejected = true;
+                        self.bias_m_s2 = [0.0; 2];
+                    } else {
+                        self.bias_m_s2[k] = b;
+                    }
+                }
             }
         }
         self.q = q.or(self.q);
@@ -339,6 +357,33 @@ mod tests {
             "{:?}",
             o.bias_ne_m_s2()
         );
+        assert!(!o.imu_rejected());
+    }
+
+    #[test]
+    fn an_imu_in_its_own_mounting_is_turned_out_and_the_pose_alone_carries_the_velocity() {
+        // The IMU's y axis up (a driver publishing in the IMU's frame): 9.81 m/s^2 sideways.
+        // The vehicle moves north at 0.5 m/s.
+        let mut o = VelocityObserver::default();
+        for i in 0..2000u64 {
+            let t = 1 + i * 5_000_000;
+            o.on_imu(&ImuSample {
+                header: header(t),
+                accel_body_m_s2: [0.0, -GRAVITY_M_S2, 0.0],
+                gyro_body_rad_s: [0.0; 3],
+            });
+            if i % 7 == 0 {
+                o.on_pose(&SlamPose {
+                    header: header(t),
+                    pos_ned_m: [0.5 * i as f32 * 0.005, 0.0, -1.0],
+                    q_ned_from_body: [1.0, 0.0, 0.0, 0.0],
+                    quality: 1.0,
+                });
+            }
+        }
+        assert!(o.imu_rejected());
+        let [vn, ve] = o.vel_ne_m_s();
+        assert!((vn - 0.5).abs() < 0.02 && ve.abs() < 0.02, "{vn} {ve}");
     }
 
     #[test]
