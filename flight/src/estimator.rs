@@ -12,7 +12,7 @@
 //! not a reading of the floor.
 
 use crate::altitude::{AltitudeConfig, AltitudeFilter, FloorRegions};
-use crate::velocity::VelocityObserver;
+use crate::velocity::{self, VelocityObserver};
 use perception::samples::{DepthImage, ImuSample, SlamPose};
 use policy::obs::EstState;
 
@@ -132,9 +132,16 @@ impl Estimator {
         self.horizontal.on_imu(s);
         let t = s.header.stamp_ns;
         if let (Some(prev), Some(f)) = (self.last_imu_ns, self.altitude.as_mut()) {
-            // Level mount (the SITL's sensors are; a real airframe would rotate by attitude
-            // first): body z is down, and the accelerometer reads specific force.
-            let accel_up = -(s.accel_body_m_s2[2] + GRAVITY_M_S2);
+            // The specific force turned into NED by the last pose's attitude (a tilted
+            // airframe's body z is not down); before the first pose, body z.
+            let q = self
+                .last_pose
+                .and_then(|p| velocity::normalised(p.q_ned_from_body));
+            let f_down = match q {
+                Some(q) => velocity::rotate(q, s.accel_body_m_s2)[2],
+                None => s.accel_body_m_s2[2],
+            };
+            let accel_up = -(f_down + GRAVITY_M_S2);
             f.on_imu(accel_up, t.saturating_sub(prev) as f32 * 1e-9);
         }
         self.last_imu_ns = Some(t);
@@ -356,6 +363,41 @@ mod tests {
             e.state()
         );
         assert!((e.altitude().altitude_up_m - 1.7).abs() < 0.02);
+    }
+
+    #[test]
+    fn a_tilted_airframe_s_accelerometer_is_turned_by_the_pose_s_attitude() {
+        // Hovering still, rolled 20 degrees (the pose says so): the accelerometer reads
+        // gravity's reaction along the tilted body z, 0.59 m/s^2 short of 1 g on it. Taken
+        // as level, that is a fall the depth readings keep pulling back; turned by the
+        // attitude, nothing moves.
+        let roll = 20f32.to_radians();
+        let q = [(roll / 2.0).cos(), (roll / 2.0).sin(), 0.0, 0.0];
+        let g = GRAVITY_M_S2;
+        let f = [0.0, -g * roll.sin(), -g * roll.cos()];
+        let mut e = Estimator::default();
+        let mut worst = 0.0f32;
+        for i in 0..600u64 {
+            let t = i * 5_000_000;
+            e.on_imu(&ImuSample {
+                accel_body_m_s2: f,
+                ..imu(t)
+            });
+            if i % 6 == 0 {
+                e.on_pose(&SlamPose {
+                    q_ned_from_body: q,
+                    ..pose(t, -1.5)
+                });
+            }
+            if i % 20 == 0 {
+                e.on_down_depth(&flat_image(t, 1700));
+            }
+            if i > 200 {
+                let v = e.state().vel_ned_m_s;
+                worst = worst.max(v[2].abs()).max(v[0].hypot(v[1]));
+            }
+        }
+        assert!(worst < 0.02, "{worst}");
     }
 
     #[test]

@@ -178,13 +178,13 @@ impl VelocityObserver {
 }
 
 /// `q` (w, x, y, z) scaled to unit length; None where it has none.
-fn normalised(q: [f32; 4]) -> Option<[f32; 4]> {
+pub(crate) fn normalised(q: [f32; 4]) -> Option<[f32; 4]> {
     let n = q.iter().map(|x| x * x).sum::<f32>().sqrt();
     (n > 1e-3).then(|| q.map(|x| x / n))
 }
 
 /// `v` rotated by the unit quaternion `q` (w, x, y, z).
-fn rotate(q: [f32; 4], v: [f32; 3]) -> [f32; 3] {
+pub(crate) fn rotate(q: [f32; 4], v: [f32; 3]) -> [f32; 3] {
     let [w, x, y, z] = q;
     // v + 2 w (u x v) + 2 u x (u x v), u = (x, y, z).
     let u = [x, y, z];
