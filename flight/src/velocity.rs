@@ -49,6 +49,8 @@ pub struct VelocityObserver {
     /// The IMU's acceleration disagreed with the pose beyond any mounting error (the bias
     /// reached its cap): the pose alone from then on.
     imu_rejected: bool,
+    /// An IMU sample carried the state since the last pose.
+    imu_since_pose: bool,
 }
 
 impl VelocityObserver {
@@ -78,6 +80,7 @@ impl VelocityObserver {
             return;
         }
         let dt = (s.header.stamp_ns - self.t_ns) as f32 * 1e-9;
+        self.imu_since_pose = true;
         if dt > MAX_IMU_STEP_S {
             // A gap: carried on the velocity alone, as the pose would.
             self.coast_to(s.header.stamp_ns);
@@ -122,16 +125,20 @@ impl VelocityObserver {
                 q: q.or(self.q),
                 last_pose_ns: Some(t),
                 imu_rejected: self.imu_rejected,
+                imu_since_pose: false,
             };
             return;
         }
         let dt_pose = (t - self.last_pose_ns.unwrap_or(t)) as f32 * 1e-9;
-        // The state to the pose's time: ahead of it on the IMU (pose latency) is taken back
-        // along the velocity, behind it is carried on.
-        let back_s = self.t_ns.saturating_sub(t) as f32 * 1e-9;
-        if t > self.t_ns {
+        // The state is the IMU's time. The pose is compared with it along the velocity, either
+        // way (a pose's latency, or a driver's clock a little ahead); moved on to the pose's
+        // time, a clock 10 ms ahead would drop 10 ms of every pose period's acceleration.
+        // Only with no IMU sample since the last pose does the pose carry the state's time on.
+        if !self.imu_since_pose && t > self.t_ns {
             self.coast_to(t);
         }
+        self.imu_since_pose = false;
+        let back_s = (self.t_ns as f64 - t as f64) as f32 * 1e-9;
         let (l1, l2, l3) = (
             3.0 * OMEGA_RAD_S,
             3.0 * OMEGA_RAD_S * OMEGA_RAD_S,
@@ -225,7 +232,8 @@ mod tests {
     }
 
     /// Flies a vehicle north with acceleration `accel(t)` for `seconds`, facing `yaw`, with
-    /// the pose at 30 Hz (noise `pos_noise_m`) and the IMU at 200 Hz (bias `bias`, body);
+    /// the pose at 30 Hz (noise `pos_noise_m`, stamped `pose_ahead_ns` off the IMU's clock)
+    /// and the IMU at 200 Hz (bias `bias`, body);
     /// the largest velocity error after the first `settle_s`, and the old estimate's
     /// (finite difference smoothed by 0.3) for comparison.
     fn fly(
@@ -234,6 +242,7 @@ mod tests {
         bias: [f32; 3],
         pos_noise_m: f32,
         imu: bool,
+        pose_ahead_ns: i64,
         seconds: f32,
     ) -> (f32, f32) {
         let mut o = VelocityObserver::default();
@@ -262,7 +271,7 @@ mod tests {
             if i % 7 == 0 {
                 let meas = p + rng.gauss(f64::from(pos_noise_m)) as f32;
                 o.on_pose(&SlamPose {
-                    header: header(t_ns),
+                    header: header((t_ns as i64 + pose_ahead_ns).max(1) as u64),
                     pos_ned_m: [meas, 0.0, -1.0],
                     q_ned_from_body: q,
                     quality: 1.0,
@@ -285,15 +294,20 @@ mod tests {
         // Swinging at 1 m/s^2 with a period of 2 s, facing east-north-east, pose noise
         // 0.015 m: under a third of the old estimate's worst error.
         let swing = |t: f32| (std::f32::consts::PI * t).sin();
-        let (worst, old) = fly(swing, 1.1, [0.0; 3], 0.015, true, 10.0);
+        let (worst, old) = fly(swing, 1.1, [0.0; 3], 0.015, true, 0, 10.0);
         assert!(worst < 0.1, "{worst}");
         assert!(worst < 0.3 * old, "{worst} against {old}");
+        // The same with the pose's clock 10 ms ahead of the IMU's, or 30 ms behind it.
+        for ahead in [10_000_000, -30_000_000] {
+            let (w, _) = fly(swing, 1.1, [0.0; 3], 0.015, true, ahead, 10.0);
+            assert!(w < 0.12, "{ahead}: {w}");
+        }
     }
 
     #[test]
     fn an_accelerometer_bias_is_learned_and_a_tilted_airframe_reads_no_acceleration() {
         // A 0.05 m/s^2 bias on each axis: after 5 s the velocity is within 3 cm/s.
-        let (worst, _) = fly(|_| 0.0, 0.4, [0.05, -0.05, 0.05], 0.0, true, 12.0);
+        let (worst, _) = fly(|_| 0.0, 0.4, [0.05, -0.05, 0.05], 0.0, true, 0, 12.0);
         assert!(worst < 0.05, "{worst}");
         let mut o = VelocityObserver::default();
         // Hovering pitched 10 degrees nose down: gravity's reaction along the tilted body
@@ -396,6 +410,7 @@ mod tests {
             [0.0; 3],
             0.0,
             false,
+            0,
             8.0,
         );
         assert!(worst < 0.02, "{worst}");
