@@ -3,12 +3,15 @@
 //! layer, setpoint streamer and MAVLink encoder. Also the compute-only cost of one decision.
 //!
 //! The end-to-end pass runs twice: at normal scheduling, then with the control thread in
-//! SCHED_FIFO 50 as `deploy/jetson.toml` deploys it (needs the permission to). Before each,
-//! the bare pipeline on the same parts with no project code (issue 30): a publisher puts an
-//! 8-byte stamp on iceoryx2 and signals the event every 5 ms, a listener woken by it sends one
-//! UDP datagram on loopback, a receiver measures. The stack's figures are also given as a
-//! ratio to the bare pipeline's of the same run, since this VM's wake-up cost sets any
-//! absolute figure.
+//! SCHED_FIFO 50 as `deploy/jetson.toml` deploys it (needs the permission to). Beside it, in
+//! the same pass, the bare pipeline on the same parts with no project code (issue 30): a
+//! publisher puts an 8-byte stamp on iceoryx2 and signals the event, a listener woken by it
+//! sends one UDP datagram on loopback, a receiver measures. The two take turns within every
+//! 5 ms period (the stack's IMU sample, then 2.5 ms later the bare stamp), so both are
+//! measured in the same moments of the VM: run one 20 s window after the other, the bare
+//! pipeline's own median moved from 27 to 75 us between consecutive windows. The stack's
+//! figures are also given as a ratio to the bare pipeline's, since this VM's wake-up cost
+//! sets any absolute figure.
 //!
 //! Run: `cargo bench -p flight --bench control_latency`. Results go in docs/benchmarks.md.
 
@@ -91,8 +94,7 @@ fn main() {
     // SCHED_FIFO, so the runtime thread it wakes cannot preempt it. Needs root, RLIMIT_RTPRIO
     // or CAP_SYS_NICE.
     for (system_id, priority) in [(SYSTEM_ID, 0), (SYSTEM_ID + 1, 50)] {
-        let mut bare = bare_pipeline(priority);
-        let mut stack = end_to_end(system_id, priority);
+        let (mut stack, mut bare) = end_to_end(system_id, priority);
         let (b50, b99) = (pct(&mut bare, 0.5), pct(&mut bare, 0.99));
         let (s50, s99) = (pct(&mut stack, 0.5), pct(&mut stack, 0.99));
         println!(
@@ -135,8 +137,9 @@ fn bare_services(
     (node, samples, event)
 }
 
-/// The bare pipeline on the same parts, with no project code: returns its latencies, ns.
-fn bare_pipeline(priority: u8) -> Vec<u64> {
+/// The bare pipeline on the same parts, with no project code: one stamp through it per call
+/// of the first closure (its latency, ns, once past the warm-up), the second stops it.
+fn bare_pipeline(priority: u8) -> (impl FnMut() -> Option<u64>, impl FnOnce()) {
     let name = format!("bench/bare/{}/{priority}", std::process::id());
     let rx = std::net::UdpSocket::bind("127.0.0.1:0").expect("bind");
     let rx_addr = rx.local_addr().expect("addr");
@@ -175,20 +178,18 @@ fn bare_pipeline(priority: u8) -> Vec<u64> {
         })
     };
     ready_rx.recv().expect("listener ready");
-    let (_node, samples, event) = bare_services(&name);
+    let (node, samples, event) = bare_services(&name);
     let publisher = samples.publisher_builder().create().expect("publisher");
     let notifier = event.notifier_builder().create().expect("notifier");
-    std::thread::sleep(Duration::from_millis(300));
-    let mut latencies = Vec::new();
     let mut buf = [0u8; 64];
-    let start = Instant::now();
     let mut k = 0u64;
-    while start.elapsed() < Duration::from_secs(SECONDS) {
+    let once = move || {
+        let _keep = &node;
         // Nothing late in the socket: the next datagram is this stamp's.
         rx.set_nonblocking(true).expect("nonblocking");
         while rx.recv(&mut buf).is_ok() {}
         rx.set_nonblocking(false).expect("blocking");
-        rx.set_read_timeout(Some(Duration::from_millis(4)))
+        rx.set_read_timeout(Some(Duration::from_millis(2)))
             .expect("timeout");
         let t = monotonic_now_ns();
         let loan = publisher.loan_uninit().expect("loan");
@@ -196,35 +197,30 @@ fn bare_pipeline(priority: u8) -> Vec<u64> {
         let _ = notifier.notify();
         k += 1;
         // The warm-up the stack's pass skips too.
-        if k > 40 {
-            if let Ok(8) = rx.recv(&mut buf) {
+        if k <= 40 {
+            let _ = rx.recv(&mut buf);
+            return None;
+        }
+        match rx.recv(&mut buf) {
+            Ok(8) => {
                 let mut b = [0u8; 8];
                 b.copy_from_slice(&buf[..8]);
-                if u64::from_le_bytes(b) == t {
-                    latencies.push(monotonic_now_ns().saturating_sub(t));
-                }
+                (u64::from_le_bytes(b) == t).then(|| monotonic_now_ns().saturating_sub(t))
             }
+            _ => None,
         }
-        let next = t + 5_000_000;
-        while monotonic_now_ns() < next {
-            std::thread::sleep(Duration::from_micros(100));
-        }
-    }
-    stop.store(true, std::sync::atomic::Ordering::Relaxed);
-    listener_thread.join().expect("listener");
-    let mut l = latencies.clone();
-    println!(
-        "[bare pipeline, priority {priority}] stamp on iceoryx2 -> woken listener -> UDP datagram received, {} samples: median {:.1} us, p99 {:.1} us",
-        l.len(),
-        pct(&mut l, 0.5),
-        pct(&mut l, 0.99)
-    );
-    latencies
+    };
+    let finish = move || {
+        stop.store(true, std::sync::atomic::Ordering::Relaxed);
+        listener_thread.join().expect("listener");
+    };
+    (once, finish)
 }
 
-/// One pass of the end-to-end measurement; `priority` > 0 puts the control thread in
-/// SCHED_FIFO at that priority. Returns the latencies on the wire, ns.
-fn end_to_end(system_id: u8, priority: u8) -> Vec<u64> {
+/// One pass of the end-to-end measurement, with the bare pipeline's turns between the stack's
+/// samples; `priority` > 0 puts the control thread (and the bare listener) in SCHED_FIFO at
+/// that priority. Returns the stack's latencies on the wire and the bare pipeline's, ns.
+fn end_to_end(system_id: u8, priority: u8) -> (Vec<u64>, Vec<u64>) {
     let label = if priority > 0 {
         format!("control thread SCHED_FIFO {priority}")
     } else {
@@ -297,6 +293,8 @@ fn end_to_end(system_id: u8, priority: u8) -> Vec<u64> {
     let mut imu_pub = node.publisher::<ImuSample>(Stream::Imu).expect("imu");
     let mut pose_pub = node.publisher::<SlamPose>(Stream::Pose).expect("pose");
     let mut scan_pub = node.publisher::<LidarScan>(Stream::Scan).expect("scan");
+    let (mut bare_once, bare_finish) = bare_pipeline(priority);
+    let mut bare = Vec::new();
     std::thread::sleep(Duration::from_millis(300));
     let mut latencies = Vec::new();
     let mut buf = [0u8; 512];
@@ -319,7 +317,7 @@ fn end_to_end(system_id: u8, priority: u8) -> Vec<u64> {
             px4.set_nonblocking(true).expect("nonblocking");
             while px4.recv(&mut buf).is_ok() {}
             px4.set_nonblocking(false).expect("blocking");
-            px4.set_read_timeout(Some(Duration::from_millis(4)))
+            px4.set_read_timeout(Some(Duration::from_millis(2)))
                 .expect("timeout");
         }
         let t = monotonic_now_ns();
@@ -346,7 +344,7 @@ fn end_to_end(system_id: u8, priority: u8) -> Vec<u64> {
         k += 1;
         // A sample that triggered a decision: time until its setpoint is on the wire.
         if trigger {
-            let deadline = Instant::now() + Duration::from_millis(4);
+            let deadline = Instant::now() + Duration::from_millis(2);
             while Instant::now() < deadline {
                 let Ok(n) = px4.recv(&mut buf) else { break };
                 let mut got = false;
@@ -359,12 +357,20 @@ fn end_to_end(system_id: u8, priority: u8) -> Vec<u64> {
                 }
             }
         }
+        // The bare pipeline's turn, half a period later (the stack's p99 is well under
+        // 2 ms, so the two never overlap).
+        let half = t + 2_500_000;
+        while monotonic_now_ns() < half {
+            std::thread::sleep(Duration::from_micros(100));
+        }
+        bare.extend(bare_once());
         // 200 Hz IMU.
         let next = t + 5_000_000;
         while monotonic_now_ns() < next {
             std::thread::sleep(Duration::from_micros(100));
         }
     }
+    bare_finish();
     stop.store(true, std::sync::atomic::Ordering::Relaxed);
     let stats = loop_thread.join().expect("loop");
     let mut inner = stats.latencies_ns.clone();
@@ -382,5 +388,12 @@ fn end_to_end(system_id: u8, priority: u8) -> Vec<u64> {
         pct(&mut inner, 0.5),
         pct(&mut inner, 0.99)
     );
-    latencies
+    let mut b = bare.clone();
+    println!(
+        "[bare pipeline, priority {priority}] stamp on iceoryx2 -> woken listener -> UDP datagram received, {} samples: median {:.1} us, p99 {:.1} us",
+        b.len(),
+        pct(&mut b, 0.5),
+        pct(&mut b, 0.99)
+    );
+    (latencies, bare)
 }
