@@ -58,8 +58,8 @@ const SPECKLE_NEAR_MM: u16 = 600;
 /// Slots the hand passes over (confirmed points near the vehicle) before it overwrites one
 /// anyway. At 32, with the slots past the ring's oldest all protected, a vehicle hovering 20 s
 /// beside a shelf's end overwrote the one point of it while 5025 of the 8192 slots held a
-/// dropped, far or unconfirmed point, and backed into the shelf (`sar falsify`, APF, episode
-/// 806 of 2026-12-25's search). Passing over costs a squared distance per slot, and each
+/// dropped, far or unconfirmed point, and backed into the shelf (APF, 2026-12-25's search:
+/// `tests/regressions/found_with_filter/shelf_end_overwritten_in_the_ring_1_806.toml`). Passing over costs a squared distance per slot, and each
 /// protected slot is passed once per turn of the hand.
 const OVERWRITE_TRIES: usize = 2048;
 
