@@ -42,7 +42,7 @@ use policy::obs::EstState;
 /// autopilot that answers a change of command later than the model makes the push look
 /// like it is away from where the command goes, and one model alone (0.5 s, no delay) read
 /// 0.45 m/s of push away from a wall while the true push was 0.2 m/s towards it
-/// (`open/apf_wall_at_the_envelope_top_1_1202`, 0.3 s of delay). Where the command holds
+/// (`found_with_filter/apf_wall_at_the_envelope_top_1_1202`, 0.3 s of delay). Where the command holds
 /// still the two agree, and nothing is lost.
 const RESPONSES: [Response; 2] = [
     Response {

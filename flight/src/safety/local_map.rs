@@ -20,7 +20,8 @@
 use perception::samples::{DepthImage, LidarScan, Validate};
 use policy::obs::EstState;
 
-/// Points the map holds; the oldest is overwritten first. At 4096 a vehicle hovering in a
+/// Points the map holds; the ring's hand overwrites them in turn, passing over confirmed ones
+/// near the vehicle ([`OVERWRITE_TRIES`]). At 4096 a vehicle hovering in a
 /// cluttered corridor filled the ring with points within `keep_m`, overwrote them anyway, and
 /// forgot a shelf's corner overhead that no sensor could see from under it (the falsifier's
 /// `falsify_1_806`, docs/safety.md); 8192 holds that corridor, at a third more of the
@@ -59,8 +60,8 @@ const SPECKLE_NEAR_MM: u16 = 600;
 /// anyway. At 32, with the slots past the ring's oldest all protected, a vehicle hovering 20 s
 /// beside a shelf's end overwrote the one point of it while 5025 of the 8192 slots held a
 /// dropped, far or unconfirmed point, and backed into the shelf (APF, 2026-12-25's search:
-/// `tests/regressions/found_with_filter/shelf_end_overwritten_in_the_ring_1_806.toml`). Passing over costs a squared distance per slot, and each
-/// protected slot is passed once per turn of the hand.
+/// `found_with_filter/shelf_end_overwritten_in_the_ring_1_806`). Passing over costs a
+/// squared distance per slot, and each protected slot is passed once per turn of the hand.
 const OVERWRITE_TRIES: usize = 2048;
 
 /// Where the sensors sit and how the map keeps what they see.
