@@ -289,6 +289,35 @@ mod tests {
         (worst, worst_old)
     }
 
+    /// Feeds `o` `steps` IMU samples reading `f` (200 Hz) and a pose at `pos(i)` with
+    /// attitude `q` every seventh; `each` sees the observer after every sample.
+    fn feed(
+        o: &mut VelocityObserver,
+        steps: u64,
+        f: [f32; 3],
+        q: [f32; 4],
+        pos: impl Fn(u64) -> [f32; 3],
+        mut each: impl FnMut(u64, &VelocityObserver),
+    ) {
+        for i in 0..steps {
+            let t = 1 + i * 5_000_000;
+            o.on_imu(&ImuSample {
+                header: header(t),
+                accel_body_m_s2: f,
+                gyro_body_rad_s: [0.0; 3],
+            });
+            if i % 7 == 0 {
+                o.on_pose(&SlamPose {
+                    header: header(t),
+                    pos_ned_m: pos(i),
+                    q_ned_from_body: q,
+                    quality: 1.0,
+                });
+            }
+            each(i, o);
+        }
+    }
+
     #[test]
     fn the_imu_carries_an_acceleration_without_the_pose_s_lag_or_noise() {
         // Swinging at 1 m/s^2 with a period of 2 s, facing east-north-east, pose noise
@@ -319,22 +348,7 @@ mod tests {
             f[0].abs() > 1.0,
             "{f:?}: the body reads gravity on its x axis"
         );
-        for i in 0..600u64 {
-            let t = 1 + i * 5_000_000;
-            o.on_imu(&ImuSample {
-                header: header(t),
-                accel_body_m_s2: f,
-                gyro_body_rad_s: [0.0; 3],
-            });
-            if i % 7 == 0 {
-                o.on_pose(&SlamPose {
-                    header: header(t),
-                    pos_ned_m: [0.0, 0.0, -1.0],
-                    q_ned_from_body: q,
-                    quality: 1.0,
-                });
-            }
-        }
+        feed(&mut o, 600, f, q, |_| [0.0, 0.0, -1.0], |_, _| {});
         let [vn, ve] = o.vel_ne_m_s();
         assert!(vn.abs() < 0.01 && ve.abs() < 0.01, "{vn} {ve}");
     }
@@ -346,25 +360,19 @@ mod tests {
         let f = [GRAVITY_M_S2 * th.sin(), 0.0, -GRAVITY_M_S2 * th.cos()];
         let mut o = VelocityObserver::default();
         let mut worst_late = 0.0f32;
-        for i in 0..4000u64 {
-            let t = 1 + i * 5_000_000;
-            o.on_imu(&ImuSample {
-                header: header(t),
-                accel_body_m_s2: f,
-                gyro_body_rad_s: [0.0; 3],
-            });
-            if i % 7 == 0 {
-                o.on_pose(&SlamPose {
-                    header: header(t),
-                    pos_ned_m: [0.0, 0.0, -1.0],
-                    q_ned_from_body: [1.0, 0.0, 0.0, 0.0],
-                    quality: 1.0,
-                });
-            }
-            if i > 2000 {
-                worst_late = worst_late.max(o.vel_ne_m_s()[0].abs());
-            }
-        }
+        let level = [1.0, 0.0, 0.0, 0.0];
+        feed(
+            &mut o,
+            4000,
+            f,
+            level,
+            |_| [0.0, 0.0, -1.0],
+            |i, o| {
+                if i > 2000 {
+                    worst_late = worst_late.max(o.vel_ne_m_s()[0].abs());
+                }
+            },
+        );
         assert!(worst_late < 0.02, "{worst_late}");
         assert!(
             (o.bias_ne_m_s2()[0] - f[0]).abs() < 0.05,
@@ -379,22 +387,16 @@ mod tests {
         // The IMU's y axis up (a driver publishing in the IMU's frame): 9.81 m/s^2 sideways.
         // The vehicle moves north at 0.5 m/s.
         let mut o = VelocityObserver::default();
-        for i in 0..2000u64 {
-            let t = 1 + i * 5_000_000;
-            o.on_imu(&ImuSample {
-                header: header(t),
-                accel_body_m_s2: [0.0, -GRAVITY_M_S2, 0.0],
-                gyro_body_rad_s: [0.0; 3],
-            });
-            if i % 7 == 0 {
-                o.on_pose(&SlamPose {
-                    header: header(t),
-                    pos_ned_m: [0.5 * i as f32 * 0.005, 0.0, -1.0],
-                    q_ned_from_body: [1.0, 0.0, 0.0, 0.0],
-                    quality: 1.0,
-                });
-            }
-        }
+        let level = [1.0, 0.0, 0.0, 0.0];
+        let north = |i: u64| [0.5 * i as f32 * 0.005, 0.0, -1.0];
+        feed(
+            &mut o,
+            2000,
+            [0.0, -GRAVITY_M_S2, 0.0],
+            level,
+            north,
+            |_, _| {},
+        );
         assert!(o.imu_rejected());
         let [vn, ve] = o.vel_ne_m_s();
         assert!((vn - 0.5).abs() < 0.02 && ve.abs() < 0.02, "{vn} {ve}");
