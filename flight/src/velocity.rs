@@ -89,10 +89,11 @@ impl VelocityObserver {
         // Specific force into NED; gravity's reaction is vertical, so north and east are the
         // acceleration itself.
         let a = rotate(q, f);
-        for k in 0..2 {
-            let acc = a[k] - self.bias_m_s2[k];
-            self.pos_m[k] += self.vel_m_s[k] * dt + 0.5 * acc * dt * dt;
-            self.vel_m_s[k] += acc * dt;
+        let axes = self.pos_m.iter_mut().zip(&mut self.vel_m_s);
+        for ((p, v), (ak, b)) in axes.zip(a.iter().zip(&self.bias_m_s2)) {
+            let acc = ak - b;
+            *p += *v * dt + 0.5 * acc * dt * dt;
+            *v += acc * dt;
         }
         self.t_ns = s.header.stamp_ns;
     }
@@ -144,23 +145,21 @@ impl VelocityObserver {
             3.0 * OMEGA_RAD_S * OMEGA_RAD_S,
             OMEGA_RAD_S * OMEGA_RAD_S * OMEGA_RAD_S,
         );
-        let mut r = [0.0f32; 2];
-        for k in 0..2 {
-            r[k] = p.pos_ned_m[k] - (self.pos_m[k] - self.vel_m_s[k] * back_s);
-        }
+        let r: [f32; 2] =
+            std::array::from_fn(|k| p.pos_ned_m[k] - (self.pos_m[k] - self.vel_m_s[k] * back_s));
         if r[0].hypot(r[1]) > RELOCALISED_M {
-            for k in 0..2 {
-                self.pos_m[k] += r[k];
+            for (x, rk) in self.pos_m.iter_mut().zip(r) {
+                *x += rk;
             }
         } else {
             // The discrete form of the continuous gains (poles at -OMEGA), over the pose's
             // period; each correction at most the whole residual.
             let k1 = (l1 * dt_pose).min(1.0);
-            for k in 0..2 {
-                self.pos_m[k] += k1 * r[k];
-                self.vel_m_s[k] += l2 * dt_pose * r[k];
+            for (k, rk) in r.into_iter().enumerate() {
+                self.pos_m[k] += k1 * rk;
+                self.vel_m_s[k] += l2 * dt_pose * rk;
                 if !self.imu_rejected {
-                    let b = self.bias_m_s2[k] - l3 * dt_pose * r[k];
+                    let b = self.bias_m_s2[k] - l3 * dt_pose * rk;
                     if b.abs() >= MAX_BIAS_M_S2 {
                         self.imu_rejected = true;
                         self.bias_m_s2 = [0.0; 2];
