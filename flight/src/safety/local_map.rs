@@ -12,16 +12,13 @@
 //! farther along the same ray: a team-mate that moved on, a speckle), or when it was not seen
 //! for `hold_s` while farther than `keep_m` from the vehicle. Near the vehicle time alone
 //! never drops a point: no sensor looks straight up, so a beam, a slab or a ceiling overhead
-//! is known only from having been seen ahead, however long the vehicle stays under it. A new
-//! voxel takes the first slot from the ring's hand that holds a dropped point, a far one or
-//! an unconfirmed one (a clock): a confirmed point near the vehicle is overwritten only when
-//! none of those is within [`OVERWRITE_TRIES`] slots.
+//! is known only from having been seen ahead, however long the vehicle stays under it. The
+//! ring's oldest slot is not reused for a point near the vehicle while a farther one can go.
 
 use perception::samples::{DepthImage, LidarScan, Validate};
 use policy::obs::EstState;
 
-/// Points the map holds; the ring's hand overwrites them in turn, passing over confirmed ones
-/// near the vehicle ([`OVERWRITE_TRIES`]). At 4096 a vehicle hovering in a
+/// Points the map holds; the oldest is overwritten first. At 4096 a vehicle hovering in a
 /// cluttered corridor filled the ring with points within `keep_m`, overwrote them anyway, and
 /// forgot a shelf's corner overhead that no sensor could see from under it (the falsifier's
 /// `falsify_1_806`, docs/safety.md); 8192 holds that corridor, at a third more of the
@@ -56,13 +53,8 @@ const CLEAR_SHARE: usize = CAPACITY / 4;
 /// so near, one 0.15 m voxel spans many pixels' rays and speckle piles up in it; farther,
 /// a lone pixel may be a thin edge (a shelf's), and speckle is spread thin.
 const SPECKLE_NEAR_MM: u16 = 600;
-/// Slots the hand passes over (confirmed points near the vehicle) before it overwrites one
-/// anyway. At 32, with the slots past the ring's oldest all protected, a vehicle hovering 20 s
-/// beside a shelf's end overwrote the one point of it while 5025 of the 8192 slots held a
-/// dropped, far or unconfirmed point, and backed into the shelf (APF, 2026-12-25's search:
-/// `found_with_filter/shelf_end_overwritten_in_the_ring_1_806`). Passing over costs a
-/// squared distance per slot, and each protected slot is passed once per turn of the hand.
-const OVERWRITE_TRIES: usize = 2048;
+/// Slots tried past a protected one before the oldest is overwritten anyway.
+const OVERWRITE_TRIES: usize = 32;
 
 /// Where the sensors sit and how the map keeps what they see.
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -564,22 +556,26 @@ impl LocalMap {
             self.hits[i] = self.hits[i].saturating_add(1);
             return;
         }
-        // The first slot from the hand that holds a dropped, a far or an unconfirmed point;
-        // failing that within the tries, the hand's own.
+        // The oldest slot, unless it holds a live point near the vehicle and a farther or
+        // dead one follows soon.
         let keep2 = self.config.keep_m * self.config.keep_m;
-        let min_hits = self.config.min_hits;
         let mut i = self.head;
         if self.len == CAPACITY {
             for k in 0..OVERWRITE_TRIES {
                 let j = (self.head + k) % CAPACITY;
-                let h = self.hits[j];
-                if h == 0 || h < min_hits || self.offset(j, self.at_ned_m).1 > keep2 {
+                let d2 = self.offset(j, self.at_ned_m).1;
+                if self.hits[j] == 0 || d2 > keep2 {
                     i = j;
                     break;
                 }
             }
+            if i != self.head {
+                // The protected slot moves into the one freed, so the ring stays in order.
+                self.move_slot(self.head, i);
+                i = self.head;
+            }
         }
-        self.head = (i + 1) % CAPACITY;
+        self.head = (self.head + 1) % CAPACITY;
         self.len = (self.len + 1).min(CAPACITY);
         self.north[i] = p[0];
         self.east[i] = p[1];
@@ -592,6 +588,25 @@ impl LocalMap {
         if let Some(slot) = free {
             self.table[slot] = (i + 1) as u32;
         }
+    }
+
+    /// Moves the point in slot `from` into slot `to` (whose point is dropped), table included.
+    fn move_slot(&mut self, from: usize, to: usize) {
+        self.north[to] = self.north[from];
+        self.east[to] = self.east[from];
+        self.down[to] = self.down[from];
+        self.seen_ms[to] = self.seen_ms[from];
+        self.hits[to] = self.hits[from];
+        self.key[to] = self.key[from];
+        let key = self.key[from];
+        let h = (key.wrapping_mul(0x9E37_79B9_7F4A_7C15) >> 40) as usize;
+        for k in 0..PROBES {
+            let slot = (h + k) & (TABLE - 1);
+            if self.table[slot] as usize == from + 1 {
+                self.table[slot] = (to + 1) as u32;
+            }
+        }
+        self.hits[from] = 0;
     }
 
     /// The confirmed obstacle points within `radius_m` of `centre_ned_m`, seen within the
