@@ -133,11 +133,9 @@ impl Estimator {
         let t = s.header.stamp_ns;
         if let (Some(prev), Some(f)) = (self.last_imu_ns, self.altitude.as_mut()) {
             // The specific force turned into NED by the last pose's attitude (a tilted
-            // airframe's body z is not down); before the first pose, body z.
-            let q = self
-                .last_pose
-                .and_then(|p| velocity::normalised(p.q_ned_from_body));
-            let f_down = match q {
+            // airframe's body z is not down), as the horizontal observer holds it; before the
+            // first pose, body z.
+            let f_down = match self.horizontal.attitude() {
                 Some(q) => velocity::rotate(q, s.accel_body_m_s2)[2],
                 None => s.accel_body_m_s2[2],
             };

@@ -59,6 +59,11 @@ impl VelocityObserver {
         self.vel_m_s
     }
 
+    /// The attitude (NED from body, unit) of the last pose with a valid one.
+    pub fn attitude(&self) -> Option<[f32; 4]> {
+        self.q
+    }
+
     /// The accelerometer's bias as estimated, north and east, m/s^2.
     pub fn bias_ne_m_s2(&self) -> [f32; 2] {
         self.bias_m_s2
@@ -184,7 +189,7 @@ impl VelocityObserver {
 }
 
 /// `q` (w, x, y, z) scaled to unit length; None where it has none.
-pub(crate) fn normalised(q: [f32; 4]) -> Option<[f32; 4]> {
+fn normalised(q: [f32; 4]) -> Option<[f32; 4]> {
     let n = q.iter().map(|x| x * x).sum::<f32>().sqrt();
     (n > 1e-3).then(|| q.map(|x| x / n))
 }
