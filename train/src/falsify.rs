@@ -163,10 +163,15 @@ impl Candidate {
     /// vehicle's top speed, is outside what any setting of the filter can answer for: the
     /// command has no authority left (docs/safety.md).
     pub fn vehicle(&self) -> VehicleDraw {
+        // Rounded as the map's header writes them, so that what is flown is what the file
+        // says (as the world goes through the map format): at full precision a tracking
+        // error 0.0004 m/s off its header flew another episode, and most collisions the
+        // search found did not replay from their files.
+        let mm = |x: f64| (x * 1000.0).round() / 1000.0;
         VehicleDraw {
-            delay_s: lerp(self.u[7], 0.0, 0.3),
-            tracking_m_s: lerp(self.u[8], 0.0, 0.3),
-            lag_s: lerp(self.u[9], 0.3, 0.7),
+            delay_s: mm(lerp(self.u[7], 0.0, 0.3)),
+            tracking_m_s: mm(lerp(self.u[8], 0.0, 0.3)),
+            lag_s: mm(lerp(self.u[9], 0.3, 0.7)),
         }
     }
 
@@ -409,10 +414,13 @@ pub fn fly_map_file(
     fly(&world, config, &v, seed, guidance).map_err(FalsifyError::Env)
 }
 
-/// The seed of the episode a search map is named after (`falsify_SEED_EPISODE`).
+/// The seed of the episode a search map is named after: its name ends in `_SEED_EPISODE`
+/// (`falsify_1_806` as the search writes it, or a name given to it by hand that keeps the
+/// suffix, `shelf_end_1_806`). Reading only the `falsify_` prefix, every renamed regression
+/// map flew with other sensor noise than the collision it was kept for.
 fn episode_seed(name: &str) -> Option<u64> {
-    let rest = name.strip_prefix("falsify_")?;
-    let (s, e) = rest.split_once('_')?;
+    let (rest, e) = name.rsplit_once('_')?;
+    let (_, s) = rest.rsplit_once('_')?;
     let (s, e): (u64, u64) = (s.parse().ok()?, e.parse().ok()?);
     Some(s ^ (e << 20))
 }
@@ -665,6 +673,29 @@ mod tests {
                 assert_eq!(back.boxes.len(), w.boxes.len());
             }
         }
+    }
+
+    #[test]
+    fn a_drawn_vehicle_is_the_one_its_header_reads_back() {
+        let mut rng = Rng::new(11);
+        for _ in 0..200 {
+            let v = Candidate::random(&mut rng).vehicle();
+            let text = format!("{}\nname = \"x\"\n", v.header());
+            assert_eq!(VehicleDraw::from_header(&text), Some(v));
+        }
+    }
+
+    #[test]
+    fn a_renamed_map_keeps_the_noise_of_the_episode_it_was_found_in() {
+        assert_eq!(episode_seed("falsify_1_806"), Some(1 ^ (806 << 20)));
+        assert_eq!(
+            episode_seed("shelf_end_overwritten_1_806"),
+            episode_seed("falsify_1_806")
+        );
+        assert_eq!(episode_seed("falsify_2_806"), Some(2 ^ (806 << 20)));
+        assert_eq!(episode_seed("hand_built"), None);
+        assert_eq!(episode_seed("office_2"), None);
+        assert_eq!(episode_seed("a_b_7"), None);
     }
 
     #[test]
