@@ -371,6 +371,7 @@ impl Decider {
             self.down.accept(d, now);
         }
         let state = self.est.state();
+        self.safety.set_movers(&self.mates[..self.n_mates]);
         self.safety
             .observe(&state, arrived.scan, arrived.fwd, arrived.down, arrived.up);
         if self.decision_count.is_multiple_of(ESTIMATE_LOG_EVERY) {

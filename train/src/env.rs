@@ -483,6 +483,7 @@ impl TrainEnv {
         let new = l.counts;
         let fresh = |i: usize| new[i] != self.fed_counts[i];
         let (scan, fwd, down, up) = (fresh(1), fresh(2), fresh(3), fresh(5));
+        self.safety.set_movers(&self.mover_states);
         self.safety.observe(
             &est,
             l.scan.as_deref().filter(|_| scan),

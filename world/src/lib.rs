@@ -21,4 +21,5 @@ pub mod rng;
 
 pub use map::{
     raycast, BoxKind, Contact, Goal, MapBox, MapError, StartPose, World, DEFAULT_ARENA_TOML,
+    TEAM_MATE_HALF_WIDTH_M, TEAM_MATE_HEIGHT_M,
 };

@@ -87,6 +87,12 @@ struct RawStart {
     yaw_deg: f64,
 }
 
+/// A team-mate's airframe, half its width, metres: the box the SITL renders for it and the
+/// body whose returns the onboard map holds briefly (`flight::safety::local_map`).
+pub const TEAM_MATE_HALF_WIDTH_M: f64 = 0.3;
+/// ... its height above its feet, metres.
+pub const TEAM_MATE_HEIGHT_M: f64 = 0.5;
+
 /// An axis-aligned box in the map frame (x north, y east, z up).
 #[derive(Debug, Clone, PartialEq)]
 pub struct MapBox {
@@ -315,10 +321,9 @@ impl World {
     }
 
     /// Places a box around each team-mate (positions local NED, body origin at the feet):
-    /// 0.6 m wide, from the feet to 0.5 m above. Reuses the boxes when the count is unchanged.
+    /// [`TEAM_MATE_HALF_WIDTH_M`] either side, from the feet to [`TEAM_MATE_HEIGHT_M`] above.
+    /// Reuses the boxes when the count is unchanged.
     pub fn set_movers(&mut self, positions_ned_m: &[Vector3<f64>]) {
-        const HALF_WIDTH_M: f64 = 0.3;
-        const HEIGHT_M: f64 = 0.5;
         if self.movers.len() != positions_ned_m.len() {
             self.movers = (0..positions_ned_m.len())
                 .map(|i| MapBox {
@@ -330,8 +335,9 @@ impl World {
                 .collect();
         }
         for (b, p) in self.movers.iter_mut().zip(positions_ned_m) {
-            b.min_m = [p.x - HALF_WIDTH_M, p.y - HALF_WIDTH_M, -p.z];
-            b.max_m = [p.x + HALF_WIDTH_M, p.y + HALF_WIDTH_M, -p.z + HEIGHT_M];
+            let w = TEAM_MATE_HALF_WIDTH_M;
+            b.min_m = [p.x - w, p.y - w, -p.z];
+            b.max_m = [p.x + w, p.y + w, -p.z + TEAM_MATE_HEIGHT_M];
         }
     }
 

@@ -12,11 +12,13 @@
 //! farther along the same ray: a team-mate that moved on, a speckle), or when it was not seen
 //! for `hold_s` while farther than `keep_m` from the vehicle. Near the vehicle time alone
 //! never drops a point: no sensor looks straight up, so a beam, a slab or a ceiling overhead
-//! is known only from having been seen ahead, however long the vehicle stays under it. The
-//! ring's oldest slot is not reused for a point near the vehicle while a farther one can go.
+//! is known only from having been seen ahead, however long the vehicle stays under it. A
+//! return from within a team-mate's reported body is the exception: it is held for the hold
+//! time only. A full ring passes over the points seen within the hold time, and then gives
+//! a dropped, a far or an unconfirmed point's slot before a near one's.
 
 use perception::samples::{DepthImage, LidarScan, Validate};
-use policy::obs::EstState;
+use policy::obs::{EstState, MoverNed};
 
 /// Points the map holds; the oldest is overwritten first. At 4096 a vehicle hovering in a
 /// cluttered corridor filled the ring with points within `keep_m`, overwrote them anyway, and
@@ -26,8 +28,9 @@ use policy::obs::EstState;
 pub const CAPACITY: usize = 8192;
 /// Slots of the voxel table (a power of two, twice the capacity).
 const TABLE: usize = 2 * CAPACITY;
-/// Probes of the voxel table before a voxel is inserted anew.
-const PROBES: usize = 4;
+/// Probes of the voxel table before a voxel is inserted anew (at half load, linear probing
+/// finds a voxel or a free slot within 8 all but rarely).
+const PROBES: usize = 8;
 /// Depth closer than this is the camera's own noise, metres.
 const DEPTH_MIN_M: f32 = 0.1;
 /// A return this much (plus a share of the range) beyond a point shows the ray passed it,
@@ -53,8 +56,21 @@ const CLEAR_SHARE: usize = CAPACITY / 4;
 /// so near, one 0.15 m voxel spans many pixels' rays and speckle piles up in it; farther,
 /// a lone pixel may be a thin edge (a shelf's), and speckle is spread thin.
 const SPECKLE_NEAR_MM: u16 = 600;
-/// Slots tried past a protected one before the oldest is overwritten anyway.
+/// Team-mates whose bodies the map knows ([`LocalMap::set_movers`]).
+pub const MAX_MOVERS: usize = 8;
+/// A team-mate's body, for its returns: its airframe's half-width plus what a report
+/// 0.25 s old at 1 m/s lags, metres.
+const MOVER_RADIUS_M: f32 = world::TEAM_MATE_HALF_WIDTH_M as f32 + 0.25;
+/// ... its height above its feet, metres.
+const MOVER_HEIGHT_M: f32 = world::TEAM_MATE_HEIGHT_M as f32;
+/// ... and the lag's slack below its feet and above its top, metres.
+const MOVER_SLACK_M: f32 = 0.25;
+/// Near, unseen points the hand passes over before it overwrites the first of them anyway.
 const OVERWRITE_TRIES: usize = 32;
+/// Points seen within the hold time that the hand passes over for one insert, at most: a
+/// bound on an insert's cost (a ring mostly seen within the hold time would otherwise cost
+/// thousands of slots per insert, hundreds of inserts per image).
+const HAND_TRIES: usize = 256;
 
 /// Where the sensors sit and how the map keeps what they see.
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -64,7 +80,8 @@ pub struct MapConfig {
     /// A point not seen again for this long is dropped, seconds, unless it is within
     /// `keep_m` of the vehicle.
     pub hold_s: f32,
-    /// Points this close to the vehicle are kept until a sensor sees through them, metres.
+    /// Points this close to the vehicle are kept until a sensor sees through them, metres
+    /// (unless a team-mate's body was there: [`LocalMap::set_movers`]).
     pub keep_m: f32,
     /// Sensors take in and clear points up to this far from them, metres. Farther returns
     /// lie beyond any bound the filter draws (about 3 m at full speed) and would only turn
@@ -126,6 +143,9 @@ pub struct LocalMap {
     /// over the ring runs four slots at a time: baseline x86-64 has no 64-bit compare).
     seen_ms: Box<[u32]>,
     hits: Box<[u8]>,
+    /// 1 when the latest return into the voxel came from within a team-mate's body: such a
+    /// point is held for the hold time only, near the vehicle or not.
+    mover: Box<[u8]>,
     key: Box<[u64]>,
     /// Ring slot + 1 per voxel-table slot; 0 is empty.
     table: Box<[u32]>,
@@ -137,6 +157,8 @@ pub struct LocalMap {
     epoch_ns: u64,
     /// Where the vehicle was at the newest sample (local NED).
     at_ned_m: [f32; 3],
+    /// The team-mates' reported positions (body origin, local NED; NaN: none).
+    movers: [[f32; 3]; MAX_MOVERS],
     last_scan_ns: u64,
     last_fwd_ns: u64,
     last_down_ns: u64,
@@ -188,6 +210,8 @@ impl LocalMap {
             down: vec![0.0; CAPACITY].into_boxed_slice(),
             seen_ms: vec![0; CAPACITY].into_boxed_slice(),
             hits: vec![0; CAPACITY].into_boxed_slice(),
+            mover: vec![0; CAPACITY].into_boxed_slice(),
+            movers: [[f32::NAN; 3]; MAX_MOVERS],
             key: vec![0; CAPACITY].into_boxed_slice(),
             table: vec![0; TABLE].into_boxed_slice(),
             head: 0,
@@ -509,6 +533,33 @@ impl LocalMap {
         }
     }
 
+    /// The team-mates' latest reported states (the team link's relay, as the observation
+    /// takes them); the first [`MAX_MOVERS`] count. A return from within a team-mate's body
+    /// is held only for the hold time: kept until seen through, as near points are, a
+    /// team-mate that flew on left its points where no sensor of the vehicle looked again,
+    /// and they held the vehicle in place (team flights reached every task in 12 of 20
+    /// layouts instead of 18, `sar team-copy --episodes 20 --seed 5000000`).
+    pub fn set_movers(&mut self, movers: &[MoverNed]) {
+        self.movers = [[f32::NAN; 3]; MAX_MOVERS];
+        for (slot, m) in self.movers.iter_mut().zip(movers) {
+            if m.pos_ned_m.iter().all(|v| v.is_finite()) {
+                *slot = m.pos_ned_m;
+            }
+        }
+    }
+
+    /// True when `p` (local NED) lies within a team-mate's body, widened by what its report
+    /// may lag.
+    fn in_a_mover(&self, p: [f32; 3]) -> bool {
+        self.movers.iter().any(|m| {
+            let (dn, de) = (p[0] - m[0], p[1] - m[1]);
+            // Up from the team-mate's feet (NaN compares false: no team-mate).
+            let up = m[2] - p[2];
+            dn * dn + de * de <= MOVER_RADIUS_M * MOVER_RADIUS_M
+                && (-MOVER_SLACK_M..=MOVER_HEIGHT_M + MOVER_SLACK_M).contains(&up)
+        })
+    }
+
     /// Moves the map's clock to `t_ns` with the vehicle at `at_ned_m` (no sensor seen), for
     /// tests that fly a hand-built map in time.
     #[cfg(test)]
@@ -531,15 +582,23 @@ impl LocalMap {
         let inv = 1.0 / self.config.voxel_m.max(0.01);
         let q = |v: f32| (floor_i64(v * inv) & 0x1F_FFFF) as u64;
         let key = (q(p[0]) << 42) | (q(p[1]) << 21) | q(p[2]);
-        // Fibonacci hashing of the packed voxel.
-        let h = (key.wrapping_mul(0x9E37_79B9_7F4A_7C15) >> 40) as usize;
+        let h = home(key);
         let mut free = None;
         for k in 0..PROBES {
             let slot = (h + k) & (TABLE - 1);
             let idx = self.table[slot] as usize;
-            if idx == 0 || self.key[idx - 1] != key || self.hits[idx - 1] == 0 {
-                // Empty, or its ring slot was overwritten by another voxel.
+            if idx == 0 || self.hits[idx - 1] == 0 {
                 free.get_or_insert(slot);
+                continue;
+            }
+            if self.key[idx - 1] != key {
+                // Another live voxel's entry, unless its ring slot was overwritten by a voxel
+                // that lives elsewhere in the table. Taking every entry of another key as
+                // free (as before) cut live voxels off from their later returns: each of
+                // those then took a ring slot of its own, and the ring turned over faster.
+                if !in_window(home(self.key[idx - 1]), slot) {
+                    free.get_or_insert(slot);
+                }
                 continue;
             }
             let i = idx - 1;
@@ -554,40 +613,75 @@ impl LocalMap {
             }
             self.seen_ms[i] = self.tick(t_ns);
             self.hits[i] = self.hits[i].saturating_add(1);
+            self.mover[i] = u8::from(self.in_a_mover(p));
             return;
         }
-        // The oldest slot, unless it holds a live point near the vehicle and a farther or
-        // dead one follows soon.
-        let keep2 = self.config.keep_m * self.config.keep_m;
-        let mut i = self.head;
-        if self.len == CAPACITY {
-            for k in 0..OVERWRITE_TRIES {
-                let j = (self.head + k) % CAPACITY;
-                let d2 = self.offset(j, self.at_ned_m).1;
-                if self.hits[j] == 0 || d2 > keep2 {
-                    i = j;
-                    break;
-                }
-            }
-            if i != self.head {
-                // The protected slot moves into the one freed, so the ring stays in order.
-                self.move_slot(self.head, i);
-                i = self.head;
-            }
-        }
-        self.head = (self.head + 1) % CAPACITY;
+        let i = if self.len == CAPACITY {
+            self.victim()
+        } else {
+            self.head
+        };
+        self.head = (i + 1) % CAPACITY;
         self.len = (self.len + 1).min(CAPACITY);
         self.north[i] = p[0];
         self.east[i] = p[1];
         self.down[i] = p[2];
         self.seen_ms[i] = self.tick(t_ns);
         self.hits[i] = 1;
+        self.mover[i] = u8::from(self.in_a_mover(p));
         self.key[i] = key;
         // With every probed slot taken by live voxels, the point is still held, only not
         // merged with its later returns.
         if let Some(slot) = free {
             self.table[slot] = (i + 1) as u32;
         }
+    }
+
+    /// The slot a new point takes in a full ring, with the hand moved on past the points
+    /// that stay. A point seen within the hold time is passed over: with the oldest slot
+    /// alone, a vehicle hovering beside a shelf's end had the shelf's one point there
+    /// overwritten while its scan still saw it, then backed into the shelf (the falsifier's
+    /// `shelf_end_overwritten_in_the_ring_1_806`). At the first point not seen so lately, a
+    /// dropped point, a far one or an unconfirmed one within `OVERWRITE_TRIES` goes instead
+    /// (in that order), and the hand's point moves into its slot, so the hand moves one slot
+    /// per insert. Protecting every near point for 2048 slots instead kept a team-mate's
+    /// points long after it had flown on, and team flights got worse (docs/safety.md).
+    fn victim(&mut self) -> usize {
+        let fresh_ms = self.freshness().oldest_ms;
+        let fresh = |m: &Self, j: usize| m.hits[j] != 0 && m.seen_ms[j] >= fresh_ms;
+        for _ in 0..HAND_TRIES {
+            if !fresh(self, self.head) {
+                break;
+            }
+            self.head = (self.head + 1) % CAPACITY;
+        }
+        let keep2 = self.config.keep_m * self.config.keep_m;
+        let (mut best, mut rank) = (self.head, 0u8);
+        for k in 0..OVERWRITE_TRIES {
+            let j = (self.head + k) % CAPACITY;
+            let r = if self.hits[j] == 0 {
+                3
+            } else if fresh(self, j) {
+                0
+            } else if self.mover[j] != 0 || self.offset(j, self.at_ned_m).1 > keep2 {
+                2
+            } else if self.hits[j] < self.config.min_hits {
+                1
+            } else {
+                0
+            };
+            if r > rank {
+                (best, rank) = (j, r);
+                if r == 3 {
+                    break;
+                }
+            }
+        }
+        if best != self.head {
+            // The hand's point moves into the slot freed, so the ring stays in order.
+            self.move_slot(self.head, best);
+        }
+        self.head
     }
 
     /// Moves the point in slot `from` into slot `to` (whose point is dropped), table included.
@@ -597,9 +691,9 @@ impl LocalMap {
         self.down[to] = self.down[from];
         self.seen_ms[to] = self.seen_ms[from];
         self.hits[to] = self.hits[from];
+        self.mover[to] = self.mover[from];
         self.key[to] = self.key[from];
-        let key = self.key[from];
-        let h = (key.wrapping_mul(0x9E37_79B9_7F4A_7C15) >> 40) as usize;
+        let h = home(self.key[from]);
         for k in 0..PROBES {
             let slot = (h + k) & (TABLE - 1);
             if self.table[slot] as usize == from + 1 {
@@ -686,13 +780,14 @@ impl LocalMap {
         let [cn, ce, cd] = centre_ned_m;
         let [an, ae, ad] = fresh.at_ned_m;
         let staged = &mut d2[..n];
-        for (((((q, &x), &y), &z), &h), &seen) in staged
+        for ((((((q, &x), &y), &z), &h), &seen), &mv) in staged
             .iter_mut()
             .zip(&self.north[..n])
             .zip(&self.east[..n])
             .zip(&self.down[..n])
             .zip(&self.hits[..n])
             .zip(&self.seen_ms[..n])
+            .zip(&self.mover[..n])
         {
             let (a, b, c) = (x - cn, y - ce, z - cd);
             let dd = a * a + b * b + c * c;
@@ -701,8 +796,9 @@ impl LocalMap {
                 | ((dd <= reach2) & (along > 0.0) & (dd * speed2 - along * along < width2_speed2));
             let (a, b, c) = (x - an, y - ae, z - ad);
             let at2 = a * a + b * b + c * c;
-            let kept =
-                (h >= min_hits) & within & ((seen >= fresh.oldest_ms) | (at2 <= fresh.keep2));
+            let kept = (h >= min_hits)
+                & within
+                & ((seen >= fresh.oldest_ms) | ((at2 <= fresh.keep2) & (mv == 0)));
             *q = if kept { dd } else { f32::INFINITY };
         }
         let mut m = 0;
@@ -736,7 +832,8 @@ impl LocalMap {
     ) -> ([f32; 3], f32, bool) {
         let (off, d2) = self.offset(i, centre);
         let at2 = self.offset(i, fresh.at_ned_m).1;
-        let seen = (self.seen_ms[i] >= fresh.oldest_ms) | (at2 <= fresh.keep2);
+        let seen =
+            (self.seen_ms[i] >= fresh.oldest_ms) | ((at2 <= fresh.keep2) & (self.mover[i] == 0));
         let kept = (d2 <= r2) & (self.hits[i] >= self.config.min_hits) & seen;
         (off, d2, kept)
     }
@@ -791,6 +888,16 @@ impl LocalMap {
         self.near([0.0; 3], f32::INFINITY)
             .map(|(p, _)| MapPoint { pos_ned_m: p })
     }
+}
+
+/// The voxel table's first slot for a packed voxel (Fibonacci hashing).
+fn home(key: u64) -> usize {
+    (key.wrapping_mul(0x9E37_79B9_7F4A_7C15) >> 40) as usize & (TABLE - 1)
+}
+
+/// True when table slot `slot` lies within the probes from `home`.
+fn in_window(home: usize, slot: usize) -> bool {
+    slot.wrapping_sub(home) & (TABLE - 1) < PROBES
 }
 
 /// True when a pixel next to (`row`, `col`) of a `w` x `h` image reads within 10 % (at least
@@ -1276,6 +1383,94 @@ mod tests {
         );
         let highest = m.points().map(|p| p.pos_ned_m[2]).fold(f32::MAX, f32::min);
         assert!((highest - (-1.0 - 0.35 - 1.0)).abs() < 1e-4, "{highest}");
+    }
+
+    #[test]
+    fn a_point_still_seen_outlives_turns_of_the_ring_and_a_speckle_does_not() {
+        let mut m = LocalMap::new(MapConfig::default());
+        m.age_to(1_000_000, [0.0; 3]);
+        // A shelf's end beside the hovering vehicle, and a speckle seen once; then three
+        // rings' worth of new surfaces near the vehicle.
+        let shelf = [0.5, 0.0, -0.2];
+        let speckle = [-0.5, 0.0, -0.2];
+        m.insert_confirmed(shelf, 1_000_000);
+        m.insert(speckle, 1_000_000);
+        let v = m.config().voxel_m;
+        let mut n = 0u64;
+        let mut last = [0.0; 3];
+        'fill: for a in -19i32..=19 {
+            for b in -19i32..=19 {
+                for c in -19i32..=19 {
+                    let p = [a as f32 * v, b as f32 * v, c as f32 * v];
+                    let r2 = dist2(p, [0.0; 3]);
+                    if r2 > 2.9 * 2.9 || dist2(p, shelf) < 0.25 || dist2(p, speckle) < 0.25 {
+                        continue;
+                    }
+                    n += 1;
+                    // Seen twice: confirmed points, as a floor or a wall is.
+                    let t_ns = 1_000_000 + n * 10_000_000;
+                    m.age_to(t_ns, [0.0; 3]);
+                    m.insert(p, t_ns);
+                    m.insert(p, t_ns);
+                    last = p;
+                    if n.is_multiple_of(100) {
+                        // Every second the scan returns from the shelf's end again: it was
+                        // held till now.
+                        assert_eq!(m.near(shelf, 0.05).count(), 1, "overwritten by {n}");
+                        m.insert(shelf, t_ns);
+                    }
+                    if n as usize >= 3 * CAPACITY {
+                        break 'fill;
+                    }
+                }
+            }
+        }
+        assert!(n as usize >= 3 * CAPACITY, "only {n} voxels");
+        assert_eq!(
+            m.near(shelf, 0.05).count(),
+            1,
+            "the shelf's end was overwritten"
+        );
+        let held = |p: [f32; 3]| (0..CAPACITY).any(|i| m.hits[i] > 0 && m.offset(i, p).1 < 1e-6);
+        assert!(!held(speckle), "the speckle is still held");
+        assert!(held(last), "the newest point is not held");
+    }
+
+    #[test]
+    fn a_team_mate_s_returns_expire_near_the_vehicle_and_a_wall_s_do_not() {
+        let mut m = LocalMap::new(MapConfig::default());
+        m.age_to(1_000_000_000, [0.0; 3]);
+        // A team-mate hovering 1 m north with its feet level with the vehicle's; a wall
+        // 1 m east.
+        let mate = MoverNed {
+            pos_ned_m: [1.0, 0.0, 0.0],
+            vel_ned_m_s: [0.0; 3],
+        };
+        m.set_movers(&[mate]);
+        let on_mate = [0.8, 0.1, -0.3];
+        let wall = [0.0, 1.0, -0.3];
+        m.insert_confirmed(on_mate, 1_000_000_000);
+        m.insert_confirmed(wall, 1_000_000_000);
+        // It flies on; nothing looks that way again.
+        m.set_movers(&[MoverNed {
+            pos_ned_m: [9.0, 0.0, 0.0],
+            ..mate
+        }]);
+        m.age_to(1_500_000_000, [0.0; 3]);
+        assert_eq!(m.near(on_mate, 0.05).count(), 1, "within the hold time");
+        m.age_to(4_000_000_000, [0.0; 3]);
+        assert_eq!(
+            m.near(on_mate, 0.05).count(),
+            0,
+            "the team-mate's point is held"
+        );
+        assert_eq!(m.near(wall, 0.05).count(), 1, "the wall was dropped");
+        // A report that is not finite marks nothing.
+        m.set_movers(&[MoverNed {
+            pos_ned_m: [f32::NAN, 0.0, 0.0],
+            ..mate
+        }]);
+        assert!(!m.in_a_mover(on_mate));
     }
 
     #[test]

@@ -175,6 +175,12 @@ impl SafetyLayer {
         }
     }
 
+    /// The team-mates' latest reported states, for the map's returns from their bodies
+    /// ([`LocalMap::set_movers`]); called before [`SafetyLayer::observe`].
+    pub fn set_movers(&mut self, movers: &[policy::obs::MoverNed]) {
+        self.map.set_movers(movers);
+    }
+
     /// The local obstacle map.
     pub fn local_map(&self) -> &LocalMap {
         &self.map
