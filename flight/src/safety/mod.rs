@@ -110,6 +110,9 @@ pub struct SafetyLayer {
     last_filter: FilterReport,
 }
 
+/// How fast the filter sends a vehicle out of its margin, m/s per metre inside it.
+pub const ESCAPE_GAIN_PER_S: f32 = 2.0;
+
 impl SafetyLayer {
     /// A safety layer with these limits and settings.
     pub fn new(limits: Limits, config: SafetyConfig) -> Self {
@@ -129,7 +132,12 @@ impl SafetyLayer {
             margin_m: fs.margin_m,
             reaction_s: config.braking_time_s.max(fs.reaction_s),
             decel_m_s2: config.failsafe_decel_m_s2,
-            escape_gain_per_s: 1.0,
+            // Inside the margin the vehicle is sent out at 2 m/s per metre. At 1 m/s per
+            // metre, a push growing faster than its estimate (a tracking error of 0.3 m/s,
+            // 1 sigma, reaches 0.9 m/s for seconds) settled 0.15-0.2 m into the margin, and
+            // five falsifier flights at the envelope's top met corridor walls
+            // (docs/safety.md).
+            escape_gain_per_s: ESCAPE_GAIN_PER_S,
             escape_max_m_s: config.emergency_speed_m_s,
             max_horizontal_m_s: limits.max_forward_m_s,
             max_vertical_m_s: limits.max_vertical_m_s,
