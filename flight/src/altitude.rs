@@ -125,7 +125,7 @@ impl Default for AltitudeConfig {
     fn default() -> Self {
         Self {
             k_height: 0.3,
-            k_velocity: 0.1,
+            k_velocity: 0.03,
             floor_step_rate_m_s: 2.0,
             floor_confirm_m: 0.15,
             camera_mount_up_m: 0.2,
@@ -381,6 +381,30 @@ mod tests {
         let worst = fly(&mut f, 12.0, |_| 1.9, floor, |_| false);
         assert!(worst < 0.05, "max error {worst}");
         assert_eq!(f.floor_changes(), 2, "onto and off the platform");
+    }
+
+    #[test]
+    fn a_few_centimetres_of_reading_error_do_not_set_the_vehicle_sinking() {
+        // Hovering still at 1.9 m; three readings drifting 6 cm low (a region straddling a
+        // beam's edge, as the falsifier met it; slow enough to pass for a descent), then none
+        // for 0.3 s (refused): the IMU carries on whatever velocity they left. At a velocity
+        // gain of 0.1 they left 0.2 m/s of sinking, and the altitude fell 0.1 m meanwhile.
+        let mut f = AltitudeFilter::new(AltitudeConfig::default(), 0.0);
+        fly(&mut f, 3.0, |_| 1.9, |_| 0.0, |_| false);
+        let t0 = 3_050_000_000u64;
+        for (k, h) in [1.88, 1.86, 1.84].into_iter().enumerate() {
+            f.on_height(t0 + k as u64 * 33_000_000, h);
+        }
+        for _ in 0..60 {
+            f.on_imu(0.0, 0.005);
+        }
+        assert_eq!(f.floor_changes(), 0);
+        assert!(f.vel_up_m_s().abs() < 0.12, "{}", f.vel_up_m_s());
+        assert!(
+            (f.altitude_up_m() - 1.9).abs() < 0.07,
+            "{}",
+            f.altitude_up_m()
+        );
     }
 
     #[test]
