@@ -143,8 +143,11 @@ pub struct LocalMap {
     /// over the ring runs four slots at a time: baseline x86-64 has no 64-bit compare).
     seen_ms: Box<[u32]>,
     hits: Box<[u8]>,
-    /// 1 when the latest return into the voxel came from within a team-mate's body: such a
-    /// point is held for the hold time only, near the vehicle or not.
+    /// 1 while every return into the voxel came from within a team-mate's body: such a
+    /// point is held for the hold time only, near the vehicle or not. One return from
+    /// outside shows fixed structure there, and it stays structure: a team-mate hovering
+    /// beside a wall, whose reported body took in the wall's points, would otherwise have
+    /// made them expire like its own.
     mover: Box<[u8]>,
     key: Box<[u64]>,
     /// Ring slot + 1 per voxel-table slot; 0 is empty.
@@ -613,7 +616,7 @@ impl LocalMap {
             }
             self.seen_ms[i] = self.tick(t_ns);
             self.hits[i] = self.hits[i].saturating_add(1);
-            self.mover[i] = u8::from(self.in_a_mover(p));
+            self.mover[i] &= u8::from(self.in_a_mover(p));
             return;
         }
         let i = if self.len == CAPACITY {
@@ -1471,6 +1474,28 @@ mod tests {
             ..mate
         }]);
         assert!(!m.in_a_mover(on_mate));
+    }
+
+    #[test]
+    fn a_wall_seen_before_a_team_mate_hovered_beside_it_stays_held() {
+        let mut m = LocalMap::new(MapConfig::default());
+        m.age_to(1_000_000_000, [0.0; 3]);
+        // A wall 0.6 m east, above the scan plane, seen with no team-mate about.
+        let wall = [0.0, 0.6, -0.8];
+        m.insert_confirmed(wall, 1_000_000_000);
+        // A team-mate then hovers 0.3 m from it, its reported body taking in the wall, and
+        // the wall's return comes again meanwhile.
+        let mate = MoverNed {
+            pos_ned_m: [0.0, 0.9, -0.5],
+            vel_ned_m_s: [0.0; 3],
+        };
+        m.set_movers(&[mate]);
+        assert!(m.in_a_mover(wall));
+        m.insert(wall, 1_100_000_000);
+        m.set_movers(&[]);
+        // Nothing sees it again: near the vehicle it is held as structure.
+        m.age_to(10_000_000_000, [0.0; 3]);
+        assert_eq!(m.near(wall, 0.05).count(), 1, "the wall expired");
     }
 
     #[test]
