@@ -8,12 +8,13 @@
 //!   safetensors weights; no ONNX runtime, no framework in the hot path.
 //! - [`fuzzy`]: the fuzzy rule base over potential-field features (a baseline learner's
 //!   policy, flown through a manifest like a network).
-//! - [`gat`]: the graph-attention task allocator's network (inference and training passes),
-//!   used by `team::gat`.
+//! - `gat` (feature `training`): the graph-attention task allocator's network (inference and
+//!   training passes), used by `team::gat`; the onboard binary does not link it.
 //! - [`Action`]: `[vx, yaw_rate, vz]` in [-1, 1], scaled to the vehicle's limits by the caller.
 
 pub mod apf;
 pub mod fuzzy;
+#[cfg(feature = "training")]
 pub mod gat;
 pub mod net;
 pub mod obs;

@@ -4,13 +4,13 @@ use std::process::Command;
 
 const FLIGHT: &str = env!("CARGO_BIN_EXE_flight");
 
-/// `cargo tree` of the flight package's normal dependencies, one crate name per line.
-fn dependency_names() -> Vec<String> {
+/// `cargo tree` of the flight package over the edges `edges`, one node per line.
+fn flight_tree(edges: &str) -> String {
     let cargo = std::env::var("CARGO").unwrap_or_else(|_| "cargo".into());
     let manifest = concat!(env!("CARGO_MANIFEST_DIR"), "/Cargo.toml");
     let tree = |extra: &[&str]| {
         Command::new(&cargo)
-            .args(["tree", "-p", "flight", "-e", "normal", "--prefix", "none"])
+            .args(["tree", "-p", "flight", "-e", edges, "--prefix", "none"])
             .args(["--manifest-path", manifest])
             .args(extra)
             .output()
@@ -26,10 +26,30 @@ fn dependency_names() -> Vec<String> {
         "cargo tree failed: {}",
         String::from_utf8_lossy(&out.stderr)
     );
-    String::from_utf8_lossy(&out.stdout)
+    String::from_utf8_lossy(&out.stdout).into_owned()
+}
+
+/// The flight package's normal dependencies, one crate name each.
+fn dependency_names() -> Vec<String> {
+    flight_tree("normal")
         .lines()
         .filter_map(|l| l.split_whitespace().next().map(str::to_string))
         .collect()
+}
+
+#[test]
+fn the_onboard_binary_builds_policy_without_the_training_passes_or_the_gat() {
+    // `policy`'s batched training passes and the allocator's network are behind its
+    // `training` feature, which the ground side and the trainer turn on.
+    let tree = flight_tree("normal,features");
+    assert!(
+        tree.contains("policy feature \"default\""),
+        "no policy features in:\n{tree}"
+    );
+    assert!(
+        !tree.contains("policy feature \"training\""),
+        "flight builds policy with its training passes:\n{tree}"
+    );
 }
 
 #[test]

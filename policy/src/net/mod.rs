@@ -9,6 +9,8 @@
 //! `.bn.{weight,bias,running_mean,running_var}`, `{branch}.fc{j}.{weight,bias}` for branches
 //! `depth`, `lidar`, `state`, then `fusion.fc{j}` and `head`; an MLP has `mlp.fc{j}` and `head`.
 
+// The batched training passes (feature `training`): the vehicle flies `load`'s networks only.
+#[cfg(feature = "training")]
 pub mod batch;
 pub mod init;
 pub mod kernels;
