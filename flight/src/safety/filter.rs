@@ -470,15 +470,51 @@ impl SafetyFilter {
         let speed2 = dot(vel, vel);
         let reach = self.reach_m(speed2.sqrt());
         let pd = self.per_decision(speed2);
-        let clear = pd.clear;
-        // Every binding constraint once; the tightest at the command in each direction.
-        let mut bins = [None::<Halfspace>; BINS];
+        let headroom = headroom_up_m.and_then(|top| self.headroom_constraint(top, centre, vel));
+        let found = self.gather_constraints(map, centre, vel, reach, &pd, headroom);
+        report.constraints = u16::try_from(found.n_cands).unwrap_or(u16::MAX);
+        report.min_free_m = found.min_d2.sqrt() - pd.clear;
+        let (mut v, worst) = self.solve_constraints(v_ned_m_s, found.n_cands);
+        report.infeasible = worst > INFEASIBLE_M_S;
+        if found.overflow {
+            // More candidates than the buffer holds: the unchecked ones too.
+            report.infeasible = self.sweep_every_point(&mut v, map, centre, reach, vel, &pd);
+        }
+        // Within the limits, and what answers the disturbance (an escape may ask for more).
+        let (hmax, vmax) = self.command_limits_m_s();
+        let h = v[0].hypot(v[1]);
+        if h > hmax {
+            v[0] *= hmax / h;
+            v[1] *= hmax / h;
+        }
+        v[2] = v[2].clamp(-vmax, vmax);
+        let dv = [
+            v[0] - v_ned_m_s[0],
+            v[1] - v_ned_m_s[1],
+            v[2] - v_ned_m_s[2],
+        ];
+        report.changed = dot(dv, dv) > 1e-4;
+        self.sent_at = (self.sent_at + 1) % SENT;
+        self.sent[self.sent_at] = (map.now_ns(), v);
+        (v, report)
+    }
+
+    /// Every constraint that binds within the limits into `self.cands` (the headroom's
+    /// last): the map's points within reach, their barriers, then the binding ones.
+    fn gather_constraints(
+        &mut self,
+        map: &LocalMap,
+        centre: [f32; 3],
+        vel: [f32; 3],
+        reach: f32,
+        pd: &PerDecision,
+        headroom: Option<Halfspace>,
+    ) -> Gathered {
         let mut n_cands = 0;
         let mut overflow = false;
-        let headroom = headroom_up_m.and_then(|top| self.headroom_constraint(top, centre, vel));
         // Both buffers leave `self` while `self.barrier` reads it (empty ones in their place:
         // no allocation). Three passes: the points within reach into `buf`, the barrier of
-        // each (no branch: several at once), then the binding ones into `cands` and their bins.
+        // each (no branch: several at once), then the binding ones into `cands`.
         let mut cands = std::mem::take(&mut self.cands);
         let mut buf = std::mem::take(&mut self.points);
         // Only the points that can bind: within the reach at rest, or in the corridor that
@@ -489,7 +525,7 @@ impl SafetyFilter {
             let ahead = Ahead {
                 vel_ned_m_s: vel,
                 reach_m: reach,
-                width_m: clear,
+                width_m: pd.clear,
             };
             map.near_into(
                 centre,
@@ -522,7 +558,7 @@ impl SafetyFilter {
                 &mut binds[..m],
             );
             for j in 0..m {
-                let (h, b) = self.barrier([on[j], oe[j], od[j]], d2[j], vel, &pd);
+                let (h, b) = self.barrier([on[j], oe[j], od[j]], d2[j], vel, pd);
                 nn[j] = h.n[0];
                 ne[j] = h.n[1];
                 nd[j] = h.n[2];
@@ -532,7 +568,7 @@ impl SafetyFilter {
         }
         // The binding ones into the candidates, without a branch per point (each is written,
         // and the count moves on only past one that binds), then the headroom's, for which
-        // a slot is kept (the overflow's check below walks the map's points only).
+        // a slot is kept (the overflow's check walks the map's points only).
         {
             let cap = cands.len().saturating_sub(1);
             let PointBuf { n, s, binds, .. } = &buf;
@@ -557,10 +593,25 @@ impl SafetyFilter {
                 None => overflow = true,
             }
         }
-        report.constraints = u16::try_from(n_cands).unwrap_or(u16::MAX);
+        self.points = buf;
+        self.cands = cands;
+        Gathered {
+            n_cands,
+            overflow,
+            min_d2,
+        }
+    }
+
+    /// The command nearest `v_ned_m_s` meeting the first `n_cands` of `self.cands`: the
+    /// exact optimum over an active set grown from the tightest constraint of each
+    /// direction, then a polish onto whatever it still misses; and by how much the worst
+    /// one is missed, m/s.
+    fn solve_constraints(&self, v_ned_m_s: [f32; 3], n_cands: usize) -> ([f32; 3], f32) {
+        let cands = &self.cands[..n_cands];
         // The tightest at the command in each direction.
+        let mut bins = [None::<Halfspace>; BINS];
         let mut bin_slack = [f32::INFINITY; BINS];
-        for h in &cands[..n_cands] {
+        for h in cands {
             let b = bin_of(h.n);
             let slack = h.slack(v_ned_m_s);
             if slack < bin_slack[b] {
@@ -568,9 +619,6 @@ impl SafetyFilter {
                 bins[b] = Some(*h);
             }
         }
-        self.points = buf;
-        self.cands = cands;
-        report.min_free_m = min_d2.sqrt() - clear;
         let mut set = [Halfspace::default(); MAX_ACTIVE];
         let mut k = gather(&bins, v_ned_m_s, &mut set);
         let mut v = v_ned_m_s;
@@ -587,7 +635,7 @@ impl SafetyFilter {
             }
             // A constraint the solution misses, that its bin's representative did not stand
             // for, joins the set.
-            let worst = self.cands[..n_cands]
+            let worst = cands
                 .iter()
                 .filter(|h| h.slack(v) < -EPS_M_S)
                 .min_by(|a, b| a.slack(v).total_cmp(&b.slack(v)));
@@ -601,50 +649,56 @@ impl SafetyFilter {
         }
         // Whatever is still missed: cyclic projections onto the missed half-spaces, which
         // move the command into (or, boxed in, towards) the safe set.
-        let worst = polish(&mut v, &self.cands[..n_cands]);
-        report.infeasible = worst > INFEASIBLE_M_S;
-        // More candidates than the buffer holds: the unchecked ones too.
-        if overflow {
-            for _ in 0..POLISH_SWEEPS {
-                let mut missed = 0.0f32;
-                for (off, d2) in map.near(centre, reach) {
-                    if let Some(h) = (d2 >= 1e-6)
-                        .then(|| self.constraint(off, d2, vel, &pd))
-                        .flatten()
-                    {
-                        let e = -h.slack(v);
-                        if e > 0.0 {
-                            missed = missed.max(e);
-                            for (x, n) in v.iter_mut().zip(h.n) {
-                                *x -= e * n;
-                            }
+        let worst = polish(&mut v, cands);
+        (v, worst)
+    }
+
+    /// Projects `v` onto every point's constraint straight from the map, for a decision
+    /// with more candidates than the buffer holds; true when one is still missed by more
+    /// than [`INFEASIBLE_M_S`].
+    fn sweep_every_point(
+        &self,
+        v: &mut [f32; 3],
+        map: &LocalMap,
+        centre: [f32; 3],
+        reach: f32,
+        vel: [f32; 3],
+        pd: &PerDecision,
+    ) -> bool {
+        let mut infeasible = false;
+        for _ in 0..POLISH_SWEEPS {
+            let mut missed = 0.0f32;
+            for (off, d2) in map.near(centre, reach) {
+                if let Some(h) = (d2 >= 1e-6)
+                    .then(|| self.constraint(off, d2, vel, pd))
+                    .flatten()
+                {
+                    let e = -h.slack(*v);
+                    if e > 0.0 {
+                        missed = missed.max(e);
+                        for (x, n) in v.iter_mut().zip(h.n) {
+                            *x -= e * n;
                         }
                     }
                 }
-                report.infeasible = missed > INFEASIBLE_M_S;
-                if missed <= EPS_M_S {
-                    break;
-                }
+            }
+            infeasible = missed > INFEASIBLE_M_S;
+            if missed <= EPS_M_S {
+                break;
             }
         }
-        // Within the limits, and what answers the disturbance (an escape may ask for more).
-        let (hmax, vmax) = self.command_limits_m_s();
-        let h = v[0].hypot(v[1]);
-        if h > hmax {
-            v[0] *= hmax / h;
-            v[1] *= hmax / h;
-        }
-        v[2] = v[2].clamp(-vmax, vmax);
-        let dv = [
-            v[0] - v_ned_m_s[0],
-            v[1] - v_ned_m_s[1],
-            v[2] - v_ned_m_s[2],
-        ];
-        report.changed = dot(dv, dv) > 1e-4;
-        self.sent_at = (self.sent_at + 1) % SENT;
-        self.sent[self.sent_at] = (map.now_ns(), v);
-        (v, report)
+        infeasible
     }
+}
+
+/// What [`SafetyFilter::gather_constraints`] found.
+struct Gathered {
+    /// Constraints in `cands`.
+    n_cands: usize,
+    /// More bound than `cands` holds.
+    overflow: bool,
+    /// The nearest point's distance squared (from the sphere's centre), m^2.
+    min_d2: f32,
 }
 
 /// Sweeps of the polish.
