@@ -137,6 +137,23 @@ pub struct Subscribers {
 }
 
 impl Subscribers {
+    /// `stats` with what each stream received and rejected, in [`LoopStats`]' order.
+    fn stats_into(&self, mut stats: LoopStats) -> LoopStats {
+        let all = [
+            self.imu.stats(),
+            self.scan.stats(),
+            self.fwd.stats(),
+            self.down.stats(),
+            self.pose.stats(),
+            self.up.stats(),
+        ];
+        for (i, s) in all.iter().enumerate() {
+            stats.rejected[i] = s.rejected;
+            stats.received[i] = s.received;
+        }
+        stats
+    }
+
     /// Opens the six streams of vehicle `node` (the upward ranger's may have no publisher),
     /// the IMU's wake-up event, and the status publisher.
     ///
@@ -360,7 +377,11 @@ impl ControlLoop {
         let mut last_decision_ns = monotonic_now_ns();
         let mut tick_n = 0u64;
         let all_inputs = self.config.log_inputs == LogInputs::All;
-        let (mut fwd_logged_ns, mut down_logged_ns) = (0u64, 0u64);
+        let mut inputs = InputLog {
+            all: all_inputs,
+            fwd_logged_ns: 0,
+            down_logged_ns: 0,
+        };
         let mut waiter = Waiter {
             polling: false,
             timed_out: false,
@@ -404,11 +425,13 @@ impl ControlLoop {
             last_decision_ns = now;
             tick_n += 1;
             self.decisions.store(tick_n, Ordering::Relaxed);
-            let pose = subs.pose.receive();
-            let scan = subs.scan.receive();
-            let fwd = subs.fwd.receive();
-            let down = subs.down.receive();
-            let up = subs.up.receive();
+            let taken = Taken {
+                pose: subs.pose.receive(),
+                scan: subs.scan.receive(),
+                fwd: subs.fwd.receive(),
+                down: subs.down.receive(),
+                up: subs.up.receive(),
+            };
             let tick = Tick {
                 n: tick_n,
                 now_ns: now,
@@ -421,11 +444,11 @@ impl ControlLoop {
                 },
             };
             let arrived = Arrived {
-                pose: pose.as_ref(),
-                scan: scan.as_ref(),
-                fwd: fwd.as_ref(),
-                down: down.as_ref(),
-                up: up.as_ref(),
+                pose: taken.pose.as_ref(),
+                scan: taken.scan.as_ref(),
+                fwd: taken.fwd.as_ref(),
+                down: taken.down.as_ref(),
+                up: taken.up.as_ref(),
             };
             decider.decide(&tick, arrived, &mut out);
             if let (Ok(p), true) = (&mut subs.status, tick_n.is_multiple_of(STATUS_EVERY)) {
@@ -433,38 +456,7 @@ impl ControlLoop {
                 // send is the watcher's loss only.
                 let _ = p.publish(&decider.status(now, tick.phase, out.last_setpoint_m_s));
             }
-            // Logged after the setpoint is out: `flight replay` orders by arrival time, not by
-            // the order records reach the file.
-            if let Some(p) = pose {
-                self.log.log(LogRecord::Pose(now, p));
-            }
-            if let Some(s) = scan {
-                self.log.log_sample(SampleRecord::Scan(now, s));
-            }
-            // Depth images are the bulk of the log: "display" keeps 10 Hz of the 30 Hz streams.
-            if let Some(d) = fwd {
-                if all_inputs || now.saturating_sub(fwd_logged_ns) >= DEPTH_DISPLAY_PERIOD_NS {
-                    fwd_logged_ns = now;
-                    self.log.log_sample(SampleRecord::DepthForward(now, d));
-                }
-            }
-            if let Some(d) = down {
-                if all_inputs || now.saturating_sub(down_logged_ns) >= DEPTH_DISPLAY_PERIOD_NS {
-                    down_logged_ns = now;
-                    self.log.log_sample(SampleRecord::DepthDown(now, d));
-                }
-            }
-            // 8 x 8 zones at 15 Hz: every one.
-            if let Some(d) = up {
-                self.log.log_sample(SampleRecord::DepthUp(now, d));
-            }
-            self.log.log(LogRecord::Tick {
-                n: tick.n,
-                t_ns: now,
-                phase: tick.phase,
-                imu: imu.is_some(),
-                connected: tick.connected,
-            });
+            inputs.log(&self.log, &tick, taken);
             // Sleep through the samples before the next decision's (they queue; a driver
             // that does not signal is polled as before).
             if imu.is_some() && !waiter.polling {
@@ -477,20 +469,69 @@ impl ControlLoop {
                 }
             }
         }
-        let mut stats = decider.stats;
-        let all = [
-            subs.imu.stats(),
-            subs.scan.stats(),
-            subs.fwd.stats(),
-            subs.down.stats(),
-            subs.pose.stats(),
-            subs.up.stats(),
-        ];
-        for (i, s) in all.iter().enumerate() {
-            stats.rejected[i] = s.rejected;
-            stats.received[i] = s.received;
+        subs.stats_into(decider.stats)
+    }
+}
+
+/// The samples a decision took besides its IMU sample.
+struct Taken {
+    pose: Option<SlamPose>,
+    scan: Option<LidarScan>,
+    fwd: Option<DepthImage>,
+    down: Option<DepthImage>,
+    up: Option<DepthImage>,
+}
+
+/// What a decision took, logged after its setpoint is out: `flight replay` orders by arrival
+/// time, not by the order records reach the file.
+struct InputLog {
+    /// Every depth image (`log.inputs = "all"`), or 10 Hz of each 30 Hz stream.
+    all: bool,
+    fwd_logged_ns: u64,
+    down_logged_ns: u64,
+}
+
+impl InputLog {
+    /// Logs the decision's samples and its tick.
+    fn log(&mut self, log: &FlightLog, tick: &Tick, taken: Taken) {
+        let now = tick.now_ns;
+        let Taken {
+            pose,
+            scan,
+            fwd,
+            down,
+            up,
+        } = taken;
+        if let Some(p) = pose {
+            log.log(LogRecord::Pose(now, p));
         }
-        stats
+        if let Some(s) = scan {
+            log.log_sample(SampleRecord::Scan(now, s));
+        }
+        // Depth images are the bulk of the log: "display" keeps 10 Hz of the 30 Hz streams.
+        if let Some(d) = fwd {
+            if self.all || now.saturating_sub(self.fwd_logged_ns) >= DEPTH_DISPLAY_PERIOD_NS {
+                self.fwd_logged_ns = now;
+                log.log_sample(SampleRecord::DepthForward(now, d));
+            }
+        }
+        if let Some(d) = down {
+            if self.all || now.saturating_sub(self.down_logged_ns) >= DEPTH_DISPLAY_PERIOD_NS {
+                self.down_logged_ns = now;
+                log.log_sample(SampleRecord::DepthDown(now, d));
+            }
+        }
+        // 8 x 8 zones at 15 Hz: every one.
+        if let Some(d) = up {
+            log.log_sample(SampleRecord::DepthUp(now, d));
+        }
+        log.log(LogRecord::Tick {
+            n: tick.n,
+            t_ns: now,
+            phase: tick.phase,
+            imu: tick.imu.is_some(),
+            connected: tick.connected,
+        });
     }
 }
 
