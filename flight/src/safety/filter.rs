@@ -174,6 +174,9 @@ struct PerDecision {
     /// The largest horizontal command squared, (m/s)^2, and the largest vertical, m/s.
     h_max2: f32,
     v_max: f32,
+    /// The reaction time the bound of a point outside the margin counts, seconds: the
+    /// filter's, or half of it when boxed in ([`SafetyFilter::filter`]).
+    outside_reaction_s: f32,
 }
 
 /// One half-space of the velocity command: `n . v <= s`.
@@ -328,8 +331,14 @@ impl SafetyFilter {
     /// The greatest closing speed (m/s) towards a point at free distance `free_m` (sphere
     /// to point, less the margin) when the vehicle's momentum closes on it at `closing_m_s`.
     pub fn closing_bound_m_s(&self, free_m: f32, closing_m_s: f32) -> f32 {
+        self.closing_bound_within(self.config.reaction_s, free_m, closing_m_s)
+    }
+
+    /// [`Self::closing_bound_m_s`] with a reaction time of `reaction_s`.
+    #[inline(always)]
+    fn closing_bound_within(&self, reaction_s: f32, free_m: f32, closing_m_s: f32) -> f32 {
         let c = &self.config;
-        let t = c.reaction_s.max(0.0);
+        let t = reaction_s.max(0.0);
         let free = free_m - closing_m_s.max(0.0) * t;
         // Both sides computed and one picked (no branch: the pass over the points runs
         // several at once). 2 / a is held: a division per point was a fifth of the bound.
@@ -392,7 +401,13 @@ impl SafetyFilter {
         // distance by what it carries the vehicle in a reaction time, and the command leaves
         // room for it.
         let push = self.push_towards(n);
-        let s = self.closing_bound_m_s(dist - k.clear, momentum) - push;
+        let free = dist - k.clear;
+        let t = if free >= 0.0 {
+            k.outside_reaction_s
+        } else {
+            self.config.reaction_s
+        };
+        let s = self.closing_bound_within(t, free, momentum) - push;
         // It binds where s < |n_h| h_max + |n_z| v_max (squared where both sides are
         // positive: no third root).
         let rest = s - n[2].abs() * k.v_max;
@@ -414,6 +429,7 @@ impl SafetyFilter {
             still2: still * still,
             h_max2: h_max * h_max,
             v_max,
+            outside_reaction_s: c.reaction_s,
         }
     }
 
@@ -474,7 +490,31 @@ impl SafetyFilter {
         let found = self.gather_constraints(map, centre, vel, reach, &pd, headroom);
         report.constraints = u16::try_from(found.n_cands).unwrap_or(u16::MAX);
         report.min_free_m = found.min_d2.sqrt() - pd.clear;
-        let (mut v, worst) = self.solve_constraints(v_ned_m_s, found.n_cands);
+        let (mut v, mut worst) = self.solve_constraints(v_ned_m_s, found.n_cands);
+        if worst > INFEASIBLE_M_S && !found.overflow {
+            // Boxed in: no command both leaves the margin it is in and stops in time for
+            // everything else. The points outside the margin then bound the closing speed
+            // by what stops within their free distance after half the reaction time, and
+            // the escape can be met. Treating every bound alike, the projections settled on
+            // a compromise: in a 1.24 m gap between a pillar and a wall, pushed at the wall
+            // at 0.2 m/s, the vehicle escaped the wall at 0.28 m/s of the 0.56 it needed (a
+            // 1 s reaction towards the pillar 0.3 m off allowed 0.27 m/s) and met the wall
+            // (`trained_wall_by_a_pillar_1_915`). With no reaction time at all, four
+            // regression maps collided instead: the vehicle escaped into what it had
+            // relaxed (docs/safety.md).
+            let boxed = PerDecision {
+                outside_reaction_s: 0.5 * self.config.reaction_s,
+                ..pd
+            };
+            let again = self.gather_constraints(map, centre, vel, reach, &boxed, headroom);
+            if !again.overflow {
+                let (v2, worst2) = self.solve_constraints(v_ned_m_s, again.n_cands);
+                if worst2 < worst {
+                    (v, worst) = (v2, worst2);
+                    report.constraints = u16::try_from(again.n_cands).unwrap_or(u16::MAX);
+                }
+            }
+        }
         report.infeasible = worst > INFEASIBLE_M_S;
         if found.overflow {
             // More candidates than the buffer holds: the unchecked ones too.
@@ -649,7 +689,13 @@ impl SafetyFilter {
         }
         // Whatever is still missed: cyclic projections onto the missed half-spaces, which
         // move the command into (or, boxed in, towards) the safe set.
-        let worst = polish(&mut v, cands);
+        let mut worst = polish(&mut v, cands);
+        if worst > EPS_M_S {
+            // The polish's figure is each miss as its turn came, and a later projection can
+            // undo an earlier one: what the command misses is measured at the end (a wall's
+            // escape missed by 0.04 m/s read as 0.017).
+            worst = cands.iter().map(|h| -h.slack(v)).fold(0.0, f32::max);
+        }
         (v, worst)
     }
 
@@ -998,6 +1044,29 @@ mod tests {
         let high = at([0.0, 0.0, -1.9]);
         let (out, r) = f.filter([1.0, 0.0, 0.0], &high, &m, None);
         assert!(!r.changed, "{out:?}");
+    }
+
+    #[test]
+    fn boxed_in_between_a_wall_it_is_inside_the_margin_of_and_a_pillar_it_escapes_the_wall() {
+        let mut f = SafetyFilter::new(config());
+        // A wall 0.4 m east of the sphere's centre (0.1 m into the 0.1 m margin: sphere
+        // touching) and a pillar's face 0.55 m west (free 0.05 m).
+        let c = -1.3;
+        let mut pts = plane(1, 0.4, (-1.0, 1.0), (c - 0.5, c + 0.5));
+        pts.extend(plane(1, -0.55, (-0.2, 0.2), (c - 0.5, c + 0.5)));
+        let m = map_of(&pts);
+        let st = at([0.0, 0.0, -0.9]);
+        let (out, r) = f.filter([0.0, 0.0, 0.0], &st, &m, None);
+        // The wall's escape asks for 1/s x 0.1 m = 0.1 m/s west; a 0.8 s reaction towards
+        // the pillar allows 2 (sqrt(0.64 + 0.05) - 0.8) = 0.061 m/s, half of it (0.4 s)
+        // 2 (sqrt(0.16 + 0.05) - 0.4) = 0.117 m/s: the escape is met, and within that.
+        assert!(out[1] <= -0.1 + 2e-3, "{out:?}");
+        assert!(out[1] > -0.118, "{out:?}");
+        assert!(!r.infeasible, "{r:?}");
+        // Not boxed in (the wall alone): the same escape.
+        let m = map_of(&plane(1, 0.4, (-1.0, 1.0), (c - 0.5, c + 0.5)));
+        let (out, _) = f.filter([0.0, 0.0, 0.0], &st, &m, None);
+        assert!(out[1] <= -0.1 + 2e-3, "{out:?}");
     }
 
     #[test]
