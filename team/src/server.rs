@@ -550,8 +550,13 @@ pub async fn serve(
             _ = tick.tick() => session.on_tick(Instant::now(), &mut out, &mut events),
         }
         for o in out.drain(..) {
+            // A relayed position goes out under its vehicle's id or not at all: under the
+            // server's id it would read as the server's own position.
             let e = match o.relayed_from {
-                Some(sys) => relay.get_mut(&sys).unwrap_or(&mut enc),
+                Some(sys) => match relay.get_mut(&sys) {
+                    Some(e) => e,
+                    None => continue,
+                },
                 None => &mut enc,
             };
             bytes.clear();
