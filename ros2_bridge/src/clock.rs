@@ -87,21 +87,27 @@ impl ClockMap {
     }
 }
 
-/// One stream's last stamp: a stamp before it is refused.
+/// One stream's last published stamp: a stamp before it is refused.
 #[derive(Debug, Clone, Copy, Default)]
 pub struct Order(Option<u64>);
 
 impl Order {
-    /// Checks that `stamp_ns` does not run backwards, and keeps it.
+    /// Checks that `stamp_ns` does not run backwards. Keeps nothing: only a sample that is
+    /// published moves the order on ([`Order::keep`]), so a refused message with a later stamp
+    /// (a bad one among good ones) does not make the good ones behind it refused too.
     ///
     /// # Errors
     /// [`StampError::Backwards`].
-    pub fn check(&mut self, stamp_ns: u64) -> Result<(), StampError> {
+    pub fn check(&self, stamp_ns: u64) -> Result<(), StampError> {
         if self.0.is_some_and(|last| stamp_ns < last) {
             return Err(StampError::Backwards);
         }
-        self.0 = Some(stamp_ns);
         Ok(())
+    }
+
+    /// Keeps `stamp_ns`, a published sample's stamp, as the one later stamps may not precede.
+    pub fn keep(&mut self, stamp_ns: u64) {
+        self.0 = Some(self.0.map_or(stamp_ns, |last| last.max(stamp_ns)));
     }
 }
 
@@ -181,7 +187,11 @@ mod tests {
             .is_err());
         let mut o = Order::default();
         assert!(o.check(10).is_ok());
+        o.keep(10);
         assert!(o.check(10).is_ok(), "the same stamp twice is not backwards");
         assert_eq!(o.check(9), Err(StampError::Backwards));
+        // A later stamp only checked (its message refused for its content) keeps nothing.
+        assert!(o.check(20).is_ok());
+        assert!(o.check(15).is_ok());
     }
 }

@@ -180,7 +180,7 @@ impl Inputs {
         let s = stamp_of(&mut self.clock, order, &m.header, at)
             .map_err(Refusal::from)
             .and_then(|t| convert::imu(m, mount, t));
-        publish(c, at, s, out);
+        publish(c, at, s, out, order);
     }
 
     /// A scan.
@@ -199,7 +199,7 @@ impl Inputs {
                 c.special_ranges[2] += u64::from(notes.erroneous);
                 s
             });
-        publish(c, at, s, out);
+        publish(c, at, s, out, order);
     }
 
     /// A camera info of camera `cam` ([`FORWARD`] or [`DOWN`]): kept for its images.
@@ -217,10 +217,10 @@ impl Inputs {
         let name = CAMERA_NAMES[cam.min(1)];
         let c = self.counts.streams.entry(name).or_default();
         c.received += 1;
-        let d = stamp_of(&mut self.clock, &mut cam_out.order, &m.header, at)
+        let d = stamp_of(&mut self.clock, &cam_out.order, &m.header, at)
             .map_err(Refusal::from)
             .and_then(|t| convert::depth(m, cam_out.last_info.as_ref(), t, name));
-        publish(c, at, d, &mut cam_out.out);
+        publish(c, at, d, &mut cam_out.out, &mut cam_out.order);
     }
 
     /// A SLAM pose with its position variance (the largest of x, y, z; None: none given).
@@ -242,7 +242,7 @@ impl Inputs {
                 };
                 convert::pose(p, map, q, t)
             });
-        publish(c, at, s, out);
+        publish(c, at, s, out, order);
     }
 
     /// The counts, with the clock's offset.
@@ -261,10 +261,11 @@ pub fn position_variance(cov: &msg::Fixed<36>) -> f64 {
     c[0].max(c[7]).max(c[14])
 }
 
-/// The message's stamp on our clock, in order for its stream.
+/// The message's stamp on our clock, checked to be in order for its stream (kept as its
+/// order only once the sample is published: [`publish`]).
 fn stamp_of(
     clock: &mut ClockMap,
-    order: &mut Order,
+    order: &Order,
     h: &msg::Header,
     arrival_ns: u64,
 ) -> Result<u64, StampError> {
@@ -278,12 +279,15 @@ fn publish<T: SensorPayload>(
     arrival_ns: u64,
     sample: Result<T, Refusal>,
     out: &mut SensorPublisher<T>,
+    order: &mut Order,
 ) {
     match sample {
         Ok(s) => match out.publish(&s) {
             Ok(()) => {
+                let stamp_ns = perception::stream::Stamped::header(&s).stamp_ns;
+                order.keep(stamp_ns);
                 c.published += 1;
-                c.timed(arrival_ns, perception::stream::Stamped::header(&s).stamp_ns);
+                c.timed(arrival_ns, stamp_ns);
             }
             Err(e) => c.refuse(format!("publish: {e}")),
         },
@@ -298,5 +302,57 @@ fn reason(r: &Refusal) -> String {
         Refusal::Size(_) => "image size disagrees".into(),
         Refusal::TooLarge(_) => "image far too large".into(),
         _ => r.to_string(),
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn scan_at(stamp_s: f64, beams: usize) -> msg::LaserScan {
+        let inc = std::f32::consts::TAU / 360.0;
+        msg::LaserScan {
+            header: msg::Header {
+                stamp: msg::Time {
+                    sec: stamp_s as i32,
+                    nanosec: ((stamp_s.fract()) * 1e9) as u32,
+                },
+                ..msg::Header::default()
+            },
+            angle_min: -std::f32::consts::PI,
+            angle_max: std::f32::consts::PI - inc,
+            angle_increment: inc,
+            range_min: 0.15,
+            range_max: 12.0,
+            ranges: vec![5.0; beams],
+            ..msg::LaserScan::default()
+        }
+    }
+
+    /// A bad message stamped after good ones still on their way (a driver's bad frame, sent
+    /// while the relay is behind) costs itself only: the good ones behind it are published.
+    #[test]
+    fn a_refused_message_does_not_move_its_streams_order_on() {
+        let config =
+            Config::from_toml("domain_id = 0\nsystem_id = 233\n[scan]\ntopic = \"/scan\"\n")
+                .expect("config");
+        let mut inputs = Inputs::open(&config).expect("iceoryx2");
+        let now = monotonic_now_ns();
+        let ros0 = 1_000.0;
+        inputs.scan(&scan_at(ros0, 360), now);
+        inputs.scan(&scan_at(ros0 + 0.030, 0), now + 31_000_000);
+        inputs.scan(&scan_at(ros0 + 0.020, 360), now + 32_000_000);
+        inputs.scan(&scan_at(ros0 + 0.010, 360), now + 33_000_000);
+        let counts = inputs.finish();
+        let c = &counts.streams["scan"];
+        assert_eq!(c.received, 4);
+        assert_eq!(c.published, 2, "{:?}", c.refused);
+        assert_eq!(c.refused.get("scan: no beams"), Some(&1), "{:?}", c.refused);
+        assert_eq!(
+            c.refused.get("stamp: stamp runs backwards"),
+            Some(&1),
+            "{:?}",
+            c.refused
+        );
     }
 }
