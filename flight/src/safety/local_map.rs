@@ -648,7 +648,11 @@ impl LocalMap {
     /// dropped point, a far one or an unconfirmed one within `OVERWRITE_TRIES` goes instead
     /// (in that order), and the hand's point moves into its slot, so the hand moves one slot
     /// per insert. Protecting every near point for 2048 slots instead kept a team-mate's
-    /// points long after it had flown on, and team flights got worse (docs/safety.md).
+    /// points long after it had flown on, and team flights got worse (docs/safety.md). With
+    /// none of those in reach, the farthest near point not seen lately goes, not the hand's:
+    /// after 70 s in front of a beam the hand had come round to the beam's near edge, out of
+    /// every sensor's view by then, and the vehicle backed into it
+    /// (`open/apf_beam_across_a_corridor_2_181`).
     fn victim(&mut self) -> usize {
         let fresh_ms = self.freshness().oldest_ms;
         let fresh = |m: &Self, j: usize| m.hits[j] != 0 && m.seen_ms[j] >= fresh_ms;
@@ -660,18 +664,26 @@ impl LocalMap {
         }
         let keep2 = self.config.keep_m * self.config.keep_m;
         let (mut best, mut rank) = (self.head, 0u8);
+        let (mut far_j, mut far_d2) = (self.head, -1.0f32);
         for k in 0..OVERWRITE_TRIES {
             let j = (self.head + k) % CAPACITY;
             let r = if self.hits[j] == 0 {
                 3
             } else if fresh(self, j) {
                 0
-            } else if self.mover[j] != 0 || self.offset(j, self.at_ned_m).1 > keep2 {
-                2
-            } else if self.hits[j] < self.config.min_hits {
-                1
             } else {
-                0
+                let d2 = self.offset(j, self.at_ned_m).1;
+                if self.mover[j] != 0 || d2 > keep2 {
+                    2
+                } else if self.hits[j] < self.config.min_hits {
+                    1
+                } else {
+                    // A near, confirmed point not seen lately: the farthest goes first.
+                    if d2 > far_d2 {
+                        (far_j, far_d2) = (j, d2);
+                    }
+                    0
+                }
             };
             if r > rank {
                 (best, rank) = (j, r);
@@ -679,6 +691,9 @@ impl LocalMap {
                     break;
                 }
             }
+        }
+        if rank == 0 && far_d2 >= 0.0 {
+            best = far_j;
         }
         if best != self.head {
             // The hand's point moves into the slot freed, so the ring stays in order.
@@ -1386,6 +1401,46 @@ mod tests {
         );
         let highest = m.points().map(|p| p.pos_ned_m[2]).fold(f32::MAX, f32::min);
         assert!((highest - (-1.0 - 0.35 - 1.0)).abs() < 1e-4, "{highest}");
+    }
+
+    #[test]
+    fn a_full_ring_overwrites_its_farthest_old_points_before_a_near_one() {
+        // The falsifier's `apf_beam_across_a_corridor_2_181`: a beam's near edge, seen once
+        // and then out of every sensor's view, overwritten as the ring's oldest point while
+        // the vehicle hovered in front of it, and backed into.
+        let mut m = LocalMap::new(MapConfig::default());
+        m.age_to(1_000_000, [0.0; 3]);
+        let edge = [0.5, 0.0, -0.2];
+        m.insert_confirmed(edge, 1_000_000);
+        let v = m.config().voxel_m;
+        let mut n = 0u64;
+        'fill: for a in -19i32..=19 {
+            for b in -19i32..=19 {
+                for c in -19i32..=19 {
+                    let p = [a as f32 * v, b as f32 * v, c as f32 * v];
+                    let r2 = dist2(p, [0.0; 3]);
+                    // Walls and floor farther off than the edge, all within `keep_m`.
+                    if !(1.2 * 1.2..2.9 * 2.9).contains(&r2) {
+                        continue;
+                    }
+                    n += 1;
+                    let t_ns = 1_000_000 + n * 10_000_000;
+                    m.age_to(t_ns, [0.0; 3]);
+                    m.insert(p, t_ns);
+                    m.insert(p, t_ns);
+                    if n as usize >= 2 * CAPACITY {
+                        break 'fill;
+                    }
+                }
+            }
+        }
+        assert!(n as usize >= 2 * CAPACITY, "only {n} voxels");
+        assert_eq!(m.len(), CAPACITY, "the ring is full");
+        assert_eq!(
+            m.near(edge, 0.05).count(),
+            1,
+            "the near edge was overwritten"
+        );
     }
 
     #[test]
