@@ -6,7 +6,7 @@
 //! ([`FlightLog::serve_live`]): one context, two sinks.
 //!
 //! The control loop hands records to a logger thread through a bounded channel (no allocation,
-//! no I/O, no lock in the loop); the thread encodes them and the SDK writes zstd chunks.
+//! no I/O, no lock in the loop); the thread encodes them and the SDK writes lz4 chunks.
 //! Chunks are closed at least every second, so a killed process leaves a file readable up to
 //! its last finished chunk.
 //!
@@ -820,13 +820,12 @@ impl FlightLog {
             source,
         })?;
         let options = foxglove::McapWriteOptions::new()
-            .compression(Some(foxglove::McapCompression::Zstd))
-            // In the logger thread: zstd's worker threads (one per CPU by default) only add
-            // wake-ups and memory for 1 MiB chunks.
-            .compression_threads(0)
-            // zstd's fastest level: still lossless, and the compression was half the logger's
-            // CPU at the default level 3 (perf, docs/benchmarks.md); the files grow a little.
-            .compression_level(1)
+            // lz4, not zstd: still lossless, cheaper for the logger (compression was half its
+            // CPU with zstd, by perf; docs/benchmarks.md), and the vehicle's build loses zstd's
+            // C library (38 s of compiler time on a cold build). The files grow.
+            // lz4 compresses in the logger thread itself (zstd needed `compression_threads(0)`
+            // to keep it from starting a worker per CPU).
+            .compression(Some(foxglove::McapCompression::Lz4))
             .chunk_size(Some(1024 * 1024))
             .profile("");
         // Its own context: tests fly several vehicles in one process, each with its log.
