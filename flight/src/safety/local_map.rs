@@ -67,6 +67,9 @@ const MOVER_HEIGHT_M: f32 = world::TEAM_MATE_HEIGHT_M as f32;
 const MOVER_SLACK_M: f32 = 0.25;
 /// Near, unseen points the hand passes over before it overwrites the first of them anyway.
 const OVERWRITE_TRIES: usize = 32;
+/// Slots the scout looks at for one insert, at most, when the hand's window holds nothing to
+/// give away (a bound on an insert's cost; [`LocalMap::victim`]).
+const SCOUT_TRIES: usize = 256;
 /// Points seen within the hold time that the hand passes over for one insert, at most: a
 /// bound on an insert's cost (a ring mostly seen within the hold time would otherwise cost
 /// thousands of slots per insert, hundreds of inserts per image).
@@ -153,6 +156,8 @@ pub struct LocalMap {
     /// Ring slot + 1 per voxel-table slot; 0 is empty.
     table: Box<[u32]>,
     head: usize,
+    /// Where the search for a point to give away, beyond the hand's window, goes on from.
+    scout: usize,
     len: usize,
     /// Newest sample stamp taken in: the map's clock, ns.
     now_ns: u64,
@@ -218,6 +223,7 @@ impl LocalMap {
             key: vec![0; CAPACITY].into_boxed_slice(),
             table: vec![0; TABLE].into_boxed_slice(),
             head: 0,
+            scout: 0,
             len: 0,
             now_ns: 0,
             epoch_ns: 0,
@@ -243,6 +249,7 @@ impl LocalMap {
         self.table.fill(0);
         self.hits.fill(0);
         self.head = 0;
+        self.scout = 0;
         self.len = 0;
         self.last_scan_ns = 0;
         self.last_fwd_ns = 0;
@@ -648,46 +655,44 @@ impl LocalMap {
     /// dropped point, a far one or an unconfirmed one within `OVERWRITE_TRIES` goes instead
     /// (in that order), and the hand's point moves into its slot, so the hand moves one slot
     /// per insert. Protecting every near point for 2048 slots instead kept a team-mate's
-    /// points long after it had flown on, and team flights got worse (docs/safety.md). With
-    /// none of those in reach, the farthest near point not seen lately goes, not the hand's:
-    /// after 70 s in front of a beam the hand had come round to the beam's near edge, out of
-    /// every sensor's view by then, and the vehicle backed into it
-    /// (`open/apf_beam_across_a_corridor_2_181`).
+    /// points long after it had flown on, and team flights got worse (docs/safety.md).
+    ///
+    /// With none of those in the window, the scout looks on around the ring (from where it
+    /// stopped, `SCOUT_TRIES` slots at most) for one: points go into the ring an image at a
+    /// time, so a window at the hand may hold one object's points only, while most of the
+    /// ring is far or unconfirmed. After 70 s in front of a beam the window held the beam's
+    /// near edge alone, which went, and the vehicle backed into it
+    /// (`found_with_filter/apf_beam_across_a_corridor_2_181`). Only with none there either does
+    /// a near point go: the farthest in the window.
     fn victim(&mut self) -> usize {
         let fresh_ms = self.freshness().oldest_ms;
-        let fresh = |m: &Self, j: usize| m.hits[j] != 0 && m.seen_ms[j] >= fresh_ms;
         for _ in 0..HAND_TRIES {
-            if !fresh(self, self.head) {
+            if !self.is_fresh(self.head, fresh_ms) {
                 break;
             }
             self.head = (self.head + 1) % CAPACITY;
         }
-        let keep2 = self.config.keep_m * self.config.keep_m;
         let (mut best, mut rank) = (self.head, 0u8);
         let (mut far_j, mut far_d2) = (self.head, -1.0f32);
         for k in 0..OVERWRITE_TRIES {
             let j = (self.head + k) % CAPACITY;
-            let r = if self.hits[j] == 0 {
-                3
-            } else if fresh(self, j) {
-                0
-            } else {
-                let d2 = self.offset(j, self.at_ned_m).1;
-                if self.mover[j] != 0 || d2 > keep2 {
-                    2
-                } else if self.hits[j] < self.config.min_hits {
-                    1
-                } else {
-                    // A near, confirmed point not seen lately: the farthest goes first.
-                    if d2 > far_d2 {
-                        (far_j, far_d2) = (j, d2);
-                    }
-                    0
-                }
-            };
+            let (r, d2) = self.give_away_rank(j, fresh_ms);
+            if r == 0 && d2 > far_d2 {
+                (far_j, far_d2) = (j, d2);
+            }
             if r > rank {
                 (best, rank) = (j, r);
                 if r == 3 {
+                    break;
+                }
+            }
+        }
+        if rank == 0 {
+            for _ in 0..SCOUT_TRIES {
+                let j = self.scout;
+                self.scout = (self.scout + 1) % CAPACITY;
+                if j != self.head && self.give_away_rank(j, fresh_ms).0 > 0 {
+                    (best, rank) = (j, 1);
                     break;
                 }
             }
@@ -700,6 +705,32 @@ impl LocalMap {
             self.move_slot(self.head, best);
         }
         self.head
+    }
+
+    /// Whether slot `j` holds a point seen since `fresh_ms`.
+    fn is_fresh(&self, j: usize, fresh_ms: u32) -> bool {
+        self.hits[j] != 0 && self.seen_ms[j] >= fresh_ms
+    }
+
+    /// How readily a full ring gives slot `j` away: 3 dropped, 2 a team-mate's or farther
+    /// than `keep_m`, 1 unconfirmed, 0 a near, confirmed point or one seen since `fresh_ms`
+    /// (with its distance squared from the vehicle, or -1 when seen since).
+    fn give_away_rank(&self, j: usize, fresh_ms: u32) -> (u8, f32) {
+        if self.hits[j] == 0 {
+            return (3, 0.0);
+        }
+        if self.is_fresh(j, fresh_ms) {
+            return (0, -1.0);
+        }
+        let d2 = self.offset(j, self.at_ned_m).1;
+        let keep2 = self.config.keep_m * self.config.keep_m;
+        if self.mover[j] != 0 || d2 > keep2 {
+            (2, d2)
+        } else if self.hits[j] < self.config.min_hits {
+            (1, d2)
+        } else {
+            (0, d2)
+        }
     }
 
     /// Moves the point in slot `from` into slot `to` (whose point is dropped), table included.
@@ -1401,6 +1432,66 @@ mod tests {
         );
         let highest = m.points().map(|p| p.pos_ned_m[2]).fold(f32::MAX, f32::min);
         assert!((highest - (-1.0 - 0.35 - 1.0)).abs() < 1e-4, "{highest}");
+    }
+
+    #[test]
+    fn a_full_ring_gives_away_far_points_anywhere_before_an_objects_taken_in_together() {
+        // The beam of `apf_beam_across_a_corridor_2_181`: its points went into the ring
+        // together, so the window at the hand held nothing else when the ring was full, while
+        // most of the ring held far points not seen lately.
+        let mut m = LocalMap::new(MapConfig::default());
+        let v = m.config().voxel_m;
+        let mut t_ns = 1_000_000u64;
+        m.age_to(t_ns, [0.0; 3]);
+        // More points than the hand's window, all within `keep_m`.
+        let beam: Vec<[f32; 3]> = (0..60)
+            .map(|k| {
+                [
+                    0.6,
+                    ((k % 20) as f32 - 10.0) * v,
+                    -0.3 - (k / 20) as f32 * v,
+                ]
+            })
+            .collect();
+        // What the map took in (a voxel may merge two of them).
+        for &p in &beam {
+            m.insert_confirmed(p, t_ns);
+        }
+        let taken: Vec<[f32; 3]> = beam
+            .iter()
+            .copied()
+            .filter(|&p| m.near(p, 0.01).count() == 1)
+            .collect();
+        assert!(
+            taken.len() > OVERWRITE_TRIES + 20,
+            "{} taken in",
+            taken.len()
+        );
+        // Far walls (5 m off and more, beyond `keep_m`), a new voxel each millisecond: they fill
+        // the ring, then each needs a slot of a full ring.
+        let mut wall = (0..).map(|k: i32| {
+            let e = ((k % 100) - 50) as f32 * v;
+            let d = ((k / 100 % 100) - 50) as f32 * v;
+            [5.0 + (k / 10_000) as f32 * v, e, d]
+        });
+        let mut step = |m: &mut LocalMap| {
+            t_ns += 1_000_000;
+            m.age_to(t_ns, [0.0; 3]);
+            let p = wall.next().unwrap_or([0.0; 3]);
+            m.insert_confirmed(p, t_ns);
+        };
+        while m.len() < CAPACITY {
+            step(&mut m);
+        }
+        for _ in 0..2 * CAPACITY {
+            step(&mut m);
+        }
+        assert_eq!(m.len(), CAPACITY, "the ring is full");
+        let held = taken
+            .iter()
+            .filter(|&&p| m.near(p, 0.01).count() == 1)
+            .count();
+        assert_eq!(held, taken.len(), "the beam's points were given away");
     }
 
     #[test]
