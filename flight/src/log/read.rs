@@ -31,6 +31,13 @@ pub enum ReadError {
          reader (Foxglove, the Python `mcap` package)"
     )]
     JsonLog(String),
+    /// Chunks in a compression this build does not read (zstd: logs before lz4, 2026-12-25).
+    #[error(
+        "this log's chunks are {0}-compressed, which this build does not read (its logs are \
+         lz4 since 2026-12-25): replay it with the version that wrote it, or read it with any \
+         MCAP reader (Foxglove, the Python `mcap` package)"
+    )]
+    Compression(String),
     /// The setup record is there but does not parse.
     #[error("the log's flight_setup record does not parse: {0}")]
     BadSetup(String),
@@ -55,7 +62,9 @@ pub fn load(path: &Path) -> Result<Vec<u8>, ReadError> {
 /// damaged record. Returns true when the file ended early: a damaged record or no footer.
 ///
 /// # Errors
-/// [`ReadError::NotMcap`], or [`ReadError::JsonLog`] for a log of the older JSON format.
+/// [`ReadError::NotMcap`], [`ReadError::JsonLog`] for a log of the older JSON format, or
+/// [`ReadError::Compression`] for chunks this build cannot decompress (not a damaged file:
+/// reading on would replay nothing and call it a match).
 pub fn for_each_message(
     buf: &[u8],
     mut f: impl FnMut(&mcap::Message<'_>),
@@ -65,9 +74,15 @@ pub fn for_each_message(
             .map_err(|_| ReadError::NotMcap("the buffer".into()))?;
     let mut truncated = false;
     for m in stream {
-        let Ok(m) = m else {
-            truncated = true;
-            break;
+        let m = match m {
+            Ok(m) => m,
+            Err(mcap::McapError::UnsupportedCompression(c)) => {
+                return Err(ReadError::Compression(c));
+            }
+            Err(_) => {
+                truncated = true;
+                break;
+            }
         };
         if m.channel.message_encoding == "json" {
             return Err(ReadError::JsonLog(m.channel.topic.clone()));
@@ -106,4 +121,25 @@ pub fn setup(buf: &[u8]) -> Result<Option<Setup>, ReadError> {
 /// The message decoded as `T`; None when it is not one.
 pub fn decode<T: prost::Message + Default>(m: &mcap::Message<'_>) -> Option<T> {
     T::decode(m.data.as_ref()).ok()
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// A zstd log (a rosbag2 recording, `tests/data/ros2/`) is refused by its compression, not
+    /// read as a log that ends before its first message.
+    #[test]
+    fn chunks_in_a_compression_this_build_lacks_are_refused_by_name() {
+        let path =
+            Path::new(env!("CARGO_MANIFEST_DIR")).join("../tests/data/ros2/husky_imu_odom.mcap");
+        let buf = load(&path).expect("an MCAP file");
+        let mut n = 0;
+        let r = for_each_message(&buf, |_| n += 1);
+        assert!(
+            matches!(&r, Err(ReadError::Compression(c)) if c == "zstd"),
+            "{r:?}"
+        );
+        assert_eq!(n, 0);
+    }
 }
