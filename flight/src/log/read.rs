@@ -127,19 +127,20 @@ pub fn decode<T: prost::Message + Default>(m: &mcap::Message<'_>) -> Option<T> {
 mod tests {
     use super::*;
 
-    /// A zstd log (a rosbag2 recording, `tests/data/ros2/`) is refused by its compression, not
-    /// read as a log that ends before its first message.
+    /// A zstd log (a rosbag2 recording, `tests/data/ros2/`) is either read whole (a build that
+    /// has zstd: the workspace's tests build `mcap` with the ROS 2 bridge's features) or
+    /// refused by its compression (the vehicle's build), never read as a log that ends before
+    /// its first message.
     #[test]
     fn chunks_in_a_compression_this_build_lacks_are_refused_by_name() {
         let path =
             Path::new(env!("CARGO_MANIFEST_DIR")).join("../tests/data/ros2/husky_imu_odom.mcap");
         let buf = load(&path).expect("an MCAP file");
         let mut n = 0;
-        let r = for_each_message(&buf, |_| n += 1);
-        assert!(
-            matches!(&r, Err(ReadError::Compression(c)) if c == "zstd"),
-            "{r:?}"
-        );
-        assert_eq!(n, 0);
+        match for_each_message(&buf, |_| n += 1) {
+            Err(ReadError::Compression(c)) => assert_eq!((c.as_str(), n), ("zstd", 0)),
+            Ok(truncated) => assert!(n > 100 && !truncated, "{n} messages, {truncated}"),
+            Err(e) => panic!("{e}"),
+        }
     }
 }
