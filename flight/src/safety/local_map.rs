@@ -152,6 +152,11 @@ pub struct LocalMap {
     /// beside a wall, whose reported body took in the wall's points, would otherwise have
     /// made them expire like its own.
     mover: Box<[u8]>,
+    /// 1 where a camera's return is in the voxel: the scan never drops it. Its beam proves
+    /// free only its own plane, and a camera sees surfaces just off it: with the plane 5 mm
+    /// under a shelf's underside the scan read past and dropped the underside's points, and the
+    /// vehicle drifted back into the shelf (`open/apf_shelf_underside_cleared_by_the_scan_2_1734`).
+    camera: Box<[u8]>,
     key: Box<[u64]>,
     /// Ring slot + 1 per voxel-table slot; 0 is empty.
     table: Box<[u32]>,
@@ -219,6 +224,7 @@ impl LocalMap {
             seen_ms: vec![0; CAPACITY].into_boxed_slice(),
             hits: vec![0; CAPACITY].into_boxed_slice(),
             mover: vec![0; CAPACITY].into_boxed_slice(),
+            camera: vec![0; CAPACITY].into_boxed_slice(),
             movers: [[f32::NAN; 3]; MAX_MOVERS],
             key: vec![0; CAPACITY].into_boxed_slice(),
             table: vec![0; TABLE].into_boxed_slice(),
@@ -295,7 +301,7 @@ impl LocalMap {
             }
             let a = state.yaw_rad + scan.angle_min_rad + i as f32 * scan.angle_increment_rad;
             let (s, c) = a.sin_cos();
-            self.insert([pn + r * c, pe + r * s, d], t);
+            self.insert([pn + r * c, pe + r * s, d], t, false);
         }
     }
 
@@ -389,7 +395,11 @@ impl LocalMap {
                     DepthView::Down => (-yc * z, xc * z, z),
                     DepthView::Up => (yc * z, xc * z, -z),
                 };
-                self.insert([pn + cy * f - sy * r, pe + sy * f + cy * r, cam_d + dn], t);
+                self.insert(
+                    [pn + cy * f - sy * r, pe + sy * f + cy * r, cam_d + dn],
+                    t,
+                    true,
+                );
             }
         }
     }
@@ -420,7 +430,7 @@ impl LocalMap {
         let r2max = self.config.clear_range_m * self.config.clear_range_m;
         for i in self.clear_slice(0) {
             let dd = self.down[i] - origin[2];
-            if self.hits[i] == 0 || dd.abs() > SCAN_BAND_M {
+            if self.hits[i] == 0 || self.camera[i] != 0 || dd.abs() > SCAN_BAND_M {
                 continue;
             }
             let (dn, de) = (self.north[i] - origin[0], self.east[i] - origin[1]);
@@ -582,13 +592,21 @@ impl LocalMap {
     #[cfg(test)]
     pub(crate) fn insert_confirmed(&mut self, p: [f32; 3], t_ns: u64) {
         self.advance_to(t_ns);
-        self.insert(p, t_ns);
-        self.insert(p, t_ns);
+        self.insert(p, t_ns, false);
+        self.insert(p, t_ns, false);
+    }
+
+    /// ... as a camera saw it.
+    #[cfg(test)]
+    pub(crate) fn insert_confirmed_by_camera(&mut self, p: [f32; 3], t_ns: u64) {
+        self.advance_to(t_ns);
+        self.insert(p, t_ns, true);
+        self.insert(p, t_ns, true);
     }
 
     /// Merges a return at `p` (local NED) seen at `t_ns` into its voxel: the voxel keeps the
-    /// return nearest the vehicle.
-    fn insert(&mut self, p: [f32; 3], t_ns: u64) {
+    /// return nearest the vehicle. `camera`: a depth camera's return, not the scan's.
+    fn insert(&mut self, p: [f32; 3], t_ns: u64, camera: bool) {
         let inv = 1.0 / self.config.voxel_m.max(0.01);
         let q = |v: f32| (floor_i64(v * inv) & 0x1F_FFFF) as u64;
         let key = (q(p[0]) << 42) | (q(p[1]) << 21) | q(p[2]);
@@ -624,6 +642,7 @@ impl LocalMap {
             self.seen_ms[i] = self.tick(t_ns);
             self.hits[i] = self.hits[i].saturating_add(1);
             self.mover[i] &= u8::from(self.in_a_mover(p));
+            self.camera[i] |= u8::from(camera);
             return;
         }
         let i = if self.len == CAPACITY {
@@ -639,6 +658,7 @@ impl LocalMap {
         self.seen_ms[i] = self.tick(t_ns);
         self.hits[i] = 1;
         self.mover[i] = u8::from(self.in_a_mover(p));
+        self.camera[i] = u8::from(camera);
         self.key[i] = key;
         // With every probed slot taken by live voxels, the point is still held, only not
         // merged with its later returns.
@@ -741,6 +761,7 @@ impl LocalMap {
         self.seen_ms[to] = self.seen_ms[from];
         self.hits[to] = self.hits[from];
         self.mover[to] = self.mover[from];
+        self.camera[to] = self.camera[from];
         self.key[to] = self.key[from];
         let h = home(self.key[from]);
         for k in 0..PROBES {
@@ -1075,6 +1096,24 @@ mod tests {
     }
 
     #[test]
+    fn the_scan_keeps_what_a_camera_saw_just_off_its_plane_and_drops_its_own_points() {
+        // The plane is 1.3 m up. A shelf's underside 5 mm above it, 1 m ahead, as the forward
+        // camera saw it; and a point of the scan's own on the plane, 1 m to the left.
+        let mut m = LocalMap::new(MapConfig::default());
+        let underside = [1.0, 0.0, -1.305];
+        let own = [0.0, -1.0, -1.3];
+        m.insert_confirmed_by_camera(underside, 1);
+        m.insert_confirmed(own, 1);
+        let st = state([0.0, 0.0, -1.0], 0.0);
+        // Every ray returns from nothing (12 m): each passes under the one and through the other.
+        for t in 2..6 {
+            m.observe_scan(&scan(t, &[]), &st);
+        }
+        assert_eq!(m.near(underside, 0.05).count(), 1, "the camera's point");
+        assert_eq!(m.near(own, 0.05).count(), 0, "the scan's own point");
+    }
+
+    #[test]
     fn a_thin_shelf_seen_edge_on_is_in_the_map_whichever_row_it_falls_on() {
         let cfg = MapConfig::default();
         assert_eq!(cfg.forward_stride, 4);
@@ -1147,14 +1186,14 @@ mod tests {
         let mut m = LocalMap::new(MapConfig::default());
         // The vehicle at the origin; two returns in one 0.15 m voxel, the nearer first.
         m.age_to(1_000_000, [0.0; 3]);
-        m.insert([0.91, 0.01, -0.91], 1_000_000);
-        m.insert([1.04, 0.14, -1.04], 2_000_000);
+        m.insert([0.91, 0.01, -0.91], 1_000_000, false);
+        m.insert([1.04, 0.14, -1.04], 2_000_000, false);
         let pts: Vec<_> = m.points().collect();
         assert_eq!(pts.len(), 1);
         assert_eq!(pts[0].pos_ned_m, [0.91, 0.01, -0.91]);
         // From the voxel's other side the other return is the nearer one.
         m.age_to(3_000_000, [2.0, 0.3, -1.5]);
-        m.insert([1.04, 0.14, -1.04], 3_000_000);
+        m.insert([1.04, 0.14, -1.04], 3_000_000, false);
         let pts: Vec<_> = m.points().collect();
         assert_eq!(pts[0].pos_ned_m, [1.04, 0.14, -1.04]);
     }
@@ -1194,7 +1233,7 @@ mod tests {
                 m.insert_confirmed(p, t);
             } else {
                 m.age_to(t, [0.0; 3]);
-                m.insert(p, t);
+                m.insert(p, t, false);
             }
         }
         // Late enough that the first points are past the hold time.
@@ -1517,8 +1556,8 @@ mod tests {
                     n += 1;
                     let t_ns = 1_000_000 + n * 10_000_000;
                     m.age_to(t_ns, [0.0; 3]);
-                    m.insert(p, t_ns);
-                    m.insert(p, t_ns);
+                    m.insert(p, t_ns, false);
+                    m.insert(p, t_ns, false);
                     if n as usize >= 2 * CAPACITY {
                         break 'fill;
                     }
@@ -1543,7 +1582,7 @@ mod tests {
         let shelf = [0.5, 0.0, -0.2];
         let speckle = [-0.5, 0.0, -0.2];
         m.insert_confirmed(shelf, 1_000_000);
-        m.insert(speckle, 1_000_000);
+        m.insert(speckle, 1_000_000, false);
         let v = m.config().voxel_m;
         let mut n = 0u64;
         let mut last = [0.0; 3];
@@ -1559,14 +1598,14 @@ mod tests {
                     // Seen twice: confirmed points, as a floor or a wall is.
                     let t_ns = 1_000_000 + n * 10_000_000;
                     m.age_to(t_ns, [0.0; 3]);
-                    m.insert(p, t_ns);
-                    m.insert(p, t_ns);
+                    m.insert(p, t_ns, false);
+                    m.insert(p, t_ns, false);
                     last = p;
                     if n.is_multiple_of(100) {
                         // Every second the scan returns from the shelf's end again: it was
                         // held till now.
                         assert_eq!(m.near(shelf, 0.05).count(), 1, "overwritten by {n}");
-                        m.insert(shelf, t_ns);
+                        m.insert(shelf, t_ns, false);
                     }
                     if n as usize >= 3 * CAPACITY {
                         break 'fill;
@@ -1637,7 +1676,7 @@ mod tests {
         };
         m.set_movers(&[mate]);
         assert!(m.in_a_mover(wall));
-        m.insert(wall, 1_100_000_000);
+        m.insert(wall, 1_100_000_000, false);
         m.set_movers(&[]);
         // Nothing sees it again: near the vehicle it is held as structure.
         m.age_to(10_000_000_000, [0.0; 3]);
