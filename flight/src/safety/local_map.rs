@@ -155,7 +155,8 @@ pub struct LocalMap {
     /// 1 where a camera's return is in the voxel: the scan never drops it. Its beam proves
     /// free only its own plane, and a camera sees surfaces just off it: with the plane 5 mm
     /// under a shelf's underside the scan read past and dropped the underside's points, and the
-    /// vehicle drifted back into the shelf (`open/apf_shelf_underside_cleared_by_the_scan_2_1734`).
+    /// vehicle drifted back into the shelf
+    /// (`found_with_filter/apf_shelf_underside_cleared_by_the_scan_2_1734`).
     camera: Box<[u8]>,
     key: Box<[u64]>,
     /// Ring slot + 1 per voxel-table slot; 0 is empty.
